@@ -1,0 +1,163 @@
+"""One argument parser for ``python -m ssnrb`` and ``blender -b scene.blend -c ssnrb``.
+
+Each verb is a thin call into an importable function; heavy modules (bpy, torch) are
+imported only by the verb that needs them, so ``--help`` is instant everywhere.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from .errors import SsnrbError
+
+PRESETS = ("draft", "standard", "paper")
+METHODS_B = ("ssnrb", "screen", "uv")
+SIZES = ("xs", "s", "m", "l")
+
+
+def _shard(text: str) -> tuple[int, int]:
+    try:
+        index, count = (int(part) for part in text.split("/"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--shard expects i/N such as 0/4, got {text!r}")
+    if count < 1 or not 0 <= index < count:
+        raise argparse.ArgumentTypeError(f"--shard {text}: need 0 <= i < N")
+    return index, count
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text}")
+    return value
+
+
+def build_parser(inside_blender: bool = False) -> argparse.ArgumentParser:
+    prog = "blender -b SCENE.blend -c ssnrb" if inside_blender else "python -m ssnrb"
+    parser = argparse.ArgumentParser(
+        prog=prog,
+        description="SSNRB: bake neural screen-space refraction for glass in Blender scenes.",
+    )
+    verbs = parser.add_subparsers(dest="verb", metavar="VERB", required=True)
+
+    scene_help = "the .blend to read (never modified); inside Blender, defaults to the open file"
+    p = verbs.add_parser("export", help="render a Cycles dataset (G-buffers, glass layers, refraction targets)")
+    p.add_argument("scene", nargs="?" if inside_blender else None, help=scene_help)
+    p.add_argument("--out", required=True, help="dataset folder (created; re-running resumes)")
+    p.add_argument("--preset", choices=PRESETS, default="draft", help="defaults for frames/res/spp (default: draft)")
+    p.add_argument("--frames", type=_positive_int, help="number of frames")
+    p.add_argument("--res", type=_positive_int, help="square resolution in pixels")
+    p.add_argument("--texture-scale", type=_positive_int, help="screen texture is K times the resolution (default 4)")
+    p.add_argument("--spp", type=_positive_int, help="samples per pixel of the beauty render")
+    p.add_argument("--seed", type=int, help="base seed of the scene-variation sampler (default: the scene's)")
+    p.add_argument("--shard", type=_shard, default=(0, 1), help="render only frames with index %% N == i")
+    p.add_argument("--no-beauty", action="store_true", help="skip the path-traced beauty image")
+    p.add_argument("--denoise", action="store_true", help="denoise the beauty with OpenImageDenoise")
+
+    p = verbs.add_parser("merge", help="merge shard folders written with --shard into one dataset")
+    p.add_argument("shards", nargs="+", help="dataset folders of the shards")
+    p.add_argument("--out", required=True, help="merged dataset folder")
+
+    p = verbs.add_parser("info", help="summarise a dataset folder and check every frame")
+    p.add_argument("dataset")
+
+    p = verbs.add_parser("train", help="train the R-buffer generator B on a dataset")
+    p.add_argument("dataset")
+    p.add_argument("--method", choices=METHODS_B, default="ssnrb")
+    p.add_argument("--size", choices=SIZES + ("auto",), default="s")
+    budget = p.add_mutually_exclusive_group()
+    budget.add_argument("--steps", type=_positive_int)
+    budget.add_argument("--minutes", type=float)
+    p.add_argument("--out", required=True, help="run folder (checkpoints, log)")
+    p.add_argument("--resume", action="store_true", help="continue from the run folder's last checkpoint")
+    p.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:1, mps")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--batch-size", type=_positive_int, default=4)
+    p.add_argument("--lr", type=float, default=1e-3)
+
+    p = verbs.add_parser("evaluate", help="compare trained runs and baselines on a dataset")
+    p.add_argument("runs", nargs="+")
+    p.add_argument("--data", required=True)
+    p.add_argument("--out", required=True)
+
+    p = verbs.add_parser("scene", help="build scenes")
+    scene_verbs = p.add_subparsers(dest="scene_verb", required=True)
+    s = scene_verbs.add_parser("new", help="write a built-in template scene, optionally around your mesh")
+    s.add_argument("--template", default="bunny")
+    s.add_argument("--model")
+    s.add_argument("--texture")
+    s.add_argument("--out", required=True)
+
+    p = verbs.add_parser("demo", help="build the demo scene, export, train and report")
+    p.add_argument("--out", default="demo_output")
+    p.add_argument("--tiny", action="store_true", help="a few-minute variant for CI")
+
+    p = verbs.add_parser("bake", help="export then train, as the Bake button does")
+    p.add_argument("scene", nargs="?" if inside_blender else None, help=scene_help)
+    p.add_argument("--out", required=True)
+
+    p = verbs.add_parser("preview", help="EEVEE G-buffers + trained B: reconstructed refraction")
+    p.add_argument("scene", nargs="?" if inside_blender else None, help=scene_help)
+    p.add_argument("--run", required=True)
+    p.add_argument("--out", required=True)
+
+    p = verbs.add_parser("bench", help="benchmarks (results as JSON and PNG under bench/results)")
+    p.add_argument("what", choices=("export", "pareto", "stability"))
+    p.add_argument("--out", default="bench/results")
+
+    p = verbs.add_parser("package", help="build the extension zip Blender installs")
+    p.add_argument("--out", default="dist", help="output folder (default: dist)")
+    return parser
+
+
+def _not_implemented(verb: str) -> int:
+    print(f"ssnrb {verb}: not implemented yet (see the project's open issues)", file=sys.stderr)
+    return 2
+
+
+def _run(args: argparse.Namespace, inside_blender: bool) -> int:
+    if args.verb == "package":
+        from .extension_zip import build_extension_zip
+
+        path = build_extension_zip(args.out)
+        print(path)
+        return 0
+    if args.verb == "export":
+        from .ssnrb_addon.export_cli import run_export_command
+
+        return run_export_command(args, inside_blender=inside_blender)
+    if args.verb == "merge":
+        from .ml.dataset import merge_shards
+
+        merge_shards(args.shards, args.out)
+        return 0
+    if args.verb == "info":
+        from .ml.dataset import describe_dataset
+
+        print(describe_dataset(args.dataset))
+        return 0
+    if args.verb == "train":
+        from .ml.train import run_train_command
+
+        return run_train_command(args)
+    return _not_implemented(args.verb if args.verb != "scene" else f"scene {args.scene_verb}")
+
+
+def main(argv: list[str] | None = None, inside_blender: bool = False) -> int:
+    parser = build_parser(inside_blender)
+    try:
+        args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    except SystemExit as exit_:  # --help and usage errors: return the code, never exit Blender
+        return int(exit_.code or 0)
+    try:
+        return _run(args, inside_blender)
+    except SsnrbError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
+    except ModuleNotFoundError as error:
+        if error.name in ("torch", "bpy", "OpenEXR", "safetensors"):
+            print(f"error: this command needs the Python module {error.name!r}; run it through ./run "
+                  f"(which builds .venv) or install it into this interpreter", file=sys.stderr)
+            return 1
+        raise

@@ -1,0 +1,61 @@
+import bpy
+
+
+def _count_roles(scene):
+    refractive = [o for o in scene.objects if o.ssnrb.role == "REFRACTIVE"]
+    ignored = [o for o in scene.objects if o.ssnrb.role == "IGNORED"]
+    return refractive, ignored
+
+
+class SSNRB_PT_main(bpy.types.Panel):
+    bl_label = "SSNRB"
+    bl_idname = "SSNRB_PT_main"
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "SSNRB"
+
+    def draw(self, context):
+        layout = self.layout
+        scene = context.scene
+        refractive, ignored = _count_roles(scene)
+        col = layout.column(align=True)
+        col.label(text=f"Glass objects: {len(refractive)}", icon="MATERIAL")
+        if ignored:
+            col.label(text=f"Ignored objects: {len(ignored)}")
+        if not refractive:
+            col.label(text="Mark glass in Object Properties > SSNRB", icon="INFO")
+        if scene.camera is None:
+            col.label(text="The scene has no camera", icon="ERROR")
+        settings = scene.ssnrb
+        box = layout.box()
+        box.prop(settings, "camera_mode")
+        if settings.camera_mode == "ORBIT":
+            box.prop(settings, "camera_target")
+            row = box.row(align=True)
+            row.prop(settings, "radius_min")
+            row.prop(settings, "radius_max")
+            row = box.row(align=True)
+            row.prop(settings, "azimuth_min")
+            row.prop(settings, "azimuth_max")
+            row = box.row(align=True)
+            row.prop(settings, "elevation_min")
+            row.prop(settings, "elevation_max")
+
+
+class SSNRB_PT_dataset(bpy.types.Panel):
+    bl_label = "Dataset"
+    bl_idname = "SSNRB_PT_dataset"
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "SSNRB"
+    bl_parent_id = "SSNRB_PT_main"
+
+    def draw(self, context):
+        layout = self.layout
+        settings = context.scene.ssnrb
+        layout.prop(settings, "preset")
+        col = layout.column(align=True)
+        for name in ("frames", "resolution", "texture_scale", "spp", "seed"):
+            col.prop(settings, name)
+        layout.prop(settings, "output_dir")
+        layout.operator("ssnrb.export_dataset", icon="RENDER_STILL")

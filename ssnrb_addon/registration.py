@@ -1,0 +1,21 @@
+"""The one list of Blender classes; unregister is its exact mirror."""
+
+import bpy
+
+from . import properties
+from ..operators import CLASSES as OPERATOR_CLASSES
+from ..panels import CLASSES as PANEL_CLASSES
+
+CLASSES = properties.CLASSES + OPERATOR_CLASSES + PANEL_CLASSES
+
+
+def register():
+    for cls in CLASSES:
+        bpy.utils.register_class(cls)
+    properties.attach()
+
+
+def unregister():
+    properties.detach()
+    for cls in reversed(CLASSES):
+        bpy.utils.unregister_class(cls)

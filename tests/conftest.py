@@ -1,0 +1,21 @@
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def run_python(code: str, env_extra: dict | None = None, timeout: float = 300) -> subprocess.CompletedProcess:
+    """Run code in a fresh interpreter of this venv (for state that must be set before start-up)."""
+    env = dict(os.environ)
+    env.update(env_extra or {})
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                          timeout=timeout, cwd=REPO)
+
+
+@pytest.fixture(scope="session")
+def repo() -> Path:
+    return REPO
