@@ -128,12 +128,12 @@ def _run(args: argparse.Namespace, inside_blender: bool) -> int:
 
         return run_export_command(args, inside_blender=inside_blender)
     if args.verb == "merge":
-        from .ml.dataset import merge_shards
+        from .ml.shards import merge_shards
 
         merge_shards(args.shards, args.out)
         return 0
     if args.verb == "info":
-        from .ml.dataset import describe_dataset
+        from .ml.inspect import describe_dataset
 
         print(describe_dataset(args.dataset))
         return 0
