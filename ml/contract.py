@@ -121,9 +121,21 @@ def frame_seed(base_seed: int, frame_index: int) -> int:
     return int(np.random.SeedSequence([int(base_seed) & 0xFFFFFFFF, int(frame_index)]).generate_state(1)[0])
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def readable_by_others(path: os.PathLike | str) -> None:
+    """mkstemp creates files 0600; a dataset on a farm share must follow the user's umask."""
+    os.chmod(path, 0o666 & ~_umask())
+
+
 def atomic_write_text(path: os.PathLike | str, text: str) -> None:
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    readable_by_others(tmp)
     try:
         with os.fdopen(fd, "w", encoding="utf-8") as handle:
             handle.write(text)

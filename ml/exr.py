@@ -51,6 +51,9 @@ def write_exr(path: os.PathLike | str, channels: dict[str, np.ndarray], full_pre
     header = {"compression": getattr(OpenEXR, f"{compression}_COMPRESSION"), "type": OpenEXR.scanlineimage}
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp.exr", dir=path.parent)
     os.close(fd)
+    from .contract import readable_by_others
+
+    readable_by_others(tmp)
     try:
         with OpenEXR.File(header, data) as handle:
             handle.write(tmp)

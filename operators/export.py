@@ -16,7 +16,7 @@ class SSNRB_OT_export_dataset(bpy.types.Operator):
         window_manager = context.window_manager
         settings = settings_from_scene(context.scene)
 
-        def progress(done, total):
+        def progress(done, total, timings=None):
             window_manager.progress_update(done / max(total, 1))
 
         window_manager.progress_begin(0.0, 1.0)

@@ -19,3 +19,9 @@ def unregister():
     properties.detach()
     for cls in reversed(CLASSES):
         bpy.utils.unregister_class(cls)
+
+
+def ensure_registered():
+    """For scripts and `python -m ssnrb`: register unless the installed extension already did."""
+    if not hasattr(bpy.types.Object, "ssnrb"):
+        register()

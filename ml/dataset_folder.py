@@ -1,0 +1,112 @@
+"""Writing a dataset folder safely: manifest under a lock, frames by atomic rename.
+
+Pure Python (no bpy): the exporter, shard merging and the tests all use it.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import os
+import shutil
+from contextlib import contextmanager
+from pathlib import Path
+
+from ..errors import SsnrbError
+from . import contract
+from .exr import write_exr
+
+LOCK_NAME = ".dataset.lock"
+
+
+@contextmanager
+def manifest_lock(dataset: Path):
+    """Serialise manifest updates between processes writing shards into one folder."""
+    with open(dataset / LOCK_NAME, "a+") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+def prepare_folder(dataset: Path) -> None:
+    """Create the folder or check that it is ours to write into."""
+    if dataset.exists() and not dataset.is_dir():
+        raise SsnrbError(f"output {dataset} is a file, not a folder: choose another --out")
+    try:
+        (dataset / contract.FRAMES_DIR).mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise SsnrbError(f"cannot create the output folder {dataset} ({error.strerror}): choose a writable --out")
+    if not os.access(dataset, os.W_OK):
+        raise SsnrbError(f"output folder {dataset} is not writable: choose another --out or fix its permissions")
+    foreign = [p.name for p in dataset.iterdir()
+               if p.name not in (contract.MANIFEST_NAME, contract.FRAMES_DIR, LOCK_NAME,
+                                 contract.OBJECT_TEXTURES_DIR) and not p.name.startswith(".")]
+    if foreign and not (dataset / contract.MANIFEST_NAME).exists():
+        raise SsnrbError(f"output folder {dataset} is not empty and holds no SSNRB dataset ({', '.join(foreign[:3])}"
+                         f"{' ...' if len(foreign) > 3 else ''}): choose an empty or new folder")
+
+
+FINGERPRINT_KEYS = ("scene", "settings", "glass", "opaque_objects", "bounds")
+
+
+def open_or_create_manifest(dataset: Path, manifest: dict) -> dict:
+    """Write a new manifest, or check that the existing one describes the same bake."""
+    path = dataset / contract.MANIFEST_NAME
+    with manifest_lock(dataset):
+        if path.exists():
+            existing = contract.read_manifest(dataset)
+            for key in FINGERPRINT_KEYS:
+                if existing[key] != manifest[key]:
+                    raise SsnrbError(
+                        f"{path} belongs to another bake ({key} differs: {json.dumps(existing[key])[:120]} vs "
+                        f"{json.dumps(manifest[key])[:120]}); use a new --out folder, or delete the old dataset")
+            return existing
+        contract.atomic_write_json(path, manifest)
+        return manifest
+
+
+def frame_is_done(dataset: Path, index: int) -> bool:
+    return (contract.frame_dir(dataset, index) / contract.FRAME_META_FILE).is_file()
+
+
+def write_frame(dataset: Path, index: int, gbuffer: dict, screen: dict, beauty: dict | None, meta: dict) -> None:
+    """Write every file of a frame into a private folder, then rename it into place."""
+    final = contract.frame_dir(dataset, index)
+    staging = final.parent / f".tmp-{final.name}-{os.getpid()}"
+    if staging.exists():
+        shutil.rmtree(staging)
+    staging.mkdir(parents=True)
+    write_exr(staging / contract.GBUFFER_FILE, gbuffer, contract.is_full_precision)
+    write_exr(staging / contract.SCREEN_FILE, screen, lambda name: False)
+    if beauty is not None:
+        write_exr(staging / contract.BEAUTY_FILE, beauty)
+    contract.atomic_write_json(staging / contract.FRAME_META_FILE, meta)
+    for child in staging.iterdir():  # data on disk before the rename makes the frame visible
+        with open(child, "rb") as handle:
+            os.fsync(handle.fileno())
+    if final.exists():  # an interrupted run left a folder without frame.json: replace it
+        shutil.rmtree(final)
+    os.rename(staging, final)
+
+
+def remove_stale_staging(dataset: Path, indices) -> None:
+    frames = dataset / contract.FRAMES_DIR
+    wanted = {contract.frame_dir_name(i) for i in indices}
+    for path in frames.glob(".tmp-*"):
+        if path.name.split("-")[1] in wanted:
+            shutil.rmtree(path, ignore_errors=True)
+
+
+def mark_frames_done(dataset: Path, indices=None) -> dict:
+    """Record finished frames in the manifest; indices=None rescans every frame folder."""
+    with manifest_lock(dataset):
+        manifest = contract.read_manifest(dataset)
+        keys = manifest["frames"].keys() if indices is None else [str(i) for i in indices]
+        for key in keys:
+            frame = manifest["frames"][key]
+            if frame["status"] != "done" and frame_is_done(dataset, int(key)):
+                frame["status"] = "done"
+        contract.atomic_write_json(dataset / contract.MANIFEST_NAME, manifest)
+        return manifest

@@ -1,0 +1,158 @@
+"""The R-buffer generator B in the GlassNet layout, with one head per method.
+
+    opaque G-buffer -> [position encoding] -> encoder UNet -> features F
+    for each glass layer i: per-layer net(cat(F, layer i)) * coverage_i, summed over i
+    cat(F, sum) -> decoder UNet -> head
+
+The sum makes B invariant to the order of the glass layers and lets it run with any
+number of them (L >= 1). Heads:
+- ``ssnrb``: 3 channels, world position normalised by the scene bounds. Linear, no
+  tanh: surfaces often lie *on* the bounds (a floor at the box's bottom is exactly -1),
+  where tanh would need an infinite pre-activation and its gradient vanishes.
+- ``screen``: 2 channels, NDC; linear too, since refraction may land off-screen (|NDC| > 1).
+- ``uv``: 2 channels UV then (num_objects + 1) object-index logits (index 0 = background).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from ..errors import SsnrbError
+from .dataset import GLASS_CHANNELS, GLASS_INPUT_LAYOUT, OPAQUE_CHANNELS, OPAQUE_INPUT_LAYOUT, layout_slice
+
+METHODS = ("ssnrb", "screen", "uv")
+# name -> (base width, UNet levels). xs/s train in minutes on 2 CPU cores at 64x64;
+# m is about CrystalNet's published width (base 32, 4 levels).
+SIZES = {"xs": (8, 2), "s": (16, 3), "m": (32, 4), "l": (64, 4)}
+POSITION_ENCODING_CHANNELS = 16
+
+
+def output_channels(method: str, num_objects: int) -> int:
+    if method == "ssnrb":
+        return 3
+    if method == "screen":
+        return 2
+    if method == "uv":
+        return 2 + num_objects + 1
+    raise SsnrbError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+
+
+@dataclass
+class GeneratorConfig:
+    method: str
+    width: int
+    depth: int
+    num_objects: int = 0
+    opaque_channels: int = OPAQUE_CHANNELS
+    glass_channels: int = GLASS_CHANNELS
+    size: str | None = None
+    bounds: dict | None = field(default=None)  # the scene box the ssnrb head is normalised by
+
+    @classmethod
+    def for_size(cls, method: str, size: str, **kwargs) -> "GeneratorConfig":
+        if size not in SIZES:
+            raise SsnrbError(f"unknown model size {size!r}; choose one of {', '.join(SIZES)}")
+        width, depth = SIZES[size]
+        return cls(method=method, width=width, depth=depth, size=size, **kwargs)
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def conv_block(in_channels: int, out_channels: int) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(in_channels, out_channels, 3, padding=1), nn.ReLU(inplace=True),
+                         nn.Conv2d(out_channels, out_channels, 3, padding=1), nn.ReLU(inplace=True))
+
+
+class UNet(nn.Module):
+    """``depth`` levels of width w, 2w, 4w ...; bilinear upsampling (as CrystalNet); any H, W."""
+
+    def __init__(self, in_channels: int, width: int, depth: int):
+        super().__init__()
+        widths = [width * 2 ** level for level in range(depth)]
+        self.down = nn.ModuleList()
+        previous = in_channels
+        for channels in widths:
+            self.down.append(conv_block(previous, channels))
+            previous = channels
+        self.up = nn.ModuleList(conv_block(widths[level + 1] + widths[level], widths[level])
+                                for level in reversed(range(depth - 1)))
+        self.multiple = 2 ** (depth - 1)
+        self.out_channels = width
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        height, width = x.shape[-2:]
+        pad_h, pad_w = (-height) % self.multiple, (-width) % self.multiple
+        if pad_h or pad_w:
+            x = F.pad(x, (0, pad_w, 0, pad_h), mode="replicate")
+        skips = []
+        for level, block in enumerate(self.down):
+            if level:
+                x = F.max_pool2d(x, 2)
+            x = block(x)
+            skips.append(x)
+        for block, skip in zip(self.up, reversed(skips[:-1])):
+            x = F.interpolate(x, size=skip.shape[-2:], mode="bilinear", align_corners=False)
+            x = block(torch.cat([x, skip], dim=1))
+        return x[..., :height, :width]
+
+
+class RBufferGenerator(nn.Module):
+    """B: (opaque (B,Co,H,W), glass (B,L,Cg,H,W)) -> raw head output (B, out, H, W)."""
+
+    def __init__(self, config: GeneratorConfig):
+        super().__init__()
+        if config.method not in METHODS:
+            raise SsnrbError(f"unknown method {config.method!r}; choose one of {', '.join(METHODS)}")
+        if config.width < 1 or config.depth < 1:
+            raise SsnrbError(f"model width and depth must be positive, got {config.width} and {config.depth}")
+        self.config = config
+        width = config.width
+        self.opaque_position = layout_slice(OPAQUE_INPUT_LAYOUT, "position")
+        self.glass_positions = (layout_slice(GLASS_INPUT_LAYOUT, "front.position"),
+                                layout_slice(GLASS_INPUT_LAYOUT, "back.position"))
+        self.glass_coverage = layout_slice(GLASS_INPUT_LAYOUT, "coverage")
+        # Linear(3 -> 16) on each pixel's position, i.e. a 1x1 convolution.
+        self.opaque_position_encoding = nn.Conv2d(3, POSITION_ENCODING_CHANNELS, 1)
+        self.glass_position_encoding = nn.Conv2d(3, POSITION_ENCODING_CHANNELS, 1)
+        opaque_in = config.opaque_channels - 3 + POSITION_ENCODING_CHANNELS
+        glass_in = config.glass_channels - 6 + 2 * POSITION_ENCODING_CHANNELS
+        self.encoder = UNet(opaque_in, width, config.depth)
+        self.layer_net = nn.Sequential(
+            nn.Conv2d(width + glass_in, 2 * width, 3, padding=1), nn.ReLU(inplace=True),
+            nn.Conv2d(2 * width, 2 * width, 3, padding=1), nn.ReLU(inplace=True),
+            nn.Conv2d(2 * width, width, 1))
+        self.decoder = UNet(2 * width, width, config.depth)
+        self.head = nn.Sequential(nn.Conv2d(width, width, 3, padding=1), nn.ReLU(inplace=True),
+                                  nn.Conv2d(width, output_channels(config.method, config.num_objects), 1))
+
+    def _encode_positions(self, x: torch.Tensor, slices, encoding: nn.Module) -> torch.Tensor:
+        encoded = [encoding(x[:, s]) for s in slices]
+        keep = torch.ones(x.shape[1], dtype=torch.bool, device=x.device)
+        for s in slices:
+            keep[s] = False
+        return torch.cat(encoded + [x[:, keep]], dim=1)
+
+    def forward(self, opaque: torch.Tensor, glass: torch.Tensor) -> torch.Tensor:
+        if glass.ndim != 5 or glass.shape[1] < 1:
+            raise SsnrbError(f"glass layers must be (batch, layers >= 1, channels, H, W), got {tuple(glass.shape)}")
+        batch, layers, channels, height, width = glass.shape
+        features = self.encoder(self._encode_positions(opaque, [self.opaque_position], self.opaque_position_encoding))
+        flat = glass.reshape(batch * layers, channels, height, width)
+        flat_in = self._encode_positions(flat, self.glass_positions, self.glass_position_encoding)
+        repeated = features[:, None].expand(-1, layers, -1, -1, -1).reshape(batch * layers, -1, height, width)
+        per_layer = self.layer_net(torch.cat([repeated, flat_in], dim=1)) * flat[:, self.glass_coverage]
+        summed = per_layer.reshape(batch, layers, -1, height, width).sum(dim=1)
+        return self.head(self.decoder(torch.cat([features, summed], dim=1)))
+
+
+def build_generator(config: GeneratorConfig) -> RBufferGenerator:
+    return RBufferGenerator(config)
+
+
+def parameter_count(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())

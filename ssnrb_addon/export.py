@@ -1,0 +1,153 @@
+"""Dataset export: gather and check everything, then render frame after frame.
+
+A pipeline of small steps with plain data in between (see STYLE.md): settings ->
+roles -> manifest -> per frame (sample state, apply, camera, render, write).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import bpy
+import numpy as np
+
+from ..errors import SsnrbError
+from ..ml import contract, dataset_folder
+from . import apply_state, instrument, roles as roles_module
+from .render import FrameRenderer, RenderJob
+from .sampling import sample_state
+from .scratch import Scratch
+
+PRESETS = {
+    "draft": {"resolution": 64, "frames": 128, "spp": 16},
+    "standard": {"resolution": 128, "frames": 800, "spp": 64},
+    "paper": {"resolution": 256, "frames": 3000, "spp": 256},
+}
+RESOLUTION_RANGE = (8, 4096)
+TEXTURE_SCALE_RANGE = (1, 8)
+SPP_RANGE = (1, 65536)
+
+
+@dataclass
+class ExportSettings:
+    out: str
+    preset: str = "draft"
+    frames: int | None = None
+    resolution: int | None = None
+    texture_scale: int = 4
+    spp: int | None = None
+    seed: int = 0
+    shard: tuple[int, int] = (0, 1)
+    beauty: bool = True
+    denoise: bool = False
+
+    def resolved(self) -> "ExportSettings":
+        if self.preset not in PRESETS:
+            raise SsnrbError(f"unknown preset {self.preset!r}: choose one of {', '.join(PRESETS)}")
+        base = PRESETS[self.preset]
+        done = ExportSettings(**{**asdict(self), "shard": tuple(self.shard)})
+        done.frames = self.frames or base["frames"]
+        done.resolution = self.resolution or base["resolution"]
+        done.spp = self.spp or base["spp"]
+        for name, (low, high) in (("resolution", RESOLUTION_RANGE), ("texture_scale", TEXTURE_SCALE_RANGE),
+                                  ("spp", SPP_RANGE)):
+            value = getattr(done, name)
+            if not isinstance(value, int) or not low <= value <= high:
+                raise SsnrbError(f"{name.replace('_', ' ')} {value!r} is out of range: use {low}..{high}")
+        if done.resolution * done.texture_scale > 16384:
+            raise SsnrbError(f"screen texture {done.resolution}x{done.texture_scale} px is above 16384: lower "
+                             f"--res or --texture-scale")
+        if done.frames < 1:
+            raise SsnrbError("frames must be at least 1")
+        index, count = done.shard
+        if count < 1 or not 0 <= index < count:
+            raise SsnrbError(f"shard {index}/{count}: need 0 <= i < N")
+        return done
+
+
+@dataclass
+class ExportSummary:
+    out: str
+    rendered: list[int] = field(default_factory=list)
+    skipped: list[int] = field(default_factory=list)
+    seconds: float = 0.0
+    seconds_per_call: dict = field(default_factory=dict)
+
+    def one_line(self) -> str:
+        per_frame = self.seconds / max(len(self.rendered), 1)
+        return (f"{len(self.rendered)} frame(s) rendered, {len(self.skipped)} already done, "
+                f"{per_frame:.2f} s/frame -> {self.out}")
+
+
+def settings_from_scene(scene) -> ExportSettings:
+    s = scene.ssnrb
+    return ExportSettings(out=bpy.path.abspath(s.output_dir), preset=s.preset.lower(), frames=s.frames or None,
+                          resolution=s.resolution or None, texture_scale=s.texture_scale, spp=s.spp or None,
+                          seed=s.seed)
+
+
+def build_manifest(scene, roles, settings: ExportSettings, bounds: dict, scene_file: str | None) -> dict:
+    frames = {str(i): {"seed": contract.frame_seed(settings.seed, i), "status": "pending",
+                       "split": contract.split_of(i)} for i in range(settings.frames)}
+    return {
+        "schema": contract.SCHEMA,
+        "schema_version": contract.SCHEMA_VERSION,
+        "scene": {"name": scene.name, "file": scene_file, "content_hash": roles_module.content_hash(scene, roles)},
+        "blender_version": bpy.app.version_string,
+        "settings": {"resolution": settings.resolution, "texture_scale": settings.texture_scale,
+                     "spp": settings.spp, "base_seed": settings.seed, "frames": settings.frames,
+                     "beauty": settings.beauty, "denoise": settings.denoise},
+        "glass": [{"slot": g.slot, "id": g.stable_id, "name": g.name, "ior": g.ior} for g in roles.glass],
+        "opaque_objects": [{"index": roles.opaque_index(n), "name": n} for n in roles.opaque],
+        "bounds": bounds,
+        "variation": roles.variation,
+        "frames": frames,
+    }
+
+
+def export_scene(scene, settings: ExportSettings, progress=None, scene_file: str | None = None) -> ExportSummary:
+    """Render the frames of this shard that are not done yet. The scene is left as it was."""
+    settings = settings.resolved()
+    out = Path(settings.out).resolve()
+    roles = roles_module.gather_roles(scene)            # every input error surfaces here ...
+    bounds = roles_module.scene_bounds(scene, roles)
+    dataset_folder.prepare_folder(out)                  # ... or here, before any render
+    manifest = dataset_folder.open_or_create_manifest(out, build_manifest(scene, roles, settings, bounds, scene_file))
+    index, count = settings.shard
+    mine = [i for i in range(settings.frames) if i % count == index]
+    todo = [i for i in mine if not dataset_folder.frame_is_done(out, i)]
+    summary = ExportSummary(out=str(out), skipped=[i for i in mine if i not in todo])
+    dataset_folder.remove_stale_staging(out, todo)
+    if not todo:
+        dataset_folder.mark_frames_done(out, mine)
+        return summary
+    # Every emitted position gets this offset so that (0, 0, 0) can mean "nothing was hit".
+    position_offset = [1.0 - v for v in bounds["min"]]
+    job = RenderJob(resolution=settings.resolution, texture_scale=settings.texture_scale, spp=settings.spp,
+                    beauty=settings.beauty, denoise=settings.denoise)
+    start = time.perf_counter()
+    with Scratch() as scratch:
+        apply_state.remember_transforms(scratch, scene, roles)
+        instrument.instrument_objects(scratch, scene, roles, position_offset)
+        instrument.instrument_world(scratch, scene)
+        renderer = FrameRenderer(scratch, scene, roles, job, position_offset)
+        for done_count, frame_index in enumerate(todo):
+            frame_seed = manifest["frames"][str(frame_index)]["seed"]
+            state = sample_state(roles.variation, settings.seed, frame_index)
+            apply_state.apply_state(scene, roles, state)
+            camera = apply_state.camera_record(scene, roles.camera, settings.resolution)
+            gbuffer, screen, beauty, timings = renderer.render_frame(frame_seed)
+            meta = {"frame_index": frame_index, "seed": frame_seed, "camera": camera, "state": state,
+                    "render_seconds": timings}
+            dataset_folder.write_frame(out, frame_index, gbuffer, screen, beauty, meta)
+            dataset_folder.mark_frames_done(out, [frame_index])
+            summary.rendered.append(frame_index)
+            for key, value in timings.items():
+                summary.seconds_per_call.setdefault(key, []).append(value)
+            if progress is not None:
+                progress(done_count + 1, len(todo), timings)
+    summary.seconds = time.perf_counter() - start
+    summary.seconds_per_call = {k: float(np.median(v)) for k, v in summary.seconds_per_call.items()}
+    return summary

@@ -1,0 +1,203 @@
+"""Cycles calls for one frame: view layers, render settings, raw EXR -> contract channels."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import bpy
+import numpy as np
+
+from ..ml.exr import read_exr
+from . import instrument as ins
+from .scratch import Scratch
+
+DATA_PASSES = ("use_pass_position", "use_pass_normal")
+
+
+@dataclass
+class RenderJob:
+    resolution: int
+    texture_scale: int
+    spp: int
+    beauty: bool
+    denoise: bool
+    direct_samples: int = 16
+    max_bounces: int = 32
+
+
+def _new_layer(scratch: Scratch, scene, name: str, mode: int, slot: int = -1, passes=(), aovs=()):
+    layer = scene.view_layers.new(name)
+    scratch.on_exit(lambda: scene.view_layers.remove(layer))
+    layer[ins.MODE_PROPERTY] = float(mode)
+    layer[ins.SLOT_PROPERTY] = float(slot)
+    for attribute in passes:
+        setattr(layer, attribute, True)
+    for aov_name, aov_type in aovs:
+        aov = layer.aovs.add()
+        aov.name, aov.type = aov_name, aov_type
+    return layer
+
+
+class FrameRenderer:
+    """Owns the view layers and settings of one export; renders frames into contract arrays."""
+
+    def __init__(self, scratch: Scratch, scene, roles, job: RenderJob, position_offset):
+        self.scene, self.roles, self.job = scene, roles, job
+        self.position_offset = np.asarray(position_offset, dtype=np.float64)
+        self.scratch = scratch
+        for layer in scene.view_layers:
+            scratch.set(layer, "use", False)
+        self.layers = {
+            "opaque": _new_layer(scratch, scene, "opaque", ins.MODE_OPAQUE,
+                                 passes=DATA_PASSES + ("use_pass_z", "use_pass_diffuse_direct"),
+                                 aovs=((ins.AOV_ALBEDO, "COLOR"), (ins.AOV_ROUGHNESS, "VALUE"),
+                                       (ins.AOV_UV, "COLOR"), (ins.AOV_INDEX, "VALUE"))),
+            "target_position": _new_layer(scratch, scene, "target_position", ins.MODE_TARGET_POSITION),
+            "target_uvindex": _new_layer(scratch, scene, "target_uvindex", ins.MODE_TARGET_UVINDEX),
+            "target_albedo": _new_layer(scratch, scene, "target_albedo", ins.MODE_TARGET_ALBEDO),
+            "screen": _new_layer(scratch, scene, "screen", ins.MODE_OPAQUE, aovs=((ins.AOV_ALBEDO, "COLOR"),)),
+            "beauty": _new_layer(scratch, scene, "beauty", ins.MODE_BEAUTY),
+        }
+        self.layers["opaque"].samples = job.direct_samples
+        for glass in roles.glass:
+            for side, mode in (("front", ins.MODE_GLASS_FRONT), ("back", ins.MODE_GLASS_BACK)):
+                self.layers[f"glass{glass.slot}_{side}"] = _new_layer(
+                    scratch, scene, f"glass{glass.slot}_{side}", mode, slot=glass.slot, passes=DATA_PASSES)
+        self.data_layers = [n for n in self.layers if n not in ("screen", "beauty")]
+        self._configure_common()
+        self.tmp = tempfile.TemporaryDirectory(prefix="ssnrb-", dir="/dev/shm" if os.path.isdir("/dev/shm") else None)
+        scratch.on_exit(self.tmp.cleanup)
+        self.lights = [scene.objects[name] for name in roles.lights]
+
+    def _configure_common(self):
+        s, r, c = self.scratch, self.scene.render, self.scene.cycles
+        s.set(r, "engine", "CYCLES")
+        s.set(r, "resolution_percentage", 100)
+        s.set(r, "pixel_aspect_x", 1.0)
+        s.set(r, "pixel_aspect_y", 1.0)
+        s.set(r, "use_border", False)
+        s.set(r, "use_compositing", False)
+        s.set(r, "use_sequencer", False)
+        s.set(r, "use_motion_blur", False)
+        s.set(r, "use_persistent_data", True)
+        fmt = r.image_settings
+        s.set(fmt, "media_type", "MULTI_LAYER_IMAGE")
+        s.set(fmt, "color_depth", "32")
+        s.set(fmt, "exr_codec", "NONE")
+        s.set(c, "use_adaptive_sampling", False)
+        s.set(c, "use_animated_seed", False)
+        for attribute in ("max_bounces", "transmission_bounces", "transparent_max_bounces"):
+            s.set(c, attribute, max(getattr(c, attribute), self.job.max_bounces))
+        # What a data render must be, restored after each beauty render.
+        self.data_settings = [
+            (c, "samples", 1), (c, "use_denoising", False), (c, "seed", 0),
+            (c, "pixel_filter_type", "BOX"), (c, "filter_width", 0.01),
+            (c, "sample_clamp_direct", 0.0), (c, "sample_clamp_indirect", 0.0),  # BLENDER_5_NOTES §12
+            (c, "blur_glossy", 0.0), (r, "film_transparent", True),
+        ]
+        self.beauty_settings = [(owner, name, getattr(owner, name)) for owner, name, _ in self.data_settings]
+        for owner, name, value in self.data_settings:
+            s.set(owner, name, value)
+
+    def _apply(self, settings):
+        for owner, name, value in settings:
+            setattr(owner, name, value)
+
+    def _render(self, layer_names, resolution, tag) -> dict[str, np.ndarray]:
+        for name, layer in self.layers.items():
+            layer.use = name in layer_names
+        self.scene.render.resolution_x = self.scene.render.resolution_y = resolution
+        path = Path(self.tmp.name) / f"{tag}.exr"
+        self.scene.render.filepath = str(path)
+        bpy.ops.render.render(write_still=True, scene=self.scene.name)
+        channels = read_exr(path)
+        path.unlink()
+        return channels
+
+    def _set_lights_visible(self, visible: bool):
+        for light in self.lights:
+            light.visible_camera = visible
+            light.visible_transmission = visible
+            light.visible_glossy = visible
+
+    def render_frame(self, frame_seed: int) -> tuple[dict, dict, dict | None, dict]:
+        """Returns (G-buffer channels, screen channels, beauty channels or None, seconds per call)."""
+        job, timings = self.job, {}
+        light_state = [(l.visible_camera, l.visible_transmission, l.visible_glossy) for l in self.lights]
+        self._set_lights_visible(False)
+        try:
+            start = time.perf_counter()
+            raw = self._render(self.data_layers, job.resolution, "data")
+            timings["data"] = time.perf_counter() - start
+            start = time.perf_counter()
+            screen_raw = self._render(["screen"], job.resolution * job.texture_scale, "screen")
+            timings["screen"] = time.perf_counter() - start
+        finally:
+            for light, (camera, transmission, glossy) in zip(self.lights, light_state):
+                light.visible_camera, light.visible_transmission, light.visible_glossy = camera, transmission, glossy
+        beauty = None
+        if job.beauty:
+            start = time.perf_counter()
+            self._apply(self.beauty_settings)
+            cycles = self.scene.cycles
+            cycles.samples = job.spp
+            cycles.use_denoising = job.denoise
+            cycles.seed = frame_seed % (2 ** 31 - 1)
+            try:
+                beauty_raw = self._render(["beauty"], job.resolution, "beauty")
+            finally:
+                self._apply(self.data_settings)
+            beauty = {f"beauty.{c.lower()}": beauty_raw[f"beauty.Combined.{c}"] for c in "RGB"}
+            timings["beauty"] = time.perf_counter() - start
+        return self.decode(raw), self.decode_screen(screen_raw), beauty, timings
+
+    def decode_screen(self, raw) -> dict[str, np.ndarray]:
+        return {f"screen.albedo.{c.lower()}": raw[f"screen.{ins.AOV_ALBEDO}.{c}"] for c in "RGB"}
+
+    def decode(self, raw: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        out: dict[str, np.ndarray] = {}
+        coverage = raw["opaque.Combined.A"] > 0.5
+        out["opaque.coverage"] = coverage.astype(np.float32)
+        for axis in "XYZ":
+            out[f"opaque.position.{axis.lower()}"] = np.where(coverage, raw[f"opaque.Position.{axis}"], 0)
+            out[f"opaque.normal.{axis.lower()}"] = np.where(coverage, raw[f"opaque.Normal.{axis}"], 0)
+        for c in "RGB":
+            out[f"opaque.albedo.{c.lower()}"] = np.where(coverage, raw[f"opaque.{ins.AOV_ALBEDO}.{c}"], 0)
+            out[f"direct.{c.lower()}"] = raw[f"opaque.Diffuse Direct.{c}"]
+        out["opaque.roughness"] = np.where(coverage, raw[f"opaque.{ins.AOV_ROUGHNESS}.X"], 0)
+        out["opaque.depth"] = np.where(coverage, raw["opaque.Depth.Z"], 0)  # background depth is 1e10
+        out["opaque.uv.u"] = np.where(coverage, raw[f"opaque.{ins.AOV_UV}.R"], 0)
+        out["opaque.uv.v"] = np.where(coverage, raw[f"opaque.{ins.AOV_UV}.G"], 0)
+        out["opaque.object_index"] = np.where(coverage, np.rint(raw[f"opaque.{ins.AOV_INDEX}.X"]), 0)
+
+        for glass in self.roles.glass:
+            front, back = f"glass{glass.slot}_front", f"glass{glass.slot}_back"
+            seen = raw[f"{front}.Combined.A"] > 0.5
+            seen_back = raw[f"{back}.Combined.A"] > 0.5
+            prefix = f"glass{glass.slot}"
+            out[f"{prefix}.coverage"] = seen.astype(np.float32)
+            out[f"{prefix}.ior"] = np.where(seen, np.float32(glass.ior), 0).astype(np.float32)
+            for axis in "XYZ":
+                a = axis.lower()
+                out[f"{prefix}.front.position.{a}"] = np.where(seen, raw[f"{front}.Position.{axis}"], 0)
+                out[f"{prefix}.front.normal.{a}"] = np.where(seen, raw[f"{front}.Normal.{axis}"], 0)
+                out[f"{prefix}.back.position.{a}"] = np.where(seen_back, raw[f"{back}.Position.{axis}"], 0)
+                # Cycles turns normals towards the ray on back faces; the contract wants them outward.
+                out[f"{prefix}.back.normal.{a}"] = np.where(seen_back, -raw[f"{back}.Normal.{axis}"], 0)
+
+        encoded = np.stack([raw[f"target_position.Combined.{c}"] for c in "RGB"], axis=-1).astype(np.float64)
+        valid = encoded.min(axis=-1) > 0.5  # every component is >= 1 for a hit, 0 when nothing was reached
+        position = np.where(valid[..., None], encoded - self.position_offset, 0.0)
+        out["target.valid"] = valid.astype(np.float32)
+        for i, axis in enumerate("xyz"):
+            out[f"target.position.{axis}"] = position[..., i].astype(np.float32)
+        out["target.uv.u"] = np.where(valid, raw["target_uvindex.Combined.R"], 0)
+        out["target.uv.v"] = np.where(valid, raw["target_uvindex.Combined.G"], 0)
+        out["target.object_index"] = np.where(valid, np.rint(raw["target_uvindex.Combined.B"]), 0)
+        for c in "RGB":
+            out[f"target.albedo.{c.lower()}"] = np.where(valid, raw[f"target_albedo.Combined.{c}"], 0)
+        return {name: np.asarray(value, dtype=np.float32) for name, value in out.items()}

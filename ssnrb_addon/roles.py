@@ -1,0 +1,235 @@
+"""Gather the scene's roles and variation ranges into plain data, validating as we go.
+
+Every problem is found here, before the first render, and named with the object and
+the fix.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import dataclass, field
+
+import bpy
+import numpy as np
+from mathutils import Vector
+
+from ..errors import SsnrbError
+
+IOR_SOCKET_BSDFS = ("BSDF_GLASS", "BSDF_REFRACTION", "BSDF_PRINCIPLED")
+
+
+@dataclass
+class GlassObject:
+    slot: int
+    name: str
+    ior: float
+
+    @property
+    def stable_id(self) -> str:
+        return "glass:" + self.name
+
+
+@dataclass
+class SceneRoles:
+    camera: bpy.types.Object
+    glass: list[GlassObject]
+    opaque: list[str]          # names; object index = position + 1
+    lights: list[str]
+    ignored: list[str]
+    variation: dict = field(default_factory=dict)
+
+    def opaque_index(self, name: str) -> int:
+        return self.opaque.index(name) + 1
+
+
+def _surface_bsdfs(material: bpy.types.Material):
+    """BSDF nodes reachable upstream of the active material output's Surface input."""
+    tree = material.node_tree
+    if tree is None:
+        return []
+    outputs = [n for n in tree.nodes if n.type == "OUTPUT_MATERIAL" and n.is_active_output] or \
+              [n for n in tree.nodes if n.type == "OUTPUT_MATERIAL"]
+    if not outputs or not outputs[0].inputs["Surface"].is_linked:
+        return []
+    found, queue, seen = [], [outputs[0].inputs["Surface"].links[0].from_node], set()
+    while queue:
+        node = queue.pop(0)
+        if node.name in seen:
+            continue
+        seen.add(node.name)
+        if node.type.startswith("BSDF_"):
+            found.append(node)
+        for socket in node.inputs:
+            if socket.type == "SHADER":
+                queue.extend(link.from_node for link in socket.links)
+    return found
+
+
+def material_ior(obj: bpy.types.Object) -> float:
+    """The IOR of a refractive object: its override, else its material's refracting BSDF."""
+    settings = obj.ssnrb
+    if settings.use_ior_override:
+        ior = float(settings.ior)
+    else:
+        materials = [slot.material for slot in obj.material_slots if slot.material is not None]
+        if not materials:
+            raise SsnrbError(f"refractive object '{obj.name}' has no material: give it a Glass, Refraction "
+                             f"or Principled BSDF (transmission 1) material, or set an IOR override")
+        iors = []
+        for material in materials:
+            bsdfs = [n for n in _surface_bsdfs(material) if n.type in IOR_SOCKET_BSDFS]
+            refracting = [n for n in bsdfs if n.type != "BSDF_PRINCIPLED"
+                          or n.inputs["Transmission Weight"].default_value > 0.5
+                          or n.inputs["Transmission Weight"].is_linked]
+            if not refracting:
+                raise SsnrbError(f"material '{material.name}' of refractive object '{obj.name}' has no Glass, "
+                                 f"Refraction or transmissive Principled BSDF: change the material or set "
+                                 f"an IOR override in the object's SSNRB panel")
+            socket = refracting[0].inputs["IOR"]
+            if socket.is_linked:
+                raise SsnrbError(f"the IOR of material '{material.name}' ({obj.name}) comes from a node link; "
+                                 f"set an IOR override in the object's SSNRB panel")
+            iors.append(float(socket.default_value))
+        ior = iors[0]
+    if not math.isfinite(ior) or ior <= 1.0:
+        raise SsnrbError(f"refractive object '{obj.name}' has IOR {ior}: it must be above 1 (glass is about 1.5)")
+    return ior
+
+
+def _check_transform(obj: bpy.types.Object) -> None:
+    values = np.array(obj.matrix_world, dtype=np.float64)
+    if not np.all(np.isfinite(values)):
+        raise SsnrbError(f"object '{obj.name}' has a non-finite transform (NaN or inf); reset its location, "
+                         f"rotation and scale")
+
+
+def _vec(v) -> list[float]:
+    return [float(x) for x in v]
+
+
+def gather_variation(scene: bpy.types.Scene, roles_camera, movable_objects, variable_lights) -> dict:
+    settings = scene.ssnrb
+    camera = {"mode": settings.camera_mode}
+    if settings.camera_mode == "ORBIT":
+        if settings.radius_min > settings.radius_max:
+            raise SsnrbError("camera orbit: Radius Min is above Radius Max")
+        camera.update(target=_vec(settings.camera_target),
+                      radius=[settings.radius_min, settings.radius_max],
+                      azimuth=[settings.azimuth_min, settings.azimuth_max],
+                      elevation=[settings.elevation_min, settings.elevation_max])
+    elif settings.camera_mode == "PATH":
+        if roles_camera.animation_data is None or roles_camera.animation_data.action is None:
+            raise SsnrbError(f"camera '{roles_camera.name}' has no animation: animate it, or choose the Orbit "
+                             f"or Fixed camera mode")
+        camera["frame_range"] = [scene.frame_start, scene.frame_end]
+    movables = {}
+    for obj in movable_objects:
+        s = obj.ssnrb
+        base_loc, base_rot = np.array(obj.location), np.array(obj.rotation_euler)
+        movables[obj.name] = {
+            "location_min": _vec(base_loc + np.minimum(s.location_min, s.location_max)),
+            "location_max": _vec(base_loc + np.maximum(s.location_min, s.location_max)),
+            "rotation_min": _vec(base_rot + np.minimum(s.rotation_min, s.rotation_max)),
+            "rotation_max": _vec(base_rot + np.maximum(s.rotation_min, s.rotation_max)),
+        }
+    lights = {}
+    for obj in variable_lights:
+        s = obj.ssnrb
+        base_loc = np.array(obj.location)
+        lights[obj.name] = {
+            "energy": sorted([float(s.energy_min), float(s.energy_max)]),
+            "color_min": _vec(np.minimum(s.color_min, s.color_max)),
+            "color_max": _vec(np.maximum(s.color_min, s.color_max)),
+            "location_min": _vec(base_loc + (np.minimum(s.location_min, s.location_max) if s.movable else 0)),
+            "location_max": _vec(base_loc + (np.maximum(s.location_min, s.location_max) if s.movable else 0)),
+        }
+    return {"camera": camera, "movables": movables, "lights": lights}
+
+
+def gather_roles(scene: bpy.types.Scene) -> SceneRoles:
+    camera = scene.camera
+    if camera is None:
+        if scene.ssnrb.camera_mode != "ORBIT":
+            raise SsnrbError(f"scene '{scene.name}' has no camera: add one (Add > Camera) and make it the "
+                             f"scene camera, or set the SSNRB camera mode to Orbit with a camera object")
+        raise SsnrbError(f"scene '{scene.name}' has no scene camera to move along the orbit: add a camera")
+    if camera.type != "CAMERA":
+        raise SsnrbError(f"scene camera '{camera.name}' is not a camera object")
+    glass, opaque, lights, ignored, movable, variable_lights = [], [], [], [], [], []
+    for obj in sorted(scene.objects, key=lambda o: o.name):
+        if obj.hide_render:
+            continue
+        role = obj.ssnrb.role
+        if obj.type == "LIGHT":
+            lights.append(obj.name)
+            if obj.ssnrb.variable_light:
+                variable_lights.append(obj)
+            continue
+        if role == "IGNORED":
+            ignored.append(obj.name)
+            continue
+        if role == "REFRACTIVE":
+            if obj.type != "MESH":
+                raise SsnrbError(f"refractive object '{obj.name}' is a {obj.type.lower()}, not a mesh: convert it "
+                                 f"(Object > Convert > Mesh) or set its SSNRB role to Opaque")
+            if len(obj.data.polygons) == 0:
+                raise SsnrbError(f"refractive object '{obj.name}' has no faces: glass needs a closed surface")
+            _check_transform(obj)
+            glass.append(GlassObject(slot=len(glass), name=obj.name, ior=material_ior(obj)))
+        elif obj.type in ("MESH", "CURVE", "SURFACE", "META", "FONT", "CURVES", "POINTCLOUD", "VOLUME"):
+            _check_transform(obj)
+            opaque.append(obj.name)
+        else:
+            continue
+        if obj.ssnrb.movable:
+            movable.append(obj)
+    if not glass:
+        raise SsnrbError(f"scene '{scene.name}' has no refractive object: select the glass and set its role to "
+                         f"Refractive (Object Properties > SSNRB, or obj.ssnrb.role = 'REFRACTIVE')")
+    _check_transform(camera)
+    variation = gather_variation(scene, camera, movable, variable_lights)
+    return SceneRoles(camera=camera, glass=glass, opaque=opaque, lights=lights, ignored=ignored,
+                      variation=variation)
+
+
+def scene_bounds(scene: bpy.types.Scene, roles: SceneRoles, margin: float = 0.02) -> dict:
+    """World AABB of everything that can be seen, over the whole variation range."""
+    lo = np.full(3, np.inf)
+    hi = np.full(3, -np.inf)
+    for name in roles.opaque + [g.name for g in roles.glass]:
+        obj = scene.objects[name]
+        corners = np.array([obj.matrix_world @ Vector(c) for c in obj.bound_box])
+        obj_lo, obj_hi = corners.min(0), corners.max(0)
+        ranges = roles.variation["movables"].get(name)
+        if ranges is not None:
+            # Any rotation stays inside the sphere around the origin through the farthest corner.
+            reach = np.linalg.norm(corners - np.array(obj.matrix_world.translation), axis=1).max()
+            obj_lo = np.minimum(obj_lo, np.array(ranges["location_min"]) - reach)
+            obj_hi = np.maximum(obj_hi, np.array(ranges["location_max"]) + reach)
+        lo, hi = np.minimum(lo, obj_lo), np.maximum(hi, obj_hi)
+    extent = np.maximum(hi - lo, 1e-3)
+    lo, hi = lo - margin * extent, hi + margin * extent
+    return {"min": lo.tolist(), "max": hi.tolist()}
+
+
+def content_hash(scene: bpy.types.Scene, roles: SceneRoles) -> str:
+    """A hash of what the renders depend on: geometry, transforms, materials, roles, ranges."""
+    digest = hashlib.sha256()
+
+    digest.update(json.dumps({"glass": [(g.name, g.ior) for g in roles.glass], "opaque": roles.opaque,
+                              "lights": roles.lights, "variation": roles.variation}, sort_keys=True).encode())
+    for name in roles.opaque + [g.name for g in roles.glass] + roles.lights + [roles.camera.name]:
+        obj = scene.objects[name]
+        digest.update(name.encode())
+        digest.update(np.array(obj.matrix_world, dtype=np.float64).tobytes())
+        if obj.type == "MESH":
+            coords = np.empty(len(obj.data.vertices) * 3, dtype=np.float32)
+            obj.data.vertices.foreach_get("co", coords)
+            digest.update(coords.tobytes())
+            digest.update(str(len(obj.data.polygons)).encode())
+        digest.update(",".join(s.material.name if s.material else "-" for s in obj.material_slots).encode())
+        if obj.type == "LIGHT":
+            digest.update(f"{obj.data.type}{obj.data.energy}{tuple(obj.data.color)}".encode())
+    return digest.hexdigest()[:16]

@@ -1,0 +1,1 @@
+"""Scene builders: procedural scenes written as .blend files (tests, demo, templates)."""

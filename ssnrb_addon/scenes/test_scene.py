@@ -1,0 +1,121 @@
+"""A small test scene: a textured floor and back wall, glass slab and/or sphere, a light.
+
+Textures are node-procedural functions of UV so that UV, albedo and the screen
+texture can be checked against each other exactly.
+"""
+
+from __future__ import annotations
+
+import math
+
+import bpy
+
+
+def _reset():
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    return bpy.context.scene
+
+
+def _textured_material(name: str, texture: str, checker_scale: float = 8.0):
+    material = bpy.data.materials.new(name)
+    tree = material.node_tree
+    bsdf = tree.nodes["Principled BSDF"]
+    bsdf.inputs["Roughness"].default_value = 0.6
+    uv = tree.nodes.new("ShaderNodeUVMap")
+    if texture == "checker":
+        checker = tree.nodes.new("ShaderNodeTexChecker")
+        checker.inputs["Scale"].default_value = checker_scale
+        checker.inputs["Color1"].default_value = (0.9, 0.85, 0.2, 1)
+        checker.inputs["Color2"].default_value = (0.1, 0.2, 0.7, 1)
+        tree.links.new(uv.outputs["UV"], checker.inputs["Vector"])
+        tree.links.new(checker.outputs["Color"], bsdf.inputs["Base Color"])
+    else:  # smooth: a colour ramp over u and v
+        split = tree.nodes.new("ShaderNodeSeparateXYZ")
+        tree.links.new(uv.outputs["UV"], split.inputs[0])
+        combine = tree.nodes.new("ShaderNodeCombineColor")
+        tree.links.new(split.outputs["X"], combine.inputs[0])
+        tree.links.new(split.outputs["Y"], combine.inputs[1])
+        combine.inputs[2].default_value = 0.4
+        tree.links.new(combine.outputs[0], bsdf.inputs["Base Color"])
+    return material
+
+
+def _glass_material(name: str, ior: float):
+    material = bpy.data.materials.new(name)
+    tree = material.node_tree
+    tree.nodes.remove(tree.nodes["Principled BSDF"])
+    glass = tree.nodes.new("ShaderNodeBsdfGlass")
+    glass.inputs["IOR"].default_value = ior
+    glass.inputs["Roughness"].default_value = 0.0
+    tree.links.new(glass.outputs[0], tree.nodes["Material Output"].inputs["Surface"])
+    return material
+
+
+def build_test_scene(glass=("slab", "sphere"), ior: float = 1.5, texture: str = "checker",
+                     camera_location=(0.0, -7.0, 2.0), look_at=(0.0, 0.0, 0.6), orbit: bool = False,
+                     ortho: bool = False, sphere_segments: int = 64):
+    """Build the scene in the current bpy session and return it."""
+    scene = _reset()
+    scene.name = "ssnrb_test"
+    floor_material = _textured_material("Floor", texture)
+    bpy.ops.mesh.primitive_plane_add(size=8.0, location=(0, 0, 0))
+    floor = bpy.context.object
+    floor.name = "Floor"
+    floor.data.materials.append(floor_material)
+    bpy.ops.mesh.primitive_plane_add(size=8.0, location=(0, 4, 4), rotation=(math.pi / 2, 0, 0))
+    wall = bpy.context.object
+    wall.name = "Wall"
+    wall.data.materials.append(_textured_material("Wall", texture, checker_scale=6.0))
+
+    if "slab" in glass:
+        bpy.ops.mesh.primitive_cube_add(size=1.0, location=(-0.9, 0.0, 0.9), scale=(1.2, 0.3, 1.6))
+        slab = bpy.context.object
+        slab.name = "GlassSlab"
+        slab.data.materials.append(_glass_material("SlabGlass", ior))
+        slab.ssnrb.role = "REFRACTIVE"
+    if "sphere" in glass:
+        bpy.ops.mesh.primitive_uv_sphere_add(segments=sphere_segments, ring_count=sphere_segments // 2,
+                                             radius=0.7, location=(0.9, 0.3, 0.8))
+        sphere = bpy.context.object
+        sphere.name = "GlassSphere"
+        bpy.ops.object.shade_smooth()
+        sphere.data.materials.append(_glass_material("SphereGlass", ior))
+        sphere.ssnrb.role = "REFRACTIVE"
+
+    light_data = bpy.data.lights.new("Key", type="AREA")
+    light_data.energy = 400.0
+    light_data.size = 2.0
+    light = bpy.data.objects.new("Key", light_data)
+    scene.collection.objects.link(light)
+    light.location = (2.0, -3.0, 5.0)
+    light.rotation_euler = (0.6, 0.0, 0.5)
+
+    world = bpy.data.worlds.new("World")
+    world.node_tree.nodes["Background"].inputs["Color"].default_value = (0.05, 0.05, 0.06, 1)
+    scene.world = world
+
+    camera_data = bpy.data.cameras.new("Camera")
+    if ortho:
+        camera_data.type = "ORTHO"
+        camera_data.ortho_scale = 5.0
+    camera = bpy.data.objects.new("Camera", camera_data)
+    scene.collection.objects.link(camera)
+    scene.camera = camera
+    from mathutils import Vector
+
+    camera.location = camera_location
+    camera.rotation_euler = (Vector(look_at) - Vector(camera_location)).to_track_quat("-Z", "Y").to_euler()
+    if orbit:
+        settings = scene.ssnrb
+        settings.camera_mode = "ORBIT"
+        settings.camera_target = look_at
+        settings.radius_min, settings.radius_max = 6.0, 7.5
+        settings.azimuth_min, settings.azimuth_max = math.radians(-30), math.radians(30)
+        settings.elevation_min, settings.elevation_max = math.radians(8), math.radians(25)
+    return scene
+
+
+def write_test_scene(path: str, **options) -> str:
+    build_test_scene(**options)
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    return str(path)
