@@ -34,21 +34,27 @@ def prepare_folder(dataset: Path) -> None:
     """Create the folder or check that it is ours to write into."""
     if dataset.exists() and not dataset.is_dir():
         raise SsnrbError(f"output {dataset} is a file, not a folder: choose another --out")
+    foreign = [p.name for p in (dataset.iterdir() if dataset.is_dir() else ())
+               if p.name not in (contract.MANIFEST_NAME, contract.FRAMES_DIR, LOCK_NAME,
+                                 contract.OBJECT_TEXTURES_DIR) and not p.name.startswith(".")]
+    if foreign and not (dataset / contract.MANIFEST_NAME).exists():
+        raise SsnrbError(f"output folder {dataset} is not empty and holds no SSNRB dataset ({', '.join(foreign[:3])}"
+                         f"{' ...' if len(foreign) > 3 else ''}): choose an empty or new folder")
     try:
         (dataset / contract.FRAMES_DIR).mkdir(parents=True, exist_ok=True)
     except OSError as error:
         raise SsnrbError(f"cannot create the output folder {dataset} ({error.strerror}): choose a writable --out")
     if not os.access(dataset, os.W_OK):
         raise SsnrbError(f"output folder {dataset} is not writable: choose another --out or fix its permissions")
-    foreign = [p.name for p in dataset.iterdir()
-               if p.name not in (contract.MANIFEST_NAME, contract.FRAMES_DIR, LOCK_NAME,
-                                 contract.OBJECT_TEXTURES_DIR) and not p.name.startswith(".")]
-    if foreign and not (dataset / contract.MANIFEST_NAME).exists():
-        raise SsnrbError(f"output folder {dataset} is not empty and holds no SSNRB dataset ({', '.join(foreign[:3])}"
-                         f"{' ...' if len(foreign) > 3 else ''}): choose an empty or new folder")
 
 
-FINGERPRINT_KEYS = ("scene", "settings", "glass", "opaque_objects", "bounds")
+FINGERPRINT_KEYS = ("settings", "glass", "opaque_objects", "bounds")
+
+
+def _fingerprint(manifest: dict) -> dict:
+    """What must agree for two runs to write one dataset (the .blend may have moved)."""
+    scene = {k: manifest["scene"].get(k) for k in ("name", "content_hash")}
+    return {"scene": scene, **{key: manifest[key] for key in FINGERPRINT_KEYS}}
 
 
 def open_or_create_manifest(dataset: Path, manifest: dict) -> dict:
@@ -57,11 +63,12 @@ def open_or_create_manifest(dataset: Path, manifest: dict) -> dict:
     with manifest_lock(dataset):
         if path.exists():
             existing = contract.read_manifest(dataset)
-            for key in FINGERPRINT_KEYS:
-                if existing[key] != manifest[key]:
+            old, new = _fingerprint(existing), _fingerprint(manifest)
+            for key in old:
+                if old[key] != new[key]:
                     raise SsnrbError(
-                        f"{path} belongs to another bake ({key} differs: {json.dumps(existing[key])[:120]} vs "
-                        f"{json.dumps(manifest[key])[:120]}); use a new --out folder, or delete the old dataset")
+                        f"{path} belongs to another bake ({key} differs: {json.dumps(old[key])[:120]} vs "
+                        f"{json.dumps(new[key])[:120]}); use a new --out folder, or delete the old dataset")
             return existing
         contract.atomic_write_json(path, manifest)
         return manifest

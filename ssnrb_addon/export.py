@@ -15,7 +15,7 @@ import numpy as np
 
 from ..errors import SsnrbError
 from ..ml import contract, dataset_folder
-from . import apply_state, instrument, roles as roles_module
+from . import apply_state, instrument, object_textures, roles as roles_module
 from .render import FrameRenderer, RenderJob
 from .sampling import sample_state
 from .scratch import Scratch
@@ -100,7 +100,9 @@ def build_manifest(scene, roles, settings: ExportSettings, bounds: dict, scene_f
                      "spp": settings.spp, "base_seed": settings.seed, "frames": settings.frames,
                      "beauty": settings.beauty, "denoise": settings.denoise},
         "glass": [{"slot": g.slot, "id": g.stable_id, "name": g.name, "ior": g.ior} for g in roles.glass],
-        "opaque_objects": [{"index": roles.opaque_index(n), "name": n} for n in roles.opaque],
+        "opaque_objects": [{"index": roles.opaque_index(n), "name": n,
+                            "texture": object_textures.texture_relpath(roles.opaque_index(n))
+                            if object_textures.has_uv(scene.objects[n]) else None} for n in roles.opaque],
         "bounds": bounds,
         "variation": roles.variation,
         "frames": frames,
@@ -120,7 +122,7 @@ def export_scene(scene, settings: ExportSettings, progress=None, scene_file: str
     todo = [i for i in mine if not dataset_folder.frame_is_done(out, i)]
     summary = ExportSummary(out=str(out), skipped=[i for i in mine if i not in todo])
     dataset_folder.remove_stale_staging(out, todo)
-    if not todo:
+    if not todo and all(o["texture"] is None or (out / o["texture"]).is_file() for o in manifest["opaque_objects"]):
         dataset_folder.mark_frames_done(out, mine)
         return summary
     # Every emitted position gets this offset so that (0, 0, 0) can mean "nothing was hit".
@@ -132,6 +134,7 @@ def export_scene(scene, settings: ExportSettings, progress=None, scene_file: str
         apply_state.remember_transforms(scratch, scene, roles)
         instrument.instrument_objects(scratch, scene, roles, position_offset)
         instrument.instrument_world(scratch, scene)
+        object_textures.bake_object_textures(scratch, scene, roles, out, settings.resolution * settings.texture_scale)
         renderer = FrameRenderer(scratch, scene, roles, job, position_offset)
         for done_count, frame_index in enumerate(todo):
             frame_seed = manifest["frames"][str(frame_index)]["seed"]

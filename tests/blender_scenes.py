@@ -1,0 +1,27 @@
+"""Helpers for tests that drive bpy in this process."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+from ssnrb.ssnrb_addon.registration import ensure_registered
+
+
+def write_scene(path: Path, **options) -> Path:
+    ensure_registered()
+    from ssnrb.ssnrb_addon.scenes.test_scene import write_test_scene
+
+    write_test_scene(str(path), **options)
+    return path
+
+
+def sha256(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def export(blend: Path, out: Path, *extra: str, frames: int = 2, res: int = 32) -> int:
+    from ssnrb.cli import main
+
+    return main(["export", str(blend), "--out", str(out), "--frames", str(frames), "--res", str(res),
+                 "--spp", "2", *extra])
