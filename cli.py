@@ -137,6 +137,19 @@ def _run(args: argparse.Namespace, inside_blender: bool) -> int:
 
         print(describe_dataset(args.dataset))
         return 0
+    if args.verb == "demo":
+        from .ssnrb_addon.demo import run_demo
+
+        return run_demo(args.out, tiny=args.tiny)
+    if args.verb == "bench":
+        try:
+            from .bench import export_speed
+        except ImportError:
+            raise SsnrbError("benchmarks live in the source repository (bench/), not in the installed extension")
+        if args.what == "export":
+            export_speed.run(args.out)
+            return 0
+        return _not_implemented(f"bench {args.what}")
     if args.verb == "train":
         from .ml.train import run_train_command
 

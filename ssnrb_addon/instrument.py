@@ -21,6 +21,7 @@ MODE_GLASS_BACK = 3      # only glass slot s, front faces see-through, back face
 MODE_TARGET_POSITION = 4  # glass refracts; opaque surfaces emit (position + offset)
 MODE_TARGET_UVINDEX = 5   # glass refracts; opaque surfaces emit (u, v, object index)
 MODE_TARGET_ALBEDO = 6    # glass refracts; opaque surfaces emit their albedo
+MODE_SCREEN = 7           # glass removed; opaque surfaces emit their albedo (no light paths to trace)
 
 MODE_PROPERTY = "ssnrb_mode"
 SLOT_PROPERTY = "ssnrb_slot"
@@ -160,6 +161,7 @@ def instrument_opaque_material(material, position_offset):
         (MODE_TARGET_POSITION, builder.emission(shifted.outputs[0])),
         (MODE_TARGET_UVINDEX, builder.emission(uv_index.outputs[0])),
         (MODE_TARGET_ALBEDO, builder.emission(albedo)),
+        (MODE_SCREEN, builder.emission(albedo)),
     ):
         result = builder.mix(builder.equals(mode, mode_value), result, shader)
     builder.links.new(result, surface)
@@ -192,9 +194,10 @@ def instrument_glass_material(material):
     builder.feed(builder.attribute("OBJECT", IOR_PROPERTY), refraction.inputs["IOR"])
 
     result = original if original is not None else builder.shader("ShaderNodeEmission", Strength=0.0)
-    for mode_value, shader in ((MODE_OPAQUE, transparent), (MODE_GLASS_FRONT, front), (MODE_GLASS_BACK, back)):
-        result = builder.mix(builder.equals(mode, mode_value), result, shader)
     result = builder.mix(builder.math("GREATER_THAN", mode, MODE_GLASS_BACK + 0.5), result, refraction.outputs[0])
+    for mode_value, shader in ((MODE_OPAQUE, transparent), (MODE_GLASS_FRONT, front), (MODE_GLASS_BACK, back),
+                               (MODE_SCREEN, transparent)):
+        result = builder.mix(builder.equals(mode, mode_value), result, shader)
     builder.links.new(result, surface)
 
 

@@ -25,7 +25,7 @@ class RenderJob:
     spp: int
     beauty: bool
     denoise: bool
-    direct_samples: int = 16
+    direct_samples: int = 1   # direct light is not a network input (EEVEE cannot match it); raise for R
     max_bounces: int = 32
 
 
@@ -59,7 +59,7 @@ class FrameRenderer:
             "target_position": _new_layer(scratch, scene, "target_position", ins.MODE_TARGET_POSITION),
             "target_uvindex": _new_layer(scratch, scene, "target_uvindex", ins.MODE_TARGET_UVINDEX),
             "target_albedo": _new_layer(scratch, scene, "target_albedo", ins.MODE_TARGET_ALBEDO),
-            "screen": _new_layer(scratch, scene, "screen", ins.MODE_OPAQUE, aovs=((ins.AOV_ALBEDO, "COLOR"),)),
+            "screen": _new_layer(scratch, scene, "screen", ins.MODE_SCREEN),
             "beauty": _new_layer(scratch, scene, "beauty", ins.MODE_BEAUTY),
         }
         self.layers["opaque"].samples = job.direct_samples
@@ -98,6 +98,8 @@ class FrameRenderer:
             (c, "pixel_filter_type", "BOX"), (c, "filter_width", 0.01),
             (c, "sample_clamp_direct", 0.0), (c, "sample_clamp_indirect", 0.0),  # BLENDER_5_NOTES §12
             (c, "blur_glossy", 0.0), (r, "film_transparent", True),
+            # Data layers need transmission (targets) and direct light (opaque layer) only.
+            (c, "diffuse_bounces", 0), (c, "glossy_bounces", 0), (c, "volume_bounces", 0),
         ]
         self.beauty_settings = [(owner, name, getattr(owner, name)) for owner, name, _ in self.data_settings]
         for owner, name, value in self.data_settings:
@@ -156,7 +158,8 @@ class FrameRenderer:
         return self.decode(raw), self.decode_screen(screen_raw), beauty, timings
 
     def decode_screen(self, raw) -> dict[str, np.ndarray]:
-        return {f"screen.albedo.{c.lower()}": raw[f"screen.{ins.AOV_ALBEDO}.{c}"] for c in "RGB"}
+        # In MODE_SCREEN every opaque surface emits its albedo, so Combined is the albedo itself.
+        return {f"screen.albedo.{c.lower()}": raw[f"screen.Combined.{c}"] for c in "RGB"}
 
     def decode(self, raw: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         out: dict[str, np.ndarray] = {}

@@ -43,6 +43,14 @@ def test_same_seed_same_dataset_and_shards_equal_full_run(blend, tmp_path):
     for shard in ("1/2", "0/2"):
         assert export(blend, tmp_path / "sharded", "--seed", "7", "--no-beauty", "--shard", shard, frames=3) == 0
     _same(full, _gbuffers(tmp_path / "sharded"))
+    from ssnrb.ml.shards import merge_shards
+
+    for shard in ("0/2", "1/2"):  # a farm: each job its own folder, merged afterwards
+        assert export(blend, tmp_path / f"job{shard[0]}", "--seed", "7", "--no-beauty", "--shard", shard,
+                      frames=3) == 0
+    merge_shards([str(tmp_path / "job0"), str(tmp_path / "job1")], str(tmp_path / "merged"))
+    _same(full, _gbuffers(tmp_path / "merged"))
+    assert contract.read_manifest(tmp_path / "merged")["frames"] == contract.read_manifest(tmp_path / "a")["frames"]
     states = [json.loads((contract.frame_dir(tmp_path / "a", i) / "frame.json").read_text())["state"]
               for i in range(3)]
     assert states[0]["camera"] != states[1]["camera"], "orbit camera must vary between frames"
