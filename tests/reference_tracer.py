@@ -27,8 +27,9 @@ To keep 64x64 rays against thousands of triangles well under a second, triangles
 grouped into spatially coherent blocks (Morton order of the centroids) and blocks into
 groups, each with an AABB; a ray is tested only against the triangles of the blocks
 whose box it crosses inside groups whose box it crosses (a conservative cull: the
-nearest hit is the same as brute force). The
-brute-force path (``accelerate=False``) tests every triangle and is kept for cross-checks.
+nearest hit is the same as brute force). Each ray visits its crossed blocks nearest box
+first and skips boxes that start beyond its best hit so far. The brute-force path
+(``accelerate=False``) tests every triangle and is kept for cross-checks.
 
 Pure numpy + trimesh; no bpy and nothing from ssnrb.
 """
@@ -153,8 +154,10 @@ class Scene:
     (Morton-ordered blocks of ``block_size`` triangles, groups of ``group_size`` blocks).
 
     ``glass_meshes``: list of ``(trimesh.Trimesh, ior)``, ``(mesh, ior, smooth)`` or
-    ``(mesh, ior, smooth, vertex_normals)`` (explicit per-vertex normals, e.g. Blender's);
-    meshes are in world space, smooth defaults to False (flat shading).
+    ``(mesh, ior, smooth, normals)`` with explicit normals, (V, 3) per vertex or (F, 3, 3)
+    per face corner (e.g. Blender's ``mesh.corner_normals``, in world space); meshes are in
+    world space, smooth defaults to False (flat shading: the geometric normal). Smooth
+    meshes without explicit normals use trimesh's angle-weighted ``vertex_normals``.
     ``opaque_meshes``: list of ``trimesh.Trimesh`` in world space.
     """
 
@@ -173,9 +176,12 @@ class Scene:
             ng = ng / np.where(length > 0.0, length, 1.0)
             if smooth:
                 vn = np.asarray(mesh.vertex_normals if vertex_normals is None else vertex_normals, dtype=np.float64)
-                if vn.shape != vertices.shape:
-                    raise ValueError("vertex_normals must have the shape of the mesh's vertices")
-                cn = vn[faces]
+                if vn.shape == vertices.shape:
+                    cn = vn[faces]
+                elif vn.shape == faces.shape + (3,):  # per-corner (split / custom) normals
+                    cn = vn
+                else:
+                    raise ValueError("vertex_normals must be (V, 3) per vertex or (F, 3, 3) per corner")
             else:
                 cn = np.repeat(ng[:, None, :], 3, axis=1)
             n = int(keep.sum())
@@ -317,36 +323,56 @@ class Scene:
 
     @staticmethod
     def _slab_hits(o, inv_d, lo, hi):
-        """Ray/AABB overlap along the whole ray (t >= 0), broadcasting (..., 3) arrays."""
+        """Ray/AABB overlap along the ray (t >= 0), broadcasting (..., 3) arrays -> (hit, entry t)."""
         with np.errstate(invalid="ignore", over="ignore"):
             t1 = (lo - o) * inv_d
             t2 = (hi - o) * inv_d
         near = np.minimum(t1, t2).max(axis=-1)
         far = np.maximum(t1, t2).min(axis=-1)
-        return (far >= near) & (far >= 0.0)
+        return (far >= near) & (far >= 0.0), near
 
-    def _intersect_blocks(self, o, d, skip, t_eps, best_t, best_prim, best_u, best_v, budget=1_000_000):
+    def _intersect_blocks(self, o, d, skip, t_eps, best_t, best_prim, best_u, best_v, budget=1_000_000,
+                          pair_budget=200_000):
         groups, group_size = self.group_blocks.shape
         block_size = self.block_tris.shape[1]
         safe_d = np.where(np.abs(d) < 1e-300, np.where(d < 0, -1e-300, 1e-300), d)
         inv_d = 1.0 / safe_d
         ray_chunk = max(1, budget // (3 * groups))
         group_chunk = max(1, budget // (3 * group_size))
-        pair_chunk = max(1, budget // block_size)
+        pair_chunk = max(1, pair_budget // block_size)
         for r0 in range(0, len(o), ray_chunk):
             rs = slice(r0, r0 + ray_chunk)
-            ray_g, group = np.nonzero(self._slab_hits(o[rs, None], inv_d[rs, None], self.group_lo[None],
-                                                      self.group_hi[None]))
+            hit, _ = self._slab_hits(o[rs, None], inv_d[rs, None], self.group_lo[None], self.group_hi[None])
+            ray_g, group = np.nonzero(hit)
             ray_g += r0
+            pair_ray, pair_block, pair_near = [], [], []
             for g0 in range(0, len(ray_g), group_chunk):
                 rg = ray_g[g0:g0 + group_chunk]
                 blocks = self.group_blocks[group[g0:g0 + group_chunk]]  # (P, G)
                 safe_blocks = np.where(blocks >= 0, blocks, 0)
-                crossed = self._slab_hits(o[rg, None], inv_d[rg, None], self.block_lo[safe_blocks],
-                                          self.block_hi[safe_blocks]) & (blocks >= 0)
-                rows, cols = np.nonzero(crossed)
-                self._intersect_pairs(o, d, skip, t_eps, rg[rows], blocks[rows, cols], pair_chunk,
+                crossed, near = self._slab_hits(o[rg, None], inv_d[rg, None], self.block_lo[safe_blocks],
+                                                self.block_hi[safe_blocks])
+                rows, cols = np.nonzero(crossed & (blocks >= 0))
+                pair_ray.append(rg[rows]); pair_block.append(blocks[rows, cols]); pair_near.append(near[rows, cols])
+            if not pair_ray:
+                continue
+            pair_ray, pair_block, pair_near = (np.concatenate(x) for x in (pair_ray, pair_block, pair_near))
+            if not len(pair_ray):
+                continue
+            # Visit each ray's blocks nearest box first, in rounds of doubling size, and drop
+            # blocks whose box starts beyond the best hit so far (boxes are padded, so a hit
+            # inside a box has t >= its entry t: the cull is exact).
+            order = np.lexsort((pair_near, pair_ray))
+            pair_ray, pair_block, pair_near = pair_ray[order], pair_block[order], pair_near[order]
+            first = np.r_[0, np.flatnonzero(np.diff(pair_ray)) + 1]
+            rank = np.arange(len(pair_ray)) - np.repeat(first, np.diff(np.r_[first, len(pair_ray)]))
+            low, high, top = 0, 2, int(rank.max()) + 1
+            while low < top:
+                sel = (rank >= low) & (rank < high)
+                sel &= pair_near <= best_t[pair_ray]
+                self._intersect_pairs(o, d, skip, t_eps, pair_ray[sel], pair_block[sel], pair_chunk,
                                       best_t, best_prim, best_u, best_v)
+                low, high = high, 2 * high
 
     def _intersect_pairs(self, o, d, skip, t_eps, ray_of_pair, block_of_pair, pair_chunk,
                          best_t, best_prim, best_u, best_v):
@@ -462,7 +488,7 @@ def trace_refraction(origin, directions, glass_meshes, opaque_meshes, max_interf
     ``origin``: (3,) camera position; ``directions``: (H, W, 3) ray directions (normalised
     here), e.g. from ``ssnrb.ml.camera.camera_ray_directions``.
     ``glass_meshes``: list of ``(trimesh.Trimesh, ior)`` / ``(mesh, ior, smooth)`` /
-    ``(mesh, ior, smooth, vertex_normals)`` in world space (smooth defaults to False).
+    ``(mesh, ior, smooth, normals)`` in world space (smooth defaults to False; see Scene).
     ``opaque_meshes``: list of trimesh.Trimesh in world space.
     ``max_interfaces``: the most glass refractions a valid path may have.
     ``scene``: a prebuilt :class:`Scene` (then the mesh lists are ignored).

@@ -1,0 +1,81 @@
+"""Cycles refraction targets against the independent numpy tracer on the exported meshes."""
+
+import json
+
+import numpy as np
+import pytest
+import trimesh
+from blender_scenes import export, write_scene
+from reference_tracer import REASON_TIR, trace_refraction
+
+from ssnrb.ml import contract
+from ssnrb.ml.camera import camera_ray_directions
+from ssnrb.ml.exr import read_exr
+
+
+def _world_mesh(obj):
+    """World-space triangles and per-corner normals exactly as Blender has them."""
+    mesh = obj.data
+    mesh.calc_loop_triangles()
+    vertices = np.empty(len(mesh.vertices) * 3)
+    mesh.vertices.foreach_get("co", vertices)
+    matrix = np.array(obj.matrix_world)
+    vertices = vertices.reshape(-1, 3) @ matrix[:3, :3].T + matrix[:3, 3]
+    triangles = np.empty(len(mesh.loop_triangles) * 3, dtype=np.int64)
+    mesh.loop_triangles.foreach_get("vertices", triangles)
+    loops = np.empty(len(mesh.loop_triangles) * 3, dtype=np.int64)
+    mesh.loop_triangles.foreach_get("loops", loops)
+    corner = np.array([tuple(n.vector) for n in mesh.corner_normals])[loops]
+    normal_matrix = np.linalg.inv(matrix[:3, :3]).T
+    corner = corner @ normal_matrix.T
+    corner /= np.linalg.norm(corner, axis=1, keepdims=True)
+    smooth = any(p.use_smooth for p in mesh.polygons)
+    return trimesh.Trimesh(vertices, triangles.reshape(-1, 3), process=False), smooth, corner.reshape(-1, 3, 3)
+
+
+@pytest.mark.parametrize("glass, ior", [("slab", 1.5), ("slab", 1.33), ("sphere", 1.5), ("sphere", 1.33)])
+def test_refraction_target_matches_independent_tracer(tmp_path, glass, ior):
+    import bpy
+
+    blend = write_scene(tmp_path / "scene.blend", glass=(glass,), ior=ior, orbit=True, texture="smooth")
+    assert export(blend, tmp_path / "data", "--no-beauty", frames=3, res=48) == 0
+    bpy.ops.wm.open_mainfile(filepath=str(blend))  # the meshes as rendered (the scene is static)
+    glass_object = next(o for o in bpy.data.objects if o.ssnrb.role == "REFRACTIVE")
+    mesh, smooth, normals = _world_mesh(glass_object)
+    opaque = [_world_mesh(bpy.data.objects[name])[0] for name in ("Floor", "Wall")]
+
+    within, valid_pixels, tir_pixels, tir_marked_invalid, validity_agree, glass_pixels = 0, 0, 0, 0, 0, 0
+    errors = []
+    for index in range(3):
+        folder = contract.frame_dir(tmp_path / "data", index)
+        camera = json.loads((folder / "frame.json").read_text())["camera"]
+        gbuffer = read_exr(folder / contract.GBUFFER_FILE)
+        origin, directions = camera_ray_directions(np.array(camera["view"]), np.array(camera["projection"]), 48, 48)
+        covered = gbuffer["glass0.coverage"] > 0.5
+        # Cycles samples within 0.005 px of the pixel centre (BOX filter 0.01); the glass layer's
+        # hit point gives the exact ray, so the comparison does not amplify that jitter.
+        front = np.stack([gbuffer[f"glass0.front.position.{a}"] for a in "xyz"], axis=-1)
+        exact = front - origin
+        exact /= np.linalg.norm(exact, axis=-1, keepdims=True)
+        directions = np.where(covered[..., None], exact, directions)
+        reference = trace_refraction(origin, directions, [(mesh, ior, smooth, normals)], opaque)
+        cycles_valid = gbuffer["target.valid"] > 0.5
+        both = covered & cycles_valid & reference["valid"]
+        position = np.stack([gbuffer[f"target.position.{a}"] for a in "xyz"], axis=-1)
+        error = np.linalg.norm(position - np.nan_to_num(reference["position"]), axis=-1)[both]
+        errors.append(error)
+        within += int((error < 1e-3).sum())
+        valid_pixels += int(both.sum())
+        glass_pixels += int(covered.sum())
+        validity_agree += int((cycles_valid == reference["valid"])[covered].sum())
+        tir = covered & (reference["reason"] == REASON_TIR)
+        tir_pixels += int(tir.sum())
+        tir_marked_invalid += int((tir & ~cycles_valid).sum())
+    error = np.concatenate(errors)
+    print(f"{glass} IOR {ior}: {valid_pixels} valid glass pixels, {within / valid_pixels:.4f} within 1e-3, "
+          f"median error {np.median(error):.2e}, validity agreement {validity_agree / glass_pixels:.4f}, "
+          f"TIR pixels {tir_pixels} ({tir_marked_invalid} invalid in the export)")
+    assert glass_pixels > 300 and valid_pixels > 0.5 * glass_pixels
+    assert within / valid_pixels >= 0.99
+    assert validity_agree / glass_pixels >= 0.99
+    assert tir_marked_invalid == tir_pixels
