@@ -84,10 +84,12 @@ def build_parser(inside_blender: bool = False) -> argparse.ArgumentParser:
     p = verbs.add_parser("scene", help="build scenes")
     scene_verbs = p.add_subparsers(dest="scene_verb", required=True)
     s = scene_verbs.add_parser("new", help="write a built-in template scene, optionally around your mesh")
-    s.add_argument("--template", default="bunny")
-    s.add_argument("--model")
-    s.add_argument("--texture")
-    s.add_argument("--out", required=True)
+    s.add_argument("--template", choices=("bunny", "buddha", "hemisphere"), default="bunny")
+    s.add_argument("--model", help="your mesh (.obj, .ply, .glb) in place of the textured model")
+    s.add_argument("--texture", help="an image for the model (default: a fine checkerboard)")
+    s.add_argument("--uv", choices=("atlas", "smooth"), default="atlas",
+                   help="UV map to render: an xatlas atlas (many charts) or a smooth projection")
+    s.add_argument("--out", required=True, help="the .blend to write")
 
     p = verbs.add_parser("demo", help="build the demo scene, export, train and report")
     p.add_argument("--out", default="demo_output")
@@ -136,6 +138,13 @@ def _run(args: argparse.Namespace, inside_blender: bool) -> int:
         from .ml.inspect import describe_dataset
 
         print(describe_dataset(args.dataset))
+        return 0
+    if args.verb == "scene":
+        from .ssnrb_addon.registration import ensure_registered
+        from .ssnrb_addon.scenes.builtin import write_template
+
+        ensure_registered()
+        print(write_template(args.template, args.out, model=args.model, texture=args.texture, uv_variant=args.uv))
         return 0
     if args.verb == "demo":
         from .ssnrb_addon.demo import run_demo

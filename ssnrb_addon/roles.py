@@ -16,6 +16,7 @@ import numpy as np
 from mathutils import Vector
 
 from ..errors import SsnrbError
+from .scenes.meshes import closed_surface_problem
 
 IOR_SOCKET_BSDFS = ("BSDF_GLASS", "BSDF_REFRACTION", "BSDF_PRINCIPLED")
 
@@ -176,6 +177,10 @@ def gather_roles(scene: bpy.types.Scene) -> SceneRoles:
                                  f"(Object > Convert > Mesh) or set its SSNRB role to Opaque")
             if len(obj.data.polygons) == 0:
                 raise SsnrbError(f"refractive object '{obj.name}' has no faces: glass needs a closed surface")
+            problem = closed_surface_problem(obj)
+            if problem:
+                raise SsnrbError(f"refractive object '{obj.name}' is not a closed surface: {problem}; refraction "
+                                 f"needs a watertight mesh (Mesh > Clean Up > Fill Holes, or Solidify)")
             _check_transform(obj)
             glass.append(GlassObject(slot=len(glass), name=obj.name, ior=material_ior(obj)))
         elif obj.type in ("MESH", "CURVE", "SURFACE", "META", "FONT", "CURVES", "POINTCLOUD", "VOLUME"):

@@ -1,0 +1,258 @@
+"""The built-in scenes, modelled on the paper's test scenes (bunny, buddha, hemisphere).
+
+Each is procedural: meshes from Blender primitives and numpy, textures made here or
+shipped by scikit-image, roles and variation ranges set, so `scene new` and the demo
+need nothing from the network or the user's disk.
+"""
+
+from __future__ import annotations
+
+import math
+
+import bpy
+import numpy as np
+from mathutils import Vector
+
+from ...errors import SsnrbError
+from . import meshes, textures
+
+TEMPLATES = ("bunny", "buddha", "hemisphere")
+BOX = 4.0  # Cornell box edge length, floor at z = 0, open towards -Y
+
+
+def _material(name: str, colour=(0.8, 0.8, 0.8), image=None, roughness: float = 0.6):
+    material = bpy.data.materials.new(name)
+    bsdf = material.node_tree.nodes["Principled BSDF"]
+    bsdf.inputs["Roughness"].default_value = roughness
+    if image is not None:
+        node = material.node_tree.nodes.new("ShaderNodeTexImage")
+        node.image = image
+        node.interpolation = "Closest" if image.name.startswith("checker") else "Linear"
+        material.node_tree.links.new(node.outputs["Color"], bsdf.inputs["Base Color"])
+    else:
+        bsdf.inputs["Base Color"].default_value = (*colour, 1.0)
+    return material
+
+
+def _glass(name: str, ior: float):
+    material = bpy.data.materials.new(name)
+    tree = material.node_tree
+    tree.nodes.remove(tree.nodes["Principled BSDF"])
+    glass = tree.nodes.new("ShaderNodeBsdfGlass")
+    glass.inputs["IOR"].default_value = ior
+    glass.inputs["Roughness"].default_value = 0.0
+    tree.links.new(glass.outputs[0], tree.nodes["Material Output"].inputs["Surface"])
+    return material
+
+
+def _quad(name, corners, material, uv_repeat=1.0):
+    vertices = np.array(corners, dtype=np.float64)
+    triangles = np.array([[0, 1, 2], [0, 2, 3]])
+    uv = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], dtype=np.float64) * uv_repeat
+    obj = meshes.create_mesh_object(name, vertices, triangles, {"UVMap": uv[triangles]}, smooth=False)
+    obj.data.materials.append(material)
+    return obj
+
+
+def cornell_box(back_image=None, floor_squares: int = 8):
+    h = BOX / 2
+    floor = _material("Floor", image=textures.checker_image("checker_floor", floor_squares))
+    _quad("Floor", [(-h, -h, 0), (h, -h, 0), (h, h, 0), (-h, h, 0)], floor)
+    _quad("Ceiling", [(-h, h, BOX), (h, h, BOX), (h, -h, BOX), (-h, -h, BOX)], _material("Ceiling", (0.8, 0.8, 0.8)))
+    back = _material("Back", image=back_image) if back_image is not None else _material("Back", (0.75, 0.75, 0.7))
+    _quad("Back", [(-h, h, 0), (h, h, 0), (h, h, BOX), (-h, h, BOX)], back)
+    _quad("Left", [(-h, -h, 0), (-h, h, 0), (-h, h, BOX), (-h, -h, BOX)], _material("Red", (0.7, 0.08, 0.06)))
+    _quad("Right", [(h, h, 0), (h, -h, 0), (h, -h, BOX), (h, h, BOX)], _material("Green", (0.1, 0.6, 0.12)))
+
+
+def _suzanne_arrays(subdivisions: int = 1):
+    bpy.ops.mesh.primitive_monkey_add(size=1.0)
+    obj = bpy.context.object
+    modifier = obj.modifiers.new("subdivide", "SUBSURF")
+    modifier.levels = modifier.render_levels = subdivisions
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    mesh = obj.evaluated_get(depsgraph).to_mesh()
+    mesh.calc_loop_triangles()
+    vertices = np.array([v.co[:] for v in mesh.vertices])
+    triangles = np.array([t.vertices[:] for t in mesh.loop_triangles])
+    obj.evaluated_get(depsgraph).to_mesh_clear()
+    bpy.data.objects.remove(obj)
+    # Suzanne faces -Y in Blender; stand her up on the floor facing the camera.
+    return vertices, triangles
+
+
+def _torus_arrays(major=0.55, minor=0.22, rings=48, sides=24):
+    u, v = np.meshgrid(np.linspace(0, 2 * np.pi, rings, endpoint=False), np.linspace(0, 2 * np.pi, sides, endpoint=False),
+                       indexing="ij")
+    x = (major + minor * np.cos(v)) * np.cos(u)
+    z = (major + minor * np.cos(v)) * np.sin(u)
+    y = minor * np.sin(v)
+    vertices = np.stack([x, y, z], axis=-1).reshape(-1, 3)
+    index = lambda i, j: (i % rings) * sides + j % sides  # noqa: E731
+    triangles = []
+    for i in range(rings):
+        for j in range(sides):
+            a, b, c, d = index(i, j), index(i + 1, j), index(i + 1, j + 1), index(i, j + 1)
+            triangles += [[a, b, c], [a, c, d]]
+    return vertices, np.array(triangles)
+
+
+def textured_model(name: str, vertices, triangles, centre, size, image, corner_uvs=None, uv_variant="atlas"):
+    """A model with two UV maps: an xatlas atlas (many charts) and a smooth projection."""
+    vertices = meshes.fit_into_box(np.asarray(vertices, dtype=np.float64), centre, size)
+    atlas, charts = meshes.xatlas_corner_uvs(vertices, triangles)
+    uv_maps = {"atlas": atlas, "smooth": meshes.spherical_corner_uvs(vertices, triangles)}
+    if corner_uvs is not None:
+        uv_maps = {"file": corner_uvs, **uv_maps}
+    obj = meshes.create_mesh_object(name, vertices, triangles, uv_maps, smooth=True)
+    chosen = "file" if corner_uvs is not None and uv_variant == "atlas" else uv_variant
+    if chosen not in obj.data.uv_layers:
+        raise SsnrbError(f"unknown UV variant {uv_variant!r}: use atlas or smooth")
+    obj.data.uv_layers[chosen].active_render = True
+    obj.data.uv_layers.active = obj.data.uv_layers[chosen]
+    obj["ssnrb_atlas_charts"] = charts
+    obj.data.materials.append(_material(f"{name}Material", image=image, roughness=0.5))
+    return obj
+
+
+def glass_object(name, vertices, triangles, location, ior, smooth=True):
+    obj = meshes.create_mesh_object(name, vertices, triangles, smooth=smooth)
+    obj.location = location
+    obj.data.materials.append(_glass(f"{name}Glass", ior))
+    obj.ssnrb.role = "REFRACTIVE"
+    return obj
+
+
+def movable(obj, offset, rotation=(0.0, 0.0, 0.0)):
+    s = obj.ssnrb
+    s.movable = True
+    s.location_min, s.location_max = tuple(-o for o in offset), tuple(offset)
+    s.rotation_min, s.rotation_max = tuple(-r for r in rotation), tuple(rotation)
+
+
+def area_light(name, location, energy, size=1.2, variable=None):
+    data = bpy.data.lights.new(name, type="AREA")
+    data.energy, data.size = energy, size
+    obj = bpy.data.objects.new(name, data)
+    bpy.context.scene.collection.objects.link(obj)
+    obj.location = location
+    obj.rotation_euler = (Vector((0, 0, 1.2)) - Vector(location)).to_track_quat("-Z", "Y").to_euler()
+    if variable:
+        s = obj.ssnrb
+        s.variable_light = True
+        s.energy_min, s.energy_max = variable["energy"]
+        s.color_min, s.color_max = variable["color"]
+    return obj
+
+
+def camera_and_orbit(scene, target=(0.0, 0.0, 1.2), radius=(6.5, 7.5), azimuth=15.0, elevation=(4.0, 14.0),
+                     lens: float = 50.0):
+    data = bpy.data.cameras.new("Camera")
+    data.lens = lens
+    camera = bpy.data.objects.new("Camera", data)
+    scene.collection.objects.link(camera)
+    scene.camera = camera
+    location = Vector(target) + Vector((0.0, -sum(radius) / 2, 1.0))
+    camera.location = location
+    camera.rotation_euler = (Vector(target) - location).to_track_quat("-Z", "Y").to_euler()
+    s = scene.ssnrb
+    s.camera_mode = "ORBIT"
+    s.camera_target = target
+    s.radius_min, s.radius_max = radius
+    s.azimuth_min, s.azimuth_max = math.radians(-azimuth), math.radians(azimuth)
+    s.elevation_min, s.elevation_max = math.radians(elevation[0]), math.radians(elevation[1])
+
+
+def _model_source(model_path):
+    if model_path is None:
+        vertices, triangles = _suzanne_arrays()
+        return vertices, triangles, None
+    return meshes.load_mesh_file(model_path)
+
+
+def _model_image(texture_path, squares):
+    return textures.load_image(texture_path) if texture_path else textures.checker_image(f"checker{squares}", squares)
+
+
+def build_bunny(model=None, texture=None, uv_variant="atlas"):
+    cornell_box(back_image=textures.photo_or_checker("astronaut.png"))
+    vertices, triangles, uvs = _model_source(model)
+    textured_model("Model", vertices, triangles, (0.45, 0.55, 0.0), 1.8, _model_image(texture, 32), uvs, uv_variant)
+    glass = glass_object("Glass", *meshes.uv_sphere(0.7, scale=(1.0, 1.0, 1.2)), (-0.2, -0.7, 1.0), 1.5)
+    movable(glass, (0.45, 0.3, 0.3), rotation=(0.0, 0.0, math.pi))
+    area_light("Light", (0.0, -0.6, 3.8), 250.0,
+               variable={"energy": (150.0, 400.0), "color": ((1.0, 0.85, 0.7), (0.8, 0.9, 1.0))})
+
+
+def build_buddha(model=None, texture=None, uv_variant="atlas"):
+    cornell_box(back_image=textures.photo_or_checker("coffee.png"))
+    vertices, triangles, uvs = _model_source(model)
+    textured_model("Model", vertices, triangles, (-0.7, 0.7, 0.0), 1.7, _model_image(texture, 24), uvs, uv_variant)
+    textured_model("Torus", *_torus_arrays(), (0.8, 0.6, 0.0), 1.4, textures.photo_or_checker("chelsea.png", 16),
+                   None, uv_variant)
+    sphere = glass_object("GlassSphere", *meshes.uv_sphere(0.6), (-0.2, -0.5, 1.0), 1.5)
+    movable(sphere, (0.4, 0.2, 0.3))
+    lens = glass_object("GlassLens", *meshes.uv_sphere(0.5, scale=(1.0, 0.55, 1.3)), (0.35, -0.9, 1.1), 1.45)
+    lens.rotation_euler = (0.0, 0.0, 0.5)
+    movable(lens, (0.3, 0.15, 0.3), rotation=(0.3, 0.3, 0.5))
+    area_light("Light", (0.0, -0.5, 3.8), 250.0,
+               variable={"energy": (120.0, 400.0), "color": ((1.0, 0.8, 0.65), (0.75, 0.85, 1.0))})
+
+
+def build_hemisphere(model=None, texture=None, uv_variant="atlas"):
+    h = BOX
+    _quad("Floor", [(-h, -h, 0), (h, -h, 0), (h, h, 0), (-h, h, 0)],
+          _material("Floor", image=textures.checker_image("checker_floor", 16)), uv_repeat=1.0)
+    _quad("Back", [(-h, h * 0.6, 0), (h, h * 0.6, 0), (h, h * 0.6, h), (-h, h * 0.6, h)],
+          _material("Back", image=textures.photo_or_checker("rocket.jpg")))
+    vertices, triangles, uvs = _model_source(model)
+    model_object = textured_model("Model", vertices, triangles, (0.35, 0.35, 0.0), 1.0, _model_image(texture, 24),
+                                  uvs, uv_variant)
+    movable(model_object, (0.0, 0.0, 0.0), rotation=(0.0, 0.0, math.pi))
+    dome = glass_object("Dome", *meshes.hemisphere_shell(1.7, 0.08), (0.0, 0.0, 0.0), 1.5)
+    movable(dome, (0.3, 0.3, 0.0))
+    glass_object("Egg", *meshes.uv_sphere(0.3, scale=(1.0, 1.0, 1.35)), (-0.55, -0.45, 0.42), 1.33)
+    area_light("Key", (2.0, -2.5, 4.5), 600.0, size=2.0,
+               variable={"energy": (400.0, 900.0), "color": ((1.0, 0.9, 0.8), (0.9, 0.95, 1.0))})
+    fill = bpy.data.lights.new("Fill", type="POINT")
+    fill.energy = 150.0
+    fill_object = bpy.data.objects.new("Fill", fill)
+    bpy.context.scene.collection.objects.link(fill_object)
+    fill_object.location = (-3.0, -2.0, 2.5)
+
+
+BUILDERS = {"bunny": build_bunny, "buddha": build_buddha, "hemisphere": build_hemisphere}
+
+
+def build_template(template: str, model: str | None = None, texture: str | None = None, uv_variant: str = "atlas"):
+    if template not in BUILDERS:
+        raise SsnrbError(f"unknown template {template!r}: choose one of {', '.join(TEMPLATES)}")
+    if model is not None:
+        meshes.load_mesh_file(model)  # fail on a bad file before building anything
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    scene = bpy.context.scene
+    scene.name = template
+    world = bpy.data.worlds.new("World")
+    world.node_tree.nodes["Background"].inputs["Color"].default_value = (0.02, 0.02, 0.025, 1)
+    scene.world = world
+    BUILDERS[template](model=model, texture=texture, uv_variant=uv_variant)
+    if template == "hemisphere":
+        camera_and_orbit(scene, target=(0.0, 0.0, 0.8), radius=(5.0, 6.0), azimuth=30.0, elevation=(10.0, 25.0))
+    else:
+        camera_and_orbit(scene)
+    scene.render.engine = "CYCLES"
+    return scene
+
+
+def write_template(template: str, out: str, **options) -> str:
+    from pathlib import Path
+
+    path = Path(out)
+    if path.suffix != ".blend":
+        raise SsnrbError(f"--out {out}: the scene file must end in .blend")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    build_template(template, **options)
+    tmp = path.with_name(f".{path.name}.tmp.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp), compress=True)
+    tmp.replace(path)
+    return str(path)
