@@ -4,8 +4,8 @@
 screen texture channels (kH x kW) and the camera under ``CAMERA_VIEW_KEY`` /
 ``CAMERA_PROJECTION_KEY`` (4x4 float64, clip = P @ V @ [x, y, z, 1]).
 
-``frame.json`` must hold the camera as ``{"camera": {"V": 4x4, "P": 4x4, ...}}`` (rows
-first, as numpy prints them); top-level ``"V"``/``"P"`` are read as well.
+``frame.json`` holds the camera as the exporter writes it (ssnrb_addon/apply_state.py):
+``{"camera": {"view": 4x4, "projection": 4x4, "near", "far", ...}}``, rows first.
 
 ``RefractionFrames`` assembles the inputs of the R-buffer generator B. B sees only
 channels that a rasteriser (EEVEE) produces the same way as Cycles: positions
@@ -30,8 +30,8 @@ from . import contract
 from .camera import camera_ray_directions
 from .exr import read_exr
 
-CAMERA_VIEW_KEY = "camera.V"
-CAMERA_PROJECTION_KEY = "camera.P"
+CAMERA_VIEW_KEY = "camera.view"
+CAMERA_PROJECTION_KEY = "camera.projection"
 
 # Input layouts of B, (name, channel count) in order. Positions come first so that the
 # model's learned position encoding can find them at fixed offsets.
@@ -74,9 +74,6 @@ class SceneBounds:
         bounds = manifest["bounds"]
         return cls(tuple(float(v) for v in bounds["min"]), tuple(float(v) for v in bounds["max"]))
 
-    def as_dict(self) -> dict:
-        return {"min": list(self.low), "max": list(self.high)}
-
     def _shaped(self, like, values):
         # channel axis is the third from the end: (..., 3, H, W)
         if isinstance(like, np.ndarray):
@@ -106,15 +103,37 @@ def _read_camera(path: Path) -> tuple[np.ndarray, np.ndarray]:
         meta = json.loads(path.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as error:
         raise SsnrbError(f"{path} is not valid JSON ({error}); delete the frame folder and re-run the export")
-    camera = meta.get("camera", meta) if isinstance(meta, dict) else {}
+    camera = meta.get("camera") if isinstance(meta, dict) else None
     try:
-        view = np.asarray(camera["V"], dtype=np.float64)
-        projection = np.asarray(camera["P"], dtype=np.float64)
+        view = np.asarray(camera["view"], dtype=np.float64)
+        projection = np.asarray(camera["projection"], dtype=np.float64)
     except (KeyError, TypeError, ValueError):
-        raise SsnrbError(f"{path}: expected camera matrices as {{\"camera\": {{\"V\": 4x4, \"P\": 4x4}}}}")
+        raise SsnrbError(f"{path}: expected the camera as {{\"camera\": {{\"view\": 4x4, \"projection\": 4x4}}}}; "
+                         f"re-export the frame")
     if view.shape != (4, 4) or projection.shape != (4, 4) or not (np.isfinite(view).all() and np.isfinite(projection).all()):
         raise SsnrbError(f"{path}: camera V and P must be finite 4x4 matrices, got {view.shape} and {projection.shape}")
     return view, projection
+
+
+def _header_channels(path: Path) -> set[str]:
+    import OpenEXR
+
+    try:
+        with OpenEXR.File(str(path), header_only=True) as handle:
+            return {channel.name for part in handle.parts for channel in part.header.get("channels", [])}
+    except Exception:  # unreadable even as a header: read_exr's own message stands
+        return set()
+
+
+def _read_channels(path: Path, channels: list[str]) -> dict[str, np.ndarray]:
+    """read_exr, telling a truncated file (header lists the channels, pixels are gone) from an old layout."""
+    try:
+        return read_exr(path, channels)
+    except SsnrbError as error:
+        if "missing channel" in str(error) and set(channels) <= _header_channels(path):
+            raise SsnrbError(f"{path}: truncated or damaged EXR (its header lists the channels but their pixels "
+                             f"cannot be read); delete the frame folder and re-run the export") from None
+        raise
 
 
 def load_frame(dataset_dir: os.PathLike | str, index: int, manifest: dict | None = None) -> dict[str, np.ndarray]:
@@ -127,8 +146,9 @@ def load_frame(dataset_dir: os.PathLike | str, index: int, manifest: dict | None
     folder = contract.frame_dir(dataset_dir, index)
     view, projection = _read_camera(folder / contract.FRAME_META_FILE)
     glass_count = len(manifest["glass"])
-    frame = read_exr(folder / contract.GBUFFER_FILE, contract.channel_names(contract.gbuffer_groups(glass_count)))
-    screen = read_exr(folder / contract.SCREEN_FILE, contract.channel_names(contract.SCREEN_GROUPS))
+    frame = _read_channels(folder / contract.GBUFFER_FILE,
+                           contract.channel_names(contract.gbuffer_groups(glass_count)))
+    screen = _read_channels(folder / contract.SCREEN_FILE, contract.channel_names(contract.SCREEN_GROUPS))
     resolution = manifest["settings"]["resolution"]
     k = manifest["settings"]["texture_scale"]
     shape = next(iter(frame.values())).shape
@@ -145,8 +165,15 @@ def load_frame(dataset_dir: os.PathLike | str, index: int, manifest: dict | None
     return frame
 
 
-def frame_arrays(frame: dict[str, np.ndarray], glass_count: int, bounds: SceneBounds) -> dict[str, np.ndarray]:
-    """The tensors of one frame (numpy, channels first) from ``load_frame``'s named arrays."""
+def generator_inputs(frame: dict[str, np.ndarray], glass_count: int, bounds: SceneBounds) -> dict[str, np.ndarray]:
+    """What B and the lookup need (numpy, channels first), from named channels + camera.
+
+    Needs only the opaque.{position, normal, albedo, roughness, coverage}, glass{i}.*,
+    screen.albedo.* channels and the camera, so a rasterised (EEVEE) frame serves as well
+    as an exported one: opaque (C,H,W), glass (L,Cg,H,W), glass_mask (1,H,W),
+    screen (3,kH,kW), V, P (4,4). To feed a trained B, pass its own box
+    (``inference.model_bounds(model)``): positions must be normalised as in training.
+    """
     view, projection = frame[CAMERA_VIEW_KEY], frame[CAMERA_PROJECTION_KEY]
     height, width = frame["opaque.coverage"].shape
     _, directions = camera_ray_directions(view, projection, height, width)
@@ -181,32 +208,50 @@ def frame_arrays(frame: dict[str, np.ndarray], glass_count: int, bounds: SceneBo
         "opaque": opaque,
         "glass": glass,
         "glass_mask": glass_mask,
-        "target_position": _stack(frame, {"target.position": contract.XYZ}).astype(np.float32),
-        "target_valid": (frame["target.valid"][None] > 0.5).astype(np.float32),
-        "target_uv": _stack(frame, {"target.uv": contract.UV}).astype(np.float32),
-        "target_object_index": np.rint(frame["target.object_index"][None]).astype(np.float32),
-        "target_albedo": _stack(frame, {"target.albedo": contract.RGB}).astype(np.float32),
         "screen": _stack(frame, contract.SCREEN_GROUPS).astype(np.float16),  # the EXR holds half anyway
         "V": view.astype(np.float32),
         "P": projection.astype(np.float32),
     }
 
 
+def refraction_targets(frame: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The ray-traced supervision of B (exported frames only), channels first."""
+    return {
+        "target_position": _stack(frame, {"target.position": contract.XYZ}).astype(np.float32),
+        "target_valid": (frame["target.valid"][None] > 0.5).astype(np.float32),
+        "target_uv": _stack(frame, {"target.uv": contract.UV}).astype(np.float32),
+        "target_object_index": np.rint(frame["target.object_index"][None]).astype(np.float32),
+        "target_albedo": _stack(frame, {"target.albedo": contract.RGB}).astype(np.float32),
+    }
+
+
+def frame_arrays(frame: dict[str, np.ndarray], glass_count: int, bounds: SceneBounds) -> dict[str, np.ndarray]:
+    """Inputs and targets of one exported frame, from ``load_frame``'s named arrays."""
+    return {**generator_inputs(frame, glass_count, bounds), **refraction_targets(frame)}
+
+
 def load_object_textures(dataset_dir: os.PathLike | str, manifest: dict) -> list[np.ndarray]:
-    """Albedo textures (3, tH, tW) in UV space, entry k for object index k + 1 (row 0 is v = 1)."""
-    textures = []
+    """Albedo textures (3, tH, tW) in UV space, entry k for object index k + 1 (row 0 is v = 1).
+
+    An object without UVs has no texture in the manifest (None): the UV method cannot
+    texture it, so it reads black (a 1x1 zero texture). No texture at all is an error.
+    """
+    textures, found = [], 0
     for position, entry in enumerate(manifest["opaque_objects"]):
-        index = entry.get("index", position + 1) if isinstance(entry, dict) else None
+        index = entry.get("index") if isinstance(entry, dict) else None
         if index != position + 1:
             raise SsnrbError(f"{dataset_dir}/dataset.json: opaque_objects must be listed by object index 1, 2, ...; "
                              f"entry {position} has index {index!r}")
         relative = entry.get("texture")
         if not relative:
-            raise SsnrbError(f"{dataset_dir}/dataset.json: opaque object {entry.get('name', index)!r} has no "
-                             f"texture; the uv method needs every opaque object's albedo texture "
-                             f"(under {contract.OBJECT_TEXTURES_DIR}/)")
-        channels = read_exr(Path(dataset_dir) / relative, ["albedo.r", "albedo.g", "albedo.b"])
+            textures.append(np.zeros((3, 1, 1), dtype=np.float32))
+            continue
+        channels = _read_channels(Path(dataset_dir) / relative, ["albedo.r", "albedo.g", "albedo.b"])
         textures.append(np.stack([channels["albedo.r"], channels["albedo.g"], channels["albedo.b"]]))
+        found += 1
+    if not found:
+        raise SsnrbError(f"{dataset_dir}: no opaque object has an albedo texture (under "
+                         f"{contract.OBJECT_TEXTURES_DIR}/); the uv method needs objects with UV maps")
     return textures
 
 
@@ -328,6 +373,7 @@ class RefractionFrames:
                     for name in ARRAY_NAMES:
                         fd, tmp = tempfile.mkstemp(prefix=f".{name}.", suffix=".npy", dir=folder)
                         os.close(fd)
+                        contract.readable_by_others(tmp)
                         temporaries[name] = tmp
                         outputs[name] = np.lib.format.open_memmap(
                             tmp, mode="w+", dtype=arrays[name].dtype, shape=(len(self),) + arrays[name].shape)

@@ -28,6 +28,19 @@ CAMERA_MODE_ITEMS = (
     ("PATH", "Animated Path", "Use the scene camera's animation, one timeline frame per dataset frame"),
 )
 PRESET_ITEMS = tuple((p.upper(), p.title(), f"The {p} preset") for p in ("draft", "standard", "paper"))
+METHOD_ITEMS = (
+    ("ssnrb", "SSNRB", "Predict the world position seen through the glass (the paper's method)"),
+    ("screen", "Screen Space", "Predict screen coordinates directly (the paper's ablation)"),
+    ("uv", "UV", "Predict UV and object (CrystalNet's baseline)"),
+)
+SIZE_ITEMS = tuple((s, s.upper(), f"Model size {s}") for s in ("xs", "s", "m", "l")) + (
+    ("auto", "Auto", "Train a ladder of sizes and keep the smallest that is as good as the best"),)
+DEVICE_ITEMS = (("auto", "Auto", "CUDA, then Apple MPS, then CPU"), ("cpu", "CPU", ""), ("cuda", "CUDA", ""))
+PREVIEW_ITEMS = (
+    ("EEVEE", "EEVEE", "EEVEE's own render, no SSNRB"),
+    ("SSNRB", "SSNRB", "EEVEE with the reconstructed refraction inside the glass"),
+    ("CYCLES", "Cycles", "The Cycles ground truth of the preview frame"),
+)
 
 
 class SSNRB_ObjectSettings(bpy.types.PropertyGroup):
@@ -68,15 +81,38 @@ class SSNRB_SceneSettings(bpy.types.PropertyGroup):
     elevation_min: FloatProperty(name="Elevation Min", subtype="ANGLE", default=math.radians(10))
     elevation_max: FloatProperty(name="Elevation Max", subtype="ANGLE", default=math.radians(35))
 
+    method: EnumProperty(name="Method", items=METHOD_ITEMS, default="ssnrb")
+    model_size: EnumProperty(name="Model Size", items=SIZE_ITEMS, default="s")
+    use_minutes: BoolProperty(name="Time Budget", description="Train for a number of minutes instead of steps")
+    steps: IntProperty(name="Steps", default=2000, min=1)
+    minutes: FloatProperty(name="Minutes", default=10.0, min=0.1)
+    device: EnumProperty(name="Device", items=DEVICE_ITEMS, default="auto")
+    run_dir: StringProperty(name="Run Folder", subtype="DIR_PATH", default="//ssnrb_run")
 
-CLASSES = (SSNRB_ObjectSettings, SSNRB_SceneSettings)
+    preview_mode: EnumProperty(name="Show", items=PREVIEW_ITEMS, default="SSNRB")
+
+
+class SSNRB_JobStatus(bpy.types.PropertyGroup):
+    """What the panel shows of a running bake (filled by the modal operator's timer)."""
+
+    running: BoolProperty(default=False)
+    phase: StringProperty(default="")
+    progress: FloatProperty(default=0.0, min=0.0, max=1.0, subtype="FACTOR")
+    message: StringProperty(default="")
+    log_path: StringProperty(default="", subtype="FILE_PATH")
+    preview_timings: StringProperty(default="")
+
+
+CLASSES = (SSNRB_ObjectSettings, SSNRB_SceneSettings, SSNRB_JobStatus)
 
 
 def attach():
     bpy.types.Object.ssnrb = PointerProperty(type=SSNRB_ObjectSettings)
     bpy.types.Scene.ssnrb = PointerProperty(type=SSNRB_SceneSettings)
+    bpy.types.WindowManager.ssnrb_job = PointerProperty(type=SSNRB_JobStatus)
 
 
 def detach():
+    del bpy.types.WindowManager.ssnrb_job
     del bpy.types.Scene.ssnrb
     del bpy.types.Object.ssnrb

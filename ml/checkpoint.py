@@ -1,0 +1,236 @@
+"""Checkpoints of B: safetensors tensors + a JSON config; never pickle, never torch.load.
+
+A checkpoint ``step_0000150`` in a run folder is three files:
+
+    step_0000150.safetensors            model weights
+    step_0000150.optimizer.safetensors  optimizer tensors (AdamW moments, step counts)
+    step_0000150.json                   config: method, size, model arguments, dataset
+                                        schema version and content hash, step, training
+                                        settings, optimizer hyper-parameters, RNG states,
+                                        and the SHA-256 of both tensor files
+
+Each file is written to a temporary name and renamed; the JSON goes last and names the
+hashes of its tensor files, so a checkpoint exists exactly when its JSON exists and the
+hashes match.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+import struct
+import tempfile
+from pathlib import Path
+
+import torch
+
+from ..errors import SsnrbError
+from . import contract
+from .models import GeneratorConfig, RBufferGenerator
+
+CHECKPOINT_SCHEMA = "ssnrb.checkpoint"
+CHECKPOINT_VERSION = 1
+STEM_PATTERN = re.compile(r"^step_(\d{7,})$")
+
+
+def checkpoint_stem(step: int) -> str:
+    return f"step_{step:07d}"
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for chunk in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def _atomic_save_tensors(tensors: dict[str, torch.Tensor], path: Path) -> None:
+    from safetensors.torch import save_file
+
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    contract.readable_by_others(tmp)
+    try:
+        save_file({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _load_tensors(path: Path) -> dict[str, torch.Tensor]:
+    """Read a safetensors file; anything else (pickle, zip, truncated) is a clear error."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    if not path.is_file():
+        raise SsnrbError(f"{path}: checkpoint file not found")
+    with open(path, "rb") as handle:
+        head = handle.read(8)
+        size = path.stat().st_size
+        header_length = struct.unpack("<Q", head)[0] if len(head) == 8 else -1
+        header = handle.read(header_length) if 0 < header_length <= size - 8 else b""
+    try:
+        json.loads(header.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError):
+        raise SsnrbError(f"{path}: not a safetensors file (a pickle or torch.save file?); SSNRB loads only "
+                         f"safetensors checkpoints, never pickle")
+    try:
+        return load_file(str(path))
+    except (SafetensorError, OSError, ValueError) as error:
+        raise SsnrbError(f"{path}: damaged safetensors file ({error}); use an earlier checkpoint")
+
+
+def _flatten_optimizer(state_dict: dict) -> tuple[dict[str, torch.Tensor], dict]:
+    tensors, scalars = {}, {}
+    for parameter_id, state in state_dict["state"].items():
+        for key, value in state.items():
+            if isinstance(value, torch.Tensor):
+                tensors[f"{parameter_id}.{key}"] = value
+            else:
+                scalars[f"{parameter_id}.{key}"] = value
+    return tensors, {"param_groups": state_dict["param_groups"], "scalars": scalars}
+
+
+def _unflatten_optimizer(tensors: dict[str, torch.Tensor], meta: dict) -> dict:
+    state: dict[int, dict] = {}
+    for name, value in list(tensors.items()) + list(meta.get("scalars", {}).items()):
+        parameter_id, key = name.split(".", 1)
+        state.setdefault(int(parameter_id), {})[key] = value
+    return {"state": state, "param_groups": meta["param_groups"]}
+
+
+def save_checkpoint(run_dir: os.PathLike | str, model: RBufferGenerator, optimizer: torch.optim.Optimizer | None,
+                    step: int, run_config: dict, rng_state: dict | None = None) -> Path:
+    """Write checkpoint ``step`` into run_dir; returns the JSON path.
+
+    run_config holds at least ``dataset`` = {content_hash, schema_version, ...} and any
+    training settings to restore on resume.
+    """
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    stem = checkpoint_stem(step)
+    weights_path = run_dir / f"{stem}.safetensors"
+    _atomic_save_tensors(dict(model.state_dict()), weights_path)
+    files = {"weights": {"name": weights_path.name, "sha256": _sha256(weights_path)}}
+    optimizer_meta = None
+    if optimizer is not None:
+        optimizer_tensors, optimizer_meta = _flatten_optimizer(optimizer.state_dict())
+        optimizer_path = run_dir / f"{stem}.optimizer.safetensors"
+        _atomic_save_tensors(optimizer_tensors, optimizer_path)
+        files["optimizer"] = {"name": optimizer_path.name, "sha256": _sha256(optimizer_path)}
+    config = {
+        "schema": CHECKPOINT_SCHEMA, "version": CHECKPOINT_VERSION,
+        "method": model.config.method, "size": model.config.size, "model": model.config.as_dict(),
+        "step": int(step), "files": files, "optimizer": optimizer_meta, "rng": rng_state, **run_config,
+    }
+    json_path = run_dir / f"{stem}.json"
+    contract.atomic_write_json(json_path, config)
+    return json_path
+
+
+def list_checkpoints(run_dir: os.PathLike | str) -> list[Path]:
+    """JSON paths of the run's checkpoints, oldest step first."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        return []
+    found = [(int(m.group(1)), p) for p in run_dir.glob("step_*.json") if (m := STEM_PATTERN.match(p.stem))]
+    return [p for _, p in sorted(found)]
+
+
+def prune_checkpoints(run_dir: os.PathLike | str, keep: int) -> None:
+    for json_path in list_checkpoints(run_dir)[:-keep] if keep > 0 else []:
+        stem = json_path.stem
+        json_path.unlink(missing_ok=True)  # the JSON first: a half-pruned checkpoint is simply absent
+        for suffix in (".safetensors", ".optimizer.safetensors"):
+            (json_path.parent / f"{stem}{suffix}").unlink(missing_ok=True)
+
+
+def resolve_checkpoint(path: os.PathLike | str) -> Path:
+    """A run folder (its latest checkpoint), a checkpoint JSON, or its weights file -> the JSON path."""
+    path = Path(path)
+    if path.is_dir():
+        checkpoints = list_checkpoints(path)
+        if not checkpoints:
+            raise SsnrbError(f"{path}: no checkpoint (step_*.json) in this run folder; train first")
+        return checkpoints[-1]
+    if path.suffix == ".json":
+        return path
+    if path.name.endswith(".safetensors"):
+        return path.with_name(path.name[: -len(".safetensors")].removesuffix(".optimizer") + ".json")
+    _load_tensors(path)  # reports a pickle or foreign file clearly
+    raise SsnrbError(f"{path}: expected a run folder or a checkpoint .json")
+
+
+def read_checkpoint_config(path: os.PathLike | str) -> dict:
+    json_path = resolve_checkpoint(path)
+    if not json_path.is_file():
+        raise SsnrbError(f"{json_path}: checkpoint config not found")
+    try:
+        config = json.loads(json_path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise SsnrbError(f"{json_path}: not valid JSON ({error})")
+    if not isinstance(config, dict) or config.get("schema") != CHECKPOINT_SCHEMA:
+        raise SsnrbError(f"{json_path}: not an SSNRB checkpoint config")
+    if config.get("version") != CHECKPOINT_VERSION:
+        raise SsnrbError(f"{json_path}: checkpoint format version {config.get('version')!r}, this SSNRB reads "
+                         f"version {CHECKPOINT_VERSION}; retrain with this version")
+    dataset_version = (config.get("dataset") or {}).get("schema_version")
+    if dataset_version != contract.SCHEMA_VERSION:
+        raise SsnrbError(f"{json_path}: trained on dataset schema version {dataset_version!r}, this SSNRB "
+                         f"reads version {contract.SCHEMA_VERSION}; re-export the dataset and retrain")
+    config["_path"] = str(json_path)
+    return config
+
+
+def _check_expectations(config: dict, method, size, dataset_hash) -> None:
+    source = config["_path"]
+    if method is not None and config["method"] != method:
+        raise SsnrbError(f"{source}: a {config['method']!r} checkpoint, not {method!r}; choose a run folder "
+                         f"trained with --method {method}")
+    if size is not None and config["size"] != size:
+        raise SsnrbError(f"{source}: a size {config['size']!r} model, not {size!r}")
+    trained_on = (config.get("dataset") or {}).get("content_hash")
+    if dataset_hash is not None and trained_on != dataset_hash:
+        raise SsnrbError(f"{source}: trained on another dataset (content hash {trained_on!r}, this one "
+                         f"{dataset_hash!r}); train a new run for it")
+
+
+def _verified_tensors(config: dict, role: str) -> dict[str, torch.Tensor]:
+    entry = config["files"][role]
+    path = Path(config["_path"]).parent / entry["name"]
+    tensors = _load_tensors(path)
+    if _sha256(path) != entry["sha256"]:
+        raise SsnrbError(f"{path}: does not match its checkpoint config (changed after saving); "
+                         f"use an earlier checkpoint")
+    return tensors
+
+
+def load_checkpoint(path: os.PathLike | str, method: str | None = None, size: str | None = None,
+                    dataset_hash: str | None = None, map_location: str | torch.device = "cpu"):
+    """-> (model, config, optimizer_state or None). Rejects another method, size, schema or dataset."""
+    config = read_checkpoint_config(path)
+    _check_expectations(config, method, size, dataset_hash)
+    try:
+        model = RBufferGenerator(GeneratorConfig(**config["model"]))
+    except TypeError as error:
+        raise SsnrbError(f"{config['_path']}: model arguments not understood ({error})")
+    weights = _verified_tensors(config, "weights")
+    try:
+        model.load_state_dict(weights)
+    except RuntimeError as error:
+        raise SsnrbError(f"{config['_path']}: weights do not fit the model it describes ({str(error)[:300]})")
+    model.to(map_location)
+    optimizer_state = None
+    if "optimizer" in config["files"] and config.get("optimizer") is not None:
+        optimizer_state = _unflatten_optimizer(_verified_tensors(config, "optimizer"), config["optimizer"])
+    return model, config, optimizer_state
+
+
+def load_generator(path: os.PathLike | str, map_location: str | torch.device = "cpu") -> RBufferGenerator:
+    """Just the trained model (for inference), in eval mode."""
+    model, _, _ = load_checkpoint(path, map_location=map_location)
+    return model.eval()

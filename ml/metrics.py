@@ -1,0 +1,136 @@
+"""R-buffer metrics, one implementation for tests, training logs, reports and benchmarks.
+
+Every metric is a masked mean accumulated over frames as (sum, pixel count), so a split's
+value weights pixels equally whatever the batch size. Metrics of images (SSIM, FLIP,
+LPIPS ...) join here as further entries of ``rbuffer_metrics`` or as siblings.
+
+- ``r_l1``: the paper's R.L1: L1 between the R-buffer texture from the ground truth (the
+  method's own lookup applied to the ray-traced target: screen-space lookup at
+  Proj(target.position) for screen-space methods, so the oracle scores 0; the object
+  texture at target UV/index for ``uv``) and from the prediction, on valid glass pixels.
+- ``albedo_l1``: L1 against ``target.albedo``, the ray-traced refracted albedo: the one
+  reference shared by every method (the oracle's value is the floor of screen-space methods).
+- ``coordinate_error``: mean distance in scene units between predicted and target world
+  position (``ssnrb``); ``ndc_error`` the same in NDC (``ssnrb``, ``screen``);
+  ``uv_error`` and ``index_accuracy`` for ``uv``.
+- ``offscreen_fraction``: share of valid glass pixels whose lookup is flagged (off-screen,
+  behind the camera, or background class for ``uv``).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .inference import model_bounds, rbuffer_from_output
+from .losses import supervised_mask, target_ndc
+from .projection import identity, oracle, uv_lookup
+
+REFERENCES = ("oracle", "identity")
+
+
+class MaskedMean:
+    def __init__(self):
+        self.total = 0.0
+        self.count = 0.0
+
+    def add(self, per_pixel: torch.Tensor, mask: torch.Tensor) -> None:
+        """per_pixel (B,1,H,W) values, mask (B,1,H,W) bool."""
+        mask = mask.to(per_pixel.dtype)
+        self.total += float((per_pixel * mask).sum())
+        self.count += float(mask.sum())
+
+    def value(self) -> float | None:
+        return self.total / self.count if self.count else None
+
+
+def mean_abs(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    return (a - b).abs().mean(dim=1, keepdim=True)
+
+
+def distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    return (a - b).norm(dim=1, keepdim=True)
+
+
+def reference_rbuffer(method: str, batch: dict, object_textures: list | None = None) -> torch.Tensor:
+    """The R-buffer texture that the method's lookup produces from the ground truth."""
+    if method == "uv":
+        return uv_lookup(object_textures, batch["target_uv"], batch["target_object_index"])
+    return oracle(batch["screen"], batch["target_position"], batch["V"], batch["P"])[0]
+
+
+def reference_result(name: str, batch: dict) -> dict:
+    """The non-neural references in the shape of inference.rbuffer_from_output's result."""
+    glass = batch["glass_mask"] > 0.5
+    height, width = glass.shape[-2:]
+    texture, in_frustum = (oracle(batch["screen"], batch["target_position"], batch["V"], batch["P"])
+                           if name == "oracle" else identity(batch["screen"], height, width))
+    return {"rbuffer_texture": texture * glass, "valid": glass & in_frustum}
+
+
+def rbuffer_metrics(method: str, result: dict, batch: dict, accumulators: dict[str, MaskedMean],
+                    object_textures: list | None = None) -> None:
+    """Add one batch's metrics of a method (or reference) into ``accumulators``."""
+    mask = supervised_mask(batch)
+
+    def add(name, values, where=mask):
+        accumulators.setdefault(name, MaskedMean()).add(values, where)
+
+    reference = reference_rbuffer("uv" if method == "uv" else "oracle", batch, object_textures)
+    add("r_l1", mean_abs(result["rbuffer_texture"], reference))
+    add("albedo_l1", mean_abs(result["rbuffer_texture"], batch["target_albedo"]))
+    add("offscreen_fraction", (~result["valid"]).to(torch.float32))
+    if method == "ssnrb":
+        add("coordinate_error", distance(result["coordinates"], batch["target_position"]))
+    if method in ("ssnrb", "screen"):
+        ndc, defined = target_ndc(batch)
+        add("ndc_error", distance(result["ndc"], ndc), mask & defined)
+    if method == "uv":
+        add("uv_error", mean_abs(result["coordinates"], batch["target_uv"]))
+        correct = result["object_index"] == batch["target_object_index"].round().long()
+        add("index_accuracy", correct.to(torch.float32))
+
+
+def evaluate_split(source, frames, batch_size: int = 8, device: str | torch.device = "cpu",
+                   loss_tv_weight: float | None = None) -> dict:
+    """Metrics of a trained generator or a reference name ('oracle', 'identity') on a RefractionFrames.
+
+    With ``loss_tv_weight`` (generators only) the training loss is reported as ``loss`` too.
+    """
+    from .losses import generator_loss
+    from .models import RBufferGenerator
+
+    accumulators: dict[str, MaskedMean] = {}
+    loss_total, loss_frames = 0.0, 0
+    is_model = isinstance(source, RBufferGenerator)
+    if not is_model and source not in REFERENCES:
+        raise ValueError(f"source must be a generator or one of {REFERENCES}, got {source!r}")
+    method = source.config.method if is_model else source
+    # the output is normalised by the box the model was trained in, not by this dataset's
+    bounds = (model_bounds(source) or frames.bounds) if is_model else frames.bounds
+    textures = None
+    if method == "uv":
+        textures = [t.to(device) for t in frames.object_textures()]
+    if is_model:
+        was_training = source.training
+        source.eval()
+    try:
+        with torch.no_grad():
+            for start in range(0, len(frames), batch_size):
+                batch = frames.batch(range(start, min(start + batch_size, len(frames))))
+                batch = {k: v.to(device) for k, v in batch.items()}
+                if is_model:
+                    output = source(batch["opaque"], batch["glass"]).float()
+                    result = rbuffer_from_output(method, output, batch, bounds, textures)
+                    if loss_tv_weight is not None:
+                        loss, _ = generator_loss(method, output, batch, bounds, loss_tv_weight)
+                        loss_total += float(loss) * len(output)
+                        loss_frames += len(output)
+                else:
+                    result = reference_result(source, batch)
+                rbuffer_metrics(method, result, batch, accumulators, textures)
+    finally:
+        if is_model:
+            source.train(was_training)
+    metrics = {"loss": loss_total / loss_frames} if loss_frames else {}
+    metrics.update({name: accumulator.value() for name, accumulator in accumulators.items()})
+    return metrics

@@ -1,0 +1,291 @@
+"""A dataset folder written by an analytic numpy scene, following ml/contract.py exactly.
+
+Scene (Blender world, Z up): a textured ground square z = 0, |x|, |y| <= GROUND_HALF, with
+a smooth three-channel pattern; one or more glass spheres above it; a perspective camera
+orbiting the scene (V = inverse camera matrix, camera looking down -Z; P = OpenGL
+perspective). Refraction is traced exactly with Snell's law through every sphere
+interface, so target.position / valid / uv / albedo are exact, independent of ml/.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from ssnrb.ml import contract
+from ssnrb.ml.exr import write_exr
+
+GROUND_HALF = 2.5
+OBJECT_TEXTURE_SIZE = 256
+DEFAULT_SPHERES = ((0.0, 0.0, 0.75, 0.62, 1.5), (1.2, -0.9, 0.5, 0.35, 1.33))  # x, y, z, radius, IOR
+LIGHT_DIRECTION = np.array([0.3, -0.4, 0.866]) / np.linalg.norm([0.3, -0.4, 0.866])
+
+
+def ground_albedo(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """(..., 3) smooth pattern, periods 0.8-1.7 scene units (several pixels at 32x32)."""
+    r = 0.5 + 0.4 * np.sin(2 * np.pi * x / 0.8) * np.sin(2 * np.pi * y / 0.8)
+    g = 0.5 + 0.4 * np.cos(2 * np.pi * (x + y) / 1.1)
+    b = 0.3 + 0.2 * np.sin(2 * np.pi * x / 1.7)
+    return np.stack([r, g, b], axis=-1)
+
+
+def ground_uv(x, y):
+    return np.stack([(x + GROUND_HALF) / (2 * GROUND_HALF), (y + GROUND_HALF) / (2 * GROUND_HALF)], axis=-1)
+
+
+# -- camera ---------------------------------------------------------------------------------
+
+def look_at_view(eye, target) -> np.ndarray:
+    forward = np.asarray(target, float) - np.asarray(eye, float)
+    forward /= np.linalg.norm(forward)
+    right = np.cross(forward, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, forward)
+    camera = np.eye(4)
+    camera[:3, 0], camera[:3, 1], camera[:3, 2], camera[:3, 3] = right, up, -forward, eye
+    return np.linalg.inv(camera)
+
+
+def perspective(fov_y: float, aspect: float, near: float, far: float) -> np.ndarray:
+    f = 1.0 / math.tan(fov_y / 2)
+    return np.array([[f / aspect, 0, 0, 0], [0, f, 0, 0],
+                     [0, 0, (far + near) / (near - far), 2 * far * near / (near - far)], [0, 0, -1, 0]])
+
+
+def pixel_rays(view, projection, height, width):
+    """Origin (3,) and unit directions (H, W, 3) through pixel centres, computed independently of ml/."""
+    camera = np.linalg.inv(view)
+    fx, fy = projection[0, 0], projection[1, 1]
+    cols = (np.arange(width) + 0.5) / width * 2 - 1
+    rows = 1 - (np.arange(height) + 0.5) / height * 2
+    x, y = np.meshgrid(cols / fx, rows / fy)
+    local = np.stack([x, y, -np.ones_like(x)], axis=-1)
+    directions = local @ camera[:3, :3].T
+    return camera[:3, 3], directions / np.linalg.norm(directions, axis=-1, keepdims=True)
+
+
+# -- ray tracing ------------------------------------------------------------------------------
+
+def intersect_sphere(origins, directions, centre, radius):
+    """Both roots (t_near, t_far) per ray, NaN where missed."""
+    oc = origins - centre
+    b = np.einsum("...i,...i", oc, directions)
+    c = np.einsum("...i,...i", oc, oc) - radius ** 2
+    disc = b * b - c
+    root = np.sqrt(np.where(disc >= 0, disc, np.nan))
+    return -b - root, -b + root
+
+
+def intersect_ground(origins, directions):
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = -origins[..., 2] / directions[..., 2]
+    hit = origins + t[..., None] * directions
+    inside = (np.abs(hit[..., 0]) <= GROUND_HALF) & (np.abs(hit[..., 1]) <= GROUND_HALF) & (t > 1e-6)
+    return np.where(inside, t, np.nan)
+
+
+def refract(directions, normals, eta):
+    """Snell with normals facing the incoming ray; returns (new directions, total internal reflection)."""
+    cos_i = -np.einsum("...i,...i", normals, directions)
+    k = 1 - eta ** 2 * (1 - cos_i ** 2)
+    tir = k < 0
+    out = eta[..., None] * directions + (eta * cos_i - np.sqrt(np.maximum(k, 0)))[..., None] * normals
+    return out / np.linalg.norm(out, axis=-1, keepdims=True), tir
+
+
+def trace(origins, directions, spheres, max_interfaces=8):
+    """Follow rays through glass spheres to the ground: (position (...,3), valid (...)) ."""
+    shape = directions.shape[:-1]
+    o = np.broadcast_to(origins, directions.shape).reshape(-1, 3).copy()
+    d = directions.reshape(-1, 3).copy()
+    position = np.zeros_like(d)
+    valid = np.zeros(len(d), bool)
+    active = np.ones(len(d), bool)
+    for _ in range(max_interfaces + 1):
+        if not active.any():
+            break
+        candidates = [intersect_ground(o, d)]
+        for (x, y, z, radius, _ior) in spheres:
+            t_near, t_far = intersect_sphere(o, d, np.array([x, y, z]), radius)
+            t_near = np.where(t_near > 1e-6, t_near, np.nan)
+            t_far = np.where(t_far > 1e-6, t_far, np.nan)
+            candidates.append(np.fmin(t_near, t_far))
+        stacked = np.stack(candidates, axis=-1)
+        missed = np.all(np.isnan(stacked), axis=-1)
+        nearest = np.argmin(np.where(np.isnan(stacked), np.inf, stacked), axis=-1)
+        t = np.nanmin(np.where(missed[:, None], 0.0, stacked), axis=-1)
+        hit = o + t[:, None] * d
+        active &= ~missed  # escaped: stays invalid
+        to_ground = active & (nearest == 0)
+        position[to_ground] = hit[to_ground]
+        valid[to_ground] = True
+        active &= ~to_ground
+        if not active.any():
+            break
+        centres = np.array([s[:3] for s in spheres])[np.maximum(nearest - 1, 0)]
+        iors = np.array([s[4] for s in spheres])[np.maximum(nearest - 1, 0)]
+        outward = (hit - centres) / np.linalg.norm(hit - centres, axis=-1, keepdims=True)
+        entering = np.einsum("ij,ij->i", d, outward) < 0
+        normals = np.where(entering[:, None], outward, -outward)
+        eta = np.where(entering, 1.0 / iors, iors)
+        new_d, tir = refract(d, normals, eta)
+        active &= ~tir  # total internal reflection: invalid by the contract
+        d = np.where(active[:, None], new_d, d)
+        o = np.where(active[:, None], hit + 1e-6 * new_d, o)
+    return position.reshape(shape + (3,)), valid.reshape(shape)
+
+
+# -- one frame ------------------------------------------------------------------------------
+
+def frame_state(base_seed: int, index: int, spheres=DEFAULT_SPHERES) -> dict:
+    rng = np.random.default_rng(contract.frame_seed(base_seed, index))
+    azimuth = math.radians(-60 + rng.uniform(-25, 25))
+    elevation = math.radians(rng.uniform(35, 50))
+    distance = rng.uniform(4.0, 5.0)
+    target = np.array([0.0, 0.0, 0.4])
+    eye = target + distance * np.array([math.cos(elevation) * math.cos(azimuth),
+                                        math.cos(elevation) * math.sin(azimuth), math.sin(elevation)])
+    # one shared offset and a small own jitter: the spheres move but never overlap
+    shift = rng.uniform(-0.3, 0.3, size=2)
+    moved = [(x + shift[0] + rng.uniform(-0.08, 0.08), y + shift[1] + rng.uniform(-0.08, 0.08), z, r, ior)
+             for x, y, z, r, ior in spheres]
+    return {"eye": eye.tolist(), "target": target.tolist(), "spheres": moved}
+
+
+def render_frame(state: dict, resolution: int, texture_scale: int) -> tuple[dict, dict, dict]:
+    """(gbuffer channels, screen channels, frame.json) for one scene state."""
+    fov, near, far = math.radians(45.0), 0.1, 50.0
+    view = look_at_view(state["eye"], state["target"])
+    projection = perspective(fov, 1.0, near, far)
+    spheres = [tuple(s) for s in state["spheres"]]
+    origin, directions = pixel_rays(view, projection, resolution, resolution)
+    h = w = resolution
+    channels: dict[str, np.ndarray] = {}
+
+    def put(group, suffixes, values):
+        values = np.asarray(values, dtype=np.float64)
+        values = values[..., None] if values.ndim == 2 else values
+        for i, s in enumerate(suffixes):
+            channels[f"{group}.{s}" if s else group] = values[..., i]
+
+    # opaque G-buffer, glass removed
+    t = intersect_ground(np.broadcast_to(origin, directions.shape), directions)
+    covered = ~np.isnan(t)
+    ground = np.where(covered[..., None], origin + np.nan_to_num(t)[..., None] * directions, 0.0)
+    albedo = ground_albedo(ground[..., 0], ground[..., 1]) * covered[..., None]
+    view_z = (np.concatenate([ground, np.ones((h, w, 1))], axis=-1) @ view.T)[..., 2]
+    put("opaque.position", contract.XYZ, ground)
+    put("opaque.normal", contract.XYZ, np.broadcast_to([0.0, 0.0, 1.0], (h, w, 3)) * covered[..., None])
+    put("opaque.albedo", contract.RGB, albedo)
+    put("opaque.roughness", ("",), 0.5 * covered)
+    put("opaque.depth", ("",), -view_z * covered)
+    put("opaque.uv", contract.UV, ground_uv(ground[..., 0], ground[..., 1]) * covered[..., None])
+    put("opaque.object_index", ("",), covered.astype(float))
+    put("opaque.coverage", ("",), covered.astype(float))
+    put("direct", contract.RGB, albedo * max(LIGHT_DIRECTION[2], 0.0))
+
+    # one glass layer per sphere: the camera ray's entry and exit points
+    for slot, (x, y, z, radius, ior) in enumerate(spheres):
+        centre = np.array([x, y, z])
+        t_near, t_far = intersect_sphere(np.broadcast_to(origin, directions.shape), directions, centre, radius)
+        hit = ~np.isnan(t_near) & (t_near > 0)
+        front = origin + np.nan_to_num(t_near)[..., None] * directions
+        back = origin + np.nan_to_num(t_far)[..., None] * directions
+        mask = hit[..., None]
+        put(f"glass{slot}.front.position", contract.XYZ, front * mask)
+        put(f"glass{slot}.front.normal", contract.XYZ, (front - centre) / radius * mask)
+        put(f"glass{slot}.back.position", contract.XYZ, back * mask)
+        put(f"glass{slot}.back.normal", contract.XYZ, (back - centre) / radius * mask)
+        put(f"glass{slot}.ior", ("",), ior * hit)
+        put(f"glass{slot}.coverage", ("",), hit.astype(float))
+
+    # refraction target
+    position, valid = trace(origin, directions, spheres)
+    mask = valid[..., None]
+    put("target.position", contract.XYZ, position * mask)
+    put("target.valid", ("",), valid.astype(float))
+    put("target.uv", contract.UV, ground_uv(position[..., 0], position[..., 1]) * mask)
+    put("target.object_index", ("",), valid.astype(float))
+    put("target.albedo", contract.RGB, ground_albedo(position[..., 0], position[..., 1]) * mask)
+
+    # screen texture: opaque albedo at k x the resolution
+    size = resolution * texture_scale
+    origin_k, directions_k = pixel_rays(view, projection, size, size)
+    t_k = intersect_ground(np.broadcast_to(origin_k, directions_k.shape), directions_k)
+    covered_k = ~np.isnan(t_k)
+    ground_k = origin_k + np.nan_to_num(t_k)[..., None] * directions_k
+    screen_albedo = ground_albedo(ground_k[..., 0], ground_k[..., 1]) * covered_k[..., None]
+    screen = {f"screen.albedo.{c}": screen_albedo[..., i] for i, c in enumerate(contract.RGB)}
+
+    meta = {"camera": {"view": view.tolist(), "projection": projection.tolist(), "near": near, "far": far,
+                       "type": "PERSP", "fov": fov, "aspect": 1.0},
+            "state": state}
+    return channels, screen, meta
+
+
+def write_object_texture(path: Path) -> None:
+    size = OBJECT_TEXTURE_SIZE
+    u = (np.arange(size) + 0.5) / size
+    v = 1 - (np.arange(size) + 0.5) / size  # row 0 is v = 1
+    uu, vv = np.meshgrid(u, v)
+    albedo = ground_albedo(uu * 2 * GROUND_HALF - GROUND_HALF, vv * 2 * GROUND_HALF - GROUND_HALF)
+    write_exr(path, {f"albedo.{c}": albedo[..., i] for i, c in enumerate(contract.RGB)},
+              full_precision=lambda name: False)
+
+
+def write_synthetic_dataset(folder, frames: int = 20, resolution: int = 32, texture_scale: int = 4,
+                            base_seed: int = 0, spheres=DEFAULT_SPHERES) -> dict:
+    """Write the dataset folder; returns its manifest."""
+    folder = Path(folder)
+    (folder / contract.FRAMES_DIR).mkdir(parents=True, exist_ok=True)
+    (folder / contract.OBJECT_TEXTURES_DIR).mkdir(exist_ok=True)
+    texture_relative = f"{contract.OBJECT_TEXTURES_DIR}/ground.exr"
+    write_object_texture(folder / texture_relative)
+    parameters = {"spheres": [list(s) for s in spheres], "ground_half": GROUND_HALF, "resolution": resolution,
+                  "texture_scale": texture_scale, "base_seed": base_seed}
+    manifest = {
+        "schema": contract.SCHEMA, "schema_version": contract.SCHEMA_VERSION,
+        "scene": {"name": "synthetic spheres",
+                  "content_hash": hashlib.sha256(json.dumps(parameters, sort_keys=True).encode()).hexdigest()[:16]},
+        "blender_version": "none (analytic numpy scene)",
+        "settings": {"resolution": resolution, "texture_scale": texture_scale, "spp": 1, "base_seed": base_seed,
+                     "frames": frames, "beauty": False},
+        "glass": [{"slot": i, "id": f"sphere{i}", "name": f"Sphere {i}", "ior": s[4]} for i, s in enumerate(spheres)],
+        "opaque_objects": [{"index": 1, "id": "ground", "name": "Ground", "texture": texture_relative}],
+        "bounds": {"min": [-GROUND_HALF, -GROUND_HALF, -0.05], "max": [GROUND_HALF, GROUND_HALF, 1.6]},
+        "frames": {},
+    }
+    groups = contract.gbuffer_groups(len(spheres))
+    for index in range(frames):
+        state = frame_state(base_seed, index, spheres)
+        channels, screen, meta = render_frame(state, resolution, texture_scale)
+        assert sorted(channels) == sorted(contract.channel_names(groups))
+        # the contract: a frame folder appears by an atomic rename once complete
+        staging = Path(tempfile.mkdtemp(prefix=".frame.", dir=folder / contract.FRAMES_DIR))
+        write_exr(staging / contract.GBUFFER_FILE, channels, full_precision=contract.is_full_precision)
+        write_exr(staging / contract.SCREEN_FILE, screen, full_precision=contract.is_full_precision)
+        contract.atomic_write_json(staging / contract.FRAME_META_FILE, meta)
+        os.replace(staging, contract.frame_dir(folder, index))
+        manifest["frames"][str(index)] = {"seed": contract.frame_seed(base_seed, index), "status": "done"}
+    contract.validate_manifest(manifest)
+    contract.atomic_write_json(folder / contract.MANIFEST_NAME, manifest)
+    return manifest
+
+
+# -- pytest fixtures (import them into a test module to use them) ----------------------------
+
+import pytest  # noqa: E402  (only the fixtures need pytest; the writer above does not)
+
+
+@pytest.fixture(scope="module")
+def synthetic_dataset(tmp_path_factory) -> Path:
+    """20 frames (16 train, 2 val, 2 test) at 32x32, k = 4, two glass spheres."""
+    folder = tmp_path_factory.mktemp("synthetic") / "dataset"
+    write_synthetic_dataset(folder)
+    return folder
