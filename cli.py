@@ -76,6 +76,22 @@ def build_parser(inside_blender: bool = False) -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=_positive_int, default=4)
     p.add_argument("--lr", type=float, default=1e-3)
 
+    p = verbs.add_parser("train-renderer", help="train the neural renderer R (GlassNet layout) on a dataset")
+    p.add_argument("dataset")
+    p.add_argument("--generator", help="run folder of a trained B whose R-buffer feeds R; omit for glassnet")
+    p.add_argument("--rbuffer-source", choices=("truth", "predicted"), default="predicted",
+                   help="train R on the ground-truth R-buffer or on B's predictions")
+    p.add_argument("--size", choices=SIZES, default="s")
+    budget = p.add_mutually_exclusive_group()
+    budget.add_argument("--steps", type=_positive_int)
+    budget.add_argument("--minutes", type=float)
+    p.add_argument("--out", required=True)
+    p.add_argument("--resume", action="store_true")
+    p.add_argument("--device", default="auto")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--batch-size", type=_positive_int, default=4)
+    p.add_argument("--lr", type=float, default=1e-3)
+
     p = verbs.add_parser("evaluate", help="compare trained runs and baselines on a dataset")
     p.add_argument("runs", nargs="+")
     p.add_argument("--data", required=True)
@@ -163,6 +179,14 @@ def _run(args: argparse.Namespace, inside_blender: bool) -> int:
         from .ml.train import run_train_command
 
         return run_train_command(args)
+    if args.verb == "train-renderer":
+        from .ml.train_renderer import run_train_renderer_command
+
+        return run_train_renderer_command(args)
+    if args.verb == "evaluate":
+        from .ml.evaluate import run_evaluate_command
+
+        return run_evaluate_command(args)
     return _not_implemented(args.verb if args.verb != "scene" else f"scene {args.scene_verb}")
 
 

@@ -6,7 +6,12 @@ Pure Python + numpy. One dataset is a folder:
     frames/000042/gbuffer.exr    all data channels at the bake resolution (names below)
     frames/000042/screen.exr     screen texture: opaque albedo at k x the resolution
     frames/000042/beauty.exr     path-traced linear HDR image (absent with --no-beauty)
-    frames/000042/frame.json     camera matrices and the sampled scene state
+    frames/000042/frame.json     {"camera": {"view": 4x4, "projection": 4x4, "location", "near",
+                                 "far", "type", "fov", "ortho_scale", "aspect"}, "state": ...,
+                                 "seed", "frame_index", "render_seconds"}
+    object_textures/object_001.exr   albedo.{r,g,b} in UV space (row 0 at v = 1) per opaque
+                                 object with UVs; manifest "opaque_objects" lists
+                                 {index, name, texture or null} for indices 1..N in order
 
 A frame folder appears by an atomic rename once all its files are written, so a frame
 is done exactly when ``frame.json`` exists in its final folder.

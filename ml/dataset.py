@@ -115,27 +115,6 @@ def _read_camera(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return view, projection
 
 
-def _header_channels(path: Path) -> set[str]:
-    import OpenEXR
-
-    try:
-        with OpenEXR.File(str(path), header_only=True) as handle:
-            return {channel.name for part in handle.parts for channel in part.header.get("channels", [])}
-    except Exception:  # unreadable even as a header: read_exr's own message stands
-        return set()
-
-
-def _read_channels(path: Path, channels: list[str]) -> dict[str, np.ndarray]:
-    """read_exr, telling a truncated file (header lists the channels, pixels are gone) from an old layout."""
-    try:
-        return read_exr(path, channels)
-    except SsnrbError as error:
-        if "missing channel" in str(error) and set(channels) <= _header_channels(path):
-            raise SsnrbError(f"{path}: truncated or damaged EXR (its header lists the channels but their pixels "
-                             f"cannot be read); delete the frame folder and re-run the export") from None
-        raise
-
-
 def load_frame(dataset_dir: os.PathLike | str, index: int, manifest: dict | None = None) -> dict[str, np.ndarray]:
     """One frame: every G-buffer channel and screen channel by contract name, plus the camera.
 
@@ -146,9 +125,9 @@ def load_frame(dataset_dir: os.PathLike | str, index: int, manifest: dict | None
     folder = contract.frame_dir(dataset_dir, index)
     view, projection = _read_camera(folder / contract.FRAME_META_FILE)
     glass_count = len(manifest["glass"])
-    frame = _read_channels(folder / contract.GBUFFER_FILE,
+    frame = read_exr(folder / contract.GBUFFER_FILE,
                            contract.channel_names(contract.gbuffer_groups(glass_count)))
-    screen = _read_channels(folder / contract.SCREEN_FILE, contract.channel_names(contract.SCREEN_GROUPS))
+    screen = read_exr(folder / contract.SCREEN_FILE, contract.channel_names(contract.SCREEN_GROUPS))
     resolution = manifest["settings"]["resolution"]
     k = manifest["settings"]["texture_scale"]
     shape = next(iter(frame.values())).shape
@@ -246,7 +225,7 @@ def load_object_textures(dataset_dir: os.PathLike | str, manifest: dict) -> list
         if not relative:
             textures.append(np.zeros((3, 1, 1), dtype=np.float32))
             continue
-        channels = _read_channels(Path(dataset_dir) / relative, ["albedo.r", "albedo.g", "albedo.b"])
+        channels = read_exr(Path(dataset_dir) / relative, ["albedo.r", "albedo.g", "albedo.b"])
         textures.append(np.stack([channels["albedo.r"], channels["albedo.g"], channels["albedo.b"]]))
         found += 1
     if not found:

@@ -19,8 +19,15 @@ def read_exr(path: os.PathLike | str, channels: list[str] | None = None) -> dict
     if not path.is_file():
         raise SsnrbError(f"{path}: file not found (was the export interrupted? re-run it to finish)")
     try:
+        with OpenEXR.File(str(path), header_only=True) as handle:
+            listed = {channel.name for part in handle.parts for channel in part.header.get("channels", [])}
+        # OpenEXR drops the channels whose pixels it cannot read (with only a printed warning).
         with OpenEXR.File(str(path), separate_channels=True) as handle:
             found = {name: channel.pixels for part in handle.parts for name, channel in part.channels.items()}
+        if listed - set(found):
+            raise SsnrbError(f"{path}: truncated or damaged EXR (its header lists {len(listed)} channels, "
+                             f"{len(listed) - len(found)} cannot be read); delete the frame folder and re-run "
+                             f"the export")
             found = {name: np.asarray(pixels, dtype=np.float32) for name, pixels in found.items()
                      if channels is None or name in channels}
     except SsnrbError:
