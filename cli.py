@@ -111,9 +111,9 @@ def build_parser(inside_blender: bool = False) -> argparse.ArgumentParser:
     p.add_argument("--out", default="demo_output")
     p.add_argument("--tiny", action="store_true", help="a few-minute variant for CI")
 
-    p = verbs.add_parser("bake", help="export then train, as the Bake button does")
+    p = verbs.add_parser("bake", help="export then train in child processes, as the Bake button does")
     p.add_argument("scene", nargs="?" if inside_blender else None, help=scene_help)
-    p.add_argument("--out", required=True)
+    p.add_argument("--out", help="bake folder (dataset/ and run/ inside); default: the scene's SSNRB output")
 
     p = verbs.add_parser("preview", help="EEVEE G-buffers + trained B: reconstructed refraction")
     p.add_argument("scene", nargs="?" if inside_blender else None, help=scene_help)
@@ -155,6 +155,14 @@ def _run(args: argparse.Namespace, inside_blender: bool) -> int:
 
         print(describe_dataset(args.dataset))
         return 0
+    if args.verb == "preview":
+        from .ssnrb_addon.preview import run_preview_command
+
+        return run_preview_command(args, inside_blender)
+    if args.verb == "bake":
+        from .ssnrb_addon.bake import run_bake_command
+
+        return run_bake_command(args, inside_blender)
     if args.verb == "scene":
         from .ssnrb_addon.registration import ensure_registered
         from .ssnrb_addon.scenes.builtin import write_template

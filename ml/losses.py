@@ -49,7 +49,8 @@ def target_ndc(batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def generator_loss(method: str, output: torch.Tensor, batch: dict, bounds: SceneBounds,
-                   tv_weight: float) -> tuple[torch.Tensor, dict[str, float]]:
+                   tv_weight: float, world_weight: float = 1.0,
+                   ndc_weight: float = 0.0) -> tuple[torch.Tensor, dict[str, float]]:
     """(total loss, its parts as floats) for B's raw head output (B, out, H, W)."""
     output = output.float()  # losses in float32 also under autocast
     mask = supervised_mask(batch)
@@ -57,7 +58,15 @@ def generator_loss(method: str, output: torch.Tensor, batch: dict, bounds: Scene
     parts = {}
     if method == "ssnrb":
         coordinates = output[:, :3]
-        data = masked_l1(coordinates, bounds.normalise(batch["target_position"]), mask)
+        parts["world_l1"] = masked_l1(coordinates, bounds.normalise(batch["target_position"]), mask)
+        data = world_weight * parts["world_l1"]
+        if ndc_weight:
+            clip = clip_coordinates(bounds.denormalise(coordinates), batch["V"], batch["P"])
+            w = clip[:, 3:4]
+            predicted_ndc = (clip[:, :2] / w.clamp(min=MIN_CLIP_W)).clamp(-NDC_LIMIT, NDC_LIMIT)
+            ndc, defined = target_ndc(batch)
+            parts["ndc_l1"] = masked_l1(predicted_ndc, ndc, mask & defined)
+            data = data + ndc_weight * parts["ndc_l1"]
     elif method == "screen":
         coordinates = output[:, :2]
         ndc, defined = target_ndc(batch)

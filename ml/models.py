@@ -25,6 +25,10 @@ from ..errors import SsnrbError
 from .dataset import GLASS_CHANNELS, GLASS_INPUT_LAYOUT, OPAQUE_CHANNELS, OPAQUE_INPUT_LAYOUT, layout_slice
 
 METHODS = ("ssnrb", "screen", "uv")
+# ssnrb: the head predicts an offset added to this base, in normalised world coordinates.
+# "opaque" = the opaque G-buffer position at the same pixel (where the ray lands when
+# refraction is ignored); "none" = the head predicts the position itself.
+SSNRB_BASES = ("none", "opaque")
 # name -> (base width, UNet levels). xs/s train in minutes on 2 CPU cores at 64x64;
 # m is about CrystalNet's published width (base 32, 4 levels).
 SIZES = {"xs": (8, 2), "s": (16, 3), "m": (32, 4), "l": (64, 4)}
@@ -51,6 +55,7 @@ class GeneratorConfig:
     glass_channels: int = GLASS_CHANNELS
     size: str | None = None
     bounds: dict | None = field(default=None)  # the scene box the ssnrb head is normalised by
+    base: str = "opaque"  # ssnrb only: what the head's offset is added to (see SSNRB_BASES)
 
     @classmethod
     def for_size(cls, method: str, size: str, **kwargs) -> "GeneratorConfig":
@@ -110,6 +115,8 @@ class RBufferGenerator(nn.Module):
             raise SsnrbError(f"unknown method {config.method!r}; choose one of {', '.join(METHODS)}")
         if config.width < 1 or config.depth < 1:
             raise SsnrbError(f"model width and depth must be positive, got {config.width} and {config.depth}")
+        if config.method == "ssnrb" and config.base not in SSNRB_BASES:
+            raise SsnrbError(f"unknown ssnrb base {config.base!r}; choose one of {', '.join(SSNRB_BASES)}")
         self.config = config
         width = config.width
         self.opaque_position = layout_slice(OPAQUE_INPUT_LAYOUT, "position")
@@ -147,7 +154,11 @@ class RBufferGenerator(nn.Module):
         repeated = features[:, None].expand(-1, layers, -1, -1, -1).reshape(batch * layers, -1, height, width)
         per_layer = self.layer_net(torch.cat([repeated, flat_in], dim=1)) * flat[:, self.glass_coverage]
         summed = per_layer.reshape(batch, layers, -1, height, width).sum(dim=1)
-        return self.head(self.decoder(torch.cat([features, summed], dim=1)))
+        output = self.head(self.decoder(torch.cat([features, summed], dim=1)))
+        if self.config.method == "ssnrb" and self.config.base == "opaque":
+            # the input position is already normalised by the scene box (0 where no opaque surface)
+            output = output + opaque[:, self.opaque_position].to(output.dtype)
+        return output
 
 
 def build_generator(config: GeneratorConfig) -> RBufferGenerator:

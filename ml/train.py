@@ -174,7 +174,7 @@ def _check_supervision(frames: RefractionFrames) -> None:
 def train(dataset_dir, method: str = "ssnrb", size: str = "s", steps: int | None = None,
           minutes: float | None = None, out_dir="run", resume: bool = False, device: str = "auto", seed: int = 0,
           batch_size: int = 4, lr: float = 1e-3, weight_decay: float = 1e-4, tv_weight: float = 0.01,
-          warmup_steps: int = 50, val_every: int = 200, checkpoint_every: int = 500, log_every: int = 10,
+          world_weight: float = 1.0, ndc_weight: float = 0.0, base: str = "opaque", warmup_steps: int = 50, val_every: int = 200, checkpoint_every: int = 500, log_every: int = 10,
           keep_checkpoints: int = 3, progress: bool = True, cache: bool = True) -> dict:
     """Train B on DATASET's 'train' split; returns a summary dict. See the module docstring."""
     _check_inputs(method, size, steps, minutes, batch_size, lr)
@@ -207,6 +207,7 @@ def train(dataset_dir, method: str = "ssnrb", size: str = "s", steps: int | None
         settings = saved["train"]
         seed, batch_size, lr = settings["seed"], settings["batch_size"], settings["lr"]
         weight_decay, tv_weight, warmup_steps = settings["weight_decay"], settings["tv_weight"], settings["warmup_steps"]
+        world_weight, ndc_weight = settings.get("world_weight", 1.0), settings.get("ndc_weight", 0.0)
         if steps is None and minutes is None:
             steps, minutes = settings["steps"], settings["minutes"]
     else:
@@ -215,7 +216,7 @@ def train(dataset_dir, method: str = "ssnrb", size: str = "s", steps: int | None
         torch.manual_seed(seed)
         np.random.seed(seed)
         config = GeneratorConfig.for_size(method, size, num_objects=train_frames.num_objects,
-                                          bounds=manifest["bounds"])
+                                          bounds=manifest["bounds"], base=base)
         model, optimizer_state = RBufferGenerator(config), None
     if steps is None and minutes is None:
         steps = DEFAULT_STEPS
@@ -230,7 +231,8 @@ def train(dataset_dir, method: str = "ssnrb", size: str = "s", steps: int | None
 
     run_config = {"dataset": dataset_info,
                   "train": {"seed": seed, "steps": steps, "minutes": minutes, "batch_size": batch_size, "lr": lr,
-                            "weight_decay": weight_decay, "tv_weight": tv_weight, "warmup_steps": warmup_steps}}
+                            "weight_decay": weight_decay, "tv_weight": tv_weight, "warmup_steps": warmup_steps,
+                            "world_weight": world_weight, "ndc_weight": ndc_weight}}
     first_step, start = step, time.monotonic()
     deadline = None if minutes is None else start + minutes * 60.0
     total = steps
@@ -253,7 +255,8 @@ def train(dataset_dir, method: str = "ssnrb", size: str = "s", steps: int | None
             batch = to_device(train_frames.batch(batch_positions(seed, step, len(train_frames), batch_size)), device)
             with autocast_for(device):
                 output = model(batch["opaque"], batch["glass"])
-            loss, parts = generator_loss(method, output, batch, train_frames.bounds, tv_weight)
+            loss, parts = generator_loss(method, output, batch, train_frames.bounds, tv_weight,
+                                         world_weight=world_weight, ndc_weight=ndc_weight)
             if not torch.isfinite(loss):
                 raise SsnrbError(f"the loss became {float(loss)} at step {step + 1}; lower --lr (now {lr})")
             optimizer.zero_grad(set_to_none=True)

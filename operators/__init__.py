@@ -1,5 +1,7 @@
 """Operators: each one gathers its settings and calls a plain function of ssnrb_addon."""
 
+from .bake import SSNRB_OT_bake, SSNRB_OT_cancel_bake
 from .export import SSNRB_OT_export_dataset
+from .preview import SSNRB_OT_preview
 
-CLASSES = (SSNRB_OT_export_dataset,)
+CLASSES = (SSNRB_OT_export_dataset, SSNRB_OT_bake, SSNRB_OT_cancel_bake, SSNRB_OT_preview)

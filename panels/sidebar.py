@@ -59,3 +59,51 @@ class SSNRB_PT_dataset(bpy.types.Panel):
             col.prop(settings, name)
         layout.prop(settings, "output_dir")
         layout.operator("ssnrb.export_dataset", icon="RENDER_STILL")
+        layout.prop(context.scene.ssnrb, "show_ranges")
+
+
+class SSNRB_PT_training(bpy.types.Panel):
+    bl_label = "Training"
+    bl_idname = "SSNRB_PT_training"
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "SSNRB"
+    bl_parent_id = "SSNRB_PT_main"
+
+    def draw(self, context):
+        layout = self.layout
+        settings = context.scene.ssnrb
+        layout.prop(settings, "method")
+        layout.prop(settings, "model_size")
+        row = layout.row(align=True)
+        row.prop(settings, "use_minutes")
+        row.prop(settings, "minutes" if settings.use_minutes else "steps")
+        layout.prop(settings, "device")
+        job = context.window_manager.ssnrb_job
+        if job.running:
+            layout.progress(factor=job.progress, text=job.message or job.phase)
+            layout.operator("ssnrb.cancel_bake", icon="CANCEL")
+        else:
+            layout.operator("ssnrb.bake", icon="RENDER_ANIMATION")
+            if job.message:
+                layout.label(text=job.message)
+        if job.log_path:
+            layout.label(text=f"log: {job.log_path}")
+
+
+class SSNRB_PT_preview(bpy.types.Panel):
+    bl_label = "Preview"
+    bl_idname = "SSNRB_PT_preview"
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "SSNRB"
+    bl_parent_id = "SSNRB_PT_main"
+
+    def draw(self, context):
+        layout = self.layout
+        settings = context.scene.ssnrb
+        layout.prop(settings, "preview_mode", expand=True)
+        layout.operator("ssnrb.preview", icon="SHADING_RENDERED")
+        timings = context.window_manager.ssnrb_job.preview_timings
+        for line in timings.split(";") if timings else ():
+            layout.label(text=line.strip())

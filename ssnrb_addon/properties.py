@@ -43,6 +43,12 @@ PREVIEW_ITEMS = (
 )
 
 
+def _preview_mode_changed(settings, context):
+    from .preview_compositor import apply_preview_mode
+
+    apply_preview_mode(context.scene)
+
+
 class SSNRB_ObjectSettings(bpy.types.PropertyGroup):
     role: EnumProperty(name="Role", items=ROLE_ITEMS, default="OPAQUE")
     use_ior_override: BoolProperty(
@@ -89,7 +95,9 @@ class SSNRB_SceneSettings(bpy.types.PropertyGroup):
     device: EnumProperty(name="Device", items=DEVICE_ITEMS, default="auto")
     run_dir: StringProperty(name="Run Folder", subtype="DIR_PATH", default="//ssnrb_run")
 
-    preview_mode: EnumProperty(name="Show", items=PREVIEW_ITEMS, default="SSNRB")
+    preview_mode: EnumProperty(name="Show", items=PREVIEW_ITEMS, default="SSNRB", update=_preview_mode_changed)
+    show_ranges: BoolProperty(name="Show Sampling Ranges", default=True,
+                              description="Draw location boxes and the camera orbit in the viewport")
 
 
 class SSNRB_JobStatus(bpy.types.PropertyGroup):

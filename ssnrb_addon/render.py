@@ -27,6 +27,7 @@ class RenderJob:
     denoise: bool
     direct_samples: int = 1   # direct light is not a network input (EEVEE cannot match it); raise for R
     max_bounces: int = 32
+    engine: str = "CYCLES"    # BLENDER_EEVEE for the preview: same layers, rasterised, no refraction targets
 
 
 def _new_layer(scratch: Scratch, scene, name: str, mode: int, slot: int = -1, passes=(), aovs=()):
@@ -67,8 +68,12 @@ class FrameRenderer:
             for side, mode in (("front", ins.MODE_GLASS_FRONT), ("back", ins.MODE_GLASS_BACK)):
                 self.layers[f"glass{glass.slot}_{side}"] = _new_layer(
                     scratch, scene, f"glass{glass.slot}_{side}", mode, slot=glass.slot, passes=DATA_PASSES)
-        self.data_layers = [n for n in self.layers if n not in ("screen", "beauty")]
+        self.with_targets = job.engine == "CYCLES"
+        self.data_layers = [n for n in self.layers if n not in ("screen", "beauty")
+                            and (self.with_targets or not n.startswith("target_"))]
         self._configure_common()
+        if job.engine != "CYCLES":
+            self._configure_eevee()
         self.tmp = tempfile.TemporaryDirectory(prefix="ssnrb-", dir="/dev/shm" if os.path.isdir("/dev/shm") else None)
         scratch.on_exit(self.tmp.cleanup)
         self.lights = [scene.objects[name] for name in roles.lights]
@@ -104,6 +109,24 @@ class FrameRenderer:
         self.beauty_settings = [(owner, name, getattr(owner, name)) for owner, name, _ in self.data_settings]
         for owner, name, value in self.data_settings:
             s.set(owner, name, value)
+
+    def _configure_eevee(self):
+        """EEVEE at 1 TAA sample: data passes at pixel centres; dithered transparency hides
+        what a layer must not see, as Transparent BSDF does for Cycles (BLENDER_5_NOTES §13)."""
+        s = self.scratch
+        s.set(self.scene.render, "engine", "BLENDER_EEVEE")
+        s.set(self.scene.eevee, "taa_render_samples", 1)
+        for material in bpy.data.materials:
+            if material.name.startswith("ssnrb_"):
+                s.set(material, "surface_render_method", "DITHERED")
+
+    def render_preview(self) -> tuple[dict, dict, dict]:
+        """EEVEE: (decoded G-buffer, screen texture, {'lit', 'beauty'} HxWx3 images)."""
+        raw = self._render(self.data_layers + ["beauty"], self.job.resolution, "preview")
+        screen = self._render(["screen"], self.job.resolution * self.job.texture_scale, "preview_screen")
+        images = {name: np.stack([raw[f"{layer}.Combined.{c}"] for c in "RGB"], axis=-1)
+                  for name, layer in (("lit", "opaque"), ("beauty", "beauty"))}
+        return self.decode(raw), self.decode_screen(screen), images
 
     def _apply(self, settings):
         for owner, name, value in settings:
@@ -192,6 +215,8 @@ class FrameRenderer:
                 # Cycles turns normals towards the ray on back faces; the contract wants them outward.
                 out[f"{prefix}.back.normal.{a}"] = np.where(seen_back, -raw[f"{back}.Normal.{axis}"], 0)
 
+        if not self.with_targets:
+            return {name: np.asarray(value, dtype=np.float32) for name, value in out.items()}
         encoded = np.stack([raw[f"target_position.Combined.{c}"] for c in "RGB"], axis=-1).astype(np.float64)
         valid = encoded.min(axis=-1) > 0.5  # every component is >= 1 for a hit, 0 when nothing was reached
         position = np.where(valid[..., None], encoded - self.position_offset, 0.0)

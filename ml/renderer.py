@@ -1,0 +1,141 @@
+"""The neural renderer R in the GlassNet layout (paper §3.4), sharing B's building blocks.
+
+    opaque G-buffer [+ direct light] -> [position encoding] -> encoder UNet -> features F
+    for each glass layer i: per-layer net(cat(F, layer i)) * coverage_i, summed over i
+    cat(F, sum, R-buffer texture, glass mask) -> decoder UNet
+    cat(decoder, R-buffer texture) -> head -> display image -> linear HDR radiance
+
+Inputs are B's (ml/dataset.generator_inputs: positions normalised by the scene bounds,
+normals, albedo, roughness, coverage, view direction, glass layers with IOR), plus:
+
+- the **R-buffer texture** (3 channels) for ``ssnrb``, ``screen`` and ``uv``; the
+  ``glassnet`` baseline is the same network without it (``rbuffer_channels = 0``). It
+  enters the decoder and, again, the head, so the refracted texture's high frequencies
+  have a short path to the output;
+- **direct lighting** only when ``use_direct`` is set and the dataset has it. Off by
+  default: the Blender preview rasterises with EEVEE, whose direct light does not match
+  the Cycles pass R would be trained on.
+
+The head predicts the image in display space (ml/image_metrics.display: sRGB of x/(1+x))
+through a sigmoid, which is also the space of the loss; ``forward`` returns linear HDR
+radiance, its inverse (bounded at ~1e4).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import torch
+import torch.nn as nn
+
+from ..errors import SsnrbError
+from .dataset import GLASS_CHANNELS, GLASS_INPUT_LAYOUT, OPAQUE_CHANNELS, OPAQUE_INPUT_LAYOUT, layout_slice
+from .image_metrics import display_inverse
+from .models import POSITION_ENCODING_CHANNELS, SIZES, UNet
+
+RENDERER_METHODS = ("ssnrb", "screen", "uv", "glassnet")
+RBUFFER_CHANNELS = 3
+DIRECT_CHANNELS = 3
+
+
+@dataclass
+class RendererConfig:
+    method: str
+    width: int
+    depth: int
+    size: str | None = None
+    use_direct: bool = False
+    rbuffer_channels: int = RBUFFER_CHANNELS
+    opaque_channels: int = OPAQUE_CHANNELS
+    glass_channels: int = GLASS_CHANNELS
+    bounds: dict | None = field(default=None)  # the scene box its position inputs were normalised by
+    generator: dict | None = field(default=None)  # the B run its R-buffers came from (None for glassnet)
+    rbuffer_source: str | None = None  # "truth" or "predicted" (what it was trained on)
+
+    @classmethod
+    def for_size(cls, method: str, size: str, **kwargs) -> "RendererConfig":
+        if method not in RENDERER_METHODS:
+            raise SsnrbError(f"unknown renderer method {method!r}; choose one of {', '.join(RENDERER_METHODS)}")
+        if size not in SIZES:
+            raise SsnrbError(f"unknown model size {size!r}; choose one of {', '.join(SIZES)}")
+        width, depth = SIZES[size]
+        kwargs.setdefault("rbuffer_channels", 0 if method == "glassnet" else RBUFFER_CHANNELS)
+        return cls(method=method, width=width, depth=depth, size=size, **kwargs)
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+class NeuralRenderer(nn.Module):
+    """R: (opaque, glass, glass_mask[, rbuffer][, direct]) -> linear HDR RGB (B,3,H,W)."""
+
+    checkpoint_kind = "renderer"
+
+    def __init__(self, config: RendererConfig):
+        super().__init__()
+        if config.method not in RENDERER_METHODS:
+            raise SsnrbError(f"unknown renderer method {config.method!r}; choose one of {', '.join(RENDERER_METHODS)}")
+        if config.width < 1 or config.depth < 1:
+            raise SsnrbError(f"model width and depth must be positive, got {config.width} and {config.depth}")
+        if (config.method == "glassnet") != (config.rbuffer_channels == 0):
+            raise SsnrbError(f"{config.method}: glassnet and only glassnet runs without an R-buffer input "
+                             f"(got {config.rbuffer_channels} R-buffer channels)")
+        self.config = config
+        width = config.width
+        self.opaque_position = layout_slice(OPAQUE_INPUT_LAYOUT, "position")
+        self.glass_positions = (layout_slice(GLASS_INPUT_LAYOUT, "front.position"),
+                                layout_slice(GLASS_INPUT_LAYOUT, "back.position"))
+        self.glass_coverage = layout_slice(GLASS_INPUT_LAYOUT, "coverage")
+        self.opaque_position_encoding = nn.Conv2d(3, POSITION_ENCODING_CHANNELS, 1)
+        self.glass_position_encoding = nn.Conv2d(3, POSITION_ENCODING_CHANNELS, 1)
+        direct = DIRECT_CHANNELS if config.use_direct else 0
+        opaque_in = config.opaque_channels - 3 + POSITION_ENCODING_CHANNELS + direct
+        glass_in = config.glass_channels - 6 + 2 * POSITION_ENCODING_CHANNELS
+        rbuffer = config.rbuffer_channels
+        self.encoder = UNet(opaque_in, width, config.depth)
+        self.layer_net = nn.Sequential(
+            nn.Conv2d(width + glass_in, 2 * width, 3, padding=1), nn.ReLU(inplace=True),
+            nn.Conv2d(2 * width, 2 * width, 3, padding=1), nn.ReLU(inplace=True),
+            nn.Conv2d(2 * width, width, 1))
+        self.decoder = UNet(2 * width + rbuffer + 1, width, config.depth)
+        self.head = nn.Sequential(nn.Conv2d(width + rbuffer, width, 3, padding=1), nn.ReLU(inplace=True),
+                                  nn.Conv2d(width, 3, 1))
+
+    def _encode_positions(self, x: torch.Tensor, slices, encoding: nn.Module) -> torch.Tensor:
+        encoded = [encoding(x[:, s]) for s in slices]
+        keep = torch.ones(x.shape[1], dtype=torch.bool, device=x.device)
+        for s in slices:
+            keep[s] = False
+        return torch.cat(encoded + [x[:, keep]], dim=1)
+
+    def display_image(self, opaque: torch.Tensor, glass: torch.Tensor, glass_mask: torch.Tensor,
+                      rbuffer: torch.Tensor | None = None, direct: torch.Tensor | None = None) -> torch.Tensor:
+        """The prediction in display space (B,3,H,W), values in (0, 1): what the loss sees."""
+        config = self.config
+        if glass.ndim != 5 or glass.shape[1] < 1:
+            raise SsnrbError(f"glass layers must be (batch, layers >= 1, channels, H, W), got {tuple(glass.shape)}")
+        if config.rbuffer_channels and rbuffer is None:
+            raise SsnrbError(f"the {config.method} renderer needs the R-buffer texture as input")
+        if config.use_direct and direct is None:
+            raise SsnrbError("this renderer was trained with direct lighting; pass the dataset's direct pass")
+        batch, layers, channels, height, width = glass.shape
+        opaque_in = self._encode_positions(opaque, [self.opaque_position], self.opaque_position_encoding)
+        if config.use_direct:
+            opaque_in = torch.cat([opaque_in, direct], dim=1)
+        features = self.encoder(opaque_in)
+        flat = glass.reshape(batch * layers, channels, height, width)
+        flat_in = self._encode_positions(flat, self.glass_positions, self.glass_position_encoding)
+        repeated = features[:, None].expand(-1, layers, -1, -1, -1).reshape(batch * layers, -1, height, width)
+        per_layer = self.layer_net(torch.cat([repeated, flat_in], dim=1)) * flat[:, self.glass_coverage]
+        summed = per_layer.reshape(batch, layers, -1, height, width).sum(dim=1)
+        extra = [rbuffer] if config.rbuffer_channels else []
+        decoded = self.decoder(torch.cat([features, summed, *extra, glass_mask], dim=1))
+        return torch.sigmoid(self.head(torch.cat([decoded, *extra], dim=1)).float())
+
+    def forward(self, opaque, glass, glass_mask, rbuffer=None, direct=None) -> torch.Tensor:
+        """Linear HDR radiance (B,3,H,W), >= 0."""
+        return display_inverse(self.display_image(opaque, glass, glass_mask, rbuffer, direct))
+
+
+def build_renderer(config: RendererConfig) -> NeuralRenderer:
+    return NeuralRenderer(config)

@@ -1,0 +1,24 @@
+import bpy
+
+from ..errors import SsnrbError
+
+
+class SSNRB_OT_preview(bpy.types.Operator):
+    """Render the camera view's G-buffers with EEVEE, run the trained network, composite the refraction"""
+
+    bl_idname = "ssnrb.preview"
+    bl_label = "Preview Refraction"
+
+    def execute(self, context):
+        from ..ssnrb_addon.bake import bake_folders
+        from ..ssnrb_addon.preview import run_preview
+
+        try:
+            _, run = bake_folders(context.scene)
+            result = run_preview(context.scene, str(run))
+        except SsnrbError as error:
+            self.report({"ERROR"}, str(error))
+            return {"CANCELLED"}
+        context.window_manager.ssnrb_job.preview_timings = result.timing_text()
+        self.report({"INFO"}, f"SSNRB preview: {result.timing_text()} (image 'SSNRB Preview')")
+        return {"FINISHED"}

@@ -1,0 +1,92 @@
+"""Bake from Blender data: gather settings, save a scratch copy of the scene, plan the job.
+
+The user's .blend is never touched: the children read a copy saved with `copy=True`
+(the open file keeps its own path and unsaved state).
+"""
+
+from __future__ import annotations
+
+import sys
+import tempfile
+from pathlib import Path
+
+import bpy
+
+from ..errors import SsnrbError
+from . import bake_job, roles
+
+
+def addon_preferences():
+    from .. import __package__ as root_package
+
+    addon = bpy.context.preferences.addons.get(root_package)
+    return addon.preferences if addon is not None else None
+
+
+def trainer_python() -> str:
+    """Preferences first, else the interpreter running Blender (checked for torch later)."""
+    preferences = addon_preferences()
+    path = getattr(preferences, "trainer_python", "") if preferences is not None else ""
+    return bpy.path.abspath(path) if path else sys.executable
+
+
+def blender_binary() -> str | None:
+    """The blender executable for the export child; None in the bpy module (use python -m ssnrb)."""
+    return bpy.app.binary_path or None
+
+
+def export_arguments(scene) -> list[str]:
+    s = scene.ssnrb
+    args = ["--preset", s.preset.lower(), "--seed", str(s.seed), "--texture-scale", str(s.texture_scale)]
+    for flag, value in (("--frames", s.frames), ("--res", s.resolution), ("--spp", s.spp)):
+        if value:
+            args += [flag, str(value)]
+    return args
+
+
+def train_arguments(scene) -> list[str]:
+    s = scene.ssnrb
+    budget = ["--minutes", str(s.minutes)] if s.use_minutes else ["--steps", str(s.steps)]
+    return ["--method", s.method, "--size", s.model_size, *budget, "--device", s.device, "--seed", str(s.seed)]
+
+
+def bake_folders(scene, out: str | None = None) -> tuple[Path, Path]:
+    base = Path(bpy.path.abspath(out or scene.ssnrb.output_dir))
+    if not str(base).strip() or str(base) == ".":
+        raise SsnrbError("set an output folder for the bake (SSNRB > Dataset > Output)")
+    return base / "dataset", base / "run"
+
+
+def plan_scene_bake(scene, out: str | None = None) -> bake_job.BakeJob:
+    """Check the scene, then save the scratch copy the children will read."""
+    roles.gather_roles(scene)  # scene errors now, not in a child's log
+    dataset, run = bake_folders(scene, out)
+    run.mkdir(parents=True, exist_ok=True)
+    scratch_dir = Path(tempfile.mkdtemp(prefix="ssnrb-bake-", dir=run))
+    copy = scratch_dir / "scene.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(copy), copy=True, compress=False)
+    return bake_job.plan_bake(str(copy), str(dataset), str(run), export_arguments(scene), train_arguments(scene),
+                              trainer_python(), blender_binary())
+
+
+def run_bake_command(args, inside_blender: bool) -> int:
+    """`ssnrb bake`: the same job as the Bake button, waited for, with a line per update."""
+    from .export_cli import open_scene
+
+    scene, _ = open_scene(args.scene, inside_blender)
+    job = plan_scene_bake(scene, args.out)
+    last = [""]
+
+    def show(status):
+        line = status.one_line()
+        if line != last[0]:
+            print(line, flush=True)
+            last[0] = line
+
+    job.start()
+    try:
+        status = job.wait(on_status=show)
+    except KeyboardInterrupt:
+        status = job.cancel()
+    print(status.message)
+    return 0 if status.state == "done" else 1

@@ -1,0 +1,254 @@
+"""The Bake pipeline as child processes: export, then training, polled without blocking.
+
+Nothing here imports bpy: the operator (a timer-driven modal) and `ssnrb bake` both
+drive a BakeJob. Progress is read from the files the children write anyway (the
+dataset manifest, the trainer's log.jsonl), so a child needs no extra protocol, and a
+later Bake resumes from the same files after a cancel or a crash.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from ..errors import SsnrbError
+
+TORCH_INSTALL_HINT = "{python} -m pip install torch==2.13.0 numpy'<2' OpenEXR safetensors tqdm"
+
+
+def package_parent() -> Path:
+    """The folder that holds the `ssnrb` package, for a child's PYTHONPATH."""
+    from .. import __file__ as root_init
+
+    package = Path(root_init).parent  # not resolved: a link named ssnrb counts
+    if package.name != "ssnrb":
+        raise SsnrbError(f"the SSNRB package folder is named {package.name!r}; child processes import it as "
+                         f"'ssnrb', so install the extension zip or link the folder as ssnrb")
+    return package.parent
+
+
+def child_environment() -> dict:
+    env = dict(os.environ)
+    parent = str(package_parent())
+    env["PYTHONPATH"] = parent + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
+
+
+_torch_checked: dict[str, str | None] = {}
+
+
+def torch_problem(python: str) -> str | None:
+    """None if `python -c 'import torch'` works, else the message to show the user."""
+    if python not in _torch_checked:
+        try:
+            result = subprocess.run([python, "-c", "import torch, safetensors, OpenEXR"], capture_output=True,
+                                    text=True, timeout=120, env=child_environment())
+            ok = result.returncode == 0
+            detail = result.stderr.strip().splitlines()[-1] if result.stderr.strip() else ""
+        except (OSError, subprocess.TimeoutExpired) as error:
+            ok, detail = False, str(error)
+        _torch_checked[python] = None if ok else (
+            f"the trainer Python {python} cannot import torch ({detail}); install it with: "
+            + TORCH_INSTALL_HINT.format(python=python) + " — or set another interpreter in the SSNRB add-on "
+            "preferences")
+    return _torch_checked[python]
+
+
+def export_command(blend: str, dataset: str, export_args: list[str], blender_binary: str | None) -> list[str]:
+    if blender_binary:
+        return [blender_binary, "-b", blend, "-c", "ssnrb", "export", "--out", dataset, *export_args]
+    return [sys.executable, "-m", "ssnrb", "export", blend, "--out", dataset, *export_args]
+
+
+def train_command(python: str, dataset: str, run: str, train_args: list[str]) -> list[str]:
+    from ..ml.checkpoint import list_checkpoints
+
+    resume = ["--resume"] if list_checkpoints(run) else []
+    return [python, "-m", "ssnrb", "train", dataset, "--out", run, *train_args, *resume]
+
+
+@dataclass
+class Step:
+    phase: str
+    command: list[str]
+    log_path: Path
+    total: int | None = None
+
+
+@dataclass
+class BakeStatus:
+    state: str = "idle"          # idle, running, done, failed, cancelled
+    phase: str = ""
+    done: int = 0
+    total: int = 0
+    loss: float | None = None
+    eta_seconds: float | None = None
+    message: str = ""
+    log_path: str = ""
+
+    @property
+    def fraction(self) -> float:
+        return self.done / self.total if self.total else 0.0
+
+    def one_line(self) -> str:
+        parts = [f"{self.phase} {self.done}/{self.total}" if self.total else self.phase]
+        if self.loss is not None:
+            parts.append(f"loss {self.loss:.4f}")
+        if self.eta_seconds is not None:
+            parts.append(f"ETA {int(self.eta_seconds // 60)}:{int(self.eta_seconds % 60):02d}")
+        return ", ".join(p for p in parts if p)
+
+
+def _tail(path: Path, lines: int = 12) -> str:
+    try:
+        return "\n".join(path.read_text(errors="replace").splitlines()[-lines:])
+    except OSError:
+        return ""
+
+
+def _last_train_record(run: Path) -> dict | None:
+    try:
+        with open(run / "log.jsonl", "rb") as handle:
+            handle.seek(0, os.SEEK_END)
+            handle.seek(max(0, handle.tell() - 8192))
+            lines = handle.read().decode(errors="replace").splitlines()
+    except OSError:
+        return None
+    for line in reversed(lines):
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if record.get("split") == "train":
+            return record
+    return None
+
+
+def _export_done(dataset: Path) -> tuple[int, int]:
+    try:
+        manifest = json.loads((dataset / "dataset.json").read_text())
+        frames = manifest["frames"].values()
+        return sum(f.get("status") == "done" for f in frames), len(manifest["frames"])
+    except (OSError, ValueError, KeyError, AttributeError):
+        return 0, 0
+
+
+@dataclass
+class BakeJob:
+    dataset: Path
+    run: Path
+    steps: list[Step]
+    logs_dir: Path
+    status: BakeStatus = field(default_factory=BakeStatus)
+    _index: int = -1
+    _process: subprocess.Popen | None = None
+    _log_handle = None
+    _started: float = 0.0
+    _first: tuple[float, int] | None = None
+
+    def start(self) -> None:
+        self.logs_dir.mkdir(parents=True, exist_ok=True)
+        self.status = BakeStatus(state="running")
+        self._advance()
+
+    def _advance(self) -> None:
+        self._close_log()
+        self._index += 1
+        if self._index >= len(self.steps):
+            self.status.state, self.status.message = "done", f"bake finished: {self.run}"
+            return
+        step = self.steps[self._index]
+        self._log_handle = open(step.log_path, "ab")
+        self._process = subprocess.Popen(step.command, stdout=self._log_handle, stderr=subprocess.STDOUT,
+                                         stdin=subprocess.DEVNULL, env=child_environment(), start_new_session=True)
+        self._started, self._first = time.monotonic(), None
+        self.status.phase, self.status.log_path = step.phase, str(step.log_path)
+        self.status.done, self.status.total, self.status.loss, self.status.eta_seconds = 0, step.total or 0, None, None
+
+    def _close_log(self) -> None:
+        if self._log_handle is not None:
+            self._log_handle.close()
+            self._log_handle = None
+
+    def poll(self) -> BakeStatus:
+        if self.status.state != "running" or self._process is None:
+            return self.status
+        step = self.steps[self._index]
+        if step.phase == "export":
+            self.status.done, self.status.total = _export_done(self.dataset)
+        else:
+            record = _last_train_record(self.run)
+            if record is not None:
+                self.status.done, self.status.loss = int(record["step"]), float(record["loss"])
+        self._update_eta()
+        code = self._process.poll()
+        if code is None:
+            return self.status
+        if code == 0:
+            self._advance()
+        else:
+            self._close_log()
+            self.status.state = "failed"
+            self.status.message = (f"{step.phase} failed (exit {code}); log: {step.log_path}\n"
+                                   f"{_tail(step.log_path)}")
+        return self.status
+
+    def _update_eta(self) -> None:
+        now, done, total = time.monotonic(), self.status.done, self.status.total
+        if self._first is None:
+            self._first = (now, done)
+            return
+        started_at, started_done = self._first
+        if total and done > started_done:
+            rate = (done - started_done) / (now - started_at)
+            self.status.eta_seconds = max(total - done, 0) / rate
+
+    def cancel(self, grace_seconds: float = 5.0) -> BakeStatus:
+        """SIGINT first (the trainer checkpoints on it), SIGKILL after the grace period."""
+        process = self._process
+        if process is not None and process.poll() is None:
+            os.killpg(process.pid, signal.SIGINT)
+            try:
+                process.wait(timeout=grace_seconds)
+            except subprocess.TimeoutExpired:
+                os.killpg(process.pid, signal.SIGKILL)
+                process.wait()
+        self._close_log()
+        if self.status.state == "running":
+            self.status.state, self.status.message = "cancelled", "bake cancelled; Bake again to resume"
+        return self.status
+
+    def wait(self, poll_seconds: float = 0.5, on_status=None) -> BakeStatus:
+        while self.poll().state == "running":
+            if on_status is not None:
+                on_status(self.status)
+            time.sleep(poll_seconds)
+        return self.status
+
+
+def plan_bake(blend: str, dataset: str, run: str, export_args: list[str], train_args: list[str],
+              trainer_python: str, blender_binary: str | None = None) -> BakeJob:
+    """Check the trainer interpreter first, then lay out the two child processes."""
+    problem = torch_problem(trainer_python)
+    if problem:
+        raise SsnrbError(problem)
+    dataset_path, run_path = Path(dataset).resolve(), Path(run).resolve()
+    logs = run_path / "logs"
+    steps = [Step("export", export_command(blend, str(dataset_path), export_args, blender_binary),
+                  logs / "export.log"),
+             Step("train", train_command(trainer_python, str(dataset_path), str(run_path), train_args),
+                  logs / "train.log", total=_steps_in(train_args))]
+    return BakeJob(dataset=dataset_path, run=run_path, steps=steps, logs_dir=logs)
+
+
+def _steps_in(train_args: list[str]) -> int | None:
+    if "--steps" in train_args:
+        return int(train_args[train_args.index("--steps") + 1])
+    return None

@@ -1,0 +1,163 @@
+"""Preview: EEVEE G-buffers of the camera view -> trained B -> W2S -> lookup, composited.
+
+The networks were trained on Cycles exports; the preview feeds them EEVEE buffers made
+with the same instrumented materials, and only channels that agree between the two
+engines (positions, normals, albedo, roughness, masks, the screen texture; measured in
+tests/test_preview.py). Direct light does not agree and is not a network input.
+
+The refraction shown is a lookup of EEVEE's glass-free lit render at B's projected
+points (what a real-time engine would sample), composited over EEVEE inside the glass.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import bpy
+import numpy as np
+
+from ..errors import SsnrbError
+from . import apply_state, instrument, roles as roles_module
+from .render import FrameRenderer, RenderJob
+from .scratch import Scratch
+
+REFRACTION_IMAGE = "SSNRB Refraction"
+PREVIEW_IMAGE = "SSNRB Preview"
+CYCLES_IMAGE = "SSNRB Cycles"
+
+
+@dataclass
+class PreviewResult:
+    composite: np.ndarray            # HxWx3, row 0 at the top
+    eevee: np.ndarray                # EEVEE's own render of the frame
+    refraction: np.ndarray           # the reconstructed refraction (zero outside `mask`)
+    mask: np.ndarray                 # glass pixels with a usable prediction
+    glass_mask: np.ndarray
+    milliseconds: dict = field(default_factory=dict)
+    gbuffer: dict = field(default_factory=dict)
+    camera: dict = field(default_factory=dict)
+
+    def timing_text(self) -> str:
+        return "; ".join(f"{name} {ms:.1f} ms" for name, ms in self.milliseconds.items())
+
+
+def _torch():
+    try:
+        import torch
+    except ModuleNotFoundError:
+        raise SsnrbError("the preview runs the trained network inside Blender, whose Python has no torch; install "
+                         "it into Blender's Python (python -m pip install torch==2.13.0) or preview from a "
+                         "terminal with ./run ssnrb preview")
+    return torch
+
+
+def _image_to_blender(name: str, rgb: np.ndarray, alpha: np.ndarray | None = None):
+    height, width = rgb.shape[:2]
+    image = bpy.data.images.get(name)
+    if image is None or tuple(image.size) != (width, height):
+        if image is not None:
+            bpy.data.images.remove(image)
+        image = bpy.data.images.new(name, width, height, alpha=True, float_buffer=True)
+    alpha = np.ones((height, width), np.float32) if alpha is None else alpha.astype(np.float32)
+    rgba = np.concatenate([rgb.astype(np.float32), alpha[..., None]], axis=-1)[::-1]  # Blender's row 0 is the bottom
+    image.pixels.foreach_set(rgba.reshape(-1))
+    image.update()
+    return image
+
+
+def run_preview(scene, run_dir: str, to_images: bool = True) -> PreviewResult:
+    torch = _torch()
+    from ..ml.checkpoint import load_generator, read_checkpoint_config, resolve_checkpoint
+    from ..ml.dataset import CAMERA_PROJECTION_KEY, CAMERA_VIEW_KEY, SceneBounds, generator_inputs, load_object_textures
+    from ..ml.inference import model_bounds, predict_rbuffer
+    from ..ml.projection import lookup
+
+    milliseconds = {}
+    start = time.perf_counter()
+    checkpoint = resolve_checkpoint(run_dir)
+    config = read_checkpoint_config(checkpoint)
+    roles = roles_module.gather_roles(scene)
+    dataset = config.get("dataset", {})
+    scene_glass = [g.stable_id for g in roles.glass]
+    if dataset.get("glass") and dataset["glass"] != scene_glass:
+        raise SsnrbError(f"run {run_dir} was trained on glass {dataset['glass']} but this scene has {scene_glass}: "
+                         f"bake this scene, or open the scene the run was trained on")
+    model = load_generator(checkpoint)
+    bounds = model_bounds(model) or SceneBounds(tuple(dataset["bounds"]["min"]), tuple(dataset["bounds"]["max"]))
+    resolution, texture_scale = int(dataset.get("resolution", 64)), int(dataset.get("texture_scale", 4))
+    milliseconds["load"] = (time.perf_counter() - start) * 1e3
+
+    with Scratch() as scratch:
+        instrument.instrument_objects(scratch, scene, roles, [1.0 - v for v in bounds.low])
+        instrument.instrument_world(scratch, scene)
+        renderer = FrameRenderer(scratch, scene, roles, RenderJob(resolution, texture_scale, 1, False, False,
+                                                                   engine="BLENDER_EEVEE"), [0.0, 0.0, 0.0])
+        bpy.context.view_layer.update()
+        camera = apply_state.camera_record(scene, roles.camera, resolution)
+        start = time.perf_counter()
+        gbuffer, screen, images = renderer.render_preview()
+        milliseconds["eevee g-buffers"] = (time.perf_counter() - start) * 1e3
+
+    frame = {**gbuffer, **screen, CAMERA_VIEW_KEY: np.array(camera["view"]),
+             CAMERA_PROJECTION_KEY: np.array(camera["projection"])}
+    inputs = {k: torch.from_numpy(np.asarray(v, dtype=np.float32)) for k, v in
+              generator_inputs(frame, len(roles.glass), bounds).items()}
+    object_textures = None
+    if model.config.method == "uv":
+        from ..ml import contract
+
+        path = Path(dataset.get("path", ""))
+        object_textures = [torch.from_numpy(t) for t in load_object_textures(path, contract.read_manifest(path))]
+    start = time.perf_counter()
+    predicted = predict_rbuffer(model, inputs, object_textures)
+    milliseconds["B + projection + lookup"] = (time.perf_counter() - start) * 1e3
+
+    start = time.perf_counter()
+    mask = predicted["valid"][0].numpy().astype(bool)
+    if predicted["ndc"] is not None:
+        lit = torch.from_numpy(images["lit"].transpose(2, 0, 1).copy())[None]
+        refraction = lookup(lit, predicted["ndc"][None])[0].numpy().transpose(1, 2, 0)
+    else:  # uv: the object textures hold albedo only
+        refraction = predicted["rbuffer_texture"].numpy().transpose(1, 2, 0)
+    refraction = np.where(mask[..., None], refraction, 0.0)
+    composite = np.where(mask[..., None], refraction, images["beauty"])
+    milliseconds["composite"] = (time.perf_counter() - start) * 1e3
+    result = PreviewResult(composite=composite, eevee=images["beauty"], refraction=refraction, mask=mask,
+                           glass_mask=inputs["glass_mask"][0].numpy() > 0.5, milliseconds=milliseconds,
+                           gbuffer=gbuffer, camera=camera)
+    if to_images:
+        from .preview_compositor import build_compositor
+
+        refraction_image = _image_to_blender(REFRACTION_IMAGE, refraction, mask)
+        _image_to_blender(PREVIEW_IMAGE, composite)
+        build_compositor(scene, refraction_image)
+    return result
+
+
+def run_preview_command(args, inside_blender: bool) -> int:
+    """`ssnrb preview`: the same preview, written as an EXR plus a PNG for a quick look."""
+    from ..ml import contract
+    from ..ml.exr import write_exr
+    from .export_cli import open_scene
+
+    scene, _ = open_scene(args.scene, inside_blender)
+    result = run_preview(scene, args.run, to_images=False)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    channels = {}
+    for name, image in (("preview", result.composite), ("eevee", result.eevee), ("refraction", result.refraction)):
+        for i, c in enumerate(contract.RGB):
+            channels[f"{name}.{c}"] = image[..., i]
+    channels["mask"] = result.mask.astype(np.float32)
+    write_exr(out / "preview.exr", channels, lambda name: False)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import pyplot
+
+    tonemap = lambda x: np.clip(x / (1 + x), 0, 1) ** (1 / 2.2)  # noqa: E731
+    pyplot.imsave(out / "preview.png", tonemap(np.concatenate([result.eevee, result.composite], axis=1)))
+    print(f"preview ({result.timing_text()}) -> {out / 'preview.exr'}, {out / 'preview.png'} (EEVEE | SSNRB)")
+    return 0
