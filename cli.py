@@ -117,8 +117,9 @@ def build_parser(inside_blender: bool = False) -> argparse.ArgumentParser:
 
     p = verbs.add_parser("preview", help="EEVEE G-buffers + trained B: reconstructed refraction")
     p.add_argument("scene", nargs="?" if inside_blender else None, help=scene_help)
-    p.add_argument("--run", required=True)
-    p.add_argument("--out", required=True)
+    p.add_argument("--run", required=True, help="run folder of a trained B (a bake's run/)")
+    p.add_argument("--out", required=True, help="folder for preview.exr and preview.png")
+    p.add_argument("--cycles-spp", type=int, default=0, help="also render Cycles at this many samples to compare")
 
     p = verbs.add_parser("bench", help="benchmarks (results as JSON and PNG under bench/results)")
     p.add_argument("what", choices=("export", "pareto", "stability"))

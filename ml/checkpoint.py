@@ -1,4 +1,4 @@
-"""Checkpoints of B: safetensors tensors + a JSON config; never pickle, never torch.load.
+"""Checkpoints of B and R: safetensors tensors + a JSON config; never pickle, never torch.load.
 
 A checkpoint ``step_0000150`` in a run folder is three files:
 
@@ -12,6 +12,9 @@ A checkpoint ``step_0000150`` in a run folder is three files:
 Each file is written to a temporary name and renamed; the JSON goes last and names the
 hashes of its tensor files, so a checkpoint exists exactly when its JSON exists and the
 hashes match.
+
+The config's ``kind`` says which network it holds: ``generator`` (B, ml/models.py) or
+``renderer`` (R, ml/renderer.py). Checkpoints written before ``kind`` existed are B's.
 """
 
 from __future__ import annotations
@@ -33,6 +36,12 @@ from .models import GeneratorConfig, RBufferGenerator
 CHECKPOINT_SCHEMA = "ssnrb.checkpoint"
 CHECKPOINT_VERSION = 1
 STEM_PATTERN = re.compile(r"^step_(\d{7,})$")
+KINDS = ("generator", "renderer")
+
+
+def checkpoint_kind(config: dict) -> str:
+    """'generator' (B) or 'renderer' (R) for a checkpoint config (older configs are B's)."""
+    return config.get("kind", "generator")
 
 
 def checkpoint_stem(step: int) -> str:
@@ -124,6 +133,7 @@ def save_checkpoint(run_dir: os.PathLike | str, model: RBufferGenerator, optimiz
         files["optimizer"] = {"name": optimizer_path.name, "sha256": _sha256(optimizer_path)}
     config = {
         "schema": CHECKPOINT_SCHEMA, "version": CHECKPOINT_VERSION,
+        "kind": getattr(model, "checkpoint_kind", "generator"),
         "method": model.config.method, "size": model.config.size, "model": model.config.as_dict(),
         "step": int(step), "files": files, "optimizer": optimizer_meta, "rng": rng_state, **run_config,
     }
@@ -209,13 +219,32 @@ def _verified_tensors(config: dict, role: str) -> dict[str, torch.Tensor]:
     return tensors
 
 
+def _build_model(config: dict):
+    kind = checkpoint_kind(config)
+    if kind == "renderer":
+        from .renderer import NeuralRenderer, RendererConfig
+
+        return NeuralRenderer(RendererConfig(**config["model"]))
+    return RBufferGenerator(GeneratorConfig(**config["model"]))
+
+
 def load_checkpoint(path: os.PathLike | str, method: str | None = None, size: str | None = None,
-                    dataset_hash: str | None = None, map_location: str | torch.device = "cpu"):
-    """-> (model, config, optimizer_state or None). Rejects another method, size, schema or dataset."""
+                    dataset_hash: str | None = None, map_location: str | torch.device = "cpu",
+                    kind: str | None = "generator"):
+    """-> (model, config, optimizer_state or None). Rejects another kind, method, size, schema or dataset.
+
+    kind: "generator" (B, the default), "renderer" (R), or None for whichever it holds.
+    """
     config = read_checkpoint_config(path)
+    found = checkpoint_kind(config)
+    if found not in KINDS:
+        raise SsnrbError(f"{config['_path']}: unknown checkpoint kind {found!r}")
+    if kind is not None and found != kind:
+        hint = {"renderer": "an R run (ssnrb train-renderer)", "generator": "a B run (ssnrb train)"}
+        raise SsnrbError(f"{config['_path']}: a {found} checkpoint, not a {kind}; pass {hint[kind]}")
     _check_expectations(config, method, size, dataset_hash)
     try:
-        model = RBufferGenerator(GeneratorConfig(**config["model"]))
+        model = _build_model(config)
     except TypeError as error:
         raise SsnrbError(f"{config['_path']}: model arguments not understood ({error})")
     weights = _verified_tensors(config, "weights")
@@ -233,4 +262,10 @@ def load_checkpoint(path: os.PathLike | str, method: str | None = None, size: st
 def load_generator(path: os.PathLike | str, map_location: str | torch.device = "cpu") -> RBufferGenerator:
     """Just the trained model (for inference), in eval mode."""
     model, _, _ = load_checkpoint(path, map_location=map_location)
+    return model.eval()
+
+
+def load_renderer(path: os.PathLike | str, map_location: str | torch.device = "cpu"):
+    """A trained neural renderer R (ml/renderer.py), in eval mode."""
+    model, _, _ = load_checkpoint(path, map_location=map_location, kind="renderer")
     return model.eval()

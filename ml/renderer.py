@@ -139,3 +139,35 @@ class NeuralRenderer(nn.Module):
 
 def build_renderer(config: RendererConfig) -> NeuralRenderer:
     return NeuralRenderer(config)
+
+
+# -- what feeds R, shared by training, evaluation and the preview ---------------------------------
+
+def renderer_loss(display_prediction: torch.Tensor, beauty: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+    """L1 + DSSIM in display space, DSSIM = (1 - SSIM) / 2: (total, parts as floats).
+
+    This is CrystalNet's 2 L1 + (1 - SSIM) halved. SSIM is ml/image_metrics.ssim_map (the
+    metric's own window), averaged over the whole map.
+    """
+    from .image_metrics import display, ssim_map
+
+    target = display(beauty.float())
+    prediction = display_prediction.float()
+    l1 = (prediction - target).abs().mean()
+    dssim = (1.0 - ssim_map(prediction, target).mean()) / 2.0
+    total = l1 + dssim
+    return total, {"l1": float(l1.detach()), "dssim": float(dssim.detach())}
+
+
+def renderer_arguments(config: RendererConfig, batch: dict, rbuffer: torch.Tensor | None) -> dict:
+    """Keyword arguments of NeuralRenderer from a RefractionFrames-style batch (+ 'direct')."""
+    arguments = {"opaque": batch["opaque"], "glass": batch["glass"], "glass_mask": batch["glass_mask"]}
+    if config.rbuffer_channels:
+        if rbuffer is None:
+            raise SsnrbError(f"the {config.method} renderer needs an R-buffer texture")
+        arguments["rbuffer"] = rbuffer
+    if config.use_direct:
+        if batch.get("direct") is None:
+            raise SsnrbError("this renderer uses direct lighting, which the dataset lacks")
+        arguments["direct"] = batch["direct"]
+    return arguments

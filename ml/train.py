@@ -145,11 +145,8 @@ def read_log(run_dir) -> list[dict]:
 def _check_inputs(method, size, steps, minutes, batch_size, lr):
     if method not in METHODS:
         raise SsnrbError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
-    if size == "auto":
-        raise SsnrbError("--size auto is not implemented yet (see the open issue on models sized to the scene); "
-                         f"choose one of {', '.join(SIZES)}")
-    if size not in SIZES:
-        raise SsnrbError(f"unknown model size {size!r}; choose one of {', '.join(SIZES)}")
+    if size not in SIZES and size != "auto":
+        raise SsnrbError(f"unknown model size {size!r}; choose one of {', '.join(SIZES)} or auto")
     if steps is not None and minutes is not None:
         raise SsnrbError("give either a step budget or a time budget, not both")
     if steps is not None and steps < 1:
@@ -174,10 +171,23 @@ def _check_supervision(frames: RefractionFrames) -> None:
 def train(dataset_dir, method: str = "ssnrb", size: str = "s", steps: int | None = None,
           minutes: float | None = None, out_dir="run", resume: bool = False, device: str = "auto", seed: int = 0,
           batch_size: int = 4, lr: float = 1e-3, weight_decay: float = 1e-4, tv_weight: float = 0.01,
-          world_weight: float = 1.0, ndc_weight: float = 0.0, base: str = "opaque", warmup_steps: int = 50, val_every: int = 200, checkpoint_every: int = 500, log_every: int = 10,
-          keep_checkpoints: int = 3, progress: bool = True, cache: bool = True) -> dict:
-    """Train B on DATASET's 'train' split; returns a summary dict. See the module docstring."""
+          world_weight: float = 1.0, ndc_weight: float = 0.0, base: str = "opaque", warmup_steps: int = 50,
+          val_every: int = 200, checkpoint_every: int = 500, log_every: int = 10, keep_checkpoints: int = 3,
+          progress: bool = True, cache: bool = True) -> dict:
+    """Train B on DATASET's 'train' split; returns a summary dict. See the module docstring.
+
+    ``size="auto"`` trains the size ladder of ml/sizing.py and keeps the smallest good rung.
+    """
     _check_inputs(method, size, steps, minutes, batch_size, lr)
+    if size == "auto":
+        from .sizing import train_auto
+
+        return train_auto(dataset_dir, method=method, steps=steps, minutes=minutes, out_dir=out_dir, resume=resume,
+                          progress=progress, device=device, seed=seed, batch_size=batch_size, lr=lr,
+                          weight_decay=weight_decay, tv_weight=tv_weight, world_weight=world_weight,
+                          ndc_weight=ndc_weight, base=base, warmup_steps=warmup_steps, val_every=val_every,
+                          checkpoint_every=checkpoint_every, log_every=log_every,
+                          keep_checkpoints=keep_checkpoints, cache=cache)
     out_dir = Path(out_dir)
     device = resolve_device(device)
     existing = list_checkpoints(out_dir)
@@ -307,5 +317,13 @@ def run_train_command(args) -> int:
           f"{summary['step']} on {summary['device']} in {summary['seconds']:.0f} s"
           + (f"; last train loss {loss:.5f}" if loss is not None else "; nothing left to train")
           + (f"; val: {described}" if described else ""))
+    if "ladder" in summary:
+        ladder = summary["ladder"]
+        for rung in ladder["rungs"]:
+            print(f"  {'*' if rung['chosen'] else ' '} {rung['size']:>2}: val R.L1 {rung['val_r_l1']:.5f} "
+                  f"({rung['vs_best']:+.1%} vs best), {rung['parameters']:,} parameters, "
+                  f"{rung['flops'] / 1e9:.2f} GFLOP, {rung['ms_per_frame']:.1f} ms/frame")
+        print(f"size auto chose {ladder['chosen']} (smallest within {ladder['tolerance']:.0%} of the best val R.L1); "
+              f"ladder: {Path(args.out) / 'ladder.json'}")
     print(f"checkpoint: {summary['checkpoint']}\nlog: {summary['log']}")
     return 0

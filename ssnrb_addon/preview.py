@@ -38,6 +38,7 @@ class PreviewResult:
     milliseconds: dict = field(default_factory=dict)
     gbuffer: dict = field(default_factory=dict)
     camera: dict = field(default_factory=dict)
+    cycles: np.ndarray | None = None  # Cycles' render of the same view, when asked for
 
     def timing_text(self) -> str:
         return "; ".join(f"{name} {ms:.1f} ms" for name, ms in self.milliseconds.items())
@@ -67,7 +68,19 @@ def _image_to_blender(name: str, rgb: np.ndarray, alpha: np.ndarray | None = Non
     return image
 
 
-def run_preview(scene, run_dir: str, to_images: bool = True) -> PreviewResult:
+def render_cycles_reference(scene, roles, resolution: int, spp: int) -> np.ndarray:
+    """Cycles' path-traced image of the current camera view (the preview's ground truth)."""
+    with Scratch() as scratch:
+        instrument.instrument_objects(scratch, scene, roles, [0.0, 0.0, 0.0])
+        instrument.instrument_world(scratch, scene)
+        renderer = FrameRenderer(scratch, scene, roles, RenderJob(resolution, 1, spp, True, False), [0.0, 0.0, 0.0])
+        renderer._apply(renderer.beauty_settings)
+        scene.cycles.samples = spp
+        raw = renderer._render(["beauty"], resolution, "cycles_reference")
+    return np.stack([raw[f"beauty.Combined.{c}"] for c in "RGB"], axis=-1)
+
+
+def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0) -> PreviewResult:
     torch = _torch()
     from ..ml.checkpoint import load_generator, read_checkpoint_config, resolve_checkpoint
     from ..ml.dataset import CAMERA_PROJECTION_KEY, CAMERA_VIEW_KEY, SceneBounds, generator_inputs, load_object_textures
@@ -127,12 +140,17 @@ def run_preview(scene, run_dir: str, to_images: bool = True) -> PreviewResult:
     result = PreviewResult(composite=composite, eevee=images["beauty"], refraction=refraction, mask=mask,
                            glass_mask=inputs["glass_mask"][0].numpy() > 0.5, milliseconds=milliseconds,
                            gbuffer=gbuffer, camera=camera)
+    if cycles_spp:
+        start = time.perf_counter()
+        result.cycles = render_cycles_reference(scene, roles, resolution, cycles_spp)
+        milliseconds[f"cycles {cycles_spp} spp"] = (time.perf_counter() - start) * 1e3
     if to_images:
         from .preview_compositor import build_compositor
 
         refraction_image = _image_to_blender(REFRACTION_IMAGE, refraction, mask)
         _image_to_blender(PREVIEW_IMAGE, composite)
-        build_compositor(scene, refraction_image)
+        cycles_image = _image_to_blender(CYCLES_IMAGE, result.cycles) if result.cycles is not None else None
+        build_compositor(scene, refraction_image, cycles_image)
     return result
 
 
@@ -143,13 +161,16 @@ def run_preview_command(args, inside_blender: bool) -> int:
     from .export_cli import open_scene
 
     scene, _ = open_scene(args.scene, inside_blender)
-    result = run_preview(scene, args.run, to_images=False)
+    result = run_preview(scene, args.run, to_images=False, cycles_spp=args.cycles_spp)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     channels = {}
     for name, image in (("preview", result.composite), ("eevee", result.eevee), ("refraction", result.refraction)):
         for i, c in enumerate(contract.RGB):
             channels[f"{name}.{c}"] = image[..., i]
+    if result.cycles is not None:
+        for i, c in enumerate(contract.RGB):
+            channels[f"cycles.{c}"] = result.cycles[..., i]
     channels["mask"] = result.mask.astype(np.float32)
     write_exr(out / "preview.exr", channels, lambda name: False)
     import matplotlib

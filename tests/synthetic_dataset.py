@@ -5,6 +5,12 @@ a smooth three-channel pattern; one or more glass spheres above it; a perspectiv
 orbiting the scene (V = inverse camera matrix, camera looking down -Z; P = OpenGL
 perspective). Refraction is traced exactly with Snell's law through every sphere
 interface, so target.position / valid / uv / albedo are exact, independent of ml/.
+
+``beauty.exr`` (on by default) is a simple, exactly learnable stand-in for a path-traced
+image, linear HDR: the ground is its albedo lit by an ambient term plus a soft spot light
+(``ground_radiance``); a glass pixel shows Schlick-Fresnel-weighted sky reflection over
+the transmitted radiance of its refraction target (sky where the refracted ray escapes);
+pixels that miss everything show the sky.
 """
 
 from __future__ import annotations
@@ -25,6 +31,16 @@ GROUND_HALF = 2.5
 OBJECT_TEXTURE_SIZE = 256
 DEFAULT_SPHERES = ((0.0, 0.0, 0.75, 0.62, 1.5), (1.2, -0.9, 0.5, 0.35, 1.33))  # x, y, z, radius, IOR
 LIGHT_DIRECTION = np.array([0.3, -0.4, 0.866]) / np.linalg.norm([0.3, -0.4, 0.866])
+SKY_RADIANCE = np.array([0.55, 0.65, 0.9])
+SPOT_CENTRE, SPOT_RADIUS, SPOT_POWER = np.array([0.4, -0.3]), 1.3, 2.2
+GLASS_TRANSMITTANCE = 0.92
+
+
+def ground_radiance(position: np.ndarray, albedo: np.ndarray) -> np.ndarray:
+    """(..., 3) linear HDR radiance of the ground: ambient + a Gaussian spot (peaks above 1)."""
+    distance2 = ((position[..., :2] - SPOT_CENTRE) ** 2).sum(-1)
+    light = 0.35 + SPOT_POWER * np.exp(-distance2 / SPOT_RADIUS ** 2) * LIGHT_DIRECTION[2]
+    return albedo * light[..., None]
 
 
 def ground_albedo(x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -159,7 +175,7 @@ def frame_state(base_seed: int, index: int, spheres=DEFAULT_SPHERES) -> dict:
 
 
 def render_frame(state: dict, resolution: int, texture_scale: int) -> tuple[dict, dict, dict]:
-    """(gbuffer channels, screen channels, frame.json) for one scene state."""
+    """(gbuffer channels, screen channels, frame.json, beauty channels) for one scene state."""
     fov, near, far = math.radians(45.0), 0.1, 50.0
     view = look_at_view(state["eye"], state["target"])
     projection = perspective(fov, 1.0, near, far)
@@ -214,6 +230,23 @@ def render_frame(state: dict, resolution: int, texture_scale: int) -> tuple[dict
     put("target.object_index", ("",), valid.astype(float))
     put("target.albedo", contract.RGB, ground_albedo(position[..., 0], position[..., 1]) * mask)
 
+    # beauty: a deterministic stand-in for the path-traced image
+    opaque_radiance = np.where(covered[..., None], ground_radiance(ground, albedo), SKY_RADIANCE)
+    target_radiance = np.where(mask, ground_radiance(position, ground_albedo(position[..., 0], position[..., 1])),
+                               SKY_RADIANCE) * GLASS_TRANSMITTANCE
+    beauty = opaque_radiance
+    fresnel_sum = np.zeros((h, w))
+    glass_any = np.zeros((h, w), bool)
+    for slot, (x, y, z, radius, ior) in enumerate(spheres):
+        hit = channels[f"glass{slot}.coverage"] > 0.5
+        normal = np.stack([channels[f"glass{slot}.front.normal.{c}"] for c in contract.XYZ], axis=-1)
+        cos = np.clip(-np.einsum("...i,...i", normal, directions), 0.0, 1.0)
+        fresnel_sum += np.where(hit, 0.04 + 0.96 * (1.0 - cos) ** 5, 0.0)
+        glass_any |= hit
+    fresnel = np.clip(fresnel_sum, 0.0, 1.0)[..., None]
+    beauty = np.where(glass_any[..., None], fresnel * SKY_RADIANCE + (1.0 - fresnel) * target_radiance, beauty)
+    channels_beauty = {f"beauty.{c}": beauty[..., i] for i, c in enumerate(contract.RGB)}
+
     # screen texture: opaque albedo at k x the resolution
     size = resolution * texture_scale
     origin_k, directions_k = pixel_rays(view, projection, size, size)
@@ -226,7 +259,7 @@ def render_frame(state: dict, resolution: int, texture_scale: int) -> tuple[dict
     meta = {"camera": {"view": view.tolist(), "projection": projection.tolist(), "near": near, "far": far,
                        "type": "PERSP", "fov": fov, "aspect": 1.0},
             "state": state}
-    return channels, screen, meta
+    return channels, screen, meta, channels_beauty
 
 
 def write_object_texture(path: Path) -> None:
@@ -240,7 +273,7 @@ def write_object_texture(path: Path) -> None:
 
 
 def write_synthetic_dataset(folder, frames: int = 20, resolution: int = 32, texture_scale: int = 4,
-                            base_seed: int = 0, spheres=DEFAULT_SPHERES) -> dict:
+                            base_seed: int = 0, spheres=DEFAULT_SPHERES, beauty: bool = True) -> dict:
     """Write the dataset folder; returns its manifest."""
     folder = Path(folder)
     (folder / contract.FRAMES_DIR).mkdir(parents=True, exist_ok=True)
@@ -255,7 +288,7 @@ def write_synthetic_dataset(folder, frames: int = 20, resolution: int = 32, text
                   "content_hash": hashlib.sha256(json.dumps(parameters, sort_keys=True).encode()).hexdigest()[:16]},
         "blender_version": "none (analytic numpy scene)",
         "settings": {"resolution": resolution, "texture_scale": texture_scale, "spp": 1, "base_seed": base_seed,
-                     "frames": frames, "beauty": False},
+                     "frames": frames, "beauty": bool(beauty)},
         "glass": [{"slot": i, "id": f"sphere{i}", "name": f"Sphere {i}", "ior": s[4]} for i, s in enumerate(spheres)],
         "opaque_objects": [{"index": 1, "id": "ground", "name": "Ground", "texture": texture_relative}],
         "bounds": {"min": [-GROUND_HALF, -GROUND_HALF, -0.05], "max": [GROUND_HALF, GROUND_HALF, 1.6]},
@@ -264,12 +297,14 @@ def write_synthetic_dataset(folder, frames: int = 20, resolution: int = 32, text
     groups = contract.gbuffer_groups(len(spheres))
     for index in range(frames):
         state = frame_state(base_seed, index, spheres)
-        channels, screen, meta = render_frame(state, resolution, texture_scale)
+        channels, screen, meta, beauty_channels = render_frame(state, resolution, texture_scale)
         assert sorted(channels) == sorted(contract.channel_names(groups))
         # the contract: a frame folder appears by an atomic rename once complete
         staging = Path(tempfile.mkdtemp(prefix=".frame.", dir=folder / contract.FRAMES_DIR))
         write_exr(staging / contract.GBUFFER_FILE, channels, full_precision=contract.is_full_precision)
         write_exr(staging / contract.SCREEN_FILE, screen, full_precision=contract.is_full_precision)
+        if beauty:
+            write_exr(staging / contract.BEAUTY_FILE, beauty_channels)
         contract.atomic_write_json(staging / contract.FRAME_META_FILE, meta)
         os.replace(staging, contract.frame_dir(folder, index))
         manifest["frames"][str(index)] = {"seed": contract.frame_seed(base_seed, index), "status": "done"}

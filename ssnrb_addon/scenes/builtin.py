@@ -229,7 +229,7 @@ def build_template(template: str, model: str | None = None, texture: str | None 
         raise SsnrbError(f"unknown template {template!r}: choose one of {', '.join(TEMPLATES)}")
     if model is not None:
         meshes.load_mesh_file(model)  # fail on a bad file before building anything
-    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bpy.ops.wm.read_homefile(use_empty=True)
     scene = bpy.context.scene
     scene.name = template
     world = bpy.data.worlds.new("World")

@@ -12,7 +12,7 @@ import bpy
 
 
 def _reset():
-    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bpy.ops.wm.read_homefile(use_empty=True)
     return bpy.context.scene
 
 

@@ -1,0 +1,53 @@
+"""The preview feeds EEVEE buffers to networks trained on Cycles: the inputs must agree."""
+
+import numpy as np
+import pytest
+from blender_scenes import write_scene
+
+from ssnrb.ssnrb_addon import instrument, roles
+from ssnrb.ssnrb_addon.render import FrameRenderer, RenderJob
+from ssnrb.ssnrb_addon.scratch import Scratch
+
+# Network inputs and their bound (median and 99th percentile of |EEVEE - Cycles| on covered pixels).
+INPUT_BOUNDS = {
+    "opaque.position": (2e-3, 1e-2), "opaque.normal": (1e-3, 1e-2), "opaque.albedo": (2e-3, 2e-2),
+    "opaque.roughness": (1e-3, 1e-2), "opaque.coverage": (0.0, 0.0),
+    "glass0.front.position": (2e-3, 1e-2), "glass0.front.normal": (2e-3, 2e-2),
+    "glass0.back.position": (2e-3, 1e-2), "glass0.back.normal": (3e-3, 3e-2), "glass0.coverage": (0.0, 0.0),
+}
+
+
+@pytest.fixture(scope="module")
+def both_engines(tmp_path_factory):
+    import bpy
+
+    write_scene(tmp_path_factory.mktemp("agree") / "scene.blend", glass=("sphere",), texture="smooth")
+    scene = bpy.context.scene
+    found = roles.gather_roles(scene)
+    out = {}
+    for engine in ("CYCLES", "BLENDER_EEVEE"):
+        with Scratch() as scratch:
+            instrument.instrument_objects(scratch, scene, found, [10.0, 10.0, 10.0])
+            instrument.instrument_world(scratch, scene)
+            renderer = FrameRenderer(scratch, scene, found, RenderJob(48, 4, 1, False, False, engine=engine),
+                                     [10.0, 10.0, 10.0])
+            raw = renderer._render(renderer.data_layers, 48, engine)
+            out[engine] = renderer.decode(raw)
+    return out
+
+
+def test_eevee_inputs_agree_with_cycles(both_engines):
+    cycles, eevee = both_engines["CYCLES"], both_engines["BLENDER_EEVEE"]
+    report = []
+    for group, (median_bound, p99_bound) in INPUT_BOUNDS.items():
+        names = [n for n in cycles if n == group or n.startswith(group + ".")]
+        coverage = cycles["glass0.coverage" if group.startswith("glass0") else "opaque.coverage"] > 0.5
+        if group.startswith("glass0.back"):
+            coverage &= eevee["glass0.coverage"] > 0.5
+        difference = np.concatenate([np.abs(eevee[n] - cycles[n])[coverage] for n in names])
+        median, p99 = float(np.median(difference)), float(np.percentile(difference, 99))
+        report.append(f"{group}: median {median:.1e}, p99 {p99:.1e}")
+        assert median <= median_bound and p99 <= p99_bound, report[-1]
+    direct = np.abs(eevee["direct.r"] - cycles["direct.r"])[cycles["opaque.coverage"] > 0.5]
+    report.append(f"direct light (not an input): median {np.median(direct):.1e}")
+    print("\n".join(report))

@@ -1,0 +1,78 @@
+"""Every panel's draw() runs against the registered properties, with and without roles set."""
+
+import bpy
+import pytest
+from blender_scenes import write_scene
+
+from ssnrb.panels import CLASSES as PANEL_CLASSES
+from ssnrb.ssnrb_addon.registration import ensure_registered
+
+
+class RecordingLayout:
+    """Stands in for UILayout (none exists headless); checks every name a panel draws."""
+
+    def __init__(self, drawn):
+        self.drawn = drawn
+        self.enabled = True
+        self.active = True
+
+    def prop(self, data, name, **options):
+        assert name in data.bl_rna.properties, f"{type(data).__name__} has no property {name!r}"
+        self.drawn.append(("prop", name))
+
+    def operator(self, idname, **options):
+        module, name = idname.split(".")
+        assert hasattr(getattr(bpy.ops, module), name), f"operator {idname} is not registered"
+        self.drawn.append(("operator", idname))
+
+    def label(self, text="", **options):
+        self.drawn.append(("label", text))
+
+    def progress(self, factor=0.0, text="", **options):
+        assert 0.0 <= factor <= 1.0
+        self.drawn.append(("progress", text))
+
+    def _child(self, *args, **options):
+        return RecordingLayout(self.drawn)
+
+    row = column = box = split = _child
+
+
+class Context:
+    def __init__(self, obj):
+        self.scene = bpy.context.scene
+        self.object = obj
+        self.window_manager = bpy.context.window_manager
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    ensure_registered()
+    write_scene(tmp_path_factory.mktemp("panels") / "scene.blend", orbit=True)
+    return bpy.context.scene
+
+
+@pytest.mark.parametrize("with_roles", [True, False])
+def test_every_panel_draws(scene, with_roles):
+    if not with_roles:
+        for obj in scene.objects:
+            obj.ssnrb.role = "OPAQUE"
+            obj.ssnrb.movable = False
+        scene.ssnrb.camera_mode = "FIXED"
+    else:
+        glass = scene.objects["GlassSphere"]
+        glass.ssnrb.movable = True
+        glass.ssnrb.use_ior_override = True
+        scene.objects["Key"].ssnrb.variable_light = True
+    bpy.context.window_manager.ssnrb_job.running = with_roles  # both halves of the training panel
+    panels = [cls for cls in PANEL_CLASSES if issubclass(cls, bpy.types.Panel)]
+    for obj in (scene.objects["GlassSphere"], scene.objects["Key"], scene.objects["Floor"]):
+        for panel in panels:
+            drawn = []
+            fake = type("PanelSelf", (), {"layout": RecordingLayout(drawn)})()
+            context = Context(obj)
+            if hasattr(panel, "poll") and not panel.poll(context):
+                continue
+            panel.draw(fake, context)
+            assert drawn, f"{panel.__name__} drew nothing"
+    bpy.context.window_manager.ssnrb_job.running = False
