@@ -2,7 +2,7 @@
 
 import bpy
 
-from . import properties
+from . import properties, viewport_ranges
 from ..operators import CLASSES as OPERATOR_CLASSES
 from ..panels import CLASSES as PANEL_CLASSES
 
@@ -13,9 +13,11 @@ def register():
     for cls in CLASSES:
         bpy.utils.register_class(cls)
     properties.attach()
+    viewport_ranges.register()
 
 
 def unregister():
+    viewport_ranges.unregister()
     properties.detach()
     for cls in reversed(CLASSES):
         bpy.utils.unregister_class(cls)

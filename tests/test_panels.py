@@ -1,6 +1,7 @@
 """Every panel's draw() runs against the registered properties, with and without roles set."""
 
 import bpy
+import numpy as np
 import pytest
 from blender_scenes import write_scene
 
@@ -76,3 +77,24 @@ def test_every_panel_draws(scene, with_roles):
             panel.draw(fake, context)
             assert drawn, f"{panel.__name__} drew nothing"
     bpy.context.window_manager.ssnrb_job.running = False
+
+
+def test_viewport_ranges_outline_what_varies(scene):
+    import math
+
+    from ssnrb.ssnrb_addon.viewport_ranges import range_segments
+
+    glass = scene.objects["GlassSphere"]
+    glass.ssnrb.movable = True
+    glass.ssnrb.location_min, glass.ssnrb.location_max = (-0.5, -0.2, 0.0), (0.5, 0.2, 0.3)
+    scene.ssnrb.camera_mode = "ORBIT"
+    scene.ssnrb.camera_target = (0, 0, 0)
+    scene.ssnrb.radius_min, scene.ssnrb.radius_max = 5.0, 6.0
+    segments = range_segments(scene)
+    points = segments.reshape(-1, 3)
+    box = points[np.all(np.abs(points - np.array(glass.location)) <= np.array([0.5, 0.2, 0.3]) + 1e-6, axis=1)]
+    assert len(box) >= 24, "the location box's 12 edges"
+    radii = np.linalg.norm(points, axis=1)
+    assert radii.max() == pytest.approx(6.0)
+    assert math.isclose(np.linalg.norm(points, axis=1)[np.linalg.norm(points, axis=1) > 4.9].min(), 5.0,
+                        rel_tol=1e-9)
