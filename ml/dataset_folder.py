@@ -5,6 +5,7 @@ Pure Python (no bpy): the exporter, shard merging and the tests all use it.
 
 from __future__ import annotations
 
+import errno
 import fcntl
 import json
 import os
@@ -84,15 +85,21 @@ def write_frame(dataset: Path, index: int, gbuffer: dict, screen: dict, beauty: 
     staging = final.parent / f".tmp-{final.name}-{os.getpid()}"
     if staging.exists():
         shutil.rmtree(staging)
-    staging.mkdir(parents=True)
-    write_exr(staging / contract.GBUFFER_FILE, gbuffer, contract.is_full_precision)
-    write_exr(staging / contract.SCREEN_FILE, screen, lambda name: False)
-    if beauty is not None:
-        write_exr(staging / contract.BEAUTY_FILE, beauty)
-    contract.atomic_write_json(staging / contract.FRAME_META_FILE, meta)
-    for child in staging.iterdir():  # data on disk before the rename makes the frame visible
-        with open(child, "rb") as handle:
-            os.fsync(handle.fileno())
+    try:
+        staging.mkdir(parents=True)
+        write_exr(staging / contract.GBUFFER_FILE, gbuffer, contract.is_full_precision)
+        write_exr(staging / contract.SCREEN_FILE, screen, lambda name: False)
+        if beauty is not None:
+            write_exr(staging / contract.BEAUTY_FILE, beauty)
+        contract.atomic_write_json(staging / contract.FRAME_META_FILE, meta)
+        for child in staging.iterdir():  # data on disk before the rename makes the frame visible
+            with open(child, "rb") as handle:
+                os.fsync(handle.fileno())
+    except OSError as error:
+        shutil.rmtree(staging, ignore_errors=True)
+        reason = "the disk is full" if error.errno == errno.ENOSPC else error.strerror or str(error)
+        raise SsnrbError(f"cannot write frame {index} into {dataset} ({reason}); the finished frames are kept: "
+                         f"free some space and re-run the same command to continue") from error
     if final.exists():  # an interrupted run left a folder without frame.json: replace it
         shutil.rmtree(final)
     os.rename(staging, final)

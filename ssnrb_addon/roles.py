@@ -9,6 +9,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
 from dataclasses import dataclass, field
 
 import bpy
@@ -99,6 +100,23 @@ def material_ior(obj: bpy.types.Object) -> float:
     return ior
 
 
+def _check_images(obj: bpy.types.Object) -> None:
+    """An image texture whose file is gone renders magenta: refuse it before rendering."""
+    for slot in obj.material_slots:
+        material = slot.material
+        if material is None or material.node_tree is None:
+            continue
+        for node in material.node_tree.nodes:
+            image = getattr(node, "image", None)
+            if node.type != "TEX_IMAGE" or image is None or image.packed_file is not None or image.source != "FILE":
+                continue
+            path = bpy.path.abspath(image.filepath, library=image.library)
+            if not path or not os.path.isfile(path):
+                raise SsnrbError(f"image '{image.name}' used by material '{material.name}' (object '{obj.name}') "
+                                 f"is missing: {path or '(no file path)'}; relink it (File > External Data > "
+                                 f"Find Missing Files) or pack it")
+
+
 def _check_transform(obj: bpy.types.Object) -> None:
     values = np.array(obj.matrix_world, dtype=np.float64)
     if not np.all(np.isfinite(values)):
@@ -185,6 +203,7 @@ def gather_roles(scene: bpy.types.Scene) -> SceneRoles:
             glass.append(GlassObject(slot=len(glass), name=obj.name, ior=material_ior(obj)))
         elif obj.type in ("MESH", "CURVE", "SURFACE", "META", "FONT", "CURVES", "POINTCLOUD", "VOLUME"):
             _check_transform(obj)
+            _check_images(obj)
             opaque.append(obj.name)
         else:
             continue

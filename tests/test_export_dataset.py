@@ -176,3 +176,72 @@ def test_unwritable_or_foreign_output_is_refused(blend, tmp_path, capsys):
     assert export(blend, foreign) == 1
     assert "is not empty and holds no SSNRB dataset" in capsys.readouterr().err
     assert sorted(p.name for p in foreign.iterdir()) == ["notes.txt"]
+
+
+def _missing_image(bpy):
+    import numpy as np
+
+    image = bpy.data.images.new("Bricks", 4, 4)
+    image.filepath_raw = "/nonexistent/bricks.png"
+    image.source = "FILE"
+    material = bpy.data.materials["Floor"]
+    node = material.node_tree.nodes.new("ShaderNodeTexImage")
+    node.image = image
+
+
+def _nan_transform(bpy):
+    bpy.data.objects["Floor"].location = (float("nan"), 0.0, 0.0)
+
+
+def _glass_without_faces(bpy):
+    mesh = bpy.data.meshes.new("Points")
+    mesh.from_pydata([(0, 0, 0), (1, 0, 0), (0, 1, 0)], [], [])
+    obj = bpy.data.objects.new("GlassPoints", mesh)
+    bpy.context.scene.collection.objects.link(obj)
+    obj.ssnrb.role = "REFRACTIVE"
+
+
+@pytest.mark.parametrize("name, change, expected", [
+    ("missing_image", _missing_image, "image 'Bricks' used by material 'Floor' (object 'Floor') is missing"),
+    ("nan_transform", _nan_transform, "object 'Floor' has a non-finite transform"),
+    ("glass_without_faces", _glass_without_faces, "refractive object 'GlassPoints' has no faces"),
+])
+def test_more_bad_scenes_are_refused(tmp_path, capsys, name, change, expected):
+    blend = _scene_variant(tmp_path, name, change)
+    assert export(blend, tmp_path / "out") == 1
+    assert expected in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+def test_dataset_of_another_scene_is_not_overwritten(blend, tmp_path, capsys):
+    assert export(blend, tmp_path / "d", "--no-beauty", frames=1) == 0
+    other = _scene_variant(tmp_path, "other", lambda bpy: setattr(bpy.data.objects["GlassSlab"], "location",
+                                                                  (0.0, 0.0, 1.0)))
+    before = (tmp_path / "d" / "dataset.json").read_text()
+    assert export(other, tmp_path / "d", "--no-beauty", frames=1) == 1
+    assert "belongs to another bake (scene differs" in capsys.readouterr().err
+    assert (tmp_path / "d" / "dataset.json").read_text() == before
+
+
+def test_disk_full_keeps_finished_frames(blend, tmp_path, capsys, monkeypatch):
+    import errno
+
+    from ssnrb.ml import dataset_folder
+
+    real = dataset_folder.write_exr
+    calls = {"n": 0}
+
+    def fill_up(path, *args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] > 4:  # frame 0 (gbuffer, screen, beauty) and one file of frame 1 fit
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(path, *args, **kwargs)
+
+    monkeypatch.setattr(dataset_folder, "write_exr", fill_up)
+    assert export(blend, tmp_path / "full", frames=3) == 1
+    assert "the disk is full" in capsys.readouterr().err
+    monkeypatch.setattr(dataset_folder, "write_exr", real)
+    assert contract.done_frames(contract.read_manifest(tmp_path / "full")) == [0]
+    assert not list((tmp_path / "full" / "frames").glob(".tmp-*"))
+    assert export(blend, tmp_path / "full", frames=3) == 0
+    assert contract.done_frames(contract.read_manifest(tmp_path / "full")) == [0, 1, 2]

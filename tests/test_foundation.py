@@ -109,3 +109,16 @@ def test_cli_handler_help_returns_zero(capsys):
 def test_python_m_ssnrb_help():
     proc = run_python("import runpy, sys; sys.argv=['ssnrb','--help']; runpy.run_module('ssnrb', run_name='__main__')")
     assert "usage: python -m ssnrb" in proc.stdout
+
+
+def test_child_processes_start_without_a_shell(repo):
+    """Every child is started from an argument list: no shell=True, os.system or os.popen."""
+    offenders = []
+    for path in repo.rglob("*.py"):
+        if ".venv" in path.parts or path.name == "test_foundation.py":
+            continue
+        text = path.read_text()
+        for needle in ("shell=True", "os.system(", "os.popen(", "subprocess.getoutput(", "subprocess.getstatusoutput("):
+            if needle in text:
+                offenders.append(f"{path.relative_to(repo)}: {needle}")
+    assert offenders == []
