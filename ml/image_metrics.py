@@ -17,9 +17,10 @@ is R's training space (ml/train_renderer.py), so loss and metrics agree.
   border cropped, averaged over channels. Tests check the agreement within 1e-3.
 - ``t_l1``, ``t_ssim``: the same restricted to the *refractive area* M (pixels where a
   glass layer covers the pixel: ``glass_mask``, coverage > 0.5): mean |a - b| over M, and
-  the mean of the (uncropped, same-window) SSIM map over M. Pixels outside M do not
-  enter the sums; through the 11-pixel window they do inform the SSIM of pixels of M
-  next to them, as with any windowed SSIM.
+  the mean over M of a masked SSIM map whose local means, variances and covariance are
+  Gaussian-weighted over the pixels of M only (normalised convolution; no border crop).
+  Pixels outside M change none of the three; with M = everything, t_ssim is the
+  uncropped SSIM map's mean.
 - ``t_amp``: L2 distance of the amplitude spectra on M. Per channel c,
   A_c(x) = |FFT2(x_c * M)| with the orthonormal FFT (norm="ortho"); then
   t_amp = sqrt(sum_c sum_uv (A_c(a) - A_c(b))^2 / (C * |M|)), an RMS over the masked
@@ -197,12 +198,36 @@ def ssim(a, b, data_range: float = 1.0) -> float:
     return float(ssim_map(a, b, data_range)[..., pad:-pad, pad:-pad].mean())
 
 
+def masked_ssim_map(a: torch.Tensor, b: torch.Tensor, mask: torch.Tensor, data_range: float = 1.0,
+                    sigma: float = SSIM_SIGMA) -> torch.Tensor:
+    """SSIM map whose local statistics use masked pixels only (normalised convolution).
+
+    Each window's Gaussian weights are restricted to the mask and renormalised, so pixels
+    outside the mask do not influence any value; with a full mask this is ``ssim_map``.
+    """
+    kernel = gaussian_kernel(sigma, dtype=a.dtype)
+    m = mask.to(a.dtype).expand_as(a)
+    weight = gaussian_filter(m, kernel).clamp(min=1e-12)
+
+    def local_mean(x):
+        return gaussian_filter(x * m, kernel) / weight
+
+    mu_a, mu_b = local_mean(a), local_mean(b)
+    var_a = local_mean(a * a) - mu_a * mu_a
+    var_b = local_mean(b * b) - mu_b * mu_b
+    cov = local_mean(a * b) - mu_a * mu_b
+    c1, c2 = (SSIM_K1 * data_range) ** 2, (SSIM_K2 * data_range) ** 2
+    return ((2 * mu_a * mu_b + c1) * (2 * cov + c2)) / ((mu_a ** 2 + mu_b ** 2 + c1) * (var_a + var_b + c2))
+
+
 def masked_ssim(a, b, mask, data_range: float = 1.0) -> float | None:
-    """Mean of the SSIM map over masked pixels (no border crop); None for an empty mask."""
+    """T.SSIM: mean over masked pixels of ``masked_ssim_map`` (no border crop); None for an empty mask."""
     a, b = _pair(a, b)
-    m = as_mask(mask, a).to(a.dtype)
+    m = as_mask(mask, a)
     count = float(m.sum()) * a.shape[1]
-    return float((ssim_map(a, b, data_range) * m).sum()) / count if count else None
+    if not count:
+        return None
+    return float((masked_ssim_map(a, b, m, data_range) * m.to(a.dtype)).sum()) / count
 
 
 def amplitude_spectrum_l2(a, b, mask) -> float | None:

@@ -44,3 +44,8 @@ def test_compositor_switch_shows_each_source(outcome):
     assert outcome["f12_ssnrb_vs_eevee_outside"] < 1e-4
     assert outcome["f12_eevee_vs_ssnrb_in_mask"] > 0.02
     assert outcome["f12_cycles_vs_reference"] < 1e-4
+
+
+def test_preview_through_the_cli_handler(outcome):
+    assert outcome["cli_preview"] == 0
+    assert outcome["cli_files"] == ["preview.exr", "preview.png"]

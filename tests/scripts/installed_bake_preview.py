@@ -54,6 +54,10 @@ def l1(a, b, where):
     return float(np.abs(np.asarray(a) - np.asarray(b))[where].mean())
 
 
+# Batch use: `blender -b scene.blend -c ssnrb preview ...` reaches the same function.
+cli_code = addon._cli(["preview", "--run", str(run), "--out", str(work / "cli_preview")])
+cli_files = sorted(p.name for p in (work / "cli_preview").glob("preview.*"))
+
 # The compositor as the artist's F12 sees it (EEVEE at 1 TAA sample, same resolution).
 scene.render.engine = "BLENDER_EEVEE"
 scene.eevee.taa_render_samples = 1
@@ -73,6 +77,7 @@ for mode in ("EEVEE", "SSNRB", "CYCLES"):
     modes[mode] = np.stack([channels[f"{prefix}.{c}"] for c in "RGB"], axis=-1)
 
 print("RESULT" + json.dumps({
+    "cli_preview": cli_code, "cli_files": cli_files,
     "bake": sorted(bake), "blend_unchanged": before == after, "checkpoints": checkpoints,
     "dataset_frames": len(list((work / "bake" / "dataset" / "frames").glob("0*"))),
     "mask_pixels": int(inside.sum()), "glass_pixels": int(result.glass_mask.sum()),

@@ -1,0 +1,460 @@
+"""The Table-1 evaluation: trained runs and references side by side on a dataset's test split.
+
+    python -m ssnrb evaluate RUN... --data DATASET --out REPORT
+
+Each RUN is a renderer run (``ssnrb train-renderer``; its config names the B checkpoint
+it was trained with, which is loaded too) or a B run alone (``ssnrb train``: R-buffer
+metrics only). Frames: the 'test' split, or 'val' when 'test' is empty (the report says
+so). At evaluation R always gets B's *predicted* R-buffer.
+
+Rows (scene x method): every run, plus two references fed through the first
+screen-space renderer given (ssnrb, else screen): ``oracle`` (R-buffer from the
+ray-traced target, the best any B can do) and ``identity`` (the texture at the glass
+pixel itself: refraction ignored). Metrics: ml/image_metrics (L1, SSIM, LPIPS, DISTS,
+FLIP, T.L1, T.SSIM, T.Amp on display images) and ml/metrics (R.L1), each a mean over the
+frames (T.* over frames with glass in view). Stage times: ms/frame of B, projection +
+lookup, and R at batch 1 under torch.inference_mode, median of repeats after warm-up.
+
+REPORT/ gets report.json (everything), table.csv (scene, method, run, metric, value:
+one row per number), table.md (Table 1 layout) and figure.png (ground truth, GlassNet,
+CrystalNet-UV, SSNRB ... with crops of the glass area, R-buffers and error maps).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import statistics
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..errors import SsnrbError
+from . import contract
+from .checkpoint import checkpoint_kind, load_checkpoint, read_checkpoint_config
+from .dataset import RefractionFrames
+from .image_metrics import METRIC_NAMES, PerceptualMetrics, display, frame_metrics
+from .inference import model_bounds, rbuffer_from_output
+from .metrics import MaskedMean, rbuffer_metrics, reference_result
+from .projection import identity
+from .renderer import renderer_arguments
+from .train import resolve_device, to_device
+from .train_renderer import RendererFrames, truth_rbuffer
+
+TABLE_COLUMNS = (("l1", "L1", "lower"), ("lpips", "LPIPS", "lower"), ("ssim", "SSIM", "higher"),
+                 ("dists", "DISTS", "lower"), ("flip", "FLIP", "lower"), ("t_l1", "T.L1", "lower"),
+                 ("t_ssim", "T.SSIM", "higher"), ("t_amp", "T.Amp", "lower"), ("r_l1", "R.L1", "lower"))
+TIME_COLUMNS = (("ms_b", "B ms"), ("ms_lookup", "proj+lookup ms"), ("ms_r", "R ms"))
+METHOD_LABELS = {"glassnet": "GlassNet", "uv": "CrystalNet-UV", "screen": "Screen (NDC)", "ssnrb": "SSNRB",
+                 "oracle": "oracle R-buffer", "identity": "identity R-buffer"}
+FIGURE_ORDER = ("glassnet", "uv", "screen", "ssnrb")
+REPORT_FILES = ("report.json", "table.csv", "table.md", "figure.png")
+
+
+@dataclass
+class Row:
+    """One line of the table: a method with the networks (or reference) that produce it."""
+
+    method: str  # ssnrb, screen, uv, glassnet, oracle, identity
+    run: str  # run folder name, or the reference's description
+    renderer: torch.nn.Module | None = None
+    generator: torch.nn.Module | None = None
+    reference: str | None = None  # "oracle" / "identity" for the references
+    notes: list[str] = field(default_factory=list)
+    label: str = ""
+
+
+# -- loading runs ---------------------------------------------------------------------------------
+
+def _load_run(path, device, manifest: dict) -> Row:
+    config = read_checkpoint_config(path)
+    kind = checkpoint_kind(config)
+    name = Path(config["_path"]).parent.name
+    trained_on = (config.get("dataset") or {}).get("content_hash")
+    notes = []
+    if trained_on != manifest["scene"].get("content_hash"):
+        notes.append(f"trained on another dataset (content hash {trained_on})")
+    if (config.get("dataset") or {}).get("bounds") not in (None, manifest["bounds"]):
+        raise SsnrbError(f"{config['_path']}: trained with scene bounds {config['dataset']['bounds']}, the dataset's "
+                         f"are {manifest['bounds']}; inputs would be normalised differently")
+    if kind == "generator":
+        generator, _, _ = load_checkpoint(config["_path"], kind="generator", map_location=device)
+        notes.append("B run only: no renderer, so only R-buffer metrics")
+        return Row(config["method"], name, generator=generator.eval(), notes=notes)
+    renderer, _, _ = load_checkpoint(config["_path"], kind="renderer", map_location=device)
+    renderer.eval()
+    generator = None
+    b_info = renderer.config.generator
+    if renderer.config.method != "glassnet":
+        if not b_info:
+            raise SsnrbError(f"{config['_path']}: a {renderer.config.method} renderer without a generator in its config")
+        b_path = Path(b_info["checkpoint"])
+        if not b_path.is_file():
+            raise SsnrbError(f"{config['_path']}: its generator checkpoint {b_path} is gone; R can only be evaluated "
+                             f"with the B it was trained with")
+        generator, b_config, _ = load_checkpoint(b_path, kind="generator", map_location=device)
+        if b_config["files"]["weights"]["sha256"] != b_info["weights_sha256"]:
+            raise SsnrbError(f"{b_path}: not the weights R was trained with (hash differs)")
+        generator.eval()
+        notes.append(f"B: {Path(b_info['run']).name} step {b_info['step']}; R trained on "
+                     f"{renderer.config.rbuffer_source} R-buffers")
+    return Row(renderer.config.method, name, renderer=renderer, generator=generator, notes=notes)
+
+
+def _label_rows(rows: list[Row]) -> None:
+    counts: dict[str, int] = {}
+    for row in rows:
+        counts[row.method] = counts.get(row.method, 0) + 1
+    for row in rows:
+        base = METHOD_LABELS.get(row.method, row.method)
+        row.label = f"{base} [{row.run}]" if counts[row.method] > 1 or row.reference else base
+
+
+# -- one row on one batch -------------------------------------------------------------------------
+
+def _rbuffer_result(row: Row, batch: dict, bounds, textures) -> dict | None:
+    """dict(rbuffer_texture, valid, ...) of the row for one batch, or None (glassnet)."""
+    if row.reference == "oracle":
+        result = reference_result("oracle", batch)
+        result["rbuffer_texture"] = truth_rbuffer("ssnrb", batch, None)
+        return result
+    if row.reference == "identity":
+        return reference_result("identity", batch)
+    if row.generator is None:
+        return None
+    output = row.generator(batch["opaque"], batch["glass"]).float()
+    return rbuffer_from_output(row.method, output, batch, model_bounds(row.generator) or bounds, textures)
+
+
+def _time_ms(function, repeats: int, warmup: int = 2) -> float:
+    for _ in range(warmup):
+        function()
+    samples = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        function()
+        samples.append((time.perf_counter() - start) * 1000.0)
+    return float(statistics.median(samples))
+
+
+def _stage_times(row: Row, batch: dict, bounds, textures, repeats: int) -> dict:
+    """Median ms/frame of each stage at batch 1 (None where the row has no such stage)."""
+    times = {"ms_b": None, "ms_lookup": None, "ms_r": None}
+    with torch.inference_mode():
+        output = None
+        if row.generator is not None:
+            times["ms_b"] = _time_ms(lambda: row.generator(batch["opaque"], batch["glass"]), repeats)
+            output = row.generator(batch["opaque"], batch["glass"]).float()
+            bounds_b = model_bounds(row.generator) or bounds
+            times["ms_lookup"] = _time_ms(
+                lambda: rbuffer_from_output(row.method, output, batch, bounds_b, textures), repeats)
+        elif row.reference == "identity":
+            size = batch["glass_mask"].shape[-2:]
+            times["ms_lookup"] = _time_ms(lambda: identity(batch["screen"], *size), repeats)
+        if row.renderer is not None:
+            rbuffer = _rbuffer_result(row, batch, bounds, textures)
+            arguments = renderer_arguments(row.renderer.config, batch,
+                                           rbuffer["rbuffer_texture"] if rbuffer is not None else None)
+            times["ms_r"] = _time_ms(lambda: row.renderer(**arguments), repeats)
+    return times
+
+
+# -- the evaluation -------------------------------------------------------------------------------
+
+def _finite_or_none(value):
+    return value if value is not None and math.isfinite(value) else None
+
+
+def evaluate(runs: list, dataset_dir, out_dir, device: str = "cpu", timing_repeats: int = 10,
+             figure_frames: int = 2, batch_size: int = 4, progress: bool = True) -> dict:
+    """Evaluate RUNs on DATASET and write the report files into out_dir; returns the report dict."""
+    if not runs:
+        raise SsnrbError("name at least one run folder to evaluate")
+    device = resolve_device(device)
+    out_dir = Path(out_dir)
+    manifest = contract.read_manifest(dataset_dir)
+    split, split_note = "test", None
+    if not contract.frames_of_split(manifest, "test"):
+        if not contract.frames_of_split(manifest, "val"):
+            raise SsnrbError(f"{dataset_dir}: neither a 'test' nor a 'val' split has finished frames "
+                             f"(frame i is test when i % 10 == 9, val when 8); export more frames")
+        split, split_note = "val", "the test split is empty: evaluated on the val split instead"
+
+    rows = [_load_run(run, device, manifest) for run in runs]
+    need_images = any(row.renderer is not None for row in rows)
+    frames = (RendererFrames(dataset_dir, split, manifest=manifest,
+                             with_direct=any(r.renderer is not None and r.renderer.config.use_direct for r in rows))
+              if need_images else RefractionFrames(dataset_dir, split, manifest=manifest))
+    refraction = frames.frames if need_images else frames
+    textures = ([t.to(device) for t in refraction.object_textures()]
+                if any(row.method == "uv" for row in rows) else None)
+    bounds = refraction.bounds
+
+    # references through the first screen-space renderer (ssnrb preferred)
+    screen_space = [row for row in rows if row.renderer is not None and row.method in ("ssnrb", "screen")]
+    reference_renderer = min(screen_space, key=lambda r: r.method != "ssnrb") if screen_space else None
+    for name in ("oracle", "identity"):
+        if reference_renderer is not None:
+            rows.append(Row(name, f"R of {reference_renderer.run}", renderer=reference_renderer.renderer,
+                            reference=name))
+        else:
+            rows.append(Row(name, "R-buffer only", reference=name,
+                            notes=["no ssnrb/screen renderer among the runs: R-buffer metrics only"]))
+    _label_rows(rows)
+    perceptual = PerceptualMetrics(device)
+
+    per_frame: dict[str, dict[str, list[float]]] = {row.label: {} for row in rows}
+    rbuffer_accumulators: dict[str, dict[str, MaskedMean]] = {row.label: {} for row in rows}
+    problems: dict[str, list[str]] = {row.label: [] for row in rows}
+    glass_frames = 0
+    figure_data = {}
+    figure_positions = _figure_positions(refraction, figure_frames)
+    from tqdm import tqdm
+
+    with torch.inference_mode():
+        for start in tqdm(range(0, len(frames), batch_size), disable=not progress, desc=f"evaluate ({split})"):
+            positions = list(range(start, min(start + batch_size, len(frames))))
+            batch = to_device(frames.batch(positions), device)
+            glass_frames += int((batch["glass_mask"].flatten(1).amax(1) > 0.5).sum())
+            for row in rows:
+                rbuffer = _rbuffer_result(row, batch, bounds, textures)
+                if rbuffer is not None:
+                    rbuffer_metrics(row.reference or row.method, rbuffer, batch, rbuffer_accumulators[row.label],
+                                    textures)
+                if row.renderer is None:
+                    continue
+                arguments = renderer_arguments(row.renderer.config, batch,
+                                               rbuffer["rbuffer_texture"] if rbuffer is not None else None)
+                images = row.renderer(**arguments).double().cpu()
+                for i, position in enumerate(positions):
+                    if not torch.isfinite(images[i]).all():
+                        problems[row.label].append(f"frame {refraction.frame_indices[position]}: R output holds "
+                                                   f"NaN/inf; left out of the means")
+                        continue
+                    values = frame_metrics(batch["beauty"][i].double().cpu(), images[i], batch["glass_mask"][i].cpu(),
+                                           perceptual)
+                    for name, value in values.items():
+                        if value is not None:
+                            per_frame[row.label].setdefault(name, []).append(value)
+                    if position in figure_positions:
+                        figure_data.setdefault(position, {})[row.label] = {
+                            "image": display(images[i]).numpy(),
+                            "rbuffer": (rbuffer["rbuffer_texture"][i].double().cpu().numpy()
+                                        if rbuffer is not None else None)}
+            for i, position in enumerate(positions):
+                if need_images and position in figure_positions:
+                    figure_data.setdefault(position, {})["_truth"] = {
+                        "image": display(batch["beauty"][i].double().cpu()).numpy(),
+                        "rbuffer": truth_rbuffer("ssnrb", {k: v[i:i + 1] for k, v in batch.items()},
+                                                 None)[0].double().cpu().numpy(),
+                        "mask": batch["glass_mask"][i, 0].cpu().numpy()}
+
+        timing_batch = to_device(frames.batch([figure_positions[0] if figure_positions else 0]), device)
+        timings = {row.label: _stage_times(row, timing_batch, bounds, textures, timing_repeats) for row in rows}
+
+    results = []
+    for row in rows:
+        metrics, counts = {}, {}
+        for name in METRIC_NAMES:
+            values = per_frame[row.label].get(name, [])
+            metrics[name] = _finite_or_none(float(np.mean(values))) if values else None
+            counts[name] = len(values)
+        rbuffer_values = {name: _finite_or_none(acc.value()) for name, acc in rbuffer_accumulators[row.label].items()}
+        metrics["r_l1"] = rbuffer_values.get("r_l1")
+        why = {}
+        for name, _, _ in TABLE_COLUMNS:
+            if metrics.get(name) is not None:
+                continue
+            if name in ("lpips", "dists"):
+                why[name] = perceptual.status[name]
+            elif name == "r_l1":
+                why[name] = "no R-buffer (glassnet)" if row.method == "glassnet" else "no valid glass pixel"
+            elif row.renderer is None:
+                why[name] = "no renderer for this row"
+            elif name.startswith("t_"):
+                why[name] = "no frame shows glass"
+            else:
+                why[name] = "no finite frame"
+        results.append({"scene": manifest["scene"].get("name"), "method": row.method, "label": row.label,
+                        "run": row.run, "metrics": metrics, "frames_counted": counts,
+                        "rbuffer_metrics": rbuffer_values, "timing_ms": timings[row.label],
+                        "why_missing": why, "notes": row.notes + problems[row.label]})
+
+    report = {
+        "dataset": str(dataset_dir), "scene": manifest["scene"], "split": split, "split_note": split_note,
+        "frames": len(frames), "frames_with_glass": glass_frames,
+        "resolution": manifest["settings"]["resolution"], "device": str(device),
+        "torch_threads": torch.get_num_threads(),
+        "display_transform": "sRGB(x / (1 + x)) of linear radiance x >= 0 (ml/image_metrics.display)",
+        "perceptual": perceptual.status, "timing": {"batch": 1, "repeats": timing_repeats, "statistic": "median",
+                                                    "mode": "torch.inference_mode, warm"},
+        "rows": results,
+    }
+    out_dir.mkdir(parents=True, exist_ok=True)
+    contract.atomic_write_json(out_dir / "report.json", report)
+    contract.atomic_write_text(out_dir / "table.csv", _csv(report))
+    contract.atomic_write_text(out_dir / "table.md", markdown_table(report))
+    _figure(out_dir / "figure.png", figure_data, rows, refraction, figure_positions)
+    report["files"] = {name: str(out_dir / name) for name in REPORT_FILES}
+    return report
+
+
+def _figure_positions(frames: RefractionFrames, count: int) -> list[int]:
+    """The frames with the most glass in view (the figure's subjects)."""
+    areas = [float(np.asarray(frames.arrays["glass_mask"][i]).sum()) for i in range(len(frames))]
+    order = sorted(range(len(frames)), key=lambda i: -areas[i])
+    return sorted(order[:max(1, count)])
+
+
+# -- report files ----------------------------------------------------------------------------------
+
+def _format(value, digits: int = 5) -> str:
+    return "n/a" if value is None else f"{value:.{digits}f}"
+
+
+def markdown_table(report: dict) -> str:
+    rows = report["rows"]
+    header = ["Scene", "Method"] + [f"{title} {'↓' if better == 'lower' else '↑'}" for _, title, better in TABLE_COLUMNS]
+    header += [title for _, title in TIME_COLUMNS]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    methods = [r for r in rows if r["method"] in FIGURE_ORDER]
+    best = {}
+    for name, _, better in TABLE_COLUMNS:
+        values = [r["metrics"][name] for r in methods if r["metrics"].get(name) is not None]
+        if len(values) > 1:
+            best[name] = min(values) if better == "lower" else max(values)
+    for row in rows:
+        cells = [str(row["scene"]), row["label"]]
+        for name, _, _ in TABLE_COLUMNS:
+            value = row["metrics"].get(name)
+            text = _format(value)
+            if row["method"] in FIGURE_ORDER and value is not None and best.get(name) == value:
+                text = f"**{text}**"
+            cells.append(text)
+        cells += [_format(row["timing_ms"][name], 2) for name, _ in TIME_COLUMNS]
+        lines.append("| " + " | ".join(cells) + " |")
+    notes = [f"Split: {report['split']} ({report['frames']} frames, {report['frames_with_glass']} with glass in view, "
+             f"{report['resolution']}² px)" + (f"; {report['split_note']}" if report["split_note"] else "") + ".",
+             f"Images compared as display images, {report['display_transform']}; T.* on the refractive area "
+             f"(glass coverage > 0.5); R.L1 on valid glass pixels. Best learned method per column in bold.",
+             f"Stage times: ms/frame at batch 1 on {report['device']} ({report['torch_threads']} threads), "
+             f"median of {report['timing']['repeats']} warm runs under torch.inference_mode."]
+    missing = {}
+    for row in rows:
+        for name, why in row["why_missing"].items():
+            missing.setdefault((name, why), []).append(row["label"])
+    for (name, why), labels in missing.items():
+        title = dict((n, t) for n, t, _ in TABLE_COLUMNS)[name]
+        notes.append(f"{title} n/a for {', '.join(labels)}: {why}.")
+    for row in rows:
+        for note in row["notes"]:
+            notes.append(f"{row['label']}: {note}.")
+    return "\n".join(lines) + "\n\n" + "\n".join(f"- {note}" for note in notes) + "\n"
+
+
+def _csv(report: dict) -> str:
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(["scene", "method", "label", "run", "metric", "value"])
+    for row in report["rows"]:
+        for name, _, _ in TABLE_COLUMNS:
+            value = row["metrics"].get(name)
+            writer.writerow([row["scene"], row["method"], row["label"], row["run"], name,
+                             "" if value is None else repr(value)])
+        for name, _ in TIME_COLUMNS:
+            value = row["timing_ms"][name]
+            writer.writerow([row["scene"], row["method"], row["label"], row["run"], name,
+                             "" if value is None else repr(value)])
+    return buffer.getvalue()
+
+
+def _crop_box(mask: np.ndarray, margin: int = 3) -> tuple[int, int, int, int]:
+    rows, cols = np.nonzero(mask > 0.5)
+    height, width = mask.shape
+    if len(rows) == 0:
+        return 0, height, 0, width
+    top, bottom = max(0, rows.min() - margin), min(height, rows.max() + 1 + margin)
+    left, right = max(0, cols.min() - margin), min(width, cols.max() + 1 + margin)
+    side = max(bottom - top, right - left)  # square crops
+    top, left = max(0, min(top, height - side)), max(0, min(left, width - side))
+    return top, min(height, top + side), left, min(width, left + side)
+
+
+def _figure(path: Path, data: dict, rows: list[Row], frames, positions: list[int]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Rectangle
+
+    shown = [row for method in FIGURE_ORDER for row in rows if row.method == method and not row.reference
+             and row.renderer is not None]
+    columns = ["_truth"] + [row.label for row in shown]
+    titles = ["ground truth"] + [row.label for row in shown]
+    positions = [p for p in positions if p in data] or positions[:1]
+    line_titles = ("image", "glass crop", "R-buffer (crop)", "|error| (crop)")
+    fig, axes = plt.subplots(len(line_titles) * len(positions), len(columns),
+                             figsize=(2.2 * len(columns), 2.2 * len(line_titles) * len(positions)), squeeze=False)
+    error_max = 0.25
+    for block, position in enumerate(positions):
+        entries = data.get(position, {})
+        truth = entries.get("_truth")
+        top, bottom, left, right = _crop_box(truth["mask"]) if truth else (0, 1, 0, 1)
+        for column, key in enumerate(columns):
+            entry = entries.get(key)
+            for line in range(len(line_titles)):
+                axis = axes[block * len(line_titles) + line, column]
+                axis.set_xticks([])
+                axis.set_yticks([])
+                if block == 0 and line == 0:
+                    axis.set_title(titles[column], fontsize=8)
+                if column == 0:
+                    axis.set_ylabel(f"frame {frames.frame_indices[position]}\n{line_titles[line]}", fontsize=7)
+                if entry is None or truth is None:
+                    axis.axis("off") if column else None
+                    continue
+                image = np.clip(entry["image"].transpose(1, 2, 0), 0, 1)
+                if line == 0:
+                    axis.imshow(image, interpolation="nearest")
+                    axis.add_patch(Rectangle((left - 0.5, top - 0.5), right - left, bottom - top, fill=False,
+                                             edgecolor="yellow", linewidth=0.8))
+                elif line == 1:
+                    axis.imshow(image[top:bottom, left:right], interpolation="nearest")
+                elif line == 2:
+                    if entry["rbuffer"] is None:
+                        axis.text(0.5, 0.5, "no R-buffer", ha="center", va="center", fontsize=7,
+                                  transform=axis.transAxes)
+                    else:
+                        rbuffer = np.clip(display(entry["rbuffer"]).transpose(1, 2, 0), 0, 1)
+                        axis.imshow(rbuffer[top:bottom, left:right], interpolation="nearest")
+                else:
+                    if key == "_truth":
+                        axis.imshow(truth["mask"][top:bottom, left:right], cmap="gray", vmin=0, vmax=1,
+                                    interpolation="nearest")
+                        axis.set_xlabel("glass mask", fontsize=7)
+                        continue
+                    truth_image = truth["image"].transpose(1, 2, 0)
+                    error = np.abs(entry["image"].transpose(1, 2, 0) - truth_image).mean(axis=-1)
+                    axis.imshow(error[top:bottom, left:right], cmap="magma", vmin=0, vmax=error_max,
+                                interpolation="nearest")
+                    axis.set_xlabel(f"mean {error[top:bottom, left:right].mean():.3f} (scale 0-{error_max})",
+                                    fontsize=6)
+    fig.tight_layout()
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    tmp.replace(path)
+
+
+def run_evaluate_command(args) -> int:
+    """The CLI's ``evaluate`` verb."""
+    report = evaluate(args.runs, args.data, args.out)
+    print((Path(args.out) / "table.md").read_text(encoding="utf-8"))
+    for name, path in report["files"].items():
+        print(f"{name}: {path}")
+    return 0
