@@ -1,7 +1,7 @@
-"""`ssnrb demo`: the built-in scene, exported and trained end to end, with a summary.
+"""`ssnrb demo`: the built-in bunny scene, exported, trained and evaluated end to end.
 
-Training runs in a child process (as the Bake button does), so torch and Blender never
-share one interpreter.
+Training and evaluation run as child processes (as the Bake button does), so torch and
+Blender never share one interpreter, and every step resumes when the demo is re-run.
 """
 
 from __future__ import annotations
@@ -9,59 +9,100 @@ from __future__ import annotations
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 from ..errors import SsnrbError
 
 
-def _train(dataset: Path, run: Path, method: str, steps: int) -> int:
-    command = [sys.executable, "-m", "ssnrb", "train", str(dataset), "--method", method, "--size", "xs",
-               "--steps", str(steps), "--out", str(run)]
-    if (run / "config.json").exists() or any(run.glob("*.safetensors")):
-        command.append("--resume")
-    print("$ " + " ".join(command[1:]), flush=True)
-    return subprocess.run(command).returncode
+@dataclass
+class DemoPlan:
+    frames: int
+    resolution: int
+    spp: int
+    size: str
+    b_steps: int
+    r_steps: int
+
+
+FULL = DemoPlan(frames=128, resolution=64, spp=16, size="s", b_steps=1500, r_steps=1000)
+TINY = DemoPlan(frames=20, resolution=32, spp=4, size="xs", b_steps=60, r_steps=40)
+GENERATOR_METHODS = ("ssnrb", "screen", "uv")
+
+
+def _child(args: list[str], log: Path) -> None:
+    command = [sys.executable, "-m", "ssnrb", *args]
+    print("$ python -m ssnrb " + " ".join(args), flush=True)
+    with open(log, "ab") as handle:
+        handle.write(("$ " + " ".join(command) + "\n").encode())
+        handle.flush()
+        process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        assert process.stdout is not None
+        for line in process.stdout:  # shows tqdm's progress and keeps a log
+            sys.stdout.buffer.write(line)
+            sys.stdout.flush()
+            handle.write(line)
+        code = process.wait()
+    if code != 0:
+        raise SsnrbError(f"`python -m ssnrb {' '.join(args)}` failed (exit {code}); see {log}")
+
+
+def _resume_flag(run: Path) -> list[str]:
+    return ["--resume"] if any(run.glob("step_*.json")) else []
 
 
 def run_demo(out: str, tiny: bool = False) -> int:
-    from .export import ExportSettings, export_scene
-    from .export_cli import open_scene
-    from .scenes.test_scene import write_test_scene
     from tqdm import tqdm
 
+    from .export import ExportSettings, export_scene
+    from .export_cli import open_scene
+    from .scenes.builtin import write_template
+
+    plan = TINY if tiny else FULL
     start = time.perf_counter()
-    out_path = Path(out).resolve()
-    out_path.mkdir(parents=True, exist_ok=True)
-    blend = out_path / "scene.blend"
+    root = Path(out).resolve()
+    root.mkdir(parents=True, exist_ok=True)
+    log = root / "demo.log"
+    blend = root / "bunny.blend"
     if not blend.exists():
-        write_test_scene(str(blend), orbit=True)
+        print(f"building the built-in 'bunny' scene -> {blend}", flush=True)
+        write_template("bunny", str(blend))
     scene, scene_file = open_scene(str(blend), inside_blender=False)
-    settings = ExportSettings(out=str(out_path / "dataset"), preset="draft",
-                              frames=20 if tiny else None, resolution=32 if tiny else None,
-                              spp=4 if tiny else None)
+    dataset = root / "dataset"
+    settings = ExportSettings(out=str(dataset), preset="draft", frames=plan.frames, resolution=plan.resolution,
+                              spp=plan.spp)
     bar = tqdm(unit="frame", desc="export", dynamic_ncols=True)
 
     def progress(done, total, timings):
         bar.total = total
         bar.update(1)
 
-    summary = export_scene(scene, settings, progress=progress, scene_file=scene_file)
+    exported = export_scene(scene, settings, progress=progress, scene_file=scene_file)
     bar.close()
-    print(summary.one_line())
+    print(exported.one_line(), flush=True)
 
-    steps = 60 if tiny else 600
-    results = {}
-    for method in ("ssnrb", "screen", "uv"):
-        code = _train(out_path / "dataset", out_path / "runs" / method, method, steps)
-        results[method] = "trained" if code == 0 else f"failed (exit {code})"
+    runs = root / "runs"
+    budget = ["--size", plan.size, "--device", "auto"]
+    for method in GENERATOR_METHODS:
+        run = runs / f"B_{method}"
+        _child(["train", str(dataset), "--method", method, "--steps", str(plan.b_steps), "--out", str(run), *budget,
+                *_resume_flag(run)], log)
+    renderers = [("glassnet", None)] + [(m, runs / f"B_{m}") for m in GENERATOR_METHODS]
+    for name, generator in renderers:
+        run = runs / f"R_{name}"
+        source = ["--generator", str(generator)] if generator else []
+        _child(["train-renderer", str(dataset), *source, "--steps", str(plan.r_steps), "--out", str(run), *budget,
+                *_resume_flag(run)], log)
+    report = root / "report"
+    _child(["evaluate", *[str(runs / f"R_{name}") for name, _ in renderers], "--data", str(dataset),
+            "--out", str(report)], log)
+
     minutes = (time.perf_counter() - start) / 60
     print("\nSSNRB demo summary")
     print(f"  scene    {blend}")
-    print(f"  dataset  {out_path / 'dataset'}  ({summary.one_line()})")
-    for method, status in results.items():
-        print(f"  B/{method:<6} {status}: {out_path / 'runs' / method}")
-    print("  not yet built: the neural renderer R, the Table-1 evaluation report and the speed-accuracy chart")
+    print(f"  dataset  {dataset} ({exported.one_line()})")
+    print(f"  runs     {runs} (B: {', '.join(GENERATOR_METHODS)}; R: {', '.join(n for n, _ in renderers)})")
+    print(f"  report   {report} (table.md, table.csv, table.json, figure.png)")
+    print(f"  log      {log}")
     print(f"  took {minutes:.1f} min")
-    if any(status != "trained" for status in results.values()):
-        raise SsnrbError("training failed for " + ", ".join(m for m, s in results.items() if s != "trained"))
     return 0
