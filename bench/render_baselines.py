@@ -1,0 +1,115 @@
+"""Rendering baselines for the speed-accuracy chart: Cycles at 1..256 spp and EEVEE's
+screen-space refraction, timed per frame and scored against a high-spp Cycles reference.
+
+    python -m ssnrb.bench.render_baselines SCENE.blend DATASET [--frames 4] [--out bench/results]
+
+Frames are the dataset's test frames (same camera and scene states the networks are
+scored on). Output: render_baselines.json with, per method, median ms/frame and the
+image metrics of ml/image_metrics.py (display-referred, as in the evaluation table).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+SPP_LADDER = (1, 4, 16, 64, 256)
+REFERENCE_SPP = 1024
+
+
+def _images(renderer, scene, spp: int, engine: str) -> tuple[np.ndarray, float]:
+    renderer._apply(renderer.beauty_settings)
+    scene.cycles.samples = spp
+    scene.render.engine = engine
+    start = time.perf_counter()
+    raw = renderer._render(["beauty"], renderer.job.resolution, f"{engine}{spp}")
+    seconds = time.perf_counter() - start
+    return np.stack([raw[f"beauty.Combined.{c}"] for c in "RGB"], axis=-1), seconds
+
+
+def run(blend: str, dataset: str, frames: int = 4, out: str = "bench/results") -> dict:
+    import bpy
+    import torch
+
+    from ..ml import contract
+    from ..ml.exr import read_exr
+    from ..ml.image_metrics import frame_metrics
+    from ..ssnrb_addon import apply_state, instrument, roles as roles_module
+    from ..ssnrb_addon.export_cli import open_scene
+    from ..ssnrb_addon.render import FrameRenderer, RenderJob
+    from ..ssnrb_addon.sampling import sample_state
+    from ..ssnrb_addon.scratch import Scratch
+
+    manifest = contract.read_manifest(dataset)
+    indices = (contract.frames_of_split(manifest, "test") or contract.done_frames(manifest))[:frames]
+    scene, _ = open_scene(blend, inside_blender=False)
+    roles = roles_module.gather_roles(scene)
+    resolution = manifest["settings"]["resolution"]
+    results: dict = {"resolution": resolution, "frames": indices, "reference_spp": REFERENCE_SPP,
+                     "note": "EEVEE runs on whatever OpenGL this machine has; on a CPU-only machine that is "
+                             "Mesa llvmpipe (software), far slower than on any GPU",
+                     "machine": platform.processor() or platform.machine(), "methods": {}}
+    rows: dict[str, list] = {}
+    with Scratch() as scratch:
+        apply_state.remember_transforms(scratch, scene, roles)
+        instrument.instrument_objects(scratch, scene, roles, [0.0, 0.0, 0.0])
+        instrument.instrument_world(scratch, scene)
+        renderer = FrameRenderer(scratch, scene, roles, RenderJob(resolution, 1, 1, True, False), [0.0, 0.0, 0.0])
+        scratch.set(scene.eevee, "taa_render_samples", 16)
+        scratch.set(scene.eevee, "use_raytracing", True)
+        scratch.set(scene.eevee, "ray_tracing_method", "SCREEN")
+        for material in bpy.data.materials:
+            if material.name.startswith("ssnrb_glass_"):
+                scratch.set(material, "use_raytrace_refraction", True)
+                scratch.set(material, "thickness_mode", "SPHERE")
+        for index in indices:
+            apply_state.apply_state(scene, roles, sample_state(roles.variation, manifest["settings"]["base_seed"], index))
+            gbuffer = read_exr(
+                contract.frame_dir(dataset, index) / contract.GBUFFER_FILE)
+            glass = np.maximum.reduce([gbuffer[f"glass{g['slot']}.coverage"] for g in manifest["glass"]]) > 0.5
+            mask = torch.from_numpy(glass[None].astype(np.float32))
+            reference, _ = _images(renderer, scene, REFERENCE_SPP, "CYCLES")
+            as_tensor = lambda image: torch.from_numpy(image.transpose(2, 0, 1).copy())  # noqa: E731
+            candidates = [(f"cycles_{spp}spp", spp, "CYCLES") for spp in SPP_LADDER]
+            candidates.append(("eevee_ssr", 1, "BLENDER_EEVEE"))
+            for name, spp, engine in candidates:
+                _images(renderer, scene, spp, engine)  # warm: BVH, shaders
+                image, seconds = _images(renderer, scene, spp, engine)
+                metrics = frame_metrics(as_tensor(reference), as_tensor(image), mask)
+                rows.setdefault(name, []).append({"ms": seconds * 1e3, **metrics})
+    for name, values in rows.items():
+        summary = {"ms_per_frame": float(np.median([v["ms"] for v in values]))}
+        for key in values[0]:
+            if key != "ms" and values[0][key] is not None:
+                summary[key] = float(np.mean([v[key] for v in values]))
+        results["methods"][name] = summary
+        print(f"{name:>16}: {summary['ms_per_frame']:8.1f} ms/frame, T.L1 {summary.get('t_l1', float('nan')):.4f}, "
+              f"FLIP {summary.get('flip', float('nan')):.4f}")
+    path = Path(out)
+    path.mkdir(parents=True, exist_ok=True)
+    (path / "render_baselines.json").write_text(json.dumps(results, indent=1) + "\n")
+    print(f"wrote {path / 'render_baselines.json'}")
+    return results
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("scene")
+    parser.add_argument("dataset")
+    parser.add_argument("--frames", type=int, default=4)
+    parser.add_argument("--out", default="bench/results")
+    args = parser.parse_args(argv)
+    from ..ssnrb_addon.registration import ensure_registered
+
+    ensure_registered()
+    run(args.scene, args.dataset, args.frames, args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
