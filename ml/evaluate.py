@@ -11,7 +11,9 @@ Rows (scene x method): every run, plus two references fed through the first
 screen-space renderer given (ssnrb, else screen): ``oracle`` (R-buffer from the
 ray-traced target, the best any B can do) and ``identity`` (the texture at the glass
 pixel itself: refraction ignored). Metrics: ml/image_metrics (L1, SSIM, LPIPS, DISTS,
-FLIP, T.L1, T.SSIM, T.Amp on display images) and ml/metrics (R.L1), each a mean over the
+FLIP, T.L1, T.SSIM, T.Amp on display images) and ml/metrics (R.L1, and R.albedo: L1 of the
+R-buffer against the ray-traced refracted albedo, the one reference shared by every
+method, where R.L1's reference is the method's own lookup), each a mean over the
 frames (T.* over frames with glass in view). Stage times: ms/frame of B, projection +
 lookup, and R at batch 1 under torch.inference_mode, median of repeats after warm-up.
 
@@ -48,7 +50,8 @@ from .train_renderer import RendererFrames, truth_rbuffer
 
 TABLE_COLUMNS = (("l1", "L1", "lower"), ("lpips", "LPIPS", "lower"), ("ssim", "SSIM", "higher"),
                  ("dists", "DISTS", "lower"), ("flip", "FLIP", "lower"), ("t_l1", "T.L1", "lower"),
-                 ("t_ssim", "T.SSIM", "higher"), ("t_amp", "T.Amp", "lower"), ("r_l1", "R.L1", "lower"))
+                 ("t_ssim", "T.SSIM", "higher"), ("t_amp", "T.Amp", "lower"), ("r_l1", "R.L1", "lower"),
+                 ("r_albedo_l1", "R.albedo", "lower"))
 TIME_COLUMNS = (("ms_b", "B ms"), ("ms_lookup", "proj+lookup ms"), ("ms_r", "R ms"))
 METHOD_LABELS = {"glassnet": "GlassNet", "uv": "CrystalNet-UV", "screen": "Screen (NDC)", "ssnrb": "SSNRB",
                  "oracle": "oracle R-buffer", "identity": "identity R-buffer"}
@@ -94,9 +97,12 @@ def _load_run(path, device, manifest: dict) -> Row:
         if not b_info:
             raise SsnrbError(f"{config['_path']}: a {renderer.config.method} renderer without a generator in its config")
         b_path = Path(b_info["checkpoint"])
-        if not b_path.is_file():
-            raise SsnrbError(f"{config['_path']}: its generator checkpoint {b_path} is gone; R can only be evaluated "
-                             f"with the B it was trained with")
+        if not b_path.is_file():  # run folders moved together: B beside R, under its own folder name
+            moved = Path(config["_path"]).parent.parent / Path(b_info["run"]).name / b_path.name
+            if not moved.is_file():
+                raise SsnrbError(f"{config['_path']}: its generator checkpoint {b_path} is gone (nor is it at "
+                                 f"{moved}); R can only be evaluated with the B it was trained with")
+            b_path = moved
         generator, b_config, _ = load_checkpoint(b_path, kind="generator", map_location=device)
         if b_config["files"]["weights"]["sha256"] != b_info["weights_sha256"]:
             raise SsnrbError(f"{b_path}: not the weights R was trained with (hash differs)")
@@ -266,13 +272,14 @@ def evaluate(runs: list, dataset_dir, out_dir, device: str = "cpu", timing_repea
             counts[name] = len(values)
         rbuffer_values = {name: _finite_or_none(acc.value()) for name, acc in rbuffer_accumulators[row.label].items()}
         metrics["r_l1"] = rbuffer_values.get("r_l1")
+        metrics["r_albedo_l1"] = rbuffer_values.get("albedo_l1")
         why = {}
         for name, _, _ in TABLE_COLUMNS:
             if metrics.get(name) is not None:
                 continue
             if name in ("lpips", "dists"):
                 why[name] = perceptual.status[name]
-            elif name == "r_l1":
+            elif name.startswith("r_"):
                 why[name] = "no R-buffer (glassnet)" if row.method == "glassnet" else "no valid glass pixel"
             elif row.renderer is None:
                 why[name] = "no renderer for this row"
@@ -341,7 +348,9 @@ def markdown_table(report: dict) -> str:
     notes = [f"Split: {report['split']} ({report['frames']} frames, {report['frames_with_glass']} with glass in view, "
              f"{report['resolution']}² px)" + (f"; {report['split_note']}" if report["split_note"] else "") + ".",
              f"Images compared as display images, {report['display_transform']}; T.* on the refractive area "
-             f"(glass coverage > 0.5); R.L1 on valid glass pixels. Best learned method per column in bold.",
+             f"(glass coverage > 0.5); R.L1 on valid glass pixels against the method's own lookup of the "
+             f"ray-traced target (screen texture for ssnrb/screen, object texture for uv), R.albedo against the "
+             f"traced refracted albedo (one reference for all). Best learned method per column in bold.",
              f"Stage times: ms/frame at batch 1 on {report['device']} ({report['torch_threads']} threads), "
              f"median of {report['timing']['repeats']} warm runs under torch.inference_mode."]
     missing = {}

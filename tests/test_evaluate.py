@@ -1,0 +1,140 @@
+"""End to end on a tiny synthetic dataset: B (ssnrb, screen, uv) and R (each + glassnet), then the report.
+
+Measured (2 contended CPU cores, 1 torch thread): the seven 200-step trainings at 16x16
+take ~10-15 s, the evaluation ~3 s.
+"""
+
+import csv
+import json
+import math
+
+import pytest
+import torch
+
+from synthetic_dataset import write_synthetic_dataset
+from ssnrb.cli import main
+from ssnrb.errors import SsnrbError
+from ssnrb.ml.evaluate import evaluate
+from ssnrb.ml.train import train
+from ssnrb.ml.train_renderer import train_renderer
+
+SETTINGS = dict(size="xs", device="cpu", batch_size=4, lr=3e-3, progress=False, val_every=200, checkpoint_every=200)
+METHODS = ("ssnrb", "screen", "uv")
+IMAGE_METRICS = ("l1", "ssim", "flip", "t_l1", "t_ssim", "t_amp")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("evaluate")
+    dataset = root / "dataset"
+    write_synthetic_dataset(dataset, frames=20, resolution=16, texture_scale=2)
+    renderers = []
+    for method in METHODS:
+        train(dataset, method=method, steps=200, out_dir=root / f"b_{method}", **SETTINGS)
+        train_renderer(dataset, generator=root / f"b_{method}", rbuffer_source="predicted", steps=200,
+                       out_dir=root / f"r_{method}", **SETTINGS)
+        renderers.append(root / f"r_{method}")
+    train_renderer(dataset, steps=200, out_dir=root / "r_glassnet", **SETTINGS)
+    renderers.append(root / "r_glassnet")
+    return root, dataset, renderers
+
+
+@pytest.fixture(scope="module")
+def report(runs):
+    root, dataset, renderers = runs
+    return evaluate([str(r) for r in renderers] + [str(root / "b_ssnrb")], dataset, root / "report",
+                    timing_repeats=3, progress=False)
+
+
+def test_every_method_gets_finite_numbers_and_the_references_are_there(report):
+    rows = {row["label"]: row for row in report["rows"]}
+    methods = [row["method"] for row in report["rows"]]
+    assert sorted(methods) == sorted(["ssnrb", "screen", "uv", "glassnet", "ssnrb", "oracle", "identity"])
+    assert report["split"] == "test" and report["frames"] == 2
+    for row in report["rows"]:
+        if row["method"] in ("ssnrb", "screen", "uv", "glassnet", "oracle", "identity") and row["notes"][:1] != [
+                "B run only: no renderer, so only R-buffer metrics"]:
+            for name in IMAGE_METRICS:
+                value = row["metrics"][name]
+                assert value is not None and math.isfinite(value), (row["label"], name)
+            assert row["timing_ms"]["ms_r"] > 0
+        if row["method"] != "glassnet":
+            assert math.isfinite(row["metrics"]["r_l1"]), row["label"]
+        else:
+            assert row["metrics"]["r_l1"] is None and "glassnet" in row["why_missing"]["r_l1"]
+        for name in ("lpips", "dists"):
+            if row["metrics"][name] is None:
+                assert row["why_missing"][name].startswith("n/a") and "looked for" in row["why_missing"][name]
+    oracle = next(r for r in report["rows"] if r["method"] == "oracle")
+    identity = next(r for r in report["rows"] if r["method"] == "identity")
+    assert oracle["metrics"]["r_l1"] == pytest.approx(0.0, abs=1e-6)
+    assert identity["metrics"]["r_l1"] > 0.01
+    b_only = next(r for r in report["rows"] if r["run"] == "b_ssnrb")
+    assert b_only["metrics"]["l1"] is None and b_only["timing_ms"]["ms_b"] > 0 and b_only["timing_ms"]["ms_r"] is None
+    ssnrb = next(r for r in report["rows"] if r["run"] == "r_ssnrb")
+    assert ssnrb["metrics"]["r_l1"] == pytest.approx(b_only["metrics"]["r_l1"])  # R is fed B's own prediction
+    assert all(ssnrb["timing_ms"][k] > 0 for k in ("ms_b", "ms_lookup", "ms_r"))
+    assert len(rows) == len(report["rows"])
+
+
+def test_the_report_files_agree(report, runs):
+    root = runs[0] / "report"
+    on_disk = json.loads((root / "report.json").read_text())
+    assert on_disk["rows"] == json.loads(json.dumps(report["rows"]))
+    with open(root / "table.csv", newline="") as handle:
+        lines = list(csv.DictReader(handle))
+    ssnrb_l1 = next(l for l in lines if l["run"] == "r_ssnrb" and l["metric"] == "l1")
+    assert float(ssnrb_l1["value"]) == pytest.approx(next(r for r in report["rows"] if r["run"] == "r_ssnrb")
+                                                     ["metrics"]["l1"])
+    table = (root / "table.md").read_text()
+    for label in ("GlassNet", "CrystalNet-UV", "Screen (NDC)", "oracle R-buffer", "identity R-buffer", "T.Amp"):
+        assert label in table
+    assert "LPIPS n/a" in table or "lpips" not in json.dumps(report["perceptual"])
+    figure = (root / "figure.png").read_bytes()
+    assert figure[:8] == b"\x89PNG\r\n\x1a\n" and len(figure) > 10_000
+
+
+def test_the_cli_verb_and_bad_runs(runs, tmp_path, capsys):
+    root, dataset, renderers = runs
+    assert main(["evaluate", str(renderers[-1]), "--data", str(dataset), "--out", str(tmp_path / "rep")]) == 0
+    out = capsys.readouterr().out
+    assert "| GlassNet |" in out and (tmp_path / "rep" / "figure.png").is_file()
+    with pytest.raises(SsnrbError, match="no checkpoint"):
+        evaluate([str(tmp_path)], dataset, tmp_path / "x", progress=False)
+
+
+def test_an_empty_test_split_falls_back_to_val_and_says_so(runs, tmp_path):
+    _, _, renderers = runs
+    small = tmp_path / "nine_frames"  # frames 0-8: frame 8 is val, none is test
+    write_synthetic_dataset(small, frames=9, resolution=16, texture_scale=2, base_seed=3)
+    report = evaluate([str(renderers[-1])], small, tmp_path / "rep", timing_repeats=1, progress=False)
+    assert report["split"] == "val" and "test split is empty" in report["split_note"]
+    assert "test split is empty" in (tmp_path / "rep" / "table.md").read_text()
+    assert any("another dataset" in note for note in report["rows"][0]["notes"])
+
+
+def test_run_folders_moved_together_still_find_their_b(runs, tmp_path):
+    import shutil
+
+    root, dataset, _ = runs
+    moved = tmp_path / "moved"
+    for name in ("b_ssnrb", "r_ssnrb"):
+        shutil.copytree(root / name, moved / name)
+    hidden = root / "b_ssnrb.hidden"
+    (root / "b_ssnrb").rename(hidden)
+    try:
+        report = evaluate([str(moved / "r_ssnrb")], dataset, tmp_path / "rep", timing_repeats=1, progress=False)
+        shutil.rmtree(moved / "b_ssnrb")
+        with pytest.raises(SsnrbError, match="is gone"):
+            evaluate([str(moved / "r_ssnrb")], dataset, tmp_path / "rep2", progress=False)
+    finally:
+        hidden.rename(root / "b_ssnrb")
+    assert math.isfinite(report["rows"][0]["metrics"]["r_l1"])

@@ -1,0 +1,155 @@
+"""The neural renderer R: shapes, order invariance, checkpoints of kind 'renderer', and a short training.
+
+Measured (2 contended CPU cores, 1 torch thread): a 150-step xs run at 16x16 takes ~2-4 s.
+"""
+
+import json
+
+import pytest
+import torch
+
+from synthetic_dataset import write_synthetic_dataset
+from ssnrb.cli import main
+from ssnrb.errors import SsnrbError
+from ssnrb.ml import contract
+from ssnrb.ml.checkpoint import list_checkpoints, load_checkpoint, load_generator, load_renderer, save_checkpoint
+from ssnrb.ml.image_metrics import display
+from ssnrb.ml.metrics import reference_rbuffer
+from ssnrb.ml.renderer import NeuralRenderer, RendererConfig, renderer_loss
+from ssnrb.ml.train import read_log, train
+from ssnrb.ml.train_renderer import RendererFrames, rbuffer_textures, train_renderer
+
+SETTINGS = dict(size="xs", device="cpu", batch_size=4, lr=3e-3, log_every=1, progress=False)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    # two torch threads on two shared cores run many times slower than one
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def small_dataset(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("renderer") / "dataset"
+    write_synthetic_dataset(folder, frames=20, resolution=16, texture_scale=2)
+    return folder
+
+
+@pytest.fixture(scope="module")
+def generator_run(small_dataset, tmp_path_factory):
+    run = tmp_path_factory.mktemp("runs") / "b_ssnrb"
+    train(small_dataset, method="ssnrb", steps=60, out_dir=run, val_every=60, checkpoint_every=60, **SETTINGS)
+    return run
+
+
+def _inputs(batch=2, layers=2, size=16):
+    torch.manual_seed(1)
+    glass = torch.rand(batch, layers, 17, size, size)
+    glass[:, :, 14] = (glass[:, :, 14] > 0.5).float()  # coverage channel
+    return torch.randn(batch, 14, size, size), glass, (glass[:, :, 14].amax(1, keepdim=True) > 0.5).float()
+
+
+@pytest.mark.parametrize("method", ["ssnrb", "screen", "uv", "glassnet"])
+def test_output_is_finite_linear_hdr_and_glass_order_does_not_matter(method):
+    model = NeuralRenderer(RendererConfig.for_size(method, "xs")).eval()
+    opaque, glass, mask = _inputs()
+    rbuffer = torch.rand(2, 3, 16, 16) if method != "glassnet" else None
+    with torch.no_grad():
+        image = model(opaque, glass, mask, rbuffer)
+        swapped = model(opaque, glass.flip(1), mask, rbuffer)
+        shown = model.display_image(opaque, glass, mask, rbuffer)
+    assert image.shape == (2, 3, 16, 16) and bool(torch.isfinite(image).all()) and float(image.min()) >= 0
+    assert torch.allclose(image, swapped, atol=1e-5)
+    assert torch.allclose(display(image), shown, atol=1e-4)
+    assert model.config.rbuffer_channels == (0 if method == "glassnet" else 3)
+
+
+def test_rbuffer_and_direct_inputs_are_required_where_configured():
+    opaque, glass, mask = _inputs()
+    with pytest.raises(SsnrbError, match="needs the R-buffer"):
+        NeuralRenderer(RendererConfig.for_size("ssnrb", "xs"))(opaque, glass, mask)
+    lit = NeuralRenderer(RendererConfig.for_size("glassnet", "xs", use_direct=True))
+    with pytest.raises(SsnrbError, match="direct lighting"):
+        lit(opaque, glass, mask)
+    assert lit(opaque, glass, mask, direct=torch.rand(2, 3, 16, 16)).shape == (2, 3, 16, 16)
+    assert RendererConfig.for_size("ssnrb", "s").use_direct is False  # EEVEE's direct light is not Cycles'
+    with pytest.raises(SsnrbError, match="unknown renderer method"):
+        RendererConfig.for_size("eevee", "xs")
+
+
+def test_loss_is_zero_for_the_target_and_grows_with_error():
+    beauty = torch.rand(2, 3, 16, 16) * 3
+    perfect, parts = renderer_loss(display(beauty), beauty)
+    assert float(perfect) == pytest.approx(0.0, abs=1e-5) and parts["dssim"] == pytest.approx(0.0, abs=1e-5)
+    worse, _ = renderer_loss((display(beauty) + 0.1 * torch.randn_like(beauty)).clamp(0, 1), beauty)
+    assert float(worse) > 0.05
+
+
+def test_renderer_checkpoints_have_their_own_kind(tmp_path):
+    model = NeuralRenderer(RendererConfig.for_size("uv", "xs", generator={"run": "b", "checkpoint": "b.json"}))
+    run_config = {"dataset": {"schema_version": contract.SCHEMA_VERSION, "content_hash": "h"}}
+    path = save_checkpoint(tmp_path / "r", model, None, 3, run_config)
+    assert json.loads(path.read_text())["kind"] == "renderer"
+    loaded = load_renderer(tmp_path / "r")
+    assert loaded.config == model.config
+    for name, tensor in model.state_dict().items():
+        assert torch.equal(loaded.state_dict()[name], tensor)
+    with pytest.raises(SsnrbError, match="a renderer checkpoint, not a generator"):
+        load_generator(tmp_path / "r")
+    assert load_checkpoint(path, kind=None)[1]["kind"] == "renderer"
+
+
+def test_truth_rbuffer_is_the_oracle_lookup_and_predicted_comes_from_b(small_dataset, generator_run):
+    frames = RendererFrames(small_dataset, "val")
+    truth = rbuffer_textures("ssnrb", "truth", frames)
+    batch = frames.batch(list(range(len(frames))))
+    valid = (batch["glass_mask"] > 0.5) & (batch["target_valid"] > 0.5)
+    assert torch.allclose(truth, reference_rbuffer("ssnrb", batch) * valid)
+    generator = load_generator(generator_run)
+    predicted = rbuffer_textures("ssnrb", "predicted", frames, generator)
+    assert predicted.shape == truth.shape and not torch.equal(predicted, truth)
+    assert float(predicted[(batch["glass_mask"] < 0.5).expand_as(predicted)].abs().max()) == 0.0
+    assert rbuffer_textures("glassnet", "truth", frames) is None
+    with pytest.raises(SsnrbError, match="needs a trained generator"):
+        rbuffer_textures("ssnrb", "predicted", frames)
+
+
+def test_training_lowers_the_loss_names_its_b_and_resumes_the_same_curve(small_dataset, generator_run, tmp_path):
+    run = tmp_path / "r"
+    summary = train_renderer(small_dataset, generator=generator_run, rbuffer_source="truth", steps=150, out_dir=run,
+                             val_every=75, checkpoint_every=75, **SETTINGS)
+    log = read_log(run)
+    losses = {e["step"]: e["loss"] for e in log if e["split"] == "train"}
+    first, last = sum(losses[s] for s in range(1, 11)) / 10, sum(losses[s] for s in range(141, 151)) / 10
+    assert last < 0.75 * first, (first, last)
+    val = [e for e in log if e["split"] == "val"]
+    assert [e["step"] for e in val] == [75, 150] and {"l1", "ssim", "t_l1", "truth_l1"} <= set(val[-1])
+    config = json.loads(list_checkpoints(run)[-1].read_text())
+    assert config["kind"] == "renderer" and config["method"] == "ssnrb" and config["size"] == "xs"
+    assert config["model"]["rbuffer_source"] == "truth"
+    assert config["model"]["generator"]["run"] == str(generator_run) and config["model"]["generator"]["step"] == 60
+    assert summary["val"]["l1"] == val[-1]["l1"]
+
+    resumed = tmp_path / "resumed"
+    resumed.mkdir()
+    for path in run.glob("step_0000075*"):
+        (resumed / path.name).write_bytes(path.read_bytes())
+    train_renderer(small_dataset, out_dir=resumed, resume=True, **{**SETTINGS, "log_every": 1})
+    again = {e["step"]: e["loss"] for e in read_log(resumed) if e["split"] == "train"}
+    assert max(abs(again[s] - losses[s]) for s in range(76, 151)) <= 1e-5
+
+
+def test_glassnet_needs_no_generator_and_the_cli_verb_runs(small_dataset, tmp_path, capsys):
+    code = main(["train-renderer", str(small_dataset), "--size", "xs", "--steps", "3", "--out", str(tmp_path / "g"),
+                 "--device", "cpu", "--batch-size", "2"])
+    assert code == 0 and "trained renderer glassnet/xs (R-buffer: none" in capsys.readouterr().out
+    assert load_renderer(tmp_path / "g").config.method == "glassnet"
+    no_beauty = tmp_path / "no_beauty"
+    write_synthetic_dataset(no_beauty, frames=10, resolution=16, texture_scale=2, beauty=False)
+    with pytest.raises(SsnrbError, match="without --no-beauty"):
+        train_renderer(no_beauty, steps=2, out_dir=tmp_path / "x", **SETTINGS)
+    with pytest.raises(SsnrbError, match="R-buffer source"):
+        train_renderer(small_dataset, rbuffer_source="guess", steps=2, out_dir=tmp_path / "y", **SETTINGS)
