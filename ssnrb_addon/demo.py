@@ -102,7 +102,7 @@ def run_demo(out: str, tiny: bool = False) -> int:
     print(f"  scene    {blend}")
     print(f"  dataset  {dataset} ({exported.one_line()})")
     print(f"  runs     {runs} (B: {', '.join(GENERATOR_METHODS)}; R: {', '.join(n for n, _ in renderers)})")
-    print(f"  report   {report} (table.md, table.csv, table.json, figure.png)")
+    print(f"  report   {report} (table.md, table.csv, report.json, figure.png)")
     print(f"  log      {log}")
     print(f"  took {minutes:.1f} min")
     return 0

@@ -12,6 +12,9 @@ import bpy
 
 
 def _reset():
+    from ..registration import ensure_registered
+
+    ensure_registered()
     bpy.ops.wm.read_homefile(use_empty=True)
     return bpy.context.scene
 
