@@ -34,7 +34,8 @@ def _material(name: str, colour=(0.8, 0.8, 0.8), image=None, roughness: float = 
     return material
 
 
-def _glass(name: str, ior: float):
+def glass_material(name: str, ior: float):
+    """A perfectly smooth Glass BSDF: what an artist would use, and what the IOR is read from."""
     material = bpy.data.materials.new(name)
     tree = material.node_tree
     tree.nodes.remove(tree.nodes["Principled BSDF"])
@@ -118,7 +119,7 @@ def textured_model(name: str, vertices, triangles, centre, size, image, corner_u
 def glass_object(name, vertices, triangles, location, ior, smooth=True):
     obj = meshes.create_mesh_object(name, vertices, triangles, smooth=smooth)
     obj.location = location
-    obj.data.materials.append(_glass(f"{name}Glass", ior))
+    obj.data.materials.append(glass_material(f"{name}Glass", ior))
     obj.ssnrb.role = "REFRACTIVE"
     return obj
 

@@ -10,6 +10,8 @@ import math
 
 import bpy
 
+from .builtin import glass_material
+
 
 def _reset():
     from ..registration import ensure_registered
@@ -43,17 +45,6 @@ def _textured_material(name: str, texture: str, checker_scale: float = 8.0):
     return material
 
 
-def _glass_material(name: str, ior: float):
-    material = bpy.data.materials.new(name)
-    tree = material.node_tree
-    tree.nodes.remove(tree.nodes["Principled BSDF"])
-    glass = tree.nodes.new("ShaderNodeBsdfGlass")
-    glass.inputs["IOR"].default_value = ior
-    glass.inputs["Roughness"].default_value = 0.0
-    tree.links.new(glass.outputs[0], tree.nodes["Material Output"].inputs["Surface"])
-    return material
-
-
 def build_test_scene(glass=("slab", "sphere"), ior: float = 1.5, texture: str = "checker",
                      camera_location=(0.0, -7.0, 2.0), look_at=(0.0, 0.0, 0.6), orbit: bool = False,
                      ortho: bool = False, sphere_segments: int = 64):
@@ -74,7 +65,7 @@ def build_test_scene(glass=("slab", "sphere"), ior: float = 1.5, texture: str = 
         bpy.ops.mesh.primitive_cube_add(size=1.0, location=(-0.9, 0.0, 0.9), scale=(1.2, 0.3, 1.6))
         slab = bpy.context.object
         slab.name = "GlassSlab"
-        slab.data.materials.append(_glass_material("SlabGlass", ior))
+        slab.data.materials.append(glass_material("SlabGlass", ior))
         slab.ssnrb.role = "REFRACTIVE"
     if "sphere" in glass:
         bpy.ops.mesh.primitive_uv_sphere_add(segments=sphere_segments, ring_count=sphere_segments // 2,
@@ -82,7 +73,7 @@ def build_test_scene(glass=("slab", "sphere"), ior: float = 1.5, texture: str = 
         sphere = bpy.context.object
         sphere.name = "GlassSphere"
         bpy.ops.object.shade_smooth()
-        sphere.data.materials.append(_glass_material("SphereGlass", ior))
+        sphere.data.materials.append(glass_material("SphereGlass", ior))
         sphere.ssnrb.role = "REFRACTIVE"
 
     light_data = bpy.data.lights.new("Key", type="AREA")
