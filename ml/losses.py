@@ -1,5 +1,30 @@
 """Losses of B: masked L1 on the target plus total variation (paper Eq. 7); uv adds cross-entropy.
 
+ssnrb's data term has two parts, both on B's world-position prediction:
+- ``world_l1``: L1 to the target position, in coordinates normalised by the scene box;
+- ``ndc_l1``: L1 between Proj_ndc(prediction) and Proj_ndc(target) (Eq. 6 through the
+  frame's own V, P, differentiable), i.e. the error the screen-space lookup actually sees.
+World L1 alone weighs every direction alike, but an error along the line of sight costs
+the lookup nothing while one across it shifts the lookup by (f / depth) NDC per scene
+unit; and how a normalised-box unit compares to an NDC unit depends on the box and the
+camera distance. The NDC term carries the gradient where the lookup is sensitive; the
+world term, weighted 0.1, stays to pin the depth along the line of sight (which NDC
+cannot see) and keeps the prediction a world position.
+
+Measured (size s, 1500 steps, batch 4, lr 2e-3, opaque-position base, mean of seeds 0
+and 1; L1 of the R-buffer against the ray-traced albedo, held-out frames):
+
+    data term                   test scene 32x32 (val / test)   bunny 64x64 (val / test)
+    world L1 only (seed 0)          0.071 / 0.078                     -
+    world + NDC, weights 1, 1       0.073 / 0.076                 0.207 / 0.231
+    world + NDC, weights 0.1, 1     0.064 / 0.060                 0.196 / 0.222
+    (screen, direct NDC)            0.069 / 0.070                 0.203 / 0.228
+
+The price of the small world weight is depth along the line of sight: the mean world
+coordinate error grows (0.21 -> 0.51 scene units on the test scene) while the NDC error
+falls; a use of B's positions that needs their depth (an occlusion test against the
+depth buffer) should raise ``world_weight``.
+
 The supervised mask is glass & valid (a refracted path that reached an opaque surface);
 the TV term acts on the predicted coordinates inside the glass mask. Both are means over
 the pixels (or neighbour pairs) they cover and over channels, so weights do not depend
@@ -48,9 +73,15 @@ def target_ndc(batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
     return ndc, w > MIN_CLIP_W
 
 
+# ssnrb's data term: world L1 (normalised units) + NDC L1 (see the module docstring)
+WORLD_WEIGHT = 0.1
+NDC_WEIGHT = 1.0
+NDC_MIN_DEPTH_RATIO = 0.5
+
+
 def generator_loss(method: str, output: torch.Tensor, batch: dict, bounds: SceneBounds,
-                   tv_weight: float, world_weight: float = 1.0,
-                   ndc_weight: float = 0.0) -> tuple[torch.Tensor, dict[str, float]]:
+                   tv_weight: float, world_weight: float = WORLD_WEIGHT,
+                   ndc_weight: float = NDC_WEIGHT) -> tuple[torch.Tensor, dict[str, float]]:
     """(total loss, its parts as floats) for B's raw head output (B, out, H, W)."""
     output = output.float()  # losses in float32 also under autocast
     mask = supervised_mask(batch)
@@ -65,7 +96,12 @@ def generator_loss(method: str, output: torch.Tensor, batch: dict, bounds: Scene
             w = clip[:, 3:4]
             predicted_ndc = (clip[:, :2] / w.clamp(min=MIN_CLIP_W)).clamp(-NDC_LIMIT, NDC_LIMIT)
             ndc, defined = target_ndc(batch)
-            parts["ndc_l1"] = masked_l1(predicted_ndc, ndc, mask & defined)
+            target_w = clip_coordinates(batch["target_position"], batch["V"], batch["P"])[:, 3:4]
+            # Only where the prediction lies in front of the camera, at least half the target's
+            # depth away: near w = 0 the projection's gradient grows as 1/w (and behind the
+            # camera it points the wrong way), so such pixels are left to world_l1 to pull back.
+            sane = w.detach() > NDC_MIN_DEPTH_RATIO * target_w
+            parts["ndc_l1"] = masked_l1(predicted_ndc, ndc, mask & defined & sane)
             data = data + ndc_weight * parts["ndc_l1"]
     elif method == "screen":
         coordinates = output[:, :2]

@@ -6,7 +6,18 @@
 
 The sum makes B invariant to the order of the glass layers and lets it run with any
 number of them (L >= 1). Heads:
-- ``ssnrb``: 3 channels, world position normalised by the scene bounds. Linear, no
+- ``ssnrb``: 3 channels, world position normalised by the scene bounds (the paper's
+  method: a world position, projected through Eq. 6 with each frame's camera). With
+  ``base="opaque"`` (the default) the head predicts an *offset* that is added to the
+  opaque G-buffer position at the same pixel, i.e. to the point the ray would reach if
+  the glass did not bend it. Without it B must rebuild an absolute position from
+  scratch, and a conv net is slow to learn that identity map: on the test scene (80
+  train frames at 32x32, size s, 1500 steps, world L1 loss, seed 0) its test-frame L1
+  against the ray-traced albedo was 0.169, no better than ignoring refraction
+  (identity, 0.172); the offset form reached 0.078 with the same loss, and 0.060 (mean
+  of two seeds) with the NDC-weighted loss of losses.py, where direct NDC prediction
+  (screen) gets 0.070. The output is still the world position, so inference and
+  metrics are unchanged. Linear, no
   tanh: surfaces often lie *on* the bounds (a floor at the box's bottom is exactly -1),
   where tanh would need an infinite pre-activation and its gradient vanishes.
 - ``screen``: 2 channels, NDC; linear too, since refraction may land off-screen (|NDC| > 1).
@@ -27,8 +38,10 @@ from .dataset import GLASS_CHANNELS, GLASS_INPUT_LAYOUT, OPAQUE_CHANNELS, OPAQUE
 METHODS = ("ssnrb", "screen", "uv")
 # ssnrb: the head predicts an offset added to this base, in normalised world coordinates.
 # "opaque" = the opaque G-buffer position at the same pixel (where the ray lands when
-# refraction is ignored); "none" = the head predicts the position itself.
+# refraction is ignored); "none" = the head predicts the position itself (the first
+# version; kept to reproduce the ablation).
 SSNRB_BASES = ("none", "opaque")
+DEFAULT_SSNRB_BASE = "opaque"
 # name -> (base width, UNet levels). xs/s train in minutes on 2 CPU cores at 64x64;
 # m is about CrystalNet's published width (base 32, 4 levels).
 SIZES = {"xs": (8, 2), "s": (16, 3), "m": (32, 4), "l": (64, 4)}
@@ -55,13 +68,17 @@ class GeneratorConfig:
     glass_channels: int = GLASS_CHANNELS
     size: str | None = None
     bounds: dict | None = field(default=None)  # the scene box the ssnrb head is normalised by
-    base: str = "opaque"  # ssnrb only: what the head's offset is added to (see SSNRB_BASES)
+    # ssnrb only: what the head's offset is added to (SSNRB_BASES). The dataclass default is
+    # "none" so that a checkpoint config written before this field existed loads as the model
+    # it was; new models come from for_size, which picks DEFAULT_SSNRB_BASE.
+    base: str = "none"
 
     @classmethod
     def for_size(cls, method: str, size: str, **kwargs) -> "GeneratorConfig":
         if size not in SIZES:
             raise SsnrbError(f"unknown model size {size!r}; choose one of {', '.join(SIZES)}")
         width, depth = SIZES[size]
+        kwargs.setdefault("base", DEFAULT_SSNRB_BASE if method == "ssnrb" else "none")
         return cls(method=method, width=width, depth=depth, size=size, **kwargs)
 
     def as_dict(self) -> dict:
@@ -156,7 +173,8 @@ class RBufferGenerator(nn.Module):
         summed = per_layer.reshape(batch, layers, -1, height, width).sum(dim=1)
         output = self.head(self.decoder(torch.cat([features, summed], dim=1)))
         if self.config.method == "ssnrb" and self.config.base == "opaque":
-            # the input position is already normalised by the scene box (0 where no opaque surface)
+            # the input position is already normalised by the scene box (0 where no opaque surface:
+            # the offset then starts from the box centre)
             output = output + opaque[:, self.opaque_position].to(output.dtype)
         return output
 

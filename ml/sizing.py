@@ -103,6 +103,14 @@ def choose_rung(rungs: list[dict], tolerance: float = TOLERANCE) -> dict:
     return min(eligible, key=lambda r: r["parameters"])
 
 
+def _train_seconds(run_dir: Path) -> float | None:
+    """Training time from the rung's log (a resumed, finished rung keeps its first run's time)."""
+    from .train import read_log
+
+    entries = [e for e in read_log(run_dir) if e.get("split") == "train" and "seconds" in e]
+    return entries[-1]["seconds"] if entries else None
+
+
 def _copy_checkpoint(json_path: Path, out_dir: Path) -> Path:
     """Copy a checkpoint (JSON last, as the checkpoint module writes it) into out_dir."""
     config = json.loads(json_path.read_text(encoding="utf-8"))
@@ -125,34 +133,36 @@ def train_auto(dataset_dir, method: str = "ssnrb", steps: int | None = None, min
     from .checkpoint import list_checkpoints, load_generator
     from .dataset import RefractionFrames
     from .models import SIZES
-    from .train import LOG_NAME, train
+    from .train import LOG_NAME, resolve_device, train
 
     unknown = [name for name in ladder if name not in SIZES]
     if unknown or not ladder:
         raise SsnrbError(f"size ladder {list(ladder)!r}: each rung must be one of {', '.join(SIZES)}")
     out_dir = Path(out_dir)
-    if list_checkpoints(out_dir) and not resume:
-        raise SsnrbError(f"{out_dir} already holds checkpoints; pass --resume to continue it or choose another --out")
+    started = [name for name in ladder if list_checkpoints(out_dir / LADDER_DIR / name)]
+    if (list_checkpoints(out_dir) or started) and not resume:
+        raise SsnrbError(f"{out_dir} already holds checkpoints (of the size ladder: {', '.join(started) or 'none'}); "
+                         f"pass --resume to continue it or choose another --out")
     if not contract.frames_of_split(contract.read_manifest(dataset_dir), "val"):
         raise SsnrbError(f"{dataset_dir}: --size auto compares the rungs on the 'val' split, which has no frames "
                          f"(frame i is in 'val' when i % 10 == 8); export at least 9 frames")
     per_rung_minutes = None if minutes is None else minutes / len(ladder)
+    device = resolve_device(train_kwargs.get("device", "auto"))
     val_frames = RefractionFrames(dataset_dir, "val", cache=train_kwargs.get("cache", True))
     rungs, summaries = [], {}
     for name in ladder:
         rung_dir = out_dir / LADDER_DIR / name
         summary = train(dataset_dir, method=method, size=name, steps=steps, minutes=per_rung_minutes,
-                        out_dir=rung_dir, resume=resume or bool(list_checkpoints(rung_dir)), progress=progress,
-                        **train_kwargs)
-        model = load_generator(rung_dir)
+                        out_dir=rung_dir, resume=resume, progress=progress, **train_kwargs)
+        model = load_generator(rung_dir, map_location=device)  # timed on the device it trained on
         val = summary["val"]
         if val is None:  # a resumed rung that had nothing left to train: measure its checkpoint
             from .metrics import evaluate_split
 
-            val = evaluate_split(model, val_frames)
+            val = evaluate_split(model, val_frames, device=device)
         width, depth = SIZES[name]
         rungs.append({"size": name, "width": width, "depth": depth, "steps": summary["step"],
-                      "train_seconds": summary["seconds"], "val_r_l1": val.get("r_l1"),
+                      "train_seconds": _train_seconds(rung_dir), "val_r_l1": val.get("r_l1"),
                       "val_albedo_l1": val.get("albedo_l1"), **measure_model(model, val_frames[0]),
                       "checkpoint": str(Path(summary["checkpoint"]).relative_to(out_dir))})
         summaries[name] = summary

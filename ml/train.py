@@ -25,9 +25,9 @@ from ..errors import SsnrbError
 from . import contract
 from .checkpoint import list_checkpoints, load_checkpoint, prune_checkpoints, save_checkpoint
 from .dataset import RefractionFrames
-from .losses import generator_loss, supervised_mask
+from .losses import NDC_WEIGHT, WORLD_WEIGHT, generator_loss, supervised_mask
 from .metrics import evaluate_split
-from .models import METHODS, SIZES, GeneratorConfig, RBufferGenerator, parameter_count
+from .models import DEFAULT_SSNRB_BASE, METHODS, SIZES, GeneratorConfig, RBufferGenerator, parameter_count
 
 DEFAULT_STEPS = 2000
 LOG_NAME = "log.jsonl"
@@ -171,12 +171,14 @@ def _check_supervision(frames: RefractionFrames) -> None:
 def train(dataset_dir, method: str = "ssnrb", size: str = "s", steps: int | None = None,
           minutes: float | None = None, out_dir="run", resume: bool = False, device: str = "auto", seed: int = 0,
           batch_size: int = 4, lr: float = 1e-3, weight_decay: float = 1e-4, tv_weight: float = 0.01,
-          world_weight: float = 1.0, ndc_weight: float = 0.0, base: str = "opaque", warmup_steps: int = 50,
-          val_every: int = 200, checkpoint_every: int = 500, log_every: int = 10, keep_checkpoints: int = 3,
-          progress: bool = True, cache: bool = True) -> dict:
+          world_weight: float = WORLD_WEIGHT, ndc_weight: float = NDC_WEIGHT, base: str = DEFAULT_SSNRB_BASE,
+          warmup_steps: int = 50, val_every: int = 200, checkpoint_every: int = 500, log_every: int = 10,
+          keep_checkpoints: int = 3, progress: bool = True, cache: bool = True) -> dict:
     """Train B on DATASET's 'train' split; returns a summary dict. See the module docstring.
 
     ``size="auto"`` trains the size ladder of ml/sizing.py and keeps the smallest good rung.
+    ``world_weight``/``ndc_weight`` weigh ssnrb's two data terms and ``base`` is ssnrb's
+    offset base (losses.py, models.py say why the defaults are what they are).
     """
     _check_inputs(method, size, steps, minutes, batch_size, lr)
     if size == "auto":
@@ -217,6 +219,7 @@ def train(dataset_dir, method: str = "ssnrb", size: str = "s", steps: int | None
         settings = saved["train"]
         seed, batch_size, lr = settings["seed"], settings["batch_size"], settings["lr"]
         weight_decay, tv_weight, warmup_steps = settings["weight_decay"], settings["tv_weight"], settings["warmup_steps"]
+        # runs from before the NDC term trained on world L1 alone
         world_weight, ndc_weight = settings.get("world_weight", 1.0), settings.get("ndc_weight", 0.0)
         if steps is None and minutes is None:
             steps, minutes = settings["steps"], settings["minutes"]
@@ -226,7 +229,7 @@ def train(dataset_dir, method: str = "ssnrb", size: str = "s", steps: int | None
         torch.manual_seed(seed)
         np.random.seed(seed)
         config = GeneratorConfig.for_size(method, size, num_objects=train_frames.num_objects,
-                                          bounds=manifest["bounds"], base=base)
+                                          bounds=manifest["bounds"], base=base if method == "ssnrb" else "none")
         model, optimizer_state = RBufferGenerator(config), None
     if steps is None and minutes is None:
         steps = DEFAULT_STEPS

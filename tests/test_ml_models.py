@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from ssnrb.errors import SsnrbError
-from ssnrb.ml.dataset import GLASS_CHANNELS, GLASS_INPUT_LAYOUT, OPAQUE_CHANNELS, layout_slice
+from ssnrb.ml.dataset import GLASS_CHANNELS, GLASS_INPUT_LAYOUT, OPAQUE_CHANNELS, OPAQUE_INPUT_LAYOUT, layout_slice
 from ssnrb.ml.models import SIZES, GeneratorConfig, RBufferGenerator, parameter_count
 
 
@@ -64,3 +64,16 @@ def test_sizes_grow_and_bad_configs_are_refused():
     opaque, glass = _inputs(layers=1)
     with pytest.raises(SsnrbError, match="layers >= 1"):
         _model()(opaque, glass[:, :0])
+
+
+def test_the_ssnrb_head_is_an_offset_on_the_opaque_position():
+    opaque, glass = _inputs(layers=2)
+    for base, expected in (("opaque", opaque[:, layout_slice(OPAQUE_INPUT_LAYOUT, "position")]),
+                           ("none", torch.zeros(2, 3, 16, 16))):
+        model = _model(base=base)
+        torch.nn.init.zeros_(model.head[-1].weight)
+        torch.nn.init.zeros_(model.head[-1].bias)
+        with torch.no_grad():
+            assert torch.allclose(model(opaque, glass), expected)
+    with pytest.raises(SsnrbError, match="unknown ssnrb base"):
+        _model(base="glass")

@@ -1,7 +1,8 @@
 """Training B on the synthetic scene: the loss falls, resume continues the same curve, the CLI works.
 
-Measured (2 CPU cores): 300 steps of ssnrb/xs at 32x32, batch 4, lr 2e-3 take ~7 s; the
-mean loss of the last 10 steps is ~6.5x below that of the first 10.
+Measured (1 CPU thread): 300 steps of ssnrb/xs at 32x32, batch 4, lr 2e-3 take ~14 s; the
+mean loss of the last 10 steps is ~5x below that of the first 10, and the val R-buffer's L1
+against the ray-traced albedo is ~0.12 against identity's ~0.23.
 """
 
 import json
@@ -17,6 +18,8 @@ from ssnrb.errors import SsnrbError
 from ssnrb.ml.checkpoint import list_checkpoints
 from ssnrb.ml.dataset import RefractionFrames
 from ssnrb.ml.inference import predict_rbuffer
+from ssnrb.ml.losses import generator_loss
+from ssnrb.ml.metrics import evaluate_split
 from ssnrb.ml.train import batch_positions, read_log, restore_rng_state, rng_state, train
 
 SETTINGS = dict(size="xs", device="cpu", batch_size=4, lr=2e-3, log_every=1, val_every=150, checkpoint_every=150,
@@ -34,7 +37,7 @@ def trained_run(synthetic_dataset, tmp_path_factory):
     return run_dir, summary
 
 
-def test_a_few_hundred_steps_cut_the_loss_at_least_threefold(trained_run):
+def test_a_few_hundred_steps_cut_the_loss_at_least_threefold(trained_run, synthetic_dataset):
     run_dir, summary = trained_run
     losses = _train_losses(run_dir)
     assert sorted(losses) == list(range(1, 301))
@@ -44,6 +47,9 @@ def test_a_few_hundred_steps_cut_the_loss_at_least_threefold(trained_run):
     validation = [e for e in read_log(run_dir) if e["split"] == "val"]
     assert [e["step"] for e in validation] == [150, 300]
     assert validation[-1]["coordinate_error"] < validation[0]["coordinate_error"]
+    # B has learned refraction: its R-buffer is clearly closer to the ray-traced albedo than ignoring it
+    identity = evaluate_split("identity", RefractionFrames(synthetic_dataset, "val"))
+    assert validation[-1]["albedo_l1"] < 0.75 * identity["albedo_l1"], (validation[-1], identity)
     assert summary["step"] == 300 and summary["checkpoint"].endswith("step_0000300.json")
 
 
@@ -114,8 +120,8 @@ def test_bad_input_is_refused_early(synthetic_dataset, tmp_path, trained_run):
         train(synthetic_dataset, method="ssnrb", steps=5, out_dir=trained_run[0], **SETTINGS)
     with pytest.raises(SsnrbError, match="a 'ssnrb' checkpoint, not 'screen'"):
         train(synthetic_dataset, method="screen", steps=5, out_dir=trained_run[0], resume=True, **SETTINGS)
-    with pytest.raises(SsnrbError, match="not implemented yet"):
-        train(synthetic_dataset, method="ssnrb", steps=5, out_dir=tmp_path / "a", **{**SETTINGS, "size": "auto"})
+    with pytest.raises(SsnrbError, match="unknown model size 'xxl'"):
+        train(synthetic_dataset, method="ssnrb", steps=5, out_dir=tmp_path / "a", **{**SETTINGS, "size": "xxl"})
     unseen = tmp_path / "glass_out_of_view"
     write_synthetic_dataset(unseen, frames=10, resolution=16, texture_scale=2, spheres=((40.0, 40.0, 1.0, 0.5, 1.5),))
     with pytest.raises(SsnrbError, match="no training frame has a glass pixel"):
@@ -130,5 +136,20 @@ def test_the_cli_train_verb(synthetic_dataset, tmp_path, capsys):
     assert code == 0
     assert "trained ssnrb/xs" in capsys.readouterr().out
     assert [p.name for p in list_checkpoints(out)] == ["step_0000003.json"]
-    assert main(["train", str(synthetic_dataset), "--size", "auto", "--steps", "3", "--out", str(tmp_path / "x")]) == 1
-    assert "not implemented yet" in capsys.readouterr().err
+
+
+def test_the_ndc_term_is_zero_at_the_target_and_finite_behind_the_camera(synthetic_dataset):
+    frames = RefractionFrames(synthetic_dataset, "train")
+    batch = frames.batch([0, 1])
+    exact = frames.bounds.normalise(batch["target_position"])
+    _, parts = generator_loss("ssnrb", exact, batch, frames.bounds, tv_weight=0.0)
+    assert parts["world_l1"] < 1e-6 and parts["ndc_l1"] < 1e-4
+    # every prediction 1 unit behind the camera: no NaN, finite loss and gradient, and the NDC
+    # term leaves those pixels to the world term (whose gradient pulls them back)
+    camera = torch.linalg.inv(batch["V"])
+    behind = camera[:, :3, 3] + camera[:, :3, 2]  # the camera looks down -Z
+    predicted = frames.bounds.normalise(behind[:, :, None, None].expand_as(exact).contiguous()).requires_grad_()
+    loss, parts = generator_loss("ssnrb", predicted, batch, frames.bounds, tv_weight=0.01)
+    loss.backward()
+    assert torch.isfinite(loss) and bool(torch.isfinite(predicted.grad).all())
+    assert parts["ndc_l1"] == 0.0 and parts["world_l1"] > 0.1 and float(predicted.grad.abs().max()) < 1.0
