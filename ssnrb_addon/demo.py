@@ -25,7 +25,7 @@ class DemoPlan:
     r_steps: int
 
 
-FULL = DemoPlan(frames=128, resolution=64, spp=16, size="s", b_steps=1500, r_steps=1000)
+FULL = DemoPlan(frames=128, resolution=64, spp=16, size="s", b_steps=800, r_steps=500)
 TINY = DemoPlan(frames=20, resolution=32, spp=4, size="xs", b_steps=60, r_steps=40)
 GENERATOR_METHODS = ("ssnrb", "screen", "uv")
 
