@@ -19,3 +19,14 @@ def run_python(code: str, env_extra: dict | None = None, timeout: float = 300) -
 @pytest.fixture(scope="session")
 def repo() -> Path:
     return REPO
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """Two torch threads on two shared cores run many times slower than one."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)

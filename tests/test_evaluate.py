@@ -23,12 +23,7 @@ METHODS = ("ssnrb", "screen", "uv")
 IMAGE_METRICS = ("l1", "ssim", "flip", "t_l1", "t_ssim", "t_amp")
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

@@ -13,13 +13,7 @@ from ssnrb.ml import image_metrics as im
 from ssnrb.ml.image_metrics import ImageMetricError
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    # two torch threads on two shared cores run many times slower than one
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _texture(height=48, width=40, seed=0):

@@ -22,13 +22,7 @@ from ssnrb.ml.train_renderer import RendererFrames, rbuffer_textures, train_rend
 SETTINGS = dict(size="xs", device="cpu", batch_size=4, lr=3e-3, log_every=1, progress=False)
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    # two torch threads on two shared cores run many times slower than one
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
