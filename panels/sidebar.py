@@ -7,12 +7,21 @@ def _count_roles(scene):
     return refractive, ignored
 
 
-class SSNRB_PT_main(bpy.types.Panel):
-    bl_label = "SSNRB"
-    bl_idname = "SSNRB_PT_main"
+class _SidebarPanel:
+    """Where every SSNRB panel lives: the 3D viewport's sidebar, tab "SSNRB"."""
+
     bl_space_type = "VIEW_3D"
     bl_region_type = "UI"
     bl_category = "SSNRB"
+
+
+class _SidebarSubPanel(_SidebarPanel):
+    bl_parent_id = "SSNRB_PT_main"
+
+
+class SSNRB_PT_main(_SidebarPanel, bpy.types.Panel):
+    bl_label = "SSNRB"
+    bl_idname = "SSNRB_PT_main"
 
     def draw(self, context):
         layout = self.layout
@@ -42,13 +51,9 @@ class SSNRB_PT_main(bpy.types.Panel):
             row.prop(settings, "elevation_max")
 
 
-class SSNRB_PT_dataset(bpy.types.Panel):
+class SSNRB_PT_dataset(_SidebarSubPanel, bpy.types.Panel):
     bl_label = "Dataset"
     bl_idname = "SSNRB_PT_dataset"
-    bl_space_type = "VIEW_3D"
-    bl_region_type = "UI"
-    bl_category = "SSNRB"
-    bl_parent_id = "SSNRB_PT_main"
 
     def draw(self, context):
         layout = self.layout
@@ -62,13 +67,9 @@ class SSNRB_PT_dataset(bpy.types.Panel):
         layout.prop(context.scene.ssnrb, "show_ranges")
 
 
-class SSNRB_PT_training(bpy.types.Panel):
+class SSNRB_PT_training(_SidebarSubPanel, bpy.types.Panel):
     bl_label = "Training"
     bl_idname = "SSNRB_PT_training"
-    bl_space_type = "VIEW_3D"
-    bl_region_type = "UI"
-    bl_category = "SSNRB"
-    bl_parent_id = "SSNRB_PT_main"
 
     def draw(self, context):
         layout = self.layout
@@ -91,13 +92,9 @@ class SSNRB_PT_training(bpy.types.Panel):
             layout.label(text=f"log: {job.log_path}")
 
 
-class SSNRB_PT_preview(bpy.types.Panel):
+class SSNRB_PT_preview(_SidebarSubPanel, bpy.types.Panel):
     bl_label = "Preview"
     bl_idname = "SSNRB_PT_preview"
-    bl_space_type = "VIEW_3D"
-    bl_region_type = "UI"
-    bl_category = "SSNRB"
-    bl_parent_id = "SSNRB_PT_main"
 
     def draw(self, context):
         layout = self.layout
