@@ -31,7 +31,7 @@ import torch
 
 from ..errors import SsnrbError
 from . import contract
-from .models import GeneratorConfig, RBufferGenerator
+from .models import GeneratorConfig, RBufferGenerator, build_generator
 
 CHECKPOINT_SCHEMA = "ssnrb.checkpoint"
 CHECKPOINT_VERSION = 1
@@ -61,9 +61,9 @@ def _atomic_save_tensors(tensors: dict[str, torch.Tensor], path: Path) -> None:
 
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
-    contract.readable_by_others(tmp)
     try:
         save_file({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, tmp)
+        contract.readable_by_others(tmp)  # after save_file: it recreates the file with mode 0600
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -181,8 +181,8 @@ def read_checkpoint_config(path: os.PathLike | str) -> dict:
         raise SsnrbError(f"{json_path}: checkpoint config not found")
     try:
         config = json.loads(json_path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as error:
-        raise SsnrbError(f"{json_path}: not valid JSON ({error})")
+    except (ValueError, RecursionError) as error:  # JSONDecodeError, bad UTF-8, absurd nesting or digits
+        raise SsnrbError(f"{json_path}: not valid JSON ({error}); delete the checkpoint or train again")
     if not isinstance(config, dict) or config.get("schema") != CHECKPOINT_SCHEMA:
         raise SsnrbError(f"{json_path}: not an SSNRB checkpoint config")
     if config.get("version") != CHECKPOINT_VERSION:
@@ -225,7 +225,7 @@ def _build_model(config: dict):
         from .renderer import NeuralRenderer, RendererConfig
 
         return NeuralRenderer(RendererConfig(**config["model"]))
-    return RBufferGenerator(GeneratorConfig(**config["model"]))
+    return build_generator(GeneratorConfig(**config["model"]))  # its architecture (ml/peer.py) or GlassNet's
 
 
 def load_checkpoint(path: os.PathLike | str, method: str | None = None, size: str | None = None,

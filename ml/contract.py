@@ -31,6 +31,7 @@ Conventions (tested in tests/test_export_roundtrip.py):
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 from pathlib import Path
@@ -159,6 +160,23 @@ def atomic_write_json(path: os.PathLike | str, data) -> None:
 REQUIRED_MANIFEST_KEYS = ("schema", "schema_version", "scene", "blender_version", "settings", "glass",
                           "opaque_objects", "bounds", "frames")
 REQUIRED_SETTINGS = ("resolution", "texture_scale", "spp", "base_seed", "frames", "beauty")
+# Positions are float32 and B divides by (max - min): a box beyond this is no scene, it is damage.
+LARGEST_BOUND = 1e30
+
+
+def _is_number(value) -> bool:
+    """A finite real that fits a float (JSON integers can be arbitrarily long)."""
+    if not isinstance(value, (int, float)) or isinstance(value, bool):
+        return False
+    try:
+        return math.isfinite(value)
+    except OverflowError:
+        return False
+
+
+def _is_frame_key(key: str) -> bool:
+    # int() also takes " 1", "1_0" and other digits; two spellings of one frame would count it twice
+    return key.isascii() and key.isdigit() and str(int(key)) == key
 
 
 def validate_manifest(manifest, source: str = "dataset.json") -> dict:
@@ -174,6 +192,8 @@ def validate_manifest(manifest, source: str = "dataset.json") -> dict:
     missing = [k for k in REQUIRED_MANIFEST_KEYS if k not in manifest]
     if missing:
         raise SsnrbError(f"{source}: manifest lacks {', '.join(missing)}")
+    if not isinstance(manifest["scene"], dict) or not {"name", "content_hash"} <= set(manifest["scene"]):
+        raise SsnrbError(f"{source}: scene must be {{name, content_hash, ...}}; re-export the dataset")
     settings = manifest["settings"]
     if not isinstance(settings, dict) or any(k not in settings for k in REQUIRED_SETTINGS):
         raise SsnrbError(f"{source}: settings must hold {', '.join(REQUIRED_SETTINGS)}")
@@ -186,21 +206,30 @@ def validate_manifest(manifest, source: str = "dataset.json") -> dict:
         raise SsnrbError(f"{source}: glass must be a list of {{slot, id, name, ior}}")
     if [g["slot"] for g in glass] != list(range(len(glass))):
         raise SsnrbError(f"{source}: glass slots must be 0..{len(glass) - 1} in order")
+    for g in glass:
+        if not _is_number(g["ior"]):
+            raise SsnrbError(f"{source}: glass {g['name']!r} has IOR {g['ior']!r}; it must be a finite number")
+    opaque = manifest["opaque_objects"]
+    if not isinstance(opaque, list) or not all(isinstance(o, dict) and "index" in o
+                                               and (o.get("texture") is None or isinstance(o["texture"], str))
+                                               for o in opaque):
+        raise SsnrbError(f"{source}: opaque_objects must be a list of {{index, name, texture: path or null}}")
     bounds = manifest["bounds"]
     try:
         lo, hi = [float(v) for v in bounds["min"]], [float(v) for v in bounds["max"]]
-    except (TypeError, KeyError, ValueError):
+    except (TypeError, KeyError, ValueError, OverflowError):
         raise SsnrbError(f"{source}: bounds must be {{min: [x,y,z], max: [x,y,z]}}")
     if len(lo) != 3 or len(hi) != 3 or not all(a < b for a, b in zip(lo, hi)):
         raise SsnrbError(f"{source}: bounds min must be below max in x, y and z")
+    if not all(math.isfinite(v) and abs(v) <= LARGEST_BOUND for v in lo + hi):
+        raise SsnrbError(f"{source}: bounds must be finite scene coordinates (within +-{LARGEST_BOUND:g}), "
+                         f"got min {lo}, max {hi}; re-export the dataset")
     frames = manifest["frames"]
     if not isinstance(frames, dict) or not all(isinstance(v, dict) and "seed" in v and "status" in v
                                                for v in frames.values()):
         raise SsnrbError(f"{source}: frames must map frame index to {{seed, status}}")
-    try:
-        [int(k) for k in frames]
-    except ValueError:
-        raise SsnrbError(f"{source}: frame keys must be integers")
+    if not all(_is_frame_key(k) for k in frames):
+        raise SsnrbError(f"{source}: frame keys must be frame numbers written as decimal digits (\"0\", \"1\", ...)")
     return manifest
 
 
@@ -210,8 +239,9 @@ def read_manifest(dataset: os.PathLike | str) -> dict:
         raise SsnrbError(f"{path} not found: {dataset} is not an SSNRB dataset folder (run `ssnrb export` first)")
     try:
         manifest = json.loads(path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as error:
-        raise SsnrbError(f"{path} is not valid JSON ({error}); delete it and re-run the export to rebuild it")
+    except (ValueError, RecursionError) as error:  # bad JSON or UTF-8, a 5000-digit number, nesting too deep
+        raise SsnrbError(f"{path} is not valid JSON ({str(error)[:200]}); delete it and re-run the export to "
+                         f"rebuild it")
     return validate_manifest(manifest, str(path))
 
 

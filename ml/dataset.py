@@ -101,18 +101,27 @@ def _read_camera(path: Path) -> tuple[np.ndarray, np.ndarray]:
         raise SsnrbError(f"{path} not found: the frame is unfinished (re-run the export to complete it)")
     try:
         meta = json.loads(path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as error:
-        raise SsnrbError(f"{path} is not valid JSON ({error}); delete the frame folder and re-run the export")
+    except (ValueError, RecursionError) as error:  # bad JSON or UTF-8, a 5000-digit number, nesting too deep
+        raise SsnrbError(f"{path} is not valid JSON ({str(error)[:200]}); delete the frame folder and re-run "
+                         f"the export")
     camera = meta.get("camera") if isinstance(meta, dict) else None
     try:
         view = np.asarray(camera["view"], dtype=np.float64)
         projection = np.asarray(camera["projection"], dtype=np.float64)
-    except (KeyError, TypeError, ValueError):
+    except (KeyError, TypeError, ValueError, OverflowError):  # OverflowError: an integer beyond float range
         raise SsnrbError(f"{path}: expected the camera as {{\"camera\": {{\"view\": 4x4, \"projection\": 4x4}}}}; "
                          f"re-export the frame")
     if view.shape != (4, 4) or projection.shape != (4, 4) or not (np.isfinite(view).all() and np.isfinite(projection).all()):
         raise SsnrbError(f"{path}: camera V and P must be finite 4x4 matrices, got {view.shape} and {projection.shape}")
     return view, projection
+
+
+def _check_finite(path: Path, channels: dict[str, np.ndarray]) -> None:
+    # The exporter writes finite values only; a NaN would surface much later as a NaN training loss.
+    damaged = [name for name, values in channels.items() if not np.isfinite(values).all()]
+    if damaged:
+        raise SsnrbError(f"{path}: NaN or infinite values in {', '.join(damaged[:4])}"
+                         f"{' ...' if len(damaged) > 4 else ''}; delete the frame folder and re-run the export")
 
 
 def load_frame(dataset_dir: os.PathLike | str, index: int, manifest: dict | None = None) -> dict[str, np.ndarray]:
@@ -130,14 +139,18 @@ def load_frame(dataset_dir: os.PathLike | str, index: int, manifest: dict | None
     screen = read_exr(folder / contract.SCREEN_FILE, contract.channel_names(contract.SCREEN_GROUPS))
     resolution = manifest["settings"]["resolution"]
     k = manifest["settings"]["texture_scale"]
-    shape = next(iter(frame.values())).shape
+    # every channel, not just the first: a damaged header can give channels their own sampling
+    shape = next((a.shape for a in frame.values() if a.shape != (resolution, resolution)), (resolution, resolution))
     if shape != (resolution, resolution):
-        raise SsnrbError(f"{folder / contract.GBUFFER_FILE}: {shape[0]}x{shape[1]} pixels, the manifest says "
+        raise SsnrbError(f"{folder / contract.GBUFFER_FILE}: {'x'.join(map(str, shape))} pixels, the manifest says "
                          f"{resolution}x{resolution}; re-export the frame")
-    screen_shape = next(iter(screen.values())).shape
+    screen_shape = next((a.shape for a in screen.values() if a.shape != (resolution * k, resolution * k)),
+                        (resolution * k, resolution * k))
     if screen_shape != (resolution * k, resolution * k):
-        raise SsnrbError(f"{folder / contract.SCREEN_FILE}: {screen_shape[0]}x{screen_shape[1]} pixels, expected "
+        raise SsnrbError(f"{folder / contract.SCREEN_FILE}: {'x'.join(map(str, screen_shape))} pixels, expected "
                          f"{resolution * k}x{resolution * k} (texture scale {k}); re-export the frame")
+    for path, channels in ((folder / contract.GBUFFER_FILE, frame), (folder / contract.SCREEN_FILE, screen)):
+        _check_finite(path, channels)
     frame.update(screen)
     frame[CAMERA_VIEW_KEY] = view
     frame[CAMERA_PROJECTION_KEY] = projection
@@ -327,7 +340,9 @@ class RefractionFrames:
             self._write_cache(folder, key)
         except OSError:  # a read-only dataset (shared drive, farm): keep everything in memory
             return self._load(cache=False)
-        return self._open_cache(folder, key)
+        opened = self._open_cache(folder, key)
+        # None: another process rewrote the cache meanwhile (torchrun on several machines, one shared dataset)
+        return opened if opened is not None else self._load(cache=False)
 
     @staticmethod
     def _open_cache(folder: Path, key: str):

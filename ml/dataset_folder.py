@@ -41,6 +41,12 @@ def prepare_folder(dataset: Path) -> None:
     if foreign and not (dataset / contract.MANIFEST_NAME).exists():
         raise SsnrbError(f"output folder {dataset} is not empty and holds no SSNRB dataset ({', '.join(foreign[:3])}"
                          f"{' ...' if len(foreign) > 3 else ''}): choose an empty or new folder")
+    if (dataset / contract.MANIFEST_NAME).exists():
+        # another tool's dataset.json (or one of another schema version): refuse before writing anything here
+        try:
+            contract.read_manifest(dataset)
+        except SsnrbError as error:
+            raise SsnrbError(f"{error}; nothing was written: choose an empty or new --out folder") from None
     try:
         (dataset / contract.FRAMES_DIR).mkdir(parents=True, exist_ok=True)
     except OSError as error:

@@ -28,8 +28,8 @@ def read_exr(path: os.PathLike | str, channels: list[str] | None = None) -> dict
             raise SsnrbError(f"{path}: truncated or damaged EXR (its header lists {len(listed)} channels, "
                              f"{len(listed) - len(found)} cannot be read); delete the frame folder and re-run "
                              f"the export")
-            found = {name: np.asarray(pixels, dtype=np.float32) for name, pixels in found.items()
-                     if channels is None or name in channels}
+        found = {name: np.asarray(pixels, dtype=np.float32) for name, pixels in found.items()
+                 if channels is None or name in channels}
     except SsnrbError:
         raise
     except Exception as error:  # OpenEXR raises RuntimeError/OSError/ValueError depending on the damage

@@ -117,9 +117,14 @@ def _check_images(obj: bpy.types.Object) -> None:
                                  f"Find Missing Files) or pack it")
 
 
+# Blender stores an inf typed into a location or scale as FLT_MAX (3.4e38), a finite float: no
+# scene is that large, so such magnitudes count as infinite too.
+LARGEST_TRANSFORM_VALUE = 1e30
+
+
 def _check_transform(obj: bpy.types.Object) -> None:
     values = np.array(obj.matrix_world, dtype=np.float64)
-    if not np.all(np.isfinite(values)):
+    if not np.all(np.isfinite(values)) or np.abs(values).max() > LARGEST_TRANSFORM_VALUE:
         raise SsnrbError(f"object '{obj.name}' has a non-finite transform (NaN or inf); reset its location, "
                          f"rotation and scale")
 

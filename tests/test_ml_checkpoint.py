@@ -95,3 +95,19 @@ def test_changed_weights_are_detected_and_pruning_keeps_the_newest(checkpoint):
     save_file(dict(other.state_dict()), str(path.parent / "step_0000010.safetensors"))
     with pytest.raises(SsnrbError, match="does not match its checkpoint config"):
         load_checkpoint(path.parent)
+
+
+def test_checkpoint_files_follow_the_umask(checkpoint):
+    # A run on a shared farm disk must be readable by the other jobs like the dataset is.
+    path = checkpoint[0]
+    expected = 0o666 & ~contract._umask()
+    weights = list(path.parent.glob("*.safetensors"))
+    assert weights and {f.stat().st_mode & 0o777 for f in [path, *weights]} == {expected}
+
+
+@pytest.mark.parametrize("text", ["[" * 100000 + "]" * 100000, '{"schema": ' + "9" * 5000 + "}", "\xff\xfe"])
+def test_a_damaged_config_is_a_clear_error(checkpoint, text):
+    path = checkpoint[0]
+    path.write_bytes(text.encode("latin-1"))
+    with pytest.raises(SsnrbError, match="not valid JSON"):
+        load_checkpoint(path)
