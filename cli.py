@@ -12,7 +12,7 @@ import sys
 from .errors import SsnrbError
 
 PRESETS = ("draft", "standard", "paper")
-METHODS_B = ("ssnrb", "screen", "uv")
+METHODS_B = ("ssnrb", "screen", "uv", "hybrid")
 SIZES = ("xs", "s", "m", "l")
 
 
@@ -75,6 +75,12 @@ def build_parser(inside_blender: bool = False) -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--batch-size", type=_positive_int, default=4)
     p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--crop", type=_positive_int,
+                   help="train on N x N crops around glass pixels (validation stays on full frames)")
+    p.add_argument("--world-weight", type=float,
+                   help="weight of the world-position term (ssnrb, hybrid; default: the method's, see ml/losses.py)")
+    p.add_argument("--architecture", choices=("glassnet", "crystalnet"), default="glassnet",
+                   help="B's layout: glassnet (ours) or crystalnet (the peer: three decoders; --method uv only)")
 
     p = verbs.add_parser("train-renderer", help="train the neural renderer R (GlassNet layout) on a dataset")
     p.add_argument("dataset")
@@ -124,6 +130,9 @@ def build_parser(inside_blender: bool = False) -> argparse.ArgumentParser:
     p = verbs.add_parser("bench", help="benchmarks (results as JSON and PNG under bench/results)")
     p.add_argument("what", choices=("export", "pareto", "stability"))
     p.add_argument("--out", default="bench/results")
+    p.add_argument("--work", help="work folder of scenes, datasets and runs (default: bench/work)")
+    p.add_argument("--steps", type=_positive_int, help="pareto, stability: training steps per network (default 500)")
+    p.add_argument("--frames", type=_positive_int, help="pareto: test frames scored (default 4)")
 
     p = verbs.add_parser("package", help="build the extension zip Blender installs")
     p.add_argument("--out", default="dist", help="output folder (default: dist)")
@@ -183,6 +192,11 @@ def _run(args: argparse.Namespace, inside_blender: bool) -> int:
         if args.what == "export":
             export_speed.run(args.out)
             return 0
+        from importlib import import_module
+
+        benches = {"pareto": "pareto", "stability": "stability"}  # bench name -> module of bench/ whose run(args) returns the exit code
+        if args.what in benches:
+            return import_module(f".bench.{benches[args.what]}", __package__).run(args)
         return _not_implemented(f"bench {args.what}")
     if args.verb == "train":
         from .ml.train import run_train_command

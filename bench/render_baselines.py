@@ -5,13 +5,17 @@ screen-space refraction, timed per frame and scored against a high-spp Cycles re
 
 Frames are the dataset's test frames (same camera and scene states the networks are
 scored on). Output: render_baselines.json with, per method, median ms/frame and the
-image metrics of ml/image_metrics.py (display-referred, as in the evaluation table).
+image metrics of ml/image_metrics.py (display-referred, as in the evaluation table), and
+OUT/references/frame_NNNNNN.exr: the 1024-spp reference of each scored frame (linear RGB,
+channels R, G, B), so that ``bench pareto`` scores the networks' images against the very
+same reference. ``gbuffer_ms_per_frame``: EEVEE's rasterised G-buffer + screen-texture
+render (what the networks need as input, the preview's data render), median of a few warm
+renders of the first frame.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import time
 from pathlib import Path
@@ -20,6 +24,34 @@ import numpy as np
 
 SPP_LADDER = (1, 4, 16, 64, 256)
 REFERENCE_SPP = 1024
+REFERENCES_DIR = "references"
+RESULT_FILE = "render_baselines.json"
+
+
+def reference_path(out, index: int) -> Path:
+    """Where run() saves the high-spp reference image of dataset frame ``index``."""
+    return Path(out) / REFERENCES_DIR / f"frame_{index:06d}.exr"
+
+
+def _gbuffer_ms(scene, roles, manifest: dict, repeats: int) -> float:
+    """Median ms of EEVEE's G-buffer + screen render of the current view (as the preview renders it)."""
+    from ..ssnrb_addon import instrument
+    from ..ssnrb_addon.render import FrameRenderer, RenderJob
+    from ..ssnrb_addon.scratch import Scratch
+
+    settings = manifest["settings"]
+    with Scratch() as scratch:
+        instrument.instrument_objects(scratch, scene, roles, [1.0 - v for v in manifest["bounds"]["min"]])
+        instrument.instrument_world(scratch, scene)
+        renderer = FrameRenderer(scratch, scene, roles, RenderJob(settings["resolution"], settings["texture_scale"], 1,
+                                                                   False, False, engine="BLENDER_EEVEE"), [0.0, 0.0, 0.0])
+        renderer.render_preview()  # warm: shaders
+        samples = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            renderer.render_preview()
+            samples.append((time.perf_counter() - start) * 1e3)
+    return float(np.median(samples))
 
 
 def _images(renderer, scene, spp: int, engine: str) -> tuple[np.ndarray, float]:
@@ -32,12 +64,13 @@ def _images(renderer, scene, spp: int, engine: str) -> tuple[np.ndarray, float]:
     return np.stack([raw[f"beauty.Combined.{c}"] for c in "RGB"], axis=-1), seconds
 
 
-def run(blend: str, dataset: str, frames: int = 4, out: str = "bench/results") -> dict:
+def run(blend: str, dataset: str, frames: int = 4, out: str = "bench/results", taa_samples: int = 16,
+        gbuffer_repeats: int = 3) -> dict:
     import bpy
     import torch
 
     from ..ml import contract
-    from ..ml.exr import read_exr
+    from ..ml.exr import read_exr, write_exr
     from ..ml.image_metrics import frame_metrics
     from ..ssnrb_addon import apply_state, instrument, roles as roles_module
     from ..ssnrb_addon.export_cli import open_scene
@@ -51,6 +84,9 @@ def run(blend: str, dataset: str, frames: int = 4, out: str = "bench/results") -
     roles = roles_module.gather_roles(scene)
     resolution = manifest["settings"]["resolution"]
     results: dict = {"resolution": resolution, "frames": indices, "reference_spp": REFERENCE_SPP,
+                     "eevee_taa_samples": taa_samples, "dataset": str(dataset),
+                     "content_hash": manifest["scene"].get("content_hash"),
+                     "references": {str(i): str(reference_path(out, i).relative_to(out)) for i in indices},
                      "note": "EEVEE runs on whatever OpenGL this machine has; on a CPU-only machine that is "
                              "Mesa llvmpipe (software), far slower than on any GPU",
                      "machine": platform.processor() or platform.machine(), "methods": {}}
@@ -60,7 +96,7 @@ def run(blend: str, dataset: str, frames: int = 4, out: str = "bench/results") -
         instrument.instrument_objects(scratch, scene, roles, [0.0, 0.0, 0.0])
         instrument.instrument_world(scratch, scene)
         renderer = FrameRenderer(scratch, scene, roles, RenderJob(resolution, 1, 1, True, False), [0.0, 0.0, 0.0])
-        scratch.set(scene.eevee, "taa_render_samples", 16)
+        scratch.set(scene.eevee, "taa_render_samples", taa_samples)
         scratch.set(scene.eevee, "use_raytracing", True)
         scratch.set(scene.eevee, "ray_tracing_method", "SCREEN")
         for material in bpy.data.materials:
@@ -74,6 +110,8 @@ def run(blend: str, dataset: str, frames: int = 4, out: str = "bench/results") -
             glass = np.maximum.reduce([gbuffer[f"glass{g['slot']}.coverage"] for g in manifest["glass"]]) > 0.5
             mask = torch.from_numpy(glass[None].astype(np.float32))
             reference, _ = _images(renderer, scene, REFERENCE_SPP, "CYCLES")
+            reference_path(out, index).parent.mkdir(parents=True, exist_ok=True)
+            write_exr(reference_path(out, index), {c: reference[..., k] for k, c in enumerate("RGB")})
             as_tensor = lambda image: torch.from_numpy(image.transpose(2, 0, 1).copy())  # noqa: E731
             candidates = [(f"cycles_{spp}spp", spp, "CYCLES") for spp in SPP_LADDER]
             candidates.append(("eevee_ssr", 1, "BLENDER_EEVEE"))
@@ -90,10 +128,15 @@ def run(blend: str, dataset: str, frames: int = 4, out: str = "bench/results") -
         results["methods"][name] = summary
         print(f"{name:>16}: {summary['ms_per_frame']:8.1f} ms/frame, T.L1 {summary.get('t_l1', float('nan')):.4f}, "
               f"FLIP {summary.get('flip', float('nan')):.4f}")
+    if gbuffer_repeats > 0:
+        apply_state.apply_state(scene, roles, sample_state(roles.variation, manifest["settings"]["base_seed"],
+                                                           indices[0]))
+        results["gbuffer_ms_per_frame"] = _gbuffer_ms(scene, roles, manifest, gbuffer_repeats)
+        print(f"{'eevee g-buffers':>16}: {results['gbuffer_ms_per_frame']:8.1f} ms/frame")
     path = Path(out)
     path.mkdir(parents=True, exist_ok=True)
-    (path / "render_baselines.json").write_text(json.dumps(results, indent=1) + "\n")
-    print(f"wrote {path / 'render_baselines.json'}")
+    contract.atomic_write_json(path / RESULT_FILE, results)
+    print(f"wrote {path / RESULT_FILE}")
     return results
 
 
@@ -103,11 +146,14 @@ def main(argv=None) -> int:
     parser.add_argument("dataset")
     parser.add_argument("--frames", type=int, default=4)
     parser.add_argument("--out", default="bench/results")
+    parser.add_argument("--taa-samples", type=int, default=16, help="EEVEE's TAA samples per frame (default 16)")
+    parser.add_argument("--gbuffer-repeats", type=int, default=3,
+                        help="timed EEVEE G-buffer renders (0: skip that timing)")
     args = parser.parse_args(argv)
     from ..ssnrb_addon.registration import ensure_registered
 
     ensure_registered()
-    run(args.scene, args.dataset, args.frames, args.out)
+    run(args.scene, args.dataset, args.frames, args.out, args.taa_samples, args.gbuffer_repeats)
     return 0
 
 

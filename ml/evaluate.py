@@ -43,6 +43,7 @@ from .dataset import RefractionFrames
 from .image_metrics import METRIC_NAMES, PerceptualMetrics, display, frame_metrics
 from .inference import model_bounds, rbuffer_from_output
 from .metrics import MaskedMean, rbuffer_metrics, reference_result
+from .models import TEXTURE_METHODS
 from .projection import identity
 from .renderer import renderer_arguments
 from .train import resolve_device, to_device
@@ -54,8 +55,9 @@ TABLE_COLUMNS = (("l1", "L1", "lower"), ("lpips", "LPIPS", "lower"), ("ssim", "S
                  ("r_albedo_l1", "R.albedo", "lower"))
 TIME_COLUMNS = (("ms_b", "B ms"), ("ms_lookup", "proj+lookup ms"), ("ms_r", "R ms"))
 METHOD_LABELS = {"glassnet": "GlassNet", "uv": "CrystalNet-UV", "screen": "Screen (NDC)", "ssnrb": "SSNRB",
+                 "hybrid": "SSNRB + UV fallback",
                  "oracle": "oracle R-buffer", "identity": "identity R-buffer"}
-FIGURE_ORDER = ("glassnet", "uv", "screen", "ssnrb")
+FIGURE_ORDER = ("glassnet", "uv", "screen", "ssnrb", "hybrid")
 REPORT_FILES = ("report.json", "table.csv", "table.md", "figure.png")
 
 
@@ -198,7 +200,7 @@ def evaluate(runs: list, dataset_dir, out_dir, device: str = "cpu", timing_repea
               if need_images else RefractionFrames(dataset_dir, split, manifest=manifest))
     refraction = frames.frames if need_images else frames
     textures = ([t.to(device) for t in refraction.object_textures()]
-                if any(row.method == "uv" for row in rows) else None)
+                if any(row.method in TEXTURE_METHODS for row in rows) else None)
     bounds = refraction.bounds
 
     # references through the first screen-space renderer (ssnrb preferred)
@@ -231,7 +233,7 @@ def evaluate(runs: list, dataset_dir, out_dir, device: str = "cpu", timing_repea
                 rbuffer = _rbuffer_result(row, batch, bounds, textures)
                 if rbuffer is not None:
                     rbuffer_metrics(row.reference or row.method, rbuffer, batch, rbuffer_accumulators[row.label],
-                                    textures)
+                                    textures, bounds)
                 if row.renderer is None:
                     continue
                 arguments = renderer_arguments(row.renderer.config, batch,

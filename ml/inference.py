@@ -8,6 +8,7 @@ import torch
 
 from ..errors import SsnrbError
 from .dataset import SceneBounds
+from .fallback import hybrid_rbuffer
 from .models import RBufferGenerator
 from .projection import NDC_LIMIT, lookup, project_to_ndc, uv_lookup
 
@@ -32,8 +33,13 @@ def rbuffer_from_output(method: str, output: torch.Tensor, batch: dict, bounds: 
     - ssnrb: coordinates are world positions (scene units); NDC = Proj(coordinates);
     - screen: coordinates are the predicted NDC themselves;
     - uv: coordinates are UV, ``object_index`` the argmax class; ``ndc`` is None.
+    - hybrid: coordinates are world positions, plus ``uv`` and ``object_index``; the texture
+      is the screen lookup at Proj(coordinates) where that point is visible, the object
+      texture at the UV where not (ml/fallback.py); ``fallback`` (B,1,H,W) bool marks the
+      glass pixels that used the UV lookup.
     ``valid`` = glass pixel & the lookup is meaningful (in the frustum; for uv, an object
-    was predicted). The texture is zero outside the glass mask.
+    was predicted; for hybrid, either the screen lookup or an object was). The texture is
+    zero outside the glass mask.
     """
     output = output.float()
     glass = batch["glass_mask"] > 0.5
@@ -57,6 +63,16 @@ def rbuffer_from_output(method: str, output: torch.Tensor, batch: dict, bounds: 
         ndc, in_frustum = None, index > 0
         texture = uv_lookup(object_textures, coordinates, index)
         result["object_index"] = index
+    elif method == "hybrid":
+        if bounds is None or not object_textures:
+            raise SsnrbError("the hybrid method needs the scene bounds and the opaque objects' albedo textures "
+                             "(dataset object_textures/)")
+        coordinates = bounds.denormalise(output[:, :3])
+        uv, index = output[:, 3:5], output[:, 5:].argmax(dim=1, keepdim=True)
+        hybrid = hybrid_rbuffer(coordinates, uv, index, batch, bounds, object_textures)
+        ndc, texture = hybrid["ndc"], hybrid["texture"]
+        in_frustum = torch.where(hybrid["fallback"], index > 0, torch.ones_like(hybrid["fallback"]))
+        result.update(uv=uv, object_index=index, fallback=hybrid["fallback"] & glass)
     else:
         raise SsnrbError(f"unknown method {method!r}")
     result.update(coordinates=coordinates, ndc=ndc, rbuffer_texture=texture * glass, valid=glass & in_frustum)

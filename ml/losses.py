@@ -25,6 +25,26 @@ coordinate error grows (0.21 -> 0.51 scene units on the test scene) while the ND
 falls; a use of B's positions that needs their depth (an occlusion test against the
 depth buffer) should raise ``world_weight``.
 
+``hybrid`` (ml/fallback.py) adds uv's terms to ssnrb's and needs exactly that depth: its
+occlusion test compares the predicted point's camera depth with the depth buffer, so a
+point predicted too far behind a visible surface falls back to the UV lookup for nothing,
+and one predicted in front of an occluder reads the occluder. Its world term therefore
+weighs ``HYBRID_WORLD_WEIGHT`` = 0.5, and the TV term acts on both the world coordinates
+and the UV. Measured (size s, batch 4, lr 2e-3, seed 0; L1 of the R-buffer against the
+ray-traced albedo on the val frames / mean world error in scene units on the test frames;
+bench/results/fallback.json, "world_weight"):
+
+    world weight              0.1            0.5            1.0
+    off-screen case (1500)    0.239 / 1.11   0.217 / 0.61   0.251 / 0.48
+    occluded case (1500)      0.192 / 1.48   0.198 / 0.50   0.221 / 0.58
+    bunny draft (500 steps)   0.247 / 1.61   0.245 / 1.15   0.246 / 1.03
+
+0.5 is best on two of the three and on their mean. On the occluded case's visible targets
+the predicted depth is off by a median +16 % (mean |error| 16 %) with 0.1, so 96 % of them
+fall back for nothing; with 0.5 the median is -0.2 % (mean |error| 5 %) and 55 % fall back;
+1.0 cuts false fallbacks to 37 % but catches fewer occluded targets (82 % against 89 %)
+and its UV is worse.
+
 The supervised mask is glass & valid (a refracted path that reached an opaque surface);
 the TV term acts on the predicted coordinates inside the glass mask. Both are means over
 the pixels (or neighbour pairs) they cover and over channels, so weights do not depend
@@ -77,17 +97,37 @@ def target_ndc(batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
 WORLD_WEIGHT = 0.1
 NDC_WEIGHT = 1.0
 NDC_MIN_DEPTH_RATIO = 0.5
+HYBRID_WORLD_WEIGHT = 0.5
+
+
+def default_world_weight(method: str) -> float:
+    """The world term's weight a method trains with unless told otherwise (see the module docstring)."""
+    return HYBRID_WORLD_WEIGHT if method == "hybrid" else WORLD_WEIGHT
+
+
+def _uv_terms(coordinates: torch.Tensor, logits: torch.Tensor, batch: dict, mask: torch.Tensor, parts: dict):
+    """CrystalNet's UV data term: index cross-entropy + 5 * UV L1, on the supervised mask."""
+    index = batch["target_object_index"][:, 0].round().long().clamp(0, logits.shape[1] - 1)
+    cross_entropy = F.cross_entropy(logits, index, reduction="none")[:, None]
+    weight = mask.to(cross_entropy.dtype)
+    parts["cross_entropy"] = (cross_entropy * weight).sum() / weight.sum().clamp(min=1.0)
+    parts["uv_l1"] = masked_l1(coordinates, batch["target_uv"], mask)
+    return parts["cross_entropy"] + UV_L1_WEIGHT * parts["uv_l1"]
 
 
 def generator_loss(method: str, output: torch.Tensor, batch: dict, bounds: SceneBounds,
-                   tv_weight: float, world_weight: float = WORLD_WEIGHT,
+                   tv_weight: float, world_weight: float | None = None,
                    ndc_weight: float = NDC_WEIGHT) -> tuple[torch.Tensor, dict[str, float]]:
-    """(total loss, its parts as floats) for B's raw head output (B, out, H, W)."""
+    """(total loss, its parts as floats) for B's raw head output (B, out, H, W).
+
+    ``world_weight`` None: the method's default (``default_world_weight``).
+    """
+    world_weight = default_world_weight(method) if world_weight is None else world_weight
     output = output.float()  # losses in float32 also under autocast
     mask = supervised_mask(batch)
     glass = batch["glass_mask"] > 0.5
     parts = {}
-    if method == "ssnrb":
+    if method in ("ssnrb", "hybrid"):
         coordinates = output[:, :3]
         parts["world_l1"] = masked_l1(coordinates, bounds.normalise(batch["target_position"]), mask)
         data = world_weight * parts["world_l1"]
@@ -103,22 +143,20 @@ def generator_loss(method: str, output: torch.Tensor, batch: dict, bounds: Scene
             sane = w.detach() > NDC_MIN_DEPTH_RATIO * target_w
             parts["ndc_l1"] = masked_l1(predicted_ndc, ndc, mask & defined & sane)
             data = data + ndc_weight * parts["ndc_l1"]
+        if method == "hybrid":
+            data = data + _uv_terms(output[:, 3:5], output[:, 5:], batch, mask, parts)
     elif method == "screen":
         coordinates = output[:, :2]
         ndc, defined = target_ndc(batch)
         data = masked_l1(coordinates, ndc, mask & defined)
     elif method == "uv":
         coordinates = output[:, :2]
-        logits = output[:, 2:]
-        index = batch["target_object_index"][:, 0].round().long().clamp(0, logits.shape[1] - 1)
-        cross_entropy = F.cross_entropy(logits, index, reduction="none")[:, None]
-        weight = mask.to(cross_entropy.dtype)
-        parts["cross_entropy"] = (cross_entropy * weight).sum() / weight.sum().clamp(min=1.0)
-        parts["uv_l1"] = masked_l1(coordinates, batch["target_uv"], mask)
-        data = parts["cross_entropy"] + UV_L1_WEIGHT * parts["uv_l1"]
+        data = _uv_terms(coordinates, output[:, 2:], batch, mask, parts)
     else:
         raise ValueError(f"unknown method {method!r}")
-    tv = masked_total_variation(coordinates, glass)
+    # hybrid: the smoothness prior on the world position and on the UV (both are looked up)
+    tv_coordinates = output[:, :5] if method == "hybrid" else coordinates
+    tv = masked_total_variation(tv_coordinates, glass)
     total = data + tv_weight * tv
     parts.update(data=data, tv=tv)
     return total, {name: float(value.detach()) for name, value in parts.items()}

@@ -8,11 +8,18 @@ LPIPS ...) join here as further entries of ``rbuffer_metrics`` or as siblings.
   method's own lookup applied to the ray-traced target: screen-space lookup at
   Proj(target.position) for screen-space methods, so the oracle scores 0; the object
   texture at target UV/index for ``uv``) and from the prediction, on valid glass pixels.
+  For ``hybrid`` (and its reference ``hybrid_oracle``, the hybrid lookup of the ray-traced
+  target) the ground truth goes through the same combined lookup: the screen lookup at
+  Proj(target) where the target is visible, the object texture at the target UV where it is
+  off-screen or occluded (ml/fallback.py), so hybrid_oracle scores 0. That reference is the
+  hybrid's own; to compare hybrid with the others use ``albedo_l1``.
 - ``albedo_l1``: L1 against ``target.albedo``, the ray-traced refracted albedo: the one
   reference shared by every method (the oracle's value is the floor of screen-space methods).
 - ``coordinate_error``: mean distance in scene units between predicted and target world
   position (``ssnrb``); ``ndc_error`` the same in NDC (``ssnrb``, ``screen``);
-  ``uv_error`` and ``index_accuracy`` for ``uv``.
+  ``uv_error`` and ``index_accuracy`` for ``uv``; ``hybrid`` reports all of them.
+- ``fallback_fraction`` (``hybrid``, ``hybrid_oracle``): share of supervised glass pixels
+  whose R-buffer came from the UV lookup.
 - ``offscreen_fraction``: share of valid glass pixels whose lookup is flagged (off-screen,
   behind the camera, or background class for ``uv``).
 """
@@ -21,11 +28,14 @@ from __future__ import annotations
 
 import torch
 
+from .fallback import hybrid_rbuffer
 from .inference import model_bounds, rbuffer_from_output
 from .losses import supervised_mask, target_ndc
 from .projection import identity, oracle, uv_lookup
 
-REFERENCES = ("oracle", "identity")
+REFERENCES = ("oracle", "identity", "hybrid_oracle")
+# methods and references whose R.L1 is measured against the combined screen/UV reference
+HYBRID_LOOKUPS = ("hybrid", "hybrid_oracle")
 
 
 class MaskedMean:
@@ -51,16 +61,29 @@ def distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return (a - b).norm(dim=1, keepdim=True)
 
 
-def reference_rbuffer(method: str, batch: dict, object_textures: list | None = None) -> torch.Tensor:
+def hybrid_reference(batch: dict, bounds, object_textures: list) -> dict:
+    """The hybrid lookup of the ray-traced target (texture, fallback mask ...; see fallback.hybrid_rbuffer)."""
+    return hybrid_rbuffer(batch["target_position"], batch["target_uv"], batch["target_object_index"], batch,
+                          bounds, object_textures)
+
+
+def reference_rbuffer(method: str, batch: dict, object_textures: list | None = None, bounds=None) -> torch.Tensor:
     """The R-buffer texture that the method's lookup produces from the ground truth."""
+    if method in HYBRID_LOOKUPS:
+        return hybrid_reference(batch, bounds, object_textures)["texture"]
     if method == "uv":
         return uv_lookup(object_textures, batch["target_uv"], batch["target_object_index"])
     return oracle(batch["screen"], batch["target_position"], batch["V"], batch["P"])[0]
 
 
-def reference_result(name: str, batch: dict) -> dict:
+def reference_result(name: str, batch: dict, bounds=None, object_textures: list | None = None) -> dict:
     """The non-neural references in the shape of inference.rbuffer_from_output's result."""
     glass = batch["glass_mask"] > 0.5
+    if name == "hybrid_oracle":
+        hybrid = hybrid_reference(batch, bounds, object_textures)
+        index_known = batch["target_object_index"].round() > 0
+        valid = glass & torch.where(hybrid["fallback"], index_known, torch.ones_like(index_known))
+        return {"rbuffer_texture": hybrid["texture"] * glass, "valid": valid, "fallback": hybrid["fallback"] & glass}
     height, width = glass.shape[-2:]
     texture, in_frustum = (oracle(batch["screen"], batch["target_position"], batch["V"], batch["P"])
                            if name == "oracle" else identity(batch["screen"], height, width))
@@ -68,22 +91,35 @@ def reference_result(name: str, batch: dict) -> dict:
 
 
 def rbuffer_metrics(method: str, result: dict, batch: dict, accumulators: dict[str, MaskedMean],
-                    object_textures: list | None = None) -> None:
-    """Add one batch's metrics of a method (or reference) into ``accumulators``."""
+                    object_textures: list | None = None, bounds=None, where: torch.Tensor | None = None) -> None:
+    """Add one batch's metrics of a method (or reference) into ``accumulators``.
+
+    ``bounds`` (the scene box) is needed by hybrid's reference only; ``where`` (B,1,H,W)
+    bool restricts every metric to those pixels (a stratum).
+    """
     mask = supervised_mask(batch)
+    if where is not None:
+        mask = mask & where
 
     def add(name, values, where=mask):
         accumulators.setdefault(name, MaskedMean()).add(values, where)
 
-    reference = reference_rbuffer("uv" if method == "uv" else "oracle", batch, object_textures)
+    reference_method = method if method in HYBRID_LOOKUPS else ("uv" if method == "uv" else "oracle")
+    reference = reference_rbuffer(reference_method, batch, object_textures, bounds)
     add("r_l1", mean_abs(result["rbuffer_texture"], reference))
     add("albedo_l1", mean_abs(result["rbuffer_texture"], batch["target_albedo"]))
     add("offscreen_fraction", (~result["valid"]).to(torch.float32))
-    if method == "ssnrb":
+    if "fallback" in result:
+        add("fallback_fraction", result["fallback"].to(torch.float32))
+    if method in ("ssnrb", "hybrid"):
         add("coordinate_error", distance(result["coordinates"], batch["target_position"]))
-    if method in ("ssnrb", "screen"):
+    if method in ("ssnrb", "screen", "hybrid"):
         ndc, defined = target_ndc(batch)
         add("ndc_error", distance(result["ndc"], ndc), mask & defined)
+    if method == "hybrid":
+        add("uv_error", mean_abs(result["uv"], batch["target_uv"]))
+        correct = result["object_index"] == batch["target_object_index"].round().long()
+        add("index_accuracy", correct.to(torch.float32))
     if method == "uv":
         add("uv_error", mean_abs(result["coordinates"], batch["target_uv"]))
         correct = result["object_index"] == batch["target_object_index"].round().long()
@@ -108,7 +144,7 @@ def evaluate_split(source, frames, batch_size: int = 8, device: str | torch.devi
     # the output is normalised by the box the model was trained in, not by this dataset's
     bounds = (model_bounds(source) or frames.bounds) if is_model else frames.bounds
     textures = None
-    if method == "uv":
+    if method in ("uv",) + HYBRID_LOOKUPS:
         textures = [t.to(device) for t in frames.object_textures()]
     if is_model:
         was_training = source.training
@@ -126,8 +162,8 @@ def evaluate_split(source, frames, batch_size: int = 8, device: str | torch.devi
                         loss_total += float(loss) * len(output)
                         loss_frames += len(output)
                 else:
-                    result = reference_result(source, batch)
-                rbuffer_metrics(method, result, batch, accumulators, textures)
+                    result = reference_result(source, batch, bounds, textures)
+                rbuffer_metrics(method, result, batch, accumulators, textures, bounds)
     finally:
         if is_model:
             source.train(was_training)

@@ -22,6 +22,10 @@ number of them (L >= 1). Heads:
   where tanh would need an infinite pre-activation and its gradient vanishes.
 - ``screen``: 2 channels, NDC; linear too, since refraction may land off-screen (|NDC| > 1).
 - ``uv``: 2 channels UV then (num_objects + 1) object-index logits (index 0 = background).
+- ``hybrid`` (beyond the paper, its future work): ssnrb's 3 world-position channels (same
+  opaque-position base), then uv's 2 UV channels and (num_objects + 1) logits. Inference
+  uses the screen lookup at Proj(position) where that point is visible and the object
+  texture at the UV where it is off-screen or occluded (ml/fallback.py).
 """
 
 from __future__ import annotations
@@ -35,7 +39,11 @@ import torch.nn.functional as F
 from ..errors import SsnrbError
 from .dataset import GLASS_CHANNELS, GLASS_INPUT_LAYOUT, OPAQUE_CHANNELS, OPAQUE_INPUT_LAYOUT, layout_slice
 
-METHODS = ("ssnrb", "screen", "uv")
+METHODS = ("ssnrb", "screen", "uv", "hybrid")
+# methods whose first 3 head channels are a world position (with the ssnrb base)
+POSITION_METHODS = ("ssnrb", "hybrid")
+# methods whose lookup reads the opaque objects' own albedo textures (dataset object_textures/)
+TEXTURE_METHODS = ("uv", "hybrid")
 # ssnrb: the head predicts an offset added to this base, in normalised world coordinates.
 # "opaque" = the opaque G-buffer position at the same pixel (where the ray lands when
 # refraction is ignored); "none" = the head predicts the position itself (the first
@@ -55,6 +63,8 @@ def output_channels(method: str, num_objects: int) -> int:
         return 2
     if method == "uv":
         return 2 + num_objects + 1
+    if method == "hybrid":
+        return 3 + 2 + num_objects + 1
     raise SsnrbError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
 
 
@@ -72,13 +82,16 @@ class GeneratorConfig:
     # "none" so that a checkpoint config written before this field existed loads as the model
     # it was; new models come from for_size, which picks DEFAULT_SSNRB_BASE.
     base: str = "none"
+    # "glassnet" (RBufferGenerator) or "crystalnet" (the peer, ml/peer.py). Configs written
+    # before this field existed are GlassNet-layout models, hence the default.
+    architecture: str = "glassnet"
 
     @classmethod
     def for_size(cls, method: str, size: str, **kwargs) -> "GeneratorConfig":
         if size not in SIZES:
             raise SsnrbError(f"unknown model size {size!r}; choose one of {', '.join(SIZES)}")
         width, depth = SIZES[size]
-        kwargs.setdefault("base", DEFAULT_SSNRB_BASE if method == "ssnrb" else "none")
+        kwargs.setdefault("base", DEFAULT_SSNRB_BASE if method in POSITION_METHODS else "none")
         return cls(method=method, width=width, depth=depth, size=size, **kwargs)
 
     def as_dict(self) -> dict:
@@ -132,7 +145,7 @@ class RBufferGenerator(nn.Module):
             raise SsnrbError(f"unknown method {config.method!r}; choose one of {', '.join(METHODS)}")
         if config.width < 1 or config.depth < 1:
             raise SsnrbError(f"model width and depth must be positive, got {config.width} and {config.depth}")
-        if config.method == "ssnrb" and config.base not in SSNRB_BASES:
+        if config.method in POSITION_METHODS and config.base not in SSNRB_BASES:
             raise SsnrbError(f"unknown ssnrb base {config.base!r}; choose one of {', '.join(SSNRB_BASES)}")
         self.config = config
         width = config.width
@@ -172,14 +185,26 @@ class RBufferGenerator(nn.Module):
         per_layer = self.layer_net(torch.cat([repeated, flat_in], dim=1)) * flat[:, self.glass_coverage]
         summed = per_layer.reshape(batch, layers, -1, height, width).sum(dim=1)
         output = self.head(self.decoder(torch.cat([features, summed], dim=1)))
-        if self.config.method == "ssnrb" and self.config.base == "opaque":
+        if self.config.method in POSITION_METHODS and self.config.base == "opaque":
             # the input position is already normalised by the scene box (0 where no opaque surface:
-            # the offset then starts from the box centre)
-            output = output + opaque[:, self.opaque_position].to(output.dtype)
+            # the offset then starts from the box centre); hybrid's further channels get no base
+            base = opaque[:, self.opaque_position].to(output.dtype)
+            output = torch.cat([output[:, :3] + base, output[:, 3:]], dim=1)
         return output
 
 
-def build_generator(config: GeneratorConfig) -> RBufferGenerator:
+ARCHITECTURES = ("glassnet", "crystalnet")
+
+
+def build_generator(config: GeneratorConfig) -> nn.Module:
+    """B of the config's architecture: RBufferGenerator, or the CrystalNet-like peer (ml/peer.py)."""
+    if config.architecture == "crystalnet":
+        from .peer import CrystalNetGenerator
+
+        return CrystalNetGenerator(config)
+    if config.architecture != "glassnet":
+        raise SsnrbError(f"unknown generator architecture {config.architecture!r}; choose one of "
+                         f"{', '.join(ARCHITECTURES)}")
     return RBufferGenerator(config)
 
 

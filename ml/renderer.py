@@ -33,7 +33,7 @@ from .dataset import GLASS_CHANNELS, GLASS_INPUT_LAYOUT, OPAQUE_CHANNELS, OPAQUE
 from .image_metrics import display_inverse
 from .models import POSITION_ENCODING_CHANNELS, SIZES, UNet
 
-RENDERER_METHODS = ("ssnrb", "screen", "uv", "glassnet")
+RENDERER_METHODS = ("ssnrb", "screen", "uv", "hybrid", "glassnet")
 RBUFFER_CHANNELS = 3
 DIRECT_CHANNELS = 3
 

@@ -7,11 +7,14 @@ step, so a resumed run sees the same frames), forward, loss, backward, optimizer
 log; every ``val_every`` steps the 'val' split's metrics, every ``checkpoint_every``
 steps (and at the end) a checkpoint. ``resume`` restores weights, optimizer moments,
 RNG states and the step, and cuts the log back to that step, so the curve continues as
-if never interrupted. Metrics go to RUN/log.jsonl, one JSON object per line.
+if never interrupted. Metrics go to RUN/log.jsonl, one JSON object per line. Under
+``torchrun`` the same loop trains data-parallel, rank 0 writing (ml/distributed.py).
 """
 
 from __future__ import annotations
 
+import functools
+import inspect
 import json
 import math
 import time
@@ -22,12 +25,15 @@ import numpy as np
 import torch
 
 from ..errors import SsnrbError
-from . import contract
-from .checkpoint import list_checkpoints, load_checkpoint, prune_checkpoints, save_checkpoint
+from . import contract, distributed
+from .checkpoint import checkpoint_stem, list_checkpoints, load_checkpoint, prune_checkpoints, save_checkpoint
 from .dataset import RefractionFrames
-from .losses import NDC_WEIGHT, WORLD_WEIGHT, generator_loss, supervised_mask
+from .crops import crop_batch
+from .losses import NDC_WEIGHT, default_world_weight, generator_loss, supervised_mask
 from .metrics import evaluate_split
-from .models import DEFAULT_SSNRB_BASE, METHODS, SIZES, GeneratorConfig, RBufferGenerator, parameter_count
+from .models import DEFAULT_SSNRB_BASE, METHODS, POSITION_METHODS, SIZES, GeneratorConfig, RBufferGenerator, parameter_count
+from .models import build_generator
+from .peer import auxiliary_loss
 
 DEFAULT_STEPS = 2000
 LOG_NAME = "log.jsonl"
@@ -137,6 +143,16 @@ class JsonLog:
         self.handle.close()
 
 
+class NoLog:
+    """The log of ranks other than 0 under torchrun: rank 0 alone writes log.jsonl."""
+
+    def write(self, entry: dict) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
 def read_log(run_dir) -> list[dict]:
     path = Path(run_dir) / LOG_NAME
     return [json.loads(line) for line in path.read_text(encoding="utf-8").splitlines() if line.strip()]
@@ -168,20 +184,46 @@ def _check_supervision(frames: RefractionFrames) -> None:
 
 # -- the training run ----------------------------------------------------------------------
 
+def _in_process_group(train_function):
+    """Under torchrun, hold the job's process group for the whole run and leave it also on errors and Ctrl-C."""
+    @functools.wraps(train_function)
+    def run(*args, **kwargs):
+        launch = distributed.launch_from_environment()
+        if not launch.distributed:
+            return train_function(*args, **kwargs)
+        arguments = inspect.signature(train_function).bind(*args, **kwargs)
+        arguments.apply_defaults()
+        device = distributed.device_for(launch, resolve_device(arguments.arguments["device"]))
+        with distributed.process_group(launch, device):
+            return train_function(*args, **kwargs)
+    return run
+
+
+@_in_process_group
 def train(dataset_dir, method: str = "ssnrb", size: str = "s", steps: int | None = None,
           minutes: float | None = None, out_dir="run", resume: bool = False, device: str = "auto", seed: int = 0,
           batch_size: int = 4, lr: float = 1e-3, weight_decay: float = 1e-4, tv_weight: float = 0.01,
-          world_weight: float = WORLD_WEIGHT, ndc_weight: float = NDC_WEIGHT, base: str = DEFAULT_SSNRB_BASE,
+          world_weight: float | None = None, ndc_weight: float = NDC_WEIGHT, base: str = DEFAULT_SSNRB_BASE,
           warmup_steps: int = 50, val_every: int = 200, checkpoint_every: int = 500, log_every: int = 10,
-          keep_checkpoints: int = 3, progress: bool = True, cache: bool = True) -> dict:
+          keep_checkpoints: int = 3, progress: bool = True, cache: bool = True, crop: int | None = None,
+          architecture: str = "glassnet") -> dict:
     """Train B on DATASET's 'train' split; returns a summary dict. See the module docstring.
 
     ``size="auto"`` trains the size ladder of ml/sizing.py and keeps the smallest good rung.
     ``world_weight``/``ndc_weight`` weigh ssnrb's two data terms and ``base`` is ssnrb's
-    offset base (losses.py, models.py say why the defaults are what they are).
+    offset base (losses.py, models.py say why the defaults are what they are); world_weight
+    None is the method's default (losses.default_world_weight). ``crop`` N trains on N x N
+    crops around glass pixels (ml/crops.py); validation stays on full frames.
     """
     _check_inputs(method, size, steps, minutes, batch_size, lr)
+    world_weight = default_world_weight(method) if world_weight is None else world_weight
+    if crop is not None and crop < 4:
+        raise SsnrbError(f"crop must be at least 4 pixels, got {crop}")
+    launch = distributed.launch_from_environment()
     if size == "auto":
+        if launch.distributed:
+            raise SsnrbError("--size auto trains its ladder in one process; pick a size (xs, s, m, ...) to train "
+                             "with torchrun, or run --size auto without torchrun")
         from .sizing import train_auto
 
         return train_auto(dataset_dir, method=method, steps=steps, minutes=minutes, out_dir=out_dir, resume=resume,
@@ -189,20 +231,24 @@ def train(dataset_dir, method: str = "ssnrb", size: str = "s", steps: int | None
                           weight_decay=weight_decay, tv_weight=tv_weight, world_weight=world_weight,
                           ndc_weight=ndc_weight, base=base, warmup_steps=warmup_steps, val_every=val_every,
                           checkpoint_every=checkpoint_every, log_every=log_every,
-                          keep_checkpoints=keep_checkpoints, cache=cache)
+                          keep_checkpoints=keep_checkpoints, cache=cache, architecture=architecture)
     out_dir = Path(out_dir)
-    device = resolve_device(device)
+    device = distributed.device_for(launch, resolve_device(device))
     existing = list_checkpoints(out_dir)
     if existing and not resume:
         raise SsnrbError(f"{out_dir} already holds checkpoints; pass --resume to continue it or choose another --out")
 
-    # data
+    # data (under torchrun the first process per machine writes the dataset's array cache, the others then read it)
+    if launch.local_rank != 0:
+        distributed.barrier(launch)
     manifest = contract.read_manifest(dataset_dir)
     train_frames = RefractionFrames(dataset_dir, "train", cache=cache, manifest=manifest)
     val_frames = (RefractionFrames(dataset_dir, "val", cache=cache, manifest=manifest)
                   if contract.frames_of_split(manifest, "val") else None)
+    if launch.local_rank == 0:
+        distributed.barrier(launch)
     _check_supervision(train_frames)
-    if method == "uv":
+    if method in ("uv", "hybrid"):
         train_frames.object_textures()  # fail now, not at the first validation, when textures are missing
     dataset_info = {"schema_version": contract.SCHEMA_VERSION, "content_hash": manifest["scene"].get("content_hash"),
                     "bounds": manifest["bounds"], "glass": [g["id"] for g in manifest["glass"]],
@@ -214,6 +260,9 @@ def train(dataset_dir, method: str = "ssnrb", size: str = "s", steps: int | None
     if existing:
         model, saved, optimizer_state = load_checkpoint(existing[-1], method=method, size=size,
                                                         dataset_hash=dataset_info["content_hash"])
+        if model.config.architecture != architecture:  # the peer (ml/peer.py) or GlassNet's layout
+            raise SsnrbError(f"{existing[-1]}: a {model.config.architecture} run, not {architecture}; resume it with "
+                             f"--architecture {model.config.architecture} or choose another --out")
         step = saved["step"]
         # A resumed run keeps its own settings (they define the curve); only the budget may change.
         settings = saved["train"]
@@ -221,65 +270,92 @@ def train(dataset_dir, method: str = "ssnrb", size: str = "s", steps: int | None
         weight_decay, tv_weight, warmup_steps = settings["weight_decay"], settings["tv_weight"], settings["warmup_steps"]
         # runs from before the NDC term trained on world L1 alone
         world_weight, ndc_weight = settings.get("world_weight", 1.0), settings.get("ndc_weight", 0.0)
+        crop = settings.get("crop")
         if steps is None and minutes is None:
             steps, minutes = settings["steps"], settings["minutes"]
     else:
-        if resume:
+        if resume and launch.is_main:
             print(f"no checkpoint in {out_dir}: starting from step 0")
         torch.manual_seed(seed)
         np.random.seed(seed)
         config = GeneratorConfig.for_size(method, size, num_objects=train_frames.num_objects,
-                                          bounds=manifest["bounds"], base=base if method == "ssnrb" else "none")
-        model, optimizer_state = RBufferGenerator(config), None
+                                          bounds=manifest["bounds"], base=base if method in POSITION_METHODS else "none",
+                                          architecture=architecture)
+        model, optimizer_state = build_generator(config), None
     if steps is None and minutes is None:
         steps = DEFAULT_STEPS
+    distributed.check_batch_size(launch, batch_size)
     model.to(device).train()
     optimizer = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay)
     if saved is not None:
         if optimizer_state is not None:
             optimizer.load_state_dict(optimizer_state)
         restore_rng_state(saved["rng"])
-    out_dir.mkdir(parents=True, exist_ok=True)
-    log = JsonLog(out_dir / LOG_NAME, keep_until_step=step if existing else None)
+    # `network` runs the steps (DDP under torchrun: it averages the gradients); `model` is the network
+    # itself, which checkpoints (no "module." prefix) and validation use. Wrapping is a collective, so
+    # no rank writes below before every rank has read the run folder above.
+    network = distributed.wrap_model(launch, model, device)
+    if launch.is_main:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    log = JsonLog(out_dir / LOG_NAME, keep_until_step=step if existing else None) if launch.is_main else NoLog()
 
     run_config = {"dataset": dataset_info,
                   "train": {"seed": seed, "steps": steps, "minutes": minutes, "batch_size": batch_size, "lr": lr,
                             "weight_decay": weight_decay, "tv_weight": tv_weight, "warmup_steps": warmup_steps,
-                            "world_weight": world_weight, "ndc_weight": ndc_weight}}
+                            "world_weight": world_weight, "ndc_weight": ndc_weight, "crop": crop}}
     first_step, start = step, time.monotonic()
     deadline = None if minutes is None else start + minutes * 60.0
     total = steps
     from tqdm import tqdm
 
-    bar = tqdm(total=total, initial=step, disable=not progress, unit="step", dynamic_ncols=True,
+    bar = tqdm(total=total, initial=step, disable=not (progress and launch.is_main), unit="step", dynamic_ncols=True,
                desc=f"train {method}/{size} ({parameter_count(model) / 1e6:.2f} M params, {device.type})")
 
     def checkpoint() -> Path:
+        if not launch.is_main:  # rank 0 writes it; the others know its name
+            return out_dir / f"{checkpoint_stem(step)}.json"
         path = save_checkpoint(out_dir, model, optimizer, step, run_config, rng_state())
         prune_checkpoints(out_dir, keep_checkpoints)
         return path
 
+    def budget_spent() -> bool:
+        spent = (total is not None and step >= total) or (deadline is not None and time.monotonic() >= deadline)
+        # a time budget runs out at slightly different moments on each rank: all follow rank 0
+        return distributed.agree(launch, spent, device) if deadline is not None else spent
+
     last_loss, last_val, last_checkpoint = None, None, None
+    finished = budget_spent()
     try:
-        while (total is None or step < total) and (deadline is None or time.monotonic() < deadline):
+        while not finished:
             lr_now = learning_rate(step, lr, warmup_steps, total)
             for group in optimizer.param_groups:
                 group["lr"] = lr_now
-            batch = to_device(train_frames.batch(batch_positions(seed, step, len(train_frames), batch_size)), device)
+            # under torchrun each rank takes its share of the global batch (ml/distributed.py; its crops
+            # are drawn per share, so they differ from a one-process run's)
+            positions = distributed.rank_share(launch, batch_positions(seed, step, len(train_frames), batch_size))
+            batch = train_frames.batch(positions)
+            if crop is not None:
+                batch = crop_batch(batch, crop, seed, step)
+            batch = to_device(batch, device)
             with autocast_for(device):
-                output = model(batch["opaque"], batch["glass"])
+                output = network(batch["opaque"], batch["glass"])
             loss, parts = generator_loss(method, output, batch, train_frames.bounds, tv_weight,
                                          world_weight=world_weight, ndc_weight=ndc_weight)
-            if not torch.isfinite(loss):
-                raise SsnrbError(f"the loss became {float(loss)} at step {step + 1}; lower --lr (now {lr})")
+            extra, extra_parts = auxiliary_loss(model, batch, train_frames.bounds)  # the peer's third decoder
+            loss, parts = loss + extra, {**parts, **extra_parts}
+            loss_value = float(loss.detach())
+            if launch.distributed:  # log (and check, on every rank alike) the mean of the ranks' losses
+                loss_value, parts = distributed.mean_loss_over_ranks(launch, loss_value, parts, device)
+            if not math.isfinite(loss_value):
+                raise SsnrbError(f"the loss became {loss_value} at step {step + 1}; lower --lr (now {lr})")
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
             optimizer.step()
             step += 1
-            last_loss = float(loss.detach())
+            last_loss = loss_value
 
-            finished = (total is not None and step >= total) or (deadline is not None and time.monotonic() >= deadline)
+            finished = budget_spent()
             if step % log_every == 0 or finished or step == first_step + 1:
                 log.write({"split": "train", "step": step, "loss": last_loss, **parts, "lr": lr_now,
                            "seconds": round(time.monotonic() - start, 3)})
@@ -289,7 +365,7 @@ def train(dataset_dir, method: str = "ssnrb", size: str = "s", steps: int | None
                 if deadline is not None:
                     postfix["left"] = f"{max(0.0, deadline - time.monotonic()) / 60:.1f} min"
                 bar.set_postfix(postfix)
-            if val_frames is not None and (step % val_every == 0 or finished):
+            if val_frames is not None and launch.is_main and (step % val_every == 0 or finished):
                 last_val = evaluate_split(model, val_frames, batch_size, device, loss_tv_weight=tv_weight)
                 log.write({"split": "val", "step": step, **last_val})
             if step % checkpoint_every == 0 or finished:
@@ -312,7 +388,11 @@ def run_train_command(args) -> int:
     """The CLI's ``train`` verb (``python -m ssnrb train`` and ``blender -c ssnrb train``)."""
     summary = train(args.dataset, method=args.method, size=args.size, steps=args.steps, minutes=args.minutes,
                     out_dir=args.out, resume=args.resume, device=args.device, seed=args.seed,
-                    batch_size=args.batch_size, lr=args.lr)
+                    batch_size=args.batch_size, lr=args.lr, crop=getattr(args, "crop", None),
+                    world_weight=getattr(args, "world_weight", None),
+                    architecture=getattr(args, "architecture", "glassnet"))
+    if not distributed.launch_from_environment().is_main:
+        return 0  # under torchrun rank 0 reports the run
     val = summary["val"] or {}
     described = ", ".join(f"{k} {v:.5f}" for k, v in val.items() if isinstance(v, float))
     loss = summary["train_loss"]

@@ -42,7 +42,7 @@ from .image_metrics import display, masked_l1, masked_ssim, ssim
 from .inference import model_bounds, rbuffer_from_output
 from .losses import supervised_mask
 from .metrics import reference_rbuffer
-from .models import SIZES, parameter_count
+from .models import SIZES, TEXTURE_METHODS, parameter_count
 from .renderer import NeuralRenderer, RendererConfig, renderer_arguments, renderer_loss
 from .train import (JsonLog, autocast_for, batch_positions, learning_rate, resolve_device, restore_rng_state,
                     rng_state, to_device)
@@ -119,9 +119,9 @@ def load_generator_run(path) -> tuple[torch.nn.Module, dict]:
     return model, info
 
 
-def truth_rbuffer(method: str, batch: dict, object_textures: list | None) -> torch.Tensor:
+def truth_rbuffer(method: str, batch: dict, object_textures: list | None, bounds=None) -> torch.Tensor:
     """The ground-truth R-buffer texture through the method's own lookup, 0 where no target exists."""
-    return reference_rbuffer(method, batch, object_textures) * supervised_mask(batch)
+    return reference_rbuffer(method, batch, object_textures, bounds) * supervised_mask(batch)
 
 
 def rbuffer_textures(method: str, source: str, frames: RendererFrames, generator=None,
@@ -136,14 +136,14 @@ def rbuffer_textures(method: str, source: str, frames: RendererFrames, generator
         raise SsnrbError(f"unknown R-buffer source {source!r}; choose one of {', '.join(RBUFFER_SOURCES)}")
     if source == "predicted" and generator is None:
         raise SsnrbError("the predicted R-buffer source needs a trained generator B (--generator RUN)")
-    textures = [t.to(device) for t in frames.object_textures()] if method == "uv" else None
+    textures = [t.to(device) for t in frames.object_textures()] if method in TEXTURE_METHODS else None
     bounds = model_bounds(generator) if generator is not None else None
     out = []
     with torch.inference_mode():
         for start in range(0, len(frames), batch_size):
             batch = to_device(frames.batch(list(range(start, min(start + batch_size, len(frames))))), device)
             if source == "truth":
-                texture = truth_rbuffer(method, batch, textures)
+                texture = truth_rbuffer(method, batch, textures, frames.frames.bounds)
             else:
                 output = generator(batch["opaque"], batch["glass"]).float()
                 texture = rbuffer_from_output(method, output, batch, bounds or frames.frames.bounds,

@@ -84,6 +84,7 @@ def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0
     torch = _torch()
     from ..ml.checkpoint import load_generator, read_checkpoint_config, resolve_checkpoint
     from ..ml.dataset import CAMERA_PROJECTION_KEY, CAMERA_VIEW_KEY, SceneBounds, generator_inputs, load_object_textures
+    from ..ml.models import TEXTURE_METHODS
     from ..ml.inference import model_bounds, predict_rbuffer
     from ..ml.projection import lookup
 
@@ -118,7 +119,7 @@ def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0
     inputs = {k: torch.from_numpy(np.asarray(v, dtype=np.float32)) for k, v in
               generator_inputs(frame, len(roles.glass), bounds).items()}
     object_textures = None
-    if model.config.method == "uv":
+    if model.config.method in TEXTURE_METHODS:
         from ..ml import contract
 
         path = Path(dataset.get("path", ""))
@@ -132,6 +133,9 @@ def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0
     if predicted["ndc"] is not None:
         lit = torch.from_numpy(images["lit"].transpose(2, 0, 1).copy())[None]
         refraction = lookup(lit, predicted["ndc"][None])[0].numpy().transpose(1, 2, 0)
+        if "fallback" in predicted:  # hybrid: where the point is hidden, the object textures (albedo only)
+            fallback = predicted["fallback"][0].numpy()[..., None]
+            refraction = np.where(fallback, predicted["rbuffer_texture"].numpy().transpose(1, 2, 0), refraction)
     else:  # uv: the object textures hold albedo only
         refraction = predicted["rbuffer_texture"].numpy().transpose(1, 2, 0)
     refraction = np.where(mask[..., None], refraction, 0.0)

@@ -32,6 +32,7 @@ METHOD_ITEMS = (
     ("ssnrb", "SSNRB", "Predict the world position seen through the glass (the paper's method)"),
     ("screen", "Screen Space", "Predict screen coordinates directly (the paper's ablation)"),
     ("uv", "UV", "Predict UV and object (CrystalNet's baseline)"),
+    ("hybrid", "SSNRB + UV Fallback", "World position, plus UV where the refracted point is off-screen or hidden"),
 )
 SIZE_ITEMS = tuple((s, s.upper(), f"Model size {s}") for s in ("xs", "s", "m", "l")) + (
     ("auto", "Auto", "Train a ladder of sizes and keep the smallest that is as good as the best"),)

@@ -1,4 +1,4 @@
-"""End to end on a tiny synthetic dataset: B (ssnrb, screen, uv) and R (each + glassnet), then the report.
+"""End to end on a tiny synthetic dataset: B (ssnrb, screen, uv, hybrid) and R (each + glassnet), then the report.
 
 Measured (2 contended CPU cores, 1 torch thread): the seven 200-step trainings at 16x16
 take ~10-15 s, the evaluation ~3 s.
@@ -19,7 +19,7 @@ from ssnrb.ml.train import train
 from ssnrb.ml.train_renderer import train_renderer
 
 SETTINGS = dict(size="xs", device="cpu", batch_size=4, lr=3e-3, progress=False, val_every=200, checkpoint_every=200)
-METHODS = ("ssnrb", "screen", "uv")
+METHODS = ("ssnrb", "screen", "uv", "hybrid")
 IMAGE_METRICS = ("l1", "ssim", "flip", "t_l1", "t_ssim", "t_amp")
 
 
@@ -52,10 +52,10 @@ def report(runs):
 def test_every_method_gets_finite_numbers_and_the_references_are_there(report):
     rows = {row["label"]: row for row in report["rows"]}
     methods = [row["method"] for row in report["rows"]]
-    assert sorted(methods) == sorted(["ssnrb", "screen", "uv", "glassnet", "ssnrb", "oracle", "identity"])
+    assert sorted(methods) == sorted(["ssnrb", "screen", "uv", "hybrid", "glassnet", "ssnrb", "oracle", "identity"])
     assert report["split"] == "test" and report["frames"] == 2
     for row in report["rows"]:
-        if row["method"] in ("ssnrb", "screen", "uv", "glassnet", "oracle", "identity") and row["notes"][:1] != [
+        if row["method"] in ("ssnrb", "screen", "uv", "hybrid", "glassnet", "oracle", "identity") and row["notes"][:1] != [
                 "B run only: no renderer, so only R-buffer metrics"]:
             for name in IMAGE_METRICS:
                 value = row["metrics"][name]

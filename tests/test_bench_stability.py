@@ -1,0 +1,156 @@
+"""bench stability: strata masks, per-case scoring, NaN/crash accounting, flicker, and the case scenes."""
+
+import math
+
+import pytest
+import torch
+from synthetic_dataset import write_synthetic_dataset
+
+from ssnrb.bench import stability
+from ssnrb.ml import contract, strata
+from ssnrb.ml.dataset import OPAQUE_INPUT_LAYOUT, RefractionFrames, layout_slice
+from ssnrb.ml.losses import supervised_mask
+from ssnrb.ml.models import GeneratorConfig, RBufferGenerator
+from ssnrb.ml.projection import project_to_ndc
+
+
+@pytest.fixture(scope="module")
+def synthetic(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("stability") / "data"
+    write_synthetic_dataset(folder, frames=20, resolution=24, beauty=False)
+    return folder
+
+
+@pytest.fixture(scope="module")
+def test_frames(synthetic):
+    return RefractionFrames(synthetic, "test", cache=False)
+
+
+def _opaque_positions(batch, bounds):
+    return bounds.denormalise(batch["opaque"][:, layout_slice(OPAQUE_INPUT_LAYOUT, "position")])
+
+
+def test_offscreen_mask_is_the_supervised_targets_outside_the_view(test_frames):
+    batch = test_frames.batch(range(len(test_frames)))
+    _, in_frustum = project_to_ndc(batch["target_position"], batch["V"], batch["P"])
+    expected = supervised_mask(batch) & ~in_frustum
+    assert torch.equal(strata.offscreen_mask(batch), expected)
+    # move every target far to the camera's right: all supervised pixels go off-screen
+    right = torch.linalg.inv(batch["V"].double())[:, :3, 0].float()  # camera x axis in world space
+    moved = dict(batch, target_position=batch["target_position"] + 100.0 * right[:, :, None, None])
+    assert torch.equal(strata.offscreen_mask(moved), supervised_mask(batch))
+
+
+def test_occluded_mask_known_answers(test_frames):
+    """Target = the opaque point at its own pixel: visible; pushed 50 % farther along the same camera ray: hidden."""
+    batch = test_frames.batch(range(len(test_frames)))
+    bounds = test_frames.bounds
+    opaque = _opaque_positions(batch, bounds)
+    covered = batch["opaque"][:, layout_slice(OPAQUE_INPUT_LAYOUT, "coverage")] > 0.5
+    glass = batch["glass_mask"] > 0.5
+    at_surface = dict(batch, target_position=opaque, target_valid=covered.float())
+    assert int(strata.occluded_mask(at_surface, bounds).sum()) == 0
+    eye = torch.linalg.inv(batch["V"].double())[:, :3, 3].float()[:, :, None, None]
+    behind = dict(at_surface, target_position=eye + 1.5 * (opaque - eye))
+    hidden = strata.occluded_mask(behind, bounds)
+    candidates = glass & covered
+    assert int(candidates.sum()) > 50
+    # the same ray hits the same pixel, so every covered glass pixel is hidden (50 % >> the 2 % tolerance)
+    assert torch.equal(hidden, candidates)
+    # 1 % farther is inside the tolerance: not hidden
+    barely = dict(at_surface, target_position=eye + 1.01 * (opaque - eye))
+    assert int(strata.occluded_mask(barely, bounds).sum()) == 0
+
+
+def test_score_references_and_strata(test_frames):
+    oracle = stability.score("oracle", [test_frames])
+    identity = stability.score("identity", [test_frames])
+    assert oracle["finite"] and identity["finite"]
+    assert oracle["r_l1"] == pytest.approx(0.0, abs=1e-6)
+    assert identity["r_l1"] > 0.02  # the spheres bend the view: ignoring refraction is wrong
+    assert set(oracle["strata"]) == {"offscreen", "occluded", "invalid"}
+    for name in ("offscreen", "occluded", "invalid"):
+        assert 0.0 <= oracle["strata"][name]["fraction"] <= 1.0
+    assert oracle["strata"]["invalid"]["finite"] is True
+
+
+def test_nan_model_is_reported_not_finite_and_crashes_are_recorded(test_frames):
+    torch.manual_seed(0)
+    model = RBufferGenerator(GeneratorConfig.for_size("ssnrb", "xs", num_objects=test_frames.num_objects,
+                                                      bounds=test_frames.manifest["bounds"]))
+    healthy = stability.score(model, [test_frames])
+    assert healthy["finite"] is True and math.isfinite(healthy["r_l1"])
+    with torch.no_grad():
+        model.head[-1].bias.fill_(float("nan"))
+    broken = stability.score(model, [test_frames])
+    assert broken["finite"] is False
+
+    def explode():
+        raise RuntimeError("boom at step 3")
+
+    recorded = stability.guarded(explode)
+    assert recorded["finite"] is False and "boom at step 3" in recorded["crashed"]
+    table = stability.score_methods({"ssnrb": "crashed: SsnrbError: training diverged"}, [test_frames])
+    assert table["ssnrb"] == {"finite": False, "crashed": "SsnrbError: training diverged"}
+    assert table["oracle"]["finite"] is True and table["oracle"]["crashed"] is None
+
+
+def test_flicker_of_the_oracle_is_zero_against_its_own_reference(synthetic):
+    frames = [RefractionFrames(synthetic, split, cache=False) for split in ("train", "val", "test")]
+    oracle = stability.flicker_of("oracle", frames)
+    identity = stability.flicker_of("identity", frames)
+    assert oracle["finite"] and oracle["pairs"] == 19
+    assert oracle["own_reference"]["flicker"] == pytest.approx(0.0, abs=1e-6)
+    assert identity["own_reference"]["flicker"] > 0.01  # refraction ignored: its error moves with the camera
+
+
+def test_flicker_on_known_sequences():
+    mask = torch.ones(1, 4, 4, dtype=torch.bool)
+    truths = [torch.full((3, 4, 4), 0.1 * t) for t in range(5)]
+    steady = stability.flicker((truth + 0.2, truth, mask) for truth in truths)
+    assert steady["flicker"] == pytest.approx(0.0, abs=1e-7)  # a constant error does not flicker
+    assert steady["error_change"] == pytest.approx(0.0, abs=1e-7) and steady["pairs"] == 4
+    alternating = stability.flicker((truth + (0.05 if t % 2 else -0.05), truth, mask)
+                                    for t, truth in enumerate(truths))
+    assert alternating["flicker"] == pytest.approx(0.1, abs=1e-6)  # |+-0.05 - -+0.05| every pair
+    assert alternating["error_change"] == pytest.approx(0.0, abs=1e-7)  # same |error| each frame
+    growing = stability.flicker((truth * 0 + 0.01 * t, truth * 0, mask) for t, truth in enumerate(truths))
+    assert growing["error_change"] == pytest.approx(0.01, abs=1e-7)
+    # pixels outside either frame's mask do not count
+    half = mask.clone()
+    half[:, :, 2:] = False
+    masked = stability.flicker([(torch.zeros(3, 4, 4), torch.zeros(3, 4, 4), mask),
+                                (torch.cat([torch.zeros(3, 4, 2), torch.ones(3, 4, 2)], dim=2),
+                                 torch.zeros(3, 4, 4), half)])
+    assert masked["flicker"] == pytest.approx(0.0, abs=1e-7)
+
+
+def test_layers_scene_exports_one_frame_with_its_panes(tmp_path):
+    from ssnrb.bench.stability_cases import build_case_scene
+    from ssnrb.cli import main
+
+    blend = tmp_path / "layers3.blend"
+    build_case_scene("layers3", blend)
+    assert main(["export", str(blend), "--out", str(tmp_path / "data"), "--frames", "1", "--res", "16",
+                 "--no-beauty"]) == 0
+    manifest = contract.read_manifest(tmp_path / "data")
+    assert [g["name"] for g in manifest["glass"]] == ["Pane0", "Pane1", "Pane2"]
+    assert contract.done_frames(manifest) == [0]
+
+
+def test_offscreen_scene_sends_most_targets_off_screen(tmp_path):
+    from ssnrb.bench.stability_cases import offscreen_scene
+    from ssnrb.cli import main
+    from ssnrb.ssnrb_addon.registration import ensure_registered
+
+    ensure_registered()
+    blend = tmp_path / "offscreen.blend"
+    offscreen_scene(blend)
+    assert main(["export", str(blend), "--out", str(tmp_path / "data"), "--frames", "2", "--res", "24",
+                 "--no-beauty"]) == 0
+    frames = RefractionFrames(tmp_path / "data", "train", cache=False)
+    batch = frames.batch(range(len(frames)))
+    supervised = float(supervised_mask(batch).sum())
+    assert supervised > 20
+    # measured 0.90 at 32² over 8 frames; the prism bends ~29 degrees outward at the frame edge
+    assert float(strata.offscreen_mask(batch).sum()) / supervised > 0.6
