@@ -165,7 +165,7 @@ def score(dataset: Path, generators: dict, renderer_truth: Path, renderer_glassn
     from ..ml import contract
     from ..ml.checkpoint import load_generator, load_renderer
     from ..ml.dataset import RefractionFrames
-    from ..ml.evaluate import Row, _rbuffer_result, _stage_times
+    from ..ml.evaluate import Row, rbuffer_result, stage_times
     from ..ml.image_metrics import frame_metrics
     from ..ml.metrics import MaskedMean, evaluate_split, rbuffer_metrics
     from ..ml.models import parameter_count
@@ -212,10 +212,10 @@ def score(dataset: Path, generators: dict, renderer_truth: Path, renderer_glassn
     with torch.inference_mode():
         for name, info, row in rows:
             point = {"name": name, **info}
-            rbuffer = _rbuffer_result(row, batch, bounds, textures)
+            rbuffer = rbuffer_result(row, batch, bounds, textures)
             accumulators: dict[str, MaskedMean] = {}
             if rbuffer is not None:
-                rbuffer_metrics(row.reference or row.method, rbuffer, batch, accumulators, textures)
+                rbuffer_metrics(row.reference or row.method, rbuffer, batch, accumulators, textures, bounds)
             point["r_l1"] = accumulators["r_l1"].value() if "r_l1" in accumulators else None
             point["r_albedo_l1"] = accumulators["albedo_l1"].value() if "albedo_l1" in accumulators else None
             if row.generator is not None and val_frames is not None:
@@ -231,7 +231,7 @@ def score(dataset: Path, generators: dict, renderer_truth: Path, renderer_glassn
             point.update({key: float(np.mean(v)) for key, v in per_frame.items()})
             # size and cost
             b_inputs = (one["opaque"], one["glass"])
-            r_rbuffer = _rbuffer_result(row, one, bounds, textures)
+            r_rbuffer = rbuffer_result(row, one, bounds, textures)
             r_arguments = renderer_arguments(row.renderer.config, one,
                                              r_rbuffer["rbuffer_texture"] if r_rbuffer is not None else None)
             parameters = {"b": parameter_count(row.generator) if row.generator is not None else 0,
@@ -243,7 +243,7 @@ def score(dataset: Path, generators: dict, renderer_truth: Path, renderer_glassn
             point["ms"] = {}
             for threads in timing_threads:
                 with _threads(threads):
-                    times = _stage_times(row, one, bounds, textures, repeats)
+                    times = stage_times(row, one, bounds, textures, repeats)
                 stages = {"b": times["ms_b"], "lookup": times["ms_lookup"], "r": times["ms_r"]}
                 stages = {k: (round(v, 3) if v is not None else None) for k, v in stages.items()}
                 stages["total"] = round(sum(v for v in stages.values() if v is not None), 3)

@@ -125,7 +125,7 @@ def _label_rows(rows: list[Row]) -> None:
 
 # -- one row on one batch -------------------------------------------------------------------------
 
-def _rbuffer_result(row: Row, batch: dict, bounds, textures) -> dict | None:
+def rbuffer_result(row: Row, batch: dict, bounds, textures) -> dict | None:
     """dict(rbuffer_texture, valid, ...) of the row for one batch, or None (glassnet)."""
     if row.reference == "oracle":
         result = reference_result("oracle", batch)
@@ -150,7 +150,7 @@ def _time_ms(function, repeats: int, warmup: int = 2) -> float:
     return float(statistics.median(samples))
 
 
-def _stage_times(row: Row, batch: dict, bounds, textures, repeats: int) -> dict:
+def stage_times(row: Row, batch: dict, bounds, textures, repeats: int) -> dict:
     """Median ms/frame of each stage at batch 1 (None where the row has no such stage)."""
     times = {"ms_b": None, "ms_lookup": None, "ms_r": None}
     with torch.inference_mode():
@@ -165,7 +165,7 @@ def _stage_times(row: Row, batch: dict, bounds, textures, repeats: int) -> dict:
             size = batch["glass_mask"].shape[-2:]
             times["ms_lookup"] = _time_ms(lambda: identity(batch["screen"], *size), repeats)
         if row.renderer is not None:
-            rbuffer = _rbuffer_result(row, batch, bounds, textures)
+            rbuffer = rbuffer_result(row, batch, bounds, textures)
             arguments = renderer_arguments(row.renderer.config, batch,
                                            rbuffer["rbuffer_texture"] if rbuffer is not None else None)
             times["ms_r"] = _time_ms(lambda: row.renderer(**arguments), repeats)
@@ -230,7 +230,7 @@ def evaluate(runs: list, dataset_dir, out_dir, device: str = "cpu", timing_repea
             batch = to_device(frames.batch(positions), device)
             glass_frames += int((batch["glass_mask"].flatten(1).amax(1) > 0.5).sum())
             for row in rows:
-                rbuffer = _rbuffer_result(row, batch, bounds, textures)
+                rbuffer = rbuffer_result(row, batch, bounds, textures)
                 if rbuffer is not None:
                     rbuffer_metrics(row.reference or row.method, rbuffer, batch, rbuffer_accumulators[row.label],
                                     textures, bounds)
@@ -263,7 +263,7 @@ def evaluate(runs: list, dataset_dir, out_dir, device: str = "cpu", timing_repea
                         "mask": batch["glass_mask"][i, 0].cpu().numpy()}
 
         timing_batch = to_device(frames.batch([figure_positions[0] if figure_positions else 0]), device)
-        timings = {row.label: _stage_times(row, timing_batch, bounds, textures, timing_repeats) for row in rows}
+        timings = {row.label: stage_times(row, timing_batch, bounds, textures, timing_repeats) for row in rows}
 
     results = []
     for row in rows:
