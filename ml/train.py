@@ -31,7 +31,8 @@ from .dataset import RefractionFrames
 from .crops import crop_batch
 from .losses import NDC_WEIGHT, default_world_weight, generator_loss, supervised_mask
 from .metrics import evaluate_split
-from .models import DEFAULT_SSNRB_BASE, METHODS, POSITION_METHODS, SIZES, GeneratorConfig, RBufferGenerator, parameter_count
+from .models import (DEFAULT_SSNRB_BASE, METHODS, POSITION_METHODS, SIZES, TEXTURE_METHODS, GeneratorConfig,
+                     RBufferGenerator, parameter_count)
 from .models import build_generator
 from .peer import auxiliary_loss
 
@@ -248,12 +249,13 @@ def train(dataset_dir, method: str = "ssnrb", size: str = "s", steps: int | None
     if launch.local_rank == 0:
         distributed.barrier(launch)
     _check_supervision(train_frames)
-    if method in ("uv", "hybrid"):
+    if method in TEXTURE_METHODS:
         train_frames.object_textures()  # fail now, not at the first validation, when textures are missing
     dataset_info = {"schema_version": contract.SCHEMA_VERSION, "content_hash": manifest["scene"].get("content_hash"),
                     "bounds": manifest["bounds"], "glass": [g["id"] for g in manifest["glass"]],
                     "resolution": manifest["settings"]["resolution"],
-                    "texture_scale": manifest["settings"]["texture_scale"], "path": str(dataset_dir)}
+                    "texture_scale": manifest["settings"]["texture_scale"],
+                    "path": str(Path(dataset_dir).resolve())}  # absolute: the preview reads it from any folder
 
     # model and optimizer, fresh or resumed
     step, saved = 0, None

@@ -241,7 +241,8 @@ def train_renderer(dataset_dir, generator=None, rbuffer_source: str = "predicted
     dataset_info = {"schema_version": contract.SCHEMA_VERSION, "content_hash": manifest["scene"].get("content_hash"),
                     "bounds": manifest["bounds"], "glass": [g["id"] for g in manifest["glass"]],
                     "resolution": manifest["settings"]["resolution"],
-                    "texture_scale": manifest["settings"]["texture_scale"], "path": str(dataset_dir)}
+                    "texture_scale": manifest["settings"]["texture_scale"],
+                    "path": str(Path(dataset_dir).resolve())}  # absolute: the preview reads it from any folder
 
     # the frozen B and the R-buffers, once
     b_model, b_info = (load_generator_run(generator) if generator is not None else (None, None))

@@ -123,6 +123,10 @@ def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0
         from ..ml import contract
 
         path = Path(dataset.get("path", ""))
+        if not (path / contract.MANIFEST_NAME).is_file():
+            raise SsnrbError(f"a {model.config.method} run looks up the opaque objects' textures of the dataset it "
+                             f"was trained on, {path}, which is not there any more; put the dataset back there "
+                             f"or retrain on its new location")
         object_textures = [torch.from_numpy(t) for t in load_object_textures(path, contract.read_manifest(path))]
     start = time.perf_counter()
     predicted = predict_rbuffer(model, inputs, object_textures)

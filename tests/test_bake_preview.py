@@ -49,3 +49,10 @@ def test_compositor_switch_shows_each_source(outcome):
 def test_preview_through_the_cli_handler(outcome):
     assert outcome["cli_preview"] == 0
     assert outcome["cli_files"] == ["preview.exr", "preview.png"]
+
+
+def test_hybrid_preview_composites_inside_the_glass_only(outcome):
+    assert outcome["hybrid_finite"]
+    assert outcome["hybrid_mask_pixels"] > 0.5 * outcome["glass_pixels"]
+    assert outcome["hybrid_vs_eevee_in_glass"] > 0.02
+    assert outcome["hybrid_vs_eevee_outside_max"] == 0.0

@@ -58,6 +58,17 @@ def l1(a, b, where):
 cli_code = addon._cli(["preview", "--run", str(run), "--out", str(work / "cli_preview")])
 cli_files = sorted(p.name for p in (work / "cli_preview").glob("preview.*"))
 
+# The beyond-paper hybrid B through the same preview: its fallback pixels show the object textures.
+import torch  # noqa: E402
+
+from ssnrb.ml.train import train  # noqa: E402
+
+torch.set_num_threads(1)
+train(work / "bake" / "dataset", method="hybrid", size="xs", steps=150, out_dir=work / "hybrid_run", device="cpu",
+      lr=3e-3, progress=False)
+hybrid = preview.run_preview(scene, str(work / "hybrid_run"), to_images=False)
+hybrid_inside, hybrid_outside = hybrid.mask, ~hybrid.glass_mask
+
 # The compositor as the artist's F12 sees it (EEVEE at 1 TAA sample, same resolution).
 scene.render.engine = "BLENDER_EEVEE"
 scene.eevee.taa_render_samples = 1
@@ -90,4 +101,7 @@ print("RESULT" + json.dumps({
     "f12_ssnrb_vs_eevee_outside": l1(modes["SSNRB"], modes["EEVEE"], outside),
     "f12_eevee_vs_ssnrb_in_mask": l1(modes["EEVEE"], modes["SSNRB"], inside),
     "f12_cycles_vs_reference": l1(modes["CYCLES"], result.cycles, np.ones_like(inside)),
+    "hybrid_mask_pixels": int(hybrid_inside.sum()), "hybrid_finite": bool(np.isfinite(hybrid.composite).all()),
+    "hybrid_vs_eevee_in_glass": l1(hybrid.composite, hybrid.eevee, hybrid_inside),
+    "hybrid_vs_eevee_outside_max": float(np.abs(hybrid.composite - hybrid.eevee)[hybrid_outside].max()),
 }))
