@@ -98,6 +98,32 @@ class GeneratorConfig:
         return asdict(self)
 
 
+def encode_positions(x: torch.Tensor, slices, encoding: nn.Module) -> torch.Tensor:
+    """x with its position channels (``slices``) replaced by their learned encoding, put first."""
+    encoded = [encoding(x[:, s]) for s in slices]
+    keep = torch.ones(x.shape[1], dtype=torch.bool, device=x.device)
+    for s in slices:
+        keep[s] = False
+    return torch.cat(encoded + [x[:, keep]], dim=1)
+
+
+def check_glass_layers(glass: torch.Tensor) -> None:
+    if glass.ndim != 5 or glass.shape[1] < 1:
+        raise SsnrbError(f"glass layers must be (batch, layers >= 1, channels, H, W), got {tuple(glass.shape)}")
+
+
+def summed_over_layers(features: torch.Tensor, glass: torch.Tensor, layer_net: nn.Module, position_slices,
+                       position_encoding: nn.Module, coverage: slice) -> torch.Tensor:
+    """layer_net(cat(F, layer i)) * coverage_i summed over the glass layers: order-free, any count."""
+    check_glass_layers(glass)
+    batch, layers, channels, height, width = glass.shape
+    flat = glass.reshape(batch * layers, channels, height, width)
+    flat_in = encode_positions(flat, position_slices, position_encoding)
+    repeated = features[:, None].expand(-1, layers, -1, -1, -1).reshape(batch * layers, -1, height, width)
+    per_layer = layer_net(torch.cat([repeated, flat_in], dim=1)) * flat[:, coverage]
+    return per_layer.reshape(batch, layers, -1, height, width).sum(dim=1)
+
+
 def conv_block(in_channels: int, out_channels: int) -> nn.Sequential:
     return nn.Sequential(nn.Conv2d(in_channels, out_channels, 3, padding=1), nn.ReLU(inplace=True),
                          nn.Conv2d(out_channels, out_channels, 3, padding=1), nn.ReLU(inplace=True))
@@ -167,23 +193,16 @@ class RBufferGenerator(nn.Module):
         self.head = nn.Sequential(nn.Conv2d(width, width, 3, padding=1), nn.ReLU(inplace=True),
                                   nn.Conv2d(width, output_channels(config.method, config.num_objects), 1))
 
-    def _encode_positions(self, x: torch.Tensor, slices, encoding: nn.Module) -> torch.Tensor:
-        encoded = [encoding(x[:, s]) for s in slices]
-        keep = torch.ones(x.shape[1], dtype=torch.bool, device=x.device)
-        for s in slices:
-            keep[s] = False
-        return torch.cat(encoded + [x[:, keep]], dim=1)
+    def features_and_layer_sum(self, opaque: torch.Tensor, glass: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The encoder's features F of the opaque G-buffer and the per-layer net summed over the glass layers."""
+        check_glass_layers(glass)
+        features = self.encoder(encode_positions(opaque, [self.opaque_position], self.opaque_position_encoding))
+        summed = summed_over_layers(features, glass, self.layer_net, self.glass_positions,
+                                    self.glass_position_encoding, self.glass_coverage)
+        return features, summed
 
     def forward(self, opaque: torch.Tensor, glass: torch.Tensor) -> torch.Tensor:
-        if glass.ndim != 5 or glass.shape[1] < 1:
-            raise SsnrbError(f"glass layers must be (batch, layers >= 1, channels, H, W), got {tuple(glass.shape)}")
-        batch, layers, channels, height, width = glass.shape
-        features = self.encoder(self._encode_positions(opaque, [self.opaque_position], self.opaque_position_encoding))
-        flat = glass.reshape(batch * layers, channels, height, width)
-        flat_in = self._encode_positions(flat, self.glass_positions, self.glass_position_encoding)
-        repeated = features[:, None].expand(-1, layers, -1, -1, -1).reshape(batch * layers, -1, height, width)
-        per_layer = self.layer_net(torch.cat([repeated, flat_in], dim=1)) * flat[:, self.glass_coverage]
-        summed = per_layer.reshape(batch, layers, -1, height, width).sum(dim=1)
+        features, summed = self.features_and_layer_sum(opaque, glass)
         output = self.head(self.decoder(torch.cat([features, summed], dim=1)))
         if self.config.method in POSITION_METHODS and self.config.base == "opaque":
             # the input position is already normalised by the scene box (0 where no opaque surface:

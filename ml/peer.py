@@ -86,24 +86,9 @@ class CrystalNetGenerator(RBufferGenerator):
         self.position_decoder = nn.Sequential(UNet(decoder_in, width, config.depth), _head(width, 3))
         self.auxiliary_position: torch.Tensor | None = None
 
-    def _encode_positions(self, x: torch.Tensor, slices, encoding: nn.Module) -> torch.Tensor:
-        encoded = [encoding(x[:, s]) for s in slices]
-        keep = torch.ones(x.shape[1], dtype=torch.bool, device=x.device)
-        for s in slices:
-            keep[s] = False
-        return torch.cat(encoded + [x[:, keep]], dim=1)
-
     def forward(self, opaque: torch.Tensor, glass: torch.Tensor) -> torch.Tensor:
-        if glass.ndim != 5 or glass.shape[1] < 1:
-            raise SsnrbError(f"glass layers must be (batch, layers >= 1, channels, H, W), got {tuple(glass.shape)}")
-        batch, layers, channels, height, width = glass.shape
-        features = self.encoder(self._encode_positions(opaque, [self.opaque_position], self.opaque_position_encoding))
-        flat = glass.reshape(batch * layers, channels, height, width)
-        flat_in = self._encode_positions(flat, self.glass_positions, self.glass_position_encoding)
-        repeated = features[:, None].expand(-1, layers, -1, -1, -1).reshape(batch * layers, -1, height, width)
-        per_layer = self.layer_net(torch.cat([repeated, flat_in], dim=1)) * flat[:, self.glass_coverage]
-        summed = self.layer_reduce(per_layer.reshape(batch, layers, -1, height, width).sum(dim=1))
-        shared = torch.cat([features, summed], dim=1)
+        features, summed = self.features_and_layer_sum(opaque, glass)
+        shared = torch.cat([features, self.layer_reduce(summed)], dim=1)
         # the position decoder only trains (its output is not used at inference)
         self.auxiliary_position = self.position_decoder(shared) if self.training else None
         return torch.cat([self.uv_decoder(shared), self.index_decoder(shared)], dim=1)

@@ -31,7 +31,7 @@ import torch.nn as nn
 from ..errors import SsnrbError
 from .dataset import GLASS_CHANNELS, GLASS_INPUT_LAYOUT, OPAQUE_CHANNELS, OPAQUE_INPUT_LAYOUT, layout_slice
 from .image_metrics import display_inverse
-from .models import POSITION_ENCODING_CHANNELS, SIZES, UNet
+from .models import POSITION_ENCODING_CHANNELS, SIZES, UNet, check_glass_layers, encode_positions, summed_over_layers
 
 RENDERER_METHODS = ("ssnrb", "screen", "uv", "hybrid", "glassnet")
 RBUFFER_CHANNELS = 3
@@ -101,33 +101,21 @@ class NeuralRenderer(nn.Module):
         self.head = nn.Sequential(nn.Conv2d(width + rbuffer, width, 3, padding=1), nn.ReLU(inplace=True),
                                   nn.Conv2d(width, 3, 1))
 
-    def _encode_positions(self, x: torch.Tensor, slices, encoding: nn.Module) -> torch.Tensor:
-        encoded = [encoding(x[:, s]) for s in slices]
-        keep = torch.ones(x.shape[1], dtype=torch.bool, device=x.device)
-        for s in slices:
-            keep[s] = False
-        return torch.cat(encoded + [x[:, keep]], dim=1)
-
     def display_image(self, opaque: torch.Tensor, glass: torch.Tensor, glass_mask: torch.Tensor,
                       rbuffer: torch.Tensor | None = None, direct: torch.Tensor | None = None) -> torch.Tensor:
         """The prediction in display space (B,3,H,W), values in (0, 1): what the loss sees."""
         config = self.config
-        if glass.ndim != 5 or glass.shape[1] < 1:
-            raise SsnrbError(f"glass layers must be (batch, layers >= 1, channels, H, W), got {tuple(glass.shape)}")
+        check_glass_layers(glass)
         if config.rbuffer_channels and rbuffer is None:
             raise SsnrbError(f"the {config.method} renderer needs the R-buffer texture as input")
         if config.use_direct and direct is None:
             raise SsnrbError("this renderer was trained with direct lighting; pass the dataset's direct pass")
-        batch, layers, channels, height, width = glass.shape
-        opaque_in = self._encode_positions(opaque, [self.opaque_position], self.opaque_position_encoding)
+        opaque_in = encode_positions(opaque, [self.opaque_position], self.opaque_position_encoding)
         if config.use_direct:
             opaque_in = torch.cat([opaque_in, direct], dim=1)
         features = self.encoder(opaque_in)
-        flat = glass.reshape(batch * layers, channels, height, width)
-        flat_in = self._encode_positions(flat, self.glass_positions, self.glass_position_encoding)
-        repeated = features[:, None].expand(-1, layers, -1, -1, -1).reshape(batch * layers, -1, height, width)
-        per_layer = self.layer_net(torch.cat([repeated, flat_in], dim=1)) * flat[:, self.glass_coverage]
-        summed = per_layer.reshape(batch, layers, -1, height, width).sum(dim=1)
+        summed = summed_over_layers(features, glass, self.layer_net, self.glass_positions,
+                                    self.glass_position_encoding, self.glass_coverage)
         extra = [rbuffer] if config.rbuffer_channels else []
         decoded = self.decoder(torch.cat([features, summed, *extra, glass_mask], dim=1))
         return torch.sigmoid(self.head(torch.cat([decoded, *extra], dim=1)).float())

@@ -159,11 +159,8 @@ def read_log(run_dir) -> list[dict]:
     return [json.loads(line) for line in path.read_text(encoding="utf-8").splitlines() if line.strip()]
 
 
-def _check_inputs(method, size, steps, minutes, batch_size, lr):
-    if method not in METHODS:
-        raise SsnrbError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
-    if size not in SIZES and size != "auto":
-        raise SsnrbError(f"unknown model size {size!r}; choose one of {', '.join(SIZES)} or auto")
+def check_budget(steps, minutes, batch_size, lr) -> None:
+    """The training budget and optimiser settings every trainer takes (B's and R's)."""
     if steps is not None and minutes is not None:
         raise SsnrbError("give either a step budget or a time budget, not both")
     if steps is not None and steps < 1:
@@ -174,6 +171,14 @@ def _check_inputs(method, size, steps, minutes, batch_size, lr):
         raise SsnrbError(f"batch size must be positive, got {batch_size}")
     if not (lr > 0 and math.isfinite(lr)):
         raise SsnrbError(f"learning rate must be a positive number, got {lr}")
+
+
+def _check_inputs(method, size, steps, minutes, batch_size, lr):
+    if method not in METHODS:
+        raise SsnrbError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+    if size not in SIZES and size != "auto":
+        raise SsnrbError(f"unknown model size {size!r}; choose one of {', '.join(SIZES)} or auto")
+    check_budget(steps, minutes, batch_size, lr)
 
 
 def _check_supervision(frames: RefractionFrames) -> None:

@@ -26,7 +26,6 @@ checkpoint (path, step, weights hash); ``resume`` continues the same curve.
 
 from __future__ import annotations
 
-import math
 import time
 from pathlib import Path
 
@@ -44,8 +43,8 @@ from .losses import supervised_mask
 from .metrics import reference_rbuffer
 from .models import SIZES, TEXTURE_METHODS, parameter_count
 from .renderer import NeuralRenderer, RendererConfig, renderer_arguments, renderer_loss
-from .train import (JsonLog, autocast_for, batch_positions, learning_rate, resolve_device, restore_rng_state,
-                    rng_state, to_device)
+from .train import (JsonLog, autocast_for, batch_positions, check_budget, learning_rate, resolve_device,
+                    restore_rng_state, rng_state, to_device)
 
 DEFAULT_STEPS = 2000
 LOG_NAME = "log.jsonl"
@@ -190,16 +189,7 @@ def _check_inputs(size, steps, minutes, batch_size, lr, rbuffer_source):
         raise SsnrbError(f"unknown model size {size!r}; choose one of {', '.join(SIZES)}")
     if rbuffer_source not in RBUFFER_SOURCES:
         raise SsnrbError(f"unknown R-buffer source {rbuffer_source!r}; choose one of {', '.join(RBUFFER_SOURCES)}")
-    if steps is not None and minutes is not None:
-        raise SsnrbError("give either a step budget or a time budget, not both")
-    if steps is not None and steps < 1:
-        raise SsnrbError(f"steps must be a positive integer, got {steps}")
-    if minutes is not None and not minutes > 0:
-        raise SsnrbError(f"minutes must be positive, got {minutes}")
-    if batch_size < 1:
-        raise SsnrbError(f"batch size must be positive, got {batch_size}")
-    if not (lr > 0 and math.isfinite(lr)):
-        raise SsnrbError(f"learning rate must be a positive number, got {lr}")
+    check_budget(steps, minutes, batch_size, lr)
 
 
 def train_renderer(dataset_dir, generator=None, rbuffer_source: str = "predicted", size: str = "s",

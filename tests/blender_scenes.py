@@ -16,6 +16,20 @@ def write_scene(path: Path, **options) -> Path:
     return path
 
 
+def scene_variant(tmp_path: Path, name: str, change) -> Path:
+    """The test scene with ``change(bpy)`` applied, saved as tmp_path/<name>.blend."""
+    import bpy
+
+    from ssnrb.ssnrb_addon.scenes.test_scene import build_test_scene
+
+    ensure_registered()
+    build_test_scene()
+    change(bpy)
+    path = tmp_path / f"{name}.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    return path
+
+
 def sha256(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 

@@ -12,26 +12,12 @@ import pickle
 import shutil
 
 import pytest
-from blender_scenes import export, sha256, write_scene
+from blender_scenes import export, scene_variant, sha256, write_scene
 
 from synthetic_dataset import write_synthetic_dataset
 from ssnrb.errors import SsnrbError
 from ssnrb.ml.checkpoint import list_checkpoints, load_checkpoint, load_generator, read_checkpoint_config
 from ssnrb.ml.train import train
-
-
-def _scene_variant(tmp_path, name, change):
-    import bpy
-
-    from ssnrb.ssnrb_addon.registration import ensure_registered
-    from ssnrb.ssnrb_addon.scenes.test_scene import build_test_scene
-
-    ensure_registered()
-    build_test_scene()
-    change(bpy)
-    path = tmp_path / f"{name}.blend"
-    bpy.ops.wm.save_as_mainfile(filepath=str(path))
-    return path
 
 
 def _orbit_without_camera(bpy):
@@ -62,7 +48,7 @@ def _infinite_scale(bpy):
 ])
 def test_camera_modes_without_a_camera_or_range_and_inf_transforms_are_refused(tmp_path, capsys, name, change,
                                                                                expected):
-    blend = _scene_variant(tmp_path, name, change)
+    blend = scene_variant(tmp_path, name, change)
     before = sha256(blend)
     assert export(blend, tmp_path / "out") == 1
     assert expected in capsys.readouterr().err

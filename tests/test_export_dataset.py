@@ -9,7 +9,7 @@ import time
 
 import numpy as np
 import pytest
-from blender_scenes import export, sha256, write_scene
+from blender_scenes import export, scene_variant, sha256, write_scene
 
 from ssnrb.ml import contract
 from ssnrb.ml.exr import read_exr
@@ -90,20 +90,6 @@ def test_sigkill_during_export_then_resume(blend, tmp_path):
     assert not list((data / contract.FRAMES_DIR).glob(".tmp-*"))
 
 
-def _scene_variant(tmp_path, name, change):
-    import bpy
-
-    from ssnrb.ssnrb_addon.registration import ensure_registered
-    from ssnrb.ssnrb_addon.scenes.test_scene import build_test_scene
-
-    ensure_registered()
-    build_test_scene()
-    change(bpy)
-    path = tmp_path / f"{name}.blend"
-    bpy.ops.wm.save_as_mainfile(filepath=str(path))
-    return path
-
-
 def _no_camera(bpy):
     bpy.data.objects.remove(bpy.data.objects["Camera"])
 
@@ -142,7 +128,7 @@ def _glass_diffuse_material(bpy):
     ("diffuse_material", _glass_diffuse_material, "material 'Floor' of refractive object 'GlassSlab'"),
 ])
 def test_bad_scene_is_refused_before_rendering(tmp_path, capsys, name, change, expected):
-    blend = _scene_variant(tmp_path, name, change)
+    blend = scene_variant(tmp_path, name, change)
     before = sha256(blend)
     assert export(blend, tmp_path / "out") == 1
     assert expected in capsys.readouterr().err
@@ -207,7 +193,7 @@ def _glass_without_faces(bpy):
     ("glass_without_faces", _glass_without_faces, "refractive object 'GlassPoints' has no faces"),
 ])
 def test_more_bad_scenes_are_refused(tmp_path, capsys, name, change, expected):
-    blend = _scene_variant(tmp_path, name, change)
+    blend = scene_variant(tmp_path, name, change)
     assert export(blend, tmp_path / "out") == 1
     assert expected in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
@@ -215,7 +201,7 @@ def test_more_bad_scenes_are_refused(tmp_path, capsys, name, change, expected):
 
 def test_dataset_of_another_scene_is_not_overwritten(blend, tmp_path, capsys):
     assert export(blend, tmp_path / "d", "--no-beauty", frames=1) == 0
-    other = _scene_variant(tmp_path, "other", lambda bpy: setattr(bpy.data.objects["GlassSlab"], "location",
+    other = scene_variant(tmp_path, "other", lambda bpy: setattr(bpy.data.objects["GlassSlab"], "location",
                                                                   (0.0, 0.0, 1.0)))
     before = (tmp_path / "d" / "dataset.json").read_text()
     assert export(other, tmp_path / "d", "--no-beauty", frames=1) == 1
