@@ -11,9 +11,7 @@ import sys
 
 from .errors import SsnrbError
 
-PRESETS = ("draft", "standard", "paper")
-METHODS_B = ("ssnrb", "screen", "uv", "hybrid")
-SIZES = ("xs", "s", "m", "l")
+from .vocabulary import ARCHITECTURES, AUTO_SIZE, GENERATOR_METHODS, PRESETS, RBUFFER_SOURCES, SCENE_TEMPLATES, SIZES
 
 
 def _shard(text: str) -> tuple[int, int]:
@@ -45,7 +43,7 @@ def build_parser(inside_blender: bool = False) -> argparse.ArgumentParser:
     p = verbs.add_parser("export", help="render a Cycles dataset (G-buffers, glass layers, refraction targets)")
     p.add_argument("scene", nargs="?" if inside_blender else None, help=scene_help)
     p.add_argument("--out", required=True, help="dataset folder (created; re-running resumes)")
-    p.add_argument("--preset", choices=PRESETS, default="draft", help="defaults for frames/res/spp (default: draft)")
+    p.add_argument("--preset", choices=tuple(PRESETS), default="draft", help="defaults for frames/res/spp (default: draft)")
     p.add_argument("--frames", type=_positive_int, help="number of frames")
     p.add_argument("--res", type=_positive_int, help="square resolution in pixels")
     p.add_argument("--texture-scale", type=_positive_int, help="screen texture is K times the resolution (default 4)")
@@ -64,8 +62,8 @@ def build_parser(inside_blender: bool = False) -> argparse.ArgumentParser:
 
     p = verbs.add_parser("train", help="train the R-buffer generator B on a dataset")
     p.add_argument("dataset")
-    p.add_argument("--method", choices=METHODS_B, default="ssnrb")
-    p.add_argument("--size", choices=SIZES + ("auto",), default="s")
+    p.add_argument("--method", choices=GENERATOR_METHODS, default="ssnrb")
+    p.add_argument("--size", choices=SIZES + (AUTO_SIZE,), default="s")
     budget = p.add_mutually_exclusive_group()
     budget.add_argument("--steps", type=_positive_int)
     budget.add_argument("--minutes", type=float)
@@ -78,14 +76,14 @@ def build_parser(inside_blender: bool = False) -> argparse.ArgumentParser:
     p.add_argument("--crop", type=_positive_int,
                    help="train on N x N crops around glass pixels (validation stays on full frames)")
     p.add_argument("--world-weight", type=float,
-                   help="weight of the world-position term (ssnrb, hybrid; default: the method's, see ml/losses.py)")
-    p.add_argument("--architecture", choices=("glassnet", "crystalnet"), default="glassnet",
+                   help="weight of the world-position term (ssnrb, hybrid; default: the method's, see ml/models/losses.py)")
+    p.add_argument("--architecture", choices=ARCHITECTURES, default="glassnet",
                    help="B's layout: glassnet (ours) or crystalnet (the peer: three decoders; --method uv only)")
 
     p = verbs.add_parser("train-renderer", help="train the neural renderer R (GlassNet layout) on a dataset")
     p.add_argument("dataset")
     p.add_argument("--generator", help="run folder of a trained B whose R-buffer feeds R; omit for glassnet")
-    p.add_argument("--rbuffer-source", choices=("truth", "predicted"), default="predicted",
+    p.add_argument("--rbuffer-source", choices=RBUFFER_SOURCES, default="predicted",
                    help="train R on the ground-truth R-buffer or on B's predictions")
     p.add_argument("--size", choices=SIZES, default="s")
     budget = p.add_mutually_exclusive_group()
@@ -106,7 +104,7 @@ def build_parser(inside_blender: bool = False) -> argparse.ArgumentParser:
     p = verbs.add_parser("scene", help="build scenes")
     scene_verbs = p.add_subparsers(dest="scene_verb", required=True)
     s = scene_verbs.add_parser("new", help="write a built-in template scene, optionally around your mesh")
-    s.add_argument("--template", choices=("bunny", "buddha", "hemisphere"), default="bunny")
+    s.add_argument("--template", choices=SCENE_TEMPLATES, default="bunny")
     s.add_argument("--model", help="your mesh (.obj, .ply, .glb) in place of the textured model")
     s.add_argument("--texture", help="an image for the model (default: a fine checkerboard)")
     s.add_argument("--uv", choices=("atlas", "smooth"), default="atlas",
@@ -156,15 +154,13 @@ def _run(args: argparse.Namespace, inside_blender: bool) -> int:
 
         return run_export_command(args, inside_blender=inside_blender)
     if args.verb == "merge":
-        from .ml.shards import merge_shards
+        from .commands import run_merge_command
 
-        merge_shards(args.shards, args.out)
-        return 0
+        return run_merge_command(args)
     if args.verb == "info":
-        from .ml.inspect import describe_dataset
+        from .commands import run_info_command
 
-        print(describe_dataset(args.dataset))
-        return 0
+        return run_info_command(args)
     if args.verb == "preview":
         from .ssnrb_addon.preview import run_preview_command
 
@@ -199,15 +195,15 @@ def _run(args: argparse.Namespace, inside_blender: bool) -> int:
             return import_module(f".bench.{benches[args.what]}", __package__).run(args)
         return _not_implemented(f"bench {args.what}")
     if args.verb == "train":
-        from .ml.train import run_train_command
+        from .commands import run_train_command
 
         return run_train_command(args)
     if args.verb == "train-renderer":
-        from .ml.train_renderer import run_train_renderer_command
+        from .commands import run_train_renderer_command
 
         return run_train_renderer_command(args)
     if args.verb == "evaluate":
-        from .ml.evaluate import run_evaluate_command
+        from .commands import run_evaluate_command
 
         return run_evaluate_command(args)
     return _not_implemented(args.verb if args.verb != "scene" else f"scene {args.scene_verb}")

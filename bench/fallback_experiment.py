@@ -6,7 +6,7 @@ For each case dataset (bench/stability_cases.py's ``offscreen`` and ``occluded``
 exported small; optionally the bunny draft dataset) it trains ``ssnrb``, ``hybrid`` and
 ``uv`` with equal budgets (same size, steps, batch, learning rate, seed; plus hybrid at
 other world-term weights, losses.py), then scores every run and the references on the
-held-out frames, overall and on the strata of ml/strata.py:
+held-out frames, overall and on the strata of ml/refraction/strata.py:
 
 - ``offscreen``: the ray-traced target lies outside the view;
 - ``occluded``: it projects into the view but a nearer opaque surface hides it;
@@ -78,7 +78,7 @@ def fallback_jobs(dataset: Path, runs: Path, size: str, steps: int, seed: int, b
 # -- scoring ---------------------------------------------------------------------------------
 
 def _strata(batch: dict, bounds) -> dict:
-    from ..ml.strata import strata_masks
+    from ..ml.refraction.strata import strata_masks
 
     masks = strata_masks(batch, bounds)
     return {"all": masks["supervised"], "offscreen": masks["offscreen"], "occluded": masks["occluded"],
@@ -87,9 +87,9 @@ def _strata(batch: dict, bounds) -> dict:
 
 def _result(source, batch: dict, bounds, textures, tolerance: float | None):
     """rbuffer_from_output's result for a model or a reference name; hybrid lookups at ``tolerance``."""
-    from ..ml.fallback import DEFAULT_TOLERANCE, hybrid_rbuffer
-    from ..ml.inference import rbuffer_from_output
-    from ..ml.metrics import reference_result
+    from ..ml.refraction.fallback import DEFAULT_TOLERANCE, hybrid_rbuffer
+    from ..ml.models.inference import rbuffer_from_output
+    from ..ml.refraction.references import reference_result
 
     tolerance = DEFAULT_TOLERANCE if tolerance is None else tolerance
     glass = batch["glass_mask"] > 0.5
@@ -112,8 +112,8 @@ def score(source, frames, tolerance: float | None = None, batch_size: int = 8) -
     """stratum -> metrics (+ ``pixels``) of a trained generator or a reference on a RefractionFrames."""
     import torch
 
-    from ..ml.inference import model_bounds
-    from ..ml.metrics import rbuffer_metrics
+    from ..ml.models.inference import model_bounds
+    from ..ml.eval.rbuffer_metrics import rbuffer_metrics
 
     method = source if isinstance(source, str) else source.config.method
     bounds = frames.bounds if isinstance(source, str) else (model_bounds(source) or frames.bounds)
@@ -150,7 +150,7 @@ def _gain(before_row: dict, after_row: dict) -> dict:
 
 
 def _train_seconds(run_dir: Path) -> float | None:
-    from ..ml.train import read_log
+    from ..ml.train.loop import read_log
 
     entries = [e for e in read_log(run_dir) if e.get("split") == "train" and "seconds" in e]
     return entries[-1]["seconds"] if entries else None
@@ -158,8 +158,8 @@ def _train_seconds(run_dir: Path) -> float | None:
 
 def score_case(dataset: Path, runs: dict, size: str) -> dict:
     """Every run and reference on the 'val' and 'test' splits; choose hybrid's world weight on 'val'."""
-    from ..ml.checkpoint import load_generator
-    from ..ml.dataset import RefractionFrames
+    from ..ml.models.checkpoint import load_generator
+    from ..ml.data.frames import RefractionFrames
 
     models = {name: load_generator(job.out) for name, job in runs.items()}
     sources = {"oracle": "oracle", "identity": "identity", "hybrid_oracle": "hybrid_oracle", **models}
@@ -201,10 +201,10 @@ def step_timing(dataset: Path, size: str, crop: int, batch_size: int, repeats: i
 
     import torch
 
-    from ..ml.crops import crop_batch
-    from ..ml.dataset import RefractionFrames
-    from ..ml.losses import generator_loss
-    from ..ml.models import GeneratorConfig, RBufferGenerator
+    from ..ml.data.crops import crop_batch
+    from ..ml.data.frames import RefractionFrames
+    from ..ml.models.losses import generator_loss
+    from ..ml.models.generator import GeneratorConfig, RBufferGenerator
 
     frames = RefractionFrames(dataset, "train")
     model = RBufferGenerator(GeneratorConfig.for_size("ssnrb", size, num_objects=frames.num_objects,
@@ -235,8 +235,8 @@ def step_timing(dataset: Path, size: str, crop: int, batch_size: int, repeats: i
 def crop_study(work: Workspace, dataset: Path, steps: int, size: str, crop: int, seed: int, batch_size: int,
                lr: float) -> dict:
     """ssnrb on full frames vs crops: the same steps, then crops for the full run's wall time."""
-    from ..ml.checkpoint import load_generator
-    from ..ml.dataset import RefractionFrames
+    from ..ml.models.checkpoint import load_generator
+    from ..ml.data.frames import RefractionFrames
 
     runs = work.run_dir("crop_study")
     common = dict(seed=seed, batch_size=batch_size, lr=lr)
@@ -301,7 +301,7 @@ def run(work_root: str, out: str, steps: int, size: str = "s", resolution: int =
         print(f"{case}: trained in {time.monotonic() - started:.0f} s; scoring")
         result["cases"][case] = {"steps": case_steps, **score_case(dataset, jobs, size)}
     if result["cases"]:
-        from ..ml.contract import atomic_write_json
+        from ..formats.contract import atomic_write_json
 
         out.mkdir(parents=True, exist_ok=True)
         atomic_write_json(out / "fallback.json", result)
@@ -309,7 +309,7 @@ def run(work_root: str, out: str, steps: int, size: str = "s", resolution: int =
     if crop is not None:
         if not crop_data:
             raise SystemExit("--crop-study needs --crop-data DATASET (the bunny draft dataset)")
-        from ..ml.contract import atomic_write_json
+        from ..formats.contract import atomic_write_json
 
         study = {"settings": {"steps": crop_steps, "size": size, "crop": crop, "seed": seed,
                               "batch_size": batch_size, "lr": lr},

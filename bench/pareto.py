@@ -14,7 +14,7 @@ only re-scores:
 3. training, 2 one-thread workers, equal budgets (steps, batch 4, lr 2e-3, seed 0):
    B for ssnrb, screen, uv at sizes xs, s, m (``run_dir(dataset, f"{method}_{size}_seed0")``,
    the names ``bench stability`` reuses), the CrystalNet-like peer (uv, m,
-   ``--architecture crystalnet``: ml/peer.py), ONE renderer R (size s) trained on
+   ``--architecture crystalnet``: ml/models/peer.py), ONE renderer R (size s) trained on
    ground-truth R-buffers and used for every R-buffer method, and the GlassNet R;
 4. scoring on the K frames: R.L1 of each B (ml/metrics), T.L1 / FLIP ... of R's image
    against the *same* 1024-spp reference (ml/image_metrics, display-referred), stage
@@ -26,7 +26,7 @@ only re-scores:
 
 Protocol, stated in the JSON notes too: R is trained once on ground-truth R-buffers and
 fed each B's predicted R-buffer at scoring (as CrystalNet trains its R), so the points
-differ only in B; ml/evaluate.py's Table 1 instead trains R per method. The networks' ms
+differ only in B; ml/eval/evaluate.py's Table 1 instead trains R per method. The networks' ms
 exclude the G-buffer render (common to all of them; reported on its own).
 """
 
@@ -125,7 +125,7 @@ def training_jobs(work, data: Path, steps: int, sizes=SIZES, methods=METHODS, pe
 
 
 def _train_seconds(run_dir: Path) -> float | None:
-    from ..ml.train import read_log
+    from ..ml.train.loop import read_log
 
     try:
         entries = [e for e in read_log(run_dir) if e.get("split") == "train" and "seconds" in e]
@@ -162,16 +162,16 @@ def score(dataset: Path, generators: dict, renderer_truth: Path, renderer_glassn
     import torch
 
     from ..errors import SsnrbError
-    from ..ml import contract
-    from ..ml.checkpoint import load_generator, load_renderer
-    from ..ml.dataset import RefractionFrames
-    from ..ml.evaluate import Row, rbuffer_result, stage_times
-    from ..ml.image_metrics import frame_metrics
-    from ..ml.metrics import MaskedMean, evaluate_split, rbuffer_metrics
-    from ..ml.models import parameter_count
-    from ..ml.renderer import renderer_arguments
-    from ..ml.sizing import conv_flops
-    from ..ml.train_renderer import RendererFrames
+    from ..formats import contract
+    from ..ml.models.checkpoint import load_generator, load_renderer
+    from ..ml.data.frames import RefractionFrames
+    from ..ml.eval.evaluate import Row, rbuffer_result, stage_times
+    from ..ml.eval.image_metrics import frame_metrics
+    from ..ml.eval.rbuffer_metrics import MaskedMean, evaluate_split, rbuffer_metrics
+    from ..ml.models.blocks import parameter_count
+    from ..ml.models.renderer import renderer_arguments
+    from ..ml.train.sizing import conv_flops
+    from ..ml.data.renderer_frames import RendererFrames
 
     manifest = contract.read_manifest(dataset)
     split = "test" if contract.frames_of_split(manifest, "test") else "val"
@@ -258,7 +258,7 @@ def score(dataset: Path, generators: dict, renderer_truth: Path, renderer_glassn
 
 def size_ladders(points: list[dict], methods=METHODS, timing_key: str = "threads_1") -> dict:
     """Per method: the rungs (val R.L1, params, FLOPs, ms) and ml/sizing.choose_rung's pick, with its speed-up vs m."""
-    from ..ml.sizing import TOLERANCE, choose_rung
+    from ..ml.train.sizing import TOLERANCE, choose_rung
 
     ladders = {}
     for method in methods:
@@ -317,7 +317,7 @@ def assemble(network_points: list[dict], baselines: dict, budgets: dict, stage_s
         "protocol: ONE renderer R (size s) trained on ground-truth R-buffers (the ssnrb screen-space lookup at the "
         "traced target) serves every R-buffer method (ssnrb, screen, uv, crystalnet, identity, oracle): at scoring "
         "it gets each B's predicted R-buffer, so the points differ only in B (CrystalNet, too, trains its R on "
-        "ground-truth R-buffers); ml/evaluate.py's Table 1 trains R per method. glassnet: its own R, no R-buffer",
+        "ground-truth R-buffers); ml/eval/evaluate.py's Table 1 trains R per method. glassnet: its own R, no R-buffer",
         "accuracy: T.L1, FLIP (and L1, SSIM, T.SSIM, T.Amp) of R's image against a 1024-spp Cycles render of the same "
         "frame (bench/render_baselines.py saves it), display-referred as ml/image_metrics; R.L1 (ml/metrics) on the "
         "same frames, val_r_l1 on the val split (the --size auto criterion)",
@@ -330,7 +330,7 @@ def assemble(network_points: list[dict], baselines: dict, budgets: dict, stage_s
         "software GL, not comparable to a GPU rasteriser)",
         "oracle: needs the ray-traced target, so it is not realisable at run time: shown, never on a front; "
         "its ms is R's alone",
-        "crystalnet/m: the peer (ml/peer.py), CrystalNet's published widths (base 32, 4 levels, three decoders: UV, "
+        "crystalnet/m: the peer (ml/models/peer.py), CrystalNet's published widths (base 32, 4 levels, three decoders: UV, "
         "object index, and normalised world position at weight 2 in place of CrystalNet's refracted normal, which "
         "our dataset lacks)",
         "R.L1 of uv and crystalnet is against the object texture at the traced UV, that of the screen-space "
@@ -392,7 +392,7 @@ def format_table(result: dict) -> str:
 # -- the bench --------------------------------------------------------------------------------
 
 def _load_references(folder: Path, baselines: dict) -> dict:
-    from ..ml.exr import read_exr
+    from ..formats.exr import read_exr
     import numpy as np
 
     images = {}
@@ -406,7 +406,7 @@ def _baselines(work, blend: Path, data: Path, frames: int, taa_samples: int) -> 
     """render_baselines in a Blender child process, cached in the work folder (same frames, same dataset)."""
     import json
 
-    from ..ml import contract
+    from ..formats import contract
     from .render_baselines import RESULT_FILE
     from .workspace import run_logged
 
@@ -428,10 +428,9 @@ def _baselines(work, blend: Path, data: Path, frames: int, taa_samples: int) -> 
 
 def bench_pareto(work_root=None, out="bench/results", steps: int = DEFAULT_STEPS, frames: int = DEFAULT_FRAMES,
                  workers: int = 2, taa_samples: int = EEVEE_TAA_SAMPLES, progress=print) -> dict:
-    import torch
 
     from ..errors import SsnrbError
-    from ..ml import contract
+    from ..formats import contract
     from .pareto_chart import draw
     from .workspace import DEFAULT_WORK, Workspace
 

@@ -27,7 +27,6 @@ exist, so a second call with the same budget only re-scores. Reproducing the iss
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import sys
 import time
@@ -61,7 +60,7 @@ def _mean_row(rows: list[dict]) -> dict:
 
 def _train_seconds(run_dir: Path) -> float | None:
     """Training time from the run's own log (so a resumed, already finished run keeps it)."""
-    from ..ml.train import read_log
+    from ..ml.train.loop import read_log
 
     entries = [e for e in read_log(run_dir) if e.get("split") == "train" and "seconds" in e]
     return entries[-1]["seconds"] if entries else None
@@ -72,12 +71,12 @@ def run(dataset: str, steps: int, out: str = "bench/results", runs: str | None =
         device: str = "cpu", progress: bool = True) -> dict:
     import torch
 
-    from ..ml import contract
-    from ..ml.checkpoint import load_generator
-    from ..ml.dataset import RefractionFrames
-    from ..ml.metrics import evaluate_split
-    from ..ml.sizing import measure_model
-    from ..ml.train import train
+    from ..formats import contract
+    from ..ml.models.checkpoint import load_generator
+    from ..ml.data.frames import RefractionFrames
+    from ..ml.eval.rbuffer_metrics import evaluate_split
+    from ..ml.train.sizing import measure_model
+    from ..ml.train.train_generator import train
 
     dataset_dir = Path(dataset)
     manifest = contract.read_manifest(dataset_dir)

@@ -5,7 +5,7 @@ screen-space refraction, timed per frame and scored against a high-spp Cycles re
 
 Frames are the dataset's test frames (same camera and scene states the networks are
 scored on). Output: render_baselines.json with, per method, median ms/frame and the
-image metrics of ml/image_metrics.py (display-referred, as in the evaluation table), and
+image metrics of ml/eval/image_metrics.py (display-referred, as in the evaluation table), and
 OUT/references/frame_NNNNNN.exr: the 1024-spp reference of each scored frame (linear RGB,
 channels R, G, B), so that ``bench pareto`` scores the networks' images against the very
 same reference. ``gbuffer_ms_per_frame``: EEVEE's rasterised G-buffer + screen-texture
@@ -69,9 +69,9 @@ def run(blend: str, dataset: str, frames: int = 4, out: str = "bench/results", t
     import bpy
     import torch
 
-    from ..ml import contract
-    from ..ml.exr import read_exr, write_exr
-    from ..ml.image_metrics import frame_metrics
+    from ..formats import contract
+    from ..formats.exr import read_exr, write_exr
+    from ..ml.eval.image_metrics import frame_metrics
     from ..ssnrb_addon import apply_state, instrument, roles as roles_module
     from ..ssnrb_addon.export_cli import open_scene
     from ..ssnrb_addon.render import FrameRenderer, RenderJob

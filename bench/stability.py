@@ -9,7 +9,7 @@ output, R-buffer or metrics) and ``crashed`` (the error text, instead of abortin
 suite). Methods: every B method of ml/models.METHODS (ssnrb, screen, uv, and hybrid when
 present) plus the references identity and oracle (and hybrid_oracle when present).
 
-Cases (scenes in bench/stability_cases.py; strata from ml/strata.py):
+Cases (scenes in bench/stability_cases.py; strata from ml/refraction/strata.py):
 
 - ``uv_atlas_vs_smooth``: bunny with its xatlas atlas vs a smooth UV map (32², 48 frames);
 - ``offscreen``: a prism at the frame edge bends most rays out of the frame; metrics on
@@ -71,13 +71,13 @@ TABLE_METRICS = ("r_l1", "albedo_l1", "offscreen_fraction", "ndc_error", "coordi
 
 
 def b_methods() -> tuple[str, ...]:
-    from ..ml.models import METHODS
+    from ..ml.models.generator import METHODS
 
     return tuple(m for m in ("ssnrb", "screen", "uv", "hybrid") if m in METHODS)
 
 
 def reference_names() -> tuple[str, ...]:
-    from ..ml.metrics import REFERENCES
+    from ..ml.refraction.references import REFERENCES
 
     return tuple(r for r in ("identity", "oracle", "hybrid_oracle") if r in REFERENCES)
 
@@ -94,8 +94,8 @@ def load_frames(dataset, splits=HELD_OUT, bounds_from=None) -> list:
     A model sees positions normalised by the box it was trained in; scoring it on another
     dataset of the same scene (wider ranges, a camera path) needs the training box.
     """
-    from ..ml import contract
-    from ..ml.dataset import RefractionFrames
+    from ..formats import contract
+    from ..ml.data.frames import RefractionFrames
 
     manifest = contract.read_manifest(dataset)
     if bounds_from is not None:
@@ -123,11 +123,11 @@ def predictions(source, frames):
     """Yield (batch, result, finite) for a generator or a reference name over one RefractionFrames."""
     import torch
 
-    from ..ml.inference import model_bounds, rbuffer_from_output
-    from ..ml.metrics import reference_result
-    from ..ml.models import RBufferGenerator
+    from ..ml.models.inference import model_bounds, rbuffer_from_output
+    from ..ml.refraction.references import reference_result
+    from ..ml.models.blocks import RBufferNetwork
 
-    is_model = isinstance(source, RBufferGenerator)
+    is_model = isinstance(source, RBufferNetwork)
     textures = _object_textures(frames)
     bounds = (model_bounds(source) or frames.bounds) if is_model else frames.bounds
     with torch.no_grad():
@@ -144,7 +144,7 @@ def predictions(source, frames):
 
 
 def score(source, frames_list: list, strata=("offscreen", "occluded", "invalid")) -> dict:
-    """Metrics of one method on frames, overall and per stratum (ml/strata.py), plus ``finite``.
+    """Metrics of one method on frames, overall and per stratum (ml/refraction/strata.py), plus ``finite``.
 
     ``strata`` entries: ``{"fraction": share of supervised glass pixels (of glass pixels for
     invalid), metrics ...}``; the invalid stratum has no target, so it reports
@@ -153,18 +153,18 @@ def score(source, frames_list: list, strata=("offscreen", "occluded", "invalid")
     """
     import torch
 
-    from ..ml import strata as strata_module
-    from ..ml.metrics import MaskedMean, rbuffer_metrics
-    from ..ml.models import RBufferGenerator
-    from ..ml.projection import identity
+    from ..ml.refraction import strata as strata_module
+    from ..ml.eval.rbuffer_metrics import MaskedMean, rbuffer_metrics
+    from ..ml.models.blocks import RBufferNetwork
+    from ..ml.refraction.projection import identity
 
-    method = source.config.method if isinstance(source, RBufferGenerator) else source
+    method = source.config.method if isinstance(source, RBufferNetwork) else source
     overall: dict = {}
     per_stratum = {name: {} for name in strata}
     counts = {name: MaskedMean() for name in strata}
     identity_gap, invalid_finite = MaskedMean(), True
     finite = True
-    if isinstance(source, RBufferGenerator):
+    if isinstance(source, RBufferNetwork):
         source.eval()
     for frames in frames_list:
         textures = _object_textures(frames)
@@ -215,7 +215,7 @@ def flicker(sequence) -> dict:
     image changes); ``error_change``: mean |e_t - e_t-1| of the per-frame L1 e_t on the
     frame's mask (the frame-to-frame error change); ``pairs``: pairs with any pixel in both.
     """
-    from ..ml.metrics import MaskedMean
+    from ..ml.eval.rbuffer_metrics import MaskedMean
 
     pixelwise, error_change, errors, pairs = MaskedMean(), [], [], 0
     previous = None
@@ -244,11 +244,11 @@ def flicker_of(source, frames_list: list) -> dict:
     moves); ``own_reference``: the same against the method's R.L1 reference (its own lookup
     of the ray-traced target), so the oracle scores 0 and the rest is the method's own.
     """
-    from ..ml import metrics
-    from ..ml.losses import supervised_mask
-    from ..ml.models import RBufferGenerator
+    from ..ml.eval import rbuffer_metrics as metrics
+    from ..ml.data.frames import supervised_mask
+    from ..ml.models.blocks import RBufferNetwork
 
-    method = source.config.method if isinstance(source, RBufferGenerator) else source
+    method = source.config.method if isinstance(source, RBufferNetwork) else source
     lookup_of = method if method in getattr(metrics, "HYBRID_LOOKUPS", ()) else ("uv" if method == "uv" else "oracle")
     shared, own = {}, {}
     finite = True
@@ -281,7 +281,7 @@ def guarded(function, *args, **kwargs) -> dict:
 
 def _load(run_dir):
     """The trained B of a run folder; scoring another dataset of the same scene is intended, so no hash check."""
-    from ..ml.checkpoint import load_generator
+    from ..ml.models.checkpoint import load_generator
 
     return load_generator(run_dir)
 
@@ -360,7 +360,7 @@ class Suite:
 
 
 def _dataset_facts(data) -> dict:
-    from ..ml import contract
+    from ..formats import contract
 
     manifest = contract.read_manifest(data)
     return {"path": str(data), "resolution": manifest["settings"]["resolution"],
@@ -385,7 +385,7 @@ def _seed_summary(per_seed: dict) -> dict:
 
 def _frames_outside_ranges(wide, training) -> dict:
     """How many frames of ``wide`` put the camera or a movable object outside ``training``'s variation ranges."""
-    from ..ml import contract
+    from ..formats import contract
 
     wide_manifest = contract.read_manifest(wide)
     variation = contract.read_manifest(training)["variation"]
@@ -420,7 +420,7 @@ def run_suite(work_root=None, out="bench/results", steps: int = DEFAULT_STEPS, w
     import torch
 
     from ..errors import SsnrbError
-    from ..ml import contract
+    from ..formats import contract
     from . import stability_cases as cases
     from .workspace import DEFAULT_WORK, Workspace
 
@@ -604,7 +604,7 @@ def run_suite(work_root=None, out="bench/results", steps: int = DEFAULT_STEPS, w
                     "load_average_at_end": list(os.getloadavg()) if hasattr(os, "getloadavg") else None},
         "seconds": {**seconds, "total": round(time.monotonic() - started, 1)},
         "notes": ["case metrics on the held-out 'val' and 'test' frames (validation only logs during training)",
-                  "strata (ml/strata.py): offscreen = target outside the view; occluded = a nearer opaque surface at "
+                  "strata (ml/refraction/strata.py): offscreen = target outside the view; occluded = a nearer opaque surface at "
                   "the target's pixel; fractions are of supervised glass pixels (invalid: of glass pixels)",
                   "finite: no NaN/inf in outputs, R-buffers or metrics; crashed: the error instead of aborting",
                   "models are loaded without the dataset content-hash check where they score another dataset of "

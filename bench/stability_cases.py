@@ -22,7 +22,7 @@ ssnrb_addon/scenes/builtin.py: glass material, templates) plus a glass prism:
 
 The prism's deviation (about 29 degrees for apex 50 degrees, IOR 1.5, over +-15 degrees
 of rotation) was chosen with a 2D Snell trace; the fractions each scene actually
-produces are measured from the exported ground truth (ml/strata.py) and reported by
+produces are measured from the exported ground truth (ml/refraction/strata.py) and reported by
 the suite.
 """
 

@@ -139,7 +139,7 @@ class Workspace:
 
 
 def _export_finished(out: Path) -> bool:
-    from ..ml import contract
+    from ..formats import contract
 
     try:
         manifest = contract.read_manifest(out)

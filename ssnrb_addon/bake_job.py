@@ -68,7 +68,7 @@ def export_command(blend: str, dataset: str, export_args: list[str], blender_bin
 
 
 def train_command(python: str, dataset: str, run: str, train_args: list[str]) -> list[str]:
-    from ..ml.checkpoint import list_checkpoints
+    from ..ml.models.checkpoint import list_checkpoints
 
     resume = ["--resume"] if list_checkpoints(run) else []
     return [python, "-m", "ssnrb", "train", dataset, "--out", run, *train_args, *resume]

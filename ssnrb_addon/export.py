@@ -14,17 +14,13 @@ import bpy
 import numpy as np
 
 from ..errors import SsnrbError
-from ..ml import contract, dataset_folder
+from ..formats import contract, dataset_folder
 from . import apply_state, instrument, object_textures, roles as roles_module
 from .render import FrameRenderer, RenderJob
+from ..vocabulary import PRESETS
 from .sampling import sample_state
 from .scratch import Scratch
 
-PRESETS = {
-    "draft": {"resolution": 64, "frames": 128, "spp": 16},
-    "standard": {"resolution": 128, "frames": 800, "spp": 64},
-    "paper": {"resolution": 256, "frames": 3000, "spp": 256},
-}
 RESOLUTION_RANGE = (8, 4096)
 TEXTURE_SCALE_RANGE = (1, 8)
 SPP_RANGE = (1, 65536)

@@ -11,9 +11,9 @@ def open_scene(path: str | None, inside_blender: bool):
     """Load the .blend (never saved back); inside Blender without a path, use the open file."""
     import bpy
 
-    from .registration import ensure_registered
+    from .properties import ensure_attached
 
-    ensure_registered()
+    ensure_attached()
     if path is None:
         if not inside_blender:
             raise SsnrbError("give the .blend to export: python -m ssnrb export SCENE.blend --out DIR")

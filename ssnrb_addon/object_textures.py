@@ -11,8 +11,8 @@ from pathlib import Path
 import bpy
 import numpy as np
 
-from ..ml import contract
-from ..ml.exr import write_exr
+from ..formats import contract
+from ..formats.exr import write_exr
 from . import instrument as ins
 from .scratch import Scratch
 

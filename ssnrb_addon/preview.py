@@ -82,11 +82,12 @@ def render_cycles_reference(scene, roles, resolution: int, spp: int) -> np.ndarr
 
 def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0) -> PreviewResult:
     torch = _torch()
-    from ..ml.checkpoint import load_generator, read_checkpoint_config, resolve_checkpoint
-    from ..ml.dataset import CAMERA_PROJECTION_KEY, CAMERA_VIEW_KEY, SceneBounds, generator_inputs, load_object_textures
-    from ..ml.models import TEXTURE_METHODS
-    from ..ml.inference import model_bounds, predict_rbuffer
-    from ..ml.projection import lookup
+    from ..ml.models.checkpoint import load_generator, read_checkpoint_config, resolve_checkpoint
+    from ..ml.data.frames import (CAMERA_PROJECTION_KEY, CAMERA_VIEW_KEY, SceneBounds, generator_inputs,
+        load_object_textures)
+    from ..ml.models.generator import TEXTURE_METHODS
+    from ..ml.models.inference import model_bounds, predict_rbuffer
+    from ..ml.refraction.projection import lookup
 
     milliseconds = {}
     start = time.perf_counter()
@@ -120,7 +121,7 @@ def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0
               generator_inputs(frame, len(roles.glass), bounds).items()}
     object_textures = None
     if model.config.method in TEXTURE_METHODS:
-        from ..ml import contract
+        from ..formats import contract
 
         path = Path(dataset.get("path", ""))
         if not (path / contract.MANIFEST_NAME).is_file():
@@ -164,8 +165,8 @@ def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0
 
 def run_preview_command(args, inside_blender: bool) -> int:
     """`ssnrb preview`: the same preview, written as an EXR plus a PNG for a quick look."""
-    from ..ml import contract
-    from ..ml.exr import write_exr
+    from ..formats import contract
+    from ..formats.exr import write_exr
     from .export_cli import open_scene
 
     scene, _ = open_scene(args.scene, inside_blender)

@@ -7,6 +7,8 @@ Everything an export needs to know lives here, editable from Python and the UI a
 import math
 
 import bpy
+
+from .. import vocabulary
 from bpy.props import (
     BoolProperty,
     EnumProperty,
@@ -27,15 +29,15 @@ CAMERA_MODE_ITEMS = (
     ("ORBIT", "Orbit", "Sample the camera on an orbit around a target"),
     ("PATH", "Animated Path", "Use the scene camera's animation, one timeline frame per dataset frame"),
 )
-PRESET_ITEMS = tuple((p.upper(), p.title(), f"The {p} preset") for p in ("draft", "standard", "paper"))
+PRESET_ITEMS = tuple((p.upper(), p.title(), f"The {p} preset") for p in vocabulary.PRESETS)
 METHOD_ITEMS = (
     ("ssnrb", "SSNRB", "Predict the world position seen through the glass (the paper's method)"),
     ("screen", "Screen Space", "Predict screen coordinates directly (the paper's ablation)"),
     ("uv", "UV", "Predict UV and object (CrystalNet's baseline)"),
     ("hybrid", "SSNRB + UV Fallback", "World position, plus UV where the refracted point is off-screen or hidden"),
 )
-SIZE_ITEMS = tuple((s, s.upper(), f"Model size {s}") for s in ("xs", "s", "m", "l")) + (
-    ("auto", "Auto", "Train a ladder of sizes and keep the smallest that is as good as the best"),)
+SIZE_ITEMS = tuple((s, s.upper(), f"Model size {s}") for s in vocabulary.SIZES) + (
+    (vocabulary.AUTO_SIZE, "Auto", "Train a ladder of sizes and keep the smallest that is as good as the best"),)
 DEVICE_ITEMS = (("auto", "Auto", "CUDA, then Apple MPS, then CPU"), ("cpu", "CPU", ""), ("cuda", "CUDA", ""))
 PREVIEW_ITEMS = (
     ("EEVEE", "EEVEE", "EEVEE's own render, no SSNRB"),
@@ -113,6 +115,20 @@ class SSNRB_JobStatus(bpy.types.PropertyGroup):
 
 
 CLASSES = (SSNRB_ObjectSettings, SSNRB_SceneSettings, SSNRB_JobStatus)
+
+
+def ensure_attached():
+    """The property groups alone, for the core in scripts and ``python -m ssnrb`` (export, scenes, preview).
+
+    The core reads and writes ``obj.ssnrb`` / ``scene.ssnrb`` but needs no operator or panel;
+    registration.register adds those and skips what is already here.
+    """
+    if hasattr(bpy.types.Object, "ssnrb"):
+        return
+    for cls in CLASSES:
+        if not cls.is_registered:
+            bpy.utils.register_class(cls)
+    attach()
 
 
 def attach():

@@ -11,8 +11,10 @@ CLASSES = properties.CLASSES + OPERATOR_CLASSES + PANEL_CLASSES
 
 def register():
     for cls in CLASSES:
-        bpy.utils.register_class(cls)
-    properties.attach()
+        if not cls.is_registered:  # the property groups may be here already (properties.ensure_attached)
+            bpy.utils.register_class(cls)
+    if not hasattr(bpy.types.Object, "ssnrb"):
+        properties.attach()
     viewport_ranges.register()
 
 

@@ -11,7 +11,7 @@ from pathlib import Path
 import bpy
 import numpy as np
 
-from ..ml.exr import read_exr
+from ..formats.exr import read_exr
 from . import instrument as ins
 from .scratch import Scratch
 

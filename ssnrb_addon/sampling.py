@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-from ..ml.contract import frame_seed
+from ..formats.contract import frame_seed
 
 
 def _uniform(rng: np.random.Generator, low, high):

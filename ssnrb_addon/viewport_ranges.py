@@ -5,7 +5,6 @@ The geometry is plain numpy (tested); the GPU drawing is registered only with a 
 
 from __future__ import annotations
 
-import math
 
 import bpy
 import numpy as np

@@ -1,4 +1,4 @@
-"""A dataset folder written by an analytic numpy scene, following ml/contract.py exactly.
+"""A dataset folder written by an analytic numpy scene, following formats/contract.py exactly.
 
 Scene (Blender world, Z up): a textured ground square z = 0, |x|, |y| <= GROUND_HALF, with
 a smooth three-channel pattern; one or more glass spheres above it; a perspective camera
@@ -24,8 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ssnrb.ml import contract
-from ssnrb.ml.exr import write_exr
+from ssnrb.formats import contract
+from ssnrb.formats.exr import write_exr
 
 GROUND_HALF = 2.5
 OBJECT_TEXTURE_SIZE = 256

@@ -16,8 +16,8 @@ from blender_scenes import export, scene_variant, sha256, write_scene
 
 from synthetic_dataset import write_synthetic_dataset
 from ssnrb.errors import SsnrbError
-from ssnrb.ml.checkpoint import list_checkpoints, load_checkpoint, load_generator, read_checkpoint_config
-from ssnrb.ml.train import train
+from ssnrb.ml.models.checkpoint import list_checkpoints, load_checkpoint, load_generator, read_checkpoint_config
+from ssnrb.ml.train.train_generator import train
 
 
 def _orbit_without_camera(bpy):

@@ -48,7 +48,7 @@ def test_progress_cancel_and_resume(dataset, tmp_path):
     assert status.state == "cancelled"
     assert time.time() - started < 10, "cancel must stop the trainer within seconds"
     stopped_at = max(_steps_logged(run))
-    from ssnrb.ml.checkpoint import list_checkpoints
+    from ssnrb.ml.models.checkpoint import list_checkpoints
 
     assert list_checkpoints(run), "the trainer checkpoints when it is interrupted"
 

@@ -13,9 +13,9 @@ import pytest
 from synthetic_dataset import write_synthetic_dataset
 from ssnrb.bench.pareto import assemble, format_table, mark_fronts, pareto_front, score
 from ssnrb.bench.pareto_chart import draw
-from ssnrb.ml import contract
-from ssnrb.ml.train import train
-from ssnrb.ml.train_renderer import train_renderer
+from ssnrb.formats import contract
+from ssnrb.ml.train.train_generator import train
+from ssnrb.ml.train.train_renderer import train_renderer
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

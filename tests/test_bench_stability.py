@@ -7,11 +7,12 @@ import torch
 from synthetic_dataset import write_synthetic_dataset
 
 from ssnrb.bench import stability
-from ssnrb.ml import contract, strata
-from ssnrb.ml.dataset import OPAQUE_INPUT_LAYOUT, RefractionFrames, layout_slice
-from ssnrb.ml.losses import supervised_mask
-from ssnrb.ml.models import GeneratorConfig, RBufferGenerator
-from ssnrb.ml.projection import project_to_ndc
+from ssnrb.formats import contract
+from ssnrb.ml.refraction import strata
+from ssnrb.ml.data.frames import OPAQUE_INPUT_LAYOUT, RefractionFrames, layout_slice
+from ssnrb.ml.data.frames import supervised_mask
+from ssnrb.ml.models.generator import GeneratorConfig, RBufferGenerator
+from ssnrb.ml.refraction.projection import project_to_ndc
 
 
 @pytest.fixture(scope="module")

@@ -8,8 +8,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from ssnrb.errors import SsnrbError
-from ssnrb.ml import contract
-from ssnrb.ml.exr import read_exr, write_exr
+from ssnrb.formats import contract
+from ssnrb.formats.exr import read_exr, write_exr
 
 
 def _valid_manifest():

@@ -1,6 +1,6 @@
 """torchrun with 2 processes (gloo on the CPU) trains the curve of one process with the same global batch.
 
-The two are not bit-identical by design (ml/distributed.py): the loss terms are masked means,
+The two are not bit-identical by design (ml/train/distributed.py): the loss terms are masked means,
 one process divides by the whole batch's glass pixels, each rank by its own share's, and
 DDP averages the ranks' gradients with equal weights. What is exact is that each logged
 distributed loss is the mean over the two shares' losses at the same weights; that is
@@ -25,11 +25,12 @@ import torch
 
 from synthetic_dataset import write_synthetic_dataset
 from ssnrb.errors import SsnrbError
-from ssnrb.ml import distributed
-from ssnrb.ml.checkpoint import list_checkpoints, load_checkpoint, load_generator
-from ssnrb.ml.dataset import RefractionFrames
-from ssnrb.ml.losses import generator_loss
-from ssnrb.ml.train import batch_positions, read_log, train
+from ssnrb.ml.train import distributed
+from ssnrb.ml.models.checkpoint import list_checkpoints, load_checkpoint, load_generator
+from ssnrb.ml.data.frames import RefractionFrames
+from ssnrb.ml.models.losses import generator_loss
+from ssnrb.ml.train.loop import batch_positions, read_log
+from ssnrb.ml.train.train_generator import train
 
 STEPS, RESUME_AT, BATCH, LR, SEED = 40, 20, 4, 2e-3, 0
 RELATIVE_TOLERANCE = 0.02

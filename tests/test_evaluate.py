@@ -14,9 +14,9 @@ import torch
 from synthetic_dataset import write_synthetic_dataset
 from ssnrb.cli import main
 from ssnrb.errors import SsnrbError
-from ssnrb.ml.evaluate import evaluate
-from ssnrb.ml.train import train
-from ssnrb.ml.train_renderer import train_renderer
+from ssnrb.ml.eval.evaluate import evaluate
+from ssnrb.ml.train.train_generator import train
+from ssnrb.ml.train.train_renderer import train_renderer
 
 SETTINGS = dict(size="xs", device="cpu", batch_size=4, lr=3e-3, progress=False, val_every=200, checkpoint_every=200)
 METHODS = ("ssnrb", "screen", "uv", "hybrid")

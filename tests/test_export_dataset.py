@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from blender_scenes import export, scene_variant, sha256, write_scene
 
-from ssnrb.ml import contract
-from ssnrb.ml.exr import read_exr
+from ssnrb.formats import contract
+from ssnrb.formats.exr import read_exr
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +43,7 @@ def test_same_seed_same_dataset_and_shards_equal_full_run(blend, tmp_path):
     for shard in ("1/2", "0/2"):
         assert export(blend, tmp_path / "sharded", "--seed", "7", "--no-beauty", "--shard", shard, frames=3) == 0
     _same(full, _gbuffers(tmp_path / "sharded"))
-    from ssnrb.ml.shards import merge_shards
+    from ssnrb.formats.shards import merge_shards
 
     for shard in ("0/2", "1/2"):  # a farm: each job its own folder, merged afterwards
         assert export(blend, tmp_path / f"job{shard[0]}", "--seed", "7", "--no-beauty", "--shard", shard,
@@ -212,7 +212,7 @@ def test_dataset_of_another_scene_is_not_overwritten(blend, tmp_path, capsys):
 def test_disk_full_keeps_finished_frames(blend, tmp_path, capsys, monkeypatch):
     import errno
 
-    from ssnrb.ml import dataset_folder
+    from ssnrb.formats import dataset_folder
 
     real = dataset_folder.write_exr
     calls = {"n": 0}

@@ -8,9 +8,9 @@ import trimesh
 from blender_scenes import export, write_scene
 from reference_tracer import REASON_TIR, trace_refraction
 
-from ssnrb.ml import contract
-from ssnrb.ml.camera import camera_ray_directions
-from ssnrb.ml.exr import read_exr
+from ssnrb.formats import contract
+from ssnrb.formats.camera import camera_ray_directions
+from ssnrb.formats.exr import read_exr
 
 
 def _world_mesh(obj):

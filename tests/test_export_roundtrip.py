@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 from blender_scenes import export, sha256, write_scene
 
-from ssnrb.ml import contract
-from ssnrb.ml.camera import ndc_to_pixel, pixel_centre_ndc, project_points
-from ssnrb.ml.exr import read_exr
+from ssnrb.formats import contract
+from ssnrb.formats.camera import ndc_to_pixel, pixel_centre_ndc, project_points
+from ssnrb.formats.exr import read_exr
 
 
 def bilinear(texture: np.ndarray, ndc: np.ndarray) -> np.ndarray:

@@ -85,9 +85,9 @@ def test_ml_imports_without_bpy():
                     raise ImportError('bpy is blocked in this test')
         sys.meta_path.insert(0, NoBlender())
         import ssnrb.ml
-        names = [m.name for m in pkgutil.iter_modules(ssnrb.ml.__path__)]
+        names = [m.name for m in pkgutil.walk_packages(ssnrb.ml.__path__, 'ssnrb.ml.')]
         for name in names:
-            importlib.import_module('ssnrb.ml.' + name)
+            importlib.import_module(name)
         assert 'bpy' not in sys.modules
         print('IMPORTED', len(names), sorted(names))
         """

@@ -31,10 +31,10 @@ from hypothesis import strategies as st
 
 from synthetic_dataset import write_synthetic_dataset
 from ssnrb.errors import SsnrbError
-from ssnrb.ml import contract
-from ssnrb.ml.dataset import RefractionFrames, SceneBounds, frame_arrays, load_frame
-from ssnrb.ml.exr import read_exr, write_exr
-from ssnrb.ml.inspect import describe_dataset
+from ssnrb.formats import contract
+from ssnrb.ml.data.frames import RefractionFrames, SceneBounds, frame_arrays, load_frame
+from ssnrb.formats.exr import read_exr, write_exr
+from ssnrb.formats.dataset_info import describe_dataset
 
 
 

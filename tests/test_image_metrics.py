@@ -9,8 +9,11 @@ import pytest
 import torch
 from skimage.metrics import structural_similarity
 
-from ssnrb.ml import image_metrics as im
-from ssnrb.ml.image_metrics import ImageMetricError
+from ssnrb.ml.eval import image_metrics as im
+from ssnrb.ml.eval import perceptual
+from ssnrb.ml.image import display as tone
+from ssnrb.ml.image.ssim import ssim_map
+from ssnrb.ml.eval.image_metrics import ImageMetricError
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -73,7 +76,7 @@ def test_masked_metrics_ignore_pixels_outside_the_mask():
     assert im.masked_l1(a, a2, mask) == 0.0 and im.masked_l1(a, a2, 1 - mask) > 0
     full = np.ones_like(mask)
     ta, tb = im.as_batch(a), im.as_batch(b)
-    assert im.masked_ssim(a, b, full) == pytest.approx(float(im.ssim_map(ta, tb).mean()), abs=1e-12)
+    assert im.masked_ssim(a, b, full) == pytest.approx(float(ssim_map(ta, tb).mean()), abs=1e-12)
 
 
 def test_t_amp_is_bounded_by_the_masked_rms_error():
@@ -116,17 +119,17 @@ def test_flip_refuses_bad_input_with_our_error_instead_of_exiting():
 
 def test_display_transform_round_trips_and_stays_in_range():
     x = torch.tensor([0.0, 1e-4, 0.02, 0.5, 1.0, 4.0, 100.0], dtype=torch.float64)
-    shown = im.display(x)
+    shown = tone.display(x)
     assert float(shown.min()) >= 0 and float(shown.max()) < 1 and bool((shown[1:] > shown[:-1]).all())
-    assert torch.allclose(im.display_inverse(shown), x, rtol=1e-6, atol=1e-9)
-    assert np.allclose(im.display(x.numpy()), shown.numpy())
+    assert torch.allclose(tone.display_inverse(shown), x, rtol=1e-6, atol=1e-9)
+    assert np.allclose(tone.display(x.numpy()), shown.numpy())
 
 
 def test_perceptual_metrics_without_weights_say_where_they_looked(monkeypatch, tmp_path):
-    for variable in list(im.WEIGHT_ENV.values()) + [im.WEIGHT_DIR_ENV]:
+    for variable in list(perceptual.WEIGHT_ENV.values()) + [perceptual.WEIGHT_DIR_ENV]:
         monkeypatch.delenv(variable, raising=False)
     monkeypatch.setenv("TORCH_HOME", str(tmp_path / "empty_torch_home"))
-    metrics = im.PerceptualMetrics()
+    metrics = perceptual.PerceptualMetrics()
     a = torch.rand(3, 32, 32)
     assert metrics("lpips", a, a) is None and metrics("dists", a, a) is None
     for name in ("lpips", "dists"):
@@ -139,7 +142,7 @@ def test_perceptual_metrics_load_weights_from_disk(monkeypatch, tmp_path):
     from safetensors.torch import save_file
 
     torch.manual_seed(0)
-    lpips, dists = im.LPIPS(), im.DISTS()
+    lpips, dists = perceptual.LPIPS(), perceptual.DISTS()
     for lin in lpips.lins:
         lin.weight.data.abs_()  # LPIPS's learned weights are non-negative
     save_file({f"features.{k}": v.contiguous() for k, v in lpips.features.state_dict().items()},
@@ -148,8 +151,8 @@ def test_perceptual_metrics_load_weights_from_disk(monkeypatch, tmp_path):
               str(tmp_path / "lpips_alex.safetensors"))
     torch.save({f"features.{k}": v for k, v in dists.features.state_dict().items()}, str(tmp_path / "vgg16.pth"))
     save_file({"alpha": torch.rand(1, 1475, 1, 1), "beta": torch.rand(1, 1475, 1, 1)}, str(tmp_path / "dists.safetensors"))
-    monkeypatch.setenv(im.WEIGHT_DIR_ENV, str(tmp_path))
-    metrics = im.PerceptualMetrics()
+    monkeypatch.setenv(perceptual.WEIGHT_DIR_ENV, str(tmp_path))
+    metrics = perceptual.PerceptualMetrics()
     assert metrics.models["lpips"] is not None and metrics.models["dists"] is not None, metrics.status
     a = torch.from_numpy(_texture(64, 64).transpose(2, 0, 1)).float()
     b = torch.from_numpy(_noisy(_texture(64, 64), 0.2).transpose(2, 0, 1)).float()

@@ -6,9 +6,9 @@ import pytest
 import torch
 
 from ssnrb.errors import SsnrbError
-from ssnrb.ml import contract
-from ssnrb.ml.checkpoint import list_checkpoints, load_checkpoint, prune_checkpoints, save_checkpoint
-from ssnrb.ml.models import GeneratorConfig, RBufferGenerator
+from ssnrb.formats import contract
+from ssnrb.ml.models.checkpoint import list_checkpoints, load_checkpoint, prune_checkpoints, save_checkpoint
+from ssnrb.ml.models.generator import GeneratorConfig, RBufferGenerator
 
 RUN_CONFIG = {"dataset": {"schema_version": contract.SCHEMA_VERSION, "content_hash": "abc123"},
               "train": {"seed": 0}}

@@ -13,10 +13,11 @@ import torch
 from synthetic_dataset import synthetic_dataset  # noqa: F401 (fixture)
 from ssnrb.cli import main
 from ssnrb.errors import SsnrbError
-from ssnrb.ml.crops import PIXEL_GRID_ARRAYS, crop_batch, crop_windows
-from ssnrb.ml.dataset import OPAQUE_INPUT_LAYOUT, RefractionFrames, layout_slice
-from ssnrb.ml.losses import generator_loss
-from ssnrb.ml.train import read_log, train
+from ssnrb.ml.data.crops import PIXEL_GRID_ARRAYS, crop_batch, crop_windows
+from ssnrb.ml.data.frames import OPAQUE_INPUT_LAYOUT, RefractionFrames, layout_slice
+from ssnrb.ml.models.losses import generator_loss
+from ssnrb.ml.train.loop import read_log
+from ssnrb.ml.train.train_generator import train
 
 CROP = 16
 SETTINGS = dict(size="xs", device="cpu", batch_size=4, lr=2e-3, log_every=1, val_every=20, checkpoint_every=20,

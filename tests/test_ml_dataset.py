@@ -8,10 +8,10 @@ import pytest
 
 from synthetic_dataset import synthetic_dataset, write_synthetic_dataset  # noqa: F401 (fixture)
 from ssnrb.errors import SsnrbError
-from ssnrb.ml import contract
-from ssnrb.ml.dataset import (CAMERA_PROJECTION_KEY, CAMERA_VIEW_KEY, GLASS_INPUT_LAYOUT, OPAQUE_INPUT_LAYOUT,
-                              RefractionFrames, SceneBounds, frame_arrays, layout_slice, load_frame)
-from ssnrb.ml.exr import read_exr, write_exr
+from ssnrb.formats import contract
+from ssnrb.ml.data.frames import (CAMERA_PROJECTION_KEY, CAMERA_VIEW_KEY, GLASS_INPUT_LAYOUT, OPAQUE_INPUT_LAYOUT,
+    RefractionFrames, SceneBounds, frame_arrays, layout_slice, load_frame)
+from ssnrb.formats.exr import read_exr, write_exr
 
 
 @pytest.fixture

@@ -12,12 +12,12 @@ import torch
 import torch.nn.functional as F
 from blender_scenes import export, write_scene
 
-from ssnrb.ml import contract
-from ssnrb.ml.dataset import RefractionFrames, load_frame
-from ssnrb.ml.inference import predict_rbuffer
-from ssnrb.ml.metrics import evaluate_split, mean_abs
-from ssnrb.ml.projection import lookup, pixel_centre_ndc, project_to_ndc
-from ssnrb.ml.train import train
+from ssnrb.formats import contract
+from ssnrb.ml.data.frames import RefractionFrames, load_frame
+from ssnrb.ml.models.inference import predict_rbuffer
+from ssnrb.ml.eval.rbuffer_metrics import evaluate_split, mean_abs
+from ssnrb.ml.refraction.projection import lookup, pixel_centre_ndc, project_to_ndc
+from ssnrb.ml.train.train_generator import train
 
 
 @pytest.fixture(scope="module")

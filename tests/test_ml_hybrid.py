@@ -11,15 +11,17 @@ import pytest
 import torch
 
 from synthetic_dataset import synthetic_dataset  # noqa: F401 (fixture)
-from ssnrb.ml.checkpoint import load_generator
-from ssnrb.ml.dataset import OPAQUE_CHANNELS, OPAQUE_INPUT_LAYOUT, RefractionFrames, SceneBounds, layout_slice
-from ssnrb.ml.fallback import camera_depth, screen_visibility
-from ssnrb.ml.inference import predict_rbuffer, rbuffer_from_output
-from ssnrb.ml.losses import generator_loss, supervised_mask
-from ssnrb.ml.metrics import evaluate_split
-from ssnrb.ml.models import GeneratorConfig, RBufferGenerator, output_channels
-from ssnrb.ml.projection import oracle, project_to_ndc
-from ssnrb.ml.train import read_log, train
+from ssnrb.ml.models.checkpoint import load_generator
+from ssnrb.ml.data.frames import OPAQUE_CHANNELS, OPAQUE_INPUT_LAYOUT, RefractionFrames, SceneBounds, layout_slice
+from ssnrb.ml.refraction.fallback import camera_depth, screen_visibility
+from ssnrb.ml.models.inference import predict_rbuffer, rbuffer_from_output
+from ssnrb.ml.models.losses import generator_loss
+from ssnrb.ml.data.frames import supervised_mask
+from ssnrb.ml.eval.rbuffer_metrics import evaluate_split
+from ssnrb.ml.models.generator import GeneratorConfig, RBufferGenerator, output_channels
+from ssnrb.ml.refraction.projection import oracle, project_to_ndc
+from ssnrb.ml.train.loop import read_log
+from ssnrb.ml.train.train_generator import train
 
 POSITION = layout_slice(OPAQUE_INPUT_LAYOUT, "position")
 COVERAGE = layout_slice(OPAQUE_INPUT_LAYOUT, "coverage")

@@ -4,8 +4,9 @@ import pytest
 import torch
 
 from ssnrb.errors import SsnrbError
-from ssnrb.ml.dataset import GLASS_CHANNELS, GLASS_INPUT_LAYOUT, OPAQUE_CHANNELS, OPAQUE_INPUT_LAYOUT, layout_slice
-from ssnrb.ml.models import SIZES, GeneratorConfig, RBufferGenerator, parameter_count
+from ssnrb.ml.data.frames import GLASS_CHANNELS, GLASS_INPUT_LAYOUT, OPAQUE_CHANNELS, OPAQUE_INPUT_LAYOUT, layout_slice
+from ssnrb.ml.models.generator import SIZES, GeneratorConfig, RBufferGenerator
+from ssnrb.ml.models.blocks import parameter_count
 
 
 def _inputs(batch=2, layers=3, height=16, width=16, seed=0):

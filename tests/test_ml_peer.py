@@ -1,4 +1,4 @@
-"""The CrystalNet-like peer generator (ml/peer.py) and the ``architecture`` field of B's config."""
+"""The CrystalNet-like peer generator (ml/models/peer.py) and the ``architecture`` field of B's config."""
 
 import json
 
@@ -7,10 +7,13 @@ import torch
 
 from synthetic_dataset import write_synthetic_dataset
 from ssnrb.errors import SsnrbError
-from ssnrb.ml.checkpoint import load_generator, read_checkpoint_config
-from ssnrb.ml.models import GeneratorConfig, RBufferGenerator, build_generator, parameter_count
-from ssnrb.ml.peer import CrystalNetGenerator, auxiliary_loss
-from ssnrb.ml.train import read_log, train
+from ssnrb.ml.models.checkpoint import load_generator, read_checkpoint_config
+from ssnrb.ml.models.generator import GeneratorConfig, RBufferGenerator
+from ssnrb.ml.models.build import build_generator
+from ssnrb.ml.models.blocks import RBufferNetwork, parameter_count
+from ssnrb.ml.models.peer import CrystalNetGenerator, auxiliary_loss
+from ssnrb.ml.train.loop import read_log
+from ssnrb.ml.train.train_generator import train
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -25,7 +28,7 @@ def _inputs(batch=2, layers=2, size=16):
 def test_the_peer_has_the_uv_heads_layout_and_a_training_only_position_decoder():
     config = GeneratorConfig.for_size("uv", "xs", num_objects=3, architecture="crystalnet")
     peer = build_generator(config)
-    assert isinstance(peer, CrystalNetGenerator) and isinstance(peer, RBufferGenerator)
+    assert isinstance(peer, CrystalNetGenerator) and isinstance(peer, RBufferNetwork)
     opaque, glass = _inputs()
     peer.train()
     output = peer(opaque, glass)

@@ -11,12 +11,12 @@ import torch
 import torch.nn.functional as F
 
 from synthetic_dataset import synthetic_dataset  # noqa: F401 (fixture)
-from ssnrb.ml import contract
-from ssnrb.ml.camera import project_points
-from ssnrb.ml.dataset import RefractionFrames, load_frame
-from ssnrb.ml.losses import supervised_mask
-from ssnrb.ml.metrics import MaskedMean, evaluate_split, mean_abs
-from ssnrb.ml.projection import lookup, pixel_centre_ndc, project_to_ndc, uv_lookup
+from ssnrb.formats import contract
+from ssnrb.formats.camera import project_points
+from ssnrb.ml.data.frames import RefractionFrames, load_frame
+from ssnrb.ml.data.frames import supervised_mask
+from ssnrb.ml.eval.rbuffer_metrics import MaskedMean, evaluate_split, mean_abs
+from ssnrb.ml.refraction.projection import lookup, pixel_centre_ndc, project_to_ndc, uv_lookup
 
 
 def _opaque_world_and_albedo(dataset, frames):

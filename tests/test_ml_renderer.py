@@ -11,13 +11,16 @@ import torch
 from synthetic_dataset import write_synthetic_dataset
 from ssnrb.cli import main
 from ssnrb.errors import SsnrbError
-from ssnrb.ml import contract
-from ssnrb.ml.checkpoint import list_checkpoints, load_checkpoint, load_generator, load_renderer, save_checkpoint
-from ssnrb.ml.image_metrics import display
-from ssnrb.ml.metrics import reference_rbuffer
-from ssnrb.ml.renderer import NeuralRenderer, RendererConfig, renderer_loss
-from ssnrb.ml.train import read_log, train
-from ssnrb.ml.train_renderer import RendererFrames, rbuffer_textures, train_renderer
+from ssnrb.formats import contract
+from ssnrb.ml.models.checkpoint import list_checkpoints, load_checkpoint, load_generator, load_renderer, save_checkpoint
+from ssnrb.ml.image.display import display
+from ssnrb.ml.refraction.references import reference_rbuffer
+from ssnrb.ml.models.renderer import NeuralRenderer, RendererConfig, renderer_loss
+from ssnrb.ml.train.loop import read_log
+from ssnrb.ml.train.train_generator import train
+from ssnrb.ml.data.renderer_frames import RendererFrames
+from ssnrb.ml.models.inference import rbuffer_textures
+from ssnrb.ml.train.train_renderer import train_renderer
 
 SETTINGS = dict(size="xs", device="cpu", batch_size=4, lr=3e-3, log_every=1, progress=False)
 

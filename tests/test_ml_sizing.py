@@ -10,12 +10,11 @@ from torch.utils.flop_counter import FlopCounterMode
 from synthetic_dataset import synthetic_dataset  # noqa: F401 (fixture)
 from ssnrb.cli import main
 from ssnrb.errors import SsnrbError
-from ssnrb.ml.checkpoint import list_checkpoints, load_generator
-from ssnrb.ml.dataset import GLASS_CHANNELS, OPAQUE_CHANNELS, RefractionFrames
-from ssnrb.ml.inference import predict_rbuffer
-from ssnrb.ml.models import GeneratorConfig, RBufferGenerator
-from ssnrb.ml.sizing import LADDER_FILE, choose_rung, conv_flops, ms_per_frame
-from ssnrb.ml.train import train
+from ssnrb.ml.models.checkpoint import list_checkpoints, load_generator
+from ssnrb.ml.data.frames import GLASS_CHANNELS, OPAQUE_CHANNELS, RefractionFrames
+from ssnrb.ml.models.inference import predict_rbuffer
+from ssnrb.ml.models.generator import GeneratorConfig, RBufferGenerator
+from ssnrb.ml.train.sizing import LADDER_FILE, choose_rung, conv_flops, ms_per_frame
 
 SETTINGS = dict(device="cpu", batch_size=2, lr=2e-3, log_every=1, val_every=10, checkpoint_every=10, progress=False)
 
@@ -47,7 +46,7 @@ def test_the_smallest_rung_within_five_percent_of_the_best_is_chosen():
 
 
 def test_size_auto_trains_the_ladder_and_leaves_a_normal_run_folder(synthetic_dataset, tmp_path):
-    from ssnrb.ml.sizing import train_auto
+    from ssnrb.ml.train.sizing import train_auto
 
     out = tmp_path / "auto"
     summary = train_auto(synthetic_dataset, method="ssnrb", steps=10, out_dir=out, ladder=("xs", "s"), **SETTINGS)
@@ -70,8 +69,7 @@ def test_size_auto_trains_the_ladder_and_leaves_a_normal_run_folder(synthetic_da
     with pytest.raises(SsnrbError, match="already holds checkpoints"):
         train_auto(synthetic_dataset, method="ssnrb", steps=10, out_dir=out, ladder=("xs", "s"), **SETTINGS)
     # resuming with the same budget re-chooses without training again
-    again = train(synthetic_dataset, method="ssnrb", size="auto", steps=10, out_dir=out, resume=True,
-                  **SETTINGS)
+    again = train_auto(synthetic_dataset, method="ssnrb", steps=10, out_dir=out, resume=True, **SETTINGS)
     assert again["size"] == summary["size"] and again["train_loss"] is None
 
 

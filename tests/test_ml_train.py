@@ -15,12 +15,13 @@ import torch
 from synthetic_dataset import synthetic_dataset, write_synthetic_dataset  # noqa: F401 (fixture)
 from ssnrb.cli import main
 from ssnrb.errors import SsnrbError
-from ssnrb.ml.checkpoint import list_checkpoints
-from ssnrb.ml.dataset import RefractionFrames
-from ssnrb.ml.inference import predict_rbuffer
-from ssnrb.ml.losses import generator_loss
-from ssnrb.ml.metrics import evaluate_split
-from ssnrb.ml.train import batch_positions, read_log, restore_rng_state, rng_state, train
+from ssnrb.ml.models.checkpoint import list_checkpoints
+from ssnrb.ml.data.frames import RefractionFrames
+from ssnrb.ml.models.inference import predict_rbuffer
+from ssnrb.ml.models.losses import generator_loss
+from ssnrb.ml.eval.rbuffer_metrics import evaluate_split
+from ssnrb.ml.train.loop import batch_positions, read_log, restore_rng_state, rng_state
+from ssnrb.ml.train.train_generator import train
 
 SETTINGS = dict(size="xs", device="cpu", batch_size=4, lr=2e-3, log_every=1, val_every=150, checkpoint_every=150,
                 progress=False)

@@ -7,7 +7,7 @@ import pytest
 import trimesh
 
 import reference_tracer as rt
-from ssnrb.ml.camera import camera_ray_directions, ndc_to_pixel, project_points
+from ssnrb.formats.camera import camera_ray_directions, ndc_to_pixel, project_points
 
 
 def _ground(z=0.0, size=40.0):

@@ -5,8 +5,8 @@ import pytest
 from blender_scenes import export
 
 from ssnrb.cli import main
-from ssnrb.ml import contract
-from ssnrb.ml.exr import read_exr
+from ssnrb.formats import contract
+from ssnrb.formats.exr import read_exr
 
 EXPECTED_GLASS = {"bunny": ["Glass"], "buddha": ["GlassLens", "GlassSphere"], "hemisphere": ["Dome", "Egg"]}
 

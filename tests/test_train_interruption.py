@@ -12,12 +12,12 @@ import numpy as np
 import pytest
 from synthetic_dataset import synthetic_dataset  # noqa: F401 (fixture)
 
-from ssnrb.ml.checkpoint import list_checkpoints
+from ssnrb.ml.models.checkpoint import list_checkpoints
 
 STEPS = 60
 DRIVER = """
 import sys
-from ssnrb.ml.train import train
+from ssnrb.ml.train.train_generator import train
 train(sys.argv[1], method="ssnrb", size="xs", steps={steps}, out_dir=sys.argv[2], resume=sys.argv[3] == "1",
       device="cpu", seed=3, batch_size=2, val_every=20, checkpoint_every=10, log_every=5, progress=False,
       cache=False)

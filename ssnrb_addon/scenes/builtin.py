@@ -230,9 +230,9 @@ def build_template(template: str, model: str | None = None, texture: str | None 
         raise SsnrbError(f"unknown template {template!r}: choose one of {', '.join(TEMPLATES)}")
     if model is not None:
         meshes.load_mesh_file(model)  # fail on a bad file before building anything
-    from ..registration import ensure_registered
+    from ..properties import ensure_attached
 
-    ensure_registered()
+    ensure_attached()
     bpy.ops.wm.read_homefile(use_empty=True)
     scene = bpy.context.scene
     scene.name = template

@@ -14,9 +14,9 @@ from .builtin import glass_material
 
 
 def _reset():
-    from ..registration import ensure_registered
+    from ..properties import ensure_attached
 
-    ensure_registered()
+    ensure_attached()
     bpy.ops.wm.read_homefile(use_empty=True)
     return bpy.context.scene
 

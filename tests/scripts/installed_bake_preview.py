@@ -12,7 +12,7 @@ import bpy
 import numpy as np
 
 work = Path(sys.argv[1])
-from ssnrb.extension_zip import build_extension_zip  # noqa: E402  (the source tree builds the zip)
+from ssnrb.extension_zip import build_extension_zip
 
 zip_path = build_extension_zip(work / "dist")
 assert bpy.ops.extensions.package_install_files(filepath=str(zip_path), repo="user_default",
@@ -61,7 +61,7 @@ cli_files = sorted(p.name for p in (work / "cli_preview").glob("preview.*"))
 # The beyond-paper hybrid B through the same preview: its fallback pixels show the object textures.
 import torch  # noqa: E402
 
-from ssnrb.ml.train import train  # noqa: E402
+from ssnrb.ml.train.train_generator import train
 
 torch.set_num_threads(1)
 train(work / "bake" / "dataset", method="hybrid", size="xs", steps=150, out_dir=work / "hybrid_run", device="cpu",
@@ -78,7 +78,7 @@ scene.render.image_settings.media_type = "MULTI_LAYER_IMAGE"
 scene.render.image_settings.color_depth = "32"
 scene.render.filepath = str(work / "f12.exr")
 modes = {}
-from ssnrb.ml.exr import read_exr  # noqa: E402
+from ssnrb.formats.exr import read_exr
 
 for mode in ("EEVEE", "SSNRB", "CYCLES"):
     scene.ssnrb.preview_mode = mode

@@ -23,7 +23,7 @@ the base width and depth as for B (models.SIZES; m = CrystalNet's 32 / 4 levels)
 
 The auxiliary output reaches the trainer without a second forward pass: in training mode
 ``forward`` keeps its last position prediction in ``auxiliary_position`` and
-``auxiliary_loss`` (called by ml/train.py for every model; 0 for other architectures)
+``auxiliary_loss`` (called by ml/train/train_generator.py for every model; 0 for other architectures)
 turns it into the weighted L1.
 """
 
@@ -32,9 +32,9 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
-from ..errors import SsnrbError
-from .dataset import GLASS_INPUT_LAYOUT, OPAQUE_INPUT_LAYOUT, layout_slice
-from .models import POSITION_ENCODING_CHANNELS, RBufferGenerator, UNet, output_channels
+from ...errors import SsnrbError
+from .blocks import RBufferNetwork, UNet
+from .generator import output_channels
 
 ARCHITECTURE = "crystalnet"
 FEATURE_CHANNELS = 8  # CrystalNet's UNet(37 -> 8)
@@ -47,31 +47,19 @@ def _head(width: int, out_channels: int) -> nn.Sequential:
                          nn.Conv2d(width, out_channels, 1))
 
 
-class CrystalNetGenerator(RBufferGenerator):
+class CrystalNetGenerator(RBufferNetwork):
     """(opaque (B,Co,H,W), glass (B,L,Cg,H,W)) -> uv head output (B, 2 + objects + 1, H, W).
 
-    A subclass of RBufferGenerator only for its interface (``config``, ``forward(opaque,
-    glass)``), so every ``isinstance(model, RBufferGenerator)`` (metrics, inference) takes
-    it; it builds its own layers and none of the parent's.
+    Shares B's inputs, position encodings and layer sum (RBufferNetwork), so metrics and
+    inference take it as any B; its encoder, layer net and three decoders are its own.
     """
 
     def __init__(self, config):
-        nn.Module.__init__(self)
         if config.method != "uv":
             raise SsnrbError(f"the {ARCHITECTURE} architecture predicts UV (CrystalNet's method): use --method uv, "
                              f"not {config.method!r}")
-        if config.width < 1 or config.depth < 1:
-            raise SsnrbError(f"model width and depth must be positive, got {config.width} and {config.depth}")
-        self.config = config
-        width = config.width
-        self.opaque_position = layout_slice(OPAQUE_INPUT_LAYOUT, "position")
-        self.glass_positions = (layout_slice(GLASS_INPUT_LAYOUT, "front.position"),
-                                layout_slice(GLASS_INPUT_LAYOUT, "back.position"))
-        self.glass_coverage = layout_slice(GLASS_INPUT_LAYOUT, "coverage")
-        self.opaque_position_encoding = nn.Conv2d(3, POSITION_ENCODING_CHANNELS, 1)
-        self.glass_position_encoding = nn.Conv2d(3, POSITION_ENCODING_CHANNELS, 1)
-        opaque_in = config.opaque_channels - 3 + POSITION_ENCODING_CHANNELS
-        glass_in = config.glass_channels - 6 + 2 * POSITION_ENCODING_CHANNELS
+        super().__init__(config)
+        width, opaque_in, glass_in = config.width, self.opaque_in, self.glass_in
         self.encoder = nn.Sequential(UNet(opaque_in, width, config.depth), nn.Conv2d(width, FEATURE_CHANNELS, 1))
         self.layer_net = nn.Sequential(
             nn.Conv2d(FEATURE_CHANNELS + glass_in, 2 * width, 3, padding=1), nn.ReLU(inplace=True),
@@ -99,7 +87,8 @@ def auxiliary_loss(model: nn.Module, batch: dict, bounds) -> tuple[torch.Tensor 
     position = getattr(model, "auxiliary_position", None)
     if position is None:
         return 0.0, {}
-    from .losses import masked_l1, supervised_mask
+    from .losses import masked_l1
+    from ..data.frames import supervised_mask
 
     l1 = masked_l1(position.float(), bounds.normalise(batch["target_position"]), supervised_mask(batch))
     return POSITION_WEIGHT * l1, {"position_l1": float(l1.detach())}

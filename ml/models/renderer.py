@@ -28,12 +28,13 @@ from dataclasses import asdict, dataclass, field
 import torch
 import torch.nn as nn
 
-from ..errors import SsnrbError
-from .dataset import GLASS_CHANNELS, GLASS_INPUT_LAYOUT, OPAQUE_CHANNELS, OPAQUE_INPUT_LAYOUT, layout_slice
-from .image_metrics import display_inverse
-from .models import POSITION_ENCODING_CHANNELS, SIZES, UNet, check_glass_layers, encode_positions, summed_over_layers
+from ...errors import SsnrbError
+from ...vocabulary import RENDERER_METHODS
+from ..data.frames import GLASS_CHANNELS, GLASS_INPUT_LAYOUT, OPAQUE_CHANNELS, OPAQUE_INPUT_LAYOUT, layout_slice
+from ..image.display import display_inverse
+from .blocks import POSITION_ENCODING_CHANNELS, UNet, check_glass_layers, encode_positions, summed_over_layers
+from .generator import SIZES
 
-RENDERER_METHODS = ("ssnrb", "screen", "uv", "hybrid", "glassnet")
 RBUFFER_CHANNELS = 3
 DIRECT_CHANNELS = 3
 
@@ -137,7 +138,8 @@ def renderer_loss(display_prediction: torch.Tensor, beauty: torch.Tensor) -> tup
     This is CrystalNet's 2 L1 + (1 - SSIM) halved. SSIM is ml/image_metrics.ssim_map (the
     metric's own window), averaged over the whole map.
     """
-    from .image_metrics import display, ssim_map
+    from ..image.display import display
+    from ..image.ssim import ssim_map
 
     target = display(beauty.float())
     prediction = display_prediction.float()

@@ -21,15 +21,15 @@ from __future__ import annotations
 
 import torch
 
-from .dataset import OPAQUE_INPUT_LAYOUT, SceneBounds, layout_slice
-from .losses import supervised_mask
+from ..data.frames import OPAQUE_INPUT_LAYOUT, SceneBounds, layout_slice
+from ..data.frames import supervised_mask
 from .projection import project_to_ndc
 
 # The target counts as hidden when it is this much (relative) farther than the opaque
 # surface at the pixel nearest its projection. The nearest pixel because the lookup reads
 # the k-times-finer screen texture, whose texels inside a pixel show that pixel's surface;
 # the tolerance absorbs the depth change of an oblique surface within half a pixel. Same
-# definition and value as ml/fallback.py's test, so "occluded" means one thing in the
+# definition and value as ml/refraction/fallback.py's test, so "occluded" means one thing in the
 # strata and in the hybrid method's fallback.
 OCCLUSION_RELATIVE_TOLERANCE = 0.02
 

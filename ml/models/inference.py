@@ -3,14 +3,21 @@
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import torch
 
-from ..errors import SsnrbError
-from .dataset import SceneBounds
-from .fallback import hybrid_rbuffer
-from .models import RBufferGenerator
-from .projection import NDC_LIMIT, lookup, project_to_ndc, uv_lookup
+from ...errors import SsnrbError
+from ...vocabulary import RBUFFER_SOURCES
+from ..data.frames import SceneBounds
+from ..refraction.fallback import hybrid_rbuffer
+from ..data.frames import supervised_mask
+from ..device import to_device
+from ..refraction.references import reference_rbuffer
+from .blocks import RBufferNetwork
+from .checkpoint import load_checkpoint
+from .generator import TEXTURE_METHODS
+from ..refraction.projection import NDC_LIMIT, lookup, project_to_ndc, uv_lookup
 
 
 def _batched(frame_tensors: dict) -> tuple[dict, bool]:
@@ -20,7 +27,7 @@ def _batched(frame_tensors: dict) -> tuple[dict, bool]:
     return {k: (v[None] if isinstance(v, torch.Tensor) and v.ndim > 0 else v) for k, v in frame_tensors.items()}, True
 
 
-def model_bounds(model: RBufferGenerator) -> SceneBounds | None:
+def model_bounds(model: RBufferNetwork) -> SceneBounds | None:
     """The scene box the model's ssnrb head was trained in (from its config)."""
     bounds = model.config.bounds
     return SceneBounds(tuple(bounds["min"]), tuple(bounds["max"])) if bounds else None
@@ -35,7 +42,7 @@ def rbuffer_from_output(method: str, output: torch.Tensor, batch: dict, bounds: 
     - uv: coordinates are UV, ``object_index`` the argmax class; ``ndc`` is None.
     - hybrid: coordinates are world positions, plus ``uv`` and ``object_index``; the texture
       is the screen lookup at Proj(coordinates) where that point is visible, the object
-      texture at the UV where not (ml/fallback.py); ``fallback`` (B,1,H,W) bool marks the
+      texture at the UV where not (ml/refraction/fallback.py); ``fallback`` (B,1,H,W) bool marks the
       glass pixels that used the UV lookup.
     ``valid`` = glass pixel & the lookup is meaningful (in the frustum; for uv, an object
     was predicted; for hybrid, either the screen lookup or an object was). The texture is
@@ -82,7 +89,7 @@ def rbuffer_from_output(method: str, output: torch.Tensor, batch: dict, bounds: 
 def predict_rbuffer(model_or_checkpoint, frame_tensors: dict, object_textures: list | None = None) -> dict:
     """B's R-buffer for one frame (tensors of RefractionFrames[i]) or a batch of them.
 
-    model_or_checkpoint: an RBufferGenerator (its config carries method and bounds) or
+    model_or_checkpoint: an RBufferNetwork (its config carries method and bounds) or
     the path of a checkpoint / run folder. Returns dict(coordinates, ndc, rbuffer_texture,
     valid[, object_index]) with the input's batching (no batch axis for a single frame).
     """
@@ -90,7 +97,7 @@ def predict_rbuffer(model_or_checkpoint, frame_tensors: dict, object_textures: l
         from .checkpoint import load_generator
 
         model = load_generator(model_or_checkpoint)
-    elif isinstance(model_or_checkpoint, RBufferGenerator):
+    elif isinstance(model_or_checkpoint, RBufferNetwork):
         model = model_or_checkpoint
     else:
         raise SsnrbError(f"expected a trained R-buffer generator or a checkpoint path, got {type(model_or_checkpoint)}")
@@ -110,3 +117,50 @@ def predict_rbuffer(model_or_checkpoint, frame_tensors: dict, object_textures: l
     if single:
         result = {k: (v[0] if isinstance(v, torch.Tensor) else v) for k, v in result.items()}
     return result
+
+
+def load_generator_run(path) -> tuple[torch.nn.Module, dict]:
+    """A frozen B and a description of it for R's config: {run, checkpoint, step, method, size, weights_sha256}."""
+    model, config, _ = load_checkpoint(path, kind="generator")
+    model.eval().requires_grad_(False)
+    checkpoint = Path(config["_path"])
+    info = {"run": str(checkpoint.parent), "checkpoint": str(checkpoint), "step": config["step"],
+            "method": config["method"], "size": config["size"],
+            "weights_sha256": config["files"]["weights"]["sha256"],
+            "dataset_hash": (config.get("dataset") or {}).get("content_hash")}
+    return model, info
+
+
+def truth_rbuffer(method: str, batch: dict, object_textures: list | None, bounds=None) -> torch.Tensor:
+    """The ground-truth R-buffer texture through the method's own lookup, 0 where no target exists."""
+    return reference_rbuffer(method, batch, object_textures, bounds) * supervised_mask(batch)
+
+
+def rbuffer_textures(method: str, source: str, frames, generator=None,
+                     device: torch.device | str = "cpu", batch_size: int = 8) -> torch.Tensor | None:
+    """Every frame's R-buffer texture (N,3,H,W) on the CPU, computed once; None for glassnet.
+
+    source "truth" needs only the method; "predicted" runs the frozen generator B.
+    """
+    if method == "glassnet":
+        return None
+    if source not in RBUFFER_SOURCES:
+        raise SsnrbError(f"unknown R-buffer source {source!r}; choose one of {', '.join(RBUFFER_SOURCES)}")
+    if source == "predicted" and generator is None:
+        raise SsnrbError("the predicted R-buffer source needs a trained generator B (--generator RUN)")
+    textures = [t.to(device) for t in frames.object_textures()] if method in TEXTURE_METHODS else None
+    bounds = model_bounds(generator) if generator is not None else None
+    out = []
+    with torch.inference_mode():
+        for start in range(0, len(frames), batch_size):
+            batch = to_device(frames.batch(list(range(start, min(start + batch_size, len(frames))))), device)
+            if source == "truth":
+                texture = truth_rbuffer(method, batch, textures, frames.frames.bounds)
+            else:
+                output = generator(batch["opaque"], batch["glass"]).float()
+                texture = rbuffer_from_output(method, output, batch, bounds or frames.frames.bounds,
+                                              textures)["rbuffer_texture"]
+            out.append(texture.float().cpu())
+    return torch.cat(out)
+
+

@@ -1,6 +1,6 @@
 """World to screen (paper Eq. 6) and the bilinear screen-texture lookup T, in torch.
 
-Conventions are those of ml/contract.py and ml/camera.py: clip = P @ V @ [p, 1],
+Conventions are those of formats/contract.py and formats/camera.py: clip = P @ V @ [p, 1],
 NDC = clip.xy / clip.w with x right, y up, [-1, 1] spanning the image's outer pixel
 edges; image row 0 is the top row. Everything is differentiable and finite for any
 finite input: points behind the camera get a clamped w and are flagged, never NaN.

@@ -25,7 +25,7 @@ coordinate error grows (0.21 -> 0.51 scene units on the test scene) while the ND
 falls; a use of B's positions that needs their depth (an occlusion test against the
 depth buffer) should raise ``world_weight``.
 
-``hybrid`` (ml/fallback.py) adds uv's terms to ssnrb's and needs exactly that depth: its
+``hybrid`` (ml/refraction/fallback.py) adds uv's terms to ssnrb's and needs exactly that depth: its
 occlusion test compares the predicted point's camera depth with the depth buffer, so a
 point predicted too far behind a visible surface falls back to the UV lookup for nothing,
 and one predicted in front of an occluder reads the occluder. Its world term therefore
@@ -53,21 +53,45 @@ on the resolution.
 
 from __future__ import annotations
 
+from contextlib import contextmanager
+
 import torch
 import torch.nn.functional as F
 
-from .dataset import SceneBounds
-from .projection import clip_coordinates, MIN_CLIP_W, NDC_LIMIT
+from ..data.frames import SceneBounds, supervised_mask
+from ..refraction.projection import clip_coordinates, MIN_CLIP_W, NDC_LIMIT
 
 # CrystalNet weighs its UV L1 5x against the index cross-entropy.
 UV_L1_WEIGHT = 5.0
+
+
+# Under torchrun the loop sets this to a sum over ranks, so that every masked mean below
+# divides by the global batch's count: each rank's loss is then its share of the mean one
+# process would compute on the whole batch (ml/train/loop.run_loop).
+_count_total = None
+
+
+@contextmanager
+def counts_summed_by(total):
+    """Inside, masked means divide by ``total(count)`` (e.g. the count summed over ranks) instead of ``count``."""
+    global _count_total
+    previous, _count_total = _count_total, total
+    try:
+        yield
+    finally:
+        _count_total = previous
+
+
+def _denominator(count: torch.Tensor) -> torch.Tensor:
+    count = count if _count_total is None else _count_total(count)
+    return count.clamp(min=1.0)
 
 
 def masked_l1(prediction: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Mean |prediction - target| over masked pixels and channels; 0 for an empty mask."""
     mask = mask.to(prediction.dtype)
     total = ((prediction - target).abs() * mask).sum()
-    return total / (mask.sum() * prediction.shape[1]).clamp(min=1.0)
+    return total / _denominator(mask.sum() * prediction.shape[1])
 
 
 def masked_total_variation(coordinates: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -78,11 +102,7 @@ def masked_total_variation(coordinates: torch.Tensor, mask: torch.Tensor) -> tor
     vertical = ((coordinates[:, :, 1:, :] - coordinates[:, :, :-1, :]).abs() * vertical_pairs).sum()
     horizontal = ((coordinates[:, :, :, 1:] - coordinates[:, :, :, :-1]).abs() * horizontal_pairs).sum()
     pairs = (vertical_pairs.sum() + horizontal_pairs.sum()) * coordinates.shape[1]
-    return (vertical + horizontal) / pairs.clamp(min=1.0)
-
-
-def supervised_mask(batch: dict) -> torch.Tensor:
-    return (batch["glass_mask"] > 0.5) & (batch["target_valid"] > 0.5)
+    return (vertical + horizontal) / _denominator(pairs)
 
 
 def target_ndc(batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
@@ -110,7 +130,7 @@ def _uv_terms(coordinates: torch.Tensor, logits: torch.Tensor, batch: dict, mask
     index = batch["target_object_index"][:, 0].round().long().clamp(0, logits.shape[1] - 1)
     cross_entropy = F.cross_entropy(logits, index, reduction="none")[:, None]
     weight = mask.to(cross_entropy.dtype)
-    parts["cross_entropy"] = (cross_entropy * weight).sum() / weight.sum().clamp(min=1.0)
+    parts["cross_entropy"] = (cross_entropy * weight).sum() / _denominator(weight.sum())
     parts["uv_l1"] = masked_l1(coordinates, batch["target_uv"], mask)
     return parts["cross_entropy"] + UV_L1_WEIGHT * parts["uv_l1"]
 

@@ -13,8 +13,8 @@ Each file is written to a temporary name and renamed; the JSON goes last and nam
 hashes of its tensor files, so a checkpoint exists exactly when its JSON exists and the
 hashes match.
 
-The config's ``kind`` says which network it holds: ``generator`` (B, ml/models.py) or
-``renderer`` (R, ml/renderer.py). Checkpoints written before ``kind`` existed are B's.
+The config's ``kind`` says which network it holds: ``generator`` (B, ml/models/generator.py) or
+``renderer`` (R, ml/models/renderer.py). Checkpoints written before ``kind`` existed are B's.
 """
 
 from __future__ import annotations
@@ -29,9 +29,10 @@ from pathlib import Path
 
 import torch
 
-from ..errors import SsnrbError
-from . import contract
-from .models import GeneratorConfig, RBufferGenerator, build_generator
+from ...errors import SsnrbError
+from ...formats import contract
+from .generator import GeneratorConfig, RBufferGenerator
+from .build import build_generator
 
 CHECKPOINT_SCHEMA = "ssnrb.checkpoint"
 CHECKPOINT_VERSION = 1
@@ -225,7 +226,7 @@ def _build_model(config: dict):
         from .renderer import NeuralRenderer, RendererConfig
 
         return NeuralRenderer(RendererConfig(**config["model"]))
-    return build_generator(GeneratorConfig(**config["model"]))  # its architecture (ml/peer.py) or GlassNet's
+    return build_generator(GeneratorConfig(**config["model"]))  # its architecture (ml/models/peer.py) or GlassNet's
 
 
 def load_checkpoint(path: os.PathLike | str, method: str | None = None, size: str | None = None,
@@ -266,6 +267,6 @@ def load_generator(path: os.PathLike | str, map_location: str | torch.device = "
 
 
 def load_renderer(path: os.PathLike | str, map_location: str | torch.device = "cpu"):
-    """A trained neural renderer R (ml/renderer.py), in eval mode."""
+    """A trained neural renderer R (ml/models/renderer.py), in eval mode."""
     model, _, _ = load_checkpoint(path, map_location=map_location, kind="renderer")
     return model.eval()

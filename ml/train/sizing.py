@@ -30,8 +30,8 @@ from pathlib import Path
 import torch
 import torch.nn as nn
 
-from ..errors import SsnrbError
-from . import contract
+from ...errors import SsnrbError
+from ...formats import contract
 
 # (name, base width, UNet levels), smallest first. The names are the fixed sizes (models.SIZES)
 # so a rung's checkpoint reads as an ordinary xs/s/m run.
@@ -84,7 +84,7 @@ def ms_per_frame(model: nn.Module, *inputs: torch.Tensor, repeats: int = 10, war
 
 def measure_model(model: nn.Module, frame: dict, repeats: int = 10) -> dict:
     """Parameters, conv FLOPs and ms per frame of B on one frame (tensors without batch axis)."""
-    from .models import parameter_count
+    from ..models.blocks import parameter_count
 
     device = next(model.parameters()).device
     opaque, glass = frame["opaque"][None].to(device), frame["glass"][None].to(device)
@@ -105,7 +105,7 @@ def choose_rung(rungs: list[dict], tolerance: float = TOLERANCE) -> dict:
 
 def _train_seconds(run_dir: Path) -> float | None:
     """Training time from the rung's log (a resumed, finished rung keeps its first run's time)."""
-    from .train import read_log
+    from .loop import read_log
 
     entries = [e for e in read_log(run_dir) if e.get("split") == "train" and "seconds" in e]
     return entries[-1]["seconds"] if entries else None
@@ -130,10 +130,12 @@ def train_auto(dataset_dir, method: str = "ssnrb", steps: int | None = None, min
     (equal compute, so a bigger rung gets fewer steps). Returns train()'s summary for the
     chosen rung, with ``ladder`` (the rungs' numbers) and ``size`` = the chosen rung.
     """
-    from .checkpoint import list_checkpoints, load_generator
-    from .dataset import RefractionFrames
-    from .models import SIZES
-    from .train import LOG_NAME, resolve_device, train
+    from ..models.checkpoint import list_checkpoints, load_generator
+    from ..data.frames import RefractionFrames
+    from ..models.generator import SIZES
+    from .loop import LOG_NAME
+    from ..device import resolve_device
+    from .train_generator import train
 
     unknown = [name for name in ladder if name not in SIZES]
     if unknown or not ladder:
@@ -157,7 +159,7 @@ def train_auto(dataset_dir, method: str = "ssnrb", steps: int | None = None, min
         model = load_generator(rung_dir, map_location=device)  # timed on the device it trained on
         val = summary["val"]
         if val is None:  # a resumed rung that had nothing left to train: measure its checkpoint
-            from .metrics import evaluate_split
+            from ..eval.rbuffer_metrics import evaluate_split
 
             val = evaluate_split(model, val_frames, device=device)
         width, depth = SIZES[name]

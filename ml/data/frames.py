@@ -25,10 +25,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import SsnrbError
-from . import contract
-from .camera import camera_ray_directions
-from .exr import read_exr
+from ...errors import SsnrbError
+from ...formats import contract
+from ...formats.camera import camera_ray_directions
+from ...formats.exr import read_exr
 
 CAMERA_VIEW_KEY = "camera.view"
 CAMERA_PROJECTION_KEY = "camera.projection"
@@ -381,3 +381,8 @@ class RefractionFrames:
             for tmp in temporaries.values():
                 Path(tmp).unlink(missing_ok=True)
         contract.atomic_write_json(folder / CACHE_META, {"key": key, "frames": self.frame_indices})
+def supervised_mask(batch: dict):
+    """Where B is supervised: glass pixels whose refracted path reached an opaque surface (bool tensor)."""
+    return (batch["glass_mask"] > 0.5) & (batch["target_valid"] > 0.5)
+
+

@@ -11,7 +11,7 @@ LPIPS ...) join here as further entries of ``rbuffer_metrics`` or as siblings.
   For ``hybrid`` (and its reference ``hybrid_oracle``, the hybrid lookup of the ray-traced
   target) the ground truth goes through the same combined lookup: the screen lookup at
   Proj(target) where the target is visible, the object texture at the target UV where it is
-  off-screen or occluded (ml/fallback.py), so hybrid_oracle scores 0. That reference is the
+  off-screen or occluded (ml/refraction/fallback.py), so hybrid_oracle scores 0. That reference is the
   hybrid's own; to compare hybrid with the others use ``albedo_l1``.
 - ``albedo_l1``: L1 against ``target.albedo``, the ray-traced refracted albedo: the one
   reference shared by every method (the oracle's value is the floor of screen-space methods).
@@ -28,14 +28,11 @@ from __future__ import annotations
 
 import torch
 
-from .fallback import hybrid_rbuffer
-from .inference import model_bounds, rbuffer_from_output
-from .losses import supervised_mask, target_ndc
-from .projection import identity, oracle, uv_lookup
+from ..refraction.references import HYBRID_LOOKUPS, REFERENCES, reference_rbuffer, reference_result
 
-REFERENCES = ("oracle", "identity", "hybrid_oracle")
-# methods and references whose R.L1 is measured against the combined screen/UV reference
-HYBRID_LOOKUPS = ("hybrid", "hybrid_oracle")
+from ..models.inference import model_bounds, rbuffer_from_output
+from ..data.frames import supervised_mask
+from ..models.losses import target_ndc
 
 
 class MaskedMean:
@@ -59,35 +56,6 @@ def mean_abs(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 def distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return (a - b).norm(dim=1, keepdim=True)
-
-
-def hybrid_reference(batch: dict, bounds, object_textures: list) -> dict:
-    """The hybrid lookup of the ray-traced target (texture, fallback mask ...; see fallback.hybrid_rbuffer)."""
-    return hybrid_rbuffer(batch["target_position"], batch["target_uv"], batch["target_object_index"], batch,
-                          bounds, object_textures)
-
-
-def reference_rbuffer(method: str, batch: dict, object_textures: list | None = None, bounds=None) -> torch.Tensor:
-    """The R-buffer texture that the method's lookup produces from the ground truth."""
-    if method in HYBRID_LOOKUPS:
-        return hybrid_reference(batch, bounds, object_textures)["texture"]
-    if method == "uv":
-        return uv_lookup(object_textures, batch["target_uv"], batch["target_object_index"])
-    return oracle(batch["screen"], batch["target_position"], batch["V"], batch["P"])[0]
-
-
-def reference_result(name: str, batch: dict, bounds=None, object_textures: list | None = None) -> dict:
-    """The non-neural references in the shape of inference.rbuffer_from_output's result."""
-    glass = batch["glass_mask"] > 0.5
-    if name == "hybrid_oracle":
-        hybrid = hybrid_reference(batch, bounds, object_textures)
-        index_known = batch["target_object_index"].round() > 0
-        valid = glass & torch.where(hybrid["fallback"], index_known, torch.ones_like(index_known))
-        return {"rbuffer_texture": hybrid["texture"] * glass, "valid": valid, "fallback": hybrid["fallback"] & glass}
-    height, width = glass.shape[-2:]
-    texture, in_frustum = (oracle(batch["screen"], batch["target_position"], batch["V"], batch["P"])
-                           if name == "oracle" else identity(batch["screen"], height, width))
-    return {"rbuffer_texture": texture * glass, "valid": glass & in_frustum}
 
 
 def rbuffer_metrics(method: str, result: dict, batch: dict, accumulators: dict[str, MaskedMean],
@@ -132,12 +100,12 @@ def evaluate_split(source, frames, batch_size: int = 8, device: str | torch.devi
 
     With ``loss_tv_weight`` (generators only) the training loss is reported as ``loss`` too.
     """
-    from .losses import generator_loss
-    from .models import RBufferGenerator
+    from ..models.losses import generator_loss
+    from ..models.blocks import RBufferNetwork
 
     accumulators: dict[str, MaskedMean] = {}
     loss_total, loss_frames = 0.0, 0
-    is_model = isinstance(source, RBufferGenerator)
+    is_model = isinstance(source, RBufferNetwork)
     if not is_model and source not in REFERENCES:
         raise ValueError(f"source must be a generator or one of {REFERENCES}, got {source!r}")
     method = source.config.method if is_model else source

@@ -42,11 +42,11 @@ from __future__ import annotations
 
 import torch
 
-from .dataset import OPAQUE_INPUT_LAYOUT, SceneBounds, layout_slice
+from ..data.frames import OPAQUE_INPUT_LAYOUT, SceneBounds, layout_slice
 from .projection import lookup, project_to_ndc, uv_lookup
 
 # Relative depth tolerance of the occlusion test, chosen with the ray-traced target as the
-# prediction (so the test alone is measured) against the strata of ml/strata.py, training
+# prediction (so the test alone is measured) against the strata of ml/refraction/strata.py, training
 # frames (bench/fallback_experiment.py, "tolerance_sweep_test" has the test frames):
 #
 #   tolerance                         0      0.5 %   1 %    2 %    5 %    10 %

@@ -1,4 +1,4 @@
-"""Data-parallel training under ``torchrun`` (DistributedDataParallel), for ml/train.py.
+"""Data-parallel training under ``torchrun`` (DistributedDataParallel), for ml/train/train_generator.py.
 
     torchrun --nproc-per-node 4 -m ssnrb train DATASET --size s --batch-size 16 --out RUN
 
@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import torch
 
-from ..errors import SsnrbError
+from ...errors import SsnrbError
 
 
 @dataclass(frozen=True)
@@ -150,19 +150,26 @@ def mean_over_ranks(launch: Launch, values: torch.Tensor) -> torch.Tensor:
     return values / launch.world_size
 
 
-def mean_loss_over_ranks(launch: Launch, loss: float, parts: dict[str, float],
-                         device: torch.device) -> tuple[float, dict[str, float]]:
-    """The loss and its parts averaged over the ranks (one small all-reduce), for the log.
+def sum_over_ranks(launch: Launch, values: torch.Tensor) -> torch.Tensor:
+    """The sum of a (small) tensor over all ranks, without gradient; the tensor itself in one process."""
+    if not launch.distributed:
+        return values
+    import torch.distributed as dist
 
-    How this differs from one process with the same global batch: the loss terms are masked
-    means (over glass pixels with a valid target, over neighbour pairs). One process divides
-    by the whole batch's pixel count; here each rank divides by its own share's, and DDP
-    averages the ranks' gradients with equal weights, so frames on a rank with fewer glass
-    pixels weigh a little more. With equal counts per rank the two are the same; otherwise
-    the curves drift apart slightly. tests/test_distributed_training.py states the measured
-    tolerance (2 ranks, synthetic scene).
+    values = values.detach().clone()
+    dist.all_reduce(values, op=dist.ReduceOp.SUM)
+    return values
+
+
+def summed_loss(launch: Launch, loss: float, parts: dict[str, float],
+                device: torch.device) -> tuple[float, dict[str, float]]:
+    """The global loss and its parts: the sum of the ranks' shares (one small all-reduce), for the log.
+
+    Each rank's loss terms are its share of the global masked means (the loop counts
+    masked pixels over every rank, ml/models/losses.counts_summed_by), so their sum is the
+    loss one process computes on the whole global batch.
     """
-    values = mean_over_ranks(launch, torch.tensor([loss, *parts.values()], dtype=torch.float64, device=device))
+    values = sum_over_ranks(launch, torch.tensor([loss, *parts.values()], dtype=torch.float64, device=device))
     values = values.tolist()
     return values[0], dict(zip(parts, values[1:]))
 

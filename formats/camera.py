@@ -1,4 +1,4 @@
-"""Camera conventions in numpy (the torch projection in ml/projection.py follows the same)."""
+"""Camera conventions in numpy (the torch projection in ml/refraction/projection.py follows the same)."""
 
 from __future__ import annotations
 

@@ -1,0 +1,1 @@
+"""The dataset and run-folder format: contract, EXR, camera, dataset folder, shards. Neither bpy nor torch."""

@@ -1,0 +1,1 @@
+"""Datasets for torch: B's inputs and targets per frame, R's beauty frames, training crops."""

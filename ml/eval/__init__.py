@@ -1,0 +1,1 @@
+"""Metrics (R-buffer, image, perceptual), the Table-1 evaluation and its report."""

@@ -1,0 +1,1 @@
+"""The networks (B, the CrystalNet-like peer, R), their losses, checkpoints and inference."""

@@ -1,0 +1,118 @@
+"""Building blocks shared by B, the CrystalNet-like peer and R: UNet, position encoding, the sum over glass layers."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from ...errors import SsnrbError
+from ..data.frames import GLASS_INPUT_LAYOUT, OPAQUE_INPUT_LAYOUT, layout_slice
+
+
+POSITION_ENCODING_CHANNELS = 16
+
+
+def encode_positions(x: torch.Tensor, slices, encoding: nn.Module) -> torch.Tensor:
+    """x with its position channels (``slices``) replaced by their learned encoding, put first."""
+    encoded = [encoding(x[:, s]) for s in slices]
+    keep = torch.ones(x.shape[1], dtype=torch.bool, device=x.device)
+    for s in slices:
+        keep[s] = False
+    return torch.cat(encoded + [x[:, keep]], dim=1)
+
+
+def check_glass_layers(glass: torch.Tensor) -> None:
+    if glass.ndim != 5 or glass.shape[1] < 1:
+        raise SsnrbError(f"glass layers must be (batch, layers >= 1, channels, H, W), got {tuple(glass.shape)}")
+
+
+def summed_over_layers(features: torch.Tensor, glass: torch.Tensor, layer_net: nn.Module, position_slices,
+                       position_encoding: nn.Module, coverage: slice) -> torch.Tensor:
+    """layer_net(cat(F, layer i)) * coverage_i summed over the glass layers: order-free, any count."""
+    check_glass_layers(glass)
+    batch, layers, channels, height, width = glass.shape
+    flat = glass.reshape(batch * layers, channels, height, width)
+    flat_in = encode_positions(flat, position_slices, position_encoding)
+    repeated = features[:, None].expand(-1, layers, -1, -1, -1).reshape(batch * layers, -1, height, width)
+    per_layer = layer_net(torch.cat([repeated, flat_in], dim=1)) * flat[:, coverage]
+    return per_layer.reshape(batch, layers, -1, height, width).sum(dim=1)
+
+
+def conv_block(in_channels: int, out_channels: int) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(in_channels, out_channels, 3, padding=1), nn.ReLU(inplace=True),
+                         nn.Conv2d(out_channels, out_channels, 3, padding=1), nn.ReLU(inplace=True))
+
+
+class UNet(nn.Module):
+    """``depth`` levels of width w, 2w, 4w ...; bilinear upsampling (as CrystalNet); any H, W."""
+
+    def __init__(self, in_channels: int, width: int, depth: int):
+        super().__init__()
+        widths = [width * 2 ** level for level in range(depth)]
+        self.down = nn.ModuleList()
+        previous = in_channels
+        for channels in widths:
+            self.down.append(conv_block(previous, channels))
+            previous = channels
+        self.up = nn.ModuleList(conv_block(widths[level + 1] + widths[level], widths[level])
+                                for level in reversed(range(depth - 1)))
+        self.multiple = 2 ** (depth - 1)
+        self.out_channels = width
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        height, width = x.shape[-2:]
+        pad_h, pad_w = (-height) % self.multiple, (-width) % self.multiple
+        if pad_h or pad_w:
+            x = F.pad(x, (0, pad_w, 0, pad_h), mode="replicate")
+        skips = []
+        for level, block in enumerate(self.down):
+            if level:
+                x = F.max_pool2d(x, 2)
+            x = block(x)
+            skips.append(x)
+        for block, skip in zip(self.up, reversed(skips[:-1])):
+            x = F.interpolate(x, size=skip.shape[-2:], mode="bilinear", align_corners=False)
+            x = block(torch.cat([x, skip], dim=1))
+        return x[..., :height, :width]
+
+
+def parameter_count(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())
+
+
+
+
+class RBufferNetwork(nn.Module):
+    """Any B: (opaque (B,Co,H,W), glass (B,L,Cg,H,W)) -> raw head output, with ``config`` (method, bounds ...).
+
+    Holds what every B layout shares: where the positions sit in the inputs, their learned
+    Linear(3 -> 16) encodings, and the permutation-invariant sum over glass layers. A
+    subclass builds ``encoder`` (opaque G-buffer -> features) and ``layer_net``.
+    """
+
+    encoder: nn.Module
+    layer_net: nn.Module
+
+    def __init__(self, config):
+        super().__init__()
+        if config.width < 1 or config.depth < 1:
+            raise SsnrbError(f"model width and depth must be positive, got {config.width} and {config.depth}")
+        self.config = config
+        self.opaque_position = layout_slice(OPAQUE_INPUT_LAYOUT, "position")
+        self.glass_positions = (layout_slice(GLASS_INPUT_LAYOUT, "front.position"),
+                                layout_slice(GLASS_INPUT_LAYOUT, "back.position"))
+        self.glass_coverage = layout_slice(GLASS_INPUT_LAYOUT, "coverage")
+        # Linear(3 -> 16) on each pixel's position, i.e. a 1x1 convolution.
+        self.opaque_position_encoding = nn.Conv2d(3, POSITION_ENCODING_CHANNELS, 1)
+        self.glass_position_encoding = nn.Conv2d(3, POSITION_ENCODING_CHANNELS, 1)
+        self.opaque_in = config.opaque_channels - 3 + POSITION_ENCODING_CHANNELS
+        self.glass_in = config.glass_channels - 6 + 2 * POSITION_ENCODING_CHANNELS
+
+    def features_and_layer_sum(self, opaque: torch.Tensor, glass: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The encoder's features F of the opaque G-buffer and the per-layer net summed over the glass layers."""
+        check_glass_layers(glass)
+        features = self.encoder(encode_positions(opaque, [self.opaque_position], self.opaque_position_encoding))
+        summed = summed_over_layers(features, glass, self.layer_net, self.glass_positions,
+                                    self.glass_position_encoding, self.glass_coverage)
+        return features, summed

@@ -1,0 +1,130 @@
+"""The R-buffer generator B in the GlassNet layout, with one head per method.
+
+    opaque G-buffer -> [position encoding] -> encoder UNet -> features F
+    for each glass layer i: per-layer net(cat(F, layer i)) * coverage_i, summed over i
+    cat(F, sum) -> decoder UNet -> head
+
+The sum makes B invariant to the order of the glass layers and lets it run with any
+number of them (L >= 1). Heads:
+- ``ssnrb``: 3 channels, world position normalised by the scene bounds (the paper's
+  method: a world position, projected through Eq. 6 with each frame's camera). With
+  ``base="opaque"`` (the default) the head predicts an *offset* that is added to the
+  opaque G-buffer position at the same pixel, i.e. to the point the ray would reach if
+  the glass did not bend it. Without it B must rebuild an absolute position from
+  scratch, and a conv net is slow to learn that identity map: on the test scene (80
+  train frames at 32x32, size s, 1500 steps, world L1 loss, seed 0) its test-frame L1
+  against the ray-traced albedo was 0.169, no better than ignoring refraction
+  (identity, 0.172); the offset form reached 0.078 with the same loss, and 0.060 (mean
+  of two seeds) with the NDC-weighted loss of losses.py, where direct NDC prediction
+  (screen) gets 0.070. The output is still the world position, so inference and
+  metrics are unchanged. Linear, no
+  tanh: surfaces often lie *on* the bounds (a floor at the box's bottom is exactly -1),
+  where tanh would need an infinite pre-activation and its gradient vanishes.
+- ``screen``: 2 channels, NDC; linear too, since refraction may land off-screen (|NDC| > 1).
+- ``uv``: 2 channels UV then (num_objects + 1) object-index logits (index 0 = background).
+- ``hybrid`` (beyond the paper, its future work): ssnrb's 3 world-position channels (same
+  opaque-position base), then uv's 2 UV channels and (num_objects + 1) logits. Inference
+  uses the screen lookup at Proj(position) where that point is visible and the object
+  texture at the UV where it is off-screen or occluded (ml/refraction/fallback.py).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import torch
+import torch.nn as nn
+
+from ...errors import SsnrbError
+from ...vocabulary import GENERATOR_METHODS, SIZES as SIZE_NAMES
+from ..data.frames import GLASS_CHANNELS, OPAQUE_CHANNELS
+from .blocks import RBufferNetwork, UNet
+
+METHODS = GENERATOR_METHODS
+# methods whose first 3 head channels are a world position (with the ssnrb base)
+POSITION_METHODS = ("ssnrb", "hybrid")
+# methods whose lookup reads the opaque objects' own albedo textures (dataset object_textures/)
+TEXTURE_METHODS = ("uv", "hybrid")
+# ssnrb: the head predicts an offset added to this base, in normalised world coordinates.
+# "opaque" = the opaque G-buffer position at the same pixel (where the ray lands when
+# refraction is ignored); "none" = the head predicts the position itself (the first
+# version; kept to reproduce the ablation).
+SSNRB_BASES = ("none", "opaque")
+DEFAULT_SSNRB_BASE = "opaque"
+# name -> (base width, UNet levels). xs/s train in minutes on 2 CPU cores at 64x64;
+# m is about CrystalNet's published width (base 32, 4 levels).
+SIZES = dict(zip(SIZE_NAMES, ((8, 2), (16, 3), (32, 4), (64, 4))))
+
+
+def output_channels(method: str, num_objects: int) -> int:
+    if method == "ssnrb":
+        return 3
+    if method == "screen":
+        return 2
+    if method == "uv":
+        return 2 + num_objects + 1
+    if method == "hybrid":
+        return 3 + 2 + num_objects + 1
+    raise SsnrbError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+
+
+@dataclass
+class GeneratorConfig:
+    method: str
+    width: int
+    depth: int
+    num_objects: int = 0
+    opaque_channels: int = OPAQUE_CHANNELS
+    glass_channels: int = GLASS_CHANNELS
+    size: str | None = None
+    bounds: dict | None = field(default=None)  # the scene box the ssnrb head is normalised by
+    # ssnrb only: what the head's offset is added to (SSNRB_BASES). The dataclass default is
+    # "none" so that a checkpoint config written before this field existed loads as the model
+    # it was; new models come from for_size, which picks DEFAULT_SSNRB_BASE.
+    base: str = "none"
+    # "glassnet" (RBufferGenerator) or "crystalnet" (the peer, ml/models/peer.py). Configs written
+    # before this field existed are GlassNet-layout models, hence the default.
+    architecture: str = "glassnet"
+
+    @classmethod
+    def for_size(cls, method: str, size: str, **kwargs) -> "GeneratorConfig":
+        if size not in SIZES:
+            raise SsnrbError(f"unknown model size {size!r}; choose one of {', '.join(SIZES)}")
+        width, depth = SIZES[size]
+        kwargs.setdefault("base", DEFAULT_SSNRB_BASE if method in POSITION_METHODS else "none")
+        return cls(method=method, width=width, depth=depth, size=size, **kwargs)
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+class RBufferGenerator(RBufferNetwork):
+    """B in the GlassNet layout: encoder UNet, per-layer net summed over layers, decoder UNet, method head."""
+
+    def __init__(self, config: GeneratorConfig):
+        if config.method not in METHODS:
+            raise SsnrbError(f"unknown method {config.method!r}; choose one of {', '.join(METHODS)}")
+        if config.method in POSITION_METHODS and config.base not in SSNRB_BASES:
+            raise SsnrbError(f"unknown ssnrb base {config.base!r}; choose one of {', '.join(SSNRB_BASES)}")
+        super().__init__(config)
+        width = config.width
+        self.encoder = UNet(self.opaque_in, width, config.depth)
+        self.layer_net = nn.Sequential(
+            nn.Conv2d(width + self.glass_in, 2 * width, 3, padding=1), nn.ReLU(inplace=True),
+            nn.Conv2d(2 * width, 2 * width, 3, padding=1), nn.ReLU(inplace=True),
+            nn.Conv2d(2 * width, width, 1))
+        self.decoder = UNet(2 * width, width, config.depth)
+        self.head = nn.Sequential(nn.Conv2d(width, width, 3, padding=1), nn.ReLU(inplace=True),
+                                  nn.Conv2d(width, output_channels(config.method, config.num_objects), 1))
+
+    def forward(self, opaque: torch.Tensor, glass: torch.Tensor) -> torch.Tensor:
+        features, summed = self.features_and_layer_sum(opaque, glass)
+        output = self.head(self.decoder(torch.cat([features, summed], dim=1)))
+        if self.config.method in POSITION_METHODS and self.config.base == "opaque":
+            # the input position is already normalised by the scene box (0 where no opaque surface:
+            # the offset then starts from the box centre); hybrid's further channels get no base
+            base = opaque[:, self.opaque_position].to(output.dtype)
+            output = torch.cat([output[:, :3] + base, output[:, 3:]], dim=1)
+        return output
+
+

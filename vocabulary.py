@@ -1,0 +1,31 @@
+"""The names users type and pick: methods, sizes, presets, architectures, one list each.
+
+The CLI's choices, the Blender UI's enums and the model registries all read from here
+(neither bpy nor torch), and tests/test_vocabulary.py checks that they agree.
+"""
+
+from __future__ import annotations
+
+# what B predicts, by method (DESIGN §4); the `analytic` prior and the references need no B
+GENERATOR_METHODS = ("ssnrb", "screen", "uv", "hybrid")
+# R's methods: one per B method, plus GlassNet (R with no R-buffer)
+RENDERER_METHODS = GENERATOR_METHODS + ("glassnet",)
+# R-buffers without a trained B: the traced target (oracle), the glass pixel itself (identity)
+REFERENCE_METHODS = ("oracle", "identity", "hybrid_oracle")
+
+# model sizes, smallest first (ml/models/generator.py maps each to a width and depth)
+SIZES = ("xs", "s", "m", "l")
+AUTO_SIZE = "auto"
+# B's layouts: ours (GlassNet's) and the CrystalNet-like peer (uv only)
+ARCHITECTURES = ("glassnet", "crystalnet")
+# what R sees in training: the ground-truth R-buffer or B's predictions
+RBUFFER_SOURCES = ("truth", "predicted")
+
+# export presets: (resolution, frames, beauty spp)
+PRESETS = {
+    "draft": {"resolution": 64, "frames": 128, "spp": 16},
+    "standard": {"resolution": 128, "frames": 800, "spp": 64},
+    "paper": {"resolution": 256, "frames": 3000, "spp": 256},
+}
+SCENE_TEMPLATES = ("bunny", "buddha", "hemisphere")
+DEVICES = ("auto", "cpu", "cuda")
