@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from .errors import SsnrbError
 
@@ -32,7 +33,9 @@ def _positive_int(text: str) -> int:
 
 
 def build_parser(inside_blender: bool = False) -> argparse.ArgumentParser:
-    prog = "blender -b SCENE.blend -c ssnrb" if inside_blender else "python -m ssnrb"
+    # the console script installed by `pip install .` is plain `ssnrb`
+    console = Path(sys.argv[0]).name == "ssnrb"
+    prog = "blender -b SCENE.blend -c ssnrb" if inside_blender else ("ssnrb" if console else "python -m ssnrb")
     parser = argparse.ArgumentParser(
         prog=prog,
         description="SSNRB: bake neural screen-space refraction for glass in Blender scenes.",

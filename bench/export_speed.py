@@ -30,7 +30,7 @@ def _export(blend: str, out: Path, resolution: int, frames: int, spp: int | None
 
 def run(out_dir: str = "bench/results", frames: int = 6) -> dict:
     from ..ssnrb_addon.registration import ensure_registered
-    from ..ssnrb_addon.scenes.test_scene import write_test_scene
+    from .test_scene import write_test_scene
 
     ensure_registered()
     results = {"machine": {"cpu": platform.processor() or platform.machine(), "python": platform.python_version()},

@@ -1,7 +1,7 @@
 """The scenes of the stability suite (bench/stability.py): one small .blend per known failure.
 
 Each builder writes a .blend at ``path`` with bpy, from the pieces of the built-in scenes
-(ssnrb_addon/scenes/test_scene.py: textured floor and wall, light, camera;
+(bench/test_scene.py: textured floor and wall, light, camera;
 ssnrb_addon/scenes/builtin.py: glass material, templates) plus a glass prism:
 
 - ``offscreen_scene``: a prism at the left edge of the frame, its base on the left, bends
@@ -87,7 +87,7 @@ def _backdrop_scene():
     """The test scene's floor, wall, light and camera, without its glass, backdrop enlarged."""
     import bpy
 
-    from ..ssnrb_addon.scenes.test_scene import build_test_scene
+    from .test_scene import build_test_scene
 
     scene = build_test_scene(glass=(), texture="checker", camera_location=(0.0, -7.0, 1.8), look_at=CAMERA_TARGET)
     for name in ("Floor", "Wall"):

@@ -1,21 +1,16 @@
-"""torchrun with 2 processes (gloo on the CPU) trains the curve of one process with the same global batch.
+"""torchrun with 2 processes (gloo on the CPU) computes what one process computes on the same global batch.
 
-The two are not bit-identical by design (ml/train/distributed.py): the loss terms are masked means,
-one process divides by the whole batch's glass pixels, each rank by its own share's, and
-DDP averages the ranks' gradients with equal weights. What is exact is that each logged
-distributed loss is the mean over the two shares' losses at the same weights; that is
-checked at the step after a resume, where the weights are known from the checkpoint.
-
-Measured (1 CPU thread per process, synthetic 16 frames at 16x16, xs, global batch 4,
-lr 2e-3): at the logged steps 1, 10, 20, 30, 40 the train losses of the two runs differ by
-at most 0.39 % (step 1, where only the masked-mean weighting differs), at every step of
-the first 50 by at most 1.1 % (0.0023 absolute), the val losses at step 40 by 0.25 %; the
-gap grows as the trajectories drift apart (9 % by step 105), so the test compares the
-first 40 steps against a 2 % tolerance. The mean-of-shares check matched to 0.0 (the
-whole batch's loss differs by 9e-4 there). The module takes ~14 s on 2 shared cores (26 s
-at a load average of 9), almost all of it two torchrun start-ups.
+Each rank's loss is its share of the global batch's masked means (the loop counts masked
+pixels over every rank, ml/train/loop.py), so the 2-process run takes the same optimiser
+steps as one process. The reference is worked out here, independently of the loop: two
+shares emulated in one process, each loss divided by the counts of both shares, summed,
+one AdamW step. The weights after steps well past the 50-step warm-up (where the learning
+rate is at its largest and AdamW's moments are no longer dominated by the first steps) must
+match it to 1e-5, both for one process and for torchrun; the resume in the middle of the
+torchrun run must not change that.
 """
 
+import copy
 import os
 import subprocess
 import sys
@@ -28,12 +23,15 @@ from ssnrb.errors import SsnrbError
 from ssnrb.ml.train import distributed
 from ssnrb.ml.models.checkpoint import list_checkpoints, load_checkpoint, load_generator
 from ssnrb.ml.data.frames import RefractionFrames
-from ssnrb.ml.models.losses import generator_loss
-from ssnrb.ml.train.loop import batch_positions, read_log
+from ssnrb.ml.models.build import build_generator
+from ssnrb.ml.models.generator import GeneratorConfig
+from ssnrb.ml.models.losses import counts_summed_by, generator_loss
+from ssnrb.ml.train.loop import batch_positions, learning_rate, read_log
 from ssnrb.ml.train.train_generator import train
 
-STEPS, RESUME_AT, BATCH, LR, SEED = 40, 20, 4, 2e-3, 0
-RELATIVE_TOLERANCE = 0.02
+STEPS, RESUME_AT, BATCH, LR, SEED = 70, 60, 4, 2e-3, 0
+WARMUP, TV_WEIGHT, WORLD_WEIGHT = 50, 0.01, 0.1
+WEIGHT_TOLERANCE = 1e-5
 
 
 @pytest.fixture(scope="module")
@@ -59,7 +57,8 @@ def runs(small_dataset, tmp_path_factory, one_torch_thread):
     folder = tmp_path_factory.mktemp("runs")
     single = folder / "single"
     train(small_dataset, method="ssnrb", size="xs", steps=STEPS, out_dir=single, device="cpu", seed=SEED,
-          batch_size=BATCH, lr=LR, progress=False)
+          batch_size=BATCH, lr=LR, tv_weight=TV_WEIGHT, world_weight=WORLD_WEIGHT, warmup_steps=WARMUP,
+          progress=False)
     ranked = folder / "ranked"
     first = _torchrun(small_dataset, ranked, RESUME_AT)
     resumed = _torchrun(small_dataset, ranked, STEPS, resume=True)
@@ -73,41 +72,89 @@ def _by_step(run_dir, split):
     return {e["step"]: e for e in entries}
 
 
-def test_two_processes_follow_the_one_process_curve(runs):
+def _emulated_step(model, optimizer, frames, step: int, total_steps: int) -> None:
+    """One optimiser step of 2-rank training, in one process: each share's loss over both shares' counts."""
+    for group in optimizer.param_groups:
+        group["lr"] = learning_rate(step, LR, WARMUP, total_steps)
+    positions = batch_positions(SEED, step, len(frames), BATCH)
+    shares = [frames.batch(positions[rank::2]) for rank in (0, 1)]
+
+    def share_loss(batch, total):
+        with counts_summed_by(total):
+            output = model(batch["opaque"], batch["glass"])
+            return generator_loss("ssnrb", output, batch, frames.bounds, TV_WEIGHT, world_weight=WORLD_WEIGHT)[0]
+
+    counts = []  # each masked mean's count, per share, in the order the loss asks for them
+    for batch in shares:
+        recorded = []
+        with torch.no_grad():
+            share_loss(batch, lambda count, recorded=recorded: recorded.append(count.detach()) or count)
+        counts.append(recorded)
+    totals = [a + b for a, b in zip(*counts)]
+    loss = 0.0
+    for batch in shares:
+        calls = iter(totals)
+        loss = loss + share_loss(batch, lambda count: next(calls))
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+    optimizer.step()
+
+
+def emulated_two_rank_weights(dataset) -> dict[str, dict[str, torch.Tensor]]:
+    """B's weights after STEPS steps of the mathematics of 2-rank training, without the loop.
+
+    "straight": one budget of STEPS; "resumed": a budget of RESUME_AT, then resumed with
+    STEPS (the cosine schedule follows the budget, so the two part after the warm-up).
+    """
+    frames = RefractionFrames(dataset, "train")
+    torch.manual_seed(SEED)
+    config = GeneratorConfig.for_size("ssnrb", "xs", num_objects=frames.num_objects, bounds=frames.manifest["bounds"],
+                                      base="opaque")
+    model = build_generator(config).train()
+    optimizer = torch.optim.AdamW(model.parameters(), lr=LR, weight_decay=1e-4)
+    for step in range(WARMUP):  # the schedules agree up to here
+        _emulated_step(model, optimizer, frames, step, STEPS)
+    out = {}
+    for name, budget in (("straight", lambda step: STEPS), ("resumed", lambda step: RESUME_AT if step < RESUME_AT
+                                                                      else STEPS)):
+        branch_model, branch_optimizer = copy.deepcopy((model, optimizer))
+        for step in range(WARMUP, STEPS):
+            _emulated_step(branch_model, branch_optimizer, frames, step, budget(step))
+        out[name] = {k: v.detach().clone() for k, v in branch_model.state_dict().items()}
+    return out
+
+
+def _max_difference(a: dict, b: dict) -> float:
+    assert set(a) == set(b)
+    return max(float((a[k].double() - b[k].double()).abs().max()) for k in a)
+
+
+@pytest.fixture(scope="module")
+def emulated(small_dataset, one_torch_thread):
+    return emulated_two_rank_weights(small_dataset)
+
+
+def test_one_process_equals_the_emulated_two_ranks(runs, emulated):
+    single, _, _ = runs
+    assert _max_difference(load_generator(single).state_dict(), emulated["straight"]) <= WEIGHT_TOLERANCE
+
+
+def test_two_processes_equal_the_emulated_two_ranks(runs, emulated):
+    _, ranked, _ = runs
+    weights = load_generator(ranked).state_dict()
+    assert _max_difference(weights, emulated["resumed"]) <= WEIGHT_TOLERANCE
+    initial = load_generator(ranked / f"step_{RESUME_AT:07d}.json").state_dict()
+    assert _max_difference(weights, initial) > 100 * WEIGHT_TOLERANCE  # the steps after the resume moved it
+
+
+def test_the_logged_losses_are_the_global_batch_losses(runs):
     single, ranked, _ = runs
     one, two = _by_step(single, "train"), _by_step(ranked, "train")
-    assert sorted(two) == [1, 10, 20, 21, 30, 40]  # resumed at 20: its first step is logged too
-    common = sorted(set(one) & set(two))
-    assert common == [1, 10, 20, 30, 40]
-    gaps = {s: abs(one[s]["loss"] - two[s]["loss"]) / one[s]["loss"] for s in common}
-    assert max(gaps.values()) <= RELATIVE_TOLERANCE, gaps
-    assert two[40]["loss"] < 0.8 * two[1]["loss"]  # and it does learn
-    val_one, val_two = _by_step(single, "val"), _by_step(ranked, "val")
-    assert sorted(val_two) == [RESUME_AT, STEPS]
-    assert abs(val_one[STEPS]["loss"] - val_two[STEPS]["loss"]) <= RELATIVE_TOLERANCE * val_one[STEPS]["loss"]
-
-
-def test_each_logged_loss_is_the_mean_of_the_two_shares(runs, small_dataset):
-    """At step RESUME_AT + 1 the weights are the checkpoint's: recompute both ranks' losses here."""
-    _, ranked, _ = runs
-    model, config, _ = load_checkpoint(ranked / f"step_{RESUME_AT:07d}.json")
-    settings = config["train"]
-    frames = RefractionFrames(small_dataset, "train")
-    positions = batch_positions(SEED, RESUME_AT, len(frames), BATCH)
-
-    def loss_of(share):
-        batch = frames.batch(share)
-        with torch.no_grad():
-            output = model(batch["opaque"], batch["glass"])
-        loss, _ = generator_loss("ssnrb", output, batch, frames.bounds, settings["tv_weight"],
-                                 world_weight=settings["world_weight"], ndc_weight=settings["ndc_weight"])
-        return float(loss)
-
-    shares = [distributed.rank_share(distributed.Launch(rank, rank, 2), positions) for rank in (0, 1)]
-    assert sorted(shares[0] + shares[1]) == sorted(positions) and len(shares[0]) == len(shares[1]) == BATCH // 2
-    logged = _by_step(ranked, "train")[RESUME_AT + 1]["loss"]
-    expected = (loss_of(shares[0]) + loss_of(shares[1])) / 2
-    assert abs(logged - expected) <= 1e-5, (logged, expected, loss_of(positions))
+    assert sorted(two) == [1, 10, 20, 30, 40, 50, 60, 61, 70]  # resumed at 60: its first step is logged too
+    for step in sorted(set(one) & set(two) & set(range(WARMUP + 1))):  # same schedule up to the warm-up's end
+        assert abs(one[step]["loss"] - two[step]["loss"]) <= 1e-5 * one[step]["loss"], step
+    assert two[STEPS]["loss"] < 0.8 * two[1]["loss"]  # and it does learn
 
 
 def test_rank_zero_alone_writes_the_run_folder(runs, small_dataset):

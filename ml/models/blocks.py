@@ -83,18 +83,18 @@ def parameter_count(model: nn.Module) -> int:
 
 
 
-class RBufferNetwork(nn.Module):
-    """Any B: (opaque (B,Co,H,W), glass (B,L,Cg,H,W)) -> raw head output, with ``config`` (method, bounds ...).
+class GlassLayerNetwork(nn.Module):
+    """The GlassNet layout's front half, shared by B, the peer and R: encode the opaque G-buffer, sum over glass layers.
 
-    Holds what every B layout shares: where the positions sit in the inputs, their learned
-    Linear(3 -> 16) encodings, and the permutation-invariant sum over glass layers. A
-    subclass builds ``encoder`` (opaque G-buffer -> features) and ``layer_net``.
+    Holds where the positions sit in the inputs, their learned Linear(3 -> 16) encodings,
+    and the permutation-invariant sum over glass layers. A subclass builds ``encoder``
+    (opaque G-buffer [+ extra channels] -> features) and ``layer_net``, and what follows.
     """
 
     encoder: nn.Module
     layer_net: nn.Module
 
-    def __init__(self, config):
+    def __init__(self, config, extra_opaque_channels: int = 0):
         super().__init__()
         if config.width < 1 or config.depth < 1:
             raise SsnrbError(f"model width and depth must be positive, got {config.width} and {config.depth}")
@@ -106,13 +106,21 @@ class RBufferNetwork(nn.Module):
         # Linear(3 -> 16) on each pixel's position, i.e. a 1x1 convolution.
         self.opaque_position_encoding = nn.Conv2d(3, POSITION_ENCODING_CHANNELS, 1)
         self.glass_position_encoding = nn.Conv2d(3, POSITION_ENCODING_CHANNELS, 1)
-        self.opaque_in = config.opaque_channels - 3 + POSITION_ENCODING_CHANNELS
+        self.opaque_in = config.opaque_channels - 3 + POSITION_ENCODING_CHANNELS + extra_opaque_channels
         self.glass_in = config.glass_channels - 6 + 2 * POSITION_ENCODING_CHANNELS
 
-    def features_and_layer_sum(self, opaque: torch.Tensor, glass: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def features_and_layer_sum(self, opaque: torch.Tensor, glass: torch.Tensor,
+                               opaque_extra: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """The encoder's features F of the opaque G-buffer and the per-layer net summed over the glass layers."""
         check_glass_layers(glass)
-        features = self.encoder(encode_positions(opaque, [self.opaque_position], self.opaque_position_encoding))
+        opaque_in = encode_positions(opaque, [self.opaque_position], self.opaque_position_encoding)
+        if opaque_extra is not None:
+            opaque_in = torch.cat([opaque_in, opaque_extra], dim=1)
+        features = self.encoder(opaque_in)
         summed = summed_over_layers(features, glass, self.layer_net, self.glass_positions,
                                     self.glass_position_encoding, self.glass_coverage)
         return features, summed
+
+
+class RBufferNetwork(GlassLayerNetwork):
+    """Any B (GlassNet layout or the peer): (opaque, glass) -> raw head output, with ``config`` (method, bounds ...)."""

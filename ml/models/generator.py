@@ -10,15 +10,9 @@ number of them (L >= 1). Heads:
   method: a world position, projected through Eq. 6 with each frame's camera). With
   ``base="opaque"`` (the default) the head predicts an *offset* that is added to the
   opaque G-buffer position at the same pixel, i.e. to the point the ray would reach if
-  the glass did not bend it. Without it B must rebuild an absolute position from
-  scratch, and a conv net is slow to learn that identity map: on the test scene (80
-  train frames at 32x32, size s, 1500 steps, world L1 loss, seed 0) its test-frame L1
-  against the ray-traced albedo was 0.169, no better than ignoring refraction
-  (identity, 0.172); the offset form reached 0.078 with the same loss, and 0.060 (mean
-  of two seeds) with the NDC-weighted loss of losses.py, where direct NDC prediction
-  (screen) gets 0.070. The output is still the world position, so inference and
-  metrics are unchanged. Linear, no
-  tanh: surfaces often lie *on* the bounds (a floor at the box's bottom is exactly -1),
+  the glass did not bend it; a conv net is slow to learn the identity map an absolute
+  position needs (bench/results/design_choices.md). The output is still the world
+  position, so inference and metrics are unchanged. Linear, no tanh: surfaces often lie *on* the bounds (a floor at the box's bottom is exactly -1),
   where tanh would need an infinite pre-activation and its gradient vanishes.
 - ``screen``: 2 channels, NDC; linear too, since refraction may land off-screen (|NDC| > 1).
 - ``uv``: 2 channels UV then (num_objects + 1) object-index logits (index 0 = background).

@@ -1,49 +1,13 @@
 """Losses of B: masked L1 on the target plus total variation (paper Eq. 7); uv adds cross-entropy.
 
-ssnrb's data term has two parts, both on B's world-position prediction:
-- ``world_l1``: L1 to the target position, in coordinates normalised by the scene box;
-- ``ndc_l1``: L1 between Proj_ndc(prediction) and Proj_ndc(target) (Eq. 6 through the
-  frame's own V, P, differentiable), i.e. the error the screen-space lookup actually sees.
-World L1 alone weighs every direction alike, but an error along the line of sight costs
-the lookup nothing while one across it shifts the lookup by (f / depth) NDC per scene
-unit; and how a normalised-box unit compares to an NDC unit depends on the box and the
-camera distance. The NDC term carries the gradient where the lookup is sensitive; the
-world term, weighted 0.1, stays to pin the depth along the line of sight (which NDC
-cannot see) and keeps the prediction a world position.
-
-Measured (size s, 1500 steps, batch 4, lr 2e-3, opaque-position base, mean of seeds 0
-and 1; L1 of the R-buffer against the ray-traced albedo, held-out frames):
-
-    data term                   test scene 32x32 (val / test)   bunny 64x64 (val / test)
-    world L1 only (seed 0)          0.071 / 0.078                     -
-    world + NDC, weights 1, 1       0.073 / 0.076                 0.207 / 0.231
-    world + NDC, weights 0.1, 1     0.064 / 0.060                 0.196 / 0.222
-    (screen, direct NDC)            0.069 / 0.070                 0.203 / 0.228
-
-The price of the small world weight is depth along the line of sight: the mean world
-coordinate error grows (0.21 -> 0.51 scene units on the test scene) while the NDC error
-falls; a use of B's positions that needs their depth (an occlusion test against the
-depth buffer) should raise ``world_weight``.
-
-``hybrid`` (ml/refraction/fallback.py) adds uv's terms to ssnrb's and needs exactly that depth: its
-occlusion test compares the predicted point's camera depth with the depth buffer, so a
-point predicted too far behind a visible surface falls back to the UV lookup for nothing,
-and one predicted in front of an occluder reads the occluder. Its world term therefore
-weighs ``HYBRID_WORLD_WEIGHT`` = 0.5, and the TV term acts on both the world coordinates
-and the UV. Measured (size s, batch 4, lr 2e-3, seed 0; L1 of the R-buffer against the
-ray-traced albedo on the val frames / mean world error in scene units on the test frames;
-bench/results/fallback.json, "world_weight"):
-
-    world weight              0.1            0.5            1.0
-    off-screen case (1500)    0.239 / 1.11   0.217 / 0.61   0.251 / 0.48
-    occluded case (1500)      0.192 / 1.48   0.198 / 0.50   0.221 / 0.58
-    bunny draft (500 steps)   0.247 / 1.61   0.245 / 1.15   0.246 / 1.03
-
-0.5 is best on two of the three and on their mean. On the occluded case's visible targets
-the predicted depth is off by a median +16 % (mean |error| 16 %) with 0.1, so 96 % of them
-fall back for nothing; with 0.5 the median is -0.2 % (mean |error| 5 %) and 55 % fall back;
-1.0 cuts false fallbacks to 37 % but catches fewer occluded targets (82 % against 89 %)
-and its UV is worse.
+ssnrb's data term has two parts, both on B's world-position prediction: ``world_l1``, L1
+to the target position in coordinates normalised by the scene box, and ``ndc_l1``, L1
+between Proj_ndc(prediction) and Proj_ndc(target), the error the screen-space lookup
+actually sees. The NDC term carries the gradient where the lookup is sensitive; the world
+term, weighted 0.1, pins the depth along the line of sight (which NDC cannot see).
+``hybrid`` adds uv's terms and needs that depth for its occlusion test, so its world term
+weighs ``HYBRID_WORLD_WEIGHT`` = 0.5. The measurements that chose the weights are in
+bench/results/design_choices.md.
 
 The supervised mask is glass & valid (a refracted path that reached an opaque surface);
 the TV term acts on the predicted coordinates inside the glass mask. Both are means over

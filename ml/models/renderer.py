@@ -30,9 +30,9 @@ import torch.nn as nn
 
 from ...errors import SsnrbError
 from ...vocabulary import RENDERER_METHODS
-from ..data.frames import GLASS_CHANNELS, GLASS_INPUT_LAYOUT, OPAQUE_CHANNELS, OPAQUE_INPUT_LAYOUT, layout_slice
+from ..data.frames import GLASS_CHANNELS, OPAQUE_CHANNELS
 from ..image.display import display_inverse
-from .blocks import POSITION_ENCODING_CHANNELS, UNet, check_glass_layers, encode_positions, summed_over_layers
+from .blocks import GlassLayerNetwork, UNet
 from .generator import SIZES
 
 RBUFFER_CHANNELS = 3
@@ -67,31 +67,19 @@ class RendererConfig:
         return asdict(self)
 
 
-class NeuralRenderer(nn.Module):
+class NeuralRenderer(GlassLayerNetwork):
     """R: (opaque, glass, glass_mask[, rbuffer][, direct]) -> linear HDR RGB (B,3,H,W)."""
 
     checkpoint_kind = "renderer"
 
     def __init__(self, config: RendererConfig):
-        super().__init__()
         if config.method not in RENDERER_METHODS:
             raise SsnrbError(f"unknown renderer method {config.method!r}; choose one of {', '.join(RENDERER_METHODS)}")
-        if config.width < 1 or config.depth < 1:
-            raise SsnrbError(f"model width and depth must be positive, got {config.width} and {config.depth}")
         if (config.method == "glassnet") != (config.rbuffer_channels == 0):
             raise SsnrbError(f"{config.method}: glassnet and only glassnet runs without an R-buffer input "
                              f"(got {config.rbuffer_channels} R-buffer channels)")
-        self.config = config
-        width = config.width
-        self.opaque_position = layout_slice(OPAQUE_INPUT_LAYOUT, "position")
-        self.glass_positions = (layout_slice(GLASS_INPUT_LAYOUT, "front.position"),
-                                layout_slice(GLASS_INPUT_LAYOUT, "back.position"))
-        self.glass_coverage = layout_slice(GLASS_INPUT_LAYOUT, "coverage")
-        self.opaque_position_encoding = nn.Conv2d(3, POSITION_ENCODING_CHANNELS, 1)
-        self.glass_position_encoding = nn.Conv2d(3, POSITION_ENCODING_CHANNELS, 1)
-        direct = DIRECT_CHANNELS if config.use_direct else 0
-        opaque_in = config.opaque_channels - 3 + POSITION_ENCODING_CHANNELS + direct
-        glass_in = config.glass_channels - 6 + 2 * POSITION_ENCODING_CHANNELS
+        super().__init__(config, extra_opaque_channels=DIRECT_CHANNELS if config.use_direct else 0)
+        width, opaque_in, glass_in = config.width, self.opaque_in, self.glass_in
         rbuffer = config.rbuffer_channels
         self.encoder = UNet(opaque_in, width, config.depth)
         self.layer_net = nn.Sequential(
@@ -106,17 +94,11 @@ class NeuralRenderer(nn.Module):
                       rbuffer: torch.Tensor | None = None, direct: torch.Tensor | None = None) -> torch.Tensor:
         """The prediction in display space (B,3,H,W), values in (0, 1): what the loss sees."""
         config = self.config
-        check_glass_layers(glass)
         if config.rbuffer_channels and rbuffer is None:
             raise SsnrbError(f"the {config.method} renderer needs the R-buffer texture as input")
         if config.use_direct and direct is None:
             raise SsnrbError("this renderer was trained with direct lighting; pass the dataset's direct pass")
-        opaque_in = encode_positions(opaque, [self.opaque_position], self.opaque_position_encoding)
-        if config.use_direct:
-            opaque_in = torch.cat([opaque_in, direct], dim=1)
-        features = self.encoder(opaque_in)
-        summed = summed_over_layers(features, glass, self.layer_net, self.glass_positions,
-                                    self.glass_position_encoding, self.glass_coverage)
+        features, summed = self.features_and_layer_sum(opaque, glass, direct if config.use_direct else None)
         extra = [rbuffer] if config.rbuffer_channels else []
         decoded = self.decoder(torch.cat([features, summed, *extra, glass_mask], dim=1))
         return torch.sigmoid(self.head(torch.cat([decoded, *extra], dim=1)).float())

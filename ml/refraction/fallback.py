@@ -20,22 +20,8 @@ for the screen lookup when
 The hybrid R-buffer uses the screen lookup where P is usable and the object texture at
 the predicted UV/object index (as the ``uv`` method) where it is not.
 
-Measured (bench/fallback_experiment.py -> bench/results/fallback.json; size s, seed 0,
-batch 4, lr 2e-3; L1 against the ray-traced albedo on the test frames; the case scenes
-at 32x32 with 52 training frames and 1500 steps, the bunny draft at 64x64 and 500 steps):
-
-                          ssnrb   uv      hybrid (w 0.5)   with the true target:
-                                                           screen oracle  hybrid
-    off-screen case       0.333   0.263   0.244            0.335          0.062
-    occluded case         0.292   0.198   0.196            0.286          0.060
-    bunny draft           0.232   0.261   0.256            0.111          0.072
-
-With the true target the fallback removes ~80 % of the screen lookup's error on the two
-cases and 93 % on the bunny's occluded pixels. A trained hybrid keeps a part of it where
-most targets are unusable (-27 % and -33 % against ssnrb) and loses where most are visible
-(bunny, +10 %): its UV is no more precise than uv's (a checker texture turns a UV error
-of 0.01-0.02 into a wrong texel), and a predicted depth a few per cent too far sends
-visible targets to that UV lookup (40 % of the bunny's visible pixels).
+With the true target the fallback removes most of the screen lookup's error where targets
+are off-screen or occluded; bench/results/design_choices.md has the measurements.
 """
 
 from __future__ import annotations
@@ -45,18 +31,8 @@ import torch
 from ..data.frames import OPAQUE_INPUT_LAYOUT, SceneBounds, layout_slice
 from .projection import lookup, project_to_ndc, uv_lookup
 
-# Relative depth tolerance of the occlusion test, chosen with the ray-traced target as the
-# prediction (so the test alone is measured) against the strata of ml/refraction/strata.py, training
-# frames (bench/fallback_experiment.py, "tolerance_sweep_test" has the test frames):
-#
-#   tolerance                         0      0.5 %   1 %    2 %    5 %    10 %
-#   bunny draft: false fallbacks    48 %    11 %    5.8 %  0      0      0      (on visible targets)
-#                occluded caught   100 %   100 %   100 %  100 %  72 %   57 %
-#   occluded case: false fallbacks  64 %    45 %    31 %   0      0      0
-#                occluded caught   100 %   100 %   100 %  100 %  89 %   89 %
-#
-# 2 % is the smallest tolerance without false alarms on both (an oblique floor changes its
-# depth by a few per cent inside one pixel) and still catches every occluded target.
+# Relative depth tolerance of the occlusion test: the smallest without false alarms on the bunny and the
+# occluded case that still catches every occluded target (bench/results/design_choices.md has the sweep).
 DEFAULT_TOLERANCE = 0.02
 
 _OPAQUE_POSITION = layout_slice(OPAQUE_INPUT_LAYOUT, "position")

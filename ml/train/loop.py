@@ -287,6 +287,18 @@ def run_loop(task: TrainingTask, model: torch.nn.Module, optimizer: torch.optim.
                       seconds=round(time.monotonic() - start, 2))
 
 
+def optimizer_for(model: torch.nn.Module, settings: LoopSettings, device, saved: dict | None = None,
+                  optimizer_state: dict | None = None) -> torch.optim.AdamW:
+    """The model on its device in training mode and its AdamW; on resume the saved moments and RNG states."""
+    model.to(device).train()
+    optimizer = torch.optim.AdamW(model.parameters(), lr=settings.lr, weight_decay=settings.weight_decay)
+    if saved is not None:
+        if optimizer_state is not None:
+            optimizer.load_state_dict(optimizer_state)
+        restore_rng_state(saved["rng"])
+    return optimizer
+
+
 def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
     np.random.seed(seed)

@@ -17,7 +17,6 @@ import inspect
 from dataclasses import dataclass
 from pathlib import Path
 
-import torch
 
 from ...errors import SsnrbError
 from ...formats import contract
@@ -32,7 +31,7 @@ from ..models.generator import DEFAULT_SSNRB_BASE, METHODS, POSITION_METHODS, SI
 from ..models.losses import NDC_WEIGHT, default_world_weight, generator_loss
 from ..models.peer import auxiliary_loss
 from . import distributed
-from .loop import (LOG_NAME, Cadence, JsonLog, LoopSettings, NoLog, batch_positions, dataset_info, restore_rng_state,
+from .loop import (LOG_NAME, Cadence, JsonLog, LoopSettings, NoLog, batch_positions, dataset_info, optimizer_for,
                    rng_state, run_loop, seed_everything)
 
 
@@ -180,12 +179,7 @@ def train(dataset_dir, method: str = "ssnrb", size: str = "s", out_dir="run", re
                                            if fresh.world_weight is None else fresh.world_weight)
     run_settings = run_settings.with_budget(fresh.steps, fresh.minutes)
     distributed.check_batch_size(launch, run_settings.batch_size)
-    model.to(device).train()
-    optimizer = torch.optim.AdamW(model.parameters(), lr=run_settings.lr, weight_decay=run_settings.weight_decay)
-    if saved is not None:
-        if optimizer_state is not None:
-            optimizer.load_state_dict(optimizer_state)
-        restore_rng_state(saved["rng"])
+    optimizer = optimizer_for(model, run_settings, device, saved, optimizer_state)
     # `network` runs the steps (DDP under torchrun: it averages the gradients); `model` is the network
     # itself, which checkpoints (no "module." prefix) and validation use. Wrapping is a collective, so
     # no rank writes below before every rank has read the run folder above.

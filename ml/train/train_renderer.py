@@ -30,7 +30,6 @@ import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
-import torch
 
 from ...errors import SsnrbError
 from ...formats import contract
@@ -43,7 +42,7 @@ from ..models.checkpoint import list_checkpoints, load_checkpoint, prune_checkpo
 from ..models.generator import SIZES
 from ..models.inference import load_generator_run, rbuffer_textures
 from ..models.renderer import NeuralRenderer, RendererConfig, renderer_arguments, renderer_loss
-from .loop import (LOG_NAME, Cadence, JsonLog, LoopSettings, batch_positions, dataset_info, restore_rng_state,
+from .loop import (LOG_NAME, Cadence, JsonLog, LoopSettings, batch_positions, dataset_info, optimizer_for,
                    rng_state, run_loop, seed_everything)
 
 
@@ -144,12 +143,7 @@ def train_renderer(dataset_dir, generator=None, rbuffer_source: str = "predicted
         config = RendererConfig.for_size(method, size, use_direct=use_direct, bounds=manifest["bounds"],
                                          generator=b_info, rbuffer_source=source)
         model = NeuralRenderer(config)
-    model.to(device).train()
-    optimizer = torch.optim.AdamW(model.parameters(), lr=run_settings.lr, weight_decay=run_settings.weight_decay)
-    if saved is not None:
-        if optimizer_state is not None:
-            optimizer.load_state_dict(optimizer_state)
-        restore_rng_state(saved["rng"])
+    optimizer = optimizer_for(model, run_settings, device, saved, optimizer_state)
     out_dir.mkdir(parents=True, exist_ok=True)
     log = JsonLog(out_dir / LOG_NAME, keep_until_step=step if existing else None)
     run_config = {"dataset": dataset, "train": run_settings.as_dict()}

@@ -18,11 +18,15 @@ zip_path = build_extension_zip(work / "dist")
 assert bpy.ops.extensions.package_install_files(filepath=str(zip_path), repo="user_default",
                                                 enable_on_install=True) == {"FINISHED"}
 addon = sys.modules["bl_ext.user_default.ssnrb"]
-builder = sys.modules["bl_ext.user_default.ssnrb.ssnrb_addon.scenes.test_scene"] if \
-    "bl_ext.user_default.ssnrb.ssnrb_addon.scenes.test_scene" in sys.modules else None
 import importlib  # noqa: E402
+import types  # noqa: E402
 
-builder = importlib.import_module("bl_ext.user_default.ssnrb.ssnrb_addon.scenes.test_scene")
+# The test scene is not in the zip (bench/ stays out): the checkout's bench/ joins the installed
+# extension as its sub-package, so the scene builds against the installed add-on's own modules.
+bench = types.ModuleType("bl_ext.user_default.ssnrb.bench")
+bench.__path__ = [str(Path(__file__).resolve().parents[2] / "bench")]
+sys.modules[bench.__name__] = bench
+builder = importlib.import_module("bl_ext.user_default.ssnrb.bench.test_scene")
 preview = importlib.import_module("bl_ext.user_default.ssnrb.ssnrb_addon.preview")
 
 builder.build_test_scene(glass=("sphere",), texture="checker", orbit=True)

@@ -1,5 +1,7 @@
 """A small test scene: a textured floor and back wall, glass slab and/or sphere, a light.
 
+For tests and benchmarks only: it lives in the repository, not in the extension zip.
+
 Textures are node-procedural functions of UV so that UV, albedo and the screen
 texture can be checked against each other exactly.
 """
@@ -10,11 +12,11 @@ import math
 
 import bpy
 
-from .builtin import glass_material
+from ..ssnrb_addon.scenes.builtin import glass_material
 
 
 def _reset():
-    from ..properties import ensure_attached
+    from ..ssnrb_addon.properties import ensure_attached
 
     ensure_attached()
     bpy.ops.wm.read_homefile(use_empty=True)
