@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
 from .errors import SsnrbError
 
@@ -32,10 +31,8 @@ def _positive_int(text: str) -> int:
     return value
 
 
-def build_parser(inside_blender: bool = False) -> argparse.ArgumentParser:
-    # the console script installed by `pip install .` is plain `ssnrb`
-    console = Path(sys.argv[0]).name == "ssnrb"
-    prog = "blender -b SCENE.blend -c ssnrb" if inside_blender else ("ssnrb" if console else "python -m ssnrb")
+def build_parser(inside_blender: bool = False, prog: str | None = None) -> argparse.ArgumentParser:
+    prog = "blender -b SCENE.blend -c ssnrb" if inside_blender else (prog or "python -m ssnrb")
     parser = argparse.ArgumentParser(
         prog=prog,
         description="SSNRB: bake neural screen-space refraction for glass in Blender scenes.",
@@ -212,8 +209,8 @@ def _run(args: argparse.Namespace, inside_blender: bool) -> int:
     return _not_implemented(args.verb if args.verb != "scene" else f"scene {args.scene_verb}")
 
 
-def main(argv: list[str] | None = None, inside_blender: bool = False) -> int:
-    parser = build_parser(inside_blender)
+def main(argv: list[str] | None = None, inside_blender: bool = False, prog: str | None = None) -> int:
+    parser = build_parser(inside_blender, prog)
     try:
         args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     except SystemExit as exit_:  # --help and usage errors: return the code, never exit Blender
@@ -229,3 +226,8 @@ def main(argv: list[str] | None = None, inside_blender: bool = False) -> int:
                   f"(which builds .venv) or install it into this interpreter", file=sys.stderr)
             return 1
         raise
+
+
+def console_main() -> int:
+    """The ``ssnrb`` command that ``pip install .`` puts on PATH (pyproject.toml)."""
+    return main(prog="ssnrb")

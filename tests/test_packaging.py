@@ -27,7 +27,7 @@ def test_every_package_folder_is_listed():
 def test_versions_agree():
     manifest = tomllib.loads((REPO / "blender_manifest.toml").read_text(encoding="utf-8"))
     assert PYPROJECT["project"]["version"] == ssnrb.__version__ == manifest["version"]
-    assert PYPROJECT["project"]["scripts"]["ssnrb"] == "ssnrb.cli:main"
+    assert PYPROJECT["project"]["scripts"]["ssnrb"] == "ssnrb.cli:console_main"
 
 
 @pytest.mark.slow
