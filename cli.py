@@ -98,6 +98,10 @@ def build_parser(inside_blender: bool = False) -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=_positive_int, default=4)
     p.add_argument("--lr", type=float, default=1e-3)
 
+    p = verbs.add_parser("onnx", help="export a trained B or R run as ONNX (the preview's and game engines' network)")
+    p.add_argument("run", help="run folder (its latest checkpoint) or a checkpoint .json")
+    p.add_argument("--out", help="the .onnx to write (default: RUN/generator.onnx, or RUN/renderer.onnx for R)")
+
     p = verbs.add_parser("evaluate", help="compare trained runs and baselines on a dataset")
     p.add_argument("runs", nargs="+")
     p.add_argument("--data", required=True)
@@ -206,6 +210,10 @@ def _run(args: argparse.Namespace, inside_blender: bool) -> int:
         from .ml.train_renderer import run_train_renderer_command
 
         return run_train_renderer_command(args)
+    if args.verb == "onnx":
+        from .ml.onnx_export import run_onnx_command
+
+        return run_onnx_command(args)
     if args.verb == "evaluate":
         from .ml.evaluate import run_evaluate_command
 
@@ -225,7 +233,7 @@ def main(argv: list[str] | None = None, inside_blender: bool = False) -> int:
         print(f"error: {error}", file=sys.stderr)
         return 1
     except ModuleNotFoundError as error:
-        if error.name in ("torch", "bpy", "OpenEXR", "safetensors"):
+        if error.name in ("torch", "bpy", "OpenEXR", "safetensors", "onnx", "onnxruntime"):
             print(f"error: this command needs the Python module {error.name!r}; run it through ./run "
                   f"(which builds .venv) or install it into this interpreter", file=sys.stderr)
             return 1

@@ -20,32 +20,21 @@ The config's ``kind`` says which network it holds: ``generator`` (B, ml/models.p
 from __future__ import annotations
 
 import hashlib
-import json
 import os
-import re
-import struct
 import tempfile
 from pathlib import Path
 
 import torch
 
 from ..errors import SsnrbError
+# the file names and the JSON config are read without torch too (the Blender side): formats/run_folder.py
+from ..formats.run_folder import (CHECKPOINT_SCHEMA, CHECKPOINT_VERSION, STEM_PATTERN,  # noqa: F401 (re-exported)
+                                  check_safetensors_header, checkpoint_kind, checkpoint_stem, list_checkpoints,
+                                  read_checkpoint_config, resolve_checkpoint)
 from . import contract
 from .models import GeneratorConfig, RBufferGenerator, build_generator
 
-CHECKPOINT_SCHEMA = "ssnrb.checkpoint"
-CHECKPOINT_VERSION = 1
-STEM_PATTERN = re.compile(r"^step_(\d{7,})$")
 KINDS = ("generator", "renderer")
-
-
-def checkpoint_kind(config: dict) -> str:
-    """'generator' (B) or 'renderer' (R) for a checkpoint config (older configs are B's)."""
-    return config.get("kind", "generator")
-
-
-def checkpoint_stem(step: int) -> str:
-    return f"step_{step:07d}"
 
 
 def _sha256(path: Path) -> str:
@@ -75,18 +64,7 @@ def _load_tensors(path: Path) -> dict[str, torch.Tensor]:
     from safetensors import SafetensorError
     from safetensors.torch import load_file
 
-    if not path.is_file():
-        raise SsnrbError(f"{path}: checkpoint file not found")
-    with open(path, "rb") as handle:
-        head = handle.read(8)
-        size = path.stat().st_size
-        header_length = struct.unpack("<Q", head)[0] if len(head) == 8 else -1
-        header = handle.read(header_length) if 0 < header_length <= size - 8 else b""
-    try:
-        json.loads(header.decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError):
-        raise SsnrbError(f"{path}: not a safetensors file (a pickle or torch.save file?); SSNRB loads only "
-                         f"safetensors checkpoints, never pickle")
+    check_safetensors_header(path)
     try:
         return load_file(str(path))
     except (SafetensorError, OSError, ValueError) as error:
@@ -142,58 +120,12 @@ def save_checkpoint(run_dir: os.PathLike | str, model: RBufferGenerator, optimiz
     return json_path
 
 
-def list_checkpoints(run_dir: os.PathLike | str) -> list[Path]:
-    """JSON paths of the run's checkpoints, oldest step first."""
-    run_dir = Path(run_dir)
-    if not run_dir.is_dir():
-        return []
-    found = [(int(m.group(1)), p) for p in run_dir.glob("step_*.json") if (m := STEM_PATTERN.match(p.stem))]
-    return [p for _, p in sorted(found)]
-
-
 def prune_checkpoints(run_dir: os.PathLike | str, keep: int) -> None:
     for json_path in list_checkpoints(run_dir)[:-keep] if keep > 0 else []:
         stem = json_path.stem
         json_path.unlink(missing_ok=True)  # the JSON first: a half-pruned checkpoint is simply absent
         for suffix in (".safetensors", ".optimizer.safetensors"):
             (json_path.parent / f"{stem}{suffix}").unlink(missing_ok=True)
-
-
-def resolve_checkpoint(path: os.PathLike | str) -> Path:
-    """A run folder (its latest checkpoint), a checkpoint JSON, or its weights file -> the JSON path."""
-    path = Path(path)
-    if path.is_dir():
-        checkpoints = list_checkpoints(path)
-        if not checkpoints:
-            raise SsnrbError(f"{path}: no checkpoint (step_*.json) in this run folder; train first")
-        return checkpoints[-1]
-    if path.suffix == ".json":
-        return path
-    if path.name.endswith(".safetensors"):
-        return path.with_name(path.name[: -len(".safetensors")].removesuffix(".optimizer") + ".json")
-    _load_tensors(path)  # reports a pickle or foreign file clearly
-    raise SsnrbError(f"{path}: expected a run folder or a checkpoint .json")
-
-
-def read_checkpoint_config(path: os.PathLike | str) -> dict:
-    json_path = resolve_checkpoint(path)
-    if not json_path.is_file():
-        raise SsnrbError(f"{json_path}: checkpoint config not found")
-    try:
-        config = json.loads(json_path.read_text(encoding="utf-8"))
-    except (ValueError, RecursionError) as error:  # JSONDecodeError, bad UTF-8, absurd nesting or digits
-        raise SsnrbError(f"{json_path}: not valid JSON ({error}); delete the checkpoint or train again")
-    if not isinstance(config, dict) or config.get("schema") != CHECKPOINT_SCHEMA:
-        raise SsnrbError(f"{json_path}: not an SSNRB checkpoint config")
-    if config.get("version") != CHECKPOINT_VERSION:
-        raise SsnrbError(f"{json_path}: checkpoint format version {config.get('version')!r}, this SSNRB reads "
-                         f"version {CHECKPOINT_VERSION}; retrain with this version")
-    dataset_version = (config.get("dataset") or {}).get("schema_version")
-    if dataset_version != contract.SCHEMA_VERSION:
-        raise SsnrbError(f"{json_path}: trained on dataset schema version {dataset_version!r}, this SSNRB "
-                         f"reads version {contract.SCHEMA_VERSION}; re-export the dataset and retrain")
-    config["_path"] = str(json_path)
-    return config
 
 
 def _check_expectations(config: dict, method, size, dataset_hash) -> None:

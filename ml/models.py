@@ -148,7 +148,8 @@ class UNet(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         height, width = x.shape[-2:]
         pad_h, pad_w = (-height) % self.multiple, (-width) % self.multiple
-        if pad_h or pad_w:
+        # while tracing (ONNX export) always pad: a Python branch on the size would be frozen into the graph
+        if pad_h or pad_w or torch.jit.is_tracing():
             x = F.pad(x, (0, pad_w, 0, pad_h), mode="replicate")
         skips = []
         for level, block in enumerate(self.down):

@@ -25,6 +25,7 @@ import numpy as np
 import torch
 
 from ..errors import SsnrbError
+from ..formats.run_folder import LOG_NAME, read_log  # noqa: F401 (read_log re-exported; the Bake reads the log without torch)
 from . import contract, distributed
 from .checkpoint import checkpoint_stem, list_checkpoints, load_checkpoint, prune_checkpoints, save_checkpoint
 from .dataset import RefractionFrames
@@ -37,7 +38,6 @@ from .models import build_generator
 from .peer import auxiliary_loss
 
 DEFAULT_STEPS = 2000
-LOG_NAME = "log.jsonl"
 
 
 # -- small pieces the loop uses ------------------------------------------------------------
@@ -152,11 +152,6 @@ class NoLog:
 
     def close(self) -> None:
         pass
-
-
-def read_log(run_dir) -> list[dict]:
-    path = Path(run_dir) / LOG_NAME
-    return [json.loads(line) for line in path.read_text(encoding="utf-8").splitlines() if line.strip()]
 
 
 def check_budget(steps, minutes, batch_size, lr) -> None:

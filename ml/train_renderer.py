@@ -34,6 +34,7 @@ import torch
 
 from ..errors import SsnrbError
 from . import contract
+from ..formats.run_folder import LOG_NAME
 from .checkpoint import list_checkpoints, load_checkpoint, prune_checkpoints, save_checkpoint
 from .dataset import RefractionFrames
 from .exr import read_exr
@@ -47,7 +48,6 @@ from .train import (JsonLog, autocast_for, batch_positions, check_budget, learni
                     restore_rng_state, rng_state, to_device)
 
 DEFAULT_STEPS = 2000
-LOG_NAME = "log.jsonl"
 RBUFFER_SOURCES = ("truth", "predicted")
 
 

@@ -1,6 +1,7 @@
 import bpy
 
 from ..errors import SsnrbError
+from .reporting import reports_errors
 
 # Running bakes by scene name: the Cancel button and Esc reach the modal through it.
 RUNNING: dict[str, object] = {}
@@ -36,6 +37,7 @@ class SSNRB_OT_bake(bpy.types.Operator):
             self.report({"ERROR"}, str(error))
             return None
 
+    @reports_errors
     def execute(self, context):
         """Headless (and scripts): run the bake to the end."""
         job = self._plan(context)
@@ -46,6 +48,7 @@ class SSNRB_OT_bake(bpy.types.Operator):
         _show(context, status)
         return self._finish(status)
 
+    @reports_errors
     def invoke(self, context, event):
         if context.scene.name in RUNNING:
             self.report({"WARNING"}, "a bake of this scene is already running")
@@ -59,19 +62,28 @@ class SSNRB_OT_bake(bpy.types.Operator):
         context.window_manager.modal_handler_add(self)
         return {"RUNNING_MODAL"}
 
+    @reports_errors
     def modal(self, context, event):
-        if event.type == "ESC" or RUNNING.get(context.scene.name) is None:
-            status = self._job.cancel()
-        elif event.type == "TIMER":
-            status = self._job.poll()
-        else:
-            return {"PASS_THROUGH"}
-        _show(context, status)
+        try:
+            if event.type == "ESC" or RUNNING.get(context.scene.name) is None:
+                status = self._job.cancel()
+            elif event.type == "TIMER":
+                status = self._job.poll()
+            else:
+                return {"PASS_THROUGH"}
+            _show(context, status)
+        except Exception:  # stop the children and the timer, then reports_errors tells the artist
+            self._job.cancel()
+            self._stop_modal(context)
+            raise
         if status.state == "running":
             return {"PASS_THROUGH"}
+        self._stop_modal(context)
+        return self._finish(status)
+
+    def _stop_modal(self, context):
         context.window_manager.event_timer_remove(self._timer)
         RUNNING.pop(context.scene.name, None)
-        return self._finish(status)
 
     def _finish(self, status):
         if status.state == "done":
@@ -91,6 +103,7 @@ class SSNRB_OT_cancel_bake(bpy.types.Operator):
     def poll(cls, context):
         return context.scene.name in RUNNING
 
+    @reports_errors
     def execute(self, context):
         job = RUNNING.pop(context.scene.name, None)
         if job is not None:

@@ -1,6 +1,7 @@
 import bpy
 
 from ..errors import SsnrbError
+from .reporting import reports_errors
 
 
 class SSNRB_OT_export_dataset(bpy.types.Operator):
@@ -10,6 +11,7 @@ class SSNRB_OT_export_dataset(bpy.types.Operator):
     bl_label = "Export Dataset"
     bl_options = {"REGISTER"}
 
+    @reports_errors
     def execute(self, context):
         from ..ssnrb_addon.export import export_scene, settings_from_scene
 

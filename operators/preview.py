@@ -1,6 +1,7 @@
 import bpy
 
 from ..errors import SsnrbError
+from .reporting import reports_errors
 
 
 class SSNRB_OT_preview(bpy.types.Operator):
@@ -9,6 +10,7 @@ class SSNRB_OT_preview(bpy.types.Operator):
     bl_idname = "ssnrb.preview"
     bl_label = "Preview Refraction"
 
+    @reports_errors
     def execute(self, context):
         from ..ssnrb_addon.bake import bake_folders
         from ..ssnrb_addon.preview import run_preview

@@ -1,6 +1,7 @@
-"""The Bake pipeline as child processes: export, then training, polled without blocking.
+"""The Bake pipeline as child processes: export, training, then the ONNX export, polled without blocking.
 
-Nothing here imports bpy: the operator (a timer-driven modal) and `ssnrb bake` both
+Nothing here imports bpy or torch (Blender's Python has no torch; the trainer Python has
+it): the operator (a timer-driven modal) and `ssnrb bake` both
 drive a BakeJob. Progress is read from the files the children write anyway (the
 dataset manifest, the trainer's log.jsonl), so a child needs no extra protocol, and a
 later Bake resumes from the same files after a cancel or a crash.
@@ -18,8 +19,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..errors import SsnrbError
+from ..formats import run_folder
 
-TORCH_INSTALL_HINT = "{python} -m pip install torch==2.13.0 numpy'<2' OpenEXR safetensors tqdm"
+TORCH_INSTALL_HINT = "{python} -m pip install torch==2.13.0 numpy'<2' OpenEXR safetensors tqdm onnx==1.23.2"
 
 
 def package_parent() -> Path:
@@ -48,7 +50,7 @@ def torch_problem(python: str) -> str | None:
     """None if `python -c 'import torch'` works, else the message to show the user."""
     if python not in _torch_checked:
         try:
-            result = subprocess.run([python, "-c", "import torch, safetensors, OpenEXR"], capture_output=True,
+            result = subprocess.run([python, "-c", "import torch, safetensors, OpenEXR, onnx"], capture_output=True,
                                     text=True, timeout=120, env=child_environment())
             ok = result.returncode == 0
             detail = result.stderr.strip().splitlines()[-1] if result.stderr.strip() else ""
@@ -68,10 +70,13 @@ def export_command(blend: str, dataset: str, export_args: list[str], blender_bin
 
 
 def train_command(python: str, dataset: str, run: str, train_args: list[str]) -> list[str]:
-    from ..ml.checkpoint import list_checkpoints
-
-    resume = ["--resume"] if list_checkpoints(run) else []
+    resume = ["--resume"] if run_folder.list_checkpoints(run) else []
     return [python, "-m", "ssnrb", "train", dataset, "--out", run, *train_args, *resume]
+
+
+def onnx_command(python: str, run: str) -> list[str]:
+    """Write the run's trained B as RUN/generator.onnx: what the preview runs, with no torch in Blender."""
+    return [python, "-m", "ssnrb", "onnx", run, "--out", str(run_folder.onnx_path(run, "generator"))]
 
 
 @dataclass
@@ -111,24 +116,6 @@ def _tail(path: Path, lines: int = 12) -> str:
         return "\n".join(path.read_text(errors="replace").splitlines()[-lines:])
     except OSError:
         return ""
-
-
-def _last_train_record(run: Path) -> dict | None:
-    try:
-        with open(run / "log.jsonl", "rb") as handle:
-            handle.seek(0, os.SEEK_END)
-            handle.seek(max(0, handle.tell() - 8192))
-            lines = handle.read().decode(errors="replace").splitlines()
-    except OSError:
-        return None
-    for line in reversed(lines):
-        try:
-            record = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        if record.get("split") == "train":
-            return record
-    return None
 
 
 def _export_done(dataset: Path) -> tuple[int, int]:
@@ -183,8 +170,8 @@ class BakeJob:
         step = self.steps[self._index]
         if step.phase == "export":
             self.status.done, self.status.total = _export_done(self.dataset)
-        else:
-            record = _last_train_record(self.run)
+        elif step.phase == "train":
+            record = run_folder.last_train_record(self.run)
             if record is not None:
                 self.status.done, self.status.loss = int(record["step"]), float(record["loss"])
         self._update_eta()
@@ -244,7 +231,10 @@ def plan_bake(blend: str, dataset: str, run: str, export_args: list[str], train_
     steps = [Step("export", export_command(blend, str(dataset_path), export_args, blender_binary),
                   logs / "export.log"),
              Step("train", train_command(trainer_python, str(dataset_path), str(run_path), train_args),
-                  logs / "train.log", total=_steps_in(train_args))]
+                  logs / "train.log", total=_steps_in(train_args)),
+             # a step of its own, not the end of `train`: it also runs when a resumed train has nothing left
+             # to do, a failure names its own phase and log, and `ssnrb onnx` re-exports any run alone
+             Step("onnx", onnx_command(trainer_python, str(run_path)), logs / "onnx.log")]
     return BakeJob(dataset=dataset_path, run=run_path, steps=steps, logs_dir=logs)
 
 

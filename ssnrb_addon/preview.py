@@ -1,4 +1,7 @@
-"""Preview: EEVEE G-buffers of the camera view -> trained B -> W2S -> lookup, composited.
+"""Preview: EEVEE G-buffers of the camera view -> trained B (ONNX) -> W2S -> lookup, composited.
+
+B runs from the run folder's generator.onnx with onnxruntime, projection and lookup in
+numpy (onnx_inference.py, numpy_rbuffer.py): Blender's Python needs no torch.
 
 The networks were trained on Cycles exports; the preview feeds them EEVEE buffers made
 with the same instrumented materials, and only channels that agree between the two
@@ -44,16 +47,6 @@ class PreviewResult:
         return "; ".join(f"{name} {ms:.1f} ms" for name, ms in self.milliseconds.items())
 
 
-def _torch():
-    try:
-        import torch
-    except ModuleNotFoundError:
-        raise SsnrbError("the preview runs the trained network inside Blender, whose Python has no torch; install "
-                         "it into Blender's Python (python -m pip install torch==2.13.0) or preview from a "
-                         "terminal with ./run ssnrb preview")
-    return torch
-
-
 def _image_to_blender(name: str, rgb: np.ndarray, alpha: np.ndarray | None = None):
     height, width = rgb.shape[:2]
     image = bpy.data.images.get(name)
@@ -80,26 +73,23 @@ def render_cycles_reference(scene, roles, resolution: int, spp: int) -> np.ndarr
     return np.stack([raw[f"beauty.Combined.{c}"] for c in "RGB"], axis=-1)
 
 
-def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0) -> PreviewResult:
-    torch = _torch()
-    from ..ml.checkpoint import load_generator, read_checkpoint_config, resolve_checkpoint
+def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0, threads: int = 0) -> PreviewResult:
+    """threads: onnxruntime's threads for B (0 = all cores)."""
     from ..ml.dataset import CAMERA_PROJECTION_KEY, CAMERA_VIEW_KEY, SceneBounds, generator_inputs, load_object_textures
-    from ..ml.models import TEXTURE_METHODS
-    from ..ml.inference import model_bounds, predict_rbuffer
-    from ..ml.projection import lookup
+    from .numpy_rbuffer import lookup
+    from .onnx_inference import open_run_generator, predict_rbuffer
 
     milliseconds = {}
     start = time.perf_counter()
-    checkpoint = resolve_checkpoint(run_dir)
-    config = read_checkpoint_config(checkpoint)
+    network = open_run_generator(run_dir, threads)  # a missing, foreign or stale .onnx fails here, before rendering
+    config = network.config
     roles = roles_module.gather_roles(scene)
     dataset = config.get("dataset", {})
     scene_glass = [g.stable_id for g in roles.glass]
     if dataset.get("glass") and dataset["glass"] != scene_glass:
         raise SsnrbError(f"run {run_dir} was trained on glass {dataset['glass']} but this scene has {scene_glass}: "
                          f"bake this scene, or open the scene the run was trained on")
-    model = load_generator(checkpoint)
-    bounds = model_bounds(model) or SceneBounds(tuple(dataset["bounds"]["min"]), tuple(dataset["bounds"]["max"]))
+    bounds = network.bounds or SceneBounds(tuple(dataset["bounds"]["min"]), tuple(dataset["bounds"]["max"]))
     resolution, texture_scale = int(dataset.get("resolution", 64)), int(dataset.get("texture_scale", 4))
     milliseconds["load"] = (time.perf_counter() - start) * 1e3
 
@@ -116,37 +106,35 @@ def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0
 
     frame = {**gbuffer, **screen, CAMERA_VIEW_KEY: np.array(camera["view"]),
              CAMERA_PROJECTION_KEY: np.array(camera["projection"])}
-    inputs = {k: torch.from_numpy(np.asarray(v, dtype=np.float32)) for k, v in
-              generator_inputs(frame, len(roles.glass), bounds).items()}
+    inputs = generator_inputs(frame, len(roles.glass), bounds)
     object_textures = None
-    if model.config.method in TEXTURE_METHODS:
+    if network.method in ("uv", "hybrid"):  # ml/models.TEXTURE_METHODS
         from ..ml import contract
 
         path = Path(dataset.get("path", ""))
         if not (path / contract.MANIFEST_NAME).is_file():
-            raise SsnrbError(f"a {model.config.method} run looks up the opaque objects' textures of the dataset it "
+            raise SsnrbError(f"a {network.method} run looks up the opaque objects' textures of the dataset it "
                              f"was trained on, {path}, which is not there any more; put the dataset back there "
                              f"or retrain on its new location")
-        object_textures = [torch.from_numpy(t) for t in load_object_textures(path, contract.read_manifest(path))]
+        object_textures = load_object_textures(path, contract.read_manifest(path))
     start = time.perf_counter()
-    predicted = predict_rbuffer(model, inputs, object_textures)
+    predicted = predict_rbuffer(network, inputs, object_textures)
     milliseconds["B + projection + lookup"] = (time.perf_counter() - start) * 1e3
 
     start = time.perf_counter()
-    mask = predicted["valid"][0].numpy().astype(bool)
+    mask = predicted["valid"][0].astype(bool)
     if predicted["ndc"] is not None:
-        lit = torch.from_numpy(images["lit"].transpose(2, 0, 1).copy())[None]
-        refraction = lookup(lit, predicted["ndc"][None])[0].numpy().transpose(1, 2, 0)
+        refraction = lookup(images["lit"].transpose(2, 0, 1), predicted["ndc"]).transpose(1, 2, 0)
         if "fallback" in predicted:  # hybrid: where the point is hidden, the object textures (albedo only)
-            fallback = predicted["fallback"][0].numpy()[..., None]
-            refraction = np.where(fallback, predicted["rbuffer_texture"].numpy().transpose(1, 2, 0), refraction)
+            fallback = predicted["fallback"][0][..., None]
+            refraction = np.where(fallback, predicted["rbuffer_texture"].transpose(1, 2, 0), refraction)
     else:  # uv: the object textures hold albedo only
-        refraction = predicted["rbuffer_texture"].numpy().transpose(1, 2, 0)
+        refraction = predicted["rbuffer_texture"].transpose(1, 2, 0)
     refraction = np.where(mask[..., None], refraction, 0.0)
     composite = np.where(mask[..., None], refraction, images["beauty"])
     milliseconds["composite"] = (time.perf_counter() - start) * 1e3
     result = PreviewResult(composite=composite, eevee=images["beauty"], refraction=refraction, mask=mask,
-                           glass_mask=inputs["glass_mask"][0].numpy() > 0.5, milliseconds=milliseconds,
+                           glass_mask=inputs["glass_mask"][0] > 0.5, milliseconds=milliseconds,
                            gbuffer=gbuffer, camera=camera)
     if cycles_spp:
         start = time.perf_counter()

@@ -1,0 +1,139 @@
+"""Run a run folder's ONNX network with onnxruntime and numpy: the Blender side's inference, no torch.
+
+``open_network`` refuses, with an SsnrbError naming the file, anything that is not an
+ONNX file written by ``ssnrb onnx`` for the expected kind and methods (random bytes,
+a foreign ONNX without SSNRB metadata, an R where a B is expected, another method), and
+``open_run_generator`` also refuses a generator.onnx older than the run's latest
+checkpoint — all before the caller renders anything. ``predict_rbuffer`` builds nothing
+itself: its inputs are ml/dataset.generator_inputs' arrays, the same the trainer feeds B.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import SsnrbError
+from ..formats import run_folder
+from ..ml.dataset import SceneBounds
+from . import numpy_rbuffer
+
+ONNXRUNTIME_INSTALL_HINT = "install it into Blender's Python: {python} -m pip install onnxruntime==1.31.1"
+GENERATOR_METHODS = ("ssnrb", "screen", "uv", "hybrid")
+
+
+@dataclass
+class OnnxNetwork:
+    """An opened, checked SSNRB network: its onnxruntime session and what its metadata says."""
+
+    path: Path
+    session: object
+    kind: str
+    method: str
+    step: int
+    weights_sha256: str
+    config: dict       # the checkpoint config it was exported from (model, dataset, train)
+    inputs: dict       # input name -> {"shape", "channels"}
+    outputs: dict
+
+    @property
+    def bounds(self) -> SceneBounds | None:
+        """The scene box its position inputs (and ssnrb/hybrid outputs) are normalised by."""
+        box = (self.config.get("model") or {}).get("bounds") or (self.config.get("dataset") or {}).get("bounds")
+        return SceneBounds(tuple(box["min"]), tuple(box["max"])) if box else None
+
+    def run(self, arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """Feed the named float32 arrays (batch axis included); -> its outputs by name."""
+        feed = {name: np.ascontiguousarray(arrays[name], dtype=np.float32) for name in self.inputs}
+        names = list(self.outputs)
+        return dict(zip(names, self.session.run(names, feed)))
+
+
+def _session(path: Path, threads: int):
+    try:
+        import onnxruntime
+    except ModuleNotFoundError:
+        import sys
+
+        raise SsnrbError(f"{path}: running the network needs onnxruntime, which this Python lacks; "
+                         + ONNXRUNTIME_INSTALL_HINT.format(python=sys.executable))
+    options = onnxruntime.SessionOptions()
+    if threads:
+        options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
+    options.log_severity_level = 3  # errors only: its warnings are not the artist's business
+    try:
+        return onnxruntime.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+    except Exception as error:  # onnxruntime's own pybind error types (InvalidProtobuf, Fail, InvalidGraph, ...)
+        detail = str(error).strip().splitlines()[0][:200] if str(error).strip() else type(error).__name__
+        raise SsnrbError(f"{path}: not a readable ONNX file ({detail}); export the run again with "
+                         f"python -m ssnrb onnx RUN")
+
+
+def open_network(path: os.PathLike | str, kind: str = "generator", methods=GENERATOR_METHODS,
+                 threads: int = 0) -> OnnxNetwork:
+    """Open and check an SSNRB ONNX file of ``kind`` whose method is one of ``methods``.
+
+    threads: onnxruntime's intra-op threads (0 = its default, all cores).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise SsnrbError(f"{path}: ONNX file not found")
+    session = _session(path, threads)
+    metadata = dict(session.get_modelmeta().custom_metadata_map)
+    if metadata.get("ssnrb.schema") != run_folder.ONNX_SCHEMA:
+        raise SsnrbError(f"{path}: an ONNX model without SSNRB metadata (not written by `ssnrb onnx`); export the "
+                         f"run with python -m ssnrb onnx RUN")
+    if metadata.get("ssnrb.version") != str(run_folder.ONNX_VERSION):
+        raise SsnrbError(f"{path}: SSNRB ONNX format version {metadata.get('ssnrb.version')!r}, this SSNRB reads "
+                         f"version {run_folder.ONNX_VERSION}; export the run again with this version")
+    missing = [key for key in run_folder.ONNX_KEYS if key not in metadata]
+    if missing:
+        raise SsnrbError(f"{path}: SSNRB metadata lacks {', '.join(missing)}; export the run again")
+    found_kind, method = metadata["ssnrb.kind"], metadata["ssnrb.method"]
+    if found_kind != kind:
+        raise SsnrbError(f"{path}: holds a {found_kind} network, not a {kind}")
+    if method not in methods:
+        raise SsnrbError(f"{path}: a {method!r} {kind}, but this needs one of {', '.join(methods)}")
+    try:
+        config, inputs, outputs = (json.loads(metadata[key]) for key in ("ssnrb.config", "ssnrb.inputs",
+                                                                         "ssnrb.outputs"))
+        step = int(metadata["ssnrb.step"])
+    except (ValueError, RecursionError):
+        raise SsnrbError(f"{path}: damaged SSNRB metadata (not JSON); export the run again")
+    graph_inputs = [node.name for node in session.get_inputs()]
+    if graph_inputs != list(inputs) or [node.name for node in session.get_outputs()] != list(outputs):
+        raise SsnrbError(f"{path}: its graph's inputs {graph_inputs} do not match its metadata {list(inputs)}; "
+                         f"export the run again")
+    return OnnxNetwork(path=path, session=session, kind=found_kind, method=method, step=step,
+                       weights_sha256=metadata["ssnrb.weights_sha256"], config=config, inputs=inputs,
+                       outputs=outputs)
+
+
+def open_run_generator(run_dir: os.PathLike | str, threads: int = 0) -> OnnxNetwork:
+    """RUN/generator.onnx, checked against the run's latest checkpoint when the run still has one."""
+    run_dir = Path(run_dir)
+    path = run_folder.onnx_path(run_dir, "generator")
+    checkpoints = run_folder.list_checkpoints(run_dir)
+    if not path.is_file():
+        if checkpoints:
+            raise SsnrbError(f"{path} not found: this run was trained but not exported; run python -m ssnrb onnx "
+                             f"{run_dir} in the trainer Python (a Bake does it after training)")
+        raise SsnrbError(f"{run_dir}: no trained network here ({path.name} not found); Bake first")
+    network = open_network(path, "generator", threads=threads)
+    if checkpoints:
+        latest = run_folder.read_checkpoint_config(checkpoints[-1])
+        if (latest.get("files") or {}).get("weights", {}).get("sha256") != network.weights_sha256:
+            raise SsnrbError(f"{path} holds step {network.step} but the run's latest checkpoint is step "
+                             f"{latest.get('step')}; export it again with python -m ssnrb onnx {run_dir} (a Bake "
+                             f"does it after training)")
+    return network
+
+
+def predict_rbuffer(network: OnnxNetwork, inputs: dict[str, np.ndarray], object_textures: list | None = None) -> dict:
+    """B's R-buffer of one frame from generator_inputs' arrays: run the ONNX B, then project and look up."""
+    output = network.run({"opaque": inputs["opaque"][None], "glass": inputs["glass"][None]})["output"][0]
+    return numpy_rbuffer.rbuffer_from_output(network.method, output, inputs, network.bounds, object_textures)
