@@ -52,15 +52,26 @@ def report_unexpected(operator, context, error: BaseException) -> set:
     return {"CANCELLED"}
 
 
+def _reported(operator, context, call):
+    try:
+        return call()
+    except SsnrbError as error:
+        operator.report({"ERROR"}, str(error))
+        return {"CANCELLED"}
+    except Exception as error:  # noqa: BLE001  (the whole point: no raw traceback reaches the artist)
+        return report_unexpected(operator, context, error)
+
+
 def reports_errors(method):
-    """Wrap execute/invoke/modal: SsnrbError -> its message, anything else -> report_unexpected."""
+    """Wrap execute (self, context) or invoke/modal (self, context, event): SsnrbError -> its message,
+    anything else -> report_unexpected. Blender checks the argument count, so the wrapper keeps it."""
+    if method.__code__.co_argcount == 3:
+        @functools.wraps(method)
+        def with_event(self, context, event):
+            return _reported(self, context, lambda: method(self, context, event))
+        return with_event
+
     @functools.wraps(method)
-    def wrapper(self, context, *args):
-        try:
-            return method(self, context, *args)
-        except SsnrbError as error:
-            self.report({"ERROR"}, str(error))
-            return {"CANCELLED"}
-        except Exception as error:  # noqa: BLE001  (the whole point: no raw traceback reaches the artist)
-            return report_unexpected(self, context, error)
-    return wrapper
+    def without_event(self, context):
+        return _reported(self, context, lambda: method(self, context))
+    return without_event

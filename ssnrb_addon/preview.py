@@ -42,6 +42,8 @@ class PreviewResult:
     gbuffer: dict = field(default_factory=dict)
     camera: dict = field(default_factory=dict)
     cycles: np.ndarray | None = None  # Cycles' render of the same view, when asked for
+    inputs: dict = field(default_factory=dict)      # B's inputs (ml/dataset.generator_inputs' arrays)
+    prediction: dict = field(default_factory=dict)  # onnx_inference.predict_rbuffer's R-buffer
 
     def timing_text(self) -> str:
         return "; ".join(f"{name} {ms:.1f} ms" for name, ms in self.milliseconds.items())
@@ -135,7 +137,7 @@ def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0
     milliseconds["composite"] = (time.perf_counter() - start) * 1e3
     result = PreviewResult(composite=composite, eevee=images["beauty"], refraction=refraction, mask=mask,
                            glass_mask=inputs["glass_mask"][0] > 0.5, milliseconds=milliseconds,
-                           gbuffer=gbuffer, camera=camera)
+                           gbuffer=gbuffer, camera=camera, inputs=inputs, prediction=predicted)
     if cycles_spp:
         start = time.perf_counter()
         result.cycles = render_cycles_reference(scene, roles, resolution, cycles_spp)

@@ -46,7 +46,7 @@ run = work / "bake" / "run"
 checkpoints = sorted(p.name for p in run.glob("step_*.safetensors"))
 
 # The preview frame: the scene camera at its base pose (a view the sampler may never have drawn).
-result = preview.run_preview(scene, str(run), to_images=True, cycles_spp=64)
+result = preview.run_preview(scene, str(run), to_images=True, cycles_spp=64, threads=1)
 inside, outside = result.mask, ~result.glass_mask
 
 
@@ -61,12 +61,14 @@ cli_files = sorted(p.name for p in (work / "cli_preview").glob("preview.*"))
 # The beyond-paper hybrid B through the same preview: its fallback pixels show the object textures.
 import torch  # noqa: E402
 
+from ssnrb.ml.onnx_export import export_onnx  # noqa: E402
 from ssnrb.ml.train import train  # noqa: E402
 
 torch.set_num_threads(1)
 train(work / "bake" / "dataset", method="hybrid", size="xs", steps=150, out_dir=work / "hybrid_run", device="cpu",
       lr=3e-3, progress=False)
-hybrid = preview.run_preview(scene, str(work / "hybrid_run"), to_images=False)
+export_onnx(work / "hybrid_run")  # the preview runs RUN/generator.onnx (the Bake writes it; train alone does not)
+hybrid = preview.run_preview(scene, str(work / "hybrid_run"), to_images=False, threads=1)
 hybrid_inside, hybrid_outside = hybrid.mask, ~hybrid.glass_mask
 
 # The compositor as the artist's F12 sees it (EEVEE at 1 TAA sample, same resolution).

@@ -1,0 +1,145 @@
+"""The Blender side in a Python whose `import torch` fails, as in a stock Blender.
+
+Run in a fresh interpreter with BLENDER_USER_EXTENSIONS set: argv[1] = work folder holding
+scene.blend (the test scene, written by the parent). Installs the extension zip, draws
+every panel, bakes (export child, then training and the ONNX export in a trainer Python
+that has torch: this venv's), exports a tiny dataset in this process, hides the run's
+weights so only generator.onnx is left, previews from it, and checks that a corrupt
+.onnx and an unexpected exception reach the artist as one clear line. Prints
+'RESULT {json}' for tests/test_torch_free.py.
+"""
+
+import importlib
+import json
+import shutil
+import sys
+from pathlib import Path
+
+
+class TorchBlocked:
+    """`import torch` (and its submodules) fails here, as in Blender's own Python."""
+
+    def find_spec(self, name, path=None, target=None):
+        if name == "torch" or name.startswith("torch."):
+            raise ModuleNotFoundError("No module named 'torch' (blocked: the Blender side must not need it)",
+                                      name="torch")
+
+
+sys.meta_path.insert(0, TorchBlocked())
+try:
+    import torch  # noqa: F401
+    torch_blocked = False
+except ModuleNotFoundError:
+    torch_blocked = True
+
+import bpy  # noqa: E402
+import numpy as np  # noqa: E402
+
+work = Path(sys.argv[1])
+tests = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(tests))
+from ssnrb.extension_zip import build_extension_zip  # noqa: E402
+
+zip_path = build_extension_zip(work / "dist")
+bpy.ops.wm.open_mainfile(filepath=str(work / "scene.blend"), load_ui=False)
+install = bpy.ops.extensions.package_install_files(filepath=str(zip_path), repo="user_default",
+                                                   enable_on_install=True)
+NAME = "bl_ext.user_default.ssnrb"
+addon = sys.modules[NAME]
+registered = all(cls.is_registered for cls in addon.ssnrb_addon.registration.CLASSES)
+result = {"install": sorted(install), "registered": registered, "torch_blocked": torch_blocked}
+
+# every panel of the installed extension draws (the recording layout of tests/test_panels.py)
+from test_panels import Context, RecordingLayout  # noqa: E402
+
+scene = bpy.context.scene
+drawn_panels = set()
+for obj in (scene.objects["GlassSphere"], scene.objects["Floor"]):
+    for panel in [cls for cls in addon.panels.CLASSES if issubclass(cls, bpy.types.Panel)]:
+        drawn = []
+        context = Context(obj)
+        if hasattr(panel, "poll") and not panel.poll(context):
+            continue
+        panel.draw(type("PanelSelf", (), {"layout": RecordingLayout(drawn)})(), context)
+        if drawn:
+            drawn_panels.add(panel.__name__)
+result["panels_drawn"] = sorted(drawn_panels)
+result["panels"] = sorted(cls.__name__ for cls in addon.panels.CLASSES if issubclass(cls, bpy.types.Panel))
+
+# Bake: the trainer Python is a separate interpreter that has torch
+bpy.context.preferences.addons[NAME].preferences.trainer_python = sys.executable
+settings = scene.ssnrb
+settings.output_dir = str(work / "bake")
+settings.frames, settings.resolution, settings.spp = 8, 24, 1
+settings.method, settings.model_size, settings.steps, settings.device = "ssnrb", "xs", 40, "cpu"
+bake_module = importlib.import_module(NAME + ".ssnrb_addon.bake")
+planned = bake_module.plan_scene_bake(scene)
+result["planned_phases"] = [step.phase for step in planned.steps]
+result["planned_trainer"] = [step.command[0] for step in planned.steps if step.phase in ("train", "onnx")]
+result["bake"] = sorted(bpy.ops.ssnrb.bake())
+run = work / "bake" / "run"
+result["run_files"] = sorted(p.name for p in run.iterdir() if p.is_file())
+
+# export in this process (no torch here)
+result["export"] = addon._cli(["export", "--out", str(work / "tiny_export"), "--frames", "2", "--res", "16",
+                               "--spp", "1", "--no-beauty"])
+manifest = json.loads((work / "tiny_export" / "dataset.json").read_text())
+result["exported_frames"] = sum(f["status"] == "done" for f in manifest["frames"].values())
+
+# only the .onnx is left of the trained network (the weights go aside for the parent's torch check)
+aside = work / "weights_aside"
+aside.mkdir()
+for weights in run.glob("*.safetensors"):
+    shutil.move(str(weights), aside / weights.name)
+result["run_safetensors_left"] = sorted(p.name for p in run.glob("*.safetensors"))
+preview_module = importlib.import_module(NAME + ".ssnrb_addon.preview")
+preview = preview_module.run_preview(scene, str(run), to_images=True, threads=1)
+inside, outside = preview.mask, ~preview.glass_mask
+np.savez(work / "preview_arrays.npz", opaque=preview.inputs["opaque"], glass=preview.inputs["glass"],
+         coordinates=preview.prediction["coordinates"])
+result.update(
+    mask_pixels=int(inside.sum()), glass_pixels=int(preview.glass_mask.sum()),
+    finite=bool(np.isfinite(preview.composite).all()),
+    changed_in_glass=float(np.abs(preview.composite - preview.eevee)[inside].mean()) if inside.any() else 0.0,
+    outside_max=float(np.abs(preview.composite - preview.eevee)[outside].max()),
+    preview_image="SSNRB Preview" in bpy.data.images,
+    preview_operator=sorted(bpy.ops.ssnrb.preview()),
+)
+
+# a corrupt .onnx: one clear line naming the file, before anything is rendered
+bpy.data.images.remove(bpy.data.images["SSNRB Preview"])
+broken = work / "broken"
+(broken / "run").mkdir(parents=True)
+(broken / "run" / "generator.onnx").write_bytes(np.random.default_rng(0).bytes(2048))
+settings.output_dir = str(broken)
+try:
+    bpy.ops.ssnrb.preview()
+    result["corrupt_report"] = ""
+except RuntimeError as error:  # bpy.ops raises an operator's ERROR report
+    result["corrupt_report"] = str(error)
+result["rendered_after_corrupt"] = "SSNRB Preview" in bpy.data.images
+
+# an unexpected exception in an operator: its type and message, and the log with the traceback
+reporting = importlib.import_module(NAME + ".operators.reporting")
+
+
+class SSNRB_OT_fails_unexpectedly(bpy.types.Operator):
+    bl_idname = "ssnrb.fails_unexpectedly"
+    bl_label = "Fails Unexpectedly"
+
+    @reporting.reports_errors
+    def execute(self, context):
+        return {"FINISHED"} if 1 / 0 else {"CANCELLED"}
+
+
+bpy.utils.register_class(SSNRB_OT_fails_unexpectedly)
+try:
+    bpy.ops.ssnrb.fails_unexpectedly()
+    result["unexpected_report"] = ""
+except RuntimeError as error:
+    result["unexpected_report"] = str(error)
+error_log = broken / "logs" / reporting.ERROR_LOG_NAME
+result["error_log"] = str(error_log)
+result["error_log_text"] = error_log.read_text() if error_log.is_file() else ""
+result["torch_imported"] = "torch" in sys.modules
+print("RESULT" + json.dumps(result))

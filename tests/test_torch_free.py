@@ -1,0 +1,88 @@
+"""Every Blender-side path in a Python where `import torch` fails (tests/scripts/torch_free_blender.py).
+
+The child installs and registers the extension, draws every panel, bakes with a separate
+trainer Python (this venv's, which has torch), exports in-process, and previews from a
+run folder that holds only its generator.onnx. Measured (2 shared cores): ~60-90 s.
+"""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from blender_scenes import write_scene
+
+SCRIPT = Path(__file__).parent / "scripts" / "torch_free_blender.py"
+
+
+@pytest.fixture(scope="module")
+def outcome(tmp_path_factory):
+    work = tmp_path_factory.mktemp("torch_free")
+    write_scene(work / "scene.blend", glass=("sphere",), orbit=True)
+    env = dict(os.environ, BLENDER_USER_EXTENSIONS=str(work / "ext"), BLENDER_USER_CONFIG=str(work / "config"),
+               OMP_NUM_THREADS="1")
+    proc = subprocess.run([sys.executable, str(SCRIPT), str(work)], capture_output=True, text=True, env=env,
+                          timeout=1200)
+    for line in proc.stdout.splitlines():
+        if line.startswith("RESULT"):
+            result = json.loads(line[len("RESULT"):])
+            result["work"] = str(work)
+            print(json.dumps({k: v for k, v in result.items() if k != "error_log_text"}, indent=1))
+            return result
+    raise AssertionError(f"no result (exit {proc.returncode})\n{proc.stdout[-4000:]}\n{proc.stderr[-4000:]}")
+
+
+def test_registers_and_draws_every_panel_without_torch(outcome):
+    assert outcome["torch_blocked"]
+    assert outcome["install"] == ["FINISHED"] and outcome["registered"]
+    assert outcome["panels"] and outcome["panels_drawn"] == outcome["panels"]
+    assert not outcome["torch_imported"]
+
+
+def test_bake_trains_in_the_trainer_python_and_leaves_the_onnx(outcome):
+    assert outcome["planned_phases"] == ["export", "train", "onnx"]
+    assert outcome["planned_trainer"] == [sys.executable, sys.executable]
+    assert outcome["bake"] == ["FINISHED"]
+    assert "generator.onnx" in outcome["run_files"] and "step_0000040.json" in outcome["run_files"]
+    assert outcome["export"] == 0 and outcome["exported_frames"] == 2
+
+
+def test_preview_from_a_run_with_only_its_onnx(outcome):
+    assert outcome["run_safetensors_left"] == []
+    assert outcome["preview_operator"] == ["FINISHED"] and outcome["preview_image"]
+    assert outcome["finite"] and outcome["mask_pixels"] > 0.5 * outcome["glass_pixels"] > 10
+    assert outcome["changed_in_glass"] > 0.0
+    assert outcome["outside_max"] == 0.0
+
+
+def test_preview_network_matches_torch_on_the_eevee_buffers(outcome, one_torch_thread):
+    """The child's ONNX B on its EEVEE G-buffers = torch B (weights set aside by the child) to 1e-4."""
+    from ssnrb.ml.checkpoint import load_generator
+    from ssnrb.ml.inference import model_bounds
+
+    work = Path(outcome["work"])
+    run = work / "bake" / "run"
+    for weights in (work / "weights_aside").glob("*.safetensors"):
+        os.replace(weights, run / weights.name)
+    arrays = np.load(work / "preview_arrays.npz")
+    model = load_generator(run)
+    with torch.no_grad():
+        output = model(torch.from_numpy(arrays["opaque"])[None], torch.from_numpy(arrays["glass"])[None])
+    expected = model_bounds(model).denormalise(output[0]).numpy()
+    scale = float(np.abs(expected).max())
+    assert np.abs(arrays["coordinates"] - expected).max() <= 1e-4 * max(1.0, scale)
+
+
+def test_corrupt_onnx_and_unexpected_errors_reach_the_artist_as_one_line(outcome):
+    report = outcome["corrupt_report"]
+    assert "broken/run/generator.onnx: not a readable ONNX file" in report and "Traceback" not in report
+    assert not outcome["rendered_after_corrupt"], "refused before any render"
+    unexpected = outcome["unexpected_report"]
+    assert "ZeroDivisionError: division by zero" in unexpected and outcome["error_log"] in unexpected
+    assert "Traceback" not in unexpected
+    assert "Traceback (most recent call last)" in outcome["error_log_text"]
+    assert "1 / 0" in outcome["error_log_text"]
