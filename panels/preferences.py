@@ -15,4 +15,4 @@ class SSNRB_AddonPreferences(bpy.types.AddonPreferences):
     def draw(self, context):
         layout = self.layout
         layout.prop(self, "trainer_python")
-        layout.label(text="Training runs in a child process; its Python needs torch, safetensors and OpenEXR.")
+        layout.label(text="Training runs in a child process; its Python needs torch, safetensors, OpenEXR and onnx.")

@@ -86,3 +86,26 @@ def test_corrupt_onnx_and_unexpected_errors_reach_the_artist_as_one_line(outcome
     assert "Traceback" not in unexpected
     assert "Traceback (most recent call last)" in outcome["error_log_text"]
     assert "1 / 0" in outcome["error_log_text"]
+
+
+def test_format_layer_and_onnx_inference_import_with_neither_torch_nor_bpy(tmp_path):
+    from conftest import run_python
+
+    (tmp_path / "log.jsonl").write_text('{"split": "train", "step": 3, "loss": 0.5}\n{"split": "val", "step": 3}\n'
+                                        '{"split": "train", "step": 4, "lo')  # a line cut by an interruption
+    code = f"""
+import sys
+class Blocked:
+    def find_spec(self, name, path=None, target=None):
+        if name.split('.')[0] in ('torch', 'bpy', 'mathutils', 'bmesh'):
+            raise ModuleNotFoundError(name + ' is blocked in this test', name=name)
+sys.meta_path.insert(0, Blocked())
+from ssnrb.formats import run_folder
+from ssnrb.ssnrb_addon import bake_job, numpy_rbuffer, onnx_inference
+record = run_folder.last_train_record({str(tmp_path)!r})
+command = bake_job.train_command('python', 'data', {str(tmp_path)!r}, [])
+print('OK', record['step'], '--resume' in command, 'torch' in sys.modules, 'bpy' in sys.modules)
+"""
+    proc = run_python(code)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split() == ["OK", "3", "False", "False", "False"]
