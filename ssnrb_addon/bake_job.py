@@ -57,7 +57,8 @@ def torch_problem(python: str) -> str | None:
         except (OSError, subprocess.TimeoutExpired) as error:
             ok, detail = False, str(error)
         _torch_checked[python] = None if ok else (
-            f"the trainer Python {python} cannot import torch ({detail}); install it with: "
+            f"the trainer Python {python} cannot import torch, safetensors, OpenEXR or onnx ({detail}); install "
+            f"them with: "
             + TORCH_INSTALL_HINT.format(python=python) + " — or set another interpreter in the SSNRB add-on "
             "preferences")
     return _torch_checked[python]
