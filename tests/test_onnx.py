@@ -18,7 +18,7 @@ from ssnrb.errors import SsnrbError
 from ssnrb.formats import run_folder
 from ssnrb.ml import contract
 from ssnrb.ml.checkpoint import load_checkpoint, load_generator, load_renderer
-from ssnrb.ml.dataset import RefractionFrames, SceneBounds
+from ssnrb.ml.dataset import RefractionFrames
 from ssnrb.ml.fallback import screen_visibility as torch_screen_visibility
 from ssnrb.ml.inference import predict_rbuffer as torch_predict_rbuffer
 from ssnrb.ml.metrics import reference_rbuffer
