@@ -4,7 +4,7 @@
 
 B: method ssnrb, size s, one glass layer, batch 1, float32, CPU, one thread in both
 (torch.set_num_threads(1); onnxruntime intra- and inter-op threads 1). Each cell: warm-up
-runs, then the median of 7 timed runs. Speed does not depend on the weights, so the
+runs, then the median of 7 timed runs, torch and onnxruntime alternating. Speed does not depend on the weights, so the
 network is freshly initialised (seed 0) and exported with ml/onnx_export.py's exporter.
 """
 
@@ -23,15 +23,19 @@ REPEATS = 7
 WARMUP = 2
 
 
-def _median_ms(call) -> float:
+def _median_ms(*calls) -> list[float]:
+    """Median ms of each call; the calls alternate run by run, so a busy moment of a shared machine
+    slows all of them rather than one."""
     for _ in range(WARMUP):
-        call()
-    times = []
+        for call in calls:
+            call()
+    times = [[] for _ in calls]
     for _ in range(REPEATS):
-        start = time.perf_counter()
-        call()
-        times.append((time.perf_counter() - start) * 1e3)
-    return statistics.median(times)
+        for call, spent in zip(calls, times):
+            start = time.perf_counter()
+            call()
+            spent.append((time.perf_counter() - start) * 1e3)
+    return [statistics.median(spent) for spent in times]
 
 
 def run(out_dir: str = "bench/results", machine_note: str = "") -> dict:
@@ -76,7 +80,7 @@ def run(out_dir: str = "bench/results", machine_note: str = "") -> dict:
                 return session.run(["output"], {"opaque": opaque, "glass": glass})[0]
 
             difference = float(np.abs(onnx_call() - torch_call().numpy()).max())
-            torch_ms, onnx_ms = _median_ms(torch_call), _median_ms(onnx_call)
+            torch_ms, onnx_ms = _median_ms(torch_call, onnx_call)
             results["ms_per_frame"][str(resolution)] = {"torch": round(torch_ms, 2), "onnxruntime": round(onnx_ms, 2),
                                                         "torch_over_onnx": round(torch_ms / onnx_ms, 2),
                                                         "max_abs_difference": difference}
