@@ -24,11 +24,11 @@ import torch
 
 from ...errors import SsnrbError
 from ...formats import contract
+from ...formats.run_folder import LOG_NAME
 from ..models import losses
 from . import distributed
 
 
-LOG_NAME = "log.jsonl"
 
 
 @lru_cache(maxsize=4)
@@ -112,11 +112,6 @@ class NoLog:
 
     def close(self) -> None:
         pass
-
-
-def read_log(run_dir) -> list[dict]:
-    path = Path(run_dir) / LOG_NAME
-    return [json.loads(line) for line in path.read_text(encoding="utf-8").splitlines() if line.strip()]
 
 
 def check_budget(steps, minutes, batch_size, lr) -> None:
