@@ -207,7 +207,7 @@ def _run(args: argparse.Namespace, inside_blender: bool) -> int:
 
         return run_train_renderer_command(args)
     if args.verb == "onnx":
-        from .ml.onnx_export import run_onnx_command
+        from .commands import run_onnx_command
 
         return run_onnx_command(args)
     if args.verb == "evaluate":

@@ -97,3 +97,13 @@ def run_info_command(args) -> int:
 
     print(describe_dataset(args.dataset))
     return 0
+
+
+
+def run_onnx_command(args) -> int:
+    """``onnx``: a trained B or R as an ONNX file (the preview's and game engines' format)."""
+    from .ml.export.onnx import export_onnx
+
+    path = export_onnx(args.run, args.out)
+    print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
+    return 0

@@ -44,7 +44,7 @@ def run(out_dir: str = "bench/results", machine_note: str = "") -> dict:
     import torch
 
     from ..ml.models.checkpoint import save_checkpoint
-    from ..ml.data.frames import GLASS_CHANNELS, OPAQUE_CHANNELS
+    from ..formats.frames import GLASS_CHANNELS, OPAQUE_CHANNELS
     from ..ml.models.generator import GeneratorConfig
     from ..ml.models.build import build_generator
     from ..ml.models.blocks import parameter_count

@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import SsnrbError
-from ..ml.data.frames import OPAQUE_INPUT_LAYOUT, SceneBounds, layout_slice
+from ..formats.frames import OPAQUE_INPUT_LAYOUT, SceneBounds, layout_slice
 
 # the same limits as ml/projection.py
 MIN_CLIP_W = 1e-4

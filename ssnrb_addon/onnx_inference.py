@@ -19,7 +19,7 @@ import numpy as np
 
 from ..errors import SsnrbError
 from ..formats import run_folder
-from ..ml.data.frames import SceneBounds
+from ..formats.frames import SceneBounds
 from . import numpy_rbuffer
 
 ONNXRUNTIME_INSTALL_HINT = "install it into Blender's Python: {python} -m pip install onnxruntime==1.31.1"

@@ -77,7 +77,7 @@ def render_cycles_reference(scene, roles, resolution: int, spp: int) -> np.ndarr
 
 def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0, threads: int = 0) -> PreviewResult:
     """threads: onnxruntime's threads for B (0 = all cores)."""
-    from ..ml.data.frames import (CAMERA_PROJECTION_KEY, CAMERA_VIEW_KEY, SceneBounds, generator_inputs,
+    from ..formats.frames import (CAMERA_PROJECTION_KEY, CAMERA_VIEW_KEY, SceneBounds, generator_inputs,
         load_object_textures)
     from .numpy_rbuffer import lookup
     from .onnx_inference import open_run_generator, predict_rbuffer

@@ -9,7 +9,8 @@ from synthetic_dataset import write_synthetic_dataset
 from ssnrb.bench import stability
 from ssnrb.formats import contract
 from ssnrb.ml.refraction import strata
-from ssnrb.ml.data.frames import OPAQUE_INPUT_LAYOUT, RefractionFrames, layout_slice
+from ssnrb.formats.frames import OPAQUE_INPUT_LAYOUT, layout_slice
+from ssnrb.ml.data.frames import RefractionFrames
 from ssnrb.ml.data.frames import supervised_mask
 from ssnrb.ml.models.generator import GeneratorConfig, RBufferGenerator
 from ssnrb.ml.refraction.projection import project_to_ndc

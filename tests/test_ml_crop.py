@@ -14,7 +14,8 @@ from synthetic_dataset import synthetic_dataset  # noqa: F401 (fixture)
 from ssnrb.cli import main
 from ssnrb.errors import SsnrbError
 from ssnrb.ml.data.crops import PIXEL_GRID_ARRAYS, crop_batch, crop_windows
-from ssnrb.ml.data.frames import OPAQUE_INPUT_LAYOUT, RefractionFrames, layout_slice
+from ssnrb.formats.frames import OPAQUE_INPUT_LAYOUT, layout_slice
+from ssnrb.ml.data.frames import RefractionFrames
 from ssnrb.ml.models.losses import generator_loss
 from ssnrb.ml.train.loop import read_log
 from ssnrb.ml.train.train_generator import train

@@ -9,8 +9,9 @@ import pytest
 from synthetic_dataset import synthetic_dataset, write_synthetic_dataset  # noqa: F401 (fixture)
 from ssnrb.errors import SsnrbError
 from ssnrb.formats import contract
-from ssnrb.ml.data.frames import (CAMERA_PROJECTION_KEY, CAMERA_VIEW_KEY, GLASS_INPUT_LAYOUT, OPAQUE_INPUT_LAYOUT,
-    RefractionFrames, SceneBounds, frame_arrays, layout_slice, load_frame)
+from ssnrb.formats.frames import (CAMERA_PROJECTION_KEY, CAMERA_VIEW_KEY, GLASS_INPUT_LAYOUT, OPAQUE_INPUT_LAYOUT,
+    SceneBounds, frame_arrays, layout_slice, load_frame)
+from ssnrb.ml.data.frames import RefractionFrames
 from ssnrb.formats.exr import read_exr, write_exr
 
 

@@ -12,7 +12,8 @@ import torch
 
 from synthetic_dataset import synthetic_dataset  # noqa: F401 (fixture)
 from ssnrb.ml.models.checkpoint import load_generator
-from ssnrb.ml.data.frames import OPAQUE_CHANNELS, OPAQUE_INPUT_LAYOUT, RefractionFrames, SceneBounds, layout_slice
+from ssnrb.formats.frames import OPAQUE_CHANNELS, OPAQUE_INPUT_LAYOUT, SceneBounds, layout_slice
+from ssnrb.ml.data.frames import RefractionFrames
 from ssnrb.ml.refraction.fallback import camera_depth, screen_visibility
 from ssnrb.ml.models.inference import predict_rbuffer, rbuffer_from_output
 from ssnrb.ml.models.losses import generator_loss

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from ssnrb.errors import SsnrbError
-from ssnrb.ml.data.frames import GLASS_CHANNELS, GLASS_INPUT_LAYOUT, OPAQUE_CHANNELS, OPAQUE_INPUT_LAYOUT, layout_slice
+from ssnrb.formats.frames import GLASS_CHANNELS, GLASS_INPUT_LAYOUT, OPAQUE_CHANNELS, OPAQUE_INPUT_LAYOUT, layout_slice
 from ssnrb.ml.models.generator import SIZES, GeneratorConfig, RBufferGenerator
 from ssnrb.ml.models.blocks import parameter_count
 

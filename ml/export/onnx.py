@@ -37,7 +37,7 @@ import torch.nn as nn
 from ...errors import SsnrbError
 from ...formats import run_folder
 from ...formats import contract
-from ..data.frames import GLASS_CHANNELS, GLASS_INPUT_LAYOUT, OPAQUE_CHANNELS, OPAQUE_INPUT_LAYOUT
+from ...formats.frames import GLASS_CHANNELS, GLASS_INPUT_LAYOUT, OPAQUE_CHANNELS, OPAQUE_INPUT_LAYOUT
 
 OPSET = 17
 # the traced example: a size no UNet level divides and two glass layers, so neither is frozen into the graph
@@ -169,8 +169,3 @@ def export_onnx(run: os.PathLike | str, out: os.PathLike | str | None = None) ->
     return out
 
 
-def run_onnx_command(args) -> int:
-    """The CLI's ``onnx`` verb."""
-    path = export_onnx(args.run, args.out)
-    print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
-    return 0

@@ -7,7 +7,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from ...errors import SsnrbError
-from ..data.frames import GLASS_INPUT_LAYOUT, OPAQUE_INPUT_LAYOUT, layout_slice
+from ...formats.frames import GLASS_INPUT_LAYOUT, OPAQUE_INPUT_LAYOUT, layout_slice
 
 
 POSITION_ENCODING_CHANNELS = 16

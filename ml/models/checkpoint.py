@@ -29,9 +29,8 @@ import torch
 from ...errors import SsnrbError
 from ...formats import contract
 # the file names and the JSON config are read without torch too (the Blender side): formats/run_folder.py
-from ...formats.run_folder import (CHECKPOINT_SCHEMA, CHECKPOINT_VERSION, STEM_PATTERN,  # noqa: F401 (re-exported)
-                                   check_safetensors_header, checkpoint_kind, checkpoint_stem, list_checkpoints,
-                                   read_checkpoint_config, resolve_checkpoint)
+from ...formats.run_folder import (CHECKPOINT_SCHEMA, CHECKPOINT_VERSION, STEM_PATTERN, check_safetensors_header,
+    checkpoint_kind, checkpoint_stem, list_checkpoints, read_checkpoint_config, resolve_checkpoint)
 from .build import build_generator
 from .generator import GeneratorConfig, RBufferGenerator
 

@@ -31,7 +31,7 @@ import torch.nn as nn
 
 from ...errors import SsnrbError
 from ...vocabulary import GENERATOR_METHODS, SIZES as SIZE_NAMES
-from ..data.frames import GLASS_CHANNELS, OPAQUE_CHANNELS
+from ...formats.frames import GLASS_CHANNELS, OPAQUE_CHANNELS
 from .blocks import RBufferNetwork, UNet
 
 METHODS = GENERATOR_METHODS

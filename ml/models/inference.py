@@ -9,7 +9,7 @@ import torch
 
 from ...errors import SsnrbError
 from ...vocabulary import RBUFFER_SOURCES
-from ..data.frames import SceneBounds
+from ...formats.frames import SceneBounds
 from ..refraction.fallback import hybrid_rbuffer
 from ..data.frames import supervised_mask
 from ..device import to_device

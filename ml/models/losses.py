@@ -22,7 +22,8 @@ from contextlib import contextmanager
 import torch
 import torch.nn.functional as F
 
-from ..data.frames import SceneBounds, supervised_mask
+from ...formats.frames import SceneBounds
+from ..data.frames import supervised_mask
 from ..refraction.projection import clip_coordinates, MIN_CLIP_W, NDC_LIMIT
 
 # CrystalNet weighs its UV L1 5x against the index cross-entropy.

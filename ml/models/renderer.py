@@ -30,7 +30,7 @@ import torch.nn as nn
 
 from ...errors import SsnrbError
 from ...vocabulary import RENDERER_METHODS
-from ..data.frames import GLASS_CHANNELS, OPAQUE_CHANNELS
+from ...formats.frames import GLASS_CHANNELS, OPAQUE_CHANNELS
 from ..image.display import display_inverse
 from .blocks import GlassLayerNetwork, UNet
 from .generator import SIZES

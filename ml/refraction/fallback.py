@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import torch
 
-from ..data.frames import OPAQUE_INPUT_LAYOUT, SceneBounds, layout_slice
+from ...formats.frames import OPAQUE_INPUT_LAYOUT, SceneBounds, layout_slice
 from .projection import lookup, project_to_ndc, uv_lookup
 
 # Relative depth tolerance of the occlusion test: the smallest without false alarms on the bunny and the

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import torch
 
-from ..data.frames import OPAQUE_INPUT_LAYOUT, SceneBounds, layout_slice
+from ...formats.frames import OPAQUE_INPUT_LAYOUT, SceneBounds, layout_slice
 from ..data.frames import supervised_mask
 from .projection import project_to_ndc
 

@@ -24,7 +24,6 @@ import torch
 
 from ...errors import SsnrbError
 from ...formats import contract
-from ...formats.run_folder import LOG_NAME
 from ..models import losses
 from . import distributed
 

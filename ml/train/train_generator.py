@@ -31,8 +31,9 @@ from ..models.generator import DEFAULT_SSNRB_BASE, METHODS, POSITION_METHODS, SI
 from ..models.losses import NDC_WEIGHT, default_world_weight, generator_loss
 from ..models.peer import auxiliary_loss
 from . import distributed
-from .loop import (LOG_NAME, Cadence, JsonLog, LoopSettings, NoLog, batch_positions, dataset_info, optimizer_for,
-                   rng_state, run_loop, seed_everything)
+from ...formats.run_folder import LOG_NAME
+from .loop import (Cadence, JsonLog, LoopSettings, NoLog, batch_positions, dataset_info, optimizer_for,
+    rng_state, run_loop, seed_everything)
 
 
 @dataclass

@@ -42,8 +42,9 @@ from ..models.checkpoint import list_checkpoints, load_checkpoint, prune_checkpo
 from ..models.generator import SIZES
 from ..models.inference import load_generator_run, rbuffer_textures
 from ..models.renderer import NeuralRenderer, RendererConfig, renderer_arguments, renderer_loss
-from .loop import (LOG_NAME, Cadence, JsonLog, LoopSettings, batch_positions, dataset_info, optimizer_for,
-                   rng_state, run_loop, seed_everything)
+from ...formats.run_folder import LOG_NAME
+from .loop import (Cadence, JsonLog, LoopSettings, batch_positions, dataset_info, optimizer_for, rng_state,
+    run_loop, seed_everything)
 
 
 @dataclass

@@ -1,0 +1,241 @@
+"""One exported frame as named numpy arrays, and B's inputs assembled from it (numpy only: both sides use it).
+
+``load_frame`` returns every channel of a frame by its contract name (HxW float32), the
+screen texture channels (kH x kW) and the camera under ``CAMERA_VIEW_KEY`` /
+``CAMERA_PROJECTION_KEY`` (4x4 float64, clip = P @ V @ [x, y, z, 1]). ``generator_inputs``
+builds B's input layout from such a frame, whether it came from a Cycles export or from
+the EEVEE preview; the trainer's tensors (ml/data/frames.py) and the Blender side's ONNX
+inference (ssnrb_addon/onnx_inference.py) both start here.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import SsnrbError
+from . import contract
+from .camera import camera_ray_directions
+from .exr import read_exr
+
+
+CAMERA_VIEW_KEY = "camera.view"
+CAMERA_PROJECTION_KEY = "camera.projection"
+
+
+# Input layouts of B, (name, channel count) in order. Positions come first so that the
+# model's learned position encoding can find them at fixed offsets.
+OPAQUE_INPUT_LAYOUT = (("position", 3), ("normal", 3), ("albedo", 3), ("roughness", 1), ("coverage", 1),
+                       ("view_direction", 3))
+GLASS_INPUT_LAYOUT = (("front.position", 3), ("front.normal", 3), ("back.position", 3), ("back.normal", 3),
+                      ("ior", 1), ("coverage", 1), ("view_direction", 3))
+
+
+def layout_slice(layout, name: str) -> slice:
+    start = 0
+    for entry, count in layout:
+        if entry == name:
+            return slice(start, start + count)
+        start += count
+    raise KeyError(name)
+
+
+def layout_channels(layout) -> int:
+    return sum(count for _, count in layout)
+
+
+OPAQUE_CHANNELS = layout_channels(OPAQUE_INPUT_LAYOUT)
+
+
+GLASS_CHANNELS = layout_channels(GLASS_INPUT_LAYOUT)
+
+
+@dataclass(frozen=True)
+class SceneBounds:
+    """The manifest's axis-aligned scene box; maps world positions to [-1, 1] and back."""
+
+    low: tuple[float, float, float]
+    high: tuple[float, float, float]
+
+    @classmethod
+    def from_manifest(cls, manifest: dict) -> "SceneBounds":
+        bounds = manifest["bounds"]
+        return cls(tuple(float(v) for v in bounds["min"]), tuple(float(v) for v in bounds["max"]))
+
+    def _shaped(self, like, values):
+        # channel axis is the third from the end: (..., 3, H, W)
+        if isinstance(like, np.ndarray):
+            return np.asarray(values, dtype=like.dtype).reshape(3, 1, 1)
+        import torch
+
+        return torch.tensor(values, dtype=like.dtype, device=like.device).reshape(3, 1, 1)
+
+    def normalise(self, positions):
+        low, high = self._shaped(positions, self.low), self._shaped(positions, self.high)
+        return (positions - low) / (high - low) * 2.0 - 1.0
+
+    def denormalise(self, normalised):
+        low, high = self._shaped(normalised, self.low), self._shaped(normalised, self.high)
+        return (normalised + 1.0) * 0.5 * (high - low) + low
+
+
+def _stack(arrays: dict[str, np.ndarray], groups: dict[str, tuple[str, ...]]) -> np.ndarray:
+    names = contract.channel_names(groups)
+    return np.stack([arrays[name] for name in names], axis=0)
+
+
+def _read_camera(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    if not path.is_file():
+        raise SsnrbError(f"{path} not found: the frame is unfinished (re-run the export to complete it)")
+    try:
+        meta = json.loads(path.read_text(encoding="utf-8"))
+    except (ValueError, RecursionError) as error:  # bad JSON or UTF-8, a 5000-digit number, nesting too deep
+        raise SsnrbError(f"{path} is not valid JSON ({str(error)[:200]}); delete the frame folder and re-run "
+                         f"the export")
+    camera = meta.get("camera") if isinstance(meta, dict) else None
+    try:
+        view = np.asarray(camera["view"], dtype=np.float64)
+        projection = np.asarray(camera["projection"], dtype=np.float64)
+    except (KeyError, TypeError, ValueError, OverflowError):  # OverflowError: an integer beyond float range
+        raise SsnrbError(f"{path}: expected the camera as {{\"camera\": {{\"view\": 4x4, \"projection\": 4x4}}}}; "
+                         f"re-export the frame")
+    if view.shape != (4, 4) or projection.shape != (4, 4) or not (np.isfinite(view).all() and np.isfinite(projection).all()):
+        raise SsnrbError(f"{path}: camera V and P must be finite 4x4 matrices, got {view.shape} and {projection.shape}")
+    return view, projection
+
+
+def _check_finite(path: Path, channels: dict[str, np.ndarray]) -> None:
+    # The exporter writes finite values only; a NaN would surface much later as a NaN training loss.
+    damaged = [name for name, values in channels.items() if not np.isfinite(values).all()]
+    if damaged:
+        raise SsnrbError(f"{path}: NaN or infinite values in {', '.join(damaged[:4])}"
+                         f"{' ...' if len(damaged) > 4 else ''}; delete the frame folder and re-run the export")
+
+
+def load_frame(dataset_dir: os.PathLike | str, index: int, manifest: dict | None = None) -> dict[str, np.ndarray]:
+    """One frame: every G-buffer channel and screen channel by contract name, plus the camera.
+
+    Raises SsnrbError naming the file on a missing frame, missing channel, truncated EXR,
+    wrong resolution or unknown manifest schema.
+    """
+    manifest = contract.read_manifest(dataset_dir) if manifest is None else manifest
+    folder = contract.frame_dir(dataset_dir, index)
+    view, projection = _read_camera(folder / contract.FRAME_META_FILE)
+    glass_count = len(manifest["glass"])
+    frame = read_exr(folder / contract.GBUFFER_FILE,
+                           contract.channel_names(contract.gbuffer_groups(glass_count)))
+    screen = read_exr(folder / contract.SCREEN_FILE, contract.channel_names(contract.SCREEN_GROUPS))
+    resolution = manifest["settings"]["resolution"]
+    k = manifest["settings"]["texture_scale"]
+    # every channel, not just the first: a damaged header can give channels their own sampling
+    shape = next((a.shape for a in frame.values() if a.shape != (resolution, resolution)), (resolution, resolution))
+    if shape != (resolution, resolution):
+        raise SsnrbError(f"{folder / contract.GBUFFER_FILE}: {'x'.join(map(str, shape))} pixels, the manifest says "
+                         f"{resolution}x{resolution}; re-export the frame")
+    screen_shape = next((a.shape for a in screen.values() if a.shape != (resolution * k, resolution * k)),
+                        (resolution * k, resolution * k))
+    if screen_shape != (resolution * k, resolution * k):
+        raise SsnrbError(f"{folder / contract.SCREEN_FILE}: {'x'.join(map(str, screen_shape))} pixels, expected "
+                         f"{resolution * k}x{resolution * k} (texture scale {k}); re-export the frame")
+    for path, channels in ((folder / contract.GBUFFER_FILE, frame), (folder / contract.SCREEN_FILE, screen)):
+        _check_finite(path, channels)
+    frame.update(screen)
+    frame[CAMERA_VIEW_KEY] = view
+    frame[CAMERA_PROJECTION_KEY] = projection
+    return frame
+
+
+def generator_inputs(frame: dict[str, np.ndarray], glass_count: int, bounds: SceneBounds) -> dict[str, np.ndarray]:
+    """What B and the lookup need (numpy, channels first), from named channels + camera.
+
+    Needs only the opaque.{position, normal, albedo, roughness, coverage}, glass{i}.*,
+    screen.albedo.* channels and the camera, so a rasterised (EEVEE) frame serves as well
+    as an exported one: opaque (C,H,W), glass (L,Cg,H,W), glass_mask (1,H,W),
+    screen (3,kH,kW), V, P (4,4). To feed a trained B, pass its own box
+    (``inference.model_bounds(model)``): positions must be normalised as in training.
+    """
+    view, projection = frame[CAMERA_VIEW_KEY], frame[CAMERA_PROJECTION_KEY]
+    height, width = frame["opaque.coverage"].shape
+    _, directions = camera_ray_directions(view, projection, height, width)
+    view_direction = directions.transpose(2, 0, 1).astype(np.float32)
+
+    opaque_coverage = frame["opaque.coverage"][None]
+    opaque = np.concatenate([
+        bounds.normalise(_stack(frame, {"opaque.position": contract.XYZ})) * opaque_coverage,
+        _stack(frame, {"opaque.normal": contract.XYZ}),
+        _stack(frame, {"opaque.albedo": contract.RGB}),
+        frame["opaque.roughness"][None],
+        opaque_coverage,
+        view_direction,
+    ]).astype(np.float32)
+
+    layers = []
+    for slot in range(glass_count):
+        prefix = f"glass{slot}."
+        coverage = frame[prefix + "coverage"][None]
+        layers.append(np.concatenate([
+            bounds.normalise(_stack(frame, {prefix + "front.position": contract.XYZ})) * coverage,
+            _stack(frame, {prefix + "front.normal": contract.XYZ}),
+            bounds.normalise(_stack(frame, {prefix + "back.position": contract.XYZ})) * coverage,
+            _stack(frame, {prefix + "back.normal": contract.XYZ}),
+            (frame[prefix + "ior"][None] - 1.0) * coverage,  # vacuum reads 0, glass ~0.5
+            coverage,
+            view_direction * coverage,
+        ]))
+    glass = np.stack(layers).astype(np.float32)
+    glass_mask = (glass[:, layout_slice(GLASS_INPUT_LAYOUT, "coverage")].max(axis=0) > 0.5).astype(np.float32)
+    return {
+        "opaque": opaque,
+        "glass": glass,
+        "glass_mask": glass_mask,
+        "screen": _stack(frame, contract.SCREEN_GROUPS).astype(np.float16),  # the EXR holds half anyway
+        "V": view.astype(np.float32),
+        "P": projection.astype(np.float32),
+    }
+
+
+def refraction_targets(frame: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The ray-traced supervision of B (exported frames only), channels first."""
+    return {
+        "target_position": _stack(frame, {"target.position": contract.XYZ}).astype(np.float32),
+        "target_valid": (frame["target.valid"][None] > 0.5).astype(np.float32),
+        "target_uv": _stack(frame, {"target.uv": contract.UV}).astype(np.float32),
+        "target_object_index": np.rint(frame["target.object_index"][None]).astype(np.float32),
+        "target_albedo": _stack(frame, {"target.albedo": contract.RGB}).astype(np.float32),
+    }
+
+
+def frame_arrays(frame: dict[str, np.ndarray], glass_count: int, bounds: SceneBounds) -> dict[str, np.ndarray]:
+    """Inputs and targets of one exported frame, from ``load_frame``'s named arrays."""
+    return {**generator_inputs(frame, glass_count, bounds), **refraction_targets(frame)}
+
+
+def load_object_textures(dataset_dir: os.PathLike | str, manifest: dict) -> list[np.ndarray]:
+    """Albedo textures (3, tH, tW) in UV space, entry k for object index k + 1 (row 0 is v = 1).
+
+    An object without UVs has no texture in the manifest (None): the UV method cannot
+    texture it, so it reads black (a 1x1 zero texture). No texture at all is an error.
+    """
+    textures, found = [], 0
+    for position, entry in enumerate(manifest["opaque_objects"]):
+        index = entry.get("index") if isinstance(entry, dict) else None
+        if index != position + 1:
+            raise SsnrbError(f"{dataset_dir}/dataset.json: opaque_objects must be listed by object index 1, 2, ...; "
+                             f"entry {position} has index {index!r}")
+        relative = entry.get("texture")
+        if not relative:
+            textures.append(np.zeros((3, 1, 1), dtype=np.float32))
+            continue
+        channels = read_exr(Path(dataset_dir) / relative, ["albedo.r", "albedo.g", "albedo.b"])
+        textures.append(np.stack([channels["albedo.r"], channels["albedo.g"], channels["albedo.b"]]))
+        found += 1
+    if not found:
+        raise SsnrbError(f"{dataset_dir}: no opaque object has an albedo texture (under "
+                         f"{contract.OBJECT_TEXTURES_DIR}/); the uv method needs objects with UV maps")
+    return textures
+
+
