@@ -150,7 +150,7 @@ def _gain(before_row: dict, after_row: dict) -> dict:
 
 
 def _train_seconds(run_dir: Path) -> float | None:
-    from ..ml.train.loop import read_log
+    from ..formats.run_folder import read_log
 
     entries = [e for e in read_log(run_dir) if e.get("split") == "train" and "seconds" in e]
     return entries[-1]["seconds"] if entries else None

@@ -48,7 +48,7 @@ def run(out_dir: str = "bench/results", machine_note: str = "") -> dict:
     from ..ml.models.generator import GeneratorConfig
     from ..ml.models.build import build_generator
     from ..ml.models.blocks import parameter_count
-    from ..ml.onnx_export import export_onnx
+    from ..ml.export.onnx import export_onnx
     from ..formats import contract
 
     torch.set_num_threads(1)

@@ -125,7 +125,7 @@ def training_jobs(work, data: Path, steps: int, sizes=SIZES, methods=METHODS, pe
 
 
 def _train_seconds(run_dir: Path) -> float | None:
-    from ..ml.train.loop import read_log
+    from ..formats.run_folder import read_log
 
     try:
         entries = [e for e in read_log(run_dir) if e.get("split") == "train" and "seconds" in e]

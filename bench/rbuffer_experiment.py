@@ -60,7 +60,7 @@ def _mean_row(rows: list[dict]) -> dict:
 
 def _train_seconds(run_dir: Path) -> float | None:
     """Training time from the run's own log (so a resumed, already finished run keeps it)."""
-    from ..ml.train.loop import read_log
+    from ..formats.run_folder import read_log
 
     entries = [e for e in read_log(run_dir) if e.get("split") == "train" and "seconds" in e]
     return entries[-1]["seconds"] if entries else None

@@ -26,7 +26,8 @@ from ssnrb.ml.data.frames import RefractionFrames
 from ssnrb.ml.models.build import build_generator
 from ssnrb.ml.models.generator import GeneratorConfig
 from ssnrb.ml.models.losses import counts_summed_by, generator_loss
-from ssnrb.ml.train.loop import batch_positions, learning_rate, read_log
+from ssnrb.ml.train.loop import batch_positions, learning_rate
+from ssnrb.formats.run_folder import read_log
 from ssnrb.ml.train.train_generator import train
 
 STEPS, RESUME_AT, BATCH, LR, SEED = 70, 60, 4, 2e-3, 0

@@ -17,7 +17,7 @@ from ssnrb.ml.data.crops import PIXEL_GRID_ARRAYS, crop_batch, crop_windows
 from ssnrb.formats.frames import OPAQUE_INPUT_LAYOUT, layout_slice
 from ssnrb.ml.data.frames import RefractionFrames
 from ssnrb.ml.models.losses import generator_loss
-from ssnrb.ml.train.loop import read_log
+from ssnrb.formats.run_folder import read_log
 from ssnrb.ml.train.train_generator import train
 
 CROP = 16

@@ -21,7 +21,7 @@ from ssnrb.ml.data.frames import supervised_mask
 from ssnrb.ml.eval.rbuffer_metrics import evaluate_split
 from ssnrb.ml.models.generator import GeneratorConfig, RBufferGenerator, output_channels
 from ssnrb.ml.refraction.projection import oracle, project_to_ndc
-from ssnrb.ml.train.loop import read_log
+from ssnrb.formats.run_folder import read_log
 from ssnrb.ml.train.train_generator import train
 
 POSITION = layout_slice(OPAQUE_INPUT_LAYOUT, "position")

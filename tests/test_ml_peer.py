@@ -12,7 +12,7 @@ from ssnrb.ml.models.generator import GeneratorConfig, RBufferGenerator
 from ssnrb.ml.models.build import build_generator
 from ssnrb.ml.models.blocks import RBufferNetwork, parameter_count
 from ssnrb.ml.models.peer import CrystalNetGenerator, auxiliary_loss
-from ssnrb.ml.train.loop import read_log
+from ssnrb.formats.run_folder import read_log
 from ssnrb.ml.train.train_generator import train
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")

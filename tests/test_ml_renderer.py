@@ -16,7 +16,7 @@ from ssnrb.ml.models.checkpoint import list_checkpoints, load_checkpoint, load_g
 from ssnrb.ml.image.display import display
 from ssnrb.ml.refraction.references import reference_rbuffer
 from ssnrb.ml.models.renderer import NeuralRenderer, RendererConfig, renderer_loss
-from ssnrb.ml.train.loop import read_log
+from ssnrb.formats.run_folder import read_log
 from ssnrb.ml.train.train_generator import train
 from ssnrb.ml.data.renderer_frames import RendererFrames
 from ssnrb.ml.models.inference import rbuffer_textures

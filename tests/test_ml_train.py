@@ -20,7 +20,8 @@ from ssnrb.ml.data.frames import RefractionFrames
 from ssnrb.ml.models.inference import predict_rbuffer
 from ssnrb.ml.models.losses import generator_loss
 from ssnrb.ml.eval.rbuffer_metrics import evaluate_split
-from ssnrb.ml.train.loop import batch_positions, read_log, restore_rng_state, rng_state
+from ssnrb.ml.train.loop import batch_positions, restore_rng_state, rng_state
+from ssnrb.formats.run_folder import read_log
 from ssnrb.ml.train.train_generator import train
 
 SETTINGS = dict(size="xs", device="cpu", batch_size=4, lr=2e-3, log_every=1, val_every=150, checkpoint_every=150,
