@@ -12,6 +12,7 @@ from skimage.metrics import structural_similarity
 from ssnrb.ml.eval import image_metrics as im
 from ssnrb.ml.eval import perceptual
 from ssnrb.ml.image import display as tone
+from ssnrb.ml.image.arrays import as_batch
 from ssnrb.ml.image.ssim import ssim_map
 from ssnrb.ml.eval.image_metrics import ImageMetricError
 
@@ -75,7 +76,7 @@ def test_masked_metrics_ignore_pixels_outside_the_mask():
     # inside the mask they do look, and a full mask is the plain (uncropped) SSIM map's mean
     assert im.masked_l1(a, a2, mask) == 0.0 and im.masked_l1(a, a2, 1 - mask) > 0
     full = np.ones_like(mask)
-    ta, tb = im.as_batch(a), im.as_batch(b)
+    ta, tb = as_batch(a), as_batch(b)
     assert im.masked_ssim(a, b, full) == pytest.approx(float(ssim_map(ta, tb).mean()), abs=1e-12)
 
 

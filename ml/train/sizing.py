@@ -105,7 +105,7 @@ def choose_rung(rungs: list[dict], tolerance: float = TOLERANCE) -> dict:
 
 def _train_seconds(run_dir: Path) -> float | None:
     """Training time from the rung's log (a resumed, finished rung keeps its first run's time)."""
-    from .loop import read_log
+    from ...formats.run_folder import read_log
 
     entries = [e for e in read_log(run_dir) if e.get("split") == "train" and "seconds" in e]
     return entries[-1]["seconds"] if entries else None
@@ -133,7 +133,7 @@ def train_auto(dataset_dir, method: str = "ssnrb", steps: int | None = None, min
     from ..models.checkpoint import list_checkpoints, load_generator
     from ..data.frames import RefractionFrames
     from ..models.generator import SIZES
-    from .loop import LOG_NAME
+    from ...formats.run_folder import LOG_NAME
     from ..device import resolve_device
     from .train_generator import train
 
