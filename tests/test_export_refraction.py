@@ -4,33 +4,13 @@ import json
 
 import numpy as np
 import pytest
-import trimesh
+from blender_meshes import world_mesh
 from blender_scenes import export, write_scene
 from reference_tracer import REASON_TIR, trace_refraction
 
 from ssnrb.ml import contract
 from ssnrb.ml.camera import camera_ray_directions
 from ssnrb.ml.exr import read_exr
-
-
-def _world_mesh(obj):
-    """World-space triangles and per-corner normals exactly as Blender has them."""
-    mesh = obj.data
-    mesh.calc_loop_triangles()
-    vertices = np.empty(len(mesh.vertices) * 3)
-    mesh.vertices.foreach_get("co", vertices)
-    matrix = np.array(obj.matrix_world)
-    vertices = vertices.reshape(-1, 3) @ matrix[:3, :3].T + matrix[:3, 3]
-    triangles = np.empty(len(mesh.loop_triangles) * 3, dtype=np.int64)
-    mesh.loop_triangles.foreach_get("vertices", triangles)
-    loops = np.empty(len(mesh.loop_triangles) * 3, dtype=np.int64)
-    mesh.loop_triangles.foreach_get("loops", loops)
-    corner = np.array([tuple(n.vector) for n in mesh.corner_normals])[loops]
-    normal_matrix = np.linalg.inv(matrix[:3, :3]).T
-    corner = corner @ normal_matrix.T
-    corner /= np.linalg.norm(corner, axis=1, keepdims=True)
-    smooth = any(p.use_smooth for p in mesh.polygons)
-    return trimesh.Trimesh(vertices, triangles.reshape(-1, 3), process=False), smooth, corner.reshape(-1, 3, 3)
 
 
 @pytest.mark.parametrize("glass, ior", [("slab", 1.5), ("slab", 1.33), ("sphere", 1.5), ("sphere", 1.33)])
@@ -41,8 +21,8 @@ def test_refraction_target_matches_independent_tracer(tmp_path, glass, ior):
     assert export(blend, tmp_path / "data", "--no-beauty", frames=3, res=48) == 0
     bpy.ops.wm.open_mainfile(filepath=str(blend))  # the meshes as rendered (the scene is static)
     glass_object = next(o for o in bpy.data.objects if o.ssnrb.role == "REFRACTIVE")
-    mesh, smooth, normals = _world_mesh(glass_object)
-    opaque = [_world_mesh(bpy.data.objects[name])[0] for name in ("Floor", "Wall")]
+    mesh, smooth, normals = world_mesh(glass_object)
+    opaque = [world_mesh(bpy.data.objects[name])[0] for name in ("Floor", "Wall")]
 
     within, valid_pixels, tir_pixels, tir_marked_invalid, validity_agree, glass_pixels = 0, 0, 0, 0, 0, 0
     errors = []

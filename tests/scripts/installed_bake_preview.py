@@ -45,9 +45,74 @@ after = hashlib.sha256(blend.read_bytes()).hexdigest()
 run = work / "bake" / "run"
 checkpoints = sorted(p.name for p in run.glob("step_*.safetensors"))
 
+# The preview keeps EEVEE's glass-free lit image to itself; keep a copy of each render's images
+# (the real ones, passed through unchanged) for the identity and oracle composites below.
+render_module = importlib.import_module("bl_ext.user_default.ssnrb.ssnrb_addon.render")
+preview_images = {}
+render_preview = render_module.FrameRenderer.render_preview
+
+
+def render_preview_keeping_images(self):
+    gbuffer, screen, images = render_preview(self)
+    preview_images.update(images)
+    return gbuffer, screen, images
+
+
+render_module.FrameRenderer.render_preview = render_preview_keeping_images
+# Likewise B's R-buffer, for which glass pixels the hybrid falls back to the object textures.
+inference_module = importlib.import_module("bl_ext.user_default.ssnrb.ml.inference")
+predicted_rbuffers = []
+predict_rbuffer = inference_module.predict_rbuffer
+
+
+def predict_rbuffer_keeping_result(*args, **kwargs):
+    predicted_rbuffers.append(predict_rbuffer(*args, **kwargs))
+    return predicted_rbuffers[-1]
+
+
+inference_module.predict_rbuffer = predict_rbuffer_keeping_result
+
 # The preview frame: the scene camera at its base pose (a view the sampler may never have drawn).
 result = preview.run_preview(scene, str(run), to_images=True, cycles_spp=64)
+lit = preview_images["lit"].copy()
 inside, outside = result.mask, ~result.glass_mask
+glass = result.glass_mask
+
+# The independent reference: the numpy tracer through the scene's meshes, one ray per pixel centre.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests/
+from blender_meshes import world_mesh  # noqa: E402
+from reference_tracer import trace_refraction  # noqa: E402
+
+from ssnrb.ml.camera import camera_ray_directions, ndc_to_pixel, project_points  # noqa: E402
+
+view, projection = np.array(result.camera["view"]), np.array(result.camera["projection"])
+size = lit.shape[0]
+origin, directions = camera_ray_directions(view, projection, size, size)
+sphere = bpy.data.objects["GlassSphere"]
+glass_mesh, smooth, normals = world_mesh(sphere)
+ior = next(n for n in sphere.active_material.node_tree.nodes if n.type == "BSDF_GLASS").inputs["IOR"].default_value
+traced = trace_refraction(origin, directions, [(glass_mesh, float(ior), smooth, normals)],
+                          [world_mesh(bpy.data.objects[name])[0] for name in ("Floor", "Wall")])
+traced_valid = traced["valid"] & glass
+
+
+def bilinear(image, row, column):
+    """image (H,W,3) at continuous (row, column), pixel centres at +0.5, clamped to the border."""
+    height, width = image.shape[:2]
+    y = np.clip(row - 0.5, 0, height - 1)
+    x = np.clip(column - 0.5, 0, width - 1)
+    y0, x0 = np.minimum(np.floor(y).astype(int), height - 2), np.minimum(np.floor(x).astype(int), width - 2)
+    fy, fx = (y - y0)[..., None], (x - x0)[..., None]
+    return ((1 - fy) * (1 - fx) * image[y0, x0] + (1 - fy) * fx * image[y0, x0 + 1]
+            + fy * (1 - fx) * image[y0 + 1, x0] + fy * fx * image[y0 + 1, x0 + 1])
+
+
+# Identity: the lit glass-free image at the glass pixel itself (refraction ignored). Oracle: that
+# image at the traced target's projection; where the traced path is invalid, EEVEE's own glass
+# (as the preview shows where its B has no usable prediction).
+identity_composite = np.where(glass[..., None], lit, result.eevee)
+row, column = ndc_to_pixel(project_points(view, projection, np.nan_to_num(traced["position"]))[0], size, size)
+oracle_composite = np.where(traced_valid[..., None], bilinear(lit, row, column), result.eevee)
 
 
 def l1(a, b, where):
@@ -68,6 +133,9 @@ train(work / "bake" / "dataset", method="hybrid", size="xs", steps=150, out_dir=
       lr=3e-3, progress=False)
 hybrid = preview.run_preview(scene, str(work / "hybrid_run"), to_images=False)
 hybrid_inside, hybrid_outside = hybrid.mask, ~hybrid.glass_mask
+assert np.array_equal(hybrid.glass_mask, glass) and np.allclose(preview_images["lit"], lit, atol=1e-6)
+hybrid_fallback = predicted_rbuffers[-1]["fallback"][0].numpy() & glass
+screen_lookup = glass & ~hybrid_fallback
 
 # The compositor as the artist's F12 sees it (EEVEE at 1 TAA sample, same resolution).
 scene.render.engine = "BLENDER_EEVEE"
@@ -87,21 +155,32 @@ for mode in ("EEVEE", "SSNRB", "CYCLES"):
     prefix = next(k for k in channels if k.endswith(".R") and "Composite" in k).rsplit(".", 1)[0]
     modes[mode] = np.stack([channels[f"{prefix}.{c}"] for c in "RGB"], axis=-1)
 
+# Scores against Cycles on the scene's glass mask ("in_glass") and, for the hybrid, on the glass
+# pixels where it uses the screen lookup ("screen_lookup"); "_in_mask" is the network's own mask.
 print("RESULT" + json.dumps({
     "cli_preview": cli_code, "cli_files": cli_files,
     "bake": sorted(bake), "blend_unchanged": before == after, "checkpoints": checkpoints,
     "dataset_frames": len(list((work / "bake" / "dataset" / "frames").glob("0*"))),
-    "mask_pixels": int(inside.sum()), "glass_pixels": int(result.glass_mask.sum()),
-    "eevee_vs_cycles_in_glass": l1(result.eevee, result.cycles, inside),
-    "preview_vs_cycles_in_glass": l1(result.composite, result.cycles, inside),
-    "preview_vs_eevee_in_glass": l1(result.composite, result.eevee, inside),
+    "mask_pixels": int(inside.sum()), "glass_pixels": int(glass.sum()), "traced_valid_pixels": int(traced_valid.sum()),
+    "eevee_vs_cycles_in_glass": l1(result.eevee, result.cycles, glass),
+    "identity_vs_cycles_in_glass": l1(identity_composite, result.cycles, glass),
+    "oracle_vs_cycles_in_glass": l1(oracle_composite, result.cycles, glass),
+    "preview_vs_cycles_in_glass": l1(result.composite, result.cycles, glass),
+    "preview_valid_of_traced_valid": float((inside & traced_valid).sum() / traced_valid.sum()),
+    "preview_vs_eevee_in_mask": l1(result.composite, result.eevee, inside),
     "preview_vs_eevee_outside_max": float(np.abs(result.composite - result.eevee)[outside].max()),
     "milliseconds": result.milliseconds,
     "f12_ssnrb_vs_refraction_in_mask": l1(modes["SSNRB"], result.refraction, inside),
     "f12_ssnrb_vs_eevee_outside": l1(modes["SSNRB"], modes["EEVEE"], outside),
     "f12_eevee_vs_ssnrb_in_mask": l1(modes["EEVEE"], modes["SSNRB"], inside),
     "f12_cycles_vs_reference": l1(modes["CYCLES"], result.cycles, np.ones_like(inside)),
-    "hybrid_mask_pixels": int(hybrid_inside.sum()), "hybrid_finite": bool(np.isfinite(hybrid.composite).all()),
-    "hybrid_vs_eevee_in_glass": l1(hybrid.composite, hybrid.eevee, hybrid_inside),
+    "hybrid_finite": bool(np.isfinite(hybrid.composite).all()), "hybrid_mask_pixels": int(hybrid_inside.sum()),
+    "hybrid_fallback_pixels": int(hybrid_fallback.sum()),
+    "hybrid_vs_cycles_in_glass": l1(hybrid.composite, result.cycles, glass),
+    "hybrid_valid_of_traced_valid": float((hybrid_inside & traced_valid).sum() / traced_valid.sum()),
+    "hybrid_vs_cycles_screen_lookup": l1(hybrid.composite, result.cycles, screen_lookup),
+    "identity_vs_cycles_screen_lookup": l1(identity_composite, result.cycles, screen_lookup),
+    "oracle_vs_cycles_screen_lookup": l1(oracle_composite, result.cycles, screen_lookup),
+    "hybrid_vs_eevee_in_mask": l1(hybrid.composite, hybrid.eevee, hybrid_inside),
     "hybrid_vs_eevee_outside_max": float(np.abs(hybrid.composite - hybrid.eevee)[hybrid_outside].max()),
 }))
