@@ -95,6 +95,62 @@ def test_ssim_agrees_with_scikit_image(shape, sigma, data_range):
     assert abs(ours - theirs) < 1e-9  # in fact it is the same computation
 
 
+def _brute_force_masked_ssim(a, b, mask, data_range=1.0, sigma=1.5, truncate=3.5):
+    """T.SSIM written out pixel by pixel: an (2r+1)^2 Gaussian window, weights kept on masked pixels only.
+
+    Window positions past the border are mirrored half-sample (d c b a | a b c d), as scipy's
+    'reflect'; at each masked pixel and channel the weighted means, variances and covariance use
+    the window's masked pixels with their weights renormalised to sum 1; T.SSIM is the mean of
+    SSIM over the masked pixels and the channels.
+    """
+    radius = int(truncate * sigma + 0.5)
+    offsets = np.arange(-radius, radius + 1)
+    taps = np.exp(-0.5 * (offsets / sigma) ** 2)
+    taps /= taps.sum()
+    height, width, channels = a.shape
+
+    def mirrored(index, length):
+        index = index % (2 * length)
+        return np.where(index < length, index, 2 * length - 1 - index)
+
+    c1, c2 = (0.01 * data_range) ** 2, (0.03 * data_range) ** 2
+    values = []
+    for y, x in zip(*np.nonzero(mask)):
+        rows, columns = mirrored(y + offsets, height)[:, None], mirrored(x + offsets, width)[None, :]
+        weights = np.outer(taps, taps) * mask[rows, columns]
+        weights = weights / weights.sum()
+        for c in range(channels):
+            wa, wb = a[rows, columns, c], b[rows, columns, c]
+            mean_a, mean_b = (weights * wa).sum(), (weights * wb).sum()
+            var_a = (weights * (wa - mean_a) ** 2).sum()
+            var_b = (weights * (wb - mean_b) ** 2).sum()
+            cov = (weights * (wa - mean_a) * (wb - mean_b)).sum()
+            values.append((2 * mean_a * mean_b + c1) * (2 * cov + c2)
+                          / ((mean_a ** 2 + mean_b ** 2 + c1) * (var_a + var_b + c2)))
+    return float(np.mean(values))
+
+
+def test_masked_ssim_equals_a_brute_force_window_on_a_partial_mask():
+    a = _texture(13, 12, seed=6)
+    b = _noisy(a, 0.1, seed=7)
+    mask = np.random.default_rng(8).random((13, 12)) < 0.6
+    mask[4:8, 3:7] = False  # a hole: windows around it keep only their masked pixels
+    mask[0, :] = True  # masked pixels on the border: their windows are mirrored
+    ours, reference = im.masked_ssim(a, b, mask), _brute_force_masked_ssim(a, b, mask)
+    print(f"T.SSIM {ours:.12f}, brute force {reference:.12f}")
+    assert 0.3 < reference < 0.95  # neither trivial nor perfect
+    assert abs(ours - reference) < 1e-9
+
+
+def test_masked_ssim_with_a_full_mask_is_scikit_image_uncropped_map_mean():
+    a = _texture(23, 31, seed=9)
+    b = _noisy(a, 0.1, seed=10)
+    _, full_map = structural_similarity(a, b, gaussian_weights=True, sigma=1.5, use_sample_covariance=False,
+                                        data_range=1.0, channel_axis=-1, full=True)
+    ours = im.masked_ssim(a, b, np.ones(a.shape[:2]))
+    assert abs(ours - float(full_map.mean())) < 1e-9, (ours, float(full_map.mean()))
+
+
 def test_flip_refuses_bad_input_with_our_error_instead_of_exiting():
     a = _texture().astype(np.float32)
     bad = a.copy()
