@@ -41,6 +41,23 @@ def test_offscreen_mask_is_the_supervised_targets_outside_the_view(test_frames):
     assert torch.equal(strata.offscreen_mask(moved), supervised_mask(batch))
 
 
+def test_offscreen_mask_on_a_hand_worked_camera():
+    """Camera at the origin looking down -Z, 90 degree field of view: NDC = (x, y) / -z, worked out per pixel."""
+    view = torch.eye(4)[None]
+    projection = torch.tensor([[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, -1.02, -0.202], [0, 0, -1.0, 0]])[None]
+    targets = torch.tensor([[[0.5, 0.5, -2.0],    # NDC (0.25, 0.25): on screen
+                             [3.0, 0.0, -2.0],    # NDC (1.5, 0): right of the view
+                             [0.0, -2.0, -2.0]],  # NDC (0, -1): on the bottom edge, still on screen
+                            [[0.0, 0.0, 2.0],     # behind the camera
+                             [3.0, 0.0, -2.0],    # off-screen, but not a glass pixel
+                             [0.0, 5.0, -2.0]]])  # off-screen, but no valid target
+    batch = {"target_position": targets.permute(2, 0, 1)[None], "V": view, "P": projection,
+             "glass_mask": torch.tensor([[1.0, 1, 1], [1, 0, 1]])[None, None],
+             "target_valid": torch.tensor([[1.0, 1, 1], [1, 1, 0]])[None, None]}
+    expected = torch.tensor([[False, True, False], [True, False, False]])[None, None]
+    assert torch.equal(strata.offscreen_mask(batch), expected)
+
+
 def test_occluded_mask_known_answers(test_frames):
     """Target = the opaque point at its own pixel: visible; pushed 50 % farther along the same camera ray: hidden."""
     batch = test_frames.batch(range(len(test_frames)))

@@ -7,6 +7,7 @@ refracted albedo the oracle scores 0.0020 and identity 0.216.
 """
 
 import numpy as np
+import pytest
 import torch
 import torch.nn.functional as F
 
@@ -15,7 +16,7 @@ from ssnrb.ml import contract
 from ssnrb.ml.camera import project_points
 from ssnrb.ml.dataset import RefractionFrames, load_frame
 from ssnrb.ml.losses import supervised_mask
-from ssnrb.ml.metrics import MaskedMean, evaluate_split, mean_abs
+from ssnrb.ml.metrics import MaskedMean, evaluate_split, mean_abs, rbuffer_metrics, reference_result
 from ssnrb.ml.projection import lookup, pixel_centre_ndc, project_to_ndc, uv_lookup
 
 
@@ -88,6 +89,33 @@ def test_oracle_is_near_exact_and_identity_clearly_worse(synthetic_dataset):
     assert oracle["albedo_l1"] < 0.005
     assert identity["albedo_l1"] > 0.1 and identity["albedo_l1"] > 20 * oracle["albedo_l1"]
     assert identity["r_l1"] > 0.1
+
+
+def test_r_l1_on_a_hand_worked_two_by_two_frame():
+    """A 2x2 frame whose targets sit on known texels: R.L1 of the oracle and identity worked out by hand.
+
+    Camera at the origin looking down -Z with a 90 degree field of view, so a point (x, y, -2)
+    has NDC (x, y) / 2; the 2x2 screen texture's texel centres are NDC (+-0.5, +-0.5), row 0 on
+    top. Texels: top 0.1 0.3, bottom 0.5 0.9 (all channels). Targets: pixel (0,0) -> texel
+    (1,1) = 0.9; (0,1) -> texel (1,0) = 0.5; (1,0) -> halfway between the top texels = 0.2;
+    (1,1) is not glass. Identity reads each pixel's own texel (0.1, 0.3, 0.5), so its R.L1 is
+    (|0.1 - 0.9| + |0.3 - 0.5| + |0.5 - 0.2|) / 3 = 1.3 / 3; the oracle reads the targets: 0.
+    """
+    view = torch.eye(4)[None]
+    projection = torch.tensor([[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, -1.02, -0.202], [0, 0, -1.0, 0]])[None]
+    targets = torch.tensor([[[1.0, -1.0, -2.0], [-1.0, -1.0, -2.0]],
+                            [[0.0, 1.0, -2.0], [-1.0, 1.0, -2.0]]]).permute(2, 0, 1)[None]
+    texels = torch.tensor([[0.1, 0.3], [0.5, 0.9]], dtype=torch.float64)
+    batch = {"target_position": targets.double(), "V": view.double(), "P": projection.double(),
+             "screen": texels.expand(1, 3, 2, 2), "glass_mask": torch.tensor([[1.0, 1], [1, 0]])[None, None],
+             "target_valid": torch.ones(1, 1, 2, 2), "target_albedo": torch.zeros(1, 3, 2, 2)}
+    scores = {}
+    for name in ("oracle", "identity"):
+        accumulators = {}
+        rbuffer_metrics(name, reference_result(name, batch), batch, accumulators)
+        scores[name] = accumulators["r_l1"].value()
+    assert scores["oracle"] == pytest.approx(0.0, abs=1e-12)
+    assert scores["identity"] == pytest.approx(1.3 / 3, abs=1e-12)
 
 
 def test_uv_lookup_of_the_ground_truth_reproduces_the_refracted_albedo(synthetic_dataset):
