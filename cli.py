@@ -128,7 +128,7 @@ def build_parser(inside_blender: bool = False) -> argparse.ArgumentParser:
     p.add_argument("--cycles-spp", type=int, default=0, help="also render Cycles at this many samples to compare")
 
     p = verbs.add_parser("bench", help="benchmarks (results as JSON and PNG under bench/results)")
-    p.add_argument("what", choices=("export", "pareto", "stability"))
+    p.add_argument("what", choices=("export", "pareto", "stability", "tracer"))
     p.add_argument("--out", default="bench/results")
     p.add_argument("--work", help="work folder of scenes, datasets and runs (default: bench/work)")
     p.add_argument("--steps", type=_positive_int, help="pareto, stability: training steps per network (default 500)")
@@ -194,7 +194,7 @@ def _run(args: argparse.Namespace, inside_blender: bool) -> int:
             return 0
         from importlib import import_module
 
-        benches = {"pareto": "pareto", "stability": "stability"}  # bench name -> module of bench/ whose run(args) returns the exit code
+        benches = {"pareto": "pareto", "stability": "stability", "tracer": "tracer_speed"}  # bench name -> module of bench/ whose run(args) returns the exit code
         if args.what in benches:
             return import_module(f".bench.{benches[args.what]}", __package__).run(args)
         return _not_implemented(f"bench {args.what}")

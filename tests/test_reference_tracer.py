@@ -1,7 +1,5 @@
 """The reference refraction tracer against closed-form optics (and the camera helpers)."""
 
-import time
-
 import numpy as np
 import pytest
 import trimesh
@@ -195,15 +193,13 @@ def test_ray_through_sphere_centre_passes_straight():
     assert np.max(np.linalg.norm(approx["position"] - straight, axis=1)) < 0.05
 
 
-def test_smooth_sphere_image_is_fast_and_lands_on_the_ground():
+def test_smooth_sphere_image_lands_on_the_ground():
+    """(Its speed is bench/tracer_speed.py's: ``ssnrb bench tracer``.)"""
     sphere = trimesh.creation.icosphere(subdivisions=4, radius=1.0)
     sphere.apply_translation((0.0, 0.0, 1.5))
     origin, directions = _orbit_camera((0.0, 0.0, 1.0), 5.0, 30, 20)
     scene = rt.Scene([(sphere, 1.5, True)], [_ground()])
-    start = time.perf_counter()
     result = rt.trace_refraction(origin, directions, None, None, scene=scene)
-    elapsed = time.perf_counter() - start
-    assert elapsed < 5.0, f"64x64 rays vs {scene.count} triangles took {elapsed:.2f} s"
     valid = result["valid"]
     assert valid.mean() > 0.9 and np.any(result["interfaces"][valid] == 2)
     np.testing.assert_allclose(result["position"][valid][:, 2], 0.0, atol=1e-9)
