@@ -80,6 +80,23 @@ def test_every_method_gets_finite_numbers_and_the_references_are_there(report):
     assert len(rows) == len(report["rows"])
 
 
+def test_the_rows_order_the_methods(report):
+    """Through the same R the oracle R-buffer beats the identity one on T.L1; a trained ssnrb B beats identity on R.L1.
+
+    At this budget R leans little on its R-buffer (its T.L1 with the oracle R-buffer is within
+    a few per cent of GlassNet's, which has none), so the T.L1 bound catches an oracle row that
+    is no better than identity, not a slightly wrong oracle; R.L1 is B's own and sharper.
+    """
+    oracle = next(r for r in report["rows"] if r["method"] == "oracle")
+    identity = next(r for r in report["rows"] if r["method"] == "identity")
+    ssnrb = next(r for r in report["rows"] if r["run"] == "b_ssnrb")
+    assert oracle["run"] == identity["run"] == "R of r_ssnrb"  # one renderer for both references
+    print(f"T.L1 oracle {oracle['metrics']['t_l1']:.4f}, identity {identity['metrics']['t_l1']:.4f}; "
+          f"R.L1 ssnrb {ssnrb['metrics']['r_l1']:.4f}, identity {identity['metrics']['r_l1']:.4f}")
+    assert oracle["metrics"]["t_l1"] < 0.96 * identity["metrics"]["t_l1"]  # measured 0.93
+    assert ssnrb["metrics"]["r_l1"] < 0.8 * identity["metrics"]["r_l1"]  # measured 0.65
+
+
 def test_the_report_files_agree(report, runs):
     root = runs[0] / "report"
     on_disk = json.loads((root / "report.json").read_text())
