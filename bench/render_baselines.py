@@ -65,7 +65,14 @@ def _images(renderer, scene, spp: int, engine: str) -> tuple[np.ndarray, float]:
 
 
 def run(blend: str, dataset: str, frames: int = 4, out: str = "bench/results", taa_samples: int = 16,
-        gbuffer_repeats: int = 3) -> dict:
+        gbuffer_repeats: int = 3, spp_ladder=SPP_LADDER, eevee: bool = True, denoise: bool | None = None) -> dict:
+    """Render and score the baselines (see the module docstring); ``spp_ladder`` and ``eevee`` choose the rows.
+
+    Leaving EEVEE out (``eevee=False``, with ``gbuffer_repeats=0``) keeps the run to Cycles,
+    which a small test renders in seconds; EEVEE's first render compiles its shaders.
+    ``denoise``: Cycles' denoiser on every Cycles row and the reference; None keeps the
+    scene's own setting (Blender's default is on). The result says which (``cycles_denoising``).
+    """
     import bpy
     import torch
 
@@ -84,7 +91,7 @@ def run(blend: str, dataset: str, frames: int = 4, out: str = "bench/results", t
     roles = roles_module.gather_roles(scene)
     resolution = manifest["settings"]["resolution"]
     results: dict = {"resolution": resolution, "frames": indices, "reference_spp": REFERENCE_SPP,
-                     "eevee_taa_samples": taa_samples, "dataset": str(dataset),
+                     "eevee_taa_samples": taa_samples if eevee else None, "dataset": str(dataset),
                      "content_hash": manifest["scene"].get("content_hash"),
                      "references": {str(i): str(reference_path(out, i).relative_to(out)) for i in indices},
                      "note": "EEVEE runs on whatever OpenGL this machine has; on a CPU-only machine that is "
@@ -95,6 +102,9 @@ def run(blend: str, dataset: str, frames: int = 4, out: str = "bench/results", t
         apply_state.remember_transforms(scratch, scene, roles)
         instrument.instrument_objects(scratch, scene, roles, [0.0, 0.0, 0.0])
         instrument.instrument_world(scratch, scene)
+        if denoise is not None:  # before the renderer, which restores this for each beauty render
+            scratch.set(scene.cycles, "use_denoising", denoise)
+        results["cycles_denoising"] = bool(scene.cycles.use_denoising)
         renderer = FrameRenderer(scratch, scene, roles, RenderJob(resolution, 1, 1, True, False), [0.0, 0.0, 0.0])
         scratch.set(scene.eevee, "taa_render_samples", taa_samples)
         scratch.set(scene.eevee, "use_raytracing", True)
@@ -113,8 +123,9 @@ def run(blend: str, dataset: str, frames: int = 4, out: str = "bench/results", t
             reference_path(out, index).parent.mkdir(parents=True, exist_ok=True)
             write_exr(reference_path(out, index), {c: reference[..., k] for k, c in enumerate("RGB")})
             as_tensor = lambda image: torch.from_numpy(image.transpose(2, 0, 1).copy())  # noqa: E731
-            candidates = [(f"cycles_{spp}spp", spp, "CYCLES") for spp in SPP_LADDER]
-            candidates.append(("eevee_ssr", 1, "BLENDER_EEVEE"))
+            candidates = [(f"cycles_{spp}spp", spp, "CYCLES") for spp in spp_ladder]
+            if eevee:
+                candidates.append(("eevee_ssr", 1, "BLENDER_EEVEE"))
             for name, spp, engine in candidates:
                 _images(renderer, scene, spp, engine)  # warm: BVH, shaders
                 image, seconds = _images(renderer, scene, spp, engine)

@@ -1,21 +1,29 @@
-"""bench/pareto.py: the Pareto front, and a tiny scored run on the synthetic dataset (no Blender).
+"""bench/pareto.py: the Pareto front, and a tiny scored run on the test scene with its Cycles rows rendered.
 
-The tiny run trains each network a few steps at 16x16 (seconds), scores it against the
-dataset's own beauty (there is no Cycles reference without Blender), and checks the
-result's schema, the size ladder, the fronts and the chart file.
+The tiny run exports the test scene at 16x16, trains each network a few steps (seconds),
+renders the Cycles rows and their high-spp reference with bench/render_baselines.py (EEVEE
+left out: its shaders take longer to compile than the rest of the run), scores the networks
+against that reference, and checks the result's schema, the size ladder, the fronts and the
+chart file.
 """
 
 import json
 import math
 
+import numpy as np
 import pytest
+import torch
+import torch.nn.functional as F
 
-from synthetic_dataset import write_synthetic_dataset
-from ssnrb.bench.pareto import assemble, format_table, mark_fronts, pareto_front, score
+from blender_scenes import export, write_scene
+from ssnrb.bench.pareto import _load_references, assemble, format_table, mark_fronts, pareto_front, score
 from ssnrb.bench.pareto_chart import draw
+from ssnrb.bench.render_baselines import REFERENCE_SPP, run as render_baselines
 from ssnrb.ml import contract
+from ssnrb.ml.exr import read_exr
+from ssnrb.ml.image_metrics import display, frame_metrics
 from ssnrb.ml.train import train
-from ssnrb.ml.train_renderer import train_renderer
+from ssnrb.ml.train_renderer import load_beauty, train_renderer
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -46,11 +54,15 @@ def test_mark_fronts_flags_each_point_for_both_errors():
     assert mark_fronts(points) == fronts and not points[-1]["on_front_t_l1"]
 
 
+CYCLES_LADDER = (1, 16)
+
+
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     root = tmp_path_factory.mktemp("pareto")
+    blend = write_scene(root / "scene.blend", orbit=True)
     dataset = root / "data"
-    write_synthetic_dataset(dataset, frames=20, resolution=16, texture_scale=2)
+    assert export(blend, dataset, frames=20, res=16) == 0
     generators = {}
     for size in ("xs", "s"):
         train(dataset, method="ssnrb", size=size, steps=20, out_dir=root / f"ssnrb_{size}", **SETTINGS)
@@ -61,20 +73,49 @@ def tiny(tmp_path_factory):
                    out_dir=root / "r_truth", **SETTINGS)
     train_renderer(dataset, size="xs", steps=20, out_dir=root / "r_glassnet", **SETTINGS)
     test_frames = contract.frames_of_split(contract.read_manifest(dataset), "test")
-    points = score(dataset, generators, root / "r_truth", root / "r_glassnet", test_frames, references=None,
+    baselines = render_baselines(str(blend), str(dataset), frames=len(test_frames), out=str(root / "baselines"),
+                                 gbuffer_repeats=0, spp_ladder=CYCLES_LADDER, eevee=False, denoise=False)
+    references = _load_references(root / "baselines", baselines)
+    points = score(dataset, generators, root / "r_truth", root / "r_glassnet", test_frames, references=references,
                    timing_threads=(1,), repeats=3)
-    baselines = {"methods": {"cycles_1spp": {"ms_per_frame": 50.0, "t_l1": 0.5, "flip": 0.6},
-                             "cycles_4spp": {"ms_per_frame": 90.0, "t_l1": 0.2, "flip": 0.3}},
-                 "gbuffer_ms_per_frame": 5.0, "frames": test_frames, "eevee_taa_samples": 4}
     result = assemble(points, baselines, {"timing_repeats": 3}, {"training": 1.0}, (1,), "threads_1")
-    return root, result
+    return root, dataset, baselines, references, result
+
+
+def test_the_cycles_rows_are_rendered_against_their_own_reference(tiny):
+    """More samples are closer to the high-spp reference, and the reference shows the dataset's own frames."""
+    _, dataset, baselines, references, result = tiny
+    by_name = {p["name"]: p for p in result["points"]}
+    rows = [by_name[f"cycles_{spp}spp"] for spp in CYCLES_LADDER]
+    assert [p["kind"] for p in rows] == ["render"] * len(CYCLES_LADDER) and "eevee_ssr" not in by_name
+    for point in rows:
+        assert point["total_ms"] > 0 and all(math.isfinite(point[key]) for key in ("t_l1", "flip", "l1", "ssim"))
+    print("T.L1 " + ", ".join(f"{p['name']} {p['t_l1']:.4f}" for p in rows))
+    assert rows[1]["t_l1"] < 0.6 * rows[0]["t_l1"]  # measured 0.33
+    assert rows[1]["flip"] < rows[0]["flip"]
+    assert baselines["reference_spp"] == REFERENCE_SPP and sorted(references) == baselines["frames"]
+    assert baselines["cycles_denoising"] is False  # path tracing alone, as the exported beauty
+    # the reference shows the dataset's own frames: the exported 2-spp beauty of each scored frame lies
+    # between the 1- and 16-spp renders of it, and matches it once 4x4 blocks average the noise out
+    manifest = contract.read_manifest(dataset)
+    for index in baselines["frames"]:
+        gbuffer = read_exr(contract.frame_dir(dataset, index) / contract.GBUFFER_FILE)
+        glass = np.maximum.reduce([gbuffer[f"glass{g['slot']}.coverage"] for g in manifest["glass"]]) > 0.5
+        reference = torch.from_numpy(np.ascontiguousarray(references[index].transpose(2, 0, 1)))
+        exported = torch.from_numpy(load_beauty(dataset, index)).double()
+        values = frame_metrics(reference, exported, torch.from_numpy(glass[None]))
+        blocks = float((F.avg_pool2d(display(exported)[None], 4) - F.avg_pool2d(display(reference)[None], 4)).abs()
+                       .mean())
+        print(f"frame {index}: exported beauty T.L1 {values['t_l1']:.4f}, 4x4-block L1 {blocks:.4f}")
+        assert rows[1]["t_l1"] < values["t_l1"] < rows[0]["t_l1"]  # measured 0.045 < 0.09-0.10 < 0.137
+        assert blocks < 0.04  # measured 0.025; the next frame's state rendered instead: 0.063
 
 
 def test_a_tiny_run_has_every_point_with_finite_numbers(tiny):
-    _, result = tiny
+    result = tiny[-1]
     by_name = {p["name"]: p for p in result["points"]}
     assert set(by_name) == {"ssnrb/xs", "ssnrb/s", "crystalnet/xs", "glassnet", "identity", "oracle",
-                            "cycles_1spp", "cycles_4spp"}
+                            "cycles_1spp", "cycles_16spp"}
     for name in ("ssnrb/xs", "ssnrb/s", "crystalnet/xs", "glassnet", "identity", "oracle"):
         point = by_name[name]
         for key in ("t_l1", "flip", "l1", "ssim"):
@@ -97,7 +138,7 @@ def test_a_tiny_run_has_every_point_with_finite_numbers(tiny):
 
 
 def test_the_ladder_fronts_and_files(tiny, tmp_path):
-    root, result = tiny
+    result = tiny[-1]
     ladder = result["size_auto"]
     assert result["size_ladder"]["ssnrb"] is ladder
     assert [r["size"] for r in ladder["rungs"]] == ["xs", "s"]
@@ -112,7 +153,7 @@ def test_the_ladder_fronts_and_files(tiny, tmp_path):
         assert sorted(flagged) == sorted(front) and front
         xs = [next(p["total_ms"] for p in result["points"] if p["name"] == n) for n in front]
         assert xs == sorted(xs)
-    assert all("reference" in p for p in result["points"] if p.get("kind") != "render")  # scored vs the beauty
+    assert not any("reference" in p for p in result["points"])  # scored against the rendered reference, not the beauty
     json.dumps(result)  # JSON-ready
     table = format_table(result)
     assert "ssnrb/xs" in table and "size ladder ssnrb" in table
