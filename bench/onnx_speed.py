@@ -5,7 +5,7 @@
 B: method ssnrb, size s, one glass layer, batch 1, float32, CPU, one thread in both
 (torch.set_num_threads(1); onnxruntime intra- and inter-op threads 1). Each cell: warm-up
 runs, then the median of 7 timed runs, torch and onnxruntime alternating. Speed does not depend on the weights, so the
-network is freshly initialised (seed 0) and exported with ml/onnx_export.py's exporter.
+network is freshly initialised (seed 0) and exported with ml/export/onnx.py's exporter.
 """
 
 from __future__ import annotations

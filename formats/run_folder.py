@@ -1,9 +1,9 @@
 """A run folder's files by name, without torch: checkpoints, the training log, the ONNX networks.
 
-    RUN/step_0000150.json               checkpoint config (ml/checkpoint.py writes it last)
+    RUN/step_0000150.json               checkpoint config (ml/models/checkpoint.py writes it last)
     RUN/step_0000150.safetensors        weights (+ .optimizer.safetensors)
-    RUN/log.jsonl                       one JSON object per logged step (ml/train.py)
-    RUN/generator.onnx, renderer.onnx   the trained B / R for ONNX Runtime (ml/onnx_export.py)
+    RUN/log.jsonl                       one JSON object per logged step (ml/train/train_generator.py)
+    RUN/generator.onnx, renderer.onnx   the trained B / R for ONNX Runtime (ml/export/onnx.py)
 
 The Blender side (Bake progress, preview) reads these with a Python that has no torch,
 the trainer writes them; both take the names from here.
@@ -25,7 +25,7 @@ CHECKPOINT_VERSION = 1
 STEM_PATTERN = re.compile(r"^step_(\d{7,})$")
 LOG_NAME = "log.jsonl"
 ONNX_FILE_NAMES = {"generator": "generator.onnx", "renderer": "renderer.onnx"}
-# keys of the ONNX file's metadata_props (ml/onnx_export.py writes them, ssnrb_addon/onnx_inference.py checks them)
+# keys of the ONNX file's metadata_props (ml/export/onnx.py writes them, ssnrb_addon/onnx_inference.py checks them)
 ONNX_SCHEMA = "ssnrb.onnx"
 ONNX_VERSION = 1
 ONNX_KEYS = ("ssnrb.schema", "ssnrb.version", "ssnrb.kind", "ssnrb.method", "ssnrb.architecture", "ssnrb.step",

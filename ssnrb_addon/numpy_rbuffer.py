@@ -1,6 +1,7 @@
 """B's raw output -> R-buffer in numpy: W2S projection, bilinear lookup, UV lookup, hybrid fallback.
 
-The torch-free twin of ml/projection.py, ml/fallback.py and ml/inference.rbuffer_from_output
+The torch-free twin of ml/refraction/projection.py, ml/refraction/fallback.py and
+ml/models/inference.rbuffer_from_output
 for one frame (channels first, no batch axis), so Blender runs an ONNX B without torch.
 Same conventions: clip = P @ V @ [p, 1], NDC x right and y up with [-1, 1] spanning the
 outer pixel edges, image row 0 at the top, off-screen lookups read the border texel
@@ -15,10 +16,10 @@ import numpy as np
 from ..errors import SsnrbError
 from ..formats.frames import OPAQUE_INPUT_LAYOUT, SceneBounds, layout_slice
 
-# the same limits as ml/projection.py
+# the same limits as ml/refraction/projection.py
 MIN_CLIP_W = 1e-4
 NDC_LIMIT = 4.0
-# ml/fallback.DEFAULT_TOLERANCE (the docstring there says how it was chosen)
+# ml/refraction/fallback.DEFAULT_TOLERANCE (the docstring there says how it was chosen)
 OCCLUSION_TOLERANCE = 0.02
 
 _OPAQUE_POSITION = layout_slice(OPAQUE_INPUT_LAYOUT, "position")
@@ -87,7 +88,7 @@ def camera_depth(points_world: np.ndarray, view: np.ndarray) -> np.ndarray:
 
 def screen_visibility(points_world: np.ndarray, inputs: dict, bounds: SceneBounds,
                       tolerance: float = OCCLUSION_TOLERANCE) -> dict:
-    """Why the screen lookup of each point fails (ml/fallback.screen_visibility): (1,H,W) bool masks + ndc."""
+    """Why the screen lookup of each point fails (ml/refraction/fallback.screen_visibility): (1,H,W) bool masks + ndc."""
     ndc, in_frustum = project_to_ndc(points_world, inputs["V"], inputs["P"])
     opaque = np.asarray(inputs["opaque"], np.float32)
     height, width = opaque.shape[-2:]
@@ -106,7 +107,7 @@ def screen_visibility(points_world: np.ndarray, inputs: dict, bounds: SceneBound
 
 def rbuffer_from_output(method: str, output: np.ndarray, inputs: dict, bounds: SceneBounds | None,
                         object_textures: list | None = None) -> dict:
-    """B's raw head output (C,H,W) -> coordinates, ndc, rbuffer_texture, valid (as ml/inference.py).
+    """B's raw head output (C,H,W) -> coordinates, ndc, rbuffer_texture, valid (as ml/models/inference.py).
 
     ``inputs`` are ml/dataset.generator_inputs' arrays (glass_mask, screen, V, P, opaque).
     hybrid adds ``uv``, ``object_index`` and ``fallback``; uv adds ``object_index`` and has ndc None.

@@ -1,5 +1,5 @@
 """ONNX export: onnxruntime matches torch on real frames, any size and layer count; the numpy
-R-buffer matches ml/projection.py and ml/fallback.py; foreign files are refused by name.
+R-buffer matches ml/refraction/projection.py and ml/refraction/fallback.py; foreign files are refused by name.
 
 Measured (2 shared CPU cores, 1 thread): the module's training and exports take ~40 s.
 """

@@ -7,7 +7,7 @@ dynamic (the layer sum is a reshape + ReduceSum, so any count L >= 1 runs):
 
 - B (every method, either architecture): inputs ``opaque`` (N, 14, H, W) and ``glass``
   (N, L, 17, H, W) as ml/dataset.generator_inputs builds them; output ``output``
-  (N, C, H, W), the raw head (ml/models.py: ssnrb's world position normalised by the
+  (N, C, H, W), the raw head (ml/models/generator.py: ssnrb's world position normalised by the
   scene box, screen's NDC, uv's UV + object logits, hybrid's all three).
 - R: inputs ``opaque``, ``glass``, ``glass_mask`` (N, 1, H, W), then ``rbuffer``
   (N, 3, H, W) unless glassnet and ``direct`` (N, 3, H, W) if trained with it; output
@@ -45,7 +45,7 @@ TRACE_HEIGHT, TRACE_WIDTH, TRACE_LAYERS = 21, 19, 2
 
 
 def output_layout(method: str, num_objects: int) -> list[list]:
-    """(name, channels) of B's raw head output, in order (ml/models.py's heads)."""
+    """(name, channels) of B's raw head output, in order (ml/models/generator.py's heads)."""
     logits = ["object_logits", num_objects + 1]  # class 0 = background, k = opaque object k
     if method == "ssnrb":
         return [["world_position_normalised", 3]]
