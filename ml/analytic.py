@@ -63,6 +63,7 @@ class AnalyticOptions:
     thickness: float = 0.03
     tir_retries: int = 2
     max_traversals: int = 4
+    chunk: int = 16
     bilinear: bool = True
 
 
@@ -286,18 +287,17 @@ class _Tracer:
         outward = torch.where(_dot(direction, normal)[:, None] >= 0, normal, -normal)
         refracted, tir = _refract(direction, -outward, eta)
         for _ in range(self.o.tir_retries):
-            if not bool(tir.any()):
+            ids = tir.nonzero().squeeze(1)
+            if not len(ids):
                 break
-            reflected = _normalise(_reflect(direction, outward))
-            point_r, normal_r = self.bounce_inside(frame, layer, point, reflected)
+            reflected = _normalise(_reflect(direction[ids], outward[ids]))
+            point_r, normal_r = self.bounce_inside(frame[ids], layer[ids], point[ids], reflected)
             outward_r = torch.where(_dot(reflected, normal_r)[:, None] >= 0, normal_r, -normal_r)
-            refracted_r, tir_r = _refract(reflected, -outward_r, eta)
-            keep = tir[:, None]
-            point = torch.where(keep, point_r, point)
-            direction = torch.where(keep, reflected, direction)
-            outward = torch.where(keep, outward_r, outward)
-            refracted = torch.where(keep, refracted_r, refracted)
-            tir = tir & tir_r
+            refracted_r, tir_r = _refract(reflected, -outward_r, eta[ids])
+            point, direction, outward, refracted = point.clone(), direction.clone(), outward.clone(), refracted.clone()
+            point[ids], direction[ids], outward[ids], refracted[ids] = point_r, reflected, outward_r, refracted_r
+            tir = tir.clone()
+            tir[ids] = tir_r
         return point, refracted, tir
 
     def bounce_inside(self, frame, layer, origin, direction):
@@ -384,48 +384,62 @@ class _Tracer:
         length_px = ((n1 - n0) * torch.tensor([b.w / 2, b.h / 2], dtype=b.dtype, device=b.device)).norm(dim=-1)
         longest = float(length_px.max()) if m else 0.0
         samples = int(min(o.max_samples, max(2, math.ceil(longest / o.stride_px))))
-        s = torch.linspace(0.0, 1.0, samples + 1, device=b.device, dtype=b.dtype)[None]  # (1, S+1)
-        # perspective-correct: 1/w is linear in screen space
-        alpha = s * k1[:, None] / ((1 - s) * k0[:, None] + s * k1[:, None])
-        ts = t_enter[:, None] + alpha * (t_exit - t_enter)[:, None]
-        ndc = n0[:, None] * (1 - s[..., None]) + n1[:, None] * s[..., None]
-        points = origin[:, None] + ts[..., None] * direction[:, None]
-        index, inside = b.pixel_index(ndc, frame[:, None])
-        pixel = index - frame[:, None] * b.h * b.w  # row * W + col within the frame
         reach = o.stride_px + 1.0
-        inf = torch.full_like(ts, float("inf"))
-        best_t = inf[:, 1:]
-        choice = torch.full(best_t.shape, _AIR, dtype=torch.long, device=b.device)
-        tables = [(_OPAQUE, b.opaque, b.opaque_ok, index)]
-        tables += [(layer, b.front, b.front_ok, (frame[:, None] * b.layers + layer) * b.h * b.w + pixel)
-                   for layer in range(b.layers)]
-        for value, table, ok, rows_of in tables:
-            # a hit between samples k-1 and k: the ray crosses the tangent plane of the surface
-            # seen at sample k's pixel, near that pixel's surface point (within its footprint)
-            read = table[rows_of]  # (M, S+1, 8)
-            surface, normal = read[:, 1:, 0:3], read[:, 1:, 3:6]
-            before = ((points[:, :-1] - surface) * normal).sum(-1)
-            after = ((points[:, 1:] - surface) * normal).sum(-1)
-            crossing = ok[rows_of][:, 1:] & inside[:, 1:] & (before > 0) & (after <= 0)
-            fraction = before / torch.where(crossing, before - after, torch.ones_like(before))
-            t_cross = ts[:, :-1] + fraction * (ts[:, 1:] - ts[:, :-1])
-            point = origin[:, None] + t_cross[..., None] * direction[:, None]
-            crossing &= (point - surface).norm(dim=-1) <= reach * read[:, 1:, 7]
-            if value == _OPAQUE:  # where the ray first passes behind an opaque surface: the no-hit stand-in
-                hidden = ok[rows_of][:, 1:] & inside[:, 1:] & (after < 0)
-                first_hidden = torch.where(hidden.any(1), ts[:, 1:].gather(1, torch.argmax(
-                    hidden.to(torch.int8), dim=1, keepdim=True)).squeeze(1), t_exit)
-            nearer = crossing & (t_cross < best_t)
-            best_t = torch.where(nearer, t_cross, best_t)
-            choice = torch.where(nearer, torch.full_like(choice, value), choice)
-        hit = choice != _AIR
-        any_hit = hit.any(dim=1)
-        k = torch.argmax(hit.to(torch.int8), dim=1)
-        rows = torch.arange(m, device=b.device)
-        outcome = torch.where(any_hit & ~empty, choice[rows, k], torch.full_like(k, _AIR))
-        t_lo, t_hi = ts[rows, k], ts[rows, k + 1]
-        # refine each kind of hit on its own surface (gathered subsets keep the reads small)
-        t_hit = best_t[rows, k]
+        outcome = torch.full((m,), _AIR, dtype=torch.long, device=b.device)
+        t_lo, t_hi, t_hit = t_enter.clone(), t_exit.clone(), t_exit.clone()
+        first_hidden = t_exit.clone()
+        unhidden = torch.ones(m, dtype=torch.bool, device=b.device)
+        pending = (~empty).nonzero().squeeze(1)
+        # samples in chunks, dropping the rays that hit: most hit within a few dozen pixels
+        for first in range(1, samples + 1, o.chunk):
+            if not len(pending):
+                break
+            ks = torch.arange(first - 1, min(first + o.chunk, samples + 1), device=b.device, dtype=b.dtype)
+            s = (ks / samples)[None]  # (1, K+1), the chunk's samples and the one before
+            f, k0p, k1p = frame[pending], k0[pending, None], k1[pending, None]
+            alpha = s * k1p / ((1 - s) * k0p + s * k1p)  # perspective-correct: 1/w is linear on screen
+            ts = t_enter[pending, None] + alpha * (t_exit - t_enter)[pending, None]
+            ndc = n0[pending, None] * (1 - s[..., None]) + n1[pending, None] * s[..., None]
+            o_p, d_p = origin[pending], direction[pending]
+            points = o_p[:, None] + ts[..., None] * d_p[:, None]
+            index, inside = b.pixel_index(ndc[:, 1:], f[:, None])
+            pixel = index - f[:, None] * b.h * b.w  # row * W + col within the frame
+            best_t = torch.full_like(ts[:, 1:], float("inf"))
+            choice = torch.full(best_t.shape, _AIR, dtype=torch.long, device=b.device)
+            tables = [(_OPAQUE, b.opaque, b.opaque_ok, index)]
+            tables += [(layer, b.front, b.front_ok, (f[:, None] * b.layers + layer) * b.h * b.w + pixel)
+                       for layer in range(b.layers)]
+            for value, table, ok, rows_of in tables:
+                # a hit between samples k-1 and k: the ray crosses the tangent plane of the surface
+                # seen at sample k's pixel, near that pixel's surface point (within its footprint)
+                read = table[rows_of]  # (M, K, 8)
+                surface, normal = read[..., 0:3], read[..., 3:6]
+                before = ((points[:, :-1] - surface) * normal).sum(-1)
+                after = ((points[:, 1:] - surface) * normal).sum(-1)
+                present = ok[rows_of] & inside
+                crossing = present & (before > 0) & (after <= 0)
+                fraction = before / torch.where(crossing, before - after, torch.ones_like(before))
+                t_cross = ts[:, :-1] + fraction * (ts[:, 1:] - ts[:, :-1])
+                point = o_p[:, None] + t_cross[..., None] * d_p[:, None]
+                crossing &= (point - surface).norm(dim=-1) <= reach * read[..., 7]
+                if value == _OPAQUE:  # where the ray first passes behind an opaque surface: the no-hit stand-in
+                    hidden = present & (after < 0)
+                    newly = unhidden[pending] & hidden.any(1)
+                    at = torch.argmax(hidden.to(torch.int8), dim=1, keepdim=True)
+                    first_hidden[pending[newly]] = ts[:, 1:].gather(1, at).squeeze(1)[newly]
+                    unhidden[pending[newly]] = False
+                nearer = crossing & (t_cross < best_t)
+                best_t = torch.where(nearer, t_cross, best_t)
+                choice = torch.where(nearer, torch.full_like(choice, value), choice)
+            hit = choice != _AIR
+            any_hit = hit.any(dim=1)
+            k = torch.argmax(hit.to(torch.int8), dim=1)
+            rows = torch.arange(len(pending), device=b.device)
+            done = pending[any_hit]
+            outcome[done] = choice[rows, k][any_hit]
+            t_lo[done], t_hi[done] = ts[rows, k][any_hit], ts[rows, k + 1][any_hit]
+            t_hit[done] = best_t[rows, k][any_hit]
+            pending = pending[~any_hit]
         t = torch.where(outcome == _AIR, first_hidden, t_hit)
         surface = torch.zeros((m, 8), dtype=b.dtype, device=b.device)
         for kind_value in [_OPAQUE] + list(range(b.layers)):
