@@ -103,6 +103,16 @@ def build_parser(inside_blender: bool = False) -> argparse.ArgumentParser:
     p.add_argument("--data", required=True)
     p.add_argument("--out", required=True)
 
+    p = verbs.add_parser("score", help="R.L1, albedo L1, failure reasons and ms/frame of B runs and reference "
+                                       "methods on a dataset")
+    p.add_argument("dataset")
+    p.add_argument("runs", nargs="*", help="run folders (or checkpoints) of trained B")
+    p.add_argument("--method", action="extend", nargs="+", choices=("analytic", "identity", "oracle"),
+                   help="reference methods to score (default: all three)")
+    p.add_argument("--split", default="test", help="train, val or test (default: test)")
+    p.add_argument("--json", help="also write the result to this JSON file (outside the dataset)")
+    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1 ...")
+
     p = verbs.add_parser("scene", help="build scenes")
     scene_verbs = p.add_subparsers(dest="scene_verb", required=True)
     s = scene_verbs.add_parser("new", help="write a built-in template scene, optionally around your mesh")
@@ -206,6 +216,10 @@ def _run(args: argparse.Namespace, inside_blender: bool) -> int:
         from .ml.train_renderer import run_train_renderer_command
 
         return run_train_renderer_command(args)
+    if args.verb == "score":
+        from .ml.score import run_score_command
+
+        return run_score_command(args)
     if args.verb == "evaluate":
         from .ml.evaluate import run_evaluate_command
 

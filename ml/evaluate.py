@@ -7,10 +7,11 @@ it was trained with, which is loaded too) or a B run alone (``ssnrb train``: R-b
 metrics only). Frames: the 'test' split, or 'val' when 'test' is empty (the report says
 so). At evaluation R always gets B's *predicted* R-buffer.
 
-Rows (scene x method): every run, plus two references fed through the first
+Rows (scene x method): every run, plus three references fed through the first
 screen-space renderer given (ssnrb, else screen): ``oracle`` (R-buffer from the
-ray-traced target, the best any B can do) and ``identity`` (the texture at the glass
-pixel itself: refraction ignored). Metrics: ml/image_metrics (L1, SSIM, LPIPS, DISTS,
+ray-traced target, the best any B can do), ``identity`` (the texture at the glass
+pixel itself: refraction ignored) and ``analytic`` (the non-learned image-space
+refraction prior of ml/analytic.py; its time is reported as the B stage). Metrics: ml/image_metrics (L1, SSIM, LPIPS, DISTS,
 FLIP, T.L1, T.SSIM, T.Amp on display images) and ml/metrics (R.L1, and R.albedo: L1 of the
 R-buffer against the ray-traced refracted albedo, the one reference shared by every
 method, where R.L1's reference is the method's own lookup), each a mean over the
@@ -38,13 +39,14 @@ import torch
 
 from ..errors import SsnrbError
 from . import contract
+from .analytic import analytic_refraction
 from .checkpoint import checkpoint_kind, load_checkpoint, read_checkpoint_config
 from .dataset import RefractionFrames
 from .image_metrics import METRIC_NAMES, PerceptualMetrics, display, frame_metrics
 from .inference import model_bounds, rbuffer_from_output
 from .metrics import MaskedMean, rbuffer_metrics, reference_result
 from .models import TEXTURE_METHODS
-from .projection import identity
+from .projection import identity, lookup, project_to_ndc
 from .renderer import renderer_arguments
 from .train import resolve_device, to_device
 from .train_renderer import RendererFrames, truth_rbuffer
@@ -56,7 +58,7 @@ TABLE_COLUMNS = (("l1", "L1", "lower"), ("lpips", "LPIPS", "lower"), ("ssim", "S
 TIME_COLUMNS = (("ms_b", "B ms"), ("ms_lookup", "proj+lookup ms"), ("ms_r", "R ms"))
 METHOD_LABELS = {"glassnet": "GlassNet", "uv": "CrystalNet-UV", "screen": "Screen (NDC)", "ssnrb": "SSNRB",
                  "hybrid": "SSNRB + UV fallback",
-                 "oracle": "oracle R-buffer", "identity": "identity R-buffer"}
+                 "oracle": "oracle R-buffer", "identity": "identity R-buffer", "analytic": "analytic prior"}
 FIGURE_ORDER = ("glassnet", "uv", "screen", "ssnrb", "hybrid")
 REPORT_FILES = ("report.json", "table.csv", "table.md", "figure.png")
 
@@ -69,7 +71,7 @@ class Row:
     run: str  # run folder name, or the reference's description
     renderer: torch.nn.Module | None = None
     generator: torch.nn.Module | None = None
-    reference: str | None = None  # "oracle" / "identity" for the references
+    reference: str | None = None  # "oracle" / "identity" / "analytic" for the references
     notes: list[str] = field(default_factory=list)
     label: str = ""
 
@@ -133,6 +135,8 @@ def rbuffer_result(row: Row, batch: dict, bounds, textures) -> dict | None:
         return result
     if row.reference == "identity":
         return reference_result("identity", batch)
+    if row.reference == "analytic":
+        return reference_result("analytic", batch, bounds)
     if row.generator is None:
         return None
     output = row.generator(batch["opaque"], batch["glass"]).float()
@@ -164,6 +168,11 @@ def stage_times(row: Row, batch: dict, bounds, textures, repeats: int) -> dict:
         elif row.reference == "identity":
             size = batch["glass_mask"].shape[-2:]
             times["ms_lookup"] = _time_ms(lambda: identity(batch["screen"], *size), repeats)
+        elif row.reference == "analytic":
+            prior = analytic_refraction(batch, bounds)
+            times["ms_b"] = _time_ms(lambda: analytic_refraction(batch, bounds), repeats)
+            times["ms_lookup"] = _time_ms(
+                lambda: lookup(batch["screen"], project_to_ndc(prior["position"], batch["V"], batch["P"])[0]), repeats)
         if row.renderer is not None:
             rbuffer = rbuffer_result(row, batch, bounds, textures)
             arguments = renderer_arguments(row.renderer.config, batch,
@@ -206,7 +215,7 @@ def evaluate(runs: list, dataset_dir, out_dir, device: str = "cpu", timing_repea
     # references through the first screen-space renderer (ssnrb preferred)
     screen_space = [row for row in rows if row.renderer is not None and row.method in ("ssnrb", "screen")]
     reference_renderer = min(screen_space, key=lambda r: r.method != "ssnrb") if screen_space else None
-    for name in ("oracle", "identity"):
+    for name in ("oracle", "identity", "analytic"):
         if reference_renderer is not None:
             rows.append(Row(name, f"R of {reference_renderer.run}", renderer=reference_renderer.renderer,
                             reference=name))

@@ -16,7 +16,7 @@ LPIPS ...) join here as further entries of ``rbuffer_metrics`` or as siblings.
 - ``albedo_l1``: L1 against ``target.albedo``, the ray-traced refracted albedo: the one
   reference shared by every method (the oracle's value is the floor of screen-space methods).
 - ``coordinate_error``: mean distance in scene units between predicted and target world
-  position (``ssnrb``); ``ndc_error`` the same in NDC (``ssnrb``, ``screen``);
+  position (``ssnrb``, ``analytic``); ``ndc_error`` the same in NDC (``ssnrb``, ``screen``, ``analytic``);
   ``uv_error`` and ``index_accuracy`` for ``uv``; ``hybrid`` reports all of them.
 - ``fallback_fraction`` (``hybrid``, ``hybrid_oracle``): share of supervised glass pixels
   whose R-buffer came from the UV lookup.
@@ -28,12 +28,13 @@ from __future__ import annotations
 
 import torch
 
+from .analytic import analytic_refraction
 from .fallback import hybrid_rbuffer
 from .inference import model_bounds, rbuffer_from_output
 from .losses import supervised_mask, target_ndc
-from .projection import identity, oracle, uv_lookup
+from .projection import identity, lookup, oracle, project_to_ndc, uv_lookup
 
-REFERENCES = ("oracle", "identity", "hybrid_oracle")
+REFERENCES = ("oracle", "identity", "analytic", "hybrid_oracle")
 # methods and references whose R.L1 is measured against the combined screen/UV reference
 HYBRID_LOOKUPS = ("hybrid", "hybrid_oracle")
 
@@ -84,6 +85,11 @@ def reference_result(name: str, batch: dict, bounds=None, object_textures: list 
         index_known = batch["target_object_index"].round() > 0
         valid = glass & torch.where(hybrid["fallback"], index_known, torch.ones_like(index_known))
         return {"rbuffer_texture": hybrid["texture"] * glass, "valid": valid, "fallback": hybrid["fallback"] & glass}
+    if name == "analytic":  # the non-learned prior (ml/analytic.py): needs the scene bounds of the batch
+        prior = analytic_refraction(batch, bounds)
+        ndc, in_frustum = project_to_ndc(prior["position"], batch["V"], batch["P"])
+        return {"rbuffer_texture": lookup(batch["screen"], ndc) * glass, "valid": glass & in_frustum & prior["valid"],
+                "coordinates": prior["position"], "ndc": ndc, "reason": prior["reason"]}
     height, width = glass.shape[-2:]
     texture, in_frustum = (oracle(batch["screen"], batch["target_position"], batch["V"], batch["P"])
                            if name == "oracle" else identity(batch["screen"], height, width))
@@ -111,9 +117,9 @@ def rbuffer_metrics(method: str, result: dict, batch: dict, accumulators: dict[s
     add("offscreen_fraction", (~result["valid"]).to(torch.float32))
     if "fallback" in result:
         add("fallback_fraction", result["fallback"].to(torch.float32))
-    if method in ("ssnrb", "hybrid"):
+    if method in ("ssnrb", "hybrid", "analytic"):
         add("coordinate_error", distance(result["coordinates"], batch["target_position"]))
-    if method in ("ssnrb", "screen", "hybrid"):
+    if method in ("ssnrb", "screen", "hybrid", "analytic"):
         ndc, defined = target_ndc(batch)
         add("ndc_error", distance(result["ndc"], ndc), mask & defined)
     if method == "hybrid":
@@ -128,7 +134,7 @@ def rbuffer_metrics(method: str, result: dict, batch: dict, accumulators: dict[s
 
 def evaluate_split(source, frames, batch_size: int = 8, device: str | torch.device = "cpu",
                    loss_tv_weight: float | None = None) -> dict:
-    """Metrics of a trained generator or a reference name ('oracle', 'identity') on a RefractionFrames.
+    """Metrics of a trained generator or a reference name ('oracle', 'identity', 'analytic') on a RefractionFrames.
 
     With ``loss_tv_weight`` (generators only) the training loss is reported as ``loss`` too.
     """

@@ -52,10 +52,12 @@ def report(runs):
 def test_every_method_gets_finite_numbers_and_the_references_are_there(report):
     rows = {row["label"]: row for row in report["rows"]}
     methods = [row["method"] for row in report["rows"]]
-    assert sorted(methods) == sorted(["ssnrb", "screen", "uv", "hybrid", "glassnet", "ssnrb", "oracle", "identity"])
+    assert sorted(methods) == sorted(["ssnrb", "screen", "uv", "hybrid", "glassnet", "ssnrb", "oracle", "identity",
+                                      "analytic"])
     assert report["split"] == "test" and report["frames"] == 2
     for row in report["rows"]:
-        if row["method"] in ("ssnrb", "screen", "uv", "hybrid", "glassnet", "oracle", "identity") and row["notes"][:1] != [
+        if row["method"] in ("ssnrb", "screen", "uv", "hybrid", "glassnet", "oracle", "identity",
+                             "analytic") and row["notes"][:1] != [
                 "B run only: no renderer, so only R-buffer metrics"]:
             for name in IMAGE_METRICS:
                 value = row["metrics"][name]
@@ -72,6 +74,9 @@ def test_every_method_gets_finite_numbers_and_the_references_are_there(report):
     identity = next(r for r in report["rows"] if r["method"] == "identity")
     assert oracle["metrics"]["r_l1"] == pytest.approx(0.0, abs=1e-6)
     assert identity["metrics"]["r_l1"] > 0.01
+    analytic = next(r for r in report["rows"] if r["method"] == "analytic")
+    assert analytic["metrics"]["r_l1"] < 0.5 * identity["metrics"]["r_l1"]  # the prior refracts (spheres, 16x16)
+    assert analytic["timing_ms"]["ms_b"] > 0 and analytic["timing_ms"]["ms_lookup"] > 0
     b_only = next(r for r in report["rows"] if r["run"] == "b_ssnrb")
     assert b_only["metrics"]["l1"] is None and b_only["timing_ms"]["ms_b"] > 0 and b_only["timing_ms"]["ms_r"] is None
     ssnrb = next(r for r in report["rows"] if r["run"] == "r_ssnrb")
