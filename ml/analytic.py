@@ -43,7 +43,8 @@ REASON_TIR = 3
 REASON_NAMES = {REASON_OK: "ok", REASON_OFF_SCREEN: "off-screen", REASON_NO_HIT: "no hit",
                 REASON_TIR: "total internal reflection"}
 
-_AIR, _OPAQUE = -1, -2  # march outcomes besides "entered glass layer j >= 0"
+_AIR, _OPAQUE = -1, -2
+CREASE_COSINE = 0.9  # taps whose normals differ by more than ~25 degrees straddle a crease  # march outcomes besides "entered glass layer j >= 0"
 _EPS = 1e-6
 
 
@@ -65,6 +66,7 @@ class AnalyticOptions:
     max_traversals: int = 4
     chunk: int = 16
     bilinear: bool = True
+    tap_planes: bool = True
 
 
 # -- vector helpers ------------------------------------------------------------------------------
@@ -189,16 +191,20 @@ class _Buffers:
         row = row.clamp(0, self.h - 1).long()
         return self._base(frame, layer) + row * self.w + col, inside
 
-    def read(self, values, ok, ndc, frame, layer=None, bilinear=True):
+    def read(self, values, ok, ndc, frame, layer=None, bilinear=True, ray=None):
         """Coverage-weighted bilinear (or nearest) read of a surface table at NDC (M, 2).
 
         -> (values (M, 8), weight (M,)): the mean over the covered taps; weight 0 where no
-        tap is covered (values then 0).
+        tap is covered (values then 0). With ``ray`` = (origin, direction) also the ray's
+        first intersection with the tangent planes of the taps that are *consistent* (the
+        plane is hit inside that tap's own pixel): its t, whether there is one, its normal. On piecewise-planar geometry (a box, a floor
+        meeting a wall) this picks the face actually hit where the bilinear mean mixes two.
         """
         if not bilinear:
             index, inside = self.pixel_index(ndc, frame, layer)
             weight = (ok[index] & inside).to(self.dtype)
-            return values[index] * weight[:, None], weight
+            return (values[index] * weight[:, None], weight) if ray is None else \
+                (values[index] * weight[:, None], weight, None)
         u = (ndc[:, 0] + 1.0) * 0.5 * self.w - 0.5
         v = (1.0 - ndc[:, 1]) * 0.5 * self.h - 0.5
         c0, r0 = torch.floor(u), torch.floor(v)
@@ -206,15 +212,47 @@ class _Buffers:
         base = self._base(frame, layer)
         total = torch.zeros((len(ndc), values.shape[1]), dtype=self.dtype, device=self.device)
         weight_sum = torch.zeros(len(ndc), dtype=self.dtype, device=self.device)
+        if ray is not None:
+            origin, direction = ray
+            best_t = torch.full((len(ndc),), float("inf"), dtype=self.dtype, device=self.device)
+            tap_normals = []
+            best_normal = torch.zeros((len(ndc), 3), dtype=self.dtype, device=self.device)
         for dr, dc, tap in ((0, 0, (1 - fv) * (1 - fu)), (0, 1, (1 - fv) * fu), (1, 0, fv * (1 - fu)),
                             (1, 1, fv * fu)):
             r, c = r0 + dr, c0 + dc
             inside = (r >= 0) & (r < self.h) & (c >= 0) & (c < self.w)
             index = base + r.clamp(0, self.h - 1).long() * self.w + c.clamp(0, self.w - 1).long()
-            w = tap * (ok[index] & inside).to(self.dtype)
-            total = total + w[:, None] * values[index]
+            row = values[index]
+            present = ok[index] & inside
+            w = tap * present.to(self.dtype)
+            total = total + w[:, None] * row
             weight_sum = weight_sum + w
-        return total / weight_sum.clamp(min=1e-12)[:, None], (weight_sum > 1e-6).to(self.dtype)
+            if ray is not None:
+                normal = row[:, 3:6]
+                denominator = _dot(direction, normal)
+                usable = present & (denominator.abs() > 1e-4)
+                t = _dot(row[:, 0:3] - origin, normal) / torch.where(usable, denominator, torch.ones_like(denominator))
+                hit = self.ndc_of(frame, origin + t[:, None] * direction)
+                hu = (hit[:, 0] + 1.0) * 0.5 * self.w - 0.5
+                hv = (1.0 - hit[:, 1]) * 0.5 * self.h - 0.5
+                consistent = usable & ((hu - c).abs() <= 0.5 + 1e-3) & ((hv - r).abs() <= 0.5 + 1e-3)
+                tap_normals.append((present, normal))
+                # the ray meets the first of the consistent faces first
+                better = consistent & (t < best_t)
+                best_t = torch.where(better, t, best_t)
+                best_normal = torch.where(better[:, None], normal, best_normal)
+        mean = total / weight_sum.clamp(min=1e-12)[:, None], (weight_sum > 1e-6).to(self.dtype)
+        if ray is None:
+            return mean
+        found = torch.isfinite(best_t)
+        # a crease inside the footprint: some tap faces another way (smooth surfaces turn by far
+        # less than this between neighbouring pixels)
+        crease = torch.zeros_like(found)
+        for present, normal in tap_normals:
+            crease |= present & found & (_dot(_normalise(normal), _normalise(best_normal)) < CREASE_COSINE)
+        planes = {"t": torch.where(found, best_t, torch.zeros_like(best_t)), "found": found, "normal": best_normal,
+                  "crease": crease}
+        return mean[0], mean[1], planes
 
 
 # -- the tracer -----------------------------------------------------------------------------------
@@ -239,7 +277,8 @@ class _Tracer:
         values, ok = self._surface(kind)
         for _ in range(steps):
             point = origin + t[:, None] * direction
-            read, weight = self.b.read(values, ok, self.b.ndc_of(frame, point), frame, layer, self.o.bilinear)
+            read, weight, planes = self.b.read(values, ok, self.b.ndc_of(frame, point), frame, layer,
+                                               self.o.bilinear, ray=(origin, direction))
             present = weight > 0
             beyond = torch.where(present, self.b.depth_of(frame, point) >= read[:, 6],
                                  torch.full_like(present, missing_is_beyond))
@@ -249,15 +288,23 @@ class _Tracer:
             denominator = _dot(direction, normal)
             usable = present & (denominator.abs() > 1e-4)
             t_plane = _dot(read[:, 0:3] - origin, normal) / torch.where(usable, denominator, torch.ones_like(t))
+            if planes is not None and self.o.tap_planes:  # a face the ray hits inside its own pixel wins
+                t_plane = torch.where(planes["found"], planes["t"], t_plane)
+                usable = usable | planes["found"]
             # inclusive, with slack: a converged step lands on the bracket end it just set
             slack = 1e-5 * (t_hi - t_lo).clamp(max=self.b.diagonal) + 1e-7 * self.b.diagonal
             inside = usable & (t_plane >= t_lo - slack) & (t_plane <= t_hi + slack)
             fallback = torch.where(torch.isfinite(t_hi), 0.5 * (t_lo + t_hi), 2.0 * t.clamp(min=_EPS))
             t = torch.where(inside, t_plane, fallback)
         point = origin + t[:, None] * direction
-        read, weight = self.b.read(values, ok, self.b.ndc_of(frame, point), frame, layer, self.o.bilinear)
+        read, weight, planes = self.b.read(values, ok, self.b.ndc_of(frame, point), frame, layer, self.o.bilinear,
+                                           ray=(origin, direction))
         if not self.o.bilinear:  # the ablation: take the pixel's own surface point as the answer
             t = torch.where(weight > 0, _dot(read[:, 0:3] - origin, direction), t)
+        elif self.o.tap_planes:
+            # at a crease the mean normal mixes two faces: there the face hit gives the normal
+            read = read.clone()
+            read[:, 3:6] = torch.where(planes["crease"][:, None], planes["normal"], read[:, 3:6])
         return t, read, weight
 
     def fallback_normal(self, frame, point, direction):
