@@ -1,0 +1,329 @@
+"""The analytic refraction prior (ml/analytic.py) and the score verb (ml/score.py).
+
+References are independent of ml/: tests/reference_tracer.py on the meshes Blender exported
+(slab, sphere), the exact sphere tracer of tests/synthetic_dataset.py, and plane geometry
+written out here. Distances are in scene units; the test scene's camera is 6-7.5 units
+away, so a pixel at 48x48 covers about 0.1 unit (1e-3 is 1 % of a pixel), the slab is
+0.3 thick and the sphere's radius 0.7.
+
+Measured when the bounds were set (ml/analytic.py defaults, 3 frames at 48x48):
+- slab, IOR 1.5: 98.1 % of the 430 pixels that both the prior and the tracer call valid are
+  within 1e-3 (median error 4e-7); the misses sit on the slab's own edges and on the
+  floor/wall crease. Broken variants: no exit refinement 27.7 %, IOR read as 1.45 12.1 %,
+  nearest-pixel reads 4.7 %.
+- sphere, IOR 1.5: 94.6 % of 392 within 1e-2 (median 9e-4); nearest-pixel reads 0 %, no exit
+  refinement 9.1 %, IOR 1.45 0.3 %.
+"""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from blender_scenes import export, write_scene
+from reference_tracer import trace_refraction
+from synthetic_dataset import perspective, pixel_rays, render_frame, write_synthetic_dataset
+from test_export_refraction import _world_mesh
+
+from ssnrb.cli import main
+from ssnrb.errors import SsnrbError
+from ssnrb.ml import contract
+from ssnrb.ml.analytic import (REASON_NO_HIT, REASON_OFF_SCREEN, REASON_OK, REASON_TIR, AnalyticOptions,
+                               analytic_refraction)
+from ssnrb.ml.camera import camera_ray_directions
+from ssnrb.ml.dataset import (CAMERA_PROJECTION_KEY, CAMERA_VIEW_KEY, GLASS_INPUT_LAYOUT, RefractionFrames,
+                              SceneBounds, frame_arrays, layout_slice)
+from ssnrb.ml.projection import project_to_ndc
+from ssnrb.ml.score import score
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+RESOLUTION = 48
+IOR_CHANNEL = layout_slice(GLASS_INPUT_LAYOUT, "ior").start
+COVERAGE_CHANNEL = layout_slice(GLASS_INPUT_LAYOUT, "coverage").start
+SYNTHETIC_BOUNDS = SceneBounds((-2.5, -2.5, -0.05), (2.5, 2.5, 1.6))  # as synthetic_dataset's manifest
+
+
+# -- exported scenes against the mesh tracer ----------------------------------------------------------
+
+@pytest.fixture(scope="module", params=["slab", "sphere"])
+def exported(request, tmp_path_factory):
+    """One glass object exported by Blender (3 frames), its batch and the tracer's targets."""
+    import bpy
+
+    glass = request.param
+    root = tmp_path_factory.mktemp(f"analytic_{glass}")
+    blend = write_scene(root / "scene.blend", glass=(glass,), ior=1.5, orbit=True, texture="smooth")
+    assert export(blend, root / "data", "--no-beauty", frames=3, res=RESOLUTION) == 0
+    bpy.ops.wm.open_mainfile(filepath=str(blend))
+    glass_object = next(o for o in bpy.data.objects if o.ssnrb.role == "REFRACTIVE")
+    mesh, smooth, normals = _world_mesh(glass_object)
+    opaque = [_world_mesh(bpy.data.objects[name])[0] for name in ("Floor", "Wall")]
+    frames = RefractionFrames(root / "data", "train", cache=False)
+    batch = frames.batch(range(len(frames)))
+    covered = batch["glass"][:, 0, COVERAGE_CHANNEL].numpy() > 0.5
+    positions, valid = [], []
+    for i in range(len(frames)):
+        origin, directions = camera_ray_directions(batch["V"][i].double().numpy(), batch["P"][i].double().numpy(),
+                                                   RESOLUTION, RESOLUTION)
+        # the exact ray through the glass layer's hit point (Cycles jitters within the pixel)
+        front = frames.bounds.denormalise(batch["glass"][i, 0, 0:3].double().numpy()).transpose(1, 2, 0)
+        exact = (front - origin) / np.linalg.norm(front - origin, axis=-1, keepdims=True)
+        directions = np.where(covered[i][..., None], exact, directions)
+        traced = trace_refraction(origin, directions, [(mesh, 1.5, smooth, normals)], opaque)
+        positions.append(np.nan_to_num(traced["position"]))
+        valid.append(traced["valid"])
+    return glass, batch, frames.bounds, covered, np.stack(positions), np.stack(valid)
+
+
+def _fraction_within(exported, tolerance, options=None, batch=None):
+    """Share of the pixels valid for both prior and tracer whose hit is within ``tolerance``."""
+    _, default_batch, bounds, covered, target, target_valid = exported
+    prior = analytic_refraction(default_batch if batch is None else batch, bounds, options)
+    position = prior["position"].permute(0, 2, 3, 1).double().numpy()
+    both = covered & target_valid & prior["valid"][:, 0].numpy()
+    error = np.linalg.norm(position - target, axis=-1)[both]
+    return float(np.mean(error < tolerance)), int(both.sum()), prior
+
+
+def _with_ior(batch, ior):
+    wrong = dict(batch)
+    wrong["glass"] = batch["glass"].clone()
+    covered = wrong["glass"][:, :, COVERAGE_CHANNEL] > 0.5
+    wrong["glass"][:, :, IOR_CHANNEL] = torch.where(covered, ior - 1.0, 0.0)
+    return wrong
+
+
+def test_prior_matches_the_mesh_tracer_on_exported_slab_and_sphere(exported):
+    glass, batch, _, covered, _, target_valid = exported
+    tolerance, bound = (1e-3, 0.97) if glass == "slab" else (1e-2, 0.90)
+    fraction, pixels, prior = _fraction_within(exported, tolerance)
+    print(f"{glass}: {fraction:.4f} of {pixels} within {tolerance}")
+    assert pixels >= 0.8 * (covered & target_valid).sum() and pixels > 300
+    assert fraction >= bound
+    assert torch.isfinite(prior["position"]).all()
+    # the bound fails when the method is broken: the IOR misread, the exit not refined, nearest reads
+    for name, options, data in (("ior 1.45", None, _with_ior(batch, 1.45)),
+                                ("no exit refinement", AnalyticOptions(exit_steps=0), None),
+                                ("nearest-pixel reads", AnalyticOptions(bilinear=False), None)):
+        broken, _, _ = _fraction_within(exported, tolerance, options, data)
+        print(f"  broken ({name}): {broken:.4f}")
+        assert broken < bound - 0.2, name
+
+
+# -- synthetic frames: exact sphere tracer and plane geometry ------------------------------------------
+
+def _batch(frames_channels, glass_count, bounds):
+    arrays = [frame_arrays(frame, glass_count, bounds) for frame in frames_channels]
+    return {name: torch.from_numpy(np.stack([a[name] for a in arrays]).astype(np.float32)) for name in arrays[0]}
+
+
+def _sphere_frame(state, resolution=32, texture_scale=2):
+    channels, screen, meta, _ = render_frame(state, resolution, texture_scale)
+    return {**channels, **screen, CAMERA_VIEW_KEY: np.asarray(meta["camera"]["view"]),
+            CAMERA_PROJECTION_KEY: np.asarray(meta["camera"]["projection"])}
+
+
+def _finite_and_consistent(prior):
+    assert torch.isfinite(prior["position"]).all()
+    assert torch.equal(prior["valid"], prior["reason"] == REASON_OK)
+
+
+def test_glass_in_front_of_nothing_is_no_hit_and_finite():
+    state = {"eye": [3.0, -3.5, 2.5], "target": [0.0, 0.0, 0.5], "spheres": [(0.0, 0.0, 0.75, 0.62, 1.5)]}
+    batch = _batch([_sphere_frame(state)], 1, SYNTHETIC_BOUNDS)
+    batch["opaque"] = torch.zeros_like(batch["opaque"])  # no opaque geometry at all
+    prior = analytic_refraction(batch, SYNTHETIC_BOUNDS)
+    _finite_and_consistent(prior)
+    glass = batch["glass_mask"] > 0.5
+    reasons = prior["reason"][glass]
+    assert glass.sum() > 50 and not prior["valid"].any()
+    assert set(reasons.unique().tolist()) <= {REASON_NO_HIT, REASON_OFF_SCREEN}
+    assert (reasons == REASON_NO_HIT).float().mean() > 0.5
+    assert (prior["reason"][~glass] == REASON_NO_HIT).all()  # nothing seen outside the glass either
+
+
+def test_exits_that_leave_the_screen_are_off_screen():
+    """A ball lens at the image's left edge inverts what is behind it: many of its rays land
+    beyond the edge (exact sphere tracer). Measured: 164 such pixels, all off-screen; 131
+    landing on screen, 97 % ok."""
+    state = {"eye": [0.0, -2.2, 1.6], "target": [0.95, 0.0, 0.5], "spheres": [(0.0, 0.0, 0.7, 0.6, 1.5)]}
+    frame = _sphere_frame(state, resolution=48)
+    batch = _batch([frame], 1, SYNTHETIC_BOUNDS)
+    prior = analytic_refraction(batch, SYNTHETIC_BOUNDS)
+    _finite_and_consistent(prior)
+    glass = batch["glass_mask"] > 0.5
+    _, on_screen = project_to_ndc(batch["target_position"], batch["V"], batch["P"])
+    traced = glass & (batch["target_valid"] > 0.5)
+    leaves = traced & ~on_screen
+    stays = traced & on_screen
+    off = (prior["reason"][leaves] == REASON_OFF_SCREEN).float().mean()
+    ok = (prior["reason"][stays] == REASON_OK).float().mean()
+    print(f"off-screen targets {int(leaves.sum())}: {float(off):.3f} off-screen; on-screen {int(stays.sum())}: "
+          f"{float(ok):.3f} ok")
+    assert leaves.sum() > 50 and stays.sum() > 50
+    assert off > 0.9 and ok > 0.9
+
+
+def _wedge_frame(ior: float, resolution: int = 48):
+    """Glass between the plane z = 1 (front, facing the camera) and z = -0.5 + 0.7 x (back,
+    tilted 35 degrees), seen from above; a floor at z = -6. Inside, a ray meets the back at
+    about 35 degrees: past the critical angle for IOR 2.5 (23.6), so it reflects, and the
+    reflection meets the front at about 70 degrees, past it again."""
+    from synthetic_dataset import look_at_view
+
+    view = look_at_view([0.0, -0.5, 8.0], [0.0, 0.0, 0.0])
+    projection = perspective(math.radians(90.0), 1.0, 0.1, 50.0)
+    origin, directions = pixel_rays(view, projection, resolution, resolution)
+    channels = {name: np.zeros((resolution, resolution)) for name in contract.channel_names(contract.gbuffer_groups(1))}
+
+    def put(group, values):
+        for i, axis in enumerate("xyz"):
+            channels[f"{group}.{axis}"] = values[..., i]
+
+    t_front = (1.0 - origin[2]) / directions[..., 2]
+    front = origin + t_front[..., None] * directions
+    back_plane = np.array([0.7, 0.0, -1.0])  # back_plane . p = 0.5, outward normal along it
+    t_back = (0.5 - back_plane @ origin) / (directions @ back_plane)
+    back = origin + t_back[..., None] * directions
+    covered = (np.abs(front[..., 0]) < 6.0) & (np.abs(front[..., 1]) < 3.0) & (t_back > t_front)
+    mask = covered[..., None]
+    put("glass0.front.position", front * mask)
+    put("glass0.front.normal", np.broadcast_to([0.0, 0.0, 1.0], front.shape) * mask)
+    put("glass0.back.position", back * mask)
+    put("glass0.back.normal", np.broadcast_to(back_plane / np.linalg.norm(back_plane), back.shape) * mask)
+    channels["glass0.ior"] = ior * covered
+    channels["glass0.coverage"] = covered.astype(float)
+    t_floor = (-6.0 - origin[2]) / directions[..., 2]
+    put("opaque.position", origin + t_floor[..., None] * directions)
+    put("opaque.normal", np.broadcast_to([0.0, 0.0, 1.0], front.shape))
+    channels["opaque.coverage"] = np.ones((resolution, resolution))
+    frame = {name: values.astype(np.float32) for name, values in channels.items()}
+    frame.update({f"screen.albedo.{c}": np.zeros((resolution, resolution), np.float32) for c in "rgb"})
+    frame[CAMERA_VIEW_KEY], frame[CAMERA_PROJECTION_KEY] = view, projection
+    # the pixels whose reflected ray meets the front inside the glass (x of the entry in [0, 1])
+    return frame, covered & (front[..., 0] >= 0.0) & (front[..., 0] <= 1.0)
+
+
+def test_total_internal_reflection_is_marked_after_the_bounded_retries():
+    bounds = SceneBounds((-8.0, -8.0, -7.0), (8.0, 8.0, 3.0))
+    frame, trapped = _wedge_frame(2.5)
+    batch = _batch([frame], 1, bounds)
+    trapped = torch.from_numpy(trapped)[None, None]
+    assert trapped.sum() > 20
+    for retries in (0, 1):  # TIR at the back; then again at the front after one reflection
+        prior = analytic_refraction(batch, bounds, AnalyticOptions(tir_retries=retries))
+        _finite_and_consistent(prior)
+        share = (prior["reason"][trapped] == REASON_TIR).float().mean()
+        print(f"retries {retries}: {float(share):.3f} of {int(trapped.sum())} marked TIR")
+        assert share > 0.9
+    prior = analytic_refraction(batch, bounds)  # default retries: finite whatever the outcome
+    _finite_and_consistent(prior)
+    # IOR 1.2: critical angle 56 degrees, the 35-degree back face refracts: no TIR there
+    gentle = analytic_refraction(_batch([_wedge_frame(1.2)[0]], 1, bounds), bounds, AnalyticOptions(tir_retries=0))
+    assert (gentle["reason"][trapped] == REASON_TIR).float().mean() < 0.05
+
+
+def test_overlapping_glass_is_chained_whatever_the_layer_order():
+    """Two balls, one behind the other on screen. The chained pixels are those whose exact
+    target moves (> 0.05) when the back ball is taken away: their paths cross four interfaces.
+    Measured at 64x64: 17 chained pixels, 59 % within 5e-2 of the exact target (median
+    2.3e-2: two ball lenses magnify the exit errors twice); with the front ball alone the
+    median error is 0.81."""
+    state = {"eye": [0.0, -5.0, 0.9], "target": [0.0, 0.0, 0.6],
+             "spheres": [(0.0, -0.5, 0.7, 0.45, 1.5), (0.1, 0.45, 0.7, 0.45, 1.33)]}
+    batch = _batch([_sphere_frame(state, resolution=64)], 2, SYNTHETIC_BOUNDS)
+    front_only = _batch([_sphere_frame(dict(state, spheres=state["spheres"][:1]), resolution=64)], 1,
+                        SYNTHETIC_BOUNDS)
+    prior = analytic_refraction(batch, SYNTHETIC_BOUNDS)
+    _finite_and_consistent(prior)
+    swapped = dict(batch, glass=batch["glass"].flip(1))
+    again = analytic_refraction(swapped, SYNTHETIC_BOUNDS)
+    assert torch.allclose(prior["position"], again["position"], atol=1e-5)
+    assert torch.equal(prior["reason"], again["reason"])
+    both = (batch["glass"][:, :, COVERAGE_CHANNEL] > 0.5).all(dim=1, keepdim=True)
+    moved = (batch["target_position"] - front_only["target_position"]).norm(dim=1, keepdim=True) > 0.05
+    chained = both & moved & (batch["target_valid"] > 0.5) & (front_only["target_valid"] > 0.5)
+    error = (prior["position"] - batch["target_position"]).norm(dim=1, keepdim=True)[chained]
+    alone = analytic_refraction(dict(batch, glass=batch["glass"][:, :1]), SYNTHETIC_BOUNDS)
+    error_alone = (alone["position"] - batch["target_position"]).norm(dim=1, keepdim=True)[chained]
+    print(f"chained: {int(chained.sum())} pixels, {float((error < 5e-2).float().mean()):.3f} within 5e-2, median "
+          f"{float(error.median()):.2e}; front layer alone: median {float(error_alone.median()):.2e}")
+    assert chained.sum() >= 12
+    assert (error < 5e-2).float().mean() > 0.45 and float(error.median()) < 0.05
+    assert float(error_alone.median()) > 10 * float(error.median())
+
+
+def test_degenerate_buffers_stay_finite():
+    """Zero normals, glass coinciding with the opaque surface, a camera at the glass: no NaN."""
+    state = {"eye": [3.0, -3.5, 2.5], "target": [0.0, 0.0, 0.5], "spheres": [(0.0, 0.0, 0.75, 0.62, 1.5)]}
+    batch = _batch([_sphere_frame(state)], 1, SYNTHETIC_BOUNDS)
+    normals = layout_slice(GLASS_INPUT_LAYOUT, "front.normal")
+    broken = dict(batch, glass=batch["glass"].clone())
+    broken["glass"][:, :, normals] = 0.0
+    broken["glass"][:, :, layout_slice(GLASS_INPUT_LAYOUT, "back.position")] = \
+        broken["glass"][:, :, layout_slice(GLASS_INPUT_LAYOUT, "front.position")]
+    prior = analytic_refraction(broken, SYNTHETIC_BOUNDS)
+    _finite_and_consistent(prior)
+
+
+# -- the score verb -------------------------------------------------------------------------------------
+
+def _listing(folder):
+    return sorted((str(p.relative_to(folder)), p.stat().st_mtime_ns) for p in folder.rglob("*"))
+
+
+@pytest.fixture(scope="module")
+def datasets(tmp_path_factory):
+    root = tmp_path_factory.mktemp("score")
+    write_synthetic_dataset(root / "spheres", frames=20, resolution=16, texture_scale=2)
+    write_synthetic_dataset(root / "train_only", frames=8, resolution=16, texture_scale=2)  # no val, no test
+    write_synthetic_dataset(root / "no_glass", frames=10, resolution=16, texture_scale=2,
+                            spheres=((40.0, 40.0, 0.75, 0.62, 1.5),))  # the sphere is out of view
+    write_synthetic_dataset(root / "other", frames=10, resolution=16, texture_scale=2,
+                            spheres=((0.3, 0.2, 0.7, 0.5, 1.4),))
+    return root
+
+
+def test_score_of_the_references_and_a_run_on_another_dataset(datasets, tmp_path, capsys):
+    from ssnrb.ml.train import train
+
+    run = tmp_path / "run"
+    train(datasets / "spheres", method="ssnrb", steps=5, out_dir=run, size="xs", device="cpu", batch_size=2,
+          progress=False, val_every=5, checkpoint_every=5)
+    before = _listing(datasets / "other")
+    result = score(datasets / "other", [run], timing_repeats=1)
+    assert _listing(datasets / "other") == before  # nothing written into the dataset
+    rows = {row["name"]: row for row in result["rows"]}
+    assert list(rows) == ["run", "analytic", "identity", "oracle"]
+    assert any("trained on another dataset" in note for note in rows["run"]["notes"])
+    assert rows["oracle"]["r_l1"] == 0.0
+    assert rows["analytic"]["albedo_l1"] < 0.75 * rows["identity"]["albedo_l1"]  # measured 0.092 vs 0.156 at 16x16
+    for row in result["rows"]:
+        assert math.isfinite(row["albedo_l1"]) and row["ms_per_frame"] > 0
+        assert sum(row["reasons"].values()) == pytest.approx(1.0)
+    assert rows["identity"]["reasons"]["ok"] == 1.0
+    out = tmp_path / "score.json"
+    assert main(["score", str(datasets / "other"), "--method", "analytic", "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "| analytic |" in printed and out.is_file() and "oracle" not in printed.split("|---")[1]
+
+
+def test_score_bad_inputs(datasets, tmp_path, capsys):
+    with pytest.raises(SsnrbError, match="'test' split has no finished frames"):
+        score(datasets / "train_only")
+    foreign = tmp_path / "not_a_run"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("hello")
+    with pytest.raises(SsnrbError, match="no checkpoint"):
+        score(datasets / "spheres", [foreign])
+    before = _listing(datasets / "no_glass")
+    empty = score(datasets / "no_glass", timing_repeats=1)
+    assert empty["glass_pixels"] == 0 and "no glass pixel" in empty["empty"]
+    assert all(row["albedo_l1"] is None and row["reasons"] is None for row in empty["rows"])
+    assert _listing(datasets / "no_glass") == before
+    assert main(["score", str(datasets / "train_only")]) == 1
+    assert "error:" in capsys.readouterr().err
+    inside = datasets / "spheres" / "score.json"
+    assert main(["score", str(datasets / "spheres"), "--json", str(inside)]) == 1
+    assert "never writes into a dataset" in capsys.readouterr().err and not inside.exists()
