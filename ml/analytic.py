@@ -412,7 +412,7 @@ class _Tracer:
         empty = never | (leave <= enter)
         return enter, leave, screen_ends, empty
 
-    def march(self, frame, origin, direction):
+    def march(self, frame, origin, direction, t_limit=None, glass=True):
         """March the ray in air against the opaque depth and every glass layer's [front, back].
 
         -> (outcome: layer index >= 0, _OPAQUE or _AIR; t of the hit, refined; the surface
@@ -421,6 +421,8 @@ class _Tracer:
         b, o = self.b, self.o
         m = len(origin)
         t_box = self.box_exit(origin, direction)
+        if t_limit is not None:  # a segment, not a ray (inside glass: up to its exit)
+            t_box = torch.minimum(t_box, t_limit)
         t_enter, t_exit, screen_ends, empty = self.frustum_interval(frame, origin, direction, t_box)
         t_exit = torch.where(empty, t_enter, t_exit)
         p0 = origin + t_enter[:, None] * direction
@@ -455,7 +457,7 @@ class _Tracer:
             choice = torch.full(best_t.shape, _AIR, dtype=torch.long, device=b.device)
             tables = [(_OPAQUE, b.opaque, b.opaque_ok, index)]
             tables += [(layer, b.front, b.front_ok, (f[:, None] * b.layers + layer) * b.h * b.w + pixel)
-                       for layer in range(b.layers)]
+                       for layer in (range(b.layers) if glass else ())]
             for value, table, ok, rows_of in tables:
                 # a hit between samples k-1 and k: the ray crosses the tangent plane of the surface
                 # seen at sample k's pixel, near that pixel's surface point (within its footprint)
@@ -489,7 +491,7 @@ class _Tracer:
             pending = pending[~any_hit]
         t = torch.where(outcome == _AIR, first_hidden, t_hit)
         surface = torch.zeros((m, 8), dtype=b.dtype, device=b.device)
-        for kind_value in [_OPAQUE] + list(range(b.layers)):
+        for kind_value in [_OPAQUE] + list(range(b.layers) if glass else []):
             chosen = outcome == kind_value
             if not bool(chosen.any()):
                 continue
@@ -545,7 +547,13 @@ def analytic_refraction(batch: dict, bounds: SceneBounds, options: AnalyticOptio
             exit_point, out_direction, tir = tracer.exit_layer(frame, layer, entry, direction)
             result_position[active[tir]] = exit_point[tir]
             result_reason[active[tir]] = REASON_TIR
-            go = ~tir
+            # an opaque surface inside the glass (an object passing through it) ends the path early
+            inside, t_in, _, _ = tracer.march(frame, entry, direction, t_limit=(exit_point - entry).norm(dim=-1),
+                                              glass=False)
+            stopped = ~tir & (inside == _OPAQUE)
+            result_position[active[stopped]] = (entry + t_in[:, None] * direction)[stopped]
+            result_reason[active[stopped]] = REASON_OK
+            go = ~tir & ~stopped
             active, frame, exit_point, out_direction = active[go], frame[go], exit_point[go], out_direction[go]
             if not len(active):
                 break
