@@ -60,7 +60,7 @@ class AnalyticOptions:
     exit_steps: int = 5
     hit_steps: int = 4
     stride_px: float = 1.0
-    max_samples: int = 384
+    max_samples: int = 64
     thickness: float = 0.03
     tir_retries: int = 2
     max_traversals: int = 4
@@ -152,6 +152,8 @@ class _Buffers:
         low = torch.tensor(bounds.low, dtype=self.dtype, device=self.device)
         high = torch.tensor(bounds.high, dtype=self.dtype, device=self.device)
         self.box_low, self.box_high = low, high
+        self._tap_rows = torch.tensor([[0.0, 0.0, 1.0, 1.0]], dtype=self.dtype, device=self.device)
+        self._tap_cols = torch.tensor([[0.0, 1.0, 0.0, 1.0]], dtype=self.dtype, device=self.device)
         self.diagonal = float((high - low).norm())
 
     def _view_depth_map(self, position):
@@ -208,48 +210,40 @@ class _Buffers:
         u = (ndc[:, 0] + 1.0) * 0.5 * self.w - 0.5
         v = (1.0 - ndc[:, 1]) * 0.5 * self.h - 0.5
         c0, r0 = torch.floor(u), torch.floor(v)
-        fu, fv = u - c0, v - r0
+        fu, fv = (u - c0)[:, None], (v - r0)[:, None]
+        r = r0[:, None] + self._tap_rows  # (M, 4): the four taps at once
+        c = c0[:, None] + self._tap_cols
+        tap = torch.where(self._tap_rows > 0, fv, 1 - fv) * torch.where(self._tap_cols > 0, fu, 1 - fu)
+        inside = (r >= 0) & (r < self.h) & (c >= 0) & (c < self.w)
         base = self._base(frame, layer)
-        total = torch.zeros((len(ndc), values.shape[1]), dtype=self.dtype, device=self.device)
-        weight_sum = torch.zeros(len(ndc), dtype=self.dtype, device=self.device)
-        if ray is not None:
-            origin, direction = ray
-            best_t = torch.full((len(ndc),), float("inf"), dtype=self.dtype, device=self.device)
-            tap_normals = []
-            best_normal = torch.zeros((len(ndc), 3), dtype=self.dtype, device=self.device)
-        for dr, dc, tap in ((0, 0, (1 - fv) * (1 - fu)), (0, 1, (1 - fv) * fu), (1, 0, fv * (1 - fu)),
-                            (1, 1, fv * fu)):
-            r, c = r0 + dr, c0 + dc
-            inside = (r >= 0) & (r < self.h) & (c >= 0) & (c < self.w)
-            index = base + r.clamp(0, self.h - 1).long() * self.w + c.clamp(0, self.w - 1).long()
-            row = values[index]
-            present = ok[index] & inside
-            w = tap * present.to(self.dtype)
-            total = total + w[:, None] * row
-            weight_sum = weight_sum + w
-            if ray is not None:
-                normal = row[:, 3:6]
-                denominator = _dot(direction, normal)
-                usable = present & (denominator.abs() > 1e-4)
-                t = _dot(row[:, 0:3] - origin, normal) / torch.where(usable, denominator, torch.ones_like(denominator))
-                hit = self.ndc_of(frame, origin + t[:, None] * direction)
-                hu = (hit[:, 0] + 1.0) * 0.5 * self.w - 0.5
-                hv = (1.0 - hit[:, 1]) * 0.5 * self.h - 0.5
-                consistent = usable & ((hu - c).abs() <= 0.5 + 1e-3) & ((hv - r).abs() <= 0.5 + 1e-3)
-                tap_normals.append((present, normal))
-                # the ray meets the first of the consistent faces first
-                better = consistent & (t < best_t)
-                best_t = torch.where(better, t, best_t)
-                best_normal = torch.where(better[:, None], normal, best_normal)
-        mean = total / weight_sum.clamp(min=1e-12)[:, None], (weight_sum > 1e-6).to(self.dtype)
+        index = base[:, None] + r.clamp(0, self.h - 1).long() * self.w + c.clamp(0, self.w - 1).long()
+        rows = values[index]  # (M, 4, 8)
+        present = ok[index] & inside
+        w = tap * present.to(self.dtype)
+        weight_sum = w.sum(1)
+        mean = (w[..., None] * rows).sum(1) / weight_sum.clamp(min=1e-12)[:, None], (weight_sum > 1e-6).to(self.dtype)
         if ray is None:
             return mean
+        origin, direction = ray
+        normal = rows[..., 3:6]
+        denominator = (direction[:, None] * normal).sum(-1)
+        usable = present & (denominator.abs() > 1e-4)
+        t = ((rows[..., 0:3] - origin[:, None]) * normal).sum(-1) / torch.where(usable, denominator, 1.0)
+        hit = origin[:, None] + t[..., None] * direction[:, None]  # (M, 4, 3)
+        clip = torch.einsum("mij,mtj->mti", self.clip[frame][:, :, :3], hit) + self.clip[frame][:, None, :, 3]
+        hit_ndc = clip[..., :2] / clip[..., 3:4].clamp(min=_EPS)
+        hu = (hit_ndc[..., 0] + 1.0) * 0.5 * self.w - 0.5
+        hv = (1.0 - hit_ndc[..., 1]) * 0.5 * self.h - 0.5
+        consistent = usable & ((hu - c).abs() <= 0.5 + 1e-3) & ((hv - r).abs() <= 0.5 + 1e-3)
+        # the ray meets the first of the consistent faces first
+        t_consistent = torch.where(consistent, t, float("inf"))
+        best_t, best = t_consistent.min(dim=1)
         found = torch.isfinite(best_t)
+        best_normal = normal.gather(1, best[:, None, None].expand(-1, 1, 3)).squeeze(1)
         # a crease inside the footprint: some tap faces another way (smooth surfaces turn by far
         # less than this between neighbouring pixels)
-        crease = torch.zeros_like(found)
-        for present, normal in tap_normals:
-            crease |= present & found & (_dot(_normalise(normal), _normalise(best_normal)) < CREASE_COSINE)
+        cosine = (_normalise(normal) * _normalise(best_normal)[:, None]).sum(-1)
+        crease = found & (present & (cosine < CREASE_COSINE)).any(1)
         planes = {"t": torch.where(found, best_t, torch.zeros_like(best_t)), "found": found, "normal": best_normal,
                   "crease": crease}
         return mean[0], mean[1], planes
@@ -433,7 +427,7 @@ class _Tracer:
         length_px = ((n1 - n0) * torch.tensor([b.w / 2, b.h / 2], dtype=b.dtype, device=b.device)).norm(dim=-1)
         longest = float(length_px.max()) if m else 0.0
         samples = int(min(o.max_samples, max(2, math.ceil(longest / o.stride_px))))
-        reach = o.stride_px + 1.0
+        reach = max(o.stride_px, longest / samples) + 1.0  # the step actually taken, in pixels, plus one
         outcome = torch.full((m,), _AIR, dtype=torch.long, device=b.device)
         t_lo, t_hi, t_hit = t_enter.clone(), t_exit.clone(), t_exit.clone()
         first_hidden = t_exit.clone()
@@ -470,7 +464,7 @@ class _Tracer:
                 fraction = before / torch.where(crossing, before - after, torch.ones_like(before))
                 t_cross = ts[:, :-1] + fraction * (ts[:, 1:] - ts[:, :-1])
                 point = o_p[:, None] + t_cross[..., None] * d_p[:, None]
-                crossing &= (point - surface).norm(dim=-1) <= reach * read[..., 7]
+                crossing &= ((point - surface) ** 2).sum(-1) <= (reach * read[..., 7]) ** 2
                 if value == _OPAQUE:  # where the ray first passes behind an opaque surface: the no-hit stand-in
                     hidden = present & (after < 0)
                     newly = unhidden[pending] & hidden.any(1)
