@@ -1,0 +1,177 @@
+"""Numbers of the `analytic` refraction prior (issue #14): accuracy on the built-in scenes, speed.
+
+    PYTHONPATH=... python -m ssnrb.bench.analytic_numbers [--work bench/work] [--out bench/results]
+
+Accuracy: ``ssnrb score`` (ml/score.py) of analytic, identity and oracle on the test split
+of the bunny, buddha and hemisphere draft datasets (64x64, exported by bench/workspace.py
+like the other benches). Speed: analytic + W2S + lookup on one bunny frame (batch 1,
+torch.inference_mode, median of warm repeats) at 64, 128 and 256 pixels, with 1 and 2 torch
+threads, and where the time goes (cProfile, 1 thread). Writes analytic.json and analytic.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import os
+import pstats
+import statistics
+import time
+from pathlib import Path
+
+SCENES = ("bunny", "buddha", "hemisphere")
+TARGET_RATIO = {"bunny": 1.15, "buddha": 1.5, "hemisphere": 1.5}  # analytic / oracle albedo L1, issue #14
+SPEED_RESOLUTIONS = (64, 128, 256)
+SPEED_FRAMES = 10  # frames exported at 128 and 256 for the timing (no beauty)
+REPEATS = 15
+
+
+def _datasets(work):
+    drafts = {scene: work.dataset(work.scene(scene), f"{scene}_draft", "draft") for scene in SCENES}
+    bunny = work.scene("bunny")
+    speed = {64: drafts["bunny"]}
+    for resolution in SPEED_RESOLUTIONS[1:]:
+        speed[resolution] = work.dataset(bunny, f"bunny_res{resolution}", "draft", res=resolution,
+                                         frames=SPEED_FRAMES, no_beauty=True)
+    return drafts, speed
+
+
+def _timing(dataset, threads_list):
+    import torch
+
+    from ..ml.analytic import analytic_refraction
+    from ..ml.dataset import RefractionFrames
+    from ..ml.projection import lookup, project_to_ndc
+
+    frames = RefractionFrames(dataset, "train", cache=False)
+    areas = [float(frames.arrays["glass_mask"][i].sum()) for i in range(len(frames))]
+    position = sorted(range(len(frames)), key=lambda i: areas[i])[len(frames) // 2]  # median glass area
+    batch = frames.batch([position])
+
+    def prior():
+        return analytic_refraction(batch, frames.bounds)
+
+    result = prior()
+
+    def projection_lookup():
+        return lookup(batch["screen"], project_to_ndc(result["position"], batch["V"], batch["P"])[0])
+
+    def median_ms(function):
+        for _ in range(2):
+            function()
+        samples = []
+        for _ in range(REPEATS):
+            start = time.perf_counter()
+            function()
+            samples.append((time.perf_counter() - start) * 1000.0)
+        return float(statistics.median(samples))
+
+    out = {"frame": frames.frame_indices[position], "glass_pixels": int(areas[position]), "threads": {}}
+    before = torch.get_num_threads()
+    try:
+        with torch.inference_mode():
+            for threads in threads_list:
+                torch.set_num_threads(threads)
+                load = os.getloadavg()[0]
+                analytic_ms, lookup_ms = median_ms(prior), median_ms(projection_lookup)
+                out["threads"][str(threads)] = {"analytic_ms": analytic_ms, "projection_lookup_ms": lookup_ms,
+                                                "total_ms": analytic_ms + lookup_ms, "load_average_1min": load}
+            torch.set_num_threads(1)
+            profile = cProfile.Profile()
+            profile.enable()
+            for _ in range(3):
+                prior()
+            profile.disable()
+    finally:
+        torch.set_num_threads(before)
+    stats = pstats.Stats(profile)
+    total = stats.total_tt
+    parts = {"exit from the glass (Wyman 2005 + refinement)": "exit_layer", "screen-space marches": "march",
+             "G-buffer tables (denormalise, depth, footprints)": "__init__"}
+    shares = {}
+    for label, function in parts.items():
+        cumulative = sum(entry[3] for key, entry in stats.stats.items()
+                         if key[2] == function and key[0].endswith("analytic.py"))
+        shares[label] = cumulative / total if total else None
+    out["time_shares_1_thread"] = shares
+    return out
+
+
+def run(work_root=None, out="bench/results"):
+    import torch
+
+    from ..ml import contract
+    from ..ml.score import format_scores, score
+    from .workspace import DEFAULT_WORK, Workspace
+
+    torch.set_num_threads(1)
+    work = Workspace(work_root or DEFAULT_WORK)
+    drafts, speed = _datasets(work)
+    accuracy = {}
+    for scene, dataset in drafts.items():
+        result = score(dataset, methods=["analytic", "identity", "oracle"], split="test")
+        print(format_scores(result))
+        rows = {row["name"]: row for row in result["rows"]}
+        ratio = rows["analytic"]["albedo_l1"] / rows["oracle"]["albedo_l1"]
+        accuracy[scene] = {"score": result, "analytic_over_oracle": ratio, "target": TARGET_RATIO[scene],
+                           "met": ratio <= TARGET_RATIO[scene]}
+    timing = {str(r): _timing(dataset, (1, 2)) for r, dataset in speed.items()}
+    result = {"accuracy": accuracy, "timing": timing, "machine": {"cpu_count": os.cpu_count()},
+              "notes": ["timings on a shared 2-core machine under load from other jobs (1-minute load average "
+                        "recorded with each); batch 1, torch.inference_mode, median of warm repeats",
+                        "accuracy: L1 of the R-buffer against the ray-traced refracted albedo (target.albedo) on "
+                        "supervised glass pixels of the test split (ml/metrics.py), via ml/score.py"]}
+    out_dir = Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    contract.atomic_write_json(out_dir / "analytic.json", result)
+    contract.atomic_write_text(out_dir / "analytic.md", markdown(result))
+    print(markdown(result))
+    return result
+
+
+def markdown(result) -> str:
+    lines = ["# `analytic` refraction prior: accuracy and speed", "",
+             "Written by `python -m ssnrb.bench.analytic_numbers` (bench/analytic_numbers.py).", "",
+             "## L1 against the ray-traced refracted albedo (test split, draft 64x64)", "",
+             "| scene | frames | glass px | analytic | identity | oracle | analytic / oracle | target | met |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for scene, entry in result["accuracy"].items():
+        rows = {row["name"]: row for row in entry["score"]["rows"]}
+        lines.append(f"| {scene} | {entry['score']['frames']} | {entry['score']['glass_pixels']} | "
+                     f"{rows['analytic']['albedo_l1']:.4f} | {rows['identity']['albedo_l1']:.4f} | "
+                     f"{rows['oracle']['albedo_l1']:.4f} | {entry['analytic_over_oracle']:.3f}x | "
+                     f"<= {entry['target']}x | {'yes' if entry['met'] else 'no'} |")
+    lines += ["", "Failure reasons of the prior (share of glass pixels) and R.L1:", "",
+              "| scene | R.L1 | ok | off-screen | no hit | TIR |", "|---|---|---|---|---|---|"]
+    for scene, entry in result["accuracy"].items():
+        row = next(r for r in entry["score"]["rows"] if r["name"] == "analytic")
+        shares = row["reasons"]
+        lines.append(f"| {scene} | {row['r_l1']:.4f} | {100 * shares['ok']:.1f} % | {100 * shares['off-screen']:.1f} % "
+                     f"| {100 * shares['no hit']:.1f} % | {100 * shares['total internal reflection']:.1f} % |")
+    lines += ["", "## ms per frame: analytic + W2S + lookup (bunny, batch 1)", "",
+              "| resolution | glass px | threads | analytic ms | W2S + lookup ms | total ms | load avg |",
+              "|---|---|---|---|---|---|---|"]
+    for resolution, entry in result["timing"].items():
+        for threads, t in entry["threads"].items():
+            lines.append(f"| {resolution} | {entry['glass_pixels']} | {threads} | {t['analytic_ms']:.1f} | "
+                         f"{t['projection_lookup_ms']:.2f} | {t['total_ms']:.1f} | {t['load_average_1min']:.1f} |")
+    lines += ["", "Where the time goes (1 thread, share of the prior's time, cProfile):", ""]
+    for resolution, entry in result["timing"].items():
+        shares = ", ".join(f"{label} {100 * share:.0f} %" for label, share in entry["time_shares_1_thread"].items()
+                           if share is not None)
+        lines.append(f"- {resolution}: {shares}")
+    lines += [""] + [f"- {note}" for note in result["notes"]]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m ssnrb.bench.analytic_numbers", description=__doc__.split("\n")[0])
+    parser.add_argument("--work", help="work folder (default bench/work)")
+    parser.add_argument("--out", default="bench/results")
+    args = parser.parse_args(argv)
+    run(args.work, args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
