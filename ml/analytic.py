@@ -9,16 +9,22 @@ failed. The published methods it follows:
   front-to-back distance along the view ray (d_V) and is refined against the back-surface
   buffer; refract out at the back normal there. Reads of the buffers are bilinear (with
   coverage weights, so no tap from outside an object is mixed in); each refinement step
-  intersects the ray with the surface's tangent plane at the read point, kept inside a
-  bisection bracket on the view-depth difference (exact after one step on planar faces).
+  intersects the ray with a tangent plane, kept inside a bisection bracket on the
+  view-depth difference: the plane of the tap whose own pixel the ray meets it in (so at a
+  crease, a box edge or a floor meeting a wall, the face actually hit), else the plane
+  through the bilinear mean. Exact after one step on planar faces.
 - Davis & Wyman 2007: on total internal reflection, reflect and search the layer's
   front/back interval for the next interface, a bounded number of times, then give up.
 - McGuire & Mara 2014 (screen-space marching): the exit ray is clipped to the view
-  frustum and marched with perspective-correct steps (1/w linear in screen space) against
-  the opaque depth buffer (hit: in front at the previous step, behind within a thickness
-  tolerance at this one) and against every glass layer's [front, back] depth interval, so
-  overlapping glass is chained front to back by depth whatever the layer order; the hit is
-  refined like the exit point.
+  frustum and marched with perspective-correct steps (1/w linear in screen space, at most
+  ``max_samples`` of them, so the stride grows with the resolution) against the opaque
+  buffer and every glass layer's front buffer: a hit is a crossing of the tangent plane of
+  the surface seen at the step's pixel, near that pixel's surface point (within its
+  footprint, the thickness test); the first crossing wins, so overlapping glass is chained
+  front to back by depth whatever the layer order; the hit is refined like the exit point.
+  The segment inside the glass is marched against the opaque buffer too (an object passing
+  through the glass). Where the ray hits nothing, the point where it first passes behind an
+  opaque surface stands in (what the screen shows there).
 
 Only glass pixels are traced (gathered into a flat list, scattered back), every step is a
 tensor op over all of them at once, CPU or CUDA: the function can run inside a data
@@ -43,8 +49,8 @@ REASON_TIR = 3
 REASON_NAMES = {REASON_OK: "ok", REASON_OFF_SCREEN: "off-screen", REASON_NO_HIT: "no hit",
                 REASON_TIR: "total internal reflection"}
 
-_AIR, _OPAQUE = -1, -2
-CREASE_COSINE = 0.9  # taps whose normals differ by more than ~25 degrees straddle a crease  # march outcomes besides "entered glass layer j >= 0"
+_AIR, _OPAQUE = -1, -2  # march outcomes besides "entered glass layer j >= 0"
+CREASE_COSINE = 0.9  # taps whose normals differ by more than ~25 degrees straddle a crease
 _EPS = 1e-6
 
 
@@ -52,16 +58,19 @@ _EPS = 1e-6
 class AnalyticOptions:
     """Knobs of the prior; the defaults are the measured choice (bench/results/analytic.md).
 
-    ``bilinear`` False reads the buffers at the nearest pixel and takes the surface point
-    read there as the hit (no tangent-plane step): the ablation the issue measured.
-    ``thickness`` is the opaque depth tolerance as a fraction of the scene box diagonal.
+    ``exit_steps`` / ``hit_steps``: refinement steps of the glass exit and of a march hit;
+    ``stride_px`` / ``max_samples``: march step in pixels and the most steps per ray;
+    ``tir_retries``: reflections tried after a total internal reflection before the pixel is
+    marked; ``max_traversals``: glass objects a path may cross; ``chunk``: steps marched
+    before rays that hit are dropped. ``bilinear`` False reads the buffers at the nearest
+    pixel and takes the surface point read there as the hit (no tangent-plane step): the
+    ablation the issue measured; ``tap_planes`` False uses only the bilinear-mean plane.
     """
 
     exit_steps: int = 5
     hit_steps: int = 4
     stride_px: float = 1.0
     max_samples: int = 64
-    thickness: float = 0.03
     tir_retries: int = 2
     max_traversals: int = 4
     chunk: int = 16
@@ -407,10 +416,12 @@ class _Tracer:
         return enter, leave, screen_ends, empty
 
     def march(self, frame, origin, direction, t_limit=None, glass=True):
-        """March the ray in air against the opaque depth and every glass layer's [front, back].
+        """March the ray against the opaque buffer and (``glass``) every glass layer's front.
 
-        -> (outcome: layer index >= 0, _OPAQUE or _AIR; t of the hit, refined; the surface
-        read there; leaves_screen for rays that hit nothing).
+        ``t_limit`` (M,) ends the ray early (a segment inside glass). -> (outcome: the layer
+        entered (>= 0), _OPAQUE or _AIR; t of the hit, refined, or for _AIR where the ray first
+        passed behind an opaque surface (else its end); the surface read there; leaves_screen:
+        the screen edge, not the scene box, ended the ray).
         """
         b, o = self.b, self.o
         m = len(origin)
