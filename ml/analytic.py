@@ -316,9 +316,9 @@ class _Tracer:
         sideways = direction - _dot(direction, view)[:, None] * view
         return _normalise(torch.where(sideways.norm(dim=-1, keepdim=True) > 1e-6, sideways, -view))
 
-    def exit_layer(self, frame, layer, entry, direction):
-        """From an entry point inside glass layer ``layer``, where the ray leaves it (Wyman 2005,
-        Davis & Wyman 2007). -> (exit point, refracted direction, total internal reflection)."""
+    def find_exit(self, frame, layer, entry, direction):
+        """Where the ray from ``entry`` inside glass layer ``layer`` meets its back surface
+        (Wyman 2005: start at d_V, refine). -> (point, outward normal there, distance)."""
         b = self.b
         ndc = b.ndc_of(frame, entry)
         front, front_weight = b.read(b.front, b.front_ok, ndc, frame, layer, self.o.bilinear)
@@ -333,8 +333,14 @@ class _Tracer:
         point = entry + t[:, None] * direction
         normal = torch.where(weight[:, None] > 0, _normalise(read[:, 3:6]),
                              self.fallback_normal(frame, point, direction))
-        eta = b.ior[frame, layer]
         outward = torch.where(_dot(direction, normal)[:, None] >= 0, normal, -normal)
+        return point, outward, t
+
+    def exit_layer(self, frame, layer, entry, direction):
+        """From an entry point inside glass layer ``layer``, where the ray leaves it (Wyman 2005,
+        Davis & Wyman 2007). -> (exit point, refracted direction, total internal reflection)."""
+        point, outward, _ = self.find_exit(frame, layer, entry, direction)
+        eta = self.b.ior[frame, layer]
         refracted, tir = _refract(direction, -outward, eta)
         for _ in range(self.o.tir_retries):
             ids = tir.nonzero().squeeze(1)
@@ -349,6 +355,25 @@ class _Tracer:
             tir = tir.clone()
             tir[ids] = tir_r
         return point, refracted, tir
+
+    def through_intersection(self, frame, first, second, point, direction, surface):
+        """Two glass objects that intersect: inside ``first`` the ray meets ``second``'s front at
+        ``point``. Every interface is air to glass, as Cycles' per-surface IOR has it: refract
+        into ``second``, leave whichever back comes first, then the other one.
+        -> ((exit point, direction after the last exit), total internal reflection)."""
+        b = self.b
+        normal = _normalise(surface[:, 3:6])
+        normal = torch.where(_dot(direction, normal)[:, None] > 0, -normal, normal)
+        direction, _ = _refract(direction, normal, 1.0 / b.ior[frame, second])
+        exits = [self.find_exit(frame, layer, point, direction) for layer in (first, second)]
+        first_out = exits[0][2] <= exits[1][2]
+        leave = torch.where(first_out, first, second)
+        remain = torch.where(first_out, second, first)
+        out_point = torch.where(first_out[:, None], exits[0][0], exits[1][0])
+        outward = torch.where(first_out[:, None], exits[0][1], exits[1][1])
+        direction, tir = _refract(direction, -outward, b.ior[frame, leave])
+        final, refracted, tir_last = self.exit_layer(frame, remain, out_point, direction)
+        return (torch.where(tir[:, None], out_point, final), refracted), tir | tir_last
 
     def bounce_inside(self, frame, layer, origin, direction):
         """After a reflection inside the glass: the next front or back interface of the layer.
@@ -415,10 +440,11 @@ class _Tracer:
         empty = never | (leave <= enter)
         return enter, leave, screen_ends, empty
 
-    def march(self, frame, origin, direction, t_limit=None, glass=True):
+    def march(self, frame, origin, direction, t_limit=None, glass=True, exclude=None):
         """March the ray against the opaque buffer and (``glass``) every glass layer's front.
 
-        ``t_limit`` (M,) ends the ray early (a segment inside glass). -> (outcome: the layer
+        ``t_limit`` (M,) ends the ray early (a segment inside glass); ``exclude`` (M,) a layer
+        not to enter (the one the segment is inside). -> (outcome: the layer
         entered (>= 0), _OPAQUE or _AIR; t of the hit, refined, or for _AIR where the ray first
         passed behind an opaque surface (else its end); the surface read there; leaves_screen:
         the screen edge, not the scene box, ended the ray).
@@ -476,6 +502,8 @@ class _Tracer:
                 t_cross = ts[:, :-1] + fraction * (ts[:, 1:] - ts[:, :-1])
                 point = o_p[:, None] + t_cross[..., None] * d_p[:, None]
                 crossing &= ((point - surface) ** 2).sum(-1) <= (reach * read[..., 7]) ** 2
+                if exclude is not None and value >= 0:
+                    crossing &= (exclude[pending] != value)[:, None]
                 if value == _OPAQUE:  # where the ray first passes behind an opaque surface: the no-hit stand-in
                     hidden = present & (after < 0)
                     newly = unhidden[pending] & hidden.any(1)
@@ -552,12 +580,23 @@ def analytic_refraction(batch: dict, bounds: SceneBounds, options: AnalyticOptio
             exit_point, out_direction, tir = tracer.exit_layer(frame, layer, entry, direction)
             result_position[active[tir]] = exit_point[tir]
             result_reason[active[tir]] = REASON_TIR
-            # an opaque surface inside the glass (an object passing through it) ends the path early
-            inside, t_in, _, _ = tracer.march(frame, entry, direction, t_limit=(exit_point - entry).norm(dim=-1),
-                                              glass=False)
+            # inside the glass: an opaque surface (an object passing through it) ends the path
+            # early; another glass object's front (the two intersect) is an interface of its own
+            inside, t_in, surface_in, _ = tracer.march(frame, entry, direction,
+                                                       t_limit=(exit_point - entry).norm(dim=-1), exclude=layer)
             stopped = ~tir & (inside == _OPAQUE)
             result_position[active[stopped]] = (entry + t_in[:, None] * direction)[stopped]
             result_reason[active[stopped]] = REASON_OK
+            nested = (~tir & (inside >= 0)).nonzero().squeeze(1)
+            if len(nested):
+                tir = tir.clone()
+                exit_point, out_direction = exit_point.clone(), out_direction.clone()
+                point, tir_n = tracer.through_intersection(
+                    frame[nested], layer[nested], inside[nested], entry[nested] + t_in[nested, None] * direction[nested],
+                    direction[nested], surface_in[nested])
+                exit_point[nested], out_direction[nested], tir[nested] = point[0], point[1], tir_n
+                result_position[active[nested[tir_n]]] = point[0][tir_n]
+                result_reason[active[nested[tir_n]]] = REASON_TIR
             go = ~tir & ~stopped
             active, frame, exit_point, out_direction = active[go], frame[go], exit_point[go], out_direction[go]
             if not len(active):

@@ -254,6 +254,32 @@ def test_overlapping_glass_is_chained_whatever_the_layer_order():
     assert float(error_alone.median()) > 10 * float(error.median())
 
 
+def test_intersecting_glass_objects_refract_at_every_interface():
+    """Two balls that interpenetrate: inside the first the ray meets the second's front. As in
+    Cycles (and the exact tracer), each interface is air to glass. Measured at 48x48: 24
+    pixels through both, 71 % within 1e-2, 88 % within 5e-2; as if the second ball were not
+    there 0 % within 5e-2."""
+    state = {"eye": [0.0, -5.0, 1.8], "target": [0.0, 0.0, 0.6],
+             "spheres": [(0.0, -0.5, 0.7, 0.45, 1.5), (0.1, 0.45, 0.7, 0.6, 1.33)]}
+    batch = _batch([_sphere_frame(state, resolution=48)], 2, SYNTHETIC_BOUNDS)
+    front_only = _batch([_sphere_frame(dict(state, spheres=state["spheres"][:1]), resolution=48)], 1,
+                        SYNTHETIC_BOUNDS)
+    prior = analytic_refraction(batch, SYNTHETIC_BOUNDS)
+    _finite_and_consistent(prior)
+    both = (batch["glass"][:, :, COVERAGE_CHANNEL] > 0.5).all(dim=1, keepdim=True)
+    moved = (batch["target_position"] - front_only["target_position"]).norm(dim=1, keepdim=True) > 0.05
+    through = both & moved & (batch["target_valid"] > 0.5) & prior["valid"]
+    error = (prior["position"] - batch["target_position"]).norm(dim=1, keepdim=True)[through]
+    alone = analytic_refraction(dict(batch, glass=batch["glass"][:, :1]), SYNTHETIC_BOUNDS)
+    error_alone = (alone["position"] - batch["target_position"]).norm(dim=1, keepdim=True)[through]
+    print(f"intersecting: {int(through.sum())} pixels, {float((error < 1e-2).float().mean()):.3f} within 1e-2, "
+          f"{float((error < 5e-2).float().mean()):.3f} within 5e-2; second ball ignored: "
+          f"{float((error_alone < 5e-2).float().mean()):.3f}")
+    assert through.sum() >= 15
+    assert (error < 5e-2).float().mean() > 0.7
+    assert (error_alone < 5e-2).float().mean() < 0.2
+
+
 def test_degenerate_buffers_stay_finite():
     """Zero normals, glass coinciding with the opaque surface, a camera at the glass: no NaN."""
     state = {"eye": [3.0, -3.5, 2.5], "target": [0.0, 0.0, 0.5], "spheres": [(0.0, 0.0, 0.75, 0.62, 1.5)]}
