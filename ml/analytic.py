@@ -243,10 +243,18 @@ class _Buffers:
         hit_ndc = clip[..., :2] / clip[..., 3:4].clamp(min=_EPS)
         hu = (hit_ndc[..., 0] + 1.0) * 0.5 * self.w - 0.5
         hv = (1.0 - hit_ndc[..., 1]) * 0.5 * self.h - 0.5
-        consistent = usable & ((hu - c).abs() <= 0.5 + 1e-3) & ((hv - r).abs() <= 0.5 + 1e-3)
-        # the ray meets the first of the consistent faces first
+        off_pixel = torch.maximum((hu - c).abs(), (hv - r).abs())  # 0.5 at the tap pixel's border
+        consistent = usable & (off_pixel <= 0.5 + 1e-3)
+        # the ray meets the first of the consistent faces first; with none, the face hit
+        # nearest its own pixel (a point on a box edge between two faces' pixels)
         t_consistent = torch.where(consistent, t, float("inf"))
         best_t, best = t_consistent.min(dim=1)
+        nearest = torch.where(usable, off_pixel, float("inf")).argmin(dim=1)
+        near_enough = usable.gather(1, nearest[:, None]).squeeze(1) & (off_pixel.gather(
+            1, nearest[:, None]).squeeze(1) <= 1.0)
+        fallback = ~torch.isfinite(best_t) & near_enough
+        best = torch.where(fallback, nearest, best)
+        best_t = torch.where(fallback, t.gather(1, nearest[:, None]).squeeze(1), best_t)
         found = torch.isfinite(best_t)
         best_normal = normal.gather(1, best[:, None, None].expand(-1, 1, 3)).squeeze(1)
         # a crease inside the footprint: some tap faces another way (smooth surfaces turn by far
