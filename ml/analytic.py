@@ -259,7 +259,7 @@ class _Buffers:
         best_normal = normal.gather(1, best[:, None, None].expand(-1, 1, 3)).squeeze(1)
         # a crease inside the footprint: some tap faces another way (smooth surfaces turn by far
         # less than this between neighbouring pixels)
-        cosine = (_normalise(normal) * _normalise(best_normal)[:, None]).sum(-1)
+        cosine = (normal * best_normal[:, None]).sum(-1)  # G-buffer normals are unit length
         crease = found & (present & (cosine < CREASE_COSINE)).any(1)
         planes = {"t": torch.where(found, best_t, torch.zeros_like(best_t)), "found": found, "normal": best_normal,
                   "crease": crease}
@@ -496,7 +496,8 @@ class _Tracer:
             choice = torch.full(best_t.shape, _AIR, dtype=torch.long, device=b.device)
             tables = [(_OPAQUE, b.opaque, b.opaque_ok, index)]
             tables += [(layer, b.front, b.front_ok, (f[:, None] * b.layers + layer) * b.h * b.w + pixel)
-                       for layer in (range(b.layers) if glass else ())]
+                       for layer in (range(b.layers) if glass else ())
+                       if exclude is None or bool((exclude[pending] != layer).any())]
             for value, table, ok, rows_of in tables:
                 # a hit between samples k-1 and k: the ray crosses the tangent plane of the surface
                 # seen at sample k's pixel, near that pixel's surface point (within its footprint)
