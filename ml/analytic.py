@@ -16,8 +16,8 @@ failed. The published methods it follows:
 - Davis & Wyman 2007: on total internal reflection, reflect and search the layer's
   front/back interval for the next interface, a bounded number of times, then give up.
 - McGuire & Mara 2014 (screen-space marching): the exit ray is clipped to the view
-  frustum and marched with perspective-correct steps (1/w linear in screen space, at most
-  ``max_samples`` of them, so the stride grows with the resolution) against the opaque
+  frustum and marched with perspective-correct steps (1/w linear in screen space, a fixed
+  number per ray, so the stride grows with the resolution) against the opaque
   buffer and every glass layer's front buffer: a hit is a crossing of the tangent plane of
   the surface seen at the step's pixel, near that pixel's surface point (within its
   footprint, the thickness test); the first crossing wins, so overlapping glass is chained
@@ -35,7 +35,6 @@ and one back surface (the far wall of a shell is not in any buffer).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch
@@ -59,7 +58,8 @@ class AnalyticOptions:
     """Knobs of the prior; the defaults are the measured choice (bench/results/analytic.md).
 
     ``exit_steps`` / ``hit_steps``: refinement steps of the glass exit and of a march hit;
-    ``stride_px`` / ``max_samples``: march step in pixels and the most steps per ray;
+    ``samples``: march steps per ray, spread over its on-screen length (so the stride in
+    pixels grows with the resolution and the ray's length);
     ``tir_retries``: reflections tried after a total internal reflection before the pixel is
     marked; ``max_traversals``: glass objects a path may cross; ``chunk``: steps marched
     before rays that hit are dropped. ``bilinear`` False reads the buffers at the nearest
@@ -69,8 +69,7 @@ class AnalyticOptions:
 
     exit_steps: int = 5
     hit_steps: int = 4
-    stride_px: float = 1.0
-    max_samples: int = 64
+    samples: int = 64
     tir_retries: int = 2
     max_traversals: int = 4
     chunk: int = 16
@@ -390,7 +389,7 @@ class _Tracer:
         ray's depth leaves that interval, then refine on the surface it crossed.
         """
         b = self.b
-        samples = self.o.max_samples // 4
+        samples = self.o.samples
         t_far = self.box_exit(origin, direction).clamp(min=_EPS)
         ts = t_far[:, None] * torch.linspace(0.0, 1.0, samples + 1, device=b.device, dtype=b.dtype)[1:]
         points = origin[:, None] + ts[..., None] * direction[:, None]
@@ -470,9 +469,10 @@ class _Tracer:
         k0, k1 = 1.0 / c0[:, 3].clamp(min=_EPS), 1.0 / c1[:, 3].clamp(min=_EPS)
         n0, n1 = c0[:, :2] * k0[:, None], c1[:, :2] * k1[:, None]
         length_px = ((n1 - n0) * torch.tensor([b.w / 2, b.h / 2], dtype=b.dtype, device=b.device)).norm(dim=-1)
-        longest = float(length_px.max()) if m else 0.0
-        samples = int(min(o.max_samples, max(2, math.ceil(longest / o.stride_px))))
-        reach = max(o.stride_px, longest / samples) + 1.0  # the step actually taken, in pixels, plus one
+        # the same number of steps on every ray, spread over its on-screen length: a ray's result
+        # does not depend on the other rays of the batch
+        samples = o.samples
+        reach = length_px / samples + 1.0  # the step in pixels, plus one: how far a crossing may be
         outcome = torch.full((m,), _AIR, dtype=torch.long, device=b.device)
         t_lo, t_hi, t_hit = t_enter.clone(), t_exit.clone(), t_exit.clone()
         first_hidden = t_exit.clone()
@@ -510,7 +510,7 @@ class _Tracer:
                 fraction = before / torch.where(crossing, before - after, torch.ones_like(before))
                 t_cross = ts[:, :-1] + fraction * (ts[:, 1:] - ts[:, :-1])
                 point = o_p[:, None] + t_cross[..., None] * d_p[:, None]
-                crossing &= ((point - surface) ** 2).sum(-1) <= (reach * read[..., 7]) ** 2
+                crossing &= ((point - surface) ** 2).sum(-1) <= (reach[pending, None] * read[..., 7]) ** 2
                 if exclude is not None and value >= 0:
                     crossing &= (exclude[pending] != value)[:, None]
                 if value == _OPAQUE:  # where the ray first passes behind an opaque surface: the no-hit stand-in

@@ -103,6 +103,11 @@ def test_prior_matches_the_mesh_tracer_on_exported_slab_and_sphere(exported):
     assert pixels >= 0.8 * (covered & target_valid).sum() and pixels > 300
     assert fraction >= bound
     assert torch.isfinite(prior["position"]).all()
+    # a per-frame function: each frame alone gives what it gets inside the batch
+    for i in range(len(batch["V"])):
+        alone = analytic_refraction({k: v[i:i + 1] for k, v in batch.items()}, exported[2])
+        assert torch.equal(alone["reason"], prior["reason"][i:i + 1])
+        assert torch.allclose(alone["position"], prior["position"][i:i + 1], atol=1e-5)
     # the bound fails when the method is broken: the IOR misread, the exit not refined, nearest reads
     for name, options, data in (("ior 1.45", None, _with_ior(batch, 1.45)),
                                 ("no exit refinement", AnalyticOptions(exit_steps=0), None),
