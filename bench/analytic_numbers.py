@@ -24,6 +24,38 @@ TARGET_RATIO = {"bunny": 1.15, "buddha": 1.5, "hemisphere": 1.5}  # analytic / o
 SPEED_RESOLUTIONS = (64, 128, 256)
 SPEED_FRAMES = 10  # frames exported at 128 and 256 for the timing (no beauty)
 REPEATS = 15
+DOME_OUTER_RADIUS, DOME_THICKNESS = 1.7, 0.08  # the hemisphere template's shell (ssnrb_addon/scenes/builtin.py)
+
+
+def _hemisphere_split(dataset):
+    """Albedo L1 of analytic and oracle where the traced target lies inside the dome and where
+    beyond its far wall: the far wall is in no buffer (one front and one back surface per
+    layer), so the second group shows what that costs. The dome's centre is fitted per frame
+    from its front layer (position - outer radius * normal)."""
+    import torch
+
+    from ..ml.dataset import GLASS_INPUT_LAYOUT, RefractionFrames, layout_slice
+    from ..ml.losses import supervised_mask
+    from ..ml.metrics import mean_abs, reference_result
+
+    frames = RefractionFrames(dataset, "test", cache=False)
+    batch = frames.batch(range(len(frames)))
+    slot = [g["name"] for g in frames.manifest["glass"]].index("Dome")
+    glass = batch["glass"][:, slot]
+    covered = glass[:, layout_slice(GLASS_INPUT_LAYOUT, "coverage")] > 0.5
+    front = frames.bounds.denormalise(glass[:, layout_slice(GLASS_INPUT_LAYOUT, "front.position")])
+    normal = glass[:, layout_slice(GLASS_INPUT_LAYOUT, "front.normal")]
+    centre = ((front - DOME_OUTER_RADIUS * normal) * covered).sum((2, 3)) / covered.sum((2, 3)).clamp(min=1)
+    inside = (batch["target_position"] - centre[:, :, None, None]).norm(dim=1, keepdim=True) < \
+        DOME_OUTER_RADIUS - DOME_THICKNESS
+    mask = supervised_mask(batch)
+    errors = {name: mean_abs(reference_result(name, batch, frames.bounds)["rbuffer_texture"], batch["target_albedo"])
+              for name in ("analytic", "oracle")}
+    split = {}
+    for label, where in (("target inside the dome", mask & inside), ("target beyond the far wall", mask & ~inside)):
+        split[label] = {"share": float(where.sum() / mask.sum()),
+                        **{name: float((error * where).sum() / where.sum()) for name, error in errors.items()}}
+    return split
 
 
 def _datasets(work):
@@ -115,12 +147,19 @@ def run(work_root=None, out="bench/results"):
         ratio = rows["analytic"]["albedo_l1"] / rows["oracle"]["albedo_l1"]
         accuracy[scene] = {"score": result, "analytic_over_oracle": ratio, "target": TARGET_RATIO[scene],
                            "met": ratio <= TARGET_RATIO[scene]}
+    accuracy["hemisphere"]["split"] = _hemisphere_split(drafts["hemisphere"])
     timing = {str(r): _timing(dataset, (1, 2)) for r, dataset in speed.items()}
     result = {"accuracy": accuracy, "timing": timing, "machine": {"cpu_count": os.cpu_count()},
               "notes": ["timings on a shared 2-core machine under load from other jobs (1-minute load average "
                         "recorded with each); batch 1, torch.inference_mode, median of warm repeats",
                         "accuracy: L1 of the R-buffer against the ray-traced refracted albedo (target.albedo) on "
-                        "supervised glass pixels of the test split (ml/metrics.py), via ml/score.py"]}
+                        "supervised glass pixels of the test split (ml/metrics.py), via ml/score.py",
+                        "the prior is a few thousand tensor operations per frame (refinement steps, march chunks, "
+                        "TIR retries), independent of the pixel count: at 64 px their fixed cost (tens of "
+                        "microseconds each in eager PyTorch) is most of the time; at 256 px the march's gathers "
+                        "and arithmetic over glass pixels x steps are",
+                        "2-thread rows: the machine's 2 cores were already busy with other jobs (load average "
+                        "column), so a second torch thread mostly waits; compare the 1-thread rows"]}
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     contract.atomic_write_json(out_dir / "analytic.json", result)
@@ -148,6 +187,13 @@ def markdown(result) -> str:
         shares = row["reasons"]
         lines.append(f"| {scene} | {row['r_l1']:.4f} | {100 * shares['ok']:.1f} % | {100 * shares['off-screen']:.1f} % "
                      f"| {100 * shares['no hit']:.1f} % | {100 * shares['total internal reflection']:.1f} % |")
+    split = result["accuracy"]["hemisphere"].get("split")
+    if split:
+        lines += ["", "Hemisphere, by where the traced target lies (the shell's far wall is in no buffer):", "",
+                  "| pixels | share | analytic | oracle | analytic / oracle |", "|---|---|---|---|---|"]
+        for label, entry in split.items():
+            lines.append(f"| {label} | {100 * entry['share']:.1f} % | {entry['analytic']:.4f} | {entry['oracle']:.4f} "
+                         f"| {entry['analytic'] / entry['oracle']:.2f}x |")
     lines += ["", "## ms per frame: analytic + W2S + lookup (bunny, batch 1)", "",
               "| resolution | glass px | threads | analytic ms | W2S + lookup ms | total ms | load avg |",
               "|---|---|---|---|---|---|---|"]
