@@ -107,3 +107,22 @@ def run_onnx_command(args) -> int:
     path = export_onnx(args.run, args.out)
     print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
     return 0
+
+
+def run_score_command(args) -> int:
+    """``score``: R.L1, albedo L1, failure reasons and ms per frame of runs and reference methods on a dataset."""
+    from .formats import contract
+    from .ml.eval.score import format_scores, score
+
+    if args.json:
+        target, dataset = Path(args.json).resolve(), Path(args.dataset).resolve()
+        if target == dataset or dataset in target.parents:
+            raise SsnrbError(f"--json {args.json}: inside the dataset folder; score never writes into a dataset, "
+                             f"choose a path outside {args.dataset}")
+    result = score(args.dataset, args.runs, args.method, split=args.split, device=args.device)
+    print(format_scores(result))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        contract.atomic_write_json(args.json, result)
+        print(f"json: {args.json}")
+    return 0

@@ -10,8 +10,9 @@ from __future__ import annotations
 GENERATOR_METHODS = ("ssnrb", "screen", "uv", "hybrid")
 # R's methods: one per B method, plus GlassNet (R with no R-buffer)
 RENDERER_METHODS = GENERATOR_METHODS + ("glassnet",)
-# R-buffers without a trained B: the traced target (oracle), the glass pixel itself (identity)
-REFERENCE_METHODS = ("oracle", "identity", "hybrid_oracle")
+# R-buffers without a trained B: the traced target (oracle), the glass pixel itself (identity), the
+# image-space refraction prior (analytic, ml/refraction/analytic.py)
+REFERENCE_METHODS = ("oracle", "identity", "analytic", "hybrid_oracle")
 
 # model sizes, smallest first (ml/models/generator.py maps each to a width and depth)
 SIZES = ("xs", "s", "m", "l")

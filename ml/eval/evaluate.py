@@ -7,10 +7,11 @@ it was trained with, which is loaded too) or a B run alone (``ssnrb train``: R-b
 metrics only). Frames: the 'test' split, or 'val' when 'test' is empty (the report says
 so). At evaluation R always gets B's *predicted* R-buffer.
 
-Rows (scene x method): every run, plus two references fed through the first
+Rows (scene x method): every run, plus three references fed through the first
 screen-space renderer given (ssnrb, else screen): ``oracle`` (R-buffer from the
-ray-traced target, the best any B can do) and ``identity`` (the texture at the glass
-pixel itself: refraction ignored). Metrics: ml/image_metrics (L1, SSIM, LPIPS, DISTS,
+ray-traced target, the best any B can do), ``identity`` (the texture at the glass
+pixel itself: refraction ignored) and ``analytic`` (the non-learned image-space
+refraction prior of ml/analytic.py; its time is reported as the B stage). Metrics: ml/image_metrics (L1, SSIM, LPIPS, DISTS,
 FLIP, T.L1, T.SSIM, T.Amp on display images) and ml/metrics (R.L1, and R.albedo: L1 of the
 R-buffer against the ray-traced refracted albedo, the one reference shared by every
 method, where R.L1's reference is the method's own lookup), each a mean over the
@@ -45,7 +46,8 @@ from ..models.inference import model_bounds, rbuffer_from_output
 from .rbuffer_metrics import MaskedMean, rbuffer_metrics
 from ..refraction.references import reference_result
 from ..models.generator import TEXTURE_METHODS
-from ..refraction.projection import identity
+from ..refraction.analytic import analytic_refraction
+from ..refraction.projection import identity, lookup, project_to_ndc
 from ..models.renderer import renderer_arguments
 from ..device import resolve_device, to_device
 from ..data.renderer_frames import RendererFrames
@@ -53,7 +55,7 @@ from ..models.inference import truth_rbuffer
 
 METHOD_LABELS = {"glassnet": "GlassNet", "uv": "CrystalNet-UV", "screen": "Screen (NDC)", "ssnrb": "SSNRB",
                  "hybrid": "SSNRB + UV fallback",
-                 "oracle": "oracle R-buffer", "identity": "identity R-buffer"}
+                 "oracle": "oracle R-buffer", "identity": "identity R-buffer", "analytic": "analytic prior"}
 REPORT_FILES = ("report.json", "table.csv", "table.md", "figure.png")
 
 
@@ -65,7 +67,7 @@ class Row:
     run: str  # run folder name, or the reference's description
     renderer: torch.nn.Module | None = None
     generator: torch.nn.Module | None = None
-    reference: str | None = None  # "oracle" / "identity" for the references
+    reference: str | None = None  # "oracle" / "identity" / "analytic" for the references
     notes: list[str] = field(default_factory=list)
     label: str = ""
 
@@ -129,6 +131,8 @@ def rbuffer_result(row: Row, batch: dict, bounds, textures) -> dict | None:
         return result
     if row.reference == "identity":
         return reference_result("identity", batch)
+    if row.reference == "analytic":
+        return reference_result("analytic", batch, bounds)
     if row.generator is None:
         return None
     output = row.generator(batch["opaque"], batch["glass"]).float()
@@ -160,6 +164,11 @@ def stage_times(row: Row, batch: dict, bounds, textures, repeats: int) -> dict:
         elif row.reference == "identity":
             size = batch["glass_mask"].shape[-2:]
             times["ms_lookup"] = _time_ms(lambda: identity(batch["screen"], *size), repeats)
+        elif row.reference == "analytic":
+            prior = analytic_refraction(batch, bounds)
+            times["ms_b"] = _time_ms(lambda: analytic_refraction(batch, bounds), repeats)
+            times["ms_lookup"] = _time_ms(
+                lambda: lookup(batch["screen"], project_to_ndc(prior["position"], batch["V"], batch["P"])[0]), repeats)
         if row.renderer is not None:
             rbuffer = rbuffer_result(row, batch, bounds, textures)
             arguments = renderer_arguments(row.renderer.config, batch,
@@ -202,7 +211,7 @@ def evaluate(runs: list, dataset_dir, out_dir, device: str = "cpu", timing_repea
     # references through the first screen-space renderer (ssnrb preferred)
     screen_space = [row for row in rows if row.renderer is not None and row.method in ("ssnrb", "screen")]
     reference_renderer = min(screen_space, key=lambda r: r.method != "ssnrb") if screen_space else None
-    for name in ("oracle", "identity"):
+    for name in ("oracle", "identity", "analytic"):
         if reference_renderer is not None:
             rows.append(Row(name, f"R of {reference_renderer.run}", renderer=reference_renderer.renderer,
                             reference=name))

@@ -16,7 +16,7 @@ LPIPS ...) join here as further entries of ``rbuffer_metrics`` or as siblings.
 - ``albedo_l1``: L1 against ``target.albedo``, the ray-traced refracted albedo: the one
   reference shared by every method (the oracle's value is the floor of screen-space methods).
 - ``coordinate_error``: mean distance in scene units between predicted and target world
-  position (``ssnrb``); ``ndc_error`` the same in NDC (``ssnrb``, ``screen``);
+  position (``ssnrb``, ``analytic``); ``ndc_error`` the same in NDC (``ssnrb``, ``screen``, ``analytic``);
   ``uv_error`` and ``index_accuracy`` for ``uv``; ``hybrid`` reports all of them.
 - ``fallback_fraction`` (``hybrid``, ``hybrid_oracle``): share of supervised glass pixels
   whose R-buffer came from the UV lookup.
@@ -79,9 +79,9 @@ def rbuffer_metrics(method: str, result: dict, batch: dict, accumulators: dict[s
     add("offscreen_fraction", (~result["valid"]).to(torch.float32))
     if "fallback" in result:
         add("fallback_fraction", result["fallback"].to(torch.float32))
-    if method in ("ssnrb", "hybrid"):
+    if method in ("ssnrb", "hybrid", "analytic"):
         add("coordinate_error", distance(result["coordinates"], batch["target_position"]))
-    if method in ("ssnrb", "screen", "hybrid"):
+    if method in ("ssnrb", "screen", "hybrid", "analytic"):
         ndc, defined = target_ndc(batch)
         add("ndc_error", distance(result["ndc"], ndc), mask & defined)
     if method == "hybrid":
@@ -96,7 +96,7 @@ def rbuffer_metrics(method: str, result: dict, batch: dict, accumulators: dict[s
 
 def evaluate_split(source, frames, batch_size: int = 8, device: str | torch.device = "cpu",
                    loss_tv_weight: float | None = None) -> dict:
-    """Metrics of a trained generator or a reference name ('oracle', 'identity') on a RefractionFrames.
+    """Metrics of a trained generator or a reference name ('oracle', 'identity', 'analytic') on a RefractionFrames.
 
     With ``loss_tv_weight`` (generators only) the training loss is reported as ``loss`` too.
     """

@@ -1,4 +1,4 @@
-"""R-buffers that need no trained B: the traced target's (oracle), the glass pixel's own (identity), hybrid's oracle."""
+"""R-buffers that need no trained B: the traced target's (oracle), the glass pixel's own (identity), the analytic prior's, hybrid's oracle."""
 
 from __future__ import annotations
 
@@ -6,7 +6,8 @@ import torch
 
 from ...vocabulary import REFERENCE_METHODS
 from .fallback import hybrid_rbuffer
-from .projection import identity, oracle, uv_lookup
+from .analytic import analytic_refraction
+from .projection import identity, lookup, oracle, project_to_ndc, uv_lookup
 
 
 REFERENCES = REFERENCE_METHODS
@@ -39,6 +40,11 @@ def reference_result(name: str, batch: dict, bounds=None, object_textures: list 
         index_known = batch["target_object_index"].round() > 0
         valid = glass & torch.where(hybrid["fallback"], index_known, torch.ones_like(index_known))
         return {"rbuffer_texture": hybrid["texture"] * glass, "valid": valid, "fallback": hybrid["fallback"] & glass}
+    if name == "analytic":  # the non-learned prior: needs the scene bounds of the batch
+        prior = analytic_refraction(batch, bounds)
+        ndc, in_frustum = project_to_ndc(prior["position"], batch["V"], batch["P"])
+        return {"rbuffer_texture": lookup(batch["screen"], ndc) * glass, "valid": glass & in_frustum & prior["valid"],
+                "coordinates": prior["position"], "ndc": ndc, "reason": prior["reason"]}
     height, width = glass.shape[-2:]
     texture, in_frustum = (oracle(batch["screen"], batch["target_position"], batch["V"], batch["P"])
                            if name == "oracle" else identity(batch["screen"], height, width))
