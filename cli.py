@@ -11,7 +11,7 @@ import sys
 
 from .errors import SsnrbError
 
-from .vocabulary import ARCHITECTURES, AUTO_SIZE, GENERATOR_METHODS, PRESETS, RBUFFER_SOURCES, SCENE_TEMPLATES, SIZES
+from .vocabulary import ARCHITECTURES, AUTO_SIZE, GENERATOR_BASES, GENERATOR_METHODS, PRESETS, RBUFFER_SOURCES, SCENE_TEMPLATES, SIZES
 
 
 def _shard(text: str) -> tuple[int, int]:
@@ -77,6 +77,9 @@ def build_parser(inside_blender: bool = False, prog: str | None = None) -> argpa
                    help="train on N x N crops around glass pixels (validation stays on full frames)")
     p.add_argument("--world-weight", type=float,
                    help="weight of the world-position term (ssnrb, hybrid; default: the method's, see ml/models/losses.py)")
+    p.add_argument("--base", choices=GENERATOR_BASES,
+                   help="what the head's offset is added to: opaque (the pixel's opaque point), analytic (the "
+                        "image-space refraction prior; screen too) or none (default: the method's)")
     p.add_argument("--architecture", choices=ARCHITECTURES, default="glassnet",
                    help="B's layout: glassnet (ours) or crystalnet (the peer: three decoders; --method uv only)")
 

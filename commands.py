@@ -24,7 +24,7 @@ def run_train_command(args) -> int:
     options = dict(method=args.method, steps=args.steps, minutes=args.minutes, out_dir=args.out, resume=args.resume,
                    device=args.device, seed=args.seed, batch_size=args.batch_size, lr=args.lr,
                    crop=getattr(args, "crop", None), world_weight=getattr(args, "world_weight", None),
-                   architecture=getattr(args, "architecture", "glassnet"))
+                   architecture=getattr(args, "architecture", "glassnet"), base=getattr(args, "base", None))
     if args.size == AUTO_SIZE:
         if distributed.launch_from_environment().distributed:
             raise SsnrbError("--size auto trains its ladder in one process; pick a size (xs, s, m, ...) to train "

@@ -17,6 +17,8 @@ REFERENCE_METHODS = ("oracle", "identity", "analytic", "hybrid_oracle")
 # model sizes, smallest first (ml/models/generator.py maps each to a width and depth)
 SIZES = ("xs", "s", "m", "l")
 AUTO_SIZE = "auto"
+# what B's head adds its offset to: the opaque position at the pixel, the analytic prior, nothing
+GENERATOR_BASES = ("opaque", "analytic", "none")
 # B's layouts: ours (GlassNet's) and the CrystalNet-like peer (uv only)
 ARCHITECTURES = ("glassnet", "crystalnet")
 # what R sees in training: the ground-truth R-buffer or B's predictions

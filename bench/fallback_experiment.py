@@ -88,7 +88,7 @@ def _strata(batch: dict, bounds) -> dict:
 def _result(source, batch: dict, bounds, textures, tolerance: float | None):
     """rbuffer_from_output's result for a model or a reference name; hybrid lookups at ``tolerance``."""
     from ..ml.refraction.fallback import DEFAULT_TOLERANCE, hybrid_rbuffer
-    from ..ml.models.inference import rbuffer_from_output
+    from ..ml.models.inference import generator_output, rbuffer_from_output
     from ..ml.refraction.references import reference_result
 
     tolerance = DEFAULT_TOLERANCE if tolerance is None else tolerance
@@ -99,7 +99,7 @@ def _result(source, batch: dict, bounds, textures, tolerance: float | None):
         hybrid = hybrid_rbuffer(batch["target_position"], batch["target_uv"], batch["target_object_index"], batch,
                                 bounds, textures, tolerance)
         return {"rbuffer_texture": hybrid["texture"] * glass, "valid": glass, "fallback": hybrid["fallback"] & glass}
-    output = source(batch["opaque"], batch["glass"]).float()
+    output = generator_output(source, batch).float()
     result = rbuffer_from_output(source.config.method, output, batch, bounds, textures)
     if source.config.method == "hybrid" and tolerance != DEFAULT_TOLERANCE:
         uv, index = output[:, 3:5], output[:, 5:].argmax(dim=1, keepdim=True)

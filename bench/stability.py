@@ -123,7 +123,7 @@ def predictions(source, frames):
     """Yield (batch, result, finite) for a generator or a reference name over one RefractionFrames."""
     import torch
 
-    from ..ml.models.inference import model_bounds, rbuffer_from_output
+    from ..ml.models.inference import generator_output, model_bounds, rbuffer_from_output
     from ..ml.refraction.references import reference_result
     from ..ml.models.blocks import RBufferNetwork
 
@@ -134,7 +134,7 @@ def predictions(source, frames):
         for start in range(0, len(frames), SCORE_BATCH):
             batch = frames.batch(range(start, min(start + SCORE_BATCH, len(frames))))
             if is_model:
-                output = source(batch["opaque"], batch["glass"]).float()
+                output = generator_output(source, batch).float()
                 result = rbuffer_from_output(source.config.method, output, batch, bounds, textures)
             else:
                 output = None

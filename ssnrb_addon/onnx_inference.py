@@ -130,6 +130,10 @@ def open_run_generator(run_dir: os.PathLike | str, threads: int = 0) -> OnnxNetw
             raise SsnrbError(f"{path} holds step {network.step} but the run's latest checkpoint is step "
                              f"{latest.get('step')}; export it again with python -m ssnrb onnx {run_dir} (a Bake "
                              f"does it after training)")
+    if "prior" in network.inputs:
+        raise SsnrbError(f"{path}: this B adds its offset to the analytic refraction prior, which the preview cannot "
+                         f"compute inside Blender yet (the prior runs in torch); for a preview, train with --base "
+                         f"opaque (the Bake's default)")
     return network
 
 

@@ -24,7 +24,7 @@ import torch
 from blender_scenes import export, write_scene
 from reference_tracer import trace_refraction
 from synthetic_dataset import perspective, pixel_rays, render_frame, write_synthetic_dataset
-from test_export_refraction import _world_mesh
+from blender_meshes import world_mesh
 
 from ssnrb.cli import main
 from ssnrb.errors import SsnrbError
@@ -59,8 +59,8 @@ def exported(request, tmp_path_factory):
     assert export(blend, root / "data", "--no-beauty", frames=3, res=RESOLUTION) == 0
     bpy.ops.wm.open_mainfile(filepath=str(blend))
     glass_object = next(o for o in bpy.data.objects if o.ssnrb.role == "REFRACTIVE")
-    mesh, smooth, normals = _world_mesh(glass_object)
-    opaque = [_world_mesh(bpy.data.objects[name])[0] for name in ("Floor", "Wall")]
+    mesh, smooth, normals = world_mesh(glass_object)
+    opaque = [world_mesh(bpy.data.objects[name])[0] for name in ("Floor", "Wall")]
     frames = RefractionFrames(root / "data", "train", cache=False)
     batch = frames.batch(range(len(frames)))
     covered = batch["glass"][:, 0, COVERAGE_CHANNEL].numpy() > 0.5

@@ -23,6 +23,7 @@ def test_the_cli_offers_the_vocabulary():
     assert _choices("train", "--method") == vocabulary.GENERATOR_METHODS
     assert _choices("train", "--size") == vocabulary.SIZES + (vocabulary.AUTO_SIZE,)
     assert _choices("train", "--architecture") == vocabulary.ARCHITECTURES
+    assert _choices("train", "--base") == vocabulary.GENERATOR_BASES
     assert _choices("train-renderer", "--size") == vocabulary.SIZES
     assert _choices("train-renderer", "--rbuffer-source") == vocabulary.RBUFFER_SOURCES
     assert _choices("export", "--preset") == tuple(vocabulary.PRESETS)
@@ -36,6 +37,7 @@ def test_the_model_registries_use_the_vocabulary():
 
     assert generator.METHODS == vocabulary.GENERATOR_METHODS
     assert tuple(generator.SIZES) == vocabulary.SIZES
+    assert set(generator.SSNRB_BASES) == set(vocabulary.GENERATOR_BASES)
     assert renderer.RENDERER_METHODS == vocabulary.RENDERER_METHODS
     assert references.REFERENCES == vocabulary.REFERENCE_METHODS
     for architecture in vocabulary.ARCHITECTURES:  # every name builds, and nothing else does

@@ -19,7 +19,7 @@ import torch
 
 # the arrays with the frame's pixel grid as their last two axes (glass is (B, L, C, H, W))
 PIXEL_GRID_ARRAYS = ("opaque", "glass", "glass_mask", "target_position", "target_valid", "target_uv",
-                     "target_object_index", "target_albedo")
+                     "target_object_index", "target_albedo", "prior")  # prior: the analytic base's, on full frames
 
 
 def crop_windows(glass_mask: torch.Tensor, size: int, seed: int, step: int) -> list[tuple[int, int]]:

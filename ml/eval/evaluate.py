@@ -42,7 +42,7 @@ from .image_metrics import METRIC_NAMES, frame_metrics
 from .report import TABLE_COLUMNS, _csv, _figure, _figure_positions, markdown_table
 from .perceptual import PerceptualMetrics
 from ..image.display import display
-from ..models.inference import model_bounds, rbuffer_from_output
+from ..models.inference import generator_output, model_bounds, rbuffer_from_output
 from .rbuffer_metrics import MaskedMean, rbuffer_metrics
 from ..refraction.references import reference_result
 from ..models.generator import TEXTURE_METHODS
@@ -135,7 +135,7 @@ def rbuffer_result(row: Row, batch: dict, bounds, textures) -> dict | None:
         return reference_result("analytic", batch, bounds)
     if row.generator is None:
         return None
-    output = row.generator(batch["opaque"], batch["glass"]).float()
+    output = generator_output(row.generator, batch).float()
     return rbuffer_from_output(row.method, output, batch, model_bounds(row.generator) or bounds, textures)
 
 
@@ -156,8 +156,8 @@ def stage_times(row: Row, batch: dict, bounds, textures, repeats: int) -> dict:
     with torch.inference_mode():
         output = None
         if row.generator is not None:
-            times["ms_b"] = _time_ms(lambda: row.generator(batch["opaque"], batch["glass"]), repeats)
-            output = row.generator(batch["opaque"], batch["glass"]).float()
+            times["ms_b"] = _time_ms(lambda: generator_output(row.generator, batch), repeats)
+            output = generator_output(row.generator, batch).float()
             bounds_b = model_bounds(row.generator) or bounds
             times["ms_lookup"] = _time_ms(
                 lambda: rbuffer_from_output(row.method, output, batch, bounds_b, textures), repeats)

@@ -30,7 +30,7 @@ import torch
 
 from ..refraction.references import HYBRID_LOOKUPS, REFERENCES, reference_rbuffer, reference_result
 
-from ..models.inference import model_bounds, rbuffer_from_output
+from ..models.inference import generator_output, model_bounds, rbuffer_from_output
 from ..data.frames import supervised_mask
 from ..models.losses import target_ndc
 
@@ -123,7 +123,7 @@ def evaluate_split(source, frames, batch_size: int = 8, device: str | torch.devi
                 batch = frames.batch(range(start, min(start + batch_size, len(frames))))
                 batch = {k: v.to(device) for k, v in batch.items()}
                 if is_model:
-                    output = source(batch["opaque"], batch["glass"]).float()
+                    output = generator_output(source, batch).float()
                     result = rbuffer_from_output(method, output, batch, bounds, textures)
                     if loss_tv_weight is not None:
                         loss, _ = generator_loss(method, output, batch, bounds, loss_tv_weight)

@@ -34,10 +34,12 @@ from pathlib import Path
 import torch
 import torch.nn as nn
 
+
 from ...errors import SsnrbError
 from ...formats import run_folder
 from ...formats import contract
 from ...formats.frames import GLASS_CHANNELS, GLASS_INPUT_LAYOUT, OPAQUE_CHANNELS, OPAQUE_INPUT_LAYOUT
+from ..refraction.prior import PRIOR_CHANNELS, PRIOR_LAYOUT
 
 OPSET = 17
 # the traced example: a size no UNet level divides and two glass layers, so neither is frozen into the graph
@@ -81,6 +83,9 @@ def _layouts(kind: str, model_config) -> tuple[dict, dict]:
         channels = output_layout(model_config.method, model_config.num_objects)
         outputs = {"output": {"shape": ["batch", sum(c for _, c in channels), "height", "width"],
                               "channels": channels}}
+        if model_config.prior_channels:  # the analytic base: the engine feeds the prior (ml/refraction/prior.py)
+            inputs["prior"] = {"shape": ["batch", PRIOR_CHANNELS, "height", "width"],
+                               "channels": [list(entry) for entry in PRIOR_LAYOUT]}
         return inputs, outputs
     inputs["glass_mask"] = {"shape": ["batch", 1, "height", "width"], "channels": [["glass_mask", 1]]}
     if model_config.rbuffer_channels:
@@ -95,7 +100,7 @@ def _example(name: str, generator: torch.Generator) -> torch.Tensor:
     shapes = {"opaque": (1, OPAQUE_CHANNELS, TRACE_HEIGHT, TRACE_WIDTH),
               "glass": (1, TRACE_LAYERS, GLASS_CHANNELS, TRACE_HEIGHT, TRACE_WIDTH),
               "glass_mask": (1, 1, TRACE_HEIGHT, TRACE_WIDTH), "rbuffer": (1, 3, TRACE_HEIGHT, TRACE_WIDTH),
-              "direct": (1, 3, TRACE_HEIGHT, TRACE_WIDTH)}
+              "direct": (1, 3, TRACE_HEIGHT, TRACE_WIDTH), "prior": (1, PRIOR_CHANNELS, TRACE_HEIGHT, TRACE_WIDTH)}
     return torch.rand(shapes[name], generator=generator)
 
 
@@ -122,7 +127,8 @@ def export_onnx(run: os.PathLike | str, out: os.PathLike | str | None = None) ->
     if out.suffix != ".onnx":
         raise SsnrbError(f"{out}: the ONNX file's name must end in .onnx")
     if kind == "generator":
-        graph, input_names, output_names = model, ["opaque", "glass"], ["output"]
+        graph, output_names = model, ["output"]
+        input_names = ["opaque", "glass"] + (["prior"] if model.config.prior_channels else [])
     else:
         graph = RendererGraph(model)
         input_names, output_names = graph.input_names, ["radiance"]

@@ -30,8 +30,9 @@ import torch
 import torch.nn as nn
 
 from ...errors import SsnrbError
-from ...vocabulary import GENERATOR_METHODS, SIZES as SIZE_NAMES
+from ...vocabulary import GENERATOR_BASES, GENERATOR_METHODS, SIZES as SIZE_NAMES
 from ...formats.frames import GLASS_CHANNELS, OPAQUE_CHANNELS
+from ..refraction.prior import PRIOR_CHANNELS, PRIOR_NDC, PRIOR_POSITION
 from .blocks import RBufferNetwork, UNet
 
 METHODS = GENERATOR_METHODS
@@ -41,9 +42,12 @@ POSITION_METHODS = ("ssnrb", "hybrid")
 TEXTURE_METHODS = ("uv", "hybrid")
 # ssnrb: the head predicts an offset added to this base, in normalised world coordinates.
 # "opaque" = the opaque G-buffer position at the same pixel (where the ray lands when
-# refraction is ignored); "none" = the head predicts the position itself (the first
-# version; kept to reproduce the ablation).
-SSNRB_BASES = ("none", "opaque")
+# refraction is ignored); "analytic" = the image-space tracer's landing point
+# (ml/refraction/prior.py; screen takes its NDC); "none" = the head predicts the position
+# itself (the first version; kept to reproduce the ablation).
+SSNRB_BASES = GENERATOR_BASES
+# methods whose head may have a base: ssnrb and hybrid any of SSNRB_BASES, screen "analytic" (or none)
+BASE_METHODS = ("ssnrb", "hybrid", "screen")
 DEFAULT_SSNRB_BASE = "opaque"
 # name -> (base width, UNet levels). xs/s train in minutes on 2 CPU cores at 64x64;
 # m is about CrystalNet's published width (base 32, 4 levels).
@@ -88,6 +92,11 @@ class GeneratorConfig:
         kwargs.setdefault("base", DEFAULT_SSNRB_BASE if method in POSITION_METHODS else "none")
         return cls(method=method, width=width, depth=depth, size=size, **kwargs)
 
+    @property
+    def prior_channels(self) -> int:
+        """Channels of the analytic prior B receives beside the opaque G-buffer (0 without that base)."""
+        return PRIOR_CHANNELS if self.base == "analytic" else 0
+
     def as_dict(self) -> dict:
         return asdict(self)
 
@@ -100,7 +109,9 @@ class RBufferGenerator(RBufferNetwork):
             raise SsnrbError(f"unknown method {config.method!r}; choose one of {', '.join(METHODS)}")
         if config.method in POSITION_METHODS and config.base not in SSNRB_BASES:
             raise SsnrbError(f"unknown ssnrb base {config.base!r}; choose one of {', '.join(SSNRB_BASES)}")
-        super().__init__(config)
+        if config.method not in POSITION_METHODS and config.base not in ("none", "analytic"):
+            raise SsnrbError(f"a {config.method} head has no {config.base!r} base; use none or analytic")
+        super().__init__(config, extra_opaque_channels=config.prior_channels)
         width = config.width
         self.encoder = UNet(self.opaque_in, width, config.depth)
         self.layer_net = nn.Sequential(
@@ -111,10 +122,18 @@ class RBufferGenerator(RBufferNetwork):
         self.head = nn.Sequential(nn.Conv2d(width, width, 3, padding=1), nn.ReLU(inplace=True),
                                   nn.Conv2d(width, output_channels(config.method, config.num_objects), 1))
 
-    def forward(self, opaque: torch.Tensor, glass: torch.Tensor) -> torch.Tensor:
-        features, summed = self.features_and_layer_sum(opaque, glass)
+    def forward(self, opaque: torch.Tensor, glass: torch.Tensor, prior: torch.Tensor | None = None) -> torch.Tensor:
+        """``prior``: ml/refraction/prior.prior_channels, required with the analytic base and ignored otherwise."""
+        analytic = self.config.base == "analytic"
+        if analytic and prior is None:
+            raise SsnrbError("this B adds its offset to the analytic prior: pass prior (ml/refraction/prior.py)")
+        features, summed = self.features_and_layer_sum(opaque, glass, prior.to(opaque.dtype) if analytic else None)
         output = self.head(self.decoder(torch.cat([features, summed], dim=1)))
-        if self.config.method in POSITION_METHODS and self.config.base == "opaque":
+        if analytic:
+            base = prior[:, PRIOR_NDC if self.config.method == "screen" else PRIOR_POSITION].to(output.dtype)
+            width = base.shape[1]
+            output = torch.cat([output[:, :width] + base, output[:, width:]], dim=1)
+        elif self.config.method in POSITION_METHODS and self.config.base == "opaque":
             # the input position is already normalised by the scene box (0 where no opaque surface:
             # the offset then starts from the box centre); hybrid's further channels get no base
             base = opaque[:, self.opaque_position].to(output.dtype)

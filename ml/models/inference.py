@@ -17,6 +17,7 @@ from ..refraction.references import reference_rbuffer
 from .blocks import RBufferNetwork
 from .checkpoint import load_checkpoint
 from .generator import TEXTURE_METHODS
+from ..refraction.prior import prior_channels
 from ..refraction.projection import NDC_LIMIT, lookup, project_to_ndc, uv_lookup
 
 
@@ -31,6 +32,25 @@ def model_bounds(model: RBufferNetwork) -> SceneBounds | None:
     """The scene box the model's ssnrb head was trained in (from its config)."""
     bounds = model.config.bounds
     return SceneBounds(tuple(bounds["min"]), tuple(bounds["max"])) if bounds else None
+
+
+def generator_output(model: RBufferNetwork, batch: dict, network: torch.nn.Module | None = None,
+                     bounds: SceneBounds | None = None) -> torch.Tensor:
+    """B's raw head output for a batch; a B on the analytic base gets the prior (the batch's, else computed now).
+
+    ``network`` runs the forward (a DDP wrapper in training), ``model`` is B itself; ``bounds``
+    default to the model's own scene box.
+    """
+    network = model if network is None else network
+    if model.config.base != "analytic":
+        return network(batch["opaque"], batch["glass"])
+    prior = batch.get("prior")
+    if prior is None:
+        bounds = bounds or model_bounds(model)
+        if bounds is None:
+            raise SsnrbError("this B's config has no scene bounds; the analytic prior needs them")
+        prior = prior_channels(batch, bounds)
+    return network(batch["opaque"], batch["glass"], prior.to(batch["opaque"].device))
 
 
 def rbuffer_from_output(method: str, output: torch.Tensor, batch: dict, bounds: SceneBounds | None = None,
@@ -110,7 +130,7 @@ def predict_rbuffer(model_or_checkpoint, frame_tensors: dict, object_textures: l
     model.eval()
     try:
         with torch.no_grad():
-            output = model(batch["opaque"], batch["glass"])
+            output = generator_output(model, batch)
             result = rbuffer_from_output(config.method, output, batch, bounds, object_textures)
     finally:
         model.train(was_training)
@@ -157,7 +177,7 @@ def rbuffer_textures(method: str, source: str, frames, generator=None,
             if source == "truth":
                 texture = truth_rbuffer(method, batch, textures, frames.frames.bounds)
             else:
-                output = generator(batch["opaque"], batch["glass"]).float()
+                output = generator_output(generator, batch).float()
                 texture = rbuffer_from_output(method, output, batch, bounds or frames.frames.bounds,
                                               textures)["rbuffer_texture"]
             out.append(texture.float().cpu())

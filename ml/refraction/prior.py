@@ -11,8 +11,7 @@ from __future__ import annotations
 
 import torch
 
-from ..data.frames import SceneBounds
-from ..data.frames import OPAQUE_INPUT_LAYOUT, layout_slice
+from ...formats.frames import OPAQUE_INPUT_LAYOUT, SceneBounds, layout_slice
 from .analytic import REASON_NO_HIT, REASON_OFF_SCREEN, REASON_TIR, analytic_refraction
 from .projection import project_to_ndc
 

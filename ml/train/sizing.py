@@ -87,9 +87,16 @@ def measure_model(model: nn.Module, frame: dict, repeats: int = 10) -> dict:
     from ..models.blocks import parameter_count
 
     device = next(model.parameters()).device
-    opaque, glass = frame["opaque"][None].to(device), frame["glass"][None].to(device)
-    return {"parameters": parameter_count(model), "flops": conv_flops(model, opaque, glass),
-            "ms_per_frame": round(ms_per_frame(model, opaque, glass, repeats=repeats), 3),
+    batch = {k: (v[None].to(device) if isinstance(v, torch.Tensor) and v.ndim > 0 else v) for k, v in frame.items()}
+    opaque, glass = batch["opaque"], batch["glass"]
+    inputs = (opaque, glass)
+    if model.config.base == "analytic":  # the network's own time; the prior's is the analytic row's
+        from ..models.inference import model_bounds
+        from ..refraction.prior import prior_channels
+
+        inputs += (batch["prior"] if "prior" in batch else prior_channels(batch, model_bounds(model)),)
+    return {"parameters": parameter_count(model), "flops": conv_flops(model, *inputs),
+            "ms_per_frame": round(ms_per_frame(model, *inputs, repeats=repeats), 3),
             "resolution": list(opaque.shape[-2:]), "glass_layers": int(glass.shape[1])}
 
 

@@ -27,9 +27,11 @@ from ..eval.rbuffer_metrics import evaluate_split
 from ..models.blocks import parameter_count
 from ..models.build import build_generator
 from ..models.checkpoint import checkpoint_stem, list_checkpoints, load_checkpoint, prune_checkpoints, save_checkpoint
-from ..models.generator import DEFAULT_SSNRB_BASE, METHODS, POSITION_METHODS, SIZES, TEXTURE_METHODS, GeneratorConfig
+from ..models.inference import generator_output
+from ..models.generator import BASE_METHODS, DEFAULT_SSNRB_BASE, METHODS, POSITION_METHODS, SIZES, TEXTURE_METHODS, GeneratorConfig
 from ..models.losses import NDC_WEIGHT, default_world_weight, generator_loss
 from ..models.peer import auxiliary_loss
+from ..refraction.prior import FramesWithPrior
 from . import distributed
 from ...formats.run_folder import LOG_NAME
 from .loop import (Cadence, JsonLog, LoopSettings, NoLog, batch_positions, dataset_info, optimizer_for,
@@ -63,6 +65,17 @@ def split_settings(values: dict) -> tuple[dict, dict]:
         raise TypeError(f"train() got unknown settings: {', '.join(unknown)}")
     return ({k: v for k, v in values.items() if k in setting_names},
             {k: v for k, v in values.items() if k in cadence_names})
+
+
+def method_base(method: str, base: str | None) -> str:
+    """The head's base for a method: what was asked where the method takes it, else the method's default."""
+    if method in POSITION_METHODS:
+        return DEFAULT_SSNRB_BASE if base is None else base
+    if method in BASE_METHODS and base == "analytic":
+        return base
+    if base not in (None, "none"):
+        raise SsnrbError(f"a {method} head takes no {base!r} base; use --base analytic or leave it out")
+    return "none"
 
 
 def _check_supervision(frames: RefractionFrames) -> None:
@@ -104,7 +117,7 @@ class GeneratorTask:
             batch = crop_batch(batch, s.crop, s.seed, step)
         batch = to_device(batch, self.device)
         with autocast_for(self.device):
-            output = self.network(batch["opaque"], batch["glass"])
+            output = generator_output(self.model, batch, network=self.network, bounds=self.train_frames.bounds)
         bounds = self.train_frames.bounds
         loss, parts = generator_loss(self.method, output, batch, bounds, s.tv_weight, world_weight=s.world_weight,
                                      ndc_weight=s.ndc_weight)
@@ -120,14 +133,14 @@ class GeneratorTask:
 
 @_in_process_group
 def train(dataset_dir, method: str = "ssnrb", size: str = "s", out_dir="run", resume: bool = False,
-          device: str = "auto", progress: bool = True, cache: bool = True, base: str = DEFAULT_SSNRB_BASE,
+          device: str = "auto", progress: bool = True, cache: bool = True, base: str | None = None,
           architecture: str = "glassnet", **settings) -> dict:
     """Train B on DATASET's 'train' split; returns a summary dict. See the module docstring.
 
     ``settings``: any field of GeneratorSettings (seed, steps, minutes, batch_size, lr, ...)
     or Cadence (val_every, checkpoint_every, ...). A resumed run keeps its saved settings;
-    only the budget (steps or minutes) may change. ``base`` is ssnrb's offset base
-    (ml/models/generator.py); ``--size auto`` is ml/train/sizing.train_auto.
+    only the budget (steps or minutes) may change. ``base`` is the head's offset base
+    (ml/models/generator.py; None: the method's default); ``--size auto`` is ml/train/sizing.train_auto.
     """
     setting_values, cadence_values = split_settings(settings)
     if method not in METHODS:
@@ -173,12 +186,15 @@ def train(dataset_dir, method: str = "ssnrb", size: str = "s", out_dir="run", re
             print(f"no checkpoint in {out_dir}: starting from step 0")
         seed_everything(fresh.seed)
         config = GeneratorConfig.for_size(method, size, num_objects=train_frames.num_objects,
-                                          bounds=manifest["bounds"], base=base if method in POSITION_METHODS else "none",
+                                          bounds=manifest["bounds"], base=method_base(method, base),
                                           architecture=architecture)
         model = build_generator(config)
         run_settings = dataclasses.replace(fresh, world_weight=default_world_weight(method)
                                            if fresh.world_weight is None else fresh.world_weight)
     run_settings = run_settings.with_budget(fresh.steps, fresh.minutes)
+    if model.config.base == "analytic":  # B's inputs include the prior: computed once per frame, on full frames
+        train_frames = FramesWithPrior(train_frames)
+        val_frames = FramesWithPrior(val_frames) if val_frames is not None else None
     distributed.check_batch_size(launch, run_settings.batch_size)
     optimizer = optimizer_for(model, run_settings, device, saved, optimizer_state)
     # `network` runs the steps (DDP under torchrun: it averages the gradients); `model` is the network

@@ -1,0 +1,107 @@
+"""B on the analytic base: with a zero offset it is the prior exactly; it trains, resumes, predicts and exports."""
+
+import pytest
+import torch
+
+from synthetic_dataset import synthetic_dataset  # noqa: F401 (fixture)
+from ssnrb.errors import SsnrbError
+from ssnrb.formats import run_folder
+from ssnrb.ml.data.crops import crop_batch
+from ssnrb.ml.data.frames import RefractionFrames, supervised_mask
+from ssnrb.ml.models.build import build_generator
+from ssnrb.ml.models.checkpoint import load_generator, read_checkpoint_config
+from ssnrb.ml.models.generator import GeneratorConfig
+from ssnrb.ml.models.inference import generator_output, predict_rbuffer
+from ssnrb.ml.refraction.prior import PRIOR_CHANNELS, FramesWithPrior, prior_channels
+from ssnrb.ml.refraction.references import reference_result
+from ssnrb.ml.train.train_generator import train
+
+SETTINGS = dict(size="xs", device="cpu", batch_size=4, lr=2e-3, val_every=10, checkpoint_every=10, progress=False)
+
+
+@pytest.fixture(scope="module")
+def frames(synthetic_dataset):
+    return RefractionFrames(synthetic_dataset, "test")
+
+
+def _zero_offset_model(method, frames):
+    config = GeneratorConfig.for_size(method, "xs", num_objects=frames.num_objects, bounds=frames.manifest["bounds"],
+                                      base="analytic")
+    model = build_generator(config).eval()
+    final = model.head[-1]
+    torch.nn.init.zeros_(final.weight)
+    torch.nn.init.zeros_(final.bias)
+    return model
+
+
+@pytest.mark.parametrize("method", ["ssnrb", "screen"])
+def test_a_zero_offset_returns_the_analytic_prior(frames, method, one_torch_thread):
+    batch = frames.batch([0, 1])
+    model = _zero_offset_model(method, frames)
+    predicted = predict_rbuffer(model, batch)
+    prior = reference_result("analytic", batch, frames.bounds)
+    where = prior["valid"].expand_as(prior["rbuffer_texture"])
+    assert int(prior["valid"].sum()) > 50  # the synthetic glass refracts onto the floor and wall
+    difference = (predicted["rbuffer_texture"] - prior["rbuffer_texture"]).abs()[where]
+    assert float(difference.max()) < 1e-4
+    # where the prior failed, the base is refraction ignored: the glass pixel's own opaque point
+    failed = (batch["glass_mask"] > 0.5) & ~prior["valid"]
+    if method == "ssnrb" and failed.any():
+        opaque = frames.bounds.denormalise(batch["opaque"][:, :3])
+        assert torch.allclose(predicted["coordinates"][failed.expand(-1, 3, -1, -1)],
+                              opaque[failed.expand(-1, 3, -1, -1)], atol=1e-4)
+
+
+def test_the_prior_is_required_and_cached_per_frame(synthetic_dataset, one_torch_thread):
+    frames = RefractionFrames(synthetic_dataset, "train")
+    model = _zero_offset_model("ssnrb", frames)
+    batch = frames.batch([2])
+    with pytest.raises(SsnrbError, match="analytic prior"):
+        model(batch["opaque"], batch["glass"])
+    cached = FramesWithPrior(frames)
+    first = cached.batch([2, 3])["prior"]
+    assert first.shape == (2, PRIOR_CHANNELS) + tuple(batch["opaque"].shape[-2:])
+    assert torch.equal(first[0], prior_channels(batch, frames.bounds)[0])  # a frame's prior is its own
+    assert torch.equal(cached.batch([3, 2])["prior"][1], first[0])
+    # crops cut the prior with every other pixel array, so it stays aligned with the inputs
+    cropped = crop_batch(cached.batch([2]), 8, seed=0, step=0)
+    assert cropped["prior"].shape[-2:] == cropped["opaque"].shape[-2:] == (8, 8)
+    assert torch.equal(generator_output(model, cropped), model(cropped["opaque"], cropped["glass"], cropped["prior"]))
+
+
+@pytest.mark.parametrize("method", ["ssnrb", "screen"])
+def test_training_on_the_analytic_base_learns_and_resumes(synthetic_dataset, tmp_path, method, one_torch_thread):
+    run = tmp_path / method
+    first = train(synthetic_dataset, method=method, steps=10, out_dir=run, base="analytic", **SETTINGS)
+    config = read_checkpoint_config(first["checkpoint"])
+    assert config["model"]["base"] == "analytic"
+    resumed = train(synthetic_dataset, method=method, steps=20, out_dir=run, resume=True, **SETTINGS)
+    assert resumed["step"] == 20 and resumed["val"]["r_l1"] is not None
+    model = load_generator(run)
+    frames = RefractionFrames(synthetic_dataset, "test")
+    batch = frames.batch([0])
+    result = predict_rbuffer(model, batch)
+    assert torch.isfinite(result["rbuffer_texture"]).all()
+    supervised = supervised_mask(batch)
+    assert float(result["valid"][supervised].float().mean()) > 0.8
+
+
+def test_a_head_without_such_a_base_is_refused(synthetic_dataset, tmp_path):
+    with pytest.raises(SsnrbError, match="no 'opaque' base"):
+        train(synthetic_dataset, method="uv", steps=1, out_dir=tmp_path / "uv", base="opaque", **SETTINGS)
+
+
+def test_the_onnx_file_takes_the_prior_and_the_blender_preview_says_it_cannot(synthetic_dataset, tmp_path,
+                                                                               one_torch_thread):
+    pytest.importorskip("onnxruntime")
+    from ssnrb.ml.export.onnx import export_onnx
+    from ssnrb.ssnrb_addon.onnx_inference import open_network, open_run_generator
+
+    run = tmp_path / "run"
+    train(synthetic_dataset, method="ssnrb", steps=2, out_dir=run, base="analytic", **SETTINGS)
+    path = export_onnx(run)
+    assert path == run_folder.onnx_path(run, "generator")
+    network = open_network(path, "generator", threads=1)
+    assert list(network.inputs) == ["opaque", "glass", "prior"]
+    with pytest.raises(SsnrbError, match="analytic refraction prior"):
+        open_run_generator(run, threads=1)
