@@ -17,7 +17,7 @@ from .scratch import Scratch
 MODE_BEAUTY = 0
 MODE_OPAQUE = 1          # opaque surfaces as they are, glass removed; albedo/roughness/uv/index AOVs
 MODE_GLASS_FRONT = 2     # only glass slot s, as an opaque diffuse surface
-MODE_GLASS_BACK = 3      # only glass slot s, front faces see-through, back faces opaque
+MODE_GLASS_BACK = 3      # only glass slot s, front faces see-through (they write the FRONT AOVs), back faces opaque
 MODE_TARGET_POSITION = 4  # glass refracts; opaque surfaces emit (position + offset)
 MODE_TARGET_UVINDEX = 5   # glass refracts; opaque surfaces emit (u, v, object index)
 MODE_TARGET_ALBEDO = 6    # glass refracts; opaque surfaces emit their albedo
@@ -32,6 +32,12 @@ AOV_ALBEDO = "ssnrb_albedo"
 AOV_ROUGHNESS = "ssnrb_roughness"
 AOV_UV = "ssnrb_uv"
 AOV_INDEX = "ssnrb_index"
+# Written by the front faces of the layer's own glass slot as the ray passes through them, so that a
+# MODE_GLASS_BACK layer in Cycles holds both sides of a glass object (AOVs add up along transparent
+# bounces; a closed surface seen from outside is entered exactly once before the first back face).
+AOV_FRONT_POSITION = "ssnrb_front_position"
+AOV_FRONT_NORMAL = "ssnrb_front_normal"
+AOV_FRONT_COVERAGE = "ssnrb_front_coverage"
 
 
 class _Builder:
@@ -185,8 +191,17 @@ def instrument_glass_material(material):
     mine = builder.equals(builder.attribute("OBJECT", SLOT_PROPERTY), builder.attribute("VIEW_LAYER", SLOT_PROPERTY))
     transparent = builder.shader("ShaderNodeBsdfTransparent")
     diffuse = builder.shader("ShaderNodeBsdfDiffuse", Color=(1, 1, 1, 1))
-    backfacing = builder.node("ShaderNodeNewGeometry").outputs["Backfacing"]
+    geometry = builder.node("ShaderNodeNewGeometry")
+    backfacing = geometry.outputs["Backfacing"]
     front = builder.mix(mine, transparent, diffuse)
+    mine_front = builder.math("MULTIPLY", mine, builder.math("SUBTRACT", 1.0, backfacing))
+    for aov_name, value in ((AOV_FRONT_POSITION, geometry.outputs["Position"]),
+                            (AOV_FRONT_NORMAL, geometry.outputs["Normal"])):
+        gated = builder.node("ShaderNodeVectorMath", operation="SCALE")
+        builder.links.new(value, gated.inputs[0])
+        builder.feed(mine_front, gated.inputs["Scale"])
+        builder.aov(aov_name, gated.outputs[0], "Color")
+    builder.aov(AOV_FRONT_COVERAGE, mine_front, "Value")
     back = builder.mix(mine, transparent, builder.mix(backfacing, transparent, diffuse))
     refraction = builder.node("ShaderNodeBsdfRefraction")
     refraction.inputs["Roughness"].default_value = 0.0

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import tempfile
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -43,6 +44,19 @@ def _new_layer(scratch: Scratch, scene, name: str, mode: int, slot: int = -1, pa
     return layer
 
 
+@contextmanager
+def hidden_from_camera(objects):
+    """Objects invisible to camera rays (and so to the see-through bounces that follow them), restored after."""
+    was_visible = [obj.visible_camera for obj in objects]
+    try:
+        for obj in objects:
+            obj.visible_camera = False
+        yield
+    finally:
+        for obj, visible in zip(objects, was_visible):
+            obj.visible_camera = visible
+
+
 class FrameRenderer:
     """Owns the view layers and settings of one export; renders frames into contract arrays."""
 
@@ -64,13 +78,25 @@ class FrameRenderer:
             "beauty": _new_layer(scratch, scene, "beauty", ins.MODE_BEAUTY),
         }
         self.layers["opaque"].samples = job.direct_samples
+        # Cycles sums AOVs along transparent bounces, so one layer per glass object holds both of its sides;
+        # EEVEE's dithered transparency writes nothing where it lets the ray through: a layer per side there.
+        self.glass_layer_per_side = job.engine != "CYCLES"
         for glass in roles.glass:
-            for side, mode in (("front", ins.MODE_GLASS_FRONT), ("back", ins.MODE_GLASS_BACK)):
-                self.layers[f"glass{glass.slot}_{side}"] = _new_layer(
-                    scratch, scene, f"glass{glass.slot}_{side}", mode, slot=glass.slot, passes=DATA_PASSES)
+            if self.glass_layer_per_side:
+                for side, mode in (("front", ins.MODE_GLASS_FRONT), ("back", ins.MODE_GLASS_BACK)):
+                    self.layers[f"glass{glass.slot}_{side}"] = _new_layer(
+                        scratch, scene, f"glass{glass.slot}_{side}", mode, slot=glass.slot, passes=DATA_PASSES)
+            else:
+                self.layers[f"glass{glass.slot}"] = _new_layer(
+                    scratch, scene, f"glass{glass.slot}", ins.MODE_GLASS_BACK, slot=glass.slot, passes=DATA_PASSES,
+                    aovs=((ins.AOV_FRONT_POSITION, "COLOR"), (ins.AOV_FRONT_NORMAL, "COLOR"),
+                          (ins.AOV_FRONT_COVERAGE, "VALUE")))
         self.with_targets = job.engine == "CYCLES"
         self.data_layers = [n for n in self.layers if n not in ("screen", "beauty")
                             and (self.with_targets or not n.startswith("target_"))]
+        self.glass_layers = [n for n in self.data_layers if n.startswith("glass")]
+        self.glass_objects = [scene.objects[g.name] for g in roles.glass]
+        self.opaque_objects = [scene.objects[name] for name in roles.opaque]
         self._configure_common()
         if job.engine != "CYCLES":
             self._configure_eevee()
@@ -143,6 +169,25 @@ class FrameRenderer:
         path.unlink()
         return channels
 
+    def render_data(self) -> dict[str, np.ndarray]:
+        """Raw channels of every data layer at the frame resolution.
+
+        Cycles renders the glass layers in a call of their own with the opaque objects hidden from camera
+        rays: those layers see through opaque surfaces anyway, and a hidden object costs no transparent
+        bounce (the pixels are the same, the call is faster).
+        """
+        if self.glass_layer_per_side:
+            return self._render(self.data_layers, self.job.resolution, "data")
+        raw = self._render([n for n in self.data_layers if n not in self.glass_layers], self.job.resolution, "data")
+        with hidden_from_camera(self.opaque_objects):
+            raw.update(self._render(self.glass_layers, self.job.resolution, "glass"))
+        return raw
+
+    def render_screen(self) -> dict[str, np.ndarray]:
+        """Raw channels of the k x screen texture; glass, see-through in that layer, is hidden from the camera."""
+        with hidden_from_camera(self.glass_objects):
+            return self._render(["screen"], self.job.resolution * self.job.texture_scale, "screen")
+
     def _set_lights_visible(self, visible: bool):
         for light in self.lights:
             light.visible_camera = visible
@@ -156,10 +201,10 @@ class FrameRenderer:
         self._set_lights_visible(False)
         try:
             start = time.perf_counter()
-            raw = self._render(self.data_layers, job.resolution, "data")
+            raw = self.render_data()
             timings["data"] = time.perf_counter() - start
             start = time.perf_counter()
-            screen_raw = self._render(["screen"], job.resolution * job.texture_scale, "screen")
+            screen_raw = self.render_screen()
             timings["screen"] = time.perf_counter() - start
         finally:
             for light, (camera, transmission, glossy) in zip(self.lights, light_state):
@@ -201,16 +246,24 @@ class FrameRenderer:
         out["opaque.object_index"] = np.where(coverage, np.rint(raw[f"opaque.{ins.AOV_INDEX}.X"]), 0)
 
         for glass in self.roles.glass:
-            front, back = f"glass{glass.slot}_front", f"glass{glass.slot}_back"
-            seen = raw[f"{front}.Combined.A"] > 0.5
-            seen_back = raw[f"{back}.Combined.A"] > 0.5
             prefix = f"glass{glass.slot}"
+            if self.glass_layer_per_side:
+                front, back = f"{prefix}_front", f"{prefix}_back"
+                seen = raw[f"{front}.Combined.A"] > 0.5
+                front_position = {axis: raw[f"{front}.Position.{axis}"] for axis in "XYZ"}
+                front_normal = {axis: raw[f"{front}.Normal.{axis}"] for axis in "XYZ"}
+            else:
+                back = prefix
+                seen = raw[f"{back}.{ins.AOV_FRONT_COVERAGE}.X"] > 0.5
+                front_position = {axis: raw[f"{back}.{ins.AOV_FRONT_POSITION}.{c}"] for axis, c in zip("XYZ", "RGB")}
+                front_normal = {axis: raw[f"{back}.{ins.AOV_FRONT_NORMAL}.{c}"] for axis, c in zip("XYZ", "RGB")}
+            seen_back = raw[f"{back}.Combined.A"] > 0.5
             out[f"{prefix}.coverage"] = seen.astype(np.float32)
             out[f"{prefix}.ior"] = np.where(seen, np.float32(glass.ior), 0).astype(np.float32)
             for axis in "XYZ":
                 a = axis.lower()
-                out[f"{prefix}.front.position.{a}"] = np.where(seen, raw[f"{front}.Position.{axis}"], 0)
-                out[f"{prefix}.front.normal.{a}"] = np.where(seen, raw[f"{front}.Normal.{axis}"], 0)
+                out[f"{prefix}.front.position.{a}"] = np.where(seen, front_position[axis], 0)
+                out[f"{prefix}.front.normal.{a}"] = np.where(seen, front_normal[axis], 0)
                 out[f"{prefix}.back.position.{a}"] = np.where(seen_back, raw[f"{back}.Position.{axis}"], 0)
                 # Cycles turns normals towards the ray on back faces; the contract wants them outward.
                 out[f"{prefix}.back.normal.{a}"] = np.where(seen_back, -raw[f"{back}.Normal.{axis}"], 0)
