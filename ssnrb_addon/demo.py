@@ -71,14 +71,21 @@ def run_demo(out: str, tiny: bool = False) -> int:
     dataset = root / "dataset"
     settings = ExportSettings(out=str(dataset), preset="draft", frames=plan.frames, resolution=plan.resolution,
                               spp=plan.spp)
-    bar = tqdm(unit="frame", desc="export", dynamic_ncols=True)
+    bar = None
 
     def progress(done, total, timings):
-        bar.total = total
+        nonlocal bar
+        if bar is None:  # made here, so that it writes to the terminal export_scene keeps for Python
+            bar = tqdm(total=total, unit="frame", desc="export", dynamic_ncols=True)
         bar.update(1)
+        if done == total:  # while export_scene still holds the terminal's stream for sys.stderr
+            bar.close()
 
-    exported = export_scene(scene, settings, progress=progress, scene_file=scene_file)
-    bar.close()
+    try:
+        exported = export_scene(scene, settings, progress=progress, scene_file=scene_file)
+    finally:
+        if bar is not None:
+            bar.close()
     print(exported.one_line(), flush=True)
 
     runs = root / "runs"

@@ -16,6 +16,7 @@ import numpy as np
 from ..errors import SsnrbError
 from ..ml import contract, dataset_folder
 from . import apply_state, instrument, object_textures, roles as roles_module
+from .console_log import blender_output_to
 from .render import FrameRenderer, RenderJob
 from .sampling import sample_state
 from .scratch import Scratch
@@ -74,6 +75,7 @@ class ExportSummary:
     skipped: list[int] = field(default_factory=list)
     seconds: float = 0.0
     seconds_per_call: dict = field(default_factory=dict)
+    log: str | None = None  # Blender's console output, kept out of the terminal
 
     def one_line(self) -> str:
         per_frame = self.seconds / max(len(self.rendered), 1)
@@ -110,7 +112,11 @@ def build_manifest(scene, roles, settings: ExportSettings, bounds: dict, scene_f
 
 
 def export_scene(scene, settings: ExportSettings, progress=None, scene_file: str | None = None) -> ExportSummary:
-    """Render the frames of this shard that are not done yet. The scene is left as it was."""
+    """Render the frames of this shard that are not done yet. The scene is left as it was.
+
+    Blender's console output goes to the dataset's export log meanwhile; `progress(done, total, timings)`
+    runs in that time with sys.stderr on the terminal (a progress bar made there must be closed there).
+    """
     settings = settings.resolved()
     out = Path(settings.out).resolve()
     roles = roles_module.gather_roles(scene)            # every input error surfaces here ...
@@ -129,7 +135,28 @@ def export_scene(scene, settings: ExportSettings, progress=None, scene_file: str
     position_offset = [1.0 - v for v in bounds["min"]]
     job = RenderJob(resolution=settings.resolution, texture_scale=settings.texture_scale, spp=settings.spp,
                     beauty=settings.beauty, denoise=settings.denoise)
+    summary.log = str(export_log_path(out, settings.shard))
     start = time.perf_counter()
+    try:
+        with blender_output_to(summary.log, f"export of scene '{scene.name}', shard {index}/{count}"):
+            _render_frames(scene, roles, settings, manifest, out, todo, position_offset, job, summary, progress)
+    except SsnrbError as error:
+        raise SsnrbError(f"{error} (Blender's output: {summary.log})") from error
+    except RuntimeError as error:  # how bpy reports a failed render
+        raise SsnrbError(f"rendering failed: {str(error).strip()} (Blender's output: {summary.log})") from error
+    summary.seconds = time.perf_counter() - start
+    summary.seconds_per_call = {k: float(np.median(v)) for k, v in summary.seconds_per_call.items()}
+    return summary
+
+
+def export_log_path(dataset: Path, shard: tuple[int, int]) -> Path:
+    """Where Blender's console output of an export goes: one log per shard, since shards may share a folder."""
+    index, count = shard
+    return dataset / ("export.log" if count == 1 else f"export.shard{index}of{count}.log")
+
+
+def _render_frames(scene, roles, settings: ExportSettings, manifest: dict, out: Path, todo: list[int],
+                   position_offset, job: RenderJob, summary: ExportSummary, progress) -> None:
     with Scratch() as scratch:
         apply_state.remember_transforms(scratch, scene, roles)
         instrument.instrument_objects(scratch, scene, roles, position_offset)
@@ -151,6 +178,3 @@ def export_scene(scene, settings: ExportSettings, progress=None, scene_file: str
                 summary.seconds_per_call.setdefault(key, []).append(value)
             if progress is not None:
                 progress(done_count + 1, len(todo), timings)
-    summary.seconds = time.perf_counter() - start
-    summary.seconds_per_call = {k: float(np.median(v)) for k, v in summary.seconds_per_call.items()}
-    return summary

@@ -47,10 +47,12 @@ def run_export_command(args, inside_blender: bool = False) -> int:
 
     def progress(done, total, timings):
         nonlocal bar
-        if bar is None:
+        if bar is None:  # made here, so that it writes to the terminal export_scene keeps for Python
             bar = tqdm(total=total, unit="frame", desc="export", dynamic_ncols=True)
         bar.set_postfix({k: f"{v:.2f}s" for k, v in timings.items()})
         bar.update(1)
+        if done == total:  # while export_scene still holds the terminal's stream for sys.stderr
+            bar.close()
 
     try:
         summary = export_scene(scene, settings, progress=progress, scene_file=scene_file)
@@ -58,6 +60,8 @@ def run_export_command(args, inside_blender: bool = False) -> int:
         if bar is not None:
             bar.close()
     print(summary.one_line())
+    if summary.log:
+        print(f"Blender's output: {summary.log}")
     if summary.seconds_per_call:
         print("median seconds per render call: " +
               ", ".join(f"{k} {v:.3f}" for k, v in summary.seconds_per_call.items()))
