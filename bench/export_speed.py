@@ -2,15 +2,20 @@
 
     ./run ssnrb bench export            -> bench/results/export_speed.json
 
-Data renders (opaque G-buffer, glass layers, targets: one Cycles call, plus the k x screen
-texture) are timed separately from the beauty path tracing. Medians over frames after a
-warm-up frame, in one process, on the test scene (2 glass objects).
+Data renders (opaque G-buffer and targets, the glass layers, the k x screen texture: three
+Cycles calls) are timed separately from the beauty path tracing. Medians over frames after a
+warm-up frame, in one process, on the test scene (2 glass objects). frames_per_second counts
+the render calls only; whole_frame_seconds adds writing the frame (EXR compression, manifest),
+and whole_frame_cpu_seconds is the process's CPU time per frame, which other load on the
+machine changes less than wall time (the load average is recorded too).
 """
 
 from __future__ import annotations
 
 import json
+import os
 import platform
+import resource
 import tempfile
 import time
 from pathlib import Path
@@ -25,18 +30,26 @@ def _export(blend: str, out: Path, resolution: int, frames: int, spp: int | None
     scene, scene_file = open_scene(blend, inside_blender=False)
     settings = ExportSettings(out=str(out), frames=frames, resolution=resolution, spp=spp or 1, beauty=spp is not None)
     timings = []
-    export_scene(scene, settings, progress=lambda done, total, t: timings.append(t), scene_file=scene_file)
+
+    def progress(done, total, seconds_per_call):
+        usage = resource.getrusage(resource.RUSAGE_SELF)
+        timings.append({**seconds_per_call, "end": time.perf_counter(), "cpu_end": usage.ru_utime + usage.ru_stime})
+
+    export_scene(scene, settings, progress=progress, scene_file=scene_file)
+    for previous, current in zip(timings, timings[1:]):
+        current["whole_frame"] = current["end"] - previous["end"]
+        current["whole_frame_cpu"] = current["cpu_end"] - previous["cpu_end"]
     return timings[1:]  # the first frame compiles shaders and builds the BVH
 
 
-def run(out_dir: str = "bench/results", frames: int = 6) -> dict:
+def run(out_dir: str = "bench/results", frames: int = 10) -> dict:
     from ..ssnrb_addon.registration import ensure_registered
     from ..ssnrb_addon.scenes.test_scene import write_test_scene
 
     ensure_registered()
     results = {"machine": {"cpu": platform.processor() or platform.machine(), "python": platform.python_version()},
                "scene": "test scene (floor, wall, glass slab, glass sphere, area light), orbit camera",
-               "data": {}, "beauty": {}}
+               "load_average_before": list(os.getloadavg()), "data": {}, "beauty": {}}
     with tempfile.TemporaryDirectory() as tmp:
         blend = write_test_scene(str(Path(tmp) / "scene.blend"), orbit=True)
         for resolution in (64, 128, 256):
@@ -44,13 +57,17 @@ def run(out_dir: str = "bench/results", frames: int = 6) -> dict:
             data = float(np.median([t["data"] + t["screen"] for t in timings]))
             results["data"][str(resolution)] = {"seconds_per_frame": data, "frames_per_second": 1.0 / data,
                                                 "data_call": float(np.median([t["data"] for t in timings])),
-                                                "screen_call": float(np.median([t["screen"] for t in timings]))}
+                                                "screen_call": float(np.median([t["screen"] for t in timings])),
+                                                "whole_frame_seconds": float(np.median([t["whole_frame"] for t in timings])),
+                                                "whole_frame_cpu_seconds": float(np.median([t["whole_frame_cpu"]
+                                                                                            for t in timings]))}
             print(f"data renders {resolution}^2: {data:.3f} s/frame ({1 / data:.1f} frames/s)")
         for spp in (16, 64, 256):
             timings = _export(blend, Path(tmp) / f"beauty{spp}", 128, 4, spp)
             beauty = float(np.median([t["beauty"] for t in timings]))
             results["beauty"][f"128px_{spp}spp"] = {"seconds_per_frame": beauty}
             print(f"beauty 128^2 at {spp} spp: {beauty:.3f} s/frame")
+    results["load_average_after"] = list(os.getloadavg())
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "export_speed.json").write_text(json.dumps(results, indent=1) + "\n")

@@ -16,7 +16,7 @@ import numpy as np
 from ..errors import SsnrbError
 from ..ml import contract, dataset_folder
 from . import apply_state, instrument, object_textures, roles as roles_module
-from .console_log import blender_output_to
+from .console_log import blender_output_to, errors_name_the_log
 from .render import FrameRenderer, RenderJob
 from .sampling import sample_state
 from .scratch import Scratch
@@ -137,13 +137,9 @@ def export_scene(scene, settings: ExportSettings, progress=None, scene_file: str
                     beauty=settings.beauty, denoise=settings.denoise)
     summary.log = str(export_log_path(out, settings.shard))
     start = time.perf_counter()
-    try:
-        with blender_output_to(summary.log, f"export of scene '{scene.name}', shard {index}/{count}"):
-            _render_frames(scene, roles, settings, manifest, out, todo, position_offset, job, summary, progress)
-    except SsnrbError as error:
-        raise SsnrbError(f"{error} (Blender's output: {summary.log})") from error
-    except RuntimeError as error:  # how bpy reports a failed render
-        raise SsnrbError(f"rendering failed: {str(error).strip()} (Blender's output: {summary.log})") from error
+    with errors_name_the_log(summary.log, "rendering"), \
+            blender_output_to(summary.log, f"export of scene '{scene.name}', shard {index}/{count}"):
+        _render_frames(scene, roles, settings, manifest, out, todo, position_offset, job, summary, progress)
     summary.seconds = time.perf_counter() - start
     summary.seconds_per_call = {k: float(np.median(v)) for k, v in summary.seconds_per_call.items()}
     return summary

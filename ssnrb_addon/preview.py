@@ -20,6 +20,7 @@ import numpy as np
 
 from ..errors import SsnrbError
 from . import apply_state, instrument, roles as roles_module
+from .console_log import blender_output_kept_on_failure
 from .render import FrameRenderer, RenderJob
 from .scratch import Scratch
 
@@ -103,7 +104,7 @@ def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0
     resolution, texture_scale = int(dataset.get("resolution", 64)), int(dataset.get("texture_scale", 4))
     milliseconds["load"] = (time.perf_counter() - start) * 1e3
 
-    with Scratch() as scratch:
+    with blender_output_kept_on_failure("preview G-buffers"), Scratch() as scratch:
         instrument.instrument_objects(scratch, scene, roles, [1.0 - v for v in bounds.low])
         instrument.instrument_world(scratch, scene)
         renderer = FrameRenderer(scratch, scene, roles, RenderJob(resolution, texture_scale, 1, False, False,
@@ -150,7 +151,8 @@ def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0
                            gbuffer=gbuffer, camera=camera)
     if cycles_spp:
         start = time.perf_counter()
-        result.cycles = render_cycles_reference(scene, roles, resolution, cycles_spp)
+        with blender_output_kept_on_failure("preview's Cycles reference"):
+            result.cycles = render_cycles_reference(scene, roles, resolution, cycles_spp)
         milliseconds[f"cycles {cycles_spp} spp"] = (time.perf_counter() - start) * 1e3
     if to_images:
         from .preview_compositor import build_compositor

@@ -1,7 +1,9 @@
 """Blender's render chatter goes to the dataset's export.log, not between the progress bars."""
 
+import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 from blender_scenes import write_scene
@@ -64,3 +66,21 @@ except SsnrbError as error:
     assert len([line for line in lines if "Saved:" in line]) == RENDER_CALLS_PER_FRAME  # the first frame
     assert "Error: Cannot render, no camera" in lines
     assert not any("descriptor 1" in line for line in lines)
+
+
+def test_a_preview_log_is_removed_after_success_and_named_after_a_failure():
+    import bpy
+
+    from ssnrb.errors import SsnrbError
+    from ssnrb.ssnrb_addon.console_log import blender_output_kept_on_failure
+
+    bpy.ops.wm.read_homefile(use_empty=True)
+    with blender_output_kept_on_failure("preview") as log:
+        print("Blender talking")  # sys.stdout follows descriptor 1 into the log
+    assert not os.path.exists(log)
+    with pytest.raises(SsnrbError) as caught:
+        with blender_output_kept_on_failure("preview") as log:
+            bpy.ops.render.render()  # an empty scene has no camera
+    assert str(caught.value) == f"preview failed: Error: Cannot render, no camera (Blender's output: {log})"
+    assert "Error: Cannot render, no camera" in Path(log).read_text().splitlines()
+    os.unlink(log)
