@@ -23,12 +23,13 @@ from pathlib import Path
 import numpy as np
 
 
-def _export(blend: str, out: Path, resolution: int, frames: int, spp: int | None):
+def _export(blend: str, out: Path, resolution: int, frames: int, spp: int | None, texture_scale: int = 4):
     from ..ssnrb_addon.export import ExportSettings, export_scene
     from ..ssnrb_addon.export_cli import open_scene
 
     scene, scene_file = open_scene(blend, inside_blender=False)
-    settings = ExportSettings(out=str(out), frames=frames, resolution=resolution, spp=spp or 1, beauty=spp is not None)
+    settings = ExportSettings(out=str(out), frames=frames, resolution=resolution, texture_scale=texture_scale,
+                              spp=spp or 1, beauty=spp is not None)
     timings = []
 
     def progress(done, total, seconds_per_call):
@@ -42,6 +43,16 @@ def _export(blend: str, out: Path, resolution: int, frames: int, spp: int | None
     return timings[1:]  # the first frame compiles shaders and builds the BVH
 
 
+def _data_row(timings: list[dict]) -> dict:
+    def median(key):
+        return float(np.median([t[key] for t in timings]))
+
+    calls = float(np.median([t["data"] + t["screen"] for t in timings]))
+    return {"seconds_per_frame": calls, "frames_per_second": 1.0 / calls, "data_call": median("data"),
+            "screen_call": median("screen"), "whole_frame_seconds": median("whole_frame"),
+            "whole_frame_cpu_seconds": median("whole_frame_cpu")}
+
+
 def run(out_dir: str = "bench/results", frames: int = 10) -> dict:
     from ..ssnrb_addon.registration import ensure_registered
     from ..ssnrb_addon.scenes.test_scene import write_test_scene
@@ -52,16 +63,14 @@ def run(out_dir: str = "bench/results", frames: int = 10) -> dict:
                "load_average_before": list(os.getloadavg()), "data": {}, "beauty": {}}
     with tempfile.TemporaryDirectory() as tmp:
         blend = write_test_scene(str(Path(tmp) / "scene.blend"), orbit=True)
-        for resolution in (64, 128, 256):
-            timings = _export(blend, Path(tmp) / f"data{resolution}", resolution, frames, None)
-            data = float(np.median([t["data"] + t["screen"] for t in timings]))
-            results["data"][str(resolution)] = {"seconds_per_frame": data, "frames_per_second": 1.0 / data,
-                                                "data_call": float(np.median([t["data"] for t in timings])),
-                                                "screen_call": float(np.median([t["screen"] for t in timings])),
-                                                "whole_frame_seconds": float(np.median([t["whole_frame"] for t in timings])),
-                                                "whole_frame_cpu_seconds": float(np.median([t["whole_frame_cpu"]
-                                                                                            for t in timings]))}
-            print(f"data renders {resolution}^2: {data:.3f} s/frame ({1 / data:.1f} frames/s)")
+        # 128 at k = 2 as well: the screen texture is most of a frame's cost at k = 4
+        for resolution, texture_scale in ((64, 4), (128, 4), (256, 4), (128, 2)):
+            timings = _export(blend, Path(tmp) / f"data{resolution}k{texture_scale}", resolution, frames, None,
+                              texture_scale)
+            key = str(resolution) if texture_scale == 4 else f"{resolution}_k{texture_scale}"
+            results["data"][key] = row = _data_row(timings)
+            print(f"data renders {resolution}^2, k={texture_scale}: {row['seconds_per_frame']:.3f} s/frame "
+                  f"({row['frames_per_second']:.1f} frames/s)")
         for spp in (16, 64, 256):
             timings = _export(blend, Path(tmp) / f"beauty{spp}", 128, 4, spp)
             beauty = float(np.median([t["beauty"] for t in timings]))

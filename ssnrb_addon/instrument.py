@@ -1,10 +1,11 @@
 """Shader instrumentation: one set of materials serves every SSNRB render.
 
 Each material is copied and wrapped so that what it shows depends on the view layer's
-``ssnrb_mode`` (read with a View Layer attribute node). One Cycles call then renders
-the opaque G-buffer, every glass layer and the refraction targets as view layers of a
-single multilayer EXR. Data passes (Position, Normal, Depth) skip Transparent BSDF
-surfaces, which is how a layer hides what it must not see.
+``ssnrb_mode`` (read with a View Layer attribute node). A Cycles call then renders several
+modes as view layers of a single multilayer EXR (render.py groups them). Data passes
+(Position, Normal, Depth) skip Transparent BSDF surfaces, which is how a layer hides what
+it must not see. Every view layer costs Cycles a fresh sync of meshes and shaders and a BVH
+build, so the number of layers, not their pixels, sets most of an export frame's time.
 """
 
 from __future__ import annotations
