@@ -1,0 +1,185 @@
+"""B as a residual on the analytic prior against B on the opaque base: the R-buffer table and the flicker table.
+
+    python -m ssnrb bench base [--steps 500] [--seeds 3]
+
+For the built-in bunny, buddha and hemisphere scenes at the draft preset, every B method
+is trained with seeds 0..n-1 (size s, batch 4, lr 2e-3, equal step budgets) on its usual
+base and, where the method takes one, on the analytic prior (``--base analytic``); runs
+share bench/work with ``bench pareto`` (whose bunny runs are the opaque-base ones). Scored
+on each dataset's test split: R.L1 (the method's own reference), L1 against the ray-traced
+refracted albedo (all supervised pixels, and apart the pixels where the prior fails, where
+the network must do the whole job), mean and std over the seeds, next to the oracle,
+identity and analytic references. Flicker: the bunny runs along the stability suite's
+24-frame camera arc (bench/stability.py). Writes bench/results/analytic_base.{json,md}.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import statistics
+import time
+from pathlib import Path
+
+SCENES = ("bunny", "buddha", "hemisphere")
+SIZE = "s"
+BATCH_SIZE, LEARNING_RATE = 4, 2e-3
+DEFAULT_STEPS = 500
+# (row name, method, --base or None for the method's default); the bunny trains every row
+ROWS = (("ssnrb-opaque", "ssnrb", None), ("ssnrb-analytic", "ssnrb", "analytic"),
+        ("screen", "screen", None), ("screen-analytic", "screen", "analytic"),
+        ("uv", "uv", None), ("hybrid-opaque", "hybrid", None), ("hybrid-analytic", "hybrid", "analytic"))
+ROWS_ELSEWHERE = ("ssnrb-opaque", "ssnrb-analytic", "screen-analytic")
+REFERENCES = ("oracle", "identity", "analytic")
+RESULT_JSON, RESULT_MD = "analytic_base.json", "analytic_base.md"
+
+
+def _run_name(row: str, method: str, base: str | None, seed: int) -> str:
+    # the opaque-base runs are named as bench pareto names its runs, so the two benches share them
+    return f"{method}_{SIZE}_seed{seed}" if base is None else f"{method}_{base}_{SIZE}_seed{seed}"
+
+
+def _rows_for(scene: str):
+    return [r for r in ROWS if scene == "bunny" or r[0] in ROWS_ELSEWHERE]
+
+
+def _mean_std(values: list) -> dict:
+    values = [v for v in values if v is not None]
+    if not values:
+        return {"mean": None, "std": None, "n": 0}
+    return {"mean": statistics.fmean(values), "std": statistics.stdev(values) if len(values) > 1 else 0.0,
+            "n": len(values)}
+
+
+def _failed_prior_l1(run_dirs: list, dataset) -> list:
+    """Per run: L1 against the ray-traced albedo on supervised pixels where the analytic prior fails."""
+    import torch
+
+    from ..ml.data.frames import RefractionFrames, supervised_mask
+    from ..ml.eval.rbuffer_metrics import MaskedMean, mean_abs
+    from ..ml.models.checkpoint import load_generator
+    from ..ml.models.inference import generator_output, model_bounds, rbuffer_from_output
+    from ..ml.refraction.prior import FramesWithPrior, PRIOR_LAYOUT
+
+    valid_channel = [name for name, _ in PRIOR_LAYOUT].index("valid") + 2  # after position (3) and ndc (2): 5
+    frames = FramesWithPrior(RefractionFrames(dataset, "test", cache=False))
+    textures = frames.object_textures() if any("uv" in str(r) or "hybrid" in str(r) for r in run_dirs) else None
+    models = [load_generator(run).eval() for run in run_dirs]
+    values, shares = [MaskedMean() for _ in models], []
+    with torch.inference_mode():
+        for start in range(0, len(frames), 8):
+            batch = frames.batch(range(start, min(start + 8, len(frames))))
+            failed = supervised_mask(batch) & (batch["prior"][:, valid_channel:valid_channel + 1] < 0.5)
+            shares.append((int(failed.sum()), int(supervised_mask(batch).sum())))
+            for model, value in zip(models, values):
+                output = generator_output(model, batch).float()
+                result = rbuffer_from_output(model.config.method, output, batch, model_bounds(model), textures)
+                value.add(mean_abs(result["rbuffer_texture"], batch["target_albedo"]), failed)
+    failed_pixels, supervised = sum(s[0] for s in shares), sum(s[1] for s in shares)
+    return [v.value() for v in values], (failed_pixels / supervised if supervised else None)
+
+
+def run_bench(work_root=None, out="bench/results", steps: int = DEFAULT_STEPS, seeds: int = 3, workers: int = 2,
+              progress=print) -> dict:
+    import torch
+
+    from ..formats import contract
+    from ..ml.eval.score import score
+    from . import stability, stability_cases as cases
+    from .workspace import DEFAULT_WORK, TrainJob, Workspace
+
+    torch.set_num_threads(1)
+    started = time.monotonic()
+    work = Workspace(work_root or DEFAULT_WORK, workers=workers, progress=progress)
+    datasets = {scene: work.dataset(work.scene(scene), f"{scene}_draft", "draft") for scene in SCENES}
+    path_data = work.dataset(work.scene(name="bunny_path", builder=cases.bunny_path_scene), "bunny_path", "draft",
+                             frames=cases.PATH_FRAMES, no_beauty=True)
+    jobs, runs = [], {}
+    for scene in SCENES:
+        for row, method, base in _rows_for(scene):
+            for seed in range(seeds):
+                out_dir = work.run_dir(f"{scene}_draft", _run_name(row, method, base, seed))
+                runs.setdefault(scene, {}).setdefault(row, []).append(out_dir)
+                jobs.append(TrainJob(datasets[scene], out_dir, method, SIZE, steps=steps, seed=seed,
+                                     batch_size=BATCH_SIZE, lr=LEARNING_RATE,
+                                     extra=("--base", base) if base else ()))
+    t = time.monotonic()
+    work.train(jobs)
+    train_seconds = round(time.monotonic() - t, 1)
+
+    tables = {}
+    for scene in SCENES:
+        progress(f"score {scene}")
+        flat = [run for row in runs[scene].values() for run in row]
+        scored = score(datasets[scene], flat, REFERENCES, split="test", timing_repeats=5)
+        by_run = {r["name"]: r for r in scored["rows"] if r["kind"] == "run"}  # a run is named by its folder
+        failed_values, failed_share = _failed_prior_l1(flat, datasets[scene])
+        failed_by_run = dict(zip(map(str, flat), failed_values))
+        table = {}
+        for row, row_runs in runs[scene].items():
+            entries = [by_run[run.name] for run in row_runs]
+            table[row] = {"r_l1": _mean_std([e["r_l1"] for e in entries]),
+                          "albedo_l1": _mean_std([e["albedo_l1"] for e in entries]),
+                          "albedo_l1_where_prior_fails": _mean_std([failed_by_run[str(r)] for r in row_runs]),
+                          "ms_per_frame": _mean_std([e["ms_per_frame"] for e in entries]),
+                          "seeds": len(entries)}
+        for reference in (r for r in scored["rows"] if r["kind"] == "reference"):
+            table[reference["name"]] = {"r_l1": _mean_std([reference["r_l1"]]),
+                                        "albedo_l1": _mean_std([reference["albedo_l1"]]),
+                                        "reasons": reference["reasons"], "ms_per_frame": reference["ms_per_frame"]}
+        tables[scene] = {"rows": table, "prior_failed_share": failed_share, "glass_pixels": scored["glass_pixels"],
+                         "frames": scored["frames"]}
+
+    progress("flicker along the camera arc")
+    frames = stability.load_frames(path_data, ("train", "val", "test"), bounds_from=datasets["bunny"])
+    flicker = {}
+    for row, row_runs in runs["bunny"].items():
+        values = [stability.flicker_of(stability._load(run), frames)["flicker"] for run in row_runs]
+        flicker[row] = _mean_std(values)
+    for reference in REFERENCES:
+        flicker[reference] = _mean_std([stability.flicker_of(reference, frames)["flicker"]])
+
+    result = {"what": __doc__.split("\n\n")[1], "steps": steps, "seeds": seeds, "size": SIZE,
+              "batch_size": BATCH_SIZE, "lr": LEARNING_RATE, "tables": tables, "flicker": flicker,
+              "train_seconds": train_seconds, "total_seconds": round(time.monotonic() - started, 1),
+              "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "torch_threads_per_run": 1,
+                          "workers": workers, "load_average": os.getloadavg() if hasattr(os, "getloadavg") else None}}
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    contract.atomic_write_json(out / RESULT_JSON, result)
+    contract.atomic_write_text(out / RESULT_MD, format_markdown(result))
+    return result
+
+
+def _cell(stat) -> str:
+    if stat is None or stat.get("mean") is None:
+        return "n/a"
+    return f"{stat['mean']:.4f}" + (f" ± {stat['std']:.4f}" if stat.get("n", 0) > 1 else "")
+
+
+def format_markdown(result: dict) -> str:
+    lines = ["# B on the analytic prior against B on the opaque base", "",
+             f"Written by `python -m ssnrb bench base` (bench/analytic_base.py). {result['seeds']} seeds, "
+             f"{result['steps']} steps each, size {result['size']}, batch {result['batch_size']}, lr {result['lr']}; "
+             f"test split of each draft dataset (64x64); mean ± std over seeds. Train {result['train_seconds']:.0f} s "
+             f"on {result['machine']['cpus']} cores ({result['machine']['workers']} one-thread workers).", ""]
+    for scene, table in result["tables"].items():
+        share = table["prior_failed_share"]
+        lines += [f"## {scene} ({table['frames']} test frames, {table['glass_pixels']} glass pixels; the prior fails "
+                  f"on {share:.1%} of the supervised ones)" if share is not None else f"## {scene}", "",
+                  "| method | R.L1 | albedo L1 | albedo L1 where the prior fails | ms/frame |", "|---|---|---|---|---|"]
+        for name, row in table["rows"].items():
+            lines.append(f"| {name} | {_cell(row['r_l1'])} | {_cell(row['albedo_l1'])} | "
+                         f"{_cell(row.get('albedo_l1_where_prior_fails'))} | "
+                         f"{row['ms_per_frame']['mean'] if isinstance(row['ms_per_frame'], dict) else row['ms_per_frame']:.1f} |")
+        lines.append("")
+    lines += ["## Flicker along the bunny camera arc (mean |Δpred − Δtruth| per pixel, truth = ray-traced albedo)", "",
+              "| method | flicker |", "|---|---|"]
+    lines += [f"| {name} | {_cell(value)} |" for name, value in result["flicker"].items()]
+    return "\n".join(lines) + "\n"
+
+
+def run(args) -> int:
+    result = run_bench(args.work, args.out, steps=args.steps or DEFAULT_STEPS, seeds=getattr(args, "seeds", None) or 3)
+    print(format_markdown(result))
+    return 0
