@@ -50,6 +50,7 @@ REASON_NAMES = {REASON_OK: "ok", REASON_OFF_SCREEN: "off-screen", REASON_NO_HIT:
 
 _AIR, _OPAQUE = -1, -2  # march outcomes besides "entered glass layer j >= 0"
 CREASE_COSINE = 0.9  # taps whose normals differ by more than ~25 degrees straddle a crease
+CONVERGED = 1e-7  # refinement stops once no ray moves by more than this fraction of the scene diagonal
 _EPS = 1e-6
 
 
@@ -305,7 +306,11 @@ class _Tracer:
             slack = 1e-5 * (t_hi - t_lo).clamp(max=self.b.diagonal) + 1e-7 * self.b.diagonal
             inside = usable & (t_plane >= t_lo - slack) & (t_plane <= t_hi + slack)
             fallback = torch.where(torch.isfinite(t_hi), 0.5 * (t_lo + t_hi), 2.0 * t.clamp(min=_EPS))
-            t = torch.where(inside, t_plane, fallback)
+            t_next = torch.where(inside, t_plane, fallback)
+            converged = len(t) == 0 or bool(((t_next - t).abs() <= CONVERGED * self.b.diagonal).all())
+            t = t_next
+            if converged:  # every ray sits on its plane (one step on planar faces)
+                break
         point = origin + t[:, None] * direction
         read, weight, planes = self.b.read(values, ok, self.b.ndc_of(frame, point), frame, layer, self.o.bilinear,
                                            ray=(origin, direction))
