@@ -106,9 +106,11 @@ def _reflect(direction, normal):
 class _Buffers:
     """Per-pixel tables (channels last, one row per pixel) and the per-frame camera.
 
-    Surface tables hold position (3), normal (3) and view depth (1); ``frame * H * W + row *
-    W + col`` indexes the opaque table, ``(frame * L + layer) * H * W + ...`` the glass ones.
-    Depth tables for the march hold +inf where nothing is (uncovered, or no back surface).
+    Surface tables hold position (3), normal (3; opaque and front normals face the camera,
+    back normals point out of the glass), view depth (1) and the radius of the pixel's
+    footprint on the surface (1); ``frame * H * W + row * W + col`` indexes the opaque table,
+    ``(frame * L + layer) * H * W + ...`` the glass ones. Depth tables hold +inf where nothing
+    is (uncovered, or no back surface).
     """
 
     def __init__(self, batch: dict, bounds: SceneBounds):
@@ -153,7 +155,6 @@ class _Buffers:
         self.front, self.front_ok = table(g("front.position"), g("front.normal"), glass_covered, True)
         self.back, self.back_ok = table(g("back.position"), g("back.normal"), has_back, False)
         inf = torch.tensor(float("inf"), dtype=self.dtype, device=self.device)
-        self.opaque_depth = torch.where(self.opaque_ok, self.opaque[:, 6], inf)
         self.front_depth = torch.where(self.front_ok, self.front[:, 6], inf)
         self.back_depth = torch.where(self.back_ok, self.back[:, 6], inf)
         # IOR per (frame, layer): constant over an object, so the covered pixels' value
@@ -177,9 +178,6 @@ class _Buffers:
     def depth_of(self, frame, points):
         row = self.view[frame, 2]
         return -(_dot(row[:, :3], points) + row[:, 3])
-
-    def depth_rate(self, frame, directions):
-        return -_dot(self.view[frame, 2, :3], directions)
 
     def clip_of(self, frame, points, homogeneous=1.0):
         matrix = self.clip[frame]
