@@ -560,7 +560,9 @@ def analytic_refraction(batch: dict, bounds: SceneBounds, options: AnalyticOptio
     REASON_OFF_SCREEN, REASON_NO_HIT or REASON_TIR}. Outside glass the position is the
     opaque point seen at the pixel (valid where there is one, else REASON_NO_HIT). Failed
     glass pixels get a finite stand-in: the glass exit point (TIR), the ray where it leaves
-    the screen (off-screen) or the scene box (no hit). Never NaN for finite inputs.
+    the screen (off-screen), where it first passes behind an opaque surface or else leaves
+    the scene box (no hit). Never NaN for finite inputs. Not differentiable (in-place
+    scatters, data-dependent branches): an input or a base for B, not part of its graph.
     """
     options = options or AnalyticOptions()
     buffers = _Buffers(batch, bounds)
