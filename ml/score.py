@@ -30,8 +30,7 @@ from .checkpoint import checkpoint_kind, load_checkpoint, read_checkpoint_config
 from .dataset import GLASS_INPUT_LAYOUT, OPAQUE_INPUT_LAYOUT, RefractionFrames, SceneBounds, layout_slice
 from .inference import model_bounds, rbuffer_from_output
 from .losses import supervised_mask
-from .metrics import MaskedMean, rbuffer_metrics, reference_result
-from .projection import project_to_ndc
+from .metrics import rbuffer_metrics, reference_result
 
 SCORE_METHODS = ("analytic", "identity", "oracle")
 TIMING_REPEATS = 5
