@@ -50,6 +50,7 @@ REASON_NAMES = {REASON_OK: "ok", REASON_OFF_SCREEN: "off-screen", REASON_NO_HIT:
 
 _AIR, _OPAQUE = -1, -2  # march outcomes besides "entered glass layer j >= 0"
 CREASE_COSINE = 0.9  # taps whose normals differ by more than ~25 degrees straddle a crease
+CONVERGED = 1e-7  # refinement stops once no ray moves by more than this fraction of the scene diagonal
 _EPS = 1e-6
 
 
@@ -105,9 +106,11 @@ def _reflect(direction, normal):
 class _Buffers:
     """Per-pixel tables (channels last, one row per pixel) and the per-frame camera.
 
-    Surface tables hold position (3), normal (3) and view depth (1); ``frame * H * W + row *
-    W + col`` indexes the opaque table, ``(frame * L + layer) * H * W + ...`` the glass ones.
-    Depth tables for the march hold +inf where nothing is (uncovered, or no back surface).
+    Surface tables hold position (3), normal (3; opaque and front normals face the camera,
+    back normals point out of the glass), view depth (1) and the radius of the pixel's
+    footprint on the surface (1); ``frame * H * W + row * W + col`` indexes the opaque table,
+    ``(frame * L + layer) * H * W + ...`` the glass ones. Depth tables hold +inf where nothing
+    is (uncovered, or no back surface).
     """
 
     def __init__(self, batch: dict, bounds: SceneBounds):
@@ -152,7 +155,6 @@ class _Buffers:
         self.front, self.front_ok = table(g("front.position"), g("front.normal"), glass_covered, True)
         self.back, self.back_ok = table(g("back.position"), g("back.normal"), has_back, False)
         inf = torch.tensor(float("inf"), dtype=self.dtype, device=self.device)
-        self.opaque_depth = torch.where(self.opaque_ok, self.opaque[:, 6], inf)
         self.front_depth = torch.where(self.front_ok, self.front[:, 6], inf)
         self.back_depth = torch.where(self.back_ok, self.back[:, 6], inf)
         # IOR per (frame, layer): constant over an object, so the covered pixels' value
@@ -176,9 +178,6 @@ class _Buffers:
     def depth_of(self, frame, points):
         row = self.view[frame, 2]
         return -(_dot(row[:, :3], points) + row[:, 3])
-
-    def depth_rate(self, frame, directions):
-        return -_dot(self.view[frame, 2, :3], directions)
 
     def clip_of(self, frame, points, homogeneous=1.0):
         matrix = self.clip[frame]
@@ -305,7 +304,11 @@ class _Tracer:
             slack = 1e-5 * (t_hi - t_lo).clamp(max=self.b.diagonal) + 1e-7 * self.b.diagonal
             inside = usable & (t_plane >= t_lo - slack) & (t_plane <= t_hi + slack)
             fallback = torch.where(torch.isfinite(t_hi), 0.5 * (t_lo + t_hi), 2.0 * t.clamp(min=_EPS))
-            t = torch.where(inside, t_plane, fallback)
+            t_next = torch.where(inside, t_plane, fallback)
+            converged = len(t) == 0 or bool(((t_next - t).abs() <= CONVERGED * self.b.diagonal).all())
+            t = t_next
+            if converged:  # every ray sits on its plane (one step on planar faces)
+                break
         point = origin + t[:, None] * direction
         read, weight, planes = self.b.read(values, ok, self.b.ndc_of(frame, point), frame, layer, self.o.bilinear,
                                            ray=(origin, direction))
@@ -557,7 +560,9 @@ def analytic_refraction(batch: dict, bounds: SceneBounds, options: AnalyticOptio
     REASON_OFF_SCREEN, REASON_NO_HIT or REASON_TIR}. Outside glass the position is the
     opaque point seen at the pixel (valid where there is one, else REASON_NO_HIT). Failed
     glass pixels get a finite stand-in: the glass exit point (TIR), the ray where it leaves
-    the screen (off-screen) or the scene box (no hit). Never NaN for finite inputs.
+    the screen (off-screen), where it first passes behind an opaque surface or else leaves
+    the scene box (no hit). Never NaN for finite inputs. Not differentiable (in-place
+    scatters, data-dependent branches): an input or a base for B, not part of its graph.
     """
     options = options or AnalyticOptions()
     buffers = _Buffers(batch, bounds)
