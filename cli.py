@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from .commands import BENCHES
 from .errors import SsnrbError
 
 from .vocabulary import ARCHITECTURES, AUTO_SIZE, GENERATOR_BASES, GENERATOR_METHODS, PRESETS, RBUFFER_SOURCES, SCENE_TEMPLATES, SIZES
@@ -143,95 +144,32 @@ def build_parser(inside_blender: bool = False, prog: str | None = None) -> argpa
     p.add_argument("--cycles-spp", type=int, default=0, help="also render Cycles at this many samples to compare")
 
     p = verbs.add_parser("bench", help="benchmarks (results as JSON and PNG under bench/results)")
-    p.add_argument("what", choices=("export", "pareto", "stability", "tracer"))
+    p.add_argument("what", choices=tuple(BENCHES))
     p.add_argument("--out", default="bench/results")
     p.add_argument("--work", help="work folder of scenes, datasets and runs (default: bench/work)")
     p.add_argument("--steps", type=_positive_int, help="pareto, stability: training steps per network (default 500)")
     p.add_argument("--frames", type=_positive_int, help="pareto: test frames scored (default 4)")
+    p.add_argument("--seeds", type=_positive_int, help="base: training seeds per row (default 3)")
 
     p = verbs.add_parser("package", help="build the extension zip Blender installs")
     p.add_argument("--out", default="dist", help="output folder (default: dist)")
     return parser
 
 
-def _not_implemented(verb: str) -> int:
-    print(f"ssnrb {verb}: not implemented yet (see the project's open issues)", file=sys.stderr)
-    return 2
+# verb -> its handler in commands.py; the Blender-side verbs also learn whether they run inside Blender
+HANDLERS = {"package": "run_package_command", "export": "run_export_command", "merge": "run_merge_command",
+            "info": "run_info_command", "preview": "run_preview_command", "bake": "run_bake_command",
+            "scene": "run_scene_command", "demo": "run_demo_command", "bench": "run_bench_command",
+            "train": "run_train_command", "train-renderer": "run_train_renderer_command",
+            "evaluate": "run_evaluate_command", "onnx": "run_onnx_command", "score": "run_score_command"}
+BLENDER_VERBS = ("export", "preview", "bake")
 
 
 def _run(args: argparse.Namespace, inside_blender: bool) -> int:
-    if args.verb == "package":
-        from .extension_zip import build_extension_zip
+    from . import commands
 
-        path = build_extension_zip(args.out)
-        print(path)
-        return 0
-    if args.verb == "export":
-        from .ssnrb_addon.export_cli import run_export_command
-
-        return run_export_command(args, inside_blender=inside_blender)
-    if args.verb == "merge":
-        from .commands import run_merge_command
-
-        return run_merge_command(args)
-    if args.verb == "info":
-        from .commands import run_info_command
-
-        return run_info_command(args)
-    if args.verb == "preview":
-        from .ssnrb_addon.preview import run_preview_command
-
-        return run_preview_command(args, inside_blender)
-    if args.verb == "bake":
-        from .ssnrb_addon.bake import run_bake_command
-
-        return run_bake_command(args, inside_blender)
-    if args.verb == "scene":
-        from .ssnrb_addon.registration import ensure_registered
-        from .ssnrb_addon.scenes.builtin import write_template
-
-        ensure_registered()
-        print(write_template(args.template, args.out, model=args.model, texture=args.texture, uv_variant=args.uv))
-        return 0
-    if args.verb == "demo":
-        from .ssnrb_addon.demo import run_demo
-
-        return run_demo(args.out, tiny=args.tiny)
-    if args.verb == "bench":
-        try:
-            from .bench import export_speed
-        except ImportError:
-            raise SsnrbError("benchmarks live in the source repository (bench/), not in the installed extension")
-        if args.what == "export":
-            export_speed.run(args.out)
-            return 0
-        from importlib import import_module
-
-        benches = {"pareto": "pareto", "stability": "stability", "tracer": "tracer_speed"}  # bench name -> module of bench/ whose run(args) returns the exit code
-        if args.what in benches:
-            return import_module(f".bench.{benches[args.what]}", __package__).run(args)
-        return _not_implemented(f"bench {args.what}")
-    if args.verb == "train":
-        from .commands import run_train_command
-
-        return run_train_command(args)
-    if args.verb == "train-renderer":
-        from .commands import run_train_renderer_command
-
-        return run_train_renderer_command(args)
-    if args.verb == "onnx":
-        from .commands import run_onnx_command
-
-        return run_onnx_command(args)
-    if args.verb == "score":
-        from .commands import run_score_command
-
-        return run_score_command(args)
-    if args.verb == "evaluate":
-        from .commands import run_evaluate_command
-
-        return run_evaluate_command(args)
-    return _not_implemented(args.verb if args.verb != "scene" else f"scene {args.scene_verb}")
+    handler = getattr(commands, HANDLERS[args.verb])
+    return handler(args, inside_blender) if args.verb in BLENDER_VERBS else handler(args)
 
 
 def main(argv: list[str] | None = None, inside_blender: bool = False, prog: str | None = None) -> int:

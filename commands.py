@@ -1,4 +1,4 @@
-"""The CLI's verb handlers for training, evaluation and datasets: parsed arguments in, library calls out.
+"""The CLI's verb handlers: parsed arguments in, library calls out (Blender-side verbs too).
 
 cli.py parses; each function here turns one verb's arguments into calls of the library
 and prints the result, so no library function looks at a CLI value. Heavy modules are
@@ -11,6 +11,10 @@ from pathlib import Path
 
 from .errors import SsnrbError
 from .vocabulary import AUTO_SIZE
+
+# bench name -> its module in bench/ (each has run(args) -> exit code)
+BENCHES = {"export": "export_speed", "pareto": "pareto", "stability": "stability", "tracer": "tracer_speed",
+           "base": "analytic_base"}
 
 
 def _described(values: dict | None) -> str:
@@ -126,3 +130,141 @@ def run_score_command(args) -> int:
         contract.atomic_write_json(args.json, result)
         print(f"json: {args.json}")
     return 0
+
+
+def run_export_command(args, inside_blender: bool = False) -> int:
+    """``export``: open the .blend read-only, export with tqdm progress, print a summary."""
+    from tqdm import tqdm
+
+    from .ssnrb_addon.export import ExportSettings, export_scene
+    from .ssnrb_addon.scene_file import open_scene
+
+    settings = ExportSettings(out=args.out, preset=args.preset, frames=args.frames, resolution=args.res,
+                              texture_scale=args.texture_scale or 4, spp=args.spp,
+                              seed=args.seed if args.seed is not None else 0, shard=args.shard,
+                              beauty=not args.no_beauty, denoise=args.denoise)
+    settings.resolved()  # option errors before the (slow) file load
+    scene, scene_file = open_scene(args.scene, inside_blender)
+    if args.seed is None:
+        settings.seed = scene.ssnrb.seed
+    bar = None
+
+    def progress(done, total, timings):
+        nonlocal bar
+        if bar is None:  # made here, so that it writes to the terminal export_scene keeps for Python
+            bar = tqdm(total=total, unit="frame", desc="export", dynamic_ncols=True)
+        bar.set_postfix({k: f"{v:.2f}s" for k, v in timings.items()})
+        bar.update(1)
+        if done == total:  # while export_scene still holds the terminal's stream for sys.stderr
+            bar.close()
+
+    try:
+        summary = export_scene(scene, settings, progress=progress, scene_file=scene_file)
+    finally:
+        if bar is not None:
+            bar.close()
+    print(summary.one_line())
+    if summary.log:
+        print(f"Blender's output: {summary.log}")
+    if summary.seconds_per_call:
+        print("median seconds per render call: " +
+              ", ".join(f"{k} {v:.3f}" for k, v in summary.seconds_per_call.items()))
+    return 0
+
+
+def run_bake_command(args, inside_blender: bool) -> int:
+    """`ssnrb bake`: the same job as the Bake button, waited for, with a line per update."""
+    from .ssnrb_addon.bake import plan_scene_bake
+    from .ssnrb_addon.scene_file import open_scene
+
+    scene, _ = open_scene(args.scene, inside_blender)
+    job = plan_scene_bake(scene, args.out)
+    last = [""]
+
+    def show(status):
+        line = status.one_line()
+        if line != last[0]:
+            print(line, flush=True)
+            last[0] = line
+
+    job.start()
+    try:
+        status = job.wait(on_status=show)
+    except KeyboardInterrupt:
+        status = job.cancel()
+    print(status.message)
+    return 0 if status.state == "done" else 1
+
+
+def run_preview_command(args, inside_blender: bool) -> int:
+    """`ssnrb preview`: the same preview, written as an EXR plus a PNG for a quick look."""
+    import numpy as np
+
+    from .formats import contract
+    from .formats.exr import write_exr
+    from .ssnrb_addon.preview import run_preview
+    from .ssnrb_addon.scene_file import open_scene
+
+    scene, _ = open_scene(args.scene, inside_blender)
+    result = run_preview(scene, args.run, to_images=False, cycles_spp=args.cycles_spp)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    channels = {}
+    for name, image in (("preview", result.composite), ("eevee", result.eevee), ("refraction", result.refraction)):
+        for i, c in enumerate(contract.RGB):
+            channels[f"{name}.{c}"] = image[..., i]
+    if result.cycles is not None:
+        for i, c in enumerate(contract.RGB):
+            channels[f"cycles.{c}"] = result.cycles[..., i]
+    channels["mask"] = result.mask.astype(np.float32)
+    write_exr(out / "preview.exr", channels, lambda name: False)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import pyplot
+
+    tonemap = lambda x: np.clip(x / (1 + x), 0, 1) ** (1 / 2.2)  # noqa: E731
+    pyplot.imsave(out / "preview.png", tonemap(np.concatenate([result.eevee, result.composite], axis=1)))
+    print(f"preview ({result.timing_text()}) -> {out / 'preview.exr'}, {out / 'preview.png'} (EEVEE | SSNRB)")
+    return 0
+
+
+def run_package_command(args) -> int:
+    """``package``: the extension zip Blender installs."""
+    from .extension_zip import build_extension_zip
+
+    print(build_extension_zip(args.out))
+    return 0
+
+
+def run_scene_command(args) -> int:
+    """``scene new``: a built-in template scene, optionally around the user's mesh."""
+    from .ssnrb_addon.registration import ensure_registered
+    from .ssnrb_addon.scenes.builtin import write_template
+
+    ensure_registered()
+    print(write_template(args.template, args.out, model=args.model, texture=args.texture, uv_variant=args.uv))
+    return 0
+
+
+def run_demo_command(args) -> int:
+    """``demo``: the built-in demo scene, exported, trained and reported."""
+    from .ssnrb_addon.demo import run_demo
+
+    return run_demo(args.out, tiny=args.tiny)
+
+
+def run_bench_command(args) -> int:
+    """``bench WHAT``: one benchmark of bench/ (in the source repository only, not in the extension)."""
+    from importlib import import_module
+
+    try:
+        module = import_module(f".bench.{BENCHES[args.what]}", __package__)
+    except ImportError as error:
+        if "bench" not in str(error):
+            raise
+        raise SsnrbError("benchmarks live in the source repository (bench/), not in the installed extension")
+    if args.what == "export":
+        module.run(args.out)
+        return 0
+    return module.run(args)

@@ -80,7 +80,7 @@ def run(blend: str, dataset: str, frames: int = 4, out: str = "bench/results", t
     from ..formats.exr import read_exr, write_exr
     from ..ml.eval.image_metrics import frame_metrics
     from ..ssnrb_addon import apply_state, instrument, roles as roles_module
-    from ..ssnrb_addon.export_cli import open_scene
+    from ..ssnrb_addon.scene_file import open_scene
     from ..ssnrb_addon.render import FrameRenderer, RenderJob
     from ..ssnrb_addon.sampling import sample_state
     from ..ssnrb_addon.scratch import Scratch

@@ -67,26 +67,3 @@ def plan_scene_bake(scene, out: str | None = None) -> bake_job.BakeJob:
     bpy.ops.wm.save_as_mainfile(filepath=str(copy), copy=True, compress=False)
     return bake_job.plan_bake(str(copy), str(dataset), str(run), export_arguments(scene), train_arguments(scene),
                               trainer_python(), blender_binary())
-
-
-def run_bake_command(args, inside_blender: bool) -> int:
-    """`ssnrb bake`: the same job as the Bake button, waited for, with a line per update."""
-    from .export_cli import open_scene
-
-    scene, _ = open_scene(args.scene, inside_blender)
-    job = plan_scene_bake(scene, args.out)
-    last = [""]
-
-    def show(status):
-        line = status.one_line()
-        if line != last[0]:
-            print(line, flush=True)
-            last[0] = line
-
-    job.start()
-    try:
-        status = job.wait(on_status=show)
-    except KeyboardInterrupt:
-        status = job.cancel()
-    print(status.message)
-    return 0 if status.state == "done" else 1

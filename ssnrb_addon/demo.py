@@ -55,7 +55,7 @@ def run_demo(out: str, tiny: bool = False) -> int:
     from tqdm import tqdm
 
     from .export import ExportSettings, export_scene
-    from .export_cli import open_scene
+    from .scene_file import open_scene
     from .scenes.builtin import write_template
 
     plan = TINY if tiny else FULL

@@ -153,33 +153,3 @@ def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0
         cycles_image = _image_to_blender(CYCLES_IMAGE, result.cycles) if result.cycles is not None else None
         build_compositor(scene, refraction_image, cycles_image)
     return result
-
-
-def run_preview_command(args, inside_blender: bool) -> int:
-    """`ssnrb preview`: the same preview, written as an EXR plus a PNG for a quick look."""
-    from ..formats import contract
-    from ..formats.exr import write_exr
-    from .export_cli import open_scene
-
-    scene, _ = open_scene(args.scene, inside_blender)
-    result = run_preview(scene, args.run, to_images=False, cycles_spp=args.cycles_spp)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    channels = {}
-    for name, image in (("preview", result.composite), ("eevee", result.eevee), ("refraction", result.refraction)):
-        for i, c in enumerate(contract.RGB):
-            channels[f"{name}.{c}"] = image[..., i]
-    if result.cycles is not None:
-        for i, c in enumerate(contract.RGB):
-            channels[f"cycles.{c}"] = result.cycles[..., i]
-    channels["mask"] = result.mask.astype(np.float32)
-    write_exr(out / "preview.exr", channels, lambda name: False)
-    import matplotlib
-
-    matplotlib.use("Agg")
-    from matplotlib import pyplot
-
-    tonemap = lambda x: np.clip(x / (1 + x), 0, 1) ** (1 / 2.2)  # noqa: E731
-    pyplot.imsave(out / "preview.png", tonemap(np.concatenate([result.eevee, result.composite], axis=1)))
-    print(f"preview ({result.timing_text()}) -> {out / 'preview.exr'}, {out / 'preview.png'} (EEVEE | SSNRB)")
-    return 0

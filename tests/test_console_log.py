@@ -41,7 +41,7 @@ def test_a_failed_render_names_the_log_and_gives_the_terminal_back(blend, tmp_pa
 import os, sys
 from ssnrb.errors import SsnrbError
 from ssnrb.ssnrb_addon.export import ExportSettings, export_scene
-from ssnrb.ssnrb_addon.export_cli import open_scene
+from ssnrb.ssnrb_addon.scene_file import open_scene
 
 scene, scene_file = open_scene({str(blend)!r}, inside_blender=False)
 
