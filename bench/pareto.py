@@ -153,7 +153,7 @@ def _threads(count: int):
 def score(dataset: Path, generators: dict, renderer_truth: Path, renderer_glassnet: Path | None,
           frame_indices: list[int], references: dict | None = None, timing_threads=(1,),
           repeats: int = TIMING_REPEATS) -> list[dict]:
-    """One point per B (name -> run folder), plus glassnet, identity and oracle, on the given frames.
+    """One point per B (name -> run folder), plus glassnet, identity, analytic and oracle, on the given frames.
 
     references: dataset frame index -> (H,W,3) linear image (the 1024-spp Cycles render); None
     scores against the dataset's own beauty (tests; the point then says so).
@@ -203,7 +203,7 @@ def score(dataset: Path, generators: dict, renderer_truth: Path, renderer_glassn
         rows.append(("glassnet", {"method": "glassnet", "size": RENDERER_SIZE, "kind": "network",
                                   "run": str(renderer_glassnet)},
                      Row("glassnet", Path(renderer_glassnet).name, renderer=load_renderer(renderer_glassnet))))
-    for reference in ("identity", "oracle"):
+    for reference in ("identity", "analytic", "oracle"):  # analytic: the image-space prior, no weights
         rows.append((reference, {"method": reference, "kind": "reference", "realisable": reference != "oracle"},
                      Row(reference, f"R of {Path(renderer_truth).name}", renderer=truth_r, reference=reference)))
 

@@ -79,7 +79,7 @@ def b_methods() -> tuple[str, ...]:
 def reference_names() -> tuple[str, ...]:
     from ..ml.refraction.references import REFERENCES
 
-    return tuple(r for r in ("identity", "oracle", "hybrid_oracle") if r in REFERENCES)
+    return tuple(r for r in ("identity", "analytic", "oracle", "hybrid_oracle") if r in REFERENCES)
 
 
 def case_steps(steps: int) -> int:

@@ -116,9 +116,9 @@ def test_the_cycles_rows_are_rendered_against_their_own_reference(tiny):
 def test_a_tiny_run_has_every_point_with_finite_numbers(tiny):
     result = tiny[-1]
     by_name = {p["name"]: p for p in result["points"]}
-    assert set(by_name) == {"ssnrb/xs", "ssnrb/s", "crystalnet/xs", "glassnet", "identity", "oracle",
+    assert set(by_name) == {"ssnrb/xs", "ssnrb/s", "crystalnet/xs", "glassnet", "identity", "analytic", "oracle",
                             "cycles_1spp", "cycles_16spp"}
-    for name in ("ssnrb/xs", "ssnrb/s", "crystalnet/xs", "glassnet", "identity", "oracle"):
+    for name in ("ssnrb/xs", "ssnrb/s", "crystalnet/xs", "glassnet", "identity", "analytic", "oracle"):
         point = by_name[name]
         for key in ("t_l1", "flip", "l1", "ssim"):
             assert math.isfinite(point[key]) and 0.0 <= point[key] <= 1.0, (name, key, point[key])
@@ -133,6 +133,7 @@ def test_a_tiny_run_has_every_point_with_finite_numbers(tiny):
         assert point["gflops"]["b"] > 0
     assert by_name["crystalnet/xs"]["architecture"] == "crystalnet" and by_name["crystalnet/xs"]["method"] == "uv"
     assert by_name["oracle"]["r_l1"] == pytest.approx(0.0, abs=1e-6)  # the oracle is R.L1's own reference
+    assert by_name["analytic"]["r_l1"] < by_name["identity"]["r_l1"]  # the prior bends the view the right way
     assert by_name["glassnet"]["r_l1"] is None and by_name["glassnet"]["ms"]["threads_1"]["b"] is None
     # the larger B costs more
     assert by_name["ssnrb/s"]["parameters"]["b"] > 4 * by_name["ssnrb/xs"]["parameters"]["b"]
