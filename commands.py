@@ -159,7 +159,8 @@ def run_export_command(args, inside_blender: bool = False) -> int:
             bar.close()
 
     try:
-        summary = export_scene(scene, settings, progress=progress, scene_file=scene_file)
+        summary = export_scene(scene, settings, progress=progress, scene_file=scene_file,
+                               announce=lambda line: print(line, flush=True))
     finally:
         if bar is not None:
             bar.close()

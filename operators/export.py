@@ -23,7 +23,8 @@ class SSNRB_OT_export_dataset(bpy.types.Operator):
 
         window_manager.progress_begin(0.0, 1.0)
         try:
-            summary = export_scene(context.scene, settings, progress=progress)
+            summary = export_scene(context.scene, settings, progress=progress,
+                                   announce=lambda line: self.report({"INFO"}, line))
         except SsnrbError as error:
             self.report({"ERROR"}, str(error))
             return {"CANCELLED"}

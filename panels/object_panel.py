@@ -1,5 +1,7 @@
 import bpy
 
+from ..ssnrb_addon.roles import resolved_role
+
 
 class SSNRB_PT_object(bpy.types.Panel):
     bl_label = "SSNRB"
@@ -26,7 +28,10 @@ class SSNRB_PT_object(bpy.types.Panel):
                 layout.prop(settings, "color_max")
         else:
             layout.prop(settings, "role")
-            if settings.role == "REFRACTIVE":
+            role, found_by = resolved_role(obj)
+            if settings.role == "AUTO":
+                layout.label(text=auto_role_text(role, found_by), icon="MATERIAL" if found_by else "INFO")
+            if role == "REFRACTIVE":
                 row = layout.row(align=True)
                 row.prop(settings, "use_ior_override")
                 sub = row.row()
@@ -40,3 +45,10 @@ class SSNRB_PT_object(bpy.types.Panel):
             col = layout.column(align=True)
             col.prop(settings, "rotation_min")
             col.prop(settings, "rotation_max")
+
+
+def auto_role_text(role: str, found_by: str | None) -> str:
+    """What Auto resolved to, e.g. 'Auto: refractive (Glass BSDF)'."""
+    if found_by:
+        return f"Auto: refractive ({found_by})"
+    return "Auto: opaque (no Glass, Refraction or fully transmissive Principled material)"

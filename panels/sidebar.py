@@ -1,10 +1,15 @@
 import bpy
 
+from ..ssnrb_addon.roles import resolved_role
+
 
 def _count_roles(scene):
-    refractive = [o for o in scene.objects if o.ssnrb.role == "REFRACTIVE"]
-    ignored = [o for o in scene.objects if o.ssnrb.role == "IGNORED"]
-    return refractive, ignored
+    """Glass (marked or found by Auto), the glass Auto found with its BSDF, and the ignored objects."""
+    resolved = [(o, *resolved_role(o)) for o in scene.objects if not o.hide_render]
+    refractive = [o for o, role, _ in resolved if role == "REFRACTIVE"]
+    found = [(o, found_by) for o, _, found_by in resolved if found_by]
+    ignored = [o for o, role, _ in resolved if role == "IGNORED"]
+    return refractive, found, ignored
 
 
 class _SidebarPanel:
@@ -26,9 +31,13 @@ class SSNRB_PT_main(_SidebarPanel, bpy.types.Panel):
     def draw(self, context):
         layout = self.layout
         scene = context.scene
-        refractive, ignored = _count_roles(scene)
+        refractive, found, ignored = _count_roles(scene)
         col = layout.column(align=True)
         col.label(text=f"Glass objects: {len(refractive)}", icon="MATERIAL")
+        if found:
+            col.label(text="Found by material (role Auto):")
+            for obj, found_by in sorted(found, key=lambda item: item[0].name):
+                col.label(text=f"    {obj.name} ({found_by})", icon="SHADING_RENDERED")
         if ignored:
             col.label(text=f"Ignored objects: {len(ignored)}")
         if not refractive:

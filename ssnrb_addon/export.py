@@ -98,6 +98,7 @@ def build_manifest(scene, roles, settings: ExportSettings, bounds: dict, scene_f
                      "spp": settings.spp, "base_seed": settings.seed, "frames": settings.frames,
                      "beauty": settings.beauty, "denoise": settings.denoise},
         "glass": [{"slot": g.slot, "id": g.stable_id, "name": g.name, "ior": g.ior} for g in roles.glass],
+        "roles": roles_module.resolved_role_record(roles),
         "opaque_objects": [{"index": roles.opaque_index(n), "name": n,
                             "texture": object_textures.texture_relpath(roles.opaque_index(n))
                             if object_textures.has_uv(scene.objects[n]) else None} for n in roles.opaque],
@@ -107,15 +108,20 @@ def build_manifest(scene, roles, settings: ExportSettings, bounds: dict, scene_f
     }
 
 
-def export_scene(scene, settings: ExportSettings, progress=None, scene_file: str | None = None) -> ExportSummary:
+def export_scene(scene, settings: ExportSettings, progress=None, scene_file: str | None = None,
+                 announce=None) -> ExportSummary:
     """Render the frames of this shard that are not done yet. The scene is left as it was.
 
     Blender's console output goes to the dataset's export log meanwhile; `progress(done, total, timings)`
     runs in that time with sys.stderr on the terminal (a progress bar made there must be closed there).
+    `announce(line)` hears, before anything else, which glass role Auto found by material (if any).
     """
     settings = settings.resolved()
     out = Path(settings.out).resolve()
     roles = roles_module.gather_roles(scene)            # every input error surfaces here ...
+    found_line = roles_module.found_glass_line(roles)
+    if announce is not None and found_line:
+        announce(found_line)
     bounds = roles_module.scene_bounds(scene, roles)
     dataset_folder.prepare_folder(out)                  # ... or here, before any render
     manifest = dataset_folder.open_or_create_manifest(out, build_manifest(scene, roles, settings, bounds, scene_file))

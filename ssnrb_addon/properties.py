@@ -19,10 +19,15 @@ from bpy.props import (
     StringProperty,
 )
 
+# Blender stores an enum as its item's number, so the numbers are fixed: files saved before Auto
+# existed keep Opaque (0), Refractive (1) and Ignored (2); an object whose role was never set reads
+# as the default, Auto.
 ROLE_ITEMS = (
-    ("OPAQUE", "Opaque", "Seen directly and through glass (the default)"),
-    ("REFRACTIVE", "Refractive", "Glass: gets its own G-buffer layer and refracts in the targets"),
-    ("IGNORED", "Ignored", "Hidden from every SSNRB render"),
+    ("AUTO", "Auto", "Refractive when the material is a Glass, Refraction or fully transmissive "
+                     "Principled BSDF, else opaque (the default)", "NONE", 3),
+    ("OPAQUE", "Opaque", "Seen directly and through glass", "NONE", 0),
+    ("REFRACTIVE", "Refractive", "Glass: gets its own G-buffer layer and refracts in the targets", "NONE", 1),
+    ("IGNORED", "Ignored", "Hidden from every SSNRB render", "NONE", 2),
 )
 CAMERA_MODE_ITEMS = (
     ("FIXED", "Fixed", "Use the scene camera as it is in every frame"),
@@ -53,7 +58,7 @@ def _preview_mode_changed(settings, context):
 
 
 class SSNRB_ObjectSettings(bpy.types.PropertyGroup):
-    role: EnumProperty(name="Role", items=ROLE_ITEMS, default="OPAQUE")
+    role: EnumProperty(name="Role", items=ROLE_ITEMS, default="AUTO")
     use_ior_override: BoolProperty(
         name="Override IOR", description="Use the IOR below instead of the one read from the material"
     )

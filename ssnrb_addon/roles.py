@@ -27,6 +27,7 @@ class GlassObject:
     slot: int
     name: str
     ior: float
+    found_by: str | None = None  # the BSDF that made an Auto object glass; None when marked Refractive
 
     @property
     def stable_id(self) -> str:
@@ -41,6 +42,7 @@ class SceneRoles:
     lights: list[str]
     ignored: list[str]
     variation: dict = field(default_factory=dict)
+    auto: list[str] = field(default_factory=list)  # objects whose role is Auto, resolved by their material
 
     def opaque_index(self, name: str) -> int:
         return self.opaque.index(name) + 1
@@ -67,6 +69,96 @@ def _surface_bsdfs(material: bpy.types.Material):
             if socket.type == "SHADER":
                 queue.extend(link.from_node for link in socket.links)
     return found
+
+
+FULL_TRANSMISSION = 0.999
+REFRACTING_BSDF_NAMES = {"BSDF_GLASS": "Glass BSDF", "BSDF_REFRACTION": "Refraction BSDF",
+                         "BSDF_PRINCIPLED": "Principled BSDF"}
+# Closures that may sit beside a refracting BSDF in a Mix or Add Shader and still leave the surface
+# see-through: the reflection layer of Fresnel-mixed glass and the Transparent BSDF of the shadow-ray trick.
+SEE_THROUGH_COMPANIONS = ("BSDF_GLOSSY", "BSDF_TRANSPARENT")
+
+
+def _surface_closures(material: bpy.types.Material) -> list:
+    """The shader nodes that make up the material's surface, looked for through Mix and Add Shaders.
+
+    A Mix Shader whose unlinked factor is 0 or 1 shows only one side, so only that side counts.
+    Node groups and every other node are taken as they are (a group is no BSDF we can read).
+    """
+    tree = material.node_tree
+    if tree is None:
+        return []
+    outputs = [n for n in tree.nodes if n.type == "OUTPUT_MATERIAL" and n.is_active_output] or \
+              [n for n in tree.nodes if n.type == "OUTPUT_MATERIAL"]
+    if not outputs or not outputs[0].inputs["Surface"].is_linked:
+        return []
+    closures, queue, seen = [], [outputs[0].inputs["Surface"].links[0].from_node], set()
+    while queue:
+        node = queue.pop(0)
+        if node.name in seen:
+            continue
+        seen.add(node.name)
+        if node.type in ("MIX_SHADER", "ADD_SHADER", "REROUTE"):
+            sockets = [s for s in node.inputs if s.type == "SHADER" or node.type == "REROUTE"]
+            factor = node.inputs[0] if node.type == "MIX_SHADER" else None
+            if factor is not None and not factor.is_linked and factor.default_value in (0.0, 1.0):
+                sockets = [sockets[int(factor.default_value)]]
+            queue.extend(link.from_node for socket in sockets for link in socket.links)
+        else:
+            closures.append(node)
+    return closures
+
+
+def _is_refracting(node) -> bool:
+    if node.type == "BSDF_PRINCIPLED":
+        weight = node.inputs["Transmission Weight"]
+        return not weight.is_linked and weight.default_value >= FULL_TRANSMISSION
+    return node.type in ("BSDF_GLASS", "BSDF_REFRACTION")
+
+
+def material_glass_kind(material: bpy.types.Material) -> str | None:
+    """'Glass BSDF', 'Refraction BSDF' or 'Principled BSDF' when the material is see-through glass, else None.
+
+    Glass means: its surface refracts everywhere. Through Mix and Add Shaders that holds when at least
+    one closure refracts and every other one is a see-through companion (Glossy, Transparent); a
+    partially transmissive Principled (or one whose transmission comes from a texture), a Diffuse, an
+    Emission or a node group next to the glass hides part of what is behind, so the material is opaque.
+    """
+    closures = _surface_closures(material)
+    refracting = [n for n in closures if _is_refracting(n)]
+    if not refracting or any(not _is_refracting(n) and n.type not in SEE_THROUGH_COMPANIONS for n in closures):
+        return None
+    return REFRACTING_BSDF_NAMES[refracting[0].type]
+
+
+def glass_by_material(obj: bpy.types.Object) -> str | None:
+    """What makes this object glass by its materials (every one of them glass), or None."""
+    materials = [slot.material for slot in obj.material_slots if slot.material is not None]
+    kinds = [material_glass_kind(m) for m in materials]
+    if not kinds or None in kinds:
+        return None
+    return kinds[0]
+
+
+def resolved_role(obj: bpy.types.Object) -> tuple[str, str | None]:
+    """The role SSNRB uses for this object and, for Auto resolved to refractive, the BSDF that decided it.
+
+    A role set by the user (Opaque, Refractive, Ignored) is kept as it is; Auto is refractive when the
+    object's materials are glass (see material_glass_kind), else opaque.
+    """
+    role = obj.ssnrb.role
+    if role != "AUTO":
+        return role, None
+    found_by = glass_by_material(obj) if obj.type != "LIGHT" else None
+    return ("REFRACTIVE", found_by) if found_by else ("OPAQUE", None)
+
+
+def found_glass_line(roles: SceneRoles) -> str | None:
+    """One line naming the glass that Auto found by material, or None when there is none."""
+    found = [g for g in roles.glass if g.found_by]
+    if not found:
+        return None
+    return "glass found by material: " + ", ".join(f"{g.name} ({g.found_by}, IOR {g.ior:.3g})" for g in found)
 
 
 def material_ior(obj: bpy.types.Object) -> float:
@@ -181,11 +273,13 @@ def gather_roles(scene: bpy.types.Scene) -> SceneRoles:
         raise SsnrbError(f"scene '{scene.name}' has no scene camera to move along the orbit: add a camera")
     if camera.type != "CAMERA":
         raise SsnrbError(f"scene camera '{camera.name}' is not a camera object")
-    glass, opaque, lights, ignored, movable, variable_lights = [], [], [], [], [], []
+    glass, opaque, lights, ignored, movable, variable_lights, auto = [], [], [], [], [], [], []
     for obj in sorted(scene.objects, key=lambda o: o.name):
         if obj.hide_render:
             continue
-        role = obj.ssnrb.role
+        role, found_by = resolved_role(obj)
+        if obj.ssnrb.role == "AUTO" and obj.type != "LIGHT":
+            auto.append(obj.name)
         if obj.type == "LIGHT":
             lights.append(obj.name)
             if obj.ssnrb.variable_light:
@@ -195,17 +289,21 @@ def gather_roles(scene: bpy.types.Scene) -> SceneRoles:
             ignored.append(obj.name)
             continue
         if role == "REFRACTIVE":
+            # Glass that Auto found says so, and that setting a role is the other way out.
+            subject = (f"refractive object '{obj.name}'" if found_by is None else
+                       f"object '{obj.name}' (glass by its {found_by} material, role Auto)")
+            or_role = "" if found_by is None else ", or set its SSNRB role to Opaque or Ignored"
             if obj.type != "MESH":
-                raise SsnrbError(f"refractive object '{obj.name}' is a {obj.type.lower()}, not a mesh: convert it "
+                raise SsnrbError(f"{subject} is a {obj.type.lower()}, not a mesh: convert it "
                                  f"(Object > Convert > Mesh) or set its SSNRB role to Opaque")
             if len(obj.data.polygons) == 0:
-                raise SsnrbError(f"refractive object '{obj.name}' has no faces: glass needs a closed surface")
+                raise SsnrbError(f"{subject} has no faces: glass needs a closed surface{or_role}")
             problem = closed_surface_problem(obj)
             if problem:
-                raise SsnrbError(f"refractive object '{obj.name}' is not a closed surface: {problem}; refraction "
-                                 f"needs a watertight mesh (Mesh > Clean Up > Fill Holes, or Solidify)")
+                raise SsnrbError(f"{subject} is not a closed surface: {problem}; refraction "
+                                 f"needs a watertight mesh (Mesh > Clean Up > Fill Holes, or Solidify){or_role}")
             _check_transform(obj)
-            glass.append(GlassObject(slot=len(glass), name=obj.name, ior=material_ior(obj)))
+            glass.append(GlassObject(slot=len(glass), name=obj.name, ior=material_ior(obj), found_by=found_by))
         elif obj.type in ("MESH", "CURVE", "SURFACE", "META", "FONT", "CURVES", "POINTCLOUD", "VOLUME"):
             _check_transform(obj)
             _check_images(obj)
@@ -216,11 +314,23 @@ def gather_roles(scene: bpy.types.Scene) -> SceneRoles:
             movable.append(obj)
     if not glass:
         raise SsnrbError(f"scene '{scene.name}' has no refractive object: select the glass and set its role to "
-                         f"Refractive (Object Properties > SSNRB, or obj.ssnrb.role = 'REFRACTIVE')")
+                         f"Refractive (Object Properties > SSNRB, or obj.ssnrb.role = 'REFRACTIVE'); no object "
+                         f"with role Auto has a Glass, Refraction or fully transmissive Principled BSDF material")
     _check_transform(camera)
     variation = gather_variation(scene, camera, movable, variable_lights)
     return SceneRoles(camera=camera, glass=glass, opaque=opaque, lights=lights, ignored=ignored,
-                      variation=variation)
+                      variation=variation, auto=auto)
+
+
+def resolved_role_record(roles: SceneRoles) -> dict:
+    """For the manifest: each object's role as used, and whether Auto chose it (and by which BSDF)."""
+    record = {}
+    for g in roles.glass:
+        record[g.name] = {"role": "refractive", "auto": g.name in roles.auto, "found_by": g.found_by}
+    for role, names in (("opaque", roles.opaque), ("ignored", roles.ignored)):
+        for name in names:
+            record[name] = {"role": role, "auto": name in roles.auto, "found_by": None}
+    return dict(sorted(record.items()))
 
 
 def scene_bounds(scene: bpy.types.Scene, roles: SceneRoles, margin: float = 0.02) -> dict:
@@ -244,7 +354,12 @@ def scene_bounds(scene: bpy.types.Scene, roles: SceneRoles, margin: float = 0.02
 
 
 def content_hash(scene: bpy.types.Scene, roles: SceneRoles) -> str:
-    """A hash of what the renders depend on: geometry, transforms, materials, roles, ranges."""
+    """A hash of what the renders depend on: geometry, transforms, materials, roles, ranges.
+
+    Roles enter as resolved (glass and opaque lists), so glass found by Auto hashes like the same
+    object marked Refractive (the renders are the same), and a material edit that changes what Auto
+    finds changes the hash.
+    """
     digest = hashlib.sha256()
 
     digest.update(json.dumps({"glass": [(g.name, g.ior) for g in roles.glass], "opaque": roles.opaque,
