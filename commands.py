@@ -179,7 +179,7 @@ def run_bake_command(args, inside_blender: bool) -> int:
     from .ssnrb_addon.scene_file import open_scene
 
     scene, _ = open_scene(args.scene, inside_blender)
-    job = plan_scene_bake(scene, args.out)
+    job = plan_scene_bake(scene, args.out, announce=lambda line: print(line, flush=True))
     last = [""]
 
     def show(status):

@@ -11,7 +11,9 @@ Pure Python + numpy. One dataset is a folder:
                                  "seed", "frame_index", "render_seconds"}
     object_textures/object_001.exr   albedo.{r,g,b} in UV space (row 0 at v = 1) per opaque
                                  object with UVs; manifest "opaque_objects" lists
-                                 {index, name, texture or null} for indices 1..N in order
+                                 {index, name, texture or null} for indices 1..N in order;
+                                 manifest "roles" (optional, informative) maps object name to
+                                 {role, auto, found_by}: the role used and whether role Auto chose it
 
 A frame folder appears by an atomic rename once all its files are written, so a frame
 is done exactly when ``frame.json`` exists in its final folder.

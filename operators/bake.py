@@ -32,7 +32,7 @@ class SSNRB_OT_bake(bpy.types.Operator):
         from ..ssnrb_addon.bake import plan_scene_bake
 
         try:
-            return plan_scene_bake(context.scene)
+            return plan_scene_bake(context.scene, announce=lambda line: self.report({"INFO"}, line))
         except SsnrbError as error:
             self.report({"ERROR"}, str(error))
             return None

@@ -1,7 +1,5 @@
 import bpy
 
-from ..ssnrb_addon.roles import resolved_role
-
 
 class SSNRB_PT_object(bpy.types.Panel):
     bl_label = "SSNRB"
@@ -27,6 +25,8 @@ class SSNRB_PT_object(bpy.types.Panel):
                 layout.prop(settings, "color_min")
                 layout.prop(settings, "color_max")
         else:
+            from ..ssnrb_addon.roles import resolved_role  # here: registering the panel stays light
+
             layout.prop(settings, "role")
             role, found_by = resolved_role(obj)
             if settings.role == "AUTO":
@@ -51,4 +51,4 @@ def auto_role_text(role: str, found_by: str | None) -> str:
     """What Auto resolved to, e.g. 'Auto: refractive (Glass BSDF)'."""
     if found_by:
         return f"Auto: refractive ({found_by})"
-    return "Auto: opaque (no Glass, Refraction or fully transmissive Principled material)"
+    return "Auto: opaque (its material is not glass)"

@@ -1,10 +1,10 @@
 import bpy
 
-from ..ssnrb_addon.roles import resolved_role
-
 
 def _count_roles(scene):
     """Glass (marked or found by Auto), the glass Auto found with its BSDF, and the ignored objects."""
+    from ..ssnrb_addon.roles import resolved_role  # here: registering the panel stays light
+
     resolved = [(o, *resolved_role(o)) for o in scene.objects if not o.hide_render]
     refractive = [o for o, role, _ in resolved if role == "REFRACTIVE"]
     found = [(o, found_by) for o, _, found_by in resolved if found_by]

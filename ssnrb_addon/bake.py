@@ -57,9 +57,15 @@ def bake_folders(scene, out: str | None = None) -> tuple[Path, Path]:
     return base / "dataset", base / "run"
 
 
-def plan_scene_bake(scene, out: str | None = None) -> bake_job.BakeJob:
-    """Check the scene, then save the scratch copy the children will read."""
-    roles.gather_roles(scene)  # scene errors now, not in a child's log
+def plan_scene_bake(scene, out: str | None = None, announce=None) -> bake_job.BakeJob:
+    """Check the scene, then save the scratch copy the children will read.
+
+    `announce(line)` hears which glass role Auto found by material, as export would say it.
+    """
+    found = roles.gather_roles(scene)  # scene errors now, not in a child's log
+    found_line = roles.found_glass_line(found)
+    if announce is not None and found_line:
+        announce(found_line)
     dataset, run = bake_folders(scene, out)
     run.mkdir(parents=True, exist_ok=True)
     scratch_dir = Path(tempfile.mkdtemp(prefix="ssnrb-bake-", dir=run))

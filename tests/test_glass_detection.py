@@ -213,7 +213,9 @@ def test_bake_plan_and_its_scene_copy_see_the_found_glass(tmp_path):
 
     scene = _empty_scene()
     _sphere("GlassSphere", glass_material("SphereGlass", 1.45), 0.0)
-    job = plan_scene_bake(scene, str(tmp_path / "bake"))  # refused before Auto: no glass was marked
+    heard = []
+    job = plan_scene_bake(scene, str(tmp_path / "bake"), announce=heard.append)  # refused before Auto
+    assert heard == ["glass found by material: GlassSphere (Glass BSDF, IOR 1.45)"]
     copy = job.steps[0].command[job.steps[0].command.index("export") + 1]
     bpy.ops.wm.open_mainfile(filepath=copy)
     assert [(g.name, g.found_by) for g in roles.gather_roles(bpy.context.scene).glass] == [
