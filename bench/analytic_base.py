@@ -25,10 +25,12 @@ SCENES = ("bunny", "buddha", "hemisphere")
 SIZE = "s"
 BATCH_SIZE, LEARNING_RATE = 4, 2e-3
 DEFAULT_STEPS = 500
-# (row name, method, --base or None for the method's default); the bunny trains every row
-ROWS = (("ssnrb-opaque", "ssnrb", None), ("ssnrb-analytic", "ssnrb", "analytic"),
-        ("screen", "screen", None), ("screen-analytic", "screen", "analytic"),
-        ("uv", "uv", None), ("hybrid-opaque", "hybrid", None), ("hybrid-analytic", "hybrid", "analytic"))
+# (row name, method, --base; None: uv, which takes none); the bunny trains every row
+ROWS = (("ssnrb-opaque", "ssnrb", "opaque"), ("ssnrb-analytic", "ssnrb", "analytic"),
+        ("screen", "screen", "none"), ("screen-analytic", "screen", "analytic"),
+        ("uv", "uv", None), ("hybrid-opaque", "hybrid", "opaque"), ("hybrid-analytic", "hybrid", "analytic"))
+# the bases bench pareto trains with (before the analytic prior existed): those runs keep pareto's names
+PARETO_BASES = (None, "opaque", "none")
 ROWS_ELSEWHERE = ("ssnrb-opaque", "ssnrb-analytic", "screen-analytic")
 REFERENCES = ("oracle", "identity", "analytic")
 RESULT_JSON, RESULT_MD = "analytic_base.json", "analytic_base.md"
@@ -36,7 +38,7 @@ RESULT_JSON, RESULT_MD = "analytic_base.json", "analytic_base.md"
 
 def _run_name(row: str, method: str, base: str | None, seed: int) -> str:
     # the opaque-base runs are named as bench pareto names its runs, so the two benches share them
-    return f"{method}_{SIZE}_seed{seed}" if base is None else f"{method}_{base}_{SIZE}_seed{seed}"
+    return f"{method}_{SIZE}_seed{seed}" if base in PARETO_BASES else f"{method}_{base}_{SIZE}_seed{seed}"
 
 
 def _rows_for(scene: str):

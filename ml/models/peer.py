@@ -2,7 +2,7 @@
 
     python -m ssnrb train DATASET --method uv --size m --architecture crystalnet --out RUN
 
-CrystalNet's B (its public release; /work/shared/DESIGN.md §4b) at its published widths:
+CrystalNet's B (its public release) at its published widths:
 learned position encodings (Linear 3 -> 16 per pixel), a shared encoder UNet (base width
 32, 4 levels at size m) narrowed to 8 feature channels, a per-layer network
 (conv 64 -> 128 -> 64 -> 32 on cat(features, glass layer i)) whose outputs are masked by
