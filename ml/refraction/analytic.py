@@ -35,47 +35,15 @@ and one back surface (the far wall of a shell is not in any buffer).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 
 from ...formats.frames import GLASS_INPUT_LAYOUT, OPAQUE_INPUT_LAYOUT, SceneBounds, layout_slice
-
-REASON_OK = 0
-REASON_OFF_SCREEN = 1
-REASON_NO_HIT = 2
-REASON_TIR = 3
-REASON_NAMES = {REASON_OK: "ok", REASON_OFF_SCREEN: "off-screen", REASON_NO_HIT: "no hit",
-                REASON_TIR: "total internal reflection"}
+# shared with the numpy twin (ssnrb_addon/numpy_analytic.py); re-exported for this module's importers
+from ...formats.refraction_prior import (CONVERGED, CREASE_COSINE, REASON_NAMES, REASON_NO_HIT,  # noqa: F401
+    REASON_OFF_SCREEN, REASON_OK, REASON_TIR, AnalyticOptions)
+from ...formats.refraction_prior import EPS as _EPS
 
 _AIR, _OPAQUE = -1, -2  # march outcomes besides "entered glass layer j >= 0"
-CREASE_COSINE = 0.9  # taps whose normals differ by more than ~25 degrees straddle a crease
-CONVERGED = 1e-7  # refinement stops once no ray moves by more than this fraction of the scene diagonal
-_EPS = 1e-6
-
-
-@dataclass(frozen=True)
-class AnalyticOptions:
-    """Knobs of the prior; the defaults are the measured choice (bench/results/analytic.md).
-
-    ``exit_steps`` / ``hit_steps``: refinement steps of the glass exit and of a march hit;
-    ``samples``: march steps per ray, spread over its on-screen length (so the stride in
-    pixels grows with the resolution and the ray's length);
-    ``tir_retries``: reflections tried after a total internal reflection before the pixel is
-    marked; ``max_traversals``: glass objects a path may cross; ``chunk``: steps marched
-    before rays that hit are dropped. ``bilinear`` False reads the buffers at the nearest
-    pixel and takes the surface point read there as the hit (no tangent-plane step): the
-    ablation the issue measured; ``tap_planes`` False uses only the bilinear-mean plane.
-    """
-
-    exit_steps: int = 5
-    hit_steps: int = 4
-    samples: int = 64
-    tir_retries: int = 2
-    max_traversals: int = 4
-    chunk: int = 16
-    bilinear: bool = True
-    tap_planes: bool = True
 
 
 # -- vector helpers ------------------------------------------------------------------------------

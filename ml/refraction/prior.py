@@ -12,13 +12,11 @@ from __future__ import annotations
 import torch
 
 from ...formats.frames import OPAQUE_INPUT_LAYOUT, SceneBounds, layout_slice
-from .analytic import REASON_NO_HIT, REASON_OFF_SCREEN, REASON_TIR, analytic_refraction
+# the layout is shared with the numpy twin (ssnrb_addon/numpy_analytic.py); re-exported for this module's importers
+from ...formats.refraction_prior import (PRIOR_CHANNELS, PRIOR_LAYOUT, PRIOR_NDC, PRIOR_POSITION,  # noqa: F401
+    REASON_NO_HIT, REASON_OFF_SCREEN, REASON_TIR)
+from .analytic import analytic_refraction
 from .projection import project_to_ndc
-
-PRIOR_LAYOUT = (("position", 3), ("ndc", 2), ("valid", 1), ("off_screen", 1), ("no_hit", 1), ("tir", 1))
-PRIOR_CHANNELS = sum(count for _, count in PRIOR_LAYOUT)
-PRIOR_POSITION = slice(0, 3)
-PRIOR_NDC = slice(3, 5)
 _OPAQUE_POSITION = layout_slice(OPAQUE_INPUT_LAYOUT, "position")
 
 

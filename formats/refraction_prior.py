@@ -1,0 +1,51 @@
+"""What the analytic refraction prior's two implementations share: options, reason codes, channel layout.
+
+The prior runs in torch for training (ml/refraction/analytic.py, prior.py) and in numpy
+inside Blender (ssnrb_addon/numpy_analytic.py); both import their knobs, constants and the
+layout of B's ``prior`` input from here, so the two cannot drift apart by a default.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+REASON_OK = 0
+REASON_OFF_SCREEN = 1
+REASON_NO_HIT = 2
+REASON_TIR = 3
+REASON_NAMES = {REASON_OK: "ok", REASON_OFF_SCREEN: "off-screen", REASON_NO_HIT: "no hit",
+                REASON_TIR: "total internal reflection"}
+
+CREASE_COSINE = 0.9  # taps whose normals differ by more than ~25 degrees straddle a crease
+CONVERGED = 1e-7  # refinement stops once no ray moves by more than this fraction of the scene diagonal
+EPS = 1e-6
+
+# B's `prior` input (ml/refraction/prior.prior_channels): channels in this order
+PRIOR_LAYOUT = (("position", 3), ("ndc", 2), ("valid", 1), ("off_screen", 1), ("no_hit", 1), ("tir", 1))
+PRIOR_CHANNELS = sum(count for _, count in PRIOR_LAYOUT)
+PRIOR_POSITION = slice(0, 3)
+PRIOR_NDC = slice(3, 5)
+
+
+@dataclass(frozen=True)
+class AnalyticOptions:
+    """Knobs of the prior; the defaults are the measured choice (bench/results/analytic.md).
+
+    ``exit_steps`` / ``hit_steps``: refinement steps of the glass exit and of a march hit;
+    ``samples``: march steps per ray, spread over its on-screen length (so the stride in
+    pixels grows with the resolution and the ray's length);
+    ``tir_retries``: reflections tried after a total internal reflection before the pixel is
+    marked; ``max_traversals``: glass objects a path may cross; ``chunk``: steps marched
+    before rays that hit are dropped. ``bilinear`` False reads the buffers at the nearest
+    pixel and takes the surface point read there as the hit (no tangent-plane step): the
+    ablation the issue measured; ``tap_planes`` False uses only the bilinear-mean plane.
+    """
+
+    exit_steps: int = 5
+    hit_steps: int = 4
+    samples: int = 64
+    tir_retries: int = 2
+    max_traversals: int = 4
+    chunk: int = 16
+    bilinear: bool = True
+    tap_planes: bool = True

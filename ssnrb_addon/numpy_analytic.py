@@ -1,0 +1,577 @@
+"""The analytic refraction prior in numpy: B's ``prior`` input computed inside Blender, no torch.
+
+The torch-free twin of ml/refraction/analytic.analytic_refraction and
+ml/refraction/prior.prior_channels: the same algorithm step for step (Wyman 2005 two
+interfaces with bilinear, tangent-plane refinement; Davis & Wyman 2007 retries after total
+internal reflection; McGuire & Mara 2014 perspective-correct screen-space march), the same
+options and defaults, reason codes and channel layout (formats/refraction_prior.py), in
+float32 as the torch version runs. The torch module's docstring explains the method; this
+one mirrors its structure function by function so a change there is easy to carry over.
+tests/test_numpy_analytic.py holds the two equal on exported frames and on the TIR,
+off-screen and no-opaque cases. Vectorised over all glass pixels at once (no per-pixel
+Python loop); runs on numpy 1.26 (Blender's).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..formats.frames import GLASS_INPUT_LAYOUT, OPAQUE_INPUT_LAYOUT, SceneBounds, layout_slice
+from ..formats.refraction_prior import (CONVERGED, CREASE_COSINE, EPS, REASON_NO_HIT, REASON_OFF_SCREEN, REASON_OK,
+                                        REASON_TIR, AnalyticOptions)
+from .numpy_rbuffer import project_to_ndc
+
+_AIR, _OPAQUE = -1, -2  # march outcomes besides "entered glass layer j >= 0"
+_F32 = np.float32
+_INF = np.float32(np.inf)
+_OPAQUE_POSITION = layout_slice(OPAQUE_INPUT_LAYOUT, "position")
+
+
+# -- vector helpers ------------------------------------------------------------------------------
+
+def _dot(a, b):
+    return (a * b).sum(-1)
+
+
+def _normalise(v):
+    return v / np.maximum(np.sqrt((v * v).sum(-1, keepdims=True)), _F32(1e-12))
+
+
+def _norm(v, axis=-1, keepdims=False):
+    return np.sqrt((v * v).sum(axis, keepdims=keepdims))
+
+
+def _refract(direction, normal, eta):
+    """Snell in vector form; ``normal`` faces the incoming ray. -> (direction, total internal reflection)."""
+    cos_i = np.maximum(-_dot(direction, normal), _F32(0.0))
+    k = _F32(1.0) - eta * eta * (_F32(1.0) - cos_i * cos_i)
+    tir = k < 0.0
+    out = eta[:, None] * direction + (eta * cos_i - np.sqrt(np.maximum(k, _F32(0.0))))[:, None] * normal
+    return _normalise(out), tir
+
+
+def _reflect(direction, normal):
+    return direction - _F32(2.0) * _dot(direction, normal)[:, None] * normal
+
+
+def _take(values, index):
+    """values[row, index[row]] for (M, K, ...) values and (M,) index."""
+    return values[np.arange(len(index)), index]
+
+
+# -- the buffers as flat per-pixel tables ---------------------------------------------------------
+
+class _Buffers:
+    """Per-pixel tables (channels last, one row per pixel) and the per-frame camera, as in the torch version.
+
+    Surface tables hold position (3), normal (3), view depth (1) and the footprint radius (1);
+    ``frame * H * W + row * W + col`` indexes the opaque table, ``(frame * L + layer) * H * W
+    + ...`` the glass ones. Depth tables hold +inf where nothing is.
+    """
+
+    def __init__(self, batch: dict, bounds: SceneBounds):
+        opaque, glass = np.asarray(batch["opaque"], _F32), np.asarray(batch["glass"], _F32)
+        self.n, self.layers = glass.shape[0], glass.shape[1]
+        self.h, self.w = opaque.shape[-2:]
+        projection = np.asarray(batch["P"], _F32)
+        self.view = np.asarray(batch["V"], _F32)
+        self.clip = np.matmul(projection, self.view)
+        self.eye = np.linalg.inv(self.view)[:, :3, 3]
+
+        eye = self.eye[:, :, None, None]
+        pixel_height = _F32(2.0) / (self.h * np.maximum(np.abs(projection[:, 1, 1]), _F32(EPS)))
+
+        def table(position_normalised, normal, covered, towards_camera):
+            position = bounds.denormalise(position_normalised)
+            depth = self._view_depth_map(position)
+            per_frame = (self.n, -1, 3, self.h, self.w)
+            sight = position.reshape(per_frame) - eye[:, None]
+            sight = sight / np.maximum(_norm(sight, 2, True), _F32(1e-12))
+            cosine = (normal.reshape(per_frame) * sight).sum(2, keepdims=True)
+            if towards_camera:
+                normal = np.where(cosine > 0, -normal.reshape(per_frame), normal.reshape(per_frame))
+            normal = normal.reshape(position.shape)
+            perspective = (np.abs(self.clip[:, 3, 2]) > 1e-6)[:, None, None, None, None]
+            depth_per_frame = depth.reshape(self.n, -1, 1, self.h, self.w)
+            footprint = pixel_height[:, None, None, None, None] * np.where(perspective, depth_per_frame, _F32(1.0))
+            radius = (footprint / np.maximum(np.abs(cosine), _F32(0.25))).reshape(depth.shape)
+            values = np.concatenate([position, normal, depth, radius], axis=-3)
+            values = np.ascontiguousarray(np.moveaxis(values, -3, -1)).reshape(-1, 8)
+            return values, covered.reshape(-1)
+
+        def o(name):
+            return opaque[:, layout_slice(OPAQUE_INPUT_LAYOUT, name)]
+
+        def g(name):
+            return glass[:, :, layout_slice(GLASS_INPUT_LAYOUT, name)]
+
+        opaque_covered = o("coverage")[:, 0] > 0.5
+        glass_covered = g("coverage")[:, :, 0] > 0.5
+        has_back = glass_covered & (_norm(g("back.normal"), 2) > 0.5)
+        self.opaque, self.opaque_ok = table(o("position"), o("normal"), opaque_covered, True)
+        self.front, self.front_ok = table(g("front.position"), g("front.normal"), glass_covered, True)
+        self.back, self.back_ok = table(g("back.position"), g("back.normal"), has_back, False)
+        self.front_depth = np.where(self.front_ok, self.front[:, 6], _INF)
+        self.back_depth = np.where(self.back_ok, self.back[:, 6], _INF)
+        # IOR per (frame, layer): constant over an object, so the covered pixels' value
+        self.ior = (g("ior")[:, :, 0] * glass_covered).reshape(self.n, self.layers, -1).max(-1) + _F32(1.0)
+        self.box_low, self.box_high = np.asarray(bounds.low, _F32), np.asarray(bounds.high, _F32)
+        self._tap_rows = np.array([[0.0, 0.0, 1.0, 1.0]], _F32)
+        self._tap_cols = np.array([[0.0, 1.0, 0.0, 1.0]], _F32)
+        self.diagonal = float(_norm(self.box_high - self.box_low))
+
+    def _view_depth_map(self, position):
+        """(..., 3, H, W) world -> (..., 1, H, W) distance in front of the camera (-z_view)."""
+        shape = position.shape
+        flat = position.reshape(self.n, -1, 3, self.h, self.w)
+        row = self.view[:, 2]
+        depth = -(np.einsum("nc,nlchw->nlhw", row[:, :3], flat) + row[:, 3, None, None, None])
+        return depth.reshape(shape[:-3] + (1,) + shape[-2:])
+
+    # per-ray camera quantities ------------------------------------------------------------------
+    def depth_of(self, frame, points):
+        row = self.view[frame, 2]
+        return -(_dot(row[:, :3], points) + row[:, 3])
+
+    def clip_of(self, frame, points, homogeneous=1.0):
+        matrix = self.clip[frame]
+        return np.einsum("mij,mj->mi", matrix[:, :, :3], points) + _F32(homogeneous) * matrix[:, :, 3]
+
+    def ndc_of(self, frame, points):
+        clip = self.clip_of(frame, points)
+        return clip[:, :2] / np.maximum(clip[:, 3:4], _F32(EPS))
+
+    # reads --------------------------------------------------------------------------------------
+    def _base(self, frame, layer):
+        return frame * self.h * self.w if layer is None else (frame * self.layers + layer) * self.h * self.w
+
+    def pixel_index(self, ndc, frame, layer=None):
+        """Nearest pixel of NDC (..., 2) -> (flat index, inside the image)."""
+        col = np.floor((ndc[..., 0] + _F32(1.0)) * _F32(0.5) * self.w)
+        row = np.floor((_F32(1.0) - ndc[..., 1]) * _F32(0.5) * self.h)
+        inside = (col >= 0) & (col < self.w) & (row >= 0) & (row < self.h)
+        col = np.clip(col, 0, self.w - 1).astype(np.int64)
+        row = np.clip(row, 0, self.h - 1).astype(np.int64)
+        return self._base(frame, layer) + row * self.w + col, inside
+
+    def read(self, values, ok, ndc, frame, layer=None, bilinear=True, ray=None):
+        """Coverage-weighted bilinear (or nearest) read of a surface table at NDC (M, 2).
+
+        -> (values (M, 8), weight (M,)), and with ``ray`` = (origin, direction) the first
+        tangent-plane intersection among the consistent taps (see the torch version).
+        """
+        if not bilinear:
+            index, inside = self.pixel_index(ndc, frame, layer)
+            weight = (ok[index] & inside).astype(_F32)
+            read = values[index] * weight[:, None]
+            return (read, weight) if ray is None else (read, weight, None)
+        u = (ndc[:, 0] + _F32(1.0)) * _F32(0.5) * self.w - _F32(0.5)
+        v = (_F32(1.0) - ndc[:, 1]) * _F32(0.5) * self.h - _F32(0.5)
+        c0, r0 = np.floor(u), np.floor(v)
+        fu, fv = (u - c0)[:, None], (v - r0)[:, None]
+        r = r0[:, None] + self._tap_rows  # (M, 4): the four taps at once
+        c = c0[:, None] + self._tap_cols
+        tap = np.where(self._tap_rows > 0, fv, 1 - fv) * np.where(self._tap_cols > 0, fu, 1 - fu)
+        inside = (r >= 0) & (r < self.h) & (c >= 0) & (c < self.w)
+        base = self._base(frame, layer)
+        index = (base[:, None] + np.clip(r, 0, self.h - 1).astype(np.int64) * self.w
+                 + np.clip(c, 0, self.w - 1).astype(np.int64))
+        rows = values[index]  # (M, 4, 8)
+        present = ok[index] & inside
+        w = tap * present.astype(_F32)
+        weight_sum = w.sum(1)
+        mean = (w[..., None] * rows).sum(1) / np.maximum(weight_sum, _F32(1e-12))[:, None]
+        weight = (weight_sum > 1e-6).astype(_F32)
+        if ray is None:
+            return mean, weight
+        origin, direction = ray
+        normal = rows[..., 3:6]
+        denominator = (direction[:, None] * normal).sum(-1)
+        usable = present & (np.abs(denominator) > 1e-4)
+        t = ((rows[..., 0:3] - origin[:, None]) * normal).sum(-1) / np.where(usable, denominator, _F32(1.0))
+        hit = origin[:, None] + t[..., None] * direction[:, None]  # (M, 4, 3)
+        clip = np.einsum("mij,mtj->mti", self.clip[frame][:, :, :3], hit) + self.clip[frame][:, None, :, 3]
+        hit_ndc = clip[..., :2] / np.maximum(clip[..., 3:4], _F32(EPS))
+        hu = (hit_ndc[..., 0] + _F32(1.0)) * _F32(0.5) * self.w - _F32(0.5)
+        hv = (_F32(1.0) - hit_ndc[..., 1]) * _F32(0.5) * self.h - _F32(0.5)
+        off_pixel = np.maximum(np.abs(hu - c), np.abs(hv - r))  # 0.5 at the tap pixel's border
+        consistent = usable & (off_pixel <= 0.5 + 1e-3)
+        t_consistent = np.where(consistent, t, _INF)
+        best = t_consistent.argmin(1)
+        best_t = _take(t_consistent, best)
+        nearest = np.where(usable, off_pixel, _INF).argmin(1)
+        near_enough = _take(usable, nearest) & (_take(off_pixel, nearest) <= 1.0)
+        fallback = ~np.isfinite(best_t) & near_enough
+        best = np.where(fallback, nearest, best)
+        best_t = np.where(fallback, _take(t, nearest), best_t)
+        found = np.isfinite(best_t)
+        best_normal = _take(normal, best)
+        cosine = (normal * best_normal[:, None]).sum(-1)
+        crease = found & (present & (cosine < CREASE_COSINE)).any(1)
+        planes = {"t": np.where(found, best_t, _F32(0.0)), "found": found, "normal": best_normal, "crease": crease}
+        return mean, weight, planes
+
+
+# -- the tracer -----------------------------------------------------------------------------------
+
+class _Tracer:
+    def __init__(self, buffers: _Buffers, options: AnalyticOptions):
+        self.b, self.o = buffers, options
+
+    def _surface(self, kind):
+        b = self.b
+        return {"opaque": (b.opaque, b.opaque_ok), "front": (b.front, b.front_ok), "back": (b.back, b.back_ok)}[kind]
+
+    def refine(self, kind, frame, layer, origin, direction, t_lo, t_hi, t, steps, missing_is_beyond):
+        """Root of (ray depth - surface depth) in [t_lo, t_hi]: tangent-plane steps inside a bisection
+        bracket. -> (t, values read at the final t, weight)."""
+        b = self.b
+        values, ok = self._surface(kind)
+        for _ in range(steps):
+            point = origin + t[:, None] * direction
+            read, weight, planes = b.read(values, ok, b.ndc_of(frame, point), frame, layer, self.o.bilinear,
+                                          ray=(origin, direction))
+            present = weight > 0
+            beyond = np.where(present, b.depth_of(frame, point) >= read[:, 6], missing_is_beyond)
+            t_lo = np.where(beyond, t_lo, np.maximum(t_lo, t))
+            t_hi = np.where(beyond, np.minimum(t_hi, t), t_hi)
+            normal = read[:, 3:6]
+            denominator = _dot(direction, normal)
+            usable = present & (np.abs(denominator) > 1e-4)
+            t_plane = _dot(read[:, 0:3] - origin, normal) / np.where(usable, denominator, _F32(1.0))
+            if planes is not None and self.o.tap_planes:
+                t_plane = np.where(planes["found"], planes["t"], t_plane)
+                usable = usable | planes["found"]
+            slack = _F32(1e-5) * np.minimum(t_hi - t_lo, _F32(b.diagonal)) + _F32(1e-7 * b.diagonal)
+            inside = usable & (t_plane >= t_lo - slack) & (t_plane <= t_hi + slack)
+            fallback = np.where(np.isfinite(t_hi), _F32(0.5) * (t_lo + t_hi), _F32(2.0) * np.maximum(t, _F32(EPS)))
+            t_next = np.where(inside, t_plane, fallback)
+            converged = len(t) == 0 or bool((np.abs(t_next - t) <= _F32(CONVERGED * b.diagonal)).all())
+            t = t_next
+            if converged:
+                break
+        point = origin + t[:, None] * direction
+        read, weight, planes = b.read(values, ok, b.ndc_of(frame, point), frame, layer, self.o.bilinear,
+                                      ray=(origin, direction))
+        if not self.o.bilinear:  # the ablation: take the pixel's own surface point as the answer
+            t = np.where(weight > 0, _dot(read[:, 0:3] - origin, direction), t)
+        elif self.o.tap_planes:  # at a crease the face hit gives the normal
+            read = read.copy()
+            read[:, 3:6] = np.where(planes["crease"][:, None], planes["normal"], read[:, 3:6])
+        return t, read, weight
+
+    def fallback_normal(self, frame, point, direction):
+        """Wyman's stand-in where no back surface is read: perpendicular to the view, along the ray."""
+        view = _normalise(point - self.b.eye[frame])
+        sideways = direction - _dot(direction, view)[:, None] * view
+        return _normalise(np.where(_norm(sideways, -1, True) > 1e-6, sideways, -view))
+
+    def find_exit(self, frame, layer, entry, direction):
+        """Where the ray from ``entry`` inside glass layer ``layer`` meets its back surface.
+        -> (point, outward normal there, distance)."""
+        b = self.b
+        ndc = b.ndc_of(frame, entry)
+        front, front_weight = b.read(b.front, b.front_ok, ndc, frame, layer, self.o.bilinear)
+        back, back_weight = b.read(b.back, b.back_ok, ndc, frame, layer, self.o.bilinear)
+        d_v = np.where((front_weight > 0) & (back_weight > 0), _norm(back[:, 0:3] - front[:, 0:3]), _F32(0.0))
+        t0 = np.maximum(d_v, _F32(1e-3 * b.diagonal))
+        zeros = np.zeros_like(t0)
+        infinite = np.full_like(t0, np.inf)
+        t, read, weight = self.refine("back", frame, layer, entry, direction, zeros, infinite, t0,
+                                      self.o.exit_steps, missing_is_beyond=True)
+        point = entry + t[:, None] * direction
+        normal = np.where(weight[:, None] > 0, _normalise(read[:, 3:6]), self.fallback_normal(frame, point, direction))
+        outward = np.where(_dot(direction, normal)[:, None] >= 0, normal, -normal)
+        return point, outward, t
+
+    def exit_layer(self, frame, layer, entry, direction):
+        """From an entry point inside glass layer ``layer``, where the ray leaves it.
+        -> (exit point, refracted direction, total internal reflection)."""
+        point, outward, _ = self.find_exit(frame, layer, entry, direction)
+        eta = self.b.ior[frame, layer]
+        refracted, tir = _refract(direction, -outward, eta)
+        for _ in range(self.o.tir_retries):
+            ids = np.flatnonzero(tir)
+            if not len(ids):
+                break
+            reflected = _normalise(_reflect(direction[ids], outward[ids]))
+            point_r, normal_r = self.bounce_inside(frame[ids], layer[ids], point[ids], reflected)
+            outward_r = np.where(_dot(reflected, normal_r)[:, None] >= 0, normal_r, -normal_r)
+            refracted_r, tir_r = _refract(reflected, -outward_r, eta[ids])
+            point, direction, outward, refracted = point.copy(), direction.copy(), outward.copy(), refracted.copy()
+            point[ids], direction[ids], outward[ids], refracted[ids] = point_r, reflected, outward_r, refracted_r
+            tir = tir.copy()
+            tir[ids] = tir_r
+        return point, refracted, tir
+
+    def through_intersection(self, frame, first, second, point, direction, surface):
+        """Inside glass ``first`` the ray meets ``second``'s front at ``point``: refract into it, leave
+        whichever back comes first, then the other. -> ((exit point, direction), total internal reflection)."""
+        b = self.b
+        normal = _normalise(surface[:, 3:6])
+        normal = np.where(_dot(direction, normal)[:, None] > 0, -normal, normal)
+        direction, _ = _refract(direction, normal, _F32(1.0) / b.ior[frame, second])
+        exits = [self.find_exit(frame, layer, point, direction) for layer in (first, second)]
+        first_out = exits[0][2] <= exits[1][2]
+        leave = np.where(first_out, first, second)
+        remain = np.where(first_out, second, first)
+        out_point = np.where(first_out[:, None], exits[0][0], exits[1][0])
+        outward = np.where(first_out[:, None], exits[0][1], exits[1][1])
+        direction, tir = _refract(direction, -outward, b.ior[frame, leave])
+        final, refracted, tir_last = self.exit_layer(frame, remain, out_point, direction)
+        return (np.where(tir[:, None], out_point, final), refracted), tir | tir_last
+
+    def bounce_inside(self, frame, layer, origin, direction):
+        """After a reflection inside the glass: the next front or back interface of the layer."""
+        b = self.b
+        samples = self.o.samples
+        t_far = np.maximum(self.box_exit(origin, direction), _F32(EPS))
+        ts = t_far[:, None] * np.linspace(0.0, 1.0, samples + 1, dtype=_F32)[1:]
+        points = origin[:, None] + ts[..., None] * direction[:, None]
+        clip = np.einsum("mij,msj->msi", b.clip[frame][:, :, :3], points) + b.clip[frame][:, None, :, 3]
+        ndc = clip[..., :2] / np.maximum(clip[..., 3:4], _F32(EPS))
+        index, inside = b.pixel_index(ndc, frame[:, None], layer[:, None])
+        depth = -(np.einsum("mc,msc->ms", b.view[frame, 2, :3], points) + b.view[frame, 2, 3][:, None])
+        front, back = b.front_depth[index], b.back_depth[index]
+        through_front = inside & np.isfinite(front) & (depth < front)
+        through_back = ~inside | ~np.isfinite(front) | (depth > np.where(np.isfinite(back), back, front))
+        out = through_front | through_back
+        out[:, -1] = True
+        k = out.argmax(1)
+        use_front = _take(through_front, k)
+        t_hi = _take(ts, k)
+        t_lo = np.where(k > 0, _take(ts, np.maximum(k - 1, 0)), _F32(0.0))
+        t = _F32(0.5) * (t_lo + t_hi)
+        t_front, read_front, w_front = self.refine("front", frame, layer, origin, direction, t_lo, t_hi, t,
+                                                   self.o.exit_steps, missing_is_beyond=False)
+        t_back, read_back, w_back = self.refine("back", frame, layer, origin, direction, t_lo, t_hi, t,
+                                                self.o.exit_steps, missing_is_beyond=True)
+        t = np.where(use_front, t_front, t_back)
+        read = np.where(use_front[:, None], read_front, read_back)
+        weight = np.where(use_front, w_front, w_back)
+        point = origin + t[:, None] * direction
+        normal = np.where(weight[:, None] > 0, _normalise(read[:, 3:6]), self.fallback_normal(frame, point, direction))
+        return point, normal
+
+    def box_exit(self, origin, direction):
+        """Distance along the ray to where it leaves the scene box (0 if it starts outside)."""
+        safe = np.where(np.abs(direction) < 1e-12, _F32(1e-12), direction)
+        t1 = (self.b.box_low - origin) / safe
+        t2 = (self.b.box_high - origin) / safe
+        return np.maximum(np.maximum(t1, t2).min(-1), _F32(0.0))
+
+    def frustum_interval(self, frame, origin, direction, t_max):
+        """[t_enter, t_exit] of the ray inside the view frustum (clip-space Liang-Barsky), and
+        whether the screen edge (not the scene box) ends it."""
+        c0 = self.b.clip_of(frame, origin)
+        c1 = self.b.clip_of(frame, direction, homogeneous=0.0)
+        w0, w1 = c0[:, 3], c1[:, 3]
+        near = _F32(1e-3 * self.b.diagonal)
+        a = np.stack([w0 - c0[:, 0], w0 + c0[:, 0], w0 - c0[:, 1], w0 + c0[:, 1], w0 - near], axis=-1)
+        slope = np.stack([w1 - c1[:, 0], w1 + c1[:, 0], w1 - c1[:, 1], w1 + c1[:, 1], w1], axis=-1)
+        ratio = -a / np.where(np.abs(slope) < 1e-12, _F32(1e-12), slope)
+        enter = np.maximum(np.where(slope > 0, ratio, -_INF).max(-1), _F32(0.0))
+        leave = np.where(slope < 0, ratio, _INF).min(-1)
+        never = ((np.abs(slope) < 1e-12) & (a < 0)).any(-1)
+        screen_ends = leave < t_max
+        leave = np.minimum(leave, t_max)
+        empty = never | (leave <= enter)
+        return enter, leave, screen_ends, empty
+
+    def march(self, frame, origin, direction, t_limit=None, glass=True, exclude=None):
+        """March the ray against the opaque buffer and (``glass``) every glass layer's front.
+
+        -> (outcome: the layer entered (>= 0), _OPAQUE or _AIR; t of the hit, refined, or for
+        _AIR where the ray first passed behind an opaque surface (else its end); the surface
+        read there; leaves_screen: the screen edge, not the scene box, ended the ray).
+        """
+        b, o = self.b, self.o
+        m = len(origin)
+        t_box = self.box_exit(origin, direction)
+        if t_limit is not None:
+            t_box = np.minimum(t_box, t_limit)
+        t_enter, t_exit, screen_ends, empty = self.frustum_interval(frame, origin, direction, t_box)
+        t_exit = np.where(empty, t_enter, t_exit)
+        p0 = origin + t_enter[:, None] * direction
+        p1 = origin + t_exit[:, None] * direction
+        c0, c1 = b.clip_of(frame, p0), b.clip_of(frame, p1)
+        k0, k1 = _F32(1.0) / np.maximum(c0[:, 3], _F32(EPS)), _F32(1.0) / np.maximum(c1[:, 3], _F32(EPS))
+        n0, n1 = c0[:, :2] * k0[:, None], c1[:, :2] * k1[:, None]
+        length_px = _norm((n1 - n0) * np.array([b.w / 2, b.h / 2], _F32))
+        samples = o.samples
+        reach = length_px / _F32(samples) + _F32(1.0)
+        outcome = np.full((m,), _AIR, np.int64)
+        t_lo, t_hi, t_hit = t_enter.copy(), t_exit.copy(), t_exit.copy()
+        first_hidden = t_exit.copy()
+        unhidden = np.ones(m, bool)
+        pending = np.flatnonzero(~empty)
+        for first in range(1, samples + 1, o.chunk):
+            if not len(pending):
+                break
+            ks = np.arange(first - 1, min(first + o.chunk, samples + 1), dtype=_F32)
+            s = (ks / _F32(samples))[None]
+            f, k0p, k1p = frame[pending], k0[pending, None], k1[pending, None]
+            alpha = s * k1p / ((1 - s) * k0p + s * k1p)  # perspective-correct: 1/w is linear on screen
+            ts = t_enter[pending, None] + alpha * (t_exit - t_enter)[pending, None]
+            ndc = n0[pending, None] * (1 - s[..., None]) + n1[pending, None] * s[..., None]
+            o_p, d_p = origin[pending], direction[pending]
+            points = o_p[:, None] + ts[..., None] * d_p[:, None]
+            index, inside = b.pixel_index(ndc[:, 1:], f[:, None])
+            pixel = index - f[:, None] * b.h * b.w
+            best_t = np.full(ts[:, 1:].shape, np.inf, _F32)
+            choice = np.full(best_t.shape, _AIR, np.int64)
+            tables = [(_OPAQUE, b.opaque, b.opaque_ok, index)]
+            tables += [(layer, b.front, b.front_ok, (f[:, None] * b.layers + layer) * b.h * b.w + pixel)
+                       for layer in (range(b.layers) if glass else ())
+                       if exclude is None or bool((exclude[pending] != layer).any())]
+            for value, table, ok, rows_of in tables:
+                read = table[rows_of]  # (M, K, 8)
+                surface, normal = read[..., 0:3], read[..., 3:6]
+                before = ((points[:, :-1] - surface) * normal).sum(-1)
+                after = ((points[:, 1:] - surface) * normal).sum(-1)
+                present = ok[rows_of] & inside
+                crossing = present & (before > 0) & (after <= 0)
+                fraction = before / np.where(crossing, before - after, _F32(1.0))
+                t_cross = ts[:, :-1] + fraction * (ts[:, 1:] - ts[:, :-1])
+                point = o_p[:, None] + t_cross[..., None] * d_p[:, None]
+                crossing &= ((point - surface) ** 2).sum(-1) <= (reach[pending, None] * read[..., 7]) ** 2
+                if exclude is not None and value >= 0:
+                    crossing &= (exclude[pending] != value)[:, None]
+                if value == _OPAQUE:  # where the ray first passes behind an opaque surface: the no-hit stand-in
+                    hidden = present & (after < 0)
+                    newly = unhidden[pending] & hidden.any(1)
+                    at = hidden.argmax(1)
+                    first_hidden[pending[newly]] = _take(ts[:, 1:], at)[newly]
+                    unhidden[pending[newly]] = False
+                nearer = crossing & (t_cross < best_t)
+                best_t = np.where(nearer, t_cross, best_t)
+                choice = np.where(nearer, value, choice)
+            hit = choice != _AIR
+            any_hit = hit.any(1)
+            k = hit.argmax(1)
+            done = pending[any_hit]
+            outcome[done] = _take(choice, k)[any_hit]
+            t_lo[done], t_hi[done] = _take(ts, k)[any_hit], _take(ts, k + 1)[any_hit]
+            t_hit[done] = _take(best_t, k)[any_hit]
+            pending = pending[~any_hit]
+        t = np.where(outcome == _AIR, first_hidden, t_hit)
+        surface = np.zeros((m, 8), _F32)
+        for kind_value in [_OPAQUE] + list(range(b.layers) if glass else []):
+            ids = np.flatnonzero(outcome == kind_value)
+            if not len(ids):
+                continue
+            kind, layer = ("opaque", None) if kind_value == _OPAQUE else ("front", np.full_like(ids, kind_value))
+            t_sub, read, _ = self.refine(kind, frame[ids], layer, origin[ids], direction[ids], t_lo[ids], t_hi[ids],
+                                         t_hit[ids], o.hit_steps, missing_is_beyond=False)
+            t[ids] = t_sub
+            surface[ids] = read
+        leaves_screen = screen_ends | empty
+        return outcome, t, surface, leaves_screen
+
+
+def _batched(inputs: dict) -> dict:
+    """generator_inputs' arrays of one frame (opaque (C,H,W), V (4,4)) or of a batch (N,C,H,W), as a batch."""
+    if np.ndim(inputs["opaque"]) == 3:
+        return {name: np.asarray(inputs[name])[None] for name in ("opaque", "glass", "V", "P")}
+    return {name: np.asarray(inputs[name]) for name in ("opaque", "glass", "V", "P")}
+
+
+def analytic_refraction(inputs: dict, bounds: SceneBounds, options: AnalyticOptions | None = None) -> dict:
+    """Image-space refraction from B's inputs, as ml/refraction/analytic.analytic_refraction, in numpy.
+
+    ``inputs``: formats/frames.generator_inputs' arrays of one frame (``opaque`` (C,H,W),
+    ``glass`` (L,Cg,H,W), ``V``, ``P`` (4,4)) or a batch of them (a leading N axis).
+    -> {``position`` (N,3,H,W) float32 world, ``valid`` (N,1,H,W) bool, ``reason`` (N,1,H,W)
+    int64: REASON_OK, REASON_OFF_SCREEN, REASON_NO_HIT or REASON_TIR}, N = 1 for one frame.
+    """
+    options = options or AnalyticOptions()
+    b = _Buffers(_batched(inputs), bounds)
+    tracer = _Tracer(b, options)
+    n, h, w, layers = b.n, b.h, b.w, b.layers
+    position = b.opaque[:, 0:3].copy()
+    valid = b.opaque_ok.copy()
+    reason = np.where(valid, REASON_OK, REASON_NO_HIT).astype(np.int64)
+
+    # the first glass interface of every pixel: the layer whose front is nearest
+    front_depth = b.front_depth.reshape(n, layers, h * w)
+    nearest_depth, first_layer = front_depth.min(1), front_depth.argmin(1)
+    pixels = np.flatnonzero(np.isfinite(nearest_depth).reshape(-1))
+    if len(pixels):
+        frame = pixels // (h * w)
+        layer = first_layer.reshape(-1)[pixels]
+        entry_row = (frame * layers + layer) * h * w + pixels % (h * w)
+        entry = b.front[entry_row, 0:3]
+        view = _normalise(entry - b.eye[frame])
+        normal = _normalise(b.front[entry_row, 3:6])
+        normal = np.where(_dot(view, normal)[:, None] > 0, -normal, normal)
+        direction, _ = _refract(view, normal, _F32(1.0) / b.ior[frame, layer])
+
+        result_position = np.zeros((len(pixels), 3), _F32)
+        result_reason = np.full((len(pixels),), REASON_NO_HIT, np.int64)
+        active = np.arange(len(pixels))
+        for traversal in range(options.max_traversals):
+            exit_point, out_direction, tir = tracer.exit_layer(frame, layer, entry, direction)
+            result_position[active[tir]] = exit_point[tir]
+            result_reason[active[tir]] = REASON_TIR
+            # inside the glass: an opaque surface ends the path early; another glass object's front
+            # (the two intersect) is an interface of its own
+            inside, t_in, surface_in, _ = tracer.march(frame, entry, direction, t_limit=_norm(exit_point - entry),
+                                                       exclude=layer)
+            stopped = ~tir & (inside == _OPAQUE)
+            result_position[active[stopped]] = (entry + t_in[:, None] * direction)[stopped]
+            result_reason[active[stopped]] = REASON_OK
+            nested = np.flatnonzero(~tir & (inside >= 0))
+            if len(nested):
+                tir = tir.copy()
+                exit_point, out_direction = exit_point.copy(), out_direction.copy()
+                point, tir_n = tracer.through_intersection(
+                    frame[nested], layer[nested], inside[nested], entry[nested] + t_in[nested, None] * direction[nested],
+                    direction[nested], surface_in[nested])
+                exit_point[nested], out_direction[nested], tir[nested] = point[0], point[1], tir_n
+                result_position[active[nested[tir_n]]] = point[0][tir_n]
+                result_reason[active[nested[tir_n]]] = REASON_TIR
+            go = ~tir & ~stopped
+            active, frame, exit_point, out_direction = active[go], frame[go], exit_point[go], out_direction[go]
+            if not len(active):
+                break
+            outcome, t, surface, leaves_screen = tracer.march(frame, exit_point, out_direction)
+            reached = exit_point + t[:, None] * out_direction
+            result_position[active] = reached
+            result_reason[active] = np.where(
+                outcome == _OPAQUE, REASON_OK,
+                np.where((outcome == _AIR) & leaves_screen, REASON_OFF_SCREEN, REASON_NO_HIT))
+            into_glass = outcome >= 0
+            if traversal == options.max_traversals - 1 or not bool(into_glass.any()):
+                break
+            active, frame, layer = active[into_glass], frame[into_glass], outcome[into_glass]
+            entry, surface, incoming = reached[into_glass], surface[into_glass], out_direction[into_glass]
+            normal = _normalise(surface[:, 3:6])
+            normal = np.where(_dot(incoming, normal)[:, None] > 0, -normal, normal)
+            direction, _ = _refract(incoming, normal, _F32(1.0) / b.ior[frame, layer])
+        result_position = np.nan_to_num(result_position, nan=0.0, posinf=0.0, neginf=0.0)
+        position[pixels] = result_position
+        reason[pixels] = result_reason
+        valid[pixels] = result_reason == REASON_OK
+    return {
+        "position": np.ascontiguousarray(position.reshape(n, h, w, 3).transpose(0, 3, 1, 2)),
+        "valid": valid.reshape(n, 1, h, w),
+        "reason": reason.reshape(n, 1, h, w),
+    }
+
+
+def prior_channels(inputs: dict, bounds: SceneBounds, options: AnalyticOptions | None = None) -> np.ndarray:
+    """(N, PRIOR_CHANNELS, H, W) float32, as ml/refraction/prior.prior_channels: the prior's position
+    (normalised by ``bounds``), its NDC, validity and one-hot failure reason (formats/refraction_prior.PRIOR_LAYOUT).
+
+    Where the prior failed the position is the opaque point at the pixel (refraction ignored).
+    """
+    batch = _batched(inputs)
+    traced = analytic_refraction(batch, bounds, options)
+    valid = traced["valid"]
+    opaque = bounds.denormalise(np.asarray(batch["opaque"], _F32)[:, _OPAQUE_POSITION])
+    position = np.where(valid, traced["position"], opaque)
+    ndc = np.stack([project_to_ndc(position[i], batch["V"][i], batch["P"][i])[0] for i in range(len(position))])
+    reason = traced["reason"]
+    channels = [bounds.normalise(position), ndc, valid, reason == REASON_OFF_SCREEN, reason == REASON_NO_HIT,
+                reason == REASON_TIR]
+    return np.concatenate([np.asarray(c, _F32) for c in channels], axis=1)
