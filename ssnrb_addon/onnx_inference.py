@@ -5,7 +5,8 @@ ONNX file written by ``ssnrb onnx`` for the expected kind and methods (random by
 a foreign ONNX without SSNRB metadata, an R where a B is expected, another method), and
 ``open_run_generator`` also refuses a generator.onnx older than the run's latest
 checkpoint — all before the caller renders anything. ``predict_rbuffer`` builds nothing
-itself: its inputs are ml/dataset.generator_inputs' arrays, the same the trainer feeds B.
+itself: its inputs are ml/dataset.generator_inputs' arrays, the same the trainer feeds B; a
+B on the analytic base also gets the analytic prior, computed in numpy (numpy_analytic.py).
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ import numpy as np
 from ..errors import SsnrbError
 from ..formats import run_folder
 from ..formats.frames import SceneBounds
-from . import numpy_rbuffer
+from . import numpy_analytic, numpy_rbuffer
 
 ONNXRUNTIME_INSTALL_HINT = "install it into Blender's Python: {python} -m pip install onnxruntime==1.31.1"
 GENERATOR_METHODS = ("ssnrb", "screen", "uv", "hybrid")
@@ -130,14 +131,36 @@ def open_run_generator(run_dir: os.PathLike | str, threads: int = 0) -> OnnxNetw
             raise SsnrbError(f"{path} holds step {network.step} but the run's latest checkpoint is step "
                              f"{latest.get('step')}; export it again with python -m ssnrb onnx {run_dir} (a Bake "
                              f"does it after training)")
-    if "prior" in network.inputs:
-        raise SsnrbError(f"{path}: this B adds its offset to the analytic refraction prior, which the preview cannot "
-                         f"compute inside Blender yet (the prior runs in torch); for a preview, train with --base "
-                         f"opaque (the Bake's default)")
+    if "prior" in network.inputs and network.bounds is None:
+        raise SsnrbError(f"{path}: this B adds its offset to the analytic refraction prior, but its config has no "
+                         f"scene bounds, which the prior needs; export the run again")
     return network
 
 
-def predict_rbuffer(network: OnnxNetwork, inputs: dict[str, np.ndarray], object_textures: list | None = None) -> dict:
-    """B's R-buffer of one frame from generator_inputs' arrays: run the ONNX B, then project and look up."""
-    output = network.run({"opaque": inputs["opaque"][None], "glass": inputs["glass"][None]})["output"][0]
-    return numpy_rbuffer.rbuffer_from_output(network.method, output, inputs, network.bounds, object_textures)
+def needs_prior(network: OnnxNetwork) -> bool:
+    """A B trained with --base analytic: its ONNX takes the analytic prior (numpy_analytic.prior_channels)."""
+    return "prior" in network.inputs
+
+
+def prior_of(network: OnnxNetwork, inputs: dict[str, np.ndarray]) -> np.ndarray:
+    """(1, PRIOR_CHANNELS, H, W): the analytic prior of one frame, in the scene box the network was trained in."""
+    if network.bounds is None:
+        raise SsnrbError(f"{network.path}: the analytic prior needs the scene bounds, which its config lacks")
+    return numpy_analytic.prior_channels(inputs, network.bounds)
+
+
+def predict_rbuffer(network: OnnxNetwork, inputs: dict[str, np.ndarray], object_textures: list | None = None,
+                    prior: np.ndarray | None = None) -> dict:
+    """B's R-buffer of one frame from generator_inputs' arrays: run the ONNX B, then project and look up.
+
+    A B on the analytic base also takes ``prior`` (prior_of's array; computed here when not given),
+    returned as the result's ``prior`` (PRIOR_CHANNELS, H, W).
+    """
+    feed = {"opaque": inputs["opaque"][None], "glass": inputs["glass"][None]}
+    if needs_prior(network):
+        feed["prior"] = prior_of(network, inputs) if prior is None else prior
+    output = network.run(feed)["output"][0]
+    result = numpy_rbuffer.rbuffer_from_output(network.method, output, inputs, network.bounds, object_textures)
+    if "prior" in feed:
+        result["prior"] = feed["prior"][0]
+    return result

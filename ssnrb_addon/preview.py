@@ -1,7 +1,9 @@
 """Preview: EEVEE G-buffers of the camera view -> trained B (ONNX) -> W2S -> lookup, composited.
 
 B runs from the run folder's generator.onnx with onnxruntime, projection and lookup in
-numpy (onnx_inference.py, numpy_rbuffer.py): Blender's Python needs no torch.
+numpy (onnx_inference.py, numpy_rbuffer.py): Blender's Python needs no torch. A B trained
+on the analytic base gets the analytic prior of the frame, computed in numpy
+(numpy_analytic.py) and timed as its own stage, "prior".
 
 The networks were trained on Cycles exports; the preview feeds them EEVEE buffers made
 with the same instrumented materials, and only channels that agree between the two
@@ -81,7 +83,7 @@ def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0
     from ..formats.frames import (CAMERA_PROJECTION_KEY, CAMERA_VIEW_KEY, SceneBounds, generator_inputs,
         load_object_textures)
     from .numpy_rbuffer import lookup
-    from .onnx_inference import open_run_generator, predict_rbuffer
+    from .onnx_inference import needs_prior, open_run_generator, predict_rbuffer, prior_of
 
     milliseconds = {}
     start = time.perf_counter()
@@ -121,8 +123,13 @@ def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0
                              f"was trained on, {path}, which is not there any more; put the dataset back there "
                              f"or retrain on its new location")
         object_textures = load_object_textures(path, contract.read_manifest(path))
+    prior = None
+    if needs_prior(network):  # a B on the analytic base: the image-space prior, in numpy (numpy_analytic.py)
+        start = time.perf_counter()
+        prior = prior_of(network, inputs)
+        milliseconds["prior"] = (time.perf_counter() - start) * 1e3
     start = time.perf_counter()
-    predicted = predict_rbuffer(network, inputs, object_textures)
+    predicted = predict_rbuffer(network, inputs, object_textures, prior)
     milliseconds["B + projection + lookup"] = (time.perf_counter() - start) * 1e3
 
     start = time.perf_counter()

@@ -91,17 +91,38 @@ def test_a_head_without_such_a_base_is_refused(synthetic_dataset, tmp_path):
         train(synthetic_dataset, method="uv", steps=1, out_dir=tmp_path / "uv", base="opaque", **SETTINGS)
 
 
-def test_the_onnx_file_takes_the_prior_and_the_blender_preview_says_it_cannot(synthetic_dataset, tmp_path,
-                                                                               one_torch_thread):
+def test_the_onnx_b_on_the_numpy_prior_equals_the_torch_pipeline(synthetic_dataset, tmp_path, one_torch_thread):
+    """What the Blender preview runs (ONNX B fed numpy_analytic's prior, numpy projection and lookup)
+    against the torch pipeline (ml/models/inference.predict_rbuffer, torch prior) on the same frames."""
     pytest.importorskip("onnxruntime")
+    import numpy as np
+
+    from ssnrb.formats import contract
+    from ssnrb.formats.frames import generator_inputs, load_frame
     from ssnrb.ml.export.onnx import export_onnx
-    from ssnrb.ssnrb_addon.onnx_inference import open_network, open_run_generator
+    from ssnrb.ssnrb_addon import onnx_inference
 
     run = tmp_path / "run"
     train(synthetic_dataset, method="ssnrb", steps=2, out_dir=run, base="analytic", **SETTINGS)
     path = export_onnx(run)
     assert path == run_folder.onnx_path(run, "generator")
-    network = open_network(path, "generator", threads=1)
-    assert list(network.inputs) == ["opaque", "glass", "prior"]
-    with pytest.raises(SsnrbError, match="analytic refraction prior"):
-        open_run_generator(run, threads=1)
+    network = onnx_inference.open_run_generator(run, threads=1)
+    assert list(network.inputs) == ["opaque", "glass", "prior"] and onnx_inference.needs_prior(network)
+    model = load_generator(run)
+    manifest = contract.read_manifest(synthetic_dataset)
+    frames = RefractionFrames(synthetic_dataset, "test")
+    for position, index in enumerate(frames.frame_indices):
+        inputs = generator_inputs(load_frame(synthetic_dataset, index, manifest), len(manifest["glass"]),
+                                  network.bounds)
+        got = onnx_inference.predict_rbuffer(network, inputs)
+        expected = predict_rbuffer(model, frames[position])
+        torch_prior = prior_channels({k: v[None] for k, v in frames[position].items()
+                                      if isinstance(v, torch.Tensor)}, frames.bounds)[0].numpy()
+        assert np.abs(got["prior"] - torch_prior).max() <= 1e-4
+        glass = inputs["glass_mask"] > 0.5
+        assert glass.sum() > 50 and float(got["prior"][5][glass[0]].mean()) > 0.5  # the prior is valid on most glass
+        for name in ("coordinates", "ndc", "rbuffer_texture"):
+            difference = np.abs(got[name] - expected[name].numpy()).max()  # one frame: no batch axis
+            print(f"frame {index} {name}: max |onnx + numpy prior - torch| {difference:.2e}")
+            assert difference <= 1e-4, name
+        assert np.array_equal(got["valid"], expected["valid"].numpy())
