@@ -2,7 +2,8 @@
 
 The child installs and registers the extension, draws every panel, bakes with a separate
 trainer Python (this venv's, which has torch), exports in-process, and previews from a
-run folder that holds only its generator.onnx. Measured (2 shared cores): ~60-90 s.
+run folder that holds only its generator.onnx, then from an analytic-base run (its prior in
+numpy). Measured (2 shared cores, loaded): ~50-90 s, of which the analytic-base run ~15 s.
 """
 
 import json
@@ -75,6 +76,33 @@ def test_preview_network_matches_torch_on_the_eevee_buffers(outcome, one_torch_t
     expected = model_bounds(model).denormalise(output[0]).numpy()
     scale = float(np.abs(expected).max())
     assert np.abs(arrays["coordinates"] - expected).max() <= 1e-4 * max(1.0, scale)
+
+
+def test_preview_of_an_analytic_base_run_computes_the_prior_in_numpy(outcome, one_torch_thread):
+    """A B trained with --base analytic previews from its .onnx alone; its numpy prior (timed as its own
+    stage) and its coordinates equal the torch pipeline's on the child's EEVEE buffers to 1e-4."""
+    from ssnrb.ml.models.checkpoint import load_generator
+    from ssnrb.ml.models.inference import model_bounds
+    from ssnrb.ml.refraction.prior import prior_channels
+
+    assert outcome["analytic_train"][:2] == [0, 0], outcome["analytic_train"][2]
+    assert "prior" in outcome["analytic_timings"] and outcome["analytic_finite"]
+    assert outcome["analytic_mask_pixels"] > 0.5 * outcome["analytic_glass_pixels"] > 10
+    assert outcome["analytic_prior_valid"] > 0.5  # the sphere refracts the floor: the prior holds on most glass
+    work = Path(outcome["work"])
+    run = work / "analytic_run"
+    for weights in (work / "analytic_weights_aside").glob("*.safetensors"):
+        os.replace(weights, run / weights.name)
+    arrays = dict(np.load(work / "analytic_preview_arrays.npz"))
+    model = load_generator(run)
+    bounds = model_bounds(model)
+    batch = {name: torch.from_numpy(arrays[name])[None] for name in ("opaque", "glass", "V", "P")}
+    with torch.no_grad():
+        prior = prior_channels(batch, bounds)
+        output = model(batch["opaque"], batch["glass"], prior)
+    assert np.abs(arrays["prior"] - prior[0].numpy()).max() <= 1e-4
+    expected = bounds.denormalise(output[0]).numpy()
+    assert np.abs(arrays["coordinates"] - expected).max() <= 1e-4 * max(1.0, float(np.abs(expected).max()))
 
 
 def test_corrupt_onnx_and_unexpected_errors_reach_the_artist_as_one_line(outcome):

@@ -4,7 +4,8 @@ Run in a fresh interpreter with BLENDER_USER_EXTENSIONS set: argv[1] = work fold
 scene.blend (the test scene, written by the parent). Installs the extension zip, draws
 every panel, bakes (export child, then training and the ONNX export in a trainer Python
 that has torch: this venv's), exports a tiny dataset in this process, hides the run's
-weights so only generator.onnx is left, previews from it, and checks that a corrupt
+weights so only generator.onnx is left, previews from it, does the same with a B trained on
+the analytic base (its prior computed in numpy), and checks that a corrupt
 .onnx and an unexpected exception reach the artist as one clear line. Prints
 'RESULT {json}' for tests/test_torch_free.py.
 """
@@ -105,6 +106,31 @@ result.update(
     preview_image="SSNRB Preview" in bpy.data.images,
     preview_operator=sorted(bpy.ops.ssnrb.preview()),
 )
+
+# a B on the analytic base, trained and exported in the trainer Python on the Bake's dataset: its
+# preview computes the prior in numpy (numpy_analytic.py), again from the .onnx alone
+import subprocess  # noqa: E402
+import time  # noqa: E402
+
+analytic_run = work / "analytic_run"
+started = time.perf_counter()
+trained = subprocess.run([sys.executable, "-m", "ssnrb", "train", str(work / "bake" / "dataset"), "--out",
+                          str(analytic_run), "--method", "ssnrb", "--size", "xs", "--steps", "4", "--device", "cpu",
+                          "--base", "analytic"], capture_output=True, text=True)
+exported = subprocess.run(bake_module.bake_job.onnx_command(sys.executable, str(analytic_run)), capture_output=True,
+                          text=True) if trained.returncode == 0 else trained
+result["analytic_train"] = [trained.returncode, exported.returncode, (trained.stderr + exported.stderr)[-2000:]]
+(work / "analytic_weights_aside").mkdir()
+for weights in analytic_run.glob("*.safetensors"):
+    shutil.move(str(weights), work / "analytic_weights_aside" / weights.name)
+analytic = preview_module.run_preview(scene, str(analytic_run), to_images=False, threads=1)
+result["analytic_seconds"] = time.perf_counter() - started
+np.savez(work / "analytic_preview_arrays.npz", **{name: analytic.inputs[name] for name in ("opaque", "glass", "V", "P")},
+         prior=analytic.prediction["prior"], coordinates=analytic.prediction["coordinates"])
+result.update(analytic_timings=sorted(analytic.milliseconds), analytic_mask_pixels=int(analytic.mask.sum()),
+              analytic_glass_pixels=int(analytic.glass_mask.sum()),
+              analytic_prior_valid=float(analytic.prediction["prior"][5][analytic.glass_mask].mean()),
+              analytic_finite=bool(np.isfinite(analytic.composite).all()))
 
 # a corrupt .onnx: one clear line naming the file, before anything is rendered
 bpy.data.images.remove(bpy.data.images["SSNRB Preview"])
