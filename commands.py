@@ -14,7 +14,7 @@ from .vocabulary import AUTO_SIZE
 
 # bench name -> its module in bench/ (each has run(args) -> exit code)
 BENCHES = {"export": "export_speed", "pareto": "pareto", "stability": "stability", "tracer": "tracer_speed",
-           "base": "analytic_base"}
+           "base": "analytic_base", "prior": "numpy_analytic_speed"}
 
 
 def _described(values: dict | None) -> str:
