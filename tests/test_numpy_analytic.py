@@ -5,8 +5,10 @@ The torch prior is itself tested against a mesh ray tracer and exact sphere trac
 ray grazes a decision (a crossing test, a TIR threshold) can flip between them: the masks
 and reasons must agree on >= 99.9 % of glass pixels, the positions within 1e-4 world units
 where both call a pixel valid, and the 9 prior channels within 1e-4 where the reasons agree.
-Measured when written: no pixel differed on any of these scenes; max position error 1.6e-5
-(synthetic), prior channels 7.6e-6.
+Measured when written: no pixel differed (2470 synthetic, 585 slab, 449 sphere glass pixels)
+except 2 of 432 on the ball lens at the image edge (torch float32 says off-screen, numpy and
+torch float64 ok); max position error 1.7e-5, prior channels 7.6e-6. With nearest-pixel
+reads forced into the numpy twin 7 of these tests fail (187 of 2470 synthetic pixels differ).
 """
 
 import numpy as np
@@ -176,3 +178,23 @@ def test_intersecting_and_overlapping_glass_match_torch():
                  "spheres": [(0.0, -0.5, 0.7, 0.45, 1.5), (0.1, 0.45, 0.7, second_radius, 1.33)]}
         batch = _batch([_sphere_frame(state, resolution=48)], 2, SYNTHETIC_BOUNDS)
         _compare(batch, SYNTHETIC_BOUNDS, label=f"two balls, eye z {eye_z}")
+
+
+def test_degenerate_buffers_stay_finite_and_match_torch():
+    """Zero normals and glass coinciding with the opaque surface (tests/test_analytic.py's case): no NaN,
+    no numpy warning, the same reasons as torch."""
+    from ssnrb.formats.frames import GLASS_INPUT_LAYOUT, layout_slice
+
+    state = {"eye": [3.0, -3.5, 2.5], "target": [0.0, 0.0, 0.5], "spheres": [(0.0, 0.0, 0.75, 0.62, 1.5)]}
+    inputs = generator_inputs(_sphere_frame(state), 1, SYNTHETIC_BOUNDS)
+    inputs["glass"][:, layout_slice(GLASS_INPUT_LAYOUT, "front.normal")] = 0.0
+    inputs["glass"][:, layout_slice(GLASS_INPUT_LAYOUT, "back.position")] = \
+        inputs["glass"][:, layout_slice(GLASS_INPUT_LAYOUT, "front.position")]
+    with np.errstate(all="raise"):
+        prior = numpy_analytic.analytic_refraction(inputs, SYNTHETIC_BOUNDS)
+        channels = numpy_analytic.prior_channels(inputs, SYNTHETIC_BOUNDS)
+    assert np.isfinite(prior["position"]).all() and np.isfinite(channels).all()
+    assert np.array_equal(prior["valid"], prior["reason"] == REASON_OK)
+    expected = torch_analytic.analytic_refraction({k: torch.from_numpy(v)[None] for k, v in inputs.items()},
+                                                  SYNTHETIC_BOUNDS)
+    assert np.array_equal(expected["reason"].numpy(), prior["reason"])
