@@ -79,8 +79,8 @@ def build_parser(inside_blender: bool = False, prog: str | None = None) -> argpa
     p.add_argument("--world-weight", type=float,
                    help="weight of the world-position term (ssnrb, hybrid; default: the method's, see ml/models/losses.py)")
     p.add_argument("--base", choices=GENERATOR_BASES,
-                   help="what the head's offset is added to: opaque (the pixel's opaque point), analytic (the "
-                        "image-space refraction prior; screen too) or none (default: the method's)")
+                   help="what the head's offset is added to: analytic (the image-space refraction prior; the default "
+                        "for ssnrb, hybrid and screen), opaque (the pixel's opaque point; ssnrb, hybrid) or none")
     p.add_argument("--architecture", choices=ARCHITECTURES, default="glassnet",
                    help="B's layout: glassnet (ours) or crystalnet (the peer: three decoders; --method uv only)")
 

@@ -45,7 +45,7 @@ def small_dataset(tmp_path_factory):
 def _torchrun(dataset, run_dir, steps, resume=False):
     command = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--standalone",
                "-m", "ssnrb", "train", str(dataset), "--size", "xs", "--steps", str(steps),
-               "--batch-size", str(BATCH), "--lr", str(LR), "--seed", str(SEED), "--device", "cpu",
+               "--batch-size", str(BATCH), "--lr", str(LR), "--seed", str(SEED), "--device", "cpu", "--base", "opaque",
                "--out", str(run_dir)] + (["--resume"] if resume else [])
     environment = {**os.environ, "OMP_NUM_THREADS": "1"}
     done = subprocess.run(command, capture_output=True, text=True, env=environment, timeout=300)
@@ -59,7 +59,7 @@ def runs(small_dataset, tmp_path_factory, one_torch_thread):
     single = folder / "single"
     train(small_dataset, method="ssnrb", size="xs", steps=STEPS, out_dir=single, device="cpu", seed=SEED,
           batch_size=BATCH, lr=LR, tv_weight=TV_WEIGHT, world_weight=WORLD_WEIGHT, warmup_steps=WARMUP,
-          progress=False)
+          base="opaque", progress=False)
     ranked = folder / "ranked"
     first = _torchrun(small_dataset, ranked, RESUME_AT)
     resumed = _torchrun(small_dataset, ranked, STEPS, resume=True)

@@ -16,17 +16,18 @@ from ssnrb.errors import SsnrbError
 from ssnrb.ml.data.crops import PIXEL_GRID_ARRAYS, crop_batch, crop_windows
 from ssnrb.formats.frames import OPAQUE_INPUT_LAYOUT, layout_slice
 from ssnrb.ml.data.frames import RefractionFrames
+from ssnrb.ml.refraction.prior import FramesWithPrior
 from ssnrb.ml.models.losses import generator_loss
 from ssnrb.formats.run_folder import read_log
 from ssnrb.ml.train.train_generator import train
 
 CROP = 16
 SETTINGS = dict(size="xs", device="cpu", batch_size=4, lr=2e-3, log_every=1, val_every=20, checkpoint_every=20,
-                progress=False, crop=CROP, warmup_steps=10)
+                progress=False, crop=CROP, warmup_steps=10, base="opaque")  # about crops: the plain base
 
 
 def test_crops_hold_glass_and_cut_every_array_at_the_same_window(synthetic_dataset):
-    frames = RefractionFrames(synthetic_dataset, "train")
+    frames = FramesWithPrior(RefractionFrames(synthetic_dataset, "train"))  # the analytic base's prior is cut too
     batch = frames.batch(range(8))
     for step in range(5):
         windows = crop_windows(batch["glass_mask"], CROP, seed=0, step=step)

@@ -165,7 +165,7 @@ def test_the_hybrid_loss_is_zero_at_the_target_and_uses_the_larger_world_weight(
 @pytest.fixture(scope="module")
 def hybrid_run(synthetic_dataset, tmp_path_factory, one_torch_thread):
     run_dir = tmp_path_factory.mktemp("runs") / "hybrid"
-    summary = train(synthetic_dataset, method="hybrid", steps=60, out_dir=run_dir, **SETTINGS)
+    summary = train(synthetic_dataset, method="hybrid", steps=60, out_dir=run_dir, base="opaque", **SETTINGS)
     return run_dir, summary
 
 

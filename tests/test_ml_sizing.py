@@ -70,7 +70,8 @@ def test_size_auto_trains_the_ladder_and_leaves_a_normal_run_folder(synthetic_da
     with pytest.raises(SsnrbError, match="already holds checkpoints"):
         train_auto(synthetic_dataset, method="ssnrb", steps=10, out_dir=out, ladder=("xs", "s"), **SETTINGS)
     # resuming with the same budget re-chooses without training again
-    again = train_auto(synthetic_dataset, method="ssnrb", steps=10, out_dir=out, resume=True, **SETTINGS)
+    again = train_auto(synthetic_dataset, method="ssnrb", steps=10, out_dir=out, resume=True, ladder=("xs", "s"),
+                       **SETTINGS)
     assert again["size"] == summary["size"] and again["train_loss"] is None
 
 

@@ -59,7 +59,8 @@ def runs(dataset, tmp_path_factory):
     trained = {}
     for method, architecture in GENERATORS:
         run = root / f"{method}_{architecture}"
-        train(dataset, method=method, steps=30, out_dir=run, architecture=architecture, **SETTINGS)
+        base = "opaque" if method in ("ssnrb", "hybrid") else "none"  # the plain graphs (the prior's: test_analytic_base)
+        train(dataset, method=method, steps=30, out_dir=run, architecture=architecture, base=base, **SETTINGS)
         export_onnx(run)
         trained[method, architecture] = run
     return trained

@@ -49,6 +49,9 @@ SSNRB_BASES = GENERATOR_BASES
 # methods whose head may have a base: ssnrb and hybrid any of SSNRB_BASES, screen "analytic" (or none)
 BASE_METHODS = ("ssnrb", "hybrid", "screen")
 DEFAULT_SSNRB_BASE = "opaque"
+# what training gives ssnrb, hybrid and screen unless told otherwise: the analytic prior, by measurement
+# (bench/results/analytic_base.md); a config built in code keeps DEFAULT_SSNRB_BASE (no prior input needed)
+DEFAULT_TRAINING_BASE = "analytic"
 # name -> (base width, UNet levels). xs/s train in minutes on 2 CPU cores at 64x64;
 # m is about CrystalNet's published width (base 32, 4 levels).
 SIZES = dict(zip(SIZE_NAMES, ((8, 2), (16, 3), (32, 4), (64, 4))))

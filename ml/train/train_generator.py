@@ -28,7 +28,7 @@ from ..models.blocks import parameter_count
 from ..models.build import build_generator
 from ..models.checkpoint import checkpoint_stem, list_checkpoints, load_checkpoint, prune_checkpoints, save_checkpoint
 from ..models.inference import generator_output
-from ..models.generator import BASE_METHODS, DEFAULT_SSNRB_BASE, METHODS, POSITION_METHODS, SIZES, TEXTURE_METHODS, GeneratorConfig
+from ..models.generator import BASE_METHODS, DEFAULT_TRAINING_BASE, METHODS, POSITION_METHODS, SIZES, TEXTURE_METHODS, GeneratorConfig
 from ..models.losses import NDC_WEIGHT, default_world_weight, generator_loss
 from ..models.peer import auxiliary_loss
 from ..refraction.prior import FramesWithPrior
@@ -68,14 +68,14 @@ def split_settings(values: dict) -> tuple[dict, dict]:
 
 
 def method_base(method: str, base: str | None) -> str:
-    """The head's base for a method: what was asked where the method takes it, else the method's default."""
-    if method in POSITION_METHODS:
-        return DEFAULT_SSNRB_BASE if base is None else base
-    if method in BASE_METHODS and base == "analytic":
+    """The head's base: what was asked where the method takes it; unasked, the analytic prior where it applies."""
+    if base is None:
+        return DEFAULT_TRAINING_BASE if method in BASE_METHODS else "none"
+    if method in POSITION_METHODS or base == "none" or (method in BASE_METHODS and base == "analytic"):
         return base
-    if base not in (None, "none"):
-        raise SsnrbError(f"a {method} head takes no {base!r} base; use --base analytic or leave it out")
-    return "none"
+    takes = "opaque, analytic or none" if method in POSITION_METHODS else (
+        "analytic or none" if method in BASE_METHODS else "none")
+    raise SsnrbError(f"a {method} head takes no {base!r} base; use --base {takes.replace(' or ', ' / ')} or leave it out")
 
 
 def _check_supervision(frames: RefractionFrames) -> None:
