@@ -63,7 +63,11 @@ def _failed_prior_l1(run_dirs: list, dataset) -> list:
     from ..ml.models.inference import generator_output, model_bounds, rbuffer_from_output
     from ..ml.refraction.prior import FramesWithPrior, PRIOR_LAYOUT
 
-    valid_channel = [name for name, _ in PRIOR_LAYOUT].index("valid") + 2  # after position (3) and ndc (2): 5
+    start, offsets = 0, {}
+    for name, count in PRIOR_LAYOUT:
+        offsets[name] = start
+        start += count
+    valid_channel = offsets["valid"]
     frames = FramesWithPrior(RefractionFrames(dataset, "test", cache=False))
     textures = frames.object_textures() if any("uv" in str(r) or "hybrid" in str(r) for r in run_dirs) else None
     models = [load_generator(run).eval() for run in run_dirs]

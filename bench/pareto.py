@@ -170,6 +170,7 @@ def score(dataset: Path, generators: dict, renderer_truth: Path, renderer_glassn
     from ..ml.eval.rbuffer_metrics import MaskedMean, evaluate_split, rbuffer_metrics
     from ..ml.models.blocks import parameter_count
     from ..ml.models.renderer import renderer_arguments
+    from ..ml.models.inference import generator_arguments
     from ..ml.train.sizing import conv_flops
     from ..ml.data.renderer_frames import RendererFrames
 
@@ -230,7 +231,7 @@ def score(dataset: Path, generators: dict, renderer_truth: Path, renderer_glassn
                         per_frame.setdefault(key, []).append(value)
             point.update({key: float(np.mean(v)) for key, v in per_frame.items()})
             # size and cost
-            b_inputs = (one["opaque"], one["glass"])
+            b_inputs = generator_arguments(row.generator, one) if row.generator is not None else ()
             r_rbuffer = rbuffer_result(row, one, bounds, textures)
             r_arguments = renderer_arguments(row.renderer.config, one,
                                              r_rbuffer["rbuffer_texture"] if r_rbuffer is not None else None)

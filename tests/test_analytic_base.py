@@ -27,15 +27,11 @@ def frames(synthetic_dataset):
 def _zero_offset_model(method, frames):
     config = GeneratorConfig.for_size(method, "xs", num_objects=frames.num_objects, bounds=frames.manifest["bounds"],
                                       base="analytic")
-    model = build_generator(config).eval()
-    final = model.head[-1]
-    torch.nn.init.zeros_(final.weight)
-    torch.nn.init.zeros_(final.bias)
-    return model
+    return build_generator(config).eval()  # a fresh B on the analytic base starts at the prior (zero offset)
 
 
 @pytest.mark.parametrize("method", ["ssnrb", "screen"])
-def test_a_zero_offset_returns_the_analytic_prior(frames, method, one_torch_thread):
+def test_a_fresh_b_returns_the_analytic_prior(frames, method, one_torch_thread):
     batch = frames.batch([0, 1])
     model = _zero_offset_model(method, frames)
     predicted = predict_rbuffer(model, batch)

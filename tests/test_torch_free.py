@@ -61,7 +61,7 @@ def test_preview_from_a_run_with_only_its_onnx(outcome):
 
 
 def test_preview_network_matches_torch_on_the_eevee_buffers(outcome, one_torch_thread):
-    """The child's ONNX B on its EEVEE G-buffers = torch B (weights set aside by the child) to 1e-4."""
+    """The child's ONNX B on its EEVEE G-buffers (and its numpy prior) = torch B (weights set aside) to 1e-4."""
     from ssnrb.ml.models.checkpoint import load_generator
     from ssnrb.ml.models.inference import model_bounds
 
@@ -72,7 +72,8 @@ def test_preview_network_matches_torch_on_the_eevee_buffers(outcome, one_torch_t
     arrays = np.load(work / "preview_arrays.npz")
     model = load_generator(run)
     with torch.no_grad():
-        output = model(torch.from_numpy(arrays["opaque"])[None], torch.from_numpy(arrays["glass"])[None])
+        prior = (torch.from_numpy(arrays["prior"])[None],) if "prior" in arrays else ()  # the Bake's B: analytic base
+        output = model(torch.from_numpy(arrays["opaque"])[None], torch.from_numpy(arrays["glass"])[None], *prior)
     expected = model_bounds(model).denormalise(output[0]).numpy()
     scale = float(np.abs(expected).max())
     assert np.abs(arrays["coordinates"] - expected).max() <= 1e-4 * max(1.0, scale)

@@ -124,6 +124,12 @@ class RBufferGenerator(RBufferNetwork):
         self.decoder = UNet(2 * width, width, config.depth)
         self.head = nn.Sequential(nn.Conv2d(width, width, 3, padding=1), nn.ReLU(inplace=True),
                                   nn.Conv2d(width, output_channels(config.method, config.num_objects), 1))
+        if config.base == "analytic":  # start at the prior exactly: training adds only what it gets wrong
+            offset = self.head[-1]
+            rows = 2 if config.method == "screen" else 3
+            with torch.no_grad():
+                offset.weight[:rows].zero_()
+                offset.bias[:rows].zero_()
 
     def forward(self, opaque: torch.Tensor, glass: torch.Tensor, prior: torch.Tensor | None = None) -> torch.Tensor:
         """``prior``: ml/refraction/prior.prior_channels, required with the analytic base and ignored otherwise."""

@@ -34,23 +34,24 @@ def model_bounds(model: RBufferNetwork) -> SceneBounds | None:
     return SceneBounds(tuple(bounds["min"]), tuple(bounds["max"])) if bounds else None
 
 
-def generator_output(model: RBufferNetwork, batch: dict, network: torch.nn.Module | None = None,
-                     bounds: SceneBounds | None = None) -> torch.Tensor:
-    """B's raw head output for a batch; a B on the analytic base gets the prior (the batch's, else computed now).
-
-    ``network`` runs the forward (a DDP wrapper in training), ``model`` is B itself; ``bounds``
-    default to the model's own scene box.
-    """
-    network = model if network is None else network
+def generator_arguments(model: RBufferNetwork, batch: dict, bounds: SceneBounds | None = None) -> tuple:
+    """B's forward arguments for a batch: (opaque, glass), plus the prior on the analytic base (the batch's, else
+    computed now from the batch and ``bounds``, by default the model's own scene box)."""
     if model.config.base != "analytic":
-        return network(batch["opaque"], batch["glass"])
+        return batch["opaque"], batch["glass"]
     prior = batch.get("prior")
     if prior is None:
         bounds = bounds or model_bounds(model)
         if bounds is None:
             raise SsnrbError("this B's config has no scene bounds; the analytic prior needs them")
         prior = prior_channels(batch, bounds)
-    return network(batch["opaque"], batch["glass"], prior.to(batch["opaque"].device))
+    return batch["opaque"], batch["glass"], prior.to(batch["opaque"].device)
+
+
+def generator_output(model: RBufferNetwork, batch: dict, network: torch.nn.Module | None = None,
+                     bounds: SceneBounds | None = None) -> torch.Tensor:
+    """B's raw head output for a batch (``network``: what runs the forward, e.g. a DDP wrapper of ``model``)."""
+    return (model if network is None else network)(*generator_arguments(model, batch, bounds))
 
 
 def rbuffer_from_output(method: str, output: torch.Tensor, batch: dict, bounds: SceneBounds | None = None,

@@ -88,13 +88,10 @@ def measure_model(model: nn.Module, frame: dict, repeats: int = 10) -> dict:
 
     device = next(model.parameters()).device
     batch = {k: (v[None].to(device) if isinstance(v, torch.Tensor) and v.ndim > 0 else v) for k, v in frame.items()}
-    opaque, glass = batch["opaque"], batch["glass"]
-    inputs = (opaque, glass)
-    if model.config.base == "analytic":  # the network's own time; the prior's is the analytic row's
-        from ..models.inference import model_bounds
-        from ..refraction.prior import prior_channels
+    from ..models.inference import generator_arguments
 
-        inputs += (batch["prior"] if "prior" in batch else prior_channels(batch, model_bounds(model)),)
+    inputs = generator_arguments(model, batch)  # timed: the network alone (the prior is the analytic row's time)
+    opaque, glass = inputs[0], inputs[1]
     return {"parameters": parameter_count(model), "flops": conv_flops(model, *inputs),
             "ms_per_frame": round(ms_per_frame(model, *inputs, repeats=repeats), 3),
             "resolution": list(opaque.shape[-2:]), "glass_layers": int(glass.shape[1])}

@@ -135,7 +135,7 @@ from ssnrb.ml.train.train_generator import train
 
 torch.set_num_threads(1)
 train(work / "bake" / "dataset", method="hybrid", size="xs", steps=150, out_dir=work / "hybrid_run", device="cpu",
-      lr=3e-3, progress=False)
+      lr=3e-3, base="opaque", progress=False)  # the plain base its preview bounds were measured with
 export_onnx(work / "hybrid_run")  # the preview runs RUN/generator.onnx (the Bake writes it; train alone does not)
 hybrid = preview.run_preview(scene, str(work / "hybrid_run"), to_images=False, threads=1)
 hybrid_inside, hybrid_outside = hybrid.mask, ~hybrid.glass_mask

@@ -97,7 +97,8 @@ preview_module = importlib.import_module(NAME + ".ssnrb_addon.preview")
 preview = preview_module.run_preview(scene, str(run), to_images=True, threads=1)
 inside, outside = preview.mask, ~preview.glass_mask
 np.savez(work / "preview_arrays.npz", opaque=preview.inputs["opaque"], glass=preview.inputs["glass"],
-         coordinates=preview.prediction["coordinates"])
+         coordinates=preview.prediction["coordinates"],
+         **({"prior": preview.prediction["prior"]} if "prior" in preview.prediction else {}))
 result.update(
     mask_pixels=int(inside.sum()), glass_pixels=int(preview.glass_mask.sum()),
     finite=bool(np.isfinite(preview.composite).all()),
