@@ -48,16 +48,24 @@ class SceneRoles:
         return self.opaque.index(name) + 1
 
 
-def _surface_bsdfs(material: bpy.types.Material):
-    """BSDF nodes reachable upstream of the active material output's Surface input."""
+def _surface_node(material: bpy.types.Material):
+    """The node linked to the active material output's Surface input (None: no node tree, nothing linked)."""
     tree = material.node_tree
     if tree is None:
-        return []
+        return None
     outputs = [n for n in tree.nodes if n.type == "OUTPUT_MATERIAL" and n.is_active_output] or \
               [n for n in tree.nodes if n.type == "OUTPUT_MATERIAL"]
     if not outputs or not outputs[0].inputs["Surface"].is_linked:
+        return None
+    return outputs[0].inputs["Surface"].links[0].from_node
+
+
+def _surface_bsdfs(material: bpy.types.Material):
+    """BSDF nodes reachable upstream of the active material output's Surface input."""
+    surface = _surface_node(material)
+    if surface is None:
         return []
-    found, queue, seen = [], [outputs[0].inputs["Surface"].links[0].from_node], set()
+    found, queue, seen = [], [surface], set()
     while queue:
         node = queue.pop(0)
         if node.name in seen:
@@ -85,14 +93,10 @@ def _surface_closures(material: bpy.types.Material) -> list:
     A Mix Shader whose unlinked factor is 0 or 1 shows only one side, so only that side counts.
     Node groups and every other node are taken as they are (a group is no BSDF we can read).
     """
-    tree = material.node_tree
-    if tree is None:
+    surface = _surface_node(material)
+    if surface is None:
         return []
-    outputs = [n for n in tree.nodes if n.type == "OUTPUT_MATERIAL" and n.is_active_output] or \
-              [n for n in tree.nodes if n.type == "OUTPUT_MATERIAL"]
-    if not outputs or not outputs[0].inputs["Surface"].is_linked:
-        return []
-    closures, queue, seen = [], [outputs[0].inputs["Surface"].links[0].from_node], set()
+    closures, queue, seen = [], [surface], set()
     while queue:
         node = queue.pop(0)
         if node.name in seen:
