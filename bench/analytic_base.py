@@ -3,7 +3,7 @@
     python -m ssnrb bench base [--steps 500] [--seeds 3]
 
 For the built-in bunny, buddha and hemisphere scenes at the draft preset, every B method
-is trained with seeds 0..n-1 (size s, batch 4, lr 2e-3, equal step budgets) on its usual
+is trained with seeds 0..n-1 on each scene (size s, batch 4, lr 2e-3, equal step budgets) on its usual
 base and, where the method takes one, on the analytic prior (``--base analytic``); runs
 share bench/work with ``bench pareto`` (whose bunny runs are the opaque-base ones). Scored
 on each dataset's test split: R.L1 (the method's own reference), L1 against the ray-traced
@@ -25,13 +25,12 @@ SCENES = ("bunny", "buddha", "hemisphere")
 SIZE = "s"
 BATCH_SIZE, LEARNING_RATE = 4, 2e-3
 DEFAULT_STEPS = 500
-# (row name, method, --base; None: uv, which takes none); the bunny trains every row
+# (row name, method, --base; None: uv, which takes none)
 ROWS = (("ssnrb-opaque", "ssnrb", "opaque"), ("ssnrb-analytic", "ssnrb", "analytic"),
         ("screen", "screen", "none"), ("screen-analytic", "screen", "analytic"),
         ("uv", "uv", None), ("hybrid-opaque", "hybrid", "opaque"), ("hybrid-analytic", "hybrid", "analytic"))
 # the bases bench pareto trains with (before the analytic prior existed): those runs keep pareto's names
 PARETO_BASES = (None, "opaque", "none")
-ROWS_ELSEWHERE = ("ssnrb-opaque", "ssnrb-analytic", "screen-analytic")
 REFERENCES = ("oracle", "identity", "analytic")
 RESULT_JSON, RESULT_MD = "analytic_base.json", "analytic_base.md"
 
@@ -39,10 +38,6 @@ RESULT_JSON, RESULT_MD = "analytic_base.json", "analytic_base.md"
 def _run_name(row: str, method: str, base: str | None, seed: int) -> str:
     # the opaque-base runs are named as bench pareto names its runs, so the two benches share them
     return f"{method}_{SIZE}_seed{seed}" if base in PARETO_BASES else f"{method}_{base}_{SIZE}_seed{seed}"
-
-
-def _rows_for(scene: str):
-    return [r for r in ROWS if scene == "bunny" or r[0] in ROWS_ELSEWHERE]
 
 
 def _mean_std(values: list) -> dict:
@@ -102,7 +97,7 @@ def run_bench(work_root=None, out="bench/results", steps: int = DEFAULT_STEPS, s
                              frames=cases.PATH_FRAMES, no_beauty=True)
     jobs, runs = [], {}
     for scene in SCENES:
-        for row, method, base in _rows_for(scene):
+        for row, method, base in ROWS:
             for seed in range(seeds):
                 out_dir = work.run_dir(f"{scene}_draft", _run_name(row, method, base, seed))
                 runs.setdefault(scene, {}).setdefault(row, []).append(out_dir)
