@@ -151,7 +151,8 @@ def build_parser(inside_blender: bool = False, prog: str | None = None) -> argpa
     p.add_argument("--frames", type=_positive_int, help="pareto: test frames scored (default 4)")
     p.add_argument("--seeds", type=_positive_int, help="base: training seeds per row (default 3)")
 
-    p = verbs.add_parser("package", help="build the extension zip Blender installs")
+    p = verbs.add_parser("package", help="build the extension zips Blender installs (one per platform, with the "
+                                         "manifest's wheels, downloaded into wheels/ first)")
     p.add_argument("--out", default="dist", help="output folder (default: dist)")
     return parser
 

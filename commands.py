@@ -219,22 +219,20 @@ def run_preview_command(args, inside_blender: bool) -> int:
             channels[f"cycles.{c}"] = result.cycles[..., i]
     channels["mask"] = result.mask.astype(np.float32)
     write_exr(out / "preview.exr", channels, lambda name: False)
-    import matplotlib
-
-    matplotlib.use("Agg")
-    from matplotlib import pyplot
+    from .formats.png import write_png
 
     tonemap = lambda x: np.clip(x / (1 + x), 0, 1) ** (1 / 2.2)  # noqa: E731
-    pyplot.imsave(out / "preview.png", tonemap(np.concatenate([result.eevee, result.composite], axis=1)))
+    write_png(out / "preview.png", tonemap(np.concatenate([result.eevee, result.composite], axis=1)))
     print(f"preview ({result.timing_text()}) -> {out / 'preview.exr'}, {out / 'preview.png'} (EEVEE | SSNRB)")
     return 0
 
 
 def run_package_command(args) -> int:
-    """``package``: the extension zip Blender installs."""
-    from .extension_zip import build_extension_zip
+    """``package``: the extension zips Blender installs, one per platform, wheels bundled."""
+    from .extension_zip import build_extension_zips
 
-    print(build_extension_zip(args.out))
+    for name, path in build_extension_zips(args.out).items():
+        print(f"{name}: {path}")
     return 0
 
 

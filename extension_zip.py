@@ -1,15 +1,20 @@
-"""Build the extension zip with Blender's own packager (``blender -c extension build``).
+"""Build the extension zips with Blender's own packager (``blender -c extension build``).
 
 There is no blender binary in the bpy module, but the packager is a stand-alone script
 shipped inside bpy, so we run it with this interpreter; it honours the manifest's
-``[build] paths_exclude_pattern`` (tests, CI, benchmarks and caches stay out).
+``[build] paths_exclude_pattern`` (tests, CI, benchmarks and caches stay out). The wheels
+the manifest lists (what a stock Blender's Python lacks) are fetched from the package
+index first, and ``--split-platforms`` gives one zip per platform with only its wheels.
 """
 
 from __future__ import annotations
 
 import os
+import platform
 import subprocess
 import sys
+import tempfile
+import tomllib
 from pathlib import Path
 
 from .errors import SsnrbError
@@ -40,16 +45,88 @@ def validate(path: os.PathLike | str) -> None:
         raise SsnrbError(f"extension manifest in {path} is invalid:\n{result.stdout}{result.stderr}")
 
 
-def build_extension_zip(out_dir: os.PathLike | str = "dist") -> Path:
+def manifest_wheels(root: os.PathLike | str = ROOT) -> list[str]:
+    """The manifest's ``wheels`` (paths relative to the extension root, e.g. ./wheels/x.whl)."""
+    with open(Path(root) / "blender_manifest.toml", "rb") as handle:
+        return list(tomllib.load(handle).get("wheels", []))
+
+
+def this_platform() -> str:
+    """Blender's name for this machine's platform (linux-x64, windows-x64, macos-arm64, ...)."""
+    system = {"darwin": "macos"}.get(platform.system().lower(), platform.system().lower())
+    machine = {"x86_64": "x64", "amd64": "x64", "aarch64": "arm64"}.get(platform.machine().lower(),
+                                                                        platform.machine().lower())
+    return f"{system}-{machine}"
+
+
+def _pip_download_arguments(filename: str) -> list[str]:
+    """``pip download`` arguments that fetch exactly the wheel ``filename`` names, for any platform."""
+    stem = filename[:-len(".whl")]
+    parts = stem.split("-")
+    if not filename.endswith(".whl") or len(parts) != 5:
+        raise SsnrbError(f"blender_manifest.toml lists {filename!r}, which is not a wheel file name "
+                         f"(name-version-python-abi-platform.whl)")
+    name, version, python_tag, abi, platform_tag = parts
+    arguments = ["--no-deps", "--only-binary=:all:", "--platform", platform_tag, f"{name}=={version}"]
+    if python_tag.startswith("cp"):
+        arguments += ["--python-version", python_tag[2:], "--implementation", "cp", "--abi", abi]
+    return arguments
+
+
+def download_wheels(root: os.PathLike | str = ROOT, log=print) -> list[Path]:
+    """Fetch every wheel the manifest lists and ``root/wheels`` lacks from the package index.
+
+    Each file arrives under a temporary name and is renamed into place, so an interrupted
+    download leaves no partial wheel; a file pip names differently from the manifest is an
+    error (the manifest pins exact builds). -> the wheels fetched.
+    """
+    root = Path(root)
+    fetched = []
+    for relative in manifest_wheels(root):
+        target = (root / relative).resolve()
+        if target.is_file():
+            continue
+        target.parent.mkdir(parents=True, exist_ok=True)
+        log(f"[ssnrb] downloading {target.name}")
+        with tempfile.TemporaryDirectory(dir=target.parent, prefix=".download-") as scratch:
+            result = subprocess.run([sys.executable, "-m", "pip", "download", "--quiet", "--disable-pip-version-check",
+                                     "--dest", scratch, *_pip_download_arguments(target.name)],
+                                    capture_output=True, text=True)
+            got = Path(scratch) / target.name
+            if result.returncode != 0 or not got.is_file():
+                detail = (result.stderr.strip().splitlines() or ["pip found no such file"])[-1]
+                raise SsnrbError(f"could not download {target.name} from the package index ({detail}); when "
+                                 f"offline, copy the file into {target.parent} and run `ssnrb package` again")
+            os.replace(got, target)
+        fetched.append(target)
+    return fetched
+
+
+def build_extension_zips(out_dir: os.PathLike | str = "dist", log=print) -> dict[str, Path]:
+    """One zip per platform the manifest names (Blender's ``--split-platforms``), each holding
+    only its platform's wheels, downloaded first where missing. -> {platform: zip path}."""
     out = Path(out_dir).resolve()
     out.mkdir(parents=True, exist_ok=True)
+    download_wheels(ROOT, log=log)
     validate(ROOT)
-    result = _run_packager("build", "--source-dir", str(ROOT), "--output-dir", str(out))
+    result = _run_packager("build", "--source-dir", str(ROOT), "--output-dir", str(out), "--split-platforms")
     if result.returncode != 0:
         raise SsnrbError(f"building the extension failed:\n{result.stdout}{result.stderr}")
     from . import __version__
 
-    zip_path = out / f"ssnrb-{__version__}.zip"
-    if not zip_path.is_file():
-        raise SsnrbError(f"the packager reported success but {zip_path} is missing:\n{result.stdout}")
-    return zip_path
+    with open(ROOT / "blender_manifest.toml", "rb") as handle:
+        platforms = tomllib.load(handle)["platforms"]
+    zips = {name: out / f"ssnrb-{__version__}-{name.replace('-', '_')}.zip" for name in platforms}
+    missing = [str(path) for path in zips.values() if not path.is_file()]
+    if missing:
+        raise SsnrbError(f"the packager reported success but {', '.join(missing)} is missing:\n{result.stdout}")
+    return zips
+
+
+def build_extension_zip(out_dir: os.PathLike | str = "dist", log=print) -> Path:
+    """The zip for this machine's platform (all platforms' zips are built beside it)."""
+    zips = build_extension_zips(out_dir, log=log)
+    here = this_platform()
+    if here not in zips:
+        raise SsnrbError(f"blender_manifest.toml's platforms {sorted(zips)} do not include this machine ({here})")
+    return zips[here]

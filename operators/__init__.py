@@ -3,5 +3,6 @@
 from .bake import SSNRB_OT_bake, SSNRB_OT_cancel_bake
 from .export import SSNRB_OT_export_dataset
 from .preview import SSNRB_OT_preview
+from .trainer_setup import SSNRB_OT_setup_trainer
 
-CLASSES = (SSNRB_OT_export_dataset, SSNRB_OT_bake, SSNRB_OT_cancel_bake, SSNRB_OT_preview)
+CLASSES = (SSNRB_OT_export_dataset, SSNRB_OT_bake, SSNRB_OT_cancel_bake, SSNRB_OT_preview, SSNRB_OT_setup_trainer)

@@ -30,6 +30,18 @@ def trainer_python() -> str:
     return bpy.path.abspath(path) if path else sys.executable
 
 
+def trainer_venv() -> Path:
+    """Where Set up trainer puts its venv: the extension's user data (kept across updates),
+    or Blender's user data folder when the add-on runs from a plain checkout."""
+    from .. import __package__ as root_package
+
+    try:
+        data = bpy.utils.extension_path_user(root_package, path="trainer", create=True)
+    except ValueError:  # not installed as an extension (bl_ext.*)
+        data = bpy.utils.user_resource("DATAFILES", path="ssnrb/trainer", create=True)
+    return Path(data) / "venv"
+
+
 def blender_binary() -> str | None:
     """The blender executable for the export child; None in the bpy module (use python -m ssnrb)."""
     return bpy.app.binary_path or None

@@ -21,7 +21,12 @@ from pathlib import Path
 from ..errors import SsnrbError
 from ..formats import run_folder
 
-TORCH_INSTALL_HINT = "{python} -m pip install torch==2.13.0 numpy'<2' OpenEXR safetensors tqdm onnx==1.23.2"
+# What the trainer Python needs (pinned as in requirements.lock; tests/test_trainer_setup.py checks),
+# and the modules that prove it is there. Set up trainer installs exactly these.
+TRAINER_REQUIREMENTS = ("torch==2.13.0", "numpy==1.26.4", "OpenEXR==3.5.3", "safetensors==0.8.0", "tqdm==4.70.1",
+                        "onnx==1.23.2")
+TRAINER_MODULES = ("torch", "safetensors", "OpenEXR", "onnx")
+TORCH_INSTALL_HINT = "{python} -m pip install " + " ".join(TRAINER_REQUIREMENTS)
 
 
 def package_parent() -> Path:
@@ -50,7 +55,7 @@ def torch_problem(python: str) -> str | None:
     """None if `python -c 'import torch'` works, else the message to show the user."""
     if python not in _torch_checked:
         try:
-            result = subprocess.run([python, "-c", "import torch, safetensors, OpenEXR, onnx"], capture_output=True,
+            result = subprocess.run([python, "-c", "import " + ", ".join(TRAINER_MODULES)], capture_output=True,
                                     text=True, timeout=120, env=child_environment())
             ok = result.returncode == 0
             detail = result.stderr.strip().splitlines()[-1] if result.stderr.strip() else ""
@@ -60,7 +65,7 @@ def torch_problem(python: str) -> str | None:
             f"the trainer Python {python} cannot import torch, safetensors, OpenEXR or onnx ({detail}); install "
             f"them with: "
             + TORCH_INSTALL_HINT.format(python=python) + " — or set another interpreter in the SSNRB add-on "
-            "preferences")
+            "preferences (or press Set up trainer there)")
     return _torch_checked[python]
 
 
@@ -86,6 +91,7 @@ class Step:
     command: list[str]
     log_path: Path
     total: int | None = None
+    environment: dict | None = None  # None: child_environment()
 
 
 @dataclass
@@ -128,10 +134,14 @@ def _export_done(dataset: Path) -> tuple[int, int]:
         return 0, 0
 
 
-@dataclass
-class BakeJob:
-    dataset: Path
-    run: Path
+@dataclass(kw_only=True)
+class ChildSteps:
+    """Child processes run one after another, each with its log file, polled without blocking.
+
+    A subclass says how far the running step has got (``_progress``) and what success means
+    (``_finished``); a failed step's message names its phase, exit code and log, with the log's tail.
+    """
+
     steps: list[Step]
     logs_dir: Path
     status: BakeStatus = field(default_factory=BakeStatus)
@@ -150,12 +160,13 @@ class BakeJob:
         self._close_log()
         self._index += 1
         if self._index >= len(self.steps):
-            self.status.state, self.status.message = "done", f"bake finished: {self.run}"
+            self.status.state, self.status.message = self._finished()
             return
         step = self.steps[self._index]
         self._log_handle = open(step.log_path, "ab")
         self._process = subprocess.Popen(step.command, stdout=self._log_handle, stderr=subprocess.STDOUT,
-                                         stdin=subprocess.DEVNULL, env=child_environment(), start_new_session=True)
+                                         stdin=subprocess.DEVNULL, env=step.environment or child_environment(),
+                                         start_new_session=True)
         self._started, self._first = time.monotonic(), None
         self.status.phase, self.status.log_path = step.phase, str(step.log_path)
         self.status.done, self.status.total, self.status.loss, self.status.eta_seconds = 0, step.total or 0, None, None
@@ -165,16 +176,21 @@ class BakeJob:
             self._log_handle.close()
             self._log_handle = None
 
+    def _progress(self, step: Step) -> None:
+        """Update ``self.status`` (done, total, loss) from what the running step has written."""
+
+    def _finished(self) -> tuple[str, str]:
+        """(state, message) once every step exited with 0."""
+        return "done", "finished"
+
+    def _failure_message(self, step: Step, code: int) -> str:
+        return f"{step.phase} failed (exit {code}); log: {step.log_path}\n{_tail(step.log_path)}"
+
     def poll(self) -> BakeStatus:
         if self.status.state != "running" or self._process is None:
             return self.status
         step = self.steps[self._index]
-        if step.phase == "export":
-            self.status.done, self.status.total = _export_done(self.dataset)
-        elif step.phase == "train":
-            record = run_folder.last_train_record(self.run)
-            if record is not None:
-                self.status.done, self.status.loss = int(record["step"]), float(record["loss"])
+        self._progress(step)
         self._update_eta()
         code = self._process.poll()
         if code is None:
@@ -184,8 +200,7 @@ class BakeJob:
         else:
             self._close_log()
             self.status.state = "failed"
-            self.status.message = (f"{step.phase} failed (exit {code}); log: {step.log_path}\n"
-                                   f"{_tail(step.log_path)}")
+            self.status.message = self._failure_message(step, code)
         return self.status
 
     def _update_eta(self) -> None:
@@ -210,8 +225,11 @@ class BakeJob:
                 process.wait()
         self._close_log()
         if self.status.state == "running":
-            self.status.state, self.status.message = "cancelled", "bake cancelled; Bake again to resume"
+            self.status.state, self.status.message = "cancelled", self._cancelled_message()
         return self.status
+
+    def _cancelled_message(self) -> str:
+        return "cancelled"
 
     def wait(self, poll_seconds: float = 0.5, on_status=None) -> BakeStatus:
         while self.poll().state == "running":
@@ -219,6 +237,28 @@ class BakeJob:
                 on_status(self.status)
             time.sleep(poll_seconds)
         return self.status
+
+
+@dataclass(kw_only=True)
+class BakeJob(ChildSteps):
+    """Export, train, ONNX: progress from the dataset manifest and the trainer's log.jsonl."""
+
+    dataset: Path
+    run: Path
+
+    def _progress(self, step: Step) -> None:
+        if step.phase == "export":
+            self.status.done, self.status.total = _export_done(self.dataset)
+        elif step.phase == "train":
+            record = run_folder.last_train_record(self.run)
+            if record is not None:
+                self.status.done, self.status.loss = int(record["step"]), float(record["loss"])
+
+    def _finished(self) -> tuple[str, str]:
+        return "done", f"bake finished: {self.run}"
+
+    def _cancelled_message(self) -> str:
+        return "bake cancelled; Bake again to resume"
 
 
 def plan_bake(blend: str, dataset: str, run: str, export_args: list[str], train_args: list[str],

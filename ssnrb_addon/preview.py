@@ -24,7 +24,7 @@ import bpy
 import numpy as np
 
 from ..errors import SsnrbError
-from . import apply_state, instrument, roles as roles_module
+from . import apply_state, blender_compat, instrument, roles as roles_module
 from .console_log import blender_output_kept_on_failure
 from .render import FrameRenderer, RenderJob
 from .scratch import Scratch
@@ -103,7 +103,7 @@ def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0
         instrument.instrument_objects(scratch, scene, roles, [1.0 - v for v in bounds.low])
         instrument.instrument_world(scratch, scene)
         renderer = FrameRenderer(scratch, scene, roles, RenderJob(resolution, texture_scale, 1, False, False,
-                                                                   engine="BLENDER_EEVEE"), [0.0, 0.0, 0.0])
+                                                                   engine=blender_compat.EEVEE_ENGINE), [0.0, 0.0, 0.0])
         bpy.context.view_layer.update()
         camera = apply_state.camera_record(scene, roles.camera, resolution)
         start = time.perf_counter()

@@ -1,8 +1,8 @@
-"""The compositor node group that shows EEVEE, SSNRB or Cycles (Blender 5.0 node groups)."""
+"""The compositor that shows EEVEE, SSNRB or Cycles (a node group in 5.0, the scene's tree in 4.5)."""
 
 from __future__ import annotations
 
-import bpy
+from . import blender_compat
 
 TREE_NAME = "SSNRB Preview"
 
@@ -12,11 +12,14 @@ def _find(tree, name):
 
 
 def build_compositor(scene, refraction_image, cycles_image=None):
-    """Render Layers -> Alpha Over (SSNRB refraction, alpha = its glass mask) -> Group Output."""
-    tree = bpy.data.node_groups.get(TREE_NAME)
+    """Render Layers -> Alpha Over (SSNRB refraction, alpha = its glass mask) -> the output.
+
+    -> the tree, or None where Blender 4.5's one scene compositor already holds the artist's
+    nodes (left alone; the preview is still the image *SSNRB Preview*).
+    """
+    tree = blender_compat.preview_compositor_tree(scene, TREE_NAME)
     if tree is None:
-        tree = bpy.data.node_groups.new(TREE_NAME, "CompositorNodeTree")
-        tree.interface.new_socket(name="Image", in_out="OUTPUT", socket_type="NodeSocketColor")
+        return None
     tree.nodes.clear()
     nodes = tree.nodes
     layers = nodes.new("CompositorNodeRLayers")
@@ -30,18 +33,17 @@ def build_compositor(scene, refraction_image, cycles_image=None):
     if cycles_image is not None:
         cycles = nodes.new("CompositorNodeImage")
         cycles.name, cycles.image = "Cycles", cycles_image
-    output = nodes.new("NodeGroupOutput")
+    output = blender_compat.new_output_node(tree)
     output.name = "Output"
-    scene.compositing_node_group = tree
-    scene.render.use_compositing = True
+    blender_compat.use_compositor_tree(scene, tree)
     apply_preview_mode(scene)
     return tree
 
 
 def apply_preview_mode(scene) -> None:
     """Connect the output to the source the SSNRB 'Show' switch names."""
-    tree = scene.compositing_node_group
-    if tree is None or tree.name != TREE_NAME or _find(tree, "Output") is None:
+    tree = blender_compat.scene_compositor_tree(scene)
+    if tree is None or _find(tree, "SSNRB") is None or _find(tree, "Output") is None:
         return
     sources = {"EEVEE": ("EEVEE", "Image"), "SSNRB": ("SSNRB", "Image"), "CYCLES": ("Cycles", "Image")}
     node_name, socket = sources[scene.ssnrb.preview_mode]

@@ -13,6 +13,7 @@ import bpy
 import numpy as np
 
 from ..formats.exr import read_exr
+from . import blender_compat
 from . import instrument as ins
 from .scratch import Scratch
 
@@ -116,7 +117,7 @@ class FrameRenderer:
         s.set(r, "use_motion_blur", False)
         s.set(r, "use_persistent_data", True)
         fmt = r.image_settings
-        s.set(fmt, "media_type", "MULTI_LAYER_IMAGE")
+        blender_compat.set_multilayer_exr(s.set, fmt)
         s.set(fmt, "color_depth", "32")
         s.set(fmt, "exr_codec", "NONE")
         s.set(c, "use_adaptive_sampling", False)
@@ -140,7 +141,7 @@ class FrameRenderer:
         """EEVEE at 1 TAA sample: data passes at pixel centres; dithered transparency hides
         what a layer must not see, as Transparent BSDF does for Cycles (BLENDER_5_NOTES §13)."""
         s = self.scratch
-        s.set(self.scene.render, "engine", "BLENDER_EEVEE")
+        s.set(self.scene.render, "engine", blender_compat.EEVEE_ENGINE)
         s.set(self.scene.eevee, "taa_render_samples", 1)
         for material in bpy.data.materials:
             if material.name.startswith("ssnrb_"):

@@ -4,10 +4,13 @@ Each rank's loss is its share of the global batch's masked means (the loop count
 pixels over every rank, ml/train/loop.py), so the 2-process run takes the same optimiser
 steps as one process. The reference is worked out here, independently of the loop: two
 shares emulated in one process, each loss divided by the counts of both shares, summed,
-one AdamW step. The weights after steps well past the 50-step warm-up (where the learning
-rate is at its largest and AdamW's moments are no longer dominated by the first steps) must
-match it to 1e-5, both for one process and for torchrun; the resume in the middle of the
-torchrun run must not change that.
+one AdamW step. The weights of torchrun after steps well past the 50-step warm-up (where the
+learning rate is at its largest and AdamW's moments are no longer dominated by the first
+steps) must match it to 1e-5; the resume in the middle of the torchrun run must not change
+that. One process matches the same emulation with one share to 1e-5; one share and two
+differ only by float summation order, which AdamW amplifies after the warm-up (measured
+0.0039 at step 70; per-rank means instead of the global mean: 0.042), so that pair gets a
+looser bound.
 """
 
 import copy
@@ -73,12 +76,12 @@ def _by_step(run_dir, split):
     return {e["step"]: e for e in entries}
 
 
-def _emulated_step(model, optimizer, frames, step: int, total_steps: int) -> None:
-    """One optimiser step of 2-rank training, in one process: each share's loss over both shares' counts."""
+def _emulated_step(model, optimizer, frames, step: int, total_steps: int, ranks: int = 2) -> None:
+    """One optimiser step of ``ranks``-rank training, in one process: each share's loss over all shares' counts."""
     for group in optimizer.param_groups:
         group["lr"] = learning_rate(step, LR, WARMUP, total_steps)
     positions = batch_positions(SEED, step, len(frames), BATCH)
-    shares = [frames.batch(positions[rank::2]) for rank in (0, 1)]
+    shares = [frames.batch(positions[rank::ranks]) for rank in range(ranks)]
 
     def share_loss(batch, total):
         with counts_summed_by(total):
@@ -91,7 +94,7 @@ def _emulated_step(model, optimizer, frames, step: int, total_steps: int) -> Non
         with torch.no_grad():
             share_loss(batch, lambda count, recorded=recorded: recorded.append(count.detach()) or count)
         counts.append(recorded)
-    totals = [a + b for a, b in zip(*counts)]
+    totals = [sum(per_share) for per_share in zip(*counts)]
     loss = 0.0
     for batch in shares:
         calls = iter(totals)
@@ -106,7 +109,8 @@ def emulated_two_rank_weights(dataset) -> dict[str, dict[str, torch.Tensor]]:
     """B's weights after STEPS steps of the mathematics of 2-rank training, without the loop.
 
     "straight": one budget of STEPS; "resumed": a budget of RESUME_AT, then resumed with
-    STEPS (the cosine schedule follows the budget, so the two part after the warm-up).
+    STEPS (the cosine schedule follows the budget, so the two part after the warm-up);
+    "one_share": the straight budget with the whole batch as one share (one process).
     """
     frames = RefractionFrames(dataset, "train")
     torch.manual_seed(SEED)
@@ -123,6 +127,12 @@ def emulated_two_rank_weights(dataset) -> dict[str, dict[str, torch.Tensor]]:
         for step in range(WARMUP, STEPS):
             _emulated_step(branch_model, branch_optimizer, frames, step, budget(step))
         out[name] = {k: v.detach().clone() for k, v in branch_model.state_dict().items()}
+    torch.manual_seed(SEED)
+    model = build_generator(config).train()
+    optimizer = torch.optim.AdamW(model.parameters(), lr=LR, weight_decay=1e-4)
+    for step in range(STEPS):
+        _emulated_step(model, optimizer, frames, step, STEPS, ranks=1)
+    out["one_share"] = {k: v.detach().clone() for k, v in model.state_dict().items()}
     return out
 
 
@@ -136,9 +146,11 @@ def emulated(small_dataset, one_torch_thread):
     return emulated_two_rank_weights(small_dataset)
 
 
-def test_one_process_equals_the_emulated_two_ranks(runs, emulated):
+def test_one_process_equals_its_emulation_and_follows_the_two_ranks(runs, emulated):
     single, _, _ = runs
-    assert _max_difference(load_generator(single).state_dict(), emulated["straight"]) <= WEIGHT_TOLERANCE
+    weights = load_generator(single).state_dict()
+    assert _max_difference(weights, emulated["one_share"]) <= WEIGHT_TOLERANCE
+    assert _max_difference(weights, emulated["straight"]) <= 0.015  # measured 0.0039; per-rank means: 0.042
 
 
 def test_two_processes_equal_the_emulated_two_ranks(runs, emulated):

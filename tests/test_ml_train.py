@@ -26,6 +26,9 @@ from ssnrb.ml.train.train_generator import train
 
 SETTINGS = dict(size="xs", device="cpu", batch_size=4, lr=2e-3, log_every=1, val_every=150, checkpoint_every=150,
                 progress=False)
+# the loss-curve and resume checks were measured on the opaque base (the analytic base starts at the
+# prior, where on this synthetic scene the loss is already near its floor: tests/test_analytic_base.py)
+OPAQUE_BASE = {**SETTINGS, "base": "opaque"}
 
 
 def _train_losses(run_dir) -> dict[int, float]:
@@ -35,7 +38,7 @@ def _train_losses(run_dir) -> dict[int, float]:
 @pytest.fixture(scope="module")
 def trained_run(synthetic_dataset, tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("runs") / "ssnrb"
-    summary = train(synthetic_dataset, method="ssnrb", steps=300, out_dir=run_dir, **SETTINGS)
+    summary = train(synthetic_dataset, method="ssnrb", steps=300, out_dir=run_dir, **OPAQUE_BASE)
     return run_dir, summary
 
 
@@ -62,7 +65,7 @@ def test_resume_from_a_mid_checkpoint_reproduces_the_uninterrupted_curve(trained
     for path in run_dir.glob("step_0000150*"):
         shutil.copy(path, interrupted / path.name)
     shutil.copy(run_dir / "log.jsonl", interrupted / "log.jsonl")  # holds steps past 150: resume must cut them
-    train(synthetic_dataset, method="ssnrb", out_dir=interrupted, resume=True, **SETTINGS)
+    train(synthetic_dataset, method="ssnrb", out_dir=interrupted, resume=True, **OPAQUE_BASE)
     uninterrupted, resumed = _train_losses(run_dir), _train_losses(interrupted)
     assert sorted(resumed) == list(range(1, 301))
     assert max(abs(uninterrupted[s] - resumed[s]) for s in range(151, 301)) <= 1e-6

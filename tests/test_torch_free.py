@@ -44,6 +44,25 @@ def test_registers_and_draws_every_panel_without_torch(outcome):
     assert not outcome["torch_imported"]
 
 
+def test_openexr_and_onnxruntime_come_from_the_zips_own_wheels(outcome):
+    """The linux zip's wheels, installed by Blender into the isolated user-extensions folder."""
+    assert outcome["zip"].endswith("-linux_x64.zip")
+    extensions = str(Path(outcome["work"]) / "ext" / ".local")
+    assert set(outcome["bundled_from"]) == {"OpenEXR", "onnxruntime"}
+    assert all(path.startswith(extensions) for path in outcome["bundled_from"].values()), outcome["bundled_from"]
+
+
+def test_set_up_trainer_offline_is_one_clear_line(outcome):
+    """Set up trainer with online access off, then with the package index unreachable: the reason, the log,
+    the preference kept."""
+    assert "online access is off" in outcome["setup_report_online_False"]
+    report = outcome["setup_report_online_True"]
+    assert "the package index could not be reached (offline?)" in report and "trainer-setup.log" in report
+    assert "Traceback" not in report
+    assert outcome["trainer_python_kept"]
+    assert "/ext/.user/user_default/ssnrb/trainer/venv" in outcome["setup_venv"]
+
+
 def test_bake_trains_in_the_trainer_python_and_leaves_the_onnx(outcome):
     assert outcome["planned_phases"] == ["export", "train", "onnx"]
     assert outcome["planned_trainer"] == [sys.executable, sys.executable]

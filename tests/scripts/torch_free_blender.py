@@ -26,7 +26,27 @@ class TorchBlocked:
                                       name="torch")
 
 
+class BundledOnlyFromTheExtension:
+    """OpenEXR, onnxruntime and their pure-Python dependencies import only from the wheels the
+    installed zip brought (BLENDER_USER_EXTENSIONS/.local/...), never from this venv."""
+
+    NAMES = ("OpenEXR", "onnxruntime", "flatbuffers", "google")
+
+    def find_spec(self, name, path=None, target=None):
+        if path is not None or name not in self.NAMES:
+            return None  # a submodule resolves under its package's own (extension) folder
+        import importlib.machinery
+        import os
+
+        folders = [p for p in sys.path if p.startswith(os.environ["BLENDER_USER_EXTENSIONS"])]
+        spec = importlib.machinery.PathFinder.find_spec(name, folders)
+        if spec is None:
+            raise ModuleNotFoundError(f"No module named {name!r} among the extension's wheels", name=name)
+        return spec
+
+
 sys.meta_path.insert(0, TorchBlocked())
+sys.meta_path.insert(0, BundledOnlyFromTheExtension())
 try:
     import torch  # noqa: F401
     torch_blocked = False
@@ -49,6 +69,11 @@ NAME = "bl_ext.user_default.ssnrb"
 addon = sys.modules[NAME]
 registered = all(cls.is_registered for cls in addon.ssnrb_addon.registration.CLASSES)
 result = {"install": sorted(install), "registered": registered, "torch_blocked": torch_blocked}
+import OpenEXR  # noqa: E402
+import onnxruntime  # noqa: E402
+
+result["zip"] = zip_path.name
+result["bundled_from"] = {module.__name__: module.__file__ for module in (OpenEXR, onnxruntime)}
 
 # every panel of the installed extension draws (the recording layout of tests/test_panels.py)
 from test_panels import Context, RecordingLayout  # noqa: E402
@@ -145,6 +170,24 @@ try:
 except RuntimeError as error:  # bpy.ops raises an operator's ERROR report
     result["corrupt_report"] = str(error)
 result["rendered_after_corrupt"] = "SSNRB Preview" in bpy.data.images
+
+# Set up trainer with the package index out of reach: one clear line, the preference untouched
+import os  # noqa: E402
+
+for key, value in {"PIP_CONFIG_FILE": os.devnull, "PIP_INDEX_URL": "http://127.0.0.1:9/simple", "PIP_FIND_LINKS": "",
+                   "PIP_EXTRA_INDEX_URL": "", "PIP_RETRIES": "0", "PIP_TIMEOUT": "1", "PIP_NO_CACHE_DIR": "1"}.items():
+    os.environ[key] = value
+preferences = bpy.context.preferences.addons[NAME].preferences
+before = preferences.trainer_python
+for allowed in (False, True):  # Blender's Allow Online Access off (the bpy module's default), then on
+    bpy.context.preferences.system.use_online_access = allowed
+    try:
+        bpy.ops.ssnrb.setup_trainer()
+        result[f"setup_report_online_{allowed}"] = ""
+    except RuntimeError as error:
+        result[f"setup_report_online_{allowed}"] = str(error)
+result["setup_venv"] = str(importlib.import_module(NAME + ".ssnrb_addon.bake").trainer_venv())
+result["trainer_python_kept"] = preferences.trainer_python == before
 
 # an unexpected exception in an operator: its type and message, and the log with the traceback
 reporting = importlib.import_module(NAME + ".operators.reporting")

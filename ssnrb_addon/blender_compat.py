@@ -1,0 +1,62 @@
+"""The few Blender API differences between 4.5 LTS and 5.0, in one place.
+
+Everything else in the add-on is written against the API both versions share. Checked in
+bpy 4.5.17 and 5.0.1: 5.0 picks multilayer EXR with ``image_settings.media_type`` (4.5 has
+no media_type: ``file_format = 'OPEN_EXR_MULTILAYER'``); 5.0's compositor is a node group
+assigned to ``scene.compositing_node_group`` ending in a Group Output, 4.5's is the scene's
+own embedded ``scene.node_tree`` (``scene.use_nodes``) ending in a Composite node; EEVEE's
+engine id is BLENDER_EEVEE in 5.0 and BLENDER_EEVEE_NEXT in 4.2-4.5.
+"""
+
+from __future__ import annotations
+
+import bpy
+
+BLENDER_5 = bpy.app.version >= (5, 0, 0)
+EEVEE_ENGINE = "BLENDER_EEVEE" if BLENDER_5 else "BLENDER_EEVEE_NEXT"
+
+
+def set_multilayer_exr(setter, image_settings) -> None:
+    """Render output = multilayer OpenEXR; ``setter(owner, name, value)`` records what it changes."""
+    if BLENDER_5:
+        setter(image_settings, "media_type", "MULTI_LAYER_IMAGE")
+    else:
+        setter(image_settings, "file_format", "OPEN_EXR_MULTILAYER")
+
+
+def preview_compositor_tree(scene, name: str):
+    """The node tree the preview builds its compositor in, or None where that would overwrite
+    the artist's own compositing (4.5: the scene's one embedded tree, already in use).
+
+    5.0: a node group of its own (the scene's previous group stays in bpy.data).
+    """
+    if BLENDER_5:
+        tree = bpy.data.node_groups.get(name)
+        if tree is None:
+            tree = bpy.data.node_groups.new(name, "CompositorNodeTree")
+            tree.interface.new_socket(name="Image", in_out="OUTPUT", socket_type="NodeSocketColor")
+        return tree
+    tree = scene.node_tree
+    ours = tree is not None and tree.nodes.get("SSNRB") is not None
+    if scene.use_nodes and tree is not None and len(tree.nodes) and not ours:
+        return None
+    scene.use_nodes = True
+    return scene.node_tree
+
+
+def new_output_node(tree):
+    """The node whose input is the composite image."""
+    return tree.nodes.new("NodeGroupOutput" if BLENDER_5 else "CompositorNodeComposite")
+
+
+def use_compositor_tree(scene, tree) -> None:
+    if BLENDER_5:
+        scene.compositing_node_group = tree
+    scene.render.use_compositing = True
+
+
+def scene_compositor_tree(scene):
+    """The compositor tree the scene renders with (None if it has none)."""
+    if BLENDER_5:
+        return scene.compositing_node_group
+    return scene.node_tree if scene.use_nodes else None
