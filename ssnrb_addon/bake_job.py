@@ -48,6 +48,29 @@ def child_environment() -> dict:
     return env
 
 
+BUNDLED_MODULES = ("OpenEXR", "onnxruntime", "tqdm")  # what the zip's wheels give a stock Blender
+
+
+def blender_side_environment() -> dict:
+    """child_environment() plus the folders this Python imports the zip's wheels from: an export
+    child started as ``python -m ssnrb`` (the bpy module, no blender binary) then finds them as
+    Blender itself does. Only for Blender-side children; the trainer has its own packages."""
+    import importlib.util
+
+    env = child_environment()
+    folders = []
+    for name in BUNDLED_MODULES:
+        spec = importlib.util.find_spec(name)
+        origin = getattr(spec, "origin", None) if spec is not None else None
+        for entry in sys.path:
+            if origin and entry and origin.startswith(entry.rstrip(os.sep) + os.sep) and entry not in folders:
+                folders.append(entry)
+                break
+    if folders:
+        env["PYTHONPATH"] = os.pathsep.join([env["PYTHONPATH"], *folders])
+    return env
+
+
 _torch_checked: dict[str, str | None] = {}
 
 
@@ -270,7 +293,7 @@ def plan_bake(blend: str, dataset: str, run: str, export_args: list[str], train_
     dataset_path, run_path = Path(dataset).resolve(), Path(run).resolve()
     logs = run_path / "logs"
     steps = [Step("export", export_command(blend, str(dataset_path), export_args, blender_binary),
-                  logs / "export.log"),
+                  logs / "export.log", environment=None if blender_binary else blender_side_environment()),
              Step("train", train_command(trainer_python, str(dataset_path), str(run_path), train_args),
                   logs / "train.log", total=_steps_in(train_args)),
              # a step of its own, not the end of `train`: it also runs when a resumed train has nothing left

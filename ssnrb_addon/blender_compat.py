@@ -4,8 +4,11 @@ Everything else in the add-on is written against the API both versions share. Ch
 bpy 4.5.17 and 5.0.1: 5.0 picks multilayer EXR with ``image_settings.media_type`` (4.5 has
 no media_type: ``file_format = 'OPEN_EXR_MULTILAYER'``); 5.0's compositor is a node group
 assigned to ``scene.compositing_node_group`` ending in a Group Output, 4.5's is the scene's
-own embedded ``scene.node_tree`` (``scene.use_nodes``) ending in a Composite node; EEVEE's
-engine id is BLENDER_EEVEE in 5.0 and BLENDER_EEVEE_NEXT in 4.2-4.5.
+own embedded ``scene.node_tree`` (``scene.use_nodes``) ending in a Composite node, and its
+Alpha Over inputs have no Background/Foreground names; EEVEE's
+engine id is BLENDER_EEVEE in 5.0 and BLENDER_EEVEE_NEXT in 4.2-4.5; 4.5 writes one EXR part
+with short pass names (DiffDir, IndexOB, ...) where 5.0 writes a part per pass with the names
+the UI shows (Diffuse Direct, Object Index, ...).
 """
 
 from __future__ import annotations
@@ -49,6 +52,13 @@ def new_output_node(tree):
     return tree.nodes.new("NodeGroupOutput" if BLENDER_5 else "CompositorNodeComposite")
 
 
+def alpha_over_inputs(node):
+    """(background, foreground) sockets of an Alpha Over node (4.5: unnamed Image inputs 1 and 2)."""
+    if BLENDER_5:
+        return node.inputs["Background"], node.inputs["Foreground"]
+    return node.inputs[1], node.inputs[2]
+
+
 def use_compositor_tree(scene, tree) -> None:
     if BLENDER_5:
         scene.compositing_node_group = tree
@@ -60,3 +70,25 @@ def scene_compositor_tree(scene):
     if BLENDER_5:
         return scene.compositing_node_group
     return scene.node_tree if scene.use_nodes else None
+
+
+# 4.5's EXR pass names -> 5.0's (the names the rest of the add-on uses)
+_PASS_NAMES_4 = {"IndexOB": "Object Index", "IndexMA": "Material Index", "DiffDir": "Diffuse Direct",
+                 "DiffInd": "Diffuse Indirect", "DiffCol": "Diffuse Color", "GlossDir": "Glossy Direct",
+                 "GlossInd": "Glossy Indirect", "GlossCol": "Glossy Color", "TransDir": "Transmission Direct",
+                 "TransInd": "Transmission Indirect", "TransCol": "Transmission Color",
+                 "VolumeDir": "Volume Direct", "VolumeInd": "Volume Indirect", "Emit": "Emission",
+                 "Env": "Environment", "AO": "Ambient Occlusion"}
+
+
+def canonical_channels(channels: dict) -> dict:
+    """Render EXR channels ``layer.pass.component`` under 5.0's pass names, whichever Blender wrote them."""
+    if BLENDER_5:
+        return channels
+    renamed = {}
+    for name, values in channels.items():
+        parts = name.split(".")
+        if len(parts) >= 3 and parts[-2] in _PASS_NAMES_4:
+            parts[-2] = _PASS_NAMES_4[parts[-2]]
+        renamed[".".join(parts)] = values
+    return renamed

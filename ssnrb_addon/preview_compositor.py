@@ -28,8 +28,9 @@ def build_compositor(scene, refraction_image, cycles_image=None):
     refraction.name, refraction.image = "SSNRB refraction", refraction_image
     over = nodes.new("CompositorNodeAlphaOver")
     over.name = "SSNRB"
-    tree.links.new(layers.outputs["Image"], over.inputs["Background"])
-    tree.links.new(refraction.outputs["Image"], over.inputs["Foreground"])
+    background, foreground = blender_compat.alpha_over_inputs(over)
+    tree.links.new(layers.outputs["Image"], background)
+    tree.links.new(refraction.outputs["Image"], foreground)
     if cycles_image is not None:
         cycles = nodes.new("CompositorNodeImage")
         cycles.name, cycles.image = "Cycles", cycles_image

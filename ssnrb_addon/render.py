@@ -166,7 +166,7 @@ class FrameRenderer:
         path = Path(self.tmp.name) / f"{tag}.exr"
         self.scene.render.filepath = str(path)
         bpy.ops.render.render(write_still=True, scene=self.scene.name)
-        channels = read_exr(path)
+        channels = blender_compat.canonical_channels(read_exr(path))
         path.unlink()
         return channels
 

@@ -13,7 +13,7 @@ from ssnrb.extension_zip import _pip_download_arguments, build_extension_zips, m
 ROOT = Path(__file__).resolve().parents[1]
 MANIFEST = tomllib.loads((ROOT / "blender_manifest.toml").read_text())
 # what the Blender side imports that a stock Blender's Python does not have
-BLENDER_SIDE_NEEDS = ("openexr", "onnxruntime")
+BLENDER_SIDE_NEEDS = ("openexr", "onnxruntime", "tqdm")
 
 
 def _wheel(path):
@@ -49,7 +49,8 @@ def test_every_platform_has_what_the_blender_side_imports_and_its_dependencies()
         tag = {"linux": "linux", "windows": "win", "macos": "macosx"}[system]
         arch = {"x64": ("x86_64", "amd64"), "arm64": ("arm64", "aarch64")}[machine]
         for name in BLENDER_SIDE_NEEDS:
-            assert any(n == name and tag in p and p.endswith(arch) for n, _, p in wheels), (name, platform)
+            assert any(n == name and (p == "any" or tag in p and p.endswith(arch)) for n, _, p in wheels), \
+                (name, platform)
 
 
 def test_pip_download_arguments_fetch_exactly_the_named_build():

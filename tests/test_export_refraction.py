@@ -15,10 +15,52 @@ from ssnrb.formats.exr import read_exr
 
 @pytest.mark.parametrize("glass, ior", [("slab", 1.5), ("slab", 1.33), ("sphere", 1.5), ("sphere", 1.33)])
 def test_refraction_target_matches_independent_tracer(tmp_path, glass, ior):
-    import bpy
-
     blend = write_scene(tmp_path / "scene.blend", glass=(glass,), ior=ior, orbit=True, texture="smooth")
     assert export(blend, tmp_path / "data", "--no-beauty", frames=3, res=48) == 0
+    _assert_targets_match_the_tracer(blend, tmp_path / "data", glass, ior)
+
+
+EXPORT_UNDER_4_5 = """
+import os, sys
+import bpy
+bpy.ops.wm.open_mainfile(filepath=sys.argv[1], load_ui=False)
+assert bpy.ops.extensions.package_install_files(filepath=sys.argv[2], repo="user_default",
+                                                enable_on_install=True) == {"FINISHED"}
+code = sys.modules["bl_ext.user_default.ssnrb"]._cli(["export", "--out", sys.argv[3], "--no-beauty", "--frames", "3",
+                                                      "--res", "48", "--spp", "2"])
+print("BLENDER", bpy.app.version_string, "EXPORT", code)
+sys.stdout.flush()
+os._exit(code)  # bpy 4.5 deadlocks at exit after rendering (ssnrb/__main__.py)
+"""
+
+
+@pytest.mark.parametrize("glass, ior", [("slab", 1.5), ("sphere", 1.5)])
+def test_blender_4_5_exports_the_same_targets(tmp_path, glass, ior):
+    """The installed zip exporting under bpy 4.5 LTS (no torch, its own wheels), held to the same bounds."""
+    import os
+    import subprocess
+
+    from ssnrb.extension_zip import build_extension_zip
+
+    python = os.environ.get("SSNRB_BLENDER45_PYTHON")
+    if not python:
+        pytest.skip("no bpy 4.5 interpreter: ./run tests builds .venv-blender45 and sets SSNRB_BLENDER45_PYTHON")
+    blend = write_scene(tmp_path / "scene.blend", glass=(glass,), ior=ior, orbit=True, texture="smooth")
+    zip_path = build_extension_zip(tmp_path / "dist", log=lambda line: None)
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    env.update(BLENDER_USER_EXTENSIONS=str(tmp_path / "ext"), BLENDER_USER_CONFIG=str(tmp_path / "config"))
+    done = subprocess.run([python, "-c", EXPORT_UNDER_4_5, str(blend), str(zip_path), str(tmp_path / "data")],
+                          capture_output=True, text=True, env=env, timeout=600)
+    assert done.returncode == 0 and "EXPORT 0" in done.stdout, (done.stdout[-3000:], done.stderr[-3000:])
+    assert "BLENDER 4.5" in done.stdout
+    manifest = json.loads((tmp_path / "data" / "dataset.json").read_text())
+    assert manifest["blender_version"].startswith("4.5")
+    _assert_targets_match_the_tracer(blend, tmp_path / "data", glass, ior)
+
+
+def _assert_targets_match_the_tracer(blend, data, glass, ior):
+    import bpy
+
     bpy.ops.wm.open_mainfile(filepath=str(blend))  # the meshes as rendered (the scene is static)
     glass_object = next(o for o in bpy.data.objects if o.ssnrb.role == "REFRACTIVE")
     mesh, smooth, normals = world_mesh(glass_object)
@@ -27,7 +69,7 @@ def test_refraction_target_matches_independent_tracer(tmp_path, glass, ior):
     within, valid_pixels, tir_pixels, tir_marked_invalid, validity_agree, glass_pixels = 0, 0, 0, 0, 0, 0
     errors = []
     for index in range(3):
-        folder = contract.frame_dir(tmp_path / "data", index)
+        folder = contract.frame_dir(data, index)
         camera = json.loads((folder / "frame.json").read_text())["camera"]
         gbuffer = read_exr(folder / contract.GBUFFER_FILE)
         origin, directions = camera_ray_directions(np.array(camera["view"]), np.array(camera["projection"]), 48, 48)

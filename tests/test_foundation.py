@@ -4,13 +4,20 @@ import json
 import textwrap
 import zipfile
 
+import os
+import subprocess
+
+import pytest
 from conftest import run_python
 
 INSTALL_ROUND_TRIP = textwrap.dedent(
     """
-    import json, sys, bpy, addon_utils
-    from ssnrb.extension_zip import build_extension_zip
-    zip_path = build_extension_zip(sys.argv[1] if len(sys.argv) > 1 else {out!r})
+    import json, os, sys, bpy, addon_utils
+    if os.environ.get('SSNRB_TEST_ZIP'):  # built by the parent (the bpy 4.5 venv has no checkout package)
+        zip_path = os.environ['SSNRB_TEST_ZIP']
+    else:
+        from ssnrb.extension_zip import build_extension_zip
+        zip_path = build_extension_zip(sys.argv[1] if len(sys.argv) > 1 else {out!r})
     before = set(dir(bpy.types))
     result = bpy.ops.extensions.package_install_files(filepath=str(zip_path), repo='user_default',
                                                       enable_on_install=True)
@@ -36,8 +43,10 @@ INSTALL_ROUND_TRIP = textwrap.dedent(
         leaked=[c.__name__ for c in class_objects if c.is_registered],
         props_left=hasattr(bpy.types.Object, 'ssnrb') or hasattr(bpy.types.Scene, 'ssnrb'),
         handle_after=module._cli_handle is not None,
-        new_types=sorted(after - before),
+        new_types=sorted(after - before), blender=bpy.app.version_string,
     )))
+    sys.stdout.flush()
+    os._exit(0)  # bpy 4.5 can deadlock at exit (ssnrb/__main__.py)
     """
 )
 
@@ -55,8 +64,9 @@ def test_zip_excludes_development_files(tmp_path):
     names = zipfile.ZipFile(proc.stdout.strip().splitlines()[-1]).namelist()
     assert "blender_manifest.toml" in names and "__init__.py" in names
     assert "ml/__init__.py" in names and "operators/__init__.py" in names
-    forbidden = [n for n in names if n.split("/")[0] in ("tests", "bench", ".ci", ".venv", "tools", ".git")
-                 or "__pycache__" in n or n in ("run", "requirements.lock")]
+    development = ("tests", "bench", ".ci", ".venv", ".venv-blender45", "tools", ".git")
+    forbidden = [n for n in names if n.split("/")[0] in development
+                 or "__pycache__" in n or n in ("run", "requirements.lock", "requirements-blender45.lock")]
     assert forbidden == []
 
 
@@ -71,6 +81,25 @@ def test_install_enable_disable_leaves_nothing(tmp_path):
     assert result["has_props"] and result["handle_live"]
     assert result["help_code"] == 0
     assert result["role"] in (None, "REFRACTIVE")
+    assert result["leaked"] == [] and not result["props_left"] and not result["handle_after"]
+    assert result["new_types"] == []
+
+
+def test_install_enable_disable_leaves_nothing_under_blender_4_5(tmp_path):
+    from ssnrb.extension_zip import build_extension_zip
+
+    python = os.environ.get("SSNRB_BLENDER45_PYTHON")
+    if not python:
+        pytest.skip("no bpy 4.5 interpreter: ./run tests builds .venv-blender45 and sets SSNRB_BLENDER45_PYTHON")
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    env.update(BLENDER_USER_EXTENSIONS=str(tmp_path / "ext"), BLENDER_USER_CONFIG=str(tmp_path / "config"),
+               SSNRB_TEST_ZIP=str(build_extension_zip(tmp_path / "dist", log=lambda line: None)))
+    proc = subprocess.run([python, "-c", INSTALL_ROUND_TRIP.format(out="unused")], capture_output=True, text=True,
+                          env=env, timeout=300)
+    result = _result(proc)
+    assert result["blender"].startswith("4.5")
+    assert result["install"] == ["FINISHED"] and result["registered"] == result["classes"]
+    assert result["has_props"] and result["handle_live"] and result["help_code"] == 0
     assert result["leaked"] == [] and not result["props_left"] and not result["handle_after"]
     assert result["new_types"] == []
 
@@ -115,7 +144,7 @@ def test_child_processes_start_without_a_shell(repo):
     """Every child is started from an argument list: no shell=True, os.system or os.popen."""
     offenders = []
     for path in repo.rglob("*.py"):
-        if ".venv" in path.parts or path.name == "test_foundation.py":
+        if {".venv", ".venv-blender45"} & set(path.parts) or path.name == "test_foundation.py":
             continue
         text = path.read_text()
         for needle in ("shell=True", "os.system(", "os.popen(", "subprocess.getoutput(", "subprocess.getstatusoutput("):

@@ -19,7 +19,7 @@ ML_LAYERS = (("ssnrb.formats", "ssnrb.errors", "ssnrb.vocabulary"),
              ("ssnrb.ml.eval", "ssnrb.ml.export"),
              ("ssnrb.ml.train",))
 BLENDER_SIDE = ("ssnrb.ssnrb_addon", "ssnrb.operators", "ssnrb.panels")
-EXCLUDED_PARTS = {".venv", "tests", "bench", "__pycache__", "build", "dist"}
+EXCLUDED_PARTS = {".venv", ".venv-blender45", "wheels", "tests", "bench", "__pycache__", "build", "dist"}
 
 
 def _modules() -> dict[str, Path]:

@@ -12,7 +12,7 @@ from conftest import REPO
 import ssnrb
 
 PYPROJECT = tomllib.loads((REPO / "pyproject.toml").read_text(encoding="utf-8"))
-NOT_SHIPPED = {"tests", "bench", ".venv", "build", "dist"}
+NOT_SHIPPED = {"tests", "bench", ".venv", ".venv-blender45", "wheels", "build", "dist"}
 
 
 def test_every_package_folder_is_listed():

@@ -4,46 +4,10 @@ import bpy
 import numpy as np
 import pytest
 from blender_scenes import write_scene
+from panel_recording import Context, RecordingLayout
 
 from ssnrb.panels import CLASSES as PANEL_CLASSES
 from ssnrb.ssnrb_addon.registration import ensure_registered
-
-
-class RecordingLayout:
-    """Stands in for UILayout (none exists headless); checks every name a panel draws."""
-
-    def __init__(self, drawn):
-        self.drawn = drawn
-        self.enabled = True
-        self.active = True
-
-    def prop(self, data, name, **options):
-        assert name in data.bl_rna.properties, f"{type(data).__name__} has no property {name!r}"
-        self.drawn.append(("prop", name))
-
-    def operator(self, idname, **options):
-        module, name = idname.split(".")
-        assert hasattr(getattr(bpy.ops, module), name), f"operator {idname} is not registered"
-        self.drawn.append(("operator", idname))
-
-    def label(self, text="", **options):
-        self.drawn.append(("label", text))
-
-    def progress(self, factor=0.0, text="", **options):
-        assert 0.0 <= factor <= 1.0
-        self.drawn.append(("progress", text))
-
-    def _child(self, *args, **options):
-        return RecordingLayout(self.drawn)
-
-    row = column = box = split = _child
-
-
-class Context:
-    def __init__(self, obj):
-        self.scene = bpy.context.scene
-        self.object = obj
-        self.window_manager = bpy.context.window_manager
 
 
 @pytest.fixture(scope="module")

@@ -20,35 +20,55 @@ from blender_scenes import write_scene
 SCRIPT = Path(__file__).parent / "scripts" / "torch_free_blender.py"
 
 
-@pytest.fixture(scope="module")
-def outcome(tmp_path_factory):
+def _blender_python(version):
+    """5.0: this venv (torch blocked in the child); 4.5: the second venv ./run builds (bpy 4.5, numpy, nothing else)."""
+    if version == "5.0":
+        return sys.executable
+    python = os.environ.get("SSNRB_BLENDER45_PYTHON")
+    if not python:
+        pytest.skip("no bpy 4.5 interpreter: ./run tests builds .venv-blender45 and sets SSNRB_BLENDER45_PYTHON")
+    return python
+
+
+@pytest.fixture(scope="module", params=["5.0", "4.5"], ids=["blender5.0", "blender4.5"])
+def outcome(request, tmp_path_factory):
+    python = _blender_python(request.param)
     work = tmp_path_factory.mktemp("torch_free")
     write_scene(work / "scene.blend", glass=("sphere",), orbit=True)
     env = dict(os.environ, BLENDER_USER_EXTENSIONS=str(work / "ext"), BLENDER_USER_CONFIG=str(work / "config"),
                OMP_NUM_THREADS="1")
-    proc = subprocess.run([sys.executable, str(SCRIPT), str(work)], capture_output=True, text=True, env=env,
+    if request.param == "4.5":  # that venv has no checkout package: the parent builds the zip and trains
+        from ssnrb.extension_zip import build_extension_zip
+
+        env.update(SSNRB_TEST_ZIP=str(build_extension_zip(work / "dist", log=lambda line: None)),
+                   SSNRB_TRAINER_PYTHON=sys.executable)
+        env.pop("PYTHONPATH", None)
+    proc = subprocess.run([python, str(SCRIPT), str(work)], capture_output=True, text=True, env=env,
                           timeout=1200)
     for line in proc.stdout.splitlines():
         if line.startswith("RESULT"):
             result = json.loads(line[len("RESULT"):])
             result["work"] = str(work)
+            result["expected_blender"] = request.param
             print(json.dumps({k: v for k, v in result.items() if k != "error_log_text"}, indent=1))
             return result
     raise AssertionError(f"no result (exit {proc.returncode})\n{proc.stdout[-4000:]}\n{proc.stderr[-4000:]}")
 
 
 def test_registers_and_draws_every_panel_without_torch(outcome):
+    assert outcome["blender"].startswith(outcome["expected_blender"])
     assert outcome["torch_blocked"]
+    assert outcome["preferences_drawn"] == ["trainer_python", "ssnrb.setup_trainer"]
     assert outcome["install"] == ["FINISHED"] and outcome["registered"]
     assert outcome["panels"] and outcome["panels_drawn"] == outcome["panels"]
     assert not outcome["torch_imported"]
 
 
-def test_openexr_and_onnxruntime_come_from_the_zips_own_wheels(outcome):
+def test_openexr_onnxruntime_and_tqdm_come_from_the_zips_own_wheels(outcome):
     """The linux zip's wheels, installed by Blender into the isolated user-extensions folder."""
     assert outcome["zip"].endswith("-linux_x64.zip")
     extensions = str(Path(outcome["work"]) / "ext" / ".local")
-    assert set(outcome["bundled_from"]) == {"OpenEXR", "onnxruntime"}
+    assert set(outcome["bundled_from"]) == {"OpenEXR", "onnxruntime", "tqdm"}
     assert all(path.startswith(extensions) for path in outcome["bundled_from"].values()), outcome["bundled_from"]
 
 
@@ -65,7 +85,7 @@ def test_set_up_trainer_offline_is_one_clear_line(outcome):
 
 def test_bake_trains_in_the_trainer_python_and_leaves_the_onnx(outcome):
     assert outcome["planned_phases"] == ["export", "train", "onnx"]
-    assert outcome["planned_trainer"] == [sys.executable, sys.executable]
+    assert outcome["planned_trainer"] == [sys.executable, sys.executable]  # this venv: a separate Python with torch
     assert outcome["bake"] == ["FINISHED"]
     assert "generator.onnx" in outcome["run_files"] and "step_0000040.json" in outcome["run_files"]
     assert outcome["export"] == 0 and outcome["exported_frames"] == 2

@@ -30,7 +30,7 @@ class BundledOnlyFromTheExtension:
     """OpenEXR, onnxruntime and their pure-Python dependencies import only from the wheels the
     installed zip brought (BLENDER_USER_EXTENSIONS/.local/...), never from this venv."""
 
-    NAMES = ("OpenEXR", "onnxruntime", "flatbuffers", "google")
+    NAMES = ("OpenEXR", "onnxruntime", "flatbuffers", "google", "tqdm")
 
     def find_spec(self, name, path=None, target=None):
         if path is not None or name not in self.NAMES:
@@ -59,9 +59,17 @@ import numpy as np  # noqa: E402
 work = Path(sys.argv[1])
 tests = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(tests))
-from ssnrb.extension_zip import build_extension_zip
+import os  # noqa: E402
 
-zip_path = build_extension_zip(work / "dist")
+# The parent may hand over the zip and the trainer (under bpy 4.5 this Python has neither torch nor
+# the checkout's package); otherwise this venv builds the zip and is the trainer.
+if os.environ.get("SSNRB_TEST_ZIP"):
+    zip_path = Path(os.environ["SSNRB_TEST_ZIP"])
+else:
+    from ssnrb.extension_zip import build_extension_zip
+
+    zip_path = build_extension_zip(work / "dist")
+trainer = os.environ.get("SSNRB_TRAINER_PYTHON", sys.executable)
 bpy.ops.wm.open_mainfile(filepath=str(work / "scene.blend"), load_ui=False)
 install = bpy.ops.extensions.package_install_files(filepath=str(zip_path), repo="user_default",
                                                    enable_on_install=True)
@@ -71,12 +79,13 @@ registered = all(cls.is_registered for cls in addon.ssnrb_addon.registration.CLA
 result = {"install": sorted(install), "registered": registered, "torch_blocked": torch_blocked}
 import OpenEXR  # noqa: E402
 import onnxruntime  # noqa: E402
+import tqdm  # noqa: E402
 
 result["zip"] = zip_path.name
-result["bundled_from"] = {module.__name__: module.__file__ for module in (OpenEXR, onnxruntime)}
+result["bundled_from"] = {module.__name__: module.__file__ for module in (OpenEXR, onnxruntime, tqdm)}
 
 # every panel of the installed extension draws (the recording layout of tests/test_panels.py)
-from test_panels import Context, RecordingLayout  # noqa: E402
+from panel_recording import Context, RecordingLayout  # noqa: E402
 
 scene = bpy.context.scene
 drawn_panels = set()
@@ -91,9 +100,16 @@ for obj in (scene.objects["GlassSphere"], scene.objects["Floor"]):
             drawn_panels.add(panel.__name__)
 result["panels_drawn"] = sorted(drawn_panels)
 result["panels"] = sorted(cls.__name__ for cls in addon.panels.CLASSES if issubclass(cls, bpy.types.Panel))
+preferences_drawn = []
+preferences = bpy.context.preferences.addons[NAME].preferences
+addon.panels.preferences.SSNRB_AddonPreferences.draw(
+    type("PreferencesSelf", (), {"layout": RecordingLayout(preferences_drawn), "bl_rna": preferences.bl_rna})(),
+    bpy.context)
+result["preferences_drawn"] = [name for kind, name in preferences_drawn if kind in ("prop", "operator")]
+result["blender"] = bpy.app.version_string
 
 # Bake: the trainer Python is a separate interpreter that has torch
-bpy.context.preferences.addons[NAME].preferences.trainer_python = sys.executable
+bpy.context.preferences.addons[NAME].preferences.trainer_python = trainer
 settings = scene.ssnrb
 settings.output_dir = str(work / "bake")
 settings.frames, settings.resolution, settings.spp = 8, 24, 1
@@ -140,10 +156,10 @@ import time  # noqa: E402
 
 analytic_run = work / "analytic_run"
 started = time.perf_counter()
-trained = subprocess.run([sys.executable, "-m", "ssnrb", "train", str(work / "bake" / "dataset"), "--out",
+trained = subprocess.run([trainer, "-m", "ssnrb", "train", str(work / "bake" / "dataset"), "--out",
                           str(analytic_run), "--method", "ssnrb", "--size", "xs", "--steps", "4", "--device", "cpu",
                           "--base", "analytic"], capture_output=True, text=True)
-exported = subprocess.run(bake_module.bake_job.onnx_command(sys.executable, str(analytic_run)), capture_output=True,
+exported = subprocess.run(bake_module.bake_job.onnx_command(trainer, str(analytic_run)), capture_output=True,
                           text=True) if trained.returncode == 0 else trained
 result["analytic_train"] = [trained.returncode, exported.returncode, (trained.stderr + exported.stderr)[-2000:]]
 (work / "analytic_weights_aside").mkdir()
@@ -172,8 +188,6 @@ except RuntimeError as error:  # bpy.ops raises an operator's ERROR report
 result["rendered_after_corrupt"] = "SSNRB Preview" in bpy.data.images
 
 # Set up trainer with the package index out of reach: one clear line, the preference untouched
-import os  # noqa: E402
-
 for key, value in {"PIP_CONFIG_FILE": os.devnull, "PIP_INDEX_URL": "http://127.0.0.1:9/simple", "PIP_FIND_LINKS": "",
                    "PIP_EXTRA_INDEX_URL": "", "PIP_RETRIES": "0", "PIP_TIMEOUT": "1", "PIP_NO_CACHE_DIR": "1"}.items():
     os.environ[key] = value
@@ -213,3 +227,6 @@ result["error_log"] = str(error_log)
 result["error_log_text"] = error_log.read_text() if error_log.is_file() else ""
 result["torch_imported"] = "torch" in sys.modules
 print("RESULT" + json.dumps(result))
+# bpy 4.5 deadlocks in a C++ static destructor at exit once it has rendered (see ssnrb/__main__.py)
+sys.stdout.flush()
+os._exit(0)
