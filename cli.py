@@ -150,6 +150,8 @@ def build_parser(inside_blender: bool = False, prog: str | None = None) -> argpa
     p.add_argument("--steps", type=_positive_int, help="pareto, stability: training steps per network (default 500)")
     p.add_argument("--frames", type=_positive_int, help="pareto: test frames scored (default 4)")
     p.add_argument("--seeds", type=_positive_int, help="base: training seeds per row (default 3)")
+    p.add_argument("--scenes", nargs="+", help="base: only these scenes (default: bunny buddha hemisphere)")
+    p.add_argument("--rows", nargs="+", help="base: only these rows, e.g. ssnrb-analytic screen-analytic")
 
     p = verbs.add_parser("package", help="build the extension zips Blender installs (one per platform, with the "
                                          "manifest's wheels, downloaded into wheels/ first)")

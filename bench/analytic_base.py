@@ -1,11 +1,11 @@
 """B as a residual on the analytic prior against B on the opaque base: the R-buffer table and the flicker table.
 
-    python -m ssnrb bench base [--steps 500] [--seeds 3]
+    python -m ssnrb bench base [--steps 500] [--seeds 3] [--scenes bunny ...] [--rows ssnrb-analytic ...]
 
 For the built-in bunny, buddha and hemisphere scenes at the draft preset, every B method
 is trained with seeds 0..n-1 on each scene (size s, batch 4, lr 2e-3, equal step budgets) on its usual
 base and, where the method takes one, on the analytic prior (``--base analytic``); runs
-share bench/work with ``bench pareto`` (whose bunny runs are the opaque-base ones). Scored
+share bench/work with ``bench pareto`` (each run's name says its base). Scored
 on each dataset's test split: R.L1 (the method's own reference), L1 against the ray-traced
 refracted albedo (all supervised pixels, and apart the pixels where the prior fails, where
 the network must do the whole job), mean and std over the seeds, next to the oracle,
@@ -21,6 +21,8 @@ import statistics
 import time
 from pathlib import Path
 
+from ..errors import SsnrbError
+
 SCENES = ("bunny", "buddha", "hemisphere")
 SIZE = "s"
 BATCH_SIZE, LEARNING_RATE = 4, 2e-3
@@ -29,15 +31,14 @@ DEFAULT_STEPS = 500
 ROWS = (("ssnrb-opaque", "ssnrb", "opaque"), ("ssnrb-analytic", "ssnrb", "analytic"),
         ("screen", "screen", "none"), ("screen-analytic", "screen", "analytic"),
         ("uv", "uv", None), ("hybrid-opaque", "hybrid", "opaque"), ("hybrid-analytic", "hybrid", "analytic"))
-# the bases bench pareto trains with (before the analytic prior existed): those runs keep pareto's names
-PARETO_BASES = (None, "opaque", "none")
 REFERENCES = ("oracle", "identity", "analytic")
-RESULT_JSON, RESULT_MD = "analytic_base.json", "analytic_base.md"
 
 
 def _run_name(row: str, method: str, base: str | None, seed: int) -> str:
-    # the opaque-base runs are named as bench pareto names its runs, so the two benches share them
-    return f"{method}_{SIZE}_seed{seed}" if base in PARETO_BASES else f"{method}_{base}_{SIZE}_seed{seed}"
+    # the base is in the name: bench pareto and stability train with the default base (analytic for
+    # ssnrb, screen and hybrid since bench/results/analytic_base.md) under the plain name, so a plain
+    # name here would pick up a run on another base from the shared bench/work
+    return f"{method}_{SIZE}_seed{seed}" if base is None else f"{method}_{base}_{SIZE}_seed{seed}"
 
 
 def _mean_std(values: list) -> dict:
@@ -81,7 +82,16 @@ def _failed_prior_l1(run_dirs: list, dataset) -> list:
 
 
 def run_bench(work_root=None, out="bench/results", steps: int = DEFAULT_STEPS, seeds: int = 3, workers: int = 2,
-              progress=print) -> dict:
+              progress=print, scenes=SCENES, rows=None) -> dict:
+    """Every row of ROWS (or the named ``rows``) on ``scenes``; a subset writes its own result files,
+    analytic_base_<scenes>_<rows>.{json,md}, so the full table is never overwritten by a part."""
+    unknown = sorted(set(rows or ()) - {row for row, _, _ in ROWS}) + sorted(set(scenes) - set(SCENES))
+    if unknown:
+        raise SsnrbError(f"bench base knows no row or scene {', '.join(unknown)}; rows: "
+                         f"{', '.join(row for row, _, _ in ROWS)}; scenes: {', '.join(SCENES)}")
+    selected = [r for r in ROWS if rows is None or r[0] in rows]
+    subset = tuple(scenes) != SCENES or len(selected) != len(ROWS)
+    stem = ("analytic_base_" + "_".join((*scenes, *(r[0] for r in selected)))) if subset else "analytic_base"
     import torch
 
     from ..formats import contract
@@ -92,12 +102,12 @@ def run_bench(work_root=None, out="bench/results", steps: int = DEFAULT_STEPS, s
     torch.set_num_threads(1)
     started = time.monotonic()
     work = Workspace(work_root or DEFAULT_WORK, workers=workers, progress=progress)
-    datasets = {scene: work.dataset(work.scene(scene), f"{scene}_draft", "draft") for scene in SCENES}
+    datasets = {scene: work.dataset(work.scene(scene), f"{scene}_draft", "draft") for scene in scenes}
     path_data = work.dataset(work.scene(name="bunny_path", builder=cases.bunny_path_scene), "bunny_path", "draft",
-                             frames=cases.PATH_FRAMES, no_beauty=True)
+                             frames=cases.PATH_FRAMES, no_beauty=True) if "bunny" in scenes else None
     jobs, runs = [], {}
-    for scene in SCENES:
-        for row, method, base in ROWS:
+    for scene in scenes:
+        for row, method, base in selected:
             for seed in range(seeds):
                 out_dir = work.run_dir(f"{scene}_draft", _run_name(row, method, base, seed))
                 runs.setdefault(scene, {}).setdefault(row, []).append(out_dir)
@@ -109,7 +119,7 @@ def run_bench(work_root=None, out="bench/results", steps: int = DEFAULT_STEPS, s
     train_seconds = round(time.monotonic() - t, 1)
 
     tables = {}
-    for scene in SCENES:
+    for scene in scenes:
         progress(f"score {scene}")
         flat = [run for row in runs[scene].values() for run in row]
         scored = score(datasets[scene], flat, REFERENCES, split="test", timing_repeats=5)
@@ -131,24 +141,26 @@ def run_bench(work_root=None, out="bench/results", steps: int = DEFAULT_STEPS, s
         tables[scene] = {"rows": table, "prior_failed_share": failed_share, "glass_pixels": scored["glass_pixels"],
                          "frames": scored["frames"]}
 
-    progress("flicker along the camera arc")
-    frames = stability.load_frames(path_data, ("train", "val", "test"), bounds_from=datasets["bunny"])
     flicker = {}
-    for row, row_runs in runs["bunny"].items():
-        values = [stability.flicker_of(stability._load(run), frames)["flicker"] for run in row_runs]
-        flicker[row] = _mean_std(values)
-    for reference in REFERENCES:
-        flicker[reference] = _mean_std([stability.flicker_of(reference, frames)["flicker"]])
+    if "bunny" in scenes:  # the camera arc is the bunny's
+        progress("flicker along the camera arc")
+        frames = stability.load_frames(path_data, ("train", "val", "test"), bounds_from=datasets["bunny"])
+        for row, row_runs in runs["bunny"].items():
+            values = [stability.flicker_of(stability._load(run), frames)["flicker"] for run in row_runs]
+            flicker[row] = _mean_std(values)
+        for reference in REFERENCES:
+            flicker[reference] = _mean_std([stability.flicker_of(reference, frames)["flicker"]])
 
     result = {"what": __doc__.split("\n\n")[1], "steps": steps, "seeds": seeds, "size": SIZE,
+              "scenes": list(scenes), "rows": [r[0] for r in selected],
               "batch_size": BATCH_SIZE, "lr": LEARNING_RATE, "tables": tables, "flicker": flicker,
               "train_seconds": train_seconds, "total_seconds": round(time.monotonic() - started, 1),
               "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "torch_threads_per_run": 1,
                           "workers": workers, "load_average": os.getloadavg() if hasattr(os, "getloadavg") else None}}
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    contract.atomic_write_json(out / RESULT_JSON, result)
-    contract.atomic_write_text(out / RESULT_MD, format_markdown(result))
+    contract.atomic_write_json(out / f"{stem}.json", result)
+    contract.atomic_write_text(out / f"{stem}.md", format_markdown(result))
     return result
 
 
@@ -164,6 +176,10 @@ def format_markdown(result: dict) -> str:
              f"{result['steps']} steps each, size {result['size']}, batch {result['batch_size']}, lr {result['lr']}; "
              f"test split of each draft dataset (64x64); mean ± std over seeds. Train {result['train_seconds']:.0f} s "
              f"on {result['machine']['cpus']} cores ({result['machine']['workers']} one-thread workers).", ""]
+    part = (result.get("rows") and len(result["rows"]) != len(ROWS)) or tuple(result.get("scenes", SCENES)) != SCENES
+    if part:
+        lines += [f"A part of the table: `--scenes {' '.join(result['scenes'])} "
+                  f"--rows {' '.join(result['rows'])}`.", ""]
     for scene, table in result["tables"].items():
         share = table["prior_failed_share"]
         lines += [f"## {scene} ({table['frames']} test frames, {table['glass_pixels']} glass pixels; the prior fails "
@@ -181,6 +197,7 @@ def format_markdown(result: dict) -> str:
 
 
 def run(args) -> int:
-    result = run_bench(args.work, args.out, steps=args.steps or DEFAULT_STEPS, seeds=getattr(args, "seeds", None) or 3)
+    result = run_bench(args.work, args.out, steps=args.steps or DEFAULT_STEPS, seeds=getattr(args, "seeds", None) or 3,
+                       scenes=tuple(args.scenes or SCENES), rows=args.rows)
     print(format_markdown(result))
     return 0

@@ -187,9 +187,12 @@ class ChildSteps:
             return
         step = self.steps[self._index]
         self._log_handle = open(step.log_path, "ab")
+        # a process group of its own, so a cancel reaches the child's own children too
+        group = ({"creationflags": subprocess.CREATE_NEW_PROCESS_GROUP} if os.name == "nt"
+                 else {"start_new_session": True})
         self._process = subprocess.Popen(step.command, stdout=self._log_handle, stderr=subprocess.STDOUT,
                                          stdin=subprocess.DEVNULL, env=step.environment or child_environment(),
-                                         start_new_session=True)
+                                         **group)
         self._started, self._first = time.monotonic(), None
         self.status.phase, self.status.log_path = step.phase, str(step.log_path)
         self.status.done, self.status.total, self.status.loss, self.status.eta_seconds = 0, step.total or 0, None, None
@@ -237,14 +240,21 @@ class ChildSteps:
             self.status.eta_seconds = max(total - done, 0) / rate
 
     def cancel(self, grace_seconds: float = 5.0) -> BakeStatus:
-        """SIGINT first (the trainer checkpoints on it), SIGKILL after the grace period."""
+        """SIGINT first (the trainer checkpoints on it), SIGKILL after the grace period (Windows: Ctrl+Break, kill)."""
         process = self._process
         if process is not None and process.poll() is None:
-            os.killpg(process.pid, signal.SIGINT)
+            if os.name == "nt":  # no SIGINT to a group on Windows: Ctrl+Break ends the child, and the next
+                # Bake resumes from its last periodic checkpoint (untested here: no Windows machine)
+                process.send_signal(signal.CTRL_BREAK_EVENT)
+            else:
+                os.killpg(process.pid, signal.SIGINT)
             try:
                 process.wait(timeout=grace_seconds)
             except subprocess.TimeoutExpired:
-                os.killpg(process.pid, signal.SIGKILL)
+                if os.name == "nt":
+                    process.kill()
+                else:
+                    os.killpg(process.pid, signal.SIGKILL)
                 process.wait()
         self._close_log()
         if self.status.state == "running":
