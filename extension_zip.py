@@ -45,10 +45,14 @@ def validate(path: os.PathLike | str) -> None:
         raise SsnrbError(f"extension manifest in {path} is invalid:\n{result.stdout}{result.stderr}")
 
 
+def _manifest(root: os.PathLike | str = ROOT) -> dict:
+    with open(Path(root) / "blender_manifest.toml", "rb") as handle:
+        return tomllib.load(handle)
+
+
 def manifest_wheels(root: os.PathLike | str = ROOT) -> list[str]:
     """The manifest's ``wheels`` (paths relative to the extension root, e.g. ./wheels/x.whl)."""
-    with open(Path(root) / "blender_manifest.toml", "rb") as handle:
-        return list(tomllib.load(handle).get("wheels", []))
+    return list(_manifest(root).get("wheels", []))
 
 
 def this_platform() -> str:
@@ -114,9 +118,7 @@ def build_extension_zips(out_dir: os.PathLike | str = "dist", log=print) -> dict
         raise SsnrbError(f"building the extension failed:\n{result.stdout}{result.stderr}")
     from . import __version__
 
-    with open(ROOT / "blender_manifest.toml", "rb") as handle:
-        platforms = tomllib.load(handle)["platforms"]
-    zips = {name: out / f"ssnrb-{__version__}-{name.replace('-', '_')}.zip" for name in platforms}
+    zips = {name: out / f"ssnrb-{__version__}-{name.replace('-', '_')}.zip" for name in _manifest()["platforms"]}
     missing = [str(path) for path in zips.values() if not path.is_file()]
     if missing:
         raise SsnrbError(f"the packager reported success but {', '.join(missing)} is missing:\n{result.stdout}")

@@ -1,6 +1,7 @@
 import bpy
 
 from ..errors import SsnrbError
+from .child_job import ChildJobOperator
 from .reporting import reports_errors
 
 # Running bakes by scene name: the Cancel button and Esc reach the modal through it.
@@ -18,15 +19,20 @@ def _show(context, status):
         context.area.tag_redraw()
 
 
-class SSNRB_OT_bake(bpy.types.Operator):
+class SSNRB_OT_bake(ChildJobOperator, bpy.types.Operator):
     """Export the dataset (frames already done are skipped), then train in a child process"""
 
     bl_idname = "ssnrb.bake"
     bl_label = "Bake"
     bl_options = {"REGISTER"}
 
-    _timer = None
-    _job = None
+    running = RUNNING
+
+    def _key(self, context):
+        return context.scene.name
+
+    def _show(self, context, status):
+        _show(context, status)
 
     def _plan(self, context):
         from ..ssnrb_addon.bake import plan_scene_bake
@@ -43,54 +49,17 @@ class SSNRB_OT_bake(bpy.types.Operator):
         job = self._plan(context)
         if job is None:
             return {"CANCELLED"}
-        job.start()
-        status = job.wait()
-        _show(context, status)
-        return self._finish(status)
+        return self._run_to_the_end(context, job)
 
     @reports_errors
     def invoke(self, context, event):
         if context.scene.name in RUNNING:
             self.report({"WARNING"}, "a bake of this scene is already running")
             return {"CANCELLED"}
-        self._job = self._plan(context)
-        if self._job is None:
+        job = self._plan(context)
+        if job is None:
             return {"CANCELLED"}
-        self._job.start()
-        RUNNING[context.scene.name] = self._job
-        self._timer = context.window_manager.event_timer_add(0.5, window=context.window)
-        context.window_manager.modal_handler_add(self)
-        return {"RUNNING_MODAL"}
-
-    @reports_errors
-    def modal(self, context, event):
-        try:
-            if event.type == "ESC" or RUNNING.get(context.scene.name) is None:
-                status = self._job.cancel()
-            elif event.type == "TIMER":
-                status = self._job.poll()
-            else:
-                return {"PASS_THROUGH"}
-            _show(context, status)
-        except Exception:  # stop the children and the timer, then reports_errors tells the artist
-            self._job.cancel()
-            self._stop_modal(context)
-            raise
-        if status.state == "running":
-            return {"PASS_THROUGH"}
-        self._stop_modal(context)
-        return self._finish(status)
-
-    def _stop_modal(self, context):
-        context.window_manager.event_timer_remove(self._timer)
-        RUNNING.pop(context.scene.name, None)
-
-    def _finish(self, status):
-        if status.state == "done":
-            self.report({"INFO"}, status.message)
-            return {"FINISHED"}
-        self.report({"ERROR"} if status.state == "failed" else {"WARNING"}, status.message)
-        return {"CANCELLED"}
+        return self._start_modal(context, job)
 
 
 class SSNRB_OT_cancel_bake(bpy.types.Operator):

@@ -2,27 +2,30 @@ import bpy
 
 from ..errors import SsnrbError
 from ..ssnrb_addon.trainer_setup import RUNNING
+from .child_job import ChildJobOperator
 from .reporting import reports_errors
 
 
-def _show(context, status):
-    line = f"Setting up trainer: {status.one_line()}" if status.state == "running" else None
-    if context.workspace is not None:
-        context.workspace.status_text_set(line)
-    for window in context.window_manager.windows:
-        for area in window.screen.areas:
-            area.tag_redraw()
-
-
-class SSNRB_OT_setup_trainer(bpy.types.Operator):
+class SSNRB_OT_setup_trainer(ChildJobOperator, bpy.types.Operator):
     """Create a Python environment with torch for training (downloads the pinned packages from PyPI)"""
 
     bl_idname = "ssnrb.setup_trainer"
     bl_label = "Set up trainer"
     bl_options = {"REGISTER"}
 
-    _timer = None
-    _job = None
+    running = RUNNING
+
+    def _key(self, context):
+        return "setup"
+
+    def _show(self, context, status):
+        """The status bar, and a redraw so the preferences' progress line follows."""
+        line = f"Setting up trainer: {status.one_line()}" if status.state == "running" else None
+        if context.workspace is not None:
+            context.workspace.status_text_set(line)
+        for window in context.window_manager.windows:
+            for area in window.screen.areas if window.screen is not None else ():
+                area.tag_redraw()
 
     def _plan(self):
         from ..ssnrb_addon.bake import addon_preferences, trainer_venv
@@ -36,54 +39,23 @@ class SSNRB_OT_setup_trainer(bpy.types.Operator):
             raise SsnrbError("the SSNRB add-on is not enabled; enable it in Preferences > Add-ons")
         return plan_trainer_setup(trainer_venv())
 
-    def _finish(self, job, status):
+    def _finish(self, status):
         from ..ssnrb_addon.bake import addon_preferences
         from ..ssnrb_addon.trainer_setup import venv_python
 
-        RUNNING.pop("setup", None)
         if status.state == "done":
-            addon_preferences().trainer_python = str(venv_python(job.venv))
-            self.report({"INFO"}, status.message)
-            return {"FINISHED"}
-        self.report({"ERROR"} if status.state == "failed" else {"WARNING"}, status.message)
-        return {"CANCELLED"}
+            addon_preferences().trainer_python = str(venv_python(self._job.venv))
+        return super()._finish(status)
 
     @reports_errors
     def execute(self, context):
         """Headless (and scripts): run the setup to the end."""
-        job = self._plan()
-        RUNNING["setup"] = job
-        job.start()
-        return self._finish(job, job.wait())
+        self._job = self._plan()
+        return self._run_to_the_end(context, self._job)
 
     @reports_errors
     def invoke(self, context, event):
         if "setup" in RUNNING:
             self.report({"WARNING"}, "the trainer is already being set up")
             return {"CANCELLED"}
-        self._job = self._plan()
-        self._job.start()
-        RUNNING["setup"] = self._job
-        self._timer = context.window_manager.event_timer_add(0.5, window=context.window)
-        context.window_manager.modal_handler_add(self)
-        return {"RUNNING_MODAL"}
-
-    @reports_errors
-    def modal(self, context, event):
-        try:
-            if event.type == "ESC":
-                status = self._job.cancel()
-            elif event.type == "TIMER":
-                status = self._job.poll()
-            else:
-                return {"PASS_THROUGH"}
-            _show(context, status)
-        except Exception:  # stop the child and the timer, then reports_errors tells the artist
-            self._job.cancel()
-            context.window_manager.event_timer_remove(self._timer)
-            RUNNING.pop("setup", None)
-            raise
-        if status.state == "running":
-            return {"PASS_THROUGH"}
-        context.window_manager.event_timer_remove(self._timer)
-        return self._finish(self._job, status)
+        return self._start_modal(context, self._plan())

@@ -8,6 +8,19 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 
 
+def blender45_python() -> str:
+    """The bpy 4.5 LTS interpreter (bpy and numpy only) that ./run tests builds as .venv-blender45.
+
+    SSNRB_BLENDER45_PYTHON, else the checkout's .venv-blender45; the tests that need it skip,
+    naming it, only when neither exists (pytest called without ./run on a machine without it).
+    """
+    python = os.environ.get("SSNRB_BLENDER45_PYTHON") or str(REPO / ".venv-blender45" / "bin" / "python")
+    if not Path(python).is_file():
+        pytest.skip(f"no bpy 4.5 interpreter at {python}: `./run tests` builds .venv-blender45 "
+                    "(requirements-blender45.lock)")
+    return python
+
+
 def run_python(code: str, env_extra: dict | None = None, timeout: float = 300) -> subprocess.CompletedProcess:
     """Run code in a fresh interpreter of this venv (for state that must be set before start-up)."""
     env = dict(os.environ)

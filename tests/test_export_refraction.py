@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from blender_meshes import world_mesh
 from blender_scenes import export, write_scene
+from conftest import blender45_python
 from reference_tracer import REASON_TIR, trace_refraction
 
 from ssnrb.formats import contract
@@ -42,9 +43,7 @@ def test_blender_4_5_exports_the_same_targets(tmp_path, glass, ior):
 
     from ssnrb.extension_zip import build_extension_zip
 
-    python = os.environ.get("SSNRB_BLENDER45_PYTHON")
-    if not python:
-        pytest.skip("no bpy 4.5 interpreter: ./run tests builds .venv-blender45 and sets SSNRB_BLENDER45_PYTHON")
+    python = blender45_python()
     blend = write_scene(tmp_path / "scene.blend", glass=(glass,), ior=ior, orbit=True, texture="smooth")
     zip_path = build_extension_zip(tmp_path / "dist", log=lambda line: None)
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}

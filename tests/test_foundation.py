@@ -7,8 +7,7 @@ import zipfile
 import os
 import subprocess
 
-import pytest
-from conftest import run_python
+from conftest import blender45_python, run_python
 
 INSTALL_ROUND_TRIP = textwrap.dedent(
     """
@@ -88,9 +87,7 @@ def test_install_enable_disable_leaves_nothing(tmp_path):
 def test_install_enable_disable_leaves_nothing_under_blender_4_5(tmp_path):
     from ssnrb.extension_zip import build_extension_zip
 
-    python = os.environ.get("SSNRB_BLENDER45_PYTHON")
-    if not python:
-        pytest.skip("no bpy 4.5 interpreter: ./run tests builds .venv-blender45 and sets SSNRB_BLENDER45_PYTHON")
+    python = blender45_python()
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     env.update(BLENDER_USER_EXTENSIONS=str(tmp_path / "ext"), BLENDER_USER_CONFIG=str(tmp_path / "config"),
                SSNRB_TEST_ZIP=str(build_extension_zip(tmp_path / "dist", log=lambda line: None)))

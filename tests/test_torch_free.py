@@ -16,23 +16,15 @@ import numpy as np
 import pytest
 import torch
 from blender_scenes import write_scene
+from conftest import blender45_python
 
 SCRIPT = Path(__file__).parent / "scripts" / "torch_free_blender.py"
 
 
-def _blender_python(version):
-    """5.0: this venv (torch blocked in the child); 4.5: the second venv ./run builds (bpy 4.5, numpy, nothing else)."""
-    if version == "5.0":
-        return sys.executable
-    python = os.environ.get("SSNRB_BLENDER45_PYTHON")
-    if not python:
-        pytest.skip("no bpy 4.5 interpreter: ./run tests builds .venv-blender45 and sets SSNRB_BLENDER45_PYTHON")
-    return python
-
-
 @pytest.fixture(scope="module", params=["5.0", "4.5"], ids=["blender5.0", "blender4.5"])
 def outcome(request, tmp_path_factory):
-    python = _blender_python(request.param)
+    # 5.0: this venv (torch blocked in the child); 4.5: the second venv (bpy 4.5 and numpy only)
+    python = sys.executable if request.param == "5.0" else blender45_python()
     work = tmp_path_factory.mktemp("torch_free")
     write_scene(work / "scene.blend", glass=("sphere",), orbit=True)
     env = dict(os.environ, BLENDER_USER_EXTENSIONS=str(work / "ext"), BLENDER_USER_CONFIG=str(work / "config"),
