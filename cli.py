@@ -12,7 +12,8 @@ import sys
 from .commands import BENCHES
 from .errors import SsnrbError
 
-from .vocabulary import ARCHITECTURES, AUTO_SIZE, GENERATOR_BASES, GENERATOR_METHODS, PRESETS, RBUFFER_SOURCES, SCENE_TEMPLATES, SIZES
+from .vocabulary import (ARCHITECTURES, AUTO_SIZE, GENERATOR_BASES, GENERATOR_METHODS, PRESETS, RBUFFER_SOURCES,
+    RENDERER_HEADS, SCENE_TEMPLATES, SIZES)
 
 
 def _shard(text: str) -> tuple[int, int]:
@@ -89,6 +90,9 @@ def build_parser(inside_blender: bool = False, prog: str | None = None) -> argpa
     p.add_argument("--generator", help="run folder of a trained B whose R-buffer feeds R; omit for glassnet")
     p.add_argument("--rbuffer-source", choices=RBUFFER_SOURCES, default="predicted",
                    help="train R on the ground-truth R-buffer or on B's predictions")
+    p.add_argument("--head", choices=RENDERER_HEADS,
+                   help="R's output: factored (textures times predicted shading, plus an added term; the default) "
+                        "or direct (the image itself; the ablation)")
     p.add_argument("--size", choices=SIZES, default="s")
     budget = p.add_mutually_exclusive_group()
     budget.add_argument("--steps", type=_positive_int)
@@ -147,9 +151,9 @@ def build_parser(inside_blender: bool = False, prog: str | None = None) -> argpa
     p.add_argument("what", choices=tuple(BENCHES))
     p.add_argument("--out", default="bench/results")
     p.add_argument("--work", help="work folder of scenes, datasets and runs (default: bench/work)")
-    p.add_argument("--steps", type=_positive_int, help="pareto, stability: training steps per network (default 500)")
+    p.add_argument("--steps", type=_positive_int, help="pareto, stability, base, renderer: training steps per network (default 500)")
     p.add_argument("--frames", type=_positive_int, help="pareto: test frames scored (default 4)")
-    p.add_argument("--seeds", type=_positive_int, help="base: training seeds per row (default 3)")
+    p.add_argument("--seeds", type=_positive_int, help="base, renderer: training seeds per row (default 3)")
     p.add_argument("--scenes", nargs="+", help="base: only these scenes (default: bunny buddha hemisphere)")
     p.add_argument("--rows", nargs="+", help="base: only these rows, e.g. ssnrb-analytic screen-analytic")
 

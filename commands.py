@@ -14,7 +14,8 @@ from .vocabulary import AUTO_SIZE
 
 # bench name -> its module in bench/ (each has run(args) -> exit code)
 BENCHES = {"export": "export_speed", "pareto": "pareto", "stability": "stability", "tracer": "tracer_speed",
-           "base": "analytic_base", "prior": "numpy_analytic_speed"}
+           "base": "analytic_base", "prior": "numpy_analytic_speed",
+           "renderer": "renderer_head", "speed": "speed", "upsample": "upsample"}
 
 
 def _described(values: dict | None) -> str:
@@ -66,7 +67,7 @@ def run_train_renderer_command(args) -> int:
     summary = train_renderer(args.dataset, generator=args.generator, rbuffer_source=args.rbuffer_source,
                              size=args.size, steps=args.steps, minutes=args.minutes, out_dir=args.out,
                              resume=args.resume, device=args.device, seed=args.seed, batch_size=args.batch_size,
-                             lr=args.lr)
+                             lr=args.lr, head=getattr(args, "head", None))
     described, loss = _described(summary["val"]), summary["train_loss"]
     print(f"trained renderer {summary['method']}/{summary['size']} (R-buffer: {summary['rbuffer_source'] or 'none'}; "
           f"{summary['parameters']:,} parameters) to step {summary['step']} on {summary['device']} in "

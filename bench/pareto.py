@@ -163,6 +163,7 @@ def score(dataset: Path, generators: dict, renderer_truth: Path, renderer_glassn
 
     from ..errors import SsnrbError
     from ..formats import contract
+    from ..ml.device import for_inference
     from ..ml.models.checkpoint import load_generator, load_renderer
     from ..ml.data.frames import RefractionFrames
     from ..ml.eval.evaluate import Row, rbuffer_result, stage_times
@@ -192,10 +193,10 @@ def score(dataset: Path, generators: dict, renderer_truth: Path, renderer_glassn
     else:
         targets = batch["beauty"].double()
 
-    truth_r = load_renderer(renderer_truth)
+    truth_r = for_inference(load_renderer(renderer_truth))
     rows: list[tuple[str, dict, Row]] = []
     for name, run in generators.items():
-        model = load_generator(run)
+        model = for_inference(load_generator(run))
         rows.append((name, {"method": model.config.method, "size": model.config.size,
                             "architecture": getattr(model.config, "architecture", "glassnet"), "kind": "network",
                             "run": str(run)}, Row(model.config.method, Path(run).name, renderer=truth_r,
@@ -203,7 +204,7 @@ def score(dataset: Path, generators: dict, renderer_truth: Path, renderer_glassn
     if renderer_glassnet is not None:
         rows.append(("glassnet", {"method": "glassnet", "size": RENDERER_SIZE, "kind": "network",
                                   "run": str(renderer_glassnet)},
-                     Row("glassnet", Path(renderer_glassnet).name, renderer=load_renderer(renderer_glassnet))))
+                     Row("glassnet", Path(renderer_glassnet).name, renderer=for_inference(load_renderer(renderer_glassnet)))))
     for reference in ("identity", "analytic", "oracle"):  # analytic: the image-space prior, no weights
         rows.append((reference, {"method": reference, "kind": "reference", "realisable": reference != "oracle"},
                      Row(reference, f"R of {Path(renderer_truth).name}", renderer=truth_r, reference=reference)))
@@ -238,7 +239,7 @@ def score(dataset: Path, generators: dict, renderer_truth: Path, renderer_glassn
             parameters = {"b": parameter_count(row.generator) if row.generator is not None else 0,
                           "r": parameter_count(row.renderer)}
             flops = {"b": conv_flops(row.generator, *b_inputs) if row.generator is not None else 0,
-                     "r": conv_flops(row.renderer, *r_arguments.values())}
+                     "r": conv_flops(row.renderer, **r_arguments)}
             point["parameters"] = {**parameters, "total": parameters["b"] + parameters["r"]}
             point["gflops"] = {k: round(v / 1e9, 4) for k, v in {**flops, "total": sum(flops.values())}.items()}
             point["ms"] = {}

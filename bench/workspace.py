@@ -81,12 +81,13 @@ class RendererJob:
     seed: int = 0
     batch_size: int = 4
     lr: float = 2e-3
+    extra: tuple = field(default_factory=tuple)
 
     def command(self) -> list[str]:
         generator = ("--generator", self.generator, "--rbuffer-source", self.rbuffer_source) if self.generator else ()
         return ssnrb_command("train-renderer", self.dataset, *generator, "--size", self.size, "--steps", self.steps,
                              "--seed", self.seed, "--batch-size", self.batch_size, "--lr", self.lr,
-                             "--device", "cpu", "--out", self.out, "--resume")
+                             "--device", "cpu", "--out", self.out, "--resume", *self.extra)
 
 
 class Workspace:

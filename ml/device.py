@@ -31,6 +31,13 @@ def autocast_for(device: torch.device):
         else torch.autocast(device_type="cpu", enabled=False)
 
 
+def for_inference(model: torch.nn.Module) -> torch.nn.Module:
+    """The model in eval mode with channels_last weights: the fastest torch path that keeps fp32's results here
+    (the convolutions follow the weights' layout; bench/results/speed.md: up to 27 % faster, max difference
+    from contiguous weights ~1e-6; bf16 autocast is 10-100x slower on a CPU without AMX or AVX-512 BF16)."""
+    return model.eval().to(memory_format=torch.channels_last)
+
+
 def to_device(batch: dict, device: torch.device) -> dict:
     return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
 

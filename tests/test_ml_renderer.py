@@ -15,7 +15,8 @@ from ssnrb.formats import contract
 from ssnrb.ml.models.checkpoint import list_checkpoints, load_checkpoint, load_generator, load_renderer, save_checkpoint
 from ssnrb.ml.image.display import display
 from ssnrb.ml.refraction.references import reference_rbuffer
-from ssnrb.ml.models.renderer import NeuralRenderer, RendererConfig, renderer_loss
+from ssnrb.ml.models.renderer import (NeuralRenderer, RendererConfig, renderer_arguments, renderer_display_at,
+    renderer_loss)
 from ssnrb.formats.run_folder import read_log
 from ssnrb.ml.train.train_generator import train
 from ssnrb.ml.data.renderer_frames import RendererFrames
@@ -54,14 +55,66 @@ def test_output_is_finite_linear_hdr_and_glass_order_does_not_matter(method):
     model = NeuralRenderer(RendererConfig.for_size(method, "xs")).eval()
     opaque, glass, mask = _inputs()
     rbuffer = torch.rand(2, 3, 16, 16) if method != "glassnet" else None
+    albedo = torch.rand(2, 3, 16, 16)
     with torch.no_grad():
-        image = model(opaque, glass, mask, rbuffer)
-        swapped = model(opaque, glass.flip(1), mask, rbuffer)
-        shown = model.display_image(opaque, glass, mask, rbuffer)
+        image = model(opaque, glass, mask, rbuffer, albedo=albedo)
+        swapped = model(opaque, glass.flip(1), mask, rbuffer, albedo=albedo)
+        shown = model.display_image(opaque, glass, mask, rbuffer, albedo=albedo)
     assert image.shape == (2, 3, 16, 16) and bool(torch.isfinite(image).all()) and float(image.min()) >= 0
     assert torch.allclose(image, swapped, atol=1e-5)
     assert torch.allclose(display(image), shown, atol=1e-4)
     assert model.config.rbuffer_channels == (0 if method == "glassnet" else 3)
+
+
+@pytest.mark.parametrize("method", ["ssnrb", "glassnet"])
+def test_factored_head_multiplies_in_the_textures_it_receives(method):
+    """With its last layer zeroed the factored head is base * 1 + 0.01: the filtered albedo outside the glass, the
+    R-buffer texture inside it (glassnet: nothing inside), each pixel's detail passed through untouched."""
+    model = NeuralRenderer(RendererConfig.for_size(method, "xs")).eval()
+    assert model.config.head == "factored"
+    with torch.no_grad():
+        model.head[-1].weight.zero_()
+    opaque, glass, mask = _inputs()
+    albedo = torch.rand(2, 3, 16, 16)
+    rbuffer = torch.rand(2, 3, 16, 16) if method != "glassnet" else None
+    with torch.no_grad():
+        shown = model.display_image(opaque, glass, mask, rbuffer, albedo=albedo)
+    with pytest.raises(SsnrbError, match="pass albedo"):
+        model.display_image(opaque, glass, mask, rbuffer)
+    base = albedo * (1 - mask) + (rbuffer * mask if rbuffer is not None else 0)
+    assert torch.allclose(shown, display(base + 0.01), atol=1e-5)
+    assert float(mask.mean()) > 0.2 and float((1 - mask).mean()) > 0.2  # both regions are tested
+
+
+def test_shading_at_a_lower_resolution_keeps_the_full_resolution_textures():
+    """renderer_display_at upsamples only the shading: with a constant shading (last layer's weights zeroed) every
+    factor gives the full-resolution image exactly, texture detail included; a trained-like shading changes little."""
+    model = NeuralRenderer(RendererConfig.for_size("ssnrb", "xs")).eval()
+    opaque, glass, mask = _inputs(batch=1)
+    batch = {"opaque": opaque, "glass": glass, "glass_mask": mask, "screen": torch.rand(1, 3, 64, 64)}
+    rbuffer = torch.rand(1, 3, 16, 16)
+    with torch.no_grad():
+        varied = [renderer_display_at(model, batch, rbuffer, factor) for factor in (1, 2, 4)]
+        model.head[-1].weight.zero_()
+        constant = [renderer_display_at(model, batch, rbuffer, factor) for factor in (1, 2, 4)]
+        full = model.display_image(**renderer_arguments(model.config, batch, rbuffer))
+    assert torch.equal(constant[0], full)
+    assert all(float((image - full).abs().max()) < 1e-6 for image in constant[1:])
+    assert 0 < float((varied[1] - varied[0]).abs().mean()) < 0.05
+    direct = NeuralRenderer(RendererConfig.for_size("ssnrb", "xs", head="direct"))
+    with pytest.raises(SsnrbError, match="needs the factored renderer"):
+        renderer_display_at(direct, batch, rbuffer, 2)
+
+
+def test_renderer_head_defaults_and_configs_saved_before_it():
+    saved = RendererConfig.for_size("ssnrb", "xs").as_dict()
+    saved.pop("head")  # a run written before the head existed is the direct head it was
+    assert RendererConfig(**saved).head == "direct"
+    direct = NeuralRenderer(RendererConfig(**saved))
+    assert direct.head[-1].out_channels == 3
+    assert NeuralRenderer(RendererConfig.for_size("ssnrb", "xs")).head[-1].out_channels == 6
+    with pytest.raises(SsnrbError, match="unknown renderer head 'sharp'"):
+        NeuralRenderer(RendererConfig.for_size("ssnrb", "xs", head="sharp"))
 
 
 def test_rbuffer_and_direct_inputs_are_required_where_configured():
@@ -71,7 +124,8 @@ def test_rbuffer_and_direct_inputs_are_required_where_configured():
     lit = NeuralRenderer(RendererConfig.for_size("glassnet", "xs", use_direct=True))
     with pytest.raises(SsnrbError, match="direct lighting"):
         lit(opaque, glass, mask)
-    assert lit(opaque, glass, mask, direct=torch.rand(2, 3, 16, 16)).shape == (2, 3, 16, 16)
+    assert lit(opaque, glass, mask, direct=torch.rand(2, 3, 16, 16), albedo=torch.rand(2, 3, 16, 16)).shape == \
+        (2, 3, 16, 16)
     assert RendererConfig.for_size("ssnrb", "s").use_direct is False  # EEVEE's direct light is not Cycles'
     with pytest.raises(SsnrbError, match="unknown renderer method"):
         RendererConfig.for_size("eevee", "xs")

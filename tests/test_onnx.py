@@ -23,6 +23,7 @@ from ssnrb.ml.refraction.fallback import screen_visibility as torch_screen_visib
 from ssnrb.ml.models.inference import predict_rbuffer as torch_predict_rbuffer
 from ssnrb.ml.refraction.references import reference_rbuffer
 from ssnrb.ml.export.onnx import export_onnx
+from ssnrb.ml.models.renderer import renderer_arguments
 from ssnrb.ml.refraction.projection import (lookup as torch_lookup, project_to_ndc as torch_project,
     uv_lookup as torch_uv_lookup)
 from ssnrb.ml.train.train_generator import train
@@ -121,9 +122,8 @@ def test_renderer_matches_torch_on_real_frames(dataset, runs, frames, tmp_path):
         assert path == run_folder.onnx_path(run, "renderer")
         model = load_renderer(run)
         batch = frames.batch(list(range(8)))
-        arguments = {"opaque": batch["opaque"], "glass": batch["glass"], "glass_mask": batch["glass_mask"]}
-        if generator:
-            arguments["rbuffer"] = reference_rbuffer("ssnrb", batch)
+        arguments = renderer_arguments(model.config, batch, reference_rbuffer("ssnrb", batch) if generator else None)
+        assert list(arguments)[-1] == "albedo"  # the factored head (the default) reads the filtered albedo
         with torch.no_grad():
             expected = model(**arguments).numpy()
         network, outputs = _session_output(path, **arguments)

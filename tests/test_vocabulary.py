@@ -26,6 +26,7 @@ def test_the_cli_offers_the_vocabulary():
     assert _choices("train", "--base") == vocabulary.GENERATOR_BASES
     assert _choices("train-renderer", "--size") == vocabulary.SIZES
     assert _choices("train-renderer", "--rbuffer-source") == vocabulary.RBUFFER_SOURCES
+    assert _choices("train-renderer", "--head") == vocabulary.RENDERER_HEADS
     assert _choices("export", "--preset") == tuple(vocabulary.PRESETS)
     assert _choices("scene", "new.--template") == vocabulary.SCENE_TEMPLATES
 
@@ -39,6 +40,7 @@ def test_the_model_registries_use_the_vocabulary():
     assert tuple(generator.SIZES) == vocabulary.SIZES
     assert set(generator.SSNRB_BASES) == set(vocabulary.GENERATOR_BASES)
     assert renderer.RENDERER_METHODS == vocabulary.RENDERER_METHODS
+    assert renderer.DEFAULT_HEAD in vocabulary.RENDERER_HEADS
     assert references.REFERENCES == vocabulary.REFERENCE_METHODS
     for architecture in vocabulary.ARCHITECTURES:  # every name builds, and nothing else does
         config = generator.GeneratorConfig.for_size("uv", "xs", architecture=architecture)

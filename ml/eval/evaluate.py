@@ -49,7 +49,7 @@ from ..models.generator import TEXTURE_METHODS
 from ..refraction.analytic import analytic_refraction
 from ..refraction.projection import identity, lookup, project_to_ndc
 from ..models.renderer import renderer_arguments
-from ..device import resolve_device, to_device
+from ..device import for_inference, resolve_device, to_device
 from ..data.renderer_frames import RendererFrames
 from ..models.inference import truth_rbuffer
 
@@ -88,9 +88,9 @@ def _load_run(path, device, manifest: dict) -> Row:
     if kind == "generator":
         generator, _, _ = load_checkpoint(config["_path"], kind="generator", map_location=device)
         notes.append("B run only: no renderer, so only R-buffer metrics")
-        return Row(config["method"], name, generator=generator.eval(), notes=notes)
+        return Row(config["method"], name, generator=for_inference(generator), notes=notes)
     renderer, _, _ = load_checkpoint(config["_path"], kind="renderer", map_location=device)
-    renderer.eval()
+    for_inference(renderer)
     generator = None
     b_info = renderer.config.generator
     if renderer.config.method != "glassnet":
@@ -106,7 +106,7 @@ def _load_run(path, device, manifest: dict) -> Row:
         generator, b_config, _ = load_checkpoint(b_path, kind="generator", map_location=device)
         if b_config["files"]["weights"]["sha256"] != b_info["weights_sha256"]:
             raise SsnrbError(f"{b_path}: not the weights R was trained with (hash differs)")
-        generator.eval()
+        for_inference(generator)
         notes.append(f"B: {Path(b_info['run']).name} step {b_info['step']}; R trained on "
                      f"{renderer.config.rbuffer_source} R-buffers")
     return Row(renderer.config.method, name, renderer=renderer, generator=generator, notes=notes)

@@ -29,6 +29,7 @@ from ..refraction.analytic import REASON_NAMES, REASON_NO_HIT, REASON_OFF_SCREEN
 from ..models.checkpoint import checkpoint_kind, load_checkpoint, read_checkpoint_config
 from ...formats.frames import GLASS_INPUT_LAYOUT, OPAQUE_INPUT_LAYOUT, SceneBounds, layout_slice
 from ..data.frames import RefractionFrames
+from ..device import for_inference
 from ..models.inference import generator_output, model_bounds, rbuffer_from_output
 from ..data.frames import supervised_mask
 from .rbuffer_metrics import rbuffer_metrics
@@ -53,7 +54,7 @@ def _load_run(path, manifest: dict, device) -> _Source:
         raise SsnrbError(f"{config['_path']}: a {kind} run; score takes R-buffer generator (B) runs from "
                          f"`ssnrb train` (a renderer's config names the B it was trained with)")
     model, _, _ = load_checkpoint(config["_path"], kind="generator", map_location=device)
-    source = _Source(Path(config["_path"]).parent.name, model.config.method, model.eval())
+    source = _Source(Path(config["_path"]).parent.name, model.config.method, for_inference(model))
     trained_on = (config.get("dataset") or {}).get("content_hash")
     if trained_on != manifest["scene"].get("content_hash"):
         source.notes.append(f"trained on another dataset (content hash {trained_on}, this one "

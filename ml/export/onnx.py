@@ -10,7 +10,8 @@ dynamic (the layer sum is a reshape + ReduceSum, so any count L >= 1 runs):
   (N, C, H, W), the raw head (ml/models/generator.py: ssnrb's world position normalised by the
   scene box, screen's NDC, uv's UV + object logits, hybrid's all three).
 - R: inputs ``opaque``, ``glass``, ``glass_mask`` (N, 1, H, W), then ``rbuffer``
-  (N, 3, H, W) unless glassnet and ``direct`` (N, 3, H, W) if trained with it; output
+  (N, 3, H, W) unless glassnet, ``direct`` (N, 3, H, W) if trained with it and ``albedo``
+  (N, 3, H, W; ml/image/pixel_filter.py) for the factored head; output
   ``radiance`` (N, 3, H, W), linear HDR.
 
 W2S projection and the texture lookup stay outside the graph: they need the frame's
@@ -68,7 +69,7 @@ class RendererGraph(nn.Module):
         self.renderer = renderer
         config = renderer.config
         self.input_names = ["opaque", "glass", "glass_mask"] + (["rbuffer"] if config.rbuffer_channels else []) \
-            + (["direct"] if config.use_direct else [])
+            + (["direct"] if config.use_direct else []) + (["albedo"] if config.head == "factored" else [])
 
     def forward(self, *inputs):
         return self.renderer(**dict(zip(self.input_names, inputs)))
@@ -92,6 +93,8 @@ def _layouts(kind: str, model_config) -> tuple[dict, dict]:
         inputs["rbuffer"] = {"shape": ["batch", 3, "height", "width"], "channels": [["rbuffer_texture_rgb", 3]]}
     if model_config.use_direct:
         inputs["direct"] = {"shape": ["batch", 3, "height", "width"], "channels": [["direct_light_rgb", 3]]}
+    if getattr(model_config, "head", "direct") == "factored":
+        inputs["albedo"] = {"shape": ["batch", 3, "height", "width"], "channels": [["filtered_albedo_rgb", 3]]}
     outputs = {"radiance": {"shape": ["batch", 3, "height", "width"], "channels": [["radiance_linear_rgb", 3]]}}
     return inputs, outputs
 
@@ -100,7 +103,8 @@ def _example(name: str, generator: torch.Generator) -> torch.Tensor:
     shapes = {"opaque": (1, OPAQUE_CHANNELS, TRACE_HEIGHT, TRACE_WIDTH),
               "glass": (1, TRACE_LAYERS, GLASS_CHANNELS, TRACE_HEIGHT, TRACE_WIDTH),
               "glass_mask": (1, 1, TRACE_HEIGHT, TRACE_WIDTH), "rbuffer": (1, 3, TRACE_HEIGHT, TRACE_WIDTH),
-              "direct": (1, 3, TRACE_HEIGHT, TRACE_WIDTH), "prior": (1, PRIOR_CHANNELS, TRACE_HEIGHT, TRACE_WIDTH)}
+              "direct": (1, 3, TRACE_HEIGHT, TRACE_WIDTH), "albedo": (1, 3, TRACE_HEIGHT, TRACE_WIDTH),
+              "prior": (1, PRIOR_CHANNELS, TRACE_HEIGHT, TRACE_WIDTH)}
     return torch.rand(shapes[name], generator=generator)
 
 

@@ -19,6 +19,7 @@ from .checkpoint import load_checkpoint
 from .generator import TEXTURE_METHODS
 from ..refraction.prior import prior_channels
 from ..refraction.projection import NDC_LIMIT, lookup, project_to_ndc, uv_lookup
+from ..refraction.upsample import glass_guide, guided_upsample, point_sampled
 
 
 def _batched(frame_tensors: dict) -> tuple[dict, bool]:
@@ -185,3 +186,17 @@ def rbuffer_textures(method: str, source: str, frames, generator=None,
     return torch.cat(out)
 
 
+
+
+def generator_output_at(model: RBufferNetwork, batch: dict, factor: int = 1, bounds: SceneBounds | None = None
+                        ) -> torch.Tensor:
+    """B's raw head output at full resolution from B run on every ``factor``-th pixel (ml/refraction/upsample.py).
+
+    The analytic prior, where B takes one, is computed at the internal resolution too (a prior in
+    ``batch`` is not reused): the network and its prior both cost 1/factor^2 of the pixels.
+    """
+    if factor == 1:
+        return generator_output(model, batch, bounds=bounds)
+    low = point_sampled({k: v for k, v in batch.items() if k != "prior"}, factor)
+    output = generator_output(model, low, bounds=bounds).float()
+    return guided_upsample(output, glass_guide(batch["glass"].float()), factor)

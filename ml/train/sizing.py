@@ -41,7 +41,7 @@ LADDER_FILE = "ladder.json"
 LADDER_DIR = "ladder"
 
 
-def conv_flops(model: nn.Module, *inputs: torch.Tensor) -> int:
+def conv_flops(model: nn.Module, *inputs: torch.Tensor, **keyword_inputs: torch.Tensor) -> int:
     """FLOPs of one forward pass over all Conv2d layers (2 per multiply-add + bias adds)."""
     total = 0
 
@@ -53,7 +53,7 @@ def conv_flops(model: nn.Module, *inputs: torch.Tensor) -> int:
     handles = [m.register_forward_hook(hook) for m in model.modules() if isinstance(m, nn.Conv2d)]
     try:
         with torch.no_grad():
-            model(*inputs)
+            model(*inputs, **keyword_inputs)
     finally:
         for handle in handles:
             handle.remove()

@@ -73,10 +73,11 @@ class RendererTask:
 
 def train_renderer(dataset_dir, generator=None, rbuffer_source: str = "predicted", size: str = "s",
                    out_dir="renderer_run", resume: bool = False, device: str = "auto", use_direct: bool = False,
-                   progress: bool = True, cache: bool = True, **settings) -> dict:
+                   progress: bool = True, cache: bool = True, head: str | None = None, **settings) -> dict:
     """Train R on DATASET's 'train' split; returns a summary dict. See the module docstring.
 
     generator: a B run folder or checkpoint (its method becomes R's), or None for glassnet.
+    head: R's output form (ml/models/renderer.py; None: the default); a resumed run keeps its own.
     ``settings``: fields of RendererSettings (seed, steps, minutes, batch_size, lr, ...) or
     Cadence (val_every, ...); a resumed run keeps its saved settings but for the budget.
     """
@@ -142,7 +143,8 @@ def train_renderer(dataset_dir, generator=None, rbuffer_source: str = "predicted
             print(f"no checkpoint in {out_dir}: starting from step 0")
         seed_everything(run_settings.seed)
         config = RendererConfig.for_size(method, size, use_direct=use_direct, bounds=manifest["bounds"],
-                                         generator=b_info, rbuffer_source=source)
+                                         generator=b_info, rbuffer_source=source,
+                                         **({"head": head} if head is not None else {}))
         model = NeuralRenderer(config)
     optimizer = optimizer_for(model, run_settings, device, saved, optimizer_state)
     out_dir.mkdir(parents=True, exist_ok=True)

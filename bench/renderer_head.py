@@ -1,0 +1,135 @@
+"""R's output form: the factored head (textures times predicted shading) against the direct one.
+
+    python -m ssnrb bench renderer [--steps 500] [--seeds 3]
+
+On the bunny draft dataset (shared with ``bench pareto`` in bench/work), for each head of
+ml/models/renderer.py and seeds 0..n-1: R trained on ground-truth R-buffers (size s, batch 4,
+lr 2e-3, equal step budgets) and the GlassNet R (no R-buffer). Each is scored as ``bench
+pareto`` scores (bench/pareto.score) on the same test frames against the same 1024-spp Cycles
+reference: the truth-trained R fed the oracle, identity and analytic R-buffers and the
+R-buffers of ssnrb on the analytic base (seed 0 of ``bench base``); whole-image L1 and FLIP,
+and the glass-only T.L1. Cycles at 1 and 4 spp, from the same baselines, are the bar.
+Writes bench/results/renderer_head.{json,md}.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import statistics
+import time
+from pathlib import Path
+
+from ..vocabulary import RENDERER_HEADS
+
+DATASET = "bunny_draft"
+SIZE = "s"
+BATCH_SIZE, LEARNING_RATE = 4, 2e-3
+DEFAULT_STEPS = 500
+DEFAULT_SEEDS = 3
+B_RUN = "ssnrb_analytic_s_seed0"  # bench base's ssnrb on the analytic base, seed 0
+METRICS = ("l1", "t_l1", "flip", "ssim", "t_ssim")
+BARS = ("cycles_1spp", "cycles_4spp", "cycles_16spp", "eevee_ssr")
+
+
+def _mean_std(values) -> dict:
+    values = [v for v in values if v is not None]
+    if not values:
+        return {"mean": None, "std": None, "n": 0}
+    return {"mean": statistics.fmean(values), "std": statistics.stdev(values) if len(values) > 1 else 0.0,
+            "n": len(values)}
+
+
+def run_bench(work_root=None, out="bench/results", steps: int = DEFAULT_STEPS, seeds: int = DEFAULT_SEEDS,
+              workers: int = 2, progress=print) -> dict:
+    import torch
+
+    from ..formats import contract
+    from . import pareto
+    from .workspace import DEFAULT_WORK, RendererJob, TrainJob, Workspace
+
+    torch.set_num_threads(1)
+    started = time.monotonic()
+    work = Workspace(work_root or DEFAULT_WORK, workers=workers, progress=progress)
+    blend = work.scene(pareto.SCENE)
+    data = work.dataset(blend, DATASET, pareto.PRESET)
+    baselines, folder = pareto._baselines(work, blend, data, pareto.DEFAULT_FRAMES, pareto.EEVEE_TAA_SAMPLES)
+    references = pareto._load_references(folder, baselines)
+    generator = TrainJob(data, work.run_dir(DATASET, B_RUN), "ssnrb", SIZE, steps=steps, seed=0,
+                         batch_size=BATCH_SIZE, lr=LEARNING_RATE, extra=("--base", "analytic"))
+    jobs = {}
+    common = dict(steps=steps, size=SIZE, batch_size=BATCH_SIZE, lr=LEARNING_RATE)
+    for head in RENDERER_HEADS:
+        for seed in range(seeds):
+            jobs[(head, "truth", seed)] = RendererJob(
+                data, work.run_dir(DATASET, f"r_truth_{head}_{SIZE}_seed{seed}"), generator=generator.out,
+                rbuffer_source="truth", seed=seed, extra=("--head", head), **common)
+            jobs[(head, "glassnet", seed)] = RendererJob(
+                data, work.run_dir(DATASET, f"glassnet_{head}_{SIZE}_seed{seed}"), seed=seed,
+                extra=("--head", head), **common)
+    t = time.monotonic()
+    work.train([generator])
+    work.train(list(jobs.values()))
+    train_seconds = round(time.monotonic() - t, 1)
+
+    progress("score")
+    collected: dict = {}
+    for head in RENDERER_HEADS:
+        for seed in range(seeds):
+            points = pareto.score(data, {"ssnrb-analytic": generator.out}, jobs[(head, "truth", seed)].out,
+                                  jobs[(head, "glassnet", seed)].out, baselines["frames"], references,
+                                  timing_threads=(1,), repeats=5)
+            for point in points:
+                if point["name"] == "ssnrb-analytic" or point["kind"] == "reference" or point["name"] == "glassnet":
+                    empty = {m: [] for m in METRICS + ("ms_r",)}
+                    entry = collected.setdefault(head, {}).setdefault(point["name"], empty)
+                    for metric in METRICS:
+                        entry[metric].append(point.get(metric))
+                    entry["ms_r"].append(point["ms"]["threads_1"]["r"])
+    table = {head: {name: {metric: _mean_std(values) for metric, values in entry.items()}
+                    for name, entry in rows.items()} for head, rows in collected.items()}
+    bars = {name: {metric: baselines["methods"][name].get(metric) for metric in METRICS}
+            for name in BARS if name in baselines.get("methods", {})}
+    result = {"what": __doc__.split("\n\n")[1], "steps": steps, "seeds": seeds, "size": SIZE,
+              "batch_size": BATCH_SIZE, "lr": LEARNING_RATE, "frames": baselines["frames"],
+              "reference_spp": baselines.get("reference_spp"), "table": table, "bars": bars,
+              "train_seconds": train_seconds, "total_seconds": round(time.monotonic() - started, 1),
+              "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "torch_threads_per_run": 1,
+                          "workers": workers}}
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    contract.atomic_write_json(out / "renderer_head.json", result)
+    contract.atomic_write_text(out / "renderer_head.md", format_markdown(result))
+    return result
+
+
+def _cell(stat) -> str:
+    if not isinstance(stat, dict):
+        return "n/a" if stat is None else f"{stat:.4f}"
+    if stat.get("mean") is None:
+        return "n/a"
+    return f"{stat['mean']:.4f}" + (f" ± {stat['std']:.4f}" if stat.get("n", 0) > 1 else "")
+
+
+def format_markdown(result: dict) -> str:
+    lines = ["# R's output form: factored against direct", "",
+             f"Written by `python -m ssnrb bench renderer` (bench/renderer_head.py). {result['seeds']} seeds, "
+             f"{result['steps']} steps, size {result['size']}, batch {result['batch_size']}, lr {result['lr']}; "
+             f"bunny draft (64x64), test frames {result['frames']} against a {result['reference_spp']}-spp Cycles "
+             f"reference; display-referred, mean ± std over seeds. Rows: the R-buffer R is fed (oracle = the "
+             f"ray-traced target; ssnrb-analytic = B's prediction); glassnet has its own R.", "",
+             "| head | R-buffer | L1 | T.L1 | FLIP | SSIM | T.SSIM | R ms |", "|---|---|---|---|---|---|---|---|"]
+    for head, rows in result["table"].items():
+        for name, row in rows.items():
+            lines.append(f"| {head} | {name} | " + " | ".join(_cell(row[m]) for m in METRICS)
+                         + f" | {_cell(row['ms_r'])} |")
+    for name, row in result["bars"].items():
+        lines.append(f"| - | {name} | " + " | ".join(_cell(row.get(m)) for m in METRICS) + " | - |")
+    return "\n".join(lines) + "\n"
+
+
+def run(args) -> int:
+    result = run_bench(args.work, args.out, steps=args.steps or DEFAULT_STEPS,
+                       seeds=getattr(args, "seeds", None) or DEFAULT_SEEDS)
+    print(format_markdown(result))
+    return 0

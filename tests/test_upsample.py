@@ -1,0 +1,77 @@
+"""Guided upsampling of B's output (ml/refraction/upsample.py) against a per-pixel loop written from the definition."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from ssnrb.ml.refraction.upsample import GUIDE_SIGMA, glass_guide, guided_upsample, point_sampled
+
+
+def _brute_force(low: np.ndarray, guide: np.ndarray, factor: int, sigma: float) -> np.ndarray:
+    """Joint bilateral upsampling pixel by pixel: low pixel (j, k) sits at full pixel (j f + f//2, k f + f//2);
+    every low pixel within one low pixel of a full pixel weighs tent(dy) tent(dx) exp(-|g - g_low|^2 / 2 sigma^2)."""
+    channels, h, w = low.shape
+    start = factor // 2
+    out = np.zeros((channels, h * factor, w * factor))
+    for y in range(h * factor):
+        for x in range(w * factor):
+            total, weights = np.zeros(channels), 0.0
+            for j in range(h):
+                for k in range(w):
+                    dy, dx = (y - start) / factor - j, (x - start) / factor - k
+                    spatial = max(0.0, 1 - abs(dy)) * max(0.0, 1 - abs(dx))
+                    if spatial == 0.0:
+                        continue
+                    sample = guide[:, j * factor + start, k * factor + start]
+                    weight = spatial * math.exp(-((guide[:, y, x] - sample) ** 2).sum() / (2 * sigma * sigma))
+                    total += weight * low[:, j, k]
+                    weights += weight
+            if weights > 1e-8:
+                out[:, y, x] = total / weights
+            else:  # the nearest sample
+                j = min(max(round((y - start) / factor), 0), h - 1)
+                k = min(max(round((x - start) / factor), 0), w - 1)
+                out[:, y, x] = low[:, j, k]
+    return out
+
+
+@pytest.mark.parametrize("factor", [2, 4])
+def test_matches_the_definition_pixel_by_pixel(factor):
+    generator = torch.Generator().manual_seed(factor)
+    low = torch.rand(1, 3, 6, 5, generator=generator, dtype=torch.float64)
+    guide = torch.zeros(1, 2, 6 * factor, 5 * factor, dtype=torch.float64)
+    guide[:, 0, :, 2 * factor + 1:] = 1.0  # a silhouette through the middle of a low pixel's cell
+    guide[:, 1] = torch.rand(6 * factor, 5 * factor, generator=generator, dtype=torch.float64) * 0.1
+    expected = _brute_force(low[0].numpy(), guide[0].numpy(), factor, GUIDE_SIGMA)
+    result = guided_upsample(low, guide, factor)[0].numpy()
+    assert np.abs(result - expected).max() < 1e-9
+
+
+def test_linear_values_are_reproduced_and_nothing_leaks_across_a_silhouette():
+    y, x = torch.meshgrid(torch.linspace(-1, 1, 64), torch.linspace(-1, 1, 64), indexing="ij")
+    linear = (0.5 * x + 0.2 * y)[None, None]
+    flat_guide = torch.zeros(1, 1, 64, 64)
+    for factor in (2, 4):
+        up = guided_upsample(linear[..., factor // 2::factor, factor // 2::factor], flat_guide, factor)
+        assert float((up - linear)[..., 4:-4, 4:-4].abs().max()) < 1e-6  # bilinear is exact on a plane
+        assert torch.equal(up[..., factor // 2::factor, factor // 2::factor],
+                           linear[..., factor // 2::factor, factor // 2::factor])
+    step = (x > 0.01).float()[None, None]  # values and guide jump together (a glass silhouette)
+    for factor in (2, 4):
+        up = guided_upsample(step[..., factor // 2::factor, factor // 2::factor], step, factor)
+        assert float((up - step).abs().max()) < 1e-6
+        plain = guided_upsample(step[..., factor // 2::factor, factor // 2::factor], flat_guide, factor)
+        assert float((plain - step).abs().max()) > 0.2  # without the guide the edge blurs: the guide is what holds it
+
+
+def test_point_sampling_keeps_the_screen_texture_and_factor_one_is_the_identity():
+    batch = {"opaque": torch.rand(1, 14, 8, 8), "glass": torch.rand(1, 2, 17, 8, 8), "glass_mask": torch.ones(1, 1, 8, 8),
+             "screen": torch.rand(1, 3, 32, 32), "V": torch.eye(4)[None]}
+    low = point_sampled(batch, 4)
+    assert low["opaque"].shape[-2:] == (2, 2) and low["glass"].shape[-2:] == (2, 2)
+    assert torch.equal(low["opaque"][..., 1, 0], batch["opaque"][..., 6, 2])
+    assert low["screen"] is batch["screen"] and low["V"] is batch["V"]
+    assert point_sampled(batch, 1) is batch
+    assert glass_guide(batch["glass"]).shape == (1, 7, 8, 8)
