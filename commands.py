@@ -15,7 +15,8 @@ from .vocabulary import AUTO_SIZE
 # bench name -> its module in bench/ (each has run(args) -> exit code)
 BENCHES = {"export": "export_speed", "pareto": "pareto", "stability": "stability", "tracer": "tracer_speed",
            "base": "analytic_base", "prior": "numpy_analytic_speed",
-           "renderer": "renderer_head", "speed": "speed", "upsample": "upsample"}
+           "renderer": "renderer_head", "speed": "speed", "upsample": "upsample",
+           "training": "training_speed"}
 
 
 def _described(values: dict | None) -> str:
@@ -212,7 +213,8 @@ def run_preview_command(args, inside_blender: bool) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     channels = {}
-    for name, image in (("preview", result.composite), ("eevee", result.eevee), ("refraction", result.refraction)):
+    for name, image in (("preview", result.composite), ("eevee", result.eevee_refraction),
+                        ("refraction", result.refraction)):
         for i, c in enumerate(contract.RGB):
             channels[f"{name}.{c}"] = image[..., i]
     if result.cycles is not None:
@@ -223,8 +225,8 @@ def run_preview_command(args, inside_blender: bool) -> int:
     from .formats.png import write_png
 
     tonemap = lambda x: np.clip(x / (1 + x), 0, 1) ** (1 / 2.2)  # noqa: E731
-    write_png(out / "preview.png", tonemap(np.concatenate([result.eevee, result.composite], axis=1)))
-    print(f"preview ({result.timing_text()}) -> {out / 'preview.exr'}, {out / 'preview.png'} (EEVEE | SSNRB)")
+    write_png(out / "preview.png", tonemap(np.concatenate([result.eevee_refraction, result.composite], axis=1)))
+    print(f"preview ({result.timing_text()}) -> {out / 'preview.exr'}, {out / 'preview.png'} (EEVEE with its refraction on | SSNRB)")
     return 0
 
 

@@ -81,7 +81,7 @@ def run(blend: str, dataset: str, frames: int = 4, out: str = "bench/results", t
     from ..ml.eval.image_metrics import frame_metrics
     from ..ssnrb_addon import apply_state, instrument, roles as roles_module
     from ..ssnrb_addon.scene_file import open_scene
-    from ..ssnrb_addon.render import FrameRenderer, RenderJob
+    from ..ssnrb_addon.render import FrameRenderer, RenderJob, eevee_refraction_at_best
     from ..ssnrb_addon.sampling import sample_state
     from ..ssnrb_addon.scratch import Scratch
 
@@ -107,12 +107,11 @@ def run(blend: str, dataset: str, frames: int = 4, out: str = "bench/results", t
         results["cycles_denoising"] = bool(scene.cycles.use_denoising)
         renderer = FrameRenderer(scratch, scene, roles, RenderJob(resolution, 1, 1, True, False), [0.0, 0.0, 0.0])
         scratch.set(scene.eevee, "taa_render_samples", taa_samples)
-        scratch.set(scene.eevee, "use_raytracing", True)
-        scratch.set(scene.eevee, "ray_tracing_method", "SCREEN")
+        results["eevee_settings"] = eevee_refraction_at_best(scratch, scene)
         for material in bpy.data.materials:
             if material.name.startswith("ssnrb_glass_"):
-                scratch.set(material, "use_raytrace_refraction", True)
                 scratch.set(material, "thickness_mode", "SPHERE")
+        results["eevee_settings"]["thickness_mode"] = "SPHERE"
         for index in indices:
             apply_state.apply_state(scene, roles, sample_state(roles.variation, manifest["settings"]["base_seed"], index))
             gbuffer = read_exr(

@@ -12,6 +12,9 @@ tests/test_preview.py). Direct light does not agree and is not a network input.
 
 The refraction shown is a lookup of EEVEE's glass-free lit render at B's projected
 points (what a real-time engine would sample), composited over EEVEE inside the glass.
+It is compared with EEVEE at its best: a second EEVEE render with EEVEE's own ray-traced
+refraction on (render.eevee_refraction_at_best; image *SSNRB EEVEE*), since without it
+EEVEE draws glass as an opaque dark surface.
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ from .render import FrameRenderer, RenderJob
 from .scratch import Scratch
 
 REFRACTION_IMAGE = "SSNRB Refraction"
+EEVEE_IMAGE = "SSNRB EEVEE"
 PREVIEW_IMAGE = "SSNRB Preview"
 CYCLES_IMAGE = "SSNRB Cycles"
 
@@ -37,7 +41,7 @@ CYCLES_IMAGE = "SSNRB Cycles"
 @dataclass
 class PreviewResult:
     composite: np.ndarray            # HxWx3, row 0 at the top
-    eevee: np.ndarray                # EEVEE's own render of the frame
+    eevee: np.ndarray                # EEVEE's render the refraction is composited over (its refraction off)
     refraction: np.ndarray           # the reconstructed refraction (zero outside `mask`)
     mask: np.ndarray                 # glass pixels with a usable prediction
     glass_mask: np.ndarray
@@ -47,6 +51,7 @@ class PreviewResult:
     cycles: np.ndarray | None = None  # Cycles' render of the same view, when asked for
     inputs: dict = field(default_factory=dict)      # B's inputs (ml/dataset.generator_inputs' arrays)
     prediction: dict = field(default_factory=dict)  # onnx_inference.predict_rbuffer's R-buffer
+    eevee_refraction: np.ndarray | None = None  # EEVEE at its best, its own refraction on: the comparison
 
     def timing_text(self) -> str:
         return "; ".join(f"{name} {ms:.1f} ms" for name, ms in self.milliseconds.items())
@@ -109,6 +114,9 @@ def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0
         start = time.perf_counter()
         gbuffer, screen, images = renderer.render_preview()
         milliseconds["eevee g-buffers"] = (time.perf_counter() - start) * 1e3
+        start = time.perf_counter()
+        eevee = renderer.render_eevee_refraction()  # the comparison: EEVEE with its own refraction on
+        milliseconds["eevee refraction"] = (time.perf_counter() - start) * 1e3
 
     frame = {**gbuffer, **screen, CAMERA_VIEW_KEY: np.array(camera["view"]),
              CAMERA_PROJECTION_KEY: np.array(camera["projection"])}
@@ -146,7 +154,8 @@ def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0
     milliseconds["composite"] = (time.perf_counter() - start) * 1e3
     result = PreviewResult(composite=composite, eevee=images["beauty"], refraction=refraction, mask=mask,
                            glass_mask=inputs["glass_mask"][0] > 0.5, milliseconds=milliseconds,
-                           gbuffer=gbuffer, camera=camera, inputs=inputs, prediction=predicted)
+                           gbuffer=gbuffer, camera=camera, inputs=inputs, prediction=predicted,
+                           eevee_refraction=eevee)
     if cycles_spp:
         start = time.perf_counter()
         with blender_output_kept_on_failure("preview's Cycles reference"):
@@ -157,6 +166,7 @@ def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0
 
         refraction_image = _image_to_blender(REFRACTION_IMAGE, refraction, mask)
         _image_to_blender(PREVIEW_IMAGE, composite)
+        _image_to_blender(EEVEE_IMAGE, eevee)
         cycles_image = _image_to_blender(CYCLES_IMAGE, result.cycles) if result.cycles is not None else None
         build_compositor(scene, refraction_image, cycles_image)
     return result

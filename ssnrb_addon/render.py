@@ -58,6 +58,24 @@ def hidden_from_camera(objects):
             obj.visible_camera = visible
 
 
+def eevee_refraction_at_best(scratch: Scratch, scene) -> dict:
+    """EEVEE's own refraction switched on as an artist would for glass (../shared/IMAGE_SPACE_REFRACTION.md §2):
+    ray tracing on, screen-traced at full resolution, every instrumented glass material ray-traced and dithered.
+    Off, EEVEE shows glass as an opaque dark surface. -> the settings, for the record."""
+    settings = {"use_raytracing": True, "ray_tracing_method": "SCREEN", "resolution_scale": "1",
+                "use_raytrace_refraction": True, "surface_render_method": "DITHERED"}
+    scratch.set(scene.eevee, "use_raytracing", True)
+    scratch.set(scene.eevee, "ray_tracing_method", "SCREEN")
+    options = getattr(scene.eevee, "ray_tracing_options", None)
+    if options is not None:
+        scratch.set(options, "resolution_scale", "1")
+    for material in bpy.data.materials:
+        if material.name.startswith("ssnrb_glass_"):
+            scratch.set(material, "use_raytrace_refraction", True)
+            scratch.set(material, "surface_render_method", "DITHERED")
+    return settings
+
+
 class FrameRenderer:
     """Owns the view layers and settings of one export; renders frames into contract arrays."""
 
@@ -154,6 +172,13 @@ class FrameRenderer:
         images = {name: np.stack([raw[f"{layer}.Combined.{c}"] for c in "RGB"], axis=-1)
                   for name, layer in (("lit", "opaque"), ("beauty", "beauty"))}
         return self.decode(raw), self.decode_screen(screen), images
+
+    def render_eevee_refraction(self) -> np.ndarray:
+        """EEVEE's beauty with its own refraction on (eevee_refraction_at_best), HxWx3: what SSNRB is compared with."""
+        with Scratch() as settings:
+            eevee_refraction_at_best(settings, self.scene)
+            raw = self._render(["beauty"], self.job.resolution, "preview_eevee_refraction")
+        return np.stack([raw[f"beauty.Combined.{c}"] for c in "RGB"], axis=-1)
 
     def _apply(self, settings):
         for owner, name, value in settings:

@@ -58,6 +58,13 @@ def test_preview_closes_half_the_identity_to_oracle_gap_and_changes_only_the_gla
     assert outcome["preview_vs_eevee_outside_max"] == 0.0
 
 
+def test_the_comparison_shows_eevee_with_its_own_refraction_on(outcome):
+    """EEVEE at its best, not the dark blob it draws with refraction off: closer to Cycles inside the glass."""
+    with_refraction, without = outcome["eevee_refraction_vs_cycles_in_glass"], outcome["eevee_vs_cycles_in_glass"]
+    print(f"EEVEE vs Cycles in the glass: refraction on {with_refraction:.4f}, off {without:.4f}")
+    assert with_refraction < 0.8 * without
+
+
 def test_compositor_plumbing_only_each_mode_shows_its_stored_image(outcome):
     """Plumbing, not accuracy: F12 in each mode shows the image the preview stored (Cycles against itself)."""
     assert outcome["f12_ssnrb_vs_refraction_in_mask"] < 0.02

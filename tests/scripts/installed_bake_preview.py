@@ -169,6 +169,7 @@ print("RESULT" + json.dumps({
     "dataset_frames": len(list((work / "bake" / "dataset" / "frames").glob("0*"))),
     "mask_pixels": int(inside.sum()), "glass_pixels": int(glass.sum()), "traced_valid_pixels": int(traced_valid.sum()),
     "eevee_vs_cycles_in_glass": l1(result.eevee, result.cycles, glass),
+    "eevee_refraction_vs_cycles_in_glass": l1(result.eevee_refraction, result.cycles, glass),
     "identity_vs_cycles_in_glass": l1(identity_composite, result.cycles, glass),
     "oracle_vs_cycles_in_glass": l1(oracle_composite, result.cycles, glass),
     "preview_vs_cycles_in_glass": l1(result.composite, result.cycles, glass),
