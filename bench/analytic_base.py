@@ -17,11 +17,11 @@ from __future__ import annotations
 
 import os
 import platform
-import statistics
 import time
 from pathlib import Path
 
 from ..errors import SsnrbError
+from .stats import cell, mean_std
 
 SCENES = ("bunny", "buddha", "hemisphere")
 SIZE = "s"
@@ -39,14 +39,6 @@ def _run_name(row: str, method: str, base: str | None, seed: int) -> str:
     # ssnrb, screen and hybrid since bench/results/analytic_base.md) under the plain name, so a plain
     # name here would pick up a run on another base from the shared bench/work
     return f"{method}_{SIZE}_seed{seed}" if base is None else f"{method}_{base}_{SIZE}_seed{seed}"
-
-
-def _mean_std(values: list) -> dict:
-    values = [v for v in values if v is not None]
-    if not values:
-        return {"mean": None, "std": None, "n": 0}
-    return {"mean": statistics.fmean(values), "std": statistics.stdev(values) if len(values) > 1 else 0.0,
-            "n": len(values)}
 
 
 def _failed_prior_l1(run_dirs: list, dataset) -> list:
@@ -129,14 +121,14 @@ def run_bench(work_root=None, out="bench/results", steps: int = DEFAULT_STEPS, s
         table = {}
         for row, row_runs in runs[scene].items():
             entries = [by_run[run.name] for run in row_runs]
-            table[row] = {"r_l1": _mean_std([e["r_l1"] for e in entries]),
-                          "albedo_l1": _mean_std([e["albedo_l1"] for e in entries]),
-                          "albedo_l1_where_prior_fails": _mean_std([failed_by_run[str(r)] for r in row_runs]),
-                          "ms_per_frame": _mean_std([e["ms_per_frame"] for e in entries]),
+            table[row] = {"r_l1": mean_std([e["r_l1"] for e in entries]),
+                          "albedo_l1": mean_std([e["albedo_l1"] for e in entries]),
+                          "albedo_l1_where_prior_fails": mean_std([failed_by_run[str(r)] for r in row_runs]),
+                          "ms_per_frame": mean_std([e["ms_per_frame"] for e in entries]),
                           "seeds": len(entries)}
         for reference in (r for r in scored["rows"] if r["kind"] == "reference"):
-            table[reference["name"]] = {"r_l1": _mean_std([reference["r_l1"]]),
-                                        "albedo_l1": _mean_std([reference["albedo_l1"]]),
+            table[reference["name"]] = {"r_l1": mean_std([reference["r_l1"]]),
+                                        "albedo_l1": mean_std([reference["albedo_l1"]]),
                                         "reasons": reference["reasons"], "ms_per_frame": reference["ms_per_frame"]}
         tables[scene] = {"rows": table, "prior_failed_share": failed_share, "glass_pixels": scored["glass_pixels"],
                          "frames": scored["frames"]}
@@ -147,9 +139,9 @@ def run_bench(work_root=None, out="bench/results", steps: int = DEFAULT_STEPS, s
         frames = stability.load_frames(path_data, ("train", "val", "test"), bounds_from=datasets["bunny"])
         for row, row_runs in runs["bunny"].items():
             values = [stability.flicker_of(stability._load(run), frames)["flicker"] for run in row_runs]
-            flicker[row] = _mean_std(values)
+            flicker[row] = mean_std(values)
         for reference in REFERENCES:
-            flicker[reference] = _mean_std([stability.flicker_of(reference, frames)["flicker"]])
+            flicker[reference] = mean_std([stability.flicker_of(reference, frames)["flicker"]])
 
     result = {"what": __doc__.split("\n\n")[1], "steps": steps, "seeds": seeds, "size": SIZE,
               "scenes": list(scenes), "rows": [r[0] for r in selected],
@@ -162,12 +154,6 @@ def run_bench(work_root=None, out="bench/results", steps: int = DEFAULT_STEPS, s
     contract.atomic_write_json(out / f"{stem}.json", result)
     contract.atomic_write_text(out / f"{stem}.md", format_markdown(result))
     return result
-
-
-def _cell(stat) -> str:
-    if stat is None or stat.get("mean") is None:
-        return "n/a"
-    return f"{stat['mean']:.4f}" + (f" ± {stat['std']:.4f}" if stat.get("n", 0) > 1 else "")
 
 
 def format_markdown(result: dict) -> str:
@@ -186,13 +172,13 @@ def format_markdown(result: dict) -> str:
                   f"on {share:.1%} of the supervised ones)" if share is not None else f"## {scene}", "",
                   "| method | R.L1 | albedo L1 | albedo L1 where the prior fails | ms/frame |", "|---|---|---|---|---|"]
         for name, row in table["rows"].items():
-            lines.append(f"| {name} | {_cell(row['r_l1'])} | {_cell(row['albedo_l1'])} | "
-                         f"{_cell(row.get('albedo_l1_where_prior_fails'))} | "
+            lines.append(f"| {name} | {cell(row['r_l1'])} | {cell(row['albedo_l1'])} | "
+                         f"{cell(row.get('albedo_l1_where_prior_fails'))} | "
                          f"{row['ms_per_frame']['mean'] if isinstance(row['ms_per_frame'], dict) else row['ms_per_frame']:.1f} |")
         lines.append("")
     lines += ["## Flicker along the bunny camera arc (mean |Δpred − Δtruth| per pixel, truth = ray-traced albedo)", "",
               "| method | flicker |", "|---|---|"]
-    lines += [f"| {name} | {_cell(value)} |" for name, value in result["flicker"].items()]
+    lines += [f"| {name} | {cell(value)} |" for name, value in result["flicker"].items()]
     return "\n".join(lines) + "\n"
 
 

@@ -14,13 +14,10 @@ Writes bench/results/renderer_head.{json,md}.
 
 from __future__ import annotations
 
-import os
-import platform
-import statistics
 import time
-from pathlib import Path
 
 from ..vocabulary import RENDERER_HEADS
+from .stats import cell, machine_facts, mean_std, write_results
 
 DATASET = "bunny_draft"
 SIZE = "s"
@@ -32,19 +29,10 @@ METRICS = ("l1", "t_l1", "flip", "ssim", "t_ssim")
 BARS = ("cycles_1spp", "cycles_4spp", "cycles_16spp", "eevee_ssr")
 
 
-def _mean_std(values) -> dict:
-    values = [v for v in values if v is not None]
-    if not values:
-        return {"mean": None, "std": None, "n": 0}
-    return {"mean": statistics.fmean(values), "std": statistics.stdev(values) if len(values) > 1 else 0.0,
-            "n": len(values)}
-
-
 def run_bench(work_root=None, out="bench/results", steps: int = DEFAULT_STEPS, seeds: int = DEFAULT_SEEDS,
               workers: int = 2, progress=print) -> dict:
     import torch
 
-    from ..formats import contract
     from . import pareto
     from .workspace import DEFAULT_WORK, RendererJob, TrainJob, Workspace
 
@@ -86,7 +74,7 @@ def run_bench(work_root=None, out="bench/results", steps: int = DEFAULT_STEPS, s
                     for metric in METRICS:
                         entry[metric].append(point.get(metric))
                     entry["ms_r"].append(point["ms"]["threads_1"]["r"])
-    table = {head: {name: {metric: _mean_std(values) for metric, values in entry.items()}
+    table = {head: {name: {metric: mean_std(values) for metric, values in entry.items()}
                     for name, entry in rows.items()} for head, rows in collected.items()}
     bars = {name: {metric: baselines["methods"][name].get(metric) for metric in METRICS}
             for name in BARS if name in baselines.get("methods", {})}
@@ -94,21 +82,9 @@ def run_bench(work_root=None, out="bench/results", steps: int = DEFAULT_STEPS, s
               "batch_size": BATCH_SIZE, "lr": LEARNING_RATE, "frames": baselines["frames"],
               "reference_spp": baselines.get("reference_spp"), "table": table, "bars": bars,
               "train_seconds": train_seconds, "total_seconds": round(time.monotonic() - started, 1),
-              "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "torch_threads_per_run": 1,
-                          "workers": workers}}
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    contract.atomic_write_json(out / "renderer_head.json", result)
-    contract.atomic_write_text(out / "renderer_head.md", format_markdown(result))
+              "machine": machine_facts(torch_threads_per_run=1, workers=workers)}
+    write_results(out, "renderer_head", result, format_markdown(result))
     return result
-
-
-def _cell(stat) -> str:
-    if not isinstance(stat, dict):
-        return "n/a" if stat is None else f"{stat:.4f}"
-    if stat.get("mean") is None:
-        return "n/a"
-    return f"{stat['mean']:.4f}" + (f" ± {stat['std']:.4f}" if stat.get("n", 0) > 1 else "")
 
 
 def format_markdown(result: dict) -> str:
@@ -121,10 +97,10 @@ def format_markdown(result: dict) -> str:
              "| head | R-buffer | L1 | T.L1 | FLIP | SSIM | T.SSIM | R ms |", "|---|---|---|---|---|---|---|---|"]
     for head, rows in result["table"].items():
         for name, row in rows.items():
-            lines.append(f"| {head} | {name} | " + " | ".join(_cell(row[m]) for m in METRICS)
-                         + f" | {_cell(row['ms_r'])} |")
+            lines.append(f"| {head} | {name} | " + " | ".join(cell(row[m]) for m in METRICS)
+                         + f" | {cell(row['ms_r'])} |")
     for name, row in result["bars"].items():
-        lines.append(f"| - | {name} | " + " | ".join(_cell(row.get(m)) for m in METRICS) + " | - |")
+        lines.append(f"| - | {name} | " + " | ".join(cell(row.get(m)) for m in METRICS) + " | - |")
     return "\n".join(lines) + "\n"
 
 

@@ -2,7 +2,7 @@
 
     python -m ssnrb bench speed [--work bench/work] [--out bench/results]   -> speed.{json,md,png}
 
-Stages at batch 1, warm, median of REPEATS (SLOW_REPEATS for a path slower than SLOW_CALL_S; one
+Stages at batch 1, warm, median of 7 (2 for a path slower than 0.5 s, bench/stats.py; one
 slower than SKIP_AFTER_MS is not run at the larger sizes) in this process (torch.inference_mode): ``prior``
 (the analytic prior's channels, for B on the analytic base), ``b`` (B's forward), ``lookup``
 (W2S projection + texture lookup), ``r`` (R's forward), for each B of the rows below and the
@@ -21,19 +21,15 @@ networks are trained ones from bench/work where they exist (else trained here, 5
 from __future__ import annotations
 
 import os
-import platform
-import statistics
 import tempfile
 import time
 from pathlib import Path
 
+from .stats import REPEATS, machine_facts, median_ms, write_results
+
 RESOLUTIONS = (64, 128, 256)
 THREADS = (1, 2)
 PATHS = ("fp32", "bf16", "channels_last", "channels_last_bf16", "onnxruntime")
-REPEATS, WARMUP = 7, 2
-# a path whose warm call takes longer than this is timed over SLOW_REPEATS runs (bf16 autocast
-# inference on this CPU takes seconds per frame)
-SLOW_CALL_S, SLOW_REPEATS = 0.5, 2
 # a path slower than this at one resolution is not run at the larger ones (its cell says so)
 SKIP_AFTER_MS = 500.0
 DATASET = "bunny_draft"
@@ -45,20 +41,6 @@ ROWS = {"ssnrb-analytic/s": ("ssnrb", "s", "analytic", "ssnrb_analytic_s_seed0")
         "uv/s": ("uv", "s", None, "uv_s_seed0")}
 RENDERER_RUN = "r_truth_factored_s_seed0"
 STEPS, BATCH_SIZE, LEARNING_RATE = 500, 4, 2e-3
-
-
-def _median_ms(call) -> float:
-    start = time.perf_counter()
-    call()
-    repeats = SLOW_REPEATS if time.perf_counter() - start > SLOW_CALL_S else REPEATS
-    for _ in range(WARMUP - 1 if repeats == REPEATS else 0):
-        call()
-    spent = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        call()
-        spent.append((time.perf_counter() - start) * 1e3)
-    return statistics.median(spent)
 
 
 def _upsampled(batch: dict, factor: int) -> dict:
@@ -136,7 +118,6 @@ def _runs(work) -> tuple[dict, Path, Path]:
 def run_bench(work_root=None, out="bench/results", progress=print) -> dict:
     import torch
 
-    from ..formats import contract
     from ..ml.data.frames import RefractionFrames
     from ..ml.export.onnx import export_onnx
     from ..ml.image.display import display
@@ -167,7 +148,7 @@ def run_bench(work_root=None, out="bench/results", progress=print) -> dict:
                 torch.set_num_threads(threads)
                 progress(f"{resolution} px, {threads} thread(s)")
                 with torch.inference_mode():
-                    prior_ms = _median_ms(lambda: prior_channels(batch, frames.bounds))
+                    prior_ms = median_ms(lambda: prior_channels(batch, frames.bounds))
                 for row, model in generators.items():
                     method = model.config.method
                     bounds = model_bounds(model) or frames.bounds
@@ -186,8 +167,8 @@ def run_bench(work_root=None, out="bench/results", progress=print) -> dict:
                         output = path(prepared)
                         reference = output if path_name == "fp32" else reference
                         with torch.inference_mode():
-                            lookup_ms = _median_ms(lambda: rbuffer_from_output(method, output, batch, bounds, textures))
-                        cells[path_name] = {"b": round(_median_ms(lambda: path(prepared)), 3),
+                            lookup_ms = median_ms(lambda: rbuffer_from_output(method, output, batch, bounds, textures))
+                        cells[path_name] = {"b": round(median_ms(lambda: path(prepared)), 3),
                                             "lookup": round(lookup_ms, 3),
                                             "max_abs_difference": float((output - reference).abs().max())}
                         if cells[path_name]["b"] > SKIP_AFTER_MS:
@@ -213,7 +194,7 @@ def run_bench(work_root=None, out="bench/results", progress=print) -> dict:
                     prepared = path.prepare(inputs)
                     image = display(path(prepared))
                     reference = image if path_name == "fp32" else reference
-                    cells[path_name] = {"r": round(_median_ms(lambda: path(prepared)), 3),
+                    cells[path_name] = {"r": round(median_ms(lambda: path(prepared)), 3),
                                         "max_abs_difference": float((image - reference).abs().max())}
                     if cells[path_name]["r"] > SKIP_AFTER_MS:
                         too_slow["R", path_name, threads] = f"{cells[path_name]['r']:.0f} ms at {resolution} px"
@@ -227,13 +208,9 @@ def run_bench(work_root=None, out="bench/results", progress=print) -> dict:
         result["gbuffer_ms_per_frame"] = {"64": measured.get("gbuffer_ms_per_frame"), "engine": "EEVEE, software GL"}
     result.update(paths=list(PATHS), resolutions=list(RESOLUTIONS), threads=list(THREADS), repeats=REPEATS,
                   what=__doc__.split("\n\n")[1], total_seconds=round(time.monotonic() - started, 1),
-                  machine={"cpus": os.cpu_count(), "platform": platform.platform(), "torch": torch.__version__,
-                           "load_average": os.getloadavg() if hasattr(os, "getloadavg") else None})
+                  machine=machine_facts())
     result["fastest"] = fastest_paths(result)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    contract.atomic_write_json(out / "speed.json", result)
-    contract.atomic_write_text(out / "speed.md", format_markdown(result))
+    write_results(out, "speed", result, format_markdown(result))
     draw(result, out / "speed.png")
     return result
 

@@ -14,27 +14,13 @@ is already one-cycle-like and is not varied here.
 
 from __future__ import annotations
 
-import os
-import platform
-import statistics
-import time
-from pathlib import Path
+
+from .stats import machine_facts, median_ms, write_results
 
 REPEATS, WARMUP, BF16_REPEATS = 9, 3, 1
 PATHS = ("fp32", "channels_last", "bf16")
 THREADS = (1, 2)
 CROP = 32
-
-
-def _step_ms(step, repeats: int, warmup: int) -> float:
-    for _ in range(warmup):
-        step()
-    spent = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        step()
-        spent.append((time.perf_counter() - start) * 1e3)
-    return statistics.median(spent)
 
 
 def run_bench(work_root=None, out="bench/results", progress=print) -> dict:
@@ -96,17 +82,12 @@ def run_bench(work_root=None, out="bench/results", progress=print) -> dict:
                         optimizer.step()
 
                     slow = path == "bf16"
-                    cells[name] = round(_step_ms(step, BF16_REPEATS if slow else REPEATS, 1 if slow else WARMUP), 2)
+                    cells[name] = round(median_ms(step, BF16_REPEATS if slow else REPEATS, 1 if slow else WARMUP), 2)
                 results.setdefault(f"crop_{crop or 'none'}", {}).setdefault(f"threads_{threads}", {})[path] = cells
-    machine = {"cpus": os.cpu_count(), "platform": platform.platform(), "torch": torch.__version__,
-               "cpu_capability": torch.backends.cpu.get_cpu_capability(),
-               "load_average": os.getloadavg() if hasattr(os, "getloadavg") else None}
+    machine = machine_facts()
     result = {"what": __doc__.split("\n\n")[1], "ms_per_step": results, "batch": 4, "size": "s", "crop": CROP,
               "repeats": REPEATS, "machine": machine}
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    contract.atomic_write_json(out / "training_speed.json", result)
-    contract.atomic_write_text(out / "training_speed.md", format_markdown(result))
+    write_results(out, "training_speed", result, format_markdown(result))
     return result
 
 

@@ -16,10 +16,9 @@ L1, T.L1 and FLIP against ``bench pareto``'s 1024-spp references of its test fra
 
 from __future__ import annotations
 
-import os
-import platform
 import time
-from pathlib import Path
+
+from .stats import machine_facts, write_results
 
 FACTORS = (1, 2, 4)
 TIMING_RESOLUTION = 256
@@ -49,26 +48,26 @@ def _stage_ms(name: str, model, batch: dict, bounds, textures, factor: int) -> d
     from ..ml.refraction.analytic import analytic_refraction
     from ..ml.refraction.prior import prior_channels
     from ..ml.refraction.upsample import glass_guide, guided_upsample, point_sampled
-    from .speed import _median_ms
+    from .stats import median_ms
 
     low = point_sampled({k: v for k, v in batch.items() if k != "prior"}, factor)
     stages = {}
     if model is None:
-        stages["prior"] = _median_ms(lambda: analytic_refraction(low, bounds))
+        stages["prior"] = median_ms(lambda: analytic_refraction(low, bounds))
         output = bounds.normalise(analytic_refraction(low, bounds)["position"])
         method, box = "ssnrb", bounds
     else:
         method, box = model.config.method, model_bounds(model) or bounds
         if model.config.base == "analytic":
-            stages["prior"] = _median_ms(lambda: prior_channels(low, bounds))
+            stages["prior"] = median_ms(lambda: prior_channels(low, bounds))
             low["prior"] = prior_channels(low, bounds)
-        stages["b"] = _median_ms(lambda: generator_output(model, low))
+        stages["b"] = median_ms(lambda: generator_output(model, low))
         output = generator_output(model, low).float()
     # the guide is the full-resolution glass buffer rearranged: part of the upsampling's cost
-    stages["upsample"] = (_median_ms(lambda: guided_upsample(output, glass_guide(batch["glass"]), factor))
+    stages["upsample"] = (median_ms(lambda: guided_upsample(output, glass_guide(batch["glass"]), factor))
                           if factor > 1 else 0.0)
     full = guided_upsample(output, glass_guide(batch["glass"]), factor)
-    stages["lookup"] = _median_ms(lambda: rbuffer_from_output(method, full, batch, box, textures))
+    stages["lookup"] = median_ms(lambda: rbuffer_from_output(method, full, batch, box, textures))
     stages = {k: round(v, 3) for k, v in stages.items()}
     stages["total"] = round(sum(stages.values()), 3)
     return stages
@@ -85,7 +84,8 @@ def _renderer_rows(work, data, frames, generator, renderer_run, bounds, textures
     from ..ml.models.inference import generator_output, model_bounds, rbuffer_from_output
     from ..ml.models.renderer import renderer_display_at
     from . import pareto
-    from .speed import _median_ms, _upsampled
+    from .speed import _upsampled
+    from .stats import median_ms
 
     renderer = load_renderer(renderer_run).eval()
     blend = work.scene(pareto.SCENE)
@@ -116,7 +116,7 @@ def _renderer_rows(work, data, frames, generator, renderer_run, bounds, textures
             torch.set_num_threads(threads)
             for factor in FACTORS:
                 rows[str(factor)].setdefault("ms_256", {})[f"threads_{threads}"] = round(
-                    _median_ms(lambda: renderer_display_at(renderer, timing, timing_rbuffer, factor)), 3)
+                    median_ms(lambda: renderer_display_at(renderer, timing, timing_rbuffer, factor)), 3)
     return {"run": str(renderer_run), "frames": baselines["frames"], "reference_spp": baselines.get("reference_spp"),
             "by_factor": rows}
 
@@ -124,7 +124,6 @@ def _renderer_rows(work, data, frames, generator, renderer_run, bounds, textures
 def run_bench(work_root=None, out="bench/results", progress=print) -> dict:
     import torch
 
-    from ..formats import contract
     from ..ml.data.frames import RefractionFrames
     from ..ml.eval.rbuffer_metrics import MaskedMean, rbuffer_metrics
     from ..ml.models.checkpoint import load_generator
@@ -169,12 +168,8 @@ def run_bench(work_root=None, out="bench/results", progress=print) -> dict:
               "rows": {k: list(v) for k, v in ROWS.items()}, "table": table, "renderer": renderer_table,
               "frames": len(frames), "resolution": int(frames.batch([0])["opaque"].shape[-1]),
               "total_seconds": round(time.monotonic() - started, 1),
-              "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "torch": torch.__version__,
-                          "load_average": os.getloadavg() if hasattr(os, "getloadavg") else None}}
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    contract.atomic_write_json(out / "upsample.json", result)
-    contract.atomic_write_text(out / "upsample.md", format_markdown(result))
+              "machine": machine_facts()}
+    write_results(out, "upsample", result, format_markdown(result))
     return result
 
 
