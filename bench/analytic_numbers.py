@@ -15,9 +15,9 @@ import argparse
 import cProfile
 import os
 import pstats
-import statistics
-import time
 from pathlib import Path
+
+from ..ml.eval.timing import median_ms as timed_median_ms
 
 SCENES = ("bunny", "buddha", "hemisphere")
 TARGET_RATIO = {"bunny": 1.15, "buddha": 1.5, "hemisphere": 1.5}  # analytic / oracle albedo L1, issue #14
@@ -90,14 +90,7 @@ def _timing(dataset, threads_list):
         return lookup(batch["screen"], project_to_ndc(result["position"], batch["V"], batch["P"])[0])
 
     def median_ms(function):
-        for _ in range(2):
-            function()
-        samples = []
-        for _ in range(REPEATS):
-            start = time.perf_counter()
-            function()
-            samples.append((time.perf_counter() - start) * 1000.0)
-        return float(statistics.median(samples))
+        return timed_median_ms(function, REPEATS)
 
     out = {"frame": frames.frame_indices[position], "glass_pixels": int(areas[position]), "threads": {}}
     before = torch.get_num_threads()

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import statistics
-import time
+
+from ..ml.eval import timing
 
 REPEATS, WARMUP = 7, 2
 # a call whose warm run takes longer than this is timed over SLOW_REPEATS runs (bf16 autocast on a CPU
@@ -12,19 +13,8 @@ SLOW_CALL_S, SLOW_REPEATS = 0.5, 2
 
 
 def median_ms(call, repeats: int = REPEATS, warmup: int = WARMUP) -> float:
-    """Median wall time of ``call()`` in ms after ``warmup`` runs (fewer runs for a call slower than SLOW_CALL_S)."""
-    start = time.perf_counter()
-    call()
-    if time.perf_counter() - start > SLOW_CALL_S:
-        repeats, warmup = min(repeats, SLOW_REPEATS), 1
-    for _ in range(warmup - 1):
-        call()
-    spent = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        call()
-        spent.append((time.perf_counter() - start) * 1e3)
-    return statistics.median(spent)
+    """ml/eval/timing.median_ms with the benches' defaults and their shortcut for calls slower than SLOW_CALL_S."""
+    return timing.median_ms(call, repeats, warmup, slow_call_s=SLOW_CALL_S, slow_repeats=SLOW_REPEATS)
 
 
 def mean_std(values) -> dict:

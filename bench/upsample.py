@@ -27,8 +27,6 @@ THREADS = (1, 2)
 
 def _rbuffer(name: str, model, batch: dict, bounds, textures, factor: int) -> dict:
     """The R-buffer result at full resolution of a B (or of the analytic prior) run at 1/factor."""
-    import torch
-
     from ..ml.models.inference import generator_output_at, model_bounds, rbuffer_from_output
     from ..ml.refraction.analytic import analytic_refraction
     from ..ml.refraction.upsample import glass_guide, guided_upsample, point_sampled
@@ -39,8 +37,7 @@ def _rbuffer(name: str, model, batch: dict, bounds, textures, factor: int) -> di
         normalised = guided_upsample(bounds.normalise(position), glass_guide(batch["glass"]), factor)
         return rbuffer_from_output("ssnrb", normalised, batch, bounds, textures)
     output = generator_output_at(model, batch, factor)
-    with torch.no_grad():
-        return rbuffer_from_output(model.config.method, output.float(), batch, model_bounds(model) or bounds, textures)
+    return rbuffer_from_output(model.config.method, output.float(), batch, model_bounds(model) or bounds, textures)
 
 
 def _stage_ms(name: str, model, batch: dict, bounds, textures, factor: int) -> dict:

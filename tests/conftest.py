@@ -11,11 +11,16 @@ REPO = Path(__file__).resolve().parents[1]
 def blender45_python() -> str:
     """The bpy 4.5 LTS interpreter (bpy and numpy only) that ./run tests builds as .venv-blender45.
 
-    SSNRB_BLENDER45_PYTHON, else the checkout's .venv-blender45; the tests that need it skip,
-    naming it, only when neither exists (pytest called without ./run on a machine without it).
+    SSNRB_BLENDER45_PYTHON (which ./run tests sets after building .venv-blender45: there a missing
+    interpreter fails the test), else the checkout's .venv-blender45; only pytest called without ./run
+    on a machine that lacks it skips, naming the interpreter and how to build it.
     """
-    python = os.environ.get("SSNRB_BLENDER45_PYTHON") or str(REPO / ".venv-blender45" / "bin" / "python")
+    named = os.environ.get("SSNRB_BLENDER45_PYTHON")
+    python = named or str(REPO / ".venv-blender45" / "bin" / "python")
     if not Path(python).is_file():
+        if named:
+            pytest.fail(f"SSNRB_BLENDER45_PYTHON={named} does not exist: ./run tests should have built it "
+                        "(requirements-blender45.lock)")
         pytest.skip(f"no bpy 4.5 interpreter at {python}: `./run tests` builds .venv-blender45 "
                     "(requirements-blender45.lock)")
     return python

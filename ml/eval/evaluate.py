@@ -26,8 +26,6 @@ CrystalNet-UV, SSNRB ... with crops of the glass area, R-buffers and error maps)
 from __future__ import annotations
 
 import math
-import statistics
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -50,6 +48,7 @@ from ..refraction.analytic import analytic_refraction
 from ..refraction.projection import identity, lookup, project_to_ndc
 from ..models.renderer import renderer_arguments
 from ..device import for_inference, resolve_device, to_device
+from .timing import median_ms
 from ..data.renderer_frames import RendererFrames
 from ..models.inference import truth_rbuffer
 
@@ -139,41 +138,30 @@ def rbuffer_result(row: Row, batch: dict, bounds, textures) -> dict | None:
     return rbuffer_from_output(row.method, output, batch, model_bounds(row.generator) or bounds, textures)
 
 
-def _time_ms(function, repeats: int, warmup: int = 2) -> float:
-    for _ in range(warmup):
-        function()
-    samples = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        function()
-        samples.append((time.perf_counter() - start) * 1000.0)
-    return float(statistics.median(samples))
-
-
 def stage_times(row: Row, batch: dict, bounds, textures, repeats: int) -> dict:
     """Median ms/frame of each stage at batch 1 (None where the row has no such stage)."""
     times = {"ms_b": None, "ms_lookup": None, "ms_r": None}
     with torch.inference_mode():
         output = None
         if row.generator is not None:
-            times["ms_b"] = _time_ms(lambda: generator_output(row.generator, batch), repeats)
+            times["ms_b"] = median_ms(lambda: generator_output(row.generator, batch), repeats)
             output = generator_output(row.generator, batch).float()
             bounds_b = model_bounds(row.generator) or bounds
-            times["ms_lookup"] = _time_ms(
+            times["ms_lookup"] = median_ms(
                 lambda: rbuffer_from_output(row.method, output, batch, bounds_b, textures), repeats)
         elif row.reference == "identity":
             size = batch["glass_mask"].shape[-2:]
-            times["ms_lookup"] = _time_ms(lambda: identity(batch["screen"], *size), repeats)
+            times["ms_lookup"] = median_ms(lambda: identity(batch["screen"], *size), repeats)
         elif row.reference == "analytic":
             prior = analytic_refraction(batch, bounds)
-            times["ms_b"] = _time_ms(lambda: analytic_refraction(batch, bounds), repeats)
-            times["ms_lookup"] = _time_ms(
+            times["ms_b"] = median_ms(lambda: analytic_refraction(batch, bounds), repeats)
+            times["ms_lookup"] = median_ms(
                 lambda: lookup(batch["screen"], project_to_ndc(prior["position"], batch["V"], batch["P"])[0]), repeats)
         if row.renderer is not None:
             rbuffer = rbuffer_result(row, batch, bounds, textures)
             arguments = renderer_arguments(row.renderer.config, batch,
                                            rbuffer["rbuffer_texture"] if rbuffer is not None else None)
-            times["ms_r"] = _time_ms(lambda: row.renderer(**arguments), repeats)
+            times["ms_r"] = median_ms(lambda: row.renderer(**arguments), repeats)
     return times
 
 

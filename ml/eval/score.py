@@ -17,8 +17,6 @@ run's box), never refused. The dataset is only read (no cache is written into it
 from __future__ import annotations
 
 import math
-import statistics
-import time
 from pathlib import Path
 
 import torch
@@ -30,6 +28,7 @@ from ..models.checkpoint import checkpoint_kind, load_checkpoint, read_checkpoin
 from ...formats.frames import GLASS_INPUT_LAYOUT, OPAQUE_INPUT_LAYOUT, SceneBounds, layout_slice
 from ..data.frames import RefractionFrames
 from ..device import for_inference
+from .timing import median_ms
 from ..models.inference import generator_output, model_bounds, rbuffer_from_output
 from ..data.frames import supervised_mask
 from .rbuffer_metrics import rbuffer_metrics
@@ -113,16 +112,7 @@ def _reasons(source: _Source, result: dict, batch: dict) -> torch.Tensor:
 
 def _ms_per_frame(source: _Source, batch: dict, bounds, textures, repeats: int) -> float:
     """Median ms of the method + projection + lookup on one frame (batch 1), warm."""
-    def once():
-        _result(source, batch, bounds, textures)
-
-    once()
-    samples = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        once()
-        samples.append((time.perf_counter() - start) * 1000.0)
-    return float(statistics.median(samples))
+    return median_ms(lambda: _result(source, batch, bounds, textures), repeats, warmup=1)
 
 
 def _finite(value):
