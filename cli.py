@@ -146,6 +146,10 @@ def build_parser(inside_blender: bool = False, prog: str | None = None) -> argpa
     p.add_argument("--run", required=True, help="run folder of a trained B (a bake's run/)")
     p.add_argument("--out", required=True, help="folder for preview.exr and preview.png")
     p.add_argument("--cycles-spp", type=int, default=0, help="also render Cycles at this many samples to compare")
+    p.add_argument("--res", type=_positive_int, help="side of the square preview in pixels (default: the scene's "
+                   "render size, its larger side times the percentage)")
+    p.add_argument("--no-eevee", action="store_true", help="skip the EEVEE comparison render (about half the time); "
+                   "the refraction is then composited over the lit glass-free image")
 
     p = verbs.add_parser("bench", help="benchmarks (results as JSON and PNG under bench/results)")
     p.add_argument("what", choices=tuple(BENCHES))

@@ -16,7 +16,7 @@ from .vocabulary import AUTO_SIZE
 BENCHES = {"export": "export_speed", "pareto": "pareto", "stability": "stability", "tracer": "tracer_speed",
            "base": "analytic_base", "prior": "numpy_analytic_speed",
            "renderer": "renderer_head", "speed": "speed", "upsample": "upsample",
-           "training": "training_speed"}
+           "training": "training_speed", "preview": "preview_speed"}
 
 
 def _described(values: dict | None) -> str:
@@ -209,12 +209,15 @@ def run_preview_command(args, inside_blender: bool) -> int:
     from .ssnrb_addon.scene_file import open_scene
 
     scene, _ = open_scene(args.scene, inside_blender)
-    result = run_preview(scene, args.run, to_images=False, cycles_spp=args.cycles_spp)
+    result = run_preview(scene, args.run, to_images=False, cycles_spp=args.cycles_spp, resolution=args.res or 0,
+                         compare=not args.no_eevee)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     channels = {}
-    for name, image in (("preview", result.composite), ("eevee", result.eevee_refraction),
+    for name, image in (("preview", result.composite), ("eevee", result.eevee),
                         ("refraction", result.refraction)):
+        if image is None:  # --no-eevee
+            continue
         for i, c in enumerate(contract.RGB):
             channels[f"{name}.{c}"] = image[..., i]
     if result.cycles is not None:
@@ -225,8 +228,10 @@ def run_preview_command(args, inside_blender: bool) -> int:
     from .formats.png import write_png
 
     tonemap = lambda x: np.clip(x / (1 + x), 0, 1) ** (1 / 2.2)  # noqa: E731
-    write_png(out / "preview.png", tonemap(np.concatenate([result.eevee_refraction, result.composite], axis=1)))
-    print(f"preview ({result.timing_text()}) -> {out / 'preview.exr'}, {out / 'preview.png'} (EEVEE with its refraction on | SSNRB)")
+    shown = [result.composite] if result.eevee is None else [result.eevee, result.composite]
+    write_png(out / "preview.png", tonemap(np.concatenate(shown, axis=1)))
+    layout = "SSNRB" if result.eevee is None else "EEVEE with its refraction on | SSNRB"
+    print(f"preview ({result.timing_text()}) -> {out / 'preview.exr'}, {out / 'preview.png'} ({layout})")
     return 0
 
 

@@ -34,7 +34,8 @@ def reference_path(out, index: int) -> Path:
 
 
 def _gbuffer_ms(scene, roles, manifest: dict, repeats: int) -> float:
-    """Median ms of EEVEE's G-buffer + screen render of the current view (as the preview renders it)."""
+    """Median ms of EEVEE's G-buffers + lit image of the current view (the preview's renders, its EEVEE
+    comparison left out)."""
     from ..ssnrb_addon import instrument
     from ..ssnrb_addon.render import FrameRenderer, RenderJob
     from ..ssnrb_addon.scratch import Scratch
@@ -45,11 +46,11 @@ def _gbuffer_ms(scene, roles, manifest: dict, repeats: int) -> float:
         instrument.instrument_world(scratch, scene)
         renderer = FrameRenderer(scratch, scene, roles, RenderJob(settings["resolution"], settings["texture_scale"], 1,
                                                                    False, False, engine="BLENDER_EEVEE"), [0.0, 0.0, 0.0])
-        renderer.render_preview()  # warm: shaders
+        renderer.render_preview(compare=False)  # warm: shaders
         samples = []
         for _ in range(repeats):
             start = time.perf_counter()
-            renderer.render_preview()
+            renderer.render_preview(compare=False)
             samples.append((time.perf_counter() - start) * 1e3)
     return float(np.median(samples))
 

@@ -155,7 +155,8 @@ def generator_inputs(frame: dict[str, np.ndarray], glass_count: int, bounds: Sce
     Needs only the opaque.{position, normal, albedo, roughness, coverage}, glass{i}.*,
     screen.albedo.* channels and the camera, so a rasterised (EEVEE) frame serves as well
     as an exported one: opaque (C,H,W), glass (L,Cg,H,W), glass_mask (1,H,W),
-    screen (3,kH,kW), V, P (4,4). To feed a trained B, pass its own box
+    screen (3,kH,kW; None for a frame without screen channels, as the preview's), V, P (4,4).
+    To feed a trained B, pass its own box
     (``inference.model_bounds(model)``): positions must be normalised as in training.
     """
     view, projection = frame[CAMERA_VIEW_KEY], frame[CAMERA_PROJECTION_KEY]
@@ -192,7 +193,8 @@ def generator_inputs(frame: dict[str, np.ndarray], glass_count: int, bounds: Sce
         "opaque": opaque,
         "glass": glass,
         "glass_mask": glass_mask,
-        "screen": _stack(frame, contract.SCREEN_GROUPS).astype(np.float16),  # the EXR holds half anyway
+        "screen": _stack(frame, contract.SCREEN_GROUPS).astype(np.float16)  # the EXR holds half anyway
+        if all(name in frame for name in contract.channel_names(contract.SCREEN_GROUPS)) else None,
         "V": view.astype(np.float32),
         "P": projection.astype(np.float32),
     }

@@ -17,7 +17,7 @@ class SSNRB_OT_preview(bpy.types.Operator):
 
         try:
             _, run = bake_folders(context.scene)
-            result = run_preview(context.scene, str(run))
+            result = run_preview(context.scene, str(run), compare=context.scene.ssnrb.preview_compare)
         except SsnrbError as error:
             self.report({"ERROR"}, str(error))
             return {"CANCELLED"}

@@ -109,6 +109,8 @@ class SSNRB_PT_preview(_SidebarSubPanel, bpy.types.Panel):
         layout = self.layout
         settings = context.scene.ssnrb
         layout.prop(settings, "preview_mode", expand=True)
+        layout.prop(settings, "preview_resolution")
+        layout.prop(settings, "preview_compare")
         layout.operator("ssnrb.preview", icon="SHADING_RENDERED")
         timings = context.window_manager.ssnrb_job.preview_timings
         for line in timings.split(";") if timings else ():

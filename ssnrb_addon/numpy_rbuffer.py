@@ -106,15 +106,21 @@ def screen_visibility(points_world: np.ndarray, inputs: dict, bounds: SceneBound
 
 
 def rbuffer_from_output(method: str, output: np.ndarray, inputs: dict, bounds: SceneBounds | None,
-                        object_textures: list | None = None) -> dict:
+                        object_textures: list | None = None, screen: np.ndarray | None = None) -> dict:
     """B's raw head output (C,H,W) -> coordinates, ndc, rbuffer_texture, valid (as ml/models/inference.py).
 
     ``inputs`` are ml/dataset.generator_inputs' arrays (glass_mask, screen, V, P, opaque).
     hybrid adds ``uv``, ``object_index`` and ``fallback``; uv adds ``object_index`` and has ndc None.
+    ``screen``: the image the projected points are looked up in (C,kH,kW), default inputs["screen"]
+    (the albedo texture); the preview passes EEVEE's lit glass-free image, so rbuffer_texture is
+    the refraction it shows.
     """
     output = np.asarray(output, np.float32)
     glass = np.asarray(inputs["glass_mask"]) > 0.5
-    screen = np.asarray(inputs["screen"], np.float32)
+    screen = inputs["screen"] if screen is None else screen
+    if screen is None and method != "uv":
+        raise SsnrbError(f"the {method} method looks its points up in a screen image, and none was given")
+    screen = None if screen is None else np.asarray(screen, np.float32)
     result = {}
     if method in ("ssnrb", "hybrid") and bounds is None:
         raise SsnrbError(f"the {method} method needs the scene bounds to turn its output into world positions")

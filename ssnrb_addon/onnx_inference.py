@@ -54,7 +54,22 @@ class OnnxNetwork:
         return dict(zip(names, self.session.run(names, feed)))
 
 
+_OPEN_SESSIONS: dict = {}  # (path, mtime, size, threads) -> session: a second preview reuses the loaded network
+_OPEN_SESSIONS_KEPT = 4
+
+
 def _session(path: Path, threads: int):
+    """An onnxruntime session of ``path``, reused while the file is unchanged (same mtime and size)."""
+    stat = path.stat()
+    key = (str(path.resolve()), stat.st_mtime_ns, stat.st_size, threads)
+    if key not in _OPEN_SESSIONS:
+        while len(_OPEN_SESSIONS) >= _OPEN_SESSIONS_KEPT:
+            _OPEN_SESSIONS.pop(next(iter(_OPEN_SESSIONS)))
+        _OPEN_SESSIONS[key] = _new_session(path, threads)
+    return _OPEN_SESSIONS[key]
+
+
+def _new_session(path: Path, threads: int):
     try:
         import onnxruntime
     except ModuleNotFoundError:
@@ -150,17 +165,19 @@ def prior_of(network: OnnxNetwork, inputs: dict[str, np.ndarray]) -> np.ndarray:
 
 
 def predict_rbuffer(network: OnnxNetwork, inputs: dict[str, np.ndarray], object_textures: list | None = None,
-                    prior: np.ndarray | None = None) -> dict:
+                    prior: np.ndarray | None = None, screen: np.ndarray | None = None) -> dict:
     """B's R-buffer of one frame from generator_inputs' arrays: run the ONNX B, then project and look up.
 
     A B on the analytic base also takes ``prior`` (prior_of's array; computed here when not given),
-    returned as the result's ``prior`` (PRIOR_CHANNELS, H, W).
+    returned as the result's ``prior`` (PRIOR_CHANNELS, H, W). ``screen``: the image looked up
+    (numpy_rbuffer.rbuffer_from_output; default the frame's albedo screen texture).
     """
     feed = {"opaque": inputs["opaque"][None], "glass": inputs["glass"][None]}
     if needs_prior(network):
         feed["prior"] = prior_of(network, inputs) if prior is None else prior
     output = network.run(feed)["output"][0]
-    result = numpy_rbuffer.rbuffer_from_output(network.method, output, inputs, network.bounds, object_textures)
+    result = numpy_rbuffer.rbuffer_from_output(network.method, output, inputs, network.bounds, object_textures,
+                                               screen)
     if "prior" in feed:
         result["prior"] = feed["prior"][0]
     return result

@@ -7,14 +7,14 @@ on the analytic base gets the analytic prior of the frame, computed in numpy
 
 The networks were trained on Cycles exports; the preview feeds them EEVEE buffers made
 with the same instrumented materials, and only channels that agree between the two
-engines (positions, normals, albedo, roughness, masks, the screen texture; measured in
-tests/test_preview.py). Direct light does not agree and is not a network input.
+engines (positions, normals, albedo, roughness, masks; measured in tests/test_eevee_agreement.py).
+Direct light does not agree and is not a network input.
 
 The refraction shown is a lookup of EEVEE's glass-free lit render at B's projected
-points (what a real-time engine would sample), composited over EEVEE inside the glass.
-It is compared with EEVEE at its best: a second EEVEE render with EEVEE's own ray-traced
-refraction on (render.eevee_refraction_at_best; image *SSNRB EEVEE*), since without it
-EEVEE draws glass as an opaque dark surface.
+points (what a real-time engine would sample), composited inside the glass over EEVEE at
+its best: EEVEE's own ray-traced refraction on (render.eevee_refraction_at_best; image
+*SSNRB EEVEE*), since without it EEVEE draws glass as an opaque dark surface. That render is
+also the comparison, so where B has no usable prediction the preview shows EEVEE's refraction.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ import numpy as np
 from ..errors import SsnrbError
 from . import apply_state, blender_compat, instrument, roles as roles_module
 from .console_log import blender_output_kept_on_failure
-from .render import FrameRenderer, RenderJob
+from .render import FrameRenderer, RenderJob, world_is_uniform
 from .scratch import Scratch
 
 REFRACTION_IMAGE = "SSNRB Refraction"
@@ -41,7 +41,7 @@ CYCLES_IMAGE = "SSNRB Cycles"
 @dataclass
 class PreviewResult:
     composite: np.ndarray            # HxWx3, row 0 at the top
-    eevee: np.ndarray                # EEVEE's render the refraction is composited over (its refraction off)
+    eevee: np.ndarray | None         # the comparison, EEVEE at its best (its own refraction on); None unless asked
     refraction: np.ndarray           # the reconstructed refraction (zero outside `mask`)
     mask: np.ndarray                 # glass pixels with a usable prediction
     glass_mask: np.ndarray
@@ -51,7 +51,7 @@ class PreviewResult:
     cycles: np.ndarray | None = None  # Cycles' render of the same view, when asked for
     inputs: dict = field(default_factory=dict)      # B's inputs (ml/dataset.generator_inputs' arrays)
     prediction: dict = field(default_factory=dict)  # onnx_inference.predict_rbuffer's R-buffer
-    eevee_refraction: np.ndarray | None = None  # EEVEE at its best, its own refraction on: the comparison
+    lit: np.ndarray | None = None    # EEVEE's lit glass-free image, where the refraction is looked up
 
     def timing_text(self) -> str:
         return "; ".join(f"{name} {ms:.1f} ms" for name, ms in self.milliseconds.items())
@@ -83,11 +83,28 @@ def render_cycles_reference(scene, roles, resolution: int, spp: int) -> np.ndarr
     return np.stack([raw[f"beauty.Combined.{c}"] for c in "RGB"], axis=-1)
 
 
-def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0, threads: int = 0) -> PreviewResult:
-    """threads: onnxruntime's threads for B (0 = all cores)."""
-    from ..formats.frames import (CAMERA_PROJECTION_KEY, CAMERA_VIEW_KEY, SceneBounds, generator_inputs,
-        load_object_textures)
-    from .numpy_rbuffer import lookup
+def preview_resolution(scene, asked: int = 0) -> int:
+    """The preview's square side: ``asked``, else the scene's SSNRB preview setting, else its render size
+    (the larger side times the percentage; the views B was trained on are square)."""
+    setting = getattr(getattr(scene, "ssnrb", None), "preview_resolution", 0)
+    if asked or setting:
+        return int(asked or setting)
+    render = scene.render
+    return max(1, round(max(render.resolution_x, render.resolution_y) * render.resolution_percentage / 100))
+
+
+def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0, threads: int = 0,
+                resolution: int = 0, compare: bool = True) -> PreviewResult:
+    """threads: onnxruntime's threads for B (0 = all cores); resolution: see preview_resolution;
+    compare: also render EEVEE at its best, which the refraction is then composited over (without it,
+    over the lit glass-free image: no glass shadows, and the bare background where B has no prediction).
+
+    The network stays loaded between previews (onnx_inference keeps its session while the file is
+    unchanged); EEVEE keeps its compiled shaders. Every buffer depends on the view, so each preview
+    renders them all (render.FrameRenderer.render_preview).
+    """
+    from ..formats.frames import CAMERA_PROJECTION_KEY, CAMERA_VIEW_KEY, SceneBounds, generator_inputs, \
+        load_object_textures
     from .onnx_inference import needs_prior, open_run_generator, predict_rbuffer, prior_of
 
     milliseconds = {}
@@ -101,26 +118,7 @@ def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0
         raise SsnrbError(f"run {run_dir} was trained on glass {dataset['glass']} but this scene has {scene_glass}: "
                          f"bake this scene, or open the scene the run was trained on")
     bounds = network.bounds or SceneBounds(tuple(dataset["bounds"]["min"]), tuple(dataset["bounds"]["max"]))
-    resolution, texture_scale = int(dataset.get("resolution", 64)), int(dataset.get("texture_scale", 4))
-    milliseconds["load"] = (time.perf_counter() - start) * 1e3
-
-    with blender_output_kept_on_failure("preview G-buffers"), Scratch() as scratch:
-        instrument.instrument_objects(scratch, scene, roles, [1.0 - v for v in bounds.low])
-        instrument.instrument_world(scratch, scene)
-        renderer = FrameRenderer(scratch, scene, roles, RenderJob(resolution, texture_scale, 1, False, False,
-                                                                   engine=blender_compat.EEVEE_ENGINE), [0.0, 0.0, 0.0])
-        bpy.context.view_layer.update()
-        camera = apply_state.camera_record(scene, roles.camera, resolution)
-        start = time.perf_counter()
-        gbuffer, screen, images = renderer.render_preview()
-        milliseconds["eevee g-buffers"] = (time.perf_counter() - start) * 1e3
-        start = time.perf_counter()
-        eevee = renderer.render_eevee_refraction()  # the comparison: EEVEE with its own refraction on
-        milliseconds["eevee refraction"] = (time.perf_counter() - start) * 1e3
-
-    frame = {**gbuffer, **screen, CAMERA_VIEW_KEY: np.array(camera["view"]),
-             CAMERA_PROJECTION_KEY: np.array(camera["projection"])}
-    inputs = generator_inputs(frame, len(roles.glass), bounds)
+    resolution = preview_resolution(scene, resolution)
     object_textures = None
     if network.method in ("uv", "hybrid"):  # ml/models.TEXTURE_METHODS
         from ..formats import contract
@@ -131,31 +129,42 @@ def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0
                              f"was trained on, {path}, which is not there any more; put the dataset back there "
                              f"or retrain on its new location")
         object_textures = load_object_textures(path, contract.read_manifest(path))
+    milliseconds["load"] = (time.perf_counter() - start) * 1e3
+
+    uniform_world = world_is_uniform(scene.world)  # before instrument_world replaces it
+    with blender_output_kept_on_failure("preview G-buffers"), Scratch() as scratch:
+        instrument.instrument_objects(scratch, scene, roles, [1.0 - v for v in bounds.low])
+        instrument.instrument_world(scratch, scene)
+        renderer = FrameRenderer(scratch, scene, roles, RenderJob(resolution, 1, 1, False, False,
+                                                                   engine=blender_compat.EEVEE_ENGINE), [0.0, 0.0, 0.0])
+        bpy.context.view_layer.update()
+        camera = apply_state.camera_record(scene, roles.camera, resolution)
+        start = time.perf_counter()
+        gbuffer, images = renderer.render_preview(compare, uniform_world)
+        milliseconds["eevee"] = (time.perf_counter() - start) * 1e3
+
+    frame = {**gbuffer, CAMERA_VIEW_KEY: np.array(camera["view"]),
+             CAMERA_PROJECTION_KEY: np.array(camera["projection"])}
+    inputs = generator_inputs(frame, len(roles.glass), bounds)
     prior = None
     if needs_prior(network):  # a B on the analytic base: the image-space prior, in numpy (numpy_analytic.py)
         start = time.perf_counter()
         prior = prior_of(network, inputs)
         milliseconds["prior"] = (time.perf_counter() - start) * 1e3
     start = time.perf_counter()
-    predicted = predict_rbuffer(network, inputs, object_textures, prior)
+    # Looked up in EEVEE's lit glass-free image (hybrid: the object textures where the point is hidden;
+    # uv: the object textures, albedo only), so the R-buffer's texture is the refraction shown.
+    predicted = predict_rbuffer(network, inputs, object_textures, prior, screen=images["lit"].transpose(2, 0, 1))
     milliseconds["B + projection + lookup"] = (time.perf_counter() - start) * 1e3
 
     start = time.perf_counter()
     mask = predicted["valid"][0].astype(bool)
-    if predicted["ndc"] is not None:
-        refraction = lookup(images["lit"].transpose(2, 0, 1), predicted["ndc"]).transpose(1, 2, 0)
-        if "fallback" in predicted:  # hybrid: where the point is hidden, the object textures (albedo only)
-            fallback = predicted["fallback"][0][..., None]
-            refraction = np.where(fallback, predicted["rbuffer_texture"].transpose(1, 2, 0), refraction)
-    else:  # uv: the object textures hold albedo only
-        refraction = predicted["rbuffer_texture"].transpose(1, 2, 0)
-    refraction = np.where(mask[..., None], refraction, 0.0)
-    composite = np.where(mask[..., None], refraction, images["beauty"])
+    refraction = np.where(mask[..., None], predicted["rbuffer_texture"].transpose(1, 2, 0), 0.0)
+    composite = np.where(mask[..., None], refraction, images["eevee"] if compare else images["lit"])
     milliseconds["composite"] = (time.perf_counter() - start) * 1e3
-    result = PreviewResult(composite=composite, eevee=images["beauty"], refraction=refraction, mask=mask,
+    result = PreviewResult(composite=composite, eevee=images["eevee"], refraction=refraction, mask=mask,
                            glass_mask=inputs["glass_mask"][0] > 0.5, milliseconds=milliseconds,
-                           gbuffer=gbuffer, camera=camera, inputs=inputs, prediction=predicted,
-                           eevee_refraction=eevee)
+                           gbuffer=gbuffer, camera=camera, inputs=inputs, prediction=predicted, lit=images["lit"])
     if cycles_spp:
         start = time.perf_counter()
         with blender_output_kept_on_failure("preview's Cycles reference"):
@@ -166,7 +175,8 @@ def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0
 
         refraction_image = _image_to_blender(REFRACTION_IMAGE, refraction, mask)
         _image_to_blender(PREVIEW_IMAGE, composite)
-        _image_to_blender(EEVEE_IMAGE, eevee)
+        if result.eevee is not None:
+            _image_to_blender(EEVEE_IMAGE, result.eevee)
         cycles_image = _image_to_blender(CYCLES_IMAGE, result.cycles) if result.cycles is not None else None
         build_compositor(scene, refraction_image, cycles_image)
     return result

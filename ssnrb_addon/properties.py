@@ -104,6 +104,13 @@ class SSNRB_SceneSettings(bpy.types.PropertyGroup):
     run_dir: StringProperty(name="Run Folder", subtype="DIR_PATH", default="//ssnrb_run")
 
     preview_mode: EnumProperty(name="Show", items=PREVIEW_ITEMS, default="SSNRB", update=_preview_mode_changed)
+    preview_resolution: IntProperty(name="Preview Size", default=0, min=0, max=4096,
+                                    description="Side of the square preview in pixels; 0 uses the scene's render "
+                                                "size (its larger side times the percentage)")
+    preview_compare: BoolProperty(name="Compare with EEVEE", default=True,
+                                  description="Also render EEVEE with its own refraction on (the EEVEE view, and "
+                                              "what SSNRB is composited over); off, the preview takes about half "
+                                              "the time")
     show_ranges: BoolProperty(name="Show Sampling Ranges", default=True,
                               description="Draw location boxes and the camera orbit in the viewport")
 

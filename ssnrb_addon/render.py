@@ -18,6 +18,7 @@ from . import instrument as ins
 from .scratch import Scratch
 
 DATA_PASSES = ("use_pass_position", "use_pass_normal")
+SMALLEST_WORLD_PROBE = "128"
 
 
 @dataclass
@@ -74,6 +75,23 @@ def eevee_refraction_at_best(scratch: Scratch, scene) -> dict:
             scratch.set(material, "use_raytrace_refraction", True)
             scratch.set(material, "surface_render_method", "DITHERED")
     return settings
+
+
+def world_is_uniform(world) -> bool:
+    """A world that is one constant colour (no world, no nodes, or a Background node with nothing linked
+    into it): EEVEE lights it the same through any world-probe resolution."""
+    if world is None or world.node_tree is None:
+        return True
+    outputs = [n for n in world.node_tree.nodes if n.type == "OUTPUT_WORLD"]
+    active = [n for n in outputs if n.is_active_output] or outputs
+    if not active:
+        return True
+    links = active[0].inputs["Surface"].links
+    if not links:
+        return True
+    source = links[0].from_node
+    return (source.type == "BACKGROUND" and not any(socket.is_linked for socket in source.inputs)
+            and not active[0].inputs["Volume"].is_linked)
 
 
 class FrameRenderer:
@@ -165,20 +183,42 @@ class FrameRenderer:
             if material.name.startswith("ssnrb_"):
                 s.set(material, "surface_render_method", "DITHERED")
 
-    def render_preview(self) -> tuple[dict, dict, dict]:
-        """EEVEE: (decoded G-buffer, screen texture, {'lit', 'beauty'} HxWx3 images)."""
-        raw = self._render(self.data_layers + ["beauty"], self.job.resolution, "preview")
-        screen = self._render(["screen"], self.job.resolution * self.job.texture_scale, "preview_screen")
-        images = {name: np.stack([raw[f"{layer}.Combined.{c}"] for c in "RGB"], axis=-1)
-                  for name, layer in (("lit", "opaque"), ("beauty", "beauty"))}
-        return self.decode(raw), self.decode_screen(screen), images
+    def render_preview(self, compare: bool = True, uniform_world: bool = False) -> tuple[dict, dict]:
+        """EEVEE, in up to three calls: -> (decoded G-buffer, {'lit', 'eevee'} HxWx3 images; 'eevee' None
+        unless ``compare``).
 
-    def render_eevee_refraction(self) -> np.ndarray:
-        """EEVEE's beauty with its own refraction on (eevee_refraction_at_best), HxWx3: what SSNRB is compared with."""
-        with Scratch() as settings:
-            eevee_refraction_at_best(settings, self.scene)
-            raw = self._render(["beauty"], self.job.resolution, "preview_eevee_refraction")
-        return np.stack([raw[f"beauty.Combined.{c}"] for c in "RGB"], axis=-1)
+        On software GL an EEVEE call costs, per view layer and at any size, about 0.3 s plus ~1 s
+        for shadows, ~0.8 s for a 1024 world probe and ~0.8 s for ray tracing, so each layer gets
+        only what it needs: the glass layers (data only) neither shadows nor more than the smallest
+        probe; the opaque layer, whose Combined is the lit glass-free image the refraction is
+        looked up in, the scene's own settings, in a call of its own (the comparison's forced ray
+        tracing would cost it ~0.8 s); the comparison beauty, EEVEE's own refraction on
+        (eevee_refraction_at_best). A ``uniform_world`` (world_is_uniform) lights the same through
+        the smallest probe, so every call takes it.
+        """
+        resolution, eevee, world = self.job.resolution, self.scene.eevee, self.scene.world
+
+        def small_probe(scratch):
+            if world is not None:
+                scratch.set(world, "probe_resolution", SMALLEST_WORLD_PROBE)
+
+        with Scratch() as unlit:
+            unlit.set(eevee, "use_shadows", False)
+            small_probe(unlit)
+            raw = self._render(self.glass_layers, resolution, "preview_glass")
+        with Scratch() as lit:
+            if uniform_world:
+                small_probe(lit)
+            raw.update(self._render(["opaque"], resolution, "preview_lit"))
+        if compare:
+            with Scratch() as best:
+                eevee_refraction_at_best(best, self.scene)
+                if uniform_world:
+                    small_probe(best)
+                raw.update(self._render(["beauty"], resolution, "preview_eevee"))
+        images = {"lit": np.stack([raw[f"opaque.Combined.{c}"] for c in "RGB"], axis=-1),
+                  "eevee": np.stack([raw[f"beauty.Combined.{c}"] for c in "RGB"], axis=-1) if compare else None}
+        return self.decode(raw), images
 
     def _apply(self, settings):
         for owner, name, value in settings:

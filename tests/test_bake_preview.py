@@ -52,17 +52,27 @@ def test_the_identity_and_oracle_composites_frame_a_real_gap(outcome):
 def test_preview_closes_half_the_identity_to_oracle_gap_and_changes_only_the_glass(outcome):
     """Scored on the scene's glass mask against Cycles, between the identity and the traced-oracle composites."""
     print(f"preview closes {_gap_closed(outcome, 'preview'):.2f} of the identity-to-oracle gap")
-    assert _gap_closed(outcome, "preview") >= 0.65  # measured 0.83; composited one pixel off: 0.50
+    # measured 1.19; above 1 because the oracle falls back to EEVEE on the 4 glass pixels the tracer misses
+    assert _gap_closed(outcome, "preview") >= 0.65
     assert outcome["preview_valid_of_traced_valid"] >= 0.9
     assert outcome["preview_vs_eevee_in_mask"] > 0.02, "the preview must change the glass pixels"
     assert outcome["preview_vs_eevee_outside_max"] == 0.0
 
 
 def test_the_comparison_shows_eevee_with_its_own_refraction_on(outcome):
-    """EEVEE at its best, not the dark blob it draws with refraction off: closer to Cycles inside the glass."""
-    with_refraction, without = outcome["eevee_refraction_vs_cycles_in_glass"], outcome["eevee_vs_cycles_in_glass"]
+    """EEVEE at its best, not the dark blob it draws with refraction off (the scene as it is, F12 in the EEVEE
+    view): closer to Cycles inside the glass."""
+    with_refraction = outcome["eevee_vs_cycles_in_glass"]
+    without = outcome["eevee_without_refraction_vs_cycles_in_glass"]
     print(f"EEVEE vs Cycles in the glass: refraction on {with_refraction:.4f}, off {without:.4f}")
     assert with_refraction < 0.8 * without
+
+
+def test_preview_size_is_the_scenes_and_a_second_preview_is_warm(outcome):
+    """The scene's render size (its larger side), not the dataset's; the warm seconds are printed, not asserted
+    (speed belongs to bench/results)."""
+    assert outcome["preview_shape"] == [32, 32, 3]
+    print(f"second and third preview of 32x32: {outcome['warm_preview_seconds']}")
 
 
 def test_compositor_plumbing_only_each_mode_shows_its_stored_image(outcome):

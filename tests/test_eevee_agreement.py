@@ -31,8 +31,10 @@ def both_engines(tmp_path_factory):
             instrument.instrument_world(scratch, scene)
             renderer = FrameRenderer(scratch, scene, found, RenderJob(48, 4, 1, False, False, engine=engine),
                                      [10.0, 10.0, 10.0])
-            raw = renderer._render(renderer.data_layers, 48, engine)
-            out[engine] = renderer.decode(raw)
+            if engine == "CYCLES":
+                out[engine] = renderer.decode(renderer._render(renderer.data_layers, 48, engine))
+            else:  # the preview's own calls (glass layers without shadows, the opaque layer lit)
+                out[engine], _ = renderer.render_preview(compare=False)
     return out
 
 
@@ -51,3 +53,34 @@ def test_eevee_inputs_agree_with_cycles(both_engines):
     direct = np.abs(eevee["direct.r"] - cycles["direct.r"])[cycles["opaque.coverage"] > 0.5]
     report.append(f"direct light (not an input): median {np.median(direct):.1e}")
     print("\n".join(report))
+
+
+def test_a_uniform_world_lights_the_same_through_the_smallest_probe(tmp_path):
+    """The preview lights a one-colour world through EEVEE's smallest world probe (~0.8 s less a call on
+    software GL); the lit image must not change, and a textured world is not taken for a uniform one."""
+    import bpy
+
+    from ssnrb.ssnrb_addon.render import SMALLEST_WORLD_PROBE, world_is_uniform
+
+    write_scene(tmp_path / "scene.blend", glass=("sphere",), texture="checker")
+    scene = bpy.context.scene
+    assert world_is_uniform(scene.world) and world_is_uniform(None)
+    found = roles.gather_roles(scene)
+    lit = {}
+    with Scratch() as scratch:
+        instrument.instrument_objects(scratch, scene, found, [10.0, 10.0, 10.0])
+        instrument.instrument_world(scratch, scene)
+        renderer = FrameRenderer(scratch, scene, found, RenderJob(32, 1, 1, False, False, engine="BLENDER_EEVEE"),
+                                 [10.0, 10.0, 10.0])
+        for probe in ("1024", SMALLEST_WORLD_PROBE):
+            scene.world.probe_resolution = probe
+            raw = renderer._render(["opaque"], 32, f"probe{probe}")
+            lit[probe] = np.stack([raw[f"opaque.Combined.{c}"] for c in "RGB"], axis=-1)
+    difference = float(np.abs(lit["1024"] - lit[SMALLEST_WORLD_PROBE]).max())
+    print(f"lit image, world probe 1024 vs {SMALLEST_WORLD_PROBE}: max |difference| {difference:.1e}")
+    assert lit["1024"].mean() > 0.01 and difference < 1 / 255  # measured 9.8e-4: under one 8-bit level
+
+    tree = scene.world.node_tree
+    sky = tree.nodes.new("ShaderNodeTexSky")
+    tree.links.new(sky.outputs["Color"], tree.nodes["Background"].inputs["Color"])
+    assert not world_is_uniform(scene.world)

@@ -211,6 +211,20 @@ def test_onnx_rbuffer_matches_the_torch_pipeline(runs, dataset, method, architec
 
 # -- refusals -------------------------------------------------------------------------------
 
+def test_an_unchanged_onnx_keeps_its_session_and_a_new_export_gets_a_new_one(dataset, tmp_path):
+    """A second preview reuses the loaded network; exporting the run again is seen at once."""
+    run = tmp_path / "run"
+    train(dataset, method="ssnrb", steps=5, out_dir=run, **SETTINGS)
+    export_onnx(run)
+    first = open_run_generator(run, threads=1)
+    assert open_run_generator(run, threads=1).session is first.session
+    assert open_run_generator(run, threads=2).session is not first.session  # another thread count
+    train(dataset, method="ssnrb", steps=10, out_dir=run, resume=True, **SETTINGS)
+    export_onnx(run)
+    newer = open_run_generator(run, threads=1)
+    assert newer.session is not first.session and newer.step == 10
+
+
 def test_corrupt_and_foreign_files_are_refused_by_name(runs, tmp_path):
     noise = tmp_path / "noise.onnx"
     noise.write_bytes(np.random.default_rng(0).bytes(4096))

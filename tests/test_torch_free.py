@@ -87,6 +87,7 @@ def test_preview_from_a_run_with_only_its_onnx(outcome):
     assert outcome["run_safetensors_left"] == []
     assert outcome["preview_operator"] == ["FINISHED"] and outcome["preview_image"]
     assert outcome["finite"] and outcome["mask_pixels"] > 0.5 * outcome["glass_pixels"] > 10
+    assert outcome["preview_shape"] == [28, 28]  # the sidebar's Preview Size, not the dataset's 24
     assert outcome["changed_in_glass"] > 0.0
     assert outcome["outside_max"] == 0.0
 

@@ -6,6 +6,7 @@ Prints one line 'RESULT {json}' with what tests/test_bake_preview.py asserts on.
 import hashlib
 import json
 import sys
+import time
 from pathlib import Path
 
 import bpy
@@ -56,10 +57,10 @@ preview_images = {}
 render_preview = render_module.FrameRenderer.render_preview
 
 
-def render_preview_keeping_images(self):
-    gbuffer, screen, images = render_preview(self)
+def render_preview_keeping_images(self, *args, **kwargs):
+    gbuffer, images = render_preview(self, *args, **kwargs)
     preview_images.update(images)
-    return gbuffer, screen, images
+    return gbuffer, images
 
 
 render_module.FrameRenderer.render_preview = render_preview_keeping_images
@@ -76,8 +77,15 @@ def predict_rbuffer_keeping_result(*args, **kwargs):
 
 inference_module.predict_rbuffer = predict_rbuffer_keeping_result
 
-# The preview frame: the scene camera at its base pose (a view the sampler may never have drawn).
+# The preview frame: the scene camera at its base pose (a view the sampler may never have drawn), at the
+# scene's render size (its larger side, as the preview's default is).
+scene.render.resolution_x, scene.render.resolution_y, scene.render.resolution_percentage = 32, 24, 100
 result = preview.run_preview(scene, str(run), to_images=True, cycles_spp=64, threads=1)
+preview_seconds = []  # the same preview twice more (its images kept): the network and EEVEE's shaders are warm
+for _ in range(2):
+    started = time.perf_counter()
+    preview.run_preview(scene, str(run), to_images=False, threads=1)
+    preview_seconds.append(time.perf_counter() - started)
 lit = preview_images["lit"].copy()
 inside, outside = result.mask, ~result.glass_mask
 glass = result.glass_mask
@@ -168,8 +176,9 @@ print("RESULT" + json.dumps({
     "bake": sorted(bake), "blend_unchanged": before == after, "checkpoints": checkpoints,
     "dataset_frames": len(list((work / "bake" / "dataset" / "frames").glob("0*"))),
     "mask_pixels": int(inside.sum()), "glass_pixels": int(glass.sum()), "traced_valid_pixels": int(traced_valid.sum()),
+    "preview_shape": list(result.composite.shape), "warm_preview_seconds": preview_seconds,
+    "eevee_without_refraction_vs_cycles_in_glass": l1(modes["EEVEE"], result.cycles, glass),
     "eevee_vs_cycles_in_glass": l1(result.eevee, result.cycles, glass),
-    "eevee_refraction_vs_cycles_in_glass": l1(result.eevee_refraction, result.cycles, glass),
     "identity_vs_cycles_in_glass": l1(identity_composite, result.cycles, glass),
     "oracle_vs_cycles_in_glass": l1(oracle_composite, result.cycles, glass),
     "preview_vs_cycles_in_glass": l1(result.composite, result.cycles, glass),

@@ -135,13 +135,14 @@ for weights in run.glob("*.safetensors"):
     shutil.move(str(weights), aside / weights.name)
 result["run_safetensors_left"] = sorted(p.name for p in run.glob("*.safetensors"))
 preview_module = importlib.import_module(NAME + ".ssnrb_addon.preview")
+settings.preview_resolution = 28  # the sidebar's Preview Size (the dataset is 24 px)
 preview = preview_module.run_preview(scene, str(run), to_images=True, threads=1)
 inside, outside = preview.mask, ~preview.glass_mask
 np.savez(work / "preview_arrays.npz", opaque=preview.inputs["opaque"], glass=preview.inputs["glass"],
          coordinates=preview.prediction["coordinates"],
          **({"prior": preview.prediction["prior"]} if "prior" in preview.prediction else {}))
 result.update(
-    mask_pixels=int(inside.sum()), glass_pixels=int(preview.glass_mask.sum()),
+    mask_pixels=int(inside.sum()), glass_pixels=int(preview.glass_mask.sum()), preview_shape=list(preview.mask.shape),
     finite=bool(np.isfinite(preview.composite).all()),
     changed_in_glass=float(np.abs(preview.composite - preview.eevee)[inside].mean()) if inside.any() else 0.0,
     outside_max=float(np.abs(preview.composite - preview.eevee)[outside].max()),
