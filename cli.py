@@ -54,6 +54,9 @@ def build_parser(inside_blender: bool = False, prog: str | None = None) -> argpa
     p.add_argument("--shard", type=_shard, default=(0, 1), help="render only frames with index %% N == i")
     p.add_argument("--no-beauty", action="store_true", help="skip the path-traced beauty image")
     p.add_argument("--denoise", action="store_true", help="denoise the beauty with OpenImageDenoise")
+    p.add_argument("--reference-spp", type=int, help="samples of the test frames' reference beauty, which evaluate "
+                   "scores against (default: the preset's, 1024; 0: none); added to a finished dataset on a re-run")
+    p.add_argument("--reference-denoise", action="store_true", help="denoise the reference beauty")
 
     p = verbs.add_parser("merge", help="merge shard folders written with --shard into one dataset")
     p.add_argument("shards", nargs="+", help="dataset folders of the shards")
@@ -155,10 +158,10 @@ def build_parser(inside_blender: bool = False, prog: str | None = None) -> argpa
     p.add_argument("what", choices=tuple(BENCHES))
     p.add_argument("--out", default="bench/results")
     p.add_argument("--work", help="work folder of scenes, datasets and runs (default: bench/work)")
-    p.add_argument("--steps", type=_positive_int, help="pareto, stability, base, renderer: training steps per network (default 500)")
+    p.add_argument("--steps", type=_positive_int, help="pareto, stability, base, renderer, table1: training steps per network (default 500)")
     p.add_argument("--frames", type=_positive_int, help="pareto: test frames scored (default 4)")
-    p.add_argument("--seeds", type=_positive_int, help="base, renderer: training seeds per row (default 3)")
-    p.add_argument("--scenes", nargs="+", help="base: only these scenes (default: bunny buddha hemisphere)")
+    p.add_argument("--seeds", type=_positive_int, help="base, renderer, table1: training seeds per row (default 3)")
+    p.add_argument("--scenes", nargs="+", help="base, table1: only these scenes (default: bunny buddha hemisphere)")
     p.add_argument("--rows", nargs="+", help="base: only these rows, e.g. ssnrb-analytic screen-analytic")
 
     p = verbs.add_parser("package", help="build the extension zips Blender installs (one per platform, with the "

@@ -16,7 +16,7 @@ from .vocabulary import AUTO_SIZE
 BENCHES = {"export": "export_speed", "pareto": "pareto", "stability": "stability", "tracer": "tracer_speed",
            "base": "analytic_base", "prior": "numpy_analytic_speed",
            "renderer": "renderer_head", "speed": "speed", "upsample": "upsample",
-           "training": "training_speed", "preview": "preview_speed"}
+           "training": "training_speed", "preview": "preview_speed", "table1": "table1"}
 
 
 def _described(values: dict | None) -> str:
@@ -144,7 +144,8 @@ def run_export_command(args, inside_blender: bool = False) -> int:
     settings = ExportSettings(out=args.out, preset=args.preset, frames=args.frames, resolution=args.res,
                               texture_scale=args.texture_scale or 4, spp=args.spp,
                               seed=args.seed if args.seed is not None else 0, shard=args.shard,
-                              beauty=not args.no_beauty, denoise=args.denoise)
+                              beauty=not args.no_beauty, denoise=args.denoise, reference_spp=args.reference_spp,
+                              reference_denoise=args.reference_denoise)
     settings.resolved()  # option errors before the (slow) file load
     scene, scene_file = open_scene(args.scene, inside_blender)
     if args.seed is None:

@@ -28,10 +28,10 @@ RBUFFER_SOURCES = ("truth", "predicted")
 RENDERER_HEADS = ("factored", "direct")
 
 # export presets: (resolution, frames, beauty spp)
-PRESETS = {
-    "draft": {"resolution": 64, "frames": 128, "spp": 16},
-    "standard": {"resolution": 128, "frames": 800, "spp": 64},
-    "paper": {"resolution": 256, "frames": 3000, "spp": 256},
+PRESETS = {  # reference_spp: the test frames' reference beauty (export --reference-spp)
+    "draft": {"resolution": 64, "frames": 128, "spp": 16, "reference_spp": 1024},
+    "standard": {"resolution": 128, "frames": 800, "spp": 64, "reference_spp": 1024},
+    "paper": {"resolution": 256, "frames": 3000, "spp": 256, "reference_spp": 1024},
 }
 SCENE_TEMPLATES = ("bunny", "buddha", "hemisphere")
 DEVICES = ("auto", "cpu", "cuda")

@@ -47,6 +47,7 @@ FRAMES_DIR = "frames"
 GBUFFER_FILE = "gbuffer.exr"
 SCREEN_FILE = "screen.exr"
 BEAUTY_FILE = "beauty.exr"
+REFERENCE_FILE = "reference.exr"  # test frames only: the beauty at reference quality, what evaluate scores against
 FRAME_META_FILE = "frame.json"
 OBJECT_TEXTURES_DIR = "object_textures"
 
@@ -83,6 +84,8 @@ TARGET_GROUPS = {
 }
 SCREEN_GROUPS = {"screen.albedo": RGB}
 BEAUTY_GROUPS = {"beauty": RGB}
+REFERENCE_GROUPS = {"reference": RGB}
+REFERENCE_SPLIT = "test"
 
 # Stored as float32 (coordinates must survive the round trip); colours and normals are half.
 FULL_PRECISION_MARKERS = ("position", "depth", ".uv", "object_index", "valid")

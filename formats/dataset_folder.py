@@ -111,6 +111,24 @@ def write_frame(dataset: Path, index: int, gbuffer: dict, screen: dict, beauty: 
     os.rename(staging, final)
 
 
+def write_reference(dataset: Path, index: int, reference: dict, settings: dict) -> None:
+    """A finished frame's reference beauty (contract.REFERENCE_FILE, atomic), with how it was rendered in frame.json."""
+    folder = contract.frame_dir(dataset, index)
+    write_exr(folder / contract.REFERENCE_FILE, reference)
+    meta_path = folder / contract.FRAME_META_FILE
+    meta = json.loads(meta_path.read_text())
+    contract.atomic_write_json(meta_path, {**meta, "reference": settings})
+
+
+def reference_matches(dataset: Path, index: int, settings: dict) -> bool:
+    """Frame ``index`` holds a reference beauty rendered with ``settings`` ({spp, denoise})."""
+    folder = contract.frame_dir(dataset, index)
+    meta_path = folder / contract.FRAME_META_FILE
+    if not (folder / contract.REFERENCE_FILE).is_file() or not meta_path.is_file():
+        return False
+    return json.loads(meta_path.read_text()).get("reference") == settings
+
+
 def remove_stale_staging(dataset: Path, indices) -> None:
     frames = dataset / contract.FRAMES_DIR
     wanted = {contract.frame_dir_name(i) for i in indices}

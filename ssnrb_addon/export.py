@@ -39,6 +39,8 @@ class ExportSettings:
     shard: tuple[int, int] = (0, 1)
     beauty: bool = True
     denoise: bool = False
+    reference_spp: int | None = None  # test frames' reference beauty; None: the preset's, 0: none
+    reference_denoise: bool = False
 
     def resolved(self) -> "ExportSettings":
         if self.preset not in PRESETS:
@@ -48,6 +50,12 @@ class ExportSettings:
         done.frames = self.frames or base["frames"]
         done.resolution = self.resolution or base["resolution"]
         done.spp = self.spp or base["spp"]
+        done.reference_spp = base["reference_spp"] if self.reference_spp is None else self.reference_spp
+        if not done.beauty:
+            done.reference_spp = 0
+        if done.reference_spp and not SPP_RANGE[0] <= done.reference_spp <= SPP_RANGE[1]:
+            raise SsnrbError(f"reference spp {done.reference_spp!r} is out of range: use 0 (none) or "
+                             f"{SPP_RANGE[0]}..{SPP_RANGE[1]}")
         for name, (low, high) in (("resolution", RESOLUTION_RANGE), ("texture_scale", TEXTURE_SCALE_RANGE),
                                   ("spp", SPP_RANGE)):
             value = getattr(done, name)
@@ -69,13 +77,15 @@ class ExportSummary:
     out: str
     rendered: list[int] = field(default_factory=list)
     skipped: list[int] = field(default_factory=list)
+    references: list[int] = field(default_factory=list)  # test frames whose reference beauty was rendered
     seconds: float = 0.0
     seconds_per_call: dict = field(default_factory=dict)
     log: str | None = None  # Blender's console output, kept out of the terminal
 
     def one_line(self) -> str:
         per_frame = self.seconds / max(len(self.rendered), 1)
-        return (f"{len(self.rendered)} frame(s) rendered, {len(self.skipped)} already done, "
+        references = f", {len(self.references)} reference(s) rendered" if self.references else ""
+        return (f"{len(self.rendered)} frame(s) rendered, {len(self.skipped)} already done{references}, "
                 f"{per_frame:.2f} s/frame -> {self.out}")
 
 
@@ -128,9 +138,13 @@ def export_scene(scene, settings: ExportSettings, progress=None, scene_file: str
     index, count = settings.shard
     mine = [i for i in range(settings.frames) if i % count == index]
     todo = [i for i in mine if not dataset_folder.frame_is_done(out, i)]
+    wanted_reference = {"spp": settings.reference_spp, "denoise": settings.reference_denoise}
+    references = [i for i in mine if settings.reference_spp and contract.split_of(i) == contract.REFERENCE_SPLIT
+                  and (i in todo or not dataset_folder.reference_matches(out, i, wanted_reference))]
     summary = ExportSummary(out=str(out), skipped=[i for i in mine if i not in todo])
     dataset_folder.remove_stale_staging(out, todo)
-    if not todo and all(o["texture"] is None or (out / o["texture"]).is_file() for o in manifest["opaque_objects"]):
+    if not todo and not references and all(o["texture"] is None or (out / o["texture"]).is_file()
+                                           for o in manifest["opaque_objects"]):
         dataset_folder.mark_frames_done(out, mine)
         return summary
     # Every emitted position gets this offset so that (0, 0, 0) can mean "nothing was hit".
@@ -141,7 +155,8 @@ def export_scene(scene, settings: ExportSettings, progress=None, scene_file: str
     start = time.perf_counter()
     with errors_name_the_log(summary.log, "rendering"), \
             blender_output_to(summary.log, f"export of scene '{scene.name}', shard {index}/{count}"):
-        _render_frames(scene, roles, settings, manifest, out, todo, position_offset, job, summary, progress)
+        _render_frames(scene, roles, settings, manifest, out, todo, references, position_offset, job, summary,
+                       progress)
     summary.seconds = time.perf_counter() - start
     summary.seconds_per_call = {k: float(np.median(v)) for k, v in summary.seconds_per_call.items()}
     return summary
@@ -154,25 +169,39 @@ def export_log_path(dataset: Path, shard: tuple[int, int]) -> Path:
 
 
 def _render_frames(scene, roles, settings: ExportSettings, manifest: dict, out: Path, todo: list[int],
-                   position_offset, job: RenderJob, summary: ExportSummary, progress) -> None:
+                   references: list[int], position_offset, job: RenderJob, summary: ExportSummary, progress) -> None:
+    """Each frame of ``todo``, then the reference beauty of each frame of ``references`` (test frames: new
+    ones, and finished ones whose reference is missing or of other settings), in frame order."""
     with Scratch() as scratch:
         apply_state.remember_transforms(scratch, scene, roles)
         instrument.instrument_objects(scratch, scene, roles, position_offset)
         instrument.instrument_world(scratch, scene)
         object_textures.bake_object_textures(scratch, scene, roles, out, settings.resolution * settings.texture_scale)
         renderer = FrameRenderer(scratch, scene, roles, job, position_offset)
-        for done_count, frame_index in enumerate(todo):
+        work = sorted(set(todo) | set(references))
+        for done_count, frame_index in enumerate(work):
             frame_seed = manifest["frames"][str(frame_index)]["seed"]
             state = sample_state(roles.variation, settings.seed, frame_index)
             apply_state.apply_state(scene, roles, state)
-            camera = apply_state.camera_record(scene, roles.camera, settings.resolution)
-            gbuffer, screen, beauty, timings = renderer.render_frame(frame_seed)
-            meta = {"frame_index": frame_index, "seed": frame_seed, "camera": camera, "state": state,
-                    "render_seconds": timings}
-            dataset_folder.write_frame(out, frame_index, gbuffer, screen, beauty, meta)
-            dataset_folder.mark_frames_done(out, [frame_index])
-            summary.rendered.append(frame_index)
+            timings = {}
+            if frame_index in todo:
+                camera = apply_state.camera_record(scene, roles.camera, settings.resolution)
+                gbuffer, screen, beauty, timings = renderer.render_frame(frame_seed)
+                meta = {"frame_index": frame_index, "seed": frame_seed, "camera": camera, "state": state,
+                        "render_seconds": timings}
+                dataset_folder.write_frame(out, frame_index, gbuffer, screen, beauty, meta)
+                dataset_folder.mark_frames_done(out, [frame_index])
+                summary.rendered.append(frame_index)
+            if frame_index in references:
+                start = time.perf_counter()
+                # its own seed: the reference's noise is independent of the beauty's
+                reference = renderer.render_beauty(settings.reference_spp, settings.reference_denoise,
+                                                   frame_seed + 1, "reference")
+                dataset_folder.write_reference(out, frame_index, reference,
+                                               {"spp": settings.reference_spp, "denoise": settings.reference_denoise})
+                summary.references.append(frame_index)
+                timings = {**timings, "reference": time.perf_counter() - start}
             for key, value in timings.items():
                 summary.seconds_per_call.setdefault(key, []).append(value)
             if progress is not None:
-                progress(done_count + 1, len(todo), timings)
+                progress(done_count + 1, len(work), timings)

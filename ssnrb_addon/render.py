@@ -278,18 +278,22 @@ class FrameRenderer:
         beauty = None
         if job.beauty:
             start = time.perf_counter()
-            self._apply(self.beauty_settings)
-            cycles = self.scene.cycles
-            cycles.samples = job.spp
-            cycles.use_denoising = job.denoise
-            cycles.seed = frame_seed % (2 ** 31 - 1)
-            try:
-                beauty_raw = self._render(["beauty"], job.resolution, "beauty")
-            finally:
-                self._apply(self.data_settings)
-            beauty = {f"beauty.{c.lower()}": beauty_raw[f"beauty.Combined.{c}"] for c in "RGB"}
+            beauty = self.render_beauty(job.spp, job.denoise, frame_seed, "beauty")
             timings["beauty"] = time.perf_counter() - start
         return self.decode(raw), self.decode_screen(screen_raw), beauty, timings
+
+    def render_beauty(self, spp: int, denoise: bool, seed: int, name: str) -> dict[str, np.ndarray]:
+        """Cycles' path-traced image of the current state under the scene's own settings: {name.r/g/b}."""
+        self._apply(self.beauty_settings)
+        cycles = self.scene.cycles
+        cycles.samples = spp
+        cycles.use_denoising = denoise
+        cycles.seed = seed % (2 ** 31 - 1)
+        try:
+            raw = self._render(["beauty"], self.job.resolution, name)
+        finally:
+            self._apply(self.data_settings)
+        return {f"{name}.{c.lower()}": raw[f"beauty.Combined.{c}"] for c in "RGB"}
 
     def decode_screen(self, raw) -> dict[str, np.ndarray]:
         # In MODE_SCREEN every opaque surface emits its albedo, so Combined is the albedo itself.

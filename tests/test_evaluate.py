@@ -155,3 +155,34 @@ def test_run_folders_moved_together_still_find_their_b(runs, tmp_path):
     finally:
         hidden.rename(root / "b_ssnrb")
     assert math.isfinite(report["rows"][0]["metrics"]["r_l1"])
+
+
+def test_images_are_scored_against_the_test_frames_reference_when_they_have_one(runs, tmp_path):
+    """With a reference.exr in every test frame (export --reference-spp), evaluate scores R's images against it:
+    a copy of the beauty scores exactly as the beauty does, a doubled one scores differently; the report says so."""
+    import shutil
+
+    from ssnrb.formats import contract, dataset_folder
+    from ssnrb.ml.data.renderer_frames import load_beauty
+
+    root, dataset, renderers = runs
+    copy = tmp_path / "dataset"
+    shutil.copytree(dataset, copy)
+    plain = evaluate([str(renderers[-1])], copy, tmp_path / "plain", timing_repeats=1, progress=False)
+    assert "no reference" in plain["image_target"]
+    test_frames = contract.frames_of_split(contract.read_manifest(copy), "test")
+    scores = {}
+    for scale in (1.0, 2.0):
+        for index in test_frames:
+            beauty = load_beauty(copy, index)
+            dataset_folder.write_reference(copy, index, {f"reference.{c}": scale * beauty[i]
+                                                         for i, c in enumerate(contract.RGB)},
+                                           {"spp": 1024, "denoise": False})
+        scores[scale] = evaluate([str(renderers[-1])], copy, tmp_path / f"ref{scale}", timing_repeats=1,
+                                 progress=False)
+    glassnet = lambda report: next(r for r in report["rows"] if r["method"] == "glassnet")["metrics"]  # noqa: E731
+    assert "1024 spp" in scores[1.0]["image_target"]
+    assert "1024 spp" in (tmp_path / "ref1.0" / "table.md").read_text()
+    for name in ("l1", "flip", "t_l1"):
+        assert glassnet(scores[1.0])[name] == pytest.approx(glassnet(plain)[name], abs=1e-12)
+        assert abs(glassnet(scores[2.0])[name] - glassnet(plain)[name]) > 1e-3

@@ -63,6 +63,33 @@ def test_rerun_skips_finished_frames(blend, tmp_path, capsys):
     assert "0 frame(s) rendered, 2 already done" in capsys.readouterr().out
 
 
+def test_test_frames_get_a_reference_beauty_and_a_rerun_adds_only_that(blend, tmp_path, capsys):
+    """--reference-spp renders the test frames' (i % 10 == 9) beauty again at reference quality; a re-run with
+    another value re-renders only the references; more samples land closer to a higher-sample render."""
+    data = tmp_path / "references"
+
+    def reference(spp):
+        assert export(blend, data, "--reference-spp", str(spp), frames=10, res=16) == 0
+        channels = read_exr(contract.frame_dir(data, 9) / contract.REFERENCE_FILE)
+        return np.stack([channels[f"reference.{c}"] for c in contract.RGB])
+
+    assert export(blend, data, "--reference-spp", "0", frames=10, res=16) == 0
+    assert not list(data.glob(f"frames/*/{contract.REFERENCE_FILE}"))
+    capsys.readouterr()
+    low = reference(64)
+    assert "0 frame(s) rendered, 10 already done, 1 reference(s) rendered" in capsys.readouterr().out
+    assert [p.parent.name for p in data.glob(f"frames/*/{contract.REFERENCE_FILE}")] == ["000009"]
+    meta = json.loads((contract.frame_dir(data, 9) / contract.FRAME_META_FILE).read_text())
+    assert meta["reference"] == {"spp": 64, "denoise": False}
+    assert reference(64) is not None and "reference(s) rendered" not in capsys.readouterr().out  # nothing to redo
+    high = reference(1024)
+    beauty_channels = read_exr(contract.frame_dir(data, 9) / contract.BEAUTY_FILE)
+    beauty = np.stack([beauty_channels[f"beauty.{c}"] for c in contract.RGB])  # 2 spp
+    low_error, beauty_error = float(np.abs(low - high).mean()), float(np.abs(beauty - high).mean())
+    print(f"mean |x - 1024 spp|: 64-spp reference {low_error:.4f}, 2-spp beauty {beauty_error:.4f}")
+    assert low_error < 0.5 * beauty_error
+
+
 def test_sigkill_during_export_then_resume(blend, tmp_path):
     data = tmp_path / "killed"
     command = [sys.executable, "-m", "ssnrb", "export", str(blend), "--out", str(data), "--frames", "8",

@@ -23,6 +23,26 @@ def load_beauty(dataset_dir, index: int) -> np.ndarray:
     return beauty
 
 
+def load_reference(dataset_dir, index: int) -> np.ndarray | None:
+    """(3,H,W) float32: a test frame's reference beauty (export --reference-spp), or None where it has none."""
+    path = contract.frame_dir(dataset_dir, index) / contract.REFERENCE_FILE
+    if not path.is_file():
+        return None
+    channels = read_exr(path, contract.channel_names(contract.REFERENCE_GROUPS))
+    reference = np.stack([channels[f"reference.{c}"] for c in contract.RGB]).astype(np.float32)
+    if not np.isfinite(reference).all():
+        raise SsnrbError(f"{path}: the reference image holds NaN or infinite values; delete it and export again")
+    return reference
+
+
+def reference_spp(dataset_dir, index: int) -> int | None:
+    """The samples of a frame's reference beauty (its frame.json), None without one."""
+    import json
+
+    meta = json.loads((contract.frame_dir(dataset_dir, index) / contract.FRAME_META_FILE).read_text())
+    return (meta.get("reference") or {}).get("spp")
+
+
 def load_direct(dataset_dir, index: int) -> np.ndarray:
     path = contract.frame_dir(dataset_dir, index) / contract.GBUFFER_FILE
     channels = read_exr(path, [f"direct.{c}" for c in contract.RGB])
@@ -32,8 +52,10 @@ def load_direct(dataset_dir, index: int) -> np.ndarray:
 class RendererFrames:
     """One split for R: RefractionFrames (B's inputs and targets) plus beauty (and direct light).
 
-    ``batch(positions)`` is RefractionFrames.batch with ``beauty`` (B,3,H,W) linear HDR and,
-    with ``with_direct``, ``direct`` (B,3,H,W). Beauty images are held in memory.
+    ``batch(positions)`` is RefractionFrames.batch with ``beauty`` (B,3,H,W) linear HDR,
+    ``reference`` (B,3,H,W) where every frame of the split has its reference beauty (test frames
+    exported with --reference-spp), and, with ``with_direct``, ``direct`` (B,3,H,W). Images are
+    held in memory.
     """
 
     def __init__(self, dataset_dir, split: str, cache: bool = True, manifest: dict | None = None,
@@ -44,6 +66,11 @@ class RendererFrames:
         self.split = split
         self.frame_indices = self.frames.frame_indices
         self.beauty = np.stack([load_beauty(dataset_dir, i) for i in self.frame_indices])
+        references = [load_reference(dataset_dir, i) for i in self.frame_indices]
+        complete = bool(references) and all(r is not None for r in references)
+        self.reference = np.stack(references) if complete else None
+        spps = {reference_spp(dataset_dir, i) for i in self.frame_indices} if complete else set()
+        self.reference_spp = spps.pop() if len(spps) == 1 else None  # None: none, or mixed
         self.direct = np.stack([load_direct(dataset_dir, i) for i in self.frame_indices]) if with_direct else None
 
     def __len__(self) -> int:
@@ -53,6 +80,8 @@ class RendererFrames:
         out = self.frames.batch(positions)
         positions = np.asarray(positions, dtype=np.int64)
         out["beauty"] = torch.from_numpy(np.ascontiguousarray(self.beauty[positions]))
+        if self.reference is not None:
+            out["reference"] = torch.from_numpy(np.ascontiguousarray(self.reference[positions]))
         if self.direct is not None:
             out["direct"] = torch.from_numpy(np.ascontiguousarray(self.direct[positions]))
         return out

@@ -192,6 +192,11 @@ def evaluate(runs: list, dataset_dir, out_dir, device: str = "cpu", timing_repea
                              with_direct=any(r.renderer is not None and r.renderer.config.use_direct for r in rows))
               if need_images else RefractionFrames(dataset_dir, split, manifest=manifest))
     refraction = frames.frames if need_images else frames
+    has_reference = need_images and frames.reference is not None
+    target_key = "reference" if has_reference else "beauty"
+    target_note = (f"each test frame's reference beauty ({frames.reference_spp or 'mixed'} spp, export --reference-spp)"
+                   if has_reference else f"the dataset's {manifest['settings']['spp']}-spp beauty (the frames have no "
+                   f"reference: export again with --reference-spp to add one)") if need_images else None
     textures = ([t.to(device) for t in refraction.object_textures()]
                 if any(row.method in TEXTURE_METHODS for row in rows) else None)
     bounds = refraction.bounds
@@ -237,7 +242,7 @@ def evaluate(runs: list, dataset_dir, out_dir, device: str = "cpu", timing_repea
                         problems[row.label].append(f"frame {refraction.frame_indices[position]}: R output holds "
                                                    f"NaN/inf; left out of the means")
                         continue
-                    values = frame_metrics(batch["beauty"][i].double().cpu(), images[i], batch["glass_mask"][i].cpu(),
+                    values = frame_metrics(batch[target_key][i].double().cpu(), images[i], batch["glass_mask"][i].cpu(),
                                            perceptual)
                     for name, value in values.items():
                         if value is not None:
@@ -250,7 +255,7 @@ def evaluate(runs: list, dataset_dir, out_dir, device: str = "cpu", timing_repea
             for i, position in enumerate(positions):
                 if need_images and position in figure_positions:
                     figure_data.setdefault(position, {})["_truth"] = {
-                        "image": display(batch["beauty"][i].double().cpu()).numpy(),
+                        "image": display(batch[target_key][i].double().cpu()).numpy(),
                         "rbuffer": truth_rbuffer("ssnrb", {k: v[i:i + 1] for k, v in batch.items()},
                                                  None)[0].double().cpu().numpy(),
                         "mask": batch["glass_mask"][i, 0].cpu().numpy()}
@@ -289,6 +294,7 @@ def evaluate(runs: list, dataset_dir, out_dir, device: str = "cpu", timing_repea
 
     report = {
         "dataset": str(dataset_dir), "scene": manifest["scene"], "split": split, "split_note": split_note,
+        "image_target": target_note,
         "frames": len(frames), "frames_with_glass": glass_frames,
         "resolution": manifest["settings"]["resolution"], "device": str(device),
         "torch_threads": torch.get_num_threads(),

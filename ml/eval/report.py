@@ -55,7 +55,8 @@ def markdown_table(report: dict) -> str:
         cells += [_format(row["timing_ms"][name], 2) for name, _ in TIME_COLUMNS]
         lines.append("| " + " | ".join(cells) + " |")
     notes = [f"Split: {report['split']} ({report['frames']} frames, {report['frames_with_glass']} with glass in view, "
-             f"{report['resolution']}² px)" + (f"; {report['split_note']}" if report["split_note"] else "") + ".",
+             f"{report['resolution']}² px)" + (f"; {report['split_note']}" if report["split_note"] else "") + "."
+             + (f" Images scored against {report['image_target']}." if report.get("image_target") else ""),
              f"Images compared as display images, {report['display_transform']}; T.* on the refractive area "
              f"(glass coverage > 0.5); R.L1 on valid glass pixels against the method's own lookup of the "
              f"ray-traced target (screen texture for ssnrb/screen, object texture for uv), R.albedo against the "
