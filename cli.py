@@ -96,6 +96,8 @@ def build_parser(inside_blender: bool = False, prog: str | None = None) -> argpa
     p.add_argument("--head", choices=RENDERER_HEADS,
                    help="R's output: factored (textures times predicted shading, plus an added term; the default) "
                         "or direct (the image itself; the ablation)")
+    p.add_argument("--direct", action="store_true",
+                   help="also feed R the exported direct-light pass (Cycles' Diffuse Direct; bench renderer measures it)")
     p.add_argument("--size", choices=SIZES, default="s")
     budget = p.add_mutually_exclusive_group()
     budget.add_argument("--steps", type=_positive_int)
@@ -159,7 +161,7 @@ def build_parser(inside_blender: bool = False, prog: str | None = None) -> argpa
     p.add_argument("--out", default="bench/results")
     p.add_argument("--work", help="work folder of scenes, datasets and runs (default: bench/work)")
     p.add_argument("--steps", type=_positive_int, help="pareto, stability, base, renderer, table1: training steps per network (default 500)")
-    p.add_argument("--frames", type=_positive_int, help="pareto: test frames scored (default 4)")
+    p.add_argument("--frames", type=_positive_int, help="pareto, eevee: test frames scored (default 4)")
     p.add_argument("--seeds", type=_positive_int, help="base, renderer, table1: training seeds per row (default 3)")
     p.add_argument("--scenes", nargs="+", help="base, table1: only these scenes (default: bunny buddha hemisphere)")
     p.add_argument("--rows", nargs="+", help="base: only these rows, e.g. ssnrb-analytic screen-analytic")

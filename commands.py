@@ -16,7 +16,8 @@ from .vocabulary import AUTO_SIZE
 BENCHES = {"export": "export_speed", "pareto": "pareto", "stability": "stability", "tracer": "tracer_speed",
            "base": "analytic_base", "prior": "numpy_analytic_speed",
            "renderer": "renderer_head", "speed": "speed", "upsample": "upsample",
-           "training": "training_speed", "preview": "preview_speed", "table1": "table1"}
+           "training": "training_speed", "preview": "preview_speed", "table1": "table1",
+           "eevee": "eevee_sweep"}
 
 
 def _described(values: dict | None) -> str:
@@ -68,7 +69,7 @@ def run_train_renderer_command(args) -> int:
     summary = train_renderer(args.dataset, generator=args.generator, rbuffer_source=args.rbuffer_source,
                              size=args.size, steps=args.steps, minutes=args.minutes, out_dir=args.out,
                              resume=args.resume, device=args.device, seed=args.seed, batch_size=args.batch_size,
-                             lr=args.lr, head=getattr(args, "head", None))
+                             lr=args.lr, head=getattr(args, "head", None), use_direct=args.direct)
     described, loss = _described(summary["val"]), summary["train_loss"]
     print(f"trained renderer {summary['method']}/{summary['size']} (R-buffer: {summary['rbuffer_source'] or 'none'}; "
           f"{summary['parameters']:,} parameters) to step {summary['step']} on {summary['device']} in "

@@ -152,11 +152,12 @@ def _threads(count: int):
 
 def score(dataset: Path, generators: dict, renderer_truth: Path, renderer_glassnet: Path | None,
           frame_indices: list[int], references: dict | None = None, timing_threads=(1,),
-          repeats: int = TIMING_REPEATS) -> list[dict]:
+          repeats: int = TIMING_REPEATS, direct: dict | None = None) -> list[dict]:
     """One point per B (name -> run folder), plus glassnet, identity, analytic and oracle, on the given frames.
 
     references: dataset frame index -> (H,W,3) linear image (the 1024-spp Cycles render); None
-    scores against the dataset's own beauty (tests; the point then says so).
+    scores against the dataset's own beauty (tests; the point then says so). direct: frame index ->
+    (3,H,W) direct light fed to an R that takes it, in place of the dataset's Cycles pass (EEVEE's).
     """
     import numpy as np
     import torch
@@ -177,12 +178,15 @@ def score(dataset: Path, generators: dict, renderer_truth: Path, renderer_glassn
 
     manifest = contract.read_manifest(dataset)
     split = "test" if contract.frames_of_split(manifest, "test") else "val"
-    frames = RendererFrames(dataset, split, manifest=manifest)
+    truth_r = for_inference(load_renderer(renderer_truth))
+    frames = RendererFrames(dataset, split, manifest=manifest, with_direct=truth_r.config.use_direct)
     positions = [frames.frame_indices.index(i) for i in frame_indices if i in frames.frame_indices]
     if len(positions) != len(frame_indices):
         raise SsnrbError(f"{dataset}: frames {frame_indices} are not all in its {split} split; re-run the baselines "
                          f"(delete their folder in the work folder)")
     batch = frames.batch(positions)
+    if direct is not None:
+        batch["direct"] = torch.stack([torch.from_numpy(np.ascontiguousarray(direct[i])) for i in frame_indices])
     val_frames = RefractionFrames(dataset, "val", manifest=manifest) if contract.frames_of_split(manifest, "val") \
         else None
     textures = [t for t in frames.object_textures()]
@@ -193,7 +197,6 @@ def score(dataset: Path, generators: dict, renderer_truth: Path, renderer_glassn
     else:
         targets = batch["beauty"].double()
 
-    truth_r = for_inference(load_renderer(renderer_truth))
     rows: list[tuple[str, dict, Row]] = []
     for name, run in generators.items():
         model = for_inference(load_generator(run))

@@ -9,11 +9,15 @@ pareto`` scores (bench/pareto.score) on the same test frames against the same 10
 reference: the truth-trained R fed the oracle, identity and analytic R-buffers and the
 R-buffers of ssnrb on the analytic base (seed 0 of ``bench base``); whole-image L1 and FLIP,
 and the glass-only T.L1. Cycles at 1 and 4 spp, from the same baselines, are the bar.
-Writes bench/results/renderer_head.{json,md}.
+Direct light (the paper feeds R the rasteriser's): the factored R trained with the exported
+direct-light pass (Cycles' Diffuse Direct, ``train-renderer --direct``), scored with that pass and
+with EEVEE's, rendered for the same frames as the preview renders its buffers (the input a
+preview would have). Writes bench/results/renderer_head.{json,md}.
 """
 
 from __future__ import annotations
 
+import sys
 import time
 
 from ..vocabulary import RENDERER_HEADS
@@ -26,6 +30,8 @@ DEFAULT_STEPS = 500
 DEFAULT_SEEDS = 3
 B_RUN = "ssnrb_analytic_s_seed0"  # bench base's ssnrb on the analytic base, seed 0
 METRICS = ("l1", "t_l1", "flip", "ssim", "t_ssim")
+DIRECT = "factored+direct"  # the factored head with the direct-light input
+DIRECT_MARK = "EEVEE_DIRECT "
 BARS = ("cycles_1spp", "cycles_4spp", "cycles_16spp", "eevee_ssr")
 
 
@@ -55,22 +61,31 @@ def run_bench(work_root=None, out="bench/results", steps: int = DEFAULT_STEPS, s
             jobs[(head, "glassnet", seed)] = RendererJob(
                 data, work.run_dir(DATASET, f"glassnet_{head}_{SIZE}_seed{seed}"), seed=seed,
                 extra=("--head", head), **common)
+    for seed in range(seeds):
+        jobs[(DIRECT, "truth", seed)] = RendererJob(
+            data, work.run_dir(DATASET, f"r_truth_factored_direct_{SIZE}_seed{seed}"), generator=generator.out,
+            rbuffer_source="truth", seed=seed, extra=("--head", "factored", "--direct"), **common)
     t = time.monotonic()
     work.train([generator])
     work.train(list(jobs.values()))
     train_seconds = round(time.monotonic() - t, 1)
 
+    progress("EEVEE's direct light of the scored frames")
+    eevee_direct = _eevee_direct(blend, data, baselines["frames"])
     progress("score")
     collected: dict = {}
-    for head in RENDERER_HEADS:
+    variants = [(head, head, None) for head in RENDERER_HEADS]
+    variants += [(DIRECT, f"{DIRECT} (Cycles pass)", None), (DIRECT, f"{DIRECT} (EEVEE pass)", eevee_direct)]
+    for head, label, direct in variants:
         for seed in range(seeds):
+            glassnet = jobs[(head, "glassnet", seed)].out if (head, "glassnet", seed) in jobs else None
             points = pareto.score(data, {"ssnrb-analytic": generator.out}, jobs[(head, "truth", seed)].out,
-                                  jobs[(head, "glassnet", seed)].out, baselines["frames"], references,
-                                  timing_threads=(1,), repeats=5)
+                                  glassnet, baselines["frames"], references, timing_threads=(1,), repeats=5,
+                                  direct=direct)
             for point in points:
                 if point["name"] == "ssnrb-analytic" or point["kind"] == "reference" or point["name"] == "glassnet":
                     empty = {m: [] for m in METRICS + ("ms_r",)}
-                    entry = collected.setdefault(head, {}).setdefault(point["name"], empty)
+                    entry = collected.setdefault(label, {}).setdefault(point["name"], empty)
                     for metric in METRICS:
                         entry[metric].append(point.get(metric))
                     entry["ms_r"].append(point["ms"]["threads_1"]["r"])
@@ -85,6 +100,64 @@ def run_bench(work_root=None, out="bench/results", steps: int = DEFAULT_STEPS, s
               "machine": machine_facts(torch_threads_per_run=1, workers=workers)}
     write_results(out, "renderer_head", result, format_markdown(result))
     return result
+
+
+def _eevee_direct(blend, data, frames: list[int]) -> dict:
+    """frame index -> (3,H,W) EEVEE direct light of that test frame, rendered in a bpy child process."""
+    import base64
+    import io
+    import json
+    import subprocess
+
+    import numpy as np
+
+    child = subprocess.run([sys.executable, "-m", __name__, str(blend), str(data), *map(str, frames)],
+                           capture_output=True, text=True)
+    lines = [line for line in child.stdout.splitlines() if line.startswith(DIRECT_MARK)]
+    if child.returncode or not lines:
+        raise RuntimeError(f"EEVEE direct-light child failed ({child.returncode}):\n{child.stdout[-3000:]}\n"
+                           f"{child.stderr[-3000:]}")
+    arrays = np.load(io.BytesIO(base64.b64decode(json.loads(lines[0][len(DIRECT_MARK):]))))
+    return {int(name): arrays[name] for name in arrays.files}
+
+
+def _eevee_direct_child(blend: str, dataset: str, frames: list[int]) -> None:
+    """The preview's EEVEE buffers (render.FrameRenderer.render_preview) of each frame's state; prints the
+    direct light of each as base64 npz."""
+    import base64
+    import io
+    import json
+
+    import numpy as np
+
+    from ..formats import contract
+    from ..ssnrb_addon import apply_state, blender_compat, instrument, roles as roles_module
+    from ..ssnrb_addon.registration import ensure_registered
+    from ..ssnrb_addon.render import FrameRenderer, RenderJob
+    from ..ssnrb_addon.sampling import sample_state
+    from ..ssnrb_addon.scene_file import open_scene
+    from ..ssnrb_addon.scratch import Scratch
+
+    ensure_registered()
+    manifest = contract.read_manifest(dataset)
+    scene, _ = open_scene(blend, inside_blender=False)
+    roles = roles_module.gather_roles(scene)
+    resolution = manifest["settings"]["resolution"]
+    direct = {}
+    with Scratch() as scratch:
+        apply_state.remember_transforms(scratch, scene, roles)
+        instrument.instrument_objects(scratch, scene, roles, [0.0, 0.0, 0.0])
+        instrument.instrument_world(scratch, scene)
+        renderer = FrameRenderer(scratch, scene, roles, RenderJob(resolution, 1, 1, False, False,
+                                                                   engine=blender_compat.EEVEE_ENGINE), [0.0, 0.0, 0.0])
+        for index in frames:
+            apply_state.apply_state(scene, roles, sample_state(roles.variation, manifest["settings"]["base_seed"],
+                                                               index))
+            gbuffer, _ = renderer.render_preview(compare=False)
+            direct[str(index)] = np.stack([gbuffer[f"direct.{c}"] for c in contract.RGB]).astype(np.float32)
+    buffer = io.BytesIO()
+    np.savez(buffer, **direct)
+    print(DIRECT_MARK + json.dumps(base64.b64encode(buffer.getvalue()).decode()), flush=True)
 
 
 def format_markdown(result: dict) -> str:
@@ -109,3 +182,7 @@ def run(args) -> int:
                        seeds=getattr(args, "seeds", None) or DEFAULT_SEEDS)
     print(format_markdown(result))
     return 0
+
+
+if __name__ == "__main__":
+    _eevee_direct_child(sys.argv[1], sys.argv[2], [int(i) for i in sys.argv[3:]])

@@ -83,10 +83,11 @@ class ExportSummary:
     log: str | None = None  # Blender's console output, kept out of the terminal
 
     def one_line(self) -> str:
-        per_frame = self.seconds / max(len(self.rendered), 1)
         references = f", {len(self.references)} reference(s) rendered" if self.references else ""
+        renders = len(self.rendered) + len(self.references)
         return (f"{len(self.rendered)} frame(s) rendered, {len(self.skipped)} already done{references}, "
-                f"{per_frame:.2f} s/frame -> {self.out}")
+                f"{self.seconds / max(renders, 1):.2f} s per {'frame' if not self.references else 'render'} "
+                f"-> {self.out}")
 
 
 def settings_from_scene(scene) -> ExportSettings:

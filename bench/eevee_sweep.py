@@ -1,0 +1,179 @@
+"""EEVEE's own refraction at its fairest: a sweep of its settings, scored like every other row.
+
+    python -m ssnrb bench eevee [--work bench/work] [--out bench/results] [--frames 4]
+        -> eevee_sweep.{json,md}
+
+On the bunny draft's first test frames, against each frame's 1024-spp reference beauty (the
+dataset's reference.exr, as Table 1), EEVEE renders with ray-traced refraction on
+(render.eevee_refraction_at_best: screen tracing at full resolution, the glass ray-traced and
+dithered) and each of: the proxy-thickness shape (SPHERE, SLAB), the thickness's source (EEVEE's
+own from the object, from the shadow map, or the object's largest dimension fed to the material
+output's Thickness), the screen-trace quality and EEVEE's ray denoiser, and TAA samples 1, 16, 64.
+Per setting: L1, FLIP, T.L1 (ml/eval/image_metrics, display images) and ms per frame (warm, the
+median over the frames, software GL here). The best setting by FLIP and by T.L1 is named.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+
+from .stats import machine_facts, write_results
+
+DATASET, SCENE = "bunny_draft", "bunny"
+DEFAULT_FRAMES = 4
+BASE = {"thickness_mode": "SPHERE", "thickness": "auto", "trace_quality": 0.25, "denoise": True, "taa": 16}
+VARIANTS = {
+    "sphere, auto thickness, TAA 16": {},
+    "slab, auto thickness, TAA 16": {"thickness_mode": "SLAB"},
+    "sphere, thickness from shadow": {"thickness": "shadow"},
+    "sphere, thickness = object size": {"thickness": "object"},
+    "slab, thickness = object size": {"thickness_mode": "SLAB", "thickness": "object"},
+    "sphere, trace quality 1.0": {"trace_quality": 1.0},
+    "sphere, ray denoiser off": {"denoise": False},
+    "sphere, TAA 1": {"taa": 1},
+    "sphere, TAA 64": {"taa": 64},
+}
+CHILD_MARK = "EEVEE_SWEEP "
+
+
+def _apply(scratch, scene, roles, settings: dict) -> dict:
+    """One variant on top of eevee_refraction_at_best; -> the settings as set, for the record."""
+    import bpy
+
+    from ..ssnrb_addon.render import eevee_refraction_at_best
+
+    record = eevee_refraction_at_best(scratch, scene)
+    scratch.set(scene.eevee, "taa_render_samples", settings["taa"])
+    options = scene.eevee.ray_tracing_options
+    scratch.set(options, "screen_trace_quality", settings["trace_quality"])
+    scratch.set(options, "use_denoise", settings["denoise"])
+    for glass in roles.glass:
+        obj = scene.objects[glass.name]
+        size = float(max(obj.dimensions))
+        for slot in obj.material_slots:
+            material = slot.material
+            if material is None or not material.name.startswith("ssnrb_glass_"):
+                continue
+            scratch.set(material, "thickness_mode", settings["thickness_mode"])
+            scratch.set(material, "use_thickness_from_shadow", settings["thickness"] == "shadow")
+            if settings["thickness"] == "object":
+                tree = material.node_tree
+                outputs = [n for n in tree.nodes if n.type == "OUTPUT_MATERIAL"]
+                output = next((n for n in outputs if n.is_active_output), outputs[0])
+                value = tree.nodes.new("ShaderNodeValue")
+                value.outputs[0].default_value = size
+                link = tree.links.new(value.outputs[0], output.inputs["Thickness"])
+                scratch.on_exit(lambda tree=tree, node=value, link=link: (tree.links.remove(link),
+                                                                          tree.nodes.remove(node)))
+                record["object_size"] = size
+    bpy.context.view_layer.update()
+    return {**record, **settings}
+
+
+def _child(blend: str, dataset: str, frames: int) -> None:
+    """In a Blender (bpy) process: every variant on every frame; prints CHILD_MARK + JSON."""
+    import json
+
+    import numpy as np
+    import torch
+
+    from ..formats import contract
+    from ..ml.data.renderer_frames import load_reference
+    from ..ml.eval.image_metrics import frame_metrics
+    from ..formats.exr import read_exr
+    from ..ssnrb_addon import apply_state, instrument, roles as roles_module
+    from ..ssnrb_addon.registration import ensure_registered
+    from ..ssnrb_addon.render import FrameRenderer, RenderJob
+    from ..ssnrb_addon.sampling import sample_state
+    from ..ssnrb_addon.scene_file import open_scene
+    from ..ssnrb_addon.scratch import Scratch
+    from .render_baselines import _images
+
+    ensure_registered()
+    manifest = contract.read_manifest(dataset)
+    indices = [i for i in contract.frames_of_split(manifest, contract.REFERENCE_SPLIT)
+               if load_reference(dataset, i) is not None][:frames]
+    scene, _ = open_scene(blend, inside_blender=False)
+    roles = roles_module.gather_roles(scene)
+    resolution = manifest["settings"]["resolution"]
+    rows = {}
+    with Scratch() as scratch:
+        apply_state.remember_transforms(scratch, scene, roles)
+        instrument.instrument_objects(scratch, scene, roles, [0.0, 0.0, 0.0])
+        instrument.instrument_world(scratch, scene)
+        renderer = FrameRenderer(scratch, scene, roles, RenderJob(resolution, 1, 1, True, False), [0.0, 0.0, 0.0])
+        for name, change in VARIANTS.items():
+            values = []
+            with Scratch() as variant:
+                record = _apply(variant, scene, roles, {**BASE, **change})
+                for index in indices:
+                    apply_state.apply_state(scene, roles, sample_state(roles.variation,
+                                                                       manifest["settings"]["base_seed"], index))
+                    gbuffer = read_exr(contract.frame_dir(dataset, index) / contract.GBUFFER_FILE)
+                    glass = np.maximum.reduce([gbuffer[f"glass{g['slot']}.coverage"] for g in manifest["glass"]])
+                    mask = torch.from_numpy((glass > 0.5)[None].astype(np.float32))
+                    _images(renderer, scene, 1, "BLENDER_EEVEE")  # warm
+                    image, seconds = _images(renderer, scene, 1, "BLENDER_EEVEE")
+                    metrics = frame_metrics(torch.from_numpy(load_reference(dataset, index)).double(),
+                                            torch.from_numpy(image.transpose(2, 0, 1).copy()).double(), mask)
+                    values.append({"ms": seconds * 1e3, **{k: v for k, v in metrics.items() if v is not None}})
+            rows[name] = {"settings": record, "frames": indices,
+                          "ms_per_frame": float(np.median([v["ms"] for v in values])),
+                          **{key: float(np.mean([v[key] for v in values])) for key in ("l1", "flip", "t_l1", "ssim")}}
+    print(CHILD_MARK + json.dumps(rows), flush=True)
+
+
+def run_bench(work_root=None, out="bench/results", frames: int = DEFAULT_FRAMES, progress=print) -> dict:
+    import json
+
+    from .workspace import DEFAULT_WORK, Workspace, run_logged, ssnrb_command
+
+    work = Workspace(work_root or DEFAULT_WORK, progress=progress)
+    blend = work.scene(SCENE)
+    data = work.dataset(blend, DATASET, "draft")
+    from .table1 import _needs_references
+
+    if _needs_references(data):
+        run_logged(ssnrb_command("export", blend, "--out", data, "--preset", "draft"),
+                   data.parent / f"{data.name}.references.log", threads=2)
+    started = time.monotonic()
+    progress(f"EEVEE sweep: {len(VARIANTS)} settings x {frames} frames")
+    child = subprocess.run([sys.executable, "-m", __name__, str(blend), str(data), str(frames)],
+                           capture_output=True, text=True)
+    lines = [line for line in child.stdout.splitlines() if line.startswith(CHILD_MARK)]
+    if child.returncode or not lines:
+        raise RuntimeError(f"EEVEE sweep child failed ({child.returncode}):\n{child.stdout[-3000:]}\n"
+                           f"{child.stderr[-3000:]}")
+    rows = json.loads(lines[0][len(CHILD_MARK):])
+    result = {"machine": machine_facts(gl="Mesa llvmpipe (software)"), "dataset": DATASET,
+              "reference": "each test frame's 1024-spp reference beauty (export --reference-spp)",
+              "seconds": round(time.monotonic() - started, 1), "rows": rows,
+              "best_flip": min(rows, key=lambda name: rows[name]["flip"]),
+              "best_t_l1": min(rows, key=lambda name: rows[name]["t_l1"])}
+    write_results(out, "eevee_sweep", result, format_markdown(result))
+    return result
+
+
+def format_markdown(result: dict) -> str:
+    lines = ["# EEVEE's refraction, settings swept (bunny draft, 64 px, against 1024-spp references)", "",
+             "Ray tracing on, screen-traced at full resolution, glass ray-traced and dithered "
+             "(render.eevee_refraction_at_best), then each row's change; software GL.", "",
+             "| setting | L1 | FLIP | T.L1 | SSIM | ms/frame |", "|---|---|---|---|---|---|"]
+    for name, row in result["rows"].items():
+        marks = [m for m, key in (("best FLIP", "best_flip"), ("best T.L1", "best_t_l1")) if result[key] == name]
+        label = name + (f" (**{', '.join(marks)}**)" if marks else "")
+        lines.append(f"| {label} | {row['l1']:.4f} | {row['flip']:.4f} | {row['t_l1']:.4f} | {row['ssim']:.4f} | "
+                     f"{row['ms_per_frame']:.0f} |")
+    return "\n".join(lines) + "\n"
+
+
+def run(args) -> int:
+    result = run_bench(getattr(args, "work", None), args.out, frames=args.frames or DEFAULT_FRAMES)
+    print(format_markdown(result))
+    return 0
+
+
+if __name__ == "__main__":
+    _child(sys.argv[1], sys.argv[2], int(sys.argv[3]))
