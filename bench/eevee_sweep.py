@@ -15,7 +15,6 @@ median over the frames, software GL here). The best setting by FLIP and by T.L1 
 
 from __future__ import annotations
 
-import subprocess
 import sys
 import time
 
@@ -38,7 +37,7 @@ VARIANTS = {
 CHILD_MARK = "EEVEE_SWEEP "
 
 
-def _apply(scratch, scene, roles, settings: dict) -> dict:
+def apply_variant(scratch, scene, roles, settings: dict) -> dict:
     """One variant on top of eevee_refraction_at_best; -> the settings as set, for the record."""
     import bpy
 
@@ -107,7 +106,7 @@ def _child(blend: str, dataset: str, frames: int) -> None:
         for name, change in VARIANTS.items():
             values = []
             with Scratch() as variant:
-                record = _apply(variant, scene, roles, {**BASE, **change})
+                record = apply_variant(variant, scene, roles, {**BASE, **change})
                 for index in indices:
                     apply_state.apply_state(scene, roles, sample_state(roles.variation,
                                                                        manifest["settings"]["base_seed"], index))
@@ -126,9 +125,7 @@ def _child(blend: str, dataset: str, frames: int) -> None:
 
 
 def run_bench(work_root=None, out="bench/results", frames: int = DEFAULT_FRAMES, progress=print) -> dict:
-    import json
-
-    from .workspace import DEFAULT_WORK, Workspace, run_logged, ssnrb_command
+    from .workspace import DEFAULT_WORK, Workspace, child_result, run_logged, ssnrb_command
 
     work = Workspace(work_root or DEFAULT_WORK, progress=progress)
     blend = work.scene(SCENE)
@@ -140,13 +137,7 @@ def run_bench(work_root=None, out="bench/results", frames: int = DEFAULT_FRAMES,
                    data.parent / f"{data.name}.references.log", threads=2)
     started = time.monotonic()
     progress(f"EEVEE sweep: {len(VARIANTS)} settings x {frames} frames")
-    child = subprocess.run([sys.executable, "-m", __name__, str(blend), str(data), str(frames)],
-                           capture_output=True, text=True)
-    lines = [line for line in child.stdout.splitlines() if line.startswith(CHILD_MARK)]
-    if child.returncode or not lines:
-        raise RuntimeError(f"EEVEE sweep child failed ({child.returncode}):\n{child.stdout[-3000:]}\n"
-                           f"{child.stderr[-3000:]}")
-    rows = json.loads(lines[0][len(CHILD_MARK):])
+    rows = child_result(__name__, [blend, data, frames], CHILD_MARK, "the EEVEE sweep's Blender process")
     result = {"machine": machine_facts(gl="Mesa llvmpipe (software)"), "dataset": DATASET,
               "reference": "each test frame's 1024-spp reference beauty (export --reference-spp)",
               "seconds": round(time.monotonic() - started, 1), "rows": rows,
@@ -154,6 +145,23 @@ def run_bench(work_root=None, out="bench/results", frames: int = DEFAULT_FRAMES,
               "best_t_l1": min(rows, key=lambda name: rows[name]["t_l1"])}
     write_results(out, "eevee_sweep", result, format_markdown(result))
     return result
+
+
+def best_settings(out="bench/results") -> dict | None:
+    """bench pareto's extra EEVEE rows: {'eevee_best_flip': settings, 'eevee_best_t_l1': settings} of the last
+    sweep in ``out`` (one row when both are the same setting), None before any sweep."""
+    import json
+    from pathlib import Path
+
+    path = Path(out) / "eevee_sweep.json"
+    if not path.is_file():
+        return None
+    result = json.loads(path.read_text(encoding="utf-8"))
+    keep = {key: {k: v for k, v in result["rows"][result[f"best_{key}"]]["settings"].items() if k in BASE}
+            for key in ("flip", "t_l1")}
+    if keep["flip"] == keep["t_l1"]:
+        return {"eevee_best": keep["flip"]}
+    return {f"eevee_best_{key}": settings for key, settings in keep.items()}
 
 
 def format_markdown(result: dict) -> str:

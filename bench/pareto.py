@@ -303,6 +303,9 @@ def baseline_points(baselines: dict) -> list[dict]:
                  **{k: v for k, v in values.items() if k != "ms_per_frame"}}
         if name.startswith("cycles_"):
             point["spp"] = int(name.split("_")[1].removesuffix("spp"))
+        elif name in baselines.get("eevee_best_settings", {}):  # bench eevee's best setting
+            point["settings"] = baselines["eevee_best_settings"][name]
+            point["taa_samples"] = point["settings"]["taa"]
         else:
             point["taa_samples"] = baselines.get("eevee_taa_samples")
         points.append(point)
@@ -407,8 +410,10 @@ def _load_references(folder: Path, baselines: dict) -> dict:
     return images
 
 
-def _baselines(work, blend: Path, data: Path, frames: int, taa_samples: int) -> tuple[dict, Path]:
-    """render_baselines in a Blender child process, cached in the work folder (same frames, same dataset)."""
+def _baselines(work, blend: Path, data: Path, frames: int, taa_samples: int,
+               eevee_best: dict | None = None) -> tuple[dict, Path]:
+    """render_baselines in a Blender child process, cached in the work folder (same frames, same dataset, same
+    extra EEVEE rows: ``eevee_best``, bench/eevee_sweep.best_settings)."""
     import json
 
     from ..formats import contract
@@ -422,11 +427,14 @@ def _baselines(work, blend: Path, data: Path, frames: int, taa_samples: int) -> 
         cached = json.loads(path.read_text(encoding="utf-8"))
         if (len(cached.get("frames", [])) == frames and cached.get("eevee_taa_samples") == taa_samples
                 and cached.get("content_hash") == manifest["scene"].get("content_hash")
+                and (eevee_best is None or cached.get("eevee_best_settings") == eevee_best)
                 and all((folder / r).is_file() for r in cached.get("references", {}).values())):
             return cached, folder
     work.progress(f"baselines {data.name} ({frames} frames)")
     command = [sys.executable, "-m", "ssnrb.bench.render_baselines", str(blend), str(data), "--frames", str(frames),
                "--out", str(folder), "--taa-samples", str(taa_samples), "--gbuffer-repeats", str(GBUFFER_REPEATS)]
+    if eevee_best:
+        command += ["--eevee-best", json.dumps(eevee_best)]
     run_logged(command, folder.parent / f"{data.name}.log", threads=os.cpu_count() or 2)
     return json.loads(path.read_text(encoding="utf-8")), folder
 
@@ -454,7 +462,9 @@ def bench_pareto(work_root=None, out="bench/results", steps: int = DEFAULT_STEPS
     blend = work.scene(SCENE)
     data = work.dataset(blend, DATASET, PRESET)
     t = stage("scene_and_dataset", t)
-    baselines, baselines_folder = _baselines(work, blend, data, frames, taa_samples)
+    from .eevee_sweep import best_settings
+
+    baselines, baselines_folder = _baselines(work, blend, data, frames, taa_samples, best_settings(out))
     references = _load_references(baselines_folder, baselines)
     t = stage("render_baselines", t)
     jobs = training_jobs(work, data, steps)

@@ -13,7 +13,6 @@ artist as here. Per preview: wall seconds and the preview's own stages.
 from __future__ import annotations
 
 import json
-import subprocess
 import sys
 
 from .stats import machine_facts, write_results
@@ -44,7 +43,7 @@ def run_bench(work_root=None, out="bench/results", progress=print) -> dict:
     from ..ml.export.onnx import export_onnx
     from . import pareto
     from .speed import _runs
-    from .workspace import DEFAULT_WORK, Workspace
+    from .workspace import DEFAULT_WORK, Workspace, child_result
 
     work = Workspace(work_root or DEFAULT_WORK, progress=progress)
     runs, _, _ = _runs(work)
@@ -54,13 +53,8 @@ def run_bench(work_root=None, out="bench/results", progress=print) -> dict:
     sizes = {}
     for resolution in RESOLUTIONS:
         progress(f"preview at {resolution} px (fresh process)")
-        child = subprocess.run([sys.executable, "-m", __name__, str(blend), str(run), str(resolution)],
-                               capture_output=True, text=True)
-        lines = [line for line in child.stdout.splitlines() if line.startswith(CHILD_MARK)]
-        if child.returncode or not lines:
-            raise RuntimeError(f"preview child at {resolution} px failed ({child.returncode}):\n"
-                               f"{child.stdout[-3000:]}\n{child.stderr[-3000:]}")
-        sizes[str(resolution)] = json.loads(lines[0][len(CHILD_MARK):])
+        sizes[str(resolution)] = child_result(__name__, [blend, run, resolution], CHILD_MARK,
+                                              f"the preview's Blender process at {resolution} px")
     result = {"machine": machine_facts(gl="Mesa llvmpipe (software)"), "scene": pareto.SCENE,
               "run": "ssnrb-analytic/s (bench speed's B)", "sizes": sizes}
     write_results(out, "preview_speed", result, format_markdown(result))

@@ -66,8 +66,12 @@ def _images(renderer, scene, spp: int, engine: str) -> tuple[np.ndarray, float]:
 
 
 def run(blend: str, dataset: str, frames: int = 4, out: str = "bench/results", taa_samples: int = 16,
-        gbuffer_repeats: int = 3, spp_ladder=SPP_LADDER, eevee: bool = True, denoise: bool | None = None) -> dict:
+        gbuffer_repeats: int = 3, spp_ladder=SPP_LADDER, eevee: bool = True, denoise: bool | None = None,
+        eevee_best: dict | None = None) -> dict:
     """Render and score the baselines (see the module docstring); ``spp_ladder`` and ``eevee`` choose the rows.
+
+    ``eevee_best``: row name -> settings of bench/eevee_sweep.py (its best by FLIP and by T.L1), each
+    rendered as one more EEVEE row beside ``eevee_ssr``.
 
     Leaving EEVEE out (``eevee=False``, with ``gbuffer_repeats=0``) keeps the run to Cycles,
     which a small test renders in seconds; EEVEE's first render compiles its shaders.
@@ -113,6 +117,7 @@ def run(blend: str, dataset: str, frames: int = 4, out: str = "bench/results", t
             if material.name.startswith("ssnrb_glass_"):
                 scratch.set(material, "thickness_mode", "SPHERE")
         results["eevee_settings"]["thickness_mode"] = "SPHERE"
+        results["eevee_best_settings"] = eevee_best or {}
         for index in indices:
             apply_state.apply_state(scene, roles, sample_state(roles.variation, manifest["settings"]["base_seed"], index))
             gbuffer = read_exr(
@@ -126,9 +131,15 @@ def run(blend: str, dataset: str, frames: int = 4, out: str = "bench/results", t
             candidates = [(f"cycles_{spp}spp", spp, "CYCLES") for spp in spp_ladder]
             if eevee:
                 candidates.append(("eevee_ssr", 1, "BLENDER_EEVEE"))
+                candidates += [(name, 1, "BLENDER_EEVEE") for name in (eevee_best or {})]
             for name, spp, engine in candidates:
-                _images(renderer, scene, spp, engine)  # warm: BVH, shaders
-                image, seconds = _images(renderer, scene, spp, engine)
+                with Scratch() as variant:
+                    if name in (eevee_best or {}):
+                        from .eevee_sweep import apply_variant
+
+                        apply_variant(variant, scene, roles, eevee_best[name])
+                    _images(renderer, scene, spp, engine)  # warm: BVH, shaders
+                    image, seconds = _images(renderer, scene, spp, engine)
                 metrics = frame_metrics(as_tensor(reference), as_tensor(image), mask)
                 rows.setdefault(name, []).append({"ms": seconds * 1e3, **metrics})
     for name, values in rows.items():
@@ -160,11 +171,15 @@ def main(argv=None) -> int:
     parser.add_argument("--taa-samples", type=int, default=16, help="EEVEE's TAA samples per frame (default 16)")
     parser.add_argument("--gbuffer-repeats", type=int, default=3,
                         help="timed EEVEE G-buffer renders (0: skip that timing)")
+    parser.add_argument("--eevee-best", help="JSON: row name -> bench/eevee_sweep.py settings, more EEVEE rows")
     args = parser.parse_args(argv)
     from ..ssnrb_addon.registration import ensure_registered
 
     ensure_registered()
-    run(args.scene, args.dataset, args.frames, args.out, args.taa_samples, args.gbuffer_repeats)
+    import json
+
+    run(args.scene, args.dataset, args.frames, args.out, args.taa_samples, args.gbuffer_repeats,
+        eevee_best=json.loads(args.eevee_best) if args.eevee_best else None)
     return 0
 
 

@@ -106,18 +106,13 @@ def _eevee_direct(blend, data, frames: list[int]) -> dict:
     """frame index -> (3,H,W) EEVEE direct light of that test frame, rendered in a bpy child process."""
     import base64
     import io
-    import json
-    import subprocess
 
     import numpy as np
 
-    child = subprocess.run([sys.executable, "-m", __name__, str(blend), str(data), *map(str, frames)],
-                           capture_output=True, text=True)
-    lines = [line for line in child.stdout.splitlines() if line.startswith(DIRECT_MARK)]
-    if child.returncode or not lines:
-        raise RuntimeError(f"EEVEE direct-light child failed ({child.returncode}):\n{child.stdout[-3000:]}\n"
-                           f"{child.stderr[-3000:]}")
-    arrays = np.load(io.BytesIO(base64.b64decode(json.loads(lines[0][len(DIRECT_MARK):]))))
+    from .workspace import child_result
+
+    encoded = child_result(__name__, [blend, data, *frames], DIRECT_MARK, "the EEVEE direct-light Blender process")
+    arrays = np.load(io.BytesIO(base64.b64decode(encoded)))
     return {int(name): arrays[name] for name in arrays.files}
 
 

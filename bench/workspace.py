@@ -48,6 +48,18 @@ def run_logged(command: list[str], log_path: Path, threads: int = 1) -> None:
                          + "\n".join(tail))
 
 
+def child_result(module: str, arguments: list, mark: str, what: str):
+    """Run ``python -m module arguments`` (a bench's fresh Blender process) and return the JSON it printed
+    after ``mark``; a failed child raises with its output's tail, naming ``what``."""
+    import json
+
+    child = subprocess.run([sys.executable, "-m", module, *map(str, arguments)], capture_output=True, text=True)
+    lines = [line for line in child.stdout.splitlines() if line.startswith(mark)]
+    if child.returncode or not lines:
+        raise RuntimeError(f"{what} failed (exit {child.returncode}):\n{child.stdout[-3000:]}\n{child.stderr[-3000:]}")
+    return json.loads(lines[0][len(mark):])
+
+
 @dataclass
 class TrainJob:
     """One ``ssnrb train`` run; ``extra`` holds further CLI flags (e.g. ``("--architecture", "crystalnet")``)."""
