@@ -96,8 +96,8 @@ def build_parser(inside_blender: bool = False, prog: str | None = None) -> argpa
     p.add_argument("--head", choices=RENDERER_HEADS,
                    help="R's output: factored (textures times predicted shading, plus an added term; the default) "
                         "or direct (the image itself; the ablation)")
-    p.add_argument("--direct", action="store_true",
-                   help="also feed R the exported direct-light pass (Cycles' Diffuse Direct; bench renderer measures it)")
+    p.add_argument("--no-direct", action="store_true",
+                   help="leave out R's direct-light input (the exported Diffuse Direct pass; the ablation)")
     p.add_argument("--size", choices=SIZES, default="s")
     budget = p.add_mutually_exclusive_group()
     budget.add_argument("--steps", type=_positive_int)

@@ -69,7 +69,7 @@ def run_train_renderer_command(args) -> int:
     summary = train_renderer(args.dataset, generator=args.generator, rbuffer_source=args.rbuffer_source,
                              size=args.size, steps=args.steps, minutes=args.minutes, out_dir=args.out,
                              resume=args.resume, device=args.device, seed=args.seed, batch_size=args.batch_size,
-                             lr=args.lr, head=getattr(args, "head", None), use_direct=args.direct)
+                             lr=args.lr, head=getattr(args, "head", None), use_direct=not args.no_direct)
     described, loss = _described(summary["val"]), summary["train_loss"]
     print(f"trained renderer {summary['method']}/{summary['size']} (R-buffer: {summary['rbuffer_source'] or 'none'}; "
           f"{summary['parameters']:,} parameters) to step {summary['step']} on {summary['device']} in "

@@ -113,12 +113,14 @@ def training_jobs(work, data: Path, steps: int, sizes=SIZES, methods=METHODS, pe
         for method in methods:
             jobs[f"{method}/{size}"] = TrainJob(data, work.run_dir(name, run_name(method, size)), method, size,
                                                 **common)
-    jobs["glassnet"] = RendererJob(data, work.run_dir(name, run_name("glassnet", RENDERER_SIZE)), size=RENDERER_SIZE,
-                                   **common)
+    # R takes the direct-light input (train-renderer's default): "_lit" names keep these apart from the runs
+    # trained without it
+    jobs["glassnet"] = RendererJob(data, work.run_dir(name, run_name("glassnet_lit", RENDERER_SIZE)),
+                                   size=RENDERER_SIZE, **common)
     # R on ground-truth R-buffers needs B only for its method (ssnrb: the screen-space lookup); the
     # ssnrb/s run it names starts long before this job, which the 2-worker pool starts last.
     truth_generator = jobs.get(f"ssnrb/{RENDERER_SIZE}") or next(j for k, j in jobs.items() if k.startswith("ssnrb/"))
-    jobs["renderer_truth"] = RendererJob(data, work.run_dir(name, f"r_truth_{RENDERER_SIZE}_seed{SEED}"),
+    jobs["renderer_truth"] = RendererJob(data, work.run_dir(name, f"r_truth_lit_{RENDERER_SIZE}_seed{SEED}"),
                                          generator=truth_generator.out, rbuffer_source="truth", size=RENDERER_SIZE,
                                          **common)
     return jobs

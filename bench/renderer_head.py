@@ -10,7 +10,7 @@ reference: the truth-trained R fed the oracle, identity and analytic R-buffers a
 R-buffers of ssnrb on the analytic base (seed 0 of ``bench base``); whole-image L1 and FLIP,
 and the glass-only T.L1. Cycles at 1 and 4 spp, from the same baselines, are the bar.
 Direct light (the paper feeds R the rasteriser's): the factored R trained with the exported
-direct-light pass (Cycles' Diffuse Direct, ``train-renderer --direct``), scored with that pass and
+direct-light pass (Cycles' Diffuse Direct, train-renderer's default since), scored with that pass and
 with EEVEE's, rendered for the same frames as the preview renders its buffers (the input a
 preview would have). Writes bench/results/renderer_head.{json,md}.
 """
@@ -57,14 +57,14 @@ def run_bench(work_root=None, out="bench/results", steps: int = DEFAULT_STEPS, s
         for seed in range(seeds):
             jobs[(head, "truth", seed)] = RendererJob(
                 data, work.run_dir(DATASET, f"r_truth_{head}_{SIZE}_seed{seed}"), generator=generator.out,
-                rbuffer_source="truth", seed=seed, extra=("--head", head), **common)
+                rbuffer_source="truth", seed=seed, extra=("--head", head, "--no-direct"), **common)
             jobs[(head, "glassnet", seed)] = RendererJob(
                 data, work.run_dir(DATASET, f"glassnet_{head}_{SIZE}_seed{seed}"), seed=seed,
-                extra=("--head", head), **common)
+                extra=("--head", head, "--no-direct"), **common)
     for seed in range(seeds):
         jobs[(DIRECT, "truth", seed)] = RendererJob(
             data, work.run_dir(DATASET, f"r_truth_factored_direct_{SIZE}_seed{seed}"), generator=generator.out,
-            rbuffer_source="truth", seed=seed, extra=("--head", "factored", "--direct"), **common)
+            rbuffer_source="truth", seed=seed, extra=("--head", "factored"), **common)
     t = time.monotonic()
     work.train([generator])
     work.train(list(jobs.values()))

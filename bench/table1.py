@@ -7,8 +7,9 @@ Per scene (draft preset, 64 px): the dataset's test frames get their reference b
 (``export --reference-spp``, the preset's 1024 spp) and ``evaluate`` (ml/eval/evaluate.py)
 scores every row against it. Per seed: the B runs of ``bench base`` (same names, so they are
 reused: ssnrb, screen and hybrid on the analytic base, CrystalNet-UV's uv head; size s,
-500 steps), an R (factored head, size s, 500 steps, the same seed) trained on each B's
-predicted R-buffers, and GlassNet's own R; evaluate adds the oracle, identity and analytic
+500 steps), an R (factored head with the direct-light input, train-renderer's defaults; size s,
+500 steps, the same seed) trained on each B's predicted R-buffers, and GlassNet's own R (the same
+inputs but the R-buffer); evaluate adds the oracle, identity and analytic
 R-buffers through the SSNRB R. Each number is the mean over the seeds with its std; a
 difference from the column's best learned method smaller than 2 std (the larger of the two)
 is marked a tie. Stage ms are evaluate's (batch 1, 1 torch thread, median of warm runs),

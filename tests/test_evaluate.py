@@ -34,10 +34,12 @@ def runs(tmp_path_factory):
     renderers = []
     for method in METHODS:
         train(dataset, method=method, steps=200, out_dir=root / f"b_{method}", **SETTINGS)
+        # without the direct-light input: at this budget R then leans on its R-buffer enough for the oracle
+        # and identity rows to differ clearly (with it, T.L1 oracle / identity 0.96; without, 0.93)
         train_renderer(dataset, generator=root / f"b_{method}", rbuffer_source="predicted", steps=200,
-                       out_dir=root / f"r_{method}", **SETTINGS)
+                       out_dir=root / f"r_{method}", use_direct=False, **SETTINGS)
         renderers.append(root / f"r_{method}")
-    train_renderer(dataset, steps=200, out_dir=root / "r_glassnet", **SETTINGS)
+    train_renderer(dataset, steps=200, out_dir=root / "r_glassnet", use_direct=False, **SETTINGS)
     renderers.append(root / "r_glassnet")
     return root, dataset, renderers
 

@@ -198,10 +198,10 @@ def test_glassnet_needs_no_generator_and_the_cli_verb_runs(small_dataset, tmp_pa
                  "--device", "cpu", "--batch-size", "2"])
     assert code == 0 and "trained renderer glassnet/xs (R-buffer: none" in capsys.readouterr().out
     assert load_renderer(tmp_path / "g").config.method == "glassnet"
-    assert load_renderer(tmp_path / "g").config.use_direct is False
+    assert load_renderer(tmp_path / "g").config.use_direct is True  # the exported direct-light pass, by default
     assert main(["train-renderer", str(small_dataset), "--size", "xs", "--steps", "3", "--out", str(tmp_path / "d"),
-                 "--device", "cpu", "--batch-size", "2", "--direct"]) == 0
-    assert load_renderer(tmp_path / "d").config.use_direct is True  # the exported direct-light pass as an input
+                 "--device", "cpu", "--batch-size", "2", "--no-direct"]) == 0
+    assert load_renderer(tmp_path / "d").config.use_direct is False
     no_beauty = tmp_path / "no_beauty"
     write_synthetic_dataset(no_beauty, frames=10, resolution=16, texture_scale=2, beauty=False)
     with pytest.raises(SsnrbError, match="without --no-beauty"):

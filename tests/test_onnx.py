@@ -29,6 +29,7 @@ from ssnrb.ml.refraction.projection import (lookup as torch_lookup, project_to_n
 from ssnrb.ml.train.train_generator import train
 from ssnrb.ml.train.train_renderer import train_renderer
 from ssnrb.ssnrb_addon import numpy_rbuffer
+from ssnrb.ml.data.renderer_frames import load_direct
 from ssnrb.ssnrb_addon.onnx_inference import open_network, open_run_generator, predict_rbuffer
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -122,6 +123,8 @@ def test_renderer_matches_torch_on_real_frames(dataset, runs, frames, tmp_path):
         assert path == run_folder.onnx_path(run, "renderer")
         model = load_renderer(run)
         batch = frames.batch(list(range(8)))
+        batch["direct"] = torch.from_numpy(np.stack([load_direct(dataset, i) for i in frames.frame_indices[:8]]))
+        assert model.config.use_direct  # the default: the exported direct-light pass is an input
         arguments = renderer_arguments(model.config, batch, reference_rbuffer("ssnrb", batch) if generator else None)
         assert list(arguments)[-1] == "albedo"  # the factored head (the default) reads the filtered albedo
         with torch.no_grad():

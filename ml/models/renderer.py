@@ -27,9 +27,9 @@ normals, albedo, roughness, coverage, view direction, glass layers with IOR), pl
   ``glassnet`` baseline is the same network without it (``rbuffer_channels = 0``). It
   enters the decoder and, again, the head, so the refracted texture's high frequencies
   have a short path to the output;
-- **direct lighting** only when ``use_direct`` is set and the dataset has it. Off by
-  default: the Blender preview rasterises with EEVEE, whose direct light does not match
-  the Cycles pass R would be trained on.
+- **direct lighting** (the exported Diffuse Direct pass) when ``use_direct`` is set, as
+  ``train-renderer`` does by default: EEVEE's pass does not equal Cycles' pixel for pixel, but
+  fed in its place at test time R scores the same (bench/results/renderer_head.md).
 
 The loss compares display images (ml/image/display.py: sRGB of x/(1+x)); ``forward``
 returns linear HDR radiance (through the display transform's inverse, bounded at ~1e4).

@@ -72,12 +72,14 @@ class RendererTask:
 
 
 def train_renderer(dataset_dir, generator=None, rbuffer_source: str = "predicted", size: str = "s",
-                   out_dir="renderer_run", resume: bool = False, device: str = "auto", use_direct: bool = False,
+                   out_dir="renderer_run", resume: bool = False, device: str = "auto", use_direct: bool = True,
                    progress: bool = True, cache: bool = True, head: str | None = None, **settings) -> dict:
     """Train R on DATASET's 'train' split; returns a summary dict. See the module docstring.
 
     generator: a B run folder or checkpoint (its method becomes R's), or None for glassnet.
     head: R's output form (ml/models/renderer.py; None: the default); a resumed run keeps its own.
+    use_direct: feed R the exported direct-light pass, by default (bench/results/renderer_head.md: FLIP 0.216 ->
+    0.148 with B's R-buffers, and the same with EEVEE's pass in its place); a resumed run keeps its own.
     ``settings``: fields of RendererSettings (seed, steps, minutes, batch_size, lr, ...) or
     Cadence (val_every, ...); a resumed run keeps its saved settings but for the budget.
     """
