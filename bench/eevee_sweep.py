@@ -72,7 +72,7 @@ def apply_variant(scratch, scene, roles, settings: dict) -> dict:
 
 
 def _child(blend: str, dataset: str, frames: int) -> None:
-    """In a Blender (bpy) process: every variant on every frame; prints CHILD_MARK + JSON."""
+    """In a Blender (bpy) process: every variant on every frame; prints CHILD_MARK + JSON {name: row} per variant."""
     import json
 
     import numpy as np
@@ -97,7 +97,6 @@ def _child(blend: str, dataset: str, frames: int) -> None:
     scene, _ = open_scene(blend, inside_blender=False)
     roles = roles_module.gather_roles(scene)
     resolution = manifest["settings"]["resolution"]
-    rows = {}
     with Scratch() as scratch:
         apply_state.remember_transforms(scratch, scene, roles)
         instrument.instrument_objects(scratch, scene, roles, [0.0, 0.0, 0.0])
@@ -118,14 +117,15 @@ def _child(blend: str, dataset: str, frames: int) -> None:
                     metrics = frame_metrics(torch.from_numpy(load_reference(dataset, index)).double(),
                                             torch.from_numpy(image.transpose(2, 0, 1).copy()).double(), mask)
                     values.append({"ms": seconds * 1e3, **{k: v for k, v in metrics.items() if v is not None}})
-            rows[name] = {"settings": record, "frames": indices,
-                          "ms_per_frame": float(np.median([v["ms"] for v in values])),
-                          **{key: float(np.mean([v[key] for v in values])) for key in ("l1", "flip", "t_l1", "ssim")}}
-    print(CHILD_MARK + json.dumps(rows), flush=True)
+            row = {"settings": record, "frames": indices, "ms_per_frame": float(np.median([v["ms"] for v in values])),
+                   **{key: float(np.mean([v[key] for v in values])) for key in ("l1", "flip", "t_l1", "ssim")}}
+            print(CHILD_MARK + json.dumps({name: row}), flush=True)  # one line a setting: progress, and kept
 
 
 def run_bench(work_root=None, out="bench/results", frames: int = DEFAULT_FRAMES, progress=print) -> dict:
-    from .workspace import DEFAULT_WORK, Workspace, child_result, run_logged, ssnrb_command
+    import json
+
+    from .workspace import DEFAULT_WORK, Workspace, child_lines, run_logged, ssnrb_command
 
     work = Workspace(work_root or DEFAULT_WORK, progress=progress)
     blend = work.scene(SCENE)
@@ -137,7 +137,10 @@ def run_bench(work_root=None, out="bench/results", frames: int = DEFAULT_FRAMES,
                    data.parent / f"{data.name}.references.log", threads=2)
     started = time.monotonic()
     progress(f"EEVEE sweep: {len(VARIANTS)} settings x {frames} frames")
-    rows = child_result(__name__, [blend, data, frames], CHILD_MARK, "the EEVEE sweep's Blender process")
+    rows = {}
+    for line in child_lines(__name__, [blend, data, frames], CHILD_MARK, "the EEVEE sweep's Blender process"):
+        rows.update(json.loads(line))
+        progress(f"EEVEE sweep: {next(iter(json.loads(line)))} done ({len(rows)}/{len(VARIANTS)})")
     result = {"machine": machine_facts(gl="Mesa llvmpipe (software)"), "dataset": DATASET,
               "reference": "each test frame's 1024-spp reference beauty (export --reference-spp)",
               "seconds": round(time.monotonic() - started, 1), "rows": rows,

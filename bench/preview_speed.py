@@ -63,7 +63,9 @@ def run_bench(work_root=None, out="bench/results", progress=print) -> dict:
 
 def format_markdown(result: dict) -> str:
     lines = ["# Preview seconds (bunny scene, ssnrb-analytic/s B, software GL)", "",
-             "Each size in a fresh process; seconds per click of Preview, and the EEVEE share of it.", "",
+             "Each size in a fresh process: three clicks of Preview with the EEVEE comparison, then two without "
+             "(so the first click without it is not that process's first); seconds per click, and its EEVEE and "
+             "network shares in ms.", "",
              "| px | comparison | 1st s | 2nd s | 3rd s | EEVEE ms (2nd) | prior + B + lookup ms (2nd) |",
              "|---|---|---|---|---|---|---|"]
     for resolution, previews in result["sizes"].items():

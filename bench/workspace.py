@@ -48,16 +48,31 @@ def run_logged(command: list[str], log_path: Path, threads: int = 1) -> None:
                          + "\n".join(tail))
 
 
+def child_lines(module: str, arguments: list, mark: str, what: str):
+    """Run ``python -m module arguments`` (a bench's fresh Blender process); yield, as it prints them, the
+    rest of each line that starts with ``mark``. A failed child (or one that printed no such line) raises
+    with its output's tail, naming ``what``."""
+    import collections
+
+    tail = collections.deque(maxlen=60)
+    found = 0
+    with subprocess.Popen([sys.executable, "-m", module, *map(str, arguments)], stdout=subprocess.PIPE,
+                          stderr=subprocess.STDOUT, text=True) as child:
+        for line in child.stdout:
+            if line.startswith(mark):
+                found += 1
+                yield line[len(mark):].rstrip("\n")
+            else:
+                tail.append(line)
+    if child.returncode or not found:
+        raise RuntimeError(f"{what} failed (exit {child.returncode}):\n{''.join(tail)[-4000:]}")
+
+
 def child_result(module: str, arguments: list, mark: str, what: str):
-    """Run ``python -m module arguments`` (a bench's fresh Blender process) and return the JSON it printed
-    after ``mark``; a failed child raises with its output's tail, naming ``what``."""
+    """The JSON of the first ``mark`` line of ``python -m module arguments`` (see child_lines)."""
     import json
 
-    child = subprocess.run([sys.executable, "-m", module, *map(str, arguments)], capture_output=True, text=True)
-    lines = [line for line in child.stdout.splitlines() if line.startswith(mark)]
-    if child.returncode or not lines:
-        raise RuntimeError(f"{what} failed (exit {child.returncode}):\n{child.stdout[-3000:]}\n{child.stderr[-3000:]}")
-    return json.loads(lines[0][len(mark):])
+    return json.loads(next(iter(list(child_lines(module, arguments, mark, what)))))
 
 
 @dataclass

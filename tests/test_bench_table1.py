@@ -37,3 +37,20 @@ def test_the_table_marks_best_and_ties():
     assert "| GlassNet | 0.1250 ± 0.0100 *(tie)* |" in text
     assert "SSNRB against CrystalNet-UV: ahead beyond 2 std on L1, SSIM" in text
     assert "SSNRB against GlassNet: ahead beyond 2 std on nothing; L1 tie, SSIM tie" in text
+
+
+def test_a_bench_child_yields_its_marked_lines_and_a_failed_one_names_itself(tmp_path, monkeypatch):
+    import pytest
+
+    from ssnrb.bench.workspace import child_lines, child_result
+
+    (tmp_path / "bench_child_probe.py").write_text(
+        "import sys\nprint('noise')\nprint('MARK {\"a\": 1}')\nprint('MARK {\"b\": 2}', flush=True)\n"
+        "sys.exit(int(sys.argv[1]))\n")
+    monkeypatch.setenv("PYTHONPATH", str(tmp_path))
+    assert list(child_lines("bench_child_probe", [0], "MARK ", "probe")) == ['{"a": 1}', '{"b": 2}']
+    assert child_result("bench_child_probe", [0], "MARK ", "probe") == {"a": 1}
+    with pytest.raises(RuntimeError, match="probe failed \\(exit 3\\):\nnoise"):
+        list(child_lines("bench_child_probe", [3], "MARK ", "probe"))
+    with pytest.raises(RuntimeError, match="probe failed \\(exit 0\\)"):
+        list(child_lines("bench_child_probe", [0], "NOTHING ", "probe"))
