@@ -152,7 +152,8 @@ def format_markdown(result: dict) -> str:
     from ..ml.eval.report import TABLE_COLUMNS, TIME_COLUMNS
 
     columns = [(n, t, b) for n, t, b in TABLE_COLUMNS if n not in ("lpips", "dists")]
-    lines = [f"# Table 1: three scenes, mean ± std over {result['seeds']} seeds (size {result['size']}, "
+    scenes = ", ".join(result["scenes"])
+    lines = [f"# Table 1: {scenes}; mean ± std over {result['seeds']} seeds (size {result['size']}, "
              f"{result['steps']} steps)", "",
              "Bold: the column's best learned method; *(tie)*: within 2 std of it. LPIPS and DISTS are left out "
              "(their weights cannot be downloaded here).", ""]
