@@ -92,8 +92,14 @@ def _child(blend: str, dataset: str, frames: int) -> None:
 
     ensure_registered()
     manifest = contract.read_manifest(dataset)
-    indices = [i for i in contract.frames_of_split(manifest, contract.REFERENCE_SPLIT)
-               if load_reference(dataset, i) is not None][:frames]
+    references = {i: load_reference(dataset, i) for i in contract.frames_of_split(manifest, contract.REFERENCE_SPLIT)}
+    indices = [i for i, reference in references.items() if reference is not None][:frames]
+    masks = {}  # each frame's EXRs decoded once, not once a setting
+    for index in indices:
+        gbuffer = read_exr(contract.frame_dir(dataset, index) / contract.GBUFFER_FILE,
+                           [f"glass{g['slot']}.coverage" for g in manifest["glass"]])
+        glass = np.maximum.reduce(list(gbuffer.values())) > 0.5
+        masks[index] = torch.from_numpy(glass[None].astype(np.float32))
     scene, _ = open_scene(blend, inside_blender=False)
     roles = roles_module.gather_roles(scene)
     resolution = manifest["settings"]["resolution"]
@@ -109,13 +115,10 @@ def _child(blend: str, dataset: str, frames: int) -> None:
                 for index in indices:
                     apply_state.apply_state(scene, roles, sample_state(roles.variation,
                                                                        manifest["settings"]["base_seed"], index))
-                    gbuffer = read_exr(contract.frame_dir(dataset, index) / contract.GBUFFER_FILE)
-                    glass = np.maximum.reduce([gbuffer[f"glass{g['slot']}.coverage"] for g in manifest["glass"]])
-                    mask = torch.from_numpy((glass > 0.5)[None].astype(np.float32))
                     _images(renderer, scene, 1, "BLENDER_EEVEE")  # warm
                     image, seconds = _images(renderer, scene, 1, "BLENDER_EEVEE")
-                    metrics = frame_metrics(torch.from_numpy(load_reference(dataset, index)).double(),
-                                            torch.from_numpy(image.transpose(2, 0, 1).copy()).double(), mask)
+                    metrics = frame_metrics(torch.from_numpy(references[index]).double(),
+                                            torch.from_numpy(image.transpose(2, 0, 1).copy()).double(), masks[index])
                     values.append({"ms": seconds * 1e3, **{k: v for k, v in metrics.items() if v is not None}})
             row = {"settings": record, "frames": indices, "ms_per_frame": float(np.median([v["ms"] for v in values])),
                    **{key: float(np.mean([v[key] for v in values])) for key in ("l1", "flip", "t_l1", "ssim")}}

@@ -25,7 +25,7 @@ from .stats import cell, machine_facts, mean_std, write_results
 
 SCENES = ("bunny", "buddha", "hemisphere")
 SIZE, BATCH_SIZE, LEARNING_RATE, DEFAULT_STEPS = "s", 4, 2e-3, 500
-# Table row -> (B method, --base, bench base's run name); glassnet has no B
+# Table row -> (B method, --base), named as bench base names them (_b_run_name); glassnet has no B
 GENERATORS = {"uv": ("uv", None), "screen": ("screen", "analytic"), "ssnrb": ("ssnrb", "analytic"),
               "hybrid": ("hybrid", "analytic")}
 LEARNED = ("glassnet", "uv", "screen", "ssnrb", "hybrid")

@@ -120,13 +120,13 @@ def write_reference(dataset: Path, index: int, reference: dict, settings: dict) 
     contract.atomic_write_json(meta_path, {**meta, "reference": settings})
 
 
-def reference_matches(dataset: Path, index: int, settings: dict) -> bool:
-    """Frame ``index`` holds a reference beauty rendered with ``settings`` ({spp, denoise})."""
+def reference_settings(dataset: Path, index: int) -> dict | None:
+    """How frame ``index``'s reference beauty was rendered ({spp, denoise}), None where it has none."""
     folder = contract.frame_dir(dataset, index)
     meta_path = folder / contract.FRAME_META_FILE
     if not (folder / contract.REFERENCE_FILE).is_file() or not meta_path.is_file():
-        return False
-    return json.loads(meta_path.read_text()).get("reference") == settings
+        return None
+    return json.loads(meta_path.read_text()).get("reference")
 
 
 def remove_stale_staging(dataset: Path, indices) -> None:

@@ -141,7 +141,7 @@ def export_scene(scene, settings: ExportSettings, progress=None, scene_file: str
     todo = [i for i in mine if not dataset_folder.frame_is_done(out, i)]
     wanted_reference = {"spp": settings.reference_spp, "denoise": settings.reference_denoise}
     references = [i for i in mine if settings.reference_spp and contract.split_of(i) == contract.REFERENCE_SPLIT
-                  and (i in todo or not dataset_folder.reference_matches(out, i, wanted_reference))]
+                  and (i in todo or dataset_folder.reference_settings(out, i) != wanted_reference)]
     summary = ExportSummary(out=str(out), skipped=[i for i in mine if i not in todo])
     dataset_folder.remove_stale_staging(out, todo)
     if not todo and not references and all(o["texture"] is None or (out / o["texture"]).is_file()

@@ -187,14 +187,14 @@ class FrameRenderer:
         """EEVEE, in up to three calls: -> (decoded G-buffer, {'lit', 'eevee'} HxWx3 images; 'eevee' None
         unless ``compare``).
 
-        On software GL an EEVEE call costs, per view layer and at any size, about 0.3 s plus ~1 s
-        for shadows, ~0.8 s for a 1024 world probe and ~0.8 s for ray tracing, so each layer gets
-        only what it needs: the glass layers (data only) neither shadows nor more than the smallest
-        probe; the opaque layer, whose Combined is the lit glass-free image the refraction is
-        looked up in, the scene's own settings, in a call of its own (the comparison's forced ray
-        tracing would cost it ~0.8 s); the comparison beauty, EEVEE's own refraction on
-        (eevee_refraction_at_best). A ``uniform_world`` (world_is_uniform) lights the same through
-        the smallest probe, so every call takes it.
+        Shadows, a large world probe and ray tracing each cost an EEVEE call a fixed time per view
+        layer on software GL (bench/results/design_choices.md), so each layer gets only what it
+        needs: the glass layers (data only) neither shadows nor more than the smallest probe; the
+        opaque layer, whose Combined is the lit glass-free image the refraction is looked up in, the
+        scene's own settings, in a call of its own (not paying the comparison's forced ray tracing);
+        the comparison beauty, EEVEE's own refraction on (eevee_refraction_at_best). A
+        ``uniform_world`` (world_is_uniform) lights the same through the smallest probe, so every
+        call takes it.
         """
         resolution, eevee, world = self.job.resolution, self.scene.eevee, self.scene.world
 

@@ -7,6 +7,7 @@ import torch
 from ...errors import SsnrbError
 from ...formats import contract
 from .frames import RefractionFrames
+from ...formats.dataset_folder import reference_settings
 from ...formats.exr import read_exr
 
 
@@ -35,14 +36,6 @@ def load_reference(dataset_dir, index: int) -> np.ndarray | None:
     return reference
 
 
-def reference_spp(dataset_dir, index: int) -> int | None:
-    """The samples of a frame's reference beauty (its frame.json), None without one."""
-    import json
-
-    meta = json.loads((contract.frame_dir(dataset_dir, index) / contract.FRAME_META_FILE).read_text())
-    return (meta.get("reference") or {}).get("spp")
-
-
 def load_direct(dataset_dir, index: int) -> np.ndarray:
     path = contract.frame_dir(dataset_dir, index) / contract.GBUFFER_FILE
     channels = read_exr(path, [f"direct.{c}" for c in contract.RGB])
@@ -69,7 +62,8 @@ class RendererFrames:
         references = [load_reference(dataset_dir, i) for i in self.frame_indices]
         complete = bool(references) and all(r is not None for r in references)
         self.reference = np.stack(references) if complete else None
-        spps = {reference_spp(dataset_dir, i) for i in self.frame_indices} if complete else set()
+        spps = {(reference_settings(dataset_dir, i) or {}).get("spp") for i in self.frame_indices} \
+            if complete else set()
         self.reference_spp = spps.pop() if len(spps) == 1 else None  # None: none, or mixed
         self.direct = np.stack([load_direct(dataset_dir, i) for i in self.frame_indices]) if with_direct else None
 

@@ -192,11 +192,14 @@ def evaluate(runs: list, dataset_dir, out_dir, device: str = "cpu", timing_repea
                              with_direct=any(r.renderer is not None and r.renderer.config.use_direct for r in rows))
               if need_images else RefractionFrames(dataset_dir, split, manifest=manifest))
     refraction = frames.frames if need_images else frames
-    has_reference = need_images and frames.reference is not None
-    target_key = "reference" if has_reference else "beauty"
-    target_note = (f"each test frame's reference beauty ({frames.reference_spp or 'mixed'} spp, export --reference-spp)"
-                   if has_reference else f"the dataset's {manifest['settings']['spp']}-spp beauty (the frames have no "
-                   f"reference: export again with --reference-spp to add one)") if need_images else None
+    target_key, target_note = "beauty", None  # what R's images are scored against
+    if need_images and frames.reference is not None:
+        target_key = "reference"
+        target_note = (f"each test frame's reference beauty ({frames.reference_spp or 'mixed'} spp, "
+                       f"export --reference-spp)")
+    elif need_images:
+        target_note = (f"the dataset's {manifest['settings']['spp']}-spp beauty (the frames have no reference: "
+                       f"export again with --reference-spp to add one)")
     textures = ([t.to(device) for t in refraction.object_textures()]
                 if any(row.method in TEXTURE_METHODS for row in rows) else None)
     bounds = refraction.bounds

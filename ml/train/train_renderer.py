@@ -78,8 +78,8 @@ def train_renderer(dataset_dir, generator=None, rbuffer_source: str = "predicted
 
     generator: a B run folder or checkpoint (its method becomes R's), or None for glassnet.
     head: R's output form (ml/models/renderer.py; None: the default); a resumed run keeps its own.
-    use_direct: feed R the exported direct-light pass, by default (bench/results/renderer_head.md: FLIP 0.216 ->
-    0.148 with B's R-buffers, and the same with EEVEE's pass in its place); a resumed run keeps its own.
+    use_direct: feed R the exported direct-light pass, by default (chosen by measurement, EEVEE's pass
+    in its place included: bench/results/renderer_head.md); a resumed run keeps its own.
     ``settings``: fields of RendererSettings (seed, steps, minutes, batch_size, lr, ...) or
     Cadence (val_every, ...); a resumed run keeps its saved settings but for the budget.
     """
