@@ -12,8 +12,8 @@ import sys
 from .commands import BENCHES
 from .errors import SsnrbError
 
-from .vocabulary import (ARCHITECTURES, AUTO_SIZE, GENERATOR_BASES, GENERATOR_METHODS, PRESETS, RBUFFER_SOURCES,
-    RENDERER_HEADS, SCENE_TEMPLATES, SIZES)
+from .vocabulary import (ARCHITECTURES, AUTO_SIZE, GENERATOR_BASES, GENERATOR_METHODS, LR_SCHEDULES, PRESETS,
+    RBUFFER_SOURCES, RENDERER_HEADS, SCENE_TEMPLATES, SIZES)
 
 
 def _shard(text: str) -> tuple[int, int]:
@@ -77,7 +77,10 @@ def build_parser(inside_blender: bool = False, prog: str | None = None) -> argpa
     p.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:1, mps")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--batch-size", type=_positive_int, default=4)
-    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--lr", type=float, default=1e-3, help="learning rate (onecycle: its peak)")
+    p.add_argument("--schedule", choices=LR_SCHEDULES, default="cosine",
+                   help="learning-rate schedule: cosine (warm-up, cosine decay to lr/10; the default) or onecycle "
+                        "(rise to lr over 30 %% of the steps, fall to lr/2.5e5, as torch.optim.lr_scheduler.OneCycleLR; needs --steps)")
     p.add_argument("--crop", type=_positive_int,
                    help="train on N x N crops around glass pixels (validation stays on full frames)")
     p.add_argument("--world-weight", type=float,
@@ -107,7 +110,10 @@ def build_parser(inside_blender: bool = False, prog: str | None = None) -> argpa
     p.add_argument("--device", default="auto")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--batch-size", type=_positive_int, default=4)
-    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--lr", type=float, default=1e-3, help="learning rate (onecycle: its peak)")
+    p.add_argument("--schedule", choices=LR_SCHEDULES, default="cosine",
+                   help="learning-rate schedule: cosine (warm-up, cosine decay to lr/10; the default) or onecycle "
+                        "(rise to lr over 30 %% of the steps, fall to lr/2.5e5, as torch.optim.lr_scheduler.OneCycleLR; needs --steps)")
 
     p = verbs.add_parser("onnx", help="export a trained B or R run as ONNX (the preview's and game engines' network)")
     p.add_argument("run", help="run folder (its latest checkpoint) or a checkpoint .json")
@@ -165,6 +171,8 @@ def build_parser(inside_blender: bool = False, prog: str | None = None) -> argpa
     p.add_argument("--seeds", type=_positive_int, help="base, renderer, table1: training seeds per row (default 3)")
     p.add_argument("--scenes", nargs="+", help="base, table1: only these scenes (default: bunny buddha hemisphere)")
     p.add_argument("--rows", nargs="+", help="base: only these rows, e.g. ssnrb-analytic screen-analytic")
+    p.add_argument("--res", type=_positive_int, help="table1: image side in pixels (default: the draft preset's 64; "
+                   "another size exports the draft's frames at it and writes table1_RES)")
 
     p = verbs.add_parser("package", help="build the extension zips Blender installs (one per platform, with the "
                                          "manifest's wheels, downloaded into wheels/ first)")

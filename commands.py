@@ -30,7 +30,8 @@ def run_train_command(args) -> int:
 
     options = dict(method=args.method, steps=args.steps, minutes=args.minutes, out_dir=args.out, resume=args.resume,
                    device=args.device, seed=args.seed, batch_size=args.batch_size, lr=args.lr,
-                   crop=getattr(args, "crop", None), world_weight=getattr(args, "world_weight", None),
+                   schedule=getattr(args, "schedule", "cosine"), crop=getattr(args, "crop", None),
+                   world_weight=getattr(args, "world_weight", None),
                    architecture=getattr(args, "architecture", "glassnet"), base=getattr(args, "base", None))
     if args.size == AUTO_SIZE:
         if distributed.launch_from_environment().distributed:
@@ -69,7 +70,8 @@ def run_train_renderer_command(args) -> int:
     summary = train_renderer(args.dataset, generator=args.generator, rbuffer_source=args.rbuffer_source,
                              size=args.size, steps=args.steps, minutes=args.minutes, out_dir=args.out,
                              resume=args.resume, device=args.device, seed=args.seed, batch_size=args.batch_size,
-                             lr=args.lr, head=getattr(args, "head", None), use_direct=not args.no_direct)
+                             lr=args.lr, schedule=getattr(args, "schedule", "cosine"), head=getattr(args, "head", None),
+                             use_direct=not args.no_direct)
     described, loss = _described(summary["val"]), summary["train_loss"]
     print(f"trained renderer {summary['method']}/{summary['size']} (R-buffer: {summary['rbuffer_source'] or 'none'}; "
           f"{summary['parameters']:,} parameters) to step {summary['step']} on {summary['device']} in "

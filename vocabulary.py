@@ -23,6 +23,7 @@ GENERATOR_BASES = ("opaque", "analytic", "none")
 ARCHITECTURES = ("glassnet", "crystalnet")
 # what R sees in training: the ground-truth R-buffer or B's predictions
 RBUFFER_SOURCES = ("truth", "predicted")
+LR_SCHEDULES = ("cosine", "onecycle")  # ml/train/loop.learning_rate
 # R's output form: "factored" multiplies the textures R receives (albedo, R-buffer) by a predicted
 # shading and adds a predicted term; "direct" predicts the image itself (the first version)
 RENDERER_HEADS = ("factored", "direct")

@@ -1,19 +1,19 @@
 """Table 1 on the paper's three scenes: every method, 3 training seeds, scored against 1024-spp references.
 
-    python -m ssnrb bench table1 [--scenes bunny buddha hemisphere] [--seeds 3] [--steps 500]
-        -> bench/results/table1.{json,md}
+    python -m ssnrb bench table1 [--scenes bunny buddha hemisphere] [--seeds 3] [--steps 500] [--res 64]
+        -> bench/results/table1.{json,md} (table1_RES.{json,md} for another --res)
 
-Per scene (draft preset, 64 px): the dataset's test frames get their reference beauty
-(``export --reference-spp``, the preset's 1024 spp) and ``evaluate`` (ml/eval/evaluate.py)
-scores every row against it. Per seed: the B runs of ``bench base`` (same names, so they are
-reused: ssnrb, screen and hybrid on the analytic base, CrystalNet-UV's uv head; size s,
-500 steps), an R (factored head with the direct-light input, train-renderer's defaults; size s,
-500 steps, the same seed) trained on each B's predicted R-buffers, and GlassNet's own R (the same
-inputs but the R-buffer); evaluate adds the oracle, identity and analytic
-R-buffers through the SSNRB R. Each number is the mean over the seeds with its std; a
-difference from the column's best learned method smaller than 2 std (the larger of the two)
-is marked a tie. Stage ms are evaluate's (batch 1, 1 torch thread, median of warm runs),
-averaged over seeds.
+Per scene (draft preset, 64 px; or the draft's frames at --res pixels): the dataset's test
+frames get their reference beauty (``export --reference-spp``, the preset's 1024 spp) and
+``evaluate`` (ml/eval/evaluate.py) scores every row against it. Per seed: the B runs of
+``bench base`` (same names, so they are reused: ssnrb, screen and hybrid on the analytic base,
+CrystalNet-UV's uv head; size s, 500 steps), an R (factored head with the direct-light input,
+train-renderer's defaults; size s, 500 steps, the same seed) trained on each B's predicted
+R-buffers, and GlassNet's own R (the same inputs but the R-buffer); evaluate adds the oracle,
+identity and analytic R-buffers through the SSNRB R. Each number is the mean over the seeds
+with its std; a difference from the column's best learned method smaller than 2 std (the
+larger of the two) is marked a tie. Stage ms are evaluate's (batch 1, 1 torch thread, median
+of warm runs), averaged over seeds.
 """
 
 from __future__ import annotations
@@ -21,9 +21,11 @@ from __future__ import annotations
 import time
 
 from ..errors import SsnrbError
+from ..vocabulary import PRESETS
 from .stats import cell, machine_facts, mean_std, write_results
 
 SCENES = ("bunny", "buddha", "hemisphere")
+PRESET = "draft"
 SIZE, BATCH_SIZE, LEARNING_RATE, DEFAULT_STEPS = "s", 4, 2e-3, 500
 # Table row -> (B method, --base), named as bench base names them (_b_run_name); glassnet has no B
 GENERATORS = {"uv": ("uv", None), "screen": ("screen", "analytic"), "ssnrb": ("ssnrb", "analytic"),
@@ -48,8 +50,13 @@ def _needs_references(dataset) -> bool:
                for i in contract.frames_of_split(manifest, contract.REFERENCE_SPLIT))
 
 
+def dataset_name(scene: str, resolution: int) -> str:
+    """The draft dataset of ``bench base`` / ``pareto`` at the preset's size, a sibling at any other."""
+    return f"{scene}_draft" if resolution == PRESETS[PRESET]["resolution"] else f"{scene}_draft_{resolution}"
+
+
 def run_bench(work_root=None, out="bench/results", steps: int = DEFAULT_STEPS, seeds: int = 3, workers: int = 2,
-              scenes=SCENES, progress=print) -> dict:
+              scenes=SCENES, resolution: int | None = None, progress=print) -> dict:
     import torch
 
     from ..ml.eval.evaluate import evaluate
@@ -58,21 +65,24 @@ def run_bench(work_root=None, out="bench/results", steps: int = DEFAULT_STEPS, s
     unknown = sorted(set(scenes) - set(SCENES))
     if unknown:
         raise SsnrbError(f"bench table1 knows no scene {', '.join(unknown)}; scenes: {', '.join(SCENES)}")
+    resolution = resolution or PRESETS[PRESET]["resolution"]
+    size_flags = () if resolution == PRESETS[PRESET]["resolution"] else ("--res", str(resolution))
     torch.set_num_threads(1)
     started = time.monotonic()
     work = Workspace(work_root or DEFAULT_WORK, workers=workers, progress=progress)
     datasets = {}
     for scene in scenes:
         blend = work.scene(scene)
-        data = datasets[scene] = work.dataset(blend, f"{scene}_draft", "draft")
+        data = datasets[scene] = work.dataset(blend, dataset_name(scene, resolution), PRESET,
+                                              res=size_flags[1] if size_flags else None)
         if _needs_references(data):  # a dataset exported before --reference-spp: a re-run adds only those
             progress(f"reference beauty of {scene}'s test frames")
-            run_logged(ssnrb_command("export", blend, "--out", data, "--preset", "draft"),
+            run_logged(ssnrb_command("export", blend, "--out", data, "--preset", PRESET, *size_flags),
                        data.parent / f"{data.name}.references.log", threads=2)
     b_jobs, r_jobs, runs = [], [], {}
     for scene in scenes:
         for seed in range(seeds):
-            folder, renderers = f"{scene}_draft", []
+            folder, renderers = dataset_name(scene, resolution), []
             for row, (method, base) in GENERATORS.items():
                 generator = TrainJob(datasets[scene], work.run_dir(folder, _b_run_name(method, base, seed)), method,
                                      SIZE, steps=steps, seed=seed, batch_size=BATCH_SIZE, lr=LEARNING_RATE,
@@ -95,12 +105,13 @@ def run_bench(work_root=None, out="bench/results", steps: int = DEFAULT_STEPS, s
     for (scene, seed), renderer_runs in runs.items():
         progress(f"evaluate {scene} seed {seed}")
         report = evaluate([str(run) for run in renderer_runs], datasets[scene],
-                          work.root / "table1" / scene / f"seed{seed}", timing_repeats=5, progress=False)
+                          work.root / "table1" / (scene + (f"_{resolution}" if size_flags else "")) / f"seed{seed}",
+                          timing_repeats=5, progress=False)
         reports.setdefault(scene, []).append(report)
-    result = {"machine": machine_facts(), "steps": steps, "seeds": seeds, "size": SIZE,
+    result = {"machine": machine_facts(), "steps": steps, "seeds": seeds, "size": SIZE, "resolution": resolution,
               "train_seconds": train_seconds, "seconds": round(time.monotonic() - started, 1),
               "scenes": {scene: _aggregate(scene_reports) for scene, scene_reports in reports.items()}}
-    write_results(out, "table1", result, format_markdown(result))
+    write_results(out, "table1" if not size_flags else f"table1_{resolution}", result, format_markdown(result))
     return result
 
 
@@ -159,7 +170,8 @@ def format_markdown(result: dict) -> str:
              "(their weights cannot be downloaded here).", ""]
     for scene, table in result["scenes"].items():
         rows = table["rows"]
-        lines += [f"## {scene} (draft, 64 px; {table['frames']} test frames, {table['frames_with_glass']} with glass; "
+        lines += [f"## {scene} (draft, {result.get('resolution', 64)} px; {table['frames']} test frames, "
+                  f"{table['frames_with_glass']} with glass; "
                   f"images against {table['image_target']})", ""]
         header = (["Method"] + [f"{t} {'↓' if b == 'lower' else '↑'}" for _, t, b in columns]
                   + [t for _, t in TIME_COLUMNS])
@@ -193,6 +205,7 @@ def format_markdown(result: dict) -> str:
 
 def run(args) -> int:
     result = run_bench(getattr(args, "work", None), args.out, steps=args.steps or DEFAULT_STEPS,
-                       seeds=args.seeds or 3, scenes=tuple(args.scenes or SCENES))
+                       seeds=args.seeds or 3, scenes=tuple(args.scenes or SCENES),
+                       resolution=getattr(args, "res", None))
     print(format_markdown(result))
     return 0

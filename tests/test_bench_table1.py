@@ -1,7 +1,7 @@
 """bench table1's verdicts: the best learned method per column, ties within 2 std, SSNRB against a baseline."""
 
 from ssnrb.bench.stats import mean_std
-from ssnrb.bench.table1 import format_markdown, ssnrb_ahead, ties_and_best
+from ssnrb.bench.table1 import dataset_name, format_markdown, ssnrb_ahead, ties_and_best
 
 
 def _rows(values: dict) -> dict:
@@ -37,6 +37,14 @@ def test_the_table_marks_best_and_ties():
     assert "| GlassNet | 0.1250 ± 0.0100 *(tie)* |" in text
     assert "SSNRB against CrystalNet-UV: ahead beyond 2 std on L1, SSIM" in text
     assert "SSNRB against GlassNet: ahead beyond 2 std on nothing; L1 tie, SSIM tie" in text
+    assert "## bunny (draft, 64 px; 12 test frames" in text
+    assert "## bunny (draft, 128 px; 12 test frames" in format_markdown({**result, "resolution": 128})
+
+
+def test_another_resolution_gets_datasets_of_its_own():
+    # bench base and pareto share the draft datasets; a 128-px table must not resume into them
+    assert dataset_name("bunny", 64) == "bunny_draft"
+    assert dataset_name("bunny", 128) == "bunny_draft_128"
 
 
 def test_a_bench_child_yields_its_marked_lines_and_a_failed_one_names_itself(tmp_path, monkeypatch):

@@ -20,7 +20,7 @@ from ssnrb.ml.data.frames import RefractionFrames
 from ssnrb.ml.models.inference import predict_rbuffer
 from ssnrb.ml.models.losses import generator_loss
 from ssnrb.ml.eval.rbuffer_metrics import evaluate_split
-from ssnrb.ml.train.loop import batch_positions, restore_rng_state, rng_state
+from ssnrb.ml.train.loop import batch_positions, learning_rate, restore_rng_state, rng_state
 from ssnrb.formats.run_folder import read_log
 from ssnrb.ml.train.train_generator import train
 
@@ -77,6 +77,21 @@ def test_data_order_is_a_function_of_seed_and_step():
     assert batch_positions(5, 9, 16, 4) == batch_positions(5, 9, 16, 4) != batch_positions(6, 9, 16, 4)
 
 
+@pytest.mark.parametrize("steps", [7, 40, 500])
+def test_the_onecycle_schedule_follows_torchs_one_cycle_lr(steps):
+    peak = 2e-3
+    optimizer = torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=peak)
+    reference = torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=peak, total_steps=steps)
+    expected = []
+    for _ in range(steps):
+        expected.append(optimizer.param_groups[0]["lr"])
+        optimizer.step()
+        reference.step()
+    ours = [learning_rate(step, peak, 50, steps, "onecycle") for step in range(steps)]
+    np.testing.assert_allclose(ours, expected, rtol=1e-6)
+    assert learning_rate(10, peak, 50, steps) != ours[10]  # cosine stays the default
+
+
 def test_rng_states_survive_the_json_checkpoint():
     torch.manual_seed(3)
     np.random.seed(4)
@@ -125,6 +140,10 @@ def test_bad_input_is_refused_early(synthetic_dataset, tmp_path, trained_run):
         train(synthetic_dataset, method="ssnrb", steps=5, out_dir=trained_run[0], **SETTINGS)
     with pytest.raises(SsnrbError, match="a 'ssnrb' checkpoint, not 'screen'"):
         train(synthetic_dataset, method="screen", steps=5, out_dir=trained_run[0], resume=True, **SETTINGS)
+    with pytest.raises(SsnrbError, match="onecycle schedule needs a step budget"):
+        train(synthetic_dataset, method="ssnrb", minutes=1, schedule="onecycle", out_dir=tmp_path / "c", **SETTINGS)
+    with pytest.raises(SsnrbError, match="unknown learning-rate schedule 'linear'"):
+        train(synthetic_dataset, method="ssnrb", steps=5, schedule="linear", out_dir=tmp_path / "c", **SETTINGS)
     with pytest.raises(SsnrbError, match="unknown model size 'xxl'"):
         train(synthetic_dataset, method="ssnrb", steps=5, out_dir=tmp_path / "a", **{**SETTINGS, "size": "xxl"})
     unseen = tmp_path / "glass_out_of_view"

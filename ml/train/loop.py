@@ -24,6 +24,7 @@ import torch
 
 from ...errors import SsnrbError
 from ...formats import contract
+from ...vocabulary import LR_SCHEDULES
 from ..models import losses
 from . import distributed
 
@@ -44,8 +45,25 @@ def batch_positions(seed: int, step: int, count: int, batch_size: int) -> list[i
     return positions
 
 
-def learning_rate(step: int, base: float, warmup: int, total_steps: int | None) -> float:
-    """Linear warm-up, then cosine decay to base/10 when the step budget is known, else constant."""
+ONE_CYCLE_RISE, ONE_CYCLE_START, ONE_CYCLE_END = 0.3, 1 / 25, 1e-4  # torch's OneCycleLR defaults
+
+
+def learning_rate(step: int, base: float, warmup: int, total_steps: int | None, schedule: str = "cosine") -> float:
+    """The step's learning rate.
+
+    cosine (the default): linear warm-up, then cosine decay to base/10 when the step budget is
+    known, else constant. onecycle (Smith's one-cycle, as torch's OneCycleLR with its defaults):
+    cosine rise from base/25 to ``base`` over the first 30 % of the steps, then cosine fall to
+    base/25/1e4; it needs a step budget and ignores ``warmup``.
+    """
+    if schedule == "onecycle":
+        peak_step, last_step = max(1.0, ONE_CYCLE_RISE * total_steps - 1), max(2.0, total_steps - 1.0)
+        start, end = base * ONE_CYCLE_START, base * ONE_CYCLE_START * ONE_CYCLE_END
+        if step <= peak_step:
+            low, high, progress = start, base, step / peak_step
+        else:
+            low, high, progress = base, end, (step - peak_step) / max(1.0, last_step - peak_step)
+        return high + (low - high) * 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
     if step < warmup:
         return base * (step + 1) / warmup
     if total_steps is None or total_steps <= warmup:
@@ -113,8 +131,12 @@ class NoLog:
         pass
 
 
-def check_budget(steps, minutes, batch_size, lr) -> None:
+def check_budget(steps, minutes, batch_size, lr, schedule: str = "cosine") -> None:
     """The training budget and optimiser settings every trainer takes (B's and R's)."""
+    if schedule not in LR_SCHEDULES:
+        raise SsnrbError(f"unknown learning-rate schedule {schedule!r}; choose one of {', '.join(LR_SCHEDULES)}")
+    if schedule == "onecycle" and steps is None:
+        raise SsnrbError("the onecycle schedule needs a step budget (--steps), not a time budget")
     if steps is not None and minutes is not None:
         raise SsnrbError("give either a step budget or a time budget, not both")
     if steps is not None and steps < 1:
@@ -145,12 +167,13 @@ class LoopSettings:
     lr: float = 1e-3
     weight_decay: float = 1e-4
     warmup_steps: int = 50
+    schedule: str = "cosine"  # learning_rate()'s names; bench/results/training_speed.md measures both
 
     # values for keys a run saved before the key existed (they reproduce that run's curve)
     SAVED_BEFORE = {}
 
     def check(self) -> None:
-        check_budget(self.steps, self.minutes, self.batch_size, self.lr)
+        check_budget(self.steps, self.minutes, self.batch_size, self.lr, self.schedule)
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -161,7 +184,9 @@ class LoopSettings:
             steps, minutes = self.steps, self.minutes
         if steps is None and minutes is None:
             steps = DEFAULT_STEPS
-        return dataclasses.replace(self, steps=steps, minutes=minutes)
+        budgeted = dataclasses.replace(self, steps=steps, minutes=minutes)
+        budgeted.check()  # e.g. a onecycle run resumed with a time budget
+        return budgeted
 
     @classmethod
     def restored(cls, saved: dict) -> "LoopSettings":
@@ -231,7 +256,7 @@ def run_loop(task: TrainingTask, model: torch.nn.Module, optimizer: torch.optim.
     finished = budget_spent()
     try:
         while not finished:
-            lr_now = learning_rate(step, settings.lr, settings.warmup_steps, total)
+            lr_now = learning_rate(step, settings.lr, settings.warmup_steps, total, settings.schedule)
             for group in optimizer.param_groups:
                 group["lr"] = lr_now
             if launch.distributed:
