@@ -80,7 +80,7 @@ def build_parser(inside_blender: bool = False, prog: str | None = None) -> argpa
     p.add_argument("--lr", type=float, default=1e-3, help="learning rate (onecycle: its peak)")
     p.add_argument("--schedule", choices=LR_SCHEDULES, default="cosine",
                    help="learning-rate schedule: cosine (warm-up, cosine decay to lr/10; the default) or onecycle "
-                        "(rise to lr over 30 %% of the steps, fall to lr/2.5e5, as torch.optim.lr_scheduler.OneCycleLR; needs --steps)")
+                        "(rise to lr over 30 %% of the steps, fall to lr/2.5e5, as torch's OneCycleLR; needs --steps)")
     p.add_argument("--crop", type=_positive_int,
                    help="train on N x N crops around glass pixels (validation stays on full frames)")
     p.add_argument("--world-weight", type=float,
@@ -113,7 +113,7 @@ def build_parser(inside_blender: bool = False, prog: str | None = None) -> argpa
     p.add_argument("--lr", type=float, default=1e-3, help="learning rate (onecycle: its peak)")
     p.add_argument("--schedule", choices=LR_SCHEDULES, default="cosine",
                    help="learning-rate schedule: cosine (warm-up, cosine decay to lr/10; the default) or onecycle "
-                        "(rise to lr over 30 %% of the steps, fall to lr/2.5e5, as torch.optim.lr_scheduler.OneCycleLR; needs --steps)")
+                        "(rise to lr over 30 %% of the steps, fall to lr/2.5e5, as torch's OneCycleLR; needs --steps)")
 
     p = verbs.add_parser("onnx", help="export a trained B or R run as ONNX (the preview's and game engines' network)")
     p.add_argument("run", help="run folder (its latest checkpoint) or a checkpoint .json")
