@@ -33,6 +33,16 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _crop_size(text: str) -> int | str | None:
+    """--crop: N pixels, 0 for full frames (None), or auto."""
+    if text == "auto":
+        return text
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a crop size in pixels, 0 or auto, got {text}")
+    return value or None
+
+
 def build_parser(inside_blender: bool = False, prog: str | None = None) -> argparse.ArgumentParser:
     prog = "blender -b SCENE.blend -c ssnrb" if inside_blender else (prog or "python -m ssnrb")
     parser = argparse.ArgumentParser(
@@ -81,8 +91,10 @@ def build_parser(inside_blender: bool = False, prog: str | None = None) -> argpa
     p.add_argument("--schedule", choices=LR_SCHEDULES, default="cosine",
                    help="learning-rate schedule: cosine (warm-up, cosine decay to lr/10; the default) or onecycle "
                         "(rise to lr over 30 %% of the steps, fall to lr/2.5e5, as torch's OneCycleLR; needs --steps)")
-    p.add_argument("--crop", type=_positive_int,
-                   help="train on N x N crops around glass pixels (validation stays on full frames)")
+    p.add_argument("--crop", type=_crop_size, default="auto",
+                   help="train on N x N crops around glass pixels (validation stays on full frames); 0: full frames; "
+                        "default: half the frame's side from 64 px up, full frames below (3.5x faster at the same "
+                        "validation error, bench/results/training_speed.md)")
     p.add_argument("--world-weight", type=float,
                    help="weight of the world-position term (ssnrb, hybrid; default: the method's, see ml/models/losses.py)")
     p.add_argument("--base", choices=GENERATOR_BASES,

@@ -30,7 +30,7 @@ def run_train_command(args) -> int:
 
     options = dict(method=args.method, steps=args.steps, minutes=args.minutes, out_dir=args.out, resume=args.resume,
                    device=args.device, seed=args.seed, batch_size=args.batch_size, lr=args.lr,
-                   schedule=getattr(args, "schedule", "cosine"), crop=getattr(args, "crop", None),
+                   schedule=getattr(args, "schedule", "cosine"), crop=getattr(args, "crop", "auto"),
                    world_weight=getattr(args, "world_weight", None),
                    architecture=getattr(args, "architecture", "glassnet"), base=getattr(args, "base", None))
     if args.size == AUTO_SIZE:

@@ -240,7 +240,8 @@ def crop_study(work: Workspace, dataset: Path, steps: int, size: str, crop: int,
 
     runs = work.run_dir("crop_study")
     common = dict(seed=seed, batch_size=batch_size, lr=lr)
-    full = TrainJob(dataset, runs / run_name("ssnrb", size, steps=steps), "ssnrb", size, steps, **common)
+    full = TrainJob(dataset, runs / run_name("ssnrb", size, steps=steps), "ssnrb", size, steps,
+                    extra=("--crop", 0), **common)  # 0: full frames (train's default crops from 64 px up)
     cropped = TrainJob(dataset, runs / run_name("ssnrb", size, crop=crop, steps=steps), "ssnrb", size, steps,
                        extra=("--crop", crop), **common)
     # one at a time: the two timings must not share the cores with each other

@@ -76,7 +76,7 @@ def convergence_runs(work_root, seeds: int, progress=print) -> dict:
         for name, (schedule, steps, crop) in B_SETTINGS.items():
             # the default's name is bench base's (analytic_base._run_name) so its runs are reused
             run = ("ssnrb_opaque_s" if name == "cosine_500" else f"speed_b_{name}") + f"_seed{seed}"
-            extra = ("--base", "opaque", "--schedule", schedule) + (("--crop", str(crop)) if crop else ())
+            extra = ("--base", "opaque", "--schedule", schedule, "--crop", str(crop or 0))  # 0: full frames
             b_jobs.append(TrainJob(data, work.run_dir(folder, run), "ssnrb", SIZE, steps=steps, seed=seed,
                                    batch_size=BATCH_SIZE, lr=LEARNING_RATE, extra=extra))
             runs["b"].setdefault(name, []).append(b_jobs[-1].out)

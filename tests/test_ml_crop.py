@@ -109,3 +109,25 @@ def test_the_cli_takes_crop_and_refuses_a_tiny_one(synthetic_dataset, tmp_path, 
     assert code == 0 and "trained hybrid/xs" in capsys.readouterr().out
     with pytest.raises(SsnrbError, match="crop must be at least 4"):
         train(synthetic_dataset, method="ssnrb", steps=2, out_dir=tmp_path / "tiny", **{**SETTINGS, "crop": 2})
+
+
+def _saved_crop(run_dir):
+    from ssnrb.ml.models.checkpoint import list_checkpoints
+    import json
+
+    return json.loads(list_checkpoints(run_dir)[-1].read_text(encoding="utf-8"))["train"]["crop"]
+
+
+def test_the_cli_crops_by_default_from_64_px_and_0_means_full_frames(synthetic_dataset, tmp_path):
+    from synthetic_dataset import write_synthetic_dataset
+    from ssnrb.ml.train.train_generator import default_crop
+
+    assert (default_crop(32), default_crop(64), default_crop(128), default_crop(256)) == (None, 32, 64, 128)
+    large = tmp_path / "large"
+    write_synthetic_dataset(large, frames=8, resolution=64)
+    common = ["--method", "ssnrb", "--size", "xs", "--steps", "1", "--device", "cpu", "--batch-size", "2"]
+    for dataset, flags, expected in ((large, [], 32), (large, ["--crop", "0"], None),
+                                     (synthetic_dataset, [], None)):  # 32 px: full frames
+        out = tmp_path / f"run_{len(flags)}_{dataset.name}"
+        assert main(["train", str(dataset), *common, *flags, "--out", str(out)]) == 0
+        assert _saved_crop(out) == expected

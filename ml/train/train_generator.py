@@ -56,6 +56,16 @@ class GeneratorSettings(LoopSettings):
             raise SsnrbError(f"crop must be at least 4 pixels, got {self.crop}")
 
 
+AUTO_CROP = "auto"
+
+
+def default_crop(resolution: int) -> int | None:
+    """B's crop when none is asked for (``crop="auto"``, the CLI's default): half the frame's side
+    from 64 px up, full frames below. At 64 px, 32-px crops train 3.5x faster to the same
+    validation error (bench/results/training_speed.md)."""
+    return resolution // 2 if resolution >= 64 else None
+
+
 def split_settings(values: dict) -> tuple[dict, dict]:
     """Keyword arguments of ``train`` split into GeneratorSettings and Cadence fields; unknown names refused."""
     setting_names = {f.name for f in dataclasses.fields(GeneratorSettings)}
@@ -137,12 +147,14 @@ def train(dataset_dir, method: str = "ssnrb", size: str = "s", out_dir="run", re
           architecture: str = "glassnet", **settings) -> dict:
     """Train B on DATASET's 'train' split; returns a summary dict. See the module docstring.
 
-    ``settings``: any field of GeneratorSettings (seed, steps, minutes, batch_size, lr, ...)
-    or Cadence (val_every, checkpoint_every, ...). A resumed run keeps its saved settings;
+    ``settings``: any field of GeneratorSettings (seed, steps, minutes, batch_size, lr, crop: N,
+    None for full frames or "auto" for ``default_crop``, ...) or Cadence (val_every, ...). A resumed run keeps its saved settings;
     only the budget (steps or minutes) may change. ``base`` is the head's offset base
     (ml/models/generator.py; None: the method's default); ``--size auto`` is ml/train/sizing.train_auto.
     """
     setting_values, cadence_values = split_settings(settings)
+    if setting_values.get("crop") == AUTO_CROP:
+        setting_values["crop"] = default_crop(contract.read_manifest(dataset_dir)["settings"]["resolution"])
     if method not in METHODS:
         raise SsnrbError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
     if size not in SIZES:
