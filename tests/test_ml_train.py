@@ -89,7 +89,7 @@ def test_the_onecycle_schedule_follows_torchs_one_cycle_lr(steps):
         reference.step()
     ours = [learning_rate(step, peak, 50, steps, "onecycle") for step in range(steps)]
     np.testing.assert_allclose(ours, expected, rtol=1e-6)
-    assert learning_rate(10, peak, 50, steps) != ours[10]  # cosine stays the default
+    assert learning_rate(steps // 2, peak, 50, steps) != ours[steps // 2]  # cosine stays the default
 
 
 def test_rng_states_survive_the_json_checkpoint():
