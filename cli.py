@@ -93,8 +93,8 @@ def build_parser(inside_blender: bool = False, prog: str | None = None) -> argpa
                         "(rise to lr over 30 %% of the steps, fall to lr/2.5e5, as torch's OneCycleLR; needs --steps)")
     p.add_argument("--crop", type=_crop_size, default="auto",
                    help="train on N x N crops around glass pixels (validation stays on full frames); 0: full frames; "
-                        "default: half the frame's side from 64 px up, full frames below (3.5x faster at the same "
-                        "validation error, bench/results/training_speed.md)")
+                        "default: half the frame's side from 64 px up, full frames below (chosen by measurement: "
+                        "bench/results/design_choices.md)")
     p.add_argument("--world-weight", type=float,
                    help="weight of the world-position term (ssnrb, hybrid; default: the method's, see ml/models/losses.py)")
     p.add_argument("--base", choices=GENERATOR_BASES,

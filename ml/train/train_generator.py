@@ -61,8 +61,7 @@ AUTO_CROP = "auto"
 
 def default_crop(resolution: int) -> int | None:
     """B's crop when none is asked for (``crop="auto"``, the CLI's default): half the frame's side
-    from 64 px up, full frames below. At 64 px, 32-px crops train 3.5x faster to the same
-    validation error (bench/results/training_speed.md)."""
+    from 64 px up, full frames below; chosen by measurement (bench/results/design_choices.md)."""
     return resolution // 2 if resolution >= 64 else None
 
 
@@ -148,8 +147,8 @@ def train(dataset_dir, method: str = "ssnrb", size: str = "s", out_dir="run", re
     """Train B on DATASET's 'train' split; returns a summary dict. See the module docstring.
 
     ``settings``: any field of GeneratorSettings (seed, steps, minutes, batch_size, lr, crop: N,
-    None for full frames or "auto" for ``default_crop``, ...) or Cadence (val_every, ...). A resumed run keeps its saved settings;
-    only the budget (steps or minutes) may change. ``base`` is the head's offset base
+    None for full frames or "auto" for ``default_crop``, ...) or Cadence (val_every, ...). A
+    resumed run keeps its saved settings; only the budget (steps or minutes) may change. ``base`` is the head's offset base
     (ml/models/generator.py; None: the method's default); ``--size auto`` is ml/train/sizing.train_auto.
     """
     setting_values, cadence_values = split_settings(settings)
