@@ -24,8 +24,20 @@ def _described(values: dict | None) -> str:
     return ", ".join(f"{k} {v:.5f}" for k, v in (values or {}).items() if isinstance(v, float))
 
 
+def _interruptible() -> None:
+    """Let SIGINT (Ctrl-C, the Bake's cancel) end training with a checkpoint even where it arrives ignored:
+    a process started in the background of a non-interactive shell inherits SIGINT as ignored, and
+    Python then never raises KeyboardInterrupt, so the cancel would fall through to SIGKILL."""
+    import os
+    import signal
+
+    if os.name != "nt" and signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
 def run_train_command(args) -> int:
     """``train``: B at one size, or the ``--size auto`` ladder (ml/train/sizing.py)."""
+    _interruptible()
     from .ml.train import distributed
 
     options = dict(method=args.method, steps=args.steps, minutes=args.minutes, out_dir=args.out, resume=args.resume,
@@ -65,6 +77,7 @@ def run_train_command(args) -> int:
 
 def run_train_renderer_command(args) -> int:
     """``train-renderer``: R on the truth or on a trained B's R-buffers (or GlassNet without one)."""
+    _interruptible()
     from .ml.train.train_renderer import train_renderer
 
     summary = train_renderer(args.dataset, generator=args.generator, rbuffer_source=args.rbuffer_source,

@@ -74,3 +74,18 @@ def test_trainer_python_without_torch_is_refused_with_the_install_command(tmp_pa
     python.chmod(0o755)
     message = bake_job.torch_problem(str(python))
     assert message and "cannot import torch" in message and "pip install torch==2.13.0" in message
+
+
+def test_training_takes_sigint_back_when_it_arrives_ignored():
+    # `nohup blender ...` (or any background job of a script) starts the trainer with SIGINT ignored;
+    # the trainer must still checkpoint on the Bake's cancel instead of waiting for SIGKILL
+    import signal
+
+    from ssnrb.commands import _interruptible
+
+    before = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        _interruptible()
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    finally:
+        signal.signal(signal.SIGINT, before)
