@@ -43,6 +43,14 @@ def _crop_size(text: str) -> int | str | None:
     return value or None
 
 
+def _learning_rate_arguments(p: argparse.ArgumentParser) -> None:
+    """--lr and --schedule, the same for B's and R's trainers (ml/train/loop.learning_rate)."""
+    p.add_argument("--lr", type=float, default=1e-3, help="learning rate (onecycle: its peak)")
+    p.add_argument("--schedule", choices=LR_SCHEDULES, default="cosine",
+                   help="learning-rate schedule: cosine (warm-up, cosine decay to lr/10; the default) or onecycle "
+                        "(rise to lr over 30 %% of the steps, fall to lr/2.5e5, as torch's OneCycleLR; needs --steps)")
+
+
 def build_parser(inside_blender: bool = False, prog: str | None = None) -> argparse.ArgumentParser:
     prog = "blender -b SCENE.blend -c ssnrb" if inside_blender else (prog or "python -m ssnrb")
     parser = argparse.ArgumentParser(
@@ -87,10 +95,7 @@ def build_parser(inside_blender: bool = False, prog: str | None = None) -> argpa
     p.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:1, mps")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--batch-size", type=_positive_int, default=4)
-    p.add_argument("--lr", type=float, default=1e-3, help="learning rate (onecycle: its peak)")
-    p.add_argument("--schedule", choices=LR_SCHEDULES, default="cosine",
-                   help="learning-rate schedule: cosine (warm-up, cosine decay to lr/10; the default) or onecycle "
-                        "(rise to lr over 30 %% of the steps, fall to lr/2.5e5, as torch's OneCycleLR; needs --steps)")
+    _learning_rate_arguments(p)
     p.add_argument("--crop", type=_crop_size, default="auto",
                    help="train on N x N crops around glass pixels (validation stays on full frames); 0: full frames; "
                         "default: half the frame's side from 64 px up, full frames below (chosen by measurement: "
@@ -122,10 +127,7 @@ def build_parser(inside_blender: bool = False, prog: str | None = None) -> argpa
     p.add_argument("--device", default="auto")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--batch-size", type=_positive_int, default=4)
-    p.add_argument("--lr", type=float, default=1e-3, help="learning rate (onecycle: its peak)")
-    p.add_argument("--schedule", choices=LR_SCHEDULES, default="cosine",
-                   help="learning-rate schedule: cosine (warm-up, cosine decay to lr/10; the default) or onecycle "
-                        "(rise to lr over 30 %% of the steps, fall to lr/2.5e5, as torch's OneCycleLR; needs --steps)")
+    _learning_rate_arguments(p)
 
     p = verbs.add_parser("onnx", help="export a trained B or R run as ONNX (the preview's and game engines' network)")
     p.add_argument("run", help="run folder (its latest checkpoint) or a checkpoint .json")

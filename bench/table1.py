@@ -50,9 +50,14 @@ def _needs_references(dataset) -> bool:
                for i in contract.frames_of_split(manifest, contract.REFERENCE_SPLIT))
 
 
+def _suffix(resolution: int) -> str:
+    """What names a table at another resolution than the preset's: its datasets, runs and result files."""
+    return "" if resolution == PRESETS[PRESET]["resolution"] else f"_{resolution}"
+
+
 def dataset_name(scene: str, resolution: int) -> str:
     """The draft dataset of ``bench base`` / ``pareto`` at the preset's size, a sibling at any other."""
-    return f"{scene}_draft" if resolution == PRESETS[PRESET]["resolution"] else f"{scene}_draft_{resolution}"
+    return f"{scene}_draft{_suffix(resolution)}"
 
 
 def run_bench(work_root=None, out="bench/results", steps: int = DEFAULT_STEPS, seeds: int = 3, workers: int = 2,
@@ -66,18 +71,19 @@ def run_bench(work_root=None, out="bench/results", steps: int = DEFAULT_STEPS, s
     if unknown:
         raise SsnrbError(f"bench table1 knows no scene {', '.join(unknown)}; scenes: {', '.join(SCENES)}")
     resolution = resolution or PRESETS[PRESET]["resolution"]
-    size_flags = () if resolution == PRESETS[PRESET]["resolution"] else ("--res", str(resolution))
+    suffix = _suffix(resolution)
+    res = resolution if suffix else None  # export's --res, only where it differs from the preset's
     torch.set_num_threads(1)
     started = time.monotonic()
     work = Workspace(work_root or DEFAULT_WORK, workers=workers, progress=progress)
     datasets = {}
     for scene in scenes:
         blend = work.scene(scene)
-        data = datasets[scene] = work.dataset(blend, dataset_name(scene, resolution), PRESET,
-                                              res=size_flags[1] if size_flags else None)
+        data = datasets[scene] = work.dataset(blend, dataset_name(scene, resolution), PRESET, res=res)
         if _needs_references(data):  # a dataset exported before --reference-spp: a re-run adds only those
             progress(f"reference beauty of {scene}'s test frames")
-            run_logged(ssnrb_command("export", blend, "--out", data, "--preset", PRESET, *size_flags),
+            run_logged(ssnrb_command("export", blend, "--out", data, "--preset", PRESET,
+                                     *(("--res", res) if res else ())),
                        data.parent / f"{data.name}.references.log", threads=2)
     b_jobs, r_jobs, runs = [], [], {}
     for scene in scenes:
@@ -105,13 +111,12 @@ def run_bench(work_root=None, out="bench/results", steps: int = DEFAULT_STEPS, s
     for (scene, seed), renderer_runs in runs.items():
         progress(f"evaluate {scene} seed {seed}")
         report = evaluate([str(run) for run in renderer_runs], datasets[scene],
-                          work.root / "table1" / (scene + (f"_{resolution}" if size_flags else "")) / f"seed{seed}",
-                          timing_repeats=5, progress=False)
+                          work.root / "table1" / f"{scene}{suffix}" / f"seed{seed}", timing_repeats=5, progress=False)
         reports.setdefault(scene, []).append(report)
     result = {"machine": machine_facts(), "steps": steps, "seeds": seeds, "size": SIZE, "resolution": resolution,
               "train_seconds": train_seconds, "seconds": round(time.monotonic() - started, 1),
               "scenes": {scene: _aggregate(scene_reports) for scene, scene_reports in reports.items()}}
-    write_results(out, "table1" if not size_flags else f"table1_{resolution}", result, format_markdown(result))
+    write_results(out, f"table1{suffix}", result, format_markdown(result))
     return result
 
 
