@@ -19,6 +19,9 @@ Cases (scenes in bench/stability_cases.py; strata from ml/refraction/strata.py):
 - ``tir``: a prism at IOR 2.0, many glass pixels without a target; the invalid fraction,
   and what each method puts there (finite? R-buffer L1 vs identity);
 - ``layers``: 1, 2, 3, 5 tilted glass panes, one dataset and one set of runs per count;
+- ``tinted``, ``frosted``: the built-in templates of coloured glass (Volume Absorption sphere beside a
+  clear slab) and of a rough pane (roughness 0.3); the refraction targets ignore tint and roughness, so
+  these score B's geometry on glass an artist makes;
 - ``zoom``: the shared bunny draft test frames with screen texture scale 4 vs 1;
 - ``out_of_range``: the shared bunny runs on frames with camera orbit and glass offsets
   widened 1.8x (scored in the training box: the dataset's own box would normalise the
@@ -451,6 +454,8 @@ def run_suite(work_root=None, out="bench/results", steps: int = DEFAULT_STEPS, w
         "offscreen": suite.case_dataset("offscreen", cases.offscreen_scene),
         "occluded": suite.case_dataset("occluded", cases.occluded_scene),
         "tir": suite.case_dataset("tir", cases.tir_scene),
+        "tinted": suite.case_dataset("tinted", cases.BUILDERS["tinted"]),
+        "frosted": suite.case_dataset("frosted", cases.BUILDERS["frosted"]),
     }
     for count in LAYER_COUNTS:
         data[f"layers{count}"] = suite.case_dataset(f"layers{count}", cases.BUILDERS[f"layers{count}"])
@@ -474,7 +479,7 @@ def run_suite(work_root=None, out="bench/results", steps: int = DEFAULT_STEPS, w
     # 2. training plan, then all of it at once (2 one-thread workers)
     shared_runs = suite.runs_for(shared, SHARED_SIZE, steps)
     runs = {name: suite.runs_for(data[name], CASE_SIZE, suite.case_steps)
-            for name in ("bunny_atlas", "bunny_smooth", "offscreen", "occluded", "tir")
+            for name in ("bunny_atlas", "bunny_smooth", "offscreen", "occluded", "tir", "tinted", "frosted")
             + tuple(f"layers{n}" for n in LAYER_COUNTS)}
     seed_runs = {seed: (runs["bunny_atlas"] if seed == 0 else
                         suite.runs_for(data["bunny_atlas"], CASE_SIZE, suite.case_steps, seed=seed))
@@ -578,6 +583,8 @@ def run_suite(work_root=None, out="bench/results", steps: int = DEFAULT_STEPS, w
     case("offscreen", stratum_case("offscreen", "prism at the frame edge bending most rays out of the frame"))
     case("occluded", stratum_case("occluded", "prism bending rays onto a wall region hidden by a pillar"))
     case("tir", stratum_case("tir", "prism at IOR 2.0: many glass pixels totally internally reflected"))
+    case("tinted", stratum_case("tinted", "tinted template: Volume Absorption sphere beside a clear slab"))
+    case("frosted", stratum_case("frosted", "frosted template: a pane at roughness 0.3 before a checker wall"))
     case("layers", layers_case)
     case("zoom", zoom_case)
     case("out_of_range", out_of_range_case)
@@ -672,7 +679,8 @@ def _method_table(methods: dict, strata: tuple = ()) -> list[str]:
 def format_markdown(result: dict) -> str:
     lines = ["# Stability suite", "", f"all finite: {_cell(result['all_finite'])}; cases with a crash: "
              f"{', '.join(result['any_crashed']) or 'none'}; total {result['seconds']['total']:.0f} s", ""]
-    strata_of = {"offscreen": ("offscreen",), "occluded": ("occluded", "offscreen"), "tir": ("invalid",)}
+    strata_of = {"offscreen": ("offscreen",), "occluded": ("occluded", "offscreen"), "tir": ("invalid",),
+                 "tinted": ("offscreen",), "frosted": ("offscreen",)}
     for name, case in result["cases"].items():
         lines += [f"## {name}", "", case.get("what", ""), ""]
         if case.get("crashed"):

@@ -19,6 +19,8 @@ ssnrb_addon/scenes/builtin.py: glass material, templates) plus a glass prism:
   widened (1.8x), to score models trained on the normal bunny beyond their ranges.
 - ``bunny_path_scene``: the bunny template with a keyframed camera arc (camera mode PATH),
   glass and light fixed, for the frame-to-frame flicker of consecutive frames.
+- ``template_scene``: the ``tinted`` (Volume Absorption sphere beside a clear slab) and ``frosted``
+  (a pane at roughness 0.3) templates as they are: glass whose optics the refraction targets ignore.
 
 The prism's deviation (about 29 degrees for apex 50 degrees, IOR 1.5, over +-15 degrees
 of rotation) was chosen with a 2D Snell trace; the fractions each scene actually
@@ -225,8 +227,17 @@ def bunny_path_scene(path) -> str:
     return _save(path)
 
 
+def template_scene(template: str, path) -> str:
+    """A built-in template as it is (``tinted``: absorbing glass beside clear; ``frosted``: a rough pane)."""
+    from ..ssnrb_addon.scenes.builtin import build_template
+
+    build_template(template)
+    return _save(path)
+
+
 BUILDERS = {"offscreen": offscreen_scene, "occluded": occluded_scene, "tir": tir_scene,
             "bunny_out_of_range": bunny_out_of_range_scene, "bunny_path": bunny_path_scene}
+BUILDERS.update({name: (lambda path, name=name: template_scene(name, path)) for name in ("tinted", "frosted")})
 BUILDERS.update({f"layers{n}": (lambda path, n=n: layers_scene(path, n)) for n in (1, 2, 3, 5)})
 
 

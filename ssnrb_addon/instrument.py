@@ -181,14 +181,23 @@ def instrument_opaque_material(material, position_offset):
 
 
 def instrument_glass_material(material):
+    """The glass as the artist made it in the beauty; in every other mode what that layer needs of it.
+
+    The material's Volume (a Volume Absorption tint, say) stays in the beauty only: data and target layers
+    see the bare surface, or a target's emitted value would come back tinted. Displacement is dropped in
+    every mode, so that all layers see the same surface.
+    """
     builder = _Builder(material.node_tree)
     output = _active_output(material.node_tree) or builder.node("ShaderNodeOutputMaterial")
     surface = output.inputs["Surface"]
     original = surface.links[0].from_socket if surface.is_linked else None
-    for socket_name in ("Volume", "Displacement"):  # a data render sees the bare surface
-        for link in list(output.inputs[socket_name].links):
-            builder.links.remove(link)
+    volume = output.inputs["Volume"]
+    original_volume = volume.links[0].from_socket if volume.is_linked else None
+    for link in list(output.inputs["Displacement"].links):
+        builder.links.remove(link)
     mode = builder.attribute("VIEW_LAYER", MODE_PROPERTY)
+    if original_volume is not None:  # Cycles reads the View Layer attribute in the volume too (BLENDER_5_NOTES §14)
+        builder.links.new(builder.mix(builder.equals(mode, MODE_BEAUTY), None, original_volume), volume)
     mine = builder.equals(builder.attribute("OBJECT", SLOT_PROPERTY), builder.attribute("VIEW_LAYER", SLOT_PROPERTY))
     transparent = builder.shader("ShaderNodeBsdfTransparent")
     diffuse = builder.shader("ShaderNodeBsdfDiffuse", Color=(1, 1, 1, 1))

@@ -28,6 +28,11 @@ class GlassObject:
     name: str
     ior: float
     found_by: str | None = None  # the BSDF that made an Auto object glass; None when marked Refractive
+    # Optics of its first material (glass_optics): transmission colour of one interface, the refracting
+    # BSDF's roughness, and the volume's absorption coefficient per world unit (T = exp(-absorption * d)).
+    colour: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    roughness: float = 0.0
+    absorption: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     @property
     def stable_id(self) -> str:
@@ -48,16 +53,22 @@ class SceneRoles:
         return self.opaque.index(name) + 1
 
 
-def _surface_node(material: bpy.types.Material):
-    """The node linked to the active material output's Surface input (None: no node tree, nothing linked)."""
+def _active_output(material: bpy.types.Material):
+    """The material's active Material Output node (None: no node tree or no output)."""
     tree = material.node_tree
     if tree is None:
         return None
     outputs = [n for n in tree.nodes if n.type == "OUTPUT_MATERIAL" and n.is_active_output] or \
               [n for n in tree.nodes if n.type == "OUTPUT_MATERIAL"]
-    if not outputs or not outputs[0].inputs["Surface"].is_linked:
+    return outputs[0] if outputs else None
+
+
+def _surface_node(material: bpy.types.Material):
+    """The node linked to the active material output's Surface input (None: no node tree, nothing linked)."""
+    output = _active_output(material)
+    if output is None or not output.inputs["Surface"].is_linked:
         return None
-    return outputs[0].inputs["Surface"].links[0].from_node
+    return output.inputs["Surface"].links[0].from_node
 
 
 def _surface_bsdfs(material: bpy.types.Material):
@@ -165,6 +176,88 @@ def found_glass_line(roles: SceneRoles) -> str | None:
     return "glass found by material: " + ", ".join(f"{g.name} ({g.found_by}, IOR {g.ior:.3g})" for g in found)
 
 
+def _refracting_bsdf(material: bpy.types.Material):
+    """The BSDF a glass material refracts with (Glass, Refraction, or Principled with transmission above
+    0.5 or from a link), the first found upstream of its surface; None when there is none."""
+    bsdfs = [n for n in _surface_bsdfs(material) if n.type in IOR_SOCKET_BSDFS]
+    refracting = [n for n in bsdfs if n.type != "BSDF_PRINCIPLED"
+                  or n.inputs["Transmission Weight"].default_value > 0.5
+                  or n.inputs["Transmission Weight"].is_linked]
+    return refracting[0] if refracting else None
+
+
+def _constant(socket, default):
+    """A socket's own value, or ``default`` when a link feeds it (a texture or a node cannot be read here)."""
+    if socket.is_linked:
+        return default
+    value = socket.default_value
+    return tuple(float(v) for v in value)[:3] if hasattr(value, "__len__") else float(value)
+
+
+def _volume_absorption(socket, weight: float = 1.0) -> np.ndarray:
+    """sigma_a (per world unit, RGB) of the volume closures feeding ``socket``, as Cycles computes them.
+
+    Cycles' kernels (svm_node_closure_volume, svm_node_principled_volume), checked against a rendered
+    slab in tests/test_glass_optics.py: Volume Absorption density * (1 - Color); Principled Volume
+    density * max(1 - Color, 0) * max(1 - sqrt(Absorption Color), 0); Volume Coefficients its
+    Absorption Coefficients. Add Shaders add them, a Mix Shader weighs its sides by its factor. Scattering
+    (Volume Scatter, a Principled Volume's Color) is left out: it redirects light rather than absorbing it.
+    A value that comes from a link, a Mix factor from a link, or a node group counts as no absorption.
+    """
+    total = np.zeros(3)
+    for link in socket.links:
+        node = link.from_node
+        if node.type == "REROUTE":
+            total += _volume_absorption(node.inputs[0], weight)
+        elif node.type == "ADD_SHADER":
+            total += _volume_absorption(node.inputs[0], weight) + _volume_absorption(node.inputs[1], weight)
+        elif node.type == "MIX_SHADER":
+            factor = _constant(node.inputs[0], None)
+            if factor is not None:
+                factor = min(max(factor, 0.0), 1.0)
+                total += _volume_absorption(node.inputs[1], weight * (1.0 - factor))
+                total += _volume_absorption(node.inputs[2], weight * factor)
+        elif node.type == "VOLUME_ABSORPTION":
+            colour, density = _constant(node.inputs["Color"], None), _constant(node.inputs["Density"], None)
+            if colour is not None and density is not None:
+                total += weight * max(density, 0.0) * np.maximum(1.0 - np.array(colour), 0.0)
+        elif node.type == "PRINCIPLED_VOLUME":
+            colour, density = _constant(node.inputs["Color"], None), _constant(node.inputs["Density"], None)
+            tint = _constant(node.inputs["Absorption Color"], None)
+            if colour is not None and density is not None and tint is not None:
+                total += weight * max(density, 0.0) * np.maximum(1.0 - np.array(colour), 0.0) * \
+                    np.maximum(1.0 - np.sqrt(np.maximum(tint, 0.0)), 0.0)
+        elif node.type == "VOLUME_COEFFICIENTS":
+            coefficients = _constant(node.inputs["Absorption Coefficients"], None)
+            if coefficients is not None:
+                total += weight * np.maximum(coefficients, 0.0)
+    return total
+
+
+def glass_optics(obj: bpy.types.Object) -> tuple[tuple[float, float, float], float, tuple[float, float, float]]:
+    """(transmission colour, roughness, absorption sigma_a per world unit) of a glass's first material.
+
+    What the preview's transmittance needs (DESIGN §8): the colour of one interface is the refracting
+    BSDF's Color (Principled: Base Color), its roughness the BSDF's Roughness, the absorption that of
+    the active output's Volume (_volume_absorption), so that light crossing d world units of glass keeps
+    exp(-absorption * d). Cycles takes volume distances in world space, so the object's scale needs no
+    correction. A value fed by a link reads as neutral (white, smooth, clear) instead of failing; with no
+    material (an IOR override) the glass is clear.
+    """
+    materials = [slot.material for slot in obj.material_slots if slot.material is not None]
+    if not materials or materials[0].node_tree is None:
+        return (1.0, 1.0, 1.0), 0.0, (0.0, 0.0, 0.0)
+    material = materials[0]
+    colour, roughness = (1.0, 1.0, 1.0), 0.0
+    bsdf = _refracting_bsdf(material)
+    if bsdf is not None:
+        colour = _constant(bsdf.inputs["Base Color" if bsdf.type == "BSDF_PRINCIPLED" else "Color"], colour)
+        roughness = _constant(bsdf.inputs["Roughness"], roughness)
+    output = _active_output(material)
+    absorption = _volume_absorption(output.inputs["Volume"]) if output is not None else np.zeros(3)
+    return tuple(colour), float(roughness), tuple(float(a) for a in absorption)
+
+
 def material_ior(obj: bpy.types.Object) -> float:
     """The IOR of a refractive object: its override, else its material's refracting BSDF."""
     settings = obj.ssnrb
@@ -177,15 +270,12 @@ def material_ior(obj: bpy.types.Object) -> float:
                              f"or Principled BSDF (transmission 1) material, or set an IOR override")
         iors = []
         for material in materials:
-            bsdfs = [n for n in _surface_bsdfs(material) if n.type in IOR_SOCKET_BSDFS]
-            refracting = [n for n in bsdfs if n.type != "BSDF_PRINCIPLED"
-                          or n.inputs["Transmission Weight"].default_value > 0.5
-                          or n.inputs["Transmission Weight"].is_linked]
-            if not refracting:
+            refracting = _refracting_bsdf(material)
+            if refracting is None:
                 raise SsnrbError(f"material '{material.name}' of refractive object '{obj.name}' has no Glass, "
                                  f"Refraction or transmissive Principled BSDF: change the material or set "
                                  f"an IOR override in the object's SSNRB panel")
-            socket = refracting[0].inputs["IOR"]
+            socket = refracting.inputs["IOR"]
             if socket.is_linked:
                 raise SsnrbError(f"the IOR of material '{material.name}' ({obj.name}) comes from a node link; "
                                  f"set an IOR override in the object's SSNRB panel")
@@ -307,7 +397,10 @@ def gather_roles(scene: bpy.types.Scene) -> SceneRoles:
                 raise SsnrbError(f"{subject} is not a closed surface: {problem}; refraction "
                                  f"needs a watertight mesh (Mesh > Clean Up > Fill Holes, or Solidify){or_role}")
             _check_transform(obj)
-            glass.append(GlassObject(slot=len(glass), name=obj.name, ior=material_ior(obj), found_by=found_by))
+            ior = material_ior(obj)
+            colour, roughness, absorption = glass_optics(obj)
+            glass.append(GlassObject(slot=len(glass), name=obj.name, ior=ior, found_by=found_by,
+                                     colour=colour, roughness=roughness, absorption=absorption))
         elif obj.type in ("MESH", "CURVE", "SURFACE", "META", "FONT", "CURVES", "POINTCLOUD", "VOLUME"):
             _check_transform(obj)
             _check_images(obj)

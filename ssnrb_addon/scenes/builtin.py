@@ -1,4 +1,5 @@
-"""The built-in scenes, modelled on the paper's test scenes (bunny, buddha, hemisphere).
+"""The built-in scenes, modelled on the paper's test scenes (bunny, buddha, hemisphere), and two an artist
+knows from glass: tinted (Beer–Lambert through a coloured sphere beside a clear slab) and frosted (a rough pane).
 
 Each is procedural: meshes from Blender primitives and numpy, textures made here or
 shipped by scikit-image, roles and variation ranges set, so `scene new` and the demo
@@ -16,7 +17,7 @@ from mathutils import Vector
 from ...errors import SsnrbError
 from . import meshes, textures
 
-TEMPLATES = ("bunny", "buddha", "hemisphere")
+TEMPLATES = ("bunny", "buddha", "hemisphere", "tinted", "frosted")
 BOX = 4.0  # Cornell box edge length, floor at z = 0, open towards -Y
 
 
@@ -34,15 +35,23 @@ def _material(name: str, colour=(0.8, 0.8, 0.8), image=None, roughness: float = 
     return material
 
 
-def glass_material(name: str, ior: float):
-    """A perfectly smooth Glass BSDF: what an artist would use, and what the IOR is read from."""
+def glass_material(name: str, ior: float, roughness: float = 0.0, tint=None, density: float = 0.0):
+    """A Glass BSDF (perfectly smooth unless ``roughness``): what an artist would use, and what the IOR
+    and the optics are read from (roles.glass_optics). ``tint`` with ``density`` adds a Volume Absorption
+    of that colour, absorbing density * (1 - tint) per unit of path inside the glass."""
     material = bpy.data.materials.new(name)
     tree = material.node_tree
     tree.nodes.remove(tree.nodes["Principled BSDF"])
     glass = tree.nodes.new("ShaderNodeBsdfGlass")
     glass.inputs["IOR"].default_value = ior
-    glass.inputs["Roughness"].default_value = 0.0
-    tree.links.new(glass.outputs[0], tree.nodes["Material Output"].inputs["Surface"])
+    glass.inputs["Roughness"].default_value = roughness
+    output = tree.nodes["Material Output"]
+    tree.links.new(glass.outputs[0], output.inputs["Surface"])
+    if tint is not None:
+        volume = tree.nodes.new("ShaderNodeVolumeAbsorption")
+        volume.inputs["Color"].default_value = (*tint, 1.0)
+        volume.inputs["Density"].default_value = density
+        tree.links.new(volume.outputs[0], output.inputs["Volume"])
     return material
 
 
@@ -116,12 +125,27 @@ def textured_model(name: str, vertices, triangles, centre, size, image, corner_u
     return obj
 
 
-def glass_object(name, vertices, triangles, location, ior, smooth=True):
+def glass_object(name, vertices, triangles, location, ior, smooth=True, **optics):
+    """A refractive mesh object with its own glass material (optics: glass_material's roughness, tint, density)."""
     obj = meshes.create_mesh_object(name, vertices, triangles, smooth=smooth)
     obj.location = location
-    obj.data.materials.append(glass_material(f"{name}Glass", ior))
+    obj.data.materials.append(glass_material(f"{name}Glass", ior, **optics))
     obj.ssnrb.role = "REFRACTIVE"
     return obj
+
+
+def _box_arrays(size):
+    """A closed box of edge lengths ``size`` centred on the origin, its triangles wound outwards."""
+    corners = np.array([[x, y, z] for x in (-0.5, 0.5) for y in (-0.5, 0.5) for z in (-0.5, 0.5)]) * np.asarray(size)
+    quads = [[0, 1, 3, 2], [4, 6, 7, 5], [0, 4, 5, 1], [2, 3, 7, 6], [0, 2, 6, 4], [1, 5, 7, 3]]
+    triangles = []
+    for a, b, c, d in quads:
+        for triangle in ([a, b, c], [a, c, d]):
+            p = corners[triangle]
+            if np.dot(np.cross(p[1] - p[0], p[2] - p[0]), p.mean(0)) < 0:  # faces the centre: turn it round
+                triangle = triangle[::-1]
+            triangles.append(triangle)
+    return corners, np.array(triangles)
 
 
 def movable(obj, offset, rotation=(0.0, 0.0, 0.0)):
@@ -222,7 +246,56 @@ def build_hemisphere(model=None, texture=None, uv_variant="atlas"):
     fill_object.location = (-3.0, -2.0, 2.5)
 
 
-BUILDERS = {"bunny": build_bunny, "buddha": build_buddha, "hemisphere": build_hemisphere}
+def _open_stage(back_image, squares: int = 16):
+    """A checker floor and a textured back wall, open above and to the sides, so the world shows around them."""
+    h = BOX
+    _quad("Floor", [(-h, -h, 0), (h, -h, 0), (h, h, 0), (-h, h, 0)],
+          _material("Floor", image=textures.checker_image("checker_floor", squares)))
+    _quad("Back", [(-h, h * 0.6, 0), (h, h * 0.6, 0), (h, h * 0.6, 2.2), (-h, h * 0.6, 2.2)],
+          _material("Back", image=back_image))
+
+
+TINT = (0.2, 0.75, 0.3)  # green bottle glass: absorbs density * (1 - TINT) per unit, red and blue most
+TINT_DENSITY = 1.5       # through the sphere's 1.3 diameter: red and blue keep ~20 %, green ~60 %
+
+
+def build_tinted(model=None, texture=None, uv_variant="atlas"):
+    """Coloured glass: a thick tinted sphere (deep at its centre, pale at its rim) beside a clear slab."""
+    _open_stage(textures.photo_or_checker("chelsea.png", 16))
+    vertices, triangles, uvs = _model_source(model)
+    textured_model("Model", vertices, triangles, (0.55, 0.75, 0.0), 1.4, _model_image(texture, 24), uvs, uv_variant)
+    sphere = glass_object("TintedSphere", *meshes.uv_sphere(0.65), (-0.5, -0.5, 0.67), 1.5, tint=TINT,
+                          density=TINT_DENSITY)
+    movable(sphere, (0.3, 0.2, 0.1))
+    slab = glass_object("ClearSlab", *_box_arrays((0.9, 0.25, 1.3)), (0.75, -0.7, 0.67), 1.5, smooth=False)
+    slab.rotation_euler = (0.0, 0.0, 0.35)
+    movable(slab, (0.2, 0.15, 0.0), rotation=(0.0, 0.0, 0.4))
+    area_light("Key", (2.0, -2.5, 4.0), 500.0, size=2.0,
+               variable={"energy": (300.0, 700.0), "color": ((1.0, 0.9, 0.8), (0.9, 0.95, 1.0))})
+
+
+FROSTED_ROUGHNESS = 0.3
+
+
+def build_frosted(model=None, texture=None, uv_variant="atlas"):
+    """Frosted glass: a rough pane standing well in front of a fine checker wall, which it blurs."""
+    cornell_box(back_image=textures.checker_image("checker_back", 16))
+    vertices, triangles, uvs = _model_source(model)
+    textured_model("Model", vertices, triangles, (0.5, 1.0, 0.0), 1.5, _model_image(texture, 24), uvs, uv_variant)
+    pane = glass_object("FrostedPane", *_box_arrays((1.8, 0.1, 1.6)), (-0.1, -0.6, 0.82), 1.5, smooth=False,
+                        roughness=FROSTED_ROUGHNESS)
+    pane.rotation_euler = (0.0, 0.0, 0.2)
+    movable(pane, (0.3, 0.2, 0.0), rotation=(0.0, 0.0, 0.3))
+    area_light("Light", (0.0, -0.6, 3.8), 250.0,
+               variable={"energy": (150.0, 400.0), "color": ((1.0, 0.85, 0.7), (0.8, 0.9, 1.0))})
+
+
+BUILDERS = {"bunny": build_bunny, "buddha": build_buddha, "hemisphere": build_hemisphere, "tinted": build_tinted,
+            "frosted": build_frosted}
+# Open scenes show their world: a sky-grey one there, lighting the glass's reflections too.
+WORLD_COLOURS = {"tinted": (0.35, 0.4, 0.48)}
+ORBITS = {"hemisphere": {"target": (0.0, 0.0, 0.8), "radius": (5.0, 6.0), "azimuth": 30.0, "elevation": (10.0, 25.0)},
+          "tinted": {"target": (0.0, 0.0, 0.7), "radius": (5.0, 6.0), "azimuth": 25.0, "elevation": (8.0, 22.0)}}
 
 
 def build_template(template: str, model: str | None = None, texture: str | None = None, uv_variant: str = "atlas"):
@@ -237,13 +310,11 @@ def build_template(template: str, model: str | None = None, texture: str | None 
     scene = bpy.context.scene
     scene.name = template
     world = bpy.data.worlds.new("World")
-    world.node_tree.nodes["Background"].inputs["Color"].default_value = (0.02, 0.02, 0.025, 1)
+    world.node_tree.nodes["Background"].inputs["Color"].default_value = (*WORLD_COLOURS.get(template,
+                                                                                          (0.02, 0.02, 0.025)), 1)
     scene.world = world
     BUILDERS[template](model=model, texture=texture, uv_variant=uv_variant)
-    if template == "hemisphere":
-        camera_and_orbit(scene, target=(0.0, 0.0, 0.8), radius=(5.0, 6.0), azimuth=30.0, elevation=(10.0, 25.0))
-    else:
-        camera_and_orbit(scene)
+    camera_and_orbit(scene, **ORBITS.get(template, {}))
     scene.render.engine = "CYCLES"
     return scene
 
