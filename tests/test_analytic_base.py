@@ -8,8 +8,9 @@ from ssnrb.errors import SsnrbError
 from ssnrb.formats import run_folder
 from ssnrb.ml.data.crops import crop_batch
 from ssnrb.ml.data.frames import RefractionFrames, supervised_mask
+from ssnrb.ml.eval.rbuffer_metrics import evaluate_split
 from ssnrb.ml.models.build import build_generator
-from ssnrb.ml.models.checkpoint import load_generator, read_checkpoint_config
+from ssnrb.ml.models.checkpoint import load_checkpoint, load_generator, read_checkpoint_config, save_checkpoint
 from ssnrb.ml.models.generator import GeneratorConfig
 from ssnrb.ml.models.inference import generator_output, predict_rbuffer
 from ssnrb.ml.refraction.prior import PRIOR_CHANNELS, FramesWithPrior, prior_channels
@@ -67,13 +68,35 @@ def test_the_prior_is_required_and_cached_per_frame(synthetic_dataset, one_torch
 
 @pytest.mark.parametrize("method", ["ssnrb", "screen"])
 def test_training_on_the_analytic_base_learns_and_resumes(synthetic_dataset, tmp_path, method, one_torch_thread):
-    run = tmp_path / method
+    """10 steps, stop, resume to 20 = 20 steps straight (weights to 1e-6); val R.L1 stays at its prior's.
+
+    "Learns" is weak at this budget: B starts at its prior exactly (zero offset) and 20 steps do not beat
+    it on val. Measured val R.L1 / the zero-offset B's at seeds 0-2: ssnrb 1.0042, 1.0040, 1.0074; screen
+    1.0046, 1.0001, 1.0062 (100 steps: 0.9999-1.0010), so the bound, 1.02, holds the run to its prior within
+    that spread. Broken variants: the training loss negated (gradient ascent) ends at 12.2 (ssnrb) / 10.7
+    (screen) x the prior; a resume that drops the saved AdamW moments differs from the straight run by 8e-4.
+    """
+    run, straight = tmp_path / method, tmp_path / f"{method}_straight"
     first = train(synthetic_dataset, method=method, steps=10, out_dir=run, base="analytic", **SETTINGS)
     config = read_checkpoint_config(first["checkpoint"])
     assert config["model"]["base"] == "analytic"
+    at_10 = load_generator(run)
     resumed = train(synthetic_dataset, method=method, steps=20, out_dir=run, resume=True, **SETTINGS)
     assert resumed["step"] == 20 and resumed["val"]["r_l1"] is not None
-    model = load_generator(run)
+    uninterrupted = train(synthetic_dataset, method=method, steps=20, out_dir=straight, base="analytic", **SETTINGS)
+    model, reference = load_generator(run), load_generator(straight)
+    # the resumed curve is the uninterrupted one (measured: equal to the bit); the second half moved the weights
+    for (name, weight), other in zip(model.state_dict().items(), reference.state_dict().values()):
+        assert float((weight - other).abs().max()) <= 1e-6, name
+    assert max(float((w - b).abs().max()) for w, b in zip(model.state_dict().values(),
+                                                         at_10.state_dict().values())) > 1e-4
+    assert resumed["val"]["r_l1"] == pytest.approx(uninterrupted["val"]["r_l1"], abs=1e-6)
+    # the prior, weight-free: a fresh B on the analytic base (zero offset) scored on the same val frames
+    val = RefractionFrames(synthetic_dataset, "val")
+    prior = evaluate_split(_zero_offset_model(method, val), FramesWithPrior(val))["r_l1"]
+    print(f"{method}: val R.L1 {resumed['val']['r_l1']:.6f}, prior {prior:.6f} "
+          f"({resumed['val']['r_l1'] / prior:.4f})")
+    assert resumed["val"]["r_l1"] <= 1.02 * prior  # seeds: at most 1.0074; gradient ascent: 10.7-12.2
     frames = RefractionFrames(synthetic_dataset, "test")
     batch = frames.batch([0])
     result = predict_rbuffer(model, batch)
@@ -100,6 +123,14 @@ def test_the_onnx_b_on_the_numpy_prior_equals_the_torch_pipeline(synthetic_datas
 
     run = tmp_path / "run"
     train(synthetic_dataset, method="ssnrb", steps=2, out_dir=run, base="analytic", **SETTINGS)
+    # after 2 steps B still outputs about its prior, which a graph that lost the head would match too:
+    # randomise the head (the offset's conv included) and save it as the run's latest checkpoint
+    model, config, _ = load_checkpoint(run)
+    generator = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for parameter in model.head.parameters():
+            parameter.copy_(0.1 * torch.randn(parameter.shape, generator=generator))
+    save_checkpoint(run, model, None, config["step"] + 1, {"dataset": config["dataset"], "train": config["train"]})
     path = export_onnx(run)
     assert path == run_folder.onnx_path(run, "generator")
     network = onnx_inference.open_run_generator(run, threads=1)
@@ -117,6 +148,16 @@ def test_the_onnx_b_on_the_numpy_prior_equals_the_torch_pipeline(synthetic_datas
         assert np.abs(got["prior"] - torch_prior).max() <= 1e-4
         glass = inputs["glass_mask"] > 0.5
         assert glass.sum() > 50 and float(got["prior"][5][glass[0]].mean()) > 0.5  # the prior is valid on most glass
+        # B's output is far from its prior, so the parity below covers the head: mean distance of B's point from
+        # the prior's, on the glass where the prior is valid, in scene units. Measured on both test frames: the
+        # randomised head 0.405; the 2-step head, not randomised, 7e-5. (Broken variant for the parity: the ONNX
+        # graph exported before randomising, fed to the same comparison: coordinates off by 0.35.)
+        prior = reference_result("analytic", {k: v[None] for k, v in frames[position].items()
+                                              if isinstance(v, torch.Tensor)}, frames.bounds)
+        where = prior["valid"][0, 0]
+        offset = (expected["coordinates"] - prior["coordinates"][0]).norm(dim=0)[where]
+        print(f"frame {index}: mean |B - prior| {float(offset.mean()):.4f} on {int(where.sum())} pixels")
+        assert float(offset.mean()) > 0.1
         for name in ("coordinates", "ndc", "rbuffer_texture"):
             difference = np.abs(got[name] - expected[name].numpy()).max()  # one frame: no batch axis
             print(f"frame {index} {name}: max |onnx + numpy prior - torch| {difference:.2e}")

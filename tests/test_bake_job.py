@@ -1,6 +1,7 @@
-"""The trainer child process: progress, cancel within seconds, resume, errors surfaced."""
+"""The trainer child process: progress, cancel by SIGINT with a checkpoint, resume, errors surfaced."""
 
 import json
+import signal
 import sys
 import time
 
@@ -31,6 +32,9 @@ def _steps_logged(run):
 
 
 def test_progress_cancel_and_resume(dataset, tmp_path):
+    from ssnrb.ml.models.checkpoint import list_checkpoints, read_checkpoint_config
+    from ssnrb.ml.train.loop import Cadence
+
     run = tmp_path / "run"
     job = _train_job(dataset, run, steps=100000)
     job.start()
@@ -43,21 +47,31 @@ def test_progress_cancel_and_resume(dataset, tmp_path):
         time.sleep(0.2)
     assert seen[-1] >= 30 and seen == sorted(seen), "progress must rise step by step"
     assert job.status.loss is not None and job.status.eta_seconds is not None
-    started = time.time()
-    status = job.cancel(grace_seconds=10)
+    # SIGINT, then SIGKILL after the grace period: a long grace, so a slow checkpoint on a loaded machine still
+    # ends by the SIGINT; what is checked is the signal path, not the time it took
+    status = job.cancel(grace_seconds=60)
     assert status.state == "cancelled"
-    assert time.time() - started < 10, "cancel must stop the trainer within seconds"
-    stopped_at = max(_steps_logged(run))
-    from ssnrb.ml.models.checkpoint import list_checkpoints
-
-    assert list_checkpoints(run), "the trainer checkpoints when it is interrupted"
+    # the trainer died of the cancel's SIGINT (Python re-raises an uncaught KeyboardInterrupt as SIGINT: -2;
+    # SIGKILL after the grace period reads -9) after the loop's `except KeyboardInterrupt` saved and re-raised
+    assert job._process.returncode == -signal.SIGINT, f"exit {job._process.returncode}, not SIGINT's"
+    log_tail = (run / "logs" / "train.log").read_text(errors="replace").strip().splitlines()[-1]
+    assert log_tail.startswith("KeyboardInterrupt"), log_tail
+    # the checkpoint is the interrupt's, at the step it stopped: at or after the last logged step, before the
+    # next (steps are logged every log_every; the periodic checkpoints are far later)
+    logged = max(_steps_logged(run))
+    checkpoints = list_checkpoints(run)
+    assert checkpoints, "the trainer checkpoints when it is interrupted"
+    stopped_at = read_checkpoint_config(checkpoints[-1])["step"]
+    assert logged <= stopped_at < logged + Cadence.log_every < Cadence.checkpoint_every, (logged, stopped_at)
 
     resumed = _train_job(dataset, run, steps=stopped_at + 20)
     assert "--resume" in resumed.steps[0].command
     resumed.start()
     assert resumed.wait(poll_seconds=0.2).state == "done", resumed.status.message
     steps = _steps_logged(run)
-    assert max(steps) == stopped_at + 20 and steps == sorted(steps), "resume continues the same curve"
+    # the resumed run starts from the interrupt's checkpoint: its first logged step is the one after it
+    assert stopped_at + 1 in steps and max(steps) == stopped_at + 20 and steps == sorted(steps), \
+        "resume continues the same curve"
 
 
 def test_failing_child_surfaces_its_error(tmp_path):

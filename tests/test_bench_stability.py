@@ -1,5 +1,6 @@
 """bench stability: strata masks, per-case scoring, NaN/crash accounting, flicker, and the case scenes."""
 
+import json
 import math
 
 import pytest
@@ -13,7 +14,6 @@ from ssnrb.formats.frames import OPAQUE_INPUT_LAYOUT, layout_slice
 from ssnrb.ml.data.frames import RefractionFrames
 from ssnrb.ml.data.frames import supervised_mask
 from ssnrb.ml.models.generator import GeneratorConfig, RBufferGenerator
-from ssnrb.ml.refraction.projection import project_to_ndc
 
 
 @pytest.fixture(scope="module")
@@ -32,15 +32,53 @@ def _opaque_positions(batch, bounds):
     return bounds.denormalise(batch["opaque"][:, layout_slice(OPAQUE_INPUT_LAYOUT, "position")])
 
 
-def test_offscreen_mask_is_the_supervised_targets_outside_the_view(test_frames):
+def _off_screen_by_the_camera(points, view, fov, aspect):
+    """Points (B,3,H,W) -> (off-screen, behind the camera: (B,1,H,W) bool, margin: float), from the camera's
+    pose (eye and right/up/backward axes: the columns of V^-1) and its angles alone, in float64. The margin is
+    the smallest distance of a point from the frustum's boundary: from the camera plane in scene units, from
+    the frame's edges in NDC units (x / (-z tan(fov/2) aspect), y / (-z tan(fov/2)), as the hand-worked test)."""
+    to_world = torch.linalg.inv(view.double())
+    eye, axes = to_world[:, :3, 3], to_world[:, :3, :3]
+    offset = points.double() - eye[:, :, None, None]
+    x, y, z = (torch.einsum("bj,bjhw->bhw", axes[:, :, i], offset)[:, None] for i in range(3))
+    depth = -z  # the camera looks down its -z axis
+    behind = depth <= 0
+    u, v = (x / (depth * math.tan(fov / 2) * aspect)).abs(), (y / (depth * math.tan(fov / 2))).abs()
+    edge = torch.minimum((u - 1).abs(), (v - 1).abs())[~behind]
+    margin = min(float(depth.abs().min()), float(edge.min()) if edge.numel() else math.inf)
+    return behind | (u > 1) | (v > 1), behind, margin
+
+
+def test_offscreen_mask_is_the_supervised_targets_outside_the_view(synthetic, test_frames):
+    """Expected from each frame's camera (pose from V, field of view from frame.json), not from P or the code's
+    projection: the real targets (all on screen in this scene), then targets scattered around the camera."""
     batch = test_frames.batch(range(len(test_frames)))
-    _, in_frustum = project_to_ndc(batch["target_position"], batch["V"], batch["P"])
-    expected = supervised_mask(batch) & ~in_frustum
-    assert torch.equal(strata.offscreen_mask(batch), expected)
+    cameras = [json.loads((contract.frame_dir(synthetic, int(index)) / contract.FRAME_META_FILE).read_text())
+               ["camera"] for index in batch["frame_index"]]
+    assert {(c["type"], c["fov"], c["aspect"]) for c in cameras} == {("PERSP", cameras[0]["fov"], 1.0)}
+    fov, aspect = cameras[0]["fov"], cameras[0]["aspect"]
+    supervised = (batch["glass_mask"] > 0.5) & (batch["target_valid"] > 0.5)
+    assert int(supervised.sum()) > 50
+    off, _, margin = _off_screen_by_the_camera(batch["target_position"], batch["V"], fov, aspect)
+    assert margin > 1e-4  # no point within float32 reach of the boundary: both sides classify every point alike
+    assert torch.equal(strata.offscreen_mask(batch), supervised & off)
+    # targets scattered along and across their view rays: -1 .. 2 times as far from the eye, +-1.5 units aside
+    generator = torch.Generator().manual_seed(0)
+    targets = batch["target_position"]
+    eye = torch.linalg.inv(batch["V"].double())[:, :3, 3].float()[:, :, None, None]
+    along = 3.0 * torch.rand((targets.shape[0], 1) + targets.shape[2:], generator=generator) - 1.0
+    scattered = eye + along * (targets - eye) + 3.0 * (torch.rand(targets.shape, generator=generator) - 0.5)
+    off, behind, margin = _off_screen_by_the_camera(scattered, batch["V"], fov, aspect)
+    assert margin > 1e-4
+    expected = supervised & off
+    # every kind among the supervised targets (72 on screen, 25 beside the view, 50 behind the camera)
+    assert int((supervised & ~off).sum()) > 10 and int((expected & ~behind).sum()) > 10
+    assert int((supervised & behind).sum()) > 10
+    assert torch.equal(strata.offscreen_mask(dict(batch, target_position=scattered)), expected)
     # move every target far to the camera's right: all supervised pixels go off-screen
     right = torch.linalg.inv(batch["V"].double())[:, :3, 0].float()  # camera x axis in world space
     moved = dict(batch, target_position=batch["target_position"] + 100.0 * right[:, :, None, None])
-    assert torch.equal(strata.offscreen_mask(moved), supervised_mask(batch))
+    assert torch.equal(strata.offscreen_mask(moved), supervised)
 
 
 def test_offscreen_mask_on_a_hand_worked_camera():
@@ -171,5 +209,10 @@ def test_offscreen_scene_sends_most_targets_off_screen(tmp_path):
     batch = frames.batch(range(len(frames)))
     supervised = float(supervised_mask(batch).sum())
     assert supervised > 20
-    # measured 0.90 at 32² over 8 frames; the prism bends ~29 degrees outward at the frame edge
-    assert float(strata.offscreen_mask(batch).sum()) / supervised > 0.6
+    # the prism bends ~29 degrees outward at the frame edge. This export (24², 2 frames) at --seed 0-7: 0.915,
+    # 0.944, 0.937, 0.886, 0.919, 0.942, 0.953, 0.890 (mean 0.923, sd 0.025, mean - 3 sd 0.85; no --seed is 0's);
+    # broken scenes: the prism mirrored (pi - its rotation, as the occluded scene's: bends into the frame)
+    # 0.62 / 0.44 / 0.56 at seeds 0-2, the prism at IOR 1.01 (no bend) 0.0
+    fraction = float(strata.offscreen_mask(batch).sum()) / supervised
+    print(f"off-screen fraction {fraction:.3f}")
+    assert fraction > 0.8

@@ -34,12 +34,11 @@ def runs(tmp_path_factory):
     renderers = []
     for method in METHODS:
         train(dataset, method=method, steps=200, out_dir=root / f"b_{method}", **SETTINGS)
-        # without the direct-light input: at this budget R then leans on its R-buffer enough for the oracle
-        # and identity rows to differ clearly (with it, T.L1 oracle / identity 0.96; without, 0.93)
+        # R as train-renderer trains it by default: with the direct-light input
         train_renderer(dataset, generator=root / f"b_{method}", rbuffer_source="predicted", steps=200,
-                       out_dir=root / f"r_{method}", use_direct=False, **SETTINGS)
+                       out_dir=root / f"r_{method}", **SETTINGS)
         renderers.append(root / f"r_{method}")
-    train_renderer(dataset, steps=200, out_dir=root / "r_glassnet", use_direct=False, **SETTINGS)
+    train_renderer(dataset, steps=200, out_dir=root / "r_glassnet", **SETTINGS)
     renderers.append(root / "r_glassnet")
     return root, dataset, renderers
 
@@ -88,11 +87,17 @@ def test_every_method_gets_finite_numbers_and_the_references_are_there(report):
 
 
 def test_the_rows_order_the_methods(report):
-    """Through the same R the oracle R-buffer beats the identity one on T.L1; a trained ssnrb B beats identity on R.L1.
+    """Through the same R the oracle R-buffer beats the identity one on T.L1; a trained ssnrb B beats identity on R.L1
+    by more than its weight-free analytic prior does.
 
-    At this budget R leans little on its R-buffer (its T.L1 with the oracle R-buffer is within
-    a few per cent of GlassNet's, which has none), so the T.L1 bound catches an oracle row that
-    is no better than identity, not a slightly wrong oracle; R.L1 is B's own and sharper.
+    The bounds come from this fixture (default R, direct light on) trained at seeds 0-4 (``seed=`` on both
+    train and train_renderer; the fixture runs seed 0), and from broken variants planted in evaluate's
+    rbuffer_result. T.L1 oracle / identity: 0.960, 0.874, 0.942, 0.791, 0.922 (mean 0.898, sd 0.068): with
+    the direct-light input R leans little on its R-buffer at this budget, mean + 2 sd passes 1, so the bound
+    can only catch an oracle row no better than identity (the oracle row fed the identity R-buffer: 1.000;
+    fed the oracle R-buffer mirrored left-right: 2.67), not a slightly wrong oracle. R.L1 ssnrb / identity:
+    0.392, 0.394, 0.417, 0.408, 0.386 (mean 0.400, sd 0.013, mean + 3 sd 0.439); B's rows replaced by its
+    weight-free base, the analytic prior (a B that learned nothing): 0.464.
     """
     oracle = next(r for r in report["rows"] if r["method"] == "oracle")
     identity = next(r for r in report["rows"] if r["method"] == "identity")
@@ -100,8 +105,10 @@ def test_the_rows_order_the_methods(report):
     assert oracle["run"] == identity["run"] == "R of r_ssnrb"  # one renderer for both references
     print(f"T.L1 oracle {oracle['metrics']['t_l1']:.4f}, identity {identity['metrics']['t_l1']:.4f}; "
           f"R.L1 ssnrb {ssnrb['metrics']['r_l1']:.4f}, identity {identity['metrics']['r_l1']:.4f}")
-    assert oracle["metrics"]["t_l1"] < 0.96 * identity["metrics"]["t_l1"]  # measured 0.93
-    assert ssnrb["metrics"]["r_l1"] < 0.8 * identity["metrics"]["r_l1"]  # measured 0.65
+    # worst of 5 seeds 0.960 (the fixture's seed 0); oracle row = identity's: 1.000 (see the docstring)
+    assert oracle["metrics"]["t_l1"] < 0.99 * identity["metrics"]["t_l1"]
+    # seeds 0.386-0.417, mean + 3 sd 0.439; B no better than its analytic prior: 0.464 (see the docstring)
+    assert ssnrb["metrics"]["r_l1"] < 0.44 * identity["metrics"]["r_l1"]
 
 
 def test_the_report_files_agree(report, runs):
