@@ -171,10 +171,29 @@ def build_parser(inside_blender: bool = False, prog: str | None = None) -> argpa
     p.add_argument("--run", required=True, help="run folder of a trained B (a bake's run/)")
     p.add_argument("--out", required=True, help="folder for preview.exr and preview.png")
     p.add_argument("--cycles-spp", type=int, default=0, help="also render Cycles at this many samples to compare")
-    p.add_argument("--res", type=_positive_int, help="side of the square preview in pixels (default: the scene's "
-                   "render size, its larger side times the percentage)")
+    p.add_argument("--res", type=_positive_int, help="the preview's larger side in pixels, in the render's aspect "
+                   "(default: the scene's render size times its percentage)")
+    p.add_argument("--samples", type=_positive_int, help="EEVEE's samples for the lit image and the comparison "
+                   "(default: the scene's SSNRB Preview Samples, else its EEVEE render samples)")
+    p.add_argument("--shading", choices=("glass", "lookup"), default="glass", help="glass: Fresnel, tint, "
+                   "absorption and roughness (default); lookup: the bare refracted lookup, to compare")
     p.add_argument("--no-eevee", action="store_true", help="skip the EEVEE comparison render (about half the time); "
                    "the refraction is then composited over the lit glass-free image")
+
+    p = verbs.add_parser("render", help="Render Animation with SSNRB: the frame range through the preview, as an "
+                                        "image sequence (and a video where Blender has FFmpeg)")
+    p.add_argument("scene", nargs="?" if inside_blender else None, help=scene_help)
+    p.add_argument("--run", required=True, help="run folder of a trained B (a bake's run/)")
+    p.add_argument("--out", required=True, help="folder for ssnrb_FFFF.png|exr (finished frames are skipped)")
+    p.add_argument("--frames", help="A-B, or one frame (default: the scene's frame range)")
+    p.add_argument("--format", choices=("png", "exr"), default="png", help="png (display-mapped, default) or exr "
+                   "(linear)")
+    p.add_argument("--cycles-spp", type=int, default=0, help="also render Cycles at this many samples per frame and "
+                   "report the flicker along the camera path against it (OUT/flicker.json)")
+    p.add_argument("--samples", type=_positive_int, help="EEVEE's samples (default as preview)")
+    p.add_argument("--no-eevee", action="store_true", help="skip EEVEE's comparison render per frame: outside the "
+                   "glass the lit glass-free image (no glass shadows)")
+    p.add_argument("--no-video", action="store_true", help="no OUT/ssnrb.mp4 from the PNG frames")
 
     p = verbs.add_parser("bench", help="benchmarks (results as JSON and PNG under bench/results)")
     p.add_argument("what", choices=tuple(BENCHES))
@@ -183,7 +202,9 @@ def build_parser(inside_blender: bool = False, prog: str | None = None) -> argpa
     p.add_argument("--steps", type=_positive_int, help="pareto, stability, base, renderer, table1: training steps per network (default 500)")
     p.add_argument("--frames", type=_positive_int, help="pareto, eevee: test frames scored (default 4)")
     p.add_argument("--seeds", type=_positive_int, help="base, renderer, table1: training seeds per row (default 3)")
-    p.add_argument("--scenes", nargs="+", help="base, table1: only these scenes (default: bunny buddha hemisphere)")
+    p.add_argument("--scenes", nargs="+", help="base, table1: only these scenes (default: bunny buddha hemisphere); "
+                   "preview-quality: these templates (default: bunny buddha hemisphere tinted frosted)")
+    p.add_argument("--samples", type=_positive_int, help="preview-quality: EEVEE's TAA samples (default 16)")
     p.add_argument("--rows", nargs="+", help="base: only these rows, e.g. ssnrb-analytic screen-analytic")
     p.add_argument("--res", type=_positive_int, help="table1: image side in pixels (default: the draft preset's 64; "
                    "another size exports the draft's frames at it and writes table1_RES)")
@@ -199,8 +220,9 @@ HANDLERS = {"package": "run_package_command", "export": "run_export_command", "m
             "info": "run_info_command", "preview": "run_preview_command", "bake": "run_bake_command",
             "scene": "run_scene_command", "demo": "run_demo_command", "bench": "run_bench_command",
             "train": "run_train_command", "train-renderer": "run_train_renderer_command",
-            "evaluate": "run_evaluate_command", "onnx": "run_onnx_command", "score": "run_score_command"}
-BLENDER_VERBS = ("export", "preview", "bake")
+            "evaluate": "run_evaluate_command", "onnx": "run_onnx_command", "score": "run_score_command",
+            "render": "run_render_command"}
+BLENDER_VERBS = ("export", "preview", "bake", "render")
 
 
 def _run(args: argparse.Namespace, inside_blender: bool) -> int:

@@ -17,7 +17,7 @@ BENCHES = {"export": "export_speed", "pareto": "pareto", "stability": "stability
            "base": "analytic_base", "prior": "numpy_analytic_speed",
            "renderer": "renderer_head", "speed": "speed", "upsample": "upsample",
            "training": "training_speed", "preview": "preview_speed", "table1": "table1",
-           "eevee": "eevee_sweep"}
+           "eevee": "eevee_sweep", "preview-quality": "preview_quality"}
 
 
 def _described(values: dict | None) -> str:
@@ -227,7 +227,7 @@ def run_preview_command(args, inside_blender: bool) -> int:
 
     scene, _ = open_scene(args.scene, inside_blender)
     result = run_preview(scene, args.run, to_images=False, cycles_spp=args.cycles_spp, resolution=args.res or 0,
-                         compare=not args.no_eevee)
+                         compare=not args.no_eevee, samples=args.samples or 0, shading=args.shading)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     channels = {}
@@ -249,6 +249,32 @@ def run_preview_command(args, inside_blender: bool) -> int:
     write_png(out / "preview.png", tonemap(np.concatenate(shown, axis=1)))
     layout = "SSNRB" if result.eevee is None else "EEVEE with its refraction on | SSNRB"
     print(f"preview ({result.timing_text()}) -> {out / 'preview.exr'}, {out / 'preview.png'} ({layout})")
+    return 0
+
+
+def run_render_command(args, inside_blender: bool) -> int:
+    """`ssnrb render`: the scene's frame range through the preview (ssnrb_addon/render_animation.py)."""
+    from .ssnrb_addon.render_animation import AnimationRender, parse_frames
+    from .ssnrb_addon.scene_file import open_scene
+
+    scene, _ = open_scene(args.scene, inside_blender)
+    job = AnimationRender(scene, args.run, Path(args.out), parse_frames(args.frames, scene), file_format=args.format,
+                          cycles_spp=args.cycles_spp, compare=not args.no_eevee, samples=args.samples or 0,
+                          video=not args.no_video)
+    from tqdm import tqdm
+
+    with tqdm(total=job.total, initial=len(job.skipped), unit="frame", desc="render") as bar:
+        while job.render_next() is not None:
+            bar.update(1)
+    report = job.finish()
+    from .formats import contract
+
+    contract.atomic_write_json(Path(args.out) / "render.json", report)
+    flicker = report.get("flicker")
+    print(f"render: {len(report['rendered'])} frames rendered, {len(report['skipped'])} already there -> {args.out}"
+          + (f"; video {report['video']}" if report.get("video") else "")
+          + (f"; flicker against Cycles: SSNRB {flicker['ssnrb_vs_cycles']:.4f}, EEVEE {flicker['eevee_vs_cycles']}"
+             if flicker and flicker.get("ssnrb_vs_cycles") is not None else ""))
     return 0
 
 

@@ -46,11 +46,11 @@ def _gbuffer_ms(scene, roles, manifest: dict, repeats: int) -> float:
         instrument.instrument_world(scratch, scene)
         renderer = FrameRenderer(scratch, scene, roles, RenderJob(settings["resolution"], settings["texture_scale"], 1,
                                                                    False, False, engine="BLENDER_EEVEE"), [0.0, 0.0, 0.0])
-        renderer.render_preview(compare=False)  # warm: shaders
+        renderer.render_preview(compare=False, samples=1)  # warm: shaders
         samples = []
         for _ in range(repeats):
             start = time.perf_counter()
-            renderer.render_preview(compare=False)
+            renderer.render_preview(compare=False, samples=1)
             samples.append((time.perf_counter() - start) * 1e3)
     return float(np.median(samples))
 

@@ -148,7 +148,7 @@ def _eevee_direct_child(blend: str, dataset: str, frames: list[int]) -> None:
         for index in frames:
             apply_state.apply_state(scene, roles, sample_state(roles.variation, manifest["settings"]["base_seed"],
                                                                index))
-            gbuffer, _ = renderer.render_preview(compare=False)
+            gbuffer, _ = renderer.render_preview(compare=False, samples=1)
             direct[str(index)] = np.stack([gbuffer[f"direct.{c}"] for c in contract.RGB]).astype(np.float32)
     buffer = io.BytesIO()
     np.savez(buffer, **direct)

@@ -47,10 +47,40 @@ def _textured_material(name: str, texture: str, checker_scale: float = 8.0):
     return material
 
 
+def _gradient_world(world, horizon=(0.9, 0.75, 0.55), zenith=(0.15, 0.35, 0.9)):
+    """A textured (non-uniform) sky: the view direction's height blends a warm horizon into a blue zenith."""
+    tree = world.node_tree
+    coordinates = tree.nodes.new("ShaderNodeTexCoord")
+    split = tree.nodes.new("ShaderNodeSeparateXYZ")
+    tree.links.new(coordinates.outputs["Generated"], split.inputs[0])
+    ramp = tree.nodes.new("ShaderNodeValToRGB")
+    ramp.color_ramp.elements[0].position, ramp.color_ramp.elements[1].position = 0.0, 0.6
+    ramp.color_ramp.elements[0].color, ramp.color_ramp.elements[1].color = (*horizon, 1), (*zenith, 1)
+    tree.links.new(split.outputs["Z"], ramp.inputs["Fac"])
+    tree.links.new(ramp.outputs["Color"], tree.nodes["Background"].inputs["Color"])
+
+
+def tint_with_absorption(material, colour=(0.1, 0.8, 0.2), density: float = 3.0):
+    """Volume Absorption inside a glass material: the physically right tint of thick coloured glass."""
+    tree = material.node_tree
+    absorption = tree.nodes.new("ShaderNodeVolumeAbsorption")
+    absorption.inputs["Color"].default_value = (*colour, 1)
+    absorption.inputs["Density"].default_value = density
+    tree.links.new(absorption.outputs[0], tree.nodes["Material Output"].inputs["Volume"])
+
+
 def build_test_scene(glass=("slab", "sphere"), ior: float = 1.5, texture: str = "checker",
                      camera_location=(0.0, -7.0, 2.0), look_at=(0.0, 0.0, 0.6), orbit: bool = False,
-                     ortho: bool = False, sphere_segments: int = 64):
-    """Build the scene in the current bpy session and return it."""
+                     ortho: bool = False, sphere_segments: int = 64, world: str = "dark", tinted: bool = False,
+                     wall: float = 8.0, slab_turn: float = 0.0):
+    """Build the scene in the current bpy session and return it.
+
+    world: 'dark' (a uniform dark grey), 'sky' (a uniform sky blue) or 'gradient' (a textured sky);
+    tinted: the sphere's glass absorbs (green, tint_with_absorption); wall: the back wall's height (8 covers the
+    view; lower, the world shows above it and in the glass; 0, no wall); slab_turn (radians) turns the slab about z, so
+    that the camera sees its face at a grazing angle. EEVEE renders it at 1 TAA sample
+    (the tests' budget on software GL); the preview's samples follow that.
+    """
     scene = _reset()
     scene.name = "ssnrb_test"
     floor_material = _textured_material("Floor", texture)
@@ -58,13 +88,16 @@ def build_test_scene(glass=("slab", "sphere"), ior: float = 1.5, texture: str = 
     floor = bpy.context.object
     floor.name = "Floor"
     floor.data.materials.append(floor_material)
-    bpy.ops.mesh.primitive_plane_add(size=8.0, location=(0, 4, 4), rotation=(math.pi / 2, 0, 0))
-    wall = bpy.context.object
-    wall.name = "Wall"
-    wall.data.materials.append(_textured_material("Wall", texture, checker_scale=6.0))
+    if wall:
+        bpy.ops.mesh.primitive_plane_add(size=8.0, location=(0, 4, wall / 2), rotation=(math.pi / 2, 0, 0))
+        back = bpy.context.object
+        back.scale = (1.0, wall / 8.0, 1.0)
+        back.name = "Wall"
+        back.data.materials.append(_textured_material("Wall", texture, checker_scale=6.0))
 
     if "slab" in glass:
-        bpy.ops.mesh.primitive_cube_add(size=1.0, location=(-0.9, 0.0, 0.9), scale=(1.2, 0.3, 1.6))
+        bpy.ops.mesh.primitive_cube_add(size=1.0, location=(-0.9, 0.0, 0.9), scale=(1.2, 0.3, 1.6),
+                                        rotation=(0.0, 0.0, slab_turn))
         slab = bpy.context.object
         slab.name = "GlassSlab"
         slab.data.materials.append(glass_material("SlabGlass", ior))
@@ -77,6 +110,8 @@ def build_test_scene(glass=("slab", "sphere"), ior: float = 1.5, texture: str = 
         bpy.ops.object.shade_smooth()
         sphere.data.materials.append(glass_material("SphereGlass", ior))
         sphere.ssnrb.role = "REFRACTIVE"
+        if tinted:
+            tint_with_absorption(sphere.data.materials[0])
 
     light_data = bpy.data.lights.new("Key", type="AREA")
     light_data.energy = 400.0
@@ -86,9 +121,14 @@ def build_test_scene(glass=("slab", "sphere"), ior: float = 1.5, texture: str = 
     light.location = (2.0, -3.0, 5.0)
     light.rotation_euler = (0.6, 0.0, 0.5)
 
-    world = bpy.data.worlds.new("World")
-    world.node_tree.nodes["Background"].inputs["Color"].default_value = (0.05, 0.05, 0.06, 1)
+    world_kind, world = world, bpy.data.worlds.new("World")
+    background = world.node_tree.nodes["Background"].inputs["Color"]
+    background.default_value = {"dark": (0.05, 0.05, 0.06, 1), "sky": (0.35, 0.55, 0.9, 1),
+                                "gradient": (0.5, 0.5, 0.5, 1)}[world_kind]
+    if world_kind == "gradient":
+        _gradient_world(world)
     scene.world = world
+    scene.eevee.taa_render_samples = 1
 
     camera_data = bpy.data.cameras.new("Camera")
     if ortho:

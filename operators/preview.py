@@ -17,7 +17,9 @@ class SSNRB_OT_preview(bpy.types.Operator):
 
         try:
             _, run = bake_folders(context.scene)
-            result = run_preview(context.scene, str(run), compare=context.scene.ssnrb.preview_compare)
+            settings = context.scene.ssnrb
+            cycles = settings.preview_cycles_samples if settings.preview_mode == "CYCLES" else 0
+            result = run_preview(context.scene, str(run), compare=settings.preview_compare, cycles_spp=cycles)
         except SsnrbError as error:
             self.report({"ERROR"}, str(error))
             return {"CANCELLED"}

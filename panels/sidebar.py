@@ -108,10 +108,29 @@ class SSNRB_PT_preview(_SidebarSubPanel, bpy.types.Panel):
     def draw(self, context):
         layout = self.layout
         settings = context.scene.ssnrb
+        from ..ssnrb_addon.preview import preview_is_stale
+
         layout.prop(settings, "preview_mode", expand=True)
         layout.prop(settings, "preview_resolution")
+        layout.prop(settings, "preview_samples")
+        if settings.preview_mode == "CYCLES":
+            layout.prop(settings, "preview_cycles_samples")
         layout.prop(settings, "preview_compare")
         layout.operator("ssnrb.preview", icon="SHADING_RENDERED")
+        if preview_is_stale(context.scene):
+            layout.label(text="Stale: the camera or frame size changed since this preview", icon="ERROR")
         timings = context.window_manager.ssnrb_job.preview_timings
         for line in timings.split(";") if timings else ():
             layout.label(text=line.strip())
+
+
+class SSNRB_PT_render(_SidebarSubPanel, bpy.types.Panel):
+    bl_label = "Render Animation"
+    bl_idname = "SSNRB_PT_render"
+
+    def draw(self, context):
+        layout = self.layout
+        settings = context.scene.ssnrb
+        layout.prop(settings, "render_output")
+        layout.prop(settings, "render_format", expand=True)
+        layout.operator("ssnrb.render_animation", icon="RENDER_ANIMATION")

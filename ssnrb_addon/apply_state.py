@@ -43,13 +43,16 @@ def apply_state(scene, roles, state: dict) -> None:
     bpy.context.view_layer.update()
 
 
-def camera_record(scene, camera, resolution: int) -> dict:
-    """V (world->view, no scale) and P (view->clip, OpenGL) as the contract defines them."""
+def camera_record(scene, camera, resolution: int, height: int = 0) -> dict:
+    """V (world->view, no scale) and P (view->clip, OpenGL) as the contract defines them, for a frame
+    ``resolution`` pixels wide and ``height`` high (0: square, as datasets are; the preview keeps the
+    render's aspect, with the camera's sensor fit)."""
+    height = height or resolution
     depsgraph = bpy.context.evaluated_depsgraph_get()
     evaluated = camera.evaluated_get(depsgraph)
     world = evaluated.matrix_world.normalized()
     view = world.inverted()
-    projection = evaluated.calc_matrix_camera(depsgraph, x=resolution, y=resolution)
+    projection = evaluated.calc_matrix_camera(depsgraph, x=resolution, y=height)
     data = evaluated.data
     return {
         "view": np.array(view, dtype=np.float64).tolist(),
@@ -60,5 +63,5 @@ def camera_record(scene, camera, resolution: int) -> dict:
         "type": data.type,
         "fov": data.angle if data.type == "PERSP" else None,
         "ortho_scale": data.ortho_scale if data.type == "ORTHO" else None,
-        "aspect": 1.0,
+        "aspect": resolution / height,
     }

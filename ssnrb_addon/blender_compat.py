@@ -27,6 +27,21 @@ def set_multilayer_exr(setter, image_settings) -> None:
         setter(image_settings, "file_format", "OPEN_EXR_MULTILAYER")
 
 
+def set_single_layer_exr(setter, image_settings) -> None:
+    """Render output = a plain (single-layer) OpenEXR; ``setter(owner, name, value)`` records what it changes."""
+    if BLENDER_5:
+        setter(image_settings, "media_type", "IMAGE")
+    setter(image_settings, "file_format", "OPEN_EXR")
+
+
+def set_video_output(render) -> None:
+    """Render output = an H.264 MPEG-4 video (5.0 names the video media type; 4.5 sets FFMPEG directly)."""
+    if BLENDER_5:
+        render.image_settings.media_type = "VIDEO"
+    render.image_settings.file_format = "FFMPEG"
+    render.ffmpeg.format, render.ffmpeg.codec = "MPEG4", "H264"
+
+
 def preview_compositor_tree(scene, name: str):
     """The node tree the preview builds its compositor in, or None where that would overwrite
     the artist's own compositing (4.5: the scene's one embedded tree, already in use).

@@ -575,3 +575,16 @@ def prior_channels(inputs: dict, bounds: SceneBounds, options: AnalyticOptions |
     channels = [bounds.normalise(position), ndc, valid, reason == REASON_OFF_SCREEN, reason == REASON_NO_HIT,
                 reason == REASON_TIR]
     return np.concatenate([np.asarray(c, _F32) for c in channels], axis=1)
+
+
+def trace_to_opaque(inputs: dict, bounds: SceneBounds, origins: np.ndarray, directions: np.ndarray,
+                    options: AnalyticOptions | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """March rays (M, 3) from world ``origins`` against one frame's opaque depth buffer (glass ignored), with
+    the prior's march: -> (hit (M,) bool, position (M, 3) world of the hit). The preview's reflection rays."""
+    b = _Buffers(_batched(inputs), bounds)
+    tracer = _Tracer(b, options or AnalyticOptions())
+    origins, directions = np.asarray(origins, _F32), _normalise(np.asarray(directions, _F32))
+    frame = np.zeros(len(origins), np.int64)
+    outcome, t, _, _ = tracer.march(frame, origins, directions, glass=False)
+    hit = outcome == _OPAQUE
+    return hit, np.where(hit[:, None], origins + t[:, None] * directions, 0.0).astype(_F32)

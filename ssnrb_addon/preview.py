@@ -10,15 +10,18 @@ with the same instrumented materials, and only channels that agree between the t
 engines (positions, normals, albedo, roughness, masks; measured in tests/test_eevee_agreement.py).
 Direct light does not agree and is not a network input.
 
-The refraction shown is a lookup of EEVEE's glass-free lit render at B's projected
-points (what a real-time engine would sample), composited inside the glass over EEVEE at
-its best: EEVEE's own ray-traced refraction on (render.eevee_refraction_at_best; image
-*SSNRB EEVEE*), since without it EEVEE draws glass as an opaque dark surface. That render is
-also the comparison, so where B has no usable prediction the preview shows EEVEE's refraction.
+Inside the glass the preview shades what B points at as glass (glass_shading.py, DESIGN.md §8):
+Fresnel between a reflection and the refracted lookup of EEVEE's glass-free lit render (what a
+real-time engine would sample), tinted and absorbed as the material says and blurred by its
+roughness. Outside the glass, and where B has no usable prediction, it shows EEVEE at its best:
+EEVEE's own ray-traced refraction on (render.eevee_refraction_at_best; image *SSNRB EEVEE*), since
+without it EEVEE draws glass as an opaque dark surface. That render is also the comparison. Every
+image keeps the render's own aspect and the world as the scene has it.
 """
 
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -43,7 +46,7 @@ class PreviewResult:
     composite: np.ndarray            # HxWx3, row 0 at the top
     eevee: np.ndarray | None         # the comparison, EEVEE at its best (its own refraction on); None unless asked
     refraction: np.ndarray           # the reconstructed refraction (zero outside `mask`)
-    mask: np.ndarray                 # glass pixels with a usable prediction
+    mask: np.ndarray                 # glass pixels the preview replaces (glass shading: all; lookup: B's valid ones)
     glass_mask: np.ndarray
     milliseconds: dict = field(default_factory=dict)
     gbuffer: dict = field(default_factory=dict)
@@ -52,6 +55,8 @@ class PreviewResult:
     inputs: dict = field(default_factory=dict)      # B's inputs (ml/dataset.generator_inputs' arrays)
     prediction: dict = field(default_factory=dict)  # onnx_inference.predict_rbuffer's R-buffer
     lit: np.ndarray | None = None    # EEVEE's lit glass-free image, where the refraction is looked up
+    samples: int = 0                 # EEVEE's TAA samples of the lit image and the comparison
+    world: object = None             # glass_shading.WorldMap: what a ray leaving the screen sees
 
     def timing_text(self) -> str:
         return "; ".join(f"{name} {ms:.1f} ms" for name, ms in self.milliseconds.items())
@@ -71,42 +76,242 @@ def _image_to_blender(name: str, rgb: np.ndarray, alpha: np.ndarray | None = Non
     return image
 
 
-def render_cycles_reference(scene, roles, resolution: int, spp: int) -> np.ndarray:
-    """Cycles' path-traced image of the current camera view (the preview's ground truth)."""
+def render_cycles_reference(scene, roles, size: tuple[int, int], spp: int, denoise: bool = False) -> np.ndarray:
+    """Cycles' path-traced image of the current camera view at ``size`` (width, height): the preview's
+    ground truth, the scene's own materials and world."""
     with Scratch() as scratch:
         instrument.instrument_objects(scratch, scene, roles, [0.0, 0.0, 0.0])
         instrument.instrument_world(scratch, scene)
-        renderer = FrameRenderer(scratch, scene, roles, RenderJob(resolution, 1, spp, True, False), [0.0, 0.0, 0.0])
-        renderer._apply(renderer.beauty_settings)
-        scene.cycles.samples = spp
-        raw = renderer._render(["beauty"], resolution, "cycles_reference")
-    return np.stack([raw[f"beauty.Combined.{c}"] for c in "RGB"], axis=-1)
+        job = RenderJob(size[0], 1, spp, True, denoise, height=size[1])
+        renderer = FrameRenderer(scratch, scene, roles, job, [0.0, 0.0, 0.0])
+        raw = renderer.render_beauty(spp, denoise, 0, "cycles_reference")
+    return np.stack([raw[f"cycles_reference.{c}"] for c in "rgb"], axis=-1)
 
 
-def preview_resolution(scene, asked: int = 0) -> int:
-    """The preview's square side: ``asked``, else the scene's SSNRB preview setting, else its render size
-    (the larger side times the percentage; the views B was trained on are square)."""
-    setting = getattr(getattr(scene, "ssnrb", None), "preview_resolution", 0)
-    if asked or setting:
-        return int(asked or setting)
+def preview_size(scene, asked: int = 0) -> tuple[int, int]:
+    """The preview's (width, height): the scene's render size times its percentage, in the render's own
+    aspect; ``asked`` or the scene's SSNRB Preview Size, when set, is the larger side."""
     render = scene.render
-    return max(1, round(max(render.resolution_x, render.resolution_y) * render.resolution_percentage / 100))
+    width = max(1, round(render.resolution_x * render.resolution_percentage / 100))
+    height = max(1, round(render.resolution_y * render.resolution_percentage / 100))
+    side = int(asked or getattr(getattr(scene, "ssnrb", None), "preview_resolution", 0))
+    if side:
+        scale = side / max(width, height)
+        width, height = max(1, round(width * scale)), max(1, round(height * scale))
+    return width, height
+
+
+def preview_samples(scene, asked: int = 0) -> int:
+    """EEVEE's TAA samples for the lit image and the comparison: ``asked``, else the scene's SSNRB Preview
+    Samples, else the scene's own EEVEE render samples."""
+    setting = getattr(getattr(scene, "ssnrb", None), "preview_samples", 0)
+    return int(asked or setting or scene.eevee.taa_render_samples)
+
+
+WORLD_MAP_WIDTH, WORLD_MAP_SAMPLES = 64, 16
+
+
+def _uniform_world_colour(world) -> np.ndarray:
+    if world.node_tree is None:
+        return np.asarray(world.color[:3], np.float32)
+    outputs = [n for n in world.node_tree.nodes if n.type == "OUTPUT_WORLD"]
+    active = ([n for n in outputs if n.is_active_output] or outputs or [None])[0]
+    if active is None or not active.inputs["Surface"].is_linked:
+        return np.zeros(3, np.float32)
+    node = active.inputs["Surface"].links[0].from_node
+    return np.asarray(node.inputs["Color"].default_value[:3], np.float32) * np.float32(
+        node.inputs["Strength"].default_value)
+
+
+_WORLD_MAPS: dict = {}  # world signature -> its map: a second preview of the same world renders none
+
+
+def _world_signature(world, width: int, samples: int) -> str:
+    """Every node's type, input values, colour ramp and image, and every link of the world's tree: what its map
+    depends on."""
+    def value(socket):
+        default = getattr(socket, "default_value", None)
+        return repr(tuple(default) if hasattr(default, "__len__") and not isinstance(default, str) else default)
+
+    nodes = []
+    for node in world.node_tree.nodes:
+        ramp = getattr(node, "color_ramp", None)
+        image = getattr(node, "image", None)
+        nodes.append((node.name, node.bl_idname, [(i.identifier, value(i)) for i in node.inputs],
+                      [(e.position, tuple(e.color)) for e in ramp.elements] if ramp else None,
+                      image.filepath if image else None))
+    links = [(link.from_node.name, link.from_socket.identifier, link.to_node.name, link.to_socket.identifier)
+             for link in world.node_tree.links]
+    return json.dumps([world.name, width, samples, nodes, links], default=str)
+
+
+def world_environment(scene, width: int = WORLD_MAP_WIDTH, samples: int = WORLD_MAP_SAMPLES):
+    """The world's radiance by direction (glass_shading.WorldMap), what a ray leaving the screen sees: a uniform
+    world's colour, any other world rendered by Cycles into a small equirectangular map (every object hidden),
+    kept while the world's nodes stay as they are."""
+    from .glass_shading import WorldMap
+
+    world = scene.world
+    if world is None:
+        return WorldMap(colour=(0.0, 0.0, 0.0))
+    if world_is_uniform(world):
+        return WorldMap(colour=_uniform_world_colour(world))
+    signature = _world_signature(world, width, samples)
+    if signature not in _WORLD_MAPS:
+        _WORLD_MAPS.clear()
+        _WORLD_MAPS[signature] = _render_world_map(scene, width, samples)
+    return _WORLD_MAPS[signature]
+
+
+def _render_world_map(scene, width: int, samples: int):
+    import math
+    import tempfile
+
+    from ..formats.exr import read_exr
+
+    with Scratch() as scratch, tempfile.TemporaryDirectory(prefix="ssnrb-world-") as folder:
+        data = bpy.data.cameras.new("ssnrb_world_map")
+        scratch.on_exit(lambda: bpy.data.cameras.remove(data))
+        data.type, data.panorama_type = "PANO", "EQUIRECTANGULAR"
+        camera = bpy.data.objects.new("ssnrb_world_map", data)
+        scene.collection.objects.link(camera)
+        scratch.on_exit(lambda: bpy.data.objects.remove(camera))
+        camera.rotation_euler = (math.pi / 2, 0.0, -math.pi / 2)  # longitude pi at the left edge, z up
+        scratch.set(scene, "camera", camera)
+        for obj in scene.objects:
+            if obj is not camera:
+                scratch.set(obj, "hide_render", True)
+        for layer in scene.view_layers[1:]:
+            scratch.set(layer, "use", False)
+        render = scene.render
+        for owner, name, value in ((render, "engine", "CYCLES"), (render, "resolution_x", width),
+                                   (render, "resolution_y", width // 2), (render, "resolution_percentage", 100),
+                                   (render, "film_transparent", False), (render, "use_compositing", False),
+                                   (render, "use_sequencer", False), (scene.cycles, "samples", samples),
+                                   (scene.cycles, "use_denoising", False),
+                                   (scene.cycles, "use_adaptive_sampling", False)):
+            scratch.set(owner, name, value)
+        blender_compat.set_single_layer_exr(scratch.set, render.image_settings)
+        scratch.set(render.image_settings, "color_depth", "32")
+        path = Path(folder) / "world.exr"
+        scratch.set(render, "filepath", str(path))
+        bpy.ops.render.render(write_still=True, scene=scene.name)
+        channels = read_exr(path)
+    rgb = [next(v for k, v in channels.items() if k.rsplit(".", 1)[-1] == c) for c in "RGB"]
+    from .glass_shading import WorldMap
+
+    return WorldMap(image=np.stack(rgb, axis=-1))
+
+
+def glass_optics(roles) -> list:
+    """The shading's per-slot optics from the scene's glass (roles.GlassObject)."""
+    from .glass_shading import GlassOptics
+
+    return [GlassOptics(ior=g.ior, colour=tuple(getattr(g, "colour", (1.0, 1.0, 1.0))),
+                        roughness=float(getattr(g, "roughness", 0.0)),
+                        absorption=tuple(getattr(g, "absorption", (0.0, 0.0, 0.0)))) for g in roles.glass]
+
+
+def shade_glass(gbuffer: dict, inputs: dict, camera: dict, points, lit: np.ndarray, optics: list, world, bounds,
+                escaped=None, fresnel: bool = True, transmittance: bool = True, back_fresnel: bool = False,
+                escaped_directions=None) -> dict:
+    """The glass term of the composite (glass_shading.py) around the refracted points ``points`` (3,H,W world,
+    B's or a traced oracle's); ``world``: glass_shading.WorldMap; ``escaped`` (HxW bool): glass pixels whose
+    refracted ray has no point on screen and sees the world along its exit direction (from the G-buffer's
+    two interfaces, or ``escaped_directions`` HxWx3 where a tracer knows them).
+    -> {'glass' HxWx3 (zero off the glass), 'surface', 'refraction', 'reflection'}."""
+    from . import glass_shading as gs
+    from .numpy_analytic import trace_to_opaque
+    from .numpy_rbuffer import camera_depth, project_to_ndc
+
+    height, width = lit.shape[:2]
+    eye = np.linalg.inv(np.asarray(camera["view"], np.float64))[:3, 3]
+    surface = gs.glass_surface(gbuffer, eye, optics)
+    points = np.asarray(points, np.float32)
+    ndc, _ = project_to_ndc(points, inputs["V"], inputs["P"])
+    x, y = gs.ndc_to_texel(ndc, width, height)
+    exit_to_hit = np.linalg.norm(points.transpose(1, 2, 0) - surface.exit, axis=-1)
+    sigma = gs.blur_sigma_pixels(surface.roughness, exit_to_hit, camera_depth(points, inputs["V"])[0], height,
+                                 inputs["P"])
+    sigma = np.where(surface.mask, sigma, 0.0)
+    refraction = gs.BlurPyramid(lit, float(sigma.max(initial=0.0))).read(x, y, sigma)
+    if escaped is not None and np.any(escaped):
+        leaving = gs.exit_directions(surface, surface.back_normal) if escaped_directions is None \
+            else np.asarray(escaped_directions, np.float32)
+        sky = world(leaving[escaped])
+        refraction[escaped] = sky
+
+    reflection = np.zeros_like(lit)
+    if surface.mask.any():
+        directions = gs.reflected_directions(surface)[surface.mask]
+        reflection[surface.mask] = world(directions)
+        scale = float(np.linalg.norm(np.subtract(bounds.high, bounds.low)))
+        origins = surface.position[surface.mask] + directions * np.float32(1e-3 * scale)
+        hit, position = trace_to_opaque(inputs, bounds, origins, directions)
+        hit_ndc, on_screen = project_to_ndc(position.T[:, :, None], inputs["V"], inputs["P"])
+        rx, ry = gs.ndc_to_texel(hit_ndc[:, :, 0], width, height)
+        seen = gs.bilinear(lit, rx, ry)
+        inside = reflection[surface.mask]
+        reflection[surface.mask] = np.where((hit & on_screen[0, :, 0])[:, None], seen, inside)
+    glass = gs.composite_glass(surface, refraction, reflection, fresnel=fresnel, transmittance=transmittance,
+                               back_fresnel=back_fresnel)
+    return {"glass": glass, "surface": surface, "refraction": refraction, "reflection": reflection}
+
+
+@dataclass
+class PreviewFrame:
+    """EEVEE's buffers of the camera view, as the preview renders them (render.FrameRenderer.render_preview)."""
+
+    gbuffer: dict      # decoded channels (render.FrameRenderer.decode's names)
+    images: dict       # 'lit' (glass-free, lit), 'direct', 'eevee' (EEVEE at its best, or None): HxWx3
+    camera: dict       # apply_state.camera_record
+    inputs: dict       # B's inputs (formats/frames.generator_inputs)
+    milliseconds: float
+
+
+def render_preview_frame(scene, roles, bounds, size: tuple[int, int], samples: int, compare: bool) -> PreviewFrame:
+    """The preview's EEVEE renders of the current camera view at ``size`` (width, height), instrumented and
+    restored, and B's inputs from them."""
+    from ..formats.frames import CAMERA_PROJECTION_KEY, CAMERA_VIEW_KEY, generator_inputs
+
+    uniform_world = world_is_uniform(scene.world)  # before instrument_world replaces it
+    with blender_output_kept_on_failure("preview G-buffers"), Scratch() as scratch:
+        instrument.instrument_objects(scratch, scene, roles, [1.0 - v for v in bounds.low])
+        instrument.instrument_world(scratch, scene)
+        job = RenderJob(size[0], 1, 1, False, False, engine=blender_compat.EEVEE_ENGINE, height=size[1])
+        renderer = FrameRenderer(scratch, scene, roles, job, [0.0, 0.0, 0.0])
+        bpy.context.view_layer.update()
+        camera = apply_state.camera_record(scene, roles.camera, size[0], size[1])
+        start = time.perf_counter()
+        gbuffer, images = renderer.render_preview(compare, uniform_world, samples)
+        milliseconds = (time.perf_counter() - start) * 1e3
+    frame = {**gbuffer, CAMERA_VIEW_KEY: np.array(camera["view"]),
+             CAMERA_PROJECTION_KEY: np.array(camera["projection"])}
+    inputs = generator_inputs(frame, len(roles.glass), bounds)
+    return PreviewFrame(gbuffer=gbuffer, images=images, camera=camera, inputs=inputs, milliseconds=milliseconds)
+
+
+SHADINGS = ("glass", "lookup")  # the default glass shading (DESIGN.md §8), and the bare lookup it replaced
 
 
 def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0, threads: int = 0,
-                resolution: int = 0, compare: bool = True) -> PreviewResult:
-    """threads: onnxruntime's threads for B (0 = all cores); resolution: see preview_resolution;
-    compare: also render EEVEE at its best, which the refraction is then composited over (without it,
-    over the lit glass-free image: no glass shadows, and the bare background where B has no prediction).
+                resolution: int = 0, compare: bool = True, samples: int = 0,
+                shading: str = "glass") -> PreviewResult:
+    """threads: onnxruntime's threads for B (0 = all cores); resolution: see preview_size; samples: see
+    preview_samples; compare: also render EEVEE at its best, which the refraction is then composited over
+    (without it, over the lit glass-free image: no glass shadows, and the bare background where B has no
+    prediction); shading: 'glass' (Fresnel, tint, absorption, roughness) or 'lookup' (the bare refracted
+    lookup, for comparison).
 
     The network stays loaded between previews (onnx_inference keeps its session while the file is
     unchanged); EEVEE keeps its compiled shaders. Every buffer depends on the view, so each preview
     renders them all (render.FrameRenderer.render_preview).
     """
-    from ..formats.frames import CAMERA_PROJECTION_KEY, CAMERA_VIEW_KEY, SceneBounds, generator_inputs, \
-        load_object_textures
+    from ..formats.frames import SceneBounds, load_object_textures
     from .onnx_inference import needs_prior, open_run_generator, predict_rbuffer, prior_of
 
+    if shading not in SHADINGS:
+        raise SsnrbError(f"unknown preview shading {shading!r}; choose one of {', '.join(SHADINGS)}")
     milliseconds = {}
     start = time.perf_counter()
     network = open_run_generator(run_dir, threads)  # a missing, foreign or stale .onnx fails here, before rendering
@@ -118,7 +323,8 @@ def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0
         raise SsnrbError(f"run {run_dir} was trained on glass {dataset['glass']} but this scene has {scene_glass}: "
                          f"bake this scene, or open the scene the run was trained on")
     bounds = network.bounds or SceneBounds(tuple(dataset["bounds"]["min"]), tuple(dataset["bounds"]["max"]))
-    resolution = preview_resolution(scene, resolution)
+    size = preview_size(scene, resolution)
+    samples = preview_samples(scene, samples)
     object_textures = None
     if network.method in ("uv", "hybrid"):  # ml/models.TEXTURE_METHODS
         from ..formats import contract
@@ -131,21 +337,9 @@ def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0
         object_textures = load_object_textures(path, contract.read_manifest(path))
     milliseconds["load"] = (time.perf_counter() - start) * 1e3
 
-    uniform_world = world_is_uniform(scene.world)  # before instrument_world replaces it
-    with blender_output_kept_on_failure("preview G-buffers"), Scratch() as scratch:
-        instrument.instrument_objects(scratch, scene, roles, [1.0 - v for v in bounds.low])
-        instrument.instrument_world(scratch, scene)
-        renderer = FrameRenderer(scratch, scene, roles, RenderJob(resolution, 1, 1, False, False,
-                                                                   engine=blender_compat.EEVEE_ENGINE), [0.0, 0.0, 0.0])
-        bpy.context.view_layer.update()
-        camera = apply_state.camera_record(scene, roles.camera, resolution)
-        start = time.perf_counter()
-        gbuffer, images = renderer.render_preview(compare, uniform_world)
-        milliseconds["eevee"] = (time.perf_counter() - start) * 1e3
-
-    frame = {**gbuffer, CAMERA_VIEW_KEY: np.array(camera["view"]),
-             CAMERA_PROJECTION_KEY: np.array(camera["projection"])}
-    inputs = generator_inputs(frame, len(roles.glass), bounds)
+    frame = render_preview_frame(scene, roles, bounds, size, samples, compare)
+    milliseconds["eevee"] = frame.milliseconds
+    gbuffer, images, camera, inputs = frame.gbuffer, frame.images, frame.camera, frame.inputs
     prior = None
     if needs_prior(network):  # a B on the analytic base: the image-space prior, in numpy (numpy_analytic.py)
         start = time.perf_counter()
@@ -160,15 +354,35 @@ def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0
     start = time.perf_counter()
     mask = predicted["valid"][0].astype(bool)
     refraction = np.where(mask[..., None], predicted["rbuffer_texture"].transpose(1, 2, 0), 0.0)
+    glass_mask = inputs["glass_mask"][0] > 0.5
+    world = None
+    if shading == "glass" and network.method in ("ssnrb", "hybrid"):
+        world = world_environment(scene)
+        milliseconds["world"] = (time.perf_counter() - start) * 1e3
+        start = time.perf_counter()
+        escaped = glass_mask & ~mask  # no point on screen: the refracted ray leaves to the world
+        shaded = shade_glass(gbuffer, inputs, camera, predicted["coordinates"], images["lit"], glass_optics(roles),
+                             world, bounds, escaped=escaped)
+        if network.method == "hybrid":  # its fallback pixels refract the object textures' lookup, unblurred
+            from .glass_shading import composite_glass
+
+            keep = np.asarray(predicted["fallback"])[0][..., None]
+            shaded["glass"] = composite_glass(shaded["surface"], np.where(keep, refraction, shaded["refraction"]),
+                                              shaded["reflection"])
+        mask = glass_mask  # every glass pixel is shaded now
+        refraction = np.where(mask[..., None], shaded["glass"], 0.0)
+        milliseconds["shading"] = (time.perf_counter() - start) * 1e3
+    start = time.perf_counter()
     composite = np.where(mask[..., None], refraction, images["eevee"] if compare else images["lit"])
     milliseconds["composite"] = (time.perf_counter() - start) * 1e3
     result = PreviewResult(composite=composite, eevee=images["eevee"], refraction=refraction, mask=mask,
-                           glass_mask=inputs["glass_mask"][0] > 0.5, milliseconds=milliseconds,
-                           gbuffer=gbuffer, camera=camera, inputs=inputs, prediction=predicted, lit=images["lit"])
+                           glass_mask=glass_mask, milliseconds=milliseconds,
+                           gbuffer=gbuffer, camera=camera, inputs=inputs, prediction=predicted, lit=images["lit"],
+                           samples=samples, world=world)
     if cycles_spp:
         start = time.perf_counter()
         with blender_output_kept_on_failure("preview's Cycles reference"):
-            result.cycles = render_cycles_reference(scene, roles, resolution, cycles_spp)
+            result.cycles = render_cycles_reference(scene, roles, size, cycles_spp)
         milliseconds[f"cycles {cycles_spp} spp"] = (time.perf_counter() - start) * 1e3
     if to_images:
         from .preview_compositor import build_compositor
@@ -179,4 +393,30 @@ def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0
             _image_to_blender(EEVEE_IMAGE, result.eevee)
         cycles_image = _image_to_blender(CYCLES_IMAGE, result.cycles) if result.cycles is not None else None
         build_compositor(scene, refraction_image, cycles_image)
+        remember_preview_view(scene, camera, size)
     return result
+
+
+def view_signature(scene, size) -> str:
+    """What a preview depends on besides the network: the camera's world matrix and lens, the frame size."""
+    camera = scene.camera
+    if camera is None:
+        return ""
+    values = [round(v, 5) for row in camera.matrix_world for v in row]
+    data = camera.data
+    values += [round(getattr(data, name, 0.0), 5) for name in ("lens", "ortho_scale", "shift_x", "shift_y")]
+    return json.dumps({"camera": camera.name, "values": values, "size": list(size)})
+
+
+def remember_preview_view(scene, camera: dict, size) -> None:
+    """Stored with the scene's SSNRB settings, so the panel can say when the preview no longer shows this view."""
+    settings = getattr(scene, "ssnrb", None)
+    if settings is not None and hasattr(settings, "preview_view"):
+        settings.preview_view = view_signature(scene, size)
+
+
+def preview_is_stale(scene) -> bool:
+    """A preview was made, and the camera (or the frame size) has changed since."""
+    settings = getattr(scene, "ssnrb", None)
+    stored = getattr(settings, "preview_view", "") if settings is not None else ""
+    return bool(stored) and stored != view_signature(scene, preview_size(scene))

@@ -47,7 +47,8 @@ DEVICE_ITEMS = (("auto", "Auto", "CUDA, then Apple MPS, then CPU"), ("cpu", "CPU
 PREVIEW_ITEMS = (
     ("EEVEE", "EEVEE", "EEVEE's own render, no SSNRB"),
     ("SSNRB", "SSNRB", "EEVEE with the reconstructed refraction inside the glass"),
-    ("CYCLES", "Cycles", "The Cycles ground truth of the preview frame"),
+    ("CYCLES", "Cycles", "Cycles' render of the preview frame, made by Preview Refraction at Cycles Samples "
+                         "while Show is Cycles"),
 )
 
 
@@ -105,8 +106,22 @@ class SSNRB_SceneSettings(bpy.types.PropertyGroup):
 
     preview_mode: EnumProperty(name="Show", items=PREVIEW_ITEMS, default="SSNRB", update=_preview_mode_changed)
     preview_resolution: IntProperty(name="Preview Size", default=0, min=0, max=4096,
-                                    description="Side of the square preview in pixels; 0 uses the scene's render "
-                                                "size (its larger side times the percentage)")
+                                    description="The preview's larger side in pixels, in the render's aspect; 0 "
+                                                "uses the scene's render size (times its percentage)")
+    preview_samples: IntProperty(name="Preview Samples", default=0, min=0, max=4096,
+                                 description="EEVEE's samples for the lit image SSNRB looks the refraction up in "
+                                             "and for the EEVEE comparison; 0 uses the scene's EEVEE render "
+                                             "samples")
+    preview_cycles_samples: IntProperty(name="Cycles Samples", default=16, min=1, max=65536,
+                                        description="Samples of the Cycles render the preview makes when Show is "
+                                                    "Cycles")
+    render_output: StringProperty(name="Render Output", subtype="DIR_PATH", default="//ssnrb_render/",
+                                  description="Folder of Render Animation with SSNRB's frames (ssnrb_FFFF.png|exr)")
+    render_format: EnumProperty(name="Format", items=(("PNG", "PNG", "8-bit, display-mapped; also a video where "
+                                                                     "Blender has FFmpeg"),
+                                                      ("EXR", "EXR", "Linear radiance")), default="PNG")
+    preview_view: StringProperty(default="", options={"HIDDEN"},
+                                 description="The camera and frame size of the last preview (to tell it is stale)")
     preview_compare: BoolProperty(name="Compare with EEVEE", default=True,
                                   description="Also render EEVEE with its own refraction on (the EEVEE view, and "
                                               "what SSNRB is composited over); off, the preview takes about half "

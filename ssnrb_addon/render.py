@@ -31,6 +31,12 @@ class RenderJob:
     direct_samples: int = 1   # direct light is not a network input (EEVEE cannot match it); raise for R
     max_bounces: int = 32
     engine: str = "CYCLES"    # BLENDER_EEVEE for the preview: same layers, rasterised, no refraction targets
+    height: int = 0           # 0: square frames (datasets); the preview keeps the render's own aspect
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """(width, height) in pixels."""
+        return self.resolution, self.height or self.resolution
 
 
 def _new_layer(scratch: Scratch, scene, name: str, mode: int, slot: int = -1, passes=(), aovs=()):
@@ -59,17 +65,25 @@ def hidden_from_camera(objects):
             obj.visible_camera = visible
 
 
-def eevee_refraction_at_best(scratch: Scratch, scene) -> dict:
+def eevee_refraction_at_best(scratch: Scratch, scene, samples: int = 0) -> dict:
     """EEVEE's own refraction switched on as an artist would for glass (../shared/IMAGE_SPACE_REFRACTION.md §2):
-    ray tracing on, screen-traced at full resolution, every instrumented glass material ray-traced and dithered.
-    Off, EEVEE shows glass as an opaque dark surface. -> the settings, for the record."""
+    ray tracing on, screen-traced at full resolution, trace quality 0.25 with EEVEE's ray denoiser, every
+    instrumented glass material ray-traced and dithered (its sphere thickness left as Blender's default):
+    bench eevee's best setting (bench/results/eevee_sweep.md) but for its TAA, which is ``samples`` (0: the
+    scene's). Off, EEVEE shows glass as an opaque dark surface. -> the settings, for the record."""
     settings = {"use_raytracing": True, "ray_tracing_method": "SCREEN", "resolution_scale": "1",
+                "screen_trace_quality": 0.25, "use_denoise": True,
                 "use_raytrace_refraction": True, "surface_render_method": "DITHERED"}
     scratch.set(scene.eevee, "use_raytracing", True)
     scratch.set(scene.eevee, "ray_tracing_method", "SCREEN")
+    if samples:
+        scratch.set(scene.eevee, "taa_render_samples", int(samples))
+    settings["taa_render_samples"] = scene.eevee.taa_render_samples
     options = getattr(scene.eevee, "ray_tracing_options", None)
     if options is not None:
         scratch.set(options, "resolution_scale", "1")
+        scratch.set(options, "screen_trace_quality", 0.25)
+        scratch.set(options, "use_denoise", True)
     for material in bpy.data.materials:
         if material.name.startswith("ssnrb_glass_"):
             scratch.set(material, "use_raytrace_refraction", True)
@@ -134,6 +148,7 @@ class FrameRenderer:
         self.glass_layers = [n for n in self.data_layers if n.startswith("glass")]
         self.glass_objects = [scene.objects[g.name] for g in roles.glass]
         self.opaque_objects = [scene.objects[name] for name in roles.opaque]
+        self.scene_samples = scene.eevee.taa_render_samples  # the artist's, before the data renders' 1
         self._configure_common()
         if job.engine != "CYCLES":
             self._configure_eevee()
@@ -145,6 +160,8 @@ class FrameRenderer:
         s, r, c = self.scratch, self.scene.render, self.scene.cycles
         s.set(r, "engine", "CYCLES")
         s.set(r, "resolution_percentage", 100)
+        for name in ("resolution_x", "resolution_y", "filepath"):  # each render sets them; the artist's come back
+            s.set(r, name, getattr(r, name))
         s.set(r, "pixel_aspect_x", 1.0)
         s.set(r, "pixel_aspect_y", 1.0)
         s.set(r, "use_border", False)
@@ -183,51 +200,72 @@ class FrameRenderer:
             if material.name.startswith("ssnrb_"):
                 s.set(material, "surface_render_method", "DITHERED")
 
-    def render_preview(self, compare: bool = True, uniform_world: bool = False) -> tuple[dict, dict]:
-        """EEVEE, in up to three calls: -> (decoded G-buffer, {'lit', 'eevee'} HxWx3 images; 'eevee' None
-        unless ``compare``).
+    def render_preview(self, compare: bool = True, uniform_world: bool = False,
+                       samples: int = 0) -> tuple[dict, dict]:
+        """EEVEE, in up to three calls: -> (decoded G-buffer, {'lit', 'direct', 'eevee'} HxWx3 images ('eevee'
+        None unless ``compare``), 'samples', 'seconds' per call).
 
         Shadows, a large world probe and ray tracing each cost an EEVEE call a fixed time per view
-        layer on software GL (bench/results/design_choices.md), so each layer gets only what it
-        needs: the glass layers (data only) neither shadows nor more than the smallest probe; the
-        opaque layer, whose Combined is the lit glass-free image the refraction is looked up in, the
-        scene's own settings, in a call of its own (not paying the comparison's forced ray tracing);
-        the comparison beauty, EEVEE's own refraction on (eevee_refraction_at_best). A
+        layer on software GL (bench/results/design_choices.md), so each call gets only what it
+        needs: the data layers (glass and opaque G-buffers, at 1 TAA sample so every pass holds the
+        pixel centre's surface, on a transparent film so coverage is the alpha) neither shadows nor
+        more than the smallest probe; the lit glass-free image the refraction is looked up in, the
+        scene's own lighting and world, at ``samples`` TAA samples (0: the scene's EEVEE samples);
+        the comparison beauty, EEVEE at its best (eevee_refraction_at_best) at the same samples. A
         ``uniform_world`` (world_is_uniform) lights the same through the smallest probe, so every
         call takes it.
         """
-        resolution, eevee, world = self.job.resolution, self.scene.eevee, self.scene.world
+        size, eevee, world = self.job.size, self.scene.eevee, self.scene.world
+        samples = int(samples or self.scene_samples)
 
         def small_probe(scratch):
             if world is not None:
                 scratch.set(world, "probe_resolution", SMALLEST_WORLD_PROBE)
 
+        def shown(scratch):
+            scratch.set(self.scene.render, "film_transparent", False)  # the world is part of the picture
+            scratch.set(eevee, "taa_render_samples", samples)
+            if uniform_world:
+                small_probe(scratch)
+
+        seconds = {}
+        start = time.perf_counter()
         with Scratch() as unlit:
             unlit.set(eevee, "use_shadows", False)
             small_probe(unlit)
-            raw = self._render(self.glass_layers, resolution, "preview_glass")
+            raw = self._render(self.glass_layers + ["opaque"], size, "preview_data")
+        seconds["data"] = time.perf_counter() - start
+        start = time.perf_counter()
         with Scratch() as lit:
-            if uniform_world:
-                small_probe(lit)
-            raw.update(self._render(["opaque"], resolution, "preview_lit"))
+            shown(lit)
+            lit_raw = self._render(["opaque"], size, "preview_lit")
+        seconds["lit"] = time.perf_counter() - start
+        images = {"lit": np.stack([lit_raw[f"opaque.Combined.{c}"] for c in "RGB"], axis=-1),
+                  "direct": np.stack([lit_raw[f"opaque.Diffuse Direct.{c}"] for c in "RGB"], axis=-1),
+                  "eevee": None, "samples": samples, "seconds": seconds}
         if compare:
+            start = time.perf_counter()
             with Scratch() as best:
-                eevee_refraction_at_best(best, self.scene)
-                if uniform_world:
-                    small_probe(best)
-                raw.update(self._render(["beauty"], resolution, "preview_eevee"))
-        images = {"lit": np.stack([raw[f"opaque.Combined.{c}"] for c in "RGB"], axis=-1),
-                  "eevee": np.stack([raw[f"beauty.Combined.{c}"] for c in "RGB"], axis=-1) if compare else None}
-        return self.decode(raw), images
+                shown(best)
+                eevee_refraction_at_best(best, self.scene, samples)
+                best_raw = self._render(["beauty"], size, "preview_eevee")
+            images["eevee"] = np.stack([best_raw[f"beauty.Combined.{c}"] for c in "RGB"], axis=-1)
+            seconds["eevee"] = time.perf_counter() - start
+        gbuffer = self.decode(raw)
+        for c in "rgb":  # the lit call's direct light, with the scene's shadows
+            gbuffer[f"direct.{c}"] = images["direct"][..., "rgb".index(c)].astype(np.float32)
+        return gbuffer, images
 
     def _apply(self, settings):
         for owner, name, value in settings:
             setattr(owner, name, value)
 
-    def _render(self, layer_names, resolution, tag) -> dict[str, np.ndarray]:
+    def _render(self, layer_names, size, tag) -> dict[str, np.ndarray]:
+        """size: the square side, or (width, height)."""
         for name, layer in self.layers.items():
             layer.use = name in layer_names
-        self.scene.render.resolution_x = self.scene.render.resolution_y = resolution
+        width, height = (size, size) if isinstance(size, int) else size
+        self.scene.render.resolution_x, self.scene.render.resolution_y = int(width), int(height)
         path = Path(self.tmp.name) / f"{tag}.exr"
         self.scene.render.filepath = str(path)
         bpy.ops.render.render(write_still=True, scene=self.scene.name)
@@ -243,10 +281,10 @@ class FrameRenderer:
         bounce (the pixels are the same, the call is faster).
         """
         if self.glass_layer_per_side:
-            return self._render(self.data_layers, self.job.resolution, "data")
-        raw = self._render([n for n in self.data_layers if n not in self.glass_layers], self.job.resolution, "data")
+            return self._render(self.data_layers, self.job.size, "data")
+        raw = self._render([n for n in self.data_layers if n not in self.glass_layers], self.job.size, "data")
         with hidden_from_camera(self.opaque_objects):
-            raw.update(self._render(self.glass_layers, self.job.resolution, "glass"))
+            raw.update(self._render(self.glass_layers, self.job.size, "glass"))
         return raw
 
     def render_screen(self) -> dict[str, np.ndarray]:
@@ -290,7 +328,7 @@ class FrameRenderer:
         cycles.use_denoising = denoise
         cycles.seed = seed % (2 ** 31 - 1)
         try:
-            raw = self._render(["beauty"], self.job.resolution, name)
+            raw = self._render(["beauty"], self.job.size, name)
         finally:
             self._apply(self.data_settings)
         return {f"{name}.{c.lower()}": raw[f"beauty.Combined.{c}"] for c in "RGB"}

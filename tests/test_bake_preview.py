@@ -1,7 +1,9 @@
 """Through the installed extension: roles set by properties, Bake, then the EEVEE preview against Cycles.
 
-The preview is scored on the scene's glass mask between two composites of EEVEE's lit glass-free
-image: identity (at the glass pixel itself) and oracle (at the target traced by
+The scene has a textured sky and a sphere tinted by Volume Absorption, rendered 32 x 24. The preview is
+scored against Cycles in absolute terms (inside the glass and over the whole frame, next to EEVEE at its
+best), and on the scene's glass mask between composites of EEVEE's lit glass-free image with the same
+glass shading: identity (the point straight behind the glass) and oracle (the target traced by
 tests/reference_tracer.py through the scene meshes).
 """
 
@@ -11,9 +13,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 SCRIPT = Path(__file__).parent / "scripts" / "installed_bake_preview.py"
+PREVIEW_OVER_EEVEE = 0.8  # measured 0.59 (32 x 24, B after 300 steps); the bare lookup measured 1.25
+TINT_RATIO_TOLERANCE = 1.5  # preview G/R 2.72 against Cycles' 2.87; untinted 1.10, 2.6x off
 
 
 @pytest.fixture(scope="module")
@@ -37,23 +42,30 @@ def test_bake_writes_dataset_and_checkpoint_and_leaves_the_blend(outcome):
     assert outcome["checkpoints"], "the bake must leave a checkpoint"
 
 
-def _gap_closed(outcome, composite, where="in_glass"):
-    """Share of the identity-to-oracle L1 gap (against Cycles, on the glass) that a composite closes."""
-    identity, oracle = outcome[f"identity_vs_cycles_{where}"], outcome[f"oracle_vs_cycles_{where}"]
+def _gap_closed(outcome, composite, where="in_glass", shaded=False):
+    """Share of the identity-to-oracle L1 gap (against Cycles) that a composite closes; ``shaded``: the references
+    with the preview's glass shading, else the bare lookups."""
+    kind = "_shaded" if shaded else ""
+    identity, oracle = outcome[f"identity{kind}_vs_cycles_{where}"], outcome[f"oracle{kind}_vs_cycles_{where}"]
     return (identity - outcome[f"{composite}_vs_cycles_{where}"]) / (identity - oracle)
 
 
 def test_the_identity_and_oracle_composites_frame_a_real_gap(outcome):
-    """The references the preview is scored between: ignoring refraction is clearly worse than the traced lookup."""
-    assert outcome["glass_pixels"] > 20 and outcome["traced_valid_pixels"] > 0.8 * outcome["glass_pixels"]
-    assert outcome["oracle_vs_cycles_in_glass"] < 0.8 * outcome["identity_vs_cycles_in_glass"]
+    """The references the preview is scored between, both with the preview's glass shading: ignoring refraction
+    is clearly worse than the traced lookup on the pixels the tracer reaches (an oracle fed the identity's points
+    scores 1.0; measured 0.83 on the whole glass)."""
+    reached = outcome["traced_valid_pixels"] + outcome["traced_escaped_pixels"]
+    assert outcome["glass_pixels"] > 60 and reached > 0.7 * outcome["glass_pixels"]
+    assert outcome["oracle_shaded_vs_cycles_in_glass"] < 0.9 * outcome["identity_shaded_vs_cycles_in_glass"]
+    assert outcome["oracle_shaded_vs_cycles_traced"] < 0.9 * outcome["identity_shaded_vs_cycles_traced"]
 
 
 def test_preview_closes_half_the_identity_to_oracle_gap_and_changes_only_the_glass(outcome):
-    """Scored on the scene's glass mask against Cycles, between the identity and the traced-oracle composites."""
-    print(f"preview closes {_gap_closed(outcome, 'preview'):.2f} of the identity-to-oracle gap")
-    # measured 1.19; above 1 because the oracle falls back to EEVEE on the 4 glass pixels the tracer misses
-    assert _gap_closed(outcome, "preview") >= 0.65
+    """Scored against Cycles where the traced path reaches an opaque surface, between the shaded identity and
+    the shaded traced-oracle composites."""
+    closed = _gap_closed(outcome, "preview", "traced", shaded=True)
+    print(f"preview closes {closed:.2f} of the shaded identity-to-oracle gap on the traced pixels")
+    assert closed >= 0.5
     assert outcome["preview_valid_of_traced_valid"] >= 0.9
     assert outcome["preview_vs_eevee_in_mask"] > 0.02, "the preview must change the glass pixels"
     assert outcome["preview_vs_eevee_outside_max"] == 0.0
@@ -69,9 +81,9 @@ def test_the_comparison_shows_eevee_with_its_own_refraction_on(outcome):
 
 
 def test_preview_size_is_the_scenes_and_a_second_preview_is_warm(outcome):
-    """The scene's render size (its larger side), not the dataset's; the warm seconds are printed, not asserted
-    (speed belongs to bench/results)."""
-    assert outcome["preview_shape"] == [32, 32, 3]
+    """The scene's render size and aspect (32 x 24), not the dataset's square; the warm seconds are printed, not
+    asserted (speed belongs to bench/results)."""
+    assert outcome["preview_shape"] == [24, 32, 3]
     print(f"second and third preview of 32x32: {outcome['warm_preview_seconds']}")
 
 
@@ -108,3 +120,49 @@ def test_hybrid_preview_against_the_traced_oracle(outcome):
     assert _gap_closed(outcome, "hybrid") >= -2.25
     assert outcome["hybrid_vs_eevee_in_mask"] > 0.02
     assert outcome["hybrid_vs_eevee_outside_max"] == 0.0
+
+
+def test_the_preview_is_closer_to_cycles_than_eevee_at_its_best(outcome):
+    """Absolute, against Cycles 64 spp at the render's own size: inside the glass and over the whole frame."""
+    preview, eevee = outcome["preview_vs_cycles_in_glass"], outcome["eevee_vs_cycles_in_glass"]
+    print(f"in the glass: preview {preview:.4f}, EEVEE at its best {eevee:.4f}, lookup only "
+          f"{outcome['lookup_only_vs_cycles_in_glass']:.4f}, without Fresnel {outcome['without_fresnel_vs_cycles_in_glass']:.4f}"
+          f", without tint {outcome['without_tint_vs_cycles_in_glass']:.4f}; whole frame {outcome['preview_vs_cycles_whole']:.4f}"
+          f" vs {outcome['eevee_vs_cycles_whole']:.4f}")
+    assert preview < PREVIEW_OVER_EEVEE * eevee
+    assert outcome["preview_vs_cycles_whole"] < outcome["eevee_vs_cycles_whole"]
+
+
+def test_the_shaded_preview_lies_between_identity_and_oracle_and_needs_fresnel_and_tint(outcome):
+    """Identity, oracle and preview share one shading (Fresnel, reflection, absorption). The broken variants:
+    the preview without the tint lands beyond the identity; without Fresnel, on the slab seen at a grazing
+    angle (where reflection matters most), it is worse than with it (measured 7 % worse; bound 4 %)."""
+    identity, oracle = outcome["identity_shaded_vs_cycles_in_glass"], outcome["oracle_shaded_vs_cycles_in_glass"]
+    preview = outcome["preview_vs_cycles_in_glass"]
+    print(f"shaded: identity {identity:.4f}, preview {preview:.4f}, oracle {oracle:.4f}; without tint "
+          f"{outcome['without_tint_vs_cycles_in_glass']:.4f}; on the slab: preview {outcome['preview_vs_cycles_on_slab']:.4f}"
+          f", without Fresnel {outcome['without_fresnel_vs_cycles_on_slab']:.4f}, EEVEE {outcome['eevee_vs_cycles_on_slab']:.4f}")
+    assert preview <= identity
+    assert outcome["without_tint_vs_cycles_in_glass"] > identity
+    assert outcome["slab_pixels"] > 20
+    assert outcome["preview_vs_cycles_on_slab"] < 0.96 * outcome["without_fresnel_vs_cycles_on_slab"]
+    assert outcome["preview_vs_cycles_on_slab"] < outcome["eevee_vs_cycles_on_slab"]
+
+
+def test_a_non_black_world_stays_in_the_preview(outcome):
+    """Where the sky shows, the preview keeps Cycles' brightness (a black world read 0.37x before the film kept
+    the world)."""
+    assert outcome["sky_pixels"] > 20
+    ratios = outcome["sky_over_cycles"]
+    print(f"sky over Cycles: {ratios}")
+    for name in ("preview", "eevee", "lit"):
+        assert 0.8 < ratios[name] < 1.25, name
+
+
+def test_a_tinted_glass_keeps_its_tint(outcome):
+    """Green over red inside the absorbing sphere: the preview's follows Cycles', the untinted variant's does not."""
+    ratio = outcome["green_over_red_in_glass"]
+    print(f"G/R in the glass: {ratio}")
+    assert ratio["cycles"] > 1.5
+    assert abs(np.log(ratio["preview"] / ratio["cycles"])) < np.log(TINT_RATIO_TOLERANCE)
+    assert abs(np.log(ratio["without_tint"] / ratio["cycles"])) > np.log(TINT_RATIO_TOLERANCE)

@@ -34,7 +34,7 @@ def both_engines(tmp_path_factory):
             if engine == "CYCLES":
                 out[engine] = renderer.decode(renderer._render(renderer.data_layers, 48, engine))
             else:  # the preview's own calls (glass layers without shadows, the opaque layer lit)
-                out[engine], _ = renderer.render_preview(compare=False)
+                out[engine], _ = renderer.render_preview(compare=False, samples=1)
     return out
 
 

@@ -87,9 +87,30 @@ def test_preview_from_a_run_with_only_its_onnx(outcome):
     assert outcome["run_safetensors_left"] == []
     assert outcome["preview_operator"] == ["FINISHED"] and outcome["preview_image"]
     assert outcome["finite"] and outcome["mask_pixels"] > 0.5 * outcome["glass_pixels"] > 10
-    assert outcome["preview_shape"] == [28, 28]  # the sidebar's Preview Size, not the dataset's 24
+    assert outcome["render_settings_kept"], "the preview must leave the scene's render size and output path"
+    width, height = outcome["render_size"]
+    assert width > height  # the test scene renders wider than high, so a square preview would fail here
+    # the sidebar's Preview Size (28) is the larger side, not the dataset's 24, in the render's own aspect
+    assert outcome["preview_shape"] == [round(28 * height / width), 28]
     assert outcome["changed_in_glass"] > 0.0
     assert outcome["outside_max"] == 0.0
+
+
+def test_render_animation_writes_every_frame_resumes_and_reports_flicker(outcome):
+    """Three frames of a camera move: the frames, Cycles beside them, a flicker report and the video; a second
+    render of the same range finds every frame and renders none."""
+    assert outcome["animation_rendered"] == [1, 2, 3]
+    assert outcome["animation_pending_after"] == []
+    assert [f"ssnrb_{i:04d}.png" for i in (1, 2, 3)] == [n for n in outcome["animation_files"] if n.endswith(".png")]
+    assert "flicker.json" in outcome["animation_files"]
+    flicker = outcome["animation_flicker"]
+    assert flicker["pairs"] == 2 and flicker["cycles_change"] > 0  # the camera moved
+    assert 0 <= flicker["ssnrb_vs_cycles"] < 1 and 0 <= flicker["eevee_vs_cycles"] < 1
+    video = ["ssnrb.mp4"] if outcome["has_ffmpeg"] else []  # the bpy 4.5 module is built without FFmpeg
+    assert (outcome["animation_video"] or "").endswith("ssnrb.mp4") == bool(video)
+    assert outcome["animation_operator"] == ["FINISHED"]
+    assert outcome["animation_operator_files"] == sorted(["ssnrb_0001.png", "ssnrb_0002.png", "ssnrb_0003.png"]
+                                                         + video)
 
 
 def test_preview_network_matches_torch_on_the_eevee_buffers(outcome, one_torch_thread):

@@ -30,7 +30,11 @@ sys.modules[bench.__name__] = bench
 builder = importlib.import_module("bl_ext.user_default.ssnrb.bench.test_scene")
 preview = importlib.import_module("bl_ext.user_default.ssnrb.ssnrb_addon.preview")
 
-builder.build_test_scene(glass=("sphere",), texture="checker", orbit=True)
+# A textured sky that shows above a low back wall and in the glass, a sphere tinted by Volume Absorption and
+# a clear slab turned so the camera sees its face at a grazing angle: the faults an artist sees first (a black
+# world, lost tint, no Fresnel) change these pixels.
+builder.build_test_scene(glass=("sphere", "slab"), texture="checker", orbit=True, world="gradient", tinted=True,
+                         wall=1.6, slab_turn=1.2)
 scene = bpy.context.scene
 # Roles and ranges through the registered properties, as an artist would set them.
 sphere = bpy.data.objects["GlassSphere"]
@@ -78,7 +82,7 @@ def predict_rbuffer_keeping_result(*args, **kwargs):
 inference_module.predict_rbuffer = predict_rbuffer_keeping_result
 
 # The preview frame: the scene camera at its base pose (a view the sampler may never have drawn), at the
-# scene's render size (its larger side, as the preview's default is).
+# scene's render size and aspect (the preview's default).
 scene.render.resolution_x, scene.render.resolution_y, scene.render.resolution_percentage = 32, 24, 100
 result = preview.run_preview(scene, str(run), to_images=True, cycles_spp=64, threads=1)
 preview_seconds = []  # the same preview twice more (its images kept): the network and EEVEE's shaders are warm
@@ -98,12 +102,16 @@ from reference_tracer import trace_refraction  # noqa: E402
 from ssnrb.formats.camera import camera_ray_directions, ndc_to_pixel, project_points
 
 view, projection = np.array(result.camera["view"]), np.array(result.camera["projection"])
-size = lit.shape[0]
-origin, directions = camera_ray_directions(view, projection, size, size)
-sphere = bpy.data.objects["GlassSphere"]
-glass_mesh, smooth, normals = world_mesh(sphere)
-ior = next(n for n in sphere.active_material.node_tree.nodes if n.type == "BSDF_GLASS").inputs["IOR"].default_value
-traced = trace_refraction(origin, directions, [(glass_mesh, float(ior), smooth, normals)],
+height, width = lit.shape[:2]
+origin, directions = camera_ray_directions(view, projection, height, width)
+glass_meshes = []
+for name in ("GlassSphere", "GlassSlab"):
+    glass_object = bpy.data.objects[name]
+    glass_mesh, smooth, normals = world_mesh(glass_object)
+    ior = next(n for n in glass_object.active_material.node_tree.nodes
+               if n.type == "BSDF_GLASS").inputs["IOR"].default_value
+    glass_meshes.append((glass_mesh, float(ior), smooth, normals))
+traced = trace_refraction(origin, directions, glass_meshes,
                           [world_mesh(bpy.data.objects[name])[0] for name in ("Floor", "Wall")])
 traced_valid = traced["valid"] & glass
 
@@ -123,8 +131,39 @@ def bilinear(image, row, column):
 # image at the traced target's projection; where the traced path is invalid, EEVEE's own glass
 # (as the preview shows where its B has no usable prediction).
 identity_composite = np.where(glass[..., None], lit, result.eevee)
-row, column = ndc_to_pixel(project_points(view, projection, np.nan_to_num(traced["position"]))[0], size, size)
+row, column = ndc_to_pixel(project_points(view, projection, np.nan_to_num(traced["position"]))[0], height, width)
 oracle_composite = np.where(traced_valid[..., None], bilinear(lit, row, column), result.eevee)
+# The same three with the preview's glass shading (Fresnel, reflection, absorption): identity refracts nothing
+# (the point straight behind), oracle refracts to the traced target; and the preview with Fresnel dropped,
+# the broken variant the absolute bound must catch.
+from ssnrb.formats.frames import SceneBounds  # noqa: E402
+
+box = json.loads((work / "bake" / "dataset" / "dataset.json").read_text())["bounds"]  # the run's box
+bounds = SceneBounds(tuple(box["min"]), tuple(box["max"]))
+scene_roles = addon.ssnrb_addon.roles.gather_roles(scene)
+optics = preview.glass_optics(scene_roles)
+slot_of = {g.name: g.slot for g in scene_roles.glass}
+tinted_sphere = result.gbuffer[f"glass{slot_of['GlassSphere']}.coverage"] > 0.5
+grazing_slab = (result.gbuffer[f"glass{slot_of['GlassSlab']}.coverage"] > 0.5) & ~tinted_sphere
+straight = np.stack([result.gbuffer[f"opaque.position.{a}"] for a in "xyz"])
+shade = lambda points, **kw: preview.shade_glass(result.gbuffer, result.inputs, result.camera, points, lit,  # noqa
+                                                 optics, result.world, bounds, **kw)["glass"]
+behind_is_sky = glass & (result.gbuffer["opaque.coverage"] < 0.5)
+identity_shaded = np.where(glass[..., None], shade(straight, escaped=behind_is_sky, escaped_directions=directions),
+                           result.eevee)
+traced_points = np.nan_to_num(traced["position"]).transpose(2, 0, 1).astype(np.float32)
+from reference_tracer import REASON_ESCAPED  # noqa: E402
+
+traced_escaped = glass & (traced["reason"] == REASON_ESCAPED)  # the traced ray leaves to the sky
+oracle_shaded = np.where((traced_valid | traced_escaped)[..., None],
+                         shade(traced_points, escaped=traced_escaped, escaped_directions=traced["direction"]),
+                         result.eevee)
+coordinates = result.prediction["coordinates"]
+b_escaped = glass & ~result.prediction["valid"][0].astype(bool)  # as the preview shades them
+without_fresnel = np.where(inside[..., None], shade(coordinates, escaped=b_escaped, fresnel=False), result.eevee)
+without_tint = np.where(inside[..., None], shade(coordinates, escaped=b_escaped, transmittance=False), result.eevee)
+lookup_only = np.where(inside[..., None], result.prediction["rbuffer_texture"].transpose(1, 2, 0), result.eevee)
+sky = (result.gbuffer["opaque.coverage"] < 0.5) & ~glass  # where the sky itself shows
 
 
 def l1(a, b, where):
@@ -154,7 +193,7 @@ screen_lookup = glass & ~hybrid_fallback
 # The compositor as the artist's F12 sees it (EEVEE at 1 TAA sample, same resolution).
 scene.render.engine = "BLENDER_EEVEE"
 scene.eevee.taa_render_samples = 1
-scene.render.resolution_x = scene.render.resolution_y = result.composite.shape[0]
+scene.render.resolution_x, scene.render.resolution_y = result.composite.shape[1], result.composite.shape[0]
 scene.render.resolution_percentage = 100
 scene.render.image_settings.media_type = "MULTI_LAYER_IMAGE"
 scene.render.image_settings.color_depth = "32"
@@ -177,6 +216,27 @@ print("RESULT" + json.dumps({
     "dataset_frames": len(list((work / "bake" / "dataset" / "frames").glob("0*"))),
     "mask_pixels": int(inside.sum()), "glass_pixels": int(glass.sum()), "traced_valid_pixels": int(traced_valid.sum()),
     "preview_shape": list(result.composite.shape), "warm_preview_seconds": preview_seconds,
+    "identity_shaded_vs_cycles_in_glass": l1(identity_shaded, result.cycles, glass),
+    "oracle_shaded_vs_cycles_in_glass": l1(oracle_shaded, result.cycles, glass),
+    "without_fresnel_vs_cycles_in_glass": l1(without_fresnel, result.cycles, glass),
+    "without_tint_vs_cycles_in_glass": l1(without_tint, result.cycles, glass),
+    "lookup_only_vs_cycles_in_glass": l1(lookup_only, result.cycles, glass),
+    "preview_vs_cycles_whole": l1(result.composite, result.cycles, np.ones_like(glass)),
+    "eevee_vs_cycles_whole": l1(result.eevee, result.cycles, np.ones_like(glass)),
+    "sky_over_cycles": {name: float(image[sky].mean() / result.cycles[sky].mean()) for name, image in
+                        (("preview", result.composite), ("eevee", result.eevee), ("lit", lit))},
+    "sky_pixels": int(sky.sum()), "slab_pixels": int(grazing_slab.sum()),
+    "traced_escaped_pixels": int(traced_escaped.sum()),
+    "identity_shaded_vs_cycles_traced": l1(identity_shaded, result.cycles, traced_valid),
+    "oracle_shaded_vs_cycles_traced": l1(oracle_shaded, result.cycles, traced_valid),
+    "preview_vs_cycles_traced": l1(result.composite, result.cycles, traced_valid), "sphere_pixels": int(tinted_sphere.sum()),
+    "preview_vs_cycles_on_slab": l1(result.composite, result.cycles, grazing_slab),
+    "without_fresnel_vs_cycles_on_slab": l1(without_fresnel, result.cycles, grazing_slab),
+    "eevee_vs_cycles_on_slab": l1(result.eevee, result.cycles, grazing_slab),
+    "green_over_red_in_glass": {name: float(image[tinted_sphere][:, 1].mean()
+                                            / max(image[tinted_sphere][:, 0].mean(), 1e-6))
+                                for name, image in (("preview", result.composite), ("cycles", result.cycles),
+                                                    ("without_tint", without_tint))},
     "eevee_without_refraction_vs_cycles_in_glass": l1(modes["EEVEE"], result.cycles, glass),
     "eevee_vs_cycles_in_glass": l1(result.eevee, result.cycles, glass),
     "identity_vs_cycles_in_glass": l1(identity_composite, result.cycles, glass),

@@ -136,19 +136,43 @@ for weights in run.glob("*.safetensors"):
 result["run_safetensors_left"] = sorted(p.name for p in run.glob("*.safetensors"))
 preview_module = importlib.import_module(NAME + ".ssnrb_addon.preview")
 settings.preview_resolution = 28  # the sidebar's Preview Size (the dataset is 24 px)
+render_before = [scene.render.resolution_x, scene.render.resolution_y, scene.render.filepath]
 preview = preview_module.run_preview(scene, str(run), to_images=True, threads=1)
+result["render_settings_kept"] = render_before == [scene.render.resolution_x, scene.render.resolution_y,
+                                                   scene.render.filepath]
 inside, outside = preview.mask, ~preview.glass_mask
 np.savez(work / "preview_arrays.npz", opaque=preview.inputs["opaque"], glass=preview.inputs["glass"],
          coordinates=preview.prediction["coordinates"],
          **({"prior": preview.prediction["prior"]} if "prior" in preview.prediction else {}))
 result.update(
     mask_pixels=int(inside.sum()), glass_pixels=int(preview.glass_mask.sum()), preview_shape=list(preview.mask.shape),
+    render_size=[scene.render.resolution_x, scene.render.resolution_y],
     finite=bool(np.isfinite(preview.composite).all()),
     changed_in_glass=float(np.abs(preview.composite - preview.eevee)[inside].mean()) if inside.any() else 0.0,
     outside_max=float(np.abs(preview.composite - preview.eevee)[outside].max()),
     preview_image="SSNRB Preview" in bpy.data.images,
     preview_operator=sorted(bpy.ops.ssnrb.preview()),
 )
+
+# Render Animation with SSNRB: three frames of a camera move, with Cycles beside for the flicker report; a
+# second call finds every frame there and renders none (resume)
+camera = scene.camera
+for frame, shift in ((1, 0.0), (3, 0.3)):
+    camera.location.x += shift
+    camera.keyframe_insert("location", frame=frame)
+scene.frame_start, scene.frame_end = 1, 3
+animation_module = importlib.import_module(NAME + ".ssnrb_addon.render_animation")
+first = animation_module.AnimationRender(scene, str(run), work / "animation", (1, 3), cycles_spp=4)
+while first.render_next() is not None:
+    pass
+first_report = first.finish()
+again = animation_module.AnimationRender(scene, str(run), work / "animation", (1, 3), cycles_spp=4)
+result.update(has_ffmpeg=bpy.app.build_options.codec_ffmpeg, animation_rendered=first_report["rendered"], animation_pending_after=again.pending,
+              animation_files=sorted(p.name for p in (work / "animation").iterdir() if p.is_file()),
+              animation_flicker=first_report["flicker"], animation_video=first_report.get("video"))
+settings.render_output = str(work / "operator_animation")
+result["animation_operator"] = sorted(bpy.ops.ssnrb.render_animation())
+result["animation_operator_files"] = sorted(p.name for p in (work / "operator_animation").glob("ssnrb*"))
 
 # a B on the analytic base, trained and exported in the trainer Python on the Bake's dataset: its
 # preview computes the prior in numpy (numpy_analytic.py), again from the .onnx alone

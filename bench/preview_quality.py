@@ -1,0 +1,225 @@
+"""bench preview-quality: the image Preview Refraction shows, against Cycles, beside what an artist would use instead.
+
+Per scene (a built-in template; its test frames' cameras and objects as a seed-0 export draws them; at
+``--res`` on its larger side, in the render's own aspect), every row is scored against a ``--reference-spp`` Cycles render of the same view, the scene's
+materials and world untouched:
+- ``eevee_default``: EEVEE as a new user has it (the scene's settings, refraction off);
+- ``eevee_best``: EEVEE at its best (render.eevee_refraction_at_best), at ``--samples`` TAA samples;
+- ``analytic_lookup``: the preview as it was, the bare refracted lookup, at the analytic prior's points
+  (the weight-free default B; on bunny and buddha a trained B scores as the prior, bench/results/table1.md);
+- ``analytic_shaded``: the same points with the preview's glass shading (ssnrb_addon/glass_shading.py),
+  the world along the exit direction where the prior has no point on screen;
+- ``cycles_{n}spp`` / ``cycles_{n}spp_denoised``: Cycles at a few samples.
+Columns: glass-only L1 of the display images, FLIP over the glass's bounding box, whole-image FLIP, and the
+seconds of the row's renders and compute. Results: preview_quality[_RES].{json,md} and a side-by-side PNG per
+scene (EEVEE at its best | SSNRB | Cycles reference | |error| maps).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+DEFAULT_SCENES = ("bunny", "buddha", "hemisphere", "tinted", "frosted")
+CYCLES_LADDER = (1, 4, 16)
+CHILD_MARK = "PREVIEW_QUALITY "
+
+
+def _display(linear):
+    from ..ml.image.display import display
+
+    import torch
+
+    return display(torch.from_numpy(np.ascontiguousarray(linear.transpose(2, 0, 1)))[None])[0].permute(1, 2, 0).numpy()
+
+
+def _bounding_box(mask):
+    rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
+    return slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1)
+
+
+def score(reference, image, glass) -> dict:
+    """glass_l1, glass_flip (over the glass's bounding box) and whole-image flip of display images."""
+    from ..ml.eval.image_metrics import flip
+
+    a, b = _display(reference), _display(image)
+    box = _bounding_box(glass)
+    return {"glass_l1": float(np.abs(a - b)[glass].mean()), "glass_flip": flip(a[box], b[box]), "flip": flip(a, b)}
+
+
+def _child(template: str, res: int, samples: int, reference_spp: int, figure: str, frames: str) -> None:
+    """In a fresh Blender module: build the template, then for each test frame (its camera and objects drawn
+    as a seed-0 export draws them) render every row and print its scores as one marked line."""
+    import bpy
+
+    from ..formats.frames import SceneBounds
+    from ..ssnrb_addon import roles as roles_module
+    from ..ssnrb_addon.preview import preview_size
+    from ..ssnrb_addon.registration import ensure_registered
+    from ..ssnrb_addon.scenes.builtin import build_template
+
+    ensure_registered()
+    build_template(template)
+    scene = bpy.context.scene
+    roles = roles_module.gather_roles(scene)
+    box = roles_module.scene_bounds(scene, roles)
+    bounds = SceneBounds(tuple(box["min"]), tuple(box["max"]))
+    size = preview_size(scene, res)
+    from ..ssnrb_addon import apply_state
+    from ..ssnrb_addon.sampling import sample_state
+
+    for position, index in enumerate(int(i) for i in frames.split(",")):
+        apply_state.apply_state(scene, roles, sample_state(roles.variation, 0, index))
+        _frame_rows(scene, roles, bounds, size, samples, reference_spp,
+                    figure if position == 0 else None, {"frame": index})
+
+
+def _frame_rows(scene, roles, bounds, size, samples, reference_spp, figure, record) -> None:
+    import bpy
+
+    from ..ssnrb_addon import numpy_analytic
+    from ..ssnrb_addon.numpy_rbuffer import lookup, project_to_ndc
+    from ..ssnrb_addon.preview import (glass_optics, render_cycles_reference, render_preview_frame, shade_glass,
+                                       world_environment)
+
+    rows, images = {}, {}
+
+    start = time.perf_counter()
+    reference = render_cycles_reference(scene, roles, size, reference_spp)
+    reference_seconds = time.perf_counter() - start
+    render_preview_frame(scene, roles, bounds, size, 1, False)  # warm: EEVEE compiles its shaders once
+    start = time.perf_counter()
+    frame = render_preview_frame(scene, roles, bounds, size, samples, True)
+    eevee_seconds = time.perf_counter() - start
+    glass = frame.inputs["glass_mask"][0] > 0.5
+    images["eevee_best"] = frame.images["eevee"]
+    calls = frame.images["seconds"]
+    rows["eevee_best"] = {"seconds": calls["eevee"]}  # EEVEE's own render, alone
+
+    from ..ssnrb_addon import blender_compat
+
+    import tempfile
+
+    path = Path(tempfile.mkdtemp(prefix="ssnrb-quality-")) / "default.exr"
+    scene.render.engine = blender_compat.EEVEE_ENGINE
+    scene.eevee.taa_render_samples = samples
+    scene.render.resolution_x, scene.render.resolution_y, scene.render.resolution_percentage = *size, 100
+    scene.render.image_settings.media_type = "MULTI_LAYER_IMAGE"
+    scene.render.image_settings.color_depth = "32"
+    scene.render.filepath = str(path)
+    start = time.perf_counter()
+    bpy.ops.render.render(write_still=True)
+    rows["eevee_default"] = {"seconds": time.perf_counter() - start}
+    from ..formats.exr import read_exr
+
+    channels = read_exr(path)
+    prefix = next(k for k in channels if k.endswith(".R") and "Combined" in k).rsplit(".", 1)[0]
+    images["eevee_default"] = np.stack([channels[f"{prefix}.{c}"] for c in "RGB"], axis=-1)
+    path.unlink()
+
+    lit = frame.images["lit"]
+    start = time.perf_counter()
+    prior = numpy_analytic.prior_channels(frame.inputs, bounds)[0]
+    prior_seconds = time.perf_counter() - start
+    points, valid = bounds.denormalise(prior[0:3]), (prior[5] > 0.5) & glass
+    ndc, _ = project_to_ndc(points, frame.inputs["V"], frame.inputs["P"])
+    images["analytic_lookup"] = np.where(valid[..., None], lookup(lit.transpose(2, 0, 1), ndc).transpose(1, 2, 0),
+                                         frame.images["eevee"])
+    rows["analytic_lookup"] = {"seconds": eevee_seconds + prior_seconds}  # all three calls: what the button does
+    start = time.perf_counter()
+    world = world_environment(scene)
+    shaded = shade_glass(frame.gbuffer, frame.inputs, frame.camera, points, lit, glass_optics(roles), world, bounds,
+                         escaped=glass & ~valid)
+    images["analytic_shaded"] = np.where(glass[..., None], shaded["glass"], frame.images["eevee"])
+    rows["analytic_shaded"] = {"seconds": eevee_seconds + prior_seconds + time.perf_counter() - start}
+
+    for spp in CYCLES_LADDER:
+        for denoise in (False, True):
+            name = f"cycles_{spp}spp" + ("_denoised" if denoise else "")
+            start = time.perf_counter()
+            images[name] = render_cycles_reference(scene, roles, size, spp, denoise)
+            rows[name] = {"seconds": time.perf_counter() - start}
+    for name, image in images.items():
+        rows[name].update(score(reference, image, glass))
+
+    if figure:
+        from ..formats.png import write_png
+
+        shown = [images["eevee_best"], images["analytic_shaded"], reference]
+        errors = [np.repeat(np.abs(_display(image) - _display(reference)).mean(-1, keepdims=True), 3, -1)
+                  for image in (images["eevee_best"], images["analytic_shaded"])]
+        write_png(figure, np.concatenate([_display(image) for image in shown]
+                                         + [np.clip(4 * e, 0, 1) for e in errors], axis=1))
+    print(CHILD_MARK + json.dumps({**record, "size": list(size), "glass_pixels": int(glass.sum()),
+                                   "reference_seconds": reference_seconds, "rows": rows}), flush=True)
+
+
+TEST_FRAMES = (9, 19)  # the first two test-split frames of a seed-0 export (formats/contract.split_of)
+DEFAULT_ROW = "analytic_shaded"  # what the button shows for a B on the analytic base that stays at its prior
+
+
+def run_bench(scenes=DEFAULT_SCENES, res: int = 256, samples: int = 16, reference_spp: int = 1024,
+              frames=TEST_FRAMES, out="bench/results", progress=print) -> dict:
+    """-> {res, samples, reference_spp, scenes: {name: {default, frames, rows: {row: {metric: mean_std}}}}}."""
+    from .stats import machine_facts, mean_std
+    from .workspace import child_lines
+
+    out = Path(out)
+    suffix = "" if res == 256 else f"_{res}"
+    result = {"res": res, "samples": samples, "reference_spp": reference_spp, "scenes": {}}
+    for template in scenes:
+        progress(f"preview-quality: {template} at {res} px, test frames {list(frames)}")
+        figure = out / f"preview_quality{suffix}_{template}.png"
+        per_frame = [json.loads(line) for line in child_lines(
+            __name__, [template, res, samples, reference_spp, str(figure), ",".join(map(str, frames))], CHILD_MARK,
+            f"bench preview-quality's Blender process for {template}")]
+        for entry in per_frame:
+            progress(f"  frame {entry['frame']}: " + ", ".join(f"{name} {row['glass_l1']:.4f}"
+                                                               for name, row in entry["rows"].items()))
+        names = list(per_frame[0]["rows"])
+        metrics = list(per_frame[0]["rows"][names[0]])
+        result["scenes"][template] = {
+            "default": DEFAULT_ROW, "frames": [e["frame"] for e in per_frame], "size": per_frame[0]["size"],
+            "glass_pixels": [e["glass_pixels"] for e in per_frame], "figure": figure.name,
+            "rows": {name: {metric: mean_std([e["rows"][name][metric] for e in per_frame]) for metric in metrics}
+                     for name in names}}
+    result["machine"] = machine_facts()
+    return result
+
+
+def format_markdown(result: dict) -> str:
+    from .stats import cell
+
+    lines = [f"# Preview quality: the image the button shows against Cycles {result['reference_spp']} spp",
+             "", f"Larger side {result['res']} px in each render's aspect, the scene's test frames (mean ± std over "
+             f"frames), EEVEE at "
+             f"{result['samples']} TAA samples, software GL, 2 cores. Display images (Reinhard + sRGB); glass FLIP "
+             "over the glass's bounding box.", "",
+             "| scene | row | glass L1 | glass FLIP | FLIP | seconds |", "|---|---|---|---|---|---|"]
+    for scene, entry in result["scenes"].items():
+        for name, row in entry["rows"].items():
+            mark = " (**shown**)" if name == entry["default"] else ""
+            lines.append(f"| {scene} | {name}{mark} | {cell(row['glass_l1'])} | {cell(row['glass_flip'])} | "
+                         f"{cell(row['flip'])} | {row['seconds']['mean']:.1f} |")
+    return "\n".join(lines) + "\n"
+
+
+def run(args) -> int:
+    from .stats import write_results
+
+    scenes = tuple(args.scenes) if getattr(args, "scenes", None) else DEFAULT_SCENES
+    res = getattr(args, "res", None) or 256
+    frames = tuple(range(9, 10 * (args.frames or len(TEST_FRAMES)), 10))
+    result = run_bench(scenes, res=res, samples=getattr(args, "samples", None) or 16, frames=frames, out=args.out)
+    write_results(args.out, "preview_quality" + ("" if res == 256 else f"_{res}"), result, format_markdown(result))
+    print(format_markdown(result))
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    _child(sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), sys.argv[5], sys.argv[6])

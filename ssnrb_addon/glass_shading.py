@@ -1,0 +1,290 @@
+"""Glass shading of the preview's composite, in numpy (Blender's Python, no torch): DESIGN.md §8.
+
+Inside the glass the preview shows ``F · reflection + (1 − F) · T · L``:
+- ``F``: the exact dielectric Fresnel reflectance (unpolarised) of the nearest glass front, from its
+  normal, the view direction and the IOR;
+- ``reflection``: what the mirrored view ray sees, looked up in the lit image where it lands on an
+  opaque surface on screen, else the world's radiance along it;
+- ``T``: the transmittance, the material's transmission colour once per interface times
+  Beer–Lambert ``exp(−σ_a · d)`` over the front-to-back thickness ``d`` of every glass layer the
+  pixel's view ray crosses (the G-buffer holds both sides);
+- ``L``: the refracted lookup of the lit image at B's point, blurred over a footprint that grows
+  with the glass's roughness and the distance from the exit point to the hit (``BlurPyramid``).
+
+Each function works on whole images (channels last, row 0 at the top) with no per-pixel loop.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+_F32 = np.float32
+# B3-spline taps of the à trous pyramid: a kernel of variance 1 at spacing 1, 4**l at spacing 2**l
+_B3 = np.array([1.0, 4.0, 6.0, 4.0, 1.0], _F32) / _F32(16.0)
+# The angular spread (radians, one standard deviation) of light through a rough glass, per unit of GGX
+# alpha (= roughness²), both interfaces together: the frosted template's best at 96 px
+# (bench/results/design_choices.md).
+SPREAD_PER_ALPHA = 3.0
+
+
+@dataclass(frozen=True)
+class GlassOptics:
+    """What the shading reads of one glass object's material (roles.GlassObject's optics)."""
+
+    ior: float
+    colour: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    roughness: float = 0.0
+    absorption: tuple[float, float, float] = (0.0, 0.0, 0.0)  # σ_a per world unit
+
+
+def fresnel_dielectric(cos_incident: np.ndarray, eta) -> np.ndarray:
+    """Unpolarised Fresnel reflectance of a smooth dielectric interface.
+
+    ``cos_incident``: cosine between the incoming ray (reversed) and the normal on its side, in [0, 1];
+    ``eta``: the IOR ratio transmitted side / incident side (glass seen from air: its IOR). Total
+    internal reflection gives 1. At normal incidence ((eta − 1) / (eta + 1))², at grazing 1.
+    """
+    cos_i = np.clip(np.asarray(cos_incident, _F32), 0.0, 1.0)
+    eta = np.asarray(eta, _F32)
+    sin_t2 = (1.0 - cos_i * cos_i) / (eta * eta)
+    cos_t = np.sqrt(np.maximum(1.0 - sin_t2, 0.0))
+    r_s = (cos_i - eta * cos_t) / np.maximum(cos_i + eta * cos_t, _F32(1e-12))
+    r_p = (eta * cos_i - cos_t) / np.maximum(eta * cos_i + cos_t, _F32(1e-12))
+    return np.where(sin_t2 >= 1.0, _F32(1.0), 0.5 * (r_s * r_s + r_p * r_p)).astype(_F32)
+
+
+def beer_lambert(absorption, thickness: np.ndarray) -> np.ndarray:
+    """Transmittance exp(−σ_a · d), (..., 3), of ``thickness`` (...) world units through σ_a (3,)."""
+    return np.exp(-np.asarray(absorption, _F32) * np.asarray(thickness, _F32)[..., None]).astype(_F32)
+
+
+def level_sigmas(levels: int) -> np.ndarray:
+    """Standard deviation in pixels of each pyramid level's kernel: level l sums the variances 4**k, k <= l."""
+    return np.sqrt((4.0 ** (np.arange(levels) + 1) - 1.0) / 3.0).astype(_F32)
+
+
+def _atrous_pass(image: np.ndarray, spacing: int, axis: int) -> np.ndarray:
+    """One B3 tap set along ``axis`` with taps ``spacing`` apart, the border pixel repeated."""
+    size = image.shape[axis]
+    out = np.zeros_like(image)
+    for tap, weight in zip(range(-2, 3), _B3):
+        index = np.clip(np.arange(size) + tap * spacing, 0, size - 1)
+        out += weight * np.take(image, index, axis=axis)
+    return out
+
+
+class BlurPyramid:
+    """The lit image blurred at a ladder of widths (à trous B3-spline levels, all at full resolution),
+    read with a per-pixel width: the two levels around it, bilinear in each, mixed linearly in sigma.
+
+    Level -1 is the image itself (sigma 0); level l's kernel has sigma ``level_sigmas(l + 1)[l]``.
+    """
+
+    def __init__(self, image: np.ndarray, max_sigma: float):
+        self.levels = [np.asarray(image, _F32)]
+        self.sigmas = [0.0]
+        count = 0
+        while max_sigma > self.sigmas[-1] and count < 8:
+            previous = self.levels[-1]
+            spacing = 2 ** count
+            self.levels.append(_atrous_pass(_atrous_pass(previous, spacing, 0), spacing, 1))
+            count += 1
+            self.sigmas.append(float(level_sigmas(count)[-1]))
+        self.sigmas = np.asarray(self.sigmas, _F32)
+
+    def read(self, x: np.ndarray, y: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+        """Bilinear reads at texel coordinates x, y (0 = the first texel's centre) of the image blurred by
+        ``sigma`` pixels (clamped to the ladder); -> (..., 3)."""
+        if len(self.sigmas) == 1:
+            return bilinear(self.levels[0], x, y)
+        sigma = np.clip(np.asarray(sigma, _F32), 0.0, self.sigmas[-1])
+        upper = np.clip(np.searchsorted(self.sigmas, sigma, side="left"), 1, len(self.sigmas) - 1)
+        lower = upper - 1
+        span = self.sigmas[upper] - self.sigmas[lower]
+        mix = ((sigma - self.sigmas[lower]) / span)[..., None]
+        result = np.zeros(np.shape(x) + (self.levels[0].shape[-1],), _F32)
+        for level in np.union1d(lower, upper):
+            weight = np.where((lower == level)[..., None], 1.0 - mix, 0.0) + np.where((upper == level)[..., None],
+                                                                                        mix, 0.0)
+            result += weight * bilinear(self.levels[level], x, y)
+        return result
+
+
+def bilinear(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """image (H,W,C) at texel coordinates x, y (0 = the first texel's centre), border-clamped -> (..., C)."""
+    height, width = image.shape[:2]
+    x = np.clip(np.asarray(x, _F32), 0.0, width - 1.0)
+    y = np.clip(np.asarray(y, _F32), 0.0, height - 1.0)
+    x0, y0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
+    x1, y1 = np.minimum(x0 + 1, width - 1), np.minimum(y0 + 1, height - 1)
+    wx, wy = (x - x0)[..., None], (y - y0)[..., None]
+    top = image[y0, x0] * (1.0 - wx) + image[y0, x1] * wx
+    bottom = image[y1, x0] * (1.0 - wx) + image[y1, x1] * wx
+    return (top * (1.0 - wy) + bottom * wy).astype(_F32)
+
+
+def ndc_to_texel(ndc: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """NDC (2, ...) (x right, y up, [-1, 1] spanning the outer pixel edges) -> texel x, y (row 0 at the top)."""
+    return ((ndc[0] + 1.0) * width - 1.0) * 0.5, ((1.0 - ndc[1]) * height - 1.0) * 0.5
+
+
+def _vec(frame: dict, name: str) -> np.ndarray:
+    return np.stack([frame[f"{name}.{axis}"] for axis in "xyz"], axis=-1).astype(_F32)
+
+
+def _normalised(v: np.ndarray) -> np.ndarray:
+    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), _F32(1e-12))
+
+
+@dataclass
+class GlassSurface:
+    """Per pixel of the frame, what the shading needs of its glass (HxW or HxWx3, channels last)."""
+
+    mask: np.ndarray            # bool: a glass front is seen
+    position: np.ndarray        # the nearest front, world
+    exit: np.ndarray            # that layer's back (where the refracted ray leaves), world; the front if none
+    back_normal: np.ndarray     # that layer's back normal (outward; zero where it has no back)
+    normal: np.ndarray          # its normal, turned towards the camera
+    view: np.ndarray            # unit camera ray through the pixel
+    ior: np.ndarray             # of the nearest front's object (1 where no glass)
+    fresnel: np.ndarray         # F at the nearest front
+    back_fresnel: np.ndarray    # F where the refracted ray meets that layer's back (0 without one, or under TIR)
+    transmittance: np.ndarray   # T (3): colours per interface and Beer–Lambert over every crossed layer
+    roughness: np.ndarray       # of the nearest front's object
+
+
+def glass_surface(frame: dict, eye, optics: list[GlassOptics]) -> GlassSurface:
+    """``frame``: the decoded G-buffer (render.FrameRenderer.decode's names, glass{slot}.*), ``eye`` the camera
+    position (3,), ``optics`` one entry per glass slot."""
+    height, width = frame["opaque.coverage"].shape
+    eye = np.asarray(eye, _F32)
+    depth = np.full((height, width), np.inf, _F32)
+    position = np.zeros((height, width, 3), _F32)
+    exit_point = np.zeros((height, width, 3), _F32)
+    back_normal = np.zeros((height, width, 3), _F32)
+    normal = np.zeros((height, width, 3), _F32)
+    ior = np.ones((height, width), _F32)
+    roughness = np.zeros((height, width), _F32)
+    transmittance = np.ones((height, width, 3), _F32)
+    for slot, glass in enumerate(optics):
+        prefix = f"glass{slot}."
+        covered = frame[prefix + "coverage"] > 0.5
+        front = _vec(frame, prefix + "front.position")
+        back = _vec(frame, prefix + "back.position")
+        has_back = covered & (np.linalg.norm(_vec(frame, prefix + "back.normal"), axis=-1) > 0.5)
+        distance = np.linalg.norm(front - eye, axis=-1)
+        nearer = covered & (distance < depth)
+        depth = np.where(nearer, distance, depth)
+        position = np.where(nearer[..., None], front, position)
+        exit_point = np.where(nearer[..., None], np.where(has_back[..., None], back, front), exit_point)
+        back_normal = np.where(nearer[..., None], np.where(has_back[..., None],
+                                                           _vec(frame, prefix + "back.normal"), 0.0), back_normal)
+        normal = np.where(nearer[..., None], _vec(frame, prefix + "front.normal"), normal)
+        ior = np.where(nearer, _F32(glass.ior), ior)
+        roughness = np.where(nearer, _F32(glass.roughness), roughness)
+        thickness = np.where(has_back, np.linalg.norm(back - front, axis=-1), 0.0)
+        colour = np.asarray(glass.colour, _F32) ** np.where(has_back, 2.0, 1.0)[..., None]  # one per interface
+        layer = colour * beer_lambert(glass.absorption, thickness)
+        transmittance = np.where(covered[..., None], transmittance * layer, transmittance)
+    mask = np.isfinite(depth)
+    view = _normalised(np.where(mask[..., None], position - eye, 0.0))
+    normal = _normalised(normal)
+    facing = np.sum(view * normal, axis=-1)
+    normal = np.where((facing > 0)[..., None], -normal, normal)
+    cosine = np.abs(facing)
+    fresnel = np.where(mask, fresnel_dielectric(cosine, ior), 0.0).astype(_F32)
+    inside, _ = _refract(view, normal, 1.0 / ior)
+    back_cosine = np.abs(np.sum(inside * _normalised(back_normal), axis=-1))
+    back = fresnel_dielectric(back_cosine, 1.0 / ior)
+    has_back = np.linalg.norm(back_normal, axis=-1) > 0.5
+    back_fresnel = np.where(mask & has_back & (back < 1.0), back, 0.0).astype(_F32)
+    return GlassSurface(back_fresnel=back_fresnel, mask=mask, position=position, exit=exit_point, back_normal=back_normal, normal=normal, view=view, ior=ior, fresnel=fresnel,
+                        transmittance=transmittance, roughness=roughness)
+
+
+def _refract(direction: np.ndarray, normal: np.ndarray, eta) -> tuple[np.ndarray, np.ndarray]:
+    """Snell in vector form, ``normal`` facing the incoming ray, eta = n_in / n_out -> (direction, TIR mask);
+    under total internal reflection the mirrored direction."""
+    cosine = -np.sum(direction * normal, axis=-1, keepdims=True)
+    eta = np.asarray(eta, _F32)[..., None]
+    k = 1.0 - eta * eta * (1.0 - cosine * cosine)
+    tir = k[..., 0] < 0.0
+    refracted = eta * direction + (eta * cosine - np.sqrt(np.maximum(k, 0.0))) * normal
+    mirrored = direction + 2.0 * cosine * normal
+    return _normalised(np.where(tir[..., None], mirrored, refracted)), tir
+
+
+def exit_directions(surface: GlassSurface, back_normal: np.ndarray) -> np.ndarray:
+    """Where a view ray leaves the nearest glass layer, refracted at its front and at its back (the back
+    normal, outward, read at the same pixel: the G-buffer's thin-lens view of the layer), (H,W,3)."""
+    inside, _ = _refract(surface.view, surface.normal, 1.0 / surface.ior)
+    outward = _normalised(back_normal)
+    facing = np.where((np.sum(inside * outward, axis=-1) > 0)[..., None], -outward, outward)  # towards the ray
+    has_back = np.linalg.norm(back_normal, axis=-1) > 0.5
+    leaving, _ = _refract(inside, facing, surface.ior)
+    return np.where(has_back[..., None], leaving, inside)
+
+
+def reflected_directions(surface: GlassSurface) -> np.ndarray:
+    """The mirrored view ray at the nearest front, (H,W,3)."""
+    v, n = surface.view, surface.normal
+    return _normalised(v - 2.0 * np.sum(v * n, axis=-1, keepdims=True) * n)
+
+
+def blur_sigma_pixels(roughness: np.ndarray, exit_to_hit: np.ndarray, hit_depth: np.ndarray, height: int,
+                      projection: np.ndarray, spread_per_alpha: float | None = None) -> np.ndarray:
+    """The refracted lookup's blur (pixels, one sigma): the angular spread of a rough glass (``spread_per_alpha``
+    x GGX alpha) over the exit-to-hit distance, divided by a pixel's world size at the hit's view depth."""
+    projection = np.asarray(projection, np.float64)
+    perspective = abs(projection[3, 2]) > 1e-6
+    pixel = 2.0 / (height * max(abs(projection[1, 1]), 1e-12))
+    pixel_world = pixel * (np.maximum(hit_depth, 1e-6) if perspective else 1.0)
+    alpha = np.asarray(roughness, _F32) ** 2
+    spread_per_alpha = SPREAD_PER_ALPHA if spread_per_alpha is None else spread_per_alpha
+    return (spread_per_alpha * alpha * np.asarray(exit_to_hit, _F32) / pixel_world).astype(_F32)
+
+
+def composite_glass(surface: GlassSurface, refraction: np.ndarray, reflection: np.ndarray,
+                    fresnel: bool = True, transmittance: bool = True, back_fresnel: bool = False) -> np.ndarray:
+    """``F · reflection + (1 − F) · T · refraction`` on the glass (HxWx3); zero elsewhere. ``fresnel`` /
+    ``transmittance`` off drop that term (the broken variants the tests and bench compare against);
+    ``back_fresnel`` also takes (1 − F_back) off the refraction: physically the second interface's loss, but
+    off by default, since it measured worse against Cycles (whose light reflected inside the glass leaves
+    through it elsewhere; bench/results/design_choices.md)."""
+    zero = np.zeros(surface.mask.shape + (1,), _F32)
+    f = surface.fresnel[..., None] if fresnel else zero
+    f_back = surface.back_fresnel[..., None] if fresnel and back_fresnel else zero
+    t = surface.transmittance if transmittance else np.ones_like(surface.transmittance)
+    shaded = f * reflection + (1.0 - f) * (1.0 - f_back) * t * refraction
+    return np.where(surface.mask[..., None], shaded, 0.0).astype(_F32)
+
+
+class WorldMap:
+    """The world's radiance by direction: an equirectangular image (Blender's convention: longitude
+    pi - 2 pi u, latitude pi / 2 - pi v, row 0 at the top, z up), or one colour for a uniform world."""
+
+    def __init__(self, image: np.ndarray | None = None, colour=(0.0, 0.0, 0.0)):
+        self.image = None if image is None else np.asarray(image, _F32)
+        self.colour = np.asarray(colour, _F32)
+
+    def __call__(self, directions: np.ndarray) -> np.ndarray:
+        """(..., 3) world directions -> (..., 3) radiance."""
+        directions = np.asarray(directions, _F32)
+        if self.image is None:
+            return np.broadcast_to(self.colour, directions.shape).astype(_F32)
+        d = _normalised(directions)
+        height, width = self.image.shape[:2]
+        u = ((np.pi - np.arctan2(d[..., 1], d[..., 0])) / (2.0 * np.pi)) % 1.0
+        v = (np.pi / 2 - np.arcsin(np.clip(d[..., 2], -1.0, 1.0))) / np.pi
+        x, y = u * width - 0.5, np.clip(v * height - 0.5, 0.0, height - 1.0)
+        x0 = np.floor(x).astype(np.int64)
+        y0 = np.minimum(np.floor(y).astype(np.int64), height - 1)
+        fx, fy = (x - x0)[..., None], (y - y0)[..., None]
+        x0, x1 = x0 % width, (x0 + 1) % width  # longitude wraps around
+        y1 = np.minimum(y0 + 1, height - 1)
+        image = self.image
+        top = image[y0, x0] * (1 - fx) + image[y0, x1] * fx
+        bottom = image[y1, x0] * (1 - fx) + image[y1, x1] * fx
+        return (top * (1 - fy) + bottom * fy).astype(_F32)

@@ -1,0 +1,163 @@
+"""The preview's glass shading (ssnrb_addon/glass_shading.py) against closed forms and per-pixel loops."""
+
+import numpy as np
+import pytest
+
+from ssnrb.ssnrb_addon import glass_shading as gs
+
+
+def test_fresnel_at_normal_incidence_grazing_and_total_internal_reflection():
+    for ior in (1.33, 1.5, 2.42):
+        assert gs.fresnel_dielectric(1.0, ior) == pytest.approx(((ior - 1) / (ior + 1)) ** 2, rel=1e-5)
+        assert gs.fresnel_dielectric(0.0, ior) == pytest.approx(1.0, abs=1e-6)
+    # from inside glass (eta = 1 / IOR) beyond the critical angle: everything reflects
+    critical = np.sqrt(1.0 - (1 / 1.5) ** 2)  # cos of asin(1 / 1.5)
+    assert gs.fresnel_dielectric(critical * 0.9, 1 / 1.5) == 1.0
+    assert gs.fresnel_dielectric(critical * 1.1, 1 / 1.5) < 1.0
+
+
+def test_fresnel_equals_the_s_and_p_reflectances_of_snell():
+    """Against Fresnel's equations written with angles (sin / tan forms), not with cosines as the code is."""
+    ior = 1.5
+    theta = np.linspace(0.05, 1.5, 40)
+    theta_t = np.arcsin(np.sin(theta) / ior)
+    r_s = (np.sin(theta - theta_t) / np.sin(theta + theta_t)) ** 2
+    r_p = (np.tan(theta - theta_t) / np.tan(theta + theta_t)) ** 2
+    np.testing.assert_allclose(gs.fresnel_dielectric(np.cos(theta), ior), 0.5 * (r_s + r_p), rtol=1e-4, atol=1e-6)
+
+
+def test_beer_lambert_through_a_slab_is_the_exact_exponential():
+    sigma = np.array([2.7, 0.6, 2.4])
+    thickness = np.array([0.0, 0.25, 1.0])
+    expected = np.exp(-sigma[None] * thickness[:, None])
+    np.testing.assert_allclose(gs.beer_lambert(sigma, thickness), expected, rtol=1e-6)
+
+
+def _kernel_1d(level: int) -> np.ndarray:
+    """The 1-D footprint of pyramid level ``level`` built independently: the dilated B3 kernels convolved."""
+    kernel = np.array([1.0])
+    for k in range(level + 1):
+        dilated = np.zeros(4 * 2 ** k + 1)
+        dilated[:: 2 ** k] = np.array([1, 4, 6, 4, 1]) / 16
+        kernel = np.convolve(kernel, dilated)
+    return kernel
+
+
+def test_each_blur_level_is_its_footprint_summed_pixel_by_pixel():
+    """Inside the image every level is one kernel (the dilated B3 kernels convolved) summed pixel by pixel;
+    at the border, the first level repeats the border pixel."""
+    rng = np.random.default_rng(3)
+    height, width = 41, 47
+    image = rng.random((height, width, 3)).astype(np.float32)
+    pyramid = gs.BlurPyramid(image, max_sigma=9.0)
+    assert len(pyramid.levels) == 5  # sigmas 0, 1, 2.24, 4.58, 9.22
+    for level in range(1, len(pyramid.levels)):
+        kernel = _kernel_1d(level - 1)
+        radius = len(kernel) // 2
+        offsets = np.arange(-radius, radius + 1)
+        assert np.sqrt((kernel * offsets ** 2).sum()) == pytest.approx(pyramid.sigmas[level], rel=1e-6)
+        pixels = [(20, 23), (radius, width - 1 - radius)] if radius <= 20 else []
+        pixels += [(0, 0), (height - 1, 3), (7, width - 1)] if level == 1 else []
+        for row, col in pixels:
+            expected = np.zeros(3)
+            for dy, wy in zip(offsets, kernel):
+                for dx, wx in zip(offsets, kernel):
+                    y, x = np.clip(row + dy, 0, height - 1), np.clip(col + dx, 0, width - 1)
+                    expected += wy * wx * image[y, x]
+            np.testing.assert_allclose(pyramid.levels[level][row, col], expected, rtol=1e-4, atol=1e-5)
+
+
+def test_a_read_between_levels_mixes_them_linearly_in_sigma():
+    rng = np.random.default_rng(4)
+    image = rng.random((16, 16, 3)).astype(np.float32)
+    pyramid = gs.BlurPyramid(image, max_sigma=3.0)
+    x, y = np.array([4.25, 7.0]), np.array([9.5, 3.0])
+    s1, s2 = pyramid.sigmas[1], pyramid.sigmas[2]
+    sigma = np.array([s1, 0.25 * s1 + 0.75 * s2])
+    read = pyramid.read(x, y, sigma)
+    np.testing.assert_allclose(read[0], gs.bilinear(pyramid.levels[1], x[:1], y[:1])[0], rtol=1e-5)
+    expected = 0.25 * gs.bilinear(pyramid.levels[1], x[1:], y[1:]) + 0.75 * gs.bilinear(pyramid.levels[2], x[1:], y[1:])
+    np.testing.assert_allclose(read[1], expected[0], rtol=1e-5)
+    np.testing.assert_allclose(pyramid.read(x, y, np.zeros(2)), gs.bilinear(image, x, y), rtol=1e-6)
+
+
+def test_blur_width_grows_with_roughness_and_distance_and_shrinks_with_depth():
+    projection = np.array([[2.0, 0, 0, 0], [0, 2.0, 0, 0], [0, 0, -1.0, -0.2], [0, 0, -1.0, 0]])
+    sigma = gs.blur_sigma_pixels(np.array([0.0, 0.3, 0.6, 0.3]), np.array([1.0, 1.0, 1.0, 2.0]),
+                                 np.array([5.0, 5.0, 5.0, 5.0]), 100, projection, spread_per_alpha=1.0)
+    # one pixel at depth 5 is 2 * 5 / (100 * 2) = 0.05 world units; alpha = 0.09 over 1 unit -> 1.8 px
+    np.testing.assert_allclose(sigma, [0.0, 1.8, 7.2, 3.6], rtol=1e-5)
+
+
+def _flat_glass_frame(height=4, width=5, ior=1.5, thickness=0.5, tilt=0.0):
+    """A pane facing the camera at the origin looking down -z: front at z = -2, back ``thickness`` behind."""
+    ys, xs = np.mgrid[0:height, 0:width].astype(np.float32)
+    frame = {"opaque.coverage": np.zeros((height, width), np.float32)}
+    normal = np.array([np.sin(tilt), 0.0, np.cos(tilt)], np.float32)
+    for name, z in (("front", -2.0), ("back", -2.0 - thickness)):
+        position = np.stack([xs * 0.01, ys * 0.01, np.full_like(xs, z)], -1)
+        for i, axis in enumerate("xyz"):
+            frame[f"glass0.{name}.position.{axis}"] = position[..., i]
+            frame[f"glass0.{name}.normal.{axis}"] = np.full_like(xs, normal[i] * (1 if name == "front" else -1))
+    frame["glass0.coverage"] = np.ones((height, width), np.float32)
+    frame["glass0.ior"] = np.full((height, width), ior, np.float32)
+    return frame
+
+
+def test_the_composite_mixes_reflection_and_absorbed_refraction_by_fresnel():
+    optics = [gs.GlassOptics(ior=1.5, colour=(0.9, 1.0, 1.0), absorption=(2.0, 0.5, 0.0))]
+    surface = gs.glass_surface(_flat_glass_frame(thickness=0.5), (0.0, 0.0, 0.0), optics)
+    assert surface.mask.all()
+    f = surface.fresnel[0, 0]
+    assert f == pytest.approx(0.04, abs=2e-3)  # near-normal view of IOR 1.5
+    t = np.array([0.81, 1.0, 1.0]) * np.exp(-np.array([2.0, 0.5, 0.0]) * 0.5)
+    np.testing.assert_allclose(surface.transmittance[0, 0], t, rtol=2e-3)
+    refraction = np.full((4, 5, 3), 0.5, np.float32)
+    reflection = np.full((4, 5, 3), 2.0, np.float32)
+    shaded = gs.composite_glass(surface, refraction, reflection)
+    np.testing.assert_allclose(shaded[0, 0], f * 2.0 + (1 - f) * t * 0.5, rtol=1e-5)
+    # with the back interface's loss: the refracted ray meets the parallel back at normal incidence too
+    f_back = surface.back_fresnel[0, 0]
+    assert f_back == pytest.approx(f, rel=0.05)
+    np.testing.assert_allclose(gs.composite_glass(surface, refraction, reflection, back_fresnel=True)[0, 0],
+                               f * 2.0 + (1 - f) * (1 - f_back) * t * 0.5, rtol=1e-5)
+    # the broken variants differ, each by the term it drops
+    assert not np.allclose(gs.composite_glass(surface, refraction, reflection, fresnel=False), shaded)
+    assert not np.allclose(gs.composite_glass(surface, refraction, reflection, transmittance=False), shaded)
+
+
+def test_a_grazing_view_reflects_more_and_mirrors_about_the_normal():
+    frame = _flat_glass_frame(tilt=1.3)  # the pane turned 74 degrees away from the camera
+    surface = gs.glass_surface(frame, (0.0, 0.0, 0.0), [gs.GlassOptics(ior=1.5)])
+    cosine = abs(np.sum(surface.view[0, 0] * surface.normal[0, 0]))
+    assert surface.fresnel[0, 0] == pytest.approx(gs.fresnel_dielectric(cosine, 1.5), rel=1e-6)
+    assert surface.fresnel[0, 0] > 0.2
+    mirrored = gs.reflected_directions(surface)[0, 0]
+    v, n = surface.view[0, 0], surface.normal[0, 0]
+    np.testing.assert_allclose(np.dot(mirrored, n), -np.dot(v, n), rtol=1e-5)
+    np.testing.assert_allclose(np.linalg.norm(mirrored), 1.0, rtol=1e-6)
+
+
+def test_a_ray_through_a_parallel_pane_leaves_in_its_own_direction():
+    """Two refractions through parallel faces give back the incoming direction (and a tilted pane too)."""
+    for tilt in (0.0, 0.6):
+        surface = gs.glass_surface(_flat_glass_frame(tilt=tilt), (0.3, -0.2, 0.0), [gs.GlassOptics(ior=1.5)])
+        leaving = gs.exit_directions(surface, surface.back_normal)
+        np.testing.assert_allclose(leaving, surface.view, atol=1e-5)
+
+
+def test_the_world_map_reads_blenders_equirectangular_convention():
+    """Longitude pi - 2 pi u (u from the left), latitude pi / 2 - pi v (v from the top), wrapping in longitude."""
+    height, width = 8, 16
+    rows, cols = np.mgrid[0:height, 0:width]
+    longitude = np.pi - 2 * np.pi * (cols + 0.5) / width
+    latitude = np.pi / 2 - np.pi * (rows + 0.5) / height
+    directions = np.stack([np.cos(latitude) * np.cos(longitude), np.cos(latitude) * np.sin(longitude),
+                           np.sin(latitude)], -1)
+    image = np.random.default_rng(5).random((height, width, 3)).astype(np.float32)
+    np.testing.assert_allclose(gs.WorldMap(image)(directions), image, atol=1e-5)
+    # halfway across the seam (longitude pi): the mean of the first and last columns
+    seam = np.array([np.cos(latitude[3, 0]) * -1.0, 0.0, np.sin(latitude[3, 0])])
+    np.testing.assert_allclose(gs.WorldMap(image)(seam[None])[0], 0.5 * (image[3, 0] + image[3, -1]), atol=1e-5)
+    np.testing.assert_allclose(gs.WorldMap(colour=(0.2, 0.3, 0.4))(directions[:2, :2]), np.full((2, 2, 3), [0.2, 0.3, 0.4]),
+                               rtol=1e-6)
