@@ -2,7 +2,7 @@
 
     PYTHONPATH=... python -m ssnrb.bench.analytic_numbers [--work bench/work] [--out bench/results]
 
-Accuracy: ``ssnrb score`` (ml/score.py) of analytic, identity and oracle on the test split
+Accuracy: ``ssnrb score`` (ml/eval/score.py) of analytic, identity and oracle on the test split
 of the bunny, buddha and hemisphere draft datasets (64x64, exported by bench/workspace.py
 like the other benches). Speed: analytic + W2S + lookup on one bunny frame (batch 1,
 torch.inference_mode, median of warm repeats) at 64, 128 and 256 pixels, with 1 and 2 torch
@@ -147,7 +147,7 @@ def run(work_root=None, out="bench/results"):
               "notes": ["timings on a shared 2-core machine under load from other jobs (1-minute load average "
                         "recorded with each); batch 1, torch.inference_mode, median of warm repeats",
                         "accuracy: L1 of the R-buffer against the ray-traced refracted albedo (target.albedo) on "
-                        "supervised glass pixels of the test split (ml/metrics.py), via ml/score.py",
+                        "supervised glass pixels of the test split (ml/eval/rbuffer_metrics.py), via ml/eval/score.py",
                         "the prior is a few thousand tensor operations per frame (refinement steps, march chunks, "
                         "TIR retries), independent of the pixel count: at 64 px their fixed cost (tens of "
                         "microseconds each in eager PyTorch) is most of the time; at 256 px the march's gathers "

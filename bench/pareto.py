@@ -16,11 +16,11 @@ only re-scores:
    the names ``bench stability`` reuses), the CrystalNet-like peer (uv, m,
    ``--architecture crystalnet``: ml/models/peer.py), ONE renderer R (size s) trained on
    ground-truth R-buffers and used for every R-buffer method, and the GlassNet R;
-4. scoring on the K frames: R.L1 of each B (ml/metrics), T.L1 / FLIP ... of R's image
-   against the *same* 1024-spp reference (ml/image_metrics, display-referred), stage
+4. scoring on the K frames: R.L1 of each B (ml/eval/rbuffer_metrics), T.L1 / FLIP ... of R's image
+   against the *same* 1024-spp reference (ml/eval/image_metrics, display-referred), stage
    times (B, projection+lookup, R at batch 1, torch.inference_mode, warm, median of
    repeats; one torch thread and the machine's default threads), params and FLOPs;
-5. the size ladder (ml/sizing.choose_rung on each method's val R.L1: the ``--size auto``
+5. the size ladder (ml/train/sizing.choose_rung on each method's val R.L1: the ``--size auto``
    choice), the Pareto fronts in (ms, T.L1) and (ms, FLIP), bench/results/pareto.json
    and pareto.png (bench/pareto_chart.py), the table on stdout and in pareto.md.
 
@@ -264,7 +264,8 @@ def score(dataset: Path, generators: dict, renderer_truth: Path, renderer_glassn
 # -- stage 5: ladder, front, files ---------------------------------------------------------------
 
 def size_ladders(points: list[dict], methods=METHODS, timing_key: str = "threads_1") -> dict:
-    """Per method: the rungs (val R.L1, params, FLOPs, ms) and ml/sizing.choose_rung's pick, with its speed-up vs m."""
+    """Per method: the rungs (val R.L1, params, FLOPs, ms) and ml/train/sizing.choose_rung's pick, with its
+    speed-up vs m."""
     from ..ml.train.sizing import TOLERANCE, choose_rung
 
     ladders = {}
@@ -329,7 +330,8 @@ def assemble(network_points: list[dict], baselines: dict, budgets: dict, stage_s
         "it gets each B's predicted R-buffer, so the points differ only in B (CrystalNet, too, trains its R on "
         "ground-truth R-buffers); ml/eval/evaluate.py's Table 1 trains R per method. glassnet: its own R, no R-buffer",
         "accuracy: T.L1, FLIP (and L1, SSIM, T.SSIM, T.Amp) of R's image against a 1024-spp Cycles render of the same "
-        "frame (bench/render_baselines.py saves it), display-referred as ml/image_metrics; R.L1 (ml/metrics) on the "
+        "frame (bench/render_baselines.py saves it), display-referred as ml/eval/image_metrics; R.L1 "
+        "(ml/eval/rbuffer_metrics) on the "
         "same frames, val_r_l1 on the val split (the --size auto criterion)",
         f"speed: ms per frame at batch 1, torch.inference_mode, warm, median of {budgets['timing_repeats']} repeats "
         f"in this process; stages b (B), lookup (projection + texture lookup), r (R); total = their sum; threads_N = "
@@ -344,10 +346,12 @@ def assemble(network_points: list[dict], baselines: dict, budgets: dict, stage_s
         "object index, and normalised world position at weight 2 in place of CrystalNet's refracted normal, which "
         "our dataset lacks)",
         "R.L1 of uv and crystalnet is against the object texture at the traced UV, that of the screen-space "
-        "methods against the screen texture at the traced point's projection (ml/metrics): compare T.L1/FLIP "
+        "methods against the screen texture at the traced point's projection (ml/eval/rbuffer_metrics): "
+        "compare T.L1/FLIP "
         "across methods, R.L1 within a method",
         "size ladder: the rungs are the ssnrb (screen, uv) B of sizes xs/s/m trained with equal step budgets; "
-        "ml/sizing.choose_rung keeps the smallest rung within 5 % of the best val R.L1; speed-up = paper-width (m) "
+        "ml/train/sizing.choose_rung keeps the smallest rung within 5 % of the best val R.L1; speed-up = "
+        "paper-width (m) "
         "ms / chosen ms",
         *extra_notes,
     ]

@@ -7,8 +7,11 @@ materials and world untouched:
 - ``eevee_best``: EEVEE at its best (render.eevee_refraction_at_best), at ``--samples`` TAA samples;
 - ``analytic_lookup``: the preview as it was, the bare refracted lookup, at the analytic prior's points
   (the weight-free default B; on bunny and buddha a trained B scores as the prior, bench/results/table1.md);
-- ``analytic_shaded``: the same points with the preview's glass shading (ssnrb_addon/glass_shading.py),
-  the world along the exit direction where the prior has no point on screen;
+- ``analytic_shaded``: the same points with the preview's glass shading (ssnrb_addon/glass_shading.py), and
+  EEVEE's own refraction (given the absorption it ignores) where the prior has no point (the button's image);
+- ``analytic_shaded_lit``: the same with *Compare with EEVEE* off: the world along the exit direction where the
+  prior has no point, the lit glass-free image outside the glass;
+- ``eevee_equal_time``: EEVEE at its best at the TAA samples that take what ``analytic_shaded_lit`` takes;
 - ``cycles_{n}spp`` / ``cycles_{n}spp_denoised``: Cycles at a few samples.
 Columns: glass-only L1 of the display images, FLIP over the glass's bounding box, whole-image FLIP, and the
 seconds of the row's renders and compute. Results: preview_quality[_RES].{json,md} and a side-by-side PNG per
@@ -131,10 +134,26 @@ def _frame_rows(scene, roles, bounds, size, samples, reference_spp, figure, reco
     rows["analytic_lookup"] = {"seconds": eevee_seconds + prior_seconds}  # all three calls: what the button does
     start = time.perf_counter()
     world = world_environment(scene)
-    shaded = shade_glass(frame.gbuffer, frame.inputs, frame.camera, points, lit, glass_optics(roles), world, bounds,
+    optics = glass_optics(roles)
+    shaded = shade_glass(frame.gbuffer, frame.inputs, frame.camera, points, lit, optics, world, bounds)
+    own = frame.images["eevee"] * shaded["surface"].absorbed  # EEVEE's own where the prior has no point
+    shading_seconds = time.perf_counter() - start
+    images["analytic_shaded"] = np.where(valid[..., None], shaded["glass"], np.where(glass[..., None], own,
+                                                                                      frame.images["eevee"]))
+    rows["analytic_shaded"] = {"seconds": eevee_seconds + prior_seconds + shading_seconds}
+    # Compare with EEVEE off: the world along the exit direction where the prior has no point, the lit
+    # glass-free image outside the glass, no comparison render
+    start = time.perf_counter()
+    unseen = shade_glass(frame.gbuffer, frame.inputs, frame.camera, points, lit, optics, world, bounds,
                          escaped=glass & ~valid)
-    images["analytic_shaded"] = np.where(glass[..., None], shaded["glass"], frame.images["eevee"])
-    rows["analytic_shaded"] = {"seconds": eevee_seconds + prior_seconds + time.perf_counter() - start}
+    images["analytic_shaded_lit"] = np.where(glass[..., None], unseen["glass"], lit)
+    rows["analytic_shaded_lit"] = {"seconds": calls["data"] + calls["lit"] + prior_seconds
+                                   + time.perf_counter() - start}
+    # EEVEE at its best with its samples lowered (or raised) until its render takes what that preview takes
+    equal = max(1, int(samples * rows["analytic_shaded_lit"]["seconds"] / max(calls["eevee"], 1e-6)))
+    again = render_preview_frame(scene, roles, bounds, size, equal, True)
+    images["eevee_equal_time"] = again.images["eevee"]
+    rows["eevee_equal_time"] = {"seconds": again.images["seconds"]["eevee"], "samples": equal}
 
     for spp in CYCLES_LADDER:
         for denoise in (False, True):
@@ -180,11 +199,11 @@ def run_bench(scenes=DEFAULT_SCENES, res: int = 256, samples: int = 16, referenc
             progress(f"  frame {entry['frame']}: " + ", ".join(f"{name} {row['glass_l1']:.4f}"
                                                                for name, row in entry["rows"].items()))
         names = list(per_frame[0]["rows"])
-        metrics = list(per_frame[0]["rows"][names[0]])
         result["scenes"][template] = {
             "default": DEFAULT_ROW, "frames": [e["frame"] for e in per_frame], "size": per_frame[0]["size"],
             "glass_pixels": [e["glass_pixels"] for e in per_frame], "figure": figure.name,
-            "rows": {name: {metric: mean_std([e["rows"][name][metric] for e in per_frame]) for metric in metrics}
+            "rows": {name: {metric: mean_std([e["rows"][name][metric] for e in per_frame])
+                            for metric in per_frame[0]["rows"][name]}
                      for name in names}}
     result["machine"] = machine_facts()
     return result
@@ -202,6 +221,8 @@ def format_markdown(result: dict) -> str:
     for scene, entry in result["scenes"].items():
         for name, row in entry["rows"].items():
             mark = " (**shown**)" if name == entry["default"] else ""
+            if name == "eevee_equal_time":
+                mark += f" (TAA {row['samples']['mean']:.0f})"
             lines.append(f"| {scene} | {name}{mark} | {cell(row['glass_l1'])} | {cell(row['glass_flip'])} | "
                          f"{cell(row['flip'])} | {row['seconds']['mean']:.1f} |")
     return "\n".join(lines) + "\n"

@@ -3,7 +3,7 @@
     python -m ssnrb bench stability [--work bench/work] [--out bench/results] [--steps 500]
 
 One small case per known failure; each reports every method's R-buffer metrics
-(ml/metrics.rbuffer_metrics: R.L1, L1 vs the ray-traced albedo, off-screen fraction,
+(ml/eval/rbuffer_metrics: R.L1, L1 vs the ray-traced albedo, off-screen fraction,
 NDC / coordinate / UV errors ...) and, per method, ``finite`` (no NaN/inf in its
 output, R-buffer or metrics) and ``crashed`` (the error text, instead of aborting the
 suite). Methods: every B method of ml/models.METHODS (ssnrb, screen, uv, and hybrid when

@@ -27,6 +27,9 @@ _B3 = np.array([1.0, 4.0, 6.0, 4.0, 1.0], _F32) / _F32(16.0)
 # alpha (= roughness²), both interfaces together: the frosted template's best at 96 px
 # (bench/results/design_choices.md).
 SPREAD_PER_ALPHA = 3.0
+# The least blur of the refracted lookup, in pixels: a pixel's own footprint, as the path tracer's pixel filter
+# integrates it, where one sharp sample aliases. bench/results/design_choices.md: 0.5 of 0.5, 1, 1.5, 2.
+PIXEL_SIGMA = 0.5
 
 
 @dataclass(frozen=True)
@@ -152,6 +155,7 @@ class GlassSurface:
     fresnel: np.ndarray         # F at the nearest front
     back_fresnel: np.ndarray    # F where the refracted ray meets that layer's back (0 without one, or under TIR)
     transmittance: np.ndarray   # T (3): colours per interface and Beer–Lambert over every crossed layer
+    absorbed: np.ndarray        # Beer–Lambert alone (3): what EEVEE's own refraction lacks (BLENDER_5_NOTES §14)
     roughness: np.ndarray       # of the nearest front's object
 
 
@@ -168,6 +172,7 @@ def glass_surface(frame: dict, eye, optics: list[GlassOptics]) -> GlassSurface:
     ior = np.ones((height, width), _F32)
     roughness = np.zeros((height, width), _F32)
     transmittance = np.ones((height, width, 3), _F32)
+    absorbed = np.ones((height, width, 3), _F32)
     for slot, glass in enumerate(optics):
         prefix = f"glass{slot}."
         covered = frame[prefix + "coverage"] > 0.5
@@ -186,8 +191,9 @@ def glass_surface(frame: dict, eye, optics: list[GlassOptics]) -> GlassSurface:
         roughness = np.where(nearer, _F32(glass.roughness), roughness)
         thickness = np.where(has_back, np.linalg.norm(back - front, axis=-1), 0.0)
         colour = np.asarray(glass.colour, _F32) ** np.where(has_back, 2.0, 1.0)[..., None]  # one per interface
-        layer = colour * beer_lambert(glass.absorption, thickness)
-        transmittance = np.where(covered[..., None], transmittance * layer, transmittance)
+        absorption = beer_lambert(glass.absorption, thickness)
+        transmittance = np.where(covered[..., None], transmittance * colour * absorption, transmittance)
+        absorbed = np.where(covered[..., None], absorbed * absorption, absorbed)
     mask = np.isfinite(depth)
     view = _normalised(np.where(mask[..., None], position - eye, 0.0))
     normal = _normalised(normal)
@@ -200,7 +206,7 @@ def glass_surface(frame: dict, eye, optics: list[GlassOptics]) -> GlassSurface:
     back = fresnel_dielectric(back_cosine, 1.0 / ior)
     has_back = np.linalg.norm(back_normal, axis=-1) > 0.5
     back_fresnel = np.where(mask & has_back & (back < 1.0), back, 0.0).astype(_F32)
-    return GlassSurface(back_fresnel=back_fresnel, mask=mask, position=position, exit=exit_point, back_normal=back_normal, normal=normal, view=view, ior=ior, fresnel=fresnel,
+    return GlassSurface(back_fresnel=back_fresnel, absorbed=absorbed, mask=mask, position=position, exit=exit_point, back_normal=back_normal, normal=normal, view=view, ior=ior, fresnel=fresnel,
                         transmittance=transmittance, roughness=roughness)
 
 
@@ -234,16 +240,19 @@ def reflected_directions(surface: GlassSurface) -> np.ndarray:
 
 
 def blur_sigma_pixels(roughness: np.ndarray, exit_to_hit: np.ndarray, hit_depth: np.ndarray, height: int,
-                      projection: np.ndarray, spread_per_alpha: float | None = None) -> np.ndarray:
+                      projection: np.ndarray, spread_per_alpha: float | None = None,
+                      pixel_sigma: float | None = None) -> np.ndarray:
     """The refracted lookup's blur (pixels, one sigma): the angular spread of a rough glass (``spread_per_alpha``
-    x GGX alpha) over the exit-to-hit distance, divided by a pixel's world size at the hit's view depth."""
+    x GGX alpha) over the exit-to-hit distance, divided by a pixel's world size at the hit's view depth, added
+    in quadrature to a pixel's own footprint (``pixel_sigma``)."""
     projection = np.asarray(projection, np.float64)
     perspective = abs(projection[3, 2]) > 1e-6
     pixel = 2.0 / (height * max(abs(projection[1, 1]), 1e-12))
     pixel_world = pixel * (np.maximum(hit_depth, 1e-6) if perspective else 1.0)
     alpha = np.asarray(roughness, _F32) ** 2
     spread_per_alpha = SPREAD_PER_ALPHA if spread_per_alpha is None else spread_per_alpha
-    return (spread_per_alpha * alpha * np.asarray(exit_to_hit, _F32) / pixel_world).astype(_F32)
+    return np.hypot(spread_per_alpha * alpha * np.asarray(exit_to_hit, _F32) / pixel_world,
+                    PIXEL_SIGMA if pixel_sigma is None else pixel_sigma).astype(_F32)
 
 
 def composite_glass(surface: GlassSurface, refraction: np.ndarray, reflection: np.ndarray,

@@ -109,7 +109,7 @@ def rbuffer_from_output(method: str, output: np.ndarray, inputs: dict, bounds: S
                         object_textures: list | None = None, screen: np.ndarray | None = None) -> dict:
     """B's raw head output (C,H,W) -> coordinates, ndc, rbuffer_texture, valid (as ml/models/inference.py).
 
-    ``inputs`` are ml/dataset.generator_inputs' arrays (glass_mask, screen, V, P, opaque).
+    ``inputs`` are formats/frames.generator_inputs' arrays (glass_mask, screen, V, P, opaque).
     hybrid adds ``uv``, ``object_index`` and ``fallback``; uv adds ``object_index`` and has ndc None.
     ``screen``: the image the projected points are looked up in (C,kH,kW), default inputs["screen"]
     (the albedo texture); the preview passes EEVEE's lit glass-free image, so rbuffer_texture is

@@ -5,7 +5,7 @@ ONNX file written by ``ssnrb onnx`` for the expected kind and methods (random by
 a foreign ONNX without SSNRB metadata, an R where a B is expected, another method), and
 ``open_run_generator`` also refuses a generator.onnx older than the run's latest
 checkpoint — all before the caller renders anything. ``predict_rbuffer`` builds nothing
-itself: its inputs are ml/dataset.generator_inputs' arrays, the same the trainer feeds B; a
+itself: its inputs are formats/frames.generator_inputs' arrays, the same the trainer feeds B; a
 B on the analytic base also gets the analytic prior, computed in numpy (numpy_analytic.py).
 """
 

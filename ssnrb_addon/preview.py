@@ -52,7 +52,7 @@ class PreviewResult:
     gbuffer: dict = field(default_factory=dict)
     camera: dict = field(default_factory=dict)
     cycles: np.ndarray | None = None  # Cycles' render of the same view, when asked for
-    inputs: dict = field(default_factory=dict)      # B's inputs (ml/dataset.generator_inputs' arrays)
+    inputs: dict = field(default_factory=dict)      # B's inputs (formats/frames.generator_inputs' arrays)
     prediction: dict = field(default_factory=dict)  # onnx_inference.predict_rbuffer's R-buffer
     lit: np.ndarray | None = None    # EEVEE's lit glass-free image, where the refraction is looked up
     samples: int = 0                 # EEVEE's TAA samples of the lit image and the comparison
@@ -242,17 +242,15 @@ def shade_glass(gbuffer: dict, inputs: dict, camera: dict, points, lit: np.ndarr
         refraction[escaped] = sky
 
     reflection = np.zeros_like(lit)
-    if surface.mask.any():
+    if surface.mask.any():  # the mirrored ray's first opaque hit on screen, else the world along it
         directions = gs.reflected_directions(surface)[surface.mask]
-        reflection[surface.mask] = world(directions)
         scale = float(np.linalg.norm(np.subtract(bounds.high, bounds.low)))
         origins = surface.position[surface.mask] + directions * np.float32(1e-3 * scale)
         hit, position = trace_to_opaque(inputs, bounds, origins, directions)
         hit_ndc, on_screen = project_to_ndc(position.T[:, :, None], inputs["V"], inputs["P"])
         rx, ry = gs.ndc_to_texel(hit_ndc[:, :, 0], width, height)
-        seen = gs.bilinear(lit, rx, ry)
-        inside = reflection[surface.mask]
-        reflection[surface.mask] = np.where((hit & on_screen[0, :, 0])[:, None], seen, inside)
+        reflection[surface.mask] = np.where((hit & on_screen[0, :, 0])[:, None], gs.bilinear(lit, rx, ry),
+                                            world(directions))
     glass = gs.composite_glass(surface, refraction, reflection, fresnel=fresnel, transmittance=transmittance,
                                back_fresnel=back_fresnel)
     return {"glass": glass, "surface": surface, "refraction": refraction, "reflection": reflection}
@@ -360,7 +358,16 @@ def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0
         world = world_environment(scene)
         milliseconds["world"] = (time.perf_counter() - start) * 1e3
         start = time.perf_counter()
-        escaped = glass_mask & ~mask  # no point on screen: the refracted ray leaves to the world
+        # no point on screen: with the comparison, EEVEE's own refraction there (it traces what lies off screen
+        # through its probes) given the absorption it ignores; without, the world along the exit direction
+        # (a B on the analytic base keeps the prior's point where the prior failed, as bad as no refraction:
+        # bench/results/table1.md, so those pixels count as having none)
+        if prior is not None:
+            from ..formats.frames import layout_slice
+            from ..formats.refraction_prior import PRIOR_LAYOUT
+
+            mask = mask & (prior[0, layout_slice(PRIOR_LAYOUT, "valid")][0] > 0.5)
+        escaped = None if compare else glass_mask & ~mask
         shaded = shade_glass(gbuffer, inputs, camera, predicted["coordinates"], images["lit"], glass_optics(roles),
                              world, bounds, escaped=escaped)
         if network.method == "hybrid":  # its fallback pixels refract the object textures' lookup, unblurred
@@ -369,6 +376,9 @@ def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0
             keep = np.asarray(predicted["fallback"])[0][..., None]
             shaded["glass"] = composite_glass(shaded["surface"], np.where(keep, refraction, shaded["refraction"]),
                                               shaded["reflection"])
+        if compare:
+            own = images["eevee"] * shaded["surface"].absorbed
+            shaded["glass"] = np.where(mask[..., None], shaded["glass"], own)
         mask = glass_mask  # every glass pixel is shaded now
         refraction = np.where(mask[..., None], shaded["glass"], 0.0)
         milliseconds["shading"] = (time.perf_counter() - start) * 1e3

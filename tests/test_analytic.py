@@ -1,4 +1,4 @@
-"""The analytic refraction prior (ml/analytic.py) and the score verb (ml/score.py).
+"""The analytic refraction prior (ml/refraction/analytic.py) and the score verb (ml/eval/score.py).
 
 References are independent of ml/: tests/reference_tracer.py on the meshes Blender exported
 (slab, sphere), the exact sphere tracer of tests/synthetic_dataset.py, and plane geometry
@@ -6,7 +6,7 @@ written out here. Distances are in scene units; the test scene's camera is 6-7.5
 away, so a pixel at 48x48 covers about 0.1 unit (1e-3 is 1 % of a pixel), the slab is
 0.3 thick and the sphere's radius 0.7.
 
-Measured when the bounds were set (ml/analytic.py defaults, 3 frames at 48x48):
+Measured when the bounds were set (ml/refraction/analytic.py defaults, 3 frames at 48x48):
 - slab, IOR 1.5: 98.6 % of the 431 pixels that both the prior and the tracer call valid are
   within 1e-3 (median error 4e-7; the issue asks 99 %); the 6 misses: 3 rays meeting the
   wall within a pixel of the floor/wall crease, 3 exits within a pixel of the slab's bottom

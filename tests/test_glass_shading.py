@@ -84,9 +84,14 @@ def test_a_read_between_levels_mixes_them_linearly_in_sigma():
 def test_blur_width_grows_with_roughness_and_distance_and_shrinks_with_depth():
     projection = np.array([[2.0, 0, 0, 0], [0, 2.0, 0, 0], [0, 0, -1.0, -0.2], [0, 0, -1.0, 0]])
     sigma = gs.blur_sigma_pixels(np.array([0.0, 0.3, 0.6, 0.3]), np.array([1.0, 1.0, 1.0, 2.0]),
-                                 np.array([5.0, 5.0, 5.0, 5.0]), 100, projection, spread_per_alpha=1.0)
+                                 np.array([5.0, 5.0, 5.0, 5.0]), 100, projection, spread_per_alpha=1.0,
+                                 pixel_sigma=0.0)
     # one pixel at depth 5 is 2 * 5 / (100 * 2) = 0.05 world units; alpha = 0.09 over 1 unit -> 1.8 px
     np.testing.assert_allclose(sigma, [0.0, 1.8, 7.2, 3.6], rtol=1e-5)
+    # a pixel's own footprint adds in quadrature: smooth glass keeps it, rough glass barely changes
+    with_pixel = gs.blur_sigma_pixels(np.array([0.0, 0.6]), np.array([1.0, 1.0]), np.array([5.0, 5.0]), 100,
+                                      projection, spread_per_alpha=1.0, pixel_sigma=0.5)
+    np.testing.assert_allclose(with_pixel, [0.5, np.hypot(7.2, 0.5)], rtol=1e-5)
 
 
 def _flat_glass_frame(height=4, width=5, ior=1.5, thickness=0.5, tilt=0.0):

@@ -189,7 +189,7 @@ def test_lookup_reads_texel_centres_and_the_border():
 
 @pytest.mark.parametrize("method,architecture", GENERATORS)
 def test_onnx_rbuffer_matches_the_torch_pipeline(runs, dataset, method, architecture):
-    """ONNX B + numpy projection and lookup = ml/inference.predict_rbuffer, frame by frame."""
+    """ONNX B + numpy projection and lookup = ml/models/inference.predict_rbuffer, frame by frame."""
     run = runs[method, architecture]
     model = load_generator(run)
     network = open_run_generator(run, threads=1)

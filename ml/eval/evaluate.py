@@ -11,8 +11,9 @@ Rows (scene x method): every run, plus three references fed through the first
 screen-space renderer given (ssnrb, else screen): ``oracle`` (R-buffer from the
 ray-traced target, the best any B can do), ``identity`` (the texture at the glass
 pixel itself: refraction ignored) and ``analytic`` (the non-learned image-space
-refraction prior of ml/analytic.py; its time is reported as the B stage). Metrics: ml/image_metrics (L1, SSIM, LPIPS, DISTS,
-FLIP, T.L1, T.SSIM, T.Amp on display images) and ml/metrics (R.L1, and R.albedo: L1 of the
+refraction prior of ml/refraction/analytic.py; its time is reported as the B stage). Metrics:
+ml/eval/image_metrics (L1, SSIM, LPIPS, DISTS, FLIP, T.L1, T.SSIM, T.Amp on display images) and
+ml/eval/rbuffer_metrics (R.L1, and R.albedo: L1 of the
 R-buffer against the ray-traced refracted albedo, the one reference shared by every
 method, where R.L1's reference is the method's own lookup), each a mean over the
 frames (T.* over frames with glass in view). Stage times: ms/frame of B, projection +
@@ -301,7 +302,7 @@ def evaluate(runs: list, dataset_dir, out_dir, device: str = "cpu", timing_repea
         "frames": len(frames), "frames_with_glass": glass_frames,
         "resolution": manifest["settings"]["resolution"], "device": str(device),
         "torch_threads": torch.get_num_threads(),
-        "display_transform": "sRGB(x / (1 + x)) of linear radiance x >= 0 (ml/image_metrics.display)",
+        "display_transform": "sRGB(x / (1 + x)) of linear radiance x >= 0 (ml/image/display.display)",
         "perceptual": perceptual.status, "timing": {"batch": 1, "repeats": timing_repeats, "statistic": "median",
                                                     "mode": "torch.inference_mode, warm"},
         "rows": results,

@@ -4,7 +4,7 @@
                           [--json FILE]
 
 For each run (an ``ssnrb train`` folder or checkpoint) and each reference method it prints
-R.L1 and the L1 against the ray-traced refracted albedo (ml/metrics.py, on supervised glass
+R.L1 and the L1 against the ray-traced refracted albedo (ml/eval/rbuffer_metrics.py, on supervised glass
 pixels), the share of glass pixels each failure reason covers, and ms per frame (the method
 + projection + lookup at batch 1, median of warm repeats). The metrics come from
 ``rbuffer_metrics``, the one implementation evaluate and the benches use.
@@ -92,7 +92,7 @@ def _result(source: _Source, batch: dict, bounds: SceneBounds, textures) -> dict
 
 
 def _reasons(source: _Source, result: dict, batch: dict) -> torch.Tensor:
-    """(B,1,H,W) failure reason per pixel in the analytic prior's codes (ml/analytic.py).
+    """(B,1,H,W) failure reason per pixel in the analytic prior's codes (ml/refraction/analytic.py).
 
     The prior reports its own; a network or identity fails only by a lookup outside the screen
     (or, for uv, by predicting the background: no hit); the oracle fails where the traced path

@@ -6,7 +6,7 @@ The graph is the network alone, float32, batch, height, width and glass-layer co
 dynamic (the layer sum is a reshape + ReduceSum, so any count L >= 1 runs):
 
 - B (every method, either architecture): inputs ``opaque`` (N, 14, H, W) and ``glass``
-  (N, L, 17, H, W) as ml/dataset.generator_inputs builds them; output ``output``
+  (N, L, 17, H, W) as formats/frames.generator_inputs builds them; output ``output``
   (N, C, H, W), the raw head (ml/models/generator.py: ssnrb's world position normalised by the
   scene box, screen's NDC, uv's UV + object logits, hybrid's all three).
 - R: inputs ``opaque``, ``glass``, ``glass_mask`` (N, 1, H, W), then ``rbuffer``

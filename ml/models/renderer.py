@@ -20,7 +20,7 @@ The head's form (``head``):
 - ``direct``: the head predicts the display image through a sigmoid (the first version,
   kept as the ablation and for runs saved before ``head`` existed).
 
-Inputs are B's (ml/dataset.generator_inputs: positions normalised by the scene bounds,
+Inputs are B's (formats/frames.generator_inputs: positions normalised by the scene bounds,
 normals, albedo, roughness, coverage, view direction, glass layers with IOR), plus:
 
 - the **R-buffer texture** (3 channels) for ``ssnrb``, ``screen`` and ``uv``; the
@@ -190,7 +190,7 @@ def build_renderer(config: RendererConfig) -> NeuralRenderer:
 def renderer_loss(display_prediction: torch.Tensor, beauty: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
     """L1 + DSSIM in display space, DSSIM = (1 - SSIM) / 2: (total, parts as floats).
 
-    This is CrystalNet's 2 L1 + (1 - SSIM) halved. SSIM is ml/image_metrics.ssim_map (the
+    This is CrystalNet's 2 L1 + (1 - SSIM) halved. SSIM is ml/image/ssim.ssim_map (the
     metric's own window), averaged over the whole map.
     """
     from ..image.display import display

@@ -44,7 +44,7 @@ def in_front_of_camera(points_world: torch.Tensor, view: torch.Tensor, projectio
 
 
 def pixel_centre_ndc(batch: int, height: int, width: int, device=None, dtype=torch.float32) -> torch.Tensor:
-    """(B,2,H,W) NDC of every pixel centre (as ml/camera.pixel_centre_ndc)."""
+    """(B,2,H,W) NDC of every pixel centre (as formats/camera.pixel_centre_ndc)."""
     x = (torch.arange(width, device=device, dtype=dtype) + 0.5) / width * 2.0 - 1.0
     y = 1.0 - (torch.arange(height, device=device, dtype=dtype) + 0.5) / height * 2.0
     grid = torch.stack([x[None, :].expand(height, width), y[:, None].expand(height, width)])

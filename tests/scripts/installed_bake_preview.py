@@ -159,9 +159,22 @@ oracle_shaded = np.where((traced_valid | traced_escaped)[..., None],
                          shade(traced_points, escaped=traced_escaped, escaped_directions=traced["direction"]),
                          result.eevee)
 coordinates = result.prediction["coordinates"]
-b_escaped = glass & ~result.prediction["valid"][0].astype(bool)  # as the preview shades them
-without_fresnel = np.where(inside[..., None], shade(coordinates, escaped=b_escaped, fresnel=False), result.eevee)
-without_tint = np.where(inside[..., None], shade(coordinates, escaped=b_escaped, transmittance=False), result.eevee)
+# the preview's own rule: B's point where it (and, on the analytic base, the prior) has one, else EEVEE's
+# refraction given the absorption EEVEE ignores
+b_valid = result.prediction["valid"][0].astype(bool)
+if "prior" in result.prediction:
+    b_valid &= result.prediction["prior"][5] > 0.5
+glass_shading = importlib.import_module("bl_ext.user_default.ssnrb.ssnrb_addon.glass_shading")
+own = result.eevee * glass_shading.glass_surface(result.gbuffer, np.linalg.inv(view)[:3, 3], optics).absorbed
+
+
+def preview_like(**kw):
+    shaded = shade(coordinates, **kw)
+    return np.where(b_valid[..., None], shaded, np.where(glass[..., None], own, result.eevee))
+
+
+without_fresnel = preview_like(fresnel=False)
+without_tint = preview_like(transmittance=False)
 lookup_only = np.where(inside[..., None], result.prediction["rbuffer_texture"].transpose(1, 2, 0), result.eevee)
 sky = (result.gbuffer["opaque.coverage"] < 0.5) & ~glass  # where the sky itself shows
 
@@ -230,9 +243,10 @@ print("RESULT" + json.dumps({
     "identity_shaded_vs_cycles_traced": l1(identity_shaded, result.cycles, traced_valid),
     "oracle_shaded_vs_cycles_traced": l1(oracle_shaded, result.cycles, traced_valid),
     "preview_vs_cycles_traced": l1(result.composite, result.cycles, traced_valid), "sphere_pixels": int(tinted_sphere.sum()),
-    "preview_vs_cycles_on_slab": l1(result.composite, result.cycles, grazing_slab),
-    "without_fresnel_vs_cycles_on_slab": l1(without_fresnel, result.cycles, grazing_slab),
-    "eevee_vs_cycles_on_slab": l1(result.eevee, result.cycles, grazing_slab),
+    "slab_shaded_pixels": int((grazing_slab & b_valid).sum()),
+    "preview_vs_cycles_on_slab": l1(result.composite, result.cycles, grazing_slab & b_valid),
+    "without_fresnel_vs_cycles_on_slab": l1(without_fresnel, result.cycles, grazing_slab & b_valid),
+    "eevee_vs_cycles_on_slab": l1(result.eevee, result.cycles, grazing_slab & b_valid),
     "green_over_red_in_glass": {name: float(image[tinted_sphere][:, 1].mean()
                                             / max(image[tinted_sphere][:, 0].mean(), 1e-6))
                                 for name, image in (("preview", result.composite), ("cycles", result.cycles),
