@@ -13,6 +13,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 TOP_FOLDERS = ("ssnrb_addon", "ml", "formats", "bench", "tests", "operators", "panels", "docs")
 GENERATED = ("bench/work", "dist", "wheels")  # made by the benches and `ssnrb package`, never committed
+SELF = "tests/test_repository_paths.py"
 PATH = re.compile(r"(?<![\w./-])((?:" + "|".join(TOP_FOLDERS) + r")/[\w./-]*\w)")
 
 
@@ -36,6 +37,8 @@ def stale_paths(root: Path = REPO) -> list[str]:
                            check=True).stdout.split()
     found = []
     for name in files:
+        if name == SELF:  # its own examples of stale paths
+            continue
         text = (root / name).read_text(encoding="utf-8")
         for match in PATH.finditer(text):
             path = match.group(1).rstrip(".")
