@@ -83,6 +83,11 @@ def test_bake_trains_in_the_trainer_python_and_leaves_the_onnx(outcome):
     assert outcome["export"] == 0 and outcome["exported_frames"] == 2
 
 
+# measured 0.943 of the bare lookup's error (the preview before glass shading: the broken variant, 1.0) and 0.79
+# of EEVEE at its best's, under 5.0 and 4.5 alike (a dark world, clear glass, B after 40 steps)
+BARE_LOOKUP_SHARE, EEVEE_SHARE = 0.97, 0.9
+
+
 def test_preview_from_a_run_with_only_its_onnx(outcome):
     assert outcome["run_safetensors_left"] == []
     assert outcome["preview_operator"] == ["FINISHED"] and outcome["preview_image"]
@@ -94,6 +99,12 @@ def test_preview_from_a_run_with_only_its_onnx(outcome):
     assert outcome["preview_shape"] == [round(28 * height / width), 28]
     assert outcome["changed_in_glass"] > 0.0
     assert outcome["outside_max"] == 0.0
+    # absolute, against Cycles at 32 spp at the preview's own size: inside the glass and over the whole frame
+    preview, eevee, lookup = (outcome[f"{name}_vs_cycles_in_glass"] for name in ("preview", "eevee", "lookup"))
+    print(f"in the glass against Cycles: preview {preview:.4f}, EEVEE at its best {eevee:.4f}, bare lookup {lookup:.4f}")
+    assert preview < BARE_LOOKUP_SHARE * lookup
+    assert preview < EEVEE_SHARE * eevee
+    assert outcome["preview_vs_cycles_whole"] <= outcome["eevee_vs_cycles_whole"]
 
 
 def test_render_animation_writes_every_frame_resumes_and_reports_flicker(outcome):

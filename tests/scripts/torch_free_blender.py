@@ -137,7 +137,8 @@ result["run_safetensors_left"] = sorted(p.name for p in run.glob("*.safetensors"
 preview_module = importlib.import_module(NAME + ".ssnrb_addon.preview")
 settings.preview_resolution = 28  # the sidebar's Preview Size (the dataset is 24 px)
 render_before = [scene.render.resolution_x, scene.render.resolution_y, scene.render.filepath]
-preview = preview_module.run_preview(scene, str(run), to_images=True, threads=1)
+preview = preview_module.run_preview(scene, str(run), to_images=True, threads=1, cycles_spp=32)
+bare = preview_module.run_preview(scene, str(run), to_images=False, threads=1, shading="lookup")  # as it was
 result["render_settings_kept"] = render_before == [scene.render.resolution_x, scene.render.resolution_y,
                                                    scene.render.filepath]
 inside, outside = preview.mask, ~preview.glass_mask
@@ -149,6 +150,10 @@ result.update(
     render_size=[scene.render.resolution_x, scene.render.resolution_y],
     finite=bool(np.isfinite(preview.composite).all()),
     changed_in_glass=float(np.abs(preview.composite - preview.eevee)[inside].mean()) if inside.any() else 0.0,
+    **{f"{name}_vs_cycles_in_glass": float(np.abs(image - preview.cycles)[preview.glass_mask].mean())
+       for name, image in (("preview", preview.composite), ("eevee", preview.eevee), ("lookup", bare.composite))},
+    **{f"{name}_vs_cycles_whole": float(np.abs(image - preview.cycles).mean())
+       for name, image in (("preview", preview.composite), ("eevee", preview.eevee))},
     outside_max=float(np.abs(preview.composite - preview.eevee)[outside].max()),
     preview_image="SSNRB Preview" in bpy.data.images,
     preview_operator=sorted(bpy.ops.ssnrb.preview()),
