@@ -181,8 +181,6 @@ def test_beer_lambert_against_a_slab_of_known_thickness_exact_exp(tmp_path):
 
     from ssnrb.ssnrb_addon import roles
 
-    if not hasattr(bpy.types, "ShaderNodeVolumeCoefficients"):  # Blender 5.0 and later
-        pytest.skip("no Volume Coefficients node in this Blender")
     scene = _empty_scene()
     _camera(scene, (0.0, -10.0, 0.0), (math.pi / 2, 0.0, 0.0), ortho_scale=6.0)
     slabs = [_slab(f"Slab{i}", *case) for i, case in enumerate(SLAB_CASES)]

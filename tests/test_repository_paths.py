@@ -54,6 +54,8 @@ def test_every_named_repository_path_exists():
 
 def test_the_check_finds_a_planted_stale_path(tmp_path):
     """The same scan over a copy of one file with a path that never existed."""
-    assert not _resolves("ml/no_such_module.py") and not _resolves("ssnrb_addon/numpy_twin.helper")
+    planted = "/".join(("ml", "no_such_module.py"))  # spelled in parts, so no scan of this file reads a path
+    assert not _resolves(planted) and not _resolves("/".join(("ssnrb_addon", "numpy_twin.helper")))
     assert _resolves("ml/models.TEXTURE_METHODS") and _resolves("bench/results/pareto") and _resolves("ml/eval")
-    assert PATH.findall("see ml/analytic.py and `formats/frames.py`.") == ["ml/analytic.py", "formats/frames.py"]
+    old = "/".join(("ml", "analytic.py"))
+    assert PATH.findall(f"see {old} and `formats/frames.py`.") == [old, "formats/frames.py"]
