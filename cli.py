@@ -212,11 +212,15 @@ def build_parser(inside_blender: bool = False, prog: str | None = None) -> argpa
     p = verbs.add_parser("package", help="build the extension zips Blender installs (one per platform, with the "
                                          "manifest's wheels, downloaded into wheels/ first)")
     p.add_argument("--out", default="dist", help="output folder (default: dist)")
+
+    verbs.add_parser("lock", help="after a version change in requirements.lock: re-record from the package index "
+                                  "the sha256 of every bundled wheel (wheel_hashes.toml, the manifest's wheel "
+                                  "names) and of every file Set up trainer installs (ssnrb_addon/trainer_lock.toml)")
     return parser
 
 
 # verb -> its handler in commands.py; the Blender-side verbs also learn whether they run inside Blender
-HANDLERS = {"package": "run_package_command", "export": "run_export_command", "merge": "run_merge_command",
+HANDLERS = {"package": "run_package_command", "lock": "run_lock_command", "export": "run_export_command", "merge": "run_merge_command",
             "info": "run_info_command", "preview": "run_preview_command", "bake": "run_bake_command",
             "scene": "run_scene_command", "demo": "run_demo_command", "bench": "run_bench_command",
             "train": "run_train_command", "train-renderer": "run_train_renderer_command",

@@ -287,6 +287,14 @@ def run_package_command(args) -> int:
     return 0
 
 
+def run_lock_command(args) -> int:
+    """``lock``: the hash locks of the bundled wheels and of the trainer, from the package index."""
+    from .package_locks import lock_everything
+
+    lock_everything()
+    return 0
+
+
 def run_scene_command(args) -> int:
     """``scene new``: a built-in template scene, optionally around the user's mesh."""
     from .ssnrb_addon.registration import ensure_registered

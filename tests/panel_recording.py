@@ -6,6 +6,20 @@ Only bpy: the torch-free and Blender 4.5 scripts (tests/scripts/) use it outside
 import bpy
 
 
+class RecordedOperatorProperties:
+    """What UILayout.operator returns: a property set on it must be one the operator has."""
+
+    def __init__(self, idname, drawn):
+        object.__setattr__(self, "_idname", idname)
+        object.__setattr__(self, "_drawn", drawn)
+
+    def __setattr__(self, name, value):
+        module, operator = self._idname.split(".")
+        properties = getattr(getattr(bpy.ops, module), operator).get_rna_type().properties
+        assert name in properties, f"operator {self._idname} has no property {name!r}"
+        self._drawn.append(("operator property", f"{self._idname}.{name}={value!r}"))
+
+
 class RecordingLayout:
     """Stands in for UILayout (none exists headless); checks every name a panel draws."""
 
@@ -22,6 +36,7 @@ class RecordingLayout:
         module, name = idname.split(".")
         assert hasattr(getattr(bpy.ops, module), name), f"operator {idname} is not registered"
         self.drawn.append(("operator", idname))
+        return RecordedOperatorProperties(idname, self.drawn)
 
     def label(self, text="", **options):
         self.drawn.append(("label", text))

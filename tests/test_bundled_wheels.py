@@ -1,6 +1,7 @@
 """The wheels a stock Blender lacks: in the manifest at the lock's versions, one zip per platform with its own."""
 
 import importlib.metadata
+import shutil
 import tomllib
 import zipfile
 from pathlib import Path
@@ -8,7 +9,9 @@ from pathlib import Path
 import pytest
 
 from ssnrb.errors import SsnrbError
-from ssnrb.extension_zip import _pip_download_arguments, build_extension_zips, manifest_wheels
+from ssnrb.extension_zip import (_pip_download_arguments, build_extension_zips, download_wheels, manifest_wheels,
+                                 sha256_of, wheel_hashes)
+from ssnrb.package_locks import _write_manifest_wheels
 
 ROOT = Path(__file__).resolve().parents[1]
 MANIFEST = tomllib.loads((ROOT / "blender_manifest.toml").read_text())
@@ -84,6 +87,7 @@ def test_download_fetches_a_missing_wheel_and_names_one_it_cannot_get(tmp_path):
     from ssnrb.extension_zip import download_wheels
 
     (tmp_path / "blender_manifest.toml").write_text('wheels = ["./wheels/packaging-26.4-py3-none-any.whl"]\n')
+    shutil.copy(ROOT / "wheel_hashes.toml", tmp_path)
     fetched = download_wheels(tmp_path, log=lambda line: None)
     assert fetched == [tmp_path / "wheels" / "packaging-26.4-py3-none-any.whl"]
     assert zipfile.ZipFile(fetched[0]).testzip() is None
@@ -107,3 +111,62 @@ def test_png_writer_matches_an_independent_reader(tmp_path):
     back = imread(tmp_path / "x.png")
     assert back.shape == (5, 7, 3) and back.dtype == np.uint8
     assert np.array_equal(back, np.round(image * 255).astype(np.uint8))
+
+
+# --- the wheels' hashes (wheel_hashes.toml, written by `ssnrb lock`) ---------------------------------------
+
+def test_the_manifest_the_lock_and_the_hash_list_agree():
+    hashes = wheel_hashes()
+    locked = _locked()
+    named = [Path(path).name for path in manifest_wheels()]
+    assert sorted(hashes) == sorted(named)
+    for file_name, entry in hashes.items():
+        name, version, _ = _wheel(file_name)
+        assert (entry["name"].lower(), entry["version"]) == (name, version) == (name, locked[name]), file_name
+        assert len(entry["sha256"]) == 64 and int(entry["sha256"], 16) >= 0
+    # what is on disk here (downloaded by package) is what the list records
+    for file_name in named:
+        if (ROOT / "wheels" / file_name).is_file():
+            assert sha256_of(ROOT / "wheels" / file_name) == hashes[file_name]["sha256"], file_name
+
+
+def _one_wheel_root(tmp_path, file_name, sha256=None):
+    """A source folder whose manifest bundles one wheel, with its hash as recorded (or ``sha256``)."""
+    root = tmp_path / "source"
+    root.mkdir()
+    shutil.copy(ROOT / "blender_manifest.toml", root)
+    shutil.copy(ROOT / "__init__.py", root)
+    _write_manifest_wheels(root, [file_name])
+    entry = {**wheel_hashes()[file_name], **({"sha256": sha256} if sha256 else {})}
+    (root / "wheel_hashes.toml").write_text(
+        f'"{file_name}" = {{ name = "{entry["name"]}", version = "{entry["version"]}", sha256 = "{entry["sha256"]}" }}\n')
+    return root
+
+
+TQDM = "tqdm-4.70.1-py3-none-any.whl"
+
+
+def test_a_download_whose_hash_differs_never_reaches_wheels(tmp_path):
+    wrong = "0" * 64
+    root = _one_wheel_root(tmp_path, TQDM, sha256=wrong)
+    with pytest.raises(SsnrbError) as refused:
+        download_wheels(root, log=lambda line: None)
+    message = str(refused.value)
+    assert TQDM in message and wrong in message
+    assert wheel_hashes()[TQDM]["sha256"] in message  # the file's real hash, which the index serves
+    assert list((root / "wheels").iterdir()) == []
+
+
+def test_package_refuses_a_wheel_with_one_byte_changed(tmp_path):
+    root = _one_wheel_root(tmp_path, TQDM)
+    assert download_wheels(root, log=lambda line: None) == [root / "wheels" / TQDM]
+    wheel = root / "wheels" / TQDM
+    data = bytearray(wheel.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    wheel.write_bytes(bytes(data))
+    with pytest.raises(SsnrbError) as refused:
+        build_extension_zips(tmp_path / "dist", log=lambda line: None, root=root)
+    message = str(refused.value)
+    print(message)
+    assert str(wheel) in message and wheel_hashes()[TQDM]["sha256"] in message and sha256_of(wheel) in message
+    assert not (tmp_path / "dist").exists() or list((tmp_path / "dist").iterdir()) == []

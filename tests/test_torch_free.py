@@ -75,6 +75,24 @@ def test_set_up_trainer_offline_is_one_clear_line(outcome):
     assert "/ext/.user/user_default/ssnrb/trainer/venv" in outcome["setup_venv"]
 
 
+def test_set_up_trainer_shows_the_download_before_it_and_installs_it_hash_checked(outcome):
+    """A real plan of the lock's tqdm file: the preferences show its size and a Download button (nothing
+    installed yet); the operator's Download and install runs pip in --require-hashes mode. The new venv
+    has tqdm only, so the check that the trainer modules import fails, and says so."""
+    assert outcome["plan_state"] == "done"
+    labels = [text for kind, text in outcome["plan_drawn"] if kind == "label"]
+    headline = labels[1]  # the host is this disk's mirror here, files.pythonhosted.org on an artist's machine
+    assert headline.startswith("Set up trainer will download 1 package, 80.2 kB, from "), headline
+    assert headline.endswith("; each file checked against the sha256 in the add-on's trainer lock"), headline
+    assert labels[2] == "tqdm 4.70.1: 80.2 kB"
+    assert [text for kind, text in outcome["plan_drawn"] if kind.startswith("operator")] == [
+        "ssnrb.setup_trainer", "ssnrb.setup_trainer.download=True", "ssnrb.dismiss_trainer_plan"]
+    log = outcome["install_log"]
+    assert "Would install tqdm-4.70.1" in log and "Successfully installed tqdm-4.70.1" in log
+    assert "cannot import torch, safetensors, OpenEXR, onnx" in outcome["install_report"]
+    assert outcome["trainer_python_kept_after_install"]
+
+
 def test_bake_trains_in_the_trainer_python_and_leaves_the_onnx(outcome):
     assert outcome["planned_phases"] == ["export", "train", "onnx"]
     assert outcome["planned_trainer"] == [sys.executable, sys.executable]  # this venv: a separate Python with torch

@@ -218,6 +218,7 @@ except RuntimeError as error:  # bpy.ops raises an operator's ERROR report
 result["rendered_after_corrupt"] = "SSNRB Preview" in bpy.data.images
 
 # Set up trainer with the package index out of reach: one clear line, the preference untouched
+pip_environment = {key: value for key, value in os.environ.items() if key.startswith("PIP_")}
 for key, value in {"PIP_CONFIG_FILE": os.devnull, "PIP_INDEX_URL": "http://127.0.0.1:9/simple", "PIP_FIND_LINKS": "",
                    "PIP_EXTRA_INDEX_URL": "", "PIP_RETRIES": "0", "PIP_TIMEOUT": "1", "PIP_NO_CACHE_DIR": "1"}.items():
     os.environ[key] = value
@@ -232,6 +233,32 @@ for allowed in (False, True):  # Blender's Allow Online Access off (the bpy modu
         result[f"setup_report_online_{allowed}"] = str(error)
 result["setup_venv"] = str(importlib.import_module(NAME + ".ssnrb_addon.bake").trainer_venv())
 result["trainer_python_kept"] = preferences.trainer_python == before
+
+# With the index back: a real plan (the lock's tqdm file only, to keep it small) shown in the preferences
+# before anything is downloaded, then Download and install through the operator, hash-checked
+for key in [key for key in os.environ if key.startswith("PIP_")]:
+    del os.environ[key]
+os.environ.update(pip_environment)
+setup = importlib.import_module(NAME + ".ssnrb_addon.trainer_setup")
+bake_module = importlib.import_module(NAME + ".ssnrb_addon.bake")
+shutil.rmtree(bake_module.trainer_venv(), ignore_errors=True)
+small = tuple(entry for entry in setup.locked_files() if entry.name == "tqdm")
+planning = setup.plan_trainer_download(bake_module.trainer_venv(), files=small)
+planning.start()
+result["plan_state"] = planning.wait(poll_seconds=0.2).state
+setup.PLANS["setup"] = planning.plan
+plan_drawn = []
+addon.panels.preferences.SSNRB_AddonPreferences.draw(
+    type("PreferencesSelf", (), {"layout": RecordingLayout(plan_drawn), "bl_rna": preferences.bl_rna})(),
+    bpy.context)
+result["plan_drawn"] = plan_drawn
+try:
+    bpy.ops.ssnrb.setup_trainer(download=True)
+    result["install_report"] = ""
+except RuntimeError as error:
+    result["install_report"] = str(error)
+result["install_log"] = (bake_module.trainer_venv().parent / setup.LOG_NAME).read_text()
+result["trainer_python_kept_after_install"] = preferences.trainer_python == before
 
 # an unexpected exception in an operator: its type and message, and the log with the traceback
 reporting = importlib.import_module(NAME + ".operators.reporting")
