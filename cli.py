@@ -99,7 +99,7 @@ def build_parser(inside_blender: bool = False, prog: str | None = None) -> argpa
     p.add_argument("--crop", type=_crop_size, default="auto",
                    help="train on N x N crops around glass pixels (validation stays on full frames); 0: full frames; "
                         "default: half the frame's side from 64 px up, full frames below (chosen by measurement: "
-                        "bench/results/design_choices.md)")
+                        "3.5x faster than full frames at the same validation error, at 64 px)")
     p.add_argument("--world-weight", type=float,
                    help="weight of the world-position term (ssnrb, hybrid; default: the method's, see ml/models/losses.py)")
     p.add_argument("--base", choices=GENERATOR_BASES,
@@ -200,7 +200,8 @@ def build_parser(inside_blender: bool = False, prog: str | None = None) -> argpa
     p.add_argument("--out", default="bench/results")
     p.add_argument("--work", help="work folder of scenes, datasets and runs (default: bench/work)")
     p.add_argument("--steps", type=_positive_int, help="pareto, stability, base, renderer, table1: training steps per network (default 500)")
-    p.add_argument("--frames", type=_positive_int, help="pareto, eevee: test frames scored (default 4)")
+    p.add_argument("--frames", type=_positive_int, help="pareto, eevee: test frames scored (default 4); export-memory: "
+                   "frames exported, a multiple of 50 (default 1000)")
     p.add_argument("--seeds", type=_positive_int, help="base, renderer, table1: training seeds per row (default 3)")
     p.add_argument("--scenes", nargs="+", help="base, table1: only these scenes (default: bunny buddha hemisphere); "
                    "preview-quality: these templates (default: bunny buddha hemisphere tinted frosted)")

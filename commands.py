@@ -17,7 +17,7 @@ BENCHES = {"export": "export_speed", "pareto": "pareto", "stability": "stability
            "base": "analytic_base", "prior": "numpy_analytic_speed",
            "renderer": "renderer_head", "speed": "speed", "upsample": "upsample",
            "training": "training_speed", "preview": "preview_speed", "table1": "table1",
-           "eevee": "eevee_sweep", "preview-quality": "preview_quality"}
+           "eevee": "eevee_sweep", "preview-quality": "preview_quality", "export-memory": "export_memory"}
 
 
 def _described(values: dict | None) -> str:
@@ -297,7 +297,7 @@ def run_lock_command(args) -> int:
 
 def run_scene_command(args) -> int:
     """``scene new``: a built-in template scene, optionally around the user's mesh."""
-    from .ssnrb_addon.registration import ensure_registered
+    from . import ensure_registered
     from .ssnrb_addon.scenes.builtin import write_template
 
     ensure_registered()

@@ -45,7 +45,7 @@ def _failed_prior_l1(run_dirs: list, dataset) -> list:
     """Per run: L1 against the ray-traced albedo on supervised pixels where the analytic prior fails."""
     import torch
 
-    from ..ml.data.frames import RefractionFrames, supervised_mask
+    from ..ml.data.refraction_frames import RefractionFrames, supervised_mask
     from ..ml.eval.rbuffer_metrics import MaskedMean, mean_abs
     from ..ml.models.checkpoint import load_generator
     from ..ml.models.inference import generator_output, model_bounds, rbuffer_from_output
@@ -88,7 +88,8 @@ def run_bench(work_root=None, out="bench/results", steps: int = DEFAULT_STEPS, s
 
     from ..formats import contract
     from ..ml.eval.score import score
-    from . import stability, stability_cases as cases
+    from . import stability
+    from ..ssnrb_addon.scenes import failure_cases as cases
     from .workspace import DEFAULT_WORK, TrainJob, Workspace
 
     torch.set_num_threads(1)

@@ -1,4 +1,4 @@
-"""Numbers of the `analytic` refraction prior (issue #14): accuracy on the built-in scenes, speed.
+"""Numbers of the `analytic` refraction prior: accuracy on the built-in scenes, speed.
 
     PYTHONPATH=... python -m ssnrb.bench.analytic_numbers [--work bench/work] [--out bench/results]
 
@@ -20,7 +20,7 @@ from pathlib import Path
 from ..ml.eval.timing import median_ms as timed_median_ms
 
 SCENES = ("bunny", "buddha", "hemisphere")
-TARGET_RATIO = {"bunny": 1.15, "buddha": 1.5, "hemisphere": 1.5}  # analytic / oracle albedo L1, issue #14
+TARGET_RATIO = {"bunny": 1.15, "buddha": 1.5, "hemisphere": 1.5}  # the analytic / oracle albedo L1 ratio the prior is to stay under
 SPEED_RESOLUTIONS = (64, 128, 256)
 SPEED_FRAMES = 10  # frames exported at 128 and 256 for the timing (no beauty)
 REPEATS = 15
@@ -34,8 +34,8 @@ def _hemisphere_split(dataset):
     from its front layer (position - outer radius * normal)."""
 
     from ..formats.frames import GLASS_INPUT_LAYOUT, layout_slice
-    from ..ml.data.frames import RefractionFrames
-    from ..ml.data.frames import supervised_mask
+    from ..ml.data.refraction_frames import RefractionFrames
+    from ..ml.data.refraction_frames import supervised_mask
     from ..ml.eval.rbuffer_metrics import mean_abs
     from ..ml.refraction.references import reference_result
 
@@ -73,7 +73,7 @@ def _timing(dataset, threads_list):
     import torch
 
     from ..ml.refraction.analytic import analytic_refraction
-    from ..ml.data.frames import RefractionFrames
+    from ..ml.data.refraction_frames import RefractionFrames
     from ..ml.refraction.projection import lookup, project_to_ndc
 
     frames = RefractionFrames(dataset, "train", cache=False)

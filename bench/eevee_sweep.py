@@ -37,40 +37,6 @@ VARIANTS = {
 CHILD_MARK = "EEVEE_SWEEP "
 
 
-def apply_variant(scratch, scene, roles, settings: dict) -> dict:
-    """One variant on top of eevee_refraction_at_best; -> the settings as set, for the record."""
-    import bpy
-
-    from ..ssnrb_addon.render import eevee_refraction_at_best
-
-    record = eevee_refraction_at_best(scratch, scene)
-    scratch.set(scene.eevee, "taa_render_samples", settings["taa"])
-    options = scene.eevee.ray_tracing_options
-    scratch.set(options, "screen_trace_quality", settings["trace_quality"])
-    scratch.set(options, "use_denoise", settings["denoise"])
-    for glass in roles.glass:
-        obj = scene.objects[glass.name]
-        size = float(max(obj.dimensions))
-        for slot in obj.material_slots:
-            material = slot.material
-            if material is None or not material.name.startswith("ssnrb_glass_"):
-                continue
-            scratch.set(material, "thickness_mode", settings["thickness_mode"])
-            scratch.set(material, "use_thickness_from_shadow", settings["thickness"] == "shadow")
-            if settings["thickness"] == "object":
-                tree = material.node_tree
-                outputs = [n for n in tree.nodes if n.type == "OUTPUT_MATERIAL"]
-                output = next((n for n in outputs if n.is_active_output), outputs[0])
-                value = tree.nodes.new("ShaderNodeValue")
-                value.outputs[0].default_value = size
-                link = tree.links.new(value.outputs[0], output.inputs["Thickness"])
-                scratch.on_exit(lambda tree=tree, node=value, link=link: (tree.links.remove(link),
-                                                                          tree.nodes.remove(node)))
-                record["object_size"] = size
-    bpy.context.view_layer.update()
-    return {**record, **settings}
-
-
 def _child(blend: str, dataset: str, frames: int) -> None:
     """In a Blender (bpy) process: every variant on every frame; prints CHILD_MARK + JSON {name: row} per variant."""
     import json
@@ -83,12 +49,12 @@ def _child(blend: str, dataset: str, frames: int) -> None:
     from ..ml.eval.image_metrics import frame_metrics
     from ..formats.exr import read_exr
     from ..ssnrb_addon import apply_state, instrument, roles as roles_module
-    from ..ssnrb_addon.registration import ensure_registered
+    from .. import ensure_registered
     from ..ssnrb_addon.render import FrameRenderer, RenderJob
     from ..ssnrb_addon.sampling import sample_state
     from ..ssnrb_addon.scene_file import open_scene
     from ..ssnrb_addon.scratch import Scratch
-    from .render_baselines import _images
+    from .baseline_renders import apply_eevee_variant, beauty_image
 
     ensure_registered()
     manifest = contract.read_manifest(dataset)
@@ -111,12 +77,12 @@ def _child(blend: str, dataset: str, frames: int) -> None:
         for name, change in VARIANTS.items():
             values = []
             with Scratch() as variant:
-                record = apply_variant(variant, scene, roles, {**BASE, **change})
+                record = apply_eevee_variant(variant, scene, roles, {**BASE, **change})
                 for index in indices:
                     apply_state.apply_state(scene, roles, sample_state(roles.variation,
                                                                        manifest["settings"]["base_seed"], index))
-                    _images(renderer, scene, 1, "BLENDER_EEVEE")  # warm
-                    image, seconds = _images(renderer, scene, 1, "BLENDER_EEVEE")
+                    beauty_image(renderer, scene, 1, "BLENDER_EEVEE")  # warm
+                    image, seconds = beauty_image(renderer, scene, 1, "BLENDER_EEVEE")
                     metrics = frame_metrics(torch.from_numpy(references[index]).double(),
                                             torch.from_numpy(image.transpose(2, 0, 1).copy()).double(), masks[index])
                     values.append({"ms": seconds * 1e3, **{k: v for k, v in metrics.items() if v is not None}})

@@ -54,8 +54,8 @@ def _data_row(timings: list[dict]) -> dict:
 
 
 def run(out_dir: str = "bench/results", frames: int = 10) -> dict:
-    from ..ssnrb_addon.registration import ensure_registered
-    from .test_scene import write_test_scene
+    from .. import ensure_registered
+    from ..ssnrb_addon.scenes.slab_and_sphere import write_test_scene
 
     ensure_registered()
     results = {"machine": {"cpu": platform.processor() or platform.machine(), "python": platform.python_version()},

@@ -1,8 +1,8 @@
-"""Beyond the paper: the hybrid UV fallback measured on the off-screen and occlusion cases (issue 5, item 4).
+"""Beyond the paper: the hybrid UV fallback measured on the off-screen and occlusion cases.
 
     python -m ssnrb.bench.fallback_experiment --work /tmp/wD --steps 300 --out bench/results
 
-For each case dataset (bench/stability_cases.py's ``offscreen`` and ``occluded`` scenes,
+For each case dataset (ssnrb_addon/scenes/failure_cases.py's ``offscreen`` and ``occluded`` scenes,
 exported small; optionally the bunny draft dataset) it trains ``ssnrb``, ``hybrid`` and
 ``uv`` with equal budgets (same size, steps, batch, learning rate, seed; plus hybrid at
 other world-term weights, losses.py), then scores every run and the references on the
@@ -20,7 +20,7 @@ the UV lookup). ``gain`` is hybrid's relative albedo-L1 reduction over ssnrb per
 with the ray-traced target as the prediction (``hybrid_oracle``: the test alone) and with
 the trained hybrid. Writes OUT/fallback.json.
 
-Crop training (issue 5, item 3) is measured by ``--crop-study`` on the bunny draft
+Crop training is measured by ``--crop-study`` on the bunny draft
 dataset: ssnrb/s trained on full 64x64 frames against 32x32 crops around glass, with the
 same steps and with the same wall time; writes OUT/crop_training.json.
 
@@ -46,7 +46,7 @@ SCORE_SPLITS = ("val", "test")
 
 
 def case_dataset(work: Workspace, case: str, resolution: int, frames: int) -> Path:
-    from .stability_cases import build_case_scene
+    from ..ssnrb_addon.scenes.failure_cases import build_case_scene
 
     blend = work.scene(name=case, builder=lambda path: build_case_scene(case, path))
     return work.dataset(blend, f"{case}_{resolution}px_{frames}f", frames=frames, res=resolution, no_beauty=True)
@@ -159,7 +159,7 @@ def _train_seconds(run_dir: Path) -> float | None:
 def score_case(dataset: Path, runs: dict, size: str) -> dict:
     """Every run and reference on the 'val' and 'test' splits; choose hybrid's world weight on 'val'."""
     from ..ml.models.checkpoint import load_generator
-    from ..ml.data.frames import RefractionFrames
+    from ..ml.data.refraction_frames import RefractionFrames
 
     models = {name: load_generator(job.out) for name, job in runs.items()}
     sources = {"oracle": "oracle", "identity": "identity", "hybrid_oracle": "hybrid_oracle", **models}
@@ -197,12 +197,11 @@ def _sweep_row(scored: dict) -> dict:
 def step_timing(dataset: Path, size: str, crop: int, batch_size: int, repeats: int = 15) -> dict:
     """Median ms of one training step (forward, loss, backward, AdamW) on full frames and on crops,
     interleaved in one process so that both see the same machine load."""
-    import statistics
-
     import torch
 
     from ..ml.data.crops import crop_batch
-    from ..ml.data.frames import RefractionFrames
+    from ..ml.eval.timing import alternating_median_ms
+    from ..ml.data.refraction_frames import RefractionFrames
     from ..ml.models.losses import generator_loss
     from ..ml.models.generator import GeneratorConfig, RBufferGenerator
 
@@ -212,22 +211,17 @@ def step_timing(dataset: Path, size: str, crop: int, batch_size: int, repeats: i
     optimizer = torch.optim.AdamW(model.parameters(), lr=1e-4)
     full = frames.batch(range(batch_size))
     batches = {"full": full, "crop": crop_batch(full, crop, seed=0, step=0)}
-    times = {name: [] for name in batches}
 
     def one_step(batch):
-        started = time.perf_counter()
         loss, _ = generator_loss("ssnrb", model(batch["opaque"], batch["glass"]), batch, frames.bounds, 0.01)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
-        return (time.perf_counter() - started) * 1000.0
 
-    for name, batch in batches.items():  # warm-up
-        one_step(batch)
-    for _ in range(repeats):
-        for name, batch in batches.items():
-            times[name].append(one_step(batch))
-    medians = {name: round(statistics.median(values), 2) for name, values in times.items()}
+    # one warm-up step each, then full and crop steps in turn (ml/eval/timing)
+    spent = alternating_median_ms([lambda batch=batch: one_step(batch) for batch in batches.values()], repeats,
+                                  warmup=1)
+    medians = {name: round(ms, 2) for name, ms in zip(batches, spent)}
     return {"ms_per_step_median": medians, "speedup": round(medians["full"] / medians["crop"], 3),
             "repeats": repeats, "batch_size": batch_size}
 
@@ -236,7 +230,7 @@ def crop_study(work: Workspace, dataset: Path, steps: int, size: str, crop: int,
                lr: float) -> dict:
     """ssnrb on full frames vs crops: the same steps, then crops for the full run's wall time."""
     from ..ml.models.checkpoint import load_generator
-    from ..ml.data.frames import RefractionFrames
+    from ..ml.data.refraction_frames import RefractionFrames
 
     runs = work.run_dir("crop_study")
     common = dict(seed=seed, batch_size=batch_size, lr=lr)

@@ -14,9 +14,7 @@ from __future__ import annotations
 import json
 import os
 import platform
-import statistics
 import sys
-import time
 from pathlib import Path
 
 RESULT_JSON = "numpy_analytic.json"
@@ -45,13 +43,10 @@ def _synthetic_frame(resolution: int):
 
 
 def _median_ms(function, repeats: int) -> float:
-    function()  # warm-up
-    samples = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        function()
-        samples.append(time.perf_counter() - start)
-    return round(statistics.median(samples) * 1e3, 1)
+    """One warm-up call, then the median of ``repeats`` (ml/eval/timing), to 0.1 ms."""
+    from ..ml.eval.timing import median_ms
+
+    return round(median_ms(function, repeats, warmup=1), 1)
 
 
 def run(args=None) -> int:

@@ -13,9 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import statistics
 import tempfile
-import time
 from pathlib import Path
 
 RESOLUTIONS = (64, 128, 256)
@@ -25,17 +23,10 @@ WARMUP = 2
 
 def _median_ms(*calls) -> list[float]:
     """Median ms of each call; the calls alternate run by run, so a busy moment of a shared machine
-    slows all of them rather than one."""
-    for _ in range(WARMUP):
-        for call in calls:
-            call()
-    times = [[] for _ in calls]
-    for _ in range(REPEATS):
-        for call, spent in zip(calls, times):
-            start = time.perf_counter()
-            call()
-            spent.append((time.perf_counter() - start) * 1e3)
-    return [statistics.median(spent) for spent in times]
+    slows all of them rather than one (ml/eval/timing)."""
+    from ..ml.eval.timing import alternating_median_ms
+
+    return alternating_median_ms(calls, REPEATS, warmup=WARMUP)
 
 
 def run(out_dir: str = "bench/results", machine_note: str = "") -> dict:

@@ -1,4 +1,4 @@
-"""Speed against accuracy (issue 5, items 1 and 3): ``python -m ssnrb bench pareto``.
+"""Speed against accuracy: ``python -m ssnrb bench pareto``.
 
     python -m ssnrb bench pareto [--work bench/work] [--out bench/results] [--steps 500] [--frames 4]
 
@@ -168,7 +168,7 @@ def score(dataset: Path, generators: dict, renderer_truth: Path, renderer_glassn
     from ..formats import contract
     from ..ml.device import for_inference
     from ..ml.models.checkpoint import load_generator, load_renderer
-    from ..ml.data.frames import RefractionFrames
+    from ..ml.data.refraction_frames import RefractionFrames
     from ..ml.eval.evaluate import Row, rbuffer_result, stage_times
     from ..ml.eval.image_metrics import frame_metrics
     from ..ml.eval.rbuffer_metrics import MaskedMean, evaluate_split, rbuffer_metrics

@@ -61,7 +61,7 @@ def _child(template: str, res: int, samples: int, reference_spp: int, figure: st
     from ..formats.frames import SceneBounds
     from ..ssnrb_addon import roles as roles_module
     from ..ssnrb_addon.preview import preview_size
-    from ..ssnrb_addon.registration import ensure_registered
+    from .. import ensure_registered
     from ..ssnrb_addon.scenes.builtin import build_template
 
     ensure_registered()

@@ -1,4 +1,4 @@
-"""The R-buffer experiment (issue 9): ssnrb, screen and uv with equal step budgets, plus references.
+"""The R-buffer experiment: ssnrb, screen and uv with equal step budgets, plus references.
 
     python -m ssnrb.bench.rbuffer_experiment DATASET --steps N --out bench/results
 
@@ -73,7 +73,7 @@ def run(dataset: str, steps: int, out: str = "bench/results", runs: str | None =
 
     from ..formats import contract
     from ..ml.models.checkpoint import load_generator
-    from ..ml.data.frames import RefractionFrames
+    from ..ml.data.refraction_frames import RefractionFrames
     from ..ml.eval.rbuffer_metrics import evaluate_split
     from ..ml.train.sizing import measure_model
     from ..ml.train.train_generator import train

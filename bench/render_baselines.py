@@ -17,10 +17,11 @@ from __future__ import annotations
 
 import argparse
 import platform
-import time
 from pathlib import Path
 
 import numpy as np
+
+from .baseline_renders import apply_eevee_variant, beauty_image
 
 SPP_LADDER = (1, 4, 16, 64, 256)
 REFERENCE_SPP = 1024
@@ -39,6 +40,7 @@ def _gbuffer_ms(scene, roles, manifest: dict, repeats: int) -> float:
     from ..ssnrb_addon import instrument
     from ..ssnrb_addon.render import FrameRenderer, RenderJob
     from ..ssnrb_addon.scratch import Scratch
+    from ..ml.eval.timing import median_ms
 
     settings = manifest["settings"]
     with Scratch() as scratch:
@@ -46,23 +48,8 @@ def _gbuffer_ms(scene, roles, manifest: dict, repeats: int) -> float:
         instrument.instrument_world(scratch, scene)
         renderer = FrameRenderer(scratch, scene, roles, RenderJob(settings["resolution"], settings["texture_scale"], 1,
                                                                    False, False, engine="BLENDER_EEVEE"), [0.0, 0.0, 0.0])
-        renderer.render_preview(compare=False, samples=1)  # warm: shaders
-        samples = []
-        for _ in range(repeats):
-            start = time.perf_counter()
-            renderer.render_preview(compare=False, samples=1)
-            samples.append((time.perf_counter() - start) * 1e3)
-    return float(np.median(samples))
-
-
-def _images(renderer, scene, spp: int, engine: str) -> tuple[np.ndarray, float]:
-    renderer._apply(renderer.beauty_settings)
-    scene.cycles.samples = spp
-    scene.render.engine = engine
-    start = time.perf_counter()
-    raw = renderer._render(["beauty"], renderer.job.resolution, f"{engine}{spp}")
-    seconds = time.perf_counter() - start
-    return np.stack([raw[f"beauty.Combined.{c}"] for c in "RGB"], axis=-1), seconds
+        # one warm-up call (shaders), then the median of ``repeats``
+        return median_ms(lambda: renderer.render_preview(compare=False, samples=1), repeats, warmup=1)
 
 
 def run(blend: str, dataset: str, frames: int = 4, out: str = "bench/results", taa_samples: int = 16,
@@ -124,7 +111,7 @@ def run(blend: str, dataset: str, frames: int = 4, out: str = "bench/results", t
                 contract.frame_dir(dataset, index) / contract.GBUFFER_FILE)
             glass = np.maximum.reduce([gbuffer[f"glass{g['slot']}.coverage"] for g in manifest["glass"]]) > 0.5
             mask = torch.from_numpy(glass[None].astype(np.float32))
-            reference, _ = _images(renderer, scene, REFERENCE_SPP, "CYCLES")
+            reference, _ = beauty_image(renderer, scene, REFERENCE_SPP, "CYCLES")
             reference_path(out, index).parent.mkdir(parents=True, exist_ok=True)
             write_exr(reference_path(out, index), {c: reference[..., k] for k, c in enumerate("RGB")})
             as_tensor = lambda image: torch.from_numpy(image.transpose(2, 0, 1).copy())  # noqa: E731
@@ -135,11 +122,9 @@ def run(blend: str, dataset: str, frames: int = 4, out: str = "bench/results", t
             for name, spp, engine in candidates:
                 with Scratch() as variant:
                     if name in (eevee_best or {}):
-                        from .eevee_sweep import apply_variant
-
-                        apply_variant(variant, scene, roles, eevee_best[name])
-                    _images(renderer, scene, spp, engine)  # warm: BVH, shaders
-                    image, seconds = _images(renderer, scene, spp, engine)
+                        apply_eevee_variant(variant, scene, roles, eevee_best[name])
+                    beauty_image(renderer, scene, spp, engine)  # warm: BVH, shaders
+                    image, seconds = beauty_image(renderer, scene, spp, engine)
                 metrics = frame_metrics(as_tensor(reference), as_tensor(image), mask)
                 rows.setdefault(name, []).append({"ms": seconds * 1e3, **metrics})
     for name, values in rows.items():
@@ -173,7 +158,7 @@ def main(argv=None) -> int:
                         help="timed EEVEE G-buffer renders (0: skip that timing)")
     parser.add_argument("--eevee-best", help="JSON: row name -> bench/eevee_sweep.py settings, more EEVEE rows")
     args = parser.parse_args(argv)
-    from ..ssnrb_addon.registration import ensure_registered
+    from .. import ensure_registered
 
     ensure_registered()
     import json

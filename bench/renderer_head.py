@@ -127,7 +127,7 @@ def _eevee_direct_child(blend: str, dataset: str, frames: list[int]) -> None:
 
     from ..formats import contract
     from ..ssnrb_addon import apply_state, blender_compat, instrument, roles as roles_module
-    from ..ssnrb_addon.registration import ensure_registered
+    from .. import ensure_registered
     from ..ssnrb_addon.render import FrameRenderer, RenderJob
     from ..ssnrb_addon.sampling import sample_state
     from ..ssnrb_addon.scene_file import open_scene

@@ -118,7 +118,7 @@ def _runs(work) -> tuple[dict, Path, Path]:
 def run_bench(work_root=None, out="bench/results", progress=print) -> dict:
     import torch
 
-    from ..ml.data.frames import RefractionFrames
+    from ..ml.data.refraction_frames import RefractionFrames
     from ..ml.export.onnx import export_onnx
     from ..ml.image.display import display
     from ..ml.models.checkpoint import load_generator, load_renderer

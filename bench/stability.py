@@ -1,4 +1,4 @@
-"""Stability where methods fail (issue 5, item 2): ``python -m ssnrb bench stability``.
+"""Stability where methods fail: ``python -m ssnrb bench stability``.
 
     python -m ssnrb bench stability [--work bench/work] [--out bench/results] [--steps 500]
 
@@ -9,7 +9,7 @@ output, R-buffer or metrics) and ``crashed`` (the error text, instead of abortin
 suite). Methods: every B method of ml/models.METHODS (ssnrb, screen, uv, and hybrid when
 present) plus the references identity and oracle (and hybrid_oracle when present).
 
-Cases (scenes in bench/stability_cases.py; strata from ml/refraction/strata.py):
+Cases (scenes in ssnrb_addon/scenes/failure_cases.py; strata from ml/refraction/strata.py):
 
 - ``uv_atlas_vs_smooth``: bunny with its xatlas atlas vs a smooth UV map (32², 48 frames);
 - ``offscreen``: a prism at the frame edge bends most rays out of the frame; metrics on
@@ -50,6 +50,7 @@ import platform
 import statistics
 import time
 import traceback
+from dataclasses import dataclass
 from pathlib import Path
 
 SHARED_DATASET = "bunny_draft"
@@ -98,7 +99,7 @@ def load_frames(dataset, splits=HELD_OUT, bounds_from=None) -> list:
     dataset of the same scene (wider ranges, a camera path) needs the training box.
     """
     from ..formats import contract
-    from ..ml.data.frames import RefractionFrames
+    from ..ml.data.refraction_frames import RefractionFrames
 
     manifest = contract.read_manifest(dataset)
     if bounds_from is not None:
@@ -248,7 +249,7 @@ def flicker_of(source, frames_list: list) -> dict:
     of the ray-traced target), so the oracle scores 0 and the rest is the method's own.
     """
     from ..ml.eval import rbuffer_metrics as metrics
-    from ..ml.data.frames import supervised_mask
+    from ..ml.data.refraction_frames import supervised_mask
     from ..ml.models.blocks import RBufferNetwork
 
     method = source.config.method if isinstance(source, RBufferNetwork) else source
@@ -418,34 +419,39 @@ def _frames_outside_ranges(wide, training) -> dict:
     return {"frames": len(frames), "outside_training_ranges": outside}
 
 
-def run_suite(work_root=None, out="bench/results", steps: int = DEFAULT_STEPS, workers: int = 2,
-              progress=print) -> dict:
-    import torch
+class _Laps:
+    """Seconds per stage, printed as each ends."""
 
-    from ..errors import SsnrbError
-    from ..formats import contract
-    from . import stability_cases as cases
-    from .workspace import DEFAULT_WORK, Workspace
+    def __init__(self, progress):
+        self.progress = progress
+        self.started = self.since = time.monotonic()
+        self.seconds = {}
 
-    if steps < 1:
-        raise SsnrbError(f"bench stability: --steps must be positive, got {steps}")
-    torch.set_num_threads(1)
-    started = time.monotonic()
-    load_before = os.getloadavg() if hasattr(os, "getloadavg") else None
-    work = Workspace(work_root or DEFAULT_WORK, workers=workers, progress=progress)
-    suite = Suite(work, steps)
-    seconds = {}
+    def lap(self, name: str) -> float:
+        now = time.monotonic()
+        self.seconds[name] = round(now - self.since, 1)
+        self.progress(f"[{now - self.started:.0f} s] {name}: {self.seconds[name]:.0f} s")
+        self.since = time.monotonic()
+        return self.seconds[name]
 
-    def lap(name, since):
-        seconds[name] = round(time.monotonic() - since, 1)
-        progress(f"[{time.monotonic() - started:.0f} s] {name}: {seconds[name]:.0f} s")
-        return time.monotonic()
 
-    # 1. scenes and datasets
-    t = time.monotonic()
+def _bunny_variant(suite: "Suite", name: str, preset_flags: dict, builder=None):
+    """The bunny draft dataset exported with other flags (or from a variant scene), None when it crashed."""
+    try:
+        blend = suite.work.scene(name=name, builder=builder) if builder else suite.work.scene("bunny")
+        return suite.work.dataset(blend, name, "draft", **preset_flags)
+    except Exception as error:  # noqa: BLE001
+        suite.failures[name] = f"{type(error).__name__}: {error}"
+        return None
+
+
+def build_datasets(suite: "Suite") -> tuple:
+    """Stage 1, scenes and datasets: (the shared bunny draft dataset or None, case name -> dataset or None)."""
+    from ..ssnrb_addon.scenes import failure_cases as cases
+
     shared = None
     try:
-        shared = work.dataset(work.scene("bunny"), SHARED_DATASET, "draft")
+        shared = suite.work.dataset(suite.work.scene("bunny"), SHARED_DATASET, "draft")
     except Exception as error:  # noqa: BLE001
         suite.failures[SHARED_DATASET] = f"{type(error).__name__}: {error}"
     data = {
@@ -459,24 +465,29 @@ def run_suite(work_root=None, out="bench/results", steps: int = DEFAULT_STEPS, w
     }
     for count in LAYER_COUNTS:
         data[f"layers{count}"] = suite.case_dataset(f"layers{count}", cases.BUILDERS[f"layers{count}"])
-
-    def bunny_variant(name, preset_flags, builder=None):
-        try:
-            blend = work.scene(name=name, builder=builder) if builder else work.scene("bunny")
-            return work.dataset(blend, name, "draft", **preset_flags)
-        except Exception as error:  # noqa: BLE001
-            suite.failures[name] = f"{type(error).__name__}: {error}"
-            return None
-
     # same frames as bunny_draft (frame i depends on the seed and i only), screen texture at 1x
-    data["bunny_k1"] = bunny_variant("bunny_draft_k1", {"texture_scale": 1, "no_beauty": True})
-    data["bunny_wide"] = bunny_variant("bunny_out_of_range", {"frames": 40, "no_beauty": True},
-                                       cases.bunny_out_of_range_scene)
-    data["bunny_path"] = bunny_variant("bunny_path", {"frames": cases.PATH_FRAMES, "no_beauty": True},
-                                       cases.bunny_path_scene)
-    t = lap("datasets", t)
+    data["bunny_k1"] = _bunny_variant(suite, "bunny_draft_k1", {"texture_scale": 1, "no_beauty": True})
+    data["bunny_wide"] = _bunny_variant(suite, "bunny_out_of_range", {"frames": 40, "no_beauty": True},
+                                        cases.bunny_out_of_range_scene)
+    data["bunny_path"] = _bunny_variant(suite, "bunny_path", {"frames": cases.PATH_FRAMES, "no_beauty": True},
+                                        cases.bunny_path_scene)
+    return shared, data
 
-    # 2. training plan, then all of it at once (2 one-thread workers)
+
+@dataclass
+class Trained:
+    """What the scoring stage reads: the datasets and the runs planned (and trained) on them."""
+
+    suite: "Suite"
+    shared: Path | None
+    data: dict
+    shared_runs: dict
+    runs: dict
+    seed_runs: dict
+
+
+def train_runs(suite: "Suite", shared, data: dict, steps: int) -> Trained:
+    """Stage 2, the training plan, then all of it at once (the workspace's one-thread workers)."""
     shared_runs = suite.runs_for(shared, SHARED_SIZE, steps)
     runs = {name: suite.runs_for(data[name], CASE_SIZE, suite.case_steps)
             for name in ("bunny_atlas", "bunny_smooth", "offscreen", "occluded", "tir", "tinted", "frosted")
@@ -485,113 +496,148 @@ def run_suite(work_root=None, out="bench/results", steps: int = DEFAULT_STEPS, w
                         suite.runs_for(data["bunny_atlas"], CASE_SIZE, suite.case_steps, seed=seed))
                  for seed in SEEDS}
     suite.train()
-    t = lap("training", t)
+    return Trained(suite, shared, data, shared_runs, runs, seed_runs)
 
-    # 3. scoring, case by case
+
+# Stage 3, scoring: one function per case, each reading the Trained datasets and runs
+
+def _missing(trained: Trained, *names) -> None:
+    from ..errors import SsnrbError
+
+    gone = [n for n in names if trained.data.get(n) is None]
+    if gone:
+        failures = trained.suite.failures
+        raise SsnrbError("datasets not built: " + "; ".join(f"{n}: {failures.get(n + '_32', failures.get(n, '?'))}"
+                                                             for n in gone))
+
+
+def _shared_runs(trained: Trained) -> dict:
+    """The shared bunny runs, resolved; raises if their dataset was not built."""
+    from ..errors import SsnrbError
+
+    if trained.shared is None:
+        raise SsnrbError(f"shared dataset {SHARED_DATASET}: {trained.suite.failures.get(SHARED_DATASET)}")
+    return trained.suite.resolved(trained.shared_runs)
+
+
+def _uv_case(trained: Trained) -> dict:
+    _missing(trained, "bunny_atlas", "bunny_smooth")
+    data, suite = trained.data, trained.suite
+    return {"what": "bunny with its xatlas atlas (many charts) vs a smooth UV map; held-out frames",
+            "datasets": {k: _dataset_facts(data[k]) for k in ("bunny_atlas", "bunny_smooth")},
+            "methods": {variant: score_methods(suite.resolved(trained.runs[f"bunny_{variant}"]),
+                                               load_frames(data[f"bunny_{variant}"]))
+                        for variant in ("atlas", "smooth")}}
+
+
+def _stratum_case(key: str, what: str):
+    def run_case(trained: Trained) -> dict:
+        _missing(trained, key)
+        return {"what": what, "datasets": {key: _dataset_facts(trained.data[key])},
+                "methods": score_methods(trained.suite.resolved(trained.runs[key]), load_frames(trained.data[key]))}
+    return run_case
+
+
+def _layers_case(trained: Trained) -> dict:
+    out = {"what": "N tilted glass panes stacked in front of the wall; one dataset and one set of runs per N",
+           "datasets": {}, "methods": {}}
+    for count in LAYER_COUNTS:
+        key = f"layers{count}"
+        if trained.data[key] is None:
+            out["methods"][str(count)] = {"crashed": trained.suite.failures.get(f"{key}_32")}
+            continue
+        out["datasets"][key] = _dataset_facts(trained.data[key])
+        out["methods"][str(count)] = score_methods(trained.suite.resolved(trained.runs[key]),
+                                                   load_frames(trained.data[key]))
+    return out
+
+
+def _zoom_case(trained: Trained) -> dict:
+    _missing(trained, "bunny_k1")
+    resolved = _shared_runs(trained)
+    shared, k1 = trained.shared, trained.data["bunny_k1"]
+    return {"what": "shared bunny runs on the same test frames with the screen texture at 4x vs 1x the "
+                    "resolution (the zoomed-in camera's texture density); uv's object textures are baked "
+                    "at resolution x scale too",
+            "datasets": {"k4": _dataset_facts(shared), "k1": _dataset_facts(k1)},
+            "methods": {"k4": score_methods(resolved, load_frames(shared, ("test",))),
+                        "k1": score_methods(resolved, load_frames(k1, ("test",)))}}
+
+
+def _out_of_range_case(trained: Trained) -> dict:
+    from ..ssnrb_addon.scenes import failure_cases as cases
+
+    _missing(trained, "bunny_wide")
+    resolved = _shared_runs(trained)
+    shared, wide = trained.shared, trained.data["bunny_wide"]
+    wide_frames = load_frames(wide, ("train", "val", "test"), bounds_from=shared)
+    return {"what": f"shared bunny runs on frames with orbit and glass offsets widened "
+                    f"{cases.OUT_OF_RANGE_FACTOR}x, inputs normalised in the training box; vs in-range test frames",
+            "datasets": {"in_range": _dataset_facts(shared), "out_of_range": _dataset_facts(wide)},
+            "coverage": _frames_outside_ranges(wide, shared),
+            "methods": {"in_range": score_methods(resolved, load_frames(shared, ("test",))),
+                        "out_of_range": score_methods(resolved, wide_frames)}}
+
+
+def _flicker_case(trained: Trained) -> dict:
+    from ..ssnrb_addon.scenes import failure_cases as cases
+
+    _missing(trained, "bunny_path")
+    resolved = _shared_runs(trained)
+    frames = load_frames(trained.data["bunny_path"], ("train", "val", "test"), bounds_from=trained.shared)
+    return {"what": f"shared bunny runs along a {cases.PATH_FRAMES}-frame camera arc (azimuth "
+                    f"{cases.PATH_AZIMUTH_DEGREES[0]:.0f}..{cases.PATH_AZIMUTH_DEGREES[1]:.0f} degrees), glass "
+                    f"and light fixed; truth = ray-traced albedo",
+            "datasets": {"path": _dataset_facts(trained.data["bunny_path"])},
+            "methods": score_methods(resolved, frames, scorer=flicker_of)}
+
+
+def _seeds_case(trained: Trained) -> dict:
+    _missing(trained, "bunny_atlas")
+    frames = load_frames(trained.data["bunny_atlas"])
+    per_seed = {}
+    for seed in SEEDS:
+        for method, run in trained.suite.resolved(trained.seed_runs[seed]).items():
+            per_seed.setdefault(method, {})[seed] = score_methods({method: run}, frames, references=False)[method]
+    return {"what": "every method trained with seeds 0, 1, 2 on the 32² bunny atlas dataset, held-out frames",
+            "datasets": {"bunny_atlas": _dataset_facts(trained.data["bunny_atlas"])},
+            "methods": _seed_summary(per_seed)}
+
+
+CASES = (
+    ("uv_atlas_vs_smooth", _uv_case),
+    ("offscreen", _stratum_case("offscreen", "prism at the frame edge bending most rays out of the frame")),
+    ("occluded", _stratum_case("occluded", "prism bending rays onto a wall region hidden by a pillar")),
+    ("tir", _stratum_case("tir", "prism at IOR 2.0: many glass pixels totally internally reflected")),
+    ("tinted", _stratum_case("tinted", "tinted template: Volume Absorption sphere beside a clear slab")),
+    ("frosted", _stratum_case("frosted", "frosted template: a pane at roughness 0.3 before a checker wall")),
+    ("layers", _layers_case),
+    ("zoom", _zoom_case),
+    ("out_of_range", _out_of_range_case),
+    ("flicker", _flicker_case),
+    ("seeds", _seeds_case),
+)
+
+
+def score_cases(trained: Trained, laps: _Laps) -> dict:
+    """Stage 3, case by case; a case that raises is recorded as crashed and the suite goes on."""
     results = {}
-
-    def case(name, function):
-        nonlocal t
+    for name, function in CASES:
         try:
-            results[name] = function()
+            results[name] = function(trained)
         except Exception as error:  # noqa: BLE001
             results[name] = {"crashed": f"{type(error).__name__}: {error}",
                              "traceback_tail": traceback.format_exc().splitlines()[-3:]}
-        results[name]["seconds_scoring"] = round(time.monotonic() - t, 1)
-        t = lap(f"case {name}", t)
+        results[name]["seconds_scoring"] = round(time.monotonic() - laps.since, 1)
+        laps.lap(f"case {name}")
+    return results
 
-    def missing(*names):
-        gone = [n for n in names if data.get(n) is None]
-        if gone:
-            raise SsnrbError("datasets not built: " + "; ".join(f"{n}: {suite.failures.get(n + '_32', suite.failures.get(n, '?'))}" for n in gone))
 
-    def uv_case():
-        missing("bunny_atlas", "bunny_smooth")
-        return {"what": "bunny with its xatlas atlas (many charts) vs a smooth UV map; held-out frames",
-                "datasets": {k: _dataset_facts(data[k]) for k in ("bunny_atlas", "bunny_smooth")},
-                "methods": {variant: score_methods(suite.resolved(runs[f"bunny_{variant}"]),
-                                                   load_frames(data[f"bunny_{variant}"]))
-                            for variant in ("atlas", "smooth")}}
+def assemble_result(results: dict, suite: "Suite", steps: int, workers: int, laps: _Laps, load_before) -> dict:
+    """Stage 4, the record: cases, failures, budgets, machine and seconds."""
+    import torch
 
-    def stratum_case(key, what):
-        def run_case():
-            missing(key)
-            return {"what": what, "datasets": {key: _dataset_facts(data[key])},
-                    "methods": score_methods(suite.resolved(runs[key]), load_frames(data[key]))}
-        return run_case
-
-    def layers_case():
-        out = {"what": "N tilted glass panes stacked in front of the wall; one dataset and one set of runs per N",
-               "datasets": {}, "methods": {}}
-        for count in LAYER_COUNTS:
-            key = f"layers{count}"
-            if data[key] is None:
-                out["methods"][str(count)] = {"crashed": suite.failures.get(f"{key}_32")}
-                continue
-            out["datasets"][key] = _dataset_facts(data[key])
-            out["methods"][str(count)] = score_methods(suite.resolved(runs[key]), load_frames(data[key]))
-        return out
-
-    def zoom_case():
-        missing("bunny_k1")
-        if shared is None:
-            raise SsnrbError(f"shared dataset {SHARED_DATASET}: {suite.failures.get(SHARED_DATASET)}")
-        resolved = suite.resolved(shared_runs)
-        return {"what": "shared bunny runs on the same test frames with the screen texture at 4x vs 1x the "
-                        "resolution (the zoomed-in camera's texture density); uv's object textures are baked "
-                        "at resolution x scale too",
-                "datasets": {"k4": _dataset_facts(shared), "k1": _dataset_facts(data["bunny_k1"])},
-                "methods": {"k4": score_methods(resolved, load_frames(shared, ("test",))),
-                            "k1": score_methods(resolved, load_frames(data["bunny_k1"], ("test",)))}}
-
-    def out_of_range_case():
-        missing("bunny_wide")
-        if shared is None:
-            raise SsnrbError(f"shared dataset {SHARED_DATASET}: {suite.failures.get(SHARED_DATASET)}")
-        resolved = suite.resolved(shared_runs)
-        wide_frames = load_frames(data["bunny_wide"], ("train", "val", "test"), bounds_from=shared)
-        return {"what": f"shared bunny runs on frames with orbit and glass offsets widened "
-                        f"{cases.OUT_OF_RANGE_FACTOR}x, inputs normalised in the training box; vs in-range test frames",
-                "datasets": {"in_range": _dataset_facts(shared), "out_of_range": _dataset_facts(data["bunny_wide"])},
-                "coverage": _frames_outside_ranges(data["bunny_wide"], shared),
-                "methods": {"in_range": score_methods(resolved, load_frames(shared, ("test",))),
-                            "out_of_range": score_methods(resolved, wide_frames)}}
-
-    def flicker_case():
-        missing("bunny_path")
-        if shared is None:
-            raise SsnrbError(f"shared dataset {SHARED_DATASET}: {suite.failures.get(SHARED_DATASET)}")
-        frames = load_frames(data["bunny_path"], ("train", "val", "test"), bounds_from=shared)
-        return {"what": f"shared bunny runs along a {cases.PATH_FRAMES}-frame camera arc (azimuth "
-                        f"{cases.PATH_AZIMUTH_DEGREES[0]:.0f}..{cases.PATH_AZIMUTH_DEGREES[1]:.0f} degrees), glass "
-                        f"and light fixed; truth = ray-traced albedo",
-                "datasets": {"path": _dataset_facts(data["bunny_path"])},
-                "methods": score_methods(suite.resolved(shared_runs), frames, scorer=flicker_of)}
-
-    def seeds_case():
-        missing("bunny_atlas")
-        frames = load_frames(data["bunny_atlas"])
-        per_seed = {}
-        for seed in SEEDS:
-            for method, run in suite.resolved(seed_runs[seed]).items():
-                per_seed.setdefault(method, {})[seed] = score_methods({method: run}, frames, references=False)[method]
-        return {"what": "every method trained with seeds 0, 1, 2 on the 32² bunny atlas dataset, held-out frames",
-                "datasets": {"bunny_atlas": _dataset_facts(data["bunny_atlas"])},
-                "methods": _seed_summary(per_seed)}
-
-    case("uv_atlas_vs_smooth", uv_case)
-    case("offscreen", stratum_case("offscreen", "prism at the frame edge bending most rays out of the frame"))
-    case("occluded", stratum_case("occluded", "prism bending rays onto a wall region hidden by a pillar"))
-    case("tir", stratum_case("tir", "prism at IOR 2.0: many glass pixels totally internally reflected"))
-    case("tinted", stratum_case("tinted", "tinted template: Volume Absorption sphere beside a clear slab"))
-    case("frosted", stratum_case("frosted", "frosted template: a pane at roughness 0.3 before a checker wall"))
-    case("layers", layers_case)
-    case("zoom", zoom_case)
-    case("out_of_range", out_of_range_case)
-    case("flicker", flicker_case)
-    case("seeds", seeds_case)
-
-    result = {
+    return {
         "what": "stability suite (issue 5 item 2): every method on one small case per known failure",
         "cases": results,
         "failures": {str(k): v for k, v in suite.failures.items()},
@@ -609,7 +655,7 @@ def run_suite(work_root=None, out="bench/results", steps: int = DEFAULT_STEPS, w
                     "python": platform.python_version(), "torch": torch.__version__,
                     "load_average_at_start": list(load_before) if load_before else None,
                     "load_average_at_end": list(os.getloadavg()) if hasattr(os, "getloadavg") else None},
-        "seconds": {**seconds, "total": round(time.monotonic() - started, 1)},
+        "seconds": {**laps.seconds, "total": round(time.monotonic() - laps.started, 1)},
         "notes": ["case metrics on the held-out 'val' and 'test' frames (validation only logs during training)",
                   "strata (ml/refraction/strata.py): offscreen = target outside the view; occluded = a nearer opaque surface at "
                   "the target's pixel; fractions are of supervised glass pixels (invalid: of glass pixels)",
@@ -617,6 +663,32 @@ def run_suite(work_root=None, out="bench/results", steps: int = DEFAULT_STEPS, w
                   "models are loaded without the dataset content-hash check where they score another dataset of "
                   "the same scene (zoom, out_of_range, flicker): intended"],
     }
+
+
+def run_suite(work_root=None, out="bench/results", steps: int = DEFAULT_STEPS, workers: int = 2,
+              progress=print) -> dict:
+    """The suite by stage: datasets, training, scoring case by case, then the record (JSON and Markdown)."""
+    import torch
+
+    from ..errors import SsnrbError
+    from ..formats import contract
+    from .workspace import DEFAULT_WORK, Workspace
+
+    if steps < 1:
+        raise SsnrbError(f"bench stability: --steps must be positive, got {steps}")
+    torch.set_num_threads(1)
+    laps = _Laps(progress)
+    load_before = os.getloadavg() if hasattr(os, "getloadavg") else None
+    suite = Suite(Workspace(work_root or DEFAULT_WORK, workers=workers, progress=progress), steps)
+
+    laps.since = time.monotonic()
+    shared, data = build_datasets(suite)
+    laps.lap("datasets")
+    trained = train_runs(suite, shared, data, steps)
+    laps.lap("training")
+    results = score_cases(trained, laps)
+    result = assemble_result(results, suite, steps, workers, laps, load_before)
+
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     contract.atomic_write_json(out_dir / RESULT_JSON, result)

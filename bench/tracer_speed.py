@@ -13,9 +13,7 @@ from __future__ import annotations
 
 import json
 import platform
-import statistics
 import sys
-import time
 from pathlib import Path
 
 RESULT_JSON = "tracer_speed.json"
@@ -51,13 +49,10 @@ def _sphere_over_ground(rt, size: int):
 
 
 def _median_seconds(function, repeats: int) -> float:
-    function()  # warm-up
-    samples = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        function()
-        samples.append(time.perf_counter() - start)
-    return statistics.median(samples)
+    """One warm-up call, then the median of ``repeats`` (ml/eval/timing), in seconds."""
+    from ..ml.eval.timing import median_ms
+
+    return median_ms(function, repeats, warmup=1) / 1e3
 
 
 def run(args=None) -> int:

@@ -113,7 +113,7 @@ def step_times(work_root=None, progress=print) -> dict:
 
     from ..formats import contract
     from ..ml.data.crops import crop_batch
-    from ..ml.data.frames import RefractionFrames
+    from ..ml.data.refraction_frames import RefractionFrames
     from ..ml.data.renderer_frames import RendererFrames
     from ..ml.models.build import build_generator
     from ..ml.models.generator import GeneratorConfig

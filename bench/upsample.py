@@ -121,7 +121,7 @@ def _renderer_rows(work, data, frames, generator, renderer_run, bounds, textures
 def run_bench(work_root=None, out="bench/results", progress=print) -> dict:
     import torch
 
-    from ..ml.data.frames import RefractionFrames
+    from ..ml.data.refraction_frames import RefractionFrames
     from ..ml.eval.rbuffer_metrics import MaskedMean, rbuffer_metrics
     from ..ml.models.checkpoint import load_generator
     from .speed import ROWS, _runs, _upsampled

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import errno
 import fcntl
+import hashlib
 import json
 import os
 import shutil
@@ -148,3 +149,51 @@ def mark_frames_done(dataset: Path, indices=None) -> dict:
                 frame["status"] = "done"
         contract.atomic_write_json(dataset / contract.MANIFEST_NAME, manifest)
         return manifest
+
+
+# The manifest's fields that describe the data (see dataset_file_digests); `frames` holds each frame's seed,
+# split and status. Left out: scene.file and blender_version (where the bake came from, not what it holds).
+DIGEST_MANIFEST_KEYS = ("schema", "schema_version", "settings", "glass", "roles", "opaque_objects", "bounds",
+                        "variation", "frames")
+VOLATILE_FRAME_KEYS = ("render_seconds",)  # frame.json's wall-clock timings: differ run to run
+
+
+def dataset_file_digests(dataset: os.PathLike | str) -> dict[str, str]:
+    """sha256 (hex) of each part of a dataset that describes its data, by its path in the folder.
+
+    - ``dataset.json``: the manifest's DIGEST_MANIFEST_KEYS and scene.name / scene.content_hash, as sorted-key
+      JSON (the frames' status included, since readers take only "done" frames);
+    - every file under ``frames/`` and ``object_textures/``, byte for byte, except ``frame.json``, which counts
+      as sorted-key JSON without VOLATILE_FRAME_KEYS.
+
+    Not covered: the export logs, the lock file, and every name starting with "." (staging folders and temp
+    files of writes in progress, which no reader opens); nor anything else at the top level (e.g.
+    ``.ssnrb_cache``). Exports of the same scene and settings are bit-identical otherwise (Cycles is
+    deterministic for a fixed seed on one machine), so a killed and resumed export matches an unbroken one.
+    """
+    dataset = Path(dataset)
+    manifest = contract.read_manifest(dataset)
+    content = {key: manifest.get(key) for key in DIGEST_MANIFEST_KEYS}
+    content["scene"] = {key: manifest["scene"].get(key) for key in ("name", "content_hash")}
+    parts = {contract.MANIFEST_NAME: hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()}
+    for top in (contract.FRAMES_DIR, contract.OBJECT_TEXTURES_DIR):
+        root = dataset / top
+        for path in sorted(root.rglob("*")) if root.is_dir() else ():
+            name = path.relative_to(dataset)
+            if any(part.startswith(".") for part in name.parts) or not path.is_file():
+                continue
+            if path.name == contract.FRAME_META_FILE:
+                meta = {k: v for k, v in json.loads(path.read_text()).items() if k not in VOLATILE_FRAME_KEYS}
+                data = json.dumps(meta, sort_keys=True).encode()
+            else:
+                data = path.read_bytes()
+            parts[name.as_posix()] = hashlib.sha256(data).hexdigest()
+    return parts
+
+
+def dataset_digest(dataset: os.PathLike | str) -> str:
+    """One sha256 (hex) over dataset_file_digests, in sorted path order: equal digests, equal data."""
+    digest = hashlib.sha256()
+    for name, value in sorted(dataset_file_digests(dataset).items()):
+        digest.update(f"{name}\0{value}\n".encode())
+    return digest.hexdigest()

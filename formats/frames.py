@@ -4,7 +4,7 @@
 screen texture channels (kH x kW) and the camera under ``CAMERA_VIEW_KEY`` /
 ``CAMERA_PROJECTION_KEY`` (4x4 float64, clip = P @ V @ [x, y, z, 1]). ``generator_inputs``
 builds B's input layout from such a frame, whether it came from a Cycles export or from
-the EEVEE preview; the trainer's tensors (ml/data/frames.py) and the Blender side's ONNX
+the EEVEE preview; the trainer's tensors (ml/data/refraction_frames.py) and the Blender side's ONNX
 inference (ssnrb_addon/onnx_inference.py) both start here.
 """
 
@@ -70,9 +70,8 @@ class SceneBounds:
         # channel axis is the third from the end: (..., 3, H, W)
         if isinstance(like, np.ndarray):
             return np.asarray(values, dtype=like.dtype).reshape(3, 1, 1)
-        import torch
-
-        return torch.tensor(values, dtype=like.dtype, device=like.device).reshape(3, 1, 1)
+        # a tensor (the trainer's): its own new_tensor keeps its dtype and device, and this layer imports no torch
+        return like.new_tensor(values).reshape(3, 1, 1)
 
     def normalise(self, positions):
         low, high = self._shaped(positions, self.low), self._shaped(positions, self.high)

@@ -1,10 +1,8 @@
 import bpy
 
-from .. import __package__ as ROOT_PACKAGE
-
 
 class SSNRB_AddonPreferences(bpy.types.AddonPreferences):
-    bl_idname = ROOT_PACKAGE
+    bl_idname = "ssnrb"  # the root's register() sets the package it runs as (bl_ext.<repo>.ssnrb installed)
 
     trainer_python: bpy.props.StringProperty(
         name="Trainer Python",

@@ -13,13 +13,11 @@ from pathlib import Path
 import bpy
 
 from ..errors import SsnrbError
-from . import bake_job, roles
+from . import bake_job, package_root, roles
 
 
 def addon_preferences():
-    from .. import __package__ as root_package
-
-    addon = bpy.context.preferences.addons.get(root_package)
+    addon = bpy.context.preferences.addons.get(package_root.name())
     return addon.preferences if addon is not None else None
 
 
@@ -33,10 +31,8 @@ def trainer_python() -> str:
 def trainer_venv() -> Path:
     """Where Set up trainer puts its venv: the extension's user data (kept across updates),
     or Blender's user data folder when the add-on runs from a plain checkout."""
-    from .. import __package__ as root_package
-
     try:
-        data = bpy.utils.extension_path_user(root_package, path="trainer", create=True)
+        data = bpy.utils.extension_path_user(package_root.name(), path="trainer", create=True)
     except ValueError:  # not installed as an extension (bl_ext.*)
         data = bpy.utils.user_resource("DATAFILES", path="ssnrb/trainer", create=True)
     return Path(data) / "venv"

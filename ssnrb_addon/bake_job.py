@@ -20,6 +20,7 @@ from pathlib import Path
 
 from ..errors import SsnrbError
 from ..formats import run_folder
+from . import package_root
 
 # What the trainer Python needs (pinned as in requirements.lock; tests/test_trainer_setup.py checks),
 # and the modules that prove it is there. Set up trainer installs exactly these.
@@ -31,9 +32,7 @@ TORCH_INSTALL_HINT = "{python} -m pip install " + " ".join(TRAINER_REQUIREMENTS)
 
 def package_parent() -> Path:
     """The folder that holds the `ssnrb` package, for a child's PYTHONPATH."""
-    from .. import __file__ as root_init
-
-    package = Path(root_init).parent  # not resolved: a link named ssnrb counts
+    package = package_root.folder()  # not resolved: a link named ssnrb counts
     if package.name != "ssnrb":
         raise SsnrbError(f"the SSNRB package folder is named {package.name!r}; child processes import it as "
                          f"'ssnrb', so install the extension zip or link the folder as ssnrb")

@@ -144,9 +144,10 @@ def export_scene(scene, settings: ExportSettings, progress=None, scene_file: str
                   and (i in todo or dataset_folder.reference_settings(out, i) != wanted_reference)]
     summary = ExportSummary(out=str(out), skipped=[i for i in mine if i not in todo])
     dataset_folder.remove_stale_staging(out, todo)
+    if summary.skipped:  # a kill between a frame's rename into place and its mark leaves it "pending"
+        dataset_folder.mark_frames_done(out, summary.skipped)
     if not todo and not references and all(o["texture"] is None or (out / o["texture"]).is_file()
                                            for o in manifest["opaque_objects"]):
-        dataset_folder.mark_frames_done(out, mine)
         return summary
     # Every emitted position gets this offset so that (0, 0, 0) can mean "nothing was hit".
     position_offset = [1.0 - v for v in bounds["min"]]
@@ -180,9 +181,13 @@ def _render_frames(scene, roles, settings: ExportSettings, manifest: dict, out: 
         object_textures.bake_object_textures(scratch, scene, roles, out, settings.resolution * settings.texture_scale)
         renderer = FrameRenderer(scratch, scene, roles, job, position_offset)
         work = sorted(set(todo) | set(references))
+        # apply_state keeps the camera's scale from its current matrix, whose float rounding would pass from
+        # frame to frame: each frame starts from the scene's camera, so a frame is the same in a resumed export
+        camera_start = roles.camera.matrix_world.copy()
         for done_count, frame_index in enumerate(work):
             frame_seed = manifest["frames"][str(frame_index)]["seed"]
             state = sample_state(roles.variation, settings.seed, frame_index)
+            roles.camera.matrix_world = camera_start
             apply_state.apply_state(scene, roles, state)
             timings = {}
             if frame_index in todo:

@@ -148,7 +148,7 @@ def ensure_attached():
     """The property groups alone, for the core in scripts and ``python -m ssnrb`` (export, scenes, preview).
 
     The core reads and writes ``obj.ssnrb`` / ``scene.ssnrb`` but needs no operator or panel;
-    registration.register adds those and skips what is already here.
+    the root's register() (the package's __init__.py) adds those and skips what is already here.
     """
     if hasattr(bpy.types.Object, "ssnrb"):
         return

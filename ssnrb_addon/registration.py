@@ -1,15 +1,20 @@
-"""The one list of Blender classes; unregister is its exact mirror."""
+"""The core's part of registration: its property groups and the viewport's range drawing.
+
+The root's ``register`` (the package's ``__init__.py``) calls ``register`` here first, passing the
+package's import name and folder, then adds the operators and panels; the core never imports them.
+"""
+
+from pathlib import Path
 
 import bpy
 
-from . import properties, viewport_ranges
-from ..operators import CLASSES as OPERATOR_CLASSES
-from ..panels import CLASSES as PANEL_CLASSES
+from . import package_root, properties, viewport_ranges
 
-CLASSES = properties.CLASSES + OPERATOR_CLASSES + PANEL_CLASSES
+CLASSES = properties.CLASSES
 
 
-def register():
+def register(package: str, folder: Path):
+    package_root.set_root(package, folder)
     for cls in CLASSES:
         if not cls.is_registered:  # the property groups may be here already (properties.ensure_attached)
             bpy.utils.register_class(cls)
@@ -23,9 +28,3 @@ def unregister():
     properties.detach()
     for cls in reversed(CLASSES):
         bpy.utils.unregister_class(cls)
-
-
-def ensure_registered():
-    """For scripts and `python -m ssnrb`: register unless the installed extension already did."""
-    if not hasattr(bpy.types.Object, "ssnrb"):
-        register()

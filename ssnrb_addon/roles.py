@@ -394,8 +394,9 @@ def gather_roles(scene: bpy.types.Scene) -> SceneRoles:
                 raise SsnrbError(f"{subject} has no faces: glass needs a closed surface{or_role}")
             problem = closed_surface_problem(obj)
             if problem:
-                raise SsnrbError(f"{subject} is not a closed surface: {problem}; refraction "
-                                 f"needs a watertight mesh (Mesh > Clean Up > Fill Holes, or Solidify){or_role}")
+                raise SsnrbError(f"{subject} is not a closed surface: {problem}, even with its coincident "
+                                 f"vertices merged; refraction needs a watertight mesh (Mesh > Clean Up > Merge by "
+                                 f"Distance with a larger distance, then Fill Holes, or Solidify){or_role}")
             _check_transform(obj)
             ior = material_ior(obj)
             colour, roughness, absorption = glass_optics(obj)

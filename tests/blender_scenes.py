@@ -5,12 +5,12 @@ from __future__ import annotations
 import hashlib
 from pathlib import Path
 
-from ssnrb.ssnrb_addon.registration import ensure_registered
+from ssnrb import ensure_registered
 
 
 def write_scene(path: Path, **options) -> Path:
     ensure_registered()
-    from ssnrb.bench.test_scene import write_test_scene
+    from ssnrb.ssnrb_addon.scenes.slab_and_sphere import write_test_scene
 
     write_test_scene(str(path), **options)
     return path
@@ -20,7 +20,7 @@ def scene_variant(tmp_path: Path, name: str, change) -> Path:
     """The test scene with ``change(bpy)`` applied, saved as tmp_path/<name>.blend."""
     import bpy
 
-    from ssnrb.bench.test_scene import build_test_scene
+    from ssnrb.ssnrb_addon.scenes.slab_and_sphere import build_test_scene
 
     ensure_registered()
     build_test_scene()

@@ -34,7 +34,7 @@ from ssnrb.ml.refraction.analytic import (REASON_NO_HIT, REASON_OFF_SCREEN, REAS
 from ssnrb.formats.camera import camera_ray_directions
 from ssnrb.formats.frames import (CAMERA_PROJECTION_KEY, CAMERA_VIEW_KEY, GLASS_INPUT_LAYOUT, SceneBounds,
     frame_arrays, layout_slice)
-from ssnrb.ml.data.frames import RefractionFrames
+from ssnrb.ml.data.refraction_frames import RefractionFrames
 from ssnrb.ml.refraction.projection import project_to_ndc
 from ssnrb.ml.eval.score import score
 

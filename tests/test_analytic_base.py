@@ -3,14 +3,15 @@
 import pytest
 import torch
 
+from random_head import save_random_head
 from synthetic_dataset import synthetic_dataset  # noqa: F401 (fixture)
 from ssnrb.errors import SsnrbError
 from ssnrb.formats import run_folder
 from ssnrb.ml.data.crops import crop_batch
-from ssnrb.ml.data.frames import RefractionFrames, supervised_mask
+from ssnrb.ml.data.refraction_frames import RefractionFrames, supervised_mask
 from ssnrb.ml.eval.rbuffer_metrics import evaluate_split
 from ssnrb.ml.models.build import build_generator
-from ssnrb.ml.models.checkpoint import load_checkpoint, load_generator, read_checkpoint_config, save_checkpoint
+from ssnrb.ml.models.checkpoint import load_generator, read_checkpoint_config
 from ssnrb.ml.models.generator import GeneratorConfig
 from ssnrb.ml.models.inference import generator_output, predict_rbuffer
 from ssnrb.ml.refraction.prior import PRIOR_CHANNELS, FramesWithPrior, prior_channels
@@ -125,12 +126,7 @@ def test_the_onnx_b_on_the_numpy_prior_equals_the_torch_pipeline(synthetic_datas
     train(synthetic_dataset, method="ssnrb", steps=2, out_dir=run, base="analytic", **SETTINGS)
     # after 2 steps B still outputs about its prior, which a graph that lost the head would match too:
     # randomise the head (the offset's conv included) and save it as the run's latest checkpoint
-    model, config, _ = load_checkpoint(run)
-    generator = torch.Generator().manual_seed(0)
-    with torch.no_grad():
-        for parameter in model.head.parameters():
-            parameter.copy_(0.1 * torch.randn(parameter.shape, generator=generator))
-    save_checkpoint(run, model, None, config["step"] + 1, {"dataset": config["dataset"], "train": config["train"]})
+    save_random_head(run)
     path = export_onnx(run)
     assert path == run_folder.onnx_path(run, "generator")
     network = onnx_inference.open_run_generator(run, threads=1)

@@ -1,4 +1,4 @@
-"""Bad-input cases of issue 6 that no other test held: each a clear error before any work, nothing written.
+"""Bad-input cases that no other test held: each a clear error before any work, nothing written.
 
 The rest of the list lives next to the code it exercises (tests/test_export_dataset.py,
 test_contract.py, test_ml_dataset.py, test_ml_checkpoint.py, test_bake_job.py,

@@ -61,10 +61,14 @@ def test_the_identity_and_oracle_composites_frame_a_real_gap(outcome):
 
 def test_preview_closes_half_the_identity_to_oracle_gap_and_changes_only_the_glass(outcome):
     """Scored against Cycles where the traced path reaches an opaque surface, between the shaded identity and
-    the shaded traced-oracle composites."""
+    the shaded traced-oracle composites. The bound lies between the preview (measured 0.96) and the broken
+    variant of it whose points sit one pixel to the right on screen (0.18)."""
     closed = _gap_closed(outcome, "preview", "traced", shaded=True)
-    print(f"preview closes {closed:.2f} of the shaded identity-to-oracle gap on the traced pixels")
-    assert closed >= 0.5  # measured 0.96-1.01: B after 300 steps is about as good as the traced target there
+    off = _gap_closed(outcome, "one_pixel_off", "traced", shaded=True)
+    print(f"preview closes {closed:.2f} of the shaded identity-to-oracle gap on the traced pixels, one pixel off "
+          f"{off:.2f}")
+    assert closed >= 0.5 > off
+    assert outcome["preview_vs_cycles_traced"] < outcome["one_pixel_off_vs_cycles_traced"]
     assert outcome["preview_valid_of_traced_valid"] >= 0.9
     assert outcome["preview_vs_eevee_in_mask"] > 0.02, "the preview must change the glass pixels"
     assert outcome["preview_vs_eevee_outside_max"] == 0.0
@@ -86,12 +90,18 @@ def test_preview_size_is_the_scenes_and_a_second_preview_is_warm(outcome):
     print(f"second and third preview of 32x32: {outcome['warm_preview_seconds']}")
 
 
-def test_compositor_plumbing_only_each_mode_shows_its_stored_image(outcome):
-    """Plumbing, not accuracy: F12 in each mode shows the image the preview stored (Cycles against itself)."""
+def test_compositor_shows_each_mode_and_its_cycles_is_the_scenes_own(outcome):
+    """F12 in each mode shows the image the preview stored; in Cycles mode that image matches Cycles rendered
+    apart (the engine set to Cycles, no compositor, the same 64 samples) within the noise of two seeds
+    (measured 0.0 at the same seed; the seeds differ by 0.023, EEVEE's F12 by 0.151)."""
     assert outcome["f12_ssnrb_vs_refraction_in_mask"] < 0.02
     assert outcome["f12_ssnrb_vs_eevee_outside"] < 1e-4
     assert outcome["f12_eevee_vs_ssnrb_in_mask"] > 0.02
     assert outcome["f12_cycles_vs_reference"] < 1e-4
+    spread = outcome["separate_cycles_seed_spread"]
+    assert spread > 0.005  # two seeds at 64 samples do differ: the bound below is the noise, not zero
+    assert outcome["f12_cycles_vs_separate_cycles"] <= 1.5 * spread
+    assert outcome["f12_eevee_vs_separate_cycles"] > 3 * spread  # what a wrong image scores on this check
 
 
 def test_preview_through_the_cli_handler(outcome):
@@ -100,23 +110,25 @@ def test_preview_through_the_cli_handler(outcome):
 
 
 def test_hybrid_preview_against_the_traced_oracle(outcome):
-    """The hybrid closes the gap where it uses the screen lookup; its UV fallback shows unlit albedo.
+    """The hybrid B through the same shaded preview, on the opaque base from its start (its offset head begins
+    at zero, so which pixels fall back no longer moves with the random draw).
 
-    Where the hybrid B falls back to the object textures (most glass pixels after its short
-    training here: its predicted depth is a few per cent too far, see ml/refraction/fallback.py), the
-    preview shows their albedo, about twice as bright as the lit image, so over the whole glass
-    the hybrid is worse than the identity composite; the bound there only keeps it from getting
-    much worse than it is today: -1.17 and -1.77 measured with two initialisations of the same
-    head (which of the 60 glass pixels fall back moves with the init).
+    Where it uses the screen lookup it is scored between the shaded identity and oracle composites against
+    Cycles; where it falls back to the object textures its texture is scored against the same textures read at
+    the traced target's own UV, next to the UV straight behind the glass (ignoring refraction).
     """
-    print(f"hybrid closes {_gap_closed(outcome, 'hybrid', 'screen_lookup'):.2f} of the gap on its "
-          f"screen-lookup pixels, {_gap_closed(outcome, 'hybrid'):.2f} on all the glass "
-          f"({outcome['hybrid_fallback_pixels']} of {outcome['glass_pixels']} glass pixels fall back)")
+    screen = _gap_closed(outcome, "hybrid", "screen_traced", shaded=True)
+    traced = _gap_closed(outcome, "hybrid", "traced", shaded=True)
+    print(f"hybrid closes {screen:.2f} of the shaded gap on its traced screen-lookup pixels, {traced:.2f} on all "
+          f"traced pixels ({outcome['hybrid_fallback_pixels']} of {outcome['glass_pixels']} glass pixels fall back); "
+          f"its fallback texture is {outcome['hybrid_fallback_vs_traced_uv']:.3f} from the traced UV's, the UV "
+          f"straight behind {outcome['identity_uv_vs_traced_uv']:.3f} ({outcome['fallback_scored_pixels']} pixels)")
     assert outcome["hybrid_finite"]
     assert outcome["hybrid_valid_of_traced_valid"] >= 0.9
     assert outcome["glass_pixels"] - outcome["hybrid_fallback_pixels"] >= 10
-    assert _gap_closed(outcome, "hybrid", "screen_lookup") >= 0.45  # measured 0.62 and 0.65; one pixel off: 0.36
-    assert _gap_closed(outcome, "hybrid") >= -2.25
+    assert screen >= 0.5 and traced >= 0.5  # the preview's own bound
+    assert outcome["fallback_scored_pixels"] >= 5
+    assert outcome["hybrid_fallback_vs_traced_uv"] < 0.8 * outcome["identity_uv_vs_traced_uv"]
     assert outcome["hybrid_vs_eevee_in_mask"] > 0.02
     assert outcome["hybrid_vs_eevee_outside_max"] == 0.0
 

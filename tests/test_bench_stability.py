@@ -11,8 +11,8 @@ from ssnrb.bench import stability
 from ssnrb.formats import contract
 from ssnrb.ml.refraction import strata
 from ssnrb.formats.frames import OPAQUE_INPUT_LAYOUT, layout_slice
-from ssnrb.ml.data.frames import RefractionFrames
-from ssnrb.ml.data.frames import supervised_mask
+from ssnrb.ml.data.refraction_frames import RefractionFrames
+from ssnrb.ml.data.refraction_frames import supervised_mask
 from ssnrb.ml.models.generator import GeneratorConfig, RBufferGenerator
 
 
@@ -183,7 +183,7 @@ def test_flicker_on_known_sequences():
 
 
 def test_layers_scene_exports_one_frame_with_its_panes(tmp_path):
-    from ssnrb.bench.stability_cases import build_case_scene
+    from ssnrb.ssnrb_addon.scenes.failure_cases import build_case_scene
     from ssnrb.cli import main
 
     blend = tmp_path / "layers3.blend"
@@ -196,9 +196,9 @@ def test_layers_scene_exports_one_frame_with_its_panes(tmp_path):
 
 
 def test_offscreen_scene_sends_most_targets_off_screen(tmp_path):
-    from ssnrb.bench.stability_cases import offscreen_scene
+    from ssnrb.ssnrb_addon.scenes.failure_cases import offscreen_scene
     from ssnrb.cli import main
-    from ssnrb.ssnrb_addon.registration import ensure_registered
+    from ssnrb import ensure_registered
 
     ensure_registered()
     blend = tmp_path / "offscreen.blend"

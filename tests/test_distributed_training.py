@@ -25,7 +25,7 @@ from synthetic_dataset import write_synthetic_dataset
 from ssnrb.errors import SsnrbError
 from ssnrb.ml.train import distributed
 from ssnrb.ml.models.checkpoint import list_checkpoints, load_generator
-from ssnrb.ml.data.frames import RefractionFrames
+from ssnrb.ml.data.refraction_frames import RefractionFrames
 from ssnrb.ml.models.build import build_generator
 from ssnrb.ml.models.generator import GeneratorConfig
 from ssnrb.ml.models.losses import counts_summed_by, generator_loss

@@ -32,7 +32,7 @@ from hypothesis import strategies as st
 from synthetic_dataset import write_synthetic_dataset
 from ssnrb.errors import SsnrbError
 from ssnrb.formats import contract
-from ssnrb.ml.data.frames import RefractionFrames
+from ssnrb.ml.data.refraction_frames import RefractionFrames
 from ssnrb.formats.frames import SceneBounds, frame_arrays, load_frame
 from ssnrb.formats.exr import read_exr, write_exr
 from ssnrb.formats.dataset_info import describe_dataset

@@ -8,7 +8,7 @@ from blender_scenes import export, sha256
 
 from ssnrb.errors import SsnrbError
 from ssnrb.ssnrb_addon import roles
-from ssnrb.ssnrb_addon.registration import ensure_registered
+from ssnrb import ensure_registered
 from ssnrb.ssnrb_addon.scenes.builtin import glass_material
 
 

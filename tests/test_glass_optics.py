@@ -11,7 +11,7 @@ from blender_scenes import export
 
 from ssnrb.formats import contract
 from ssnrb.formats.exr import read_exr
-from ssnrb.ssnrb_addon.registration import ensure_registered
+from ssnrb import ensure_registered
 
 TINT, DENSITY = (0.1, 0.8, 0.2), 3.0  # BLENDER_5_NOTES §14: Cycles G/R 1.3 clear -> 9.4 tinted
 
@@ -108,7 +108,7 @@ def test_the_beauty_keeps_the_volume_tint_and_data_layers_drop_it(tmp_path):
     """Ground truth is what the artist made: the beauty (mode 0) is the untouched scene's render, Volume
     Absorption tint included, and a refraction target layer (here the albedo one) sees the bare glass, or
     its emitted values would be tinted. Measured (32², 16 spp): beauty G/R 4.79 (the uninstrumented render's,
-    bit for bit); 1.00 when instrumentation dropped the volume in every mode (before issue 24); the
+    bit for bit); 1.00 when instrumentation dropped the volume in every mode (as it once did); the
     target-albedo layer 1.00, and 13.6 were the volume kept in every mode."""
     from ssnrb.ssnrb_addon import instrument as ins
 
@@ -320,7 +320,7 @@ def _signed_volume(obj) -> float:
 def test_tinted_and_frosted_templates_build_with_their_optics(tmp_path, template, optics):
     import bpy
 
-    from ssnrb.bench.stability_cases import build_case_scene
+    from ssnrb.ssnrb_addon.scenes.failure_cases import build_case_scene
     from ssnrb.ssnrb_addon import roles
     from ssnrb.ssnrb_addon.scenes.builtin import BUILDERS, TEMPLATES
 

@@ -6,6 +6,7 @@ dynamic part imports the format layer in an interpreter where both bpy and torch
 """
 
 import ast
+import os
 from pathlib import Path
 
 from conftest import REPO, run_python
@@ -19,15 +20,19 @@ ML_LAYERS = (("ssnrb.formats", "ssnrb.errors", "ssnrb.vocabulary"),
              ("ssnrb.ml.eval", "ssnrb.ml.export"),
              ("ssnrb.ml.train",))
 BLENDER_SIDE = ("ssnrb.ssnrb_addon", "ssnrb.operators", "ssnrb.panels")
-EXCLUDED_PARTS = {".venv", ".venv-blender45", "wheels", "tests", "bench", "__pycache__", "build", "dist"}
+CORE, UI = ("ssnrb.ssnrb_addon",), ("ssnrb.operators", "ssnrb.panels")
+# bench/ is in the graph (its circles count) but outside the product: nothing else may import it
+EXCLUDED_PARTS = {".venv", ".venv-blender45", "wheels", "tests", "__pycache__", "build", "dist", "work", "results"}
 
 
 def _modules() -> dict[str, Path]:
     modules = {}
-    for path in REPO.rglob("*.py"):
+    paths = []
+    for folder, subfolders, files in os.walk(REPO):  # excluded folders are never entered (bench/work churns)
+        subfolders[:] = sorted(name for name in subfolders if name not in EXCLUDED_PARTS and name != ".git")
+        paths += [Path(folder) / name for name in sorted(files) if name.endswith(".py")]
+    for path in paths:
         relative = path.relative_to(REPO)
-        if EXCLUDED_PARTS & set(relative.parts):
-            continue
         parts = list(relative.with_suffix("").parts)
         if parts[-1] == "__init__":
             parts = parts[:-1]
@@ -35,27 +40,32 @@ def _modules() -> dict[str, Path]:
     return modules
 
 
-def _imports(module: str, path: Path, known: set[str]) -> set[str]:
-    """Every ssnrb module that ``module`` imports, resolved to the deepest known module name."""
+def _import_targets(module: str, path: Path):
+    """(line, dotted name, whether it is the ``from X`` part) of every import, relative ones made absolute."""
     package = module if path.name == "__init__.py" else module.rpartition(".")[0]
-    found = set()
     for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
         if isinstance(node, ast.Import):
-            targets = [alias.name for alias in node.names]
+            for alias in node.names:
+                yield node.lineno, alias.name, False
         elif isinstance(node, ast.ImportFrom):
             if node.level:
                 base = package.split(".")[:len(package.split(".")) - (node.level - 1)]
                 stem = ".".join(base + ([node.module] if node.module else []))
             else:
                 stem = node.module or ""
-            targets = [f"{stem}.{alias.name}" for alias in node.names] + [stem]
-        else:
-            continue
-        for target in targets:
-            while target and target not in known:
-                target = target.rpartition(".")[0]
-            if target.startswith(PACKAGE + ".") and target != module:
-                found.add(target)
+            for alias in node.names:
+                yield node.lineno, f"{stem}.{alias.name}", False
+            yield node.lineno, stem, True
+
+
+def _imports(module: str, path: Path, known: set[str]) -> set[str]:
+    """Every ssnrb module that ``module`` imports, resolved to the deepest known module name."""
+    found = set()
+    for _, target, _ in _import_targets(module, path):
+        while target and target not in known:
+            target = target.rpartition(".")[0]
+        if target.startswith(PACKAGE + ".") and target != module:
+            found.add(target)
     return found
 
 
@@ -109,12 +119,28 @@ def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
 def test_the_import_graph_sees_every_layer():
     graph = _graph()
     assert {"ssnrb.formats.contract", "ssnrb.ml.train.loop", "ssnrb.ssnrb_addon.export", "ssnrb.cli"} <= set(graph)
-    assert "ssnrb.formats.contract" in graph["ssnrb.ml.data.frames"]  # the reader sees relative imports
+    assert "ssnrb.formats.contract" in graph["ssnrb.ml.data.refraction_frames"]  # the reader sees relative imports
     assert "ssnrb.ml.train.loop" in graph["ssnrb.ml.train.train_generator"]
+    assert {"ssnrb.bench.stability", "ssnrb.bench.eevee_sweep", "ssnrb.bench.render_baselines"} <= set(graph)
 
 
 def test_no_import_circles():
     assert _cycles(_graph()) == []
+
+
+def test_bench_is_in_the_graph_and_has_no_circles():
+    graph = _graph()
+    bench = {name: targets for name, targets in graph.items() if name.startswith("ssnrb.bench")}
+    assert len(bench) >= 20
+    assert [cycle for cycle in _cycles(graph) if any(m.startswith("ssnrb.bench") for m in cycle)] == []
+
+
+def test_nothing_outside_bench_imports_bench():
+    """Benchmarks stand on the package, never under it: tests and the product share scenes through
+    ssnrb_addon/scenes/, and commands.py reaches a bench only by name when `ssnrb bench` runs."""
+    wrong = [(module, target) for module, targets in _graph().items() if not module.startswith("ssnrb.bench")
+             for target in targets if target.startswith("ssnrb.bench")]
+    assert wrong == []
 
 
 def test_cycle_finder_finds_a_planted_circle():
@@ -140,6 +166,39 @@ def test_the_blender_side_never_imports_ml():
     graph = _graph()
     wrong = [(module, target) for module, targets in graph.items() if module.startswith(BLENDER_SIDE)
              for target in targets if target.startswith("ssnrb.ml")]
+    assert wrong == []
+
+
+def test_the_core_never_imports_the_ui():
+    """ssnrb_addon is the core: operators and panels are built on it and the root registers both."""
+    graph = _graph()
+    wrong = [(module, target) for module, targets in graph.items() if module.startswith(CORE)
+             for target in targets if target.startswith(UI)]
+    assert wrong == []
+
+
+def test_the_blender_side_never_reaches_for_the_package_root():
+    """The root's register() passes the package's name and folder in (ssnrb_addon/package_root.py):
+    no `from .. import __package__` (or anything else of the root's __init__) below it."""
+    modules = _modules()
+    known = set(modules)
+    wrong = []
+    for module, path in modules.items():
+        if not module.startswith(BLENDER_SIDE):
+            continue
+        for line, target, is_stem in _import_targets(module, path):
+            while not is_stem and target and target not in known:
+                target = target.rpartition(".")[0]
+            if not is_stem and target == PACKAGE:  # `from .. import name` where name is no submodule
+                wrong.append(f"{path.relative_to(REPO)}:{line}")
+    assert wrong == []
+
+
+def test_the_format_layer_names_neither_bpy_nor_torch_even_lazily():
+    """An import inside a function still ties formats/ to torch; the dynamic test below would not see it."""
+    wrong = [f"{path.relative_to(REPO)}:{line} {target}" for module, path in _modules().items()
+             if module.startswith("ssnrb.formats") for line, target, _ in _import_targets(module, path)
+             if target.split(".")[0] in ("bpy", "torch", "mathutils", "bmesh")]
     assert wrong == []
 
 

@@ -15,7 +15,7 @@ from ssnrb.cli import main
 from ssnrb.errors import SsnrbError
 from ssnrb.ml.data.crops import PIXEL_GRID_ARRAYS, crop_batch, crop_windows
 from ssnrb.formats.frames import OPAQUE_INPUT_LAYOUT, layout_slice
-from ssnrb.ml.data.frames import RefractionFrames
+from ssnrb.ml.data.refraction_frames import RefractionFrames
 from ssnrb.ml.refraction.prior import FramesWithPrior
 from ssnrb.ml.models.losses import generator_loss
 from ssnrb.formats.run_folder import read_log
@@ -84,7 +84,9 @@ def test_crop_training_runs_and_validates_on_full_frames(crop_run):
     run_dir, summary = crop_run
     losses = _train_losses(run_dir)
     assert sorted(losses) == list(range(1, 41))
-    assert sum(losses[s] for s in range(36, 41)) < 0.7 * sum(losses[s] for s in range(1, 6))
+    # B starts at its base (the point straight behind the glass); the same run with lr 1e-12, which cannot
+    # learn, measured 0.96 (batch-to-batch noise), this one 0.81: the bound is halfway
+    assert sum(losses[s] for s in range(36, 41)) < 0.89 * sum(losses[s] for s in range(1, 6))
     assert summary["val"]["albedo_l1"] is not None and summary["val"]["r_l1"] is not None
 
 

@@ -11,7 +11,7 @@ from ssnrb.errors import SsnrbError
 from ssnrb.formats import contract
 from ssnrb.formats.frames import (CAMERA_PROJECTION_KEY, CAMERA_VIEW_KEY, GLASS_INPUT_LAYOUT, OPAQUE_INPUT_LAYOUT,
     SceneBounds, frame_arrays, layout_slice, load_frame)
-from ssnrb.ml.data.frames import RefractionFrames
+from ssnrb.ml.data.refraction_frames import RefractionFrames
 from ssnrb.formats.exr import read_exr, write_exr
 
 

@@ -13,7 +13,7 @@ import torch.nn.functional as F
 from blender_scenes import export, write_scene
 
 from ssnrb.formats import contract
-from ssnrb.ml.data.frames import RefractionFrames
+from ssnrb.ml.data.refraction_frames import RefractionFrames
 from ssnrb.formats.frames import load_frame
 from ssnrb.ml.models.inference import predict_rbuffer
 from ssnrb.ml.eval.rbuffer_metrics import evaluate_split, mean_abs

@@ -13,11 +13,11 @@ import torch
 from synthetic_dataset import synthetic_dataset  # noqa: F401 (fixture)
 from ssnrb.ml.models.checkpoint import load_generator
 from ssnrb.formats.frames import OPAQUE_CHANNELS, OPAQUE_INPUT_LAYOUT, SceneBounds, layout_slice
-from ssnrb.ml.data.frames import RefractionFrames
+from ssnrb.ml.data.refraction_frames import RefractionFrames
 from ssnrb.ml.refraction.fallback import camera_depth, screen_visibility
 from ssnrb.ml.models.inference import predict_rbuffer, rbuffer_from_output
 from ssnrb.ml.models.losses import generator_loss
-from ssnrb.ml.data.frames import supervised_mask
+from ssnrb.ml.data.refraction_frames import supervised_mask
 from ssnrb.ml.eval.rbuffer_metrics import evaluate_split
 from ssnrb.ml.models.generator import GeneratorConfig, RBufferGenerator, output_channels
 from ssnrb.ml.refraction.projection import oracle, project_to_ndc

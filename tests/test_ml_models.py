@@ -25,7 +25,7 @@ def _model(method="ssnrb", size="xs", **kwargs):
 
 @pytest.mark.parametrize("size", ["xs", "s"])
 def test_shuffling_glass_layers_leaves_the_output_unchanged(size):
-    model = _model(size=size)
+    model = _random_head(_model(size=size))
     opaque, glass = _inputs(layers=3)
     with torch.no_grad():
         reference = model(opaque, glass)
@@ -35,8 +35,30 @@ def test_shuffling_glass_layers_leaves_the_output_unchanged(size):
     assert float(reference.std()) > 0  # not a constant network
 
 
+def _random_head(model):
+    """A fresh B's offset rows are zero (it starts at its base); a random head lets the inputs show."""
+    with torch.no_grad():
+        torch.nn.init.normal_(model.head[-1].weight, std=0.2, generator=torch.Generator().manual_seed(1))
+    return model
+
+
+def test_a_fresh_b_starts_at_its_base_exactly():
+    """ssnrb and hybrid on the opaque base: the world position straight behind the glass, whatever the draw."""
+    opaque, glass = _inputs(layers=2)
+    position = opaque[:, layout_slice(OPAQUE_INPUT_LAYOUT, "position")]
+    for method in ("ssnrb", "hybrid"):
+        for seed in (0, 1):
+            torch.manual_seed(seed)
+            model = RBufferGenerator(GeneratorConfig.for_size(method, "xs", num_objects=2)).eval()
+            with torch.no_grad():
+                output = model(opaque, glass)
+            assert torch.equal(output[:, :3], position), (method, seed)
+            if method == "hybrid":  # its UV and object rows keep their random draw
+                assert float(output[:, 3:].std()) > 0
+
+
 def test_runs_with_one_two_and_three_layers_and_empty_slots_add_nothing():
-    model = _model()
+    model = _random_head(_model())
     opaque, glass = _inputs(layers=3)
     with torch.no_grad():
         outputs = [model(opaque, glass[:, :count]) for count in (1, 2, 3)]

@@ -14,9 +14,9 @@ import torch.nn.functional as F
 from synthetic_dataset import synthetic_dataset  # noqa: F401 (fixture)
 from ssnrb.formats import contract
 from ssnrb.formats.camera import project_points
-from ssnrb.ml.data.frames import RefractionFrames
+from ssnrb.ml.data.refraction_frames import RefractionFrames
 from ssnrb.formats.frames import load_frame
-from ssnrb.ml.data.frames import supervised_mask
+from ssnrb.ml.data.refraction_frames import supervised_mask
 from ssnrb.ml.eval.rbuffer_metrics import MaskedMean, evaluate_split, mean_abs, rbuffer_metrics
 from ssnrb.ml.refraction.references import reference_result
 from ssnrb.ml.refraction.projection import lookup, pixel_centre_ndc, project_to_ndc, uv_lookup

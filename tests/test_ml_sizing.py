@@ -12,7 +12,7 @@ from ssnrb.cli import main
 from ssnrb.errors import SsnrbError
 from ssnrb.ml.models.checkpoint import list_checkpoints, load_generator
 from ssnrb.formats.frames import GLASS_CHANNELS, OPAQUE_CHANNELS
-from ssnrb.ml.data.frames import RefractionFrames
+from ssnrb.ml.data.refraction_frames import RefractionFrames
 from ssnrb.ml.models.inference import predict_rbuffer
 from ssnrb.ml.models.generator import GeneratorConfig, RBufferGenerator
 from ssnrb.ml.train.sizing import LADDER_FILE, choose_rung, conv_flops, ms_per_frame

@@ -16,7 +16,7 @@ from synthetic_dataset import synthetic_dataset, write_synthetic_dataset  # noqa
 from ssnrb.cli import main
 from ssnrb.errors import SsnrbError
 from ssnrb.ml.models.checkpoint import list_checkpoints
-from ssnrb.ml.data.frames import RefractionFrames
+from ssnrb.ml.data.refraction_frames import RefractionFrames
 from ssnrb.ml.models.inference import predict_rbuffer
 from ssnrb.ml.models.losses import generator_loss
 from ssnrb.ml.eval.rbuffer_metrics import evaluate_split

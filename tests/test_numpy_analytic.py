@@ -21,7 +21,7 @@ from test_analytic import SYNTHETIC_BOUNDS, _batch, _sphere_frame, _wedge_frame
 from ssnrb.formats.frames import generator_inputs, SceneBounds
 from ssnrb.formats.refraction_prior import (PRIOR_CHANNELS, REASON_NO_HIT, REASON_OFF_SCREEN, REASON_OK, REASON_TIR,
     AnalyticOptions)
-from ssnrb.ml.data.frames import RefractionFrames
+from ssnrb.ml.data.refraction_frames import RefractionFrames
 from ssnrb.ml.refraction import analytic as torch_analytic
 from ssnrb.ml.refraction import prior as torch_prior
 from ssnrb.ml.refraction.projection import project_to_ndc

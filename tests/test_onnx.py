@@ -12,13 +12,14 @@ import pytest
 import torch
 from onnx import TensorProto, helper
 
+from random_head import save_random_head
 from synthetic_dataset import write_synthetic_dataset
 from ssnrb.cli import main
 from ssnrb.errors import SsnrbError
 from ssnrb.formats import run_folder
 from ssnrb.formats import contract
 from ssnrb.ml.models.checkpoint import load_checkpoint, load_generator, load_renderer
-from ssnrb.ml.data.frames import RefractionFrames
+from ssnrb.ml.data.refraction_frames import RefractionFrames
 from ssnrb.ml.refraction.fallback import screen_visibility as torch_screen_visibility
 from ssnrb.ml.models.inference import predict_rbuffer as torch_predict_rbuffer
 from ssnrb.ml.refraction.references import reference_rbuffer
@@ -63,6 +64,10 @@ def runs(dataset, tmp_path_factory):
         run = root / f"{method}_{architecture}"
         base = "opaque" if method in ("ssnrb", "hybrid") else "none"  # the plain graphs (the prior's: test_analytic_base)
         train(dataset, method=method, steps=30, out_dir=run, architecture=architecture, base=base, **SETTINGS)
+        if method == "hybrid":
+            # B starts at the point straight behind the glass, which the screen lookup always sees, and 30 steps
+            # leave no fallback pixel to compare: a random head pushes points behind occluders
+            save_random_head(run)
         export_onnx(run)
         trained[method, architecture] = run
     return trained
@@ -141,7 +146,7 @@ def test_metadata_carries_config_and_dataset_hash(runs, dataset):
     _, config, _ = load_checkpoint(run)
     manifest = contract.read_manifest(dataset)
     assert metadata["ssnrb.schema"] == run_folder.ONNX_SCHEMA and metadata["ssnrb.kind"] == "generator"
-    assert metadata["ssnrb.method"] == "hybrid" and metadata["ssnrb.step"] == "30"
+    assert metadata["ssnrb.method"] == "hybrid" and metadata["ssnrb.step"] == "31"  # 30 trained, then its random head
     assert metadata["ssnrb.dataset_hash"] == manifest["scene"]["content_hash"]
     assert metadata["ssnrb.weights_sha256"] == config["files"]["weights"]["sha256"]
     saved = json.loads(metadata["ssnrb.config"])

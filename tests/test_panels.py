@@ -7,7 +7,7 @@ from blender_scenes import write_scene
 from panel_recording import Context, RecordingLayout
 
 from ssnrb.panels import CLASSES as PANEL_CLASSES
-from ssnrb.ssnrb_addon.registration import ensure_registered
+from ssnrb import ensure_registered
 
 
 @pytest.fixture(scope="module")

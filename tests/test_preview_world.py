@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from ssnrb.ssnrb_addon.registration import ensure_registered
+from ssnrb import ensure_registered
 
 
 @pytest.fixture(scope="module")

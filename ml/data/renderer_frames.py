@@ -6,7 +6,7 @@ import numpy as np
 import torch
 from ...errors import SsnrbError
 from ...formats import contract
-from .frames import RefractionFrames
+from .refraction_frames import RefractionFrames
 from ...formats.dataset_folder import reference_settings
 from ...formats.exr import read_exr
 

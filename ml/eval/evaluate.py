@@ -36,7 +36,7 @@ import torch
 from ...errors import SsnrbError
 from ...formats import contract
 from ..models.checkpoint import checkpoint_kind, load_checkpoint, read_checkpoint_config
-from ..data.frames import RefractionFrames
+from ..data.refraction_frames import RefractionFrames
 from .image_metrics import METRIC_NAMES, frame_metrics
 from .report import TABLE_COLUMNS, _csv, _figure, _figure_positions, markdown_table
 from .perceptual import PerceptualMetrics

@@ -31,7 +31,7 @@ import torch
 from ..refraction.references import HYBRID_LOOKUPS, REFERENCES, reference_rbuffer, reference_result
 
 from ..models.inference import generator_output, model_bounds, rbuffer_from_output
-from ..data.frames import supervised_mask
+from ..data.refraction_frames import supervised_mask
 from ..models.losses import target_ndc
 
 

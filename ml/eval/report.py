@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..data.frames import RefractionFrames
+from ..data.refraction_frames import RefractionFrames
 from ..image.display import display
 
 FIGURE_ORDER = ("glassnet", "uv", "screen", "ssnrb", "hybrid")

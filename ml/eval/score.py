@@ -26,11 +26,11 @@ from ...formats import contract
 from ..refraction.analytic import REASON_NAMES, REASON_NO_HIT, REASON_OFF_SCREEN, REASON_OK
 from ..models.checkpoint import checkpoint_kind, load_checkpoint, read_checkpoint_config
 from ...formats.frames import GLASS_INPUT_LAYOUT, OPAQUE_INPUT_LAYOUT, SceneBounds, layout_slice
-from ..data.frames import RefractionFrames
+from ..data.refraction_frames import RefractionFrames
 from ..device import for_inference
 from .timing import median_ms
 from ..models.inference import generator_output, model_bounds, rbuffer_from_output
-from ..data.frames import supervised_mask
+from ..data.refraction_frames import supervised_mask
 from .rbuffer_metrics import rbuffer_metrics
 from ..refraction.references import reference_result
 

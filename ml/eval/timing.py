@@ -25,3 +25,18 @@ def median_ms(function, repeats: int, warmup: int = 2, slow_call_s: float | None
         function()
         samples.append((time.perf_counter() - start) * 1000.0)
     return float(statistics.median(samples))
+
+
+def alternating_median_ms(calls, repeats: int, warmup: int = 2) -> list[float]:
+    """Median wall time in ms of each of ``calls``, run in turn repeat by repeat after ``warmup`` rounds,
+    so that a busy moment of a shared machine slows all of them rather than one."""
+    for _ in range(warmup):
+        for call in calls:
+            call()
+    samples = [[] for _ in calls]
+    for _ in range(repeats):
+        for call, spent in zip(calls, samples):
+            start = time.perf_counter()
+            call()
+            spent.append((time.perf_counter() - start) * 1000.0)
+    return [float(statistics.median(spent)) for spent in samples]

@@ -124,7 +124,9 @@ class RBufferGenerator(RBufferNetwork):
         self.decoder = UNet(2 * width, width, config.depth)
         self.head = nn.Sequential(nn.Conv2d(width, width, 3, padding=1), nn.ReLU(inplace=True),
                                   nn.Conv2d(width, output_channels(config.method, config.num_objects), 1))
-        if config.base == "analytic":  # start at the prior exactly: training adds only what it gets wrong
+        if config.base == "analytic" or (config.base == "opaque" and config.method in POSITION_METHODS):
+            # start at the base exactly (the prior, or the point straight behind the glass): training adds
+            # only what it gets wrong, whatever the random draw of the head; hybrid's UV and object rows keep it
             offset = self.head[-1]
             rows = 2 if config.method == "screen" else 3
             with torch.no_grad():

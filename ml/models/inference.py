@@ -11,7 +11,7 @@ from ...errors import SsnrbError
 from ...vocabulary import RBUFFER_SOURCES
 from ...formats.frames import SceneBounds
 from ..refraction.fallback import hybrid_rbuffer
-from ..data.frames import supervised_mask
+from ..data.refraction_frames import supervised_mask
 from ..device import to_device
 from ..refraction.references import reference_rbuffer
 from .blocks import RBufferNetwork

@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 
 from ...formats.frames import SceneBounds
-from ..data.frames import supervised_mask
+from ..data.refraction_frames import supervised_mask
 from ..refraction.projection import clip_coordinates, MIN_CLIP_W, NDC_LIMIT
 
 # CrystalNet weighs its UV L1 5x against the index cross-entropy.

@@ -88,7 +88,7 @@ def auxiliary_loss(model: nn.Module, batch: dict, bounds) -> tuple[torch.Tensor 
     if position is None:
         return 0.0, {}
     from .losses import masked_l1
-    from ..data.frames import supervised_mask
+    from ..data.refraction_frames import supervised_mask
 
     l1 = masked_l1(position.float(), bounds.normalise(batch["target_position"]), supervised_mask(batch))
     return POSITION_WEIGHT * l1, {"position_l1": float(l1.detach())}

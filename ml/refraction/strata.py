@@ -22,7 +22,7 @@ from __future__ import annotations
 import torch
 
 from ...formats.frames import OPAQUE_INPUT_LAYOUT, SceneBounds, layout_slice
-from ..data.frames import supervised_mask
+from ..data.refraction_frames import supervised_mask
 from .projection import project_to_ndc
 
 # The target counts as hidden when it is this much (relative) farther than the opaque

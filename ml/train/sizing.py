@@ -135,7 +135,7 @@ def train_auto(dataset_dir, method: str = "ssnrb", steps: int | None = None, min
     chosen rung, with ``ladder`` (the rungs' numbers) and ``size`` = the chosen rung.
     """
     from ..models.checkpoint import list_checkpoints, load_generator
-    from ..data.frames import RefractionFrames
+    from ..data.refraction_frames import RefractionFrames
     from ..models.generator import SIZES
     from ...formats.run_folder import LOG_NAME
     from ..device import resolve_device

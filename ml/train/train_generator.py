@@ -21,7 +21,7 @@ from pathlib import Path
 from ...errors import SsnrbError
 from ...formats import contract
 from ..data.crops import crop_batch
-from ..data.frames import RefractionFrames, supervised_mask
+from ..data.refraction_frames import RefractionFrames, supervised_mask
 from ..device import autocast_for, resolve_device, to_device
 from ..eval.rbuffer_metrics import evaluate_split
 from ..models.blocks import parameter_count

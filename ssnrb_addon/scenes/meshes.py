@@ -137,12 +137,59 @@ def hemisphere_shell(outer: float, thickness: float, rings: int = 16, segments: 
     return vertices, np.array(triangles)
 
 
-def closed_surface_problem(obj) -> str | None:
-    """Why a mesh cannot bound a volume of glass (open or non-manifold edges), or None."""
+# Vertices closer than this share of the object's bounding-box diagonal are one point: importers (glTF,
+# FBX) split vertices at hard edges and UV seams, which leaves the surface closed but its topology open.
+WELD_TOLERANCE = 1e-5
+
+
+def welded_vertices(positions: np.ndarray, tolerance: float) -> np.ndarray:
+    """(V,3) positions -> (V,) id shared by the vertices within ``tolerance`` of one another (grid cells of
+    that size, looked up at two offsets so a pair straddling a cell border still merges)."""
+    ids = np.arange(len(positions))
+    for shift in (0.0, 0.5):
+        cells = np.floor(positions / tolerance + shift).astype(np.int64)
+        _, first, inverse = np.unique(cells, axis=0, return_index=True, return_inverse=True)
+        merged = ids[first][inverse.reshape(-1)]
+        ids = np.minimum(ids, merged)
+        while True:  # follow chains to their root
+            root = ids[ids]
+            if np.array_equal(root, ids):
+                break
+            ids = root
+    return ids
+
+
+def edge_uses(obj, tolerance: float | None = None) -> np.ndarray:
+    """How many faces use each edge of the mesh, with coincident vertices (``tolerance`` in object space, by
+    default WELD_TOLERANCE of the bounding-box diagonal) merged first."""
     mesh = obj.data
-    edge_of_loop = np.empty(len(mesh.loops), dtype=np.int64)
-    mesh.loops.foreach_get("edge_index", edge_of_loop)
-    uses = np.bincount(edge_of_loop, minlength=len(mesh.edges))
+    positions = np.empty(len(mesh.vertices) * 3)
+    mesh.vertices.foreach_get("co", positions)
+    positions = positions.reshape(-1, 3)
+    if tolerance is None:
+        diagonal = float(np.linalg.norm(positions.max(axis=0) - positions.min(axis=0))) if len(positions) else 0.0
+        tolerance = max(diagonal * WELD_TOLERANCE, 1e-12)
+    welded = welded_vertices(positions, tolerance)
+    loop_vertex = np.empty(len(mesh.loops), dtype=np.int64)
+    mesh.loops.foreach_get("vertex_index", loop_vertex)
+    starts = np.empty(len(mesh.polygons), dtype=np.int64)
+    totals = np.empty(len(mesh.polygons), dtype=np.int64)
+    mesh.polygons.foreach_get("loop_start", starts)
+    mesh.polygons.foreach_get("loop_total", totals)
+    following = np.arange(len(loop_vertex)) + 1
+    last = starts + totals - 1
+    following[last] = starts  # each polygon's last corner closes to its first
+    a, b = welded[loop_vertex], welded[loop_vertex[following]]
+    keep = a != b  # an edge collapsed by the merge is no edge
+    pairs = np.stack([np.minimum(a, b), np.maximum(a, b)], axis=1)[keep]
+    _, counts = np.unique(pairs, axis=0, return_counts=True)
+    return counts
+
+
+def closed_surface_problem(obj) -> str | None:
+    """Why a mesh cannot bound a volume of glass (open or non-manifold edges once coincident vertices are
+    merged), or None: the test is on the surface's geometry, not on how its vertices happen to be split."""
+    uses = edge_uses(obj)
     open_edges, shared = int((uses == 1).sum()), int((uses > 2).sum())
     if open_edges:
         return f"{open_edges} open edge(s) (holes)"

@@ -20,14 +20,9 @@ assert bpy.ops.extensions.package_install_files(filepath=str(zip_path), repo="us
                                                 enable_on_install=True) == {"FINISHED"}
 addon = sys.modules["bl_ext.user_default.ssnrb"]
 import importlib  # noqa: E402
-import types  # noqa: E402
 
-# The test scene is not in the zip (bench/ stays out): the checkout's bench/ joins the installed
-# extension as its sub-package, so the scene builds against the installed add-on's own modules.
-bench = types.ModuleType("bl_ext.user_default.ssnrb.bench")
-bench.__path__ = [str(Path(__file__).resolve().parents[2] / "bench")]
-sys.modules[bench.__name__] = bench
-builder = importlib.import_module("bl_ext.user_default.ssnrb.bench.test_scene")
+# The test scene ships in the zip, so it builds against the installed add-on's own modules.
+builder = importlib.import_module("bl_ext.user_default.ssnrb.ssnrb_addon.scenes.slab_and_sphere")
 preview = importlib.import_module("bl_ext.user_default.ssnrb.ssnrb_addon.preview")
 
 # A textured sky that shows above a low back wall and in the glass, a sphere tinted by Volume Absorption and
@@ -168,11 +163,18 @@ glass_shading = importlib.import_module("bl_ext.user_default.ssnrb.ssnrb_addon.g
 own = result.eevee * glass_shading.glass_surface(result.gbuffer, np.linalg.inv(view)[:3, 3], optics).absorbed
 
 
-def preview_like(**kw):
-    shaded = shade(coordinates, **kw)
+def preview_like(points=None, **kw):
+    shaded = shade(coordinates if points is None else points, **kw)
     return np.where(b_valid[..., None], shaded, np.where(glass[..., None], own, result.eevee))
 
 
+# The broken variant for the gap test: B's points moved one pixel to the right on screen (at each point's own
+# depth), everything else as the preview
+camera_to_world = np.linalg.inv(view)
+right, forward = camera_to_world[:3, 0], -camera_to_world[:3, 2]
+point_depth = np.einsum("c,chw->hw", forward, coordinates - camera_to_world[:3, 3, None, None])
+one_pixel_off = preview_like(points=coordinates + right[:, None, None]
+                             * (point_depth * 2.0 / (projection[0, 0] * width))[None])
 without_fresnel = preview_like(fresnel=False)
 without_tint = preview_like(transmittance=False)
 lookup_only = np.where(inside[..., None], result.prediction["rbuffer_texture"].transpose(1, 2, 0), result.eevee)
@@ -202,6 +204,45 @@ hybrid_inside, hybrid_outside = hybrid.mask, ~hybrid.glass_mask
 assert np.array_equal(hybrid.glass_mask, glass) and np.allclose(preview_images["lit"], lit, atol=1e-6)
 hybrid_fallback = np.asarray(predicted_rbuffers[-1]["fallback"]).reshape(glass.shape) & glass
 screen_lookup = glass & ~hybrid_fallback
+# Its fallback pixels show the object textures at B's UV: against the same textures read at the traced target's
+# own UV (the fallback's oracle) and at the UV straight behind the glass (its identity).
+import trimesh  # noqa: E402
+
+from ssnrb.formats.frames import load_object_textures  # noqa: E402
+from ssnrb.ssnrb_addon.numpy_rbuffer import uv_lookup  # noqa: E402
+
+dataset_manifest = json.loads((work / "bake" / "dataset" / "dataset.json").read_text())
+object_textures = load_object_textures(work / "bake" / "dataset", dataset_manifest)
+object_index = {entry["name"]: entry["index"] for entry in dataset_manifest["opaque_objects"]}
+OPAQUE_NAMES = ("Floor", "Wall")
+
+
+def uv_at_hits(hits):
+    """(2,H,W) UV and (H,W) object index of tracer hits (hit_opaque_index into OPAQUE_NAMES, opaque_face, position)."""
+    uv, index = np.zeros((2,) + glass.shape, np.float32), np.zeros(glass.shape, np.float32)
+    for k, name in enumerate(OPAQUE_NAMES):
+        obj = bpy.data.objects[name]
+        triangles = world_mesh(obj)[0]
+        mesh = obj.data
+        loops = np.empty(len(mesh.loop_triangles) * 3, dtype=np.int64)
+        mesh.loop_triangles.foreach_get("loops", loops)
+        corner_uv = np.empty(len(mesh.uv_layers.active.data) * 2)
+        mesh.uv_layers.active.data.foreach_get("uv", corner_uv)
+        corner_uv = corner_uv.reshape(-1, 2)[loops].reshape(-1, 3, 2)
+        hit = hits["valid"] & (hits["hit_opaque_index"] == k)
+        faces = hits["opaque_face"][hit]
+        weights = trimesh.triangles.points_to_barycentric(triangles.vertices[triangles.faces[faces]],
+                                                          hits["position"][hit])
+        uv[:, hit] = np.einsum("nc,nck->kn", weights, corner_uv[faces])
+        index[hit] = object_index[name]
+    return uv, index
+
+
+straight_hits = trace_refraction(origin, directions, [], [world_mesh(bpy.data.objects[n])[0] for n in OPAQUE_NAMES])
+oracle_texture = uv_lookup(object_textures, *uv_at_hits(traced))
+identity_texture = uv_lookup(object_textures, *uv_at_hits(straight_hits))
+hybrid_texture = np.asarray(predicted_rbuffers[-1]["rbuffer_texture"]).reshape(3, *glass.shape)
+fallback_scored = hybrid_fallback & traced_valid & straight_hits["valid"]
 
 # The compositor as the artist's F12 sees it (EEVEE at 1 TAA sample, same resolution).
 scene.render.engine = "BLENDER_EEVEE"
@@ -220,6 +261,20 @@ for mode in ("EEVEE", "SSNRB", "CYCLES"):
     channels = read_exr(work / "f12.exr")
     prefix = next(k for k in channels if k.endswith(".R") and "Composite" in k).rsplit(".", 1)[0]
     modes[mode] = np.stack([channels[f"{prefix}.{c}"] for c in "RGB"], axis=-1)
+
+# Cycles rendered apart from the preview: F12 with the engine set to Cycles, no compositor, the same samples,
+# at two seeds (their difference is the noise a match must stay within)
+scene.render.engine = "CYCLES"
+scene.render.use_compositing = False
+scene.cycles.samples, scene.cycles.use_denoising = 64, False
+separate = []
+for seed in (0, 1):
+    scene.cycles.seed = seed
+    bpy.ops.render.render(write_still=True)
+    channels = read_exr(work / "f12.exr")
+    prefix = next(k for k in channels if k.endswith("Combined.R")).rsplit(".", 1)[0]
+    separate.append(np.stack([channels[f"{prefix}.{c}"] for c in "RGB"], axis=-1))
+whole = np.ones_like(inside)
 
 # Scores against Cycles on the scene's glass mask ("in_glass") and, for the hybrid, on the glass
 # pixels where it uses the screen lookup ("screen_lookup"); "_in_mask" is the network's own mask.
@@ -264,11 +319,25 @@ print("RESULT" + json.dumps({
     "f12_ssnrb_vs_eevee_outside": l1(modes["SSNRB"], modes["EEVEE"], outside),
     "f12_eevee_vs_ssnrb_in_mask": l1(modes["EEVEE"], modes["SSNRB"], inside),
     "f12_cycles_vs_reference": l1(modes["CYCLES"], result.cycles, np.ones_like(inside)),
+    "f12_cycles_vs_separate_cycles": l1(modes["CYCLES"], separate[0], whole),
+    "f12_eevee_vs_separate_cycles": l1(modes["EEVEE"], separate[0], whole),
+    "f12_ssnrb_vs_separate_cycles": l1(modes["SSNRB"], separate[0], whole),
+    "separate_cycles_seed_spread": l1(separate[0], separate[1], whole),
+    "one_pixel_off_vs_cycles_traced": l1(one_pixel_off, result.cycles, traced_valid),
+    "fallback_scored_pixels": int(fallback_scored.sum()),
+    "hybrid_fallback_vs_traced_uv": l1(hybrid_texture.transpose(1, 2, 0), oracle_texture.transpose(1, 2, 0),
+                                       fallback_scored),
+    "identity_uv_vs_traced_uv": l1(identity_texture.transpose(1, 2, 0), oracle_texture.transpose(1, 2, 0),
+                                   fallback_scored),
     "hybrid_finite": bool(np.isfinite(hybrid.composite).all()), "hybrid_mask_pixels": int(hybrid_inside.sum()),
     "hybrid_fallback_pixels": int(hybrid_fallback.sum()),
     "hybrid_vs_cycles_in_glass": l1(hybrid.composite, result.cycles, glass),
     "hybrid_valid_of_traced_valid": float((hybrid_inside & traced_valid).sum() / traced_valid.sum()),
     "hybrid_vs_cycles_screen_lookup": l1(hybrid.composite, result.cycles, screen_lookup),
+    "hybrid_vs_cycles_screen_traced": l1(hybrid.composite, result.cycles, screen_lookup & traced_valid),
+    "identity_shaded_vs_cycles_screen_traced": l1(identity_shaded, result.cycles, screen_lookup & traced_valid),
+    "oracle_shaded_vs_cycles_screen_traced": l1(oracle_shaded, result.cycles, screen_lookup & traced_valid),
+    "hybrid_vs_cycles_traced": l1(hybrid.composite, result.cycles, traced_valid),
     "identity_vs_cycles_screen_lookup": l1(identity_composite, result.cycles, screen_lookup),
     "oracle_vs_cycles_screen_lookup": l1(oracle_composite, result.cycles, screen_lookup),
     "hybrid_vs_eevee_in_mask": l1(hybrid.composite, hybrid.eevee, hybrid_inside),

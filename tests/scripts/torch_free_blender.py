@@ -75,7 +75,7 @@ install = bpy.ops.extensions.package_install_files(filepath=str(zip_path), repo=
                                                    enable_on_install=True)
 NAME = "bl_ext.user_default.ssnrb"
 addon = sys.modules[NAME]
-registered = all(cls.is_registered for cls in addon.ssnrb_addon.registration.CLASSES)
+registered = all(cls.is_registered for cls in addon.classes())
 result = {"install": sorted(install), "registered": registered, "torch_blocked": torch_blocked}
 import OpenEXR  # noqa: E402
 import onnxruntime  # noqa: E402

@@ -1,8 +1,9 @@
-"""The scenes of the stability suite (bench/stability.py): one small .blend per known failure.
+"""One small .blend per known failure of screen-space refraction: the stability suite's scenes
+(bench/stability.py), shared with the tests.
 
-Each builder writes a .blend at ``path`` with bpy, from the pieces of the built-in scenes
-(bench/test_scene.py: textured floor and wall, light, camera;
-ssnrb_addon/scenes/builtin.py: glass material, templates) plus a glass prism:
+Each builder writes a .blend at ``path`` with bpy, from the pieces of the other scenes
+(slab_and_sphere.py: textured floor and wall, light, camera;
+builtin.py: glass material, templates) plus a glass prism:
 
 - ``offscreen_scene``: a prism at the left edge of the frame, its base on the left, bends
   the rays by about 29 degrees out of the frame: 98 % of the supervised glass pixels have
@@ -59,7 +60,7 @@ def _glass_prism(name: str, location, rotation_z: float, ior: float):
     import bmesh
     import numpy as np
 
-    from ..ssnrb_addon.scenes.builtin import glass_object
+    from .builtin import glass_object
 
     half = math.radians(PRISM_APEX_DEGREES) / 2
     base_half_width = PRISM_DEPTH * math.tan(half)
@@ -89,7 +90,7 @@ def _backdrop_scene():
     """The test scene's floor, wall, light and camera, without its glass, backdrop enlarged."""
     import bpy
 
-    from .test_scene import build_test_scene
+    from .slab_and_sphere import build_test_scene
 
     scene = build_test_scene(glass=(), texture="checker", camera_location=(0.0, -7.0, 1.8), look_at=CAMERA_TARGET)
     for name in ("Floor", "Wall"):
@@ -104,7 +105,7 @@ def _backdrop_scene():
 
 
 def _movable(obj, offset, rotation_z: float) -> None:
-    from ..ssnrb_addon.scenes.builtin import movable
+    from .builtin import movable
 
     movable(obj, offset, rotation=(0.0, 0.0, rotation_z))
 
@@ -130,7 +131,7 @@ def occluded_scene(path) -> str:
     bpy.ops.mesh.primitive_cube_add(size=1.0, location=(0.6, -3.0, 1.3), scale=(0.6, 0.3, 2.6))
     pillar = bpy.context.object
     pillar.name = "Pillar"
-    from ..ssnrb_addon.scenes.builtin import _material
+    from .builtin import _material
 
     pillar.data.materials.append(_material("PillarMaterial", (0.85, 0.35, 0.1)))
     scene.ssnrb.seed = 0
@@ -151,8 +152,8 @@ def layers_scene(path, panes: int) -> str:
     """``panes`` (1..5) tilted glass panes, 0.45 apart, overlapping in front of the wall."""
     import bpy
 
-    from ..errors import SsnrbError
-    from ..ssnrb_addon.scenes.builtin import glass_material
+    from ...errors import SsnrbError
+    from .builtin import glass_material
 
     if not 1 <= panes <= MAX_PANES:
         raise SsnrbError(f"layers_scene: panes must be 1..{MAX_PANES}, got {panes}")
@@ -176,7 +177,7 @@ def bunny_out_of_range_scene(path) -> str:
     """The bunny template with its camera orbit and glass offsets widened OUT_OF_RANGE_FACTOR times."""
     import bpy
 
-    from ..ssnrb_addon.scenes.builtin import build_template
+    from .builtin import build_template
 
     scene = build_template("bunny")
     s = scene.ssnrb
@@ -202,8 +203,8 @@ def bunny_path_scene(path) -> str:
     import bpy
     from mathutils import Vector
 
-    from ..ssnrb_addon.sampling import orbit_location
-    from ..ssnrb_addon.scenes.builtin import build_template
+    from ..sampling import orbit_location
+    from .builtin import build_template
 
     scene = build_template("bunny")
     s = scene.ssnrb
@@ -229,7 +230,7 @@ def bunny_path_scene(path) -> str:
 
 def template_scene(template: str, path) -> str:
     """A built-in template as it is (``tinted``: absorbing glass beside clear; ``frosted``: a rough pane)."""
-    from ..ssnrb_addon.scenes.builtin import build_template
+    from .builtin import build_template
 
     build_template(template)
     return _save(path)
@@ -242,11 +243,11 @@ BUILDERS.update({f"layers{n}": (lambda path, n=n: layers_scene(path, n)) for n i
 
 
 def build_case_scene(name: str, path) -> str:
-    """Write case scene ``name`` (a key of BUILDERS) to ``path`` (registers the add-on first)."""
-    from ..errors import SsnrbError
-    from ..ssnrb_addon.registration import ensure_registered
+    """Write case scene ``name`` (a key of BUILDERS) to ``path`` (attaches the add-on's properties first)."""
+    from ...errors import SsnrbError
+    from ..properties import ensure_attached
 
     if name not in BUILDERS:
         raise SsnrbError(f"unknown stability case scene {name!r}; choose one of {', '.join(BUILDERS)}")
-    ensure_registered()
+    ensure_attached()
     return BUILDERS[name](path)

@@ -1,6 +1,8 @@
-"""A small test scene: a textured floor and back wall, glass slab and/or sphere, a light.
+"""The small scene the tests and benchmarks build: a textured floor and back wall, a glass slab
+and/or sphere, a light and a camera.
 
-For tests and benchmarks only: it lives in the repository, not in the extension zip.
+It ships in the extension zip so that a test of the installed extension builds it against the
+installed add-on's own modules (tests/scripts/installed_bake_preview.py).
 
 Textures are node-procedural functions of UV so that UV, albedo and the screen
 texture can be checked against each other exactly.
@@ -12,11 +14,11 @@ import math
 
 import bpy
 
-from ..ssnrb_addon.scenes.builtin import glass_material
+from .builtin import glass_material
 
 
 def _reset():
-    from ..ssnrb_addon.properties import ensure_attached
+    from ..properties import ensure_attached
 
     ensure_attached()
     bpy.ops.wm.read_homefile(use_empty=True)
