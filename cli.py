@@ -165,6 +165,8 @@ def build_parser(inside_blender: bool = False, prog: str | None = None) -> argpa
     p = verbs.add_parser("bake", help="export then train in child processes, as the Bake button does")
     p.add_argument("scene", nargs="?" if inside_blender else None, help=scene_help)
     p.add_argument("--out", help="bake folder (dataset/ and run/ inside); default: the scene's SSNRB output")
+    p.add_argument("--references", action="store_true", help="also render the test frames' 1024-spp reference "
+                   "beauty (for evaluate and score against Cycles; the bake itself never reads it)")
 
     p = verbs.add_parser("preview", help="EEVEE G-buffers + trained B: reconstructed refraction")
     p.add_argument("scene", nargs="?" if inside_blender else None, help=scene_help)

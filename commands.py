@@ -198,6 +198,8 @@ def run_bake_command(args, inside_blender: bool) -> int:
     from .ssnrb_addon.scene_file import open_scene
 
     scene, _ = open_scene(args.scene, inside_blender)
+    if args.references:
+        scene.ssnrb.bake_references = True  # this session's scene only; the scene's file is not written
     job = plan_scene_bake(scene, args.out, announce=lambda line: print(line, flush=True))
     last = [""]
 

@@ -89,6 +89,7 @@ class SSNRB_PT_training(_SidebarSubPanel, bpy.types.Panel):
         row.prop(settings, "use_minutes")
         row.prop(settings, "minutes" if settings.use_minutes else "steps")
         layout.prop(settings, "device")
+        layout.prop(settings, "bake_references")
         job = context.window_manager.ssnrb_job
         if job.running:
             layout.progress(factor=job.progress, text=job.message or job.phase)

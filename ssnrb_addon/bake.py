@@ -44,8 +44,12 @@ def blender_binary() -> str | None:
 
 
 def export_arguments(scene) -> list[str]:
+    """The export child's flags; the test frames' 1024-spp references only with Test References on, as
+    nothing in the Bake reads them (they are for scoring against Cycles afterwards)."""
     s = scene.ssnrb
     args = ["--preset", s.preset.lower(), "--seed", str(s.seed), "--texture-scale", str(s.texture_scale)]
+    if not s.bake_references:
+        args += ["--reference-spp", "0"]
     for flag, value in (("--frames", s.frames), ("--res", s.resolution), ("--spp", s.spp)):
         if value:
             args += [flag, str(value)]

@@ -172,6 +172,11 @@ class ChildSteps:
     _log_handle = None
     _started: float = 0.0
     _first: tuple[float, int] | None = None
+    phase_seconds: dict[str, float] = field(default_factory=dict)  # each finished step's wall time
+
+    def phases_line(self) -> str:
+        """Where the minutes went (e.g. "export 312 s, train 95 s, onnx 4 s"), said when the job ends."""
+        return ", ".join(f"{phase} {seconds:.0f} s" for phase, seconds in self.phase_seconds.items())
 
     def start(self) -> None:
         self.logs_dir.mkdir(parents=True, exist_ok=True)
@@ -180,6 +185,9 @@ class ChildSteps:
 
     def _advance(self) -> None:
         self._close_log()
+        if 0 <= self._index < len(self.steps):
+            phase = self.steps[self._index].phase
+            self.phase_seconds[phase] = self.phase_seconds.get(phase, 0.0) + time.monotonic() - self._started
         self._index += 1
         if self._index >= len(self.steps):
             self.status.state, self.status.message = self._finished()
@@ -287,7 +295,7 @@ class BakeJob(ChildSteps):
                 self.status.done, self.status.loss = int(record["step"]), float(record["loss"])
 
     def _finished(self) -> tuple[str, str]:
-        return "done", f"bake finished: {self.run}"
+        return "done", f"bake finished: {self.run} ({self.phases_line()})"
 
     def _cancelled_message(self) -> str:
         return "bake cancelled; Bake again to resume"

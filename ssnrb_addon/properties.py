@@ -86,6 +86,10 @@ class SSNRB_SceneSettings(bpy.types.PropertyGroup):
     texture_scale: IntProperty(name="Texture Scale", default=4, min=1, max=8)
     spp: IntProperty(name="Samples", default=0, min=0, max=65536, description="Beauty samples; 0 uses the preset's")
     output_dir: StringProperty(name="Output", subtype="DIR_PATH", default="//ssnrb_dataset")
+    bake_references: BoolProperty(name="Test References", default=False,
+                                  description="Bake also renders each test frame's reference beauty at the preset's "
+                                              "reference samples (1024), for scoring against Cycles with ssnrb "
+                                              "evaluate or score; the Bake itself never reads it")
 
     camera_mode: EnumProperty(name="Camera", items=CAMERA_MODE_ITEMS, default="FIXED")
     camera_target: FloatVectorProperty(name="Target", subtype="TRANSLATION", size=3, default=(0, 0, 0))

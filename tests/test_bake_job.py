@@ -68,6 +68,9 @@ def test_progress_cancel_and_resume(dataset, tmp_path):
     assert "--resume" in resumed.steps[0].command
     resumed.start()
     assert resumed.wait(poll_seconds=0.2).state == "done", resumed.status.message
+    # the end says where the time went, per phase
+    assert set(resumed.phase_seconds) == {"train"} and resumed.phase_seconds["train"] > 0
+    assert resumed.status.message == f"bake finished: {run} (train {resumed.phase_seconds['train']:.0f} s)"
     steps = _steps_logged(run)
     # the resumed run starts from the interrupt's checkpoint: its first logged step is the one after it
     assert stopped_at + 1 in steps and max(steps) == stopped_at + 20 and steps == sorted(steps), \

@@ -216,7 +216,13 @@ def test_bake_plan_and_its_scene_copy_see_the_found_glass(tmp_path):
     heard = []
     job = plan_scene_bake(scene, str(tmp_path / "bake"), announce=heard.append)  # refused before Auto
     assert heard == ["glass found by material: GlassSphere (Glass BSDF, IOR 1.45)"]
-    copy = job.steps[0].command[job.steps[0].command.index("export") + 1]
+    export_command = job.steps[0].command
+    # the Bake reads no test references, so it renders none unless Test References is on
+    assert export_command[export_command.index("--reference-spp") + 1] == "0"
+    scene.ssnrb.bake_references = True
+    with_references = plan_scene_bake(scene, str(tmp_path / "bake")).steps[0].command
+    assert "--reference-spp" not in with_references
+    copy = export_command[export_command.index("export") + 1]
     bpy.ops.wm.open_mainfile(filepath=copy)
     assert [(g.name, g.found_by) for g in roles.gather_roles(bpy.context.scene).glass] == [
         ("GlassSphere", "Glass BSDF")]

@@ -84,3 +84,83 @@ def test_broken_inputs_are_named(tmp_path, capsys):
     bpy.ops.wm.save_as_mainfile(filepath=str(blend))
     assert export(blend, tmp_path / "out") == 1
     assert "'Glass' is not a closed surface: 3 open edge(s)" in capsys.readouterr().err
+
+
+def _cube_object(name, split_faces, gap=0.0, drop_face=False):
+    """A unit cube as glTF importers leave it (every face with its own four vertices when ``split_faces``),
+    each face pushed ``gap`` outward along its normal, optionally missing its top face."""
+    import bpy
+
+    corners = np.array([[x, y, z] for z in (0, 1) for y in (0, 1) for x in (0, 1)], dtype=float)
+    quads = [(0, 2, 3, 1), (4, 5, 7, 6), (0, 1, 5, 4), (2, 6, 7, 3), (0, 4, 6, 2), (1, 3, 7, 5)]
+    normals = [(0, 0, -1), (0, 0, 1), (0, -1, 0), (0, 1, 0), (-1, 0, 0), (1, 0, 0)]
+    if drop_face:
+        quads, normals = quads[:1] + quads[2:], normals[:1] + normals[2:]
+    vertices, polygons = [], []
+    for quad, normal in zip(quads, normals):
+        if split_faces:
+            polygons.append(tuple(range(len(vertices), len(vertices) + 4)))
+            vertices.extend(corners[list(quad)] + gap * np.array(normal))
+        else:
+            polygons.append(quad)
+    if not split_faces:
+        vertices = list(corners)
+    mesh = bpy.data.meshes.new(name)
+    mesh.from_pydata([tuple(v) for v in vertices], [], polygons)
+    obj = bpy.data.objects.new(name, mesh)
+    bpy.context.scene.collection.objects.link(obj)
+    return obj
+
+
+def test_split_vertices_are_welded_before_the_closed_surface_check():
+    import bpy
+
+    from ssnrb.ssnrb_addon.scenes.meshes import closed_surface_problem
+
+    bpy.ops.wm.read_homefile(use_empty=True)
+    shared = _cube_object("Shared", split_faces=False)
+    split = _cube_object("Split", split_faces=True)
+    assert len(split.data.vertices) == 24 and len(shared.data.vertices) == 8
+    assert closed_surface_problem(shared) is None
+    assert closed_surface_problem(split) is None, "a glTF-style cube with split vertices is closed"
+    assert closed_surface_problem(_cube_object("Holed", split_faces=True, drop_face=True)) == "4 open edge(s) (holes)"
+    # Faces 1e-3 apart on a cube of diagonal 1.7 are beyond the weld tolerance (1e-5 of the diagonal): open.
+    apart = closed_surface_problem(_cube_object("Apart", split_faces=True, gap=1e-3))
+    assert apart is not None and "24 open edge(s)" in apart
+    # Within the tolerance they are one surface.
+    assert closed_surface_problem(_cube_object("Touching", split_faces=True, gap=2e-6)) is None
+
+
+def test_welding_joins_groups_across_both_grids():
+    from ssnrb.ssnrb_addon.scenes.meshes import welded_vertices
+
+    # Cells of 0.2: 1 and 2 share one only in the unshifted grid, 0 and 1 only in the shifted one, 0 and 2
+    # never (0.16 apart); the chain still makes them one. 3 is far away.
+    positions = np.array([[0.19, 0.05, 0.05], [0.27, 0.05, 0.05], [0.35, 0.05, 0.05], [5.0, 5.0, 5.0]])
+    labels = welded_vertices(positions, tolerance=0.1)
+    assert labels.tolist() == [0, 0, 0, 3]
+    # Every copy within the tolerance on each axis joins its original, wherever the cell borders fall.
+    rng = np.random.default_rng(0)
+    points = rng.uniform(0, 10, size=(200, 3))
+    copies = points + rng.uniform(-0.99e-3, 0.99e-3, size=points.shape)
+    labels = welded_vertices(np.concatenate([points, copies]), tolerance=1e-3)
+    assert np.array_equal(labels[:200], np.arange(200)) and np.array_equal(labels[200:], np.arange(200))
+
+
+def test_an_open_import_is_refused_with_merge_advice(tmp_path, capsys):
+    import bpy
+
+    blend = tmp_path / "holed.blend"
+    assert main(["scene", "new", "--template", "bunny", "--out", str(blend)]) == 0
+    bpy.ops.wm.open_mainfile(filepath=str(blend))
+    glass = bpy.data.objects["Glass"]
+    holed = _cube_object("HoledGem", split_faces=True, drop_face=True)
+    holed.location = glass.location
+    holed.data.materials.append(glass.active_material)
+    holed.ssnrb.role = "REFRACTIVE"
+    bpy.data.objects.remove(glass)
+    bpy.ops.wm.save_as_mainfile(filepath=str(blend))
+    assert export(blend, tmp_path / "out") == 1
+    message = capsys.readouterr().err
+    assert "'HoledGem' is not a closed surface: 4 open edge(s)" in message
+    assert "coincident vertices merged" in message and "Merge by Distance" in message

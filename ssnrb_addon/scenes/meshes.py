@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
 
 import bpy
@@ -143,20 +144,24 @@ WELD_TOLERANCE = 1e-5
 
 
 def welded_vertices(positions: np.ndarray, tolerance: float) -> np.ndarray:
-    """(V,3) positions -> (V,) id shared by the vertices within ``tolerance`` of one another (grid cells of
-    that size, looked up at two offsets so a pair straddling a cell border still merges)."""
-    ids = np.arange(len(positions))
-    for shift in (0.0, 0.5):
-        cells = np.floor(positions / tolerance + shift).astype(np.int64)
-        _, first, inverse = np.unique(cells, axis=0, return_index=True, return_inverse=True)
-        merged = ids[first][inverse.reshape(-1)]
-        ids = np.minimum(ids, merged)
-        while True:  # follow chains to their root
-            root = ids[ids]
-            if np.array_equal(root, ids):
-                break
-            ids = root
-    return ids
+    """(V,3) positions -> (V,) id shared by each group of coincident vertices. Vertices in one cell of a grid
+    of size 2*tolerance share an id; eight grids, offset by half a cell per axis in every combination, make
+    sure two vertices closer than ``tolerance`` on each axis share a cell in one of them. Ids spread through
+    the grids until every connected group holds its smallest index."""
+    labels = np.arange(len(positions))
+    grids = []
+    for shift in itertools.product((0.0, 0.5), repeat=3):
+        cells = np.floor(positions / (2 * tolerance) + np.array(shift)).astype(np.int64)
+        _, inverse = np.unique(cells, axis=0, return_inverse=True)
+        grids.append(inverse.reshape(-1))
+    while True:
+        before = labels
+        for inverse in grids:
+            smallest = np.full(int(inverse.max(initial=-1)) + 1, len(positions), dtype=labels.dtype)
+            np.minimum.at(smallest, inverse, labels)
+            labels = smallest[inverse]
+        if np.array_equal(labels, before):
+            return labels
 
 
 def edge_uses(obj, tolerance: float | None = None) -> np.ndarray:
