@@ -12,8 +12,8 @@ import sys
 from .commands import BENCHES
 from .errors import SsnrbError
 
-from .vocabulary import (ARCHITECTURES, AUTO_SIZE, GENERATOR_BASES, GENERATOR_METHODS, LR_SCHEDULES, PRESETS,
-    RBUFFER_SOURCES, RENDERER_HEADS, SCENE_TEMPLATES, SIZES)
+from .vocabulary import (ARCHITECTURES, GENERATOR_BASES, GENERATOR_METHODS, LR_SCHEDULES, PRESETS, RBUFFER_SOURCES,
+    RENDERER_HEADS, SCENE_TEMPLATES, SIZES, TRAIN_SIZES)
 
 
 def _shard(text: str) -> tuple[int, int]:
@@ -86,7 +86,8 @@ def build_parser(inside_blender: bool = False, prog: str | None = None) -> argpa
     p = verbs.add_parser("train", help="train the R-buffer generator B on a dataset")
     p.add_argument("dataset")
     p.add_argument("--method", choices=GENERATOR_METHODS, default="ssnrb")
-    p.add_argument("--size", choices=SIZES + (AUTO_SIZE,), default="s")
+    p.add_argument("--size", choices=TRAIN_SIZES, default="s", help="none: no network, the prior alone (no "
+                   "training); auto: the smallest of none, xs, s, m within 5%% of the best val R.L1")
     budget = p.add_mutually_exclusive_group()
     budget.add_argument("--steps", type=_positive_int)
     budget.add_argument("--minutes", type=float)
@@ -107,6 +108,9 @@ def build_parser(inside_blender: bool = False, prog: str | None = None) -> argpa
                         "for ssnrb, hybrid and screen), opaque (the pixel's opaque point; ssnrb, hybrid) or none")
     p.add_argument("--architecture", choices=ARCHITECTURES, default="glassnet",
                    help="B's layout: glassnet (ours) or crystalnet (the peer: three decoders; --method uv only)")
+    p.add_argument("--no-gate", action="store_true",
+                   help="ship the trained B as it is; by default the run ships whichever of the trained B, the prior "
+                        "alone and refraction ignored scores best on val (RUN/shipped.json; ml/train/gate.py)")
 
     p = verbs.add_parser("train-renderer", help="train the neural renderer R (GlassNet layout) on a dataset")
     p.add_argument("dataset")

@@ -45,6 +45,10 @@ def run_train_command(args) -> int:
                    schedule=getattr(args, "schedule", "cosine"), crop=getattr(args, "crop", "auto"),
                    world_weight=getattr(args, "world_weight", None),
                    architecture=getattr(args, "architecture", "glassnet"), base=getattr(args, "base", None))
+    from .ml.train.gate import clear_gate, gate_run
+
+    if distributed.launch_from_environment().is_main:
+        clear_gate(args.out)  # the trained B is about to change: no earlier choice stands for it
     if args.size == AUTO_SIZE:
         if distributed.launch_from_environment().distributed:
             raise SsnrbError("--size auto trains its ladder in one process; pick a size (xs, s, m, ...) to train "
@@ -72,6 +76,14 @@ def run_train_command(args) -> int:
         print(f"size auto chose {ladder['chosen']} (smallest within {ladder['tolerance']:.0%} of the best val R.L1); "
               f"ladder: {Path(args.out) / 'ladder.json'}")
     print(f"checkpoint: {summary['checkpoint']}\nlog: {summary['log']}")
+    if not getattr(args, "no_gate", False):
+        gate = gate_run(args.dataset, args.out, device=args.device)
+        for candidate in gate["candidates"]:
+            chosen = "*" if candidate["name"] == gate["shipped"] else " "
+            numbers = ", ".join(f"{key} {candidate[key]:.4f}" for key in ("albedo_l1", "r_l1")
+                                if candidate.get(key) is not None)
+            print(f"  {chosen} {candidate['name']:>8} ({candidate['size']}, base {candidate['base']}): val {numbers}")
+        print(f"ships {gate['shipped']}: {gate['reason']}; {Path(args.out) / 'shipped.json'}")
     return 0
 
 
@@ -215,6 +227,10 @@ def run_bake_command(args, inside_blender: bool) -> int:
     except KeyboardInterrupt:
         status = job.cancel()
     print(status.message)
+    if status.state == "done":
+        from .ssnrb_addon.bake_report import report_lines
+
+        print("\n".join(report_lines(job.run)))
     return 0 if status.state == "done" else 1
 
 

@@ -17,6 +17,9 @@ REFERENCE_METHODS = ("oracle", "identity", "analytic", "hybrid_oracle")
 # model sizes, smallest first (ml/models/generator.py maps each to a width and depth)
 SIZES = ("xs", "s", "m", "l")
 AUTO_SIZE = "auto"
+# B with no network: its base alone (the analytic prior, or the point straight behind the glass), no training
+BASE_ONLY_SIZE = "none"
+TRAIN_SIZES = (BASE_ONLY_SIZE,) + SIZES + (AUTO_SIZE,)  # what `train --size` and the Bake's Model Size offer
 # what B's head adds its offset to: the opaque position at the pixel, the analytic prior, nothing
 GENERATOR_BASES = ("opaque", "analytic", "none")
 # B's layouts: ours (GlassNet's) and the CrystalNet-like peer (uv only)

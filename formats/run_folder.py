@@ -4,6 +4,8 @@
     RUN/step_0000150.safetensors        weights (+ .optimizer.safetensors)
     RUN/log.jsonl                       one JSON object per logged step (ml/train/train_generator.py)
     RUN/generator.onnx, renderer.onnx   the trained B / R for ONNX Runtime (ml/export/onnx.py)
+    RUN/shipped.json                    the gate's choice among the trained B and B without a network
+    RUN/candidates/NAME/step_*.json     (ml/train/gate.py): what a run folder stands for when it is read
 
 The Blender side (Bake progress, preview) reads these with a Python that has no torch,
 the trainer writes them; both take the names from here.
@@ -24,6 +26,10 @@ CHECKPOINT_SCHEMA = "ssnrb.checkpoint"
 CHECKPOINT_VERSION = 1
 STEM_PATTERN = re.compile(r"^step_(\d{7,})$")
 LOG_NAME = "log.jsonl"
+SHIPPED_NAME = "shipped.json"
+ERROR_IMAGE_NAME = "bake_error.png"  # the shipped candidate's albedo error on one val frame
+CANDIDATES_DIR = "candidates"
+TRAINED_CANDIDATE = "trained"  # the run's own checkpoints (the latest)
 ONNX_FILE_NAMES = {"generator": "generator.onnx", "renderer": "renderer.onnx"}
 # keys of the ONNX file's metadata_props (ml/export/onnx.py writes them, ssnrb_addon/onnx_inference.py checks them)
 ONNX_SCHEMA = "ssnrb.onnx"
@@ -55,6 +61,34 @@ def list_checkpoints(run_dir: os.PathLike | str) -> list[Path]:
     return [p for _, p in sorted(found)]
 
 
+def shipped_record(run_dir: os.PathLike | str) -> dict | None:
+    """RUN/shipped.json (the gate's choice and each candidate's val numbers), or None where the run has none."""
+    path = Path(run_dir) / SHIPPED_NAME
+    if not path.is_file():
+        return None
+    try:
+        record = json.loads(path.read_text(encoding="utf-8"))
+        record["shipped"]
+    except (ValueError, KeyError, TypeError):
+        raise SsnrbError(f"{path}: damaged (not the gate's JSON); delete it and run train again, or score the run's "
+                         f"checkpoints by their own paths")
+    return record
+
+
+def shipped_checkpoint(run_dir: os.PathLike | str) -> Path | None:
+    """The checkpoint JSON a run folder stands for: the candidate RUN/shipped.json names, else the latest one."""
+    run_dir = Path(run_dir)
+    record = shipped_record(run_dir)
+    if record is not None and record["shipped"] != TRAINED_CANDIDATE:
+        found = list_checkpoints(run_dir / CANDIDATES_DIR / record["shipped"])
+        if not found:
+            raise SsnrbError(f"{run_dir / SHIPPED_NAME} ships {record['shipped']!r}, whose checkpoint is missing "
+                             f"under {CANDIDATES_DIR}/; run train again to gate the run anew")
+        return found[-1]
+    checkpoints = list_checkpoints(run_dir)
+    return checkpoints[-1] if checkpoints else None
+
+
 def check_safetensors_header(path: Path) -> None:
     """Raise SsnrbError unless ``path`` starts like a safetensors file (8-byte length, JSON header)."""
     if not path.is_file():
@@ -72,13 +106,14 @@ def check_safetensors_header(path: Path) -> None:
 
 
 def resolve_checkpoint(path: os.PathLike | str) -> Path:
-    """A run folder (its latest checkpoint), a checkpoint JSON, or its weights file -> the JSON path."""
+    """A run folder (the checkpoint it ships: shipped_checkpoint), a checkpoint JSON, or its weights file -> the
+    JSON path."""
     path = Path(path)
     if path.is_dir():
-        checkpoints = list_checkpoints(path)
-        if not checkpoints:
+        shipped = shipped_checkpoint(path)
+        if shipped is None:
             raise SsnrbError(f"{path}: no checkpoint (step_*.json) in this run folder; train first")
-        return checkpoints[-1]
+        return shipped
     if path.suffix == ".json":
         return path
     if path.name.endswith(".safetensors"):

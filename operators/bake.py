@@ -13,10 +13,22 @@ def _show(context, status):
     job.running = status.state == "running"
     job.phase, job.progress, job.log_path = status.phase, status.fraction, status.log_path
     job.message = status.one_line() if status.state == "running" else status.message.splitlines()[0]
+    if status.state == "done":
+        _show_bake_report(context, job)
     if context.workspace is not None:
         context.workspace.status_text_set(f"SSNRB {status.one_line()}" if job.running else None)
     if context.area is not None:
         context.area.tag_redraw()
+
+
+def _show_bake_report(context, job):
+    """The gate's candidates in the panel and the shipped one's error as the image SSNRB Bake Error."""
+    from ..ssnrb_addon.bake import bake_folders
+    from ..ssnrb_addon.bake_report import load_error_image, report_lines
+
+    _, run = bake_folders(context.scene)
+    job.bake_report = "\n".join(report_lines(run))
+    load_error_image(run)
 
 
 class SSNRB_OT_bake(ChildJobOperator, bpy.types.Operator):

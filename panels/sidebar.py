@@ -98,6 +98,11 @@ class SSNRB_PT_training(_SidebarSubPanel, bpy.types.Panel):
             layout.operator("ssnrb.bake", icon="RENDER_ANIMATION")
             if job.message:
                 layout.label(text=job.message)
+            if job.bake_report:
+                box = layout.box()
+                for line in job.bake_report.splitlines():
+                    box.label(text=line)
+                box.label(text="image SSNRB Bake Error: where the shipped bake is weak")
         if job.log_path:
             layout.label(text=f"log: {job.log_path}")
 

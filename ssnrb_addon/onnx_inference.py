@@ -130,10 +130,12 @@ def open_network(path: os.PathLike | str, kind: str = "generator", methods=GENER
 
 
 def open_run_generator(run_dir: os.PathLike | str, threads: int = 0) -> OnnxNetwork:
-    """RUN/generator.onnx, checked against the run's latest checkpoint when the run still has one."""
+    """RUN/generator.onnx, checked against the checkpoint the run ships (its latest, or the gate's choice) when
+    the run still has one."""
     run_dir = Path(run_dir)
     path = run_folder.onnx_path(run_dir, "generator")
-    checkpoints = run_folder.list_checkpoints(run_dir)
+    shipped = run_folder.shipped_checkpoint(run_dir)
+    checkpoints = [shipped] if shipped is not None else []
     if not path.is_file():
         if checkpoints:
             raise SsnrbError(f"{path} not found: this run was trained but not exported; run python -m ssnrb onnx "
@@ -143,8 +145,8 @@ def open_run_generator(run_dir: os.PathLike | str, threads: int = 0) -> OnnxNetw
     if checkpoints:
         latest = run_folder.read_checkpoint_config(checkpoints[-1])
         if (latest.get("files") or {}).get("weights", {}).get("sha256") != network.weights_sha256:
-            raise SsnrbError(f"{path} holds step {network.step} but the run's latest checkpoint is step "
-                             f"{latest.get('step')}; export it again with python -m ssnrb onnx {run_dir} (a Bake "
+            raise SsnrbError(f"{path} holds step {network.step} but the run ships {checkpoints[-1]} (step "
+                             f"{latest.get('step')}); export it again with python -m ssnrb onnx {run_dir} (a Bake "
                              f"does it after training)")
     if "prior" in network.inputs and network.bounds is None:
         raise SsnrbError(f"{path}: this B adds its offset to the analytic refraction prior, but its config has no "

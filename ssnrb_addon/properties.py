@@ -41,7 +41,9 @@ METHOD_ITEMS = (
     ("uv", "UV", "Predict UV and object (CrystalNet's baseline)"),
     ("hybrid", "SSNRB + UV Fallback", "World position, plus UV where the refracted point is off-screen or hidden"),
 )
-SIZE_ITEMS = tuple((s, s.upper(), f"Model size {s}") for s in vocabulary.SIZES) + (
+SIZE_ITEMS = ((vocabulary.BASE_ONLY_SIZE, "None", "No network: the refraction prior alone, no training (the Bake "
+                                                   "takes seconds)"),) + tuple(
+    (s, s.upper(), f"Model size {s}") for s in vocabulary.SIZES) + (
     (vocabulary.AUTO_SIZE, "Auto", "Train a ladder of sizes and keep the smallest that is as good as the best"),)
 DEVICE_ITEMS = (("auto", "Auto", "CUDA, then Apple MPS, then CPU"), ("cpu", "CPU", ""), ("cuda", "CUDA", ""))
 PREVIEW_ITEMS = (
@@ -143,6 +145,7 @@ class SSNRB_JobStatus(bpy.types.PropertyGroup):
     message: StringProperty(default="")
     log_path: StringProperty(default="", subtype="FILE_PATH")
     preview_timings: StringProperty(default="")
+    bake_report: StringProperty(default="")  # the finished bake's gate, one line per candidate (bake_report.py)
 
 
 CLASSES = (SSNRB_ObjectSettings, SSNRB_SceneSettings, SSNRB_JobStatus)

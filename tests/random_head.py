@@ -6,11 +6,11 @@ the head would match too; parity tests compare a head whose output is far from t
 
 import torch
 
-from ssnrb.ml.models.checkpoint import load_checkpoint, save_checkpoint
+from ssnrb.ml.models.checkpoint import list_checkpoints, load_checkpoint, save_checkpoint
 
 
 def save_random_head(run, seed: int = 0, scale: float = 0.1) -> None:
-    model, config, _ = load_checkpoint(run)
+    model, config, _ = load_checkpoint(list_checkpoints(run)[-1])  # the trained B, whatever a gate ships
     generator = torch.Generator().manual_seed(seed)
     with torch.no_grad():
         for parameter in model.head.parameters():

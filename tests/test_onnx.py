@@ -264,7 +264,7 @@ def test_run_folder_without_or_with_a_stale_onnx_is_refused(dataset, runs, tmp_p
     assert main(["onnx", str(run)]) == 0  # the CLI verb, default --out
     assert open_run_generator(run, threads=1).step == 5
     train(dataset, method="ssnrb", steps=10, out_dir=run, resume=True, **SETTINGS)
-    with pytest.raises(SsnrbError, match="generator.onnx holds step 5 but the run's latest checkpoint is step 10"):
+    with pytest.raises(SsnrbError, match=r"generator.onnx holds step 5 but the run ships .*step_0000010.json \(step 10\)"):
         open_run_generator(run)
     out = tmp_path / "elsewhere" / "b.onnx"
     assert main(["onnx", str(run), "--out", str(out)]) == 0 and open_network(out, threads=1).step == 10

@@ -21,7 +21,7 @@ def _choices(verb: str, option: str) -> tuple:
 
 def test_the_cli_offers_the_vocabulary():
     assert _choices("train", "--method") == vocabulary.GENERATOR_METHODS
-    assert _choices("train", "--size") == vocabulary.SIZES + (vocabulary.AUTO_SIZE,)
+    assert _choices("train", "--size") == vocabulary.TRAIN_SIZES == ("none",) + vocabulary.SIZES + ("auto",)
     assert _choices("train", "--architecture") == vocabulary.ARCHITECTURES
     assert _choices("train", "--base") == vocabulary.GENERATOR_BASES
     assert _choices("train-renderer", "--size") == vocabulary.SIZES
@@ -53,7 +53,7 @@ def test_the_blender_ui_offers_the_vocabulary():
     from ssnrb.ssnrb_addon import export, properties
 
     assert tuple(item[0] for item in properties.METHOD_ITEMS) == vocabulary.GENERATOR_METHODS
-    assert tuple(item[0] for item in properties.SIZE_ITEMS) == vocabulary.SIZES + (vocabulary.AUTO_SIZE,)
+    assert tuple(item[0] for item in properties.SIZE_ITEMS) == vocabulary.TRAIN_SIZES
     assert tuple(item[0].lower() for item in properties.PRESET_ITEMS) == tuple(vocabulary.PRESETS)
     assert tuple(item[0] for item in properties.DEVICE_ITEMS) == vocabulary.DEVICES
     assert export.PRESETS is vocabulary.PRESETS

@@ -53,7 +53,8 @@ def _load_run(path, manifest: dict, device) -> _Source:
         raise SsnrbError(f"{config['_path']}: a {kind} run; score takes R-buffer generator (B) runs from "
                          f"`ssnrb train` (a renderer's config names the B it was trained with)")
     model, _, _ = load_checkpoint(config["_path"], kind="generator", map_location=device)
-    source = _Source(Path(config["_path"]).parent.name, model.config.method, for_inference(model))
+    name = Path(path).name if Path(path).is_dir() else Path(config["_path"]).parent.name  # the run, not its candidate
+    source = _Source(name, model.config.method, for_inference(model))
     trained_on = (config.get("dataset") or {}).get("content_hash")
     if trained_on != manifest["scene"].get("content_hash"):
         source.notes.append(f"trained on another dataset (content hash {trained_on}, this one "

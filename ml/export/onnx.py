@@ -115,7 +115,8 @@ def _dynamic_axes(names) -> dict:
 
 
 def export_onnx(run: os.PathLike | str, out: os.PathLike | str | None = None) -> Path:
-    """Export the latest checkpoint of ``run`` (B or R) to ``out``; returns the path written.
+    """Export the checkpoint ``run`` stands for (B or R: a run folder's shipped one, run_folder.shipped_checkpoint)
+    to ``out``; returns the path written.
 
     The file appears by an atomic rename once checked (onnx.checker), so a reader never
     sees half a network.
@@ -127,7 +128,9 @@ def export_onnx(run: os.PathLike | str, out: os.PathLike | str | None = None) ->
     model, config, _ = load_checkpoint(run, kind=None)
     model = model.eval()
     kind = run_folder.checkpoint_kind(config)
-    out = Path(out) if out is not None else run_folder.onnx_path(Path(config["_path"]).parent, kind)
+    # default: beside the checkpoint, or in the run folder given (whose shipped candidate may live in candidates/)
+    folder = Path(run) if Path(run).is_dir() else Path(config["_path"]).parent
+    out = Path(out) if out is not None else run_folder.onnx_path(folder, kind)
     if out.suffix != ".onnx":
         raise SsnrbError(f"{out}: the ONNX file's name must end in .onnx")
     if kind == "generator":

@@ -5,12 +5,16 @@ from __future__ import annotations
 from ...errors import SsnrbError
 from ...vocabulary import ARCHITECTURES
 from .blocks import RBufferNetwork
-from .generator import GeneratorConfig, RBufferGenerator
+from ...vocabulary import BASE_ONLY_SIZE
+from .generator import BaseOnlyGenerator, GeneratorConfig, RBufferGenerator
 from .peer import CrystalNetGenerator
 
 
 def build_generator(config: GeneratorConfig) -> RBufferNetwork:
-    """B of the config's architecture: RBufferGenerator, or the CrystalNet-like peer (ml/models/peer.py)."""
+    """B of the config's architecture: RBufferGenerator, or the CrystalNet-like peer (ml/models/peer.py); size
+    none is the base alone (BaseOnlyGenerator)."""
+    if config.size == BASE_ONLY_SIZE:
+        return BaseOnlyGenerator(config)
     if config.architecture == "crystalnet":
         return CrystalNetGenerator(config)
     if config.architecture != "glassnet":

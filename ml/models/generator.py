@@ -30,10 +30,10 @@ import torch
 import torch.nn as nn
 
 from ...errors import SsnrbError
-from ...vocabulary import GENERATOR_BASES, GENERATOR_METHODS, SIZES as SIZE_NAMES
-from ...formats.frames import GLASS_CHANNELS, OPAQUE_CHANNELS
+from ...vocabulary import BASE_ONLY_SIZE, GENERATOR_BASES, GENERATOR_METHODS, SIZES as SIZE_NAMES
+from ...formats.frames import GLASS_CHANNELS, OPAQUE_CHANNELS, OPAQUE_INPUT_LAYOUT, layout_slice
 from ..refraction.prior import PRIOR_CHANNELS, PRIOR_NDC, PRIOR_POSITION
-from .blocks import RBufferNetwork, UNet
+from .blocks import RBufferNetwork, UNet, check_glass_layers
 
 METHODS = GENERATOR_METHODS
 # methods whose first 3 head channels are a world position (with the ssnrb base)
@@ -89,6 +89,9 @@ class GeneratorConfig:
 
     @classmethod
     def for_size(cls, method: str, size: str, **kwargs) -> "GeneratorConfig":
+        if size == BASE_ONLY_SIZE:
+            kwargs.setdefault("base", DEFAULT_TRAINING_BASE)
+            return cls(method=method, width=0, depth=0, size=size, **kwargs)
         if size not in SIZES:
             raise SsnrbError(f"unknown model size {size!r}; choose one of {', '.join(SIZES)}")
         width, depth = SIZES[size]
@@ -152,3 +155,37 @@ class RBufferGenerator(RBufferNetwork):
         return output
 
 
+
+
+# what a B with no network can be: its output is the base itself, so only heads that are all base
+BASE_ONLY_BASES = {"ssnrb": ("analytic", "opaque"), "screen": ("analytic",)}
+
+
+class BaseOnlyGenerator(RBufferNetwork):
+    """B of size ``none``: no layers, the output is the base alone (the analytic prior's landing point, or with
+    the opaque base the point straight behind the glass). It is what a trained B on that base outputs at step
+    0, so everything that runs a B (metrics, ONNX, the preview) runs it, and a bake can ship it when training
+    does not beat it."""
+
+    def __init__(self, config: GeneratorConfig):
+        nn.Module.__init__(self)  # GlassLayerNetwork would build encoders this model never runs
+        bases = BASE_ONLY_BASES.get(config.method)
+        if bases is None or config.base not in bases:
+            raise SsnrbError(f"B of size {BASE_ONLY_SIZE!r} outputs its base alone: method ssnrb with the analytic "
+                             f"or opaque base, or screen with the analytic base (got {config.method} with "
+                             f"{config.base!r})")
+        self.config = config
+        self.opaque_position = layout_slice(OPAQUE_INPUT_LAYOUT, "position")
+
+    def forward(self, opaque: torch.Tensor, glass: torch.Tensor, prior: torch.Tensor | None = None) -> torch.Tensor:
+        if self.config.base == "analytic":
+            if prior is None:
+                raise SsnrbError("this B is the analytic prior: pass prior (ml/refraction/prior.py)")
+            base = prior[:, PRIOR_NDC if self.config.method == "screen" else PRIOR_POSITION]
+        else:
+            base = opaque[:, self.opaque_position]
+        check_glass_layers(glass)
+        # zeros shaped like every input (their values unread, so no inf reaches the sum): an exported file then
+        # takes the same inputs as a trained B's
+        keep_inputs = torch.zeros_like(opaque[:, :1]) + torch.zeros_like(glass[:, 0, :1]).to(opaque.dtype)
+        return base.to(opaque.dtype) + keep_inputs

@@ -33,9 +33,9 @@ import torch.nn as nn
 from ...errors import SsnrbError
 from ...formats import contract
 
-# (name, base width, UNet levels), smallest first. The names are the fixed sizes (models.SIZES)
-# so a rung's checkpoint reads as an ordinary xs/s/m run.
-DEFAULT_LADDER = ("xs", "s", "m")
+# the rungs, smallest first: none (B without a network, the prior alone), then fixed sizes (models.SIZES), so
+# a rung's checkpoint reads as an ordinary none/xs/s/m run.
+DEFAULT_LADDER = ("none", "xs", "s", "m")
 TOLERANCE = 0.05
 LADDER_FILE = "ladder.json"
 LADDER_DIR = "ladder"
@@ -60,11 +60,17 @@ def conv_flops(model: nn.Module, *inputs: torch.Tensor, **keyword_inputs: torch.
     return int(total)
 
 
+def model_device(model: nn.Module) -> torch.device:
+    """Where the model's parameters are (the CPU for B without a network)."""
+    parameter = next(model.parameters(), None)
+    return parameter.device if parameter is not None else torch.device("cpu")
+
+
 def ms_per_frame(model: nn.Module, *inputs: torch.Tensor, repeats: int = 10, warmup: int = 2) -> float:
     """Median wall time of one forward pass (batch as given, normally 1), in milliseconds."""
     was_training = model.training
     model.eval()
-    device = next(model.parameters()).device
+    device = model_device(model)
     times = []
     try:
         with torch.no_grad():
@@ -86,7 +92,7 @@ def measure_model(model: nn.Module, frame: dict, repeats: int = 10) -> dict:
     """Parameters, conv FLOPs and ms per frame of B on one frame (tensors without batch axis)."""
     from ..models.blocks import parameter_count
 
-    device = next(model.parameters()).device
+    device = model_device(model)
     batch = {k: (v[None].to(device) if isinstance(v, torch.Tensor) and v.ndim > 0 else v) for k, v in frame.items()}
     from ..models.inference import generator_arguments
 
@@ -137,13 +143,15 @@ def train_auto(dataset_dir, method: str = "ssnrb", steps: int | None = None, min
     from ..models.checkpoint import list_checkpoints, load_generator
     from ..data.refraction_frames import RefractionFrames
     from ..models.generator import SIZES
+    from ...vocabulary import BASE_ONLY_SIZE
     from ...formats.run_folder import LOG_NAME
     from ..device import resolve_device
     from .train_generator import train
 
-    unknown = [name for name in ladder if name not in SIZES]
+    unknown = [name for name in ladder if name not in SIZES and name != BASE_ONLY_SIZE]
     if unknown or not ladder:
-        raise SsnrbError(f"size ladder {list(ladder)!r}: each rung must be one of {', '.join(SIZES)}")
+        raise SsnrbError(f"size ladder {list(ladder)!r}: each rung must be one of {BASE_ONLY_SIZE}, "
+                         f"{', '.join(SIZES)}")
     out_dir = Path(out_dir)
     started = [name for name in ladder if list_checkpoints(out_dir / LADDER_DIR / name)]
     if (list_checkpoints(out_dir) or started) and not resume:
@@ -166,7 +174,7 @@ def train_auto(dataset_dir, method: str = "ssnrb", steps: int | None = None, min
             from ..eval.rbuffer_metrics import evaluate_split
 
             val = evaluate_split(model, val_frames, device=device)
-        width, depth = SIZES[name]
+        width, depth = SIZES.get(name, (0, 0))
         rungs.append({"size": name, "width": width, "depth": depth, "steps": summary["step"],
                       "train_seconds": _train_seconds(rung_dir), "val_r_l1": val.get("r_l1"),
                       "val_albedo_l1": val.get("albedo_l1"), **measure_model(model, val_frames[0]),
@@ -194,7 +202,7 @@ def train_auto(dataset_dir, method: str = "ssnrb", steps: int | None = None, min
               "device": summaries[chosen["size"]]["device"], "torch_threads": torch.get_num_threads(),
               "chosen": chosen["size"], "best_val_r_l1": best,
               "speedup_vs_largest": round(largest["ms_per_frame"] / chosen["ms_per_frame"], 2),
-              "flops_ratio_vs_largest": round(largest["flops"] / chosen["flops"], 2),
+              "flops_ratio_vs_largest": round(largest["flops"] / chosen["flops"], 2) if chosen["flops"] else None,
               "rungs": rungs}
     contract.atomic_write_json(out_dir / LADDER_FILE, record)
     return {**summaries[chosen["size"]], "checkpoint": str(checkpoint), "log": str(out_dir / LOG_NAME),

@@ -20,6 +20,7 @@ from pathlib import Path
 
 from ...errors import SsnrbError
 from ...formats import contract
+from ...vocabulary import BASE_ONLY_SIZE
 from ..data.crops import crop_batch
 from ..data.refraction_frames import RefractionFrames, supervised_mask
 from ..device import autocast_for, resolve_device, to_device
@@ -156,8 +157,11 @@ def train(dataset_dir, method: str = "ssnrb", size: str = "s", out_dir="run", re
         setting_values["crop"] = default_crop(contract.read_manifest(dataset_dir)["settings"]["resolution"])
     if method not in METHODS:
         raise SsnrbError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+    if size == BASE_ONLY_SIZE:
+        return write_base_only(dataset_dir, method=method, out_dir=out_dir, base=base, device=device, cache=cache)
     if size not in SIZES:
-        raise SsnrbError(f"unknown model size {size!r}; choose one of {', '.join(SIZES)} (or train_auto for auto)")
+        raise SsnrbError(f"unknown model size {size!r}; choose one of {BASE_ONLY_SIZE}, {', '.join(SIZES)} (or "
+                         f"train_auto for auto)")
     fresh = GeneratorSettings(**setting_values)
     fresh.check()
     cadence = Cadence(**cadence_values)
@@ -231,3 +235,38 @@ def train(dataset_dir, method: str = "ssnrb", size: str = "s", out_dir="run", re
     return {"step": result.step, "train_loss": result.train_loss, "val": result.val,
             "checkpoint": str(result.checkpoint), "log": str(out_dir / LOG_NAME), "parameters": parameter_count(model),
             "device": str(device), "method": method, "size": size, "seconds": result.seconds}
+
+
+def write_base_only(dataset_dir, method: str = "ssnrb", out_dir="run", base: str | None = None, device: str = "auto",
+                    cache: bool = True) -> dict:
+    """``--size none``: B with no network (its base alone: the analytic prior by default), written as a run at
+    step 0 with its validation numbers in the log, in seconds. A run folder that holds one already is kept."""
+    out_dir = Path(out_dir)
+    manifest = contract.read_manifest(dataset_dir)
+    dataset = dataset_info(manifest, dataset_dir)
+    device = resolve_device(device)
+    existing = list_checkpoints(out_dir)
+    if existing:
+        model, _, _ = load_checkpoint(existing[-1], method=method, size=BASE_ONLY_SIZE,
+                                      dataset_hash=dataset["content_hash"])
+    else:
+        config = GeneratorConfig.for_size(method, BASE_ONLY_SIZE, bounds=manifest["bounds"],
+                                          base=base or DEFAULT_TRAINING_BASE,
+                                          num_objects=len(manifest.get("opaque_objects", [])))
+        model = build_generator(config)
+    val = None
+    if contract.frames_of_split(manifest, "val"):
+        frames = RefractionFrames(dataset_dir, "val", cache=cache, manifest=manifest)
+        val = evaluate_split(model.to(device), FramesWithPrior(frames) if model.config.base == "analytic" else frames,
+                             device=device)
+    if existing:
+        checkpoint = existing[-1]
+    else:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        log = JsonLog(out_dir / LOG_NAME, keep_until_step=None)
+        if val is not None:
+            log.write({"split": "val", "step": 0, **val})
+        log.close()
+        checkpoint = save_checkpoint(out_dir, model, None, 0, {"dataset": dataset, "train": None}, rng_state())
+    return {"step": 0, "train_loss": None, "val": val, "checkpoint": str(checkpoint), "log": str(out_dir / LOG_NAME),
+            "parameters": 0, "device": str(device), "method": method, "size": BASE_ONLY_SIZE, "seconds": 0.0}

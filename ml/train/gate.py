@@ -1,0 +1,143 @@
+"""The gate a bake passes before it ships: the trained B only where it beats B without a network.
+
+    RUN/step_*.json                  the trained B (a resumed train continues it)
+    RUN/candidates/prior/            B of size none on the analytic base: the refraction prior alone
+    RUN/candidates/straight/         B of size none on the opaque base: the point straight behind the glass,
+                                     i.e. refraction ignored
+    RUN/shipped.json                 each candidate's val numbers, the one shipped and why
+    RUN/bake_error.png               the shipped candidate's albedo error on the val frame with the most glass
+
+Each candidate is scored on the val frames with the metrics ``score`` reports (ml/eval/rbuffer_metrics.py);
+the one with the lowest albedo L1 (the error against the ray-traced albedo, the one reference every
+method shares) ships, a simpler one winning ties within TIE_TOLERANCE. formats/run_folder.resolve_checkpoint
+reads shipped.json, so ``score RUN``, ``onnx RUN`` and the preview take the shipped candidate.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from ...errors import SsnrbError
+from ...formats import contract
+from ...formats.run_folder import (CANDIDATES_DIR, ERROR_IMAGE_NAME, SHIPPED_NAME, TRAINED_CANDIDATE,
+    list_checkpoints, read_checkpoint_config)
+from ...vocabulary import BASE_ONLY_SIZE
+
+# simplest first: on a tie (within this share of the better albedo L1) the earlier one ships
+CANDIDATE_BASES = {"straight": "opaque", "prior": "analytic"}
+TIE_TOLERANCE = 0.005
+GATED_METHODS = ("ssnrb",)  # the heads a network-free B can stand in for (ml/models/generator.BASE_ONLY_BASES)
+SCORED = ("albedo_l1", "r_l1", "coordinate_error", "offscreen_fraction")
+ERROR_SCALE = 0.5  # albedo L1 drawn white; fixed, so two bakes' images compare
+NO_TARGET_COLOUR = (0.15, 0.25, 0.6)  # glass pixels whose ray the tracer could not follow: not scored
+
+
+def choose(candidates: list[dict], tolerance: float = TIE_TOLERANCE) -> dict:
+    """The candidate with the lowest val albedo L1; among those within ``tolerance`` of it, the first listed."""
+    scored = [c for c in candidates if c.get("albedo_l1") is not None]
+    if not scored:
+        raise SsnrbError("no candidate has a val albedo L1 to compare (does the dataset have a 'val' split?)")
+    best = min(c["albedo_l1"] for c in scored)
+    return next(c for c in scored if c["albedo_l1"] <= best * (1.0 + tolerance))
+
+
+def gate_run(dataset_dir, run_dir, device: str = "auto", cache: bool = True) -> dict:
+    """Score the run's trained B against the network-free candidates on val, write RUN/shipped.json, return it.
+
+    A run whose method no network-free B can stand in for (uv, screen's NDC head on the opaque base, hybrid's
+    UV rows) ships its trained B, and the record says so.
+    """
+    from ..data.refraction_frames import RefractionFrames
+    from ..device import resolve_device
+    from ..eval.rbuffer_metrics import evaluate_split
+    from ..models.checkpoint import load_generator
+    from ..refraction.prior import FramesWithPrior
+    from .train_generator import write_base_only
+
+    run_dir = Path(run_dir)
+    trained = list_checkpoints(run_dir)
+    if not trained:
+        raise SsnrbError(f"{run_dir}: no trained checkpoint to gate; train first")
+    manifest = contract.read_manifest(dataset_dir)
+    if not contract.frames_of_split(manifest, "val"):
+        raise SsnrbError(f"{dataset_dir}: the gate scores the candidates on the 'val' split, which has no frames "
+                         f"(frame i is in 'val' when i % 10 == 8); export at least 9 frames, or train with --no-gate")
+    device = resolve_device(device)
+    trained_config = read_checkpoint_config(trained[-1])
+    method = trained_config["method"]
+    val = RefractionFrames(dataset_dir, "val", cache=cache, manifest=manifest)
+    with_prior = FramesWithPrior(val)
+    candidates = []
+    if method in GATED_METHODS:
+        for name, base in CANDIDATE_BASES.items():
+            summary = write_base_only(dataset_dir, method=method, out_dir=run_dir / CANDIDATES_DIR / name, base=base,
+                                      device=str(device), cache=cache)
+            candidates.append({"name": name, "size": BASE_ONLY_SIZE, "base": base, "step": 0,
+                               "checkpoint": str(Path(summary["checkpoint"]).relative_to(run_dir)),
+                               **{k: (summary["val"] or {}).get(k) for k in SCORED}})
+    model = load_generator(trained[-1], map_location=device)
+    metrics = evaluate_split(model, with_prior if model.config.base == "analytic" else val, device=device)
+    candidates.append({"name": TRAINED_CANDIDATE, "size": trained_config["size"], "base": model.config.base,
+                       "step": trained_config["step"], "checkpoint": trained[-1].name,
+                       **{k: metrics.get(k) for k in SCORED}})
+    shipped = choose(candidates) if len(candidates) > 1 else candidates[-1]
+    prior_failures = evaluate_split("analytic", val, device=device).get("offscreen_fraction")
+    shipped_model = model if shipped["name"] == TRAINED_CANDIDATE else load_generator(
+        run_dir / shipped["checkpoint"], map_location=device)
+    frame = write_error_image(shipped_model, with_prior, run_dir / ERROR_IMAGE_NAME, device)
+    record = {"shipped": shipped["name"], "method": method, "split": "val", "frames": len(val),
+              "chosen_by": f"lowest val albedo_l1, the simpler of any within {TIE_TOLERANCE:.1%}",
+              "reason": _reason(shipped, candidates), "prior_failure_share": prior_failures,
+              "error_image": {"file": ERROR_IMAGE_NAME, "frame": frame, "white_at_albedo_l1": ERROR_SCALE},
+              "candidates": candidates}
+    contract.atomic_write_json(run_dir / SHIPPED_NAME, record)
+    return record
+
+
+def error_colours(error, scored, glass, background):
+    """(H,W) albedo error, scored / glass masks and an (H,W,3) background -> (H,W,3): black through red and
+    yellow to white over [0, ERROR_SCALE] on scored glass, NO_TARGET_COLOUR on the rest of the glass."""
+    import numpy as np
+
+    t = np.clip(error / ERROR_SCALE, 0.0, 1.0)[..., None]
+    ramp = np.concatenate([np.clip(3 * t, 0, 1), np.clip(3 * t - 1, 0, 1), np.clip(3 * t - 2, 0, 1)], axis=-1)
+    image = np.where(glass[..., None], np.array(NO_TARGET_COLOUR), 0.35 * background)
+    return np.where(scored[..., None], ramp, image)
+
+
+def write_error_image(model, frames, path: Path, device) -> int:
+    """The model's per-pixel albedo error on the frame with the most glass (the opaque albedo dimmed around
+    it) as a PNG; returns the frame's index."""
+    import torch
+
+    from ...formats.frames import OPAQUE_INPUT_LAYOUT, layout_slice
+    from ...formats.png import write_png
+    from ..data.refraction_frames import supervised_mask
+    from ..models.inference import generator_output, model_bounds, rbuffer_from_output
+
+    glass_counts = [float(frames.frames.arrays["glass_mask"][i].sum()) for i in range(len(frames))]
+    position = int(max(range(len(frames)), key=glass_counts.__getitem__))
+    batch = {k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in frames.batch([position]).items()}
+    with torch.no_grad():
+        output = generator_output(model, batch).float()
+        result = rbuffer_from_output(model.config.method, output, batch, model_bounds(model) or frames.bounds)
+    error = (result["rbuffer_texture"] - batch["target_albedo"]).abs().mean(dim=1)[0].cpu().numpy()
+    scored = supervised_mask(batch)[0, 0].cpu().numpy()
+    glass = (batch["glass_mask"][0, 0] > 0.5).cpu().numpy()
+    albedo = layout_slice(OPAQUE_INPUT_LAYOUT, "albedo")  # the opaque G-buffer's albedo, at the frame's size
+    background = batch["opaque"][0, albedo].permute(1, 2, 0).cpu().numpy()
+    write_png(path, error_colours(error, scored & glass, glass, background))
+    return int(batch["frame_index"][0])
+
+
+def _reason(shipped: dict, candidates: list[dict]) -> str:
+    if len(candidates) == 1:
+        return "no network-free candidate exists for this method; the trained B ships"
+    others = ", ".join(f"{c['name']} {c['albedo_l1']:.4f}" for c in candidates if c is not shipped
+                       and c.get("albedo_l1") is not None)
+    return f"{shipped['name']} has val albedo L1 {shipped['albedo_l1']:.4f} (against {others})"
+
+
+def clear_gate(run_dir) -> None:
+    """Forget a previous gate's choice (before training changes the trained B, so no stale choice survives)."""
+    (Path(run_dir) / SHIPPED_NAME).unlink(missing_ok=True)
