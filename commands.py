@@ -17,7 +17,8 @@ BENCHES = {"export": "export_speed", "pareto": "pareto", "stability": "stability
            "base": "analytic_base", "prior": "numpy_analytic_speed",
            "renderer": "renderer_head", "speed": "speed", "upsample": "upsample",
            "training": "training_speed", "preview": "preview_speed", "table1": "table1",
-           "eevee": "eevee_sweep", "preview-quality": "preview_quality", "export-memory": "export_memory"}
+           "eevee": "eevee_sweep", "preview-quality": "preview_quality", "export-memory": "export_memory",
+           "gate": "gate"}
 
 
 def _described(values: dict | None) -> str:

@@ -37,5 +37,5 @@ PRESETS = {  # reference_spp: the test frames' reference beauty (export --refere
     "standard": {"resolution": 128, "frames": 800, "spp": 64, "reference_spp": 1024},
     "paper": {"resolution": 256, "frames": 3000, "spp": 256, "reference_spp": 1024},
 }
-SCENE_TEMPLATES = ("bunny", "buddha", "hemisphere", "tinted", "frosted")
+SCENE_TEMPLATES = ("bunny", "buddha", "hemisphere", "tinted", "frosted", "gem")
 DEVICES = ("auto", "cpu", "cuda")

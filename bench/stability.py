@@ -22,6 +22,8 @@ Cases (scenes in ssnrb_addon/scenes/failure_cases.py; strata from ml/refraction/
 - ``tinted``, ``frosted``: the built-in templates of coloured glass (Volume Absorption sphere beside a
   clear slab) and of a rough pane (roughness 0.3); the refraction targets ignore tint and roughness, so
   these score B's geometry on glass an artist makes;
+- ``gem``: the built-in template of five faceted stones at IOR 2.42, where most paths reflect inside the
+  stone and so have no target (the invalid stratum), as in ``tir`` but on the shapes jewellery has;
 - ``zoom``: the shared bunny draft test frames with screen texture scale 4 vs 1;
 - ``out_of_range``: the shared bunny runs on frames with camera orbit and glass offsets
   widened 1.8x (scored in the training box: the dataset's own box would normalise the
@@ -462,6 +464,7 @@ def build_datasets(suite: "Suite") -> tuple:
         "tir": suite.case_dataset("tir", cases.tir_scene),
         "tinted": suite.case_dataset("tinted", cases.BUILDERS["tinted"]),
         "frosted": suite.case_dataset("frosted", cases.BUILDERS["frosted"]),
+        "gem": suite.case_dataset("gem", cases.BUILDERS["gem"]),
     }
     for count in LAYER_COUNTS:
         data[f"layers{count}"] = suite.case_dataset(f"layers{count}", cases.BUILDERS[f"layers{count}"])
@@ -490,7 +493,7 @@ def train_runs(suite: "Suite", shared, data: dict, steps: int) -> Trained:
     """Stage 2, the training plan, then all of it at once (the workspace's one-thread workers)."""
     shared_runs = suite.runs_for(shared, SHARED_SIZE, steps)
     runs = {name: suite.runs_for(data[name], CASE_SIZE, suite.case_steps)
-            for name in ("bunny_atlas", "bunny_smooth", "offscreen", "occluded", "tir", "tinted", "frosted")
+            for name in ("bunny_atlas", "bunny_smooth", "offscreen", "occluded", "tir", "tinted", "frosted", "gem")
             + tuple(f"layers{n}" for n in LAYER_COUNTS)}
     seed_runs = {seed: (runs["bunny_atlas"] if seed == 0 else
                         suite.runs_for(data["bunny_atlas"], CASE_SIZE, suite.case_steps, seed=seed))
@@ -611,6 +614,7 @@ CASES = (
     ("tir", _stratum_case("tir", "prism at IOR 2.0: many glass pixels totally internally reflected")),
     ("tinted", _stratum_case("tinted", "tinted template: Volume Absorption sphere beside a clear slab")),
     ("frosted", _stratum_case("frosted", "frosted template: a pane at roughness 0.3 before a checker wall")),
+    ("gem", _stratum_case("gem", "gem template: five faceted stones at IOR 2.42, most paths reflected inside")),
     ("layers", _layers_case),
     ("zoom", _zoom_case),
     ("out_of_range", _out_of_range_case),
@@ -752,7 +756,7 @@ def format_markdown(result: dict) -> str:
     lines = ["# Stability suite", "", f"all finite: {_cell(result['all_finite'])}; cases with a crash: "
              f"{', '.join(result['any_crashed']) or 'none'}; total {result['seconds']['total']:.0f} s", ""]
     strata_of = {"offscreen": ("offscreen",), "occluded": ("occluded", "offscreen"), "tir": ("invalid",),
-                 "tinted": ("offscreen",), "frosted": ("offscreen",)}
+                 "tinted": ("offscreen",), "frosted": ("offscreen",), "gem": ("invalid",)}
     for name, case in result["cases"].items():
         lines += [f"## {name}", "", case.get("what", ""), ""]
         if case.get("crashed"):

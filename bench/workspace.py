@@ -77,7 +77,8 @@ def child_result(module: str, arguments: list, mark: str, what: str):
 
 @dataclass
 class TrainJob:
-    """One ``ssnrb train`` run; ``extra`` holds further CLI flags (e.g. ``("--architecture", "crystalnet")``)."""
+    """One ``ssnrb train`` run; ``extra`` holds further CLI flags (e.g. ``("--architecture", "crystalnet")``).
+    The benches measure the trained network itself, so the run ships it (``--no-gate``) unless ``gate``."""
 
     dataset: Path
     out: Path
@@ -88,11 +89,13 @@ class TrainJob:
     batch_size: int = 4
     lr: float = 2e-3
     extra: tuple = field(default_factory=tuple)
+    gate: bool = False
 
     def command(self) -> list[str]:
         return ssnrb_command("train", self.dataset, "--method", self.method, "--size", self.size,
                              "--steps", self.steps, "--seed", self.seed, "--batch-size", self.batch_size,
-                             "--lr", self.lr, "--device", "cpu", "--out", self.out, "--resume", *self.extra)
+                             "--lr", self.lr, "--device", "cpu", "--out", self.out, "--resume",
+                             *(() if self.gate else ("--no-gate",)), *self.extra)
 
 
 @dataclass

@@ -90,10 +90,10 @@ def run_demo(out: str, tiny: bool = False) -> int:
 
     runs = root / "runs"
     budget = ["--size", plan.size, "--device", "auto"]
-    for method in GENERATOR_METHODS:
+    for method in GENERATOR_METHODS:  # the methods compared as trained, so no gate swaps one for the prior
         run = runs / f"B_{method}"
         _child(["train", str(dataset), "--method", method, "--steps", str(plan.b_steps), "--out", str(run), *budget,
-                *_resume_flag(run)], log)
+                "--no-gate", *_resume_flag(run)], log)
     renderers = [("glassnet", None)] + [(m, runs / f"B_{m}") for m in GENERATOR_METHODS]
     for name, generator in renderers:
         run = runs / f"R_{name}"

@@ -49,7 +49,7 @@ def _torchrun(dataset, run_dir, steps, resume=False):
     command = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--standalone",
                "-m", "ssnrb", "train", str(dataset), "--size", "xs", "--steps", str(steps),
                "--batch-size", str(BATCH), "--lr", str(LR), "--seed", str(SEED), "--device", "cpu", "--base", "opaque",
-               "--out", str(run_dir)] + (["--resume"] if resume else [])
+               "--no-gate", "--out", str(run_dir)] + (["--resume"] if resume else [])
     environment = {**os.environ, "OMP_NUM_THREADS": "1"}
     done = subprocess.run(command, capture_output=True, text=True, env=environment, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]

@@ -82,4 +82,9 @@ def test_the_cli_trains_size_auto(synthetic_dataset, tmp_path, capsys):
     assert code == 0
     printed = capsys.readouterr().out
     assert "size auto chose" in printed and "GFLOP" in printed
-    assert {r["size"] for r in json.loads((out / LADDER_FILE).read_text())["rungs"]} == {"xs", "s", "m"}
+    rungs = {r["size"]: r for r in json.loads((out / LADDER_FILE).read_text())["rungs"]}
+    assert list(rungs) == ["none", "xs", "s", "m"]
+    # the first rung is B without a network: nothing trained, no weights, no convolutions
+    assert rungs["none"]["parameters"] == 0 and rungs["none"]["flops"] == 0 and rungs["none"]["steps"] == 0
+    assert rungs["none"]["val_r_l1"] is not None
+    assert "ships " in printed and (out / "shipped.json").is_file()

@@ -8,7 +8,12 @@ from ssnrb.cli import main
 from ssnrb.formats import contract
 from ssnrb.formats.exr import read_exr
 
-EXPECTED_GLASS = {"bunny": ["Glass"], "buddha": ["GlassLens", "GlassSphere"], "hemisphere": ["Dome", "Egg"]}
+EXPECTED_GLASS = {"bunny": ["Glass"], "buddha": ["GlassLens", "GlassSphere"], "hemisphere": ["Dome", "Egg"],
+                  "gem": ["GemFront", "GemLarge", "GemLeft", "GemRight", "GemSmall"]}
+# Share of glass pixels whose refracted path reaches an opaque surface. In a stone at IOR 2.42 most paths
+# meet total internal reflection, which the dataset's targets end as invalid (a Refraction BSDF has no
+# reflected lobe), so the gem keeps only the paths that leave at the first back face.
+MIN_VALID = {"gem": 0.04}
 
 
 @pytest.mark.parametrize("template", sorted(EXPECTED_GLASS))
@@ -39,7 +44,7 @@ def test_template_builds_and_exports_two_frames(tmp_path, template, capsys):
     coverage, valid = float(np.mean(coverages)), float(np.mean(valids))
     print(f"{template}: glass coverage {coverage:.3f}, valid refraction {valid:.3f}")
     assert 0.03 < coverage < 0.8
-    assert valid > 0.6
+    assert valid > MIN_VALID.get(template, 0.6)
 
 
 def test_user_obj_without_uvs_gets_an_atlas(tmp_path):

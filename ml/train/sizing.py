@@ -201,7 +201,8 @@ def train_auto(dataset_dir, method: str = "ssnrb", steps: int | None = None, min
               "budget": {"steps_per_rung": steps, "minutes_per_rung": per_rung_minutes},
               "device": summaries[chosen["size"]]["device"], "torch_threads": torch.get_num_threads(),
               "chosen": chosen["size"], "best_val_r_l1": best,
-              "speedup_vs_largest": round(largest["ms_per_frame"] / chosen["ms_per_frame"], 2),
+              "speedup_vs_largest": (round(largest["ms_per_frame"] / chosen["ms_per_frame"], 2)
+                                     if chosen["ms_per_frame"] else None),
               "flops_ratio_vs_largest": round(largest["flops"] / chosen["flops"], 2) if chosen["flops"] else None,
               "rungs": rungs}
     contract.atomic_write_json(out_dir / LADDER_FILE, record)

@@ -1,5 +1,6 @@
-"""The built-in scenes, modelled on the paper's test scenes (bunny, buddha, hemisphere), and two an artist
-knows from glass: tinted (Beer–Lambert through a coloured sphere beside a clear slab) and frosted (a rough pane).
+"""The built-in scenes, modelled on the paper's test scenes (bunny, buddha, hemisphere), and three an artist
+knows from glass: tinted (Beer–Lambert through a coloured sphere beside a clear slab), frosted (a rough pane)
+and gem (faceted stones at diamond's IOR, where most rays reflect inside before they leave).
 
 Each is procedural: meshes from Blender primitives and numpy, textures made here or
 shipped by scikit-image, roles and variation ranges set, so `scene new` and the demo
@@ -15,9 +16,10 @@ import numpy as np
 from mathutils import Vector
 
 from ...errors import SsnrbError
+from ...vocabulary import SCENE_TEMPLATES
 from . import meshes, textures
 
-TEMPLATES = ("bunny", "buddha", "hemisphere", "tinted", "frosted")
+TEMPLATES = SCENE_TEMPLATES
 BOX = 4.0  # Cornell box edge length, floor at z = 0, open towards -Y
 
 
@@ -290,12 +292,64 @@ def build_frosted(model=None, texture=None, uv_variant="atlas"):
                variable={"energy": (150.0, 400.0), "color": ((1.0, 0.85, 0.7), (0.8, 0.9, 1.0))})
 
 
+DIAMOND_IOR = 2.42
+
+
+def brilliant_arrays(radius: float, facets: int = 16, crown: float = 0.16, pavilion: float = 0.43,
+                     table: float = 0.56):
+    """A round brilliant, simplified: a ``facets``-sided girdle of ``radius``, a flat table (``table`` x radius
+    wide) ``crown`` x diameter above it, a pavilion down to a point ``pavilion`` x diameter below it; flat
+    facets, triangles wound outwards, the girdle at z = 0."""
+    angles = np.linspace(0.0, 2 * np.pi, facets, endpoint=False)
+    ring = np.stack([np.cos(angles), np.sin(angles), np.zeros(facets)], axis=1)
+    girdle = ring * radius
+    top = ring * radius * table + np.array([0.0, 0.0, crown * 2 * radius])
+    vertices = np.concatenate([girdle, top, [[0.0, 0.0, crown * 2 * radius], [0.0, 0.0, -pavilion * 2 * radius]]])
+    table_centre, culet = 2 * facets, 2 * facets + 1
+    triangles = []
+    for i in range(facets):
+        j = (i + 1) % facets
+        triangles += [[i, j, facets + j], [i, facets + j, facets + i],  # crown facets
+                      [facets + i, facets + j, table_centre],         # table
+                      [i, culet, j]]                                  # pavilion
+    triangles = np.array(triangles)
+    centre = vertices.mean(axis=0)
+    corners = vertices[triangles]
+    normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    inward = np.einsum("ij,ij->i", normals, corners.mean(axis=1) - centre) < 0
+    triangles[inward] = triangles[inward][:, ::-1]
+    return vertices, triangles
+
+
+GEMS = (  # (name, girdle radius, location, tilt about x, about y): one table up, others tipped toward the camera
+    ("GemLarge", 0.42, (0.0, 0.0, 0.62), 0.0, 0.0),
+    ("GemLeft", 0.3, (-0.95, 0.25, 0.5), 0.9, 0.3),
+    ("GemRight", 0.3, (0.95, 0.2, 0.5), 1.1, -0.4),
+    ("GemFront", 0.22, (-0.35, -0.8, 0.35), 1.3, 0.2),
+    ("GemSmall", 0.2, (0.55, -0.75, 0.3), 0.4, 0.8),
+)
+
+
+def build_gem(model=None, texture=None, uv_variant="atlas"):
+    """Jewellery: five faceted stones at diamond's IOR over a checker floor, before a textured back wall."""
+    _open_stage(textures.photo_or_checker("coffee.png", 16), squares=24)
+    vertices, triangles, uvs = _model_source(model)
+    textured_model("Model", vertices, triangles, (0.0, 1.2, 0.0), 1.2, _model_image(texture, 24), uvs, uv_variant)
+    for name, radius, location, tilt_x, tilt_y in GEMS:
+        gem = glass_object(name, *brilliant_arrays(radius), location, DIAMOND_IOR, smooth=False)
+        gem.rotation_euler = (tilt_x, tilt_y, 0.0)
+        movable(gem, (0.1, 0.1, 0.05), rotation=(0.3, 0.3, 0.6))
+    area_light("Key", (1.5, -2.5, 3.5), 400.0, size=1.0,
+               variable={"energy": (250.0, 600.0), "color": ((1.0, 0.95, 0.9), (0.9, 0.95, 1.0))})
+
+
 BUILDERS = {"bunny": build_bunny, "buddha": build_buddha, "hemisphere": build_hemisphere, "tinted": build_tinted,
-            "frosted": build_frosted}
+            "frosted": build_frosted, "gem": build_gem}
 # Open scenes show their world: a sky-grey one there, lighting the glass's reflections too.
-WORLD_COLOURS = {"tinted": (0.35, 0.4, 0.48)}
+WORLD_COLOURS = {"tinted": (0.35, 0.4, 0.48), "gem": (0.35, 0.4, 0.48)}
 ORBITS = {"hemisphere": {"target": (0.0, 0.0, 0.8), "radius": (5.0, 6.0), "azimuth": 30.0, "elevation": (10.0, 25.0)},
-          "tinted": {"target": (0.0, 0.0, 0.7), "radius": (5.0, 6.0), "azimuth": 25.0, "elevation": (8.0, 22.0)}}
+          "tinted": {"target": (0.0, 0.0, 0.7), "radius": (5.0, 6.0), "azimuth": 25.0, "elevation": (8.0, 22.0)},
+          "gem": {"target": (0.0, 0.0, 0.45), "radius": (3.6, 4.4), "azimuth": 30.0, "elevation": (15.0, 35.0)}}
 
 
 def build_template(template: str, model: str | None = None, texture: str | None = None, uv_variant: str = "atlas"):

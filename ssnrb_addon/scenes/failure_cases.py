@@ -20,8 +20,9 @@ builtin.py: glass material, templates) plus a glass prism:
   widened (1.8x), to score models trained on the normal bunny beyond their ranges.
 - ``bunny_path_scene``: the bunny template with a keyframed camera arc (camera mode PATH),
   glass and light fixed, for the frame-to-frame flicker of consecutive frames.
-- ``template_scene``: the ``tinted`` (Volume Absorption sphere beside a clear slab) and ``frosted``
-  (a pane at roughness 0.3) templates as they are: glass whose optics the refraction targets ignore.
+- ``template_scene``: the ``tinted`` (Volume Absorption sphere beside a clear slab), ``frosted``
+  (a pane at roughness 0.3) and ``gem`` (five faceted stones at IOR 2.42) templates as they are: glass whose
+  optics the refraction targets ignore, and glass where most paths reflect inside.
 
 The prism's deviation (about 29 degrees for apex 50 degrees, IOR 1.5, over +-15 degrees
 of rotation) was chosen with a 2D Snell trace; the fractions each scene actually
@@ -229,7 +230,8 @@ def bunny_path_scene(path) -> str:
 
 
 def template_scene(template: str, path) -> str:
-    """A built-in template as it is (``tinted``: absorbing glass beside clear; ``frosted``: a rough pane)."""
+    """A built-in template as it is (``tinted``: absorbing glass beside clear; ``frosted``: a rough pane; ``gem``:
+    faceted stones at diamond's IOR)."""
     from .builtin import build_template
 
     build_template(template)
@@ -238,7 +240,7 @@ def template_scene(template: str, path) -> str:
 
 BUILDERS = {"offscreen": offscreen_scene, "occluded": occluded_scene, "tir": tir_scene,
             "bunny_out_of_range": bunny_out_of_range_scene, "bunny_path": bunny_path_scene}
-BUILDERS.update({name: (lambda path, name=name: template_scene(name, path)) for name in ("tinted", "frosted")})
+BUILDERS.update({name: (lambda path, name=name: template_scene(name, path)) for name in ("tinted", "frosted", "gem")})
 BUILDERS.update({f"layers{n}": (lambda path, n=n: layers_scene(path, n)) for n in (1, 2, 3, 5)})
 
 

@@ -1,0 +1,88 @@
+"""What the Bake ships on each built-in scene: the gate's candidates on val, and all of them on the test split.
+
+    ./run ssnrb bench gate [--scenes bunny ...] [--seeds 3] [--steps 2000] [--work bench/work] [--out bench/results]
+        -> bench/results/gate.{json,md}
+
+Each scene is exported at the draft preset without test references (as the Bake does) and trained as the
+Bake trains (``train --size s --steps 2000``, gate on) with seeds 0..n-1. The gate's own numbers (val albedo
+L1 of the trained B, the prior alone, refraction ignored) come from each run's shipped.json; the test split
+is then scored with ``score`` for the shipped run, the trained B by its own checkpoint, and the identity,
+analytic and oracle references. Target (issue #25): shipped albedo L1 at most min(prior, identity).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from ..vocabulary import SCENE_TEMPLATES
+from .stats import cell, machine_facts, mean_std, write_results
+from .workspace import DEFAULT_WORK, TrainJob, Workspace
+
+BAKE_SIZE, BAKE_STEPS = "s", 2000  # the Bake's defaults (ssnrb_addon/properties.py)
+REFERENCES = ("identity", "analytic", "oracle")
+
+
+def _scored(dataset: Path, run: Path, trained: Path) -> dict:
+    from ..ml.eval.score import score
+
+    result = score(dataset, runs=[run, trained], methods=list(REFERENCES), split="test", timing_repeats=1)
+    rows = result["rows"]
+    names = ["shipped", "trained"] + list(REFERENCES)
+    return {name: {"albedo_l1": row["albedo_l1"], "r_l1": row["r_l1"]} for name, row in zip(names, rows)}
+
+
+def run(args) -> int:
+    from ..formats.run_folder import list_checkpoints, shipped_record
+
+    scenes = args.scenes or list(SCENE_TEMPLATES)
+    seeds = range(args.seeds or 3)
+    steps = args.steps or BAKE_STEPS
+    work = Workspace(args.work or DEFAULT_WORK)
+    per_scene = {}
+    for scene in scenes:
+        dataset = work.dataset(work.scene(scene), f"{scene}_draft_bake", reference_spp="0")
+        jobs = [TrainJob(dataset, work.run_dir("gate", f"{scene}_seed{seed}"), "ssnrb", BAKE_SIZE, steps, seed=seed,
+                         gate=True) for seed in seeds]
+        work.train(jobs)
+        seeds_out = []
+        for job in jobs:
+            record = shipped_record(job.out)
+            val = {c["name"]: c["albedo_l1"] for c in record["candidates"]}
+            test = _scored(dataset, job.out, list_checkpoints(job.out)[-1])
+            seeds_out.append({"seed": job.seed, "shipped": record["shipped"], "val_albedo_l1": val,
+                              "prior_failure_share": record.get("prior_failure_share"), "test": test})
+            print(f"{scene} seed {job.seed}: ships {record['shipped']}; test albedo L1 shipped "
+                  f"{test['shipped']['albedo_l1']:.4f}, identity {test['identity']['albedo_l1']:.4f}, prior "
+                  f"{test['analytic']['albedo_l1']:.4f}, trained {test['trained']['albedo_l1']:.4f}", flush=True)
+        per_scene[scene] = seeds_out
+    result = {"steps": steps, "size": BAKE_SIZE, "seeds": len(seeds), "scenes": per_scene,
+              "machine": machine_facts()}
+    write_results(args.out or "bench/results", "gate", result, _markdown(result))
+    return 0
+
+
+def _markdown(result: dict) -> str:
+    lines = [f"# What the Bake ships (`./run ssnrb bench gate`)", "",
+             f"Draft preset (64 px, no test references), `train --size {result['size']} --steps {result['steps']}`"
+             f" with the gate, {result['seeds']} seed(s). Albedo L1 on the **test** split (mean ± std over seeds); "
+             "shipped: what the run folder stands for; trained: the trained B's own checkpoint; prior: the "
+             "analytic reference; target: shipped ≤ min(prior, identity).", "",
+             "| scene | shipped (count) | shipped | trained | prior | identity | oracle | prior fails | met |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for scene, seeds in result["scenes"].items():
+        def stat(name):
+            return mean_std([s["test"][name]["albedo_l1"] for s in seeds])
+        counts = {}
+        for s in seeds:
+            counts[s["shipped"]] = counts.get(s["shipped"], 0) + 1
+        shipped = stat("shipped")
+        bound = min(stat("analytic")["mean"], stat("identity")["mean"])
+        met = "yes" if shipped["mean"] <= bound * (1 + 1e-9) else f"no (+{shipped['mean'] / bound - 1:.1%})"
+        fails = mean_std([s["prior_failure_share"] for s in seeds])
+        lines.append(f"| {scene} | {', '.join(f'{k} {v}' for k, v in sorted(counts.items()))} | {cell(shipped)} | "
+                     f"{cell(stat('trained'))} | {cell(stat('analytic'))} | {cell(stat('identity'))} | "
+                     f"{cell(stat('oracle'))} | {fails['mean']:.1%} | {met} |")
+    lines += ["", "The gate's own choice is on val (shipped.json); the test split is the check that it carries over.",
+              "", "```json", json.dumps(result["machine"]), "```", ""]
+    return "\n".join(lines)
