@@ -25,8 +25,8 @@ TINT_RATIO_TOLERANCE = 1.5  # preview G/R 3.57 against Cycles' 2.84 (1.26x); unt
 def outcome(tmp_path_factory):
     work = tmp_path_factory.mktemp("installed")
     env = dict(os.environ, BLENDER_USER_EXTENSIONS=str(work / "ext"), BLENDER_USER_CONFIG=str(work / "config"))
-    proc = subprocess.run([sys.executable, str(SCRIPT), str(work)], capture_output=True, text=True, env=env,
-                          timeout=1200)
+    proc = subprocess.run([sys.executable, str(SCRIPT), str(work)], capture_output=True, text=True, errors="replace",
+                          env=env, timeout=1200)
     for line in proc.stdout.splitlines():
         if line.startswith("RESULT"):
             result = json.loads(line[len("RESULT"):])
@@ -40,6 +40,15 @@ def test_bake_writes_dataset_and_checkpoint_and_leaves_the_blend(outcome):
     assert outcome["blend_unchanged"]
     assert outcome["dataset_frames"] == 40
     assert outcome["checkpoints"], "the bake must leave a checkpoint"
+    # the gate's report in the panel, one line per candidate, and the shipped one's error as an image
+    shipped = outcome["shipped"]
+    lines = outcome["bake_report"].splitlines()
+    assert lines[0] == f"Shipped: {shipped['shipped']} (lowest val albedo L1)"
+    assert [line.lstrip("* ").split()[0] for line in lines[1:4]] == ["straight", "prior", "trained"]
+    best = min(c["albedo_l1"] for c in shipped["candidates"])
+    chosen = next(c for c in shipped["candidates"] if c["name"] == shipped["shipped"])
+    assert chosen["albedo_l1"] <= best * 1.005
+    assert outcome["bake_error_size"] == [32, 32], "image SSNRB Bake Error: a val frame at the dataset's size"
 
 
 def _gap_closed(outcome, composite, where="in_glass", shaded=False):

@@ -109,3 +109,12 @@ def test_size_none_is_the_prior_alone_and_exports_as_such(synthetic_dataset, tmp
     (output,) = session.run(None, {"opaque": batch["opaque"].numpy(), "glass": batch["glass"].numpy(),
                                    "prior": batch["prior"].numpy()})
     np.testing.assert_array_equal(output, batch["prior"][:, PRIOR_POSITION].numpy())
+
+
+def test_a_method_without_a_network_free_stand_in_ships_its_trained_b(synthetic_dataset, tmp_path):
+    run = tmp_path / "uv"
+    assert main(["train", str(synthetic_dataset), "--out", str(run), "--method", "uv", *TRAIN]) == 0
+    record = json.loads((run / SHIPPED_NAME).read_text())
+    assert record["shipped"] == "trained" and [c["name"] for c in record["candidates"]] == ["trained"]
+    assert "no network-free candidate" in record["reason"]
+    assert (run / "bake_error.png").is_file()  # its error image reads the objects' textures

@@ -35,8 +35,8 @@ def outcome(request, tmp_path_factory):
         env.update(SSNRB_TEST_ZIP=str(build_extension_zip(work / "dist", log=lambda line: None)),
                    SSNRB_TRAINER_PYTHON=sys.executable)
         env.pop("PYTHONPATH", None)
-    proc = subprocess.run([python, str(SCRIPT), str(work)], capture_output=True, text=True, env=env,
-                          timeout=1200)
+    proc = subprocess.run([python, str(SCRIPT), str(work)], capture_output=True, text=True, errors="replace",
+                          env=env, timeout=1200)
     for line in proc.stdout.splitlines():
         if line.startswith("RESULT"):
             result = json.loads(line[len("RESULT"):])

@@ -113,14 +113,19 @@ def write_error_image(model, frames, path: Path, device) -> int:
     from ...formats.frames import OPAQUE_INPUT_LAYOUT, layout_slice
     from ...formats.png import write_png
     from ..data.refraction_frames import supervised_mask
+    from ..models.generator import TEXTURE_METHODS
     from ..models.inference import generator_output, model_bounds, rbuffer_from_output
 
     glass_counts = [float(frames.frames.arrays["glass_mask"][i].sum()) for i in range(len(frames))]
     position = int(max(range(len(frames)), key=glass_counts.__getitem__))
     batch = {k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in frames.batch([position]).items()}
+    textures = None
+    if model.config.method in TEXTURE_METHODS:  # uv and hybrid look up the objects' own albedo textures
+        textures = [t.to(device) for t in frames.object_textures()]
     with torch.no_grad():
         output = generator_output(model, batch).float()
-        result = rbuffer_from_output(model.config.method, output, batch, model_bounds(model) or frames.bounds)
+        result = rbuffer_from_output(model.config.method, output, batch, model_bounds(model) or frames.bounds,
+                                     textures)
     error = (result["rbuffer_texture"] - batch["target_albedo"]).abs().mean(dim=1)[0].cpu().numpy()
     scored = supervised_mask(batch)[0, 0].cpu().numpy()
     glass = (batch["glass_mask"][0, 0] > 0.5).cpu().numpy()

@@ -48,6 +48,10 @@ bake = bpy.ops.ssnrb.bake()
 after = hashlib.sha256(blend.read_bytes()).hexdigest()
 run = work / "bake" / "run"
 checkpoints = sorted(p.name for p in run.glob("step_*.safetensors"))
+bake_report = bpy.context.window_manager.ssnrb_job.bake_report
+bake_error = bpy.data.images.get("SSNRB Bake Error")
+bake_error_size = list(bake_error.size) if bake_error is not None else None
+shipped = json.loads((run / "shipped.json").read_text())
 
 # The preview keeps EEVEE's glass-free lit image to itself; keep a copy of each render's images
 # (the real ones, passed through unchanged) for the identity and oracle composites below.
@@ -281,6 +285,7 @@ whole = np.ones_like(inside)
 print("RESULT" + json.dumps({
     "cli_preview": cli_code, "cli_files": cli_files,
     "bake": sorted(bake), "blend_unchanged": before == after, "checkpoints": checkpoints,
+    "bake_report": bake_report, "bake_error_size": bake_error_size, "shipped": shipped,
     "dataset_frames": len(list((work / "bake" / "dataset" / "frames").glob("0*"))),
     "mask_pixels": int(inside.sum()), "glass_pixels": int(glass.sum()), "traced_valid_pixels": int(traced_valid.sum()),
     "preview_shape": list(result.composite.shape), "warm_preview_seconds": preview_seconds,
