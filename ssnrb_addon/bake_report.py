@@ -21,7 +21,8 @@ def report_lines(run_dir) -> list[str]:
         return [str(error)]
     if record is None:
         return []
-    lines = [f"Shipped: {record['shipped']} (lowest val albedo L1)"]
+    why = "lowest val albedo L1" if record.get("frames") else "no val frames to compare"
+    lines = [f"Shipped: {record['shipped']} ({why})"]
     for candidate in record.get("candidates", []):
         mark = "*" if candidate["name"] == record["shipped"] else " "
         numbers = ", ".join(f"{label} {candidate[key]:.4f}" for key, label in (("albedo_l1", "albedo L1"),

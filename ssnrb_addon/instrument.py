@@ -180,6 +180,22 @@ def instrument_opaque_material(material, position_offset):
     material.cycles.emission_sampling = "NONE"
 
 
+def _total_internal_reflection(builder, geometry, ior):
+    """1 where Snell's law has no refracted ray at this shading point: k = 1 - eta^2 (1 - cos^2) < 0, with
+    cos = Incoming . Normal (Cycles faces the shading normal towards the incoming ray) and eta = 1/IOR entering
+    the glass, IOR leaving it (back faces), as tests/reference_tracer.py computes it."""
+    cosine = builder.node("ShaderNodeVectorMath", operation="DOT_PRODUCT")
+    builder.links.new(geometry.outputs["Incoming"], cosine.inputs[0])
+    builder.links.new(geometry.outputs["Normal"], cosine.inputs[1])
+    entering = builder.math("DIVIDE", 1.0, ior)
+    eta = builder.math("MULTIPLY_ADD", geometry.outputs["Backfacing"], builder.math("SUBTRACT", ior, entering),
+                       entering)
+    sine_squared = builder.math("SUBTRACT", 1.0, builder.math("MULTIPLY", cosine.outputs["Value"],
+                                                                cosine.outputs["Value"]))
+    k = builder.math("SUBTRACT", 1.0, builder.math("MULTIPLY", builder.math("MULTIPLY", eta, eta), sine_squared))
+    return builder.math("LESS_THAN", k, 0.0)
+
+
 def instrument_glass_material(material):
     """The glass as the artist made it in the beauty; in every other mode what that layer needs of it.
 
@@ -213,13 +229,18 @@ def instrument_glass_material(material):
         builder.aov(aov_name, gated.outputs[0], "Color")
     builder.aov(AOV_FRONT_COVERAGE, mine_front, "Value")
     back = builder.mix(mine, transparent, builder.mix(backfacing, transparent, diffuse))
+    ior = builder.attribute("OBJECT", IOR_PROPERTY)
     refraction = builder.node("ShaderNodeBsdfRefraction")
     refraction.inputs["Roughness"].default_value = 0.0
     refraction.inputs["Color"].default_value = (1, 1, 1, 1)
-    builder.feed(builder.attribute("OBJECT", IOR_PROPERTY), refraction.inputs["IOR"])
+    builder.feed(ior, refraction.inputs["IOR"])
+    # the targets follow a total internal reflection as a mirror (Snell's k < 0 for this side's eta), so a
+    # gem's path goes on to where it leaves the stone; Refraction alone would end it there
+    mirror = builder.shader("ShaderNodeBsdfGlossy", Roughness=0.0, Color=(1, 1, 1, 1))
+    target_glass = builder.mix(_total_internal_reflection(builder, geometry, ior), refraction.outputs[0], mirror)
 
     result = original if original is not None else builder.shader("ShaderNodeEmission", Strength=0.0)
-    result = builder.mix(builder.math("GREATER_THAN", mode, MODE_GLASS_BACK + 0.5), result, refraction.outputs[0])
+    result = builder.mix(builder.math("GREATER_THAN", mode, MODE_GLASS_BACK + 0.5), result, target_glass)
     for mode_value, shader in ((MODE_OPAQUE, transparent), (MODE_GLASS_FRONT, front), (MODE_GLASS_BACK, back),
                                (MODE_SCREEN, transparent)):
         result = builder.mix(builder.equals(mode, mode_value), result, shader)

@@ -18,6 +18,8 @@ from . import instrument as ins
 from .scratch import Scratch
 
 DATA_PASSES = ("use_pass_position", "use_pass_normal")
+# total internal reflections a refraction target follows inside glass before the path counts as lost
+TIR_REFLECTIONS = 8
 SMALLEST_WORLD_PROBE = "128"
 
 
@@ -183,8 +185,9 @@ class FrameRenderer:
             (c, "pixel_filter_type", "BOX"), (c, "filter_width", 0.01),
             (c, "sample_clamp_direct", 0.0), (c, "sample_clamp_indirect", 0.0),  # BLENDER_5_NOTES §12
             (c, "blur_glossy", 0.0), (r, "film_transparent", True),
-            # Data layers need transmission (targets) and direct light (opaque layer) only.
-            (c, "diffuse_bounces", 0), (c, "glossy_bounces", 0), (c, "volume_bounces", 0),
+            # Data layers need transmission (targets), the mirror at a total internal reflection (targets;
+            # glossy, so up to TIR_REFLECTIONS of them per path) and direct light (opaque layer) only.
+            (c, "diffuse_bounces", 0), (c, "glossy_bounces", TIR_REFLECTIONS), (c, "volume_bounces", 0),
         ]
         self.beauty_settings = [(owner, name, getattr(owner, name)) for owner, name, _ in self.data_settings]
         for owner, name, value in self.data_settings:

@@ -11,9 +11,10 @@ Refraction BSDF on every glass object:
 - the normal used by Snell's law is the smooth shading normal (vertex normals
   interpolated with the barycentrics, normalised) on smooth meshes and ``Ng`` on flat
   ones, flipped together with ``Ng`` on back faces;
-- total internal reflection ends the path as invalid (a Refraction BSDF has no reflected
-  lobe), so does a shading normal that faces away from the incoming ray (Cycles' sharp
-  microfacet sampler returns nothing when ``dot(N, wi) <= 0``), a ray that escapes to
+- at a total internal reflection the path reflects about the shading normal and goes on inside
+  the glass (the targets' glass mirrors there), up to ``tir_reflections`` times; one more ends
+  the path as invalid, as do a shading normal that faces away from the incoming ray (Cycles'
+  sharp microfacet sampler returns nothing when ``dot(N, wi) <= 0``), a ray that escapes to
   the world, and a path that would need more than ``max_interfaces`` refractions;
 - the first opaque hit ends the path as valid.
 
@@ -413,7 +414,10 @@ class Scene:
 # --------------------------------------------------------------------------- tracing
 
 
-def trace_rays(scene, origins, directions, max_interfaces=16, accelerate=True):
+TIR_REFLECTIONS = 8  # as the export's targets (ssnrb_addon/render.TIR_REFLECTIONS)
+
+
+def trace_rays(scene, origins, directions, max_interfaces=16, accelerate=True, tir_reflections=TIR_REFLECTIONS):
     """Trace N rays (origins (N,3), directions (N,3)) through ``scene``; see trace_refraction."""
     origins = np.array(origins, dtype=np.float64).reshape(-1, 3)
     directions = np.array(directions, dtype=np.float64).reshape(-1, 3)
@@ -425,6 +429,7 @@ def trace_rays(scene, origins, directions, max_interfaces=16, accelerate=True):
     position = np.full((n, 3), np.nan)
     valid = np.zeros(n, dtype=bool)
     interfaces = np.zeros(n, dtype=np.int64)
+    reflections = np.zeros(n, dtype=np.int64)
     opaque_index = np.full(n, -1, dtype=np.int64)
     opaque_face = np.full(n, -1, dtype=np.int64)
     reason = np.full(n, REASON_ESCAPED, dtype=np.int8)
@@ -469,20 +474,26 @@ def trace_rays(scene, origins, directions, max_interfaces=16, accelerate=True):
         new_d, tir = _refract(d, normal, eta)
         wrong_side = cos_i <= 0.0
         tir &= ~wrong_side
-        interfaces[active] += 1
+        reflections[active[tir]] += 1
+        reflected = tir & (reflections[active] <= tir_reflections)
+        new_d[reflected] = d[reflected] + 2.0 * cos_i[reflected, None] * normal[reflected]
+        lost = tir & ~reflected
+        interfaces[active[~tir]] += 1
+        interfaces[active[lost]] += 1
         reason[active[wrong_side]] = REASON_SHADING_NORMAL
-        reason[active[tir]] = REASON_TIR
-        final_dir[active[wrong_side | tir]] = d[wrong_side | tir]
-        go = ~(wrong_side | tir)
+        reason[active[lost]] = REASON_TIR
+        final_dir[active[wrong_side | lost]] = d[wrong_side | lost]
+        go = ~(wrong_side | lost)
         active, o, d, skip = active[go], p[go], new_d[go], prim[go]
         final_dir[active] = d
 
-    return dict(position=position, valid=valid, interfaces=interfaces, hit_opaque_index=opaque_index,
+    return dict(position=position, valid=valid, interfaces=interfaces, reflections=reflections,
+                hit_opaque_index=opaque_index,
                 opaque_face=opaque_face, reason=reason, direction=final_dir)
 
 
 def trace_refraction(origin, directions, glass_meshes, opaque_meshes, max_interfaces=16, accelerate=True,
-                     scene=None):
+                     scene=None, tir_reflections=TIR_REFLECTIONS):
     """Refracted first-opaque-hit for every camera ray.
 
     ``origin``: (3,) camera position; ``directions``: (H, W, 3) ray directions (normalised
@@ -491,12 +502,14 @@ def trace_refraction(origin, directions, glass_meshes, opaque_meshes, max_interf
     ``(mesh, ior, smooth, normals)`` in world space (smooth defaults to False; see Scene).
     ``opaque_meshes``: list of trimesh.Trimesh in world space.
     ``max_interfaces``: the most glass refractions a valid path may have.
+    ``tir_reflections``: the most total internal reflections it may have (0: the first ends it).
     ``scene``: a prebuilt :class:`Scene` (then the mesh lists are ignored).
 
     Returns a dict of (H, W[, 3]) arrays:
       ``position``: world position of the opaque hit (NaN where invalid);
       ``valid``: bool, the path reached an opaque surface;
-      ``interfaces``: glass interfaces crossed (refracted at, or failed at for TIR);
+      ``interfaces``: glass interfaces crossed (refracted at, or failed at; reflections not counted);
+      ``reflections``: total internal reflections met (the last one ends the path where over the limit);
       ``hit_opaque_index``: 0-based index into ``opaque_meshes``, -1 where invalid;
       ``opaque_face``: face index within that opaque mesh, -1 where invalid;
       ``reason``: REASON_* code of the termination;
@@ -507,5 +520,5 @@ def trace_refraction(origin, directions, glass_meshes, opaque_meshes, max_interf
     if scene is None:
         scene = Scene(glass_meshes, opaque_meshes)
     flat = trace_rays(scene, np.asarray(origin, dtype=np.float64).reshape(1, 3), directions.reshape(-1, 3),
-                      max_interfaces=max_interfaces, accelerate=accelerate)
+                      max_interfaces=max_interfaces, accelerate=accelerate, tir_reflections=tir_reflections)
     return {key: value.reshape(shape + value.shape[1:]) for key, value in flat.items()}

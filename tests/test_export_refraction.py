@@ -7,18 +7,25 @@ import pytest
 from blender_meshes import world_mesh
 from blender_scenes import export, write_scene
 from conftest import blender45_python
-from reference_tracer import REASON_TIR, trace_refraction
+from reference_tracer import REASON_TIR, TIR_REFLECTIONS, trace_refraction
 
 from ssnrb.formats import contract
 from ssnrb.formats.camera import camera_ray_directions
 from ssnrb.formats.exr import read_exr
 
 
-@pytest.mark.parametrize("glass, ior", [("slab", 1.5), ("slab", 1.33), ("sphere", 1.5), ("sphere", 1.33)])
+@pytest.mark.parametrize("glass, ior", [("slab", 1.5), ("slab", 1.33), ("sphere", 1.5), ("sphere", 1.33),
+                                        ("gem", 2.4)])
 def test_refraction_target_matches_independent_tracer(tmp_path, glass, ior):
     blend = write_scene(tmp_path / "scene.blend", glass=(glass,), ior=ior, orbit=True, texture="smooth")
     assert export(blend, tmp_path / "data", "--no-beauty", frames=3, res=48) == 0
     _assert_targets_match_the_tracer(blend, tmp_path / "data", glass, ior)
+
+
+def test_the_tracer_follows_as_many_reflections_as_the_export():
+    from ssnrb.ssnrb_addon import render
+
+    assert TIR_REFLECTIONS == render.TIR_REFLECTIONS
 
 
 EXPORT_UNDER_4_5 = """
@@ -66,6 +73,7 @@ def _assert_targets_match_the_tracer(blend, data, glass, ior):
     opaque = [world_mesh(bpy.data.objects[name])[0] for name in ("Floor", "Wall")]
 
     within, valid_pixels, tir_pixels, tir_marked_invalid, validity_agree, glass_pixels = 0, 0, 0, 0, 0, 0
+    reflected_valid = 0
     errors = []
     for index in range(3):
         folder = contract.frame_dir(data, index)
@@ -89,14 +97,19 @@ def _assert_targets_match_the_tracer(blend, data, glass, ior):
         valid_pixels += int(both.sum())
         glass_pixels += int(covered.sum())
         validity_agree += int((cycles_valid == reference["valid"])[covered].sum())
+        reflected_valid += int((both & (reference["reflections"] > 0)).sum())
         tir = covered & (reference["reason"] == REASON_TIR)
         tir_pixels += int(tir.sum())
         tir_marked_invalid += int((tir & ~cycles_valid).sum())
     error = np.concatenate(errors)
     print(f"{glass} IOR {ior}: {valid_pixels} valid glass pixels, {within / valid_pixels:.4f} within 1e-3, "
           f"median error {np.median(error):.2e}, validity agreement {validity_agree / glass_pixels:.4f}, "
-          f"TIR pixels {tir_pixels} ({tir_marked_invalid} invalid in the export)")
-    assert glass_pixels > 300 and valid_pixels > 0.5 * glass_pixels
+          f"TIR pixels {tir_pixels} ({tir_marked_invalid} invalid in the export), {reflected_valid} valid after "
+          f"a total internal reflection")
+    # most of the gem's paths leave it upwards, to the world (escaped: no target)
+    assert glass_pixels > 300 and valid_pixels > (0.2 if glass == "gem" else 0.5) * glass_pixels
+    if glass == "gem":  # the stone reflects most paths inside before they leave, and the targets follow them
+        assert reflected_valid > 0.3 * valid_pixels
     assert within / valid_pixels >= 0.99
     assert validity_agree / glass_pixels >= 0.99
     assert tir_marked_invalid == tir_pixels

@@ -118,3 +118,16 @@ def test_a_method_without_a_network_free_stand_in_ships_its_trained_b(synthetic_
     assert record["shipped"] == "trained" and [c["name"] for c in record["candidates"]] == ["trained"]
     assert "no network-free candidate" in record["reason"]
     assert (run / "bake_error.png").is_file()  # its error image reads the objects' textures
+
+
+def test_without_val_frames_the_trained_b_ships_and_the_record_says_why(tmp_path):
+    from synthetic_dataset import write_synthetic_dataset
+
+    dataset = tmp_path / "eight"
+    write_synthetic_dataset(dataset, frames=8, resolution=16)  # frames 0..7: no val frame (i % 10 == 8)
+    run = tmp_path / "run"
+    assert main(["train", str(dataset), "--out", str(run), "--size", "xs", "--steps", "2", "--device", "cpu",
+                 "--batch-size", "2"]) == 0
+    record = json.loads((run / SHIPPED_NAME).read_text())
+    assert record["shipped"] == "trained" and "no val frames" in record["reason"]
+    assert shipped_checkpoint(run) == list_checkpoints(run)[-1]

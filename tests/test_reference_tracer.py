@@ -217,15 +217,24 @@ def _right_prism():
     return trimesh.Trimesh(vertices=np.array(points)).convex_hull
 
 
-def test_total_internal_reflection_is_invalid():
+def test_total_internal_reflection_mirrors_and_beyond_the_limit_ends_the_path():
     prism = _right_prism()
     assert prism.is_winding_consistent and prism.volume > 0
     ceiling = _ground(z=5.1)  # the opaque slab spans z in [5, 5.1]: its bottom face is z = 5
+    wall = trimesh.creation.box(extents=(0.1, 4.0, 10.0))
+    wall.apply_translation((-2.05, 0.0, 0.0))  # its face towards the prism is x = -2
     origin, direction = np.array([[0.3, 0.1, 0.0]]), np.array([[0.0, 0.0, 1.0]])
-    # inside, the ray meets the hypotenuse at 45 degrees; critical angle asin(1/1.5) = 41.8
-    tir = rt.trace_rays(rt.Scene([(prism, 1.5)], [ceiling]), origin, direction)
+    # inside, the ray meets the hypotenuse at 45 degrees; critical angle asin(1/1.5) = 41.8: with no
+    # reflection allowed the path ends there
+    scene = rt.Scene([(prism, 1.5)], [ceiling, wall])
+    tir = rt.trace_rays(scene, origin, direction, tir_reflections=0)
     assert not tir["valid"][0] and tir["reason"][0] == rt.REASON_TIR
     assert tir["interfaces"][0] == 2 and np.all(np.isnan(tir["position"][0]))
+    # mirrored, it turns to -x, leaves the leg x = 0 head-on, undeviated, and meets the wall
+    mirrored = rt.trace_rays(scene, origin, direction)
+    assert mirrored["valid"][0] and mirrored["reflections"][0] == 1 and mirrored["interfaces"][0] == 2
+    np.testing.assert_allclose(mirrored["position"][0], [-2.0, 0.1, 1.7], atol=1e-9)
+    assert mirrored["hit_opaque_index"][0] == 1
     # with IOR 1.3 (critical angle 50.3) it leaves the hypotenuse, bent away from the normal
     out = rt.trace_rays(rt.Scene([(prism, 1.3)], [ceiling]), origin, direction)
     assert out["valid"][0] and out["interfaces"][0] == 2
@@ -283,7 +292,7 @@ def test_nested_sphere_in_hollow_shell():
     glass, opaque = _nested_scene(exact_normals=True)
     scene = rt.Scene(glass, opaque)
     origin, directions = _orbit_camera((0.0, 0.0, 0.0), 4.0, 20, 45, fov_deg=45.0)
-    result = rt.trace_refraction(origin, directions, None, None, scene=scene)
+    result = rt.trace_refraction(origin, directions, None, None, scene=scene, tir_reflections=0)
     valid = result["valid"]
     assert valid.mean() > 0.5
     assert np.all(np.isfinite(result["position"][valid]))
@@ -293,6 +302,15 @@ def test_nested_sphere_in_hollow_shell():
     assert counts == {0, 4, 6}, counts
     tir = result["reason"] == rt.REASON_TIR
     assert tir.sum() > 50 and np.all(result["interfaces"][tir] == 2)
+    # mirrored at the cavity wall, those rays come back out of the shell at the angle they went in (a sphere's
+    # exit angle is its entry angle, up to the meshes' facets): two interfaces and (nearly always) one
+    # reflection, then the backdrop or the world
+    mirrored = rt.trace_refraction(origin, directions, None, None, scene=scene)
+    assert (mirrored["interfaces"][tir] == 2).all() and (mirrored["reflections"][tir] >= 1).all()
+    assert (mirrored["reflections"][tir] == 1).mean() > 0.95
+    assert (mirrored["reflections"][~tir] == 0).all()
+    assert (mirrored["reason"] == rt.REASON_TIR).sum() < 0.1 * tir.sum()  # a few stay trapped past 8
+    assert mirrored["valid"][tir].mean() > 0.5
     assert set(np.unique(result["hit_opaque_index"][valid])) == {0, 1}
     on_backdrop = result["hit_opaque_index"] == 0
     np.testing.assert_allclose(result["position"][on_backdrop][:, 2], -2.0, atol=1e-9)

@@ -59,12 +59,18 @@ def gate_run(dataset_dir, run_dir, device: str = "auto", cache: bool = True) -> 
     if not trained:
         raise SsnrbError(f"{run_dir}: no trained checkpoint to gate; train first")
     manifest = contract.read_manifest(dataset_dir)
-    if not contract.frames_of_split(manifest, "val"):
-        raise SsnrbError(f"{dataset_dir}: the gate scores the candidates on the 'val' split, which has no frames "
-                         f"(frame i is in 'val' when i % 10 == 8); export at least 9 frames, or train with --no-gate")
-    device = resolve_device(device)
     trained_config = read_checkpoint_config(trained[-1])
     method = trained_config["method"]
+    if not contract.frames_of_split(manifest, "val"):  # nothing to compare on: the trained B ships, and it says so
+        record = {"shipped": TRAINED_CANDIDATE, "method": method, "split": "val", "frames": 0,
+                  "reason": "the dataset has no val frames (frame i is in 'val' when i % 10 == 8; export at least "
+                            "9 frames), so nothing was compared and the trained B ships",
+                  "candidates": [{"name": TRAINED_CANDIDATE, "size": trained_config["size"],
+                                  "base": trained_config["model"].get("base"), "step": trained_config["step"],
+                                  "checkpoint": trained[-1].name}]}
+        contract.atomic_write_json(run_dir / SHIPPED_NAME, record)
+        return record
+    device = resolve_device(device)
     val = RefractionFrames(dataset_dir, "val", cache=cache, manifest=manifest)
     with_prior = FramesWithPrior(val)
     candidates = []

@@ -115,6 +115,15 @@ def build_test_scene(glass=("slab", "sphere"), ior: float = 1.5, texture: str = 
         if tinted:
             tint_with_absorption(sphere.data.materials[0])
 
+    if "gem" in glass:  # a round brilliant (flat facets), big and tipped, where most paths reflect inside
+        from . import meshes
+        from .builtin import brilliant_arrays
+
+        gem = meshes.create_mesh_object("GlassGem", *brilliant_arrays(1.0), smooth=False)
+        gem.location, gem.rotation_euler = (0.0, 0.3, 1.0), (0.9, 0.2, 0.0)
+        gem.data.materials.append(glass_material("GemGlass", ior))
+        gem.ssnrb.role = "REFRACTIVE"
+
     light_data = bpy.data.lights.new("Key", type="AREA")
     light_data.energy = 400.0
     light_data.size = 2.0
