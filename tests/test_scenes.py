@@ -10,10 +10,10 @@ from ssnrb.formats.exr import read_exr
 
 EXPECTED_GLASS = {"bunny": ["Glass"], "buddha": ["GlassLens", "GlassSphere"], "hemisphere": ["Dome", "Egg"],
                   "gem": ["GemFront", "GemLarge", "GemLeft", "GemRight", "GemSmall"]}
-# Share of glass pixels whose refracted path reaches an opaque surface. In a stone at IOR 2.42 most paths
-# meet total internal reflection, which the dataset's targets end as invalid (a Refraction BSDF has no
-# reflected lobe), so the gem keeps only the paths that leave at the first back face.
-MIN_VALID = {"gem": 0.04}
+# Share of glass pixels whose refracted path reaches an opaque surface. Paths in a stone at IOR 2.42 reflect
+# inside up to 8 times, and many leave through the room's open side (measured 0.53 at 48 px, 2 frames; 0.07
+# when the targets ended at the first total internal reflection).
+MIN_VALID = {"gem": 0.35}
 
 
 @pytest.mark.parametrize("template", sorted(EXPECTED_GLASS))

@@ -331,8 +331,9 @@ GEMS = (  # (name, girdle radius, location, tilt about x, about y): one table up
 
 
 def build_gem(model=None, texture=None, uv_variant="atlas"):
-    """Jewellery: five faceted stones at diamond's IOR over a checker floor, before a textured back wall."""
-    _open_stage(textures.photo_or_checker("coffee.png", 16), squares=24)
+    """Jewellery: five faceted stones at diamond's IOR on a checker floor in the Cornell box (a closed room, so
+    the paths that leave a stone reach a wall, as they do in a shop window or a room)."""
+    cornell_box(back_image=textures.photo_or_checker("coffee.png", 16), floor_squares=24)
     vertices, triangles, uvs = _model_source(model)
     textured_model("Model", vertices, triangles, (0.0, 1.2, 0.0), 1.2, _model_image(texture, 24), uvs, uv_variant)
     for name, radius, location, tilt_x, tilt_y in GEMS:
@@ -346,7 +347,7 @@ def build_gem(model=None, texture=None, uv_variant="atlas"):
 BUILDERS = {"bunny": build_bunny, "buddha": build_buddha, "hemisphere": build_hemisphere, "tinted": build_tinted,
             "frosted": build_frosted, "gem": build_gem}
 # Open scenes show their world: a sky-grey one there, lighting the glass's reflections too.
-WORLD_COLOURS = {"tinted": (0.35, 0.4, 0.48), "gem": (0.35, 0.4, 0.48)}
+WORLD_COLOURS = {"tinted": (0.35, 0.4, 0.48)}
 ORBITS = {"hemisphere": {"target": (0.0, 0.0, 0.8), "radius": (5.0, 6.0), "azimuth": 30.0, "elevation": (10.0, 25.0)},
           "tinted": {"target": (0.0, 0.0, 0.7), "radius": (5.0, 6.0), "azimuth": 25.0, "elevation": (8.0, 22.0)},
           "gem": {"target": (0.0, 0.0, 0.45), "radius": (3.6, 4.4), "azimuth": 30.0, "elevation": (15.0, 35.0)}}
