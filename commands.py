@@ -137,7 +137,7 @@ def run_info_command(args) -> int:
 
 def run_onnx_command(args) -> int:
     """``onnx``: a trained B or R as an ONNX file (the preview's and game engines' format)."""
-    from .ml.export.onnx import export_onnx
+    from .ml.deploy.onnx import export_onnx
 
     path = export_onnx(args.run, args.out)
     print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
@@ -167,7 +167,7 @@ def run_export_command(args, inside_blender: bool = False) -> int:
     """``export``: open the .blend read-only, export with tqdm progress, print a summary."""
     from tqdm import tqdm
 
-    from .ssnrb_addon.export import ExportSettings, export_scene
+    from .ssnrb_addon.dataset_export import ExportSettings, export_scene
     from .ssnrb_addon.scene_file import open_scene
 
     settings = ExportSettings(out=args.out, preset=args.preset, frames=args.frames, resolution=args.res,

@@ -48,7 +48,7 @@ def _child(blend: str, dataset: str, frames: int) -> None:
     from ..ml.data.renderer_frames import load_reference
     from ..ml.eval.image_metrics import frame_metrics
     from ..formats.exr import read_exr
-    from ..ssnrb_addon import apply_state, instrument, roles as roles_module
+    from ..ssnrb_addon import apply_state, render_modes, roles as roles_module
     from .. import ensure_registered
     from ..ssnrb_addon.render import FrameRenderer, RenderJob
     from ..ssnrb_addon.sampling import sample_state
@@ -71,8 +71,8 @@ def _child(blend: str, dataset: str, frames: int) -> None:
     resolution = manifest["settings"]["resolution"]
     with Scratch() as scratch:
         apply_state.remember_transforms(scratch, scene, roles)
-        instrument.instrument_objects(scratch, scene, roles, [0.0, 0.0, 0.0])
-        instrument.instrument_world(scratch, scene)
+        render_modes.instrument_objects(scratch, scene, roles, [0.0, 0.0, 0.0])
+        render_modes.instrument_world(scratch, scene)
         renderer = FrameRenderer(scratch, scene, roles, RenderJob(resolution, 1, 1, True, False), [0.0, 0.0, 0.0])
         for name, change in VARIANTS.items():
             values = []

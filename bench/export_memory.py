@@ -73,7 +73,7 @@ def _child(blend: str, out: str, frames: int, resolution: int, samples_path: str
     memory sample per ``every`` frames appended to ``samples_path``; prints CHILD_MARK + its summary."""
     import bpy
 
-    from ..ssnrb_addon.export import ExportSettings, export_scene
+    from ..ssnrb_addon.dataset_export import ExportSettings, export_scene
     from ..ssnrb_addon.scene_file import open_scene
 
     scene, scene_file = open_scene(blend, inside_blender=False)

@@ -24,7 +24,7 @@ import numpy as np
 
 
 def _export(blend: str, out: Path, resolution: int, frames: int, spp: int | None, texture_scale: int = 4):
-    from ..ssnrb_addon.export import ExportSettings, export_scene
+    from ..ssnrb_addon.dataset_export import ExportSettings, export_scene
     from ..ssnrb_addon.scene_file import open_scene
 
     scene, scene_file = open_scene(blend, inside_blender=False)

@@ -5,7 +5,7 @@
 B: method ssnrb, size s, one glass layer, batch 1, float32, CPU, one thread in both
 (torch.set_num_threads(1); onnxruntime intra- and inter-op threads 1). Each cell: warm-up
 runs, then the median of 7 timed runs, torch and onnxruntime alternating. Speed does not depend on the weights, so the
-network is freshly initialised (seed 0) and exported with ml/export/onnx.py's exporter.
+network is freshly initialised (seed 0) and exported with ml/deploy/onnx.py's exporter.
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ def run(out_dir: str = "bench/results", machine_note: str = "") -> dict:
     from ..ml.models.generator import GeneratorConfig
     from ..ml.models.build import build_generator
     from ..ml.models.blocks import parameter_count
-    from ..ml.export.onnx import export_onnx
+    from ..ml.deploy.onnx import export_onnx
     from ..formats import contract
 
     torch.set_num_threads(1)

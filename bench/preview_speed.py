@@ -40,7 +40,7 @@ def _child(blend: str, run: str, resolution: int) -> None:
 
 
 def run_bench(work_root=None, out="bench/results", progress=print) -> dict:
-    from ..ml.export.onnx import export_onnx
+    from ..ml.deploy.onnx import export_onnx
     from . import pareto
     from .speed import _runs
     from .workspace import DEFAULT_WORK, Workspace, child_result

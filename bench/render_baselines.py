@@ -37,15 +37,15 @@ def reference_path(out, index: int) -> Path:
 def _gbuffer_ms(scene, roles, manifest: dict, repeats: int) -> float:
     """Median ms of EEVEE's G-buffers + lit image of the current view (the preview's renders, its EEVEE
     comparison left out)."""
-    from ..ssnrb_addon import instrument
+    from ..ssnrb_addon import render_modes
     from ..ssnrb_addon.render import FrameRenderer, RenderJob
     from ..ssnrb_addon.scratch import Scratch
     from ..ml.eval.timing import median_ms
 
     settings = manifest["settings"]
     with Scratch() as scratch:
-        instrument.instrument_objects(scratch, scene, roles, [1.0 - v for v in manifest["bounds"]["min"]])
-        instrument.instrument_world(scratch, scene)
+        render_modes.instrument_objects(scratch, scene, roles, [1.0 - v for v in manifest["bounds"]["min"]])
+        render_modes.instrument_world(scratch, scene)
         renderer = FrameRenderer(scratch, scene, roles, RenderJob(settings["resolution"], settings["texture_scale"], 1,
                                                                    False, False, engine="BLENDER_EEVEE"), [0.0, 0.0, 0.0])
         # one warm-up call (shaders), then the median of ``repeats``
@@ -71,7 +71,7 @@ def run(blend: str, dataset: str, frames: int = 4, out: str = "bench/results", t
     from ..formats import contract
     from ..formats.exr import read_exr, write_exr
     from ..ml.eval.image_metrics import frame_metrics
-    from ..ssnrb_addon import apply_state, instrument, roles as roles_module
+    from ..ssnrb_addon import apply_state, render_modes, roles as roles_module
     from ..ssnrb_addon.scene_file import open_scene
     from ..ssnrb_addon.render import FrameRenderer, RenderJob, eevee_refraction_at_best
     from ..ssnrb_addon.sampling import sample_state
@@ -92,8 +92,8 @@ def run(blend: str, dataset: str, frames: int = 4, out: str = "bench/results", t
     rows: dict[str, list] = {}
     with Scratch() as scratch:
         apply_state.remember_transforms(scratch, scene, roles)
-        instrument.instrument_objects(scratch, scene, roles, [0.0, 0.0, 0.0])
-        instrument.instrument_world(scratch, scene)
+        render_modes.instrument_objects(scratch, scene, roles, [0.0, 0.0, 0.0])
+        render_modes.instrument_world(scratch, scene)
         if denoise is not None:  # before the renderer, which restores this for each beauty render
             scratch.set(scene.cycles, "use_denoising", denoise)
         results["cycles_denoising"] = bool(scene.cycles.use_denoising)

@@ -126,7 +126,7 @@ def _eevee_direct_child(blend: str, dataset: str, frames: list[int]) -> None:
     import numpy as np
 
     from ..formats import contract
-    from ..ssnrb_addon import apply_state, blender_compat, instrument, roles as roles_module
+    from ..ssnrb_addon import apply_state, blender_compat, render_modes, roles as roles_module
     from .. import ensure_registered
     from ..ssnrb_addon.render import FrameRenderer, RenderJob
     from ..ssnrb_addon.sampling import sample_state
@@ -141,8 +141,8 @@ def _eevee_direct_child(blend: str, dataset: str, frames: list[int]) -> None:
     direct = {}
     with Scratch() as scratch:
         apply_state.remember_transforms(scratch, scene, roles)
-        instrument.instrument_objects(scratch, scene, roles, [0.0, 0.0, 0.0])
-        instrument.instrument_world(scratch, scene)
+        render_modes.instrument_objects(scratch, scene, roles, [0.0, 0.0, 0.0])
+        render_modes.instrument_world(scratch, scene)
         renderer = FrameRenderer(scratch, scene, roles, RenderJob(resolution, 1, 1, False, False,
                                                                    engine=blender_compat.EEVEE_ENGINE), [0.0, 0.0, 0.0])
         for index in frames:

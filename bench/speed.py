@@ -7,7 +7,7 @@ slower than SKIP_AFTER_MS is not run at the larger sizes) in this process (torch
 (the analytic prior's channels, for B on the analytic base), ``b`` (B's forward), ``lookup``
 (W2S projection + texture lookup), ``r`` (R's forward), for each B of the rows below and the
 factored R, at 64, 128 and 256 px, on 1 and 2 torch threads, through the paths of PATHS:
-fp32, bf16 autocast, channels_last, both, and onnxruntime (ml/export/onnx.py; its threads set
+fp32, bf16 autocast, channels_last, both, and onnxruntime (ml/deploy/onnx.py; its threads set
 to match). Each path's max abs difference from fp32 is stated: of B's raw output (normalised
 world position, NDC or UV) and of R's display image. The G-buffer render, where measured, is
 EEVEE's from ``bench pareto``'s baselines (64 px, software GL here).
@@ -119,7 +119,7 @@ def run_bench(work_root=None, out="bench/results", progress=print) -> dict:
     import torch
 
     from ..ml.data.refraction_frames import RefractionFrames
-    from ..ml.export.onnx import export_onnx
+    from ..ml.deploy.onnx import export_onnx
     from ..ml.image.display import display
     from ..ml.models.checkpoint import load_generator, load_renderer
     from ..ml.models.inference import generator_arguments, model_bounds, rbuffer_from_output

@@ -3,7 +3,7 @@
     RUN/step_0000150.json               checkpoint config (ml/models/checkpoint.py writes it last)
     RUN/step_0000150.safetensors        weights (+ .optimizer.safetensors)
     RUN/log.jsonl                       one JSON object per logged step (ml/train/train_generator.py)
-    RUN/generator.onnx, renderer.onnx   the trained B / R for ONNX Runtime (ml/export/onnx.py)
+    RUN/generator.onnx, renderer.onnx   the trained B / R for ONNX Runtime (ml/deploy/onnx.py)
     RUN/shipped.json                    the gate's choice among the trained B and B without a network
     RUN/candidates/NAME/step_*.json     (ml/train/gate.py): what a run folder stands for when it is read
 
@@ -31,7 +31,7 @@ ERROR_IMAGE_NAME = "bake_error.png"  # the shipped candidate's albedo error on o
 CANDIDATES_DIR = "candidates"
 TRAINED_CANDIDATE = "trained"  # the run's own checkpoints (the latest)
 ONNX_FILE_NAMES = {"generator": "generator.onnx", "renderer": "renderer.onnx"}
-# keys of the ONNX file's metadata_props (ml/export/onnx.py writes them, ssnrb_addon/onnx_inference.py checks them)
+# keys of the ONNX file's metadata_props (ml/deploy/onnx.py writes them, ssnrb_addon/onnx_inference.py checks them)
 ONNX_SCHEMA = "ssnrb.onnx"
 ONNX_VERSION = 1
 ONNX_KEYS = ("ssnrb.schema", "ssnrb.version", "ssnrb.kind", "ssnrb.method", "ssnrb.architecture", "ssnrb.step",

@@ -13,7 +13,7 @@ class SSNRB_OT_export_dataset(bpy.types.Operator):
 
     @reports_errors
     def execute(self, context):
-        from ..ssnrb_addon.export import export_scene, settings_from_scene
+        from ..ssnrb_addon.dataset_export import export_scene, settings_from_scene
 
         window_manager = context.window_manager
         settings = settings_from_scene(context.scene)

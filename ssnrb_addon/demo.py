@@ -54,7 +54,7 @@ def _resume_flag(run: Path) -> list[str]:
 def run_demo(out: str, tiny: bool = False) -> int:
     from tqdm import tqdm
 
-    from .export import ExportSettings, export_scene
+    from .dataset_export import ExportSettings, export_scene
     from .scene_file import open_scene
     from .scenes.builtin import write_template
 

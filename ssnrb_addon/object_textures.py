@@ -13,7 +13,7 @@ import numpy as np
 
 from ..formats import contract
 from ..formats.exr import write_exr
-from . import instrument as ins
+from . import render_modes
 from .scratch import Scratch
 
 
@@ -34,7 +34,7 @@ def bake_object_textures(scratch: Scratch, scene, roles, dataset: Path, size: in
     (dataset / contract.OBJECT_TEXTURES_DIR).mkdir(exist_ok=True)
     layer = scene.view_layers.new("ssnrb_bake")
     scratch.on_exit(lambda: scene.view_layers.remove(layer))
-    layer[ins.MODE_PROPERTY] = float(ins.MODE_TARGET_ALBEDO)
+    layer[render_modes.MODE_PROPERTY] = float(render_modes.MODE_TARGET_ALBEDO)
     window = bpy.context.window
     if window is not None:
         scratch.set(window, "view_layer", layer)

@@ -30,7 +30,7 @@ import bpy
 import numpy as np
 
 from ..errors import SsnrbError
-from . import apply_state, blender_compat, instrument, roles as roles_module
+from . import apply_state, blender_compat, render_modes, roles as roles_module
 from .console_log import blender_output_kept_on_failure
 from .render import FrameRenderer, RenderJob, world_is_uniform
 from .scratch import Scratch
@@ -80,8 +80,8 @@ def render_cycles_reference(scene, roles, size: tuple[int, int], spp: int, denoi
     """Cycles' path-traced image of the current camera view at ``size`` (width, height): the preview's
     ground truth, the scene's own materials and world."""
     with Scratch() as scratch:
-        instrument.instrument_objects(scratch, scene, roles, [0.0, 0.0, 0.0])
-        instrument.instrument_world(scratch, scene)
+        render_modes.instrument_objects(scratch, scene, roles, [0.0, 0.0, 0.0])
+        render_modes.instrument_world(scratch, scene)
         job = RenderJob(size[0], 1, spp, True, denoise, height=size[1])
         renderer = FrameRenderer(scratch, scene, roles, job, [0.0, 0.0, 0.0])
         raw = renderer.render_beauty(spp, denoise, 0, "cycles_reference")
@@ -274,8 +274,8 @@ def render_preview_frame(scene, roles, bounds, size: tuple[int, int], samples: i
 
     uniform_world = world_is_uniform(scene.world)  # before instrument_world replaces it
     with blender_output_kept_on_failure("preview G-buffers"), Scratch() as scratch:
-        instrument.instrument_objects(scratch, scene, roles, [1.0 - v for v in bounds.low])
-        instrument.instrument_world(scratch, scene)
+        render_modes.instrument_objects(scratch, scene, roles, [1.0 - v for v in bounds.low])
+        render_modes.instrument_world(scratch, scene)
         job = RenderJob(size[0], 1, 1, False, False, engine=blender_compat.EEVEE_ENGINE, height=size[1])
         renderer = FrameRenderer(scratch, scene, roles, job, [0.0, 0.0, 0.0])
         bpy.context.view_layer.update()

@@ -14,7 +14,7 @@ import numpy as np
 
 from ..formats.exr import read_exr
 from . import blender_compat
-from . import instrument as ins
+from . import render_modes
 from .scratch import Scratch
 
 DATA_PASSES = ("use_pass_position", "use_pass_normal")
@@ -44,8 +44,8 @@ class RenderJob:
 def _new_layer(scratch: Scratch, scene, name: str, mode: int, slot: int = -1, passes=(), aovs=()):
     layer = scene.view_layers.new(name)
     scratch.on_exit(lambda: scene.view_layers.remove(layer))
-    layer[ins.MODE_PROPERTY] = float(mode)
-    layer[ins.SLOT_PROPERTY] = float(slot)
+    layer[render_modes.MODE_PROPERTY] = float(mode)
+    layer[render_modes.SLOT_PROPERTY] = float(slot)
     for attribute in passes:
         setattr(layer, attribute, True)
     for aov_name, aov_type in aovs:
@@ -120,15 +120,15 @@ class FrameRenderer:
         for layer in scene.view_layers:
             scratch.set(layer, "use", False)
         self.layers = {
-            "opaque": _new_layer(scratch, scene, "opaque", ins.MODE_OPAQUE,
+            "opaque": _new_layer(scratch, scene, "opaque", render_modes.MODE_OPAQUE,
                                  passes=DATA_PASSES + ("use_pass_z", "use_pass_diffuse_direct"),
-                                 aovs=((ins.AOV_ALBEDO, "COLOR"), (ins.AOV_ROUGHNESS, "VALUE"),
-                                       (ins.AOV_UV, "COLOR"), (ins.AOV_INDEX, "VALUE"))),
-            "target_position": _new_layer(scratch, scene, "target_position", ins.MODE_TARGET_POSITION),
-            "target_uvindex": _new_layer(scratch, scene, "target_uvindex", ins.MODE_TARGET_UVINDEX),
-            "target_albedo": _new_layer(scratch, scene, "target_albedo", ins.MODE_TARGET_ALBEDO),
-            "screen": _new_layer(scratch, scene, "screen", ins.MODE_SCREEN),
-            "beauty": _new_layer(scratch, scene, "beauty", ins.MODE_BEAUTY),
+                                 aovs=((render_modes.AOV_ALBEDO, "COLOR"), (render_modes.AOV_ROUGHNESS, "VALUE"),
+                                       (render_modes.AOV_UV, "COLOR"), (render_modes.AOV_INDEX, "VALUE"))),
+            "target_position": _new_layer(scratch, scene, "target_position", render_modes.MODE_TARGET_POSITION),
+            "target_uvindex": _new_layer(scratch, scene, "target_uvindex", render_modes.MODE_TARGET_UVINDEX),
+            "target_albedo": _new_layer(scratch, scene, "target_albedo", render_modes.MODE_TARGET_ALBEDO),
+            "screen": _new_layer(scratch, scene, "screen", render_modes.MODE_SCREEN),
+            "beauty": _new_layer(scratch, scene, "beauty", render_modes.MODE_BEAUTY),
         }
         self.layers["opaque"].samples = job.direct_samples
         # Cycles sums AOVs along transparent bounces, so one layer per glass object holds both of its sides;
@@ -136,14 +136,14 @@ class FrameRenderer:
         self.glass_layer_per_side = job.engine != "CYCLES"
         for glass in roles.glass:
             if self.glass_layer_per_side:
-                for side, mode in (("front", ins.MODE_GLASS_FRONT), ("back", ins.MODE_GLASS_BACK)):
+                for side, mode in (("front", render_modes.MODE_GLASS_FRONT), ("back", render_modes.MODE_GLASS_BACK)):
                     self.layers[f"glass{glass.slot}_{side}"] = _new_layer(
                         scratch, scene, f"glass{glass.slot}_{side}", mode, slot=glass.slot, passes=DATA_PASSES)
             else:
                 self.layers[f"glass{glass.slot}"] = _new_layer(
-                    scratch, scene, f"glass{glass.slot}", ins.MODE_GLASS_BACK, slot=glass.slot, passes=DATA_PASSES,
-                    aovs=((ins.AOV_FRONT_POSITION, "COLOR"), (ins.AOV_FRONT_NORMAL, "COLOR"),
-                          (ins.AOV_FRONT_COVERAGE, "VALUE")))
+                    scratch, scene, f"glass{glass.slot}", render_modes.MODE_GLASS_BACK, slot=glass.slot, passes=DATA_PASSES,
+                    aovs=((render_modes.AOV_FRONT_POSITION, "COLOR"), (render_modes.AOV_FRONT_NORMAL, "COLOR"),
+                          (render_modes.AOV_FRONT_COVERAGE, "VALUE")))
         self.with_targets = job.engine == "CYCLES"
         self.data_layers = [n for n in self.layers if n not in ("screen", "beauty")
                             and (self.with_targets or not n.startswith("target_"))]
@@ -348,13 +348,13 @@ class FrameRenderer:
             out[f"opaque.position.{axis.lower()}"] = np.where(coverage, raw[f"opaque.Position.{axis}"], 0)
             out[f"opaque.normal.{axis.lower()}"] = np.where(coverage, raw[f"opaque.Normal.{axis}"], 0)
         for c in "RGB":
-            out[f"opaque.albedo.{c.lower()}"] = np.where(coverage, raw[f"opaque.{ins.AOV_ALBEDO}.{c}"], 0)
+            out[f"opaque.albedo.{c.lower()}"] = np.where(coverage, raw[f"opaque.{render_modes.AOV_ALBEDO}.{c}"], 0)
             out[f"direct.{c.lower()}"] = raw[f"opaque.Diffuse Direct.{c}"]
-        out["opaque.roughness"] = np.where(coverage, raw[f"opaque.{ins.AOV_ROUGHNESS}.X"], 0)
+        out["opaque.roughness"] = np.where(coverage, raw[f"opaque.{render_modes.AOV_ROUGHNESS}.X"], 0)
         out["opaque.depth"] = np.where(coverage, raw["opaque.Depth.Z"], 0)  # background depth is 1e10
-        out["opaque.uv.u"] = np.where(coverage, raw[f"opaque.{ins.AOV_UV}.R"], 0)
-        out["opaque.uv.v"] = np.where(coverage, raw[f"opaque.{ins.AOV_UV}.G"], 0)
-        out["opaque.object_index"] = np.where(coverage, np.rint(raw[f"opaque.{ins.AOV_INDEX}.X"]), 0)
+        out["opaque.uv.u"] = np.where(coverage, raw[f"opaque.{render_modes.AOV_UV}.R"], 0)
+        out["opaque.uv.v"] = np.where(coverage, raw[f"opaque.{render_modes.AOV_UV}.G"], 0)
+        out["opaque.object_index"] = np.where(coverage, np.rint(raw[f"opaque.{render_modes.AOV_INDEX}.X"]), 0)
 
         for glass in self.roles.glass:
             prefix = f"glass{glass.slot}"
@@ -365,9 +365,9 @@ class FrameRenderer:
                 front_normal = {axis: raw[f"{front}.Normal.{axis}"] for axis in "XYZ"}
             else:
                 back = prefix
-                seen = raw[f"{back}.{ins.AOV_FRONT_COVERAGE}.X"] > 0.5
-                front_position = {axis: raw[f"{back}.{ins.AOV_FRONT_POSITION}.{c}"] for axis, c in zip("XYZ", "RGB")}
-                front_normal = {axis: raw[f"{back}.{ins.AOV_FRONT_NORMAL}.{c}"] for axis, c in zip("XYZ", "RGB")}
+                seen = raw[f"{back}.{render_modes.AOV_FRONT_COVERAGE}.X"] > 0.5
+                front_position = {axis: raw[f"{back}.{render_modes.AOV_FRONT_POSITION}.{c}"] for axis, c in zip("XYZ", "RGB")}
+                front_normal = {axis: raw[f"{back}.{render_modes.AOV_FRONT_NORMAL}.{c}"] for axis, c in zip("XYZ", "RGB")}
             seen_back = raw[f"{back}.Combined.A"] > 0.5
             out[f"{prefix}.coverage"] = seen.astype(np.float32)
             out[f"{prefix}.ior"] = np.where(seen, np.float32(glass.ior), 0).astype(np.float32)

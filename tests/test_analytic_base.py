@@ -119,7 +119,7 @@ def test_the_onnx_b_on_the_numpy_prior_equals_the_torch_pipeline(synthetic_datas
 
     from ssnrb.formats import contract
     from ssnrb.formats.frames import generator_inputs, load_frame
-    from ssnrb.ml.export.onnx import export_onnx
+    from ssnrb.ml.deploy.onnx import export_onnx
     from ssnrb.ssnrb_addon import onnx_inference
 
     run = tmp_path / "run"

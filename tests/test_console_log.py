@@ -40,7 +40,7 @@ def test_a_failed_render_names_the_log_and_gives_the_terminal_back(blend, tmp_pa
     code = f"""
 import os, sys
 from ssnrb.errors import SsnrbError
-from ssnrb.ssnrb_addon.export import ExportSettings, export_scene
+from ssnrb.ssnrb_addon.dataset_export import ExportSettings, export_scene
 from ssnrb.ssnrb_addon.scene_file import open_scene
 
 scene, scene_file = open_scene({str(blend)!r}, inside_blender=False)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from blender_scenes import write_scene
 
-from ssnrb.ssnrb_addon import instrument, roles
+from ssnrb.ssnrb_addon import render_modes, roles
 from ssnrb.ssnrb_addon.render import FrameRenderer, RenderJob
 from ssnrb.ssnrb_addon.scratch import Scratch
 
@@ -27,8 +27,8 @@ def both_engines(tmp_path_factory):
     out = {}
     for engine in ("CYCLES", "BLENDER_EEVEE"):
         with Scratch() as scratch:
-            instrument.instrument_objects(scratch, scene, found, [10.0, 10.0, 10.0])
-            instrument.instrument_world(scratch, scene)
+            render_modes.instrument_objects(scratch, scene, found, [10.0, 10.0, 10.0])
+            render_modes.instrument_world(scratch, scene)
             renderer = FrameRenderer(scratch, scene, found, RenderJob(48, 4, 1, False, False, engine=engine),
                                      [10.0, 10.0, 10.0])
             if engine == "CYCLES":
@@ -68,8 +68,8 @@ def test_a_uniform_world_lights_the_same_through_the_smallest_probe(tmp_path):
     found = roles.gather_roles(scene)
     lit = {}
     with Scratch() as scratch:
-        instrument.instrument_objects(scratch, scene, found, [10.0, 10.0, 10.0])
-        instrument.instrument_world(scratch, scene)
+        render_modes.instrument_objects(scratch, scene, found, [10.0, 10.0, 10.0])
+        render_modes.instrument_world(scratch, scene)
         renderer = FrameRenderer(scratch, scene, found, RenderJob(32, 1, 1, False, False, engine="BLENDER_EEVEE"),
                                  [10.0, 10.0, 10.0])
         for probe in ("1024", SMALLEST_WORLD_PROBE):

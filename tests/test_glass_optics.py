@@ -81,20 +81,20 @@ def _tinted_sphere_scene():
 
 def _instrumented_layers(scene, path, modes: dict, spp: int = 16, size: int = 32) -> dict:
     """Render ``modes`` (layer name -> SSNRB mode) of the instrumented scene in one Cycles call."""
-    from ssnrb.ssnrb_addon import instrument as ins
+    from ssnrb.ssnrb_addon import render_modes
     from ssnrb.ssnrb_addon import roles
     from ssnrb.ssnrb_addon.scratch import Scratch
 
     found = roles.gather_roles(scene)
     with Scratch() as scratch:
-        ins.instrument_objects(scratch, scene, found, [1.0, 1.0, 1.0])
-        ins.instrument_world(scratch, scene)
+        render_modes.instrument_objects(scratch, scene, found, [1.0, 1.0, 1.0])
+        render_modes.instrument_world(scratch, scene)
         for layer in scene.view_layers:
             scratch.set(layer, "use", False)
         for name, mode in modes.items():
             layer = scene.view_layers.new(name)
             scratch.on_exit(lambda layer=layer: scene.view_layers.remove(layer))
-            layer[ins.MODE_PROPERTY], layer[ins.SLOT_PROPERTY] = float(mode), 0.0
+            layer[render_modes.MODE_PROPERTY], layer[render_modes.SLOT_PROPERTY] = float(mode), 0.0
         scratch.set(scene.render, "film_transparent", True)
         raw = _render(scene, path, size, size, spp)
     return {name: np.stack([raw[f"{name}.Combined.{c}"] for c in "RGBA"], axis=-1) for name in modes}
@@ -110,11 +110,11 @@ def test_the_beauty_keeps_the_volume_tint_and_data_layers_drop_it(tmp_path):
     its emitted values would be tinted. Measured (32², 16 spp): beauty G/R 4.79 (the uninstrumented render's,
     bit for bit); 1.00 when instrumentation dropped the volume in every mode (as it once did); the
     target-albedo layer 1.00, and 13.6 were the volume kept in every mode."""
-    from ssnrb.ssnrb_addon import instrument as ins
+    from ssnrb.ssnrb_addon import render_modes
 
     scene = _tinted_sphere_scene()
     layers = _instrumented_layers(scene, tmp_path / "layers.exr", {
-        "beauty": ins.MODE_BEAUTY, "target_albedo": ins.MODE_TARGET_ALBEDO, "glass": ins.MODE_GLASS_FRONT})
+        "beauty": render_modes.MODE_BEAUTY, "target_albedo": render_modes.MODE_TARGET_ALBEDO, "glass": render_modes.MODE_GLASS_FRONT})
     glass = layers["glass"][..., 3] > 0.99
     assert 100 < glass.sum() < 0.6 * glass.size
     beauty, albedo = _green_over_red(layers["beauty"], glass), _green_over_red(layers["target_albedo"], glass)

@@ -17,7 +17,7 @@ ML_LAYERS = (("ssnrb.formats", "ssnrb.errors", "ssnrb.vocabulary"),
              ("ssnrb.ml.data", "ssnrb.ml.image", "ssnrb.ml.device"),
              ("ssnrb.ml.refraction",),
              ("ssnrb.ml.models",),
-             ("ssnrb.ml.eval", "ssnrb.ml.export"),
+             ("ssnrb.ml.eval", "ssnrb.ml.deploy"),
              ("ssnrb.ml.train",))
 BLENDER_SIDE = ("ssnrb.ssnrb_addon", "ssnrb.operators", "ssnrb.panels")
 CORE, UI = ("ssnrb.ssnrb_addon",), ("ssnrb.operators", "ssnrb.panels")
@@ -118,7 +118,7 @@ def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
 
 def test_the_import_graph_sees_every_layer():
     graph = _graph()
-    assert {"ssnrb.formats.contract", "ssnrb.ml.train.loop", "ssnrb.ssnrb_addon.export", "ssnrb.cli"} <= set(graph)
+    assert {"ssnrb.formats.contract", "ssnrb.ml.train.loop", "ssnrb.ssnrb_addon.dataset_export", "ssnrb.cli"} <= set(graph)
     assert "ssnrb.formats.contract" in graph["ssnrb.ml.data.refraction_frames"]  # the reader sees relative imports
     assert "ssnrb.ml.train.loop" in graph["ssnrb.ml.train.train_generator"]
     assert {"ssnrb.bench.stability", "ssnrb.bench.eevee_sweep", "ssnrb.bench.render_baselines"} <= set(graph)

@@ -23,7 +23,7 @@ from ssnrb.ml.data.refraction_frames import RefractionFrames
 from ssnrb.ml.refraction.fallback import screen_visibility as torch_screen_visibility
 from ssnrb.ml.models.inference import predict_rbuffer as torch_predict_rbuffer
 from ssnrb.ml.refraction.references import reference_rbuffer
-from ssnrb.ml.export.onnx import export_onnx
+from ssnrb.ml.deploy.onnx import export_onnx
 from ssnrb.ml.models.renderer import renderer_arguments
 from ssnrb.ml.refraction.projection import (lookup as torch_lookup, project_to_ndc as torch_project,
     uv_lookup as torch_uv_lookup)

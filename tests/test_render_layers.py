@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from blender_scenes import write_scene
 
-from ssnrb.ssnrb_addon import instrument, roles
+from ssnrb.ssnrb_addon import render_modes, roles
 from ssnrb.ssnrb_addon.render import DATA_PASSES, FrameRenderer, RenderJob, _new_layer
 from ssnrb.ssnrb_addon.scratch import Scratch
 
@@ -20,12 +20,12 @@ def renders(tmp_path_factory):
     found = roles.gather_roles(scene)
     offset = [10.0, 10.0, 10.0]
     with Scratch() as scratch:
-        instrument.instrument_objects(scratch, scene, found, offset)
-        instrument.instrument_world(scratch, scene)
+        render_modes.instrument_objects(scratch, scene, found, offset)
+        render_modes.instrument_world(scratch, scene)
         renderer = FrameRenderer(scratch, scene, found, RenderJob(RESOLUTION, 2, 1, False, False), offset)
         per_side = []
         for glass in found.glass:
-            for side, mode in (("front", instrument.MODE_GLASS_FRONT), ("back", instrument.MODE_GLASS_BACK)):
+            for side, mode in (("front", render_modes.MODE_GLASS_FRONT), ("back", render_modes.MODE_GLASS_BACK)):
                 name = f"glass{glass.slot}_{side}"
                 renderer.layers[name] = _new_layer(scratch, scene, name, mode, slot=glass.slot, passes=DATA_PASSES)
                 per_side.append(name)
@@ -46,12 +46,12 @@ def test_one_layer_per_glass_object_holds_both_sides_exactly(renders):
         merged, front, back = f"glass{glass.slot}", f"glass{glass.slot}_front", f"glass{glass.slot}_back"
         covered = plain[f"{front}.Combined.A"] > 0.5
         assert covered.sum() > 20  # the glass is in view
-        np.testing.assert_array_equal(fast[f"{merged}.{instrument.AOV_FRONT_COVERAGE}.X"] > 0.5, covered)
+        np.testing.assert_array_equal(fast[f"{merged}.{render_modes.AOV_FRONT_COVERAGE}.X"] > 0.5, covered)
         for axis, channel in zip("XYZ", "RGB"):
-            np.testing.assert_array_equal(fast[f"{merged}.{instrument.AOV_FRONT_POSITION}.{channel}"][covered],
+            np.testing.assert_array_equal(fast[f"{merged}.{render_modes.AOV_FRONT_POSITION}.{channel}"][covered],
                                           plain[f"{front}.Position.{axis}"][covered])
             # the Normal pass re-normalises the shading normal, the AOV passes it as it is: 1 float32 ulp apart
-            np.testing.assert_allclose(fast[f"{merged}.{instrument.AOV_FRONT_NORMAL}.{channel}"][covered],
+            np.testing.assert_allclose(fast[f"{merged}.{render_modes.AOV_FRONT_NORMAL}.{channel}"][covered],
                                        plain[f"{front}.Normal.{axis}"][covered], rtol=0, atol=2e-7)
             np.testing.assert_array_equal(fast[f"{merged}.Position.{axis}"], plain[f"{back}.Position.{axis}"])
             np.testing.assert_array_equal(fast[f"{merged}.Normal.{axis}"], plain[f"{back}.Normal.{axis}"])

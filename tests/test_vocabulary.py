@@ -50,10 +50,10 @@ def test_the_model_registries_use_the_vocabulary():
 
 
 def test_the_blender_ui_offers_the_vocabulary():
-    from ssnrb.ssnrb_addon import export, properties
+    from ssnrb.ssnrb_addon import dataset_export, properties
 
     assert tuple(item[0] for item in properties.METHOD_ITEMS) == vocabulary.GENERATOR_METHODS
     assert tuple(item[0] for item in properties.SIZE_ITEMS) == vocabulary.TRAIN_SIZES
     assert tuple(item[0].lower() for item in properties.PRESET_ITEMS) == tuple(vocabulary.PRESETS)
     assert tuple(item[0] for item in properties.DEVICE_ITEMS) == vocabulary.DEVICES
-    assert export.PRESETS is vocabulary.PRESETS
+    assert dataset_export.PRESETS is vocabulary.PRESETS

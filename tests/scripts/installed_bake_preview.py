@@ -196,7 +196,7 @@ cli_files = sorted(p.name for p in (work / "cli_preview").glob("preview.*"))
 # The beyond-paper hybrid B through the same preview: its fallback pixels show the object textures.
 import torch  # noqa: E402
 
-from ssnrb.ml.export.onnx import export_onnx
+from ssnrb.ml.deploy.onnx import export_onnx
 from ssnrb.ml.train.train_generator import train
 
 torch.set_num_threads(1)

@@ -15,7 +15,7 @@ import numpy as np
 
 from ..errors import SsnrbError
 from ..formats import contract, dataset_folder
-from . import apply_state, instrument, object_textures, roles as roles_module
+from . import apply_state, object_textures, render_modes, roles as roles_module
 from .console_log import blender_output_to, errors_name_the_log
 from .render import FrameRenderer, RenderJob
 from ..vocabulary import PRESETS
@@ -176,8 +176,8 @@ def _render_frames(scene, roles, settings: ExportSettings, manifest: dict, out: 
     ones, and finished ones whose reference is missing or of other settings), in frame order."""
     with Scratch() as scratch:
         apply_state.remember_transforms(scratch, scene, roles)
-        instrument.instrument_objects(scratch, scene, roles, position_offset)
-        instrument.instrument_world(scratch, scene)
+        render_modes.instrument_objects(scratch, scene, roles, position_offset)
+        render_modes.instrument_world(scratch, scene)
         object_textures.bake_object_textures(scratch, scene, roles, out, settings.resolution * settings.texture_scale)
         renderer = FrameRenderer(scratch, scene, roles, job, position_offset)
         work = sorted(set(todo) | set(references))

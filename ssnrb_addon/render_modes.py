@@ -1,4 +1,4 @@
-"""Shader instrumentation: one set of materials serves every SSNRB render.
+"""Render modes: one set of instrumented materials serves every SSNRB render.
 
 Each material is copied and wrapped so that what it shows depends on the view layer's
 ``ssnrb_mode`` (read with a View Layer attribute node). A Cycles call then renders several
