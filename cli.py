@@ -75,6 +75,8 @@ def build_parser(inside_blender: bool = False, prog: str | None = None) -> argpa
     p.add_argument("--reference-spp", type=int, help="samples of the test frames' reference beauty, which evaluate "
                    "scores against (default: the preset's, 1024; 0: none); added to a finished dataset on a re-run")
     p.add_argument("--reference-denoise", action="store_true", help="denoise the reference beauty")
+    p.add_argument("--tir-reflections", type=int, help="total internal reflections a refraction target follows "
+                   "inside the glass (gems: 8; default: the scene's SSNRB setting, 0 = the first ends the path)")
 
     p = verbs.add_parser("merge", help="merge shard folders written with --shard into one dataset")
     p.add_argument("shards", nargs="+", help="dataset folders of the shards")

@@ -174,7 +174,7 @@ def run_export_command(args, inside_blender: bool = False) -> int:
                               texture_scale=args.texture_scale or 4, spp=args.spp,
                               seed=args.seed if args.seed is not None else 0, shard=args.shard,
                               beauty=not args.no_beauty, denoise=args.denoise, reference_spp=args.reference_spp,
-                              reference_denoise=args.reference_denoise)
+                              reference_denoise=args.reference_denoise, tir_reflections=args.tir_reflections)
     settings.resolved()  # option errors before the (slow) file load
     scene, scene_file = open_scene(args.scene, inside_blender)
     if args.seed is None:

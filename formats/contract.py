@@ -26,9 +26,9 @@ Conventions (tested in tests/test_export_roundtrip.py):
   NDC x = (c + 0.5) / W * 2 - 1, y = 1 - (r + 0.5) / H * 2;
 - normals are unit length and point out of the surface (also on glass back faces);
 - ``target.valid`` is 1 where the refracted path reached an opaque surface, 0 where it
-  escaped, met more than ssnrb_addon/render.TIR_REFLECTIONS total internal reflections (at each
-  one it mirrors and goes on inside the glass), or exceeded the bounce limit. Version 2: version
-  1 ended a path at its first total internal reflection;
+  escaped, met more total internal reflections than the manifest's ``settings.tir_reflections``
+  (absent: 0; at each one allowed it mirrors and goes on inside the glass), or exceeded the bounce
+  limit;
 - object index 0 is the background, opaque objects are numbered from 1 (manifest).
 """
 
@@ -43,7 +43,7 @@ from pathlib import Path
 from ..errors import SsnrbError
 
 SCHEMA = "ssnrb.dataset"
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 1
 MANIFEST_NAME = "dataset.json"
 FRAMES_DIR = "frames"
 GBUFFER_FILE = "gbuffer.exr"

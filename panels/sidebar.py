@@ -69,7 +69,7 @@ class SSNRB_PT_dataset(_SidebarSubPanel, bpy.types.Panel):
         settings = context.scene.ssnrb
         layout.prop(settings, "preset")
         col = layout.column(align=True)
-        for name in ("frames", "resolution", "texture_scale", "spp", "seed"):
+        for name in ("frames", "resolution", "texture_scale", "spp", "seed", "tir_reflections"):
             col.prop(settings, name)
         layout.prop(settings, "output_dir")
         layout.operator("ssnrb.export_dataset", icon="RENDER_STILL")

@@ -41,6 +41,7 @@ class ExportSettings:
     denoise: bool = False
     reference_spp: int | None = None  # test frames' reference beauty; None: the preset's, 0: none
     reference_denoise: bool = False
+    tir_reflections: int | None = None  # None: the scene's SSNRB setting (0: a total internal reflection ends a path)
 
     def resolved(self) -> "ExportSettings":
         if self.preset not in PRESETS:
@@ -66,6 +67,9 @@ class ExportSettings:
                              f"--res or --texture-scale")
         if done.frames < 1:
             raise SsnrbError("frames must be at least 1")
+        if done.tir_reflections is not None and not 0 <= done.tir_reflections <= MAX_TIR_REFLECTIONS:
+            raise SsnrbError(f"internal reflections {done.tir_reflections!r} is out of range: use "
+                             f"0..{MAX_TIR_REFLECTIONS}")
         index, count = done.shard
         if count < 1 or not 0 <= index < count:
             raise SsnrbError(f"shard {index}/{count}: need 0 <= i < N")
@@ -90,6 +94,9 @@ class ExportSummary:
                 f"-> {self.out}")
 
 
+MAX_TIR_REFLECTIONS = 32  # Cycles' max_bounces for the data renders (render.RenderJob)
+
+
 def settings_from_scene(scene) -> ExportSettings:
     s = scene.ssnrb
     return ExportSettings(out=bpy.path.abspath(s.output_dir), preset=s.preset.lower(), frames=s.frames or None,
@@ -107,7 +114,9 @@ def build_manifest(scene, roles, settings: ExportSettings, bounds: dict, scene_f
         "blender_version": bpy.app.version_string,
         "settings": {"resolution": settings.resolution, "texture_scale": settings.texture_scale,
                      "spp": settings.spp, "base_seed": settings.seed, "frames": settings.frames,
-                     "beauty": settings.beauty, "denoise": settings.denoise},
+                     "beauty": settings.beauty, "denoise": settings.denoise,
+                     # only where targets follow reflections, so a dataset from before the setting still resumes
+                     **({"tir_reflections": settings.tir_reflections} if settings.tir_reflections else {})},
         "glass": [{"slot": g.slot, "id": g.stable_id, "name": g.name, "ior": g.ior} for g in roles.glass],
         "roles": roles_module.resolved_role_record(roles),
         "opaque_objects": [{"index": roles.opaque_index(n), "name": n,
@@ -128,6 +137,8 @@ def export_scene(scene, settings: ExportSettings, progress=None, scene_file: str
     `announce(line)` hears, before anything else, which glass role Auto found by material (if any).
     """
     settings = settings.resolved()
+    if settings.tir_reflections is None:
+        settings.tir_reflections = scene.ssnrb.tir_reflections
     out = Path(settings.out).resolve()
     roles = roles_module.gather_roles(scene)            # every input error surfaces here ...
     found_line = roles_module.found_glass_line(roles)
@@ -152,7 +163,7 @@ def export_scene(scene, settings: ExportSettings, progress=None, scene_file: str
     # Every emitted position gets this offset so that (0, 0, 0) can mean "nothing was hit".
     position_offset = [1.0 - v for v in bounds["min"]]
     job = RenderJob(resolution=settings.resolution, texture_scale=settings.texture_scale, spp=settings.spp,
-                    beauty=settings.beauty, denoise=settings.denoise)
+                    beauty=settings.beauty, denoise=settings.denoise, tir_reflections=settings.tir_reflections or 0)
     summary.log = str(export_log_path(out, settings.shard))
     start = time.perf_counter()
     with errors_name_the_log(summary.log, "rendering"), \

@@ -88,6 +88,10 @@ class SSNRB_SceneSettings(bpy.types.PropertyGroup):
     texture_scale: IntProperty(name="Texture Scale", default=4, min=1, max=8)
     spp: IntProperty(name="Samples", default=0, min=0, max=65536, description="Beauty samples; 0 uses the preset's")
     output_dir: StringProperty(name="Output", subtype="DIR_PATH", default="//ssnrb_dataset")
+    tir_reflections: IntProperty(name="Internal Reflections", default=0, min=0, max=32,
+                                 description="Total internal reflections a refraction target follows inside the "
+                                             "glass before the path counts as lost (gems: 8); 0 ends it at the "
+                                             "first, as the paper's targets do")
     bake_references: BoolProperty(name="Test References", default=False,
                                   description="Bake also renders each test frame's reference beauty at the preset's "
                                               "reference samples (1024), for scoring against Cycles with ssnrb "

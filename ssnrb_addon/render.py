@@ -18,8 +18,6 @@ from . import render_modes
 from .scratch import Scratch
 
 DATA_PASSES = ("use_pass_position", "use_pass_normal")
-# total internal reflections a refraction target follows inside glass before the path counts as lost
-TIR_REFLECTIONS = 8
 SMALLEST_WORLD_PROBE = "128"
 
 
@@ -32,6 +30,7 @@ class RenderJob:
     denoise: bool
     direct_samples: int = 1   # direct light is not a network input (EEVEE cannot match it); raise for R
     max_bounces: int = 32
+    tir_reflections: int = 0  # total internal reflections a refraction target follows (0: the first ends it)
     engine: str = "CYCLES"    # BLENDER_EEVEE for the preview: same layers, rasterised, no refraction targets
     height: int = 0           # 0: square frames (datasets); the preview keeps the render's own aspect
 
@@ -186,8 +185,9 @@ class FrameRenderer:
             (c, "sample_clamp_direct", 0.0), (c, "sample_clamp_indirect", 0.0),  # BLENDER_5_NOTES §12
             (c, "blur_glossy", 0.0), (r, "film_transparent", True),
             # Data layers need transmission (targets), the mirror at a total internal reflection (targets;
-            # glossy, so up to TIR_REFLECTIONS of them per path) and direct light (opaque layer) only.
-            (c, "diffuse_bounces", 0), (c, "glossy_bounces", TIR_REFLECTIONS), (c, "volume_bounces", 0),
+            # a glossy bounce, so tir_reflections of them per path: 0 ends the path there) and direct light
+            # (opaque layer) only.
+            (c, "diffuse_bounces", 0), (c, "glossy_bounces", self.job.tir_reflections), (c, "volume_bounces", 0),
         ]
         self.beauty_settings = [(owner, name, getattr(owner, name)) for owner, name, _ in self.data_settings]
         for owner, name, value in self.data_settings:

@@ -234,8 +234,9 @@ def instrument_glass_material(material):
     refraction.inputs["Roughness"].default_value = 0.0
     refraction.inputs["Color"].default_value = (1, 1, 1, 1)
     builder.feed(ior, refraction.inputs["IOR"])
-    # the targets follow a total internal reflection as a mirror (Snell's k < 0 for this side's eta), so a
-    # gem's path goes on to where it leaves the stone; Refraction alone would end it there
+    # the targets meet a total internal reflection (Snell's k < 0 for this side's eta) with a mirror: with glossy
+    # bounces allowed (the export's tir_reflections) a gem's path goes on to where it leaves the stone, without
+    # them it ends there as it did with Refraction alone
     mirror = builder.shader("ShaderNodeBsdfGlossy", Roughness=0.0, Color=(1, 1, 1, 1))
     target_glass = builder.mix(_total_internal_reflection(builder, geometry, ior), refraction.outputs[0], mirror)
 

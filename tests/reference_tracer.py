@@ -12,8 +12,8 @@ Refraction BSDF on every glass object:
   interpolated with the barycentrics, normalised) on smooth meshes and ``Ng`` on flat
   ones, flipped together with ``Ng`` on back faces;
 - at a total internal reflection the path reflects about the shading normal and goes on inside
-  the glass (the targets' glass mirrors there), up to ``tir_reflections`` times; one more ends
-  the path as invalid, as do a shading normal that faces away from the incoming ray (Cycles'
+  the glass (the targets' glass mirrors there), up to ``tir_reflections`` times (the export's
+  setting; 0 by default, as a Refraction BSDF alone); one more ends the path as invalid, as do a shading normal that faces away from the incoming ray (Cycles'
   sharp microfacet sampler returns nothing when ``dot(N, wi) <= 0``), a ray that escapes to
   the world, and a path that would need more than ``max_interfaces`` refractions;
 - the first opaque hit ends the path as valid.
@@ -414,10 +414,7 @@ class Scene:
 # --------------------------------------------------------------------------- tracing
 
 
-TIR_REFLECTIONS = 8  # as the export's targets (ssnrb_addon/render.TIR_REFLECTIONS)
-
-
-def trace_rays(scene, origins, directions, max_interfaces=16, accelerate=True, tir_reflections=TIR_REFLECTIONS):
+def trace_rays(scene, origins, directions, max_interfaces=16, accelerate=True, tir_reflections=0):
     """Trace N rays (origins (N,3), directions (N,3)) through ``scene``; see trace_refraction."""
     origins = np.array(origins, dtype=np.float64).reshape(-1, 3)
     directions = np.array(directions, dtype=np.float64).reshape(-1, 3)
@@ -493,7 +490,7 @@ def trace_rays(scene, origins, directions, max_interfaces=16, accelerate=True, t
 
 
 def trace_refraction(origin, directions, glass_meshes, opaque_meshes, max_interfaces=16, accelerate=True,
-                     scene=None, tir_reflections=TIR_REFLECTIONS):
+                     scene=None, tir_reflections=0):
     """Refracted first-opaque-hit for every camera ray.
 
     ``origin``: (3,) camera position; ``directions``: (H, W, 3) ray directions (normalised

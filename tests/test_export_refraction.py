@@ -7,7 +7,7 @@ import pytest
 from blender_meshes import world_mesh
 from blender_scenes import export, write_scene
 from conftest import blender45_python
-from reference_tracer import REASON_TIR, TIR_REFLECTIONS, trace_refraction
+from reference_tracer import REASON_TIR, trace_refraction
 
 from ssnrb.formats import contract
 from ssnrb.formats.camera import camera_ray_directions
@@ -18,14 +18,10 @@ from ssnrb.formats.exr import read_exr
                                         ("gem", 2.4)])
 def test_refraction_target_matches_independent_tracer(tmp_path, glass, ior):
     blend = write_scene(tmp_path / "scene.blend", glass=(glass,), ior=ior, orbit=True, texture="smooth")
-    assert export(blend, tmp_path / "data", "--no-beauty", frames=3, res=48) == 0
+    # the gem's targets follow up to 8 total internal reflections (the gem template's setting); the others none
+    reflections = ["--tir-reflections", "8"] if glass == "gem" else []
+    assert export(blend, tmp_path / "data", "--no-beauty", *reflections, frames=3, res=48) == 0
     _assert_targets_match_the_tracer(blend, tmp_path / "data", glass, ior)
-
-
-def test_the_tracer_follows_as_many_reflections_as_the_export():
-    from ssnrb.ssnrb_addon import render
-
-    assert TIR_REFLECTIONS == render.TIR_REFLECTIONS
 
 
 EXPORT_UNDER_4_5 = """
@@ -74,6 +70,7 @@ def _assert_targets_match_the_tracer(blend, data, glass, ior):
 
     within, valid_pixels, tir_pixels, tir_marked_invalid, validity_agree, glass_pixels = 0, 0, 0, 0, 0, 0
     reflected_valid = 0
+    reflections = json.loads((data / "dataset.json").read_text())["settings"].get("tir_reflections", 0)
     errors = []
     for index in range(3):
         folder = contract.frame_dir(data, index)
@@ -87,7 +84,8 @@ def _assert_targets_match_the_tracer(blend, data, glass, ior):
         exact = front - origin
         exact /= np.linalg.norm(exact, axis=-1, keepdims=True)
         directions = np.where(covered[..., None], exact, directions)
-        reference = trace_refraction(origin, directions, [(mesh, ior, smooth, normals)], opaque)
+        reference = trace_refraction(origin, directions, [(mesh, ior, smooth, normals)], opaque,
+                                     tir_reflections=reflections)
         cycles_valid = gbuffer["target.valid"] > 0.5
         both = covered & cycles_valid & reference["valid"]
         position = np.stack([gbuffer[f"target.position.{a}"] for a in "xyz"], axis=-1)

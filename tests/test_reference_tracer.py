@@ -231,7 +231,7 @@ def test_total_internal_reflection_mirrors_and_beyond_the_limit_ends_the_path():
     assert not tir["valid"][0] and tir["reason"][0] == rt.REASON_TIR
     assert tir["interfaces"][0] == 2 and np.all(np.isnan(tir["position"][0]))
     # mirrored, it turns to -x, leaves the leg x = 0 head-on, undeviated, and meets the wall
-    mirrored = rt.trace_rays(scene, origin, direction)
+    mirrored = rt.trace_rays(scene, origin, direction, tir_reflections=8)
     assert mirrored["valid"][0] and mirrored["reflections"][0] == 1 and mirrored["interfaces"][0] == 2
     np.testing.assert_allclose(mirrored["position"][0], [-2.0, 0.1, 1.7], atol=1e-9)
     assert mirrored["hit_opaque_index"][0] == 1
@@ -305,7 +305,7 @@ def test_nested_sphere_in_hollow_shell():
     # mirrored at the cavity wall, those rays come back out of the shell at the angle they went in (a sphere's
     # exit angle is its entry angle, up to the meshes' facets): two interfaces and (nearly always) one
     # reflection, then the backdrop or the world
-    mirrored = rt.trace_refraction(origin, directions, None, None, scene=scene)
+    mirrored = rt.trace_refraction(origin, directions, None, None, scene=scene, tir_reflections=8)
     assert (mirrored["interfaces"][tir] == 2).all() and (mirrored["reflections"][tir] >= 1).all()
     assert (mirrored["reflections"][tir] == 1).mean() > 0.95
     assert (mirrored["reflections"][~tir] == 0).all()

@@ -11,7 +11,7 @@ from ssnrb.formats.exr import read_exr
 EXPECTED_GLASS = {"bunny": ["Glass"], "buddha": ["GlassLens", "GlassSphere"], "hemisphere": ["Dome", "Egg"],
                   "gem": ["GemFront", "GemLarge", "GemLeft", "GemRight", "GemSmall"]}
 # Share of glass pixels whose refracted path reaches an opaque surface. Paths in a stone at IOR 2.42 reflect
-# inside up to 8 times, and many leave through the room's open side (measured 0.53 at 48 px, 2 frames; 0.07
+# inside up to 8 times (the template's Internal Reflections), and many leave through the room's open side (measured 0.53 at 48 px, 2 frames; 0.07
 # when the targets ended at the first total internal reflection).
 MIN_VALID = {"gem": 0.35}
 

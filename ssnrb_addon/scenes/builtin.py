@@ -293,6 +293,7 @@ def build_frosted(model=None, texture=None, uv_variant="atlas"):
 
 
 DIAMOND_IOR = 2.42
+GEM_TIR_REFLECTIONS = 8  # what real-time gem shaders trace inside a stone
 
 
 def brilliant_arrays(radius: float, facets: int = 16, crown: float = 0.16, pavilion: float = 0.43,
@@ -336,6 +337,7 @@ def build_gem(model=None, texture=None, uv_variant="atlas"):
     cornell_box(back_image=textures.photo_or_checker("coffee.png", 16), floor_squares=24)
     vertices, triangles, uvs = _model_source(model)
     textured_model("Model", vertices, triangles, (0.0, 1.2, 0.0), 1.2, _model_image(texture, 24), uvs, uv_variant)
+    bpy.context.scene.ssnrb.tir_reflections = GEM_TIR_REFLECTIONS  # most paths reflect inside a stone
     for name, radius, location, tilt_x, tilt_y in GEMS:
         gem = glass_object(name, *brilliant_arrays(radius), location, DIAMOND_IOR, smooth=False)
         gem.rotation_euler = (tilt_x, tilt_y, 0.0)
