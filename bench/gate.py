@@ -56,9 +56,10 @@ def run(args) -> int:
                   f"{test['shipped']['albedo_l1']:.4f}, identity {test['identity']['albedo_l1']:.4f}, prior "
                   f"{test['analytic']['albedo_l1']:.4f}, trained {test['trained']['albedo_l1']:.4f}", flush=True)
         per_scene[scene] = seeds_out
-    result = {"steps": steps, "size": BAKE_SIZE, "seeds": len(seeds), "scenes": per_scene,
-              "machine": machine_facts()}
-    write_results(args.out or "bench/results", "gate", result, _markdown(result))
+        # after every scene, so a stopped bench keeps what it measured (a re-run reuses the trained runs)
+        result = {"steps": steps, "size": BAKE_SIZE, "seeds": len(seeds), "scenes": per_scene,
+                  "machine": machine_facts()}
+        write_results(args.out or "bench/results", "gate", result, _markdown(result))
     return 0
 
 
