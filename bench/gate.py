@@ -26,8 +26,10 @@ REFERENCES = ("identity", "analytic", "oracle")
 def _scored(dataset: Path, run: Path, trained: Path) -> dict:
     from ..ml.eval.score import score
 
-    result = score(dataset, runs=[run, trained], methods=list(REFERENCES), split="test", timing_repeats=1)
-    rows = result["rows"]
+    # one score call per run: score names a run by its folder, and the trained checkpoint lives in the same one
+    rows = [score(dataset, runs=[run], methods=[], split="test", timing_repeats=1)["rows"][0],
+            score(dataset, runs=[trained], methods=list(REFERENCES), split="test", timing_repeats=1)["rows"]]
+    rows = [rows[0], *rows[1]]
     names = ["shipped", "trained"] + list(REFERENCES)
     return {name: {"albedo_l1": row["albedo_l1"], "r_l1": row["r_l1"]} for name, row in zip(names, rows)}
 

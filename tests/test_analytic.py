@@ -336,6 +336,11 @@ def test_score_of_the_references_and_a_run_on_another_dataset(datasets, tmp_path
         assert math.isfinite(row["albedo_l1"]) and row["ms_per_frame"] > 0
         assert sum(row["reasons"].values()) == pytest.approx(1.0)
     assert rows["identity"]["reasons"]["ok"] == 1.0
+    # the run folder and its own checkpoint share a name; each keeps its own row, with the same numbers
+    (checkpoint,) = sorted(run.glob("step_*.json"))[-1:]
+    pair = score(datasets / "other", [run, checkpoint], methods=[], timing_repeats=1)["rows"]
+    assert [row["name"] for row in pair] == ["run", "run (2)"]
+    assert pair[0]["albedo_l1"] == pair[1]["albedo_l1"] == rows["run"]["albedo_l1"]
     out = tmp_path / "score.json"
     assert main(["score", str(datasets / "other"), "--method", "analytic", "--json", str(out)]) == 0
     printed = capsys.readouterr().out

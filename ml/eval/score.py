@@ -133,6 +133,11 @@ def score(dataset_dir, runs=(), methods=None, split: str = "test", device: str =
         raise SsnrbError(f"unknown split {split!r}: choose train, val or test")
     frames = RefractionFrames(dataset_dir, split, cache=False, manifest=manifest)  # reads only
     sources = [_load_run(run, manifest, device) for run in runs] + [_Source(m, m) for m in methods]
+    seen: dict[str, int] = {}
+    for source in sources:  # two runs of one name (a run folder and one of its checkpoints) keep apart
+        seen[source.name] = seen.get(source.name, 0) + 1
+        if seen[source.name] > 1:
+            source.name = f"{source.name} ({seen[source.name]})"
     textures = None
     if any(s.method in ("uv", "hybrid") for s in sources):
         textures = [t.to(device) for t in frames.object_textures()]
