@@ -69,6 +69,10 @@ def open_or_create_manifest(dataset: Path, manifest: dict) -> dict:
     """Write a new manifest, or check that the existing one describes the same bake."""
     path = dataset / contract.MANIFEST_NAME
     with manifest_lock(dataset):
+        # a manifest write killed before its rename leaves its temporary file; every write holds this lock,
+        # so none is in progress now
+        for stale in dataset.glob(f".{contract.MANIFEST_NAME}.*.tmp"):
+            stale.unlink(missing_ok=True)
         if path.exists():
             existing = contract.read_manifest(dataset)
             old, new = _fingerprint(existing), _fingerprint(manifest)

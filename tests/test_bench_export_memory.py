@@ -49,6 +49,9 @@ def test_killed_and_resumed_export_has_the_unbroken_digest(blend, unbroken, tmp_
     command = _command(blend, data, tmp_path / "samples.jsonl")
     left = export_memory.kill_after(command, data, 4, timeout_s=120, after_s=0.05)
     assert 4 <= left["frames_on_disk"] < FRAMES, left
+    # what a kill inside a manifest write leaves (bench export-memory's 1000-frame run met one): the resume
+    # removes it under the manifest lock
+    (data / ".dataset.json.killed0.tmp").write_text("{")
     resumed = export_memory.run_export(command, "resumed export")
     assert resumed["skipped"] == left["frames_on_disk"]
     assert resumed["rendered"] == FRAMES - left["frames_on_disk"]
