@@ -83,7 +83,7 @@ def _child(template: str, res: int, samples: int, reference_spp: int, figure: st
 def _frame_rows(scene, roles, bounds, size, samples, reference_spp, figure, record) -> None:
     import bpy
 
-    from ..ssnrb_addon import numpy_analytic
+    from ..image_space import analytic_prior
     from ..ssnrb_addon.numpy_rbuffer import lookup, project_to_ndc
     from ..ssnrb_addon.preview import (glass_optics, render_cycles_reference, render_preview_frame, shade_glass,
                                        world_environment)
@@ -125,7 +125,7 @@ def _frame_rows(scene, roles, bounds, size, samples, reference_spp, figure, reco
 
     lit = frame.images["lit"]
     start = time.perf_counter()
-    prior = numpy_analytic.prior_channels(frame.inputs, bounds)[0]
+    prior = analytic_prior.prior_channels(frame.inputs, bounds)[0]
     prior_seconds = time.perf_counter() - start
     points, valid = bounds.denormalise(prior[0:3]), (prior[5] > 0.5) & glass
     ndc, _ = project_to_ndc(points, frame.inputs["V"], frame.inputs["P"])

@@ -1,8 +1,8 @@
-"""What the analytic refraction prior's two implementations share: options, reason codes, channel layout.
+"""The analytic refraction prior's vocabulary: options, reason codes, the layout of B's ``prior`` input.
 
-The prior runs in torch for training (ml/refraction/analytic.py, prior.py) and in numpy
-inside Blender (ssnrb_addon/numpy_analytic.py); both import their knobs, constants and the
-layout of B's ``prior`` input from here, so the two cannot drift apart by a default.
+The prior itself is image_space/analytic_prior.py (numpy, run by training through
+ml/refraction/analytic.py and by the Blender preview); its readers (score, the gate, B's
+input and the ONNX metadata) name its reasons and channels from here.
 """
 
 from __future__ import annotations

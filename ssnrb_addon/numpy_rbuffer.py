@@ -15,31 +15,14 @@ import numpy as np
 
 from ..errors import SsnrbError
 from ..formats.frames import OPAQUE_INPUT_LAYOUT, SceneBounds, layout_slice
+# the projection is the image-space layer's, shared with the analytic prior; re-exported for this module's callers
+from ..image_space.projection import MIN_CLIP_W, NDC_LIMIT, clip_coordinates, project_to_ndc  # noqa: F401
 
-# the same limits as ml/refraction/projection.py
-MIN_CLIP_W = 1e-4
-NDC_LIMIT = 4.0
 # ml/refraction/fallback.DEFAULT_TOLERANCE (the docstring there says how it was chosen)
 OCCLUSION_TOLERANCE = 0.02
 
 _OPAQUE_POSITION = layout_slice(OPAQUE_INPUT_LAYOUT, "position")
 _OPAQUE_COVERAGE = layout_slice(OPAQUE_INPUT_LAYOUT, "coverage")
-
-
-def clip_coordinates(points_world: np.ndarray, view: np.ndarray, projection: np.ndarray) -> np.ndarray:
-    """(3,H,W) world points -> (4,H,W) clip coordinates, in float32 as the torch version."""
-    matrix = np.asarray(projection, np.float32) @ np.asarray(view, np.float32)
-    points = np.asarray(points_world, np.float32)
-    return np.einsum("ij,jhw->ihw", matrix[:, :3], points) + matrix[:, 3, None, None]
-
-
-def project_to_ndc(points_world: np.ndarray, view: np.ndarray, projection: np.ndarray):
-    """(3,H,W) world points -> (NDC (2,H,W), in_frustum (1,H,W) bool); behind the camera is clamped, flagged."""
-    clip = clip_coordinates(points_world, view, projection)
-    w = clip[3:4]
-    ndc = np.clip(clip[:2] / np.maximum(w, np.float32(MIN_CLIP_W)), -NDC_LIMIT, NDC_LIMIT)
-    in_frustum = (w > MIN_CLIP_W) & (np.abs(ndc) <= 1.0).all(axis=0, keepdims=True)
-    return ndc, in_frustum
 
 
 def _bilinear(texture: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:

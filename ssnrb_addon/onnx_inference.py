@@ -6,7 +6,7 @@ a foreign ONNX without SSNRB metadata, an R where a B is expected, another metho
 ``open_run_generator`` also refuses a generator.onnx older than the run's latest
 checkpoint — all before the caller renders anything. ``predict_rbuffer`` builds nothing
 itself: its inputs are formats/frames.generator_inputs' arrays, the same the trainer feeds B; a
-B on the analytic base also gets the analytic prior, computed in numpy (numpy_analytic.py).
+B on the analytic base also gets the analytic prior (image_space/analytic_prior.py, the code training used).
 """
 
 from __future__ import annotations
@@ -21,7 +21,8 @@ import numpy as np
 from ..errors import SsnrbError
 from ..formats import run_folder
 from ..formats.frames import SceneBounds
-from . import numpy_analytic, numpy_rbuffer
+from ..image_space import analytic_prior
+from . import numpy_rbuffer
 
 ONNXRUNTIME_INSTALL_HINT = "install it into Blender's Python: {python} -m pip install onnxruntime==1.31.1"
 GENERATOR_METHODS = ("ssnrb", "screen", "uv", "hybrid")
@@ -155,7 +156,7 @@ def open_run_generator(run_dir: os.PathLike | str, threads: int = 0) -> OnnxNetw
 
 
 def needs_prior(network: OnnxNetwork) -> bool:
-    """A B trained with --base analytic: its ONNX takes the analytic prior (numpy_analytic.prior_channels)."""
+    """A B trained with --base analytic: its ONNX takes the analytic prior (analytic_prior.prior_channels)."""
     return "prior" in network.inputs
 
 
@@ -163,7 +164,7 @@ def prior_of(network: OnnxNetwork, inputs: dict[str, np.ndarray]) -> np.ndarray:
     """(1, PRIOR_CHANNELS, H, W): the analytic prior of one frame, in the scene box the network was trained in."""
     if network.bounds is None:
         raise SsnrbError(f"{network.path}: the analytic prior needs the scene bounds, which its config lacks")
-    return numpy_analytic.prior_channels(inputs, network.bounds)
+    return analytic_prior.prior_channels(inputs, network.bounds)
 
 
 def predict_rbuffer(network: OnnxNetwork, inputs: dict[str, np.ndarray], object_textures: list | None = None,

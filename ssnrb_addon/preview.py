@@ -2,8 +2,8 @@
 
 B runs from the run folder's generator.onnx with onnxruntime, projection and lookup in
 numpy (onnx_inference.py, numpy_rbuffer.py): Blender's Python needs no torch. A B trained
-on the analytic base gets the analytic prior of the frame, computed in numpy
-(numpy_analytic.py) and timed as its own stage, "prior".
+on the analytic base gets the analytic prior of the frame, computed in numpy by the code
+training used (image_space/analytic_prior.py) and timed as its own stage, "prior".
 
 The networks were trained on Cycles exports; the preview feeds them EEVEE buffers made
 with the same instrumented materials, and only channels that agree between the two
@@ -221,7 +221,7 @@ def shade_glass(gbuffer: dict, inputs: dict, camera: dict, points, lit: np.ndarr
     two interfaces, or ``escaped_directions`` HxWx3 where a tracer knows them).
     -> {'glass' HxWx3 (zero off the glass), 'surface', 'refraction', 'reflection'}."""
     from . import glass_shading as gs
-    from .numpy_analytic import trace_to_opaque
+    from ..image_space.analytic_prior import trace_to_opaque
     from .numpy_rbuffer import camera_depth, project_to_ndc
 
     height, width = lit.shape[:2]
@@ -339,7 +339,7 @@ def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0
     milliseconds["eevee"] = frame.milliseconds
     gbuffer, images, camera, inputs = frame.gbuffer, frame.images, frame.camera, frame.inputs
     prior = None
-    if needs_prior(network):  # a B on the analytic base: the image-space prior, in numpy (numpy_analytic.py)
+    if needs_prior(network):  # a B on the analytic base: the image-space prior (image_space/analytic_prior.py)
         start = time.perf_counter()
         prior = prior_of(network, inputs)
         milliseconds["prior"] = (time.perf_counter() - start) * 1e3

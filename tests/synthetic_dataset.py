@@ -174,14 +174,15 @@ def frame_state(base_seed: int, index: int, spheres=DEFAULT_SPHERES) -> dict:
     return {"eye": eye.tolist(), "target": target.tolist(), "spheres": moved}
 
 
-def render_frame(state: dict, resolution: int, texture_scale: int) -> tuple[dict, dict, dict]:
-    """(gbuffer channels, screen channels, frame.json, beauty channels) for one scene state."""
+def render_frame(state: dict, resolution: int, texture_scale: int, height: int | None = None) -> tuple[dict, dict, dict]:
+    """(gbuffer channels, screen channels, frame.json, beauty channels) for one scene state, ``resolution``
+    pixels wide and ``height`` (default: as many) high, the vertical field of view 45 degrees either way."""
     fov, near, far = math.radians(45.0), 0.1, 50.0
+    h, w = (height or resolution), resolution
     view = look_at_view(state["eye"], state["target"])
-    projection = perspective(fov, 1.0, near, far)
+    projection = perspective(fov, w / h, near, far)
     spheres = [tuple(s) for s in state["spheres"]]
-    origin, directions = pixel_rays(view, projection, resolution, resolution)
-    h = w = resolution
+    origin, directions = pixel_rays(view, projection, h, w)
     channels: dict[str, np.ndarray] = {}
 
     def put(group, suffixes, values):
@@ -248,8 +249,7 @@ def render_frame(state: dict, resolution: int, texture_scale: int) -> tuple[dict
     channels_beauty = {f"beauty.{c}": beauty[..., i] for i, c in enumerate(contract.RGB)}
 
     # screen texture: opaque albedo at k x the resolution
-    size = resolution * texture_scale
-    origin_k, directions_k = pixel_rays(view, projection, size, size)
+    origin_k, directions_k = pixel_rays(view, projection, h * texture_scale, w * texture_scale)
     t_k = intersect_ground(np.broadcast_to(origin_k, directions_k.shape), directions_k)
     covered_k = ~np.isnan(t_k)
     ground_k = origin_k + np.nan_to_num(t_k)[..., None] * directions_k
@@ -257,7 +257,7 @@ def render_frame(state: dict, resolution: int, texture_scale: int) -> tuple[dict
     screen = {f"screen.albedo.{c}": screen_albedo[..., i] for i, c in enumerate(contract.RGB)}
 
     meta = {"camera": {"view": view.tolist(), "projection": projection.tolist(), "near": near, "far": far,
-                       "type": "PERSP", "fov": fov, "aspect": 1.0},
+                       "type": "PERSP", "fov": fov, "aspect": w / h},
             "state": state}
     return channels, screen, meta, channels_beauty
 

@@ -112,7 +112,7 @@ def test_a_head_without_such_a_base_is_refused(synthetic_dataset, tmp_path):
 
 
 def test_the_onnx_b_on_the_numpy_prior_equals_the_torch_pipeline(synthetic_dataset, tmp_path, one_torch_thread):
-    """What the Blender preview runs (ONNX B fed numpy_analytic's prior, numpy projection and lookup)
+    """What the Blender preview runs (ONNX B fed the numpy arrays' prior, numpy projection and lookup)
     against the torch pipeline (ml/models/inference.predict_rbuffer, torch prior) on the same frames."""
     pytest.importorskip("onnxruntime")
     import numpy as np

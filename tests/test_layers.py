@@ -14,6 +14,7 @@ from conftest import REPO, run_python
 PACKAGE = "ssnrb"
 # lower layers first; a module may import its own layer and those before it, never one after
 ML_LAYERS = (("ssnrb.formats", "ssnrb.errors", "ssnrb.vocabulary"),
+             ("ssnrb.image_space",),
              ("ssnrb.ml.data", "ssnrb.ml.image", "ssnrb.ml.device"),
              ("ssnrb.ml.refraction",),
              ("ssnrb.ml.models",),
@@ -195,9 +196,11 @@ def test_the_blender_side_never_reaches_for_the_package_root():
 
 
 def test_the_format_layer_names_neither_bpy_nor_torch_even_lazily():
-    """An import inside a function still ties formats/ to torch; the dynamic test below would not see it."""
+    """An import inside a function still ties formats/ (or image_space/, the prior both sides run) to torch;
+    the dynamic test below would not see it."""
     wrong = [f"{path.relative_to(REPO)}:{line} {target}" for module, path in _modules().items()
-             if module.startswith("ssnrb.formats") for line, target, _ in _import_targets(module, path)
+             if module.startswith(("ssnrb.formats", "ssnrb.image_space"))
+             for line, target, _ in _import_targets(module, path)
              if target.split(".")[0] in ("bpy", "torch", "mathutils", "bmesh")]
     assert wrong == []
 
@@ -210,8 +213,9 @@ class Blocked:
         if name.split('.')[0] in ('bpy', 'torch', 'mathutils', 'bmesh'):
             raise ImportError(name + ' is blocked in this test')
 sys.meta_path.insert(0, Blocked())
-import ssnrb.formats, ssnrb.vocabulary, ssnrb.errors
+import ssnrb.formats, ssnrb.image_space, ssnrb.vocabulary, ssnrb.errors
 names = [m.name for m in pkgutil.walk_packages(ssnrb.formats.__path__, 'ssnrb.formats.')]
+names += [m.name for m in pkgutil.walk_packages(ssnrb.image_space.__path__, 'ssnrb.image_space.')]
 for name in names:
     importlib.import_module(name)
 assert 'torch' not in sys.modules and 'bpy' not in sys.modules
@@ -219,4 +223,4 @@ print('IMPORTED', len(names))
 """
     proc = run_python(code)
     assert proc.returncode == 0, proc.stderr
-    assert "IMPORTED" in proc.stdout and int(proc.stdout.split()[-1]) >= 6
+    assert "IMPORTED" in proc.stdout and int(proc.stdout.split()[-1]) >= 8

@@ -11,7 +11,7 @@ import subprocess
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-TOP_FOLDERS = ("ssnrb_addon", "ml", "formats", "bench", "tests", "operators", "panels", "docs")
+TOP_FOLDERS = ("ssnrb_addon", "ml", "formats", "image_space", "bench", "tests", "operators", "panels", "docs")
 GENERATED = ("bench/work", "dist", "wheels")  # made by the benches and `ssnrb package`, never committed
 SELF = "tests/test_repository_paths.py"
 PATH = re.compile(r"(?<![\w./-])((?:" + "|".join(TOP_FOLDERS) + r")/[\w./-]*\w)")

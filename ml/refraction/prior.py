@@ -11,30 +11,23 @@ from __future__ import annotations
 
 import torch
 
-from ...formats.frames import OPAQUE_INPUT_LAYOUT, SceneBounds, layout_slice
-# the layout is shared with the numpy twin (ssnrb_addon/numpy_analytic.py); re-exported for this module's importers
+from ...formats.frames import SceneBounds
+# the layout is the image-space layer's (formats/refraction_prior.py); re-exported for this module's importers
 from ...formats.refraction_prior import (PRIOR_CHANNELS, PRIOR_LAYOUT, PRIOR_NDC, PRIOR_POSITION,  # noqa: F401
     REASON_NO_HIT, REASON_OFF_SCREEN, REASON_TIR)
-from .analytic import analytic_refraction
-from .projection import project_to_ndc
-_OPAQUE_POSITION = layout_slice(OPAQUE_INPUT_LAYOUT, "position")
+from ...image_space import analytic_prior
+from .analytic import as_arrays
 
 
 def prior_channels(batch: dict, bounds: SceneBounds) -> torch.Tensor:
     """(N, PRIOR_CHANNELS, H, W): the prior's position (normalised by ``bounds``), its NDC, validity, failure reason.
 
     ``batch`` holds B's inputs and the camera (RefractionFrames.batch): the prior is computed
-    from them alone, so it exists at run time as it does in training.
+    from them alone, so it exists at run time as it does in training; the Blender preview
+    calls the same analytic_prior.prior_channels on the same arrays.
     """
-    with torch.no_grad():
-        traced = analytic_refraction(batch, bounds)
-        valid = traced["valid"].bool()
-        opaque = bounds.denormalise(batch["opaque"][:, _OPAQUE_POSITION].float())
-        position = torch.where(valid, traced["position"].float(), opaque)
-        ndc, _ = project_to_ndc(position, batch["V"], batch["P"])
-        reason = traced["reason"]
-        return torch.cat([bounds.normalise(position), ndc.float(), valid.float(), (reason == REASON_OFF_SCREEN).float(),
-                          (reason == REASON_NO_HIT).float(), (reason == REASON_TIR).float()], dim=1)
+    channels = analytic_prior.prior_channels(as_arrays(batch), bounds)
+    return torch.from_numpy(channels).to(batch["opaque"].device)
 
 
 class FramesWithPrior:

@@ -180,7 +180,7 @@ result["animation_operator"] = sorted(bpy.ops.ssnrb.render_animation())
 result["animation_operator_files"] = sorted(p.name for p in (work / "operator_animation").glob("ssnrb*"))
 
 # a B on the analytic base, trained and exported in the trainer Python on the Bake's dataset: its
-# preview computes the prior in numpy (numpy_analytic.py), again from the .onnx alone
+# preview computes the prior in numpy (image_space/analytic_prior.py), again from the .onnx alone
 import subprocess  # noqa: E402
 import time  # noqa: E402
 

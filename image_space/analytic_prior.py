@@ -1,15 +1,37 @@
-"""The analytic refraction prior in numpy: B's ``prior`` input computed inside Blender, no torch.
+"""The `analytic` refraction prior: image-space refraction from the G-buffers, no learned weights.
 
-The torch-free twin of ml/refraction/analytic.analytic_refraction and
-ml/refraction/prior.prior_channels: the same algorithm step for step (Wyman 2005 two
-interfaces with bilinear, tangent-plane refinement; Davis & Wyman 2007 retries after total
-internal reflection; McGuire & Mara 2014 perspective-correct screen-space march), the same
-options and defaults, reason codes and channel layout (formats/refraction_prior.py), in
-float32 as the torch version runs. The torch module's docstring explains the method; this
-one mirrors its structure function by function so a change there is easy to carry over.
-tests/test_numpy_analytic.py holds the two equal on exported frames and on the TIR,
-off-screen and no-opaque cases. Vectorised over all glass pixels at once (no per-pixel
-Python loop); runs on numpy 1.26 (Blender's).
+For every glass pixel it follows the camera ray through the glass with Snell's law using
+only what B sees (opaque and glass-layer positions and normals, the IOR, the camera) and
+returns the world position of the opaque point reached, a validity flag and why a pixel
+failed. The published methods it follows:
+
+- Wyman 2005 (two interfaces): refract at the front surface; the exit point starts at the
+  front-to-back distance along the view ray (d_V) and is refined against the back-surface
+  buffer; refract out at the back normal there. Reads of the buffers are bilinear (with
+  coverage weights, so no tap from outside an object is mixed in); each refinement step
+  intersects the ray with a tangent plane, kept inside a bisection bracket on the
+  view-depth difference: the plane of the tap whose own pixel the ray meets it in (so at a
+  crease, a box edge or a floor meeting a wall, the face actually hit), else the plane
+  through the bilinear mean. Exact after one step on planar faces.
+- Davis & Wyman 2007: on total internal reflection, reflect and search the layer's
+  front/back interval for the next interface, a bounded number of times, then give up.
+- McGuire & Mara 2014 (screen-space marching): the exit ray is clipped to the view
+  frustum and marched with perspective-correct steps (1/w linear in screen space, a fixed
+  number per ray, so the stride grows with the resolution) against the opaque buffer and
+  every glass layer's front buffer: a hit is a crossing of the tangent plane of the surface
+  seen at the step's pixel, near that pixel's surface point (within its footprint, the
+  thickness test); the first crossing wins, so overlapping glass is chained front to back by
+  depth whatever the layer order; the hit is refined like the exit point. The segment inside
+  the glass is marched against the opaque buffer too (an object passing through the glass).
+  Where the ray hits nothing, the point where it first passes behind an opaque surface
+  stands in (what the screen shows there).
+
+One implementation, in numpy float32: the trainer calls it through ml/refraction/analytic.py
+(tensors in and out), the Blender preview directly, so B sees at run time exactly the prior
+it was trained on. Vectorised over all glass pixels at once (no per-pixel Python loop);
+runs on numpy 1.26 (Blender's). Limits shared with all screen-space methods: only what the
+buffers hold can be hit (occluded geometry is missed) and each layer holds one front and one
+back surface (the far wall of a shell is not in any buffer).
 """
 
 from __future__ import annotations
@@ -19,7 +41,7 @@ import numpy as np
 from ..formats.frames import GLASS_INPUT_LAYOUT, OPAQUE_INPUT_LAYOUT, SceneBounds, layout_slice
 from ..formats.refraction_prior import (CONVERGED, CREASE_COSINE, EPS, REASON_NO_HIT, REASON_OFF_SCREEN, REASON_OK,
                                         REASON_TIR, AnalyticOptions)
-from .numpy_rbuffer import project_to_ndc
+from .projection import project_to_ndc
 
 _AIR, _OPAQUE = -1, -2  # march outcomes besides "entered glass layer j >= 0"
 _F32 = np.float32
@@ -29,12 +51,18 @@ _OPAQUE_POSITION = layout_slice(OPAQUE_INPUT_LAYOUT, "position")
 
 # -- vector helpers ------------------------------------------------------------------------------
 
+def _sum3(v):
+    """Sum over a last axis of 3 (numpy's reduction is slow on so short an axis)."""
+    return v[..., 0] + v[..., 1] + v[..., 2]
+
+
 def _dot(a, b):
-    return (a * b).sum(-1)
+    """Dot product over a last axis of 3, component by component (no 3-wide temporary)."""
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
 
 
 def _normalise(v):
-    return v / np.maximum(np.sqrt((v * v).sum(-1, keepdims=True)), _F32(1e-12))
+    return v / np.maximum(np.sqrt(_sum3(v * v)), _F32(1e-12))[..., None]
 
 
 def _norm(v, axis=-1, keepdims=False):
@@ -62,11 +90,13 @@ def _take(values, index):
 # -- the buffers as flat per-pixel tables ---------------------------------------------------------
 
 class _Buffers:
-    """Per-pixel tables (channels last, one row per pixel) and the per-frame camera, as in the torch version.
+    """Per-pixel tables (channels last, one row per pixel) and the per-frame camera.
 
-    Surface tables hold position (3), normal (3), view depth (1) and the footprint radius (1);
-    ``frame * H * W + row * W + col`` indexes the opaque table, ``(frame * L + layer) * H * W
-    + ...`` the glass ones. Depth tables hold +inf where nothing is.
+    Surface tables hold position (3), normal (3; opaque and front normals face the camera,
+    back normals point out of the glass), view depth (1) and the radius of the pixel's
+    footprint on the surface (1); ``frame * H * W + row * W + col`` indexes the opaque table,
+    ``(frame * L + layer) * H * W + ...`` the glass ones. Depth tables hold +inf where nothing
+    is (uncovered, or no back surface).
     """
 
     def __init__(self, batch: dict, bounds: SceneBounds):
@@ -157,8 +187,11 @@ class _Buffers:
     def read(self, values, ok, ndc, frame, layer=None, bilinear=True, ray=None):
         """Coverage-weighted bilinear (or nearest) read of a surface table at NDC (M, 2).
 
-        -> (values (M, 8), weight (M,)), and with ``ray`` = (origin, direction) the first
-        tangent-plane intersection among the consistent taps (see the torch version).
+        -> (values (M, 8), weight (M,)): the mean over the covered taps; weight 0 where no
+        tap is covered (values then 0). With ``ray`` = (origin, direction) also the ray's
+        first intersection with the tangent planes of the taps that are *consistent* (the
+        plane is hit inside that tap's own pixel): its t, whether there is one, its normal. On piecewise-planar geometry (a box, a floor
+        meeting a wall) this picks the face actually hit where the bilinear mean mixes two.
         """
         if not bilinear:
             index, inside = self.pixel_index(ndc, frame, layer)
@@ -186,9 +219,9 @@ class _Buffers:
             return mean, weight
         origin, direction = ray
         normal = rows[..., 3:6]
-        denominator = (direction[:, None] * normal).sum(-1)
+        denominator = _dot(direction[:, None], normal)
         usable = present & (np.abs(denominator) > 1e-4)
-        t = ((rows[..., 0:3] - origin[:, None]) * normal).sum(-1) / np.where(usable, denominator, _F32(1.0))
+        t = _dot(rows[..., 0:3] - origin[:, None], normal) / np.where(usable, denominator, _F32(1.0))
         hit = origin[:, None] + t[..., None] * direction[:, None]  # (M, 4, 3)
         clip = np.einsum("mij,mtj->mti", self.clip[frame][:, :, :3], hit) + self.clip[frame][:, None, :, 3]
         hit_ndc = clip[..., :2] / np.maximum(clip[..., 3:4], _F32(EPS))
@@ -206,7 +239,7 @@ class _Buffers:
         best_t = np.where(fallback, _take(t, nearest), best_t)
         found = np.isfinite(best_t)
         best_normal = _take(normal, best)
-        cosine = (normal * best_normal[:, None]).sum(-1)
+        cosine = _dot(normal, best_normal[:, None])
         crease = found & (present & (cosine < CREASE_COSINE)).any(1)
         planes = {"t": np.where(found, best_t, _F32(0.0)), "found": found, "normal": best_normal, "crease": crease}
         return mean, weight, planes
@@ -223,8 +256,14 @@ class _Tracer:
         return {"opaque": (b.opaque, b.opaque_ok), "front": (b.front, b.front_ok), "back": (b.back, b.back_ok)}[kind]
 
     def refine(self, kind, frame, layer, origin, direction, t_lo, t_hi, t, steps, missing_is_beyond):
-        """Root of (ray depth - surface depth) in [t_lo, t_hi]: tangent-plane steps inside a bisection
-        bracket. -> (t, values read at the final t, weight)."""
+        """Root of (ray depth - surface depth) along origin + t * direction in [t_lo, t_hi].
+
+        Each step reads the surface at the current point, shrinks the bracket by the sign of
+        the depth difference, and jumps to the ray's intersection with the tangent plane read
+        there if that lies inside the bracket, else bisects (or doubles t while the bracket is
+        open). Where no surface is read, the point counts as beyond it (``missing_is_beyond``:
+        past a silhouette) or in front of it. -> (t, values read at the final t, weight).
+        """
         b = self.b
         values, ok = self._surface(kind)
         for _ in range(steps):
@@ -267,8 +306,8 @@ class _Tracer:
         return _normalise(np.where(_norm(sideways, -1, True) > 1e-6, sideways, -view))
 
     def find_exit(self, frame, layer, entry, direction):
-        """Where the ray from ``entry`` inside glass layer ``layer`` meets its back surface.
-        -> (point, outward normal there, distance)."""
+        """Where the ray from ``entry`` inside glass layer ``layer`` meets its back surface
+        (Wyman 2005: start at d_V, refine). -> (point, outward normal there, distance)."""
         b = self.b
         ndc = b.ndc_of(frame, entry)
         front, front_weight = b.read(b.front, b.front_ok, ndc, frame, layer, self.o.bilinear)
@@ -285,8 +324,8 @@ class _Tracer:
         return point, outward, t
 
     def exit_layer(self, frame, layer, entry, direction):
-        """From an entry point inside glass layer ``layer``, where the ray leaves it.
-        -> (exit point, refracted direction, total internal reflection)."""
+        """From an entry point inside glass layer ``layer``, where the ray leaves it (Wyman 2005,
+        Davis & Wyman 2007). -> (exit point, refracted direction, total internal reflection)."""
         point, outward, _ = self.find_exit(frame, layer, entry, direction)
         eta = self.b.ior[frame, layer]
         refracted, tir = _refract(direction, -outward, eta)
@@ -305,8 +344,10 @@ class _Tracer:
         return point, refracted, tir
 
     def through_intersection(self, frame, first, second, point, direction, surface):
-        """Inside glass ``first`` the ray meets ``second``'s front at ``point``: refract into it, leave
-        whichever back comes first, then the other. -> ((exit point, direction), total internal reflection)."""
+        """Two glass objects that intersect: inside ``first`` the ray meets ``second``'s front at
+        ``point``. Every interface is air to glass, as Cycles' per-surface IOR has it: refract
+        into ``second``, leave whichever back comes first, then the other one.
+        -> ((exit point, direction after the last exit), total internal reflection)."""
         b = self.b
         normal = _normalise(surface[:, 3:6])
         normal = np.where(_dot(direction, normal)[:, None] > 0, -normal, normal)
@@ -322,7 +363,11 @@ class _Tracer:
         return (np.where(tir[:, None], out_point, final), refracted), tir | tir_last
 
     def bounce_inside(self, frame, layer, origin, direction):
-        """After a reflection inside the glass: the next front or back interface of the layer."""
+        """After a reflection inside the glass: the next front or back interface of the layer.
+
+        The layer occupies [front depth, back depth] along each view ray; march until the
+        ray's depth leaves that interval, then refine on the surface it crossed.
+        """
         b = self.b
         samples = self.o.samples
         t_far = np.maximum(self.box_exit(origin, direction), _F32(EPS))
@@ -381,9 +426,11 @@ class _Tracer:
     def march(self, frame, origin, direction, t_limit=None, glass=True, exclude=None):
         """March the ray against the opaque buffer and (``glass``) every glass layer's front.
 
-        -> (outcome: the layer entered (>= 0), _OPAQUE or _AIR; t of the hit, refined, or for
-        _AIR where the ray first passed behind an opaque surface (else its end); the surface
-        read there; leaves_screen: the screen edge, not the scene box, ended the ray).
+        ``t_limit`` (M,) ends the ray early (a segment inside glass); ``exclude`` (M,) a layer
+        not to enter (the one the segment is inside). -> (outcome: the layer
+        entered (>= 0), _OPAQUE or _AIR; t of the hit, refined, or for _AIR where the ray first
+        passed behind an opaque surface (else its end); the surface read there; leaves_screen:
+        the screen edge, not the scene box, ended the ray).
         """
         b, o = self.b, self.o
         m = len(origin)
@@ -414,8 +461,7 @@ class _Tracer:
             alpha = s * k1p / ((1 - s) * k0p + s * k1p)  # perspective-correct: 1/w is linear on screen
             ts = t_enter[pending, None] + alpha * (t_exit - t_enter)[pending, None]
             ndc = n0[pending, None] * (1 - s[..., None]) + n1[pending, None] * s[..., None]
-            o_p, d_p = origin[pending], direction[pending]
-            points = o_p[:, None] + ts[..., None] * d_p[:, None]
+            o_p, d_p, reach_p = origin[pending], direction[pending], reach[pending]
             index, inside = b.pixel_index(ndc[:, 1:], f[:, None])
             pixel = index - f[:, None] * b.h * b.w
             best_t = np.full(ts[:, 1:].shape, np.inf, _F32)
@@ -425,27 +471,36 @@ class _Tracer:
                        for layer in (range(b.layers) if glass else ())
                        if exclude is None or bool((exclude[pending] != layer).any())]
             for value, table, ok, rows_of in tables:
+                # a hit between samples k-1 and k: the ray crosses the tangent plane of the surface
+                # seen at sample k's pixel, near that pixel's surface point (within its footprint)
                 read = table[rows_of]  # (M, K, 8)
-                surface, normal = read[..., 0:3], read[..., 3:6]
-                before = ((points[:, :-1] - surface) * normal).sum(-1)
-                after = ((points[:, 1:] - surface) * normal).sum(-1)
+                offset = o_p[:, None] - read[..., 0:3]  # ray origin - surface point
+                normal = read[..., 3:6]
+                height = _dot(offset, normal)  # the origin's signed distance to the plane ...
+                slope = _dot(d_p[:, None], normal)  # ... and its change along the ray
+                before = height + ts[:, :-1] * slope
+                after = height + ts[:, 1:] * slope
                 present = ok[rows_of] & inside
-                crossing = present & (before > 0) & (after <= 0)
-                fraction = before / np.where(crossing, before - after, _F32(1.0))
-                t_cross = ts[:, :-1] + fraction * (ts[:, 1:] - ts[:, :-1])
-                point = o_p[:, None] + t_cross[..., None] * d_p[:, None]
-                crossing &= ((point - surface) ** 2).sum(-1) <= (reach[pending, None] * read[..., 7]) ** 2
-                if exclude is not None and value >= 0:
-                    crossing &= (exclude[pending] != value)[:, None]
                 if value == _OPAQUE:  # where the ray first passes behind an opaque surface: the no-hit stand-in
                     hidden = present & (after < 0)
                     newly = unhidden[pending] & hidden.any(1)
                     at = hidden.argmax(1)
                     first_hidden[pending[newly]] = _take(ts[:, 1:], at)[newly]
                     unhidden[pending[newly]] = False
-                nearer = crossing & (t_cross < best_t)
-                best_t = np.where(nearer, t_cross, best_t)
-                choice = np.where(nearer, value, choice)
+                # the rest only where the plane is crossed (a few steps per ray)
+                ray, step = np.nonzero(present & (before > 0) & (after <= 0))
+                b0, b1 = before[ray, step], after[ray, step]
+                t0, t1 = ts[ray, step], ts[ray, step + 1]
+                t_cross = t0 + b0 / (b0 - b1) * (t1 - t0)
+                gap = offset[ray, step] + t_cross[:, None] * d_p[ray]  # hit point - surface point
+                near = _sum3(gap * gap) <= (reach_p[ray] * read[ray, step, 7]) ** 2
+                if exclude is not None and value >= 0:
+                    near &= exclude[pending][ray] != value
+                ray, step, t_cross = ray[near], step[near], t_cross[near]
+                nearer = t_cross < best_t[ray, step]
+                ray, step = ray[nearer], step[nearer]
+                best_t[ray, step] = t_cross[nearer]
+                choice[ray, step] = value
             hit = choice != _AIR
             any_hit = hit.any(1)
             k = hit.argmax(1)
@@ -477,12 +532,17 @@ def _batched(inputs: dict) -> dict:
 
 
 def analytic_refraction(inputs: dict, bounds: SceneBounds, options: AnalyticOptions | None = None) -> dict:
-    """Image-space refraction from B's inputs, as ml/refraction/analytic.analytic_refraction, in numpy.
+    """Image-space refraction from B's inputs, no learned weights.
 
     ``inputs``: formats/frames.generator_inputs' arrays of one frame (``opaque`` (C,H,W),
-    ``glass`` (L,Cg,H,W), ``V``, ``P`` (4,4)) or a batch of them (a leading N axis).
+    ``glass`` (L,Cg,H,W), ``V``, ``P`` (4,4)) or a batch of them (a leading N axis), positions
+    normalised by ``bounds``; other keys are ignored.
     -> {``position`` (N,3,H,W) float32 world, ``valid`` (N,1,H,W) bool, ``reason`` (N,1,H,W)
     int64: REASON_OK, REASON_OFF_SCREEN, REASON_NO_HIT or REASON_TIR}, N = 1 for one frame.
+    Outside glass the position is the opaque point seen at the pixel (valid where there is
+    one, else REASON_NO_HIT). Failed glass pixels get a finite stand-in: the glass exit point
+    (TIR), the ray where it leaves the screen (off-screen), where it first passes behind an
+    opaque surface or else leaves the scene box (no hit). Never NaN for finite inputs.
     """
     options = options or AnalyticOptions()
     b = _Buffers(_batched(inputs), bounds)
@@ -560,7 +620,7 @@ def analytic_refraction(inputs: dict, bounds: SceneBounds, options: AnalyticOpti
 
 
 def prior_channels(inputs: dict, bounds: SceneBounds, options: AnalyticOptions | None = None) -> np.ndarray:
-    """(N, PRIOR_CHANNELS, H, W) float32, as ml/refraction/prior.prior_channels: the prior's position
+    """(N, PRIOR_CHANNELS, H, W) float32, B's ``prior`` input (ml/refraction/prior.py): the prior's position
     (normalised by ``bounds``), its NDC, validity and one-hot failure reason (formats/refraction_prior.PRIOR_LAYOUT).
 
     Where the prior failed the position is the opaque point at the pixel (refraction ignored).

@@ -1,0 +1,121 @@
+"""Milliseconds of the analytic prior per frame, at the sizes artists render and with many glass objects.
+
+    python -m ssnrb bench prior [--out bench/results]   -> bench/results/prior_speed.{json,md}
+
+The prior is image_space/analytic_prior.py, the one implementation that training (through
+ml/refraction/analytic.py) and the Blender preview run: numpy, one thread. The frames are
+tests/synthetic_dataset.py's exact scenes (glass spheres over a textured ground), made in
+seconds at any size, each row's glass pixels counted:
+
+- by resolution: the two-sphere frame at 64², 128², 256², 512², 1024² and 1920x1080;
+- by object count: 1, 10 and 50 spheres at 256² on a grid, radii shrinking as 1/sqrt(count)
+  so the glass covers about as many pixels however many objects share it. Each object is a
+  glass layer of B's input, as the exporter writes it.
+
+Warm (one call not counted), median of repeats (fewer at the large sizes); the load average
+is recorded, since other work on the machine slows every row.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+from pathlib import Path
+
+from .stats import machine_facts, median_ms, write_results
+
+RESOLUTIONS = ((64, 64), (128, 128), (256, 256), (512, 512), (1024, 1024), (1920, 1080))
+REPEATS = {64: 7, 128: 5, 256: 5, 512: 3, 1024: 1, 1920: 1}
+OBJECT_COUNTS = (1, 10, 50)
+OBJECTS_RESOLUTION = 256
+IOR = 1.5
+
+
+def _synthetic():
+    tests = Path(__file__).resolve().parents[1] / "tests"
+    if str(tests) not in sys.path:
+        sys.path.insert(0, str(tests))
+    import synthetic_dataset
+
+    return synthetic_dataset
+
+
+def _frame(width: int, height: int, spheres=None):
+    """generator_inputs' arrays of the synthetic frame 0 (its default spheres unless given) and its scene box."""
+    import numpy as np
+
+    from ..formats.frames import CAMERA_PROJECTION_KEY, CAMERA_VIEW_KEY, SceneBounds, generator_inputs
+
+    synthetic = _synthetic()
+    spheres = spheres or synthetic.DEFAULT_SPHERES
+    channels, screen, meta, _ = synthetic.render_frame(synthetic.frame_state(0, 0, spheres), width, 1, height)
+    frame = {**{k: v.astype(np.float32) for k, v in channels.items()}, **screen,
+             CAMERA_VIEW_KEY: np.asarray(meta["camera"]["view"]),
+             CAMERA_PROJECTION_KEY: np.asarray(meta["camera"]["projection"])}
+    half = synthetic.GROUND_HALF
+    bounds = SceneBounds((-half, -half, -0.05), (half, half, 1.6))  # as the synthetic manifest
+    return generator_inputs(frame, len(spheres), bounds), bounds
+
+
+def grid_spheres(count: int) -> list[tuple]:
+    """``count`` spheres resting on the ground in a square-ish grid 3 units across, radius 0.62 / sqrt(count)."""
+    radius = 0.62 / math.sqrt(count)
+    columns = math.ceil(math.sqrt(count))
+    rows = math.ceil(count / columns)
+    spacing = 3.0 / max(columns, rows)
+    spheres = []
+    for i in range(count):
+        row, column = divmod(i, columns)
+        x = (column - (columns - 1) / 2) * spacing if count > 1 else 0.0
+        y = (row - (rows - 1) / 2) * spacing if count > 1 else 0.0
+        spheres.append((x, y, radius + 0.05, radius, IOR))
+    return spheres
+
+
+def _timed(inputs, bounds, repeats: int) -> float:
+    from ..image_space.analytic_prior import prior_channels
+
+    return round(median_ms(lambda: prior_channels(inputs, bounds), repeats, warmup=1), 1)
+
+
+def _row(inputs, bounds, repeats, **facts) -> dict:
+    glass = int((inputs["glass_mask"] > 0.5).sum())
+    ms = _timed(inputs, bounds, repeats)
+    row = {**facts, "glass_pixels": glass, "glass_layers": int(inputs["glass"].shape[0]), "ms": ms,
+           "us_per_glass_pixel": round(1e3 * ms / max(glass, 1), 2), "repeats": repeats}
+    print("  ".join(f"{k} {v}" for k, v in row.items()), flush=True)
+    return row
+
+
+def run(args=None) -> int:
+    out = Path(getattr(args, "out", None) or "bench/results")
+    by_resolution = []
+    for width, height in RESOLUTIONS:
+        inputs, bounds = _frame(width, height)
+        by_resolution.append(_row(inputs, bounds, REPEATS[width], width=width, height=height))
+    by_objects = []
+    for count in OBJECT_COUNTS:
+        inputs, bounds = _frame(OBJECTS_RESOLUTION, OBJECTS_RESOLUTION, grid_spheres(count))
+        by_objects.append(_row(inputs, bounds, REPEATS[OBJECTS_RESOLUTION], objects=count,
+                               width=OBJECTS_RESOLUTION, height=OBJECTS_RESOLUTION))
+    one = by_objects[0]["ms"]
+    for row in by_objects:
+        row["over_one_object"] = round(row["ms"] / one, 2)
+    result = {"what": "ms per frame of the analytic prior's channels (image_space/analytic_prior.prior_channels), "
+                      "numpy, one thread, warm, median of repeats, on tests/synthetic_dataset.py frames",
+              "machine": machine_facts(numpy=__import__("numpy").__version__),
+              "by_resolution": by_resolution, "by_objects": by_objects}
+    lines = ["# The analytic prior's milliseconds per frame", "",
+             "Written by `python -m ssnrb bench prior` (bench/prior_speed.py): image_space/analytic_prior.py, numpy, "
+             f"one thread, warm, median of repeats; load average at the end {result['machine']['load_average']}.", "",
+             "| size | glass pixels | ms | µs per glass pixel |", "|---|---|---|---|"]
+    lines += [f"| {r['width']}x{r['height']} | {r['glass_pixels']} | {r['ms']} | {r['us_per_glass_pixel']} |"
+              for r in by_resolution]
+    lines += ["", f"Glass objects at {OBJECTS_RESOLUTION}² (each a glass layer; radii 0.62/sqrt(count), so the glass "
+              "pixels stay about the same):", "",
+              "| objects | glass pixels | ms | x one object |", "|---|---|---|---|"]
+    lines += [f"| {r['objects']} | {r['glass_pixels']} | {r['ms']} | {r['over_one_object']} |" for r in by_objects]
+    write_results(out, "prior_speed", result, "\n".join(lines) + "\n")
+    print(f"-> {out / 'prior_speed.json'}, {out / 'prior_speed.md'}")
+    return 0

@@ -1,0 +1,117 @@
+"""The analytic prior is written once (image_space/analytic_prior.py) and both sides run it.
+
+tests/test_analytic.py holds the prior against a mesh ray tracer and exact sphere tracers
+through the trainer's entry (ml/refraction/analytic.py). Here: the trainer's tensors and the
+Blender preview's arrays of the same frame get the same channels (so B sees at run time the
+prior it was trained on), one frame is a batch of one, degenerate buffers raise no numpy
+warning, and no second implementation of the tracer exists anywhere in the package.
+"""
+
+import ast
+
+import numpy as np
+import pytest
+import torch
+from conftest import REPO
+from synthetic_dataset import synthetic_dataset  # noqa: F401 (fixture)
+from test_analytic import SYNTHETIC_BOUNDS, _sphere_frame
+
+from ssnrb.formats import contract
+from ssnrb.formats.frames import GLASS_INPUT_LAYOUT, SceneBounds, generator_inputs, layout_slice, load_frame
+from ssnrb.formats.refraction_prior import PRIOR_CHANNELS, REASON_OK
+from ssnrb.image_space import analytic_prior
+from ssnrb.ml.data.refraction_frames import RefractionFrames
+from ssnrb.ml.refraction import analytic as tensor_analytic
+from ssnrb.ml.refraction import prior as tensor_prior
+
+# the tracer's working parts: a module defining any of these implements the prior
+TRACER_NAMES = {"march", "refine", "find_exit", "exit_layer", "bounce_inside", "frustum_interval"}
+
+
+def test_the_trainer_and_the_preview_get_the_same_prior(synthetic_dataset):
+    """RefractionFrames' batch (training) and generator_inputs of each frame (the preview) -> equal channels."""
+    frames = RefractionFrames(synthetic_dataset, "train")
+    batch = frames.batch(range(len(frames)))
+    trained_on = tensor_prior.prior_channels(batch, frames.bounds)
+    assert isinstance(trained_on, torch.Tensor) and trained_on.shape[1] == PRIOR_CHANNELS
+    manifest = contract.read_manifest(synthetic_dataset)
+    bounds = SceneBounds.from_manifest(manifest)
+    for position, index in enumerate(frames.frame_indices):
+        inputs = generator_inputs(load_frame(synthetic_dataset, index, manifest), len(manifest["glass"]), bounds)
+        previewed = analytic_prior.prior_channels(inputs, bounds)[0]
+        assert np.array_equal(previewed, trained_on[position].numpy()), f"frame {index}"
+    traced = tensor_analytic.analytic_refraction(batch, frames.bounds)
+    assert traced["position"].dtype == torch.float32 and traced["reason"].dtype == torch.int64
+    assert traced["valid"].dtype == torch.bool and traced["position"].shape == (len(frames), 3) + batch["opaque"].shape[-2:]
+    glass = batch["glass_mask"] > 0.5
+    assert glass.sum() > 50 and 0.5 < float(traced["valid"][glass].float().mean()) < 1.0
+
+
+def test_a_double_batch_gives_the_float32_prior(synthetic_dataset):
+    """The trainer's entry takes any float tensors: the prior runs in float32 whatever the batch's dtype."""
+    frames = RefractionFrames(synthetic_dataset, "train")
+    batch = frames.batch([0, 1])
+    double = {k: (v.double() if isinstance(v, torch.Tensor) and v.is_floating_point() else v) for k, v in batch.items()}
+    assert torch.equal(tensor_prior.prior_channels(double, frames.bounds), tensor_prior.prior_channels(batch, frames.bounds))
+
+
+def test_one_frame_of_generator_inputs_is_a_batch_of_one(synthetic_dataset):
+    """What the Blender preview passes: generator_inputs' arrays of one frame, no batch axis."""
+    manifest = contract.read_manifest(synthetic_dataset)
+    bounds = SceneBounds.from_manifest(manifest)
+    inputs = generator_inputs(load_frame(synthetic_dataset, 3, manifest), len(manifest["glass"]), bounds)
+    alone = analytic_prior.prior_channels(inputs, bounds)
+    batched = analytic_prior.prior_channels({k: v[None] for k, v in inputs.items()}, bounds)
+    assert alone.shape == (1, PRIOR_CHANNELS) + inputs["opaque"].shape[-2:]
+    assert np.array_equal(alone, batched)
+
+
+def test_degenerate_buffers_raise_no_numpy_warning():
+    """Zero normals and glass coinciding with the opaque surface: no NaN and no floating-point warning
+    (a division by zero or an invalid value would raise here)."""
+    state = {"eye": [3.0, -3.5, 2.5], "target": [0.0, 0.0, 0.5], "spheres": [(0.0, 0.0, 0.75, 0.62, 1.5)]}
+    inputs = generator_inputs(_sphere_frame(state), 1, SYNTHETIC_BOUNDS)
+    inputs["glass"][:, layout_slice(GLASS_INPUT_LAYOUT, "front.normal")] = 0.0
+    inputs["glass"][:, layout_slice(GLASS_INPUT_LAYOUT, "back.position")] = \
+        inputs["glass"][:, layout_slice(GLASS_INPUT_LAYOUT, "front.position")]
+    with np.errstate(all="raise"):
+        prior = analytic_prior.analytic_refraction(inputs, SYNTHETIC_BOUNDS)
+        channels = analytic_prior.prior_channels(inputs, SYNTHETIC_BOUNDS)
+    assert np.isfinite(prior["position"]).all() and np.isfinite(channels).all()
+    assert np.array_equal(prior["valid"], prior["reason"] == REASON_OK)
+
+
+def _tracer_definitions():
+    """(module path, name) of every function or method named like a part of the tracer."""
+    found = []
+    for path in sorted(REPO.rglob("*.py")):
+        relative = path.relative_to(REPO)
+        if relative.parts[0] in {".venv", ".venv-blender45", "tests", "wheels", "build", "dist"} or \
+                "work" in relative.parts:
+            continue
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.FunctionDef) and node.name in TRACER_NAMES:
+                found.append((relative.as_posix(), node.name))
+    return found
+
+
+def test_the_prior_is_implemented_once():
+    """No twin: the tracer's parts are defined in image_space/analytic_prior.py and nowhere else."""
+    places = {path for path, _ in _tracer_definitions()}
+    assert places == {"image_space/analytic_prior.py"}
+    assert {name for _, name in _tracer_definitions()} == TRACER_NAMES
+
+
+def test_the_twin_check_sees_a_second_implementation(tmp_path, monkeypatch):
+    """The check above fails on a planted copy of the march (it reads the files, not the imports)."""
+    import conftest
+
+    (tmp_path / "image_space").mkdir()
+    source = (REPO / "image_space" / "analytic_prior.py").read_text(encoding="utf-8")
+    (tmp_path / "image_space" / "analytic_prior.py").write_text(source, encoding="utf-8")
+    (tmp_path / "ml").mkdir()
+    (tmp_path / "ml" / "copy.py").write_text("class Tracer:\n    def march(self):\n        pass\n", encoding="utf-8")
+    monkeypatch.setattr(conftest, "REPO", tmp_path)
+    monkeypatch.setitem(globals(), "REPO", tmp_path)
+    with pytest.raises(AssertionError):
+        test_the_prior_is_implemented_once()
