@@ -108,25 +108,34 @@ class _Buffers:
         self.clip = np.matmul(projection, self.view)
         self.eye = np.linalg.inv(self.view)[:, :3, 3]
 
-        eye = self.eye[:, :, None, None]
         pixel_height = _F32(2.0) / (self.h * np.maximum(np.abs(projection[:, 1, 1]), _F32(EPS)))
 
+        perspective = np.abs(self.clip[:, 3, 2]) > 1e-6  # per frame
+        low, high = np.asarray(bounds.low, _F32), np.asarray(bounds.high, _F32)
+        pixels = self.h * self.w
+
         def table(position_normalised, normal, covered, towards_camera):
-            position = bounds.denormalise(position_normalised)
-            depth = self._view_depth_map(position)
-            per_frame = (self.n, -1, 3, self.h, self.w)
-            sight = position.reshape(per_frame) - eye[:, None]
-            sight = sight / np.maximum(_norm(sight, 2, True), _F32(1e-12))
-            cosine = (normal.reshape(per_frame) * sight).sum(2, keepdims=True)
+            """(rows, 8): position, normal (turned to face the camera if asked), view depth and the
+            radius of the pixel's footprint on the surface (pixel size / |cos|), one row per pixel
+            of each surface; computed on the covered rows only (the others stay 0 and are never read)."""
+            surfaces_per_frame = covered.size // (self.n * pixels)
+            rows = np.flatnonzero(covered.reshape(-1))
+            surface, pixel = rows // pixels, rows % pixels
+            frame = surface // surfaces_per_frame
+            position = position_normalised.reshape(-1, 3, pixels)[surface, :, pixel]
+            position = (position + _F32(1.0)) * _F32(0.5) * (high - low) + low
+            normal = normal.reshape(-1, 3, pixels)[surface, :, pixel]
+            view_row = self.view[frame, 2]
+            depth = -(_dot(view_row[:, :3], position) + view_row[:, 3])
+            sight = _normalise(position - self.eye[frame])
+            cosine = _dot(normal, sight)
             if towards_camera:
-                normal = np.where(cosine > 0, -normal.reshape(per_frame), normal.reshape(per_frame))
-            normal = normal.reshape(position.shape)
-            perspective = (np.abs(self.clip[:, 3, 2]) > 1e-6)[:, None, None, None, None]
-            depth_per_frame = depth.reshape(self.n, -1, 1, self.h, self.w)
-            footprint = pixel_height[:, None, None, None, None] * np.where(perspective, depth_per_frame, _F32(1.0))
-            radius = (footprint / np.maximum(np.abs(cosine), _F32(0.25))).reshape(depth.shape)
-            values = np.concatenate([position, normal, depth, radius], axis=-3)
-            values = np.ascontiguousarray(np.moveaxis(values, -3, -1)).reshape(-1, 8)
+                normal = np.where((cosine > 0)[:, None], -normal, normal)
+            # a pixel is pixel_height * depth across in perspective, pixel_height in orthographic views
+            footprint = pixel_height[frame] * np.where(perspective[frame], depth, _F32(1.0))
+            radius = footprint / np.maximum(np.abs(cosine), _F32(0.25))
+            values = np.zeros((covered.size, 8), _F32)
+            values[rows] = np.concatenate([position, normal, depth[:, None], radius[:, None]], axis=1)
             return values, covered.reshape(-1)
 
         def o(name):
@@ -143,6 +152,7 @@ class _Buffers:
         self.back, self.back_ok = table(g("back.position"), g("back.normal"), has_back, False)
         self.front_depth = np.where(self.front_ok, self.front[:, 6], _INF)
         self.back_depth = np.where(self.back_ok, self.back[:, 6], _INF)
+        self._peel_fronts()
         # IOR per (frame, layer): constant over an object, so the covered pixels' value
         self.ior = (g("ior")[:, :, 0] * glass_covered).reshape(self.n, self.layers, -1).max(-1) + _F32(1.0)
         self.box_low, self.box_high = np.asarray(bounds.low, _F32), np.asarray(bounds.high, _F32)
@@ -150,15 +160,25 @@ class _Buffers:
         self._tap_cols = np.array([[0.0, 1.0, 0.0, 1.0]], _F32)
         self.diagonal = float(_norm(self.box_high - self.box_low))
 
-    def _view_depth_map(self, position):
-        """(..., 3, H, W) world -> (..., 1, H, W) distance in front of the camera (-z_view)."""
-        shape = position.shape
-        flat = position.reshape(self.n, -1, 3, self.h, self.w)
-        row = self.view[:, 2]
-        depth = -(np.einsum("nc,nlchw->nlhw", row[:, :3], flat) + row[:, 3, None, None, None])
-        return depth.reshape(shape[:-3] + (1,) + shape[-2:])
+    def _peel_fronts(self):
+        """The glass fronts at each pixel in depth order, whatever layer holds them: peel k is the
+        k-th nearest, ``peel_layer`` its layer (-1 where fewer overlap). The march reads as many
+        surfaces per step as overlap at a pixel, not one per glass object."""
+        pixels = self.h * self.w
+        depth = self.front_depth.reshape(self.n, self.layers, pixels)
+        self.peels = max(int(np.isfinite(depth).sum(1).max(initial=0)), 1)
+        remaining, order = depth.copy(), []
+        for _ in range(self.peels):  # a few argmins over the layers, not a sort of all of them
+            nearest = remaining.argmin(1)[:, None]  # (N, 1, HW)
+            order.append(nearest)
+            np.put_along_axis(remaining, nearest, _INF, axis=1)
+        layer = np.concatenate(order, axis=1)  # (N, K, HW)
+        present = np.isfinite(np.take_along_axis(depth, layer, axis=1))
+        rows = (np.arange(self.n)[:, None, None] * self.layers + layer) * pixels + np.arange(pixels)
+        self.peel_front = self.front[rows.reshape(-1)]  # row (frame * K + peel) * H * W + pixel
+        self.peel_ok = present.reshape(-1)
+        self.peel_layer = np.where(present, layer, -1).reshape(-1)
 
-    # per-ray camera quantities ------------------------------------------------------------------
     def depth_of(self, frame, points):
         row = self.view[frame, 2]
         return -(_dot(row[:, :3], points) + row[:, 3])
@@ -466,11 +486,11 @@ class _Tracer:
             pixel = index - f[:, None] * b.h * b.w
             best_t = np.full(ts[:, 1:].shape, np.inf, _F32)
             choice = np.full(best_t.shape, _AIR, np.int64)
-            tables = [(_OPAQUE, b.opaque, b.opaque_ok, index)]
-            tables += [(layer, b.front, b.front_ok, (f[:, None] * b.layers + layer) * b.h * b.w + pixel)
-                       for layer in (range(b.layers) if glass else ())
-                       if exclude is None or bool((exclude[pending] != layer).any())]
-            for value, table, ok, rows_of in tables:
+            # the opaque surface, then each glass peel (its layer read per step)
+            tables = [(None, b.opaque, b.opaque_ok, index)]
+            tables += [(b.peel_layer, b.peel_front, b.peel_ok, (f[:, None] * b.peels + peel) * b.h * b.w + pixel)
+                       for peel in (range(b.peels) if glass else ())]
+            for layers, table, ok, rows_of in tables:
                 # a hit between samples k-1 and k: the ray crosses the tangent plane of the surface
                 # seen at sample k's pixel, near that pixel's surface point (within its footprint)
                 read = table[rows_of]  # (M, K, 8)
@@ -481,7 +501,7 @@ class _Tracer:
                 before = height + ts[:, :-1] * slope
                 after = height + ts[:, 1:] * slope
                 present = ok[rows_of] & inside
-                if value == _OPAQUE:  # where the ray first passes behind an opaque surface: the no-hit stand-in
+                if layers is None:  # where the ray first passes behind an opaque surface: the no-hit stand-in
                     hidden = present & (after < 0)
                     newly = unhidden[pending] & hidden.any(1)
                     at = hidden.argmax(1)
@@ -494,13 +514,14 @@ class _Tracer:
                 t_cross = t0 + b0 / (b0 - b1) * (t1 - t0)
                 gap = offset[ray, step] + t_cross[:, None] * d_p[ray]  # hit point - surface point
                 near = _sum3(gap * gap) <= (reach_p[ray] * read[ray, step, 7]) ** 2
-                if exclude is not None and value >= 0:
+                value = np.full(ray.shape, _OPAQUE) if layers is None else layers[rows_of[ray, step]]
+                if exclude is not None and layers is not None:
                     near &= exclude[pending][ray] != value
-                ray, step, t_cross = ray[near], step[near], t_cross[near]
+                ray, step, t_cross, value = ray[near], step[near], t_cross[near], value[near]
                 nearer = t_cross < best_t[ray, step]
                 ray, step = ray[nearer], step[nearer]
                 best_t[ray, step] = t_cross[nearer]
-                choice[ray, step] = value
+                choice[ray, step] = value[nearer]
             hit = choice != _AIR
             any_hit = hit.any(1)
             k = hit.argmax(1)
