@@ -1,4 +1,4 @@
-"""Milliseconds of the analytic prior per frame, at the sizes artists render and with many glass objects.
+"""Milliseconds of the analytic prior per frame, at the sizes artists render; it and B with many glass objects.
 
     python -m ssnrb bench prior [--out bench/results]   -> bench/results/prior_speed.{json,md}
 
@@ -10,7 +10,10 @@ seconds at any size, each row's glass pixels counted:
 - by resolution: the two-sphere frame at 64², 128², 256², 512², 1024² and 1920x1080;
 - by object count: 1, 10 and 50 spheres at 256² on a grid, radii shrinking as 1/sqrt(count)
   so the glass covers about as many pixels however many objects share it. Each object is a
-  glass layer of B's input, as the exporter writes it.
+  glass layer of B's input, as the exporter writes it. B (size s on the analytic base, torch
+  fp32, one thread; its speed does not depend on its weights) is timed beside the prior, with
+  its glass packed into depth peels (ml/models/blocks.glass_slots, the default) and with one
+  pass of its per-layer net per object (what configs before packing run).
 
 Warm (one call not counted), median of repeats (fewer at the large sizes); the load average
 is recorded, since other work on the machine slows every row.
@@ -79,6 +82,24 @@ def _timed(inputs, bounds, repeats: int) -> float:
     return round(median_ms(lambda: prior_channels(inputs, bounds), repeats, warmup=1), 1)
 
 
+def _b_ms(inputs, bounds, glass_slots: bool, repeats: int) -> float:
+    """ms of B's forward on one frame (torch, one thread), its prior input computed beforehand."""
+    import torch
+
+    from ..image_space.analytic_prior import prior_channels
+    from ..ml.models.build import build_generator
+    from ..ml.models.generator import GeneratorConfig
+
+    torch.set_num_threads(1)
+    box = {"min": list(bounds.low), "max": list(bounds.high)}
+    model = build_generator(GeneratorConfig.for_size("ssnrb", "s", bounds=box, base="analytic",
+                                                     glass_slots=glass_slots)).eval()
+    arguments = (torch.from_numpy(inputs["opaque"])[None], torch.from_numpy(inputs["glass"])[None],
+                 torch.from_numpy(prior_channels(inputs, bounds)))
+    with torch.inference_mode():
+        return round(median_ms(lambda: model(*arguments), repeats, warmup=1), 1)
+
+
 def _row(inputs, bounds, repeats, **facts) -> dict:
     glass = int((inputs["glass_mask"] > 0.5).sum())
     ms = _timed(inputs, bounds, repeats)
@@ -97,11 +118,16 @@ def run(args=None) -> int:
     by_objects = []
     for count in OBJECT_COUNTS:
         inputs, bounds = _frame(OBJECTS_RESOLUTION, OBJECTS_RESOLUTION, grid_spheres(count))
-        by_objects.append(_row(inputs, bounds, REPEATS[OBJECTS_RESOLUTION], objects=count,
-                               width=OBJECTS_RESOLUTION, height=OBJECTS_RESOLUTION))
-    one = by_objects[0]["ms"]
+        row = _row(inputs, bounds, REPEATS[OBJECTS_RESOLUTION], objects=count,
+                   width=OBJECTS_RESOLUTION, height=OBJECTS_RESOLUTION)
+        row["b_ms"] = _b_ms(inputs, bounds, True, 3)
+        row["b_ms_one_pass_per_object"] = _b_ms(inputs, bounds, False, 1)
+        print(f"  B {row['b_ms']} ms packed, {row['b_ms_one_pass_per_object']} ms one pass per object", flush=True)
+        by_objects.append(row)
+    one = by_objects[0]
     for row in by_objects:
-        row["over_one_object"] = round(row["ms"] / one, 2)
+        row["over_one_object"] = round(row["ms"] / one["ms"], 2)
+        row["prior_and_b_over_one_object"] = round((row["ms"] + row["b_ms"]) / (one["ms"] + one["b_ms"]), 2)
     result = {"what": "ms per frame of the analytic prior's channels (image_space/analytic_prior.prior_channels), "
                       "numpy, one thread, warm, median of repeats, on tests/synthetic_dataset.py frames",
               "machine": machine_facts(numpy=__import__("numpy").__version__),
@@ -113,9 +139,11 @@ def run(args=None) -> int:
     lines += [f"| {r['width']}x{r['height']} | {r['glass_pixels']} | {r['ms']} | {r['us_per_glass_pixel']} |"
               for r in by_resolution]
     lines += ["", f"Glass objects at {OBJECTS_RESOLUTION}² (each a glass layer; radii 0.62/sqrt(count), so the glass "
-              "pixels stay about the same):", "",
-              "| objects | glass pixels | ms | x one object |", "|---|---|---|---|"]
-    lines += [f"| {r['objects']} | {r['glass_pixels']} | {r['ms']} | {r['over_one_object']} |" for r in by_objects]
+              "pixels stay about the same); B: size s, analytic base, torch fp32, one thread:", "",
+              "| objects | glass pixels | prior ms | x one object | B ms (packed) | B ms (one pass per object) "
+              "| prior + B, x one object |", "|---|---|---|---|---|---|---|"]
+    lines += [f"| {r['objects']} | {r['glass_pixels']} | {r['ms']} | {r['over_one_object']} | {r['b_ms']} | "
+              f"{r['b_ms_one_pass_per_object']} | {r['prior_and_b_over_one_object']} |" for r in by_objects]
     write_results(out, "prior_speed", result, "\n".join(lines) + "\n")
     print(f"-> {out / 'prior_speed.json'}, {out / 'prior_speed.md'}")
     return 0

@@ -22,6 +22,7 @@ from ..errors import SsnrbError
 from ..formats import run_folder
 from ..formats.frames import SceneBounds
 from ..image_space import analytic_prior
+from ..image_space.glass_slots import glass_slots
 from . import numpy_rbuffer
 
 ONNXRUNTIME_INSTALL_HINT = "install it into Blender's Python: {python} -m pip install onnxruntime==1.31.1"
@@ -160,6 +161,11 @@ def needs_prior(network: OnnxNetwork) -> bool:
     return "prior" in network.inputs
 
 
+def packs_glass(network: OnnxNetwork) -> bool:
+    """A B that packs its glass layers into slots (ml/models/blocks.glass_slots): the preview may pack first."""
+    return bool((network.config.get("model") or {}).get("glass_slots"))
+
+
 def prior_of(network: OnnxNetwork, inputs: dict[str, np.ndarray]) -> np.ndarray:
     """(1, PRIOR_CHANNELS, H, W): the analytic prior of one frame, in the scene box the network was trained in."""
     if network.bounds is None:
@@ -176,6 +182,8 @@ def predict_rbuffer(network: OnnxNetwork, inputs: dict[str, np.ndarray], object_
     (numpy_rbuffer.rbuffer_from_output; default the frame's albedo screen texture).
     """
     feed = {"opaque": inputs["opaque"][None], "glass": inputs["glass"][None]}
+    if packs_glass(network):  # as many slots as overlap: the graph would pack them to as many (and no fewer)
+        feed["glass"] = glass_slots(feed["glass"])
     if needs_prior(network):
         feed["prior"] = prior_of(network, inputs) if prior is None else prior
     output = network.run(feed)["output"][0]

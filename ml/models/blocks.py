@@ -11,6 +11,9 @@ from ...formats.frames import GLASS_INPUT_LAYOUT, OPAQUE_INPUT_LAYOUT, layout_sl
 
 
 POSITION_ENCODING_CHANNELS = 16
+_FRONT_POSITION = layout_slice(GLASS_INPUT_LAYOUT, "front.position")
+_VIEW_DIRECTION = layout_slice(GLASS_INPUT_LAYOUT, "view_direction")
+_UNCOVERED = 1e4  # an uncovered layer's depth key: after every covering one
 
 
 def encode_positions(x: torch.Tensor, slices, encoding: nn.Module) -> torch.Tensor:
@@ -25,6 +28,29 @@ def encode_positions(x: torch.Tensor, slices, encoding: nn.Module) -> torch.Tens
 def check_glass_layers(glass: torch.Tensor) -> None:
     if glass.ndim != 5 or glass.shape[1] < 1:
         raise SsnrbError(f"glass layers must be (batch, layers >= 1, channels, H, W), got {tuple(glass.shape)}")
+
+
+def glass_slots(glass: torch.Tensor, coverage: slice) -> torch.Tensor:
+    """The glass layers (N, L, C, H, W) packed into as few slots as overlap at any pixel: depth peels.
+
+    Slot k holds, at each pixel, the k-th nearest glass front that covers it (coverage above 0),
+    whichever layer it is in, and zeros where fewer cover (as an uncovered pixel of a layer
+    reads). The per-layer net then runs once per slot, not once per glass object: 50 gems that
+    never overlap cost one pass. Its sum equals the sum over the layers wherever two objects lie
+    more than its reach (two 3x3 convolutions) apart, exactly for one layer, and stays free of
+    the layers' order. Depth along a pixel's ray is read as front.position . view_direction,
+    which grows with the distance in normalised positions too (the box scales each axis by a
+    positive factor). While tracing (ONNX) every layer keeps its slot (the empty ones add 0), so
+    the graph stays dynamic in L, and packing packed layers changes nothing
+    (image_space/glass_slots.py does the same in numpy for the Blender side).
+    """
+    front, view = glass[:, :, _FRONT_POSITION], glass[:, :, _VIEW_DIRECTION]
+    covered = glass[:, :, coverage.start] > 0
+    order = torch.sort(torch.where(covered, (front * view).sum(2), _UNCOVERED), dim=1).indices
+    if not torch.jit.is_tracing():
+        order = order[:, :max(int(covered.sum(1).max()), 1)]
+    slots = glass.gather(1, order[:, :, None].expand(-1, -1, glass.shape[2], -1, -1))
+    return slots * covered.gather(1, order)[:, :, None].to(glass.dtype)
 
 
 def summed_over_layers(features: torch.Tensor, glass: torch.Tensor, layer_net: nn.Module, position_slices,
@@ -118,6 +144,8 @@ class GlassLayerNetwork(nn.Module):
         if opaque_extra is not None:
             opaque_in = torch.cat([opaque_in, opaque_extra], dim=1)
         features = self.encoder(opaque_in)
+        if getattr(self.config, "glass_slots", False):
+            glass = glass_slots(glass, self.glass_coverage)
         summed = summed_over_layers(features, glass, self.layer_net, self.glass_positions,
                                     self.glass_position_encoding, self.glass_coverage)
         return features, summed
