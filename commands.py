@@ -45,7 +45,8 @@ def run_train_command(args) -> int:
                    device=args.device, seed=args.seed, batch_size=args.batch_size, lr=args.lr,
                    schedule=getattr(args, "schedule", "cosine"), crop=getattr(args, "crop", "auto"),
                    world_weight=getattr(args, "world_weight", None),
-                   architecture=getattr(args, "architecture", "glassnet"), base=getattr(args, "base", None))
+                   architecture=getattr(args, "architecture", "glassnet"), base=getattr(args, "base", None),
+                   glass_layers=getattr(args, "glass_layers", "peels"))
     from .ml.train.gate import clear_gate, gate_run
 
     if distributed.launch_from_environment().is_main:

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import math
 import os
-import sys
 from pathlib import Path
 
 from .stats import machine_facts, median_ms, write_results
@@ -36,12 +35,9 @@ IOR = 1.5
 
 
 def _synthetic():
-    tests = Path(__file__).resolve().parents[1] / "tests"
-    if str(tests) not in sys.path:
-        sys.path.insert(0, str(tests))
-    import synthetic_dataset
+    from .workspace import tests_module
 
-    return synthetic_dataset
+    return tests_module("synthetic_dataset")
 
 
 def _frame(width: int, height: int, spheres=None):

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import json
 import platform
-import sys
 from pathlib import Path
 
 RESULT_JSON = "tracer_speed.json"
@@ -21,12 +20,9 @@ REPEATS = 5
 
 
 def _reference_tracer():
-    tests = Path(__file__).resolve().parents[1] / "tests"
-    if str(tests) not in sys.path:
-        sys.path.insert(0, str(tests))
-    import reference_tracer
+    from .workspace import tests_module
 
-    return reference_tracer
+    return tests_module("reference_tracer")
 
 
 def _sphere_over_ground(rt, size: int):

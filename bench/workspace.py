@@ -177,3 +177,14 @@ def _export_finished(out: Path) -> bool:
     except (SsnrbError, OSError):
         return False
     return len(contract.done_frames(manifest)) == manifest["settings"]["frames"]
+
+
+def tests_module(name: str):
+    """A module of tests/ imported by name: the independent references some benches time or render with
+    (tests/synthetic_dataset.py's exact scenes, tests/reference_tracer.py's mesh tracer)."""
+    import importlib
+
+    tests = Path(__file__).resolve().parents[1] / "tests"
+    if str(tests) not in sys.path:
+        sys.path.insert(0, str(tests))
+    return importlib.import_module(name)

@@ -144,13 +144,15 @@ class GeneratorTask:
 @_in_process_group
 def train(dataset_dir, method: str = "ssnrb", size: str = "s", out_dir="run", resume: bool = False,
           device: str = "auto", progress: bool = True, cache: bool = True, base: str | None = None,
-          architecture: str = "glassnet", **settings) -> dict:
+          architecture: str = "glassnet", glass_layers: str = "peels", **settings) -> dict:
     """Train B on DATASET's 'train' split; returns a summary dict. See the module docstring.
 
     ``settings``: any field of GeneratorSettings (seed, steps, minutes, batch_size, lr, crop: N,
     None for full frames or "auto" for ``default_crop``, ...) or Cadence (val_every, ...). A
     resumed run keeps its saved settings; only the budget (steps or minutes) may change. ``base`` is the head's offset base
-    (ml/models/generator.py; None: the method's default); ``--size auto`` is ml/train/sizing.train_auto.
+    (ml/models/generator.py; None: the method's default); ``glass_layers`` "peels" packs the glass objects into
+    depth peels for B's per-layer net (ml/models/blocks.glass_slots), "objects" runs it once per object;
+    ``--size auto`` is ml/train/sizing.train_auto.
     """
     setting_values, cadence_values = split_settings(settings)
     if setting_values.get("crop") == AUTO_CROP:
@@ -202,7 +204,7 @@ def train(dataset_dir, method: str = "ssnrb", size: str = "s", out_dir="run", re
         seed_everything(fresh.seed)
         config = GeneratorConfig.for_size(method, size, num_objects=train_frames.num_objects,
                                           bounds=manifest["bounds"], base=method_base(method, base),
-                                          architecture=architecture)
+                                          architecture=architecture, glass_slots=glass_layers == "peels")
         model = build_generator(config)
         run_settings = dataclasses.replace(fresh, world_weight=default_world_weight(method)
                                            if fresh.world_weight is None else fresh.world_weight)
