@@ -3,7 +3,8 @@
     python -m ssnrb bench prior [--out bench/results]   -> bench/results/prior_speed.{json,md}
 
 The prior is image_space/analytic_prior.py, the one implementation that training (through
-ml/refraction/analytic.py) and the Blender preview run: numpy, one thread. The frames are
+ml/refraction/analytic.py) and the Blender preview run: numpy, its glass pixels traced in slices on
+as many threads as the CPU has cores (recorded). The frames are
 tests/synthetic_dataset.py's exact scenes (glass spheres over a textured ground), made in
 seconds at any size, each row's glass pixels counted:
 
@@ -105,6 +106,24 @@ def _row(inputs, bounds, repeats, **facts) -> dict:
     return row
 
 
+def format_markdown(result: dict) -> str:
+    by_resolution, by_objects = result["by_resolution"], result["by_objects"]
+    lines = ["# The analytic prior's milliseconds per frame", "",
+             "Written by `python -m ssnrb bench prior` (bench/prior_speed.py): image_space/analytic_prior.py, numpy, "
+             f"its rays in slices on {result['machine']['cpus']} threads (one per core), warm, median of repeats; "
+             f"load average at the end {result['machine']['load_average']}.", "",
+             "| size | glass pixels | ms | µs per glass pixel |", "|---|---|---|---|"]
+    lines += [f"| {r['width']}x{r['height']} | {r['glass_pixels']} | {r['ms']} | {r['us_per_glass_pixel']} |"
+              for r in by_resolution]
+    lines += ["", f"Glass objects at {OBJECTS_RESOLUTION}² (each a glass layer; radii 0.62/sqrt(count), so the glass "
+              "pixels stay about the same); B: size s, analytic base, torch fp32, one thread:", "",
+              "| objects | glass pixels | prior ms | x one object | B ms (packed) | B ms (one pass per object) "
+              "| prior + B, x one object |", "|---|---|---|---|---|---|---|"]
+    lines += [f"| {r['objects']} | {r['glass_pixels']} | {r['ms']} | {r['over_one_object']} | {r['b_ms']} | "
+              f"{r['b_ms_one_pass_per_object']} | {r['prior_and_b_over_one_object']} |" for r in by_objects]
+    return "\n".join(lines) + "\n"
+
+
 def run(args=None) -> int:
     out = Path(getattr(args, "out", None) or "bench/results")
     by_resolution = []
@@ -125,21 +144,10 @@ def run(args=None) -> int:
         row["over_one_object"] = round(row["ms"] / one["ms"], 2)
         row["prior_and_b_over_one_object"] = round((row["ms"] + row["b_ms"]) / (one["ms"] + one["b_ms"]), 2)
     result = {"what": "ms per frame of the analytic prior's channels (image_space/analytic_prior.prior_channels), "
-                      "numpy, one thread, warm, median of repeats, on tests/synthetic_dataset.py frames",
+                      "numpy, slices of its rays on one thread per core, warm, median of repeats, on "
+                      "tests/synthetic_dataset.py frames; B (size s, analytic base) torch fp32 on one thread",
               "machine": machine_facts(numpy=__import__("numpy").__version__),
               "by_resolution": by_resolution, "by_objects": by_objects}
-    lines = ["# The analytic prior's milliseconds per frame", "",
-             "Written by `python -m ssnrb bench prior` (bench/prior_speed.py): image_space/analytic_prior.py, numpy, "
-             f"one thread, warm, median of repeats; load average at the end {result['machine']['load_average']}.", "",
-             "| size | glass pixels | ms | µs per glass pixel |", "|---|---|---|---|"]
-    lines += [f"| {r['width']}x{r['height']} | {r['glass_pixels']} | {r['ms']} | {r['us_per_glass_pixel']} |"
-              for r in by_resolution]
-    lines += ["", f"Glass objects at {OBJECTS_RESOLUTION}² (each a glass layer; radii 0.62/sqrt(count), so the glass "
-              "pixels stay about the same); B: size s, analytic base, torch fp32, one thread:", "",
-              "| objects | glass pixels | prior ms | x one object | B ms (packed) | B ms (one pass per object) "
-              "| prior + B, x one object |", "|---|---|---|---|---|---|---|"]
-    lines += [f"| {r['objects']} | {r['glass_pixels']} | {r['ms']} | {r['over_one_object']} | {r['b_ms']} | "
-              f"{r['b_ms_one_pass_per_object']} | {r['prior_and_b_over_one_object']} |" for r in by_objects]
-    write_results(out, "prior_speed", result, "\n".join(lines) + "\n")
+    write_results(out, "prior_speed", result, format_markdown(result))
     print(f"-> {out / 'prior_speed.json'}, {out / 'prior_speed.md'}")
     return 0

@@ -36,6 +36,10 @@ back surface (the far wall of a shell is not in any buffer).
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
+from functools import partial
+
 import numpy as np
 
 from ..formats.frames import GLASS_INPUT_LAYOUT, OPAQUE_INPUT_LAYOUT, SceneBounds, layout_slice
@@ -45,6 +49,7 @@ from .projection import project_to_ndc
 
 _AIR, _OPAQUE = -1, -2  # march outcomes besides "entered glass layer j >= 0"
 _F32 = np.float32
+RAYS_PER_TASK = 4096  # glass pixels traced together: big enough for numpy's loops, small enough to share out
 _INF = np.float32(np.inf)
 _OPAQUE_POSITION = layout_slice(OPAQUE_INPUT_LAYOUT, "position")
 
@@ -552,7 +557,69 @@ def _batched(inputs: dict) -> dict:
     return {name: np.asarray(inputs[name]) for name in ("opaque", "glass", "V", "P")}
 
 
-def analytic_refraction(inputs: dict, bounds: SceneBounds, options: AnalyticOptions | None = None) -> dict:
+def _trace_paths(b: _Buffers, tracer: _Tracer, options: AnalyticOptions, first_layer: np.ndarray,
+                 pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Follow the camera rays of glass ``pixels`` (flat indices; ``first_layer`` the nearest front's layer
+    of every pixel) through the glass. -> (landing position (M, 3), reason (M,)). A ray's result does not
+    depend on the others', but for where a refinement stops (once every ray in the call has moved by less
+    than CONVERGED of the scene), so any split of the pixels gives the same answers to that tolerance."""
+    h, w, layers = b.h, b.w, b.layers
+    frame = pixels // (h * w)
+    layer = first_layer.reshape(-1)[pixels]
+    entry_row = (frame * layers + layer) * h * w + pixels % (h * w)
+    entry = b.front[entry_row, 0:3]
+    view = _normalise(entry - b.eye[frame])
+    normal = _normalise(b.front[entry_row, 3:6])
+    normal = np.where(_dot(view, normal)[:, None] > 0, -normal, normal)
+    direction, _ = _refract(view, normal, _F32(1.0) / b.ior[frame, layer])
+
+    result_position = np.zeros((len(pixels), 3), _F32)
+    result_reason = np.full((len(pixels),), REASON_NO_HIT, np.int64)
+    active = np.arange(len(pixels))
+    for traversal in range(options.max_traversals):
+        exit_point, out_direction, tir = tracer.exit_layer(frame, layer, entry, direction)
+        result_position[active[tir]] = exit_point[tir]
+        result_reason[active[tir]] = REASON_TIR
+        # inside the glass: an opaque surface ends the path early; another glass object's front
+        # (the two intersect) is an interface of its own
+        inside, t_in, surface_in, _ = tracer.march(frame, entry, direction, t_limit=_norm(exit_point - entry),
+                                                   exclude=layer)
+        stopped = ~tir & (inside == _OPAQUE)
+        result_position[active[stopped]] = (entry + t_in[:, None] * direction)[stopped]
+        result_reason[active[stopped]] = REASON_OK
+        nested = np.flatnonzero(~tir & (inside >= 0))
+        if len(nested):
+            tir = tir.copy()
+            exit_point, out_direction = exit_point.copy(), out_direction.copy()
+            point, tir_n = tracer.through_intersection(
+                frame[nested], layer[nested], inside[nested], entry[nested] + t_in[nested, None] * direction[nested],
+                direction[nested], surface_in[nested])
+            exit_point[nested], out_direction[nested], tir[nested] = point[0], point[1], tir_n
+            result_position[active[nested[tir_n]]] = point[0][tir_n]
+            result_reason[active[nested[tir_n]]] = REASON_TIR
+        go = ~tir & ~stopped
+        active, frame, exit_point, out_direction = active[go], frame[go], exit_point[go], out_direction[go]
+        if not len(active):
+            break
+        outcome, t, surface, leaves_screen = tracer.march(frame, exit_point, out_direction)
+        reached = exit_point + t[:, None] * out_direction
+        result_position[active] = reached
+        result_reason[active] = np.where(
+            outcome == _OPAQUE, REASON_OK,
+            np.where((outcome == _AIR) & leaves_screen, REASON_OFF_SCREEN, REASON_NO_HIT))
+        into_glass = outcome >= 0
+        if traversal == options.max_traversals - 1 or not bool(into_glass.any()):
+            break
+        active, frame, layer = active[into_glass], frame[into_glass], outcome[into_glass]
+        entry, surface, incoming = reached[into_glass], surface[into_glass], out_direction[into_glass]
+        normal = _normalise(surface[:, 3:6])
+        normal = np.where(_dot(incoming, normal)[:, None] > 0, -normal, normal)
+        direction, _ = _refract(incoming, normal, _F32(1.0) / b.ior[frame, layer])
+    return np.nan_to_num(result_position, nan=0.0, posinf=0.0, neginf=0.0), result_reason
+
+
+def analytic_refraction(inputs: dict, bounds: SceneBounds, options: AnalyticOptions | None = None,
+                        threads: int | None = None) -> dict:
     """Image-space refraction from B's inputs, no learned weights.
 
     ``inputs``: formats/frames.generator_inputs' arrays of one frame (``opaque`` (C,H,W),
@@ -563,7 +630,8 @@ def analytic_refraction(inputs: dict, bounds: SceneBounds, options: AnalyticOpti
     Outside glass the position is the opaque point seen at the pixel (valid where there is
     one, else REASON_NO_HIT). Failed glass pixels get a finite stand-in: the glass exit point
     (TIR), the ray where it leaves the screen (off-screen), where it first passes behind an
-    opaque surface or else leaves the scene box (no hit). Never NaN for finite inputs.
+    opaque surface or else leaves the scene box (no hit). Never NaN for finite inputs. ``threads``:
+    how many slices of the glass pixels are traced at once (default: the CPU count).
     """
     options = options or AnalyticOptions()
     b = _Buffers(_batched(inputs), bounds)
@@ -577,59 +645,18 @@ def analytic_refraction(inputs: dict, bounds: SceneBounds, options: AnalyticOpti
     front_depth = b.front_depth.reshape(n, layers, h * w)
     nearest_depth, first_layer = front_depth.min(1), front_depth.argmin(1)
     pixels = np.flatnonzero(np.isfinite(nearest_depth).reshape(-1))
-    if len(pixels):
-        frame = pixels // (h * w)
-        layer = first_layer.reshape(-1)[pixels]
-        entry_row = (frame * layers + layer) * h * w + pixels % (h * w)
-        entry = b.front[entry_row, 0:3]
-        view = _normalise(entry - b.eye[frame])
-        normal = _normalise(b.front[entry_row, 3:6])
-        normal = np.where(_dot(view, normal)[:, None] > 0, -normal, normal)
-        direction, _ = _refract(view, normal, _F32(1.0) / b.ior[frame, layer])
-
-        result_position = np.zeros((len(pixels), 3), _F32)
-        result_reason = np.full((len(pixels),), REASON_NO_HIT, np.int64)
-        active = np.arange(len(pixels))
-        for traversal in range(options.max_traversals):
-            exit_point, out_direction, tir = tracer.exit_layer(frame, layer, entry, direction)
-            result_position[active[tir]] = exit_point[tir]
-            result_reason[active[tir]] = REASON_TIR
-            # inside the glass: an opaque surface ends the path early; another glass object's front
-            # (the two intersect) is an interface of its own
-            inside, t_in, surface_in, _ = tracer.march(frame, entry, direction, t_limit=_norm(exit_point - entry),
-                                                       exclude=layer)
-            stopped = ~tir & (inside == _OPAQUE)
-            result_position[active[stopped]] = (entry + t_in[:, None] * direction)[stopped]
-            result_reason[active[stopped]] = REASON_OK
-            nested = np.flatnonzero(~tir & (inside >= 0))
-            if len(nested):
-                tir = tir.copy()
-                exit_point, out_direction = exit_point.copy(), out_direction.copy()
-                point, tir_n = tracer.through_intersection(
-                    frame[nested], layer[nested], inside[nested], entry[nested] + t_in[nested, None] * direction[nested],
-                    direction[nested], surface_in[nested])
-                exit_point[nested], out_direction[nested], tir[nested] = point[0], point[1], tir_n
-                result_position[active[nested[tir_n]]] = point[0][tir_n]
-                result_reason[active[nested[tir_n]]] = REASON_TIR
-            go = ~tir & ~stopped
-            active, frame, exit_point, out_direction = active[go], frame[go], exit_point[go], out_direction[go]
-            if not len(active):
-                break
-            outcome, t, surface, leaves_screen = tracer.march(frame, exit_point, out_direction)
-            reached = exit_point + t[:, None] * out_direction
-            result_position[active] = reached
-            result_reason[active] = np.where(
-                outcome == _OPAQUE, REASON_OK,
-                np.where((outcome == _AIR) & leaves_screen, REASON_OFF_SCREEN, REASON_NO_HIT))
-            into_glass = outcome >= 0
-            if traversal == options.max_traversals - 1 or not bool(into_glass.any()):
-                break
-            active, frame, layer = active[into_glass], frame[into_glass], outcome[into_glass]
-            entry, surface, incoming = reached[into_glass], surface[into_glass], out_direction[into_glass]
-            normal = _normalise(surface[:, 3:6])
-            normal = np.where(_dot(incoming, normal)[:, None] > 0, -normal, normal)
-            direction, _ = _refract(incoming, normal, _F32(1.0) / b.ior[frame, layer])
-        result_position = np.nan_to_num(result_position, nan=0.0, posinf=0.0, neginf=0.0)
+    # the rays in slices on threads (numpy lets go of the GIL in its loops): the same answers, sooner
+    slices = [pixels[i:i + RAYS_PER_TASK] for i in range(0, len(pixels), RAYS_PER_TASK)]
+    workers = max(1, min(len(slices), threads or os.cpu_count() or 1))
+    trace = partial(_trace_paths, b, tracer, options, first_layer)
+    if workers > 1:
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            traced = list(pool.map(trace, slices))
+    else:
+        traced = [trace(part) for part in slices]
+    if traced:
+        result_position = np.concatenate([part[0] for part in traced])
+        result_reason = np.concatenate([part[1] for part in traced])
         position[pixels] = result_position
         reason[pixels] = result_reason
         valid[pixels] = result_reason == REASON_OK
