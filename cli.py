@@ -12,7 +12,7 @@ import sys
 from .commands import BENCHES
 from .errors import SsnrbError
 
-from .vocabulary import (ARCHITECTURES, GLASS_LAYER_MODES, GENERATOR_BASES, GENERATOR_METHODS, LR_SCHEDULES, PRESETS, RBUFFER_SOURCES,
+from .vocabulary import (ARCHITECTURES, GLASS_LAYER_MODES, PEELS_ABOVE_OBJECTS, GENERATOR_BASES, GENERATOR_METHODS, LR_SCHEDULES, PRESETS, RBUFFER_SOURCES,
     RENDERER_HEADS, SCENE_TEMPLATES, SIZES, TRAIN_SIZES)
 
 
@@ -110,9 +110,10 @@ def build_parser(inside_blender: bool = False, prog: str | None = None) -> argpa
                         "for ssnrb, hybrid and screen), opaque (the pixel's opaque point; ssnrb, hybrid) or none")
     p.add_argument("--architecture", choices=ARCHITECTURES, default="glassnet",
                    help="B's layout: glassnet (ours) or crystalnet (the peer: three decoders; --method uv only)")
-    p.add_argument("--glass-layers", choices=GLASS_LAYER_MODES, default="peels",
+    p.add_argument("--glass-layers", choices=GLASS_LAYER_MODES, default="auto",
                    help="how B reads several glass objects: peels (packed by depth, one pass of its per-layer net per "
-                        "overlapping front; the default) or objects (one pass per glass object)")
+                        "overlapping front), objects (one pass per glass object) or auto (the default: peels above "
+                        f"{PEELS_ABOVE_OBJECTS} glass objects)")
     p.add_argument("--no-gate", action="store_true",
                    help="ship the trained B as it is; by default the run ships whichever of the trained B, the prior "
                         "alone and refraction ignored scores best on val (RUN/shipped.json; ml/train/gate.py)")

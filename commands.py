@@ -46,7 +46,7 @@ def run_train_command(args) -> int:
                    schedule=getattr(args, "schedule", "cosine"), crop=getattr(args, "crop", "auto"),
                    world_weight=getattr(args, "world_weight", None),
                    architecture=getattr(args, "architecture", "glassnet"), base=getattr(args, "base", None),
-                   glass_layers=getattr(args, "glass_layers", "peels"))
+                   glass_layers=getattr(args, "glass_layers", "auto"))
     from .ml.train.gate import clear_gate, gate_run
 
     if distributed.launch_from_environment().is_main:

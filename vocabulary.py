@@ -24,8 +24,10 @@ TRAIN_SIZES = (BASE_ONLY_SIZE,) + SIZES + (AUTO_SIZE,)  # what `train --size` an
 GENERATOR_BASES = ("opaque", "analytic", "none")
 # B's layouts: ours (GlassNet's) and the CrystalNet-like peer (uv only)
 ARCHITECTURES = ("glassnet", "crystalnet")
-# how B reads several glass objects: packed into depth peels (ml/models/blocks.glass_slots) or one pass each
-GLASS_LAYER_MODES = ("peels", "objects")
+# how B reads several glass objects: packed into depth peels (ml/models/blocks.glass_slots) or one pass each;
+# auto packs above PEELS_ABOVE_OBJECTS objects (bench/results/design_choices.md: one pass each measured better on 5 gems)
+GLASS_LAYER_MODES = ("auto", "peels", "objects")
+PEELS_ABOVE_OBJECTS = 8
 # what R sees in training: the ground-truth R-buffer or B's predictions
 RBUFFER_SOURCES = ("truth", "predicted")
 LR_SCHEDULES = ("cosine", "onecycle")  # ml/train/loop.learning_rate

@@ -5,7 +5,7 @@ object. Held here: numpy (the Blender side) and torch pack alike; slot 0 is the 
 one layer and objects far apart give B's output of one pass per layer (exactly, and to float
 order); an overlap keeps every front (dropping the deepest slot moves B's output); the packing is
 free of the layers' order and packing twice changes nothing; the ONNX graph packs as torch does,
-for any layer count; configs written before packing keep one pass per layer.
+for any layer count; training packs above eight objects; configs written before packing keep one pass per layer.
 """
 
 import warnings
@@ -114,8 +114,11 @@ def test_the_onnx_graph_packs_as_torch_for_any_layer_count(tmp_path):
         assert float(np.abs(packed - unpacked).max()) < 1e-6
 
 
-def test_configs_written_before_packing_keep_one_pass_per_layer():
-    fresh = GeneratorConfig.for_size("ssnrb", "s", bounds=BOX)
-    assert fresh.glass_slots
-    old = {k: v for k, v in fresh.as_dict().items() if k != "glass_slots"}
+def test_training_packs_above_eight_objects_and_old_configs_keep_one_pass_per_layer():
+    from ssnrb.ml.train.train_generator import packs_glass
+
+    assert [packs_glass("auto", count) for count in (1, 5, 8, 9, 50)] == [False, False, False, True, True]
+    assert packs_glass("peels", 1) and not packs_glass("objects", 50)
+    packed = GeneratorConfig.for_size("ssnrb", "s", bounds=BOX, glass_slots=True)
+    old = {k: v for k, v in packed.as_dict().items() if k != "glass_slots"}
     assert GeneratorConfig(**old).glass_slots is False

@@ -86,8 +86,8 @@ class GeneratorConfig:
     # "glassnet" (RBufferGenerator) or "crystalnet" (the peer, ml/models/peer.py). Configs written
     # before this field existed are GlassNet-layout models, hence the default.
     architecture: str = "glassnet"
-    # the glass layers packed into slots before the per-layer net (blocks.glass_slots): what many
-    # glass objects cost. Configs written before this field existed ran one pass per layer.
+    # the glass layers packed into depth peels before the per-layer net (blocks.glass_slots): what many
+    # glass objects cost. Off unless asked (train's --glass-layers); configs written before it ran one pass per layer.
     glass_slots: bool = False
 
     @classmethod
@@ -99,7 +99,6 @@ class GeneratorConfig:
             raise SsnrbError(f"unknown model size {size!r}; choose one of {', '.join(SIZES)}")
         width, depth = SIZES[size]
         kwargs.setdefault("base", DEFAULT_SSNRB_BASE if method in POSITION_METHODS else "none")
-        kwargs.setdefault("glass_slots", True)
         return cls(method=method, width=width, depth=depth, size=size, **kwargs)
 
     @property

@@ -20,7 +20,7 @@ from pathlib import Path
 
 from ...errors import SsnrbError
 from ...formats import contract
-from ...vocabulary import BASE_ONLY_SIZE
+from ...vocabulary import BASE_ONLY_SIZE, GLASS_LAYER_MODES, PEELS_ABOVE_OBJECTS
 from ..data.crops import crop_batch
 from ..data.refraction_frames import RefractionFrames, supervised_mask
 from ..device import autocast_for, resolve_device, to_device
@@ -141,17 +141,25 @@ class GeneratorTask:
                               loss_tv_weight=self.settings.tv_weight)
 
 
+def packs_glass(glass_layers: str, glass_objects: int) -> bool:
+    """Whether B packs its glass layers into depth peels (``--glass-layers``; auto: above PEELS_ABOVE_OBJECTS)."""
+    if glass_layers not in GLASS_LAYER_MODES:
+        raise SsnrbError(f"unknown --glass-layers {glass_layers!r}; choose one of {', '.join(GLASS_LAYER_MODES)}")
+    return glass_layers == "peels" or (glass_layers == "auto" and glass_objects > PEELS_ABOVE_OBJECTS)
+
+
 @_in_process_group
 def train(dataset_dir, method: str = "ssnrb", size: str = "s", out_dir="run", resume: bool = False,
           device: str = "auto", progress: bool = True, cache: bool = True, base: str | None = None,
-          architecture: str = "glassnet", glass_layers: str = "peels", **settings) -> dict:
+          architecture: str = "glassnet", glass_layers: str = "auto", **settings) -> dict:
     """Train B on DATASET's 'train' split; returns a summary dict. See the module docstring.
 
     ``settings``: any field of GeneratorSettings (seed, steps, minutes, batch_size, lr, crop: N,
     None for full frames or "auto" for ``default_crop``, ...) or Cadence (val_every, ...). A
     resumed run keeps its saved settings; only the budget (steps or minutes) may change. ``base`` is the head's offset base
     (ml/models/generator.py; None: the method's default); ``glass_layers`` "peels" packs the glass objects into
-    depth peels for B's per-layer net (ml/models/blocks.glass_slots), "objects" runs it once per object;
+    depth peels for B's per-layer net (ml/models/blocks.glass_slots), "objects" runs it once per object, "auto"
+    packs above vocabulary.PEELS_ABOVE_OBJECTS glass objects;
     ``--size auto`` is ml/train/sizing.train_auto.
     """
     setting_values, cadence_values = split_settings(settings)
@@ -204,7 +212,8 @@ def train(dataset_dir, method: str = "ssnrb", size: str = "s", out_dir="run", re
         seed_everything(fresh.seed)
         config = GeneratorConfig.for_size(method, size, num_objects=train_frames.num_objects,
                                           bounds=manifest["bounds"], base=method_base(method, base),
-                                          architecture=architecture, glass_slots=glass_layers == "peels")
+                                          architecture=architecture,
+                                          glass_slots=packs_glass(glass_layers, len(manifest["glass"])))
         model = build_generator(config)
         run_settings = dataclasses.replace(fresh, world_weight=default_world_weight(method)
                                            if fresh.world_weight is None else fresh.world_weight)
