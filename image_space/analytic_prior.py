@@ -45,6 +45,7 @@ import numpy as np
 from ..formats.frames import GLASS_INPUT_LAYOUT, OPAQUE_INPUT_LAYOUT, SceneBounds, layout_slice
 from ..formats.refraction_prior import (CONVERGED, CREASE_COSINE, EPS, REASON_NO_HIT, REASON_OFF_SCREEN, REASON_OK,
                                         REASON_TIR, AnalyticOptions)
+from .glass_slots import nearest_first
 from .projection import project_to_ndc
 
 _AIR, _OPAQUE = -1, -2  # march outcomes besides "entered glass layer j >= 0"
@@ -170,15 +171,8 @@ class _Buffers:
         k-th nearest, ``peel_layer`` its layer (-1 where fewer overlap). The march reads as many
         surfaces per step as overlap at a pixel, not one per glass object."""
         pixels = self.h * self.w
-        depth = self.front_depth.reshape(self.n, self.layers, pixels)
-        self.peels = max(int(np.isfinite(depth).sum(1).max(initial=0)), 1)
-        remaining, order = depth.copy(), []
-        for _ in range(self.peels):  # a few argmins over the layers, not a sort of all of them
-            nearest = remaining.argmin(1)[:, None]  # (N, 1, HW)
-            order.append(nearest)
-            np.put_along_axis(remaining, nearest, _INF, axis=1)
-        layer = np.concatenate(order, axis=1)  # (N, K, HW)
-        present = np.isfinite(np.take_along_axis(depth, layer, axis=1))
+        layer, present = nearest_first(self.front_depth.reshape(self.n, self.layers, pixels))  # (N, K, HW)
+        self.peels = layer.shape[1]
         rows = (np.arange(self.n)[:, None, None] * self.layers + layer) * pixels + np.arange(pixels)
         self.peel_front = self.front[rows.reshape(-1)]  # row (frame * K + peel) * H * W + pixel
         self.peel_ok = present.reshape(-1)

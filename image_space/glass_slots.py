@@ -16,7 +16,21 @@ from ..formats.frames import GLASS_INPUT_LAYOUT, layout_slice
 _COVERAGE = layout_slice(GLASS_INPUT_LAYOUT, "coverage").start
 _FRONT_POSITION = layout_slice(GLASS_INPUT_LAYOUT, "front.position")
 _VIEW_DIRECTION = layout_slice(GLASS_INPUT_LAYOUT, "view_direction")
-_UNCOVERED = np.float32(1e4)  # an uncovered layer's depth key, as ml/models/blocks._UNCOVERED
+
+
+def nearest_first(depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Depth peels of (N, L, ...) depths (+inf where a layer covers nothing): -> (layer (N, K, ...), present
+    (N, K, ...)), layer[:, k] each place's k-th nearest covering layer, K the most that cover any place (at least
+    1). A few argmins over the layers, not a sort of all of them; ties go to the lower layer. The analytic
+    prior's march reads its glass fronts in this order too (analytic_prior._Buffers)."""
+    peels = max(int(np.isfinite(depth).sum(1).max(initial=0)), 1)
+    remaining, order, present = depth.copy(), [], []
+    for _ in range(peels):
+        nearest = remaining.argmin(1)[:, None]
+        order.append(nearest)
+        present.append(np.isfinite(np.take_along_axis(remaining, nearest, axis=1)))  # not a layer taken already
+        np.put_along_axis(remaining, nearest, np.inf, axis=1)
+    return np.concatenate(order, axis=1), np.concatenate(present, axis=1)
 
 
 def glass_slots(glass: np.ndarray) -> np.ndarray:
@@ -26,10 +40,7 @@ def glass_slots(glass: np.ndarray) -> np.ndarray:
     glass = np.asarray(glass)
     if glass.ndim == 4:
         return glass_slots(glass[None])[0]
-    covered = glass[:, :, _COVERAGE] > 0
     depth = (glass[:, :, _FRONT_POSITION] * glass[:, :, _VIEW_DIRECTION]).sum(2)
-    order = np.argsort(np.where(covered, depth, _UNCOVERED), axis=1, kind="stable")
-    order = order[:, :max(int(covered.sum(1).max(initial=0)), 1)]
+    order, present = nearest_first(np.where(glass[:, :, _COVERAGE] > 0, depth, np.inf))
     index = np.broadcast_to(order[:, :, None], order.shape[:2] + glass.shape[2:3] + order.shape[2:])
-    slots = np.take_along_axis(glass, index, axis=1)
-    return slots * np.take_along_axis(covered, order, axis=1)[:, :, None].astype(glass.dtype)
+    return np.take_along_axis(glass, index, axis=1) * present[:, :, None].astype(glass.dtype)

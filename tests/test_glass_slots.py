@@ -115,10 +115,10 @@ def test_the_onnx_graph_packs_as_torch_for_any_layer_count(tmp_path):
 
 
 def test_training_packs_above_eight_objects_and_old_configs_keep_one_pass_per_layer():
-    from ssnrb.ml.train.train_generator import packs_glass
+    from ssnrb.ml.train.train_generator import glass_slots_for
 
-    assert [packs_glass("auto", count) for count in (1, 5, 8, 9, 50)] == [False, False, False, True, True]
-    assert packs_glass("peels", 1) and not packs_glass("objects", 50)
+    assert [glass_slots_for("auto", count) for count in (1, 5, 8, 9, 50)] == [False, False, False, True, True]
+    assert glass_slots_for("peels", 1) and not glass_slots_for("objects", 50)
     packed = GeneratorConfig.for_size("ssnrb", "s", bounds=BOX, glass_slots=True)
     old = {k: v for k, v in packed.as_dict().items() if k != "glass_slots"}
     assert GeneratorConfig(**old).glass_slots is False

@@ -141,7 +141,7 @@ class GeneratorTask:
                               loss_tv_weight=self.settings.tv_weight)
 
 
-def packs_glass(glass_layers: str, glass_objects: int) -> bool:
+def glass_slots_for(glass_layers: str, glass_objects: int) -> bool:
     """Whether B packs its glass layers into depth peels (``--glass-layers``; auto: above PEELS_ABOVE_OBJECTS)."""
     if glass_layers not in GLASS_LAYER_MODES:
         raise SsnrbError(f"unknown --glass-layers {glass_layers!r}; choose one of {', '.join(GLASS_LAYER_MODES)}")
@@ -213,7 +213,7 @@ def train(dataset_dir, method: str = "ssnrb", size: str = "s", out_dir="run", re
         config = GeneratorConfig.for_size(method, size, num_objects=train_frames.num_objects,
                                           bounds=manifest["bounds"], base=method_base(method, base),
                                           architecture=architecture,
-                                          glass_slots=packs_glass(glass_layers, len(manifest["glass"])))
+                                          glass_slots=glass_slots_for(glass_layers, len(manifest["glass"])))
         model = build_generator(config)
         run_settings = dataclasses.replace(fresh, world_weight=default_world_weight(method)
                                            if fresh.world_weight is None else fresh.world_weight)
