@@ -88,6 +88,15 @@ def _reflect(direction, normal):
     return direction - _F32(2.0) * _dot(direction, normal)[:, None] * normal
 
 
+def _planes(table, ok):
+    """The tangent planes of a surface table for the march, one gathered array per coefficient: (nx, ny, nz, d)
+    with n . x = d on the plane; where nothing is covered (0, 0, 0, -1), which every ray sees in front of it
+    (height 1, slope 0), so the march needs no separate coverage read."""
+    normal = np.where(ok[:, None], table[:, 3:6], _F32(0.0))
+    offset = np.where(ok, _sum3(table[:, 0:3] * table[:, 3:6]), _F32(-1.0))
+    return tuple(np.ascontiguousarray(c) for c in (normal[:, 0], normal[:, 1], normal[:, 2], offset))
+
+
 def _take(values, index):
     """values[row, index[row]] for (M, K, ...) values and (M,) index."""
     return values[np.arange(len(index)), index]
@@ -159,6 +168,8 @@ class _Buffers:
         self.front_depth = np.where(self.front_ok, self.front[:, 6], _INF)
         self.back_depth = np.where(self.back_ok, self.back[:, 6], _INF)
         self._peel_fronts()
+        self.opaque_plane = _planes(self.opaque, self.opaque_ok)
+        self.peel_plane = _planes(self.peel_front, self.peel_ok)
         # IOR per (frame, layer): constant over an object, so the covered pixels' value
         self.ior = (g("ior")[:, :, 0] * glass_covered).reshape(self.n, self.layers, -1).max(-1) + _F32(1.0)
         self.box_low, self.box_high = np.asarray(bounds.low, _F32), np.asarray(bounds.high, _F32)
@@ -281,33 +292,38 @@ class _Tracer:
         the depth difference, and jumps to the ray's intersection with the tangent plane read
         there if that lies inside the bracket, else bisects (or doubles t while the bracket is
         open). Where no surface is read, the point counts as beyond it (``missing_is_beyond``:
-        past a silhouette) or in front of it. -> (t, values read at the final t, weight).
+        past a silhouette) or in front of it. A ray stops once its step moves it by at most CONVERGED of
+        the scene, so its answer does not depend on the other rays'. -> (t, values read at the final t, weight).
         """
         b = self.b
         values, ok = self._surface(kind)
+        t, t_lo, t_hi = t.copy(), t_lo.copy(), t_hi.copy()
+        active = np.arange(len(t))  # the rays still moving: a ray that has converged takes no more steps
         for _ in range(steps):
-            point = origin + t[:, None] * direction
-            read, weight, planes = b.read(values, ok, b.ndc_of(frame, point), frame, layer, self.o.bilinear,
-                                          ray=(origin, direction))
+            if not len(active):
+                break
+            o_a, d_a, f_a, t_a = origin[active], direction[active], frame[active], t[active]
+            lo, hi = t_lo[active], t_hi[active]
+            point = o_a + t_a[:, None] * d_a
+            read, weight, planes = b.read(values, ok, b.ndc_of(f_a, point), f_a,
+                                          None if layer is None else layer[active], self.o.bilinear, ray=(o_a, d_a))
             present = weight > 0
-            beyond = np.where(present, b.depth_of(frame, point) >= read[:, 6], missing_is_beyond)
-            t_lo = np.where(beyond, t_lo, np.maximum(t_lo, t))
-            t_hi = np.where(beyond, np.minimum(t_hi, t), t_hi)
+            beyond = np.where(present, b.depth_of(f_a, point) >= read[:, 6], missing_is_beyond)
+            lo = np.where(beyond, lo, np.maximum(lo, t_a))
+            hi = np.where(beyond, np.minimum(hi, t_a), hi)
             normal = read[:, 3:6]
-            denominator = _dot(direction, normal)
+            denominator = _dot(d_a, normal)
             usable = present & (np.abs(denominator) > 1e-4)
-            t_plane = _dot(read[:, 0:3] - origin, normal) / np.where(usable, denominator, _F32(1.0))
+            t_plane = _dot(read[:, 0:3] - o_a, normal) / np.where(usable, denominator, _F32(1.0))
             if planes is not None and self.o.tap_planes:
                 t_plane = np.where(planes["found"], planes["t"], t_plane)
                 usable = usable | planes["found"]
-            slack = _F32(1e-5) * np.minimum(t_hi - t_lo, _F32(b.diagonal)) + _F32(1e-7 * b.diagonal)
-            inside = usable & (t_plane >= t_lo - slack) & (t_plane <= t_hi + slack)
-            fallback = np.where(np.isfinite(t_hi), _F32(0.5) * (t_lo + t_hi), _F32(2.0) * np.maximum(t, _F32(EPS)))
+            slack = _F32(1e-5) * np.minimum(hi - lo, _F32(b.diagonal)) + _F32(1e-7 * b.diagonal)
+            inside = usable & (t_plane >= lo - slack) & (t_plane <= hi + slack)
+            fallback = np.where(np.isfinite(hi), _F32(0.5) * (lo + hi), _F32(2.0) * np.maximum(t_a, _F32(EPS)))
             t_next = np.where(inside, t_plane, fallback)
-            converged = len(t) == 0 or bool((np.abs(t_next - t) <= _F32(CONVERGED * b.diagonal)).all())
-            t = t_next
-            if converged:
-                break
+            t[active], t_lo[active], t_hi[active] = t_next, lo, hi
+            active = active[np.abs(t_next - t_a) > _F32(CONVERGED * b.diagonal)]
         point = origin + t[:, None] * direction
         read, weight, planes = b.read(values, ok, b.ndc_of(frame, point), frame, layer, self.o.bilinear,
                                       ray=(origin, direction))
@@ -486,33 +502,32 @@ class _Tracer:
             best_t = np.full(ts[:, 1:].shape, np.inf, _F32)
             choice = np.full(best_t.shape, _AIR, np.int64)
             # the opaque surface, then each glass peel (its layer read per step)
-            tables = [(None, b.opaque, b.opaque_ok, index)]
-            tables += [(b.peel_layer, b.peel_front, b.peel_ok, (f[:, None] * b.peels + peel) * b.h * b.w + pixel)
+            tables = [(None, b.opaque, b.opaque_plane, index)]
+            tables += [(b.peel_layer, b.peel_front, b.peel_plane, (f[:, None] * b.peels + peel) * b.h * b.w + pixel)
                        for peel in (range(b.peels) if glass else ())]
-            for layers, table, ok, rows_of in tables:
+            for layers, table, plane, rows_of in tables:
                 # a hit between samples k-1 and k: the ray crosses the tangent plane of the surface
                 # seen at sample k's pixel, near that pixel's surface point (within its footprint)
-                read = table[rows_of]  # (M, K, 8)
-                offset = o_p[:, None] - read[..., 0:3]  # ray origin - surface point
-                normal = read[..., 3:6]
-                height = _dot(offset, normal)  # the origin's signed distance to the plane ...
-                slope = _dot(d_p[:, None], normal)  # ... and its change along the ray
+                nx, ny, nz, d = (np.take(c, rows_of) for c in plane)  # (M, K) each
+                # the origin's signed distance to the plane, and its change along the ray
+                height = o_p[:, 0:1] * nx + o_p[:, 1:2] * ny + o_p[:, 2:3] * nz - d
+                slope = d_p[:, 0:1] * nx + d_p[:, 1:2] * ny + d_p[:, 2:3] * nz
                 before = height + ts[:, :-1] * slope
                 after = height + ts[:, 1:] * slope
-                present = ok[rows_of] & inside
                 if layers is None:  # where the ray first passes behind an opaque surface: the no-hit stand-in
-                    hidden = present & (after < 0)
+                    hidden = inside & (after < 0)
                     newly = unhidden[pending] & hidden.any(1)
                     at = hidden.argmax(1)
                     first_hidden[pending[newly]] = _take(ts[:, 1:], at)[newly]
                     unhidden[pending[newly]] = False
                 # the rest only where the plane is crossed (a few steps per ray)
-                ray, step = np.nonzero(present & (before > 0) & (after <= 0))
+                ray, step = np.nonzero(inside & (before > 0) & (after <= 0))
                 b0, b1 = before[ray, step], after[ray, step]
                 t0, t1 = ts[ray, step], ts[ray, step + 1]
                 t_cross = t0 + b0 / (b0 - b1) * (t1 - t0)
-                gap = offset[ray, step] + t_cross[:, None] * d_p[ray]  # hit point - surface point
-                near = _sum3(gap * gap) <= (reach_p[ray] * read[ray, step, 7]) ** 2
+                read = table[rows_of[ray, step]]  # (crossings, 8)
+                gap = o_p[ray] + t_cross[:, None] * d_p[ray] - read[:, 0:3]  # hit point - surface point
+                near = _sum3(gap * gap) <= (reach_p[ray] * read[:, 7]) ** 2
                 value = np.full(ray.shape, _OPAQUE) if layers is None else layers[rows_of[ray, step]]
                 if exclude is not None and layers is not None:
                     near &= exclude[pending][ray] != value
@@ -555,8 +570,7 @@ def _trace_paths(b: _Buffers, tracer: _Tracer, options: AnalyticOptions, first_l
                  pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Follow the camera rays of glass ``pixels`` (flat indices; ``first_layer`` the nearest front's layer
     of every pixel) through the glass. -> (landing position (M, 3), reason (M,)). A ray's result does not
-    depend on the others', but for where a refinement stops (once every ray in the call has moved by less
-    than CONVERGED of the scene), so any split of the pixels gives the same answers to that tolerance."""
+    depend on the others', so any split of the pixels gives the same answers."""
     h, w, layers = b.h, b.w, b.layers
     frame = pixels // (h * w)
     layer = first_layer.reshape(-1)[pixels]

@@ -118,12 +118,12 @@ def test_the_twin_check_sees_a_second_implementation(tmp_path, monkeypatch):
 
 
 def test_slices_on_threads_give_the_one_thread_answer(synthetic_dataset, monkeypatch):
-    """The glass pixels traced in slices on threads: the positions of one whole-frame call (to the
-    refinement's convergence tolerance) and the same reasons."""
+    """The glass pixels traced in slices on threads: the positions and reasons of one whole-frame call, bit for
+    bit (each ray's refinement stops on its own convergence, not on its slice's)."""
     frames = RefractionFrames(synthetic_dataset, "train")
     arrays = tensor_analytic.as_arrays(frames.batch(range(4)))
     whole = analytic_prior.analytic_refraction(arrays, frames.bounds, threads=1)
     monkeypatch.setattr(analytic_prior, "RAYS_PER_TASK", 37)  # many uneven slices
     sliced = analytic_prior.analytic_refraction(arrays, frames.bounds, threads=2)
     assert np.array_equal(sliced["reason"], whole["reason"])
-    assert float(np.abs(sliced["position"] - whole["position"]).max()) < 1e-5
+    assert np.array_equal(sliced["position"], whole["position"])
