@@ -566,6 +566,17 @@ def _batched(inputs: dict) -> dict:
     return {name: np.asarray(inputs[name]) for name in ("opaque", "glass", "V", "P")}
 
 
+def _in_slices(work, items: np.ndarray, threads: int | None) -> list:
+    """``work(part)`` for the slices of RAYS_PER_TASK ``items``, in order, on ``threads`` threads (default: one per
+    core; numpy lets go of the GIL in its loops): the same answers as one call, sooner."""
+    slices = [items[i:i + RAYS_PER_TASK] for i in range(0, len(items), RAYS_PER_TASK)]
+    workers = max(1, min(len(slices), threads or os.cpu_count() or 1))
+    if workers == 1:
+        return [work(part) for part in slices]
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        return list(pool.map(work, slices))
+
+
 def _trace_paths(b: _Buffers, tracer: _Tracer, options: AnalyticOptions, first_layer: np.ndarray,
                  pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Follow the camera rays of glass ``pixels`` (flat indices; ``first_layer`` the nearest front's layer
@@ -653,15 +664,7 @@ def analytic_refraction(inputs: dict, bounds: SceneBounds, options: AnalyticOpti
     front_depth = b.front_depth.reshape(n, layers, h * w)
     nearest_depth, first_layer = front_depth.min(1), front_depth.argmin(1)
     pixels = np.flatnonzero(np.isfinite(nearest_depth).reshape(-1))
-    # the rays in slices on threads (numpy lets go of the GIL in its loops): the same answers, sooner
-    slices = [pixels[i:i + RAYS_PER_TASK] for i in range(0, len(pixels), RAYS_PER_TASK)]
-    workers = max(1, min(len(slices), threads or os.cpu_count() or 1))
-    trace = partial(_trace_paths, b, tracer, options, first_layer)
-    if workers > 1:
-        with ThreadPoolExecutor(max_workers=workers) as pool:
-            traced = list(pool.map(trace, slices))
-    else:
-        traced = [trace(part) for part in slices]
+    traced = _in_slices(partial(_trace_paths, b, tracer, options, first_layer), pixels, threads)
     if traced:
         result_position = np.concatenate([part[0] for part in traced])
         result_reason = np.concatenate([part[1] for part in traced])
@@ -694,13 +697,20 @@ def prior_channels(inputs: dict, bounds: SceneBounds, options: AnalyticOptions |
 
 
 def trace_to_opaque(inputs: dict, bounds: SceneBounds, origins: np.ndarray, directions: np.ndarray,
-                    options: AnalyticOptions | None = None) -> tuple[np.ndarray, np.ndarray]:
+                    options: AnalyticOptions | None = None, threads: int | None = None
+                    ) -> tuple[np.ndarray, np.ndarray]:
     """March rays (M, 3) from world ``origins`` against one frame's opaque depth buffer (glass ignored), with
-    the prior's march: -> (hit (M,) bool, position (M, 3) world of the hit). The preview's reflection rays."""
+    the prior's march, in slices on ``threads``: -> (hit (M,) bool, position (M, 3) world of the hit). The
+    preview's reflection rays."""
     b = _Buffers(_batched(inputs), bounds)
     tracer = _Tracer(b, options or AnalyticOptions())
     origins, directions = np.asarray(origins, _F32), _normalise(np.asarray(directions, _F32))
-    frame = np.zeros(len(origins), np.int64)
-    outcome, t, _, _ = tracer.march(frame, origins, directions, glass=False)
-    hit = outcome == _OPAQUE
+
+    def march(rays):
+        outcome, t, _, _ = tracer.march(np.zeros(len(rays), np.int64), origins[rays], directions[rays], glass=False)
+        return outcome == _OPAQUE, t
+
+    marched = _in_slices(march, np.arange(len(origins)), threads)
+    hit = np.concatenate([part[0] for part in marched]) if marched else np.zeros(0, bool)
+    t = np.concatenate([part[1] for part in marched]) if marched else np.zeros(0, _F32)
     return hit, np.where(hit[:, None], origins + t[:, None] * directions, 0.0).astype(_F32)

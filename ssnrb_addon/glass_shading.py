@@ -133,10 +133,6 @@ def ndc_to_texel(ndc: np.ndarray, width: int, height: int) -> tuple[np.ndarray, 
     return ((ndc[0] + 1.0) * width - 1.0) * 0.5, ((1.0 - ndc[1]) * height - 1.0) * 0.5
 
 
-def _vec(frame: dict, name: str) -> np.ndarray:
-    return np.stack([frame[f"{name}.{axis}"] for axis in "xyz"], axis=-1).astype(_F32)
-
-
 def _normalised(v: np.ndarray) -> np.ndarray:
     return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), _F32(1e-12))
 
@@ -161,32 +157,41 @@ class GlassSurface:
 
 def glass_surface(frame: dict, eye, optics: list[GlassOptics]) -> GlassSurface:
     """``frame``: the decoded G-buffer (render.FrameRenderer.decode's names, glass{slot}.*), ``eye`` the camera
-    position (3,), ``optics`` one entry per glass slot."""
+    position (3,), ``optics`` one entry per glass slot. Computed on the pixels some glass covers, the rest
+    filled with what no glass gives (the work follows the glass, not the frame)."""
     height, width = frame["opaque.coverage"].shape
     eye = np.asarray(eye, _F32)
-    depth = np.full((height, width), np.inf, _F32)
-    position = np.zeros((height, width, 3), _F32)
-    exit_point = np.zeros((height, width, 3), _F32)
-    back_normal = np.zeros((height, width, 3), _F32)
-    normal = np.zeros((height, width, 3), _F32)
-    ior = np.ones((height, width), _F32)
-    roughness = np.zeros((height, width), _F32)
-    transmittance = np.ones((height, width, 3), _F32)
-    absorbed = np.ones((height, width, 3), _F32)
+    covered_any = np.zeros(height * width, bool)
+    for slot in range(len(optics)):
+        covered_any |= frame[f"glass{slot}.coverage"].reshape(-1) > 0.5
+    pixels = np.flatnonzero(covered_any)
+    count = len(pixels)
+
+    def vec(name):
+        return np.stack([frame[f"{name}.{axis}"].reshape(-1)[pixels] for axis in "xyz"], axis=-1).astype(_F32)
+
+    depth = np.full(count, np.inf, _F32)
+    position = np.zeros((count, 3), _F32)
+    exit_point = np.zeros((count, 3), _F32)
+    back_normal = np.zeros((count, 3), _F32)
+    normal = np.zeros((count, 3), _F32)
+    ior = np.ones(count, _F32)
+    roughness = np.zeros(count, _F32)
+    transmittance = np.ones((count, 3), _F32)
+    absorbed = np.ones((count, 3), _F32)
     for slot, glass in enumerate(optics):
         prefix = f"glass{slot}."
-        covered = frame[prefix + "coverage"] > 0.5
-        front = _vec(frame, prefix + "front.position")
-        back = _vec(frame, prefix + "back.position")
-        has_back = covered & (np.linalg.norm(_vec(frame, prefix + "back.normal"), axis=-1) > 0.5)
+        covered = frame[prefix + "coverage"].reshape(-1)[pixels] > 0.5
+        front, back, slot_back_normal = vec(prefix + "front.position"), vec(prefix + "back.position"), \
+            vec(prefix + "back.normal")
+        has_back = covered & (np.linalg.norm(slot_back_normal, axis=-1) > 0.5)
         distance = np.linalg.norm(front - eye, axis=-1)
         nearer = covered & (distance < depth)
         depth = np.where(nearer, distance, depth)
         position = np.where(nearer[..., None], front, position)
         exit_point = np.where(nearer[..., None], np.where(has_back[..., None], back, front), exit_point)
-        back_normal = np.where(nearer[..., None], np.where(has_back[..., None],
-                                                           _vec(frame, prefix + "back.normal"), 0.0), back_normal)
-        normal = np.where(nearer[..., None], _vec(frame, prefix + "front.normal"), normal)
+        back_normal = np.where(nearer[..., None], np.where(has_back[..., None], slot_back_normal, 0.0), back_normal)
+        normal = np.where(nearer[..., None], vec(prefix + "front.normal"), normal)
         ior = np.where(nearer, _F32(glass.ior), ior)
         roughness = np.where(nearer, _F32(glass.roughness), roughness)
         thickness = np.where(has_back, np.linalg.norm(back - front, axis=-1), 0.0)
@@ -206,8 +211,19 @@ def glass_surface(frame: dict, eye, optics: list[GlassOptics]) -> GlassSurface:
     back = fresnel_dielectric(back_cosine, 1.0 / ior)
     has_back = np.linalg.norm(back_normal, axis=-1) > 0.5
     back_fresnel = np.where(mask & has_back & (back < 1.0), back, 0.0).astype(_F32)
-    return GlassSurface(back_fresnel=back_fresnel, absorbed=absorbed, mask=mask, position=position, exit=exit_point, back_normal=back_normal, normal=normal, view=view, ior=ior, fresnel=fresnel,
-                        transmittance=transmittance, roughness=roughness)
+
+    def image(values, fill):
+        """The glass pixels' values in a frame-sized array, ``fill`` elsewhere."""
+        values = np.asarray(values)
+        out = np.full((height * width,) + values.shape[1:], fill, values.dtype)
+        out[pixels] = values
+        return out.reshape((height, width) + values.shape[1:])
+
+    return GlassSurface(mask=image(mask, False), position=image(position, 0.0), exit=image(exit_point, 0.0),
+                        back_normal=image(back_normal, 0.0), normal=image(normal, 0.0), view=image(view, 0.0),
+                        ior=image(ior, 1.0), fresnel=image(fresnel, 0.0), back_fresnel=image(back_fresnel, 0.0),
+                        transmittance=image(transmittance, 1.0), absorbed=image(absorbed, 1.0),
+                        roughness=image(roughness, 0.0))
 
 
 def _refract(direction: np.ndarray, normal: np.ndarray, eta) -> tuple[np.ndarray, np.ndarray]:
@@ -233,9 +249,9 @@ def exit_directions(surface: GlassSurface, back_normal: np.ndarray) -> np.ndarra
     return np.where(has_back[..., None], leaving, inside)
 
 
-def reflected_directions(surface: GlassSurface) -> np.ndarray:
-    """The mirrored view ray at the nearest front, (H,W,3)."""
-    v, n = surface.view, surface.normal
+def reflected_directions(surface: GlassSurface, pixels: np.ndarray | None = None) -> np.ndarray:
+    """The mirrored view ray at the nearest front, (H,W,3), or (M,3) at the ``pixels`` (HxW bool) only."""
+    v, n = (surface.view, surface.normal) if pixels is None else (surface.view[pixels], surface.normal[pixels])
     return _normalised(v - 2.0 * np.sum(v * n, axis=-1, keepdims=True) * n)
 
 

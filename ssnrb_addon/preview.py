@@ -227,29 +227,31 @@ def shade_glass(gbuffer: dict, inputs: dict, camera: dict, points, lit: np.ndarr
     height, width = lit.shape[:2]
     eye = np.linalg.inv(np.asarray(camera["view"], np.float64))[:3, 3]
     surface = gs.glass_surface(gbuffer, eye, optics)
-    points = np.asarray(points, np.float32)
+    covered = surface.mask
+    # the refracted lookup, read on the glass pixels only (zero elsewhere, where the composite shows no glass)
+    points = np.asarray(points, np.float32)[:, covered][:, :, None]  # (3, M, 1)
     ndc, _ = project_to_ndc(points, inputs["V"], inputs["P"])
-    x, y = gs.ndc_to_texel(ndc, width, height)
-    exit_to_hit = np.linalg.norm(points.transpose(1, 2, 0) - surface.exit, axis=-1)
-    sigma = gs.blur_sigma_pixels(surface.roughness, exit_to_hit, camera_depth(points, inputs["V"])[0], height,
-                                 inputs["P"])
-    sigma = np.where(surface.mask, sigma, 0.0)
-    refraction = gs.BlurPyramid(lit, float(sigma.max(initial=0.0))).read(x, y, sigma)
+    x, y = gs.ndc_to_texel(ndc[:, :, 0], width, height)
+    exit_to_hit = np.linalg.norm(points[:, :, 0].T - surface.exit[covered], axis=-1)
+    sigma = gs.blur_sigma_pixels(surface.roughness[covered], exit_to_hit, camera_depth(points, inputs["V"])[0, :, 0],
+                                 height, inputs["P"])
+    refraction = np.zeros(lit.shape, np.float32)
+    refraction[covered] = gs.BlurPyramid(lit, float(sigma.max(initial=0.0))).read(x, y, sigma)
     if escaped is not None and np.any(escaped):
         leaving = gs.exit_directions(surface, surface.back_normal) if escaped_directions is None \
             else np.asarray(escaped_directions, np.float32)
         sky = world(leaving[escaped])
         refraction[escaped] = sky
 
-    reflection = np.zeros_like(lit)
-    if surface.mask.any():  # the mirrored ray's first opaque hit on screen, else the world along it
-        directions = gs.reflected_directions(surface)[surface.mask]
+    reflection = np.zeros(lit.shape, np.float32)
+    if covered.any():  # the mirrored ray's first opaque hit on screen, else the world along it
+        directions = gs.reflected_directions(surface, covered)
         scale = float(np.linalg.norm(np.subtract(bounds.high, bounds.low)))
-        origins = surface.position[surface.mask] + directions * np.float32(1e-3 * scale)
+        origins = surface.position[covered] + directions * np.float32(1e-3 * scale)
         hit, position = trace_to_opaque(inputs, bounds, origins, directions)
         hit_ndc, on_screen = project_to_ndc(position.T[:, :, None], inputs["V"], inputs["P"])
         rx, ry = gs.ndc_to_texel(hit_ndc[:, :, 0], width, height)
-        reflection[surface.mask] = np.where((hit & on_screen[0, :, 0])[:, None], gs.bilinear(lit, rx, ry),
+        reflection[covered] = np.where((hit & on_screen[0, :, 0])[:, None], gs.bilinear(lit, rx, ry),
                                             world(directions))
     glass = gs.composite_glass(surface, refraction, reflection, fresnel=fresnel, transmittance=transmittance,
                                back_fresnel=back_fresnel)
