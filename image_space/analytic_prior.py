@@ -92,9 +92,13 @@ def _planes(table, ok):
     """The tangent planes of a surface table for the march, one gathered array per coefficient: (nx, ny, nz, d)
     with n . x = d on the plane; where nothing is covered (0, 0, 0, -1), which every ray sees in front of it
     (height 1, slope 0), so the march needs no separate coverage read."""
-    normal = np.where(ok[:, None], table[:, 3:6], _F32(0.0))
-    offset = np.where(ok, _sum3(table[:, 0:3] * table[:, 3:6]), _F32(-1.0))
-    return tuple(np.ascontiguousarray(c) for c in (normal[:, 0], normal[:, 1], normal[:, 2], offset))
+    rows = np.flatnonzero(ok)
+    covered = table[rows]
+    nx, ny, nz = (np.zeros(len(table), _F32) for _ in range(3))
+    d = np.full(len(table), _F32(-1.0))
+    nx[rows], ny[rows], nz[rows] = covered[:, 3], covered[:, 4], covered[:, 5]
+    d[rows] = _sum3(covered[:, 0:3] * covered[:, 3:6])
+    return nx, ny, nz, d
 
 
 def _take(values, index):
@@ -114,7 +118,8 @@ class _Buffers:
     is (uncovered, or no back surface).
     """
 
-    def __init__(self, batch: dict, bounds: SceneBounds):
+    def __init__(self, batch: dict, bounds: SceneBounds, glass_tables: bool = True):
+        """``glass_tables`` False: the opaque surface's tables only, for rays that ignore the glass."""
         opaque, glass = np.asarray(batch["opaque"], _F32), np.asarray(batch["glass"], _F32)
         self.n, self.layers = glass.shape[0], glass.shape[1]
         self.h, self.w = opaque.shape[-2:]
@@ -163,13 +168,14 @@ class _Buffers:
         glass_covered = g("coverage")[:, :, 0] > 0.5
         has_back = glass_covered & (_norm(g("back.normal"), 2) > 0.5)
         self.opaque, self.opaque_ok = table(o("position"), o("normal"), opaque_covered, True)
-        self.front, self.front_ok = table(g("front.position"), g("front.normal"), glass_covered, True)
-        self.back, self.back_ok = table(g("back.position"), g("back.normal"), has_back, False)
-        self.front_depth = np.where(self.front_ok, self.front[:, 6], _INF)
-        self.back_depth = np.where(self.back_ok, self.back[:, 6], _INF)
-        self._peel_fronts()
         self.opaque_plane = _planes(self.opaque, self.opaque_ok)
-        self.peel_plane = _planes(self.peel_front, self.peel_ok)
+        if glass_tables:
+            self.front, self.front_ok = table(g("front.position"), g("front.normal"), glass_covered, True)
+            self.back, self.back_ok = table(g("back.position"), g("back.normal"), has_back, False)
+            self.front_depth = np.where(self.front_ok, self.front[:, 6], _INF)
+            self.back_depth = np.where(self.back_ok, self.back[:, 6], _INF)
+            self._peel_fronts()
+            self.peel_plane = _planes(self.peel_front, self.peel_ok)
         # IOR per (frame, layer): constant over an object, so the covered pixels' value
         self.ior = (g("ior")[:, :, 0] * glass_covered).reshape(self.n, self.layers, -1).max(-1) + _F32(1.0)
         self.box_low, self.box_high = np.asarray(bounds.low, _F32), np.asarray(bounds.high, _F32)
@@ -283,7 +289,9 @@ class _Tracer:
 
     def _surface(self, kind):
         b = self.b
-        return {"opaque": (b.opaque, b.opaque_ok), "front": (b.front, b.front_ok), "back": (b.back, b.back_ok)}[kind]
+        if kind == "opaque":
+            return b.opaque, b.opaque_ok
+        return (b.front, b.front_ok) if kind == "front" else (b.back, b.back_ok)
 
     def refine(self, kind, frame, layer, origin, direction, t_lo, t_hi, t, steps, missing_is_beyond):
         """Root of (ray depth - surface depth) along origin + t * direction in [t_lo, t_hi].
@@ -702,7 +710,7 @@ def trace_to_opaque(inputs: dict, bounds: SceneBounds, origins: np.ndarray, dire
     """March rays (M, 3) from world ``origins`` against one frame's opaque depth buffer (glass ignored), with
     the prior's march, in slices on ``threads``: -> (hit (M,) bool, position (M, 3) world of the hit). The
     preview's reflection rays."""
-    b = _Buffers(_batched(inputs), bounds)
+    b = _Buffers(_batched(inputs), bounds, glass_tables=False)
     tracer = _Tracer(b, options or AnalyticOptions())
     origins, directions = np.asarray(origins, _F32), _normalise(np.asarray(directions, _F32))
 
