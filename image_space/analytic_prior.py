@@ -195,17 +195,32 @@ class _Buffers:
         self.peel_ok = present.reshape(-1)
         self.peel_layer = np.where(present, layer, -1).reshape(-1)
 
+    def affine(self, matrices, row, frame, points, homogeneous=1.0):
+        """Row ``row`` of each ray's frame matrix (``matrices`` (N, 4, 4)) applied to ``points`` (M, ..., 3) as
+        (x, y, z, homogeneous) -> (M, ...). One frame (the preview) multiplies by scalars, a batch by each ray's
+        row; the same arithmetic either way, so a frame alone gets what it gets in a batch."""
+        if self.n == 1:
+            r = matrices[0, row]
+        else:
+            r = matrices[frame, row].reshape((len(frame),) + (1,) * (points.ndim - 2) + (4,))
+            r = tuple(r[..., i] for i in range(4))
+        return points[..., 0] * r[0] + points[..., 1] * r[1] + points[..., 2] * r[2] + _F32(homogeneous) * r[3]
+
     def depth_of(self, frame, points):
-        row = self.view[frame, 2]
-        return -(_dot(row[:, :3], points) + row[:, 3])
+        return -self.affine(self.view, 2, frame, points)
 
     def clip_of(self, frame, points, homogeneous=1.0):
-        matrix = self.clip[frame]
-        return np.einsum("mij,mj->mi", matrix[:, :, :3], points) + _F32(homogeneous) * matrix[:, :, 3]
+        """(M, 4) clip coordinates; z is not needed by any caller and left 0."""
+        x, y, w = (self.affine(self.clip, row, frame, points, homogeneous) for row in (0, 1, 3))
+        return np.stack([x, y, np.zeros_like(x), w], axis=-1)
+
+    def ndc_xy(self, frame, points):
+        """NDC x and y of ``points`` (M, ..., 3), each (M, ...)."""
+        w = np.maximum(self.affine(self.clip, 3, frame, points), _F32(EPS))
+        return self.affine(self.clip, 0, frame, points) / w, self.affine(self.clip, 1, frame, points) / w
 
     def ndc_of(self, frame, points):
-        clip = self.clip_of(frame, points)
-        return clip[:, :2] / np.maximum(clip[:, 3:4], _F32(EPS))
+        return np.stack(self.ndc_xy(frame, points), axis=-1)
 
     # reads --------------------------------------------------------------------------------------
     def _base(self, frame, layer):
@@ -259,10 +274,9 @@ class _Buffers:
         usable = present & (np.abs(denominator) > 1e-4)
         t = _dot(rows[..., 0:3] - origin[:, None], normal) / np.where(usable, denominator, _F32(1.0))
         hit = origin[:, None] + t[..., None] * direction[:, None]  # (M, 4, 3)
-        clip = np.einsum("mij,mtj->mti", self.clip[frame][:, :, :3], hit) + self.clip[frame][:, None, :, 3]
-        hit_ndc = clip[..., :2] / np.maximum(clip[..., 3:4], _F32(EPS))
-        hu = (hit_ndc[..., 0] + _F32(1.0)) * _F32(0.5) * self.w - _F32(0.5)
-        hv = (_F32(1.0) - hit_ndc[..., 1]) * _F32(0.5) * self.h - _F32(0.5)
+        hit_x, hit_y = self.ndc_xy(frame, hit)
+        hu = (hit_x + _F32(1.0)) * _F32(0.5) * self.w - _F32(0.5)
+        hv = (_F32(1.0) - hit_y) * _F32(0.5) * self.h - _F32(0.5)
         off_pixel = np.maximum(np.abs(hu - c), np.abs(hv - r))  # 0.5 at the tap pixel's border
         consistent = usable & (off_pixel <= 0.5 + 1e-3)
         t_consistent = np.where(consistent, t, _INF)
@@ -416,10 +430,8 @@ class _Tracer:
         t_far = np.maximum(self.box_exit(origin, direction), _F32(EPS))
         ts = t_far[:, None] * np.linspace(0.0, 1.0, samples + 1, dtype=_F32)[1:]
         points = origin[:, None] + ts[..., None] * direction[:, None]
-        clip = np.einsum("mij,msj->msi", b.clip[frame][:, :, :3], points) + b.clip[frame][:, None, :, 3]
-        ndc = clip[..., :2] / np.maximum(clip[..., 3:4], _F32(EPS))
-        index, inside = b.pixel_index(ndc, frame[:, None], layer[:, None])
-        depth = -(np.einsum("mc,msc->ms", b.view[frame, 2, :3], points) + b.view[frame, 2, 3][:, None])
+        index, inside = b.pixel_index(b.ndc_of(frame, points), frame[:, None], layer[:, None])
+        depth = b.depth_of(frame, points)
         front, back = b.front_depth[index], b.back_depth[index]
         through_front = inside & np.isfinite(front) & (depth < front)
         through_back = ~inside | ~np.isfinite(front) | (depth > np.where(np.isfinite(back), back, front))
