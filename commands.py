@@ -14,7 +14,7 @@ from .vocabulary import AUTO_SIZE
 
 # bench name -> its module in bench/ (each has run(args) -> exit code)
 BENCHES = {"export": "export_speed", "pareto": "pareto", "stability": "stability", "tracer": "tracer_speed",
-           "base": "analytic_base", "prior": "prior_speed",
+           "base": "analytic_base", "prior": "prior_speed", "stages": "stage_speed",
            "renderer": "renderer_head", "speed": "speed", "upsample": "upsample",
            "training": "training_speed", "preview": "preview_speed", "table1": "table1",
            "eevee": "eevee_sweep", "preview-quality": "preview_quality", "export-memory": "export_memory",
