@@ -9,6 +9,10 @@ Pure Python + numpy. One dataset is a folder:
     frames/000042/frame.json     {"camera": {"view": 4x4, "projection": 4x4, "location", "near",
                                  "far", "type", "fov", "ortho_scale", "aspect"}, "state": ...,
                                  "seed", "frame_index", "render_seconds"}
+    frames/000042/glass_mesh.npy float32 (L, T, 6, 3): per glass slot its triangles in world space
+                                 (3 corners, then their shading normals), zero rows as padding and for
+                                 objects over image_space/mesh_trace.MESH_TRIANGLE_LIMIT triangles;
+                                 absent where no glass object is that small (the prior's mesh path)
     object_textures/object_001.exr   albedo.{r,g,b} in UV space (row 0 at v = 1) per opaque
                                  object with UVs; manifest "opaque_objects" lists
                                  {index, name, texture or null} for indices 1..N in order;
@@ -51,6 +55,7 @@ SCREEN_FILE = "screen.exr"
 BEAUTY_FILE = "beauty.exr"
 REFERENCE_FILE = "reference.exr"  # test frames only: the beauty at reference quality, what evaluate scores against
 FRAME_META_FILE = "frame.json"
+GLASS_MESH_FILE = "glass_mesh.npy"
 OBJECT_TEXTURES_DIR = "object_textures"
 
 XYZ = ("x", "y", "z")

@@ -14,6 +14,8 @@ import shutil
 from contextlib import contextmanager
 from pathlib import Path
 
+import numpy as np
+
 from ..errors import SsnrbError
 from . import contract
 from .exr import write_exr
@@ -90,8 +92,10 @@ def frame_is_done(dataset: Path, index: int) -> bool:
     return (contract.frame_dir(dataset, index) / contract.FRAME_META_FILE).is_file()
 
 
-def write_frame(dataset: Path, index: int, gbuffer: dict, screen: dict, beauty: dict | None, meta: dict) -> None:
-    """Write every file of a frame into a private folder, then rename it into place."""
+def write_frame(dataset: Path, index: int, gbuffer: dict, screen: dict, beauty: dict | None, meta: dict,
+                glass_mesh=None) -> None:
+    """Write every file of a frame into a private folder, then rename it into place (``glass_mesh``: the
+    contract's GLASS_MESH_FILE array, or None for none)."""
     final = contract.frame_dir(dataset, index)
     staging = final.parent / f".tmp-{final.name}-{os.getpid()}"
     if staging.exists():
@@ -102,6 +106,8 @@ def write_frame(dataset: Path, index: int, gbuffer: dict, screen: dict, beauty: 
         write_exr(staging / contract.SCREEN_FILE, screen, lambda name: False)
         if beauty is not None:
             write_exr(staging / contract.BEAUTY_FILE, beauty)
+        if glass_mesh is not None:
+            np.save(staging / contract.GLASS_MESH_FILE, np.asarray(glass_mesh, np.float32))
         contract.atomic_write_json(staging / contract.FRAME_META_FILE, meta)
         for child in staging.iterdir():  # data on disk before the rename makes the frame visible
             with open(child, "rb") as handle:

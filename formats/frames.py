@@ -25,6 +25,7 @@ from .exr import read_exr
 
 CAMERA_VIEW_KEY = "camera.view"
 CAMERA_PROJECTION_KEY = "camera.projection"
+GLASS_MESH_KEY = "glass_mesh"  # the glass objects' triangles (contract.GLASS_MESH_FILE), where a frame has them
 
 
 # Input layouts of B, (name, channel count) in order. Positions come first so that the
@@ -145,7 +146,21 @@ def load_frame(dataset_dir: os.PathLike | str, index: int, manifest: dict | None
     frame.update(screen)
     frame[CAMERA_VIEW_KEY] = view
     frame[CAMERA_PROJECTION_KEY] = projection
+    mesh_path = folder / contract.GLASS_MESH_FILE
+    if mesh_path.is_file():
+        frame[GLASS_MESH_KEY] = _read_glass_mesh(mesh_path, glass_count)
     return frame
+
+
+def _read_glass_mesh(path: Path, glass_count: int) -> np.ndarray:
+    try:
+        mesh = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as error:
+        raise SsnrbError(f"{path}: not a readable array ({error}); re-export the frame") from error
+    if mesh.ndim != 4 or mesh.shape[0] != glass_count or mesh.shape[2:] != (6, 3) or not np.isfinite(mesh).all():
+        raise SsnrbError(f"{path}: expected finite float32 ({glass_count}, T, 6, 3) glass triangles, got "
+                         f"{mesh.dtype} {mesh.shape}; re-export the frame")
+    return mesh.astype(np.float32)
 
 
 def generator_inputs(frame: dict[str, np.ndarray], glass_count: int, bounds: SceneBounds) -> dict[str, np.ndarray]:
@@ -154,7 +169,8 @@ def generator_inputs(frame: dict[str, np.ndarray], glass_count: int, bounds: Sce
     Needs only the opaque.{position, normal, albedo, roughness, coverage}, glass{i}.*,
     screen.albedo.* channels and the camera, so a rasterised (EEVEE) frame serves as well
     as an exported one: opaque (C,H,W), glass (L,Cg,H,W), glass_mask (1,H,W),
-    screen (3,kH,kW; None for a frame without screen channels, as the preview's), V, P (4,4).
+    screen (3,kH,kW; None for a frame without screen channels, as the preview's), V, P (4,4);
+    glass_mesh (L,T,6,3) where the frame has it (the prior traces inside those objects).
     To feed a trained B, pass its own box
     (``inference.model_bounds(model)``): positions must be normalised as in training.
     """
@@ -188,7 +204,8 @@ def generator_inputs(frame: dict[str, np.ndarray], glass_count: int, bounds: Sce
         ]))
     glass = np.stack(layers).astype(np.float32)
     glass_mask = (glass[:, layout_slice(GLASS_INPUT_LAYOUT, "coverage")].max(axis=0) > 0.5).astype(np.float32)
-    return {
+    mesh = {GLASS_MESH_KEY: np.asarray(frame[GLASS_MESH_KEY], np.float32)} if GLASS_MESH_KEY in frame else {}
+    return {**mesh,
         "opaque": opaque,
         "glass": glass,
         "glass_mask": glass_mask,
@@ -211,8 +228,11 @@ def refraction_targets(frame: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
 
 
 def frame_arrays(frame: dict[str, np.ndarray], glass_count: int, bounds: SceneBounds) -> dict[str, np.ndarray]:
-    """Inputs and targets of one exported frame, from ``load_frame``'s named arrays."""
-    return {**generator_inputs(frame, glass_count, bounds), **refraction_targets(frame)}
+    """Inputs and targets of one exported frame, from ``load_frame``'s named arrays; ``glass_mesh`` always, one
+    zero row per slot (no triangle) where the frame has none (a zero-size array would not memory-map)."""
+    arrays = {**generator_inputs(frame, glass_count, bounds), **refraction_targets(frame)}
+    arrays.setdefault(GLASS_MESH_KEY, np.zeros((glass_count, 1, 6, 3), np.float32))
+    return arrays
 
 
 def load_object_textures(dataset_dir: os.PathLike | str, manifest: dict) -> list[np.ndarray]:

@@ -39,6 +39,8 @@ class AnalyticOptions:
     before rays that hit are dropped. ``bilinear`` False reads the buffers at the nearest
     pixel and takes the surface point read there as the hit (no tangent-plane step): the
     ablation the issue measured; ``tap_planes`` False uses only the bilinear-mean plane.
+    ``mesh_reflections``: total internal reflections a ray follows inside a glass object whose
+    triangles the inputs carry (``glass_mesh``, image_space/mesh_trace.py) before it is marked.
     """
 
     exit_steps: int = 5
@@ -49,3 +51,4 @@ class AnalyticOptions:
     chunk: int = 16
     bilinear: bool = True
     tap_planes: bool = True
+    mesh_reflections: int = 8

@@ -15,6 +15,10 @@ failed. The published methods it follows:
   through the bilinear mean. Exact after one step on planar faces.
 - Davis & Wyman 2007: on total internal reflection, reflect and search the layer's
   front/back interval for the next interface, a bounded number of times, then give up.
+- Where the inputs carry a glass object's own triangles (``glass_mesh``: small objects such as
+  gems, which the export and the preview read from the scene), the ray that entered it is traced
+  against them instead, with its internal reflections (image_space/mesh_trace.py), as real-time
+  gem shaders do; the march then goes on from where it leaves.
 - McGuire & Mara 2014 (screen-space marching): the exit ray is clipped to the view
   frustum and marched with perspective-correct steps (1/w linear in screen space, a fixed
   number per ray, so the stride grows with the resolution) against the opaque buffer and
@@ -46,6 +50,7 @@ from ..formats.frames import GLASS_INPUT_LAYOUT, OPAQUE_INPUT_LAYOUT, SceneBound
 from ..formats.refraction_prior import (CONVERGED, CREASE_COSINE, EPS, REASON_NO_HIT, REASON_OFF_SCREEN, REASON_OK,
                                         REASON_TIR, AnalyticOptions)
 from .glass_slots import nearest_first
+from .mesh_trace import trace_inside
 from .projection import project_to_ndc
 
 _AIR, _OPAQUE = -1, -2  # march outcomes besides "entered glass layer j >= 0"
@@ -53,6 +58,7 @@ _F32 = np.float32
 RAYS_PER_TASK = 4096  # glass pixels traced together: big enough for numpy's loops, small enough to share out
 _INF = np.float32(np.inf)
 _OPAQUE_POSITION = layout_slice(OPAQUE_INPUT_LAYOUT, "position")
+_GLASS_COVERAGE = layout_slice(GLASS_INPUT_LAYOUT, "coverage")
 
 
 # -- vector helpers ------------------------------------------------------------------------------
@@ -182,6 +188,10 @@ class _Buffers:
         self._tap_rows = np.array([[0.0, 0.0, 1.0, 1.0]], _F32)
         self._tap_cols = np.array([[0.0, 1.0, 0.0, 1.0]], _F32)
         self.diagonal = float(_norm(self.box_high - self.box_low))
+        # the glass objects' own triangles where the inputs carry them (N, L, T, 6, 3), and which have any
+        self.meshes = np.asarray(batch["glass_mesh"], _F32) if batch.get("glass_mesh") is not None else None
+        self.has_mesh = (np.zeros((self.n, self.layers), bool) if self.meshes is None or self.meshes.shape[2] == 0
+                         else np.abs(self.meshes[:, :, :, 0:3]).reshape(self.n, self.layers, -1).max(-1) > 0)
 
     def _peel_fronts(self):
         """The glass fronts at each pixel in depth order, whatever layer holds them: peel k is the
@@ -400,6 +410,29 @@ class _Tracer:
             tir[ids] = tir_r
         return point, refracted, tir
 
+    def exit_glass(self, frame, layer, entry, direction):
+        """Where the ray that entered glass layer ``layer`` at ``entry`` leaves it: along the object's own triangles
+        where the inputs carry them (image_space/mesh_trace.py, with its internal reflections), else from the
+        layer's back surface (exit_layer). -> (exit point, direction out, total internal reflection, length of
+        the first straight segment inside)."""
+        point = np.zeros_like(entry)
+        refracted = np.zeros_like(direction)
+        tir = np.zeros(len(entry), bool)
+        length = np.zeros(len(entry), _F32)
+        meshed = self.b.has_mesh[frame, layer]
+        rest = np.flatnonzero(~meshed)
+        if len(rest):
+            point[rest], refracted[rest], tir[rest] = self.exit_layer(frame[rest], layer[rest], entry[rest],
+                                                                      direction[rest])
+            length[rest] = _norm(point[rest] - entry[rest])
+        for f, l in {(int(f), int(l)) for f, l in zip(frame[meshed], layer[meshed])}:
+            ids = np.flatnonzero(meshed & (frame == f) & (layer == l))
+            point[ids], refracted[ids], left, length[ids] = trace_inside(
+                self.b.meshes[f, l], entry[ids], direction[ids], float(self.b.ior[f, l]), self.o.mesh_reflections,
+                self.b.diagonal)
+            tir[ids] = ~left
+        return point, refracted, tir, length
+
     def through_intersection(self, frame, first, second, point, direction, surface):
         """Two glass objects that intersect: inside ``first`` the ray meets ``second``'s front at
         ``point``. Every interface is air to glass, as Cycles' per-surface IOR has it: refract
@@ -580,10 +613,12 @@ class _Tracer:
 
 
 def _batched(inputs: dict) -> dict:
-    """generator_inputs' arrays of one frame (opaque (C,H,W), V (4,4)) or of a batch (N,C,H,W), as a batch."""
+    """generator_inputs' arrays of one frame (opaque (C,H,W), V (4,4)) or of a batch (N,C,H,W), as a batch;
+    ``glass_mesh`` (L,T,6,3) or (N,L,T,6,3) where the inputs carry it."""
+    names = ("opaque", "glass", "V", "P") + (("glass_mesh",) if inputs.get("glass_mesh") is not None else ())
     if np.ndim(inputs["opaque"]) == 3:
-        return {name: np.asarray(inputs[name])[None] for name in ("opaque", "glass", "V", "P")}
-    return {name: np.asarray(inputs[name]) for name in ("opaque", "glass", "V", "P")}
+        return {name: np.asarray(inputs[name])[None] for name in names}
+    return {name: np.asarray(inputs[name]) for name in names}
 
 
 def _in_slices(work, items: np.ndarray, threads: int | None) -> list:
@@ -616,13 +651,12 @@ def _trace_paths(b: _Buffers, tracer: _Tracer, options: AnalyticOptions, first_l
     result_reason = np.full((len(pixels),), REASON_NO_HIT, np.int64)
     active = np.arange(len(pixels))
     for traversal in range(options.max_traversals):
-        exit_point, out_direction, tir = tracer.exit_layer(frame, layer, entry, direction)
+        exit_point, out_direction, tir, straight = tracer.exit_glass(frame, layer, entry, direction)
         result_position[active[tir]] = exit_point[tir]
         result_reason[active[tir]] = REASON_TIR
         # inside the glass: an opaque surface ends the path early; another glass object's front
         # (the two intersect) is an interface of its own
-        inside, t_in, surface_in, _ = tracer.march(frame, entry, direction, t_limit=_norm(exit_point - entry),
-                                                   exclude=layer)
+        inside, t_in, surface_in, _ = tracer.march(frame, entry, direction, t_limit=straight, exclude=layer)
         stopped = ~tir & (inside == _OPAQUE)
         result_position[active[stopped]] = (entry + t_in[:, None] * direction)[stopped]
         result_reason[active[stopped]] = REASON_OK
@@ -702,13 +736,17 @@ def prior_channels(inputs: dict, bounds: SceneBounds, options: AnalyticOptions |
     """(N, PRIOR_CHANNELS, H, W) float32, B's ``prior`` input (ml/refraction/prior.py): the prior's position
     (normalised by ``bounds``), its NDC, validity and one-hot failure reason (formats/refraction_prior.PRIOR_LAYOUT).
 
-    Where the prior failed the position is the opaque point at the pixel (refraction ignored).
+    Where the prior failed on a glass pixel the position is analytic_refraction's stand-in (the exit point
+    under total internal reflection, where the ray leaves the screen, or where it first passes behind an
+    opaque surface): it scores better than the pixel's own opaque point (bench/results/gate.md), and a B
+    shipped without training then gives exactly the prior. Off the glass it is the opaque point.
     """
     batch = _batched(inputs)
     traced = analytic_refraction(batch, bounds, options)
     valid = traced["valid"]
+    glass = np.asarray(batch["glass"], _F32)[:, :, _GLASS_COVERAGE].max(axis=1) > 0.5  # (N, 1, H, W)
     opaque = bounds.denormalise(np.asarray(batch["opaque"], _F32)[:, _OPAQUE_POSITION])
-    position = np.where(valid, traced["position"], opaque)
+    position = np.where(valid | glass, traced["position"], opaque)
     ndc = np.stack([project_to_ndc(position[i], batch["V"][i], batch["P"][i])[0] for i in range(len(position))])
     reason = traced["reason"]
     channels = [bounds.normalise(position), ndc, valid, reason == REASON_OFF_SCREEN, reason == REASON_NO_HIT,

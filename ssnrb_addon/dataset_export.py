@@ -19,6 +19,7 @@ from . import apply_state, object_textures, render_modes, roles as roles_module
 from .console_log import blender_output_to, errors_name_the_log
 from .render import FrameRenderer, RenderJob
 from ..vocabulary import PRESETS
+from .glass_mesh import glass_mesh_array
 from .sampling import sample_state
 from .scratch import Scratch
 
@@ -206,7 +207,8 @@ def _render_frames(scene, roles, settings: ExportSettings, manifest: dict, out: 
                 gbuffer, screen, beauty, timings = renderer.render_frame(frame_seed)
                 meta = {"frame_index": frame_index, "seed": frame_seed, "camera": camera, "state": state,
                         "render_seconds": timings}
-                dataset_folder.write_frame(out, frame_index, gbuffer, screen, beauty, meta)
+                dataset_folder.write_frame(out, frame_index, gbuffer, screen, beauty, meta,
+                                           glass_mesh=glass_mesh_array(scene, roles))
                 dataset_folder.mark_frames_done(out, [frame_index])
                 summary.rendered.append(frame_index)
             if frame_index in references:

@@ -272,7 +272,8 @@ class PreviewFrame:
 def render_preview_frame(scene, roles, bounds, size: tuple[int, int], samples: int, compare: bool) -> PreviewFrame:
     """The preview's EEVEE renders of the current camera view at ``size`` (width, height), instrumented and
     restored, and B's inputs from them."""
-    from ..formats.frames import CAMERA_PROJECTION_KEY, CAMERA_VIEW_KEY, generator_inputs
+    from ..formats.frames import CAMERA_PROJECTION_KEY, CAMERA_VIEW_KEY, GLASS_MESH_KEY, generator_inputs
+    from .glass_mesh import glass_mesh_array
 
     uniform_world = world_is_uniform(scene.world)  # before instrument_world replaces it
     with blender_output_kept_on_failure("preview G-buffers"), Scratch() as scratch:
@@ -287,6 +288,9 @@ def render_preview_frame(scene, roles, bounds, size: tuple[int, int], samples: i
         milliseconds = (time.perf_counter() - start) * 1e3
     frame = {**gbuffer, CAMERA_VIEW_KEY: np.array(camera["view"]),
              CAMERA_PROJECTION_KEY: np.array(camera["projection"])}
+    mesh = glass_mesh_array(scene, roles)  # the prior traces inside the small glass objects (gems) on their triangles
+    if mesh is not None:
+        frame[GLASS_MESH_KEY] = mesh
     inputs = generator_inputs(frame, len(roles.glass), bounds)
     return PreviewFrame(gbuffer=gbuffer, images=images, camera=camera, inputs=inputs, milliseconds=milliseconds)
 
@@ -362,8 +366,8 @@ def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0
         start = time.perf_counter()
         # no point on screen: with the comparison, EEVEE's own refraction there (it traces what lies off screen
         # through its probes) given the absorption it ignores; without, the world along the exit direction
-        # (a B on the analytic base keeps the prior's point where the prior failed, as bad as no refraction:
-        # bench/results/table1.md, so those pixels count as having none)
+        # (a B on the analytic base keeps the prior's stand-in point where the prior failed, no refracted
+        # point: bench/results/table1.md, so those pixels count as having none)
         if prior is not None:
             from ..formats.frames import layout_slice
             from ..formats.refraction_prior import PRIOR_LAYOUT

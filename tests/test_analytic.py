@@ -14,6 +14,8 @@ Measured when the bounds were set (ml/refraction/analytic.py defaults, 3 frames 
   reads 4.7 %.
 - sphere, IOR 1.5: 94.6 % of 392 within 1e-2 (median 9e-4); nearest-pixel reads 0 %, no exit
   refinement 9.0 %, IOR 1.45 0.3 %.
+- slab traced inside its own triangles (the export's glass_mesh, image_space/mesh_trace.py): 99.3 %
+  of 440 within 1e-3; IOR 1.45 11.8 %, faces 0.05 out along their normals 0.9 %.
 """
 
 import math
@@ -96,10 +98,16 @@ def _with_ior(batch, ior):
     return wrong
 
 
+def _screen_space(batch):
+    """The batch without the glass object's triangles: the prior's screen-space path alone."""
+    return {k: v for k, v in batch.items() if k != "glass_mesh"}
+
+
 def test_prior_matches_the_mesh_tracer_on_exported_slab_and_sphere(exported):
-    glass, batch, _, covered, _, target_valid = exported
+    glass, full_batch, _, covered, _, target_valid = exported
+    batch = _screen_space(full_batch)
     tolerance, bound = (1e-3, 0.975) if glass == "slab" else (1e-2, 0.90)
-    fraction, pixels, prior = _fraction_within(exported, tolerance)
+    fraction, pixels, prior = _fraction_within(exported, tolerance, batch=batch)
     print(f"{glass}: {fraction:.4f} of {pixels} within {tolerance}")
     assert pixels >= 0.8 * (covered & target_valid).sum() and pixels > 300
     assert fraction >= bound
@@ -111,11 +119,34 @@ def test_prior_matches_the_mesh_tracer_on_exported_slab_and_sphere(exported):
         assert torch.allclose(alone["position"], prior["position"][i:i + 1], atol=1e-5)
     # the bound fails when the method is broken: the IOR misread, the exit not refined, nearest reads
     for name, options, data in (("ior 1.45", None, _with_ior(batch, 1.45)),
-                                ("no exit refinement", AnalyticOptions(exit_steps=0), None),
-                                ("nearest-pixel reads", AnalyticOptions(bilinear=False), None)):
+                                ("no exit refinement", AnalyticOptions(exit_steps=0), batch),
+                                ("nearest-pixel reads", AnalyticOptions(bilinear=False), batch)):
         broken, _, _ = _fraction_within(exported, tolerance, options, data)
         print(f"  broken ({name}): {broken:.4f}")
         assert broken < bound - 0.2, name
+
+
+def test_prior_inside_the_exported_glass_mesh_matches_the_mesh_tracer(exported):
+    """The export writes the glass object's triangles (contract.GLASS_MESH_FILE); with them the prior traces
+    inside the object itself (image_space/mesh_trace.py) instead of reading its back surface."""
+    glass, batch, _, covered, _, target_valid = exported
+    if glass == "sphere":  # 3968 triangles, over mesh_trace.MESH_TRIANGLE_LIMIT: no rows, the screen-space path
+        assert float(batch["glass_mesh"].abs().amax()) == 0.0
+        return
+    assert float(batch["glass_mesh"].abs().amax()) > 0  # the slab's 12 triangles were written
+    tolerance, bound = 1e-3, 0.99
+    fraction, pixels, _ = _fraction_within(exported, tolerance)
+    screen_space, _, _ = _fraction_within(exported, tolerance, batch=_screen_space(batch))
+    print(f"{glass} inside its mesh: {fraction:.4f} of {pixels} within {tolerance} (screen space {screen_space:.4f})")
+    assert fraction >= bound and fraction >= screen_space
+    # broken: the IOR misread, or each face 0.05 units out along its normal (the slab is 0.3 thick)
+    broken_ior, _, _ = _fraction_within(exported, tolerance, batch=_with_ior(batch, 1.45))
+    moved = dict(batch)
+    moved["glass_mesh"] = batch["glass_mesh"].clone()
+    moved["glass_mesh"][..., 0:3, :] += 0.05 * batch["glass_mesh"][..., 3:6, :]
+    broken_moved, _, _ = _fraction_within(exported, tolerance, batch=moved)
+    print(f"  broken: IOR 1.45 {broken_ior:.4f}, faces moved out {broken_moved:.4f}")
+    assert broken_ior < bound - 0.2 and broken_moved < bound - 0.2
 
 
 # -- synthetic frames: exact sphere tracer and plane geometry ------------------------------------------

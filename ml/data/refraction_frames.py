@@ -26,12 +26,12 @@ from ...formats.frames import SceneBounds, frame_arrays, load_frame, load_object
 
 
 CACHE_DIR_NAME = ".ssnrb_cache"
-CACHE_VERSION = 1
+CACHE_VERSION = 2  # 2: glass_mesh
 CACHE_META = "cache.json"
 
 
 ARRAY_NAMES = ("opaque", "glass", "glass_mask", "target_position", "target_valid", "target_uv",
-               "target_object_index", "target_albedo", "screen", "V", "P")
+               "target_object_index", "target_albedo", "screen", "V", "P", "glass_mesh")
 
 
 def _cache_key(manifest: dict, split: str, frames: list[int]) -> str:

@@ -21,8 +21,10 @@ _INPUTS = ("opaque", "glass", "V", "P")
 
 
 def as_arrays(batch: dict) -> dict:
-    """B's inputs and the camera of a batch (RefractionFrames.batch's tensors) as float32 numpy arrays."""
-    return {name: batch[name].detach().to("cpu", torch.float32).numpy() for name in _INPUTS}
+    """B's inputs and the camera of a batch (RefractionFrames.batch's tensors), and the glass objects' triangles
+    where it has them, as float32 numpy arrays."""
+    names = _INPUTS + (("glass_mesh",) if batch.get("glass_mesh") is not None else ())
+    return {name: batch[name].detach().to("cpu", torch.float32).numpy() for name in names}
 
 
 def analytic_refraction(batch: dict, bounds: SceneBounds, options: AnalyticOptions | None = None) -> dict:

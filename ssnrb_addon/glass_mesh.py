@@ -1,0 +1,59 @@
+"""The glass objects' own triangles, read from the scene for the prior's mesh path (image_space/mesh_trace.py).
+
+World space, as evaluated (modifiers applied) at the current frame: per glass slot its triangles'
+corners and their shading normals (Blender's corner normals: a flat face gives its face normal, a
+smooth one the vertex normals that Cycles interpolates), as one (L, T, 6, 3) float32 array
+zero-padded to the longest. Objects over MESH_TRIANGLE_LIMIT triangles get no rows: the prior stays
+screen-space for them. The export writes this array per frame (contract.GLASS_MESH_FILE) and the
+preview passes it with B's inputs, so both run the same prior.
+"""
+
+from __future__ import annotations
+
+import bpy
+import numpy as np
+
+from ..image_space.mesh_trace import MESH_TRIANGLE_LIMIT
+
+
+def _triangles(obj, depsgraph) -> np.ndarray | None:
+    """(T, 6, 3) world corners and shading normals of one object, None when it has too many triangles."""
+    if obj.type != "MESH" or len(obj.data.polygons) > MESH_TRIANGLE_LIMIT:
+        return None
+    evaluated = obj.evaluated_get(depsgraph)
+    mesh = evaluated.to_mesh()
+    try:
+        mesh.calc_loop_triangles()
+        count = len(mesh.loop_triangles)
+        if count == 0 or count > MESH_TRIANGLE_LIMIT:
+            return None
+        vertices = np.empty(len(mesh.vertices) * 3, np.float64)
+        mesh.vertices.foreach_get("co", vertices)
+        corners = np.empty(count * 3, np.int64)
+        mesh.loop_triangles.foreach_get("vertices", corners)
+        loops = np.empty(count * 3, np.int64)
+        mesh.loop_triangles.foreach_get("loops", loops)
+        corner_normals = np.empty(len(mesh.corner_normals) * 3, np.float64)
+        mesh.corner_normals.foreach_get("vector", corner_normals)
+        matrix = np.array(evaluated.matrix_world, np.float64)
+    finally:
+        evaluated.to_mesh_clear()
+    world = vertices.reshape(-1, 3) @ matrix[:3, :3].T + matrix[:3, 3]
+    normals = corner_normals.reshape(-1, 3)[loops] @ np.linalg.inv(matrix[:3, :3])
+    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+    return np.concatenate([world[corners].reshape(-1, 3, 3), normals.reshape(-1, 3, 3)], axis=1).astype(np.float32)
+
+
+def glass_mesh_array(scene, roles) -> np.ndarray | None:
+    """(L, T, 6, 3) float32 for the glass slots of ``roles`` (roles.SceneRoles), or None when no glass object is
+    small enough to trace against its triangles."""
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    per_slot = [_triangles(scene.objects[glass.name], depsgraph) for glass in roles.glass]
+    longest = max((len(t) for t in per_slot if t is not None), default=0)
+    if not longest:
+        return None
+    array = np.zeros((len(per_slot), longest, 6, 3), np.float32)
+    for slot, triangles in enumerate(per_slot):
+        if triangles is not None:
+            array[slot, :len(triangles)] = triangles
+    return array

@@ -1,0 +1,119 @@
+"""Rays inside a glass mesh (image_space/mesh_trace.py) against tests/reference_tracer.py on a faceted gem at IOR 2.4.
+
+The gem: a convex brilliant-like hull (table, crown, girdle, pavilion to a culet), flat-shaded, over
+a floor; camera rays from above and aside. The reference follows each camera ray in float64 with up
+to 8 total internal reflections (an export's --tir-reflections for gems); the test enters the gem with
+the mesh's own first hit, traces inside with image_space.mesh_trace.trace_inside and meets the floor
+plane. A third of the paths that reach the floor reflect inside first (up to 7 times).
+"""
+
+import math
+
+import numpy as np
+import pytest
+import trimesh
+from reference_tracer import camera_matrices, trace_refraction
+
+from ssnrb.formats.camera import camera_ray_directions
+from ssnrb.image_space import mesh_trace
+
+IOR = 2.4
+FLOOR_Z = -1.0
+REFLECTIONS = 8
+
+
+def gem_mesh() -> trimesh.Trimesh:
+    """Table ring, girdle ring and culet, 8-fold, as a convex hull (outward winding)."""
+    points = [(0.0, 0.0, -0.85)]
+    for k in range(8):
+        angle = 2 * math.pi * k / 8
+        points.append((math.cos(angle), math.sin(angle), 0.0))
+        half = angle + math.pi / 8
+        points.append((0.55 * math.cos(half), 0.55 * math.sin(half), 0.35))
+    return trimesh.convex.convex_hull(np.array(points))
+
+
+def as_glass_mesh(mesh: trimesh.Trimesh) -> np.ndarray:
+    """(T, 6, 3): corners and their (flat) shading normals, as the export writes glass_mesh."""
+    corners = mesh.vertices[mesh.faces]
+    normals = np.repeat(mesh.face_normals[:, None], 3, axis=1)
+    return np.concatenate([corners, normals], axis=1).astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    gem = gem_mesh()
+    floor = trimesh.Trimesh([(-20, -20, FLOOR_Z), (20, -20, FLOOR_Z), (20, 20, FLOOR_Z), (-20, 20, FLOOR_Z)],
+                            [(0, 1, 2), (0, 2, 3)], process=False)
+    view, projection = camera_matrices((1.2, -2.4, 2.6), (0.0, 0.0, -0.1), (0, 0, 1), math.radians(30), 1.0, 0.1, 100)
+    origin, directions = camera_ray_directions(view, projection, 48, 48)
+    reference = trace_refraction(origin, directions, [(gem, IOR, False)], [floor], tir_reflections=REFLECTIONS)
+    return gem, origin, directions.reshape(-1, 3), reference
+
+
+def _through_gem(scene, reflections, ior=IOR):
+    """Each camera ray into the gem, traced inside, to the floor: (position (M, 3), usable (M,))."""
+    gem, origin, directions, _ = scene
+    mesh = as_glass_mesh(gem)
+    rays = len(directions)
+    start = np.repeat(np.asarray(origin, np.float32)[None], rays, axis=0)
+    t, triangle, _, _ = mesh_trace.nearest_hit(mesh, start, directions.astype(np.float32),
+                                               np.full(rays, -1), 1e-6)
+    entered = np.isfinite(t)
+    normal = mesh[triangle, 3]
+    d = directions.astype(np.float32)
+    cosine = -np.sum(d * normal, axis=1)
+    k = 1 - (1 / IOR) ** 2 * (1 - cosine ** 2)
+    inside = d / IOR + ((cosine / IOR) - np.sqrt(np.maximum(k, 0)))[:, None] * normal
+    point = start + t[:, None] * d
+    exit_point, leaving, left, first = mesh_trace.trace_inside(mesh, point[entered], inside[entered], ior,
+                                                               reflections, 5.0)
+    position = np.full((rays, 3), np.nan, np.float32)
+    usable = np.zeros(rays, bool)
+    down = left & (leaving[:, 2] < 0)
+    floor_t = (FLOOR_Z - exit_point[:, 2]) / np.where(down, leaving[:, 2], -1.0)
+    ids = np.flatnonzero(entered)
+    position[ids[down]] = (exit_point + floor_t[:, None] * leaving)[down]
+    usable[ids[down]] = True
+    assert np.all(first[left] > 0)
+    return position, usable, entered
+
+
+def _agreement(scene, reflections, ior=IOR):
+    _, _, _, reference = scene
+    position, usable, entered = _through_gem(scene, reflections, ior)
+    valid = reference["valid"].reshape(-1)
+    through = reference["interfaces"].reshape(-1) >= 2
+    both = usable & valid & through
+    error = np.linalg.norm(position - reference["position"].reshape(-1, 3), axis=1)
+    compared = valid & through & entered
+    return float(np.mean((error < 1e-3)[compared] & both[compared])), int(compared.sum())
+
+
+def test_rays_inside_a_gem_follow_the_reference_through_internal_reflections(scene):
+    _, _, _, reference = scene
+    valid = reference["valid"].reshape(-1) & (reference["interfaces"].reshape(-1) >= 2)
+    reflected = reference["reflections"].reshape(-1)[valid]
+    assert valid.sum() > 200
+    assert np.mean(reflected > 0) > 0.25  # a third reflect inside, up to 7 times: the reflections are under test
+    fraction, compared = _agreement(scene, REFLECTIONS)
+    print(f"within 1e-3 of the reference: {fraction:.4f} of {compared}")
+    assert fraction >= 0.98
+    # broken: no reflection followed (the first total internal reflection gives up), the IOR inside misread
+    broken, _ = _agreement(scene, 0)
+    print(f"  no reflections: {broken:.4f}")
+    assert broken < 0.75
+    broken, _ = _agreement(scene, REFLECTIONS, ior=2.3)
+    print(f"  IOR 2.3 inside: {broken:.4f}")
+    assert broken < 0.5
+
+
+def test_padding_rows_are_never_hit():
+    mesh = as_glass_mesh(gem_mesh())
+    padded = np.concatenate([mesh, np.zeros((7, 6, 3), np.float32)])
+    origin = np.zeros((5, 3), np.float32)
+    direction = np.array([[0, 0, 1], [1, 0, 0], [0, 1, -1], [0.3, 0.2, 0.1], [-1, -1, 0]], np.float32)
+    a = mesh_trace.trace_inside(mesh, origin, direction, IOR, REFLECTIONS, 5.0)
+    b = mesh_trace.trace_inside(padded, origin, direction, IOR, REFLECTIONS, 5.0)
+    for x, y in zip(a, b):
+        assert np.array_equal(x, y)
