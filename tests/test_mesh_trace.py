@@ -117,3 +117,33 @@ def test_padding_rows_are_never_hit():
     b = mesh_trace.trace_inside(padded, origin, direction, IOR, REFLECTIONS, 5.0)
     for x, y in zip(a, b):
         assert np.array_equal(x, y)
+
+
+def test_a_frames_glass_mesh_is_read_and_a_damaged_one_names_its_file(tmp_path):
+    """frames/N/glass_mesh.npy (contract.GLASS_MESH_FILE) reaches the trainer's batch as ``glass_mesh`` and the
+    prior's mesh path; a frame without one gets no triangles; a damaged one is refused naming the file."""
+    from synthetic_dataset import write_synthetic_dataset
+
+    from ssnrb.errors import SsnrbError
+    from ssnrb.formats import contract
+    from ssnrb.formats.frames import load_frame
+    from ssnrb.ml.data.refraction_frames import RefractionFrames
+
+    manifest = write_synthetic_dataset(tmp_path, frames=10, resolution=16, beauty=False)
+    glass_count = len(manifest["glass"])
+    gem = as_glass_mesh(gem_mesh())
+    mesh = np.zeros((glass_count, len(gem), 6, 3), np.float32)
+    mesh[0] = gem
+    for index in range(10):
+        np.save(contract.frame_dir(tmp_path, index) / contract.GLASS_MESH_FILE, mesh)
+    batch = RefractionFrames(tmp_path, "train", cache=False).batch([0, 1])
+    assert tuple(batch["glass_mesh"].shape) == (2, glass_count, len(gem), 6, 3)
+    assert np.array_equal(batch["glass_mesh"][1].numpy(), mesh)
+    (contract.frame_dir(tmp_path, 3) / contract.GLASS_MESH_FILE).unlink()
+    assert "glass_mesh" not in load_frame(tmp_path, 3)
+    np.save(contract.frame_dir(tmp_path, 4) / contract.GLASS_MESH_FILE, mesh[:, :, :4])
+    with pytest.raises(SsnrbError, match="000004.*glass_mesh.npy"):
+        load_frame(tmp_path, 4)
+    (contract.frame_dir(tmp_path, 5) / contract.GLASS_MESH_FILE).write_bytes(b"not an array")
+    with pytest.raises(SsnrbError, match="000005.*glass_mesh.npy"):
+        load_frame(tmp_path, 5)
