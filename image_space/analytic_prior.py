@@ -51,6 +51,8 @@ from ..formats.refraction_prior import (CONVERGED, CREASE_COSINE, EPS, REASON_NO
                                         REASON_TIR, AnalyticOptions)
 from .glass_slots import nearest_first
 from .mesh_trace import trace_inside
+from .vectors import dot as _dot, norm as _norm, normalise as _normalise, reflect as _reflect, \
+    refract as _refract, sum3 as _sum3
 from .projection import project_to_ndc
 
 _AIR, _OPAQUE = -1, -2  # march outcomes besides "entered glass layer j >= 0"
@@ -59,39 +61,6 @@ RAYS_PER_TASK = 4096  # glass pixels traced together: big enough for numpy's loo
 _INF = np.float32(np.inf)
 _OPAQUE_POSITION = layout_slice(OPAQUE_INPUT_LAYOUT, "position")
 _GLASS_COVERAGE = layout_slice(GLASS_INPUT_LAYOUT, "coverage")
-
-
-# -- vector helpers ------------------------------------------------------------------------------
-
-def _sum3(v):
-    """Sum over a last axis of 3 (numpy's reduction is slow on so short an axis)."""
-    return v[..., 0] + v[..., 1] + v[..., 2]
-
-
-def _dot(a, b):
-    """Dot product over a last axis of 3, component by component (no 3-wide temporary)."""
-    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
-
-
-def _normalise(v):
-    return v / np.maximum(np.sqrt(_sum3(v * v)), _F32(1e-12))[..., None]
-
-
-def _norm(v, axis=-1, keepdims=False):
-    return np.sqrt((v * v).sum(axis, keepdims=keepdims))
-
-
-def _refract(direction, normal, eta):
-    """Snell in vector form; ``normal`` faces the incoming ray. -> (direction, total internal reflection)."""
-    cos_i = np.maximum(-_dot(direction, normal), _F32(0.0))
-    k = _F32(1.0) - eta * eta * (_F32(1.0) - cos_i * cos_i)
-    tir = k < 0.0
-    out = eta[:, None] * direction + (eta * cos_i - np.sqrt(np.maximum(k, _F32(0.0))))[:, None] * normal
-    return _normalise(out), tir
-
-
-def _reflect(direction, normal):
-    return direction - _F32(2.0) * _dot(direction, normal)[:, None] * normal
 
 
 def _planes(table, ok):

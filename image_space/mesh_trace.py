@@ -16,24 +16,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from .vectors import cross as _cross, dot as _dot, normalise as _normalise, refract
+
 _F32 = np.float32
 # objects with more triangles stay screen-space: the test is rays x triangles, brute force
 MESH_TRIANGLE_LIMIT = 2048
 # rays x triangles per Möller–Trumbore batch
 _PAIRS_PER_BATCH = 1 << 21
-
-
-def _cross(a, b):
-    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1], a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
-                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
-
-
-def _dot(a, b):
-    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
-
-
-def _normalise(v):
-    return v / np.maximum(np.sqrt(_dot(v, v)), _F32(1e-12))[..., None]
 
 
 def mesh_triangles(mesh: np.ndarray) -> np.ndarray:
@@ -113,14 +102,12 @@ def trace_inside(mesh: np.ndarray, origin: np.ndarray, direction: np.ndarray, io
                             + v[:, None] * corners[:, 5])
         geometric = _cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])  # along the ray: leaving
         outward = np.where((_dot(normal, geometric) >= 0)[:, None], normal, -normal)
-        cosine = _dot(d, outward)  # > 0: the ray meets the surface from inside
-        k = 1 - eta * eta * (1 - cosine * cosine)
-        out = k >= 0
-        refracted = eta * d + (np.sqrt(np.maximum(k, 0)) - eta * cosine)[:, None] * outward
+        refracted, tir = refract(d, -outward, np.full(len(d), eta))
+        out = ~tir
         origin[active] = point
-        leaving[active] = np.where(out[:, None], _normalise(refracted), d)
+        leaving[active] = np.where(out[:, None], refracted, d)
         left[active] = out
-        reflected = _normalise(d - 2 * cosine[:, None] * outward)
+        reflected = _normalise(d - 2 * _dot(d, outward)[:, None] * outward)
         direction[active] = np.where(out[:, None], d, reflected)
         skip[active] = triangle
         active = active[~out]
