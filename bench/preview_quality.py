@@ -9,6 +9,8 @@ materials and world untouched:
   (the weight-free default B; on bunny and buddha a trained B scores as the prior, bench/results/table1.md);
 - ``analytic_shaded``: the same points with the preview's glass shading (ssnrb_addon/glass_shading.py), and
   EEVEE's own refraction (given the absorption it ignores) where the prior has no point (the button's image);
+- ``analytic_shaded_screen_space``: where the scene has glass objects small enough for the prior to trace inside
+  their triangles (gems), the same without them: the screen-space prior alone;
 - ``analytic_shaded_lit``: the same with *Compare with EEVEE* off: the world along the exit direction where the
   prior has no point, the lit glass-free image outside the glass;
 - ``eevee_equal_time``: EEVEE at its best at the TAA samples that take what ``analytic_shaded_lit`` takes;
@@ -141,6 +143,18 @@ def _frame_rows(scene, roles, bounds, size, samples, reference_spp, figure, reco
     images["analytic_shaded"] = np.where(valid[..., None], shaded["glass"], np.where(glass[..., None], own,
                                                                                       frame.images["eevee"]))
     rows["analytic_shaded"] = {"seconds": eevee_seconds + prior_seconds + shading_seconds}
+    if frame.inputs.get("glass_mesh") is not None:  # what tracing inside the glass objects' triangles buys
+        start = time.perf_counter()
+        screen_prior = analytic_prior.prior_channels({k: v for k, v in frame.inputs.items() if k != "glass_mesh"},
+                                                     bounds)[0]
+        seconds = time.perf_counter() - start
+        screen_points, screen_valid = bounds.denormalise(screen_prior[0:3]), (screen_prior[5] > 0.5) & glass
+        start = time.perf_counter()
+        screen = shade_glass(frame.gbuffer, frame.inputs, frame.camera, screen_points, lit, optics, world, bounds)
+        images["analytic_shaded_screen_space"] = np.where(
+            screen_valid[..., None], screen["glass"],
+            np.where(glass[..., None], frame.images["eevee"] * screen["surface"].absorbed, frame.images["eevee"]))
+        rows["analytic_shaded_screen_space"] = {"seconds": eevee_seconds + seconds + time.perf_counter() - start}
     # Compare with EEVEE off: the world along the exit direction where the prior has no point, the lit
     # glass-free image outside the glass, no comparison render
     start = time.perf_counter()
