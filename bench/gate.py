@@ -7,7 +7,8 @@ Each scene is exported at the draft preset without test references (as the Bake 
 Bake trains (``train --size s --steps 2000``, gate on) with seeds 0..n-1. The gate's own numbers (val albedo
 L1 of the trained B, the prior alone, refraction ignored) come from each run's shipped.json; the test split
 is then scored with ``score`` for the shipped run, the trained B by its own checkpoint, and the identity,
-analytic and oracle references. Target (issue #25): shipped albedo L1 at most min(prior, identity).
+analytic and oracle references, and the gate's prior candidate as the bake would ship it. Target (issue #25):
+shipped albedo L1 at most min(prior as shipped, identity); score's analytic reference beside it.
 """
 
 from __future__ import annotations
@@ -24,13 +25,16 @@ REFERENCES = ("identity", "analytic", "oracle")
 
 
 def _scored(dataset: Path, run: Path, trained: Path) -> dict:
+    from ..formats.run_folder import CANDIDATES_DIR
     from ..ml.eval.score import score
 
     # one score call per run: score names a run by its folder, and the trained checkpoint lives in the same one
     rows = [score(dataset, runs=[run], methods=[], split="test", timing_repeats=1)["rows"][0],
+            score(dataset, runs=[run / CANDIDATES_DIR / "prior"], methods=[], split="test",
+                  timing_repeats=1)["rows"][0],
             score(dataset, runs=[trained], methods=list(REFERENCES), split="test", timing_repeats=1)["rows"]]
-    rows = [rows[0], *rows[1]]
-    names = ["shipped", "trained"] + list(REFERENCES)
+    rows = [rows[0], rows[1], *rows[2]]
+    names = ["shipped", "prior_as_shipped", "trained"] + list(REFERENCES)
     return {name: {"albedo_l1": row["albedo_l1"], "r_l1": row["r_l1"]} for name, row in zip(names, rows)}
 
 
@@ -69,10 +73,13 @@ def _markdown(result: dict) -> str:
     lines = [f"# What the Bake ships (`./run ssnrb bench gate`)", "",
              f"Draft preset (64 px, no test references), `train --size {result['size']} --steps {result['steps']}`"
              f" with the gate, {result['seeds']} seed(s). Albedo L1 on the **test** split (mean ± std over seeds); "
-             "shipped: what the run folder stands for; trained: the trained B's own checkpoint; prior: the "
-             "analytic reference; target: shipped ≤ min(prior, identity).", "",
-             "| scene | shipped (count) | shipped | trained | prior | identity | oracle | prior fails | met |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "shipped: what the run folder stands for; trained: the trained B's own checkpoint; prior as shipped: "
+             "the gate's prior candidate (a B of size none: the opaque point where the prior fails); prior "
+             "reference: score's analytic row (its stand-in points there, which no bake ships and the preview "
+             "does not show); target: shipped ≤ min(prior as shipped, identity).", "",
+             "| scene | shipped (count) | shipped | trained | prior as shipped | prior reference | identity | oracle "
+             "| prior fails | met |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for scene, seeds in result["scenes"].items():
         def stat(name):
             return mean_std([s["test"][name]["albedo_l1"] for s in seeds])
@@ -80,11 +87,12 @@ def _markdown(result: dict) -> str:
         for s in seeds:
             counts[s["shipped"]] = counts.get(s["shipped"], 0) + 1
         shipped = stat("shipped")
-        bound = min(stat("analytic")["mean"], stat("identity")["mean"])
+        bound = min(stat("prior_as_shipped")["mean"], stat("identity")["mean"])
         met = "yes" if shipped["mean"] <= bound * (1 + 1e-9) else f"no (+{shipped['mean'] / bound - 1:.1%})"
         fails = mean_std([s["prior_failure_share"] for s in seeds])
         lines.append(f"| {scene} | {', '.join(f'{k} {v}' for k, v in sorted(counts.items()))} | {cell(shipped)} | "
-                     f"{cell(stat('trained'))} | {cell(stat('analytic'))} | {cell(stat('identity'))} | "
+                     f"{cell(stat('trained'))} | {cell(stat('prior_as_shipped'))} | {cell(stat('analytic'))} | "
+                     f"{cell(stat('identity'))} | "
                      f"{cell(stat('oracle'))} | {fails['mean']:.1%} | {met} |")
     lines += ["", "The gate's own choice is on val (shipped.json); the test split is the check that it carries over.",
               "", "```json", json.dumps(result["machine"]), "```", ""]

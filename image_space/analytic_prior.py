@@ -60,7 +60,6 @@ _F32 = np.float32
 RAYS_PER_TASK = 4096  # glass pixels traced together: big enough for numpy's loops, small enough to share out
 _INF = np.float32(np.inf)
 _OPAQUE_POSITION = layout_slice(OPAQUE_INPUT_LAYOUT, "position")
-_GLASS_COVERAGE = layout_slice(GLASS_INPUT_LAYOUT, "coverage")
 
 
 def _planes(table, ok):
@@ -705,17 +704,14 @@ def prior_channels(inputs: dict, bounds: SceneBounds, options: AnalyticOptions |
     """(N, PRIOR_CHANNELS, H, W) float32, B's ``prior`` input (ml/refraction/prior.py): the prior's position
     (normalised by ``bounds``), its NDC, validity and one-hot failure reason (formats/refraction_prior.PRIOR_LAYOUT).
 
-    Where the prior failed on a glass pixel the position is analytic_refraction's stand-in (the exit point
-    under total internal reflection, where the ray leaves the screen, or where it first passes behind an
-    opaque surface): it scores better than the pixel's own opaque point (bench/results/gate.md), and a B
-    shipped without training then gives exactly the prior. Off the glass it is the opaque point.
+    Where the prior failed the position is the opaque point at the pixel (refraction ignored): B learns
+    better from it than from analytic_refraction's stand-in there (bench/results/design_choices.md).
     """
     batch = _batched(inputs)
     traced = analytic_refraction(batch, bounds, options)
     valid = traced["valid"]
-    glass = np.asarray(batch["glass"], _F32)[:, :, _GLASS_COVERAGE].max(axis=1) > 0.5  # (N, 1, H, W)
     opaque = bounds.denormalise(np.asarray(batch["opaque"], _F32)[:, _OPAQUE_POSITION])
-    position = np.where(valid | glass, traced["position"], opaque)
+    position = np.where(valid, traced["position"], opaque)
     ndc = np.stack([project_to_ndc(position[i], batch["V"][i], batch["P"][i])[0] for i in range(len(position))])
     reason = traced["reason"]
     channels = [bounds.normalise(position), ndc, valid, reason == REASON_OFF_SCREEN, reason == REASON_NO_HIT,

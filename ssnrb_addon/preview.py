@@ -366,8 +366,8 @@ def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0
         start = time.perf_counter()
         # no point on screen: with the comparison, EEVEE's own refraction there (it traces what lies off screen
         # through its probes) given the absorption it ignores; without, the world along the exit direction
-        # (a B on the analytic base keeps the prior's stand-in point where the prior failed, no refracted
-        # point: bench/results/table1.md, so those pixels count as having none)
+        # (a B on the analytic base keeps the prior's point where the prior failed, as bad as no refraction:
+        # bench/results/table1.md, so those pixels count as having none)
         if prior is not None:
             from ..formats.frames import layout_slice
             from ..formats.refraction_prior import PRIOR_LAYOUT

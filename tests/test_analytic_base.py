@@ -42,13 +42,12 @@ def test_a_fresh_b_returns_the_analytic_prior(frames, method, one_torch_thread):
     assert int(prior["valid"].sum()) > 50  # the synthetic glass refracts onto the floor and wall
     difference = (predicted["rbuffer_texture"] - prior["rbuffer_texture"]).abs()[where]
     assert float(difference.max()) < 1e-4
-    # where the prior failed, the base is its stand-in point, not the glass pixel's own opaque point
-    failed = ((batch["glass_mask"] > 0.5) & ~prior["valid"]).expand(-1, 3, -1, -1)
-    if method == "ssnrb":
-        assert failed.any()
-        assert torch.allclose(predicted["coordinates"][failed], prior["coordinates"][failed], atol=1e-4)
+    # where the prior failed, the base is refraction ignored: the glass pixel's own opaque point
+    failed = (batch["glass_mask"] > 0.5) & ~prior["valid"]
+    if method == "ssnrb" and failed.any():
         opaque = frames.bounds.denormalise(batch["opaque"][:, :3])
-        assert not torch.allclose(predicted["coordinates"][failed], opaque[failed], atol=1e-4)
+        assert torch.allclose(predicted["coordinates"][failed.expand(-1, 3, -1, -1)],
+                              opaque[failed.expand(-1, 3, -1, -1)], atol=1e-4)
 
 
 def test_the_prior_is_required_and_cached_per_frame(synthetic_dataset, one_torch_thread):

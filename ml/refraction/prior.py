@@ -4,7 +4,7 @@ B with ``base="analytic"`` (ml/models/generator.py) receives these channels besi
 opaque G-buffer and predicts an offset from the prior's position (ssnrb, hybrid) or from
 its NDC (screen), so the network only corrects what the image-space tracer gets wrong.
 Where the prior fails (off-screen exit, no hit, total internal reflection) the base is the
-prior's stand-in point there (analytic_prior.prior_channels), and the reason tells B so.
+opaque position at the pixel, i.e. refraction ignored, and the reason tells B so.
 """
 
 from __future__ import annotations
