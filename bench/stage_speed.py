@@ -125,9 +125,10 @@ def _accuracy(data, run, progress) -> dict:
     model = load_generator(run).eval()
     rows = {"analytic prior": lambda batch, factor: _rbuffer("analytic", None, batch, bounds, textures, factor),
             B_ROW: lambda batch, factor: _rbuffer(B_ROW, model, batch, bounds, textures, factor),
-            B_OFFSET_ROW: lambda batch, factor: _offset_upsampled(model, batch, bounds, textures, factor)}
+            B_OFFSET_ROW: lambda batch, factor: _offset_upsampled(model, batch, bounds, textures, factor,
+                                                                  offsets if factor == 1 else None)}
     table = {}
-    offsets = []
+    offsets = []  # B's mean offset from the prior per batch, from the offset row at factor 1
     torch.set_num_threads(THREADS)
     with torch.inference_mode():
         for name, rbuffer in rows.items():
@@ -138,8 +139,6 @@ def _accuracy(data, run, progress) -> dict:
                     batch = {k: v for k, v in frames.batch(range(start, min(start + 2, len(frames)))).items()
                              if k != "prior"}
                     rbuffer_metrics("ssnrb", rbuffer(batch, factor), batch, accumulators, textures, bounds)
-                    if name == B_ROW and factor == 1:
-                        offsets.append(_offset_size(model, batch, bounds))
                 table.setdefault(name, {})[str(factor)] = {"r_l1": accumulators["r_l1"].value(),
                                                            "albedo_l1": accumulators["albedo_l1"].value()}
     reference = table[B_ROW]["1"]["r_l1"]
@@ -149,37 +148,24 @@ def _accuracy(data, run, progress) -> dict:
     return {"frames": frames.frame_indices, "table": table, "b_offset_mean": sum(offsets) / len(offsets)}
 
 
-def _full_prior_and_low_output(model, batch, bounds, factor):
-    from ..ml.models.inference import generator_output
+def _offset_upsampled(model, batch, bounds, textures, factor, offsets: list | None = None):
+    """B on every factor-th pixel, its offset from the prior there upsampled and added to the full-resolution
+    prior: B's cost falls with the factor, the prior's does not. ``offsets``: where given, the mean length over
+    the glass pixels of B's offset (in the normalised box, side 2) is appended to it."""
+    from ..formats.refraction_prior import PRIOR_POSITION
+    from ..ml.models.inference import generator_output, model_bounds, rbuffer_from_output
     from ..ml.refraction.prior import prior_channels
-    from ..ml.refraction.upsample import point_sampled
+    from ..ml.refraction.upsample import glass_guide, guided_upsample, point_sampled
 
     full_prior = prior_channels(batch, bounds)
     low = point_sampled(batch, factor)
     low["prior"] = prior_channels(low, bounds) if factor > 1 else full_prior
-    return full_prior, low, generator_output(model, low).float()
-
-
-def _offset_upsampled(model, batch, bounds, textures, factor):
-    """B on every factor-th pixel, its offset from the prior there upsampled and added to the full-resolution
-    prior: B's cost falls with the factor, the prior's does not."""
-    from ..formats.refraction_prior import PRIOR_POSITION
-    from ..ml.models.inference import model_bounds, rbuffer_from_output
-    from ..ml.refraction.upsample import glass_guide, guided_upsample
-
-    full_prior, low, output = _full_prior_and_low_output(model, batch, bounds, factor)
-    offset = output[:, :3] - low["prior"][:, PRIOR_POSITION]
+    offset = generator_output(model, low).float()[:, :3] - low["prior"][:, PRIOR_POSITION]
+    if offsets is not None:
+        glass = low["glass_mask"][:, 0] > 0.5
+        offsets.append(float(offset.norm(dim=1)[glass].mean()))
     position = full_prior[:, PRIOR_POSITION] + guided_upsample(offset, glass_guide(batch["glass"]), factor)
     return rbuffer_from_output("ssnrb", position, batch, model_bounds(model) or bounds, textures)
-
-
-def _offset_size(model, batch, bounds) -> float:
-    """Mean length over the glass pixels of B's offset from the prior, in the normalised box (2 = its side)."""
-    from ..formats.refraction_prior import PRIOR_POSITION
-
-    full_prior, _, output = _full_prior_and_low_output(model, batch, bounds, 1)
-    glass = batch["glass_mask"][:, 0] > 0.5
-    return float((output[:, :3] - full_prior[:, PRIOR_POSITION]).norm(dim=1)[glass].mean())
 
 
 def _child(blend: str, run: str, width: int, height: int) -> None:

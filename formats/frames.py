@@ -205,7 +205,7 @@ def generator_inputs(frame: dict[str, np.ndarray], glass_count: int, bounds: Sce
     glass = np.stack(layers).astype(np.float32)
     glass_mask = (glass[:, layout_slice(GLASS_INPUT_LAYOUT, "coverage")].max(axis=0) > 0.5).astype(np.float32)
     mesh = {GLASS_MESH_KEY: np.asarray(frame[GLASS_MESH_KEY], np.float32)} if GLASS_MESH_KEY in frame else {}
-    return {**mesh,
+    return {
         "opaque": opaque,
         "glass": glass,
         "glass_mask": glass_mask,
@@ -213,6 +213,7 @@ def generator_inputs(frame: dict[str, np.ndarray], glass_count: int, bounds: Sce
         if all(name in frame for name in contract.channel_names(contract.SCREEN_GROUPS)) else None,
         "V": view.astype(np.float32),
         "P": projection.astype(np.float32),
+        **mesh,
     }
 
 

@@ -50,7 +50,7 @@ from ..formats.frames import GLASS_INPUT_LAYOUT, OPAQUE_INPUT_LAYOUT, SceneBound
 from ..formats.refraction_prior import (CONVERGED, CREASE_COSINE, EPS, REASON_NO_HIT, REASON_OFF_SCREEN, REASON_OK,
                                         REASON_TIR, AnalyticOptions)
 from .glass_slots import nearest_first
-from .mesh_trace import trace_inside
+from .mesh_trace import mesh_triangles, trace_inside
 from .vectors import dot as _dot, norm as _norm, normalise as _normalise, reflect as _reflect, \
     refract as _refract, sum3 as _sum3
 from .projection import project_to_ndc
@@ -156,10 +156,14 @@ class _Buffers:
         self._tap_rows = np.array([[0.0, 0.0, 1.0, 1.0]], _F32)
         self._tap_cols = np.array([[0.0, 1.0, 0.0, 1.0]], _F32)
         self.diagonal = float(_norm(self.box_high - self.box_low))
-        # the glass objects' own triangles where the inputs carry them (N, L, T, 6, 3), and which have any
-        self.meshes = np.asarray(batch["glass_mesh"], _F32) if batch.get("glass_mesh") is not None else None
-        self.has_mesh = (np.zeros((self.n, self.layers), bool) if self.meshes is None or self.meshes.shape[2] == 0
-                         else np.abs(self.meshes[:, :, :, 0:3]).reshape(self.n, self.layers, -1).max(-1) > 0)
+        # the glass objects' own triangles where the inputs carry them, padding dropped once per frame and layer
+        meshes = batch.get("glass_mesh")
+        self.meshes = {} if meshes is None else {
+            (f, l): triangles for f in range(self.n) for l in range(self.layers)
+            if len(triangles := mesh_triangles(np.asarray(meshes[f, l], _F32)))}
+        self.has_mesh = np.zeros((self.n, self.layers), bool)
+        for f, l in self.meshes:
+            self.has_mesh[f, l] = True
 
     def _peel_fronts(self):
         """The glass fronts at each pixel in depth order, whatever layer holds them: peel k is the
@@ -396,7 +400,7 @@ class _Tracer:
         for f, l in {(int(f), int(l)) for f, l in zip(frame[meshed], layer[meshed])}:
             ids = np.flatnonzero(meshed & (frame == f) & (layer == l))
             point[ids], refracted[ids], left, length[ids] = trace_inside(
-                self.b.meshes[f, l], entry[ids], direction[ids], float(self.b.ior[f, l]), self.o.mesh_reflections,
+                self.b.meshes[(f, l)], entry[ids], direction[ids], float(self.b.ior[f, l]), self.o.mesh_reflections,
                 self.b.diagonal)
             tir[ids] = ~left
         return point, refracted, tir, length

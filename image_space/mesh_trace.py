@@ -69,15 +69,15 @@ def nearest_hit(mesh: np.ndarray, origin: np.ndarray, direction: np.ndarray, ski
 
 def trace_inside(mesh: np.ndarray, origin: np.ndarray, direction: np.ndarray, ior: float, reflections: int,
                  scale: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Rays (M, 3) that have just entered the glass object ``mesh`` (T, 6, 3: corners, then their shading normals),
-    followed to where they leave it.
+    """Rays (M, 3) that have just entered the glass object ``mesh`` (T, 6, 3: corners, then their shading normals;
+    zero padding rows are never hit, mesh_triangles drops them), followed to where they leave it.
 
     -> (exit point (M, 3), direction after refracting out (M, 3), left (M,) bool: False where the ray still
     reflects after ``reflections`` total internal reflections or finds no triangle (a mesh that is not
     closed); there the point is the last one reached), and the length of the first segment inside (M,).
     ``scale``: the scene's size, for the self-intersection offset.
     """
-    mesh = mesh_triangles(np.asarray(mesh, _F32))
+    mesh = np.asarray(mesh, _F32)
     origin, direction = np.asarray(origin, _F32).copy(), _normalise(np.asarray(direction, _F32)).copy()
     count = len(origin)
     leaving = direction.copy()
