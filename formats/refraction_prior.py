@@ -38,7 +38,9 @@ class AnalyticOptions:
     marked; ``max_traversals``: glass objects a path may cross; ``chunk``: steps marched
     before rays that hit are dropped. ``bilinear`` False reads the buffers at the nearest
     pixel and takes the surface point read there as the hit (no tangent-plane step): the
-    ablation the issue measured; ``tap_planes`` False uses only the bilinear-mean plane.
+    ablation the issue measured; ``tap_planes`` False uses only the bilinear-mean plane;
+    ``seam_crossings`` False finds a march hit only where the ray crosses one pixel's tangent plane within a
+    step, not where it passes from in front of one pixel's plane to behind the next one's (the ablation).
     ``mesh_reflections``: total internal reflections a ray follows inside a glass object whose
     triangles the inputs carry (``glass_mesh``, image_space/mesh_trace.py) before it is marked.
     """
@@ -51,4 +53,5 @@ class AnalyticOptions:
     chunk: int = 16
     bilinear: bool = True
     tap_planes: bool = True
+    seam_crossings: bool = True
     mesh_reflections: int = 8

@@ -522,7 +522,7 @@ class _Tracer:
             ts = t_enter[pending, None] + alpha * (t_exit - t_enter)[pending, None]
             ndc = n0[pending, None] * (1 - s[..., None]) + n1[pending, None] * s[..., None]
             o_p, d_p, reach_p = origin[pending], direction[pending], reach[pending]
-            index, inside = b.pixel_index(ndc[:, 1:], f[:, None])
+            index, inside = b.pixel_index(ndc, f[:, None])  # every sample of the chunk, its first one included
             pixel = index - f[:, None] * b.h * b.w
             best_t = np.full(ts[:, 1:].shape, np.inf, _F32)
             choice = np.full(best_t.shape, _AIR, np.int64)
@@ -530,24 +530,34 @@ class _Tracer:
             tables = [(None, b.opaque, b.opaque_plane, index)]
             tables += [(b.peel_layer, b.peel_front, b.peel_plane, (f[:, None] * b.peels + peel) * b.h * b.w + pixel)
                        for peel in (range(b.peels) if glass else ())]
-            for layers, table, plane, rows_of in tables:
+            for layers, table, plane_of, rows_all in tables:
                 # a hit between samples k-1 and k: the ray crosses the tangent plane of the surface
                 # seen at sample k's pixel, near that pixel's surface point (within its footprint)
-                nx, ny, nz, d = (np.take(c, rows_of) for c in plane)  # (M, K) each
-                # the origin's signed distance to the plane, and its change along the ray
+                nx, ny, nz, d = (np.take(c, rows_all) for c in plane_of)  # (M, K + 1) each
+                # the origin's signed distance to each sample's plane, and its change along the ray
                 height = o_p[:, 0:1] * nx + o_p[:, 1:2] * ny + o_p[:, 2:3] * nz - d
                 slope = d_p[:, 0:1] * nx + d_p[:, 1:2] * ny + d_p[:, 2:3] * nz
-                before = height + ts[:, :-1] * slope
-                after = height + ts[:, 1:] * slope
+                own = height + ts * slope  # each sample's height over the plane of its own pixel
+                before = height[:, 1:] + ts[:, :-1] * slope[:, 1:]  # sample k-1's over sample k's plane
+                after, own_before = own[:, 1:], own[:, :-1]
+                rows_of = rows_all[:, 1:]
                 if layers is None:  # where the ray first passes behind an opaque surface: the no-hit stand-in
-                    hidden = inside & (after < 0)
+                    hidden = inside[:, 1:] & (after < 0)
                     newly = unhidden[pending] & hidden.any(1)
                     at = hidden.argmax(1)
                     first_hidden[pending[newly]] = _take(ts[:, 1:], at)[newly]
                     unhidden[pending[newly]] = False
-                # the rest only where the plane is crossed (a few steps per ray)
-                ray, step = np.nonzero(inside & (before > 0) & (after <= 0))
-                b0, b1 = before[ray, step], after[ray, step]
+                # the rest only where a plane is crossed (a few steps per ray); on a curved surface the ray can
+                # also pass from in front of one pixel's plane to behind the next one's without crossing either
+                # within its step (the seam between two tangent planes): that counts as a crossing too
+                crossed = (before > 0) & (after <= 0)
+                seam = np.zeros_like(crossed)
+                if o.seam_crossings:
+                    covered_before = (nx[:, :-1] != 0) | (ny[:, :-1] != 0) | (nz[:, :-1] != 0)  # (0, 0, 0, -1): none
+                    seam = ~crossed & (own_before > 0) & (after <= 0) & inside[:, :-1] & covered_before
+                ray, step = np.nonzero(inside[:, 1:] & (crossed | seam))
+                b0 = np.where(seam[ray, step], own_before[ray, step], before[ray, step])
+                b1 = after[ray, step]
                 t0, t1 = ts[ray, step], ts[ray, step + 1]
                 t_cross = t0 + b0 / (b0 - b1) * (t1 - t0)
                 read = table[rows_of[ray, step]]  # (crossings, 8)

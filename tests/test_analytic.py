@@ -318,6 +318,68 @@ def test_intersecting_glass_objects_refract_at_every_interface():
     assert (error_alone < 5e-2).float().mean() < 0.2
 
 
+def _opaque_ball_frame(resolution, centre=(0.0, 0.0, 0.75), radius=0.9):
+    """A synthetic frame whose only opaque surface is a ball (its G-buffer from the exact ray-sphere hits), the
+    glass sphere far out of view; -> (generator_inputs' arrays, the camera's eye)."""
+    from synthetic_dataset import intersect_sphere
+
+    from ssnrb.formats.frames import generator_inputs
+
+    state = {"eye": [3.0, -3.5, 2.5], "target": [0.0, 0.0, 0.5], "spheres": [(40.0, 40.0, 0.75, 0.62, 1.5)]}
+    frame = _sphere_frame(state, resolution, 1)
+    origin, directions = pixel_rays(frame[CAMERA_VIEW_KEY], frame[CAMERA_PROJECTION_KEY], resolution, resolution)
+    t_near, _ = intersect_sphere(np.broadcast_to(origin, directions.shape), directions, np.asarray(centre), radius)
+    hit = ~np.isnan(t_near) & (t_near > 0)
+    position = origin + np.nan_to_num(t_near)[..., None] * directions
+    normal = (position - np.asarray(centre)) / radius
+    view_z = (np.concatenate([position, np.ones(hit.shape + (1,))], -1) @ frame[CAMERA_VIEW_KEY].T)[..., 2]
+    for i, axis in enumerate(contract.XYZ):
+        frame[f"opaque.position.{axis}"] = position[..., i] * hit
+        frame[f"opaque.normal.{axis}"] = normal[..., i] * hit
+    frame["opaque.depth"], frame["opaque.coverage"] = -view_z * hit, hit.astype(float)
+    return generator_inputs(frame, 1, SYNTHETIC_BOUNDS), np.asarray(state["eye"])
+
+
+def test_the_march_hits_a_curved_surface_between_two_pixels_planes():
+    """Rays aimed at an opaque ball's visible side at grazing angles (about 70 degrees from the normal), at 48 px:
+    on a curved surface a ray often passes from in front of one pixel's tangent plane to behind the next pixel's
+    within a step, crossing neither; the march counts that seam as a crossing. Measured when set: 98.2 % of 382
+    rays within 0.05 of the exact hit and 100 % hit; without seam crossings (the ablation) 91.9 % and 93.5 %
+    (the rest pass through the ball)."""
+    from ssnrb.image_space.analytic_prior import trace_to_opaque
+
+    centre, radius = np.array([0.0, 0.0, 0.75]), 0.9
+    inputs, eye = _opaque_ball_frame(48, tuple(centre), radius)
+    rng = np.random.default_rng(0)
+    normal = rng.normal(size=(4000, 3))
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    towards_eye = eye - (centre + radius * normal)
+    facing = (towards_eye * normal).sum(1) > 0.3 * np.linalg.norm(towards_eye, axis=1)
+    normal = normal[facing][:600]
+    target = centre + radius * normal
+    tangent = rng.normal(size=normal.shape)
+    tangent -= (tangent * normal).sum(1, keepdims=True) * normal
+    tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
+    outward = normal + 3.0 * tangent
+    outward /= np.linalg.norm(outward, axis=1, keepdims=True)
+    seen = ((eye - target) * outward).sum(1) > 0  # the ray comes from the camera's side: its path is on screen
+    target, outward = target[seen], outward[seen]
+    origins, directions = (target + 0.8 * outward).astype(np.float32), (-outward).astype(np.float32)
+
+    def scores(options=None):
+        hit, position = trace_to_opaque(inputs, SYNTHETIC_BOUNDS, origins, directions, options)
+        close = hit & (np.linalg.norm(position - target, axis=1) < 0.05)
+        return float(close.mean()), float(hit.mean())
+
+    within, hits = scores()
+    broken_within, broken_hits = scores(AnalyticOptions(seam_crossings=False))
+    print(f"{len(target)} rays: {within:.4f} within 0.05, {hits:.4f} hit; without seams {broken_within:.4f}, "
+          f"{broken_hits:.4f}")
+    assert len(target) > 300
+    assert within >= 0.97 and hits >= 0.99
+    assert broken_within < 0.94 and broken_hits < 0.96
+
+
 def test_degenerate_buffers_stay_finite():
     """Zero normals, glass coinciding with the opaque surface, a camera at the glass: no NaN."""
     state = {"eye": [3.0, -3.5, 2.5], "target": [0.0, 0.0, 0.5], "spheres": [(0.0, 0.0, 0.75, 0.62, 1.5)]}
