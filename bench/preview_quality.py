@@ -11,8 +11,8 @@ materials and world untouched:
   EEVEE's own refraction (given the absorption it ignores) where the prior has no point (the button's image);
 - ``analytic_shaded_screen_space``: where the scene has glass objects small enough for the prior to trace inside
   their triangles (gems), the same without them: the screen-space prior alone;
-- ``analytic_shaded_lit``: the same with *Compare with EEVEE* off: the world along the exit direction where the
-  prior has no point, the lit glass-free image outside the glass;
+- ``analytic_shaded_lit``: the same with *Compare with EEVEE* off: the prior's stand-in point looked up where it has
+  no point, the lit glass-free image outside the glass;
 - ``eevee_equal_time``: EEVEE at its best at the TAA samples that take what ``analytic_shaded_lit`` takes;
 - ``cycles_{n}spp`` / ``cycles_{n}spp_denoised``: Cycles at a few samples.
 Columns: glass-only L1 of the display images, FLIP over the glass's bounding box, whole-image FLIP, and the
@@ -87,7 +87,7 @@ def _frame_rows(scene, roles, bounds, size, samples, reference_spp, figure, reco
 
     from ..image_space import analytic_prior
     from ..ssnrb_addon.numpy_rbuffer import lookup, project_to_ndc
-    from ..ssnrb_addon.preview import (glass_optics, render_cycles_reference, render_preview_frame, shade_glass,
+    from ..ssnrb_addon.preview import (glass_optics, render_cycles_reference, render_preview_frame, shade_composite,
                                        world_environment)
 
     rows, images = {}, {}
@@ -127,7 +127,8 @@ def _frame_rows(scene, roles, bounds, size, samples, reference_spp, figure, reco
 
     lit = frame.images["lit"]
     start = time.perf_counter()
-    prior = analytic_prior.prior_channels(frame.inputs, bounds)[0]
+    prior, stand_in = analytic_prior.prior_channels_and_stand_in(frame.inputs, bounds)
+    prior, stand_in = prior[0], stand_in[0]
     prior_seconds = time.perf_counter() - start
     points, valid = bounds.denormalise(prior[0:3]), (prior[5] > 0.5) & glass
     ndc, _ = project_to_ndc(points, frame.inputs["V"], frame.inputs["P"])
@@ -137,30 +138,21 @@ def _frame_rows(scene, roles, bounds, size, samples, reference_spp, figure, reco
     start = time.perf_counter()
     world = world_environment(scene)
     optics = glass_optics(roles)
-    shaded = shade_glass(frame.gbuffer, frame.inputs, frame.camera, points, lit, optics, world, bounds)
-    own = frame.images["eevee"] * shaded["surface"].absorbed  # EEVEE's own where the prior has no point
-    shading_seconds = time.perf_counter() - start
-    images["analytic_shaded"] = np.where(valid[..., None], shaded["glass"], np.where(glass[..., None], own,
-                                                                                      frame.images["eevee"]))
-    rows["analytic_shaded"] = {"seconds": eevee_seconds + prior_seconds + shading_seconds}
+    images["analytic_shaded"], _ = shade_composite(frame, points, valid, optics, world, bounds, compare=True)
+    rows["analytic_shaded"] = {"seconds": eevee_seconds + prior_seconds + time.perf_counter() - start}
     if frame.inputs.get("glass_mesh") is not None:  # what tracing inside the glass objects' triangles buys
         start = time.perf_counter()
         screen_prior = analytic_prior.prior_channels({k: v for k, v in frame.inputs.items() if k != "glass_mesh"},
                                                      bounds)[0]
-        seconds = time.perf_counter() - start
         screen_points, screen_valid = bounds.denormalise(screen_prior[0:3]), (screen_prior[5] > 0.5) & glass
-        start = time.perf_counter()
-        screen = shade_glass(frame.gbuffer, frame.inputs, frame.camera, screen_points, lit, optics, world, bounds)
-        images["analytic_shaded_screen_space"] = np.where(
-            screen_valid[..., None], screen["glass"],
-            np.where(glass[..., None], frame.images["eevee"] * screen["surface"].absorbed, frame.images["eevee"]))
-        rows["analytic_shaded_screen_space"] = {"seconds": eevee_seconds + seconds + time.perf_counter() - start}
-    # Compare with EEVEE off: the world along the exit direction where the prior has no point, the lit
-    # glass-free image outside the glass, no comparison render
+        images["analytic_shaded_screen_space"], _ = shade_composite(frame, screen_points, screen_valid, optics,
+                                                                    world, bounds, compare=True)
+        rows["analytic_shaded_screen_space"] = {"seconds": eevee_seconds + time.perf_counter() - start}
+    # Compare with EEVEE off: the lit glass-free image outside the glass, the prior's stand-in looked up where it
+    # has no point, no comparison render
     start = time.perf_counter()
-    unseen = shade_glass(frame.gbuffer, frame.inputs, frame.camera, points, lit, optics, world, bounds,
-                         escaped=glass & ~valid)
-    images["analytic_shaded_lit"] = np.where(glass[..., None], unseen["glass"], lit)
+    images["analytic_shaded_lit"], _ = shade_composite(frame, points, valid, optics, world, bounds, compare=False,
+                                                       stand_in=stand_in)
     rows["analytic_shaded_lit"] = {"seconds": calls["data"] + calls["lit"] + prior_seconds
                                    + time.perf_counter() - start}
     # EEVEE at its best with its samples lowered (or raised) until its render takes what that preview takes

@@ -721,6 +721,13 @@ def prior_channels(inputs: dict, bounds: SceneBounds, options: AnalyticOptions |
     Where the prior failed the position is the opaque point at the pixel (refraction ignored): B learns
     better from it than from analytic_refraction's stand-in there (bench/results/design_choices.md).
     """
+    return prior_channels_and_stand_in(inputs, bounds, options)[0]
+
+
+def prior_channels_and_stand_in(inputs: dict, bounds: SceneBounds, options: AnalyticOptions | None = None
+                                ) -> tuple[np.ndarray, np.ndarray]:
+    """(prior_channels' array, (N, 3, H, W) world: analytic_refraction's position, its stand-in where the prior
+    failed), from one trace. The preview without its EEVEE comparison looks the stand-in up there."""
     batch = _batched(inputs)
     traced = analytic_refraction(batch, bounds, options)
     valid = traced["valid"]
@@ -730,7 +737,7 @@ def prior_channels(inputs: dict, bounds: SceneBounds, options: AnalyticOptions |
     reason = traced["reason"]
     channels = [bounds.normalise(position), ndc, valid, reason == REASON_OFF_SCREEN, reason == REASON_NO_HIT,
                 reason == REASON_TIR]
-    return np.concatenate([np.asarray(c, _F32) for c in channels], axis=1)
+    return np.concatenate([np.asarray(c, _F32) for c in channels], axis=1), traced["position"]
 
 
 def trace_to_opaque(inputs: dict, bounds: SceneBounds, origins: np.ndarray, directions: np.ndarray,

@@ -168,9 +168,15 @@ def packs_glass(network: OnnxNetwork) -> bool:
 
 def prior_of(network: OnnxNetwork, inputs: dict[str, np.ndarray]) -> np.ndarray:
     """(1, PRIOR_CHANNELS, H, W): the analytic prior of one frame, in the scene box the network was trained in."""
+    return prior_and_stand_in(network, inputs)[0]
+
+
+def prior_and_stand_in(network: OnnxNetwork, inputs: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """prior_of's array and (1, 3, H, W) world: the prior's landing point, its stand-in where it failed
+    (analytic_prior.prior_channels_and_stand_in), from one trace."""
     if network.bounds is None:
         raise SsnrbError(f"{network.path}: the analytic prior needs the scene bounds, which its config lacks")
-    return analytic_prior.prior_channels(inputs, network.bounds)
+    return analytic_prior.prior_channels_and_stand_in(inputs, network.bounds)
 
 
 def predict_rbuffer(network: OnnxNetwork, inputs: dict[str, np.ndarray], object_textures: list | None = None,

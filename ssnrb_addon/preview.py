@@ -15,8 +15,10 @@ Fresnel between a reflection and the refracted lookup of EEVEE's glass-free lit 
 real-time engine would sample), tinted and absorbed as the material says and blurred by its
 roughness. Outside the glass, and where B has no usable prediction, it shows EEVEE at its best:
 EEVEE's own ray-traced refraction on (render.eevee_refraction_at_best; image *SSNRB EEVEE*), since
-without it EEVEE draws glass as an opaque dark surface. That render is also the comparison. Every
-image keeps the render's own aspect and the world as the scene has it.
+without it EEVEE draws glass as an opaque dark surface. That render is also the comparison; without it
+(*Compare with EEVEE* off, several times faster) the lit glass-free image is the background and the prior's
+stand-in point is looked up where B has none. Every image keeps the render's own aspect and the world as
+the scene has it.
 """
 
 from __future__ import annotations
@@ -258,6 +260,36 @@ def shade_glass(gbuffer: dict, inputs: dict, camera: dict, points, lit: np.ndarr
     return {"glass": glass, "surface": surface, "refraction": refraction, "reflection": reflection}
 
 
+def shade_composite(frame: "PreviewFrame", points, has_point, optics: list, world, bounds, compare: bool,
+                    stand_in=None, refraction_kept=None) -> tuple[np.ndarray, dict]:
+    """The button's image with glass shading, from refracted ``points`` (3,H,W world) usable where ``has_point``
+    (HxW bool). Where a glass pixel has no point: with the comparison (``compare``) EEVEE's own refraction given
+    the absorption it ignores, without it the shaded lookup at ``stand_in`` (3,H,W world, the prior's stand-in:
+    bench/results/design_choices.md), else the world along the exit direction. Outside the glass EEVEE at its
+    best, or the lit glass-free image. ``refraction_kept`` (HxW bool, HxWx3): pixels whose refraction is given,
+    unblurred (hybrid's object-texture fallback). -> (composite HxWx3, shade_glass's dict)."""
+    from .glass_shading import composite_glass
+
+    glass_mask = frame.inputs["glass_mask"][0] > 0.5
+    missing = glass_mask & ~has_point
+    escaped = None
+    if not compare and stand_in is not None:
+        points = np.where(missing[None], np.asarray(stand_in, np.float32), points)
+    elif not compare:
+        escaped = missing
+    shaded = shade_glass(frame.gbuffer, frame.inputs, frame.camera, points, frame.images["lit"], optics, world,
+                         bounds, escaped=escaped)
+    glass = shaded["glass"]
+    if refraction_kept is not None:
+        keep, refraction = refraction_kept
+        glass = composite_glass(shaded["surface"], np.where(keep[..., None], refraction, shaded["refraction"]),
+                                shaded["reflection"])
+    if compare:
+        glass = np.where(has_point[..., None], glass, frame.images["eevee"] * shaded["surface"].absorbed)
+    composite = np.where(glass_mask[..., None], glass, frame.images["eevee"] if compare else frame.images["lit"])
+    return composite, {**shaded, "glass": np.where(glass_mask[..., None], glass, 0.0)}
+
+
 @dataclass
 class PreviewFrame:
     """EEVEE's buffers of the camera view, as the preview renders them (render.FrameRenderer.render_preview)."""
@@ -303,8 +335,8 @@ def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0
                 shading: str = "glass") -> PreviewResult:
     """threads: onnxruntime's threads for B (0 = all cores); resolution: see preview_size; samples: see
     preview_samples; compare: also render EEVEE at its best, which the refraction is then composited over
-    (without it, over the lit glass-free image: no glass shadows, and the bare background where B has no
-    prediction); shading: 'glass' (Fresnel, tint, absorption, roughness) or 'lookup' (the bare refracted
+    (without it, over the lit glass-free image: no glass shadows, and where B has no prediction the prior's
+    stand-in point looked up, or the world for a B without the prior: shade_composite); shading: 'glass' (Fresnel, tint, absorption, roughness) or 'lookup' (the bare refracted
     lookup, for comparison).
 
     The network stays loaded between previews (onnx_inference keeps its session while the file is
@@ -312,7 +344,7 @@ def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0
     renders them all (render.FrameRenderer.render_preview).
     """
     from ..formats.frames import SceneBounds, load_object_textures
-    from .onnx_inference import needs_prior, open_run_generator, predict_rbuffer, prior_of
+    from .onnx_inference import needs_prior, open_run_generator, predict_rbuffer, prior_and_stand_in
 
     if shading not in SHADINGS:
         raise SsnrbError(f"unknown preview shading {shading!r}; choose one of {', '.join(SHADINGS)}")
@@ -344,10 +376,10 @@ def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0
     frame = render_preview_frame(scene, roles, bounds, size, samples, compare)
     milliseconds["eevee"] = frame.milliseconds
     gbuffer, images, camera, inputs = frame.gbuffer, frame.images, frame.camera, frame.inputs
-    prior = None
+    prior = stand_in = None
     if needs_prior(network):  # a B on the analytic base: the image-space prior (image_space/analytic_prior.py)
         start = time.perf_counter()
-        prior = prior_of(network, inputs)
+        prior, stand_in = prior_and_stand_in(network, inputs)
         milliseconds["prior"] = (time.perf_counter() - start) * 1e3
     start = time.perf_counter()
     # Looked up in EEVEE's lit glass-free image (hybrid: the object textures where the point is hidden;
@@ -357,39 +389,32 @@ def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0
 
     start = time.perf_counter()
     mask = predicted["valid"][0].astype(bool)
-    refraction = np.where(mask[..., None], predicted["rbuffer_texture"].transpose(1, 2, 0), 0.0)
     glass_mask = inputs["glass_mask"][0] > 0.5
     world = None
     if shading == "glass" and network.method in ("ssnrb", "hybrid"):
         world = world_environment(scene)
         milliseconds["world"] = (time.perf_counter() - start) * 1e3
         start = time.perf_counter()
-        # no point on screen: with the comparison, EEVEE's own refraction there (it traces what lies off screen
-        # through its probes) given the absorption it ignores; without, the world along the exit direction
-        # (a B on the analytic base keeps the prior's point where the prior failed, as bad as no refraction:
-        # bench/results/table1.md, so those pixels count as having none)
+        # a B on the analytic base keeps the prior's opaque point where the prior failed, as bad as no refraction
+        # (bench/results/table1.md), so those pixels count as having none (shade_composite says what they show)
         if prior is not None:
             from ..formats.frames import layout_slice
             from ..formats.refraction_prior import PRIOR_LAYOUT
 
             mask = mask & (prior[0, layout_slice(PRIOR_LAYOUT, "valid")][0] > 0.5)
-        escaped = None if compare else glass_mask & ~mask
-        shaded = shade_glass(gbuffer, inputs, camera, predicted["coordinates"], images["lit"], glass_optics(roles),
-                             world, bounds, escaped=escaped)
+        kept = None
         if network.method == "hybrid":  # its fallback pixels refract the object textures' lookup, unblurred
-            from .glass_shading import composite_glass
-
-            keep = np.asarray(predicted["fallback"])[0][..., None]
-            shaded["glass"] = composite_glass(shaded["surface"], np.where(keep, refraction, shaded["refraction"]),
-                                              shaded["reflection"])
-        if compare:
-            own = images["eevee"] * shaded["surface"].absorbed
-            shaded["glass"] = np.where(mask[..., None], shaded["glass"], own)
+            valid = predicted["valid"][0].astype(bool)[..., None]
+            kept = (np.asarray(predicted["fallback"])[0],
+                    np.where(valid, predicted["rbuffer_texture"].transpose(1, 2, 0), 0.0))
+        composite, shaded = shade_composite(frame, predicted["coordinates"], mask, glass_optics(roles), world,
+                                            bounds, compare, None if stand_in is None else stand_in[0], kept)
         mask = glass_mask  # every glass pixel is shaded now
-        refraction = np.where(mask[..., None], shaded["glass"], 0.0)
+        refraction = shaded["glass"]
         milliseconds["shading"] = (time.perf_counter() - start) * 1e3
-    start = time.perf_counter()
-    composite = np.where(mask[..., None], refraction, images["eevee"] if compare else images["lit"])
+    else:
+        refraction = np.where(mask[..., None], predicted["rbuffer_texture"].transpose(1, 2, 0), 0.0)
+        composite = np.where(mask[..., None], refraction, images["eevee"] if compare else images["lit"])
     milliseconds["composite"] = (time.perf_counter() - start) * 1e3
     result = PreviewResult(composite=composite, eevee=images["eevee"], refraction=refraction, mask=mask,
                            glass_mask=glass_mask, milliseconds=milliseconds,

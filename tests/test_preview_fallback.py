@@ -1,0 +1,86 @@
+"""What the preview shows inside the glass where the prior has no point, with and without its EEVEE comparison.
+
+The bunny template (the prior fails on about a fifth of its glass pixels: rays that pass behind an opaque surface
+or leave the screen) at 64 px, in this process's bpy: EEVEE's preview buffers, the prior, and a denoised Cycles
+render of the same view as the reference (display images, as bench preview-quality scores them).
+"""
+
+import numpy as np
+import pytest
+
+from ssnrb import ensure_registered
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+@pytest.fixture(scope="module")
+def bunny():
+    import bpy
+
+    from ssnrb.formats.frames import SceneBounds
+    from ssnrb.image_space.analytic_prior import prior_channels_and_stand_in
+    from ssnrb.ssnrb_addon import roles as roles_module
+    from ssnrb.ssnrb_addon.preview import (glass_optics, preview_size, render_cycles_reference,
+                                          render_preview_frame, world_environment)
+    from ssnrb.ssnrb_addon.scenes.builtin import build_template
+
+    ensure_registered()
+    build_template("bunny")
+    scene = bpy.context.scene
+    roles = roles_module.gather_roles(scene)
+    box = roles_module.scene_bounds(scene, roles)
+    bounds = SceneBounds(tuple(box["min"]), tuple(box["max"]))
+    size = preview_size(scene, 64)
+    frame = render_preview_frame(scene, roles, bounds, size, 1, True)
+    prior, stand_in = prior_channels_and_stand_in(frame.inputs, bounds)
+    glass = frame.inputs["glass_mask"][0] > 0.5
+    valid = (prior[0, 5] > 0.5) & glass
+    reference = render_cycles_reference(scene, roles, size, 64, denoise=True)
+    return {"frame": frame, "bounds": bounds, "glass": glass, "valid": valid,
+            "points": bounds.denormalise(prior[0, 0:3]), "stand_in": stand_in[0], "reference": reference,
+            "optics": glass_optics(roles), "world": world_environment(scene)}
+
+
+def _display_l1(a, b, where):
+    from ssnrb.bench.preview_quality import _display
+
+    return float(np.abs(_display(a) - _display(b))[where].mean())
+
+
+def test_without_the_comparison_the_prior_s_stand_in_is_looked_up_where_it_fails(bunny):
+    from ssnrb.ssnrb_addon.preview import shade_composite, shade_glass
+
+    frame, glass, valid = bunny["frame"], bunny["glass"], bunny["valid"]
+    failed = glass & ~valid
+    assert glass.sum() > 100 and failed.sum() >= 0.05 * glass.sum()
+    args = (frame, bunny["points"], valid, bunny["optics"], bunny["world"], bunny["bounds"])
+    lit_only, _ = shade_composite(*args, compare=False, stand_in=bunny["stand_in"])
+    # where it fails: the shaded lookup at the stand-in; elsewhere the prior's own point; outside: the lit image
+    at_stand_in = shade_glass(frame.gbuffer, frame.inputs, frame.camera, bunny["stand_in"], frame.images["lit"],
+                              bunny["optics"], bunny["world"], bunny["bounds"])["glass"]
+    assert np.allclose(lit_only[failed], at_stand_in[failed], atol=1e-5)
+    at_points = shade_glass(frame.gbuffer, frame.inputs, frame.camera, bunny["points"], frame.images["lit"],
+                            bunny["optics"], bunny["world"], bunny["bounds"])["glass"]
+    assert np.allclose(lit_only[valid], at_points[valid], atol=1e-5)
+    assert np.array_equal(lit_only[~glass], frame.images["lit"][~glass])
+    # the stand-in is closer to Cycles there than the world along the exit direction (what a closed room's glass
+    # never shows), the variant it replaced
+    world_variant, _ = shade_composite(*args, compare=False)
+    reference = bunny["reference"]
+    stand_in_l1, world_l1 = _display_l1(lit_only, reference, failed), _display_l1(world_variant, reference, failed)
+    print(f"failed pixels {int(failed.sum())} of {int(glass.sum())}: display L1 stand-in {stand_in_l1:.4f}, "
+          f"world {world_l1:.4f}")
+    assert stand_in_l1 < 0.9 * world_l1
+
+
+def test_with_the_comparison_eevee_s_own_refraction_fills_where_the_prior_fails(bunny):
+    from ssnrb.ssnrb_addon.preview import shade_composite
+
+    frame, glass, valid = bunny["frame"], bunny["glass"], bunny["valid"]
+    composite, shaded = shade_composite(frame, bunny["points"], valid, bunny["optics"], bunny["world"],
+                                        bunny["bounds"], compare=True, stand_in=bunny["stand_in"])
+    failed = glass & ~valid
+    own = frame.images["eevee"] * shaded["surface"].absorbed
+    assert np.allclose(composite[failed], own[failed], atol=1e-6)
+    assert np.array_equal(composite[~glass], frame.images["eevee"][~glass])
+    assert np.array_equal(shaded["glass"][~glass], np.zeros_like(composite[~glass]))
