@@ -134,8 +134,9 @@ class SSNRB_SceneSettings(bpy.types.PropertyGroup):
                                  description="The camera and frame size of the last preview (to tell it is stale)")
     preview_compare: BoolProperty(name="Compare with EEVEE", default=True,
                                   description="Also render EEVEE with its own refraction on (the EEVEE view, and "
-                                              "what SSNRB is composited over); off, the preview takes about half "
-                                              "the time")
+                                              "what SSNRB is composited over); off, the preview skips that "
+                                              "render, a small part of its time (composited over the lit "
+                                              "glass-free image, without the glass's shadows)")
     show_ranges: BoolProperty(name="Show Sampling Ranges", default=True,
                               description="Draw location boxes and the camera orbit in the viewport")
 
