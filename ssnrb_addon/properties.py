@@ -135,8 +135,8 @@ class SSNRB_SceneSettings(bpy.types.PropertyGroup):
     preview_compare: BoolProperty(name="Compare with EEVEE", default=True,
                                   description="Also render EEVEE with its own refraction on (the EEVEE view, and "
                                               "what SSNRB is composited over); off, the preview skips that "
-                                              "render, a small part of its time (composited over the lit "
-                                              "glass-free image, without the glass's shadows)")
+                                              "render, most of its time, and composites over the lit "
+                                              "glass-free image (no glass shadows)")
     show_ranges: BoolProperty(name="Show Sampling Ranges", default=True,
                               description="Draw location boxes and the camera orbit in the viewport")
 
