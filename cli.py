@@ -117,6 +117,9 @@ def build_parser(inside_blender: bool = False, prog: str | None = None) -> argpa
     p.add_argument("--no-gate", action="store_true",
                    help="ship the trained B as it is; by default the run ships whichever of the trained B, the prior "
                         "alone and refraction ignored scores best on val (RUN/shipped.json; ml/train/gate.py)")
+    p.add_argument("--full-budget", action="store_true",
+                   help="spend the whole budget; by default (with the gate) a B on the analytic base that is no "
+                        "better than the prior on val by step 400 stops there, since the gate would ship the prior")
 
     p = verbs.add_parser("train-renderer", help="train the neural renderer R (GlassNet layout) on a dataset")
     p.add_argument("dataset")

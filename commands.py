@@ -47,6 +47,10 @@ def run_train_command(args) -> int:
                    world_weight=getattr(args, "world_weight", None),
                    architecture=getattr(args, "architecture", "glassnet"), base=getattr(args, "base", None),
                    glass_layers=getattr(args, "glass_layers", "auto"))
+    if not (getattr(args, "no_gate", False) or getattr(args, "full_budget", False)):
+        from .ml.train.train_generator import STALL_STEPS
+
+        options["stall_steps"] = STALL_STEPS
     from .ml.train.gate import clear_gate, gate_run
 
     if distributed.launch_from_environment().is_main:
@@ -77,6 +81,8 @@ def run_train_command(args) -> int:
                   f"{rung['flops'] / 1e9:.2f} GFLOP, {rung['ms_per_frame']:.1f} ms/frame")
         print(f"size auto chose {ladder['chosen']} (smallest within {ladder['tolerance']:.0%} of the best val R.L1); "
               f"ladder: {Path(args.out) / 'ladder.json'}")
+    if summary.get("stopped"):
+        print(f"stopped early: {summary['stopped']}")
     print(f"checkpoint: {summary['checkpoint']}\nlog: {summary['log']}")
     if not getattr(args, "no_gate", False):
         gate = gate_run(args.dataset, args.out, device=args.device)

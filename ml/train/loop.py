@@ -205,6 +205,9 @@ class Cadence:
     checkpoint_every: int = 500
     log_every: int = 10
     keep_checkpoints: int = 3
+    # B on the analytic base: stop at the first validation from this step on that finds it no better than the
+    # prior alone (within the gate's tie tolerance), since the gate would ship the prior (None: spend the budget)
+    stall_steps: int | None = None
 
 
 # -- the loop ----------------------------------------------------------------------------------
@@ -224,14 +227,18 @@ class LoopResult:
     val: dict | None
     checkpoint: Path
     seconds: float
+    stopped: str | None = None  # why the run ended before its budget (stop_when's reason), else None
 
 
 def run_loop(task: TrainingTask, model: torch.nn.Module, optimizer: torch.optim.Optimizer, settings: LoopSettings,
              cadence: Cadence, step: int, save: Callable[[int], Path], log, description: str,
              last_saved: Path | None = None, progress: bool = True,
              launch: distributed.Launch = distributed.SINGLE_PROCESS,
-             device: torch.device | None = None) -> LoopResult:
+             device: torch.device | None = None, stop_when=None) -> LoopResult:
     """Train ``model`` from ``step`` until the budget of ``settings`` is spent; see the module docstring.
+
+    ``stop_when(step, val)`` -> a reason (str) to end the run at that validation, or None to go on: rank 0's
+    answer holds on every rank; the run then ends with a checkpoint, resumable like one whose budget ran out.
 
     ``save(step)`` writes a checkpoint and returns its path (on rank 0; the others return the
     name). Under torchrun ``task.loss`` runs with masked means counted over every rank
@@ -252,7 +259,7 @@ def run_loop(task: TrainingTask, model: torch.nn.Module, optimizer: torch.optim.
         # a time budget runs out at slightly different moments on each rank: all follow rank 0
         return distributed.agree(launch, spent, device) if deadline is not None else spent
 
-    last_loss, last_val, last_checkpoint = None, None, None
+    last_loss, last_val, last_checkpoint, stopped = None, None, None, None
     finished = budget_spent()
     try:
         while not finished:
@@ -286,11 +293,17 @@ def run_loop(task: TrainingTask, model: torch.nn.Module, optimizer: torch.optim.
                 if deadline is not None:
                     postfix["left"] = f"{max(0.0, deadline - time.monotonic()) / 60:.1f} min"
                 bar.set_postfix(postfix)
-            if launch.is_main and (step % cadence.val_every == 0 or finished):
-                values = task.validate()
-                if values is not None:
-                    last_val = values
-                    log.write({"split": "val", "step": step, **last_val})
+            if step % cadence.val_every == 0 or finished:
+                reason = None
+                if launch.is_main:
+                    values = task.validate()
+                    if values is not None:
+                        last_val = values
+                        log.write({"split": "val", "step": step, **last_val})
+                        reason = stop_when(step, values) if stop_when is not None else None
+                if stop_when is not None and not finished and distributed.agree(launch, reason is not None, device):
+                    finished, stopped = True, reason or "stopped on rank 0"
+                    log.write({"split": "stop", "step": step, "reason": stopped})
             if step % cadence.checkpoint_every == 0 or finished:
                 last_checkpoint = save(step)
     except KeyboardInterrupt:  # Ctrl-C: keep the work done so far, resumable
@@ -303,7 +316,7 @@ def run_loop(task: TrainingTask, model: torch.nn.Module, optimizer: torch.optim.
     if last_checkpoint is None:  # nothing left to do: the budget was already spent
         last_checkpoint = last_saved if step == first_step and last_saved is not None else save(step)
     return LoopResult(step=step, train_loss=last_loss, val=last_val, checkpoint=last_checkpoint,
-                      seconds=round(time.monotonic() - start, 2))
+                      seconds=round(time.monotonic() - start, 2), stopped=stopped)
 
 
 def optimizer_for(model: torch.nn.Module, settings: LoopSettings, device, saved: dict | None = None,

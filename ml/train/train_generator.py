@@ -58,6 +58,9 @@ class GeneratorSettings(LoopSettings):
 
 
 AUTO_CROP = "auto"
+# train's default with the gate on (Cadence.stall_steps): where B learns (hemisphere) it beats the prior from its
+# first validation, where it does not (bunny, buddha, gem) it never leaves it (bench/results/training_curve.md)
+STALL_STEPS = 400
 
 
 def default_crop(resolution: int) -> int | None:
@@ -139,6 +142,30 @@ class GeneratorTask:
             return None
         return evaluate_split(self.model, self.val_frames, self.settings.batch_size, self.device,
                               loss_tv_weight=self.settings.tv_weight)
+
+
+def stall_rule(model, val_frames, stall_steps: int, batch_size: int, device):
+    """run_loop's stop_when for B on the analytic base: from ``stall_steps`` on, a validation that finds B no better
+    than the prior alone (B of size none, scored once on the same val frames, lazily) ends the run, as the gate's
+    choice (ml/train/gate.choose) would ship the prior."""
+    from .gate import TIE_TOLERANCE
+
+    prior: dict = {}
+
+    def stop_when(step: int, val: dict) -> str | None:
+        trained = val.get("albedo_l1")
+        if step < stall_steps or trained is None:
+            return None
+        if "albedo_l1" not in prior:
+            config = GeneratorConfig.for_size(model.config.method, BASE_ONLY_SIZE, bounds=model.config.bounds,
+                                              base="analytic", num_objects=model.config.num_objects)
+            prior.update(evaluate_split(build_generator(config).to(device), val_frames, batch_size, device))
+        if prior.get("albedo_l1") is None or prior["albedo_l1"] > trained * (1.0 + TIE_TOLERANCE):
+            return None
+        return (f"at step {step} B's val albedo L1 {trained:.4f} is no better than the prior's "
+                f"{prior['albedo_l1']:.4f}: the gate ships the prior")
+
+    return stop_when
 
 
 def glass_slots_for(glass_layers: str, glass_objects: int) -> bool:
@@ -240,12 +267,17 @@ def train(dataset_dir, method: str = "ssnrb", size: str = "s", out_dir="run", re
         return path
 
     task = GeneratorTask(network, model, method, run_settings, train_frames, val_frames, launch, device)
+    stop_when = None
+    if cadence.stall_steps is not None and model.config.base == "analytic" and val_frames is not None:
+        stop_when = stall_rule(model, val_frames, cadence.stall_steps, run_settings.batch_size, device)
     result = run_loop(task, model, optimizer, run_settings, cadence, step, save, log,
                       description=f"train {method}/{size} ({parameter_count(model) / 1e6:.2f} M params, {device.type})",
-                      last_saved=existing[-1] if existing else None, progress=progress, launch=launch, device=device)
+                      last_saved=existing[-1] if existing else None, progress=progress, launch=launch, device=device,
+                      stop_when=stop_when)
     return {"step": result.step, "train_loss": result.train_loss, "val": result.val,
             "checkpoint": str(result.checkpoint), "log": str(out_dir / LOG_NAME), "parameters": parameter_count(model),
-            "device": str(device), "method": method, "size": size, "seconds": result.seconds}
+            "device": str(device), "method": method, "size": size, "seconds": result.seconds,
+            "stopped": result.stopped}
 
 
 def write_base_only(dataset_dir, method: str = "ssnrb", out_dir="run", base: str | None = None, device: str = "auto",
