@@ -1,14 +1,15 @@
 """Val error against training minutes: what each minute of a Bake's training buys.
 
-    python -m ssnrb bench training-curve [--work bench/work] [--out bench/results]
-        -> bench/results/training_curve.{json,md,png}
+    python -m ssnrb bench training-curve [--scenes bunny ...] [--seeds 3] [--steps 2000] [--work bench/work]
+        [--out bench/results]   -> bench/results/training_curve.{json,md,png}
 
-Reads the runs bench gate trained (WORK/runs/gate/SCENE_seedN, the Bake's defaults: B size s on the analytic base,
-2000 steps, cosine schedule, on this machine's 2 cores): each run's val albedo L1, logged every 200 steps
-(log.jsonl), at the wall-clock minute of that step; beside them the gate's other candidates on the same val frames
-(the prior alone, refraction ignored; shipped.json) as flat lines. Each point is a minute into one 2000-step run,
-not a run of that many minutes (the learning rate has not decayed at the earlier points), so the curve bounds from
-above what a shorter budget reaches. Mean ± std over the seeds found.
+Trains what a Bake trains on each template's draft dataset (bench gate's: B size s on the analytic base, 2000 steps,
+cosine schedule, the gate on) but with ``--full-budget`` (no stall stop), into WORK/runs/training_curve/SCENE_seedN
+(a finished run is reused), and reads each run's val albedo L1, logged every 200 steps (log.jsonl), at the
+wall-clock minute of that step, on this machine's 2 cores; beside them the gate's other candidates on the same val
+frames (the prior alone, refraction ignored; shipped.json) as flat lines. Each point is a minute into one
+2000-step run, not a run of that many minutes (the learning rate has not decayed at the earlier points), so the
+curve bounds from above what a shorter budget reaches. Mean ± std over the seeds.
 """
 
 from __future__ import annotations
@@ -48,10 +49,10 @@ def _run_curve(run: Path) -> dict | None:
             "shipped": json.loads(shipped.read_text()).get("shipped")}
 
 
-def collect(work) -> dict:
-    """-> {scene: {steps, minutes, trained, prior, straight, seeds, minutes_to_final}} from WORK/runs/gate."""
+def collect(runs_folder) -> dict:
+    """-> {scene: {steps, minutes, trained, prior, straight, seeds, minutes_to_final}} from the runs in the folder."""
     runs: dict[str, list] = {}
-    for run in sorted((Path(work) / "runs" / "gate").iterdir()):
+    for run in sorted(Path(runs_folder).iterdir()):
         match = RUN_NAME.match(run.name)
         if run.is_dir() and match and (curve := _run_curve(run)):
             runs.setdefault(match["scene"], []).append(curve)
@@ -72,7 +73,7 @@ def collect(work) -> dict:
 
 
 def format_markdown(result: dict) -> str:
-    lines = ["# Val albedo L1 against training minutes (bench gate's runs)", "",
+    lines = ["# Val albedo L1 against training minutes (the Bake's training, full budget)", "",
              "B size s on the analytic base, the Bake's 2000 steps with a cosine schedule, 2 cores; val albedo L1 "
              "every 200 steps at the minute of that step (mean ± std over seeds). A point is a minute into a "
              "2000-step run, not a run that long. `done`: the first point within 1 % of the final.", "",
@@ -118,14 +119,18 @@ def plot(result: dict, path: Path) -> None:
 
 
 def run(args) -> int:
-    from .workspace import DEFAULT_WORK, Workspace
+    from ..vocabulary import SCENE_TEMPLATES
+    from .gate import BAKE_SIZE, BAKE_STEPS
+    from .workspace import DEFAULT_WORK, TrainJob, Workspace
 
-    work = Workspace(getattr(args, "work", None) or DEFAULT_WORK).root
-    scenes = collect(work)
-    if not scenes:
-        print(f"no finished bench gate runs under {work}/runs/gate: run `ssnrb bench gate` first")
-        return 1
-    result = {"scenes": scenes, "work": str(work)}
+    work = Workspace(getattr(args, "work", None) or DEFAULT_WORK)
+    steps = getattr(args, "steps", None) or BAKE_STEPS
+    for scene in getattr(args, "scenes", None) or list(SCENE_TEMPLATES):
+        dataset = work.dataset(work.scene(scene), f"{scene}_draft_bake", reference_spp="0")  # bench gate's
+        work.train([TrainJob(dataset, work.run_dir("training_curve", f"{scene}_seed{seed}"), "ssnrb", BAKE_SIZE,
+                             steps, seed=seed, gate=True, extra=("--full-budget",))
+                    for seed in range(getattr(args, "seeds", None) or 3)])
+    result = {"scenes": collect(work.run_dir("training_curve")), "steps": steps}
     markdown = format_markdown(result)
     write_results(args.out, "training_curve", result, markdown)
     plot(result, Path(args.out) / "training_curve.png")
