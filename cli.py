@@ -218,7 +218,8 @@ def build_parser(inside_blender: bool = False, prog: str | None = None) -> argpa
                    "gate, training-curve: the Bake's (2000)")
     p.add_argument("--frames", type=_positive_int, help="pareto, eevee: test frames scored (default 4); export-memory: "
                    "frames exported, a multiple of 50 (default 1000)")
-    p.add_argument("--seeds", type=_positive_int, help="base, renderer, table1, gate, training-curve: training seeds per row (default 3)")
+    p.add_argument("--seeds", type=_positive_int,
+                   help="base, renderer, table1, gate, training-curve: training seeds per row (default 3)")
     p.add_argument("--scenes", nargs="+", help="base, table1: only these scenes (default: bunny buddha hemisphere); "
                    "preview-quality, gate, training-curve: these templates (default: preview-quality bunny buddha "
                    "hemisphere tinted frosted, the others every template)")
