@@ -72,7 +72,8 @@ def run(args) -> int:
 def _markdown(result: dict) -> str:
     lines = [f"# What the Bake ships (`./run ssnrb bench gate`)", "",
              f"Draft preset (64 px, no test references), `train --size {result['size']} --steps {result['steps']}`"
-             f" with the gate, {result['seeds']} seed(s). Albedo L1 on the **test** split (mean ± std over seeds); "
+             f" with the gate (and its stall stop at step 400 where B is no better than the prior on val), "
+             f"{result['seeds']} seed(s). Albedo L1 on the **test** split (mean ± std over seeds); "
              "shipped: what the run folder stands for; trained: the trained B's own checkpoint; prior as shipped: "
              "the gate's prior candidate (a B of size none: the opaque point where the prior fails); prior "
              "reference: score's analytic row (its stand-in points there, which no bake ships and the preview "
