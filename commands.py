@@ -47,12 +47,10 @@ def run_train_command(args) -> int:
                    world_weight=getattr(args, "world_weight", None),
                    architecture=getattr(args, "architecture", "glassnet"), base=getattr(args, "base", None),
                    glass_layers=getattr(args, "glass_layers", "auto"))
-    if not (getattr(args, "no_gate", False) or getattr(args, "full_budget", False)):
-        from .ml.train.train_generator import STALL_STEPS
+    from .ml.train.gate import GATED_METHODS, clear_gate, gate_run, stall_rule
 
-        options["stall_steps"] = STALL_STEPS
-    from .ml.train.gate import clear_gate, gate_run
-
+    if args.method in GATED_METHODS and not (getattr(args, "no_gate", False) or getattr(args, "full_budget", False)):
+        options["stop_when"] = stall_rule(args.dataset, device=args.device)
     if distributed.launch_from_environment().is_main:
         clear_gate(args.out)  # the trained B is about to change: no earlier choice stands for it
     if args.size == AUTO_SIZE:

@@ -107,14 +107,15 @@ def test_training_on_the_analytic_base_learns_and_resumes(synthetic_dataset, tmp
 
 
 def test_a_b_that_does_not_leave_the_prior_stops_at_the_stall_step(synthetic_dataset, tmp_path, one_torch_thread):
-    """train's stall rule (Cadence.stall_steps, the CLI's default with the gate on): a B that cannot move (learning
-    rate 1e-9) is no better than the prior at its first validation from step 40 on, so the run ends there with a
-    checkpoint and says why; without the rule it spends its 80 steps."""
+    """The gate's stall rule (ml/train/gate.stall_rule, train's default with the gate on): a B that cannot move
+    (learning rate 1e-9) is no better than the prior at its first validation from step 40 on, so the run ends
+    there with a checkpoint and says why; without the rule it spends its 80 steps."""
     from ssnrb.formats.run_folder import read_log
+    from ssnrb.ml.train.gate import stall_rule
 
     settings = {**SETTINGS, "lr": 1e-9, "val_every": 20, "checkpoint_every": 20}
     stalled = train(synthetic_dataset, method="ssnrb", steps=80, out_dir=tmp_path / "stalled", base="analytic",
-                    stall_steps=40, **settings)
+                    stop_when=stall_rule(synthetic_dataset, 40, "cpu"), **settings)
     assert stalled["step"] == 40 and "no better than the prior" in stalled["stopped"]
     assert stalled["checkpoint"].endswith("step_0000040.json")
     assert [e["step"] for e in read_log(tmp_path / "stalled") if e["split"] == "stop"] == [40]
@@ -125,13 +126,11 @@ def test_a_b_that_does_not_leave_the_prior_stops_at_the_stall_step(synthetic_dat
 def test_the_stall_rule_stops_only_a_b_no_better_than_the_prior(synthetic_dataset, one_torch_thread):
     """stall_rule against the prior's own val score: before the stall step never; from it on, a B within the gate's
     tie tolerance of the prior (or worse) stops, a better one goes on."""
-    from ssnrb.ml.train.gate import TIE_TOLERANCE
-    from ssnrb.ml.train.train_generator import stall_rule
+    from ssnrb.ml.train.gate import TIE_TOLERANCE, stall_rule
 
     val = FramesWithPrior(RefractionFrames(synthetic_dataset, "val"))
-    model = _zero_offset_model("ssnrb", val)
     prior = evaluate_split(_zero_offset_model("ssnrb", val), val)["albedo_l1"]
-    stop_when = stall_rule(model, val, 40, 4, torch.device("cpu"))
+    stop_when = stall_rule(synthetic_dataset, 40, "cpu")
     assert stop_when(20, {"albedo_l1": prior}) is None
     assert "no better than the prior" in stop_when(40, {"albedo_l1": prior})
     assert stop_when(60, {"albedo_l1": prior * 1.2}) is not None

@@ -11,6 +11,9 @@ Each candidate is scored on the val frames with the metrics ``score`` reports (m
 the one with the lowest albedo L1 (the error against the ray-traced albedo, the one reference every
 method shares) ships, a simpler one winning ties within TIE_TOLERANCE. formats/run_folder.resolve_checkpoint
 reads shipped.json, so ``score RUN``, ``onnx RUN`` and the preview take the shipped candidate.
+
+stall_rule is the same choice made early: train stops a B on the analytic base at its first validation from
+STALL_STEPS on that the gate would not ship against the prior.
 """
 
 from __future__ import annotations
@@ -30,6 +33,50 @@ GATED_METHODS = ("ssnrb",)  # the heads a network-free B can stand in for (ml/mo
 SCORED = ("albedo_l1", "r_l1", "coordinate_error", "offscreen_fraction")
 ERROR_SCALE = 0.5  # albedo L1 drawn white; fixed, so two bakes' images compare
 NO_TARGET_COLOUR = (0.15, 0.25, 0.6)  # glass pixels whose ray the tracer could not follow: not scored
+
+
+# train's default with the gate on (stall_rule): where B learns (hemisphere) it beats the prior from its first
+# validation, where it does not (bunny, buddha, gem) it never leaves it (bench/results/training_curve.md)
+STALL_STEPS = 400
+
+
+def stall_rule(dataset_dir, stall_steps: int = STALL_STEPS, device: str = "auto", cache: bool = True):
+    """train's ``stop_when`` (run_loop): from ``stall_steps`` on, a validation that finds B no better than the prior
+    alone (choose's tie rule; the prior, B of size none, scored once on the same val frames, when first needed)
+    ends the run, since the gate would ship the prior. -> stop_when(step, val) -> reason or None."""
+    prior: dict = {}
+
+    def stop_when(step: int, val: dict) -> str | None:
+        trained = val.get("albedo_l1")
+        if step < stall_steps or trained is None:
+            return None
+        if "albedo_l1" not in prior:
+            prior.update(_prior_on_val(dataset_dir, device, cache))
+        if prior.get("albedo_l1") is None or prior["albedo_l1"] > trained * (1.0 + TIE_TOLERANCE):
+            return None
+        return (f"at step {step} B's val albedo L1 {trained:.4f} is no better than the prior's "
+                f"{prior['albedo_l1']:.4f}: the gate ships the prior")
+
+    return stop_when
+
+
+def _prior_on_val(dataset_dir, device: str, cache: bool) -> dict:
+    """score's numbers for the prior alone (B of size none on the analytic base) on the dataset's val frames."""
+    from ..data.refraction_frames import RefractionFrames
+    from ..device import resolve_device
+    from ..eval.rbuffer_metrics import evaluate_split
+    from ..models.build import build_generator
+    from ..models.generator import GeneratorConfig
+    from ..refraction.prior import FramesWithPrior
+
+    manifest = contract.read_manifest(dataset_dir)
+    if not contract.frames_of_split(manifest, "val"):
+        return {}
+    config = GeneratorConfig.for_size("ssnrb", BASE_ONLY_SIZE, bounds=manifest["bounds"], base=CANDIDATE_BASES["prior"],
+                                      num_objects=len(manifest.get("opaque_objects", [])))
+    frames = FramesWithPrior(RefractionFrames(dataset_dir, "val", cache=cache, manifest=manifest))
+    device = resolve_device(device)
+    return evaluate_split(build_generator(config).to(device), frames, device=device)
 
 
 def choose(candidates: list[dict], tolerance: float = TIE_TOLERANCE) -> dict:

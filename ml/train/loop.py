@@ -205,9 +205,6 @@ class Cadence:
     checkpoint_every: int = 500
     log_every: int = 10
     keep_checkpoints: int = 3
-    # B on the analytic base: stop at the first validation from this step on that finds it no better than the
-    # prior alone (within the gate's tie tolerance), since the gate would ship the prior (None: spend the budget)
-    stall_steps: int | None = None
 
 
 # -- the loop ----------------------------------------------------------------------------------

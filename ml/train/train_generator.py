@@ -58,9 +58,6 @@ class GeneratorSettings(LoopSettings):
 
 
 AUTO_CROP = "auto"
-# train's default with the gate on (Cadence.stall_steps): where B learns (hemisphere) it beats the prior from its
-# first validation, where it does not (bunny, buddha, gem) it never leaves it (bench/results/training_curve.md)
-STALL_STEPS = 400
 
 
 def default_crop(resolution: int) -> int | None:
@@ -144,30 +141,6 @@ class GeneratorTask:
                               loss_tv_weight=self.settings.tv_weight)
 
 
-def stall_rule(model, val_frames, stall_steps: int, batch_size: int, device):
-    """run_loop's stop_when for B on the analytic base: from ``stall_steps`` on, a validation that finds B no better
-    than the prior alone (B of size none, scored once on the same val frames, lazily) ends the run, as the gate's
-    choice (ml/train/gate.choose) would ship the prior."""
-    from .gate import TIE_TOLERANCE
-
-    prior: dict = {}
-
-    def stop_when(step: int, val: dict) -> str | None:
-        trained = val.get("albedo_l1")
-        if step < stall_steps or trained is None:
-            return None
-        if "albedo_l1" not in prior:
-            config = GeneratorConfig.for_size(model.config.method, BASE_ONLY_SIZE, bounds=model.config.bounds,
-                                              base="analytic", num_objects=model.config.num_objects)
-            prior.update(evaluate_split(build_generator(config).to(device), val_frames, batch_size, device))
-        if prior.get("albedo_l1") is None or prior["albedo_l1"] > trained * (1.0 + TIE_TOLERANCE):
-            return None
-        return (f"at step {step} B's val albedo L1 {trained:.4f} is no better than the prior's "
-                f"{prior['albedo_l1']:.4f}: the gate ships the prior")
-
-    return stop_when
-
-
 def glass_slots_for(glass_layers: str, glass_objects: int) -> bool:
     """Whether B packs its glass layers into depth peels (``--glass-layers``; auto: above PEELS_ABOVE_OBJECTS)."""
     if glass_layers not in GLASS_LAYER_MODES:
@@ -178,7 +151,7 @@ def glass_slots_for(glass_layers: str, glass_objects: int) -> bool:
 @_in_process_group
 def train(dataset_dir, method: str = "ssnrb", size: str = "s", out_dir="run", resume: bool = False,
           device: str = "auto", progress: bool = True, cache: bool = True, base: str | None = None,
-          architecture: str = "glassnet", glass_layers: str = "auto", **settings) -> dict:
+          architecture: str = "glassnet", glass_layers: str = "auto", stop_when=None, **settings) -> dict:
     """Train B on DATASET's 'train' split; returns a summary dict. See the module docstring.
 
     ``settings``: any field of GeneratorSettings (seed, steps, minutes, batch_size, lr, crop: N,
@@ -186,8 +159,9 @@ def train(dataset_dir, method: str = "ssnrb", size: str = "s", out_dir="run", re
     resumed run keeps its saved settings; only the budget (steps or minutes) may change. ``base`` is the head's offset base
     (ml/models/generator.py; None: the method's default); ``glass_layers`` "peels" packs the glass objects into
     depth peels for B's per-layer net (ml/models/blocks.glass_slots), "objects" runs it once per object, "auto"
-    packs above vocabulary.PEELS_ABOVE_OBJECTS glass objects;
-    ``--size auto`` is ml/train/sizing.train_auto.
+    packs above vocabulary.PEELS_ABOVE_OBJECTS glass objects; ``stop_when``: run_loop's stop rule for a B on the
+    analytic base (ml/train/gate.stall_rule: no better than the prior, stop); ``--size auto`` is
+    ml/train/sizing.train_auto.
     """
     setting_values, cadence_values = split_settings(settings)
     if setting_values.get("crop") == AUTO_CROP:
@@ -267,9 +241,8 @@ def train(dataset_dir, method: str = "ssnrb", size: str = "s", out_dir="run", re
         return path
 
     task = GeneratorTask(network, model, method, run_settings, train_frames, val_frames, launch, device)
-    stop_when = None
-    if cadence.stall_steps is not None and model.config.base == "analytic" and val_frames is not None:
-        stop_when = stall_rule(model, val_frames, cadence.stall_steps, run_settings.batch_size, device)
+    if model.config.base != "analytic":
+        stop_when = None
     result = run_loop(task, model, optimizer, run_settings, cadence, step, save, log,
                       description=f"train {method}/{size} ({parameter_count(model) / 1e6:.2f} M params, {device.type})",
                       last_saved=existing[-1] if existing else None, progress=progress, launch=launch, device=device,
