@@ -336,8 +336,8 @@ def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0
     """threads: onnxruntime's threads for B (0 = all cores); resolution: see preview_size; samples: see
     preview_samples; compare: also render EEVEE at its best, which the refraction is then composited over
     (without it, over the lit glass-free image: no glass shadows, and where B has no prediction the prior's
-    stand-in point looked up, or the world for a B without the prior: shade_composite); shading: 'glass' (Fresnel, tint, absorption, roughness) or 'lookup' (the bare refracted
-    lookup, for comparison).
+    stand-in point looked up, or the world for a B without the prior: shade_composite); shading: 'glass'
+    (Fresnel, tint, absorption, roughness) or 'lookup' (the bare refracted lookup, for comparison).
 
     The network stays loaded between previews (onnx_inference keeps its session while the file is
     unchanged); EEVEE keeps its compiled shaders. Every buffer depends on the view, so each preview
@@ -411,11 +411,11 @@ def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0
                                             bounds, compare, None if stand_in is None else stand_in[0], kept)
         mask = glass_mask  # every glass pixel is shaded now
         refraction = shaded["glass"]
-        milliseconds["shading"] = (time.perf_counter() - start) * 1e3
+        milliseconds["shading"] = (time.perf_counter() - start) * 1e3  # the composite included
     else:
         refraction = np.where(mask[..., None], predicted["rbuffer_texture"].transpose(1, 2, 0), 0.0)
         composite = np.where(mask[..., None], refraction, images["eevee"] if compare else images["lit"])
-    milliseconds["composite"] = (time.perf_counter() - start) * 1e3
+        milliseconds["composite"] = (time.perf_counter() - start) * 1e3
     result = PreviewResult(composite=composite, eevee=images["eevee"], refraction=refraction, mask=mask,
                            glass_mask=glass_mask, milliseconds=milliseconds,
                            gbuffer=gbuffer, camera=camera, inputs=inputs, prediction=predicted, lit=images["lit"],
