@@ -14,7 +14,6 @@ curve bounds from above what a shorter budget reaches. Mean ± std over the seed
 
 from __future__ import annotations
 
-import json
 import re
 from pathlib import Path
 
@@ -26,12 +25,13 @@ WITHIN = 0.01  # "done": the first point within 1 % of the run's final val error
 
 def _run_curve(run: Path) -> dict | None:
     """{step: (minutes, val albedo L1)} of one run, and its candidates' val scores; None without a finished log."""
-    log, shipped = run / "log.jsonl", run / "shipped.json"
-    if not log.is_file() or not shipped.is_file():
+    from ..formats.run_folder import LOG_NAME, read_log, shipped_record
+
+    shipped = shipped_record(run)
+    if shipped is None or not (run / LOG_NAME).is_file():
         return None
     seconds, val = {}, {}
-    for line in log.read_text().splitlines():
-        entry = json.loads(line)
+    for entry in read_log(run):
         if entry.get("split") == "train" and "seconds" in entry:
             seconds[entry["step"]] = entry["seconds"]
         elif entry.get("split") == "val" and entry.get("albedo_l1") is not None:
@@ -44,9 +44,9 @@ def _run_curve(run: Path) -> dict | None:
         before = [s for s in logged if s <= step] or logged[:1]
         return seconds[before[-1]] / 60.0
 
-    candidates = {c["name"]: c["albedo_l1"] for c in json.loads(shipped.read_text())["candidates"]}
+    candidates = {c["name"]: c["albedo_l1"] for c in shipped["candidates"]}
     return {"points": {step: (minutes_at(step), val[step]) for step in sorted(val)}, "candidates": candidates,
-            "shipped": json.loads(shipped.read_text()).get("shipped")}
+            "shipped": shipped["shipped"]}
 
 
 def collect(runs_folder) -> dict:
