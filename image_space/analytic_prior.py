@@ -57,7 +57,8 @@ from .projection import project_to_ndc
 
 _AIR, _OPAQUE = -1, -2  # march outcomes besides "entered glass layer j >= 0"
 _F32 = np.float32
-RAYS_PER_TASK = 4096  # glass pixels traced together: big enough for numpy's loops, small enough to share out
+RAYS_PER_TASK = 16384  # the most glass pixels traced together (bench/results/prior_speed.md)
+MIN_RAYS_PER_TASK = 1024  # the fewest, where a frame's glass pixels are shared out between the threads
 _INF = np.float32(np.inf)
 _OPAQUE_POSITION = layout_slice(OPAQUE_INPUT_LAYOUT, "position")
 
@@ -66,13 +67,16 @@ def _planes(table, ok):
     """The tangent planes of a surface table for the march, one gathered array per coefficient: (nx, ny, nz, d)
     with n . x = d on the plane; where nothing is covered (0, 0, 0, -1), which every ray sees in front of it
     (height 1, slope 0), so the march needs no separate coverage read."""
-    rows = np.flatnonzero(ok)
-    covered = table[rows]
-    nx, ny, nz = (np.zeros(len(table), _F32) for _ in range(3))
-    d = np.full(len(table), _F32(-1.0))
-    nx[rows], ny[rows], nz[rows] = covered[:, 3], covered[:, 4], covered[:, 5]
-    d[rows] = _sum3(covered[:, 0:3] * covered[:, 3:6])
+    nx, ny, nz = (np.where(ok, table[:, c], _F32(0.0)) for c in (3, 4, 5))
+    d = np.where(ok, table[:, 0] * table[:, 3] + table[:, 1] * table[:, 4] + table[:, 2] * table[:, 5], _F32(-1.0))
     return nx, ny, nz, d
+
+
+def _covered_channels(planes, covered, pixels):
+    """[x, y, z], each (rows,): the 3-channel surface buffers ``planes`` (..., 3, H, W) at the ``covered`` (flat bool)
+    pixels, in flat order."""
+    planes = planes.reshape(-1, 3, pixels)
+    return [np.compress(covered, planes[:, c].reshape(-1)) for c in range(3)]
 
 
 def _take(values, index):
@@ -111,26 +115,40 @@ class _Buffers:
         def table(position_normalised, normal, covered, towards_camera):
             """(rows, 8): position, normal (turned to face the camera if asked), view depth and the
             radius of the pixel's footprint on the surface (pixel size / |cos|), one row per pixel
-            of each surface; computed on the covered rows only (the others stay 0 and are never read)."""
+            of each surface; computed on the covered rows only (the others stay 0 and are never read),
+            channel by channel (numpy's loops over a last axis of 3 are slow)."""
             surfaces_per_frame = covered.size // (self.n * pixels)
-            rows = np.flatnonzero(covered.reshape(-1))
-            surface, pixel = rows // pixels, rows % pixels
-            frame = surface // surfaces_per_frame
-            position = position_normalised.reshape(-1, 3, pixels)[surface, :, pixel]
-            position = (position + _F32(1.0)) * _F32(0.5) * (high - low) + low
-            normal = normal.reshape(-1, 3, pixels)[surface, :, pixel]
-            view_row = self.view[frame, 2]
-            depth = -(_dot(view_row[:, :3], position) + view_row[:, 3])
-            sight = _normalise(position - self.eye[frame])
-            cosine = _dot(normal, sight)
+            flat = covered.reshape(-1)
+            rows = np.flatnonzero(flat)
+            # one frame (the preview): its camera as constants, not gathered per row
+            frame = 0 if self.n == 1 else rows // (surfaces_per_frame * pixels)
+            span = high - low
+            position = [(p + _F32(1.0)) * _F32(0.5) * span[c] + low[c]
+                        for c, p in enumerate(_covered_channels(position_normalised, flat, pixels))]
+            normal = _covered_channels(normal, flat, pixels)
+            view_row, eye = self.view[frame, 2], self.eye[frame]
+            depth = -(view_row[..., 0] * position[0] + view_row[..., 1] * position[1] + view_row[..., 2] * position[2]
+                      + view_row[..., 3])
+            towards = [p - eye[..., c] for c, p in enumerate(position)]
+            length = np.maximum(np.sqrt(towards[0] * towards[0] + towards[1] * towards[1] + towards[2] * towards[2]),
+                                _F32(1e-12))
+            cosine = normal[0] * (towards[0] / length) + normal[1] * (towards[1] / length) \
+                + normal[2] * (towards[2] / length)
             if towards_camera:
-                normal = np.where((cosine > 0)[:, None], -normal, normal)
+                away = cosine > 0
+                normal = [np.where(away, -n, n) for n in normal]
             # a pixel is pixel_height * depth across in perspective, pixel_height in orthographic views
-            footprint = pixel_height[frame] * np.where(perspective[frame], depth, _F32(1.0))
+            footprint = pixel_height[frame] * (depth if self.n == 1 and perspective[0] else
+                                               np.where(perspective[frame], depth, _F32(1.0)))
             radius = footprint / np.maximum(np.abs(cosine), _F32(0.25))
+            rows_values = np.empty((len(rows), 8), _F32)
+            for c, channel in enumerate(position + normal + [depth, radius]):
+                rows_values[:, c] = channel
+            if len(rows) == covered.size:  # everything covered (the opaque surface, mostly): no scatter
+                return rows_values, flat
             values = np.zeros((covered.size, 8), _F32)
-            values[rows] = np.concatenate([position, normal, depth[:, None], radius[:, None]], axis=1)
-            return values, covered.reshape(-1)
+            values[rows] = rows_values
+            return values, flat
 
         def o(name):
             return opaque[:, layout_slice(OPAQUE_INPUT_LAYOUT, name)]
@@ -143,6 +161,7 @@ class _Buffers:
         has_back = glass_covered & (_norm(g("back.normal"), 2) > 0.5)
         self.opaque, self.opaque_ok = table(o("position"), o("normal"), opaque_covered, True)
         self.opaque_plane = _planes(self.opaque, self.opaque_ok)
+        self.opaque_pyramid = self._opaque_pyramid()
         if glass_tables:
             self.front, self.front_ok = table(g("front.position"), g("front.normal"), glass_covered, True)
             self.back, self.back_ok = table(g("back.position"), g("back.normal"), has_back, False)
@@ -173,9 +192,54 @@ class _Buffers:
         layer, present = nearest_first(self.front_depth.reshape(self.n, self.layers, pixels))  # (N, K, HW)
         self.peels = layer.shape[1]
         rows = (np.arange(self.n)[:, None, None] * self.layers + layer) * pixels + np.arange(pixels)
-        self.peel_front = self.front[rows.reshape(-1)]  # row (frame * K + peel) * H * W + pixel
+        # row (frame * K + peel) * H * W + pixel; one layer is its own only peel
+        self.peel_front = self.front if self.layers == 1 else self.front[rows.reshape(-1)]
         self.peel_ok = present.reshape(-1)
         self.peel_layer = np.where(present, layer, -1).reshape(-1)
+
+    def _opaque_pyramid(self):
+        """Per level l (tiles of 2**l pixels): each tile's nearest opaque depth and largest footprint radius,
+        (N, H_l, W_l) each; +inf and 0 where nothing is covered."""
+        depth = np.where(self.opaque_ok, self.opaque[:, 6], _INF).reshape(self.n, self.h, self.w)
+        radius = np.where(self.opaque_ok, self.opaque[:, 7], _F32(0.0)).reshape(self.n, self.h, self.w)
+        levels = [(depth, radius)]
+        while max(depth.shape[1:]) > 1:
+            pad = ((0, 0), (0, depth.shape[1] % 2), (0, depth.shape[2] % 2))
+            depth = np.pad(depth, pad, constant_values=np.inf)
+            radius = np.pad(radius, pad, constant_values=0.0)
+            n, h, w = depth.shape
+            depth = depth.reshape(n, h // 2, 2, w // 2, 2).min((2, 4))
+            radius = radius.reshape(n, h // 2, 2, w // 2, 2).max((2, 4))
+            levels.append((depth, radius))
+        return levels
+
+    def in_front_of_opaque(self, frame, ndc0, ndc1, deepest, reach):
+        """Whether a march from NDC ``ndc0`` to ``ndc1`` (M, 2), its view depth at most ``deepest`` (M,), stays
+        farther in front of every opaque surface point under its screen box than the march's footprint test
+        reaches (``reach`` pixels' footprints), so it cannot hit the opaque surface: the box's min-depth tiles
+        (2 x 2 at the level whose tiles are as large as the box) decide, conservatively."""
+        if not len(frame):
+            return np.zeros(0, bool)
+        levels = self.opaque_pyramid
+        col = np.floor((np.stack([ndc0[:, 0], ndc1[:, 0]]) + _F32(1.0)) * _F32(0.5) * self.w)
+        row = np.floor((_F32(1.0) - np.stack([ndc0[:, 1], ndc1[:, 1]])) * _F32(0.5) * self.h)
+        # a pixel of margin: a step between the two ends may round into the next pixel
+        c0, c1 = np.clip(col.min(0) - 1, 0, self.w - 1).astype(np.int64), np.clip(col.max(0) + 1, 0, self.w - 1).astype(np.int64)
+        r0, r1 = np.clip(row.min(0) - 1, 0, self.h - 1).astype(np.int64), np.clip(row.max(0) + 1, 0, self.h - 1).astype(np.int64)
+        span = np.maximum(c1 - c0, r1 - r0) + 1
+        level = np.minimum(np.ceil(np.log2(span)).astype(np.int64), len(levels) - 1)
+        nearest = np.full(len(frame), np.inf, _F32)
+        widest = np.zeros(len(frame), _F32)
+        for l in np.unique(level):
+            ids = np.flatnonzero(level == l)
+            depth, radius = levels[l]
+            f = frame[ids]
+            for rows in (r0[ids] >> l, r1[ids] >> l):
+                for cols in (c0[ids] >> l, c1[ids] >> l):
+                    nearest[ids] = np.minimum(nearest[ids], depth[f, rows, cols])
+                    widest[ids] = np.maximum(widest[ids], radius[f, rows, cols])
+        slack = _F32(1e-4 * self.diagonal)
+        return nearest - deepest > reach * widest + slack
 
     def affine(self, matrices, row, frame, points, homogeneous=1.0):
         """Row ``row`` of each ray's frame matrix (``matrices`` (N, 4, 4)) applied to ``points`` (M, ..., 3) as
@@ -483,13 +547,14 @@ class _Tracer:
         empty = never | (leave <= enter)
         return enter, leave, screen_ends, empty
 
-    def march(self, frame, origin, direction, t_limit=None, glass=True, exclude=None):
+    def march(self, frame, origin, direction, t_limit=None, glass=True, exclude=None, stand_in=True):
         """March the ray against the opaque buffer and (``glass``) every glass layer's front.
 
         ``t_limit`` (M,) ends the ray early (a segment inside glass); ``exclude`` (M,) a layer
         not to enter (the one the segment is inside). -> (outcome: the layer
         entered (>= 0), _OPAQUE or _AIR; t of the hit, refined, or for _AIR where the ray first
-        passed behind an opaque surface (else its end); the surface read there; leaves_screen:
+        passed behind an opaque surface (else its end; ``stand_in`` False: a caller that reads no _AIR t,
+        whose rays that cannot hit are then not marched); the surface read there; leaves_screen:
         the screen edge, not the scene box, ended the ray).
         """
         b, o = self.b, self.o
@@ -512,16 +577,30 @@ class _Tracer:
         first_hidden = t_exit.copy()
         unhidden = np.ones(m, bool)
         pending = np.flatnonzero(~empty)
+        marches_glass = glass and not (exclude is not None and b.layers == 1)  # the one layer is excluded: no glass
+        cull = not stand_in and not marches_glass  # only the opaque surface: skip the steps that stay in front of it
         for first in range(1, samples + 1, o.chunk):
             if not len(pending):
                 break
             ks = np.arange(first - 1, min(first + o.chunk, samples + 1), dtype=_F32)
+            rays = pending
+            if cull:  # the chunk's steps span the screen box and depths of its first and last sample
+                ends = ks[[0, -1]] / _F32(samples)
+                k0p, k1p = k0[pending, None], k1[pending, None]
+                t_ends = t_enter[pending, None] + (ends * k1p / ((1 - ends) * k0p + ends * k1p)) * \
+                    (t_exit - t_enter)[pending, None]
+                deepest = b.depth_of(frame[pending], origin[pending, None] + t_ends[..., None]
+                                     * direction[pending, None]).max(1)
+                ndc_ends = [n0[pending] * (1 - e) + n1[pending] * e for e in ends]
+                rays = pending[~b.in_front_of_opaque(frame[pending], *ndc_ends, deepest, reach[pending])]
+                if not len(rays):
+                    continue
             s = (ks / _F32(samples))[None]
-            f, k0p, k1p = frame[pending], k0[pending, None], k1[pending, None]
+            f, k0p, k1p = frame[rays], k0[rays, None], k1[rays, None]
             alpha = s * k1p / ((1 - s) * k0p + s * k1p)  # perspective-correct: 1/w is linear on screen
-            ts = t_enter[pending, None] + alpha * (t_exit - t_enter)[pending, None]
-            ndc = n0[pending, None] * (1 - s[..., None]) + n1[pending, None] * s[..., None]
-            o_p, d_p, reach_p = origin[pending], direction[pending], reach[pending]
+            ts = t_enter[rays, None] + alpha * (t_exit - t_enter)[rays, None]
+            ndc = n0[rays, None] * (1 - s[..., None]) + n1[rays, None] * s[..., None]
+            o_p, d_p, reach_p = origin[rays], direction[rays], reach[rays]
             index, inside = b.pixel_index(ndc, f[:, None])  # every sample of the chunk, its first one included
             pixel = index - f[:, None] * b.h * b.w
             best_t = np.full(ts[:, 1:].shape, np.inf, _F32)
@@ -529,7 +608,7 @@ class _Tracer:
             # the opaque surface, then each glass peel (its layer read per step)
             tables = [(None, b.opaque, b.opaque_plane, index)]
             tables += [(b.peel_layer, b.peel_front, b.peel_plane, (f[:, None] * b.peels + peel) * b.h * b.w + pixel)
-                       for peel in (range(b.peels) if glass else ())]
+                       for peel in (range(b.peels) if marches_glass else ())]
             for layers, table, plane_of, rows_all in tables:
                 # a hit between samples k-1 and k: the ray crosses the tangent plane of the surface
                 # seen at sample k's pixel, near that pixel's surface point (within its footprint)
@@ -543,10 +622,10 @@ class _Tracer:
                 rows_of = rows_all[:, 1:]
                 if layers is None:  # where the ray first passes behind an opaque surface: the no-hit stand-in
                     hidden = inside[:, 1:] & (after < 0)
-                    newly = unhidden[pending] & hidden.any(1)
+                    newly = unhidden[rays] & hidden.any(1)
                     at = hidden.argmax(1)
-                    first_hidden[pending[newly]] = _take(ts[:, 1:], at)[newly]
-                    unhidden[pending[newly]] = False
+                    first_hidden[rays[newly]] = _take(ts[:, 1:], at)[newly]
+                    unhidden[rays[newly]] = False
                 # the rest only where a plane is crossed (a few steps per ray); on a curved surface the ray can
                 # also pass from in front of one pixel's plane to behind the next one's without crossing either
                 # within its step (the seam between two tangent planes): that counts as a crossing too
@@ -565,7 +644,7 @@ class _Tracer:
                 near = _sum3(gap * gap) <= (reach_p[ray] * read[:, 7]) ** 2
                 value = np.full(ray.shape, _OPAQUE) if layers is None else layers[rows_of[ray, step]]
                 if exclude is not None and layers is not None:
-                    near &= exclude[pending][ray] != value
+                    near &= exclude[rays][ray] != value
                 ray, step, t_cross, value = ray[near], step[near], t_cross[near], value[near]
                 nearer = t_cross < best_t[ray, step]
                 ray, step = ray[nearer], step[nearer]
@@ -574,11 +653,11 @@ class _Tracer:
             hit = choice != _AIR
             any_hit = hit.any(1)
             k = hit.argmax(1)
-            done = pending[any_hit]
+            done = rays[any_hit]
             outcome[done] = _take(choice, k)[any_hit]
             t_lo[done], t_hi[done] = _take(ts, k)[any_hit], _take(ts, k + 1)[any_hit]
             t_hit[done] = _take(best_t, k)[any_hit]
-            pending = pending[~any_hit]
+            pending = np.setdiff1d(pending, done, assume_unique=True)
         t = np.where(outcome == _AIR, first_hidden, t_hit)
         surface = np.zeros((m, 8), _F32)
         for kind_value in [_OPAQUE] + list(range(b.layers) if glass else []):
@@ -604,11 +683,15 @@ def _batched(inputs: dict) -> dict:
 
 
 def _in_slices(work, items: np.ndarray, threads: int | None) -> list:
-    """``work(part)`` for the slices of RAYS_PER_TASK ``items``, in order, on ``threads`` threads (default: one per
-    core; numpy lets go of the GIL in its loops): the same answers as one call, sooner."""
-    slices = [items[i:i + RAYS_PER_TASK] for i in range(0, len(items), RAYS_PER_TASK)]
-    workers = max(1, min(len(slices), threads or os.cpu_count() or 1))
-    if workers == 1:
+    """``work(part)`` for slices of ``items``, in order, on ``threads`` threads (default: one per core; numpy lets go
+    of the GIL in its loops): the same answers as one call, sooner. A slice is a share of the items per thread, at
+    least MIN_RAYS_PER_TASK and at most RAYS_PER_TASK (numpy's per-call cost falls with the slice, its
+    temporaries grow)."""
+    workers = max(1, threads or os.cpu_count() or 1)
+    size = int(min(RAYS_PER_TASK, max(MIN_RAYS_PER_TASK, -(-len(items) // workers))))
+    slices = [items[i:i + size] for i in range(0, len(items), size)]
+    workers = min(len(slices), workers)
+    if workers <= 1:
         return [work(part) for part in slices]
     with ThreadPoolExecutor(max_workers=workers) as pool:
         return list(pool.map(work, slices))
@@ -638,7 +721,8 @@ def _trace_paths(b: _Buffers, tracer: _Tracer, options: AnalyticOptions, first_l
         result_reason[active[tir]] = REASON_TIR
         # inside the glass: an opaque surface ends the path early; another glass object's front
         # (the two intersect) is an interface of its own
-        inside, t_in, surface_in, _ = tracer.march(frame, entry, direction, t_limit=straight, exclude=layer)
+        inside, t_in, surface_in, _ = tracer.march(frame, entry, direction, t_limit=straight, exclude=layer,
+                                                   stand_in=False)
         stopped = ~tir & (inside == _OPAQUE)
         result_position[active[stopped]] = (entry + t_in[:, None] * direction)[stopped]
         result_reason[active[stopped]] = REASON_OK
@@ -751,7 +835,8 @@ def trace_to_opaque(inputs: dict, bounds: SceneBounds, origins: np.ndarray, dire
     origins, directions = np.asarray(origins, _F32), _normalise(np.asarray(directions, _F32))
 
     def march(rays):
-        outcome, t, _, _ = tracer.march(np.zeros(len(rays), np.int64), origins[rays], directions[rays], glass=False)
+        outcome, t, _, _ = tracer.march(np.zeros(len(rays), np.int64), origins[rays], directions[rays], glass=False,
+                                     stand_in=False)
         return outcome == _OPAQUE, t
 
     marched = _in_slices(march, np.arange(len(origins)), threads)

@@ -380,6 +380,48 @@ def test_the_march_hits_a_curved_surface_between_two_pixels_planes():
     assert broken_within < 0.94 and broken_hits < 0.96
 
 
+def test_skipping_steps_in_front_of_the_opaque_surface_changes_nothing(exported, monkeypatch):
+    """The march skips the steps of a segment inside glass, and of a reflection ray, that stay farther in front
+    of every opaque surface point under their screen box than its footprint test reaches (analytic_prior
+    _Buffers.in_front_of_opaque, a min-depth pyramid): the prior and the reflection trace give exactly what they
+    give marching every step, and most steps inside the glass are skipped."""
+    from ssnrb.image_space import analytic_prior
+
+    _, batch, bounds, covered, _, _ = exported
+    inputs = {k: v.numpy() for k, v in _screen_space(batch).items()}
+    rng = np.random.default_rng(1)
+    glass_points = bounds.denormalise(batch["glass"][0, 0, 0:3].numpy()).transpose(1, 2, 0)[covered[0]]
+    glass_points = np.repeat(glass_points, 4, axis=0)  # four rays in random directions from each glass pixel
+    origins = (glass_points + rng.normal(0, 0.02, glass_points.shape)).astype(np.float32)
+    directions = rng.normal(size=origins.shape).astype(np.float32)
+    one_frame = {k: v[:1] for k, v in inputs.items()}
+
+    def run():
+        prior = analytic_prior.analytic_refraction(inputs, bounds)
+        return prior, analytic_prior.trace_to_opaque(one_frame, bounds, origins, directions)
+
+    skipped = []
+    real = analytic_prior._Buffers.in_front_of_opaque
+
+    def counted(self, *args):
+        answer = real(self, *args)
+        skipped.append((int(answer.sum()), len(answer)))
+        return answer
+
+    monkeypatch.setattr(analytic_prior._Buffers, "in_front_of_opaque", counted)
+    (prior, (hit, position)) = run()
+    share = sum(s for s, _ in skipped) / sum(n for _, n in skipped)
+    monkeypatch.setattr(analytic_prior._Buffers, "in_front_of_opaque",
+                        lambda self, frame, *rest: np.zeros(len(frame), bool))
+    (every, (hit_every, position_every)) = run()
+    print(f"skipped {share:.3f} of the culled marches' ray-chunks; {int(hit.sum())} of {len(hit)} reflection rays hit")
+    for name in ("position", "valid", "reason"):
+        assert np.array_equal(prior[name], every[name])
+    assert np.array_equal(hit, hit_every) and np.array_equal(position, position_every)
+    assert hit.sum() > 100
+    assert share > 0.5
+
+
 def test_degenerate_buffers_stay_finite():
     """Zero normals, glass coinciding with the opaque surface, a camera at the glass: no NaN."""
     state = {"eye": [3.0, -3.5, 2.5], "target": [0.0, 0.0, 0.5], "spheres": [(0.0, 0.0, 0.75, 0.62, 1.5)]}
