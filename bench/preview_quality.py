@@ -13,6 +13,9 @@ materials and world untouched:
   their triangles (gems), the same without them: the screen-space prior alone;
 - ``analytic_shaded_lit``: the same with *Compare with EEVEE* off: the prior's stand-in point looked up where it has
   no point, the lit glass-free image outside the glass;
+- ``oracle_shaded``: the preview's shading at the points tests/reference_tracer.py traces through the scene's own
+  meshes (the glass objects' IOR, the scene's internal reflections), EEVEE's own refraction where the traced path
+  has none: the ceiling of a better prior or B with this shading and this lit image (its seconds: the tracer's);
 - ``eevee_equal_time``: EEVEE at its best at the TAA samples that take what ``analytic_shaded_lit`` takes;
 - ``cycles_{n}spp`` / ``cycles_{n}spp_denoised``: Cycles at a few samples.
 Columns: glass-only L1 of the display images, FLIP over the glass's bounding box, whole-image FLIP, and the
@@ -148,6 +151,11 @@ def _frame_rows(scene, roles, bounds, size, samples, reference_spp, figure, reco
         images["analytic_shaded_screen_space"], _ = shade_composite(frame, screen_points, screen_valid, optics,
                                                                     world, bounds, compare=True)
         rows["analytic_shaded_screen_space"] = {"seconds": eevee_seconds + time.perf_counter() - start}
+    start = time.perf_counter()
+    traced_points, traced_valid = _traced_oracle(scene, roles, frame)
+    images["oracle_shaded"], _ = shade_composite(frame, traced_points, traced_valid & glass, optics, world, bounds,
+                                                 compare=True)
+    rows["oracle_shaded"] = {"seconds": time.perf_counter() - start}
     # Compare with EEVEE off: the lit glass-free image outside the glass, the prior's stand-in looked up where it
     # has no point, no comparison render
     start = time.perf_counter()
@@ -180,6 +188,34 @@ def _frame_rows(scene, roles, bounds, size, samples, reference_spp, figure, reco
                                          + [np.clip(4 * e, 0, 1) for e in errors], axis=1))
     print(CHILD_MARK + json.dumps({**record, "size": list(size), "glass_pixels": int(glass.sum()),
                                    "reference_seconds": reference_seconds, "rows": rows}), flush=True)
+
+
+def _traced_oracle(scene, roles, frame):
+    """The refracted points of the preview's camera rays (pixel centres) traced by tests/reference_tracer.py through
+    the scene's evaluated meshes: -> ((3, H, W) world, (H, W) valid)."""
+    import bpy
+
+    from ..formats.camera import camera_ray_directions
+    from .workspace import tests_module
+
+    tracer, meshes = tests_module("reference_tracer"), tests_module("blender_meshes")
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+
+    def mesh_of(name):
+        return meshes.world_mesh(bpy.data.objects[name].evaluated_get(depsgraph))
+
+    glass = []
+    for g in roles.glass:
+        mesh, smooth, normals = mesh_of(g.name)
+        glass.append((mesh, float(g.ior), smooth, normals))
+    opaque = [mesh_of(name)[0] for name in roles.opaque if bpy.data.objects[name].type == "MESH"]
+    height, width = frame.images["lit"].shape[:2]
+    origin, directions = camera_ray_directions(np.array(frame.camera["view"]), np.array(frame.camera["projection"]),
+                                               height, width)
+    traced = tracer.trace_refraction(origin, directions, glass, opaque,
+                                     tir_reflections=int(scene.ssnrb.tir_reflections))
+    points = np.nan_to_num(traced["position"]).transpose(2, 0, 1).astype(np.float32)
+    return points, np.asarray(traced["valid"], bool)
 
 
 TEST_FRAMES = (9, 19)  # the first two test-split frames of a seed-0 export (formats/contract.split_of)

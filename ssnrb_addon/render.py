@@ -66,25 +66,33 @@ def hidden_from_camera(objects):
             obj.visible_camera = visible
 
 
+def eevee_ray_tracing_at_best(scratch: Scratch, scene) -> dict:
+    """EEVEE's ray tracing as the sweep's best setting has it (bench/results/eevee_sweep.md): screen-traced at full
+    resolution, trace quality 0.25, EEVEE's ray denoiser. It also gives the opaque surfaces the light bounced off
+    their neighbours, which the lit image the preview refracts needs to look like Cycles' (design_choices.md).
+    -> the settings, for the record."""
+    scratch.set(scene.eevee, "use_raytracing", True)
+    scratch.set(scene.eevee, "ray_tracing_method", "SCREEN")
+    options = getattr(scene.eevee, "ray_tracing_options", None)
+    if options is not None:
+        scratch.set(options, "resolution_scale", "1")
+        scratch.set(options, "screen_trace_quality", 0.25)
+        scratch.set(options, "use_denoise", True)
+    return {"use_raytracing": True, "ray_tracing_method": "SCREEN", "resolution_scale": "1",
+            "screen_trace_quality": 0.25, "use_denoise": True}
+
+
 def eevee_refraction_at_best(scratch: Scratch, scene, samples: int = 0) -> dict:
     """EEVEE's own refraction switched on as an artist would for glass (../shared/IMAGE_SPACE_REFRACTION.md §2):
     ray tracing on, screen-traced at full resolution, trace quality 0.25 with EEVEE's ray denoiser, every
     instrumented glass material ray-traced and dithered (its sphere thickness left as Blender's default):
     bench eevee's best setting (bench/results/eevee_sweep.md) but for its TAA, which is ``samples`` (0: the
     scene's). Off, EEVEE shows glass as an opaque dark surface. -> the settings, for the record."""
-    settings = {"use_raytracing": True, "ray_tracing_method": "SCREEN", "resolution_scale": "1",
-                "screen_trace_quality": 0.25, "use_denoise": True,
+    settings = {**eevee_ray_tracing_at_best(scratch, scene),
                 "use_raytrace_refraction": True, "surface_render_method": "DITHERED"}
-    scratch.set(scene.eevee, "use_raytracing", True)
-    scratch.set(scene.eevee, "ray_tracing_method", "SCREEN")
     if samples:
         scratch.set(scene.eevee, "taa_render_samples", int(samples))
     settings["taa_render_samples"] = scene.eevee.taa_render_samples
-    options = getattr(scene.eevee, "ray_tracing_options", None)
-    if options is not None:
-        scratch.set(options, "resolution_scale", "1")
-        scratch.set(options, "screen_trace_quality", 0.25)
-        scratch.set(options, "use_denoise", True)
     for material in bpy.data.materials:
         if material.name.startswith("ssnrb_glass_"):
             scratch.set(material, "use_raytrace_refraction", True)
@@ -213,7 +221,8 @@ class FrameRenderer:
         needs: the data layers (glass and opaque G-buffers, at 1 TAA sample so every pass holds the
         pixel centre's surface, on a transparent film so coverage is the alpha) neither shadows nor
         more than the smallest probe; the lit glass-free image the refraction is looked up in, the
-        scene's own lighting and world, at ``samples`` TAA samples (0: the scene's EEVEE samples);
+        scene's own lighting and world, at ``samples`` TAA samples (0: the scene's EEVEE samples) with
+        EEVEE's ray tracing (the bounced light that makes it look like Cycles' lighting);
         the comparison beauty, EEVEE at its best (eevee_refraction_at_best) at the same samples. A
         ``uniform_world`` (world_is_uniform) lights the same through the smallest probe, so every
         call takes it.
@@ -241,6 +250,9 @@ class FrameRenderer:
         start = time.perf_counter()
         with Scratch() as lit:
             shown(lit)
+            # the data layers' one sample (the layer's own override) would hold the lit image at one too
+            lit.set(self.layers["opaque"], "samples", samples)
+            eevee_ray_tracing_at_best(lit, self.scene)  # the light the walls bounce, as Cycles has it
             lit_raw = self._render(["opaque"], size, "preview_lit")
         seconds["lit"] = time.perf_counter() - start
         images = {"lit": np.stack([lit_raw[f"opaque.Combined.{c}"] for c in "RGB"], axis=-1),

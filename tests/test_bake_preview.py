@@ -62,16 +62,19 @@ def _gap_closed(outcome, composite, where="in_glass", shaded=False):
 def test_the_identity_and_oracle_composites_frame_a_real_gap(outcome):
     """The references the preview is scored between, both with the preview's glass shading: ignoring refraction
     is clearly worse than the traced lookup on the pixels the tracer reaches (an oracle fed the identity's points
-    scores 1.0; measured 0.86). Neither composite depends on the network, so the ratio is the scene's."""
+    scores 1.0; measured 0.94, and 0.86 while the lit image lacked EEVEE's ray tracing and held one sample, which
+    darkened the identity more than the oracle). Neither composite depends on the network, so the ratio is the
+    scene's."""
     reached = outcome["traced_valid_pixels"] + outcome["traced_escaped_pixels"]
     assert outcome["glass_pixels"] > 60 and reached > 0.7 * outcome["glass_pixels"]
-    assert outcome["oracle_shaded_vs_cycles_traced"] < 0.9 * outcome["identity_shaded_vs_cycles_traced"]
+    assert outcome["oracle_shaded_vs_cycles_traced"] < 0.96 * outcome["identity_shaded_vs_cycles_traced"]
 
 
 def test_preview_closes_half_the_identity_to_oracle_gap_and_changes_only_the_glass(outcome):
     """Scored against Cycles where the traced path reaches an opaque surface, between the shaded identity and
-    the shaded traced-oracle composites. The bound lies between the preview (measured 0.96) and the broken
-    variant of it whose points sit one pixel to the right on screen (0.18)."""
+    the shaded traced-oracle composites. The bound lies between the preview (measured 0.78; 0.96 with the lit
+    image of one sample and no ray tracing, where the gap was wider) and the broken variant of it whose points sit
+    one pixel to the right on screen (-0.49; 0.18)."""
     closed = _gap_closed(outcome, "preview", "traced", shaded=True)
     off = _gap_closed(outcome, "one_pixel_off", "traced", shaded=True)
     print(f"preview closes {closed:.2f} of the shaded identity-to-oracle gap on the traced pixels, one pixel off "
@@ -165,8 +168,8 @@ def test_the_shaded_preview_lies_between_identity_and_oracle_and_needs_fresnel_a
     assert preview <= identity
     assert outcome["without_tint_vs_cycles_in_glass"] > identity
     assert outcome["slab_shaded_pixels"] > 15
-    # measured 0.972 of the variant's error; the variant itself (Fresnel planted out) scores 1.000. Both read the
-    # same network and renders, so the ratio moves only with the shading
+    # measured 0.90 of the variant's error (0.97 with the old lit image); the variant itself (Fresnel planted out)
+    # scores 1.000. Both read the same network and renders, so the ratio moves only with the shading
     assert outcome["preview_vs_cycles_on_slab"] < 0.985 * outcome["without_fresnel_vs_cycles_on_slab"]
 
 

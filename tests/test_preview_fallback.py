@@ -38,7 +38,8 @@ def bunny():
     reference = render_cycles_reference(scene, roles, size, 64, denoise=True)
     return {"frame": frame, "bounds": bounds, "glass": glass, "valid": valid,
             "points": bounds.denormalise(prior[0, 0:3]), "stand_in": stand_in[0], "reference": reference,
-            "optics": glass_optics(roles), "world": world_environment(scene)}
+            "optics": glass_optics(roles), "world": world_environment(scene), "scene": scene, "roles": roles,
+            "size": size}
 
 
 def _display_l1(a, b, where):
@@ -84,3 +85,17 @@ def test_with_the_comparison_eevee_s_own_refraction_fills_where_the_prior_fails(
     assert np.allclose(composite[failed], own[failed], atol=1e-6)
     assert np.array_equal(composite[~glass], frame.images["eevee"][~glass])
     assert np.array_equal(shaded["glass"][~glass], np.zeros_like(composite[~glass]))
+
+
+def test_the_lit_image_has_cycles_light_outside_the_glass(bunny):
+    """The lit glass-free image (what the preview refracts, and shows around the glass without the comparison) is
+    rendered at the preview's samples with EEVEE's ray tracing, so the light the red and green walls bounce is in
+    it as in Cycles. Measured at 64 px, 4 samples, display L1 to Cycles outside the glass: 0.0360; the lit image as it
+    was (held at one sample by the data layers' override, no ray tracing) 0.0776."""
+    from ssnrb.ssnrb_addon.preview import render_preview_frame
+
+    frame = render_preview_frame(bunny["scene"], bunny["roles"], bunny["bounds"], bunny["size"], 4, False)
+    outside = ~bunny["glass"]
+    error = _display_l1(frame.images["lit"], bunny["reference"], outside)
+    print(f"lit image outside the glass: display L1 {error:.4f} to Cycles")
+    assert error < 0.055
