@@ -221,11 +221,10 @@ class _Buffers:
         if not len(frame):
             return np.zeros(0, bool)
         levels = self.opaque_pyramid
-        col = np.floor((np.stack([ndc0[:, 0], ndc1[:, 0]]) + _F32(1.0)) * _F32(0.5) * self.w)
-        row = np.floor((_F32(1.0) - np.stack([ndc0[:, 1], ndc1[:, 1]])) * _F32(0.5) * self.h)
+        col, row = self.pixel_of(np.stack([ndc0, ndc1]))  # (2, M) each
         # a pixel of margin: a step between the two ends may round into the next pixel
-        c0, c1 = np.clip(col.min(0) - 1, 0, self.w - 1).astype(np.int64), np.clip(col.max(0) + 1, 0, self.w - 1).astype(np.int64)
-        r0, r1 = np.clip(row.min(0) - 1, 0, self.h - 1).astype(np.int64), np.clip(row.max(0) + 1, 0, self.h - 1).astype(np.int64)
+        c0, c1 = (np.clip(c, 0, self.w - 1).astype(np.int64) for c in (col.min(0) - 1, col.max(0) + 1))
+        r0, r1 = (np.clip(r, 0, self.h - 1).astype(np.int64) for r in (row.min(0) - 1, row.max(0) + 1))
         span = np.maximum(c1 - c0, r1 - r0) + 1
         level = np.minimum(np.ceil(np.log2(span)).astype(np.int64), len(levels) - 1)
         nearest = np.full(len(frame), np.inf, _F32)
@@ -272,10 +271,14 @@ class _Buffers:
     def _base(self, frame, layer):
         return frame * self.h * self.w if layer is None else (frame * self.layers + layer) * self.h * self.w
 
+    def pixel_of(self, ndc):
+        """(column, row) of the pixel holding NDC (..., 2), as floats, unclipped."""
+        return (np.floor((ndc[..., 0] + _F32(1.0)) * _F32(0.5) * self.w),
+                np.floor((_F32(1.0) - ndc[..., 1]) * _F32(0.5) * self.h))
+
     def pixel_index(self, ndc, frame, layer=None):
         """Nearest pixel of NDC (..., 2) -> (flat index, inside the image)."""
-        col = np.floor((ndc[..., 0] + _F32(1.0)) * _F32(0.5) * self.w)
-        row = np.floor((_F32(1.0) - ndc[..., 1]) * _F32(0.5) * self.h)
+        col, row = self.pixel_of(ndc)
         inside = (col >= 0) & (col < self.w) & (row >= 0) & (row < self.h)
         col = np.clip(col, 0, self.w - 1).astype(np.int64)
         row = np.clip(row, 0, self.h - 1).astype(np.int64)
@@ -579,27 +582,30 @@ class _Tracer:
         pending = np.flatnonzero(~empty)
         marches_glass = glass and not (exclude is not None and b.layers == 1)  # the one layer is excluded: no glass
         cull = not stand_in and not marches_glass  # only the opaque surface: skip the steps that stay in front of it
+        def steps(rays, s):
+            """t and NDC (each (R, S, ...)) of the rays' steps at screen fractions ``s`` (1, S)."""
+            k0p, k1p = k0[rays, None], k1[rays, None]
+            alpha = s * k1p / ((1 - s) * k0p + s * k1p)  # perspective-correct: 1/w is linear on screen
+            ts = t_enter[rays, None] + alpha * (t_exit - t_enter)[rays, None]
+            return ts, n0[rays, None] * (1 - s[..., None]) + n1[rays, None] * s[..., None]
+
         for first in range(1, samples + 1, o.chunk):
             if not len(pending):
                 break
             ks = np.arange(first - 1, min(first + o.chunk, samples + 1), dtype=_F32)
-            rays = pending
+            s = (ks / _F32(samples))[None]
+            taken = np.arange(len(pending))  # the pending rays this chunk marches
             if cull:  # the chunk's steps span the screen box and depths of its first and last sample
-                ends = ks[[0, -1]] / _F32(samples)
-                k0p, k1p = k0[pending, None], k1[pending, None]
-                t_ends = t_enter[pending, None] + (ends * k1p / ((1 - ends) * k0p + ends * k1p)) * \
-                    (t_exit - t_enter)[pending, None]
+                t_ends, ndc_ends = steps(pending, s[:, [0, -1]])
                 deepest = b.depth_of(frame[pending], origin[pending, None] + t_ends[..., None]
                                      * direction[pending, None]).max(1)
-                ndc_ends = [n0[pending] * (1 - e) + n1[pending] * e for e in ends]
-                rays = pending[~b.in_front_of_opaque(frame[pending], *ndc_ends, deepest, reach[pending])]
-                if not len(rays):
+                taken = np.flatnonzero(~b.in_front_of_opaque(frame[pending], ndc_ends[:, 0], ndc_ends[:, 1], deepest,
+                                                             reach[pending]))
+                if not len(taken):
                     continue
-            s = (ks / _F32(samples))[None]
-            f, k0p, k1p = frame[rays], k0[rays, None], k1[rays, None]
-            alpha = s * k1p / ((1 - s) * k0p + s * k1p)  # perspective-correct: 1/w is linear on screen
-            ts = t_enter[rays, None] + alpha * (t_exit - t_enter)[rays, None]
-            ndc = n0[rays, None] * (1 - s[..., None]) + n1[rays, None] * s[..., None]
+            rays = pending[taken]
+            f = frame[rays]
+            ts, ndc = steps(rays, s)
             o_p, d_p, reach_p = origin[rays], direction[rays], reach[rays]
             index, inside = b.pixel_index(ndc, f[:, None])  # every sample of the chunk, its first one included
             pixel = index - f[:, None] * b.h * b.w
@@ -657,7 +663,7 @@ class _Tracer:
             outcome[done] = _take(choice, k)[any_hit]
             t_lo[done], t_hi[done] = _take(ts, k)[any_hit], _take(ts, k + 1)[any_hit]
             t_hit[done] = _take(best_t, k)[any_hit]
-            pending = np.setdiff1d(pending, done, assume_unique=True)
+            pending = np.delete(pending, taken[any_hit])
         t = np.where(outcome == _AIR, first_hidden, t_hit)
         surface = np.zeros((m, 8), _F32)
         for kind_value in [_OPAQUE] + list(range(b.layers) if glass else []):
