@@ -225,8 +225,11 @@ def build_parser(inside_blender: bool = False, prog: str | None = None) -> argpa
                    "hemisphere tinted frosted, the others every template)")
     p.add_argument("--samples", type=_positive_int, help="preview-quality: EEVEE's TAA samples (default 16)")
     p.add_argument("--rows", nargs="+", help="base: only these rows, e.g. ssnrb-analytic screen-analytic")
+    p.add_argument("--counts", type=_positive_int, nargs="+", help="export-objects: numbers of glass objects "
+                   "(default 1 10 50)")
     p.add_argument("--res", type=_positive_int, help="table1: image side in pixels (default: the draft preset's 64; "
-                   "another size exports the draft's frames at it and writes table1_RES)")
+                   "another size exports the draft's frames at it and writes table1_RES); export-objects: the "
+                   "frames' side (default 64)")
 
     p = verbs.add_parser("package", help="build the extension zips Blender installs (one per platform, with the "
                                          "manifest's wheels, downloaded into wheels/ first)")

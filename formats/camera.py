@@ -31,13 +31,19 @@ def ndc_to_pixel(ndc: np.ndarray, height: int, width: int) -> tuple[np.ndarray, 
 
 def camera_ray_directions(view: np.ndarray, projection: np.ndarray, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
     """World-space origin (3,) and unit directions (H, W, 3) of the rays through pixel centres."""
+    _, directions = pixel_rays(view, projection, height, width)
+    origin = np.linalg.inv(np.asarray(view, dtype=np.float64))[:3, 3]
+    return origin, directions
+
+
+def pixel_rays(view: np.ndarray, projection: np.ndarray, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """World-space origins on the near plane and unit directions (each H, W, 3) of the rays through pixel
+    centres, as a renderer casts them: one origin for a perspective camera's rays, one per pixel for an
+    orthographic one's, none of them nearer than the clip start."""
     x, y = pixel_centre_ndc(height, width)
     inverse = np.linalg.inv(np.asarray(projection, dtype=np.float64) @ np.asarray(view, dtype=np.float64))
     near = np.stack([x, y, -np.ones_like(x), np.ones_like(x)], axis=-1) @ inverse.T
     far = np.stack([x, y, np.ones_like(x), np.ones_like(x)], axis=-1) @ inverse.T
     near = near[..., :3] / near[..., 3:]
-    far = far[..., :3] / far[..., 3:]
-    directions = far - near
-    directions /= np.linalg.norm(directions, axis=-1, keepdims=True)
-    origin = np.linalg.inv(np.asarray(view, dtype=np.float64))[:3, 3]
-    return origin, directions
+    directions = far[..., :3] / far[..., 3:] - near
+    return near, directions / np.linalg.norm(directions, axis=-1, keepdims=True)

@@ -17,7 +17,7 @@ from ..errors import SsnrbError
 from ..formats import contract, dataset_folder
 from . import apply_state, object_textures, render_modes, roles as roles_module
 from .console_log import blender_output_to, errors_name_the_log
-from .render import FrameRenderer, RenderJob
+from .render import GLASS_SURFACES, FrameRenderer, RenderJob
 from ..vocabulary import PRESETS
 from .glass_mesh import glass_mesh_array
 from .sampling import sample_state
@@ -43,6 +43,7 @@ class ExportSettings:
     reference_spp: int | None = None  # test frames' reference beauty; None: the preset's, 0: none
     reference_denoise: bool = False
     tir_reflections: int | None = None  # None: the scene's SSNRB setting (0: a total internal reflection ends a path)
+    glass_surfaces: str = "traced"  # the glass layers ray-cast on the meshes, or "rendered" by Cycles (render.RenderJob)
 
     def resolved(self) -> "ExportSettings":
         if self.preset not in PRESETS:
@@ -53,6 +54,8 @@ class ExportSettings:
         done.resolution = self.resolution or base["resolution"]
         done.spp = self.spp or base["spp"]
         done.reference_spp = base["reference_spp"] if self.reference_spp is None else self.reference_spp
+        if done.glass_surfaces not in GLASS_SURFACES:
+            raise SsnrbError(f"unknown glass surfaces {done.glass_surfaces!r}: choose one of {', '.join(GLASS_SURFACES)}")
         if not done.beauty:
             done.reference_spp = 0
         if done.reference_spp and not SPP_RANGE[0] <= done.reference_spp <= SPP_RANGE[1]:
@@ -164,7 +167,8 @@ def export_scene(scene, settings: ExportSettings, progress=None, scene_file: str
     # Every emitted position gets this offset so that (0, 0, 0) can mean "nothing was hit".
     position_offset = [1.0 - v for v in bounds["min"]]
     job = RenderJob(resolution=settings.resolution, texture_scale=settings.texture_scale, spp=settings.spp,
-                    beauty=settings.beauty, denoise=settings.denoise, tir_reflections=settings.tir_reflections or 0)
+                    beauty=settings.beauty, denoise=settings.denoise, tir_reflections=settings.tir_reflections or 0,
+                    glass_surfaces=settings.glass_surfaces)
     summary.log = str(export_log_path(out, settings.shard))
     start = time.perf_counter()
     with errors_name_the_log(summary.log, "rendering"), \
@@ -208,7 +212,7 @@ def _render_frames(scene, roles, settings: ExportSettings, manifest: dict, out: 
                 meta = {"frame_index": frame_index, "seed": frame_seed, "camera": camera, "state": state,
                         "render_seconds": timings}
                 dataset_folder.write_frame(out, frame_index, gbuffer, screen, beauty, meta,
-                                           glass_mesh=glass_mesh_array(scene, roles))
+                                           glass_mesh=glass_mesh_array(scene, roles, renderer.glass_triangles))
                 dataset_folder.mark_frames_done(out, [frame_index])
                 summary.rendered.append(frame_index)
             if frame_index in references:

@@ -16,16 +16,17 @@ import numpy as np
 from ..image_space.mesh_trace import MESH_TRIANGLE_LIMIT
 
 
-def _triangles(obj, depsgraph) -> np.ndarray | None:
-    """(T, 6, 3) world corners and shading normals of one object, None when it has too many triangles."""
-    if obj.type != "MESH" or len(obj.data.polygons) > MESH_TRIANGLE_LIMIT:
+def world_triangles(obj, depsgraph, limit: int | None = None) -> np.ndarray | None:
+    """(T, 6, 3) float64 world corners and shading normals of one object as evaluated, None when it is not a
+    mesh or has more than ``limit`` triangles (glass is always a mesh: roles.gather_roles)."""
+    if obj.type != "MESH" or (limit is not None and len(obj.data.polygons) > limit):
         return None
     evaluated = obj.evaluated_get(depsgraph)
     mesh = evaluated.to_mesh()
     try:
         mesh.calc_loop_triangles()
         count = len(mesh.loop_triangles)
-        if count == 0 or count > MESH_TRIANGLE_LIMIT:
+        if count == 0 or (limit is not None and count > limit):
             return None
         vertices = np.empty(len(mesh.vertices) * 3, np.float64)
         mesh.vertices.foreach_get("co", vertices)
@@ -41,19 +42,22 @@ def _triangles(obj, depsgraph) -> np.ndarray | None:
     world = vertices.reshape(-1, 3) @ matrix[:3, :3].T + matrix[:3, 3]
     normals = corner_normals.reshape(-1, 3)[loops] @ np.linalg.inv(matrix[:3, :3])
     normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
-    return np.concatenate([world[corners].reshape(-1, 3, 3), normals.reshape(-1, 3, 3)], axis=1).astype(np.float32)
+    return np.concatenate([world[corners].reshape(-1, 3, 3), normals.reshape(-1, 3, 3)], axis=1)
 
 
-def glass_mesh_array(scene, roles) -> np.ndarray | None:
+def glass_mesh_array(scene, roles, triangles: list | None = None) -> np.ndarray | None:
     """(L, T, 6, 3) float32 for the glass slots of ``roles`` (roles.SceneRoles), or None when no glass object is
-    small enough to trace against its triangles."""
-    depsgraph = bpy.context.evaluated_depsgraph_get()
-    per_slot = [_triangles(scene.objects[glass.name], depsgraph) for glass in roles.glass]
+    small enough to trace against its triangles; ``triangles``: world_triangles of each slot at this frame, when read already."""
+    if triangles is None:
+        depsgraph = bpy.context.evaluated_depsgraph_get()
+        per_slot = [world_triangles(scene.objects[glass.name], depsgraph, MESH_TRIANGLE_LIMIT) for glass in roles.glass]
+    else:
+        per_slot = [t if t is not None and len(t) <= MESH_TRIANGLE_LIMIT else None for t in triangles]
     longest = max((len(t) for t in per_slot if t is not None), default=0)
     if not longest:
         return None
     array = np.zeros((len(per_slot), longest, 6, 3), np.float32)
     for slot, triangles in enumerate(per_slot):
         if triangles is not None:
-            array[slot, :len(triangles)] = triangles
+            array[slot, :len(triangles)] = triangles.astype(np.float32)
     return array

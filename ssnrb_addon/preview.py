@@ -320,7 +320,8 @@ def render_preview_frame(scene, roles, bounds, size: tuple[int, int], samples: i
         milliseconds = (time.perf_counter() - start) * 1e3
     frame = {**gbuffer, CAMERA_VIEW_KEY: np.array(camera["view"]),
              CAMERA_PROJECTION_KEY: np.array(camera["projection"])}
-    mesh = glass_mesh_array(scene, roles)  # the prior traces inside the small glass objects (gems) on their triangles
+    # the prior traces inside the small glass objects (gems) on their triangles
+    mesh = glass_mesh_array(scene, roles, renderer.glass_triangles)
     if mesh is not None:
         frame[GLASS_MESH_KEY] = mesh
     inputs = generator_inputs(frame, len(roles.glass), bounds)

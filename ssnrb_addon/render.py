@@ -13,12 +13,13 @@ import bpy
 import numpy as np
 
 from ..formats.exr import read_exr
-from . import blender_compat
-from . import render_modes
+from . import apply_state, blender_compat, render_modes
+from .glass_layers import GlassSurfaces
 from .scratch import Scratch
 
 DATA_PASSES = ("use_pass_position", "use_pass_normal")
 SMALLEST_WORLD_PROBE = "128"
+GLASS_SURFACES = ("traced", "rendered")  # how a Cycles export gets its glass layers (RenderJob.glass_surfaces)
 
 
 @dataclass
@@ -33,6 +34,7 @@ class RenderJob:
     tir_reflections: int = 0  # total internal reflections a refraction target follows (0: the first ends it)
     engine: str = "CYCLES"    # BLENDER_EEVEE for the preview: same layers, rasterised, no refraction targets
     height: int = 0           # 0: square frames (datasets); the preview keeps the render's own aspect
+    glass_surfaces: str = "traced"  # the glass layers ray-cast on the meshes (glass_layers.py), or "rendered"
 
     @property
     def size(self) -> tuple[int, int]:
@@ -138,10 +140,14 @@ class FrameRenderer:
             "beauty": _new_layer(scratch, scene, "beauty", render_modes.MODE_BEAUTY),
         }
         self.layers["opaque"].samples = job.direct_samples
-        # Cycles sums AOVs along transparent bounces, so one layer per glass object holds both of its sides;
-        # EEVEE's dithered transparency writes nothing where it lets the ray through: a layer per side there.
+        # The glass layers are cast on the meshes (glass_layers.py) unless asked to be rendered: Cycles sums AOVs
+        # along transparent bounces, so there one layer per glass object holds both of its sides; EEVEE's
+        # dithered transparency writes nothing where it lets the ray through: a layer per side there.
         self.glass_layer_per_side = job.engine != "CYCLES"
-        for glass in roles.glass:
+        self.glass_traced = job.glass_surfaces == "traced"
+        if job.glass_surfaces not in GLASS_SURFACES:
+            raise ValueError(f"RenderJob.glass_surfaces: one of {GLASS_SURFACES}, not {job.glass_surfaces!r}")
+        for glass in ([] if self.glass_traced else roles.glass):
             if self.glass_layer_per_side:
                 for side, mode in (("front", render_modes.MODE_GLASS_FRONT), ("back", render_modes.MODE_GLASS_BACK)):
                     self.layers[f"glass{glass.slot}_{side}"] = _new_layer(
@@ -164,6 +170,8 @@ class FrameRenderer:
         self.tmp = tempfile.TemporaryDirectory(prefix="ssnrb-", dir="/dev/shm" if os.path.isdir("/dev/shm") else None)
         scratch.on_exit(self.tmp.cleanup)
         self.lights = [scene.objects[name] for name in roles.lights]
+        self.glass_surfaces = GlassSurfaces(scene, roles) if self.glass_traced else None
+        self.glass_triangles = None  # the last traced frame's world triangles per glass slot, for glass_mesh_array
 
     def _configure_common(self):
         s, r, c = self.scratch, self.scene.render, self.scene.cycles
@@ -246,6 +254,8 @@ class FrameRenderer:
             unlit.set(eevee, "use_shadows", False)
             small_probe(unlit)
             raw = self._render(self.glass_layers + ["opaque"], size, "preview_data")
+        if self.glass_traced:
+            raw.update(self._traced_glass())
         seconds["data"] = time.perf_counter() - start
         start = time.perf_counter()
         with Scratch() as lit:
@@ -291,16 +301,29 @@ class FrameRenderer:
     def render_data(self) -> dict[str, np.ndarray]:
         """Raw channels of every data layer at the frame resolution.
 
-        Cycles renders the glass layers in a call of their own with the opaque objects hidden from camera
-        rays: those layers see through opaque surfaces anyway, and a hidden object costs no transparent
-        bounce (the pixels are the same, the call is faster).
+        Traced glass layers (glass_layers.py) arrive decoded, as ``glass{slot}.*`` contract channels.
+        Rendered ones have a Cycles call of their own with the opaque objects hidden from camera rays:
+        those layers see through opaque surfaces anyway, and a hidden object costs no transparent bounce
+        (the pixels are the same, the call is faster).
         """
+        if self.glass_traced:  # no glass among the data layers
+            raw = self._render(self.data_layers, self.job.size, "data")
+            raw.update(self._traced_glass())
+            return raw
         if self.glass_layer_per_side:
             return self._render(self.data_layers, self.job.size, "data")
         raw = self._render([n for n in self.data_layers if n not in self.glass_layers], self.job.size, "data")
         with hidden_from_camera(self.opaque_objects):
             raw.update(self._render(self.glass_layers, self.job.size, "glass"))
         return raw
+
+    def _traced_glass(self) -> dict[str, np.ndarray]:
+        """The glass layers of the current view cast on the meshes, decoded (GlassSurfaces.layers)."""
+        width, height = self.job.size
+        camera = apply_state.camera_record(self.scene, self.roles.camera, width, height)
+        channels = self.glass_surfaces.layers(camera, width, height)
+        self.glass_triangles = self.glass_surfaces.last_triangles
+        return channels
 
     def render_screen(self) -> dict[str, np.ndarray]:
         """Raw channels of the k x screen texture; glass, see-through in that layer, is hidden from the camera."""
@@ -368,7 +391,9 @@ class FrameRenderer:
         out["opaque.uv.v"] = np.where(coverage, raw[f"opaque.{render_modes.AOV_UV}.G"], 0)
         out["opaque.object_index"] = np.where(coverage, np.rint(raw[f"opaque.{render_modes.AOV_INDEX}.X"]), 0)
 
-        for glass in self.roles.glass:
+        if self.glass_traced:  # decoded already
+            out.update({name: value for name, value in raw.items() if name.startswith("glass")})
+        for glass in ([] if self.glass_traced else self.roles.glass):
             prefix = f"glass{glass.slot}"
             if self.glass_layer_per_side:
                 front, back = f"{prefix}_front", f"{prefix}_back"

@@ -29,7 +29,10 @@ def both_engines(tmp_path_factory):
         with Scratch() as scratch:
             render_modes.instrument_objects(scratch, scene, found, [10.0, 10.0, 10.0])
             render_modes.instrument_world(scratch, scene)
-            renderer = FrameRenderer(scratch, scene, found, RenderJob(48, 4, 1, False, False, engine=engine),
+            # Cycles renders its glass layers here (the independent reference), the preview traces its own
+            glass_surfaces = "rendered" if engine == "CYCLES" else "traced"
+            renderer = FrameRenderer(scratch, scene, found, RenderJob(48, 4, 1, False, False, engine=engine,
+                                                                      glass_surfaces=glass_surfaces),
                                      [10.0, 10.0, 10.0])
             if engine == "CYCLES":
                 out[engine] = renderer.decode(renderer._render(renderer.data_layers, 48, engine))

@@ -1,10 +1,13 @@
-"""The export's faster layer layout renders the same pixels as a layer per glass side, nothing hidden."""
+"""The export's faster layer layouts: one Cycles layer per glass object renders the same pixels as a layer per
+glass side, nothing hidden, and the glass layers ray-cast on the meshes (the default) equal the rendered ones."""
 
 import numpy as np
 import pytest
 from blender_scenes import write_scene
 
-from ssnrb.ssnrb_addon import render_modes, roles
+from ssnrb.formats.camera import pixel_rays
+from ssnrb.ssnrb_addon import apply_state, render_modes, roles
+from ssnrb.ssnrb_addon.glass_layers import GlassSurfaces
 from ssnrb.ssnrb_addon.render import DATA_PASSES, FrameRenderer, RenderJob, _new_layer
 from ssnrb.ssnrb_addon.scratch import Scratch
 
@@ -22,7 +25,8 @@ def renders(tmp_path_factory):
     with Scratch() as scratch:
         render_modes.instrument_objects(scratch, scene, found, offset)
         render_modes.instrument_world(scratch, scene)
-        renderer = FrameRenderer(scratch, scene, found, RenderJob(RESOLUTION, 2, 1, False, False), offset)
+        renderer = FrameRenderer(scratch, scene, found,
+                                 RenderJob(RESOLUTION, 2, 1, False, False, glass_surfaces="rendered"), offset)
         per_side = []
         for glass in found.glass:
             for side, mode in (("front", render_modes.MODE_GLASS_FRONT), ("back", render_modes.MODE_GLASS_BACK)):
@@ -36,8 +40,15 @@ def renders(tmp_path_factory):
         plain = renderer._render(main + per_side, RESOLUTION, "plain")
         plain.update(renderer._render(["screen"], RESOLUTION * 2, "plain_screen"))
         decoded = renderer.decode(fast)
-    return {"fast": fast, "plain": plain, "glass": found.glass, "decoded": decoded,
-            "visibility": (visibility, visibility_after)}
+    with Scratch() as scratch:
+        render_modes.instrument_objects(scratch, scene, found, offset)
+        render_modes.instrument_world(scratch, scene)
+        tracer = FrameRenderer(scratch, scene, found, RenderJob(RESOLUTION, 2, 1, False, False), offset)
+        traced = tracer.decode(tracer.render_data())
+        layer_names = list(tracer.layers)
+        camera = apply_state.camera_record(scene, found.camera, RESOLUTION)
+    return {"fast": fast, "plain": plain, "glass": found.glass, "decoded": decoded, "traced": traced,
+            "traced_layer_names": layer_names, "camera": camera, "visibility": (visibility, visibility_after)}
 
 
 def test_one_layer_per_glass_object_holds_both_sides_exactly(renders):
@@ -67,3 +78,67 @@ def test_hiding_see_through_objects_changes_no_pixel_and_is_undone(renders):
         np.testing.assert_array_equal(fast[name], plain[name], err_msg=name)
     before, after = renders["visibility"]
     assert before == after
+
+
+def test_traced_glass_layers_equal_the_rendered_ones(renders):
+    """Same surfaces, same pixels: coverage and sides exactly, points and normals to what Cycles' pixel filter
+    (box, 0.01 px wide: its one sample lands a little off the centre) leaves; the traced points on the exact
+    pixel-centre rays. Rays through a pixel corner instead, or flat normals, miss by 1e-2 and more here."""
+    rendered, traced = renders["decoded"], renders["traced"]
+    assert not any(name.startswith("glass") for name in renders["traced_layer_names"])  # no view layer per object
+    assert sorted(n for n in rendered if n.startswith("glass")) == sorted(n for n in traced if n.startswith("glass"))
+    origins, directions = pixel_rays(np.array(renders["camera"]["view"]), np.array(renders["camera"]["projection"]),
+                                     RESOLUTION, RESOLUTION)
+    for glass in renders["glass"]:
+        prefix = f"glass{glass.slot}"
+        covered = rendered[f"{prefix}.coverage"] > 0.5
+        assert covered.sum() > 20
+        np.testing.assert_array_equal(traced[f"{prefix}.coverage"], rendered[f"{prefix}.coverage"])
+        np.testing.assert_array_equal(traced[f"{prefix}.ior"], rendered[f"{prefix}.ior"])
+        for side in ("front", "back"):
+            def stacked(frame, quantity):
+                return np.stack([frame[f"{prefix}.{side}.{quantity}.{axis}"] for axis in "xyz"], axis=-1)
+
+            seen = np.abs(stacked(rendered, "position")).sum(-1) > 0
+            np.testing.assert_array_equal(np.abs(stacked(traced, "position")).sum(-1) > 0, seen)
+            def off_ray(points):  # distance from each seen pixel's centre ray
+                along = points - origins[seen]
+                return np.linalg.norm(along - (along * directions[seen]).sum(-1, keepdims=True) * directions[seen], axis=-1)
+
+            points, cycles_points = stacked(traced, "position")[seen], stacked(rendered, "position")[seen]
+            assert off_ray(points).max() < 1e-5, (prefix, side, off_ray(points).max())
+            assert off_ray(cycles_points).max() < 2e-4, (prefix, side, off_ray(cycles_points).max())
+            # along the ray the two differ by the filter's offset over the surface's slope: most at grazing pixels
+            position_error = np.linalg.norm(points - cycles_points, axis=-1)
+            normal_error = np.linalg.norm(stacked(traced, "normal")[seen] - stacked(rendered, "normal")[seen], axis=-1)
+            assert np.median(position_error) < 3e-4 and position_error.max() < 5e-3, (prefix, side, position_error.max())
+            assert np.median(normal_error) < 1e-3 and normal_error.max() < 5e-3, (prefix, side, normal_error.max())
+
+
+def test_kept_glass_surfaces_follow_a_moved_object(renders):
+    """A glass object that has not changed keeps its BVH from frame to frame; one that moved gets a new one, and
+    the layers are then those of a fresh trace."""
+    import bpy
+
+    scene = bpy.context.scene
+    found = roles.gather_roles(scene)
+    camera = apply_state.camera_record(scene, found.camera, RESOLUTION)
+    surfaces = GlassSurfaces(scene, found)
+    before = surfaces.layers(camera, RESOLUTION, RESOLUTION)
+    trees = [surfaces._tree(glass.slot) for glass in found.glass]
+    moved = scene.objects[found.glass[-1].name]
+    start = moved.location.copy()
+    try:
+        moved.location.x += 0.1
+        bpy.context.view_layer.update()
+        after = surfaces.layers(camera, RESOLUTION, RESOLUTION)
+        fresh = GlassSurfaces(scene, found).layers(camera, RESOLUTION, RESOLUTION)
+        assert surfaces._tree(found.glass[0].slot) is trees[0]
+        assert surfaces._tree(found.glass[-1].slot) is not trees[-1]
+    finally:
+        moved.location = start
+        bpy.context.view_layer.update()
+    for name in fresh:
+        np.testing.assert_array_equal(after[name], fresh[name], err_msg=name)
+    prefix = f"glass{found.glass[-1].slot}"
+    assert not np.array_equal(after[f"{prefix}.coverage"], before[f"{prefix}.coverage"])

@@ -16,6 +16,8 @@ builtin.py: glass material, templates) plus a glass prism:
   internally reflected at the second face (``target.valid == 0``): 85 % of the glass
   pixels have no target.
 - ``layers_scene(path, panes)``: 1..5 tilted glass panes stacked in front of the wall.
+- ``spheres_scene(path, count)``: ``count`` glass spheres in a grid in front of the wall, sized so that
+  they cover about as much of the frame however many they are: what the glass layers cost per object.
 - ``bunny_out_of_range_scene``: the bunny template with camera orbit and glass offsets
   widened (1.8x), to score models trained on the normal bunny beyond their ranges.
 - ``bunny_path_scene``: the bunny template with a keyframed camera arc (camera mode PATH),
@@ -168,6 +170,30 @@ def layers_scene(path, panes: int) -> str:
         pane.data.materials.append(glass_material(f"Pane{index}Glass", 1.5))
         pane.ssnrb.role = "REFRACTIVE"
         _movable(pane, (0.05, 0.05, 0.05), math.radians(4.0))
+    return _save(path)
+
+
+def spheres_scene(path, count: int) -> str:
+    """``count`` glass spheres (IOR 1.5) in a square-ish grid across the view, radius 0.55 / sqrt(count)."""
+    import bpy
+
+    from .builtin import glass_material
+
+    _backdrop_scene()
+    columns = math.ceil(math.sqrt(count))
+    rows = math.ceil(count / columns)
+    spacing = 2.4 / max(columns, rows)
+    material = glass_material("SpheresGlass", 1.5)
+    for index in range(count):
+        row, column = divmod(index, columns)
+        location = ((column - (columns - 1) / 2) * spacing, -3.0, CAMERA_TARGET[2] + (row - (rows - 1) / 2) * spacing)
+        bpy.ops.mesh.primitive_uv_sphere_add(segments=24, ring_count=12, radius=0.55 / math.sqrt(count),
+                                             location=location)
+        sphere = bpy.context.object
+        sphere.name = f"Sphere{index}"
+        bpy.ops.object.shade_smooth()
+        sphere.data.materials.append(material)
+        sphere.ssnrb.role = "REFRACTIVE"
     return _save(path)
 
 

@@ -1,0 +1,107 @@
+"""Seconds per export frame against the number of glass objects, the glass layers traced or rendered.
+
+    ./run ssnrb bench export-objects [--counts 1 10 50] [--frames 5] [--res 64]
+        -> bench/results/export_objects.{json,md}
+
+The scene is failure_cases.spheres_scene: ``count`` glass spheres in front of the checker wall,
+sized so that together they cover about as much of the frame however many they are. Each count
+is exported with its glass layers ray-cast on the meshes (the default, glass_layers.py) and
+rendered by Cycles (a view layer per object), each with data renders only (the glass layers are
+what changes with the objects) and as the Bake exports a frame (the draft preset's 16-spp beauty
+too; no test references). Medians over the frames after the first, which compiles shaders and
+builds the BVH; whole_frame adds writing the frame.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .stats import write_results
+
+SURFACES = ("traced", "rendered")
+DRAFT_SPP = 16  # vocabulary.PRESETS["draft"]
+KEYS = SURFACES + tuple(f"{surfaces}_with_beauty" for surfaces in SURFACES)
+
+
+def _export(blend: str, out: Path, resolution: int, frames: int, glass_surfaces: str, beauty: bool) -> list[dict]:
+    from ..ssnrb_addon.dataset_export import ExportSettings, export_scene
+    from ..ssnrb_addon.scene_file import open_scene
+
+    scene, scene_file = open_scene(blend, inside_blender=False)
+    settings = ExportSettings(out=str(out), frames=frames, resolution=resolution, beauty=beauty, spp=DRAFT_SPP,
+                              reference_spp=0, glass_surfaces=glass_surfaces)
+    timings = []
+
+    def progress(done, total, seconds_per_call):
+        timings.append({**seconds_per_call, "end": time.perf_counter()})
+
+    export_scene(scene, settings, progress=progress, scene_file=scene_file)
+    for previous, current in zip(timings, timings[1:]):
+        current["whole_frame"] = current["end"] - previous["end"]
+    return timings[1:]
+
+
+def _glass_pixels(dataset: Path, frames: int) -> float:
+    """Mean over frames of the pixels some glass layer covers."""
+    from ..formats.frames import load_frame
+
+    counts = []
+    for index in range(frames):
+        frame = load_frame(dataset, index)
+        covered = np.any([frame[name] > 0.5 for name in frame if name.endswith(".coverage") and name != "opaque.coverage"], 0)
+        counts.append(float(covered.sum()))
+    return float(np.mean(counts))
+
+
+def format_markdown(result: dict) -> str:
+    lines = ["# Export seconds per frame against glass objects", "",
+             f"`./run ssnrb bench export-objects` at {result['resolution']}² on failure_cases.spheres_scene, median of "
+             f"{result['frames'] - 1} frames after the first; load average before "
+             f"{result['load_average_before'][0]:.2f}. Seconds per whole frame (render calls, glass trace, writing it), "
+             "and that over one object's.", "",
+             "| glass objects | glass pixels | data, traced | data, rendered | with beauty, traced | with beauty, rendered |",
+             "|---|---|---|---|---|---|"]
+    for count, row in result["counts"].items():
+        cells = [f"{row[key]['whole_frame']:.3f} s ({row[key]['over_one_object']:.2f}x)" for key in
+                 ("traced", "rendered", "traced_with_beauty", "rendered_with_beauty")]
+        lines.append(f"| {count} | {row['glass_pixels']:.0f} | " + " | ".join(cells) + " |")
+    lines += ["", "data: the data renders only; with beauty: as the Bake exports a frame (the draft's "
+              f"{DRAFT_SPP}-spp beauty too). traced: the glass layers ray-cast on the meshes (the default); rendered: a "
+              "Cycles view layer per glass object."]
+    return "\n".join(lines) + "\n"
+
+
+def run(args=None) -> int:
+    from .. import ensure_registered
+    from ..ssnrb_addon.scenes.failure_cases import spheres_scene
+
+    counts, frames, resolution = args.counts or [1, 10, 50], args.frames or 5, args.res or 64
+    ensure_registered()
+    result = {"resolution": resolution, "frames": frames,
+              "load_average_before": list(os.getloadavg()), "counts": {}}
+    with tempfile.TemporaryDirectory() as tmp:
+        for count in counts:
+            blend = spheres_scene(Path(tmp) / f"spheres{count}.blend", count)
+            row = {}
+            for surfaces in SURFACES:
+                for beauty in (False, True):
+                    key = surfaces + ("_with_beauty" if beauty else "")
+                    timings = _export(blend, Path(tmp) / f"spheres{count}_{key}", resolution, frames, surfaces, beauty)
+                    row[key] = {name: float(np.median([t[name] for t in timings])) for name in ("data", "whole_frame")}
+                    print(f"{count} glass objects, {key}: {row[key]['whole_frame']:.3f} s/frame "
+                          f"(data call {row[key]['data']:.3f} s)", flush=True)
+            row["glass_pixels"] = _glass_pixels(Path(tmp) / f"spheres{count}_traced", frames)
+            result["counts"][str(count)] = row
+    first = result["counts"][str(counts[0])]
+    for row in result["counts"].values():
+        for key in KEYS:
+            row[key]["over_one_object"] = row[key]["whole_frame"] / first[key]["whole_frame"]
+    result["load_average_after"] = list(os.getloadavg())
+    write_results(Path(args.out), "export_objects", result, format_markdown(result))
+    print(format_markdown(result))
+    return 0

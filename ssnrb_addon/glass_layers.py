@@ -1,0 +1,202 @@
+"""An export frame's glass layers ray-cast against the glass objects' own triangles instead of rendered.
+
+A glass layer (formats/contract.py: per glass slot, the surface the camera ray enters and the first
+back face after it, their positions and shading normals, the coverage and the IOR) is what Cycles'
+Position and Normal passes hold at the pixel centres of a view layer that shows only that object
+(render_modes.MODE_GLASS_BACK). Every view layer costs Cycles a scene sync and a BVH build, so a
+rendered frame's cost grew with the number of glass objects. Here each object's evaluated triangles
+get a BVH of Blender's own (mathutils.bvhtree), kept while the object cannot have changed, and only the
+pixels inside the object's projected bounds cast rays: the cost follows the glass's pixels, not its
+objects. The rays are the renderer's
+(pixel centres, from the near plane); tests/test_render_layers.py holds the two ways equal.
+"""
+
+from __future__ import annotations
+
+import gc
+from contextlib import contextmanager
+
+import bpy
+import numpy as np
+from mathutils import Vector
+from mathutils.bvhtree import BVHTree
+
+from ..formats.camera import ndc_to_pixel, pixel_rays, project_points
+from .glass_mesh import world_triangles
+
+# how far past a surface the ray goes on, relative to its distance from the camera: well above float32's
+# precision of the hit, well below any glass's thickness
+_RESUME_FRACTION = 1e-5
+# surfaces one ray passes in search of the back face after its front (an open or self-overlapping mesh)
+_MAX_SURFACES = 16
+_BOX_CORNERS = np.array([[(i >> axis) & 1 for axis in range(3)] for i in range(8)], bool)
+_CHANNELS = ("coverage", "ior") + tuple(f"{side}.{quantity}.{axis}" for side in ("front", "back")
+                                        for quantity in ("position", "normal") for axis in "xyz")
+
+
+class GlassSurfaces:
+    """The glass objects' world triangles and BVHs, frame by frame, and the glass layers cast on them.
+
+    An object whose geometry cannot have changed since the last frame (a mesh without modifiers, shape keys
+    or animated mesh data, at the same transform) keeps its triangles and BVH: still glass under an orbiting
+    camera, the common case, costs its BVH once per export."""
+
+    def __init__(self, scene, roles):
+        self.scene, self.roles = scene, roles
+        self._kept: dict[int, tuple] = {}  # slot -> (transform key or None, triangles, BVH or None)
+        self.last_triangles: list[np.ndarray | None] = []  # those of the frame layers() cast last
+
+    def triangles(self) -> list[np.ndarray | None]:
+        """glass_mesh.world_triangles of every glass slot at the current frame."""
+        depsgraph = bpy.context.evaluated_depsgraph_get()
+        triangles = []
+        for glass in self.roles.glass:
+            obj = self.scene.objects[glass.name]
+            key = _unchanging_geometry_key(obj.evaluated_get(depsgraph))
+            kept = self._kept.get(glass.slot)
+            if key is None or kept is None or kept[0] != key:
+                kept = self._kept[glass.slot] = (key, world_triangles(obj, depsgraph), None)
+            triangles.append(kept[1])
+        return triangles
+
+    def layers(self, camera: dict, width: int, height: int) -> dict[str, np.ndarray]:
+        """Contract channels ``glass{slot}.*`` (H, W) float32 of every glass object at the current frame, seen by
+        ``camera`` (apply_state.camera_record at width x height)."""
+        view, projection = np.asarray(camera["view"]), np.asarray(camera["projection"])
+        origins, directions = pixel_rays(view, projection, height, width)
+        eye = np.linalg.inv(view)[:3, 3] if projection[3, 3] == 0.0 else None  # perspective: one eye
+        out = {}
+        self.last_triangles = self.triangles()
+        for glass, triangles in zip(self.roles.glass, self.last_triangles):
+            pixels = (np.zeros(0, np.int64) if triangles is None else
+                      _pixels_in_view(triangles, view, projection, height, width))
+            with _collector_paused():
+                hits = (_cast(self._tree(glass.slot), origins.reshape(-1, 3)[pixels],
+                              directions.reshape(-1, 3)[pixels], eye) if len(pixels) else np.zeros((0, 4)))
+            out.update(_layer(f"glass{glass.slot}", glass.ior, triangles, pixels, hits, origins, directions))
+        return out
+
+    def _tree(self, slot: int) -> BVHTree:
+        key, triangles, tree = self._kept[slot]
+        if tree is None:
+            corners = triangles[:, :3].reshape(-1, 3)
+            tree = BVHTree.FromPolygons(corners.tolist(), np.arange(len(corners)).reshape(-1, 3).tolist(),
+                                        all_triangles=True)
+            self._kept[slot] = (key, triangles, tree)
+        return tree
+
+
+@contextmanager
+def _collector_paused():
+    """Python's cycle collector off while the cast makes millions of short-lived floats and lists, none of them
+    in a cycle: each of its passes would walk them all again."""
+    was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was_enabled:
+            gc.enable()
+
+
+def _unchanging_geometry_key(evaluated) -> tuple | None:
+    """The evaluated object's transform where nothing but the transform can change its triangles (no
+    modifiers, shape keys or animated mesh data), else None."""
+    original = evaluated.original
+    if original.modifiers or original.data.shape_keys is not None or original.data.animation_data is not None:
+        return None
+    return tuple(value for row in evaluated.matrix_world for value in row)
+
+
+def _pixels_in_view(triangles: np.ndarray, view, projection, height: int, width: int) -> np.ndarray:
+    """Flat indices of the pixels whose centres can see the triangles: their bounding box's screen rectangle,
+    a pixel wider each way, or every pixel when the box reaches behind the camera."""
+    points = triangles[:, :3].reshape(-1, 3)
+    low, high = points.min(0), points.max(0)
+    corners = np.where(_BOX_CORNERS, high, low)
+    ndc, w = project_points(view, projection, corners)
+    if (w <= 0).any():
+        return np.arange(height * width)
+    row, column = ndc_to_pixel(ndc, height, width)
+    rows = np.arange(max(int(row.min()) - 1, 0), min(int(np.ceil(row.max())) + 1, height))
+    columns = np.arange(max(int(column.min()) - 1, 0), min(int(np.ceil(column.max())) + 1, width))
+    return (rows[:, None] * width + columns[None, :]).ravel()
+
+
+def _cast(tree: BVHTree, origins: np.ndarray, directions: np.ndarray, eye: np.ndarray | None = None) -> np.ndarray:
+    """(M, 4) per ray: the distance from its origin to, and the triangle of, its entry (a front face: the first
+    surface met, where it faces the ray), then of the first back face after it; inf and -1 where there is none.
+    ``eye``: a perspective camera's position, where the rays start on its near plane: each is cast from there,
+    and from its own origin only where a surface lies nearer than the plane. One Python loop over the rays
+    (mathutils casts one at a time), kept to plain lists."""
+    count = len(directions)
+    front_t, front_index, back_t, back_index = [np.inf] * count, [-1] * count, [np.inf] * count, [-1] * count
+    cast = tree.ray_cast
+    if eye is not None:
+        near = np.linalg.norm(origins - eye, axis=-1).tolist()
+        eye = Vector(eye)
+    origin_list = None if eye is not None else origins.tolist()
+    for k, direction in enumerate(directions.tolist()):
+        ray = Vector(direction)
+        if eye is not None:
+            location, normal, index, distance = cast(eye, ray)
+            if location is None:
+                continue
+            distance -= near[k]
+            if distance < 0.0:  # a surface before the near plane, which the renderer clips: from the plane on
+                location, normal, index, distance = cast(Vector(origins[k]), ray)
+        else:
+            location, normal, index, distance = cast(Vector(origin_list[k]), ray)
+        if location is None:
+            continue
+        if normal.dot(ray) >= 0.0:  # met a back face first: the eye is inside the glass
+            back_t[k], back_index[k] = distance, index
+            continue
+        front_t[k], front_index[k] = distance, index
+        travelled = distance
+        for _ in range(_MAX_SURFACES - 1):  # on to the first surface the ray leaves through
+            step = _RESUME_FRACTION * (1.0 + travelled)
+            location, normal, index, distance = cast(location + ray * step, ray)
+            if location is None:
+                break
+            travelled += step + distance
+            if normal.dot(ray) >= 0.0:
+                back_t[k], back_index[k] = travelled, index
+                break
+    return np.array([front_t, front_index, back_t, back_index], np.float64).T.reshape(count, 4)
+
+
+def _shading_normals(triangles: np.ndarray, index: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """The corner normals interpolated at ``points`` on triangles ``index``, as Cycles' smooth shading does
+    (a flat face's three corners hold its face normal)."""
+    a, b, c = (triangles[index, corner] for corner in range(3))
+    v0, v1, v2 = b - a, c - a, points - a
+    d00, d01, d11 = (v0 * v0).sum(-1), (v0 * v1).sum(-1), (v1 * v1).sum(-1)
+    d20, d21 = (v2 * v0).sum(-1), (v2 * v1).sum(-1)
+    denominator = np.where(np.abs(d00 * d11 - d01 * d01) > 0, d00 * d11 - d01 * d01, 1.0)
+    v = (d11 * d20 - d01 * d21) / denominator
+    w = (d00 * d21 - d01 * d20) / denominator
+    normals = ((1 - v - w)[:, None] * triangles[index, 3] + v[:, None] * triangles[index, 4]
+               + w[:, None] * triangles[index, 5])
+    return normals / np.maximum(np.linalg.norm(normals, axis=-1, keepdims=True), 1e-12)
+
+
+def _layer(prefix: str, ior: float, triangles, pixels: np.ndarray, hits: np.ndarray, origins: np.ndarray,
+           directions: np.ndarray) -> dict[str, np.ndarray]:
+    """The contract channels of one glass layer from _cast's ``hits`` on ``pixels`` of the (H, W, 3) rays."""
+    height, width = origins.shape[:2]
+    channels = np.zeros((len(_CHANNELS), height * width), np.float32)
+    for side, column in (("front", 0), ("back", 2)):
+        seen = np.isfinite(hits[:, column]) if len(pixels) else np.zeros(0, bool)
+        if not seen.any():
+            continue
+        where = pixels[seen]
+        points = origins.reshape(-1, 3)[where] + hits[seen, column, None] * directions.reshape(-1, 3)[where]
+        normals = _shading_normals(triangles, hits[seen, column + 1].astype(np.int64), points)
+        first = _CHANNELS.index(f"{side}.position.x")
+        channels[first:first + 3, where] = points.T
+        channels[first + 3:first + 6, where] = normals.T
+        if side == "front":
+            channels[_CHANNELS.index("coverage"), where] = 1.0
+            channels[_CHANNELS.index("ior"), where] = ior
+    return {f"{prefix}.{name}": channel.reshape(height, width) for name, channel in zip(_CHANNELS, channels)}
