@@ -217,7 +217,7 @@ def build_parser(inside_blender: bool = False, prog: str | None = None) -> argpa
     p.add_argument("--steps", type=_positive_int, help="pareto, stability, base, renderer, table1: training steps per network (default 500); "
                    "gate, training-curve: the Bake's (2000)")
     p.add_argument("--frames", type=_positive_int, help="pareto, eevee: test frames scored (default 4); export-memory: "
-                   "frames exported, a multiple of 50 (default 1000)")
+                   "frames exported, a multiple of 50 (default 1000); export-objects: frames per export (default 5)")
     p.add_argument("--seeds", type=_positive_int,
                    help="base, renderer, table1, gate, training-curve: training seeds per row (default 3)")
     p.add_argument("--scenes", nargs="+", help="base, table1: only these scenes (default: bunny buddha hemisphere); "

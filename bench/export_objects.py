@@ -9,7 +9,9 @@ is exported with its glass layers ray-cast on the meshes (the default, glass_lay
 rendered by Cycles (a view layer per object), each with data renders only (the glass layers are
 what changes with the objects) and as the Bake exports a frame (the draft preset's 16-spp beauty
 too; no test references). Medians over the frames after the first, which compiles shaders and
-builds the BVH; whole_frame adds writing the frame.
+builds the BVH; whole_frame adds writing the frame. The preview's data call (EEVEE's G-buffers at
+256x144, 1 sample, as Preview Refraction renders them; the second of two calls) is timed the same two
+ways: rendered, EEVEE needs two view layers per glass object.
 """
 
 from __future__ import annotations
@@ -46,6 +48,32 @@ def _export(blend: str, out: Path, resolution: int, frames: int, glass_surfaces:
     return timings[1:]
 
 
+PREVIEW_SIZE = (256, 144)
+
+
+def _preview_data_seconds(blend: str, glass_surfaces: str) -> float:
+    """Seconds of the preview's data call (render.FrameRenderer.render_preview's first), its second run."""
+    import bpy
+
+    from ..ssnrb_addon import blender_compat, render_modes
+    from ..ssnrb_addon.render import FrameRenderer, RenderJob
+    from ..ssnrb_addon.roles import gather_roles
+    from ..ssnrb_addon.scene_file import open_scene
+    from ..ssnrb_addon.scratch import Scratch
+
+    scene, _ = open_scene(blend, inside_blender=False)
+    roles = gather_roles(scene)
+    with Scratch() as scratch:
+        render_modes.instrument_objects(scratch, scene, roles, [0.0, 0.0, 0.0])
+        render_modes.instrument_world(scratch, scene)
+        job = RenderJob(PREVIEW_SIZE[0], 1, 1, False, False, engine=blender_compat.EEVEE_ENGINE,
+                        height=PREVIEW_SIZE[1], glass_surfaces=glass_surfaces)
+        renderer = FrameRenderer(scratch, scene, roles, job, [0.0, 0.0, 0.0])
+        bpy.context.view_layer.update()
+        seconds = [renderer.render_preview(compare=False, samples=1)[1]["seconds"]["data"] for _ in range(2)]
+    return float(seconds[-1])
+
+
 def _glass_pixels(dataset: Path, frames: int) -> float:
     """Mean over frames of the pixels some glass layer covers."""
     from ..formats.frames import load_frame
@@ -64,15 +92,19 @@ def format_markdown(result: dict) -> str:
              f"{result['frames'] - 1} frames after the first; load average before "
              f"{result['load_average_before'][0]:.2f}. Seconds per whole frame (render calls, glass trace, writing it), "
              "and that over one object's.", "",
-             "| glass objects | glass pixels | data, traced | data, rendered | with beauty, traced | with beauty, rendered |",
-             "|---|---|---|---|---|---|"]
+             "| glass objects | glass pixels | data, traced | data, rendered | with beauty, traced | with beauty, rendered "
+             "| preview data call, traced | rendered |",
+             "|---|---|---|---|---|---|---|---|"]
     for count, row in result["counts"].items():
         cells = [f"{row[key]['whole_frame']:.3f} s ({row[key]['over_one_object']:.2f}x)" for key in
                  ("traced", "rendered", "traced_with_beauty", "rendered_with_beauty")]
+        cells += [f"{row[f'preview_data_{surfaces}']:.2f} s" for surfaces in SURFACES]
         lines.append(f"| {count} | {row['glass_pixels']:.0f} | " + " | ".join(cells) + " |")
     lines += ["", "data: the data renders only; with beauty: as the Bake exports a frame (the draft's "
               f"{DRAFT_SPP}-spp beauty too). traced: the glass layers ray-cast on the meshes (the default); rendered: a "
-              "Cycles view layer per glass object."]
+              "Cycles view layer per glass object. The preview's data call: EEVEE's G-buffers at "
+              f"{PREVIEW_SIZE[0]}x{PREVIEW_SIZE[1]}, 1 sample, the second of two calls (rendered: two EEVEE view layers "
+              "per glass object)."]
     return "\n".join(lines) + "\n"
 
 
@@ -95,6 +127,10 @@ def run(args=None) -> int:
                     row[key] = {name: float(np.median([t[name] for t in timings])) for name in ("data", "whole_frame")}
                     print(f"{count} glass objects, {key}: {row[key]['whole_frame']:.3f} s/frame "
                           f"(data call {row[key]['data']:.3f} s)", flush=True)
+            for surfaces in SURFACES:
+                row[f"preview_data_{surfaces}"] = _preview_data_seconds(blend, surfaces)
+                print(f"{count} glass objects, preview data call, {surfaces}: {row[f'preview_data_{surfaces}']:.2f} s",
+                      flush=True)
             row["glass_pixels"] = _glass_pixels(Path(tmp) / f"spheres{count}_traced", frames)
             result["counts"][str(count)] = row
     first = result["counts"][str(counts[0])]
