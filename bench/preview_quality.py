@@ -9,6 +9,8 @@ materials and world untouched:
   (the weight-free default B; on bunny and buddha a trained B scores as the prior, bench/results/table1.md);
 - ``analytic_shaded``: the same points with the preview's glass shading (ssnrb_addon/glass_shading.py), and
   EEVEE's own refraction (given the absorption it ignores) where the prior has no point (the button's image);
+- ``analytic_shaded_without_lights``: the same without the scene's lights seen in and through the glass
+  (preview.scene_emitters): what they add;
 - ``analytic_shaded_screen_space``: where the scene has glass objects small enough for the prior to trace inside
   their triangles (gems), the same without them: the screen-space prior alone;
 - ``analytic_shaded_lit``: the same with *Compare with EEVEE* off: the prior's stand-in point looked up where it has
@@ -27,6 +29,7 @@ from __future__ import annotations
 
 import json
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -143,6 +146,10 @@ def _frame_rows(scene, roles, bounds, size, samples, reference_spp, figure, reco
     optics = glass_optics(roles)
     images["analytic_shaded"], _ = shade_composite(frame, points, valid, optics, world, bounds, compare=True)
     rows["analytic_shaded"] = {"seconds": eevee_seconds + prior_seconds + time.perf_counter() - start}
+    start = time.perf_counter()  # what the lights seen in and through the glass add
+    images["analytic_shaded_without_lights"], _ = shade_composite(replace(frame, lights=()), points, valid, optics,
+                                                                  world, bounds, compare=True)
+    rows["analytic_shaded_without_lights"] = {"seconds": eevee_seconds + prior_seconds + time.perf_counter() - start}
     if frame.inputs.get("glass_mesh") is not None:  # what tracing inside the glass objects' triangles buys
         start = time.perf_counter()
         screen_prior = analytic_prior.prior_channels({k: v for k, v in frame.inputs.items() if k != "glass_mesh"},
@@ -229,6 +236,7 @@ def run_bench(scenes=DEFAULT_SCENES, res: int = 256, samples: int = 16, referenc
     from .workspace import child_lines
 
     out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)  # the Blender process writes the figures there
     suffix = "" if res == 256 else f"_{res}"
     result = {"res": res, "samples": samples, "reference_spp": reference_spp, "scenes": {}}
     for template in scenes:

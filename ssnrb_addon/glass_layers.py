@@ -1,14 +1,14 @@
-"""An export frame's glass layers ray-cast against the glass objects' own triangles instead of rendered.
+"""An export frame's and a preview's glass layers ray-cast against the glass objects' own triangles.
 
 A glass layer (formats/contract.py: per glass slot, the surface the camera ray enters and the first
 back face after it, their positions and shading normals, the coverage and the IOR) is what Cycles'
 Position and Normal passes hold at the pixel centres of a view layer that shows only that object
-(render_modes.MODE_GLASS_BACK). Every view layer costs Cycles a scene sync and a BVH build, so a
-rendered frame's cost grew with the number of glass objects. Here each object's evaluated triangles
-get a BVH of Blender's own (mathutils.bvhtree), kept while the object cannot have changed, and only the
-pixels inside the object's projected bounds cast rays: the cost follows the glass's pixels, not its
-objects. The rays are the renderer's
-(pixel centres, from the near plane); tests/test_render_layers.py holds the two ways equal.
+(render_modes.MODE_GLASS_BACK; EEVEE needs two, one per side). Every view layer costs the renderer a
+scene sync and a pass, so a frame's cost grew with the number of glass objects. Here each object's
+evaluated triangles get a BVH of Blender's own (mathutils.bvhtree), kept while the object cannot have
+changed, and only the pixels inside the object's projected bounds cast rays: the cost follows the
+glass's pixels, not its objects. The rays are the renderer's (pixel centres, from the near plane);
+tests/test_render_layers.py holds the traced layers equal to Cycles' rendered ones.
 """
 
 from __future__ import annotations

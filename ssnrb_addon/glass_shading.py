@@ -11,6 +11,10 @@ Inside the glass the preview shows ``F · reflection + (1 − F) · T · L``:
 - ``L``: the refracted lookup of the lit image at B's point, blurred over a footprint that grows
   with the glass's roughness and the distance from the exit point to the hit (``BlurPyramid``).
 
+Where a smooth glass's mirrored or refracted ray meets one of the scene's lights (``Emitter``) before
+what the lit image shows, reflection or L is the light's own radiance: no image of EEVEE's draws the
+lights as surfaces, and Cycles shows them there.
+
 Each function works on whole images (channels last, row 0 at the top) with no per-pixel loop.
 """
 
@@ -313,3 +317,67 @@ class WorldMap:
         top = image[y0, x0] * (1 - fx) + image[y0, x1] * fx
         bottom = image[y1, x0] * (1 - fx) + image[y1, x1] * fx
         return (top * (1 - fy) + bottom * fy).astype(_F32)
+
+
+# Roughness above which a light seen in or through the glass is left out: a sharp ray test would draw a blurred
+# light as a sharp one (the frosted template's 0.3 among them).
+LIGHT_ROUGHNESS_LIMIT = 0.05
+
+
+@dataclass(frozen=True)
+class Emitter:
+    """A light as a surface a ray can meet, with Cycles' radiance (measured: an area light of power P and area A
+    shows P / (pi A), a point or spot light of radius r shows P / (4 pi · pi r²); tests/test_glass_shading.py).
+
+    ``shape``: "rectangle" or "ellipse" (an area light: ``centre``, world half-axes ``u``, ``v``, emitting along
+    ``facing``) or "sphere" (a point or spot light of ``radius``; a spot's cone as ``facing`` and ``cos_half``).
+    ``glossy`` / ``transmission``: whether reflected / refracted rays see it (the light's ray visibility)."""
+
+    shape: str
+    centre: tuple
+    radiance: tuple
+    u: tuple = (0.0, 0.0, 0.0)
+    v: tuple = (0.0, 0.0, 0.0)
+    facing: tuple = (0.0, 0.0, -1.0)
+    radius: float = 0.0
+    cos_half: float = -1.0
+    glossy: bool = True
+    transmission: bool = True
+
+
+def emitter_hits(emitters, origins: np.ndarray, directions: np.ndarray, t_max: np.ndarray,
+                 seen_by: str) -> tuple[np.ndarray, np.ndarray]:
+    """The nearest of ``emitters`` (Emitter) that each ray (M, 3) meets before ``t_max`` (M,; inf: unbounded),
+    among those visible to ``seen_by`` ("glossy" or "transmission") rays. -> (hit (M,) bool, radiance (M, 3))."""
+    origins, directions = np.asarray(origins, np.float64), np.asarray(directions, np.float64)
+    nearest = np.asarray(t_max, np.float64).copy()
+    hit = np.zeros(len(origins), bool)
+    radiance = np.zeros((len(origins), 3), _F32)
+    for emitter in emitters:
+        if not getattr(emitter, seen_by):
+            continue
+        centre, facing = np.asarray(emitter.centre, np.float64), np.asarray(emitter.facing, np.float64)
+        if emitter.shape == "sphere":
+            to_centre = centre - origins
+            along = (to_centre * directions).sum(-1)
+            gap = np.maximum((to_centre * to_centre).sum(-1) - along * along, 0.0)
+            inside = emitter.radius ** 2 - gap
+            t = np.where(inside >= 0, along - np.sqrt(np.maximum(inside, 0.0)), np.inf)
+            towards_viewer = -to_centre / np.maximum(np.linalg.norm(to_centre, axis=-1, keepdims=True), 1e-12)
+            met = (inside >= 0) & ((towards_viewer @ facing) >= emitter.cos_half)  # a spot only inside its cone
+        else:
+            u, v = np.asarray(emitter.u, np.float64), np.asarray(emitter.v, np.float64)
+            normal = np.cross(u, v)
+            normal /= max(np.linalg.norm(normal), 1e-12)
+            across = directions @ normal
+            t = np.where(np.abs(across) > 1e-12, ((centre - origins) @ normal) / np.where(across == 0, 1, across),
+                         np.inf)
+            offset = origins + t[:, None] * directions - centre
+            a, b = (offset @ u) / max(u @ u, 1e-24), (offset @ v) / max(v @ v, 1e-24)
+            within = (np.abs(a) <= 1) & (np.abs(b) <= 1) if emitter.shape == "rectangle" else a * a + b * b <= 1
+            met = within & ((directions @ facing) < 0)  # the ray meets the emitting side
+        met &= (t > 1e-6) & (t < nearest)
+        nearest = np.where(met, t, nearest)
+        hit |= met
+        radiance[met] = np.asarray(emitter.radiance, _F32)
+    return hit, radiance

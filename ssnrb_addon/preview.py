@@ -216,11 +216,13 @@ def glass_optics(roles) -> list:
 
 def shade_glass(gbuffer: dict, inputs: dict, camera: dict, points, lit: np.ndarray, optics: list, world, bounds,
                 escaped=None, fresnel: bool = True, transmittance: bool = True, back_fresnel: bool = False,
-                escaped_directions=None) -> dict:
+                escaped_directions=None, lights=()) -> dict:
     """The glass term of the composite (glass_shading.py) around the refracted points ``points`` (3,H,W world,
     B's or a traced oracle's); ``world``: glass_shading.WorldMap; ``escaped`` (HxW bool): glass pixels whose
     refracted ray has no point on screen and sees the world along its exit direction (from the G-buffer's
-    two interfaces, or ``escaped_directions`` HxWx3 where a tracer knows them).
+    two interfaces, or ``escaped_directions`` HxWx3 where a tracer knows them); ``lights``: the scene's
+    emitters (scene_emitters), which a smooth glass shows where its refracted ray (from the exit towards its
+    point) or its mirrored ray meets one first: neither image has them (EEVEE draws no light as a surface).
     -> {'glass' HxWx3 (zero off the glass), 'surface', 'refraction', 'reflection'}."""
     from . import glass_shading as gs
     from ..image_space.analytic_prior import trace_to_opaque
@@ -238,11 +240,24 @@ def shade_glass(gbuffer: dict, inputs: dict, camera: dict, points, lit: np.ndarr
     sigma = gs.blur_sigma_pixels(surface.roughness[covered], exit_to_hit, camera_depth(points, inputs["V"])[0, :, 0],
                                  height, inputs["P"])
     refraction = np.zeros(lit.shape, np.float32)
-    refraction[covered] = gs.BlurPyramid(lit, float(sigma.max(initial=0.0))).read(x, y, sigma)
+    looked_up = gs.BlurPyramid(lit, float(sigma.max(initial=0.0))).read(x, y, sigma)
+    smooth = surface.roughness <= gs.LIGHT_ROUGHNESS_LIMIT
+    if lights:  # a light between the exit and the point
+        exits = surface.exit[covered]
+        towards = points[:, :, 0].T - exits
+        reach = np.linalg.norm(towards, axis=-1)
+        seen, radiance = gs.emitter_hits(lights, exits, towards / np.maximum(reach, 1e-12)[:, None], reach,
+                                         "transmission")
+        looked_up = np.where((seen & smooth[covered])[:, None], radiance, looked_up)
+    refraction[covered] = looked_up
     if escaped is not None and np.any(escaped):
         leaving = gs.exit_directions(surface, surface.back_normal) if escaped_directions is None \
             else np.asarray(escaped_directions, np.float32)
         sky = world(leaving[escaped])
+        if lights:
+            seen, radiance = gs.emitter_hits(lights, surface.exit[escaped], leaving[escaped],
+                                             np.full(int(escaped.sum()), np.inf), "transmission")
+            sky = np.where((seen & smooth[escaped])[:, None], radiance, sky)
         refraction[escaped] = sky
 
     reflection = np.zeros(lit.shape, np.float32)
@@ -253,8 +268,12 @@ def shade_glass(gbuffer: dict, inputs: dict, camera: dict, points, lit: np.ndarr
         hit, position = trace_to_opaque(inputs, bounds, origins, directions)
         hit_ndc, on_screen = project_to_ndc(position.T[:, :, None], inputs["V"], inputs["P"])
         rx, ry = gs.ndc_to_texel(hit_ndc[:, :, 0], width, height)
-        reflection[covered] = np.where((hit & on_screen[0, :, 0])[:, None], gs.bilinear(lit, rx, ry),
-                                            world(directions))
+        reflected = np.where((hit & on_screen[0, :, 0])[:, None], gs.bilinear(lit, rx, ry), world(directions))
+        if lights:  # a light nearer than the mirrored ray's opaque hit
+            reach = np.where(hit, np.linalg.norm(position - origins, axis=-1), np.inf)
+            seen, radiance = gs.emitter_hits(lights, origins, directions, reach, "glossy")
+            reflected = np.where((seen & smooth[covered])[:, None], radiance, reflected)
+        reflection[covered] = reflected
     glass = gs.composite_glass(surface, refraction, reflection, fresnel=fresnel, transmittance=transmittance,
                                back_fresnel=back_fresnel)
     return {"glass": glass, "surface": surface, "refraction": refraction, "reflection": reflection}
@@ -278,7 +297,7 @@ def shade_composite(frame: "PreviewFrame", points, has_point, optics: list, worl
     elif not compare:
         escaped = missing
     shaded = shade_glass(frame.gbuffer, frame.inputs, frame.camera, points, frame.images["lit"], optics, world,
-                         bounds, escaped=escaped)
+                         bounds, escaped=escaped, lights=frame.lights)
     glass = shaded["glass"]
     if refraction_kept is not None:
         keep, refraction = refraction_kept
@@ -299,6 +318,7 @@ class PreviewFrame:
     camera: dict       # apply_state.camera_record
     inputs: dict       # B's inputs (formats/frames.generator_inputs)
     milliseconds: float
+    lights: tuple = ()  # the scene's emitters at this frame (scene_emitters)
 
 
 def render_preview_frame(scene, roles, bounds, size: tuple[int, int], samples: int, compare: bool) -> PreviewFrame:
@@ -325,7 +345,45 @@ def render_preview_frame(scene, roles, bounds, size: tuple[int, int], samples: i
     if mesh is not None:
         frame[GLASS_MESH_KEY] = mesh
     inputs = generator_inputs(frame, len(roles.glass), bounds)
-    return PreviewFrame(gbuffer=gbuffer, images=images, camera=camera, inputs=inputs, milliseconds=milliseconds)
+    return PreviewFrame(gbuffer=gbuffer, images=images, camera=camera, inputs=inputs, milliseconds=milliseconds,
+                        lights=scene_emitters(scene))
+
+
+def scene_emitters(scene) -> tuple:
+    """The scene's area lights and its point and spot lights with a radius, as glass_shading.Emitter, with the
+    radiance Cycles gives them (power times 2^exposure, the light's colour; a colour temperature, an area
+    light's spread and a light's node tree are not read). Sun lights are left out."""
+    from .glass_shading import Emitter
+
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    emitters = []
+    for obj in scene.objects:
+        if obj.type != "LIGHT" or obj.hide_render:
+            continue
+        evaluated = obj.evaluated_get(depsgraph)
+        light, matrix = evaluated.data, np.array(evaluated.matrix_world, np.float64)
+        colour = np.array(light.color, np.float64) * light.energy * 2.0 ** float(getattr(light, "exposure", 0.0))
+        facing = -matrix[:3, 2] / max(np.linalg.norm(matrix[:3, 2]), 1e-12)  # lights shine along their local -Z
+        visible = {"glossy": bool(obj.visible_glossy), "transmission": bool(obj.visible_transmission)}
+        if light.type == "AREA":
+            stretched = light.shape in ("RECTANGLE", "ELLIPSE")
+            u = matrix[:3, 0] * light.size / 2
+            v = matrix[:3, 1] * (light.size_y if stretched else light.size) / 2
+            ellipse = light.shape in ("DISK", "ELLIPSE")
+            area = (np.pi if ellipse else 4.0) * np.linalg.norm(u) * np.linalg.norm(v)
+            if area <= 0:
+                continue
+            emitters.append(Emitter("ellipse" if ellipse else "rectangle", tuple(matrix[:3, 3]),
+                                    tuple(colour / (np.pi * area)), u=tuple(u), v=tuple(v), facing=tuple(facing),
+                                    **visible))
+        elif light.type in ("POINT", "SPOT") and light.shadow_soft_size > 0:
+            radius = float(light.shadow_soft_size)
+            emitters.append(Emitter("sphere", tuple(matrix[:3, 3]),
+                                    tuple(colour / (4 * np.pi * np.pi * radius * radius)), facing=tuple(facing),
+                                    radius=radius,
+                                    cos_half=float(np.cos(light.spot_size / 2)) if light.type == "SPOT" else -1.0,
+                                    **visible))
+    return tuple(emitters)
 
 
 SHADINGS = ("glass", "lookup")  # the default glass shading (DESIGN.md §8), and the bare lookup it replaced

@@ -58,10 +58,10 @@ def test_without_the_comparison_the_prior_s_stand_in_is_looked_up_where_it_fails
     lit_only, _ = shade_composite(*args, compare=False, stand_in=bunny["stand_in"])
     # where it fails: the shaded lookup at the stand-in; elsewhere the prior's own point; outside: the lit image
     at_stand_in = shade_glass(frame.gbuffer, frame.inputs, frame.camera, bunny["stand_in"], frame.images["lit"],
-                              bunny["optics"], bunny["world"], bunny["bounds"])["glass"]
+                              bunny["optics"], bunny["world"], bunny["bounds"], lights=frame.lights)["glass"]
     assert np.allclose(lit_only[failed], at_stand_in[failed], atol=1e-5)
     at_points = shade_glass(frame.gbuffer, frame.inputs, frame.camera, bunny["points"], frame.images["lit"],
-                            bunny["optics"], bunny["world"], bunny["bounds"])["glass"]
+                            bunny["optics"], bunny["world"], bunny["bounds"], lights=frame.lights)["glass"]
     assert np.allclose(lit_only[valid], at_points[valid], atol=1e-5)
     assert np.array_equal(lit_only[~glass], frame.images["lit"][~glass])
     # the stand-in is closer to Cycles there than the world along the exit direction (what a closed room's glass
@@ -85,6 +85,26 @@ def test_with_the_comparison_eevee_s_own_refraction_fills_where_the_prior_fails(
     assert np.allclose(composite[failed], own[failed], atol=1e-6)
     assert np.array_equal(composite[~glass], frame.images["eevee"][~glass])
     assert np.array_equal(shaded["glass"][~glass], np.zeros_like(composite[~glass]))
+
+
+def test_the_lights_the_glass_shows_bring_it_nearer_cycles(bunny):
+    """Where the glass's refracted or mirrored ray meets the template's area light first, the preview shows the
+    light at the radiance Cycles gives it (neither EEVEE image draws a light as a surface); those pixels come nearer
+    the Cycles reference than the lit image's lookup there."""
+    from dataclasses import replace
+
+    from ssnrb.ssnrb_addon.preview import shade_composite
+
+    frame = bunny["frame"]
+    assert [emitter.shape for emitter in frame.lights] == ["rectangle"]
+    args = (bunny["points"], bunny["valid"], bunny["optics"], bunny["world"], bunny["bounds"])
+    with_lights, _ = shade_composite(frame, *args, compare=True)
+    without, _ = shade_composite(replace(frame, lights=()), *args, compare=True)
+    changed = np.abs(with_lights - without).max(-1) > 1e-3
+    reference = bunny["reference"]
+    lit_l1, unlit_l1 = _display_l1(with_lights, reference, changed), _display_l1(without, reference, changed)
+    print(f"{int(changed.sum())} pixels show the light: display L1 {lit_l1:.4f} with it, {unlit_l1:.4f} without")
+    assert changed.sum() >= 2 and lit_l1 < 0.7 * unlit_l1
 
 
 def test_the_lit_image_has_cycles_light_outside_the_glass(bunny):
