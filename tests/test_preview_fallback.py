@@ -90,7 +90,8 @@ def test_with_the_comparison_eevee_s_own_refraction_fills_where_the_prior_fails(
 def test_the_lights_the_glass_shows_bring_it_nearer_cycles(bunny):
     """Where the glass's refracted or mirrored ray meets the template's area light first, the preview shows the
     light at the radiance Cycles gives it (neither EEVEE image draws a light as a surface); those pixels come nearer
-    the Cycles reference than the lit image's lookup there."""
+    the Cycles reference than the lit image's lookup there. Measured at 64 px: 6 pixels, display L1 0.045 with the
+    light, 0.375 without."""
     from dataclasses import replace
 
     from ssnrb.ssnrb_addon.preview import shade_composite
@@ -104,7 +105,7 @@ def test_the_lights_the_glass_shows_bring_it_nearer_cycles(bunny):
     reference = bunny["reference"]
     lit_l1, unlit_l1 = _display_l1(with_lights, reference, changed), _display_l1(without, reference, changed)
     print(f"{int(changed.sum())} pixels show the light: display L1 {lit_l1:.4f} with it, {unlit_l1:.4f} without")
-    assert changed.sum() >= 2 and lit_l1 < 0.7 * unlit_l1
+    assert changed.sum() >= 3 and lit_l1 < 0.5 * unlit_l1
 
 
 def test_the_lit_image_has_cycles_light_outside_the_glass(bunny):
