@@ -192,8 +192,10 @@ def build_parser(inside_blender: bool = False, prog: str | None = None) -> argpa
                    "(default: the scene's SSNRB Preview Samples, else its EEVEE render samples)")
     p.add_argument("--shading", choices=("glass", "lookup"), default="glass", help="glass: Fresnel, tint, "
                    "absorption and roughness (default); lookup: the bare refracted lookup, to compare")
-    p.add_argument("--no-eevee", action="store_true", help="skip the EEVEE comparison render (about half the time); "
-                   "the refraction is then composited over the lit glass-free image")
+    p.add_argument("--eevee", action="store_true", help="also render EEVEE with its own refraction (about two thirds "
+                   "of the time) and composite SSNRB over it; without it SSNRB is composited over the lit glass-free "
+                   "image")
+    p.add_argument("--no-eevee", action="store_true", help=argparse.SUPPRESS)  # the default since 2026-12-24
 
     p = verbs.add_parser("render", help="Render Animation with SSNRB: the frame range through the preview, as an "
                                         "image sequence (and a video where Blender has FFmpeg)")
@@ -206,8 +208,9 @@ def build_parser(inside_blender: bool = False, prog: str | None = None) -> argpa
     p.add_argument("--cycles-spp", type=int, default=0, help="also render Cycles at this many samples per frame and "
                    "report the flicker along the camera path against it (OUT/flicker.json)")
     p.add_argument("--samples", type=_positive_int, help="EEVEE's samples (default as preview)")
-    p.add_argument("--no-eevee", action="store_true", help="skip EEVEE's comparison render per frame: outside the "
-                   "glass the lit glass-free image (no glass shadows)")
+    p.add_argument("--eevee", action="store_true", help="also render EEVEE with its own refraction per frame and "
+                   "composite SSNRB over it (glass shadows); without it, over the lit glass-free image")
+    p.add_argument("--no-eevee", action="store_true", help=argparse.SUPPRESS)  # the default since 2026-12-24
     p.add_argument("--no-video", action="store_true", help="no OUT/ssnrb.mp4 from the PNG frames")
 
     p = verbs.add_parser("bench", help="benchmarks (results as JSON and PNG under bench/results)")

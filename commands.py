@@ -251,13 +251,13 @@ def run_preview_command(args, inside_blender: bool) -> int:
 
     scene, _ = open_scene(args.scene, inside_blender)
     result = run_preview(scene, args.run, to_images=False, cycles_spp=args.cycles_spp, resolution=args.res or 0,
-                         compare=not args.no_eevee, samples=args.samples or 0, shading=args.shading)
+                         compare=args.eevee, samples=args.samples or 0, shading=args.shading)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     channels = {}
     for name, image in (("preview", result.composite), ("eevee", result.eevee),
                         ("refraction", result.refraction)):
-        if image is None:  # --no-eevee
+        if image is None:  # no --eevee
             continue
         for i, c in enumerate(contract.RGB):
             channels[f"{name}.{c}"] = image[..., i]
@@ -283,7 +283,7 @@ def run_render_command(args, inside_blender: bool) -> int:
 
     scene, _ = open_scene(args.scene, inside_blender)
     job = AnimationRender(scene, args.run, Path(args.out), parse_frames(args.frames, scene), file_format=args.format,
-                          cycles_spp=args.cycles_spp, compare=not args.no_eevee, samples=args.samples or 0,
+                          cycles_spp=args.cycles_spp, compare=args.eevee, samples=args.samples or 0,
                           video=not args.no_video)
     from tqdm import tqdm
 

@@ -5,8 +5,8 @@
 
 The scene is failure_cases.spheres_scene: ``count`` glass spheres in front of the checker wall,
 sized so that together they cover about as much of the frame however many they are. Each count
-is exported with its glass layers ray-cast on the meshes (the default, glass_layers.py) and
-rendered by Cycles (a view layer per object), each with data renders only (the glass layers are
+is exported with its glass layers ray-cast on the meshes (glass_layers.py; the default above
+render.RENDERED_UP_TO_OBJECTS glass objects) and rendered by Cycles (a view layer per object), each with data renders only (the glass layers are
 what changes with the objects) and as the Bake exports a frame (the draft preset's 16-spp beauty
 too; no test references). Medians over the frames after the first, which compiles shaders and
 builds the BVH; whole_frame adds writing the frame. The preview's data call (EEVEE's G-buffers at
@@ -101,7 +101,8 @@ def format_markdown(result: dict) -> str:
         cells += [f"{row[f'preview_data_{surfaces}']:.2f} s" for surfaces in SURFACES]
         lines.append(f"| {count} | {row['glass_pixels']:.0f} | " + " | ".join(cells) + " |")
     lines += ["", "data: the data renders only; with beauty: as the Bake exports a frame (the draft's "
-              f"{DRAFT_SPP}-spp beauty too). traced: the glass layers ray-cast on the meshes (the default); rendered: a "
+              f"{DRAFT_SPP}-spp beauty too). traced: the glass layers ray-cast on the meshes (the export's default "
+              "above 2 glass objects); rendered: a "
               "Cycles view layer per glass object. The preview's data call: EEVEE's G-buffers at "
               f"{PREVIEW_SIZE[0]}x{PREVIEW_SIZE[1]}, 1 sample, the second of two calls (rendered: two EEVEE view layers "
               "per glass object)."]

@@ -8,13 +8,14 @@ materials and world untouched:
 - ``analytic_lookup``: the preview as it was, the bare refracted lookup, at the analytic prior's points
   (the weight-free default B; on bunny and buddha a trained B scores as the prior, bench/results/table1.md);
 - ``analytic_shaded``: the same points with the preview's glass shading (ssnrb_addon/glass_shading.py), and
-  EEVEE's own refraction (given the absorption it ignores) where the prior has no point (the button's image);
+  EEVEE's own refraction (given the absorption it ignores) where the prior has no point, composited over EEVEE at
+  its best (the button's image with *Compare with EEVEE* on);
 - ``analytic_shaded_without_lights``: the same without the scene's lights seen in and through the glass
   (preview.scene_emitters): what they add;
 - ``analytic_shaded_screen_space``: where the scene has glass objects small enough for the prior to trace inside
   their triangles (gems), the same without them: the screen-space prior alone;
-- ``analytic_shaded_lit``: the same with *Compare with EEVEE* off: the prior's stand-in point looked up where it has
-  no point, the lit glass-free image outside the glass;
+- ``analytic_shaded_lit``: the same with *Compare with EEVEE* off, the button's default: the prior's stand-in point
+  looked up where it has no point, the lit glass-free image outside the glass;
 - ``oracle_shaded``: the preview's shading at the points tests/reference_tracer.py traces through the scene's own
   meshes (the glass objects' IOR, the scene's internal reflections), EEVEE's own refraction where the traced path
   has none: the ceiling of a better prior or B with this shading and this lit image (its seconds: the tracer's);
@@ -188,9 +189,9 @@ def _frame_rows(scene, roles, bounds, size, samples, reference_spp, figure, reco
     if figure:
         from ..formats.png import write_png
 
-        shown = [images["eevee_best"], images["analytic_shaded"], reference]
+        shown = [images["eevee_best"], images[DEFAULT_ROW], reference]
         errors = [np.repeat(np.abs(_display(image) - _display(reference)).mean(-1, keepdims=True), 3, -1)
-                  for image in (images["eevee_best"], images["analytic_shaded"])]
+                  for image in (images["eevee_best"], images[DEFAULT_ROW])]
         write_png(figure, np.concatenate([_display(image) for image in shown]
                                          + [np.clip(4 * e, 0, 1) for e in errors], axis=1))
     print(CHILD_MARK + json.dumps({**record, "size": list(size), "glass_pixels": int(glass.sum()),
@@ -226,7 +227,8 @@ def _traced_oracle(scene, roles, frame):
 
 
 TEST_FRAMES = (9, 19)  # the first two test-split frames of a seed-0 export (formats/contract.split_of)
-DEFAULT_ROW = "analytic_shaded"  # what the button shows for a B on the analytic base that stays at its prior
+# what the button shows (Compare with EEVEE off, its default) for a B on the analytic base that stays at its prior
+DEFAULT_ROW = "analytic_shaded_lit"
 
 
 def run_bench(scenes=DEFAULT_SCENES, res: int = 256, samples: int = 16, reference_spp: int = 1024,

@@ -5,10 +5,11 @@ from __future__ import annotations
 import numpy as np
 
 
-def pixel_centre_ndc(height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
-    """NDC (x right, y up) of every pixel centre; row 0 is the top row. Each HxW."""
-    cols = (np.arange(width, dtype=np.float64) + 0.5) / width * 2.0 - 1.0
-    rows = 1.0 - (np.arange(height, dtype=np.float64) + 0.5) / height * 2.0
+def pixel_centre_ndc(height: int, width: int, offset=(0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
+    """NDC (x right, y up) of every pixel centre, moved by ``offset`` (columns, rows) pixels; row 0 is the top
+    row. Each HxW."""
+    cols = (np.arange(width, dtype=np.float64) + 0.5 + offset[0]) / width * 2.0 - 1.0
+    rows = 1.0 - (np.arange(height, dtype=np.float64) + 0.5 + offset[1]) / height * 2.0
     return np.broadcast_to(cols[None, :], (height, width)), np.broadcast_to(rows[:, None], (height, width))
 
 
@@ -36,11 +37,12 @@ def camera_ray_directions(view: np.ndarray, projection: np.ndarray, height: int,
     return origin, directions
 
 
-def pixel_rays(view: np.ndarray, projection: np.ndarray, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+def pixel_rays(view: np.ndarray, projection: np.ndarray, height: int, width: int,
+               offset=(0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
     """World-space origins on the near plane and unit directions (each H, W, 3) of the rays through pixel
-    centres, as a renderer casts them: one origin for a perspective camera's rays, one per pixel for an
-    orthographic one's, none of them nearer than the clip start."""
-    x, y = pixel_centre_ndc(height, width)
+    centres (moved by ``offset`` pixels: pixel_centre_ndc), as a renderer casts them: from one eye for a
+    perspective camera, parallel for an orthographic one, none of them nearer than the clip start."""
+    x, y = pixel_centre_ndc(height, width, offset)
     inverse = np.linalg.inv(np.asarray(projection, dtype=np.float64) @ np.asarray(view, dtype=np.float64))
     near = np.stack([x, y, -np.ones_like(x), np.ones_like(x)], axis=-1) @ inverse.T
     far = np.stack([x, y, np.ones_like(x), np.ones_like(x)], axis=-1) @ inverse.T

@@ -19,7 +19,9 @@ class SSNRB_OT_preview(bpy.types.Operator):
             _, run = bake_folders(context.scene)
             settings = context.scene.ssnrb
             cycles = settings.preview_cycles_samples if settings.preview_mode == "CYCLES" else 0
-            result = run_preview(context.scene, str(run), compare=settings.preview_compare, cycles_spp=cycles)
+            # Show: EEVEE shows EEVEE, so it is rendered then whatever Compare with EEVEE says
+            compare = settings.preview_compare or settings.preview_mode == "EEVEE"
+            result = run_preview(context.scene, str(run), compare=compare, cycles_spp=cycles)
         except SsnrbError as error:
             self.report({"ERROR"}, str(error))
             return {"CANCELLED"}

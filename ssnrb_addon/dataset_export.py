@@ -43,7 +43,7 @@ class ExportSettings:
     reference_spp: int | None = None  # test frames' reference beauty; None: the preset's, 0: none
     reference_denoise: bool = False
     tir_reflections: int | None = None  # None: the scene's SSNRB setting (0: a total internal reflection ends a path)
-    glass_surfaces: str = "traced"  # the glass layers ray-cast on the meshes, or "rendered" by Cycles (render.RenderJob)
+    glass_surfaces: str = "auto"  # render.GLASS_SURFACES: rendered for a few glass objects, ray-cast on the meshes above
 
     def resolved(self) -> "ExportSettings":
         if self.preset not in PRESETS:

@@ -59,11 +59,12 @@ class GlassSurfaces:
             triangles.append(kept[1])
         return triangles
 
-    def layers(self, camera: dict, width: int, height: int) -> dict[str, np.ndarray]:
+    def layers(self, camera: dict, width: int, height: int, sample_offset=(0.0, 0.0)) -> dict[str, np.ndarray]:
         """Contract channels ``glass{slot}.*`` (H, W) float32 of every glass object at the current frame, seen by
-        ``camera`` (apply_state.camera_record at width x height)."""
+        ``camera`` (apply_state.camera_record at width x height) through each pixel's centre moved by
+        ``sample_offset`` (renderer_sample_offset)."""
         view, projection = np.asarray(camera["view"]), np.asarray(camera["projection"])
-        origins, directions = pixel_rays(view, projection, height, width)
+        origins, directions = pixel_rays(view, projection, height, width, sample_offset)
         eye = np.linalg.inv(view)[:3, 3] if projection[3, 3] == 0.0 else None  # perspective: one eye
         out = {}
         self.last_triangles = self.triangles()
@@ -84,6 +85,22 @@ class GlassSurfaces:
                                         all_triangles=True)
             self._kept[slot] = (key, triangles, tree)
         return tree
+
+
+def renderer_sample_offset(positions: np.ndarray, covered: np.ndarray, camera: dict) -> tuple[float, float]:
+    """Where a renderer's one sample per pixel sits in its pixel, (columns, rows) from the centre: the median over
+    the ``covered`` (H, W) pixels of their hit ``positions`` (H, W, 3; a data render's Position pass) projected
+    back to the screen, 0 where too few are covered. Cycles' smallest box filter (0.01 px) and its sampler put the
+    sample a few ten-thousandths of a pixel off the centre, the same in every pixel; glass layers cast through it
+    meet what the refraction targets and the opaque G-buffer of the same render meet."""
+    if covered.sum() < 16:
+        return 0.0, 0.0
+    height, width = covered.shape
+    ndc, _ = project_points(np.asarray(camera["view"]), np.asarray(camera["projection"]), positions[covered])
+    row, column = ndc_to_pixel(ndc, height, width)
+    rows, columns = np.nonzero(covered)
+    return (float(np.clip(np.median(column - columns - 0.5), -0.5, 0.5)),
+            float(np.clip(np.median(row - rows - 0.5), -0.5, 0.5)))
 
 
 @contextmanager

@@ -390,7 +390,7 @@ SHADINGS = ("glass", "lookup")  # the default glass shading (DESIGN.md §8), and
 
 
 def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0, threads: int = 0,
-                resolution: int = 0, compare: bool = True, samples: int = 0,
+                resolution: int = 0, compare: bool = False, samples: int = 0,
                 shading: str = "glass") -> PreviewResult:
     """threads: onnxruntime's threads for B (0 = all cores); resolution: see preview_size; samples: see
     preview_samples; compare: also render EEVEE at its best, which the refraction is then composited over

@@ -132,11 +132,12 @@ class SSNRB_SceneSettings(bpy.types.PropertyGroup):
                                                       ("EXR", "EXR", "Linear radiance")), default="PNG")
     preview_view: StringProperty(default="", options={"HIDDEN"},
                                  description="The camera and frame size of the last preview (to tell it is stale)")
-    preview_compare: BoolProperty(name="Compare with EEVEE", default=True,
-                                  description="Also render EEVEE with its own refraction on (the EEVEE view, and "
-                                              "what SSNRB is composited over); off, the preview skips that "
-                                              "render, most of its time, and composites over the lit "
-                                              "glass-free image (no glass shadows)")
+    preview_compare: BoolProperty(name="Compare with EEVEE", default=False,
+                                  description="Also render EEVEE with its own refraction on (Show: EEVEE renders "
+                                              "it anyway) and composite SSNRB over it (glass shadows, EEVEE's "
+                                              "refraction where the prior has no point): about two thirds of "
+                                              "the preview's time. Off, SSNRB is composited over the lit "
+                                              "glass-free image")
     show_ranges: BoolProperty(name="Show Sampling Ranges", default=True,
                               description="Draw location boxes and the camera orbit in the viewport")
 

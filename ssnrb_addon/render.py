@@ -14,12 +14,15 @@ import numpy as np
 
 from ..formats.exr import read_exr
 from . import apply_state, blender_compat, render_modes
-from .glass_layers import GlassSurfaces
+from .glass_layers import GlassSurfaces, renderer_sample_offset
 from .scratch import Scratch
 
 DATA_PASSES = ("use_pass_position", "use_pass_normal")
 SMALLEST_WORLD_PROBE = "128"
-GLASS_SURFACES = ("traced", "rendered")  # how a Cycles export gets its glass layers (RenderJob.glass_surfaces)
+# How a frame's glass layers are made (RenderJob.glass_surfaces): "auto" renders them in a Cycles export of a few
+# glass objects (Cycles' own, a view layer each: cheap for a few) and casts them on the meshes otherwise.
+GLASS_SURFACES = ("auto", "traced", "rendered")
+RENDERED_UP_TO_OBJECTS = 2  # bench/results/export_objects.md: 1 object 0.091 s rendered, 0.083 traced; 10: 0.230, 0.098
 
 
 @dataclass
@@ -34,7 +37,7 @@ class RenderJob:
     tir_reflections: int = 0  # total internal reflections a refraction target follows (0: the first ends it)
     engine: str = "CYCLES"    # BLENDER_EEVEE for the preview: same layers, rasterised, no refraction targets
     height: int = 0           # 0: square frames (datasets); the preview keeps the render's own aspect
-    glass_surfaces: str = "traced"  # the glass layers ray-cast on the meshes (glass_layers.py), or "rendered"
+    glass_surfaces: str = "auto"  # GLASS_SURFACES: ray-cast on the meshes (glass_layers.py), rendered, or by count
 
     @property
     def size(self) -> tuple[int, int]:
@@ -144,9 +147,10 @@ class FrameRenderer:
         # along transparent bounces, so there one layer per glass object holds both of its sides; EEVEE's
         # dithered transparency writes nothing where it lets the ray through: a layer per side there.
         self.glass_layer_per_side = job.engine != "CYCLES"
-        self.glass_traced = job.glass_surfaces == "traced"
         if job.glass_surfaces not in GLASS_SURFACES:
             raise ValueError(f"RenderJob.glass_surfaces: one of {GLASS_SURFACES}, not {job.glass_surfaces!r}")
+        self.glass_traced = job.glass_surfaces == "traced" or (
+            job.glass_surfaces == "auto" and (job.engine != "CYCLES" or len(roles.glass) > RENDERED_UP_TO_OBJECTS))
         for glass in ([] if self.glass_traced else roles.glass):
             if self.glass_layer_per_side:
                 for side, mode in (("front", render_modes.MODE_GLASS_FRONT), ("back", render_modes.MODE_GLASS_BACK)):
@@ -308,7 +312,7 @@ class FrameRenderer:
         """
         if self.glass_traced:  # no glass among the data layers
             raw = self._render(self.data_layers, self.job.size, "data")
-            raw.update(self._traced_glass())
+            raw.update(self._traced_glass(raw))
             return raw
         if self.glass_layer_per_side:
             return self._render(self.data_layers, self.job.size, "data")
@@ -317,11 +321,16 @@ class FrameRenderer:
             raw.update(self._render(self.glass_layers, self.job.size, "glass"))
         return raw
 
-    def _traced_glass(self) -> dict[str, np.ndarray]:
-        """The glass layers of the current view cast on the meshes, decoded (GlassSurfaces.layers)."""
+    def _traced_glass(self, raw: dict | None = None) -> dict[str, np.ndarray]:
+        """The glass layers of the current view cast on the meshes, decoded (GlassSurfaces.layers); with the raw
+        channels of a Cycles data render, through the pixel point its samples take (renderer_sample_offset)."""
         width, height = self.job.size
         camera = apply_state.camera_record(self.scene, self.roles.camera, width, height)
-        channels = self.glass_surfaces.layers(camera, width, height)
+        offset = (0.0, 0.0)
+        if raw is not None and self.job.engine == "CYCLES":
+            positions = np.stack([raw[f"opaque.Position.{axis}"] for axis in "XYZ"], axis=-1)
+            offset = renderer_sample_offset(positions, raw["opaque.Combined.A"] > 0.5, camera)
+        channels = self.glass_surfaces.layers(camera, width, height, offset)
         self.glass_triangles = self.glass_surfaces.last_triangles
         return channels
 

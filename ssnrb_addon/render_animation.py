@@ -55,7 +55,7 @@ class AnimationRender:
     frames: tuple[int, int]
     file_format: str = "png"
     cycles_spp: int = 0
-    compare: bool = True
+    compare: bool = False
     samples: int = 0
     video: bool = True
     done: list = field(default_factory=list)

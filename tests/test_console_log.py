@@ -9,7 +9,7 @@ import pytest
 from blender_scenes import write_scene
 from conftest import REPO, run_python
 
-RENDER_CALLS_PER_FRAME = 3  # data layers, glass layers, screen texture
+RENDER_CALLS_PER_FRAME = 3  # data layers, glass layers (one glass object: rendered), screen texture
 
 
 @pytest.fixture(scope="module")

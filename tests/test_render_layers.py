@@ -7,7 +7,7 @@ from blender_scenes import write_scene
 
 from ssnrb.formats.camera import pixel_rays
 from ssnrb.ssnrb_addon import apply_state, render_modes, roles
-from ssnrb.ssnrb_addon.glass_layers import GlassSurfaces
+from ssnrb.ssnrb_addon.glass_layers import GlassSurfaces, renderer_sample_offset
 from ssnrb.ssnrb_addon.render import DATA_PASSES, FrameRenderer, RenderJob, _new_layer
 from ssnrb.ssnrb_addon.scratch import Scratch
 
@@ -43,7 +43,8 @@ def renders(tmp_path_factory):
     with Scratch() as scratch:
         render_modes.instrument_objects(scratch, scene, found, offset)
         render_modes.instrument_world(scratch, scene)
-        tracer = FrameRenderer(scratch, scene, found, RenderJob(RESOLUTION, 2, 1, False, False), offset)
+        tracer = FrameRenderer(scratch, scene, found, RenderJob(RESOLUTION, 2, 1, False, False,
+                                                                glass_surfaces="traced"), offset)
         traced = tracer.decode(tracer.render_data())
         layer_names = list(tracer.layers)
         camera = apply_state.camera_record(scene, found.camera, RESOLUTION)
@@ -81,14 +82,20 @@ def test_hiding_see_through_objects_changes_no_pixel_and_is_undone(renders):
 
 
 def test_traced_glass_layers_equal_the_rendered_ones(renders):
-    """Same surfaces, same pixels: coverage and sides exactly, points and normals to what Cycles' pixel filter
-    (box, 0.01 px wide: its one sample lands a little off the centre) leaves; the traced points on the exact
-    pixel-centre rays. Rays through a pixel corner instead, or flat normals, miss by 1e-2 and more here."""
-    rendered, traced = renders["decoded"], renders["traced"]
+    """Same surfaces, same pixels: coverage and sides exactly, points and normals to float precision, all on the
+    rays through the point of each pixel where Cycles' one data sample lands (its box filter, 0.01 px wide at the
+    least, puts it a little off the centre, the same in every pixel: read from the opaque layer's positions). Rays
+    through the exact centres miss Cycles' points by 1e-4 here, through a pixel corner or with flat normals by 1e-2
+    and more."""
+    rendered, traced, fast = renders["decoded"], renders["traced"], renders["fast"]
     assert not any(name.startswith("glass") for name in renders["traced_layer_names"])  # no view layer per object
     assert sorted(n for n in rendered if n.startswith("glass")) == sorted(n for n in traced if n.startswith("glass"))
+    offset = renderer_sample_offset(np.stack([fast[f"opaque.Position.{axis}"] for axis in "XYZ"], axis=-1),
+                                    fast["opaque.Combined.A"] > 0.5, renders["camera"])
+    print(f"Cycles' data sample: {offset[0]:+.5f}, {offset[1]:+.5f} px from the pixel centre")
+    assert 0 < max(abs(offset[0]), abs(offset[1])) < 0.01
     origins, directions = pixel_rays(np.array(renders["camera"]["view"]), np.array(renders["camera"]["projection"]),
-                                     RESOLUTION, RESOLUTION)
+                                     RESOLUTION, RESOLUTION, offset)
     for glass in renders["glass"]:
         prefix = f"glass{glass.slot}"
         covered = rendered[f"{prefix}.coverage"] > 0.5
@@ -106,13 +113,15 @@ def test_traced_glass_layers_equal_the_rendered_ones(renders):
                 return np.linalg.norm(along - (along * directions[seen]).sum(-1, keepdims=True) * directions[seen], axis=-1)
 
             points, cycles_points = stacked(traced, "position")[seen], stacked(rendered, "position")[seen]
-            assert off_ray(points).max() < 1e-5, (prefix, side, off_ray(points).max())
-            assert off_ray(cycles_points).max() < 2e-4, (prefix, side, off_ray(cycles_points).max())
-            # along the ray the two differ by the filter's offset over the surface's slope: most at grazing pixels
             position_error = np.linalg.norm(points - cycles_points, axis=-1)
             normal_error = np.linalg.norm(stacked(traced, "normal")[seen] - stacked(rendered, "normal")[seen], axis=-1)
-            assert np.median(position_error) < 3e-4 and position_error.max() < 5e-3, (prefix, side, position_error.max())
-            assert np.median(normal_error) < 1e-3 and normal_error.max() < 5e-3, (prefix, side, normal_error.max())
+            print(f"{prefix} {side}: off the rays {off_ray(points).max():.1e} (traced), "
+                  f"{off_ray(cycles_points).max():.1e} (Cycles); position error median {np.median(position_error):.1e}, "
+                  f"max {position_error.max():.1e}; normal error max {normal_error.max():.1e}")
+            # measured: off the rays 8e-8 / 2e-6, positions 5e-7 (median) and 4e-6 apart, normals 6e-6
+            assert off_ray(points).max() < 1e-6 and off_ray(cycles_points).max() < 1e-5
+            assert np.median(position_error) < 2e-6 and position_error.max() < 2e-5
+            assert normal_error.max() < 2e-5
 
 
 def test_kept_glass_surfaces_follow_a_moved_object(renders):

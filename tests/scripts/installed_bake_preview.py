@@ -83,11 +83,11 @@ inference_module.predict_rbuffer = predict_rbuffer_keeping_result
 # The preview frame: the scene camera at its base pose (a view the sampler may never have drawn), at the
 # scene's render size and aspect (the preview's default).
 scene.render.resolution_x, scene.render.resolution_y, scene.render.resolution_percentage = 32, 24, 100
-result = preview.run_preview(scene, str(run), to_images=True, cycles_spp=64, threads=1)
+result = preview.run_preview(scene, str(run), to_images=True, cycles_spp=64, threads=1, compare=True)
 preview_seconds = []  # the same preview twice more (its images kept): the network and EEVEE's shaders are warm
 for _ in range(2):
     started = time.perf_counter()
-    preview.run_preview(scene, str(run), to_images=False, threads=1)
+    preview.run_preview(scene, str(run), to_images=False, threads=1, compare=True)
     preview_seconds.append(time.perf_counter() - started)
 lit = preview_images["lit"].copy()
 inside, outside = result.mask, ~result.glass_mask
@@ -145,8 +145,9 @@ slot_of = {g.name: g.slot for g in scene_roles.glass}
 tinted_sphere = result.gbuffer[f"glass{slot_of['GlassSphere']}.coverage"] > 0.5
 grazing_slab = (result.gbuffer[f"glass{slot_of['GlassSlab']}.coverage"] > 0.5) & ~tinted_sphere
 straight = np.stack([result.gbuffer[f"opaque.position.{a}"] for a in "xyz"])
+lights = preview.scene_emitters(scene)  # the composites below shade as the preview does, the scene's lights included
 shade = lambda points, **kw: preview.shade_glass(result.gbuffer, result.inputs, result.camera, points, lit,  # noqa
-                                                 optics, result.world, bounds, **kw)["glass"]
+                                                 optics, result.world, bounds, lights=lights, **kw)["glass"]
 behind_is_sky = glass & (result.gbuffer["opaque.coverage"] < 0.5)
 identity_shaded = np.where(glass[..., None], shade(straight, escaped=behind_is_sky, escaped_directions=directions),
                            result.eevee)
@@ -203,7 +204,7 @@ torch.set_num_threads(1)
 train(work / "bake" / "dataset", method="hybrid", size="xs", steps=150, out_dir=work / "hybrid_run", device="cpu",
       lr=3e-3, base="opaque", progress=False)  # the plain base its preview bounds were measured with
 export_onnx(work / "hybrid_run")  # the preview runs RUN/generator.onnx (the Bake writes it; train alone does not)
-hybrid = preview.run_preview(scene, str(work / "hybrid_run"), to_images=False, threads=1)
+hybrid = preview.run_preview(scene, str(work / "hybrid_run"), to_images=False, threads=1, compare=True)
 hybrid_inside, hybrid_outside = hybrid.mask, ~hybrid.glass_mask
 assert np.array_equal(hybrid.glass_mask, glass) and np.allclose(preview_images["lit"], lit, atol=1e-6)
 hybrid_fallback = np.asarray(predicted_rbuffers[-1]["fallback"]).reshape(glass.shape) & glass

@@ -137,8 +137,8 @@ result["run_safetensors_left"] = sorted(p.name for p in run.glob("*.safetensors"
 preview_module = importlib.import_module(NAME + ".ssnrb_addon.preview")
 settings.preview_resolution = 28  # the sidebar's Preview Size (the dataset is 24 px)
 render_before = [scene.render.resolution_x, scene.render.resolution_y, scene.render.filepath]
-preview = preview_module.run_preview(scene, str(run), to_images=True, threads=1, cycles_spp=32)
-bare = preview_module.run_preview(scene, str(run), to_images=False, threads=1, shading="lookup")  # as it was
+preview = preview_module.run_preview(scene, str(run), to_images=True, threads=1, cycles_spp=32, compare=True)
+bare = preview_module.run_preview(scene, str(run), to_images=False, threads=1, shading="lookup", compare=True)  # as it was
 result["render_settings_kept"] = render_before == [scene.render.resolution_x, scene.render.resolution_y,
                                                    scene.render.filepath]
 inside, outside = preview.mask, ~preview.glass_mask
