@@ -143,8 +143,8 @@ class FrameRenderer:
             "beauty": _new_layer(scratch, scene, "beauty", render_modes.MODE_BEAUTY),
         }
         self.layers["opaque"].samples = job.direct_samples
-        # The glass layers are cast on the meshes (glass_layers.py) unless asked to be rendered: Cycles sums AOVs
-        # along transparent bounces, so there one layer per glass object holds both of its sides; EEVEE's
+        # The glass layers are cast on the meshes (glass_layers.py) or rendered (GLASS_SURFACES): rendered, Cycles
+        # sums AOVs along transparent bounces, so there one layer per glass object holds both of its sides; EEVEE's
         # dithered transparency writes nothing where it lets the ray through: a layer per side there.
         self.glass_layer_per_side = job.engine != "CYCLES"
         if job.glass_surfaces not in GLASS_SURFACES:

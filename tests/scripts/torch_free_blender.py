@@ -167,11 +167,11 @@ for frame, shift in ((1, 0.0), (3, 0.3)):
     camera.keyframe_insert("location", frame=frame)
 scene.frame_start, scene.frame_end = 1, 3
 animation_module = importlib.import_module(NAME + ".ssnrb_addon.render_animation")
-first = animation_module.AnimationRender(scene, str(run), work / "animation", (1, 3), cycles_spp=4)
+first = animation_module.AnimationRender(scene, str(run), work / "animation", (1, 3), cycles_spp=4, compare=True)
 while first.render_next() is not None:
     pass
 first_report = first.finish()
-again = animation_module.AnimationRender(scene, str(run), work / "animation", (1, 3), cycles_spp=4)
+again = animation_module.AnimationRender(scene, str(run), work / "animation", (1, 3), cycles_spp=4, compare=True)
 result.update(has_ffmpeg=bpy.app.build_options.codec_ffmpeg, animation_rendered=first_report["rendered"], animation_pending_after=again.pending,
               animation_files=sorted(p.name for p in (work / "animation").iterdir() if p.is_file()),
               animation_flicker=first_report["flicker"], animation_video=first_report.get("video"))
