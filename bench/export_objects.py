@@ -18,34 +18,16 @@ from __future__ import annotations
 
 import os
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 
+from .export_speed import export_timings
 from .stats import write_results
 
 SURFACES = ("traced", "rendered")
 DRAFT_SPP = 16  # vocabulary.PRESETS["draft"]
 KEYS = SURFACES + tuple(f"{surfaces}_with_beauty" for surfaces in SURFACES)
-
-
-def _export(blend: str, out: Path, resolution: int, frames: int, glass_surfaces: str, beauty: bool) -> list[dict]:
-    from ..ssnrb_addon.dataset_export import ExportSettings, export_scene
-    from ..ssnrb_addon.scene_file import open_scene
-
-    scene, scene_file = open_scene(blend, inside_blender=False)
-    settings = ExportSettings(out=str(out), frames=frames, resolution=resolution, beauty=beauty, spp=DRAFT_SPP,
-                              reference_spp=0, glass_surfaces=glass_surfaces)
-    timings = []
-
-    def progress(done, total, seconds_per_call):
-        timings.append({**seconds_per_call, "end": time.perf_counter()})
-
-    export_scene(scene, settings, progress=progress, scene_file=scene_file)
-    for previous, current in zip(timings, timings[1:]):
-        current["whole_frame"] = current["end"] - previous["end"]
-    return timings[1:]
 
 
 PREVIEW_SIZE = (256, 144)
@@ -124,7 +106,8 @@ def run(args=None) -> int:
             for surfaces in SURFACES:
                 for beauty in (False, True):
                     key = surfaces + ("_with_beauty" if beauty else "")
-                    timings = _export(blend, Path(tmp) / f"spheres{count}_{key}", resolution, frames, surfaces, beauty)
+                    timings = export_timings(blend, Path(tmp) / f"spheres{count}_{key}", resolution, frames,
+                                             DRAFT_SPP if beauty else None, reference_spp=0, glass_surfaces=surfaces)
                     row[key] = {name: float(np.median([t[name] for t in timings])) for name in ("data", "whole_frame")}
                     print(f"{count} glass objects, {key}: {row[key]['whole_frame']:.3f} s/frame "
                           f"(data call {row[key]['data']:.3f} s)", flush=True)

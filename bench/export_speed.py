@@ -23,13 +23,16 @@ from pathlib import Path
 import numpy as np
 
 
-def _export(blend: str, out: Path, resolution: int, frames: int, spp: int | None, texture_scale: int = 4):
+def export_timings(blend: str, out: Path, resolution: int, frames: int, spp: int | None, texture_scale: int = 4,
+                   **settings) -> list[dict]:
+    """Per frame after the first: the export's seconds per call, whole_frame and whole_frame_cpu; ``spp`` None: no
+    beauty; ``settings``: more of ExportSettings."""
     from ..ssnrb_addon.dataset_export import ExportSettings, export_scene
     from ..ssnrb_addon.scene_file import open_scene
 
     scene, scene_file = open_scene(blend, inside_blender=False)
     settings = ExportSettings(out=str(out), frames=frames, resolution=resolution, texture_scale=texture_scale,
-                              spp=spp or 1, beauty=spp is not None)
+                              spp=spp or 1, beauty=spp is not None, **settings)
     timings = []
 
     def progress(done, total, seconds_per_call):
@@ -65,14 +68,14 @@ def run(out_dir: str = "bench/results", frames: int = 10) -> dict:
         blend = write_test_scene(str(Path(tmp) / "scene.blend"), orbit=True)
         # 128 at k = 2 as well: the screen texture is most of a frame's cost at k = 4
         for resolution, texture_scale in ((64, 4), (128, 4), (256, 4), (128, 2)):
-            timings = _export(blend, Path(tmp) / f"data{resolution}k{texture_scale}", resolution, frames, None,
+            timings = export_timings(blend, Path(tmp) / f"data{resolution}k{texture_scale}", resolution, frames, None,
                               texture_scale)
             key = str(resolution) if texture_scale == 4 else f"{resolution}_k{texture_scale}"
             results["data"][key] = row = _data_row(timings)
             print(f"data renders {resolution}^2, k={texture_scale}: {row['seconds_per_frame']:.3f} s/frame "
                   f"({row['frames_per_second']:.1f} frames/s)")
         for spp in (16, 64, 256):
-            timings = _export(blend, Path(tmp) / f"beauty{spp}", 128, 4, spp)
+            timings = export_timings(blend, Path(tmp) / f"beauty{spp}", 128, 4, spp)
             beauty = float(np.median([t["beauty"] for t in timings]))
             results["beauty"][f"128px_{spp}spp"] = {"seconds_per_frame": beauty}
             print(f"beauty 128^2 at {spp} spp: {beauty:.3f} s/frame")

@@ -236,29 +236,29 @@ def shade_glass(gbuffer: dict, inputs: dict, camera: dict, points, lit: np.ndarr
     points = np.asarray(points, np.float32)[:, covered][:, :, None]  # (3, M, 1)
     ndc, _ = project_to_ndc(points, inputs["V"], inputs["P"])
     x, y = gs.ndc_to_texel(ndc[:, :, 0], width, height)
-    exit_to_hit = np.linalg.norm(points[:, :, 0].T - surface.exit[covered], axis=-1)
+    exits = surface.exit[covered]
+    towards = points[:, :, 0].T - exits  # the refracted ray after the glass, to its point
+    exit_to_hit = np.linalg.norm(towards, axis=-1)
     sigma = gs.blur_sigma_pixels(surface.roughness[covered], exit_to_hit, camera_depth(points, inputs["V"])[0, :, 0],
                                  height, inputs["P"])
     refraction = np.zeros(lit.shape, np.float32)
-    looked_up = gs.BlurPyramid(lit, float(sigma.max(initial=0.0))).read(x, y, sigma)
     smooth = surface.roughness <= gs.LIGHT_ROUGHNESS_LIMIT
-    if lights:  # a light between the exit and the point
-        exits = surface.exit[covered]
-        towards = points[:, :, 0].T - exits
-        reach = np.linalg.norm(towards, axis=-1)
-        seen, radiance = gs.emitter_hits(lights, exits, towards / np.maximum(reach, 1e-12)[:, None], reach,
-                                         "transmission")
-        looked_up = np.where((seen & smooth[covered])[:, None], radiance, looked_up)
-    refraction[covered] = looked_up
+
+    def with_lights(values, where, origins, directions, reach, seen_by):
+        """``values`` (M, 3) of the ``where`` pixels, a light's radiance where their smooth glass's ray meets one."""
+        if not lights:
+            return values
+        seen, radiance = gs.emitter_hits(lights, origins, directions, reach, seen_by)
+        return np.where((seen & smooth[where])[:, None], radiance, values)
+
+    refraction[covered] = with_lights(gs.BlurPyramid(lit, float(sigma.max(initial=0.0))).read(x, y, sigma), covered,
+                                      exits, towards / np.maximum(exit_to_hit, 1e-12)[:, None], exit_to_hit,
+                                      "transmission")
     if escaped is not None and np.any(escaped):
         leaving = gs.exit_directions(surface, surface.back_normal) if escaped_directions is None \
             else np.asarray(escaped_directions, np.float32)
-        sky = world(leaving[escaped])
-        if lights:
-            seen, radiance = gs.emitter_hits(lights, surface.exit[escaped], leaving[escaped],
-                                             np.full(int(escaped.sum()), np.inf), "transmission")
-            sky = np.where((seen & smooth[escaped])[:, None], radiance, sky)
-        refraction[escaped] = sky
+        refraction[escaped] = with_lights(world(leaving[escaped]), escaped, surface.exit[escaped], leaving[escaped],
+                                          np.full(int(escaped.sum()), np.inf), "transmission")
 
     reflection = np.zeros(lit.shape, np.float32)
     if covered.any():  # the mirrored ray's first opaque hit on screen, else the world along it
@@ -269,11 +269,8 @@ def shade_glass(gbuffer: dict, inputs: dict, camera: dict, points, lit: np.ndarr
         hit_ndc, on_screen = project_to_ndc(position.T[:, :, None], inputs["V"], inputs["P"])
         rx, ry = gs.ndc_to_texel(hit_ndc[:, :, 0], width, height)
         reflected = np.where((hit & on_screen[0, :, 0])[:, None], gs.bilinear(lit, rx, ry), world(directions))
-        if lights:  # a light nearer than the mirrored ray's opaque hit
-            reach = np.where(hit, np.linalg.norm(position - origins, axis=-1), np.inf)
-            seen, radiance = gs.emitter_hits(lights, origins, directions, reach, "glossy")
-            reflected = np.where((seen & smooth[covered])[:, None], radiance, reflected)
-        reflection[covered] = reflected
+        reflection[covered] = with_lights(reflected, covered, origins, directions,  # nearer than the opaque hit
+                                          np.where(hit, np.linalg.norm(position - origins, axis=-1), np.inf), "glossy")
     glass = gs.composite_glass(surface, refraction, reflection, fresnel=fresnel, transmittance=transmittance,
                                back_fresnel=back_fresnel)
     return {"glass": glass, "surface": surface, "refraction": refraction, "reflection": reflection}
