@@ -42,7 +42,7 @@ from __future__ import annotations
 
 import os
 from concurrent.futures import ThreadPoolExecutor
-from functools import partial
+from functools import cached_property, partial
 
 import numpy as np
 
@@ -72,11 +72,14 @@ def _planes(table, ok):
     return nx, ny, nz, d
 
 
-def _covered_channels(planes, covered, pixels):
-    """[x, y, z], each (rows,): the 3-channel surface buffers ``planes`` (..., 3, H, W) at the ``covered`` (flat bool)
-    pixels, in flat order."""
+def _channels_at(planes, rows, pixels):
+    """[x, y, z], each (rows,): the 3-channel surface buffers ``planes`` (..., 3, H, W) at flat ``rows`` (surface *
+    H * W + pixel), gathered (nothing read at the rows not asked for: most of a small glass object's layer)."""
     planes = planes.reshape(-1, 3, pixels)
-    return [np.compress(covered, planes[:, c].reshape(-1)) for c in range(3)]
+    if len(rows) == planes.shape[0] * pixels:  # every row: a copy, not a gather
+        return [planes[:, c].reshape(-1) for c in range(3)]
+    surface, pixel = np.divmod(rows, pixels)
+    return [planes[surface, c, pixel] for c in range(3)]
 
 
 def _take(values, index):
@@ -112,20 +115,25 @@ class _Buffers:
         low, high = np.asarray(bounds.low, _F32), np.asarray(bounds.high, _F32)
         pixels = self.h * self.w
 
-        def table(position_normalised, normal, covered, towards_camera):
+        def table(position_normalised, normal, covered, towards_camera, has_normal=False):
             """(rows, 8): position, normal (turned to face the camera if asked), view depth and the
             radius of the pixel's footprint on the surface (pixel size / |cos|), one row per pixel
-            of each surface; computed on the covered rows only (the others stay 0 and are never read),
-            channel by channel (numpy's loops over a last axis of 3 are slow)."""
-            surfaces_per_frame = covered.size // (self.n * pixels)
-            flat = covered.reshape(-1)
-            rows = np.flatnonzero(flat)
+            of each surface, the flat bool of the rows it holds and their indices; computed on the covered rows only (the others
+            stay 0 and are never read), channel by channel (numpy's loops over a last axis of 3 are slow).
+            ``has_normal``: hold only the covered rows whose normal is not zero (a back surface's, where the
+            glass has none)."""
+            size = covered.size
+            surfaces_per_frame = size // (self.n * pixels)
+            rows = np.flatnonzero(covered.reshape(-1))
+            normal = _channels_at(normal, rows, pixels)
+            if has_normal:
+                kept = np.sqrt(normal[0] * normal[0] + normal[1] * normal[1] + normal[2] * normal[2]) > 0.5
+                rows, normal = rows[kept], [n[kept] for n in normal]
             # one frame (the preview): its camera as constants, not gathered per row
             frame = 0 if self.n == 1 else rows // (surfaces_per_frame * pixels)
             span = high - low
             position = [(p + _F32(1.0)) * _F32(0.5) * span[c] + low[c]
-                        for c, p in enumerate(_covered_channels(position_normalised, flat, pixels))]
-            normal = _covered_channels(normal, flat, pixels)
+                        for c, p in enumerate(_channels_at(position_normalised, rows, pixels))]
             view_row, eye = self.view[frame, 2], self.eye[frame]
             depth = -(view_row[..., 0] * position[0] + view_row[..., 1] * position[1] + view_row[..., 2] * position[2]
                       + view_row[..., 3])
@@ -144,11 +152,13 @@ class _Buffers:
             rows_values = np.empty((len(rows), 8), _F32)
             for c, channel in enumerate(position + normal + [depth, radius]):
                 rows_values[:, c] = channel
-            if len(rows) == covered.size:  # everything covered (the opaque surface, mostly): no scatter
-                return rows_values, flat
-            values = np.zeros((covered.size, 8), _F32)
+            if len(rows) == size:  # everything covered (the opaque surface, mostly): no scatter
+                return rows_values, np.ones(size, bool), rows
+            values = np.zeros((size, 8), _F32)
             values[rows] = rows_values
-            return values, flat
+            held = np.zeros(size, bool)
+            held[rows] = True
+            return values, held, rows
 
         def o(name):
             return opaque[:, layout_slice(OPAQUE_INPUT_LAYOUT, name)]
@@ -158,19 +168,24 @@ class _Buffers:
 
         opaque_covered = o("coverage")[:, 0] > 0.5
         glass_covered = g("coverage")[:, :, 0] > 0.5
-        has_back = glass_covered & (_norm(g("back.normal"), 2) > 0.5)
-        self.opaque, self.opaque_ok = table(o("position"), o("normal"), opaque_covered, True)
+        self.opaque, self.opaque_ok, _ = table(o("position"), o("normal"), opaque_covered, True)
         self.opaque_plane = _planes(self.opaque, self.opaque_ok)
         self.opaque_pyramid = self._opaque_pyramid()
+        glass_rows = np.flatnonzero(glass_covered.reshape(-1))
         if glass_tables:
-            self.front, self.front_ok = table(g("front.position"), g("front.normal"), glass_covered, True)
-            self.back, self.back_ok = table(g("back.position"), g("back.normal"), has_back, False)
-            self.front_depth = np.where(self.front_ok, self.front[:, 6], _INF)
-            self.back_depth = np.where(self.back_ok, self.back[:, 6], _INF)
-            self._peel_fronts()
+            self.front, self.front_ok, front_rows = table(g("front.position"), g("front.normal"), glass_covered, True)
+            self.back, self.back_ok, back_rows = table(g("back.position"), g("back.normal"), glass_covered, False,
+                                                       has_normal=True)
+            self.front_depth = self._depths(self.front, front_rows)
+            self.back_depth = self._depths(self.back, back_rows)
+            self._peel_fronts(glass_rows % pixels)
             self.peel_plane = _planes(self.peel_front, self.peel_ok)
-        # IOR per (frame, layer): constant over an object, so the covered pixels' value
-        self.ior = (g("ior")[:, :, 0] * glass_covered).reshape(self.n, self.layers, -1).max(-1) + _F32(1.0)
+        # IOR per (frame, layer): constant over an object, so the covered pixels' value (the layers' planes are
+        # read at their covered pixels only; a layer per object is mostly empty)
+        surface, pixel = np.divmod(glass_rows, pixels)
+        ior = np.zeros(self.n * self.layers, _F32)
+        np.maximum.at(ior, surface, g("ior")[:, :, 0].reshape(-1, pixels)[surface, pixel])
+        self.ior = ior.reshape(self.n, self.layers) + _F32(1.0)
         self.box_low, self.box_high = np.asarray(bounds.low, _F32), np.asarray(bounds.high, _F32)
         self._tap_rows = np.array([[0.0, 0.0, 1.0, 1.0]], _F32)
         self._tap_cols = np.array([[0.0, 1.0, 0.0, 1.0]], _F32)
@@ -184,12 +199,28 @@ class _Buffers:
         for f, l in self.meshes:
             self.has_mesh[f, l] = True
 
-    def _peel_fronts(self):
+    @staticmethod
+    def _depths(table, rows):
+        """A surface table's view depth per row, +inf but at the ``rows`` it holds."""
+        depth = np.full(len(table), _INF)
+        depth[rows] = table[rows, 6]
+        return depth
+
+    def _peel_fronts(self, covered_pixels):
         """The glass fronts at each pixel in depth order, whatever layer holds them: peel k is the
         k-th nearest, ``peel_layer`` its layer (-1 where fewer overlap). The march reads as many
-        surfaces per step as overlap at a pixel, not one per glass object."""
+        surfaces per step as overlap at a pixel, not one per glass object. Sorted only at the
+        ``covered_pixels`` (flat pixel indices some layer covers, repeats allowed)."""
         pixels = self.h * self.w
-        layer, present = nearest_first(self.front_depth.reshape(self.n, self.layers, pixels))  # (N, K, HW)
+        columns = np.unique(covered_pixels)
+        front_depth = self.front_depth.reshape(self.n, self.layers, pixels)
+        if len(columns) == pixels:
+            layer, present = nearest_first(front_depth)  # (N, K, HW)
+        else:
+            layer_at, present_at = nearest_first(front_depth[:, :, columns])  # (N, K, covered)
+            layer = np.zeros(layer_at.shape[:2] + (pixels,), layer_at.dtype)
+            present = np.zeros(layer.shape, bool)
+            layer[:, :, columns], present[:, :, columns] = layer_at, present_at
         self.peels = layer.shape[1]
         rows = (np.arange(self.n)[:, None, None] * self.layers + layer) * pixels + np.arange(pixels)
         # row (frame * K + peel) * H * W + pixel; one layer is its own only peel
@@ -197,48 +228,74 @@ class _Buffers:
         self.peel_ok = present.reshape(-1)
         self.peel_layer = np.where(present, layer, -1).reshape(-1)
 
+    def _pyramid(self, planes):
+        """Per level l (tiles of 2**l pixels) each of ``planes`` ((N, H, W) array, its reduce ufunc, the value
+        where nothing is) reduced over the tile: a list of tuples of (N, H_l, W_l) arrays."""
+        levels = [tuple(plane for plane, _, _ in planes)]
+        while max(levels[-1][0].shape[1:]) > 1:
+            n, h, w = levels[-1][0].shape
+            pad = ((0, 0), (0, h % 2), (0, w % 2))
+            levels.append(tuple(
+                reduce.reduce(reduce.reduce(np.pad(plane, pad, constant_values=empty)
+                                            .reshape(n, (h + h % 2) // 2, 2, (w + w % 2) // 2, 2), axis=4), axis=2)
+                for plane, (_, reduce, empty) in zip(levels[-1], planes)))
+        return levels
+
     def _opaque_pyramid(self):
-        """Per level l (tiles of 2**l pixels): each tile's nearest opaque depth and largest footprint radius,
-        (N, H_l, W_l) each; +inf and 0 where nothing is covered."""
+        """Per level l: each tile's nearest opaque depth and largest footprint radius, (N, H_l, W_l) each; +inf
+        and 0 where nothing is covered."""
         depth = np.where(self.opaque_ok, self.opaque[:, 6], _INF).reshape(self.n, self.h, self.w)
         radius = np.where(self.opaque_ok, self.opaque[:, 7], _F32(0.0)).reshape(self.n, self.h, self.w)
-        levels = [(depth, radius)]
-        while max(depth.shape[1:]) > 1:
-            pad = ((0, 0), (0, depth.shape[1] % 2), (0, depth.shape[2] % 2))
-            depth = np.pad(depth, pad, constant_values=np.inf)
-            radius = np.pad(radius, pad, constant_values=0.0)
-            n, h, w = depth.shape
-            depth = depth.reshape(n, h // 2, 2, w // 2, 2).min((2, 4))
-            radius = radius.reshape(n, h // 2, 2, w // 2, 2).max((2, 4))
-            levels.append((depth, radius))
-        return levels
+        return self._pyramid([(depth, np.minimum, np.inf), (radius, np.maximum, 0.0)])
+
+    @cached_property
+    def glass_pyramid(self):
+        """Per level l: each tile's lowest and highest glass layer whose front is there, in any peel, (N, H_l, W_l)
+        each; the layer count and -1 where no glass is."""
+        layer = self.peel_layer.reshape(self.n, self.peels, self.h, self.w)
+        lowest = np.where(layer >= 0, layer, self.layers).min(1)
+        return self._pyramid([(lowest, np.minimum, self.layers), (layer.max(1), np.maximum, -1)])
+
+    def _over_box(self, levels, reductions, frame, ndc0, ndc1):
+        """Per ray the ``reductions`` ((ufunc, initial, dtype) per plane of the pyramid ``levels``) over the tiles
+        under the screen box of a march from NDC ``ndc0`` to ``ndc1`` (M, 2): the 2 x 2 tiles at the level whose
+        tiles are as large as the box, which cover it, a pixel of margin around it (a step between the two ends
+        may round into the next pixel)."""
+        col, row = self.pixel_of(np.stack([ndc0, ndc1]))  # (2, M) each
+        c0, c1 = (np.clip(c, 0, self.w - 1).astype(np.int64) for c in (col.min(0) - 1, col.max(0) + 1))
+        r0, r1 = (np.clip(r, 0, self.h - 1).astype(np.int64) for r in (row.min(0) - 1, row.max(0) + 1))
+        span = np.maximum(c1 - c0, r1 - r0) + 1
+        level = np.minimum(np.ceil(np.log2(span)).astype(np.int64), len(levels) - 1)
+        reduced = [np.full(len(frame), initial, dtype) for _, initial, dtype in reductions]
+        for l in np.unique(level):
+            ids = np.flatnonzero(level == l)
+            f = frame[ids]
+            for rows in (r0[ids] >> l, r1[ids] >> l):
+                for cols in (c0[ids] >> l, c1[ids] >> l):
+                    for out, plane, (reduce, _, _) in zip(reduced, levels[l], reductions):
+                        out[ids] = reduce(out[ids], plane[f, rows, cols])
+        return reduced
 
     def in_front_of_opaque(self, frame, ndc0, ndc1, deepest, reach):
         """Whether a march from NDC ``ndc0`` to ``ndc1`` (M, 2), its view depth at most ``deepest`` (M,), stays
         farther in front of every opaque surface point under its screen box than the march's footprint test
         reaches (``reach`` pixels' footprints), so it cannot hit the opaque surface: the box's min-depth tiles
-        (2 x 2 at the level whose tiles are as large as the box) decide, conservatively."""
+        decide, conservatively."""
         if not len(frame):
             return np.zeros(0, bool)
-        levels = self.opaque_pyramid
-        col, row = self.pixel_of(np.stack([ndc0, ndc1]))  # (2, M) each
-        # a pixel of margin: a step between the two ends may round into the next pixel
-        c0, c1 = (np.clip(c, 0, self.w - 1).astype(np.int64) for c in (col.min(0) - 1, col.max(0) + 1))
-        r0, r1 = (np.clip(r, 0, self.h - 1).astype(np.int64) for r in (row.min(0) - 1, row.max(0) + 1))
-        span = np.maximum(c1 - c0, r1 - r0) + 1
-        level = np.minimum(np.ceil(np.log2(span)).astype(np.int64), len(levels) - 1)
-        nearest = np.full(len(frame), np.inf, _F32)
-        widest = np.zeros(len(frame), _F32)
-        for l in np.unique(level):
-            ids = np.flatnonzero(level == l)
-            depth, radius = levels[l]
-            f = frame[ids]
-            for rows in (r0[ids] >> l, r1[ids] >> l):
-                for cols in (c0[ids] >> l, c1[ids] >> l):
-                    nearest[ids] = np.minimum(nearest[ids], depth[f, rows, cols])
-                    widest[ids] = np.maximum(widest[ids], radius[f, rows, cols])
+        nearest, widest = self._over_box(self.opaque_pyramid, ((np.minimum, np.inf, _F32), (np.maximum, 0.0, _F32)),
+                                         frame, ndc0, ndc1)
         slack = _F32(1e-4 * self.diagonal)
         return nearest - deepest > reach * widest + slack
+
+    def no_glass_but(self, frame, ndc0, ndc1, layer):
+        """Whether no glass front but layer ``layer``'s (M,) is under the screen box of a march from NDC ``ndc0``
+        to ``ndc1``: a march that may not enter that layer (inside it) then hits no glass."""
+        if not len(frame):
+            return np.zeros(0, bool)
+        lowest, highest = self._over_box(self.glass_pyramid, ((np.minimum, self.layers, np.int64),
+                                                              (np.maximum, -1, np.int64)), frame, ndc0, ndc1)
+        return (highest < 0) | ((lowest == layer) & (highest == layer))
 
     def affine(self, matrices, row, frame, points, homogeneous=1.0):
         """Row ``row`` of each ray's frame matrix (``matrices`` (N, 4, 4)) applied to ``points`` (M, ..., 3) as
@@ -581,7 +638,9 @@ class _Tracer:
         unhidden = np.ones(m, bool)
         pending = np.flatnonzero(~empty)
         marches_glass = glass and not (exclude is not None and b.layers == 1)  # the one layer is excluded: no glass
-        cull = not stand_in and not marches_glass  # only the opaque surface: skip the steps that stay in front of it
+        # skip the steps that stay in front of the opaque surface where no glass can be hit either (none marched,
+        # or none but the excluded layer under them: a segment inside a glass object among others)
+        cull = not stand_in and (not marches_glass or exclude is not None)
         def steps(rays, s):
             """t and NDC (each (R, S, ...)) of the rays' steps at screen fractions ``s`` (1, S)."""
             k0p, k1p = k0[rays, None], k1[rays, None]
@@ -599,8 +658,12 @@ class _Tracer:
                 t_ends, ndc_ends = steps(pending, s[:, [0, -1]])
                 deepest = b.depth_of(frame[pending], origin[pending, None] + t_ends[..., None]
                                      * direction[pending, None]).max(1)
-                taken = np.flatnonzero(~b.in_front_of_opaque(frame[pending], ndc_ends[:, 0], ndc_ends[:, 1], deepest,
-                                                             reach[pending]))
+                skip = b.in_front_of_opaque(frame[pending], ndc_ends[:, 0], ndc_ends[:, 1], deepest, reach[pending])
+                if marches_glass:
+                    ids = np.flatnonzero(skip)
+                    skip[ids] = b.no_glass_but(frame[pending[ids]], ndc_ends[ids, 0], ndc_ends[ids, 1],
+                                               exclude[pending[ids]])
+                taken = np.flatnonzero(~skip)
                 if not len(taken):
                     continue
             rays = pending[taken]
@@ -666,13 +729,14 @@ class _Tracer:
             pending = np.delete(pending, taken[any_hit])
         t = np.where(outcome == _AIR, first_hidden, t_hit)
         surface = np.zeros((m, 8), _F32)
-        for kind_value in [_OPAQUE] + list(range(b.layers) if glass else []):
-            ids = np.flatnonzero(outcome == kind_value)
+        # the opaque hits, then every glass front hit at once (each ray reads its own layer): one refine per kind,
+        # not per glass object
+        for kind, ids in (("opaque", np.flatnonzero(outcome == _OPAQUE)), ("front", np.flatnonzero(outcome >= 0))):
             if not len(ids):
                 continue
-            kind, layer = ("opaque", None) if kind_value == _OPAQUE else ("front", np.full_like(ids, kind_value))
-            t_sub, read, _ = self.refine(kind, frame[ids], layer, origin[ids], direction[ids], t_lo[ids], t_hi[ids],
-                                         t_hit[ids], o.hit_steps, missing_is_beyond=False)
+            t_sub, read, _ = self.refine(kind, frame[ids], None if kind == "opaque" else outcome[ids], origin[ids],
+                                         direction[ids], t_lo[ids], t_hi[ids], t_hit[ids], o.hit_steps,
+                                         missing_is_beyond=False)
             t[ids] = t_sub
             surface[ids] = read
         leaves_screen = screen_ends | empty
@@ -688,26 +752,30 @@ def _batched(inputs: dict) -> dict:
     return {name: np.asarray(inputs[name]) for name in names}
 
 
+def _slices_of(count: int, threads: int | None) -> list[slice]:
+    """How _in_slices splits ``count`` items: a share per thread, at least MIN_RAYS_PER_TASK and at most
+    RAYS_PER_TASK each."""
+    workers = max(1, threads or os.cpu_count() or 1)
+    size = int(min(RAYS_PER_TASK, max(MIN_RAYS_PER_TASK, -(-count // workers))))
+    return [slice(i, i + size) for i in range(0, count, size)]
+
+
 def _in_slices(work, items: np.ndarray, threads: int | None) -> list:
     """``work(part)`` for slices of ``items``, in order, on ``threads`` threads (default: one per core; numpy lets go
     of the GIL in its loops): the same answers as one call, sooner. A slice is a share of the items per thread, at
     least MIN_RAYS_PER_TASK and at most RAYS_PER_TASK (numpy's per-call cost falls with the slice, its
     temporaries grow)."""
-    workers = max(1, threads or os.cpu_count() or 1)
-    size = int(min(RAYS_PER_TASK, max(MIN_RAYS_PER_TASK, -(-len(items) // workers))))
-    slices = [items[i:i + size] for i in range(0, len(items), size)]
-    workers = min(len(slices), workers)
+    slices = [items[part] for part in _slices_of(len(items), threads)]
+    workers = min(len(slices), max(1, threads or os.cpu_count() or 1))
     if workers <= 1:
         return [work(part) for part in slices]
     with ThreadPoolExecutor(max_workers=workers) as pool:
         return list(pool.map(work, slices))
 
 
-def _trace_paths(b: _Buffers, tracer: _Tracer, options: AnalyticOptions, first_layer: np.ndarray,
-                 pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Follow the camera rays of glass ``pixels`` (flat indices; ``first_layer`` the nearest front's layer
-    of every pixel) through the glass. -> (landing position (M, 3), reason (M,)). A ray's result does not
-    depend on the others', so any split of the pixels gives the same answers."""
+def _entering(b: _Buffers, first_layer: np.ndarray, pixels: np.ndarray) -> dict:
+    """The camera rays of glass ``pixels`` (flat indices; ``first_layer`` the nearest front's layer of every
+    pixel) refracted into that front: the paths' first traversal (``_traverse``'s rays)."""
     h, w, layers = b.h, b.w, b.layers
     frame = pixels // (h * w)
     layer = first_layer.reshape(-1)[pixels]
@@ -717,49 +785,79 @@ def _trace_paths(b: _Buffers, tracer: _Tracer, options: AnalyticOptions, first_l
     normal = _normalise(b.front[entry_row, 3:6])
     normal = np.where(_dot(view, normal)[:, None] > 0, -normal, normal)
     direction, _ = _refract(view, normal, _F32(1.0) / b.ior[frame, layer])
+    return {"path": np.arange(len(pixels)), "frame": frame, "layer": layer, "entry": entry, "direction": direction}
 
-    result_position = np.zeros((len(pixels), 3), _F32)
-    result_reason = np.full((len(pixels),), REASON_NO_HIT, np.int64)
-    active = np.arange(len(pixels))
-    for traversal in range(options.max_traversals):
-        exit_point, out_direction, tir, straight = tracer.exit_glass(frame, layer, entry, direction)
-        result_position[active[tir]] = exit_point[tir]
-        result_reason[active[tir]] = REASON_TIR
-        # inside the glass: an opaque surface ends the path early; another glass object's front
-        # (the two intersect) is an interface of its own
-        inside, t_in, surface_in, _ = tracer.march(frame, entry, direction, t_limit=straight, exclude=layer,
-                                                   stand_in=False)
-        stopped = ~tir & (inside == _OPAQUE)
-        result_position[active[stopped]] = (entry + t_in[:, None] * direction)[stopped]
-        result_reason[active[stopped]] = REASON_OK
-        nested = np.flatnonzero(~tir & (inside >= 0))
-        if len(nested):
-            tir = tir.copy()
-            exit_point, out_direction = exit_point.copy(), out_direction.copy()
-            point, tir_n = tracer.through_intersection(
-                frame[nested], layer[nested], inside[nested], entry[nested] + t_in[nested, None] * direction[nested],
-                direction[nested], surface_in[nested])
-            exit_point[nested], out_direction[nested], tir[nested] = point[0], point[1], tir_n
-            result_position[active[nested[tir_n]]] = point[0][tir_n]
-            result_reason[active[nested[tir_n]]] = REASON_TIR
-        go = ~tir & ~stopped
-        active, frame, exit_point, out_direction = active[go], frame[go], exit_point[go], out_direction[go]
-        if not len(active):
-            break
+
+def _traverse(tracer: _Tracer, rays: dict, onward: bool, part: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict]:
+    """One glass object crossed by the rays ``part`` (indices) of ``rays`` (path index, frame, the layer entered,
+    entry point, direction inside): through it (its exit, an opaque surface or another glass object inside it, total
+    internal reflection), then marched to what the ray meets next. -> (where each ray got to (M, 3), its reason (M,),
+    the rays that entered another glass object, as ``rays``, if ``onward``). A ray's result does not depend on
+    the others', so any split of the rays gives the same answers."""
+    frame, layer, entry, direction = (rays[k][part] for k in ("frame", "layer", "entry", "direction"))
+    path = rays["path"][part]
+    position = np.zeros((len(part), 3), _F32)
+    reason = np.full((len(part),), REASON_NO_HIT, np.int64)
+    exit_point, out_direction, tir, straight = tracer.exit_glass(frame, layer, entry, direction)
+    position[tir] = exit_point[tir]
+    reason[tir] = REASON_TIR
+    # inside the glass: an opaque surface ends the path early; another glass object's front
+    # (the two intersect) is an interface of its own
+    inside, t_in, surface_in, _ = tracer.march(frame, entry, direction, t_limit=straight, exclude=layer,
+                                               stand_in=False)
+    stopped = ~tir & (inside == _OPAQUE)
+    position[stopped] = (entry + t_in[:, None] * direction)[stopped]
+    reason[stopped] = REASON_OK
+    nested = np.flatnonzero(~tir & (inside >= 0))
+    if len(nested):
+        tir = tir.copy()
+        exit_point, out_direction = exit_point.copy(), out_direction.copy()
+        point, tir_n = tracer.through_intersection(
+            frame[nested], layer[nested], inside[nested], entry[nested] + t_in[nested, None] * direction[nested],
+            direction[nested], surface_in[nested])
+        exit_point[nested], out_direction[nested], tir[nested] = point[0], point[1], tir_n
+        position[nested[tir_n]] = point[0][tir_n]
+        reason[nested[tir_n]] = REASON_TIR
+    go = np.flatnonzero(~tir & ~stopped)
+    onward_rays = {}
+    if len(go):
+        frame, exit_point, out_direction = frame[go], exit_point[go], out_direction[go]
         outcome, t, surface, leaves_screen = tracer.march(frame, exit_point, out_direction)
         reached = exit_point + t[:, None] * out_direction
-        result_position[active] = reached
-        result_reason[active] = np.where(
-            outcome == _OPAQUE, REASON_OK,
-            np.where((outcome == _AIR) & leaves_screen, REASON_OFF_SCREEN, REASON_NO_HIT))
+        position[go] = reached
+        reason[go] = np.where(outcome == _OPAQUE, REASON_OK,
+                              np.where((outcome == _AIR) & leaves_screen, REASON_OFF_SCREEN, REASON_NO_HIT))
         into_glass = outcome >= 0
-        if traversal == options.max_traversals - 1 or not bool(into_glass.any()):
+        if onward and into_glass.any():
+            frame, layer = frame[into_glass], outcome[into_glass]
+            entry, surface, incoming = reached[into_glass], surface[into_glass], out_direction[into_glass]
+            normal = _normalise(surface[:, 3:6])
+            normal = np.where(_dot(incoming, normal)[:, None] > 0, -normal, normal)
+            direction, _ = _refract(incoming, normal, _F32(1.0) / tracer.b.ior[frame, layer])
+            onward_rays = {"path": path[go][into_glass], "frame": frame, "layer": layer, "entry": entry,
+                           "direction": direction}
+    return position, reason, onward_rays
+
+
+def _trace_paths(b: _Buffers, tracer: _Tracer, options: AnalyticOptions, first_layer: np.ndarray,
+                 pixels: np.ndarray, threads: int | None) -> tuple[np.ndarray, np.ndarray]:
+    """Follow the camera rays of glass ``pixels`` (flat indices; ``first_layer`` the nearest front's layer
+    of every pixel) through the glass, one glass object a round, each round's rays in slices on ``threads``
+    (the few that go on into another object are one slice, not a few per thread).
+    -> (landing position (M, 3), reason (M,))."""
+    result_position = np.zeros((len(pixels), 3), _F32)
+    result_reason = np.full((len(pixels),), REASON_NO_HIT, np.int64)
+    rays = _entering(b, first_layer, pixels)
+    for traversal in range(options.max_traversals):
+        onward = traversal < options.max_traversals - 1
+        parts = _in_slices(partial(_traverse, tracer, rays, onward), np.arange(len(rays["path"])), threads)
+        for part, (position, reason, _) in zip(_slices_of(len(rays["path"]), threads), parts):
+            result_position[rays["path"][part]] = position
+            result_reason[rays["path"][part]] = reason
+        going = [next_rays for _, _, next_rays in parts if next_rays]
+        if not going:
             break
-        active, frame, layer = active[into_glass], frame[into_glass], outcome[into_glass]
-        entry, surface, incoming = reached[into_glass], surface[into_glass], out_direction[into_glass]
-        normal = _normalise(surface[:, 3:6])
-        normal = np.where(_dot(incoming, normal)[:, None] > 0, -normal, normal)
-        direction, _ = _refract(incoming, normal, _F32(1.0) / b.ior[frame, layer])
+        rays = {k: np.concatenate([g[k] for g in going]) for k in going[0]}
     return np.nan_to_num(result_position, nan=0.0, posinf=0.0, neginf=0.0), result_reason
 
 
@@ -781,19 +879,16 @@ def analytic_refraction(inputs: dict, bounds: SceneBounds, options: AnalyticOpti
     options = options or AnalyticOptions()
     b = _Buffers(_batched(inputs), bounds)
     tracer = _Tracer(b, options)
-    n, h, w, layers = b.n, b.h, b.w, b.layers
+    n, h, w = b.n, b.h, b.w
     position = b.opaque[:, 0:3].copy()
     valid = b.opaque_ok.copy()
     reason = np.where(valid, REASON_OK, REASON_NO_HIT).astype(np.int64)
 
-    # the first glass interface of every pixel: the layer whose front is nearest
-    front_depth = b.front_depth.reshape(n, layers, h * w)
-    nearest_depth, first_layer = front_depth.min(1), front_depth.argmin(1)
-    pixels = np.flatnonzero(np.isfinite(nearest_depth).reshape(-1))
-    traced = _in_slices(partial(_trace_paths, b, tracer, options, first_layer), pixels, threads)
-    if traced:
-        result_position = np.concatenate([part[0] for part in traced])
-        result_reason = np.concatenate([part[1] for part in traced])
+    # the first glass interface of every pixel: the nearest front, peel 0
+    first_layer = b.peel_layer.reshape(n, b.peels, h * w)[:, 0]
+    pixels = np.flatnonzero(first_layer.reshape(-1) >= 0)
+    if len(pixels):
+        result_position, result_reason = _trace_paths(b, tracer, options, first_layer, pixels, threads)
         position[pixels] = result_position
         reason[pixels] = result_reason
         valid[pixels] = result_reason == REASON_OK
