@@ -38,6 +38,14 @@ def _scored(dataset: Path, run: Path, trained: Path) -> dict:
     return {name: {"albedo_l1": row["albedo_l1"], "r_l1": row["r_l1"]} for name, row in zip(names, rows)}
 
 
+def bake_jobs(work: Workspace, scene: str, seeds, steps: int = BAKE_STEPS) -> tuple[Path, list[TrainJob]]:
+    """The Bake of built-in template ``scene``: its draft export without test references (made if missing), and
+    one training job per seed as the Bake trains (gate on), in ``work``'s runs/gate/SCENE_seedN."""
+    dataset = work.dataset(work.scene(scene), f"{scene}_draft_bake", reference_spp="0")
+    return dataset, [TrainJob(dataset, work.run_dir("gate", f"{scene}_seed{seed}"), "ssnrb", BAKE_SIZE, steps,
+                              seed=seed, gate=True) for seed in seeds]
+
+
 def run(args) -> int:
     from ..formats.run_folder import list_checkpoints, shipped_record
 
@@ -47,9 +55,7 @@ def run(args) -> int:
     work = Workspace(args.work or DEFAULT_WORK)
     per_scene = {}
     for scene in scenes:
-        dataset = work.dataset(work.scene(scene), f"{scene}_draft_bake", reference_spp="0")
-        jobs = [TrainJob(dataset, work.run_dir("gate", f"{scene}_seed{seed}"), "ssnrb", BAKE_SIZE, steps, seed=seed,
-                         gate=True) for seed in seeds]
+        dataset, jobs = bake_jobs(work, scene, seeds, steps)
         work.train(jobs)
         seeds_out = []
         for job in jobs:

@@ -19,11 +19,16 @@ materials and world untouched:
 - ``oracle_shaded``: the preview's shading at the points tests/reference_tracer.py traces through the scene's own
   meshes (the glass objects' IOR, the scene's internal reflections), EEVEE's own refraction where the traced path
   has none: the ceiling of a better prior or B with this shading and this lit image (its seconds: the tracer's);
+- ``ssnrb_shaded``: the button after a Bake: Preview Refraction (preview.run_preview, Compare with EEVEE off) with
+  the run each of ``--seeds`` Bakes ships (bench gate's runs: the draft export, the Bake's training and gate; trained
+  where missing, exported to ONNX as the Bake does), mean ± std over the seeds of each seed's mean over the frames;
+  where the gate ships the prior it is ``analytic_shaded_lit`` through the button's own path;
 - ``eevee_equal_time``: EEVEE at its best at the TAA samples that take what ``analytic_shaded_lit`` takes;
 - ``cycles_{n}spp`` / ``cycles_{n}spp_denoised``: Cycles at a few samples.
 Columns: glass-only L1 of the display images, FLIP over the glass's bounding box, whole-image FLIP, and the
 seconds of the row's renders and compute. Results: preview_quality[_RES].{json,md} and a side-by-side PNG per
-scene (EEVEE at its best | SSNRB | Cycles reference | |error| maps).
+scene (EEVEE at its best | SSNRB | Cycles reference | |error| maps). ``--rows ssnrb_shaded`` measures only that row
+(with the reference, and ``analytic_shaded_lit`` beside it as the check) and merges it into the results there.
 """
 
 from __future__ import annotations
@@ -62,9 +67,12 @@ def score(reference, image, glass) -> dict:
     return {"glass_l1": float(np.abs(a - b)[glass].mean()), "glass_flip": flip(a[box], b[box]), "flip": flip(a, b)}
 
 
-def _child(template: str, res: int, samples: int, reference_spp: int, figure: str, frames: str) -> None:
+def _child(template: str, res: int, samples: int, reference_spp: int, figure: str, frames: str, runs: str = "",
+           trained_only: str = "0") -> None:
     """In a fresh Blender module: build the template, then for each test frame (its camera and objects drawn
-    as a seed-0 export draws them) render every row and print its scores as one marked line."""
+    as a seed-0 export draws them) render every row and print its scores as one marked line. ``runs``: the
+    Bakes' run folders (comma-separated) for ``ssnrb_shaded``; ``trained_only`` "1": that row alone (and the
+    reference, and ``analytic_shaded_lit`` as the check)."""
     import bpy
 
     from ..formats.frames import SceneBounds
@@ -86,16 +94,25 @@ def _child(template: str, res: int, samples: int, reference_spp: int, figure: st
     for position, index in enumerate(int(i) for i in frames.split(",")):
         apply_state.apply_state(scene, roles, sample_state(roles.variation, 0, index))
         _frame_rows(scene, roles, bounds, size, samples, reference_spp,
-                    figure if position == 0 else None, {"frame": index})
+                    figure if position == 0 else None, {"frame": index}, [r for r in runs.split(",") if r],
+                    trained_only == "1", res)
 
 
-def _frame_rows(scene, roles, bounds, size, samples, reference_spp, figure, record) -> None:
-    import bpy
+def _trained_rows(scene, runs, res, samples, images, rows) -> None:
+    """``ssnrb_shaded_seedK``: the button's image (Compare with EEVEE off) with each Bake's run, its wall seconds."""
+    from ..ssnrb_addon.preview import run_preview
 
-    from ..image_space import analytic_prior
-    from ..ssnrb_addon.numpy_rbuffer import lookup, project_to_ndc
-    from ..ssnrb_addon.preview import (glass_optics, render_cycles_reference, render_preview_frame, shade_composite,
-                                       world_environment)
+    for seed, run in enumerate(runs):
+        start = time.perf_counter()
+        shown = run_preview(scene, run, to_images=False, resolution=res, samples=samples, compare=False)
+        name = f"ssnrb_shaded_seed{seed}"
+        images[name] = shown.composite
+        rows[name] = {"seconds": time.perf_counter() - start}
+
+
+def _frame_rows(scene, roles, bounds, size, samples, reference_spp, figure, record, runs=(), trained_only=False,
+                res=256) -> None:
+    from ..ssnrb_addon.preview import render_cycles_reference, render_preview_frame
 
     rows, images = {}, {}
 
@@ -104,12 +121,71 @@ def _frame_rows(scene, roles, bounds, size, samples, reference_spp, figure, reco
     reference_seconds = time.perf_counter() - start
     render_preview_frame(scene, roles, bounds, size, 1, False)  # warm: EEVEE compiles its shaders once
     start = time.perf_counter()
-    frame = render_preview_frame(scene, roles, bounds, size, samples, True)
+    compare = not trained_only or figure is not None  # EEVEE at its best: a row, or the figure's first panel
+    frame = render_preview_frame(scene, roles, bounds, size, samples, compare)
     eevee_seconds = time.perf_counter() - start
     glass = frame.inputs["glass_mask"][0] > 0.5
-    images["eevee_best"] = frame.images["eevee"]
     calls = frame.images["seconds"]
-    rows["eevee_best"] = {"seconds": calls["eevee"]}  # EEVEE's own render, alone
+    if compare:
+        images["eevee_best"] = frame.images["eevee"]
+    if not trained_only:
+        rows["eevee_best"] = {"seconds": calls["eevee"]}  # EEVEE's own render, alone
+        _other_rows(scene, roles, bounds, size, samples, frame, glass, eevee_seconds, images, rows)
+    lit_row(frame, bounds, roles, scene, images, rows)
+    if not trained_only:
+        # EEVEE at its best with its samples lowered (or raised) until its render takes what that preview takes
+        equal = max(1, int(samples * rows["analytic_shaded_lit"]["seconds"] / max(calls["eevee"], 1e-6)))
+        again = render_preview_frame(scene, roles, bounds, size, equal, True)
+        images["eevee_equal_time"] = again.images["eevee"]
+        rows["eevee_equal_time"] = {"seconds": again.images["seconds"]["eevee"], "samples": equal}
+        for spp in CYCLES_LADDER:
+            for denoise in (False, True):
+                name = f"cycles_{spp}spp" + ("_denoised" if denoise else "")
+                start = time.perf_counter()
+                images[name] = render_cycles_reference(scene, roles, size, spp, denoise)
+                rows[name] = {"seconds": time.perf_counter() - start}
+    _trained_rows(scene, runs, res, samples, images, rows)
+    for name, image in images.items():
+        if name in rows:
+            rows[name].update(score(reference, image, glass))
+
+    if figure:
+        from ..formats.png import write_png
+
+        shown_row = "ssnrb_shaded_seed0" if "ssnrb_shaded_seed0" in images else DEFAULT_ROW
+        shown = [images["eevee_best"], images[shown_row], reference]
+        errors = [np.repeat(np.abs(_display(image) - _display(reference)).mean(-1, keepdims=True), 3, -1)
+                  for image in (images["eevee_best"], images[shown_row])]
+        write_png(figure, np.concatenate([_display(image) for image in shown]
+                                         + [np.clip(4 * e, 0, 1) for e in errors], axis=1))
+    print(CHILD_MARK + json.dumps({**record, "size": list(size), "glass_pixels": int(glass.sum()),
+                                   "reference_seconds": reference_seconds, "rows": rows}), flush=True)
+
+
+def lit_row(frame, bounds, roles, scene, images, rows) -> None:
+    """``analytic_shaded_lit``: Compare with EEVEE off, no weights: the lit glass-free image outside the glass,
+    the prior's stand-in point looked up where it has no point, no comparison render."""
+    from ..image_space import analytic_prior
+    from ..ssnrb_addon.preview import glass_optics, shade_composite, world_environment
+
+    calls = frame.images["seconds"]
+    glass = frame.inputs["glass_mask"][0] > 0.5
+    start = time.perf_counter()
+    prior, stand_in = analytic_prior.prior_channels_and_stand_in(frame.inputs, bounds)
+    points, valid = bounds.denormalise(prior[0][0:3]), (prior[0][5] > 0.5) & glass
+    images["analytic_shaded_lit"], _ = shade_composite(frame, points, valid, glass_optics(roles),
+                                                       world_environment(scene), bounds, compare=False,
+                                                       stand_in=stand_in[0])
+    rows["analytic_shaded_lit"] = {"seconds": calls["data"] + calls["lit"] + time.perf_counter() - start}
+
+
+def _other_rows(scene, roles, bounds, size, samples, frame, glass, eevee_seconds, images, rows) -> None:
+    """Every row but the reference, EEVEE at its best, the button's default and the trained ones."""
+    import bpy
+
+    from ..image_space import analytic_prior
+    from ..ssnrb_addon.numpy_rbuffer import lookup, project_to_ndc
+    from ..ssnrb_addon.preview import glass_optics, shade_composite, world_environment
 
     from ..ssnrb_addon import blender_compat
 
@@ -164,38 +240,6 @@ def _frame_rows(scene, roles, bounds, size, samples, reference_spp, figure, reco
     images["oracle_shaded"], _ = shade_composite(frame, traced_points, traced_valid & glass, optics, world, bounds,
                                                  compare=True)
     rows["oracle_shaded"] = {"seconds": time.perf_counter() - start}
-    # Compare with EEVEE off: the lit glass-free image outside the glass, the prior's stand-in looked up where it
-    # has no point, no comparison render
-    start = time.perf_counter()
-    images["analytic_shaded_lit"], _ = shade_composite(frame, points, valid, optics, world, bounds, compare=False,
-                                                       stand_in=stand_in)
-    rows["analytic_shaded_lit"] = {"seconds": calls["data"] + calls["lit"] + prior_seconds
-                                   + time.perf_counter() - start}
-    # EEVEE at its best with its samples lowered (or raised) until its render takes what that preview takes
-    equal = max(1, int(samples * rows["analytic_shaded_lit"]["seconds"] / max(calls["eevee"], 1e-6)))
-    again = render_preview_frame(scene, roles, bounds, size, equal, True)
-    images["eevee_equal_time"] = again.images["eevee"]
-    rows["eevee_equal_time"] = {"seconds": again.images["seconds"]["eevee"], "samples": equal}
-
-    for spp in CYCLES_LADDER:
-        for denoise in (False, True):
-            name = f"cycles_{spp}spp" + ("_denoised" if denoise else "")
-            start = time.perf_counter()
-            images[name] = render_cycles_reference(scene, roles, size, spp, denoise)
-            rows[name] = {"seconds": time.perf_counter() - start}
-    for name, image in images.items():
-        rows[name].update(score(reference, image, glass))
-
-    if figure:
-        from ..formats.png import write_png
-
-        shown = [images["eevee_best"], images[DEFAULT_ROW], reference]
-        errors = [np.repeat(np.abs(_display(image) - _display(reference)).mean(-1, keepdims=True), 3, -1)
-                  for image in (images["eevee_best"], images[DEFAULT_ROW])]
-        write_png(figure, np.concatenate([_display(image) for image in shown]
-                                         + [np.clip(4 * e, 0, 1) for e in errors], axis=1))
-    print(CHILD_MARK + json.dumps({**record, "size": list(size), "glass_pixels": int(glass.sum()),
-                                   "reference_seconds": reference_seconds, "rows": rows}), flush=True)
 
 
 def _traced_oracle(scene, roles, frame):
@@ -227,38 +271,102 @@ def _traced_oracle(scene, roles, frame):
 
 
 TEST_FRAMES = (9, 19)  # the first two test-split frames of a seed-0 export (formats/contract.split_of)
-# what the button shows (Compare with EEVEE off, its default) for a B on the analytic base that stays at its prior
-DEFAULT_ROW = "analytic_shaded_lit"
+# what the button shows (Compare with EEVEE off, its default): after a Bake, the shipped run's preview; without
+# one (or before the trained row is measured), a B on the analytic base that stays at its prior
+DEFAULT_ROW, TRAINED_ROW = "analytic_shaded_lit", "ssnrb_shaded"
+SEED_ROW = TRAINED_ROW + "_seed"
+
+
+def bake_runs(template: str, seeds: int, work) -> list[Path]:
+    """The run folders ``seeds`` Bakes of ``template`` ship (bench gate's; trained where missing), each exported to
+    ONNX as the Bake does after training."""
+    from ..ml.deploy.onnx import export_onnx
+    from .gate import bake_jobs
+    from .workspace import Workspace
+
+    work = Workspace(work) if not hasattr(work, "train") else work
+    _, jobs = bake_jobs(work, template, range(seeds))
+    work.train(jobs)
+    for job in jobs:
+        export_onnx(job.out)
+    return [job.out for job in jobs]
+
+
+def _seed_rows(per_frame: list) -> tuple[dict, list]:
+    """The trained row over seeds (each seed's mean over the frames, then mean ± std over the seeds) and each
+    seed's means; the per-seed rows taken out of the frames' rows."""
+    from .stats import mean_std
+
+    seeds = sorted({name for e in per_frame for name in e["rows"] if name.startswith(SEED_ROW)},
+                   key=lambda name: int(name[len(SEED_ROW):]))
+    per_seed = [{metric: float(np.mean([e["rows"][name][metric] for e in per_frame]))
+                 for metric in per_frame[0]["rows"][name]} for name in seeds]
+    for e in per_frame:
+        for name in seeds:
+            e["rows"].pop(name)
+    if not per_seed:
+        return {}, []
+    return {metric: mean_std([s[metric] for s in per_seed]) for metric in per_seed[0]}, per_seed
 
 
 def run_bench(scenes=DEFAULT_SCENES, res: int = 256, samples: int = 16, reference_spp: int = 1024,
-              frames=TEST_FRAMES, out="bench/results", progress=print) -> dict:
-    """-> {res, samples, reference_spp, scenes: {name: {default, frames, rows: {row: {metric: mean_std}}}}}."""
+              frames=TEST_FRAMES, out="bench/results", progress=print, seeds: int = 0, work=None,
+              trained_only: bool = False) -> dict:
+    """-> {res, samples, reference_spp, scenes: {name: {default, frames, rows: {row: {metric: mean_std}}}}}.
+    ``seeds``: Bakes per scene for the trained row (0: none)."""
     from .stats import machine_facts, mean_std
-    from .workspace import child_lines
+    from .workspace import DEFAULT_WORK, child_lines
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)  # the Blender process writes the figures there
     suffix = "" if res == 256 else f"_{res}"
     result = {"res": res, "samples": samples, "reference_spp": reference_spp, "scenes": {}}
     for template in scenes:
-        progress(f"preview-quality: {template} at {res} px, test frames {list(frames)}")
+        runs = bake_runs(template, seeds, work or DEFAULT_WORK) if seeds else []
+        progress(f"preview-quality: {template} at {res} px, test frames {list(frames)}"
+                 + (f", {len(runs)} Bakes' runs" if runs else ""))
         figure = out / f"preview_quality{suffix}_{template}.png"
         per_frame = [json.loads(line) for line in child_lines(
-            __name__, [template, res, samples, reference_spp, str(figure), ",".join(map(str, frames))], CHILD_MARK,
+            __name__, [template, res, samples, reference_spp, str(figure), ",".join(map(str, frames)),
+                       ",".join(map(str, runs)), int(trained_only)], CHILD_MARK,
             f"bench preview-quality's Blender process for {template}")]
         for entry in per_frame:
             progress(f"  frame {entry['frame']}: " + ", ".join(f"{name} {row['glass_l1']:.4f}"
                                                                for name, row in entry["rows"].items()))
+        trained, per_seed = _seed_rows(per_frame)
         names = list(per_frame[0]["rows"])
-        result["scenes"][template] = {
-            "default": DEFAULT_ROW, "frames": [e["frame"] for e in per_frame], "size": per_frame[0]["size"],
-            "glass_pixels": [e["glass_pixels"] for e in per_frame], "figure": figure.name,
+        entry = result["scenes"][template] = {
+            "default": TRAINED_ROW if trained else DEFAULT_ROW, "frames": [e["frame"] for e in per_frame],
+            "size": per_frame[0]["size"], "glass_pixels": [e["glass_pixels"] for e in per_frame],
+            "figure": figure.name,
             "rows": {name: {metric: mean_std([e["rows"][name][metric] for e in per_frame])
                             for metric in per_frame[0]["rows"][name]}
                      for name in names}}
+        if trained:
+            from ..formats.run_folder import shipped_record
+
+            entry["rows"][TRAINED_ROW] = trained
+            entry["seeds"] = [{"run": str(run), "shipped": (shipped_record(run) or {}).get("shipped"), **means}
+                              for run, means in zip(runs, per_seed)]
     result["machine"] = machine_facts()
     return result
+
+
+def merge_rows(earlier: dict, measured: dict) -> dict:
+    """``earlier`` results with the rows (and seeds, default, figure) ``measured`` holds replacing or joining
+    theirs, scene by scene; a scene only ``measured`` has joins whole."""
+    merged = json.loads(json.dumps(earlier))
+    for name, entry in measured["scenes"].items():
+        if name not in merged["scenes"]:
+            merged["scenes"][name] = entry
+            continue
+        scene = merged["scenes"][name]
+        scene["rows"].update(entry["rows"])
+        for key in ("seeds", "default", "figure"):
+            if key in entry:
+                scene[key] = entry[key]
+    merged["machine"] = measured["machine"]
+    return merged
 
 
 def format_markdown(result: dict) -> str:
@@ -268,26 +376,41 @@ def format_markdown(result: dict) -> str:
              "", f"Larger side {result['res']} px in each render's aspect, the scene's test frames (mean ± std over "
              f"frames), EEVEE at "
              f"{result['samples']} TAA samples, software GL, 2 cores. Display images (Reinhard + sRGB); glass FLIP "
-             "over the glass's bounding box.", "",
+             f"over the glass's bounding box. {TRAINED_ROW}: the button after a Bake (the run each seed's Bake ships, "
+             "named after the row), mean ± std over the seeds of each seed's mean over the frames.", "",
              "| scene | row | glass L1 | glass FLIP | FLIP | seconds |", "|---|---|---|---|---|---|"]
     for scene, entry in result["scenes"].items():
         for name, row in entry["rows"].items():
             mark = " (**shown**)" if name == entry["default"] else ""
             if name == "eevee_equal_time":
                 mark += f" (TAA {row['samples']['mean']:.0f})"
+            if name == TRAINED_ROW and entry.get("seeds"):
+                shipped = [s["shipped"] for s in entry["seeds"]]
+                mark += f" ({len(shipped)} seeds; ships " + ", ".join(
+                    f"{k} x{shipped.count(k)}" for k in sorted(set(shipped), key=str)) + ")"
             lines.append(f"| {scene} | {name}{mark} | {cell(row['glass_l1'])} | {cell(row['glass_flip'])} | "
                          f"{cell(row['flip'])} | {row['seconds']['mean']:.1f} |")
     return "\n".join(lines) + "\n"
 
 
 def run(args) -> int:
+    from ..errors import SsnrbError
     from .stats import write_results
 
     scenes = tuple(args.scenes) if getattr(args, "scenes", None) else DEFAULT_SCENES
     res = getattr(args, "res", None) or 256
     frames = tuple(range(9, 10 * (args.frames or len(TEST_FRAMES)), 10))
-    result = run_bench(scenes, res=res, samples=getattr(args, "samples", None) or 16, frames=frames, out=args.out)
-    write_results(args.out, "preview_quality" + ("" if res == 256 else f"_{res}"), result, format_markdown(result))
+    rows = tuple(getattr(args, "rows", None) or ())
+    if rows and rows != (TRAINED_ROW,):
+        raise SsnrbError(f"bench preview-quality --rows: only {TRAINED_ROW} can be measured alone (got {rows})")
+    name = "preview_quality" + ("" if res == 256 else f"_{res}")
+    result = run_bench(scenes, res=res, samples=getattr(args, "samples", None) or 16, frames=frames, out=args.out,
+                       seeds=getattr(args, "seeds", None) or 3, work=getattr(args, "work", None),
+                       trained_only=bool(rows))
+    earlier = Path(args.out) / f"{name}.json"
+    if rows and earlier.is_file():
+        result = merge_rows(json.loads(earlier.read_text()), result)
+    write_results(args.out, name, result, format_markdown(result))
     print(format_markdown(result))
     return 0
 
@@ -295,4 +418,4 @@ def run(args) -> int:
 if __name__ == "__main__":
     import sys
 
-    _child(sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), sys.argv[5], sys.argv[6])
+    _child(sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), *sys.argv[5:])

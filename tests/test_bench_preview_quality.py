@@ -33,3 +33,41 @@ def test_the_table_marks_the_row_the_button_shows():
                                              "scenes": {"bunny": {"default": "analytic_shaded", "rows": rows}}})
     assert "| bunny | analytic_shaded (**shown**) | 0.1000 ± 0.0100 |" in table
     assert "eevee_equal_time (TAA 7)" in table
+
+
+def test_the_trained_row_is_the_mean_over_seeds_of_each_seeds_mean_over_frames():
+    """Two frames, three seeds: each seed's frames averaged first, then mean ± std over the seeds (not over the six
+    (seed, frame) pairs, whose spread would count the frames' differences as the seeds')."""
+    def row(value):
+        return {"glass_l1": value, "glass_flip": value, "flip": value, "seconds": 1.0}
+
+    per_frame = [{"rows": {"analytic_shaded_lit": row(0.5), "ssnrb_shaded_seed0": row(0.1),
+                           "ssnrb_shaded_seed1": row(0.2), "ssnrb_shaded_seed2": row(0.3)}},
+                 {"rows": {"analytic_shaded_lit": row(0.7), "ssnrb_shaded_seed0": row(0.3),
+                           "ssnrb_shaded_seed1": row(0.4), "ssnrb_shaded_seed2": row(0.5)}}]
+    trained, per_seed = preview_quality._seed_rows(per_frame)
+    assert [s["glass_l1"] for s in per_seed] == pytest.approx([0.2, 0.3, 0.4])
+    assert trained["glass_l1"]["mean"] == pytest.approx(0.3) and trained["glass_l1"]["n"] == 3
+    assert trained["glass_l1"]["std"] == pytest.approx(0.1)  # over the three seeds' means
+    assert all(set(e["rows"]) == {"analytic_shaded_lit"} for e in per_frame)
+
+
+def test_a_trained_row_measured_alone_joins_the_earlier_results():
+    cell = {"mean": 0.1, "std": 0.0, "n": 2}
+    old = {metric: cell for metric in ("glass_l1", "glass_flip", "flip", "seconds")}
+    earlier = {"res": 256, "machine": {"old": 1}, "scenes": {
+        "bunny": {"default": "analytic_shaded_lit", "figure": "f.png",
+                  "rows": {"eevee_best": old, "analytic_shaded_lit": old}}}}
+    new = {metric: {"mean": 0.05, "std": 0.01, "n": 3} for metric in old}
+    measured = {"machine": {"new": 1}, "scenes": {
+        "bunny": {"default": "ssnrb_shaded", "figure": "f.png", "seeds": [{"shipped": "prior"}],
+                  "rows": {"ssnrb_shaded": new, "analytic_shaded_lit": old}},
+        "gem": {"default": "ssnrb_shaded", "rows": {"ssnrb_shaded": new}}}}
+    merged = preview_quality.merge_rows(earlier, measured)
+    bunny = merged["scenes"]["bunny"]
+    assert set(bunny["rows"]) == {"eevee_best", "analytic_shaded_lit", "ssnrb_shaded"}
+    assert bunny["default"] == "ssnrb_shaded" and bunny["seeds"] == [{"shipped": "prior"}]
+    assert merged["scenes"]["gem"]["rows"]["ssnrb_shaded"] == new
+    assert merged["machine"] == {"new": 1} and earlier["scenes"]["bunny"]["default"] == "analytic_shaded_lit"
+    table = preview_quality.format_markdown({**merged, "samples": 16, "reference_spp": 1024})
+    assert "ssnrb_shaded (**shown**) (1 seeds; ships prior x1)" in table
