@@ -225,7 +225,8 @@ def build_parser(inside_blender: bool = False, prog: str | None = None) -> argpa
                    help="base, renderer, table1, gate, training-curve: training seeds per row (default 3)")
     p.add_argument("--scenes", nargs="+", help="base, table1: only these scenes (default: bunny buddha hemisphere); "
                    "preview-quality, gate, training-curve: these templates (default: preview-quality bunny buddha "
-                   "hemisphere tinted frosted, the others every template)")
+                   "hemisphere tinted frosted, the others every template; gate also the stability cases' scenes "
+                   "offscreen occluded tir layers5, its default too)")
     p.add_argument("--samples", type=_positive_int, help="preview-quality: EEVEE's TAA samples (default 16)")
     p.add_argument("--rows", nargs="+", help="base: only these rows, e.g. ssnrb-analytic screen-analytic")
     p.add_argument("--counts", type=_positive_int, nargs="+", help="export-objects: numbers of glass objects "

@@ -1,14 +1,16 @@
-"""What the Bake ships on each built-in scene: the gate's candidates on val, and all of them on the test split.
+"""What the Bake ships on each built-in scene and stability case: the gate's candidates on val, all of them on test.
 
-    ./run ssnrb bench gate [--scenes bunny ...] [--seeds 3] [--steps 2000] [--work bench/work] [--out bench/results]
-        -> bench/results/gate.{json,md}
+    ./run ssnrb bench gate [--scenes bunny ... offscreen ...] [--seeds 3] [--steps 2000] [--work bench/work]
+        [--out bench/results] -> bench/results/gate.{json,md} (scenes not run again keep their rows)
 
-Each scene is exported at the draft preset without test references (as the Bake does) and trained as the
-Bake trains (``train --size s --steps 2000``, gate on) with seeds 0..n-1. The gate's own numbers (val albedo
-L1 of the trained B, the prior alone, refraction ignored) come from each run's shipped.json; the test split
-is then scored with ``score`` for the shipped run, the trained B by its own checkpoint, and the identity,
-analytic and oracle references, and the gate's prior candidate as the bake would ship it. Target (issue #25):
-shipped albedo L1 at most min(prior as shipped, identity); score's analytic reference beside it.
+Scenes: the built-in templates and the stability suite's own case scenes (prisms bending rays off-screen,
+behind a pillar and into total internal reflection; five stacked panes). Each scene is exported at the draft
+preset without test references (as the Bake does) and trained as the Bake trains (``train --size s --steps
+2000``, gate on) with seeds 0..n-1. The gate's own numbers (val albedo L1 of the trained B, the prior alone,
+refraction ignored) come from each run's shipped.json; the test split is then scored with ``score`` for the
+shipped run, the trained B by its own checkpoint, and the identity, analytic and oracle references, and the
+gate's prior candidate as the bake would ship it. Target (issue #25): shipped albedo L1 at most min(prior as
+shipped, identity); score's analytic reference beside it.
 """
 
 from __future__ import annotations
@@ -38,22 +40,50 @@ def _scored(dataset: Path, run: Path, trained: Path) -> dict:
     return {name: {"albedo_l1": row["albedo_l1"], "r_l1": row["r_l1"]} for name, row in zip(names, rows)}
 
 
+STABILITY_SCENES = ("offscreen", "occluded", "tir", "layers5")  # the stability suite's own scenes (bench/stability.py)
+
+
+def _blend(work: Workspace, scene: str) -> Path:
+    """A built-in template, or one of the stability suite's case scenes (ssnrb_addon/scenes/failure_cases.py)."""
+    if scene in SCENE_TEMPLATES:
+        return work.scene(scene)
+    from ..ssnrb_addon.scenes import failure_cases
+
+    if scene not in failure_cases.BUILDERS:
+        from ..errors import SsnrbError
+
+        raise SsnrbError(f"bench gate: unknown scene {scene!r}; choose templates ({', '.join(SCENE_TEMPLATES)}) or "
+                         f"stability cases ({', '.join(failure_cases.BUILDERS)})")
+    return work.scene(name=scene, builder=failure_cases.BUILDERS[scene])
+
+
 def bake_jobs(work: Workspace, scene: str, seeds, steps: int = BAKE_STEPS) -> tuple[Path, list[TrainJob]]:
-    """The Bake of built-in template ``scene``: its draft export without test references (made if missing), and
-    one training job per seed as the Bake trains (gate on), in ``work``'s runs/gate/SCENE_seedN."""
-    dataset = work.dataset(work.scene(scene), f"{scene}_draft_bake", reference_spp="0")
+    """The Bake of ``scene`` (a built-in template or a stability case scene): its draft export without test
+    references (made if missing), and one training job per seed as the Bake trains (gate on), in ``work``'s
+    runs/gate/SCENE_seedN."""
+    dataset = work.dataset(_blend(work, scene), f"{scene}_draft_bake", reference_spp="0")
     return dataset, [TrainJob(dataset, work.run_dir("gate", f"{scene}_seed{seed}"), "ssnrb", BAKE_SIZE, steps,
                               seed=seed, gate=True) for seed in seeds]
+
+
+def kept_scenes(earlier: Path, scenes, steps: int, seeds: int) -> dict:
+    """The earlier results' scenes that are not run again, where they were trained alike (steps and seeds)."""
+    if not earlier.is_file():
+        return {}
+    previous = json.loads(earlier.read_text())
+    if previous.get("steps") != steps or previous.get("seeds") != seeds:
+        return {}
+    return {name: rows for name, rows in previous["scenes"].items() if name not in scenes}
 
 
 def run(args) -> int:
     from ..formats.run_folder import list_checkpoints, shipped_record
 
-    scenes = args.scenes or list(SCENE_TEMPLATES)
+    scenes = args.scenes or list(SCENE_TEMPLATES) + list(STABILITY_SCENES)
     seeds = range(args.seeds or 3)
     steps = args.steps or BAKE_STEPS
     work = Workspace(args.work or DEFAULT_WORK)
-    per_scene = {}
+    per_scene = kept_scenes(Path(args.out or "bench/results") / "gate.json", scenes, steps, len(seeds))
     for scene in scenes:
         dataset, jobs = bake_jobs(work, scene, seeds, steps)
         work.train(jobs)

@@ -116,10 +116,10 @@ class _Buffers:
         pixels = self.h * self.w
 
         def table(position_normalised, normal, covered, towards_camera, has_normal=False):
-            """(rows, 8): position, normal (turned to face the camera if asked), view depth and the
-            radius of the pixel's footprint on the surface (pixel size / |cos|), one row per pixel
-            of each surface, the flat bool of the rows it holds and their indices; computed on the covered rows only (the others
-            stay 0 and are never read), channel by channel (numpy's loops over a last axis of 3 are slow).
+            """-> ((rows, 8): position, normal (turned to face the camera if asked), view depth and the
+            radius of the pixel's footprint on the surface (pixel size / |cos|), one row per pixel of each
+            surface; the flat bool of the rows it holds; their indices). Computed on the covered rows only (the
+            others stay 0 and are never read), channel by channel (numpy's loops over a last axis of 3 are slow).
             ``has_normal``: hold only the covered rows whose normal is not zero (a back surface's, where the
             glass has none)."""
             size = covered.size

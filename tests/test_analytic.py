@@ -380,6 +380,19 @@ def test_the_march_hits_a_curved_surface_between_two_pixels_planes():
     assert broken_within < 0.94 and broken_hits < 0.96
 
 
+def _count_skips(monkeypatch, owner, name) -> list:
+    """Wrap the skip test ``owner.name`` (a bool per ray-chunk) to record (skipped, asked) per call."""
+    real, counts = getattr(owner, name), []
+
+    def counted(self, *args):
+        answer = real(self, *args)
+        counts.append((int(answer.sum()), len(answer)))
+        return answer
+
+    monkeypatch.setattr(owner, name, counted)
+    return counts
+
+
 def test_skipping_steps_in_front_of_the_opaque_surface_changes_nothing(exported, monkeypatch):
     """The march skips the steps of a segment inside glass, and of a reflection ray, that stay farther in front
     of every opaque surface point under their screen box than its footprint test reaches (analytic_prior
@@ -400,15 +413,7 @@ def test_skipping_steps_in_front_of_the_opaque_surface_changes_nothing(exported,
         prior = analytic_prior.analytic_refraction(inputs, bounds)
         return prior, analytic_prior.trace_to_opaque(one_frame, bounds, origins, directions)
 
-    skipped = []
-    real = analytic_prior._Buffers.in_front_of_opaque
-
-    def counted(self, *args):
-        answer = real(self, *args)
-        skipped.append((int(answer.sum()), len(answer)))
-        return answer
-
-    monkeypatch.setattr(analytic_prior._Buffers, "in_front_of_opaque", counted)
+    skipped = _count_skips(monkeypatch, analytic_prior._Buffers, "in_front_of_opaque")
     (prior, (hit, position)) = run()
     share = sum(s for s, _ in skipped) / sum(n for _, n in skipped)
     monkeypatch.setattr(analytic_prior._Buffers, "in_front_of_opaque",
@@ -437,15 +442,7 @@ def test_many_glass_objects_skip_nothing_they_could_hit_and_split_nowhere(monkey
     inputs = {k: v.numpy() for k, v in _batch([_sphere_frame(state, resolution=96)], len(spheres),
                                              SYNTHETIC_BOUNDS).items()}
     monkeypatch.setattr(analytic_prior, "MIN_RAYS_PER_TASK", 64)  # several slices per thread at this size
-    skipped = []
-    real = analytic_prior._Buffers.no_glass_but
-
-    def counted(self, *args):
-        answer = real(self, *args)
-        skipped.append((int(answer.sum()), len(answer)))
-        return answer
-
-    monkeypatch.setattr(analytic_prior._Buffers, "no_glass_but", counted)
+    skipped = _count_skips(monkeypatch, analytic_prior._Buffers, "no_glass_but")
     rounds = []
     real_traverse = analytic_prior._traverse
     monkeypatch.setattr(analytic_prior, "_traverse", lambda tracer, rays, onward, part: (

@@ -116,6 +116,12 @@ def test_compositor_shows_each_mode_and_its_cycles_is_the_scenes_own(outcome):
     assert outcome["f12_eevee_vs_separate_cycles"] > 3 * spread  # what a wrong image scores on this check
 
 
+def test_a_preview_leaves_no_image_of_an_earlier_view(outcome):
+    """After a preview with the EEVEE comparison and Cycles, one with neither: their images of the earlier view are
+    gone, not shown as this one's."""
+    assert outcome["images_after_a_plain_preview"] == ["SSNRB Preview"]
+
+
 def test_preview_through_the_cli_handler(outcome):
     assert outcome["cli_preview"] == 0
     assert outcome["cli_files"] == ["preview.exr", "preview.png"]

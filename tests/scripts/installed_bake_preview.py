@@ -283,7 +283,14 @@ whole = np.ones_like(inside)
 
 # Scores against Cycles on the scene's glass mask ("in_glass") and, for the hybrid, on the glass
 # pixels where it uses the screen lookup ("screen_lookup"); "_in_mask" is the network's own mask.
+# a preview without the comparison or Cycles leaves no EEVEE or Cycles image of the earlier view behind
+preview.run_preview(scene, str(run), to_images=True, threads=1, compare=False)
+images_after_a_plain_preview = sorted(
+    name for name in (preview.EEVEE_IMAGE, preview.CYCLES_IMAGE, preview.PREVIEW_IMAGE)
+    if bpy.data.images.get(name) is not None)
+
 print("RESULT" + json.dumps({
+    "images_after_a_plain_preview": images_after_a_plain_preview,
     "cli_preview": cli_code, "cli_files": cli_files,
     "bake": sorted(bake), "blend_unchanged": before == after, "checkpoints": checkpoints,
     "bake_report": bake_report, "bake_error_size": bake_error_size, "shipped": shipped,
