@@ -35,7 +35,7 @@ def assert_never_worse(record: dict, run, dataset) -> None:
             candidate["name"], record["shipped"])
 
 
-def test_choose_takes_the_lowest_and_the_simpler_of_a_tie():
+def test_choose_takes_the_lowest_and_a_network_free_one_on_a_tie_with_weights():
     candidates = [{"name": "straight", "albedo_l1": 0.2}, {"name": "prior", "albedo_l1": 0.1},
                   {"name": "trained", "albedo_l1": 0.08}]
     assert gate.choose(candidates)["name"] == "trained"
@@ -43,6 +43,12 @@ def test_choose_takes_the_lowest_and_the_simpler_of_a_tie():
     assert gate.choose(candidates)["name"] == "prior"
     candidates[2]["albedo_l1"] = None  # unscored: never chosen
     assert gate.choose(candidates)["name"] == "prior"
+    # between the two network-free candidates the better one ships, however close (the tie is for weights)
+    candidates[0]["albedo_l1"] = 0.1 * (1 + gate.TIE_TOLERANCE / 2)
+    assert gate.choose(candidates)["name"] == "prior"
+    candidates[0]["albedo_l1"], candidates[1]["albedo_l1"] = 0.1, 0.1 * (1 + gate.TIE_TOLERANCE / 2)
+    assert gate.choose(candidates)["name"] == "straight"
+    assert gate.choose([{"name": "trained", "albedo_l1": 0.3}])["name"] == "trained"
 
 
 def test_the_run_ships_the_best_candidate_and_a_broken_gate_is_caught(synthetic_dataset, tmp_path, monkeypatch):

@@ -9,7 +9,7 @@
 
 Each candidate is scored on the val frames with the metrics ``score`` reports (ml/eval/rbuffer_metrics.py);
 the one with the lowest albedo L1 (the error against the ray-traced albedo, the one reference every
-method shares) ships, a simpler one winning ties within TIE_TOLERANCE. formats/run_folder.resolve_checkpoint
+method shares) ships, a network-free one winning over a trained B within TIE_TOLERANCE. formats/run_folder.resolve_checkpoint
 reads shipped.json, so ``score RUN``, ``onnx RUN`` and the preview take the shipped candidate.
 
 stall_rule is the same choice made early: train stops a B on the analytic base at its first validation from
@@ -26,7 +26,7 @@ from ...formats.run_folder import (CANDIDATES_DIR, ERROR_IMAGE_NAME, SHIPPED_NAM
     list_checkpoints, read_checkpoint_config)
 from ...vocabulary import BASE_ONLY_SIZE
 
-# simplest first: on a tie (within this share of the better albedo L1) the earlier one ships
+# the network-free candidates; a trained B ships only where it beats the best of them by more than this share
 CANDIDATE_BASES = {"straight": "opaque", "prior": "analytic"}
 TIE_TOLERANCE = 0.005
 GATED_METHODS = ("ssnrb",)  # the heads a network-free B can stand in for (ml/models/generator.BASE_ONLY_BASES)
@@ -80,12 +80,22 @@ def _prior_on_val(dataset_dir, device: str, cache: bool) -> dict:
 
 
 def choose(candidates: list[dict], tolerance: float = TIE_TOLERANCE) -> dict:
-    """The candidate with the lowest val albedo L1; among those within ``tolerance`` of it, the first listed."""
+    """The network-free candidate (CANDIDATE_BASES) with the lowest val albedo L1, unless a trained B beats it by
+    more than ``tolerance``: the tie rule weighs weights, not one physics against another (ignoring refraction is
+    not "simpler" than the prior; on the tir case a 0.35 % val tie shipped it where the test split found it 2.6 %
+    worse). Equal scores go to the first listed."""
     scored = [c for c in candidates if c.get("albedo_l1") is not None]
     if not scored:
         raise SsnrbError("no candidate has a val albedo L1 to compare (does the dataset have a 'val' split?)")
-    best = min(c["albedo_l1"] for c in scored)
-    return next(c for c in scored if c["albedo_l1"] <= best * (1.0 + tolerance))
+    free = [c for c in scored if c["name"] in CANDIDATE_BASES]
+    trained = [c for c in scored if c["name"] not in CANDIDATE_BASES]
+    best_trained = min(trained, key=lambda c: c["albedo_l1"]) if trained else None
+    if not free:
+        return best_trained
+    best_free = min(free, key=lambda c: c["albedo_l1"])
+    if best_trained is not None and best_trained["albedo_l1"] * (1.0 + tolerance) < best_free["albedo_l1"]:
+        return best_trained
+    return best_free
 
 
 def gate_run(dataset_dir, run_dir, device: str = "auto", cache: bool = True) -> dict:
@@ -139,7 +149,8 @@ def gate_run(dataset_dir, run_dir, device: str = "auto", cache: bool = True) -> 
         run_dir / shipped["checkpoint"], map_location=device)
     frame = write_error_image(shipped_model, with_prior, run_dir / ERROR_IMAGE_NAME, device)
     record = {"shipped": shipped["name"], "method": method, "split": "val", "frames": len(val),
-              "chosen_by": f"lowest val albedo_l1, the simpler of any within {TIE_TOLERANCE:.1%}",
+              "chosen_by": f"lowest val albedo_l1; a trained B only where it beats the network-free ones by more "
+                           f"than {TIE_TOLERANCE:.1%}",
               "reason": _reason(shipped, candidates), "prior_failure_share": prior_failures,
               "error_image": {"file": ERROR_IMAGE_NAME, "frame": frame, "white_at_albedo_l1": ERROR_SCALE},
               "candidates": candidates}
