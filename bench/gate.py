@@ -106,7 +106,7 @@ def run(args) -> int:
 
 
 def _markdown(result: dict) -> str:
-    lines = [f"# What the Bake ships (`./run ssnrb bench gate`)", "",
+    lines = ["# What the Bake ships (`./run ssnrb bench gate`)", "",
              f"Draft preset (64 px, no test references), `train --size {result['size']} --steps {result['steps']}`"
              f" with the gate (and its stall stop at step 400 where B is no better than the prior on val), "
              f"{result['seeds']} seed(s). Albedo L1 on the **test** split (mean ± std over seeds); "

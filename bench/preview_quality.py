@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -105,7 +105,7 @@ def _trained_rows(scene, runs, res, samples, images, rows) -> None:
     for seed, run in enumerate(runs):
         start = time.perf_counter()
         shown = run_preview(scene, run, to_images=False, resolution=res, samples=samples, compare=False)
-        name = f"ssnrb_shaded_seed{seed}"
+        name = f"{SEED_ROW}{seed}"
         images[name] = shown.composite
         rows[name] = {"seconds": time.perf_counter() - start}
 
@@ -128,10 +128,11 @@ def _frame_rows(scene, roles, bounds, size, samples, reference_spp, figure, reco
     calls = frame.images["seconds"]
     if compare:
         images["eevee_best"] = frame.images["eevee"]
+    prior = _AnalyticPoints.of(frame, bounds)
     if not trained_only:
         rows["eevee_best"] = {"seconds": calls["eevee"]}  # EEVEE's own render, alone
-        _other_rows(scene, roles, bounds, size, samples, frame, glass, eevee_seconds, images, rows)
-    lit_row(frame, bounds, roles, scene, images, rows)
+        _other_rows(scene, roles, bounds, size, samples, frame, prior, eevee_seconds, images, rows)
+    _lit_row(frame, prior, bounds, roles, scene, images, rows)
     if not trained_only:
         # EEVEE at its best with its samples lowered (or raised) until its render takes what that preview takes
         equal = max(1, int(samples * rows["analytic_shaded_lit"]["seconds"] / max(calls["eevee"], 1e-6)))
@@ -152,7 +153,7 @@ def _frame_rows(scene, roles, bounds, size, samples, reference_spp, figure, reco
     if figure:
         from ..formats.png import write_png
 
-        shown_row = "ssnrb_shaded_seed0" if "ssnrb_shaded_seed0" in images else DEFAULT_ROW
+        shown_row = f"{SEED_ROW}0" if f"{SEED_ROW}0" in images else DEFAULT_ROW
         shown = [images["eevee_best"], images[shown_row], reference]
         errors = [np.repeat(np.abs(_display(image) - _display(reference)).mean(-1, keepdims=True), 3, -1)
                   for image in (images["eevee_best"], images[shown_row])]
@@ -162,24 +163,40 @@ def _frame_rows(scene, roles, bounds, size, samples, reference_spp, figure, reco
                                    "reference_seconds": reference_seconds, "rows": rows}), flush=True)
 
 
-def lit_row(frame, bounds, roles, scene, images, rows) -> None:
+@dataclass
+class _AnalyticPoints:
+    """The weight-free B's points of one preview frame (the analytic prior), its stand-in and its seconds."""
+    points: np.ndarray    # (3, H, W) world
+    valid: np.ndarray     # (H, W): the prior has a point, in the glass
+    stand_in: np.ndarray  # (3, H, W) world: analytic_refraction's position, its stand-in where the prior failed
+    seconds: float
+
+    @classmethod
+    def of(cls, frame, bounds) -> "_AnalyticPoints":
+        from ..image_space import analytic_prior
+
+        start = time.perf_counter()
+        prior, stand_in = analytic_prior.prior_channels_and_stand_in(frame.inputs, bounds)
+        seconds = time.perf_counter() - start
+        glass = frame.inputs["glass_mask"][0] > 0.5
+        return cls(bounds.denormalise(prior[0][0:3]), (prior[0][5] > 0.5) & glass, stand_in[0], seconds)
+
+
+def _lit_row(frame, prior, bounds, roles, scene, images, rows) -> None:
     """``analytic_shaded_lit``: Compare with EEVEE off, no weights: the lit glass-free image outside the glass,
     the prior's stand-in point looked up where it has no point, no comparison render."""
-    from ..image_space import analytic_prior
     from ..ssnrb_addon.preview import glass_optics, shade_composite, world_environment
 
     calls = frame.images["seconds"]
-    glass = frame.inputs["glass_mask"][0] > 0.5
     start = time.perf_counter()
-    prior, stand_in = analytic_prior.prior_channels_and_stand_in(frame.inputs, bounds)
-    points, valid = bounds.denormalise(prior[0][0:3]), (prior[0][5] > 0.5) & glass
-    images["analytic_shaded_lit"], _ = shade_composite(frame, points, valid, glass_optics(roles),
+    images["analytic_shaded_lit"], _ = shade_composite(frame, prior.points, prior.valid, glass_optics(roles),
                                                        world_environment(scene), bounds, compare=False,
-                                                       stand_in=stand_in[0])
-    rows["analytic_shaded_lit"] = {"seconds": calls["data"] + calls["lit"] + time.perf_counter() - start}
+                                                       stand_in=prior.stand_in)
+    rows["analytic_shaded_lit"] = {"seconds": calls["data"] + calls["lit"] + prior.seconds
+                                   + time.perf_counter() - start}
 
 
-def _other_rows(scene, roles, bounds, size, samples, frame, glass, eevee_seconds, images, rows) -> None:
+def _other_rows(scene, roles, bounds, size, samples, frame, prior, eevee_seconds, images, rows) -> None:
     """Every row but the reference, EEVEE at its best, the button's default and the trained ones."""
     import bpy
 
@@ -209,11 +226,8 @@ def _other_rows(scene, roles, bounds, size, samples, frame, glass, eevee_seconds
     path.unlink()
 
     lit = frame.images["lit"]
-    start = time.perf_counter()
-    prior, stand_in = analytic_prior.prior_channels_and_stand_in(frame.inputs, bounds)
-    prior, stand_in = prior[0], stand_in[0]
-    prior_seconds = time.perf_counter() - start
-    points, valid = bounds.denormalise(prior[0:3]), (prior[5] > 0.5) & glass
+    glass = frame.inputs["glass_mask"][0] > 0.5
+    points, valid, prior_seconds = prior.points, prior.valid, prior.seconds
     ndc, _ = project_to_ndc(points, frame.inputs["V"], frame.inputs["P"])
     images["analytic_lookup"] = np.where(valid[..., None], lookup(lit.transpose(2, 0, 1), ndc).transpose(1, 2, 0),
                                          frame.images["eevee"])
@@ -277,14 +291,14 @@ DEFAULT_ROW, TRAINED_ROW = "analytic_shaded_lit", "ssnrb_shaded"
 SEED_ROW = TRAINED_ROW + "_seed"
 
 
-def bake_runs(template: str, seeds: int, work) -> list[Path]:
-    """The run folders ``seeds`` Bakes of ``template`` ship (bench gate's; trained where missing), each exported to
-    ONNX as the Bake does after training."""
+def bake_runs(template: str, seeds: int, work_root) -> list[Path]:
+    """The run folders ``seeds`` Bakes of ``template`` ship (bench gate's in the work folder ``work_root``; trained
+    where missing), each exported to ONNX as the Bake does after training."""
     from ..ml.deploy.onnx import export_onnx
     from .gate import bake_jobs
     from .workspace import Workspace
 
-    work = Workspace(work) if not hasattr(work, "train") else work
+    work = Workspace(work_root)
     _, jobs = bake_jobs(work, template, range(seeds))
     work.train(jobs)
     for job in jobs:

@@ -115,16 +115,14 @@ class _Buffers:
         low, high = np.asarray(bounds.low, _F32), np.asarray(bounds.high, _F32)
         pixels = self.h * self.w
 
-        def table(position_normalised, normal, covered, towards_camera, has_normal=False):
+        def table(position_normalised, normal, rows, size, towards_camera, has_normal=False):
             """-> ((rows, 8): position, normal (turned to face the camera if asked), view depth and the
             radius of the pixel's footprint on the surface (pixel size / |cos|), one row per pixel of each
-            surface; the flat bool of the rows it holds; their indices). Computed on the covered rows only (the
-            others stay 0 and are never read), channel by channel (numpy's loops over a last axis of 3 are slow).
-            ``has_normal``: hold only the covered rows whose normal is not zero (a back surface's, where the
-            glass has none)."""
-            size = covered.size
+            surface; the flat bool of the rows it holds; their indices). Computed on the covered ``rows`` (flat
+            indices into ``size`` rows) only (the others stay 0 and are never read), channel by channel (numpy's
+            loops over a last axis of 3 are slow). ``has_normal``: hold only the covered rows whose normal is not
+            zero (a back surface's, where the glass has none)."""
             surfaces_per_frame = size // (self.n * pixels)
-            rows = np.flatnonzero(covered.reshape(-1))
             normal = _channels_at(normal, rows, pixels)
             if has_normal:
                 kept = np.sqrt(normal[0] * normal[0] + normal[1] * normal[1] + normal[2] * normal[2]) > 0.5
@@ -168,14 +166,16 @@ class _Buffers:
 
         opaque_covered = o("coverage")[:, 0] > 0.5
         glass_covered = g("coverage")[:, :, 0] > 0.5
-        self.opaque, self.opaque_ok, _ = table(o("position"), o("normal"), opaque_covered, True)
+        self.opaque, self.opaque_ok, _ = table(o("position"), o("normal"), np.flatnonzero(opaque_covered),
+                                               opaque_covered.size, True)
         self.opaque_plane = _planes(self.opaque, self.opaque_ok)
         self.opaque_pyramid = self._opaque_pyramid()
-        glass_rows = np.flatnonzero(glass_covered.reshape(-1))
+        glass_rows = np.flatnonzero(glass_covered)
         if glass_tables:
-            self.front, self.front_ok, front_rows = table(g("front.position"), g("front.normal"), glass_covered, True)
-            self.back, self.back_ok, back_rows = table(g("back.position"), g("back.normal"), glass_covered, False,
-                                                       has_normal=True)
+            self.front, self.front_ok, front_rows = table(g("front.position"), g("front.normal"), glass_rows,
+                                                          glass_covered.size, True)
+            self.back, self.back_ok, back_rows = table(g("back.position"), g("back.normal"), glass_rows,
+                                                       glass_covered.size, False, has_normal=True)
             self.front_depth = self._depths(self.front, front_rows)
             self.back_depth = self._depths(self.back, back_rows)
             self._peel_fronts(glass_rows % pixels)
@@ -752,21 +752,15 @@ def _batched(inputs: dict) -> dict:
     return {name: np.asarray(inputs[name]) for name in names}
 
 
-def _slices_of(count: int, threads: int | None) -> list[slice]:
-    """How _in_slices splits ``count`` items: a share per thread, at least MIN_RAYS_PER_TASK and at most
-    RAYS_PER_TASK each."""
-    workers = max(1, threads or os.cpu_count() or 1)
-    size = int(min(RAYS_PER_TASK, max(MIN_RAYS_PER_TASK, -(-count // workers))))
-    return [slice(i, i + size) for i in range(0, count, size)]
-
-
 def _in_slices(work, items: np.ndarray, threads: int | None) -> list:
     """``work(part)`` for slices of ``items``, in order, on ``threads`` threads (default: one per core; numpy lets go
     of the GIL in its loops): the same answers as one call, sooner. A slice is a share of the items per thread, at
     least MIN_RAYS_PER_TASK and at most RAYS_PER_TASK (numpy's per-call cost falls with the slice, its
     temporaries grow)."""
-    slices = [items[part] for part in _slices_of(len(items), threads)]
-    workers = min(len(slices), max(1, threads or os.cpu_count() or 1))
+    workers = max(1, threads or os.cpu_count() or 1)
+    size = int(min(RAYS_PER_TASK, max(MIN_RAYS_PER_TASK, -(-len(items) // workers))))
+    slices = [items[i:i + size] for i in range(0, len(items), size)]
+    workers = min(len(slices), workers)
     if workers <= 1:
         return [work(part) for part in slices]
     with ThreadPoolExecutor(max_workers=workers) as pool:
@@ -788,12 +782,12 @@ def _entering(b: _Buffers, first_layer: np.ndarray, pixels: np.ndarray) -> dict:
     return {"path": np.arange(len(pixels)), "frame": frame, "layer": layer, "entry": entry, "direction": direction}
 
 
-def _traverse(tracer: _Tracer, rays: dict, onward: bool, part: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict]:
+def _traverse(tracer: _Tracer, rays: dict, onward: bool, part: np.ndarray) -> tuple:
     """One glass object crossed by the rays ``part`` (indices) of ``rays`` (path index, frame, the layer entered,
     entry point, direction inside): through it (its exit, an opaque surface or another glass object inside it, total
-    internal reflection), then marched to what the ray meets next. -> (where each ray got to (M, 3), its reason (M,),
-    the rays that entered another glass object, as ``rays``, if ``onward``). A ray's result does not depend on
-    the others', so any split of the rays gives the same answers."""
+    internal reflection), then marched to what the ray meets next. -> (their paths (M,), where each ray got to (M, 3),
+    its reason (M,), the rays that entered another glass object, as ``rays``, if ``onward``). A ray's result does
+    not depend on the others', so any split of the rays gives the same answers."""
     frame, layer, entry, direction = (rays[k][part] for k in ("frame", "layer", "entry", "direction"))
     path = rays["path"][part]
     position = np.zeros((len(part), 3), _F32)
@@ -836,7 +830,7 @@ def _traverse(tracer: _Tracer, rays: dict, onward: bool, part: np.ndarray) -> tu
             direction, _ = _refract(incoming, normal, _F32(1.0) / tracer.b.ior[frame, layer])
             onward_rays = {"path": path[go][into_glass], "frame": frame, "layer": layer, "entry": entry,
                            "direction": direction}
-    return position, reason, onward_rays
+    return path, position, reason, onward_rays
 
 
 def _trace_paths(b: _Buffers, tracer: _Tracer, options: AnalyticOptions, first_layer: np.ndarray,
@@ -851,10 +845,9 @@ def _trace_paths(b: _Buffers, tracer: _Tracer, options: AnalyticOptions, first_l
     for traversal in range(options.max_traversals):
         onward = traversal < options.max_traversals - 1
         parts = _in_slices(partial(_traverse, tracer, rays, onward), np.arange(len(rays["path"])), threads)
-        for part, (position, reason, _) in zip(_slices_of(len(rays["path"]), threads), parts):
-            result_position[rays["path"][part]] = position
-            result_reason[rays["path"][part]] = reason
-        going = [next_rays for _, _, next_rays in parts if next_rays]
+        for path, position, reason, _ in parts:
+            result_position[path], result_reason[path] = position, reason
+        going = [next_rays for *_, next_rays in parts if next_rays]
         if not going:
             break
         rays = {k: np.concatenate([g[k] for g in going]) for k in going[0]}

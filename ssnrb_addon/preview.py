@@ -487,12 +487,13 @@ def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0
         refraction_image = _image_to_blender(REFRACTION_IMAGE, refraction, mask)
         _image_to_blender(PREVIEW_IMAGE, composite)
         # an image this preview did not render goes, so none of an earlier view is left to be taken for this one
+        stored = {}
         for name, image in ((EEVEE_IMAGE, result.eevee), (CYCLES_IMAGE, result.cycles)):
-            if image is None and bpy.data.images.get(name) is not None:
+            if image is not None:
+                stored[name] = _image_to_blender(name, image)
+            elif bpy.data.images.get(name) is not None:
                 bpy.data.images.remove(bpy.data.images[name])
-        if result.eevee is not None:
-            _image_to_blender(EEVEE_IMAGE, result.eevee)
-        cycles_image = _image_to_blender(CYCLES_IMAGE, result.cycles) if result.cycles is not None else None
+        cycles_image = stored.get(CYCLES_IMAGE)
         build_compositor(scene, refraction_image, cycles_image)
         remember_preview_view(scene, camera, size)
     return result

@@ -9,8 +9,9 @@
 
 Each candidate is scored on the val frames with the metrics ``score`` reports (ml/eval/rbuffer_metrics.py);
 the one with the lowest albedo L1 (the error against the ray-traced albedo, the one reference every
-method shares) ships, a network-free one winning over a trained B within TIE_TOLERANCE. formats/run_folder.resolve_checkpoint
-reads shipped.json, so ``score RUN``, ``onnx RUN`` and the preview take the shipped candidate.
+method shares) ships, a network-free one winning over a trained B within TIE_TOLERANCE.
+formats/run_folder.resolve_checkpoint reads shipped.json, so ``score RUN``, ``onnx RUN`` and the preview take the
+shipped candidate.
 
 stall_rule is the same choice made early: train stops a B on the analytic base at its first validation from
 STALL_STEPS on that the gate would not ship against the prior.
