@@ -51,6 +51,28 @@ def test_choose_takes_the_lowest_and_a_network_free_one_on_a_tie_with_weights():
     assert gate.choose([{"name": "trained", "albedo_l1": 0.3}])["name"] == "trained"
 
 
+def test_a_trained_b_whose_gain_a_few_val_frames_carry_does_not_ship():
+    """The bench's occluded case: a trained B 4 % lower on the mean of 12 val frames, winning 8 of them by a little
+    and losing the others by as much, against one lower on every frame. Only the second ships."""
+    prior = [0.28] * 12
+    uneven = [0.28 - 0.07, 0.28 - 0.05, 0.28 - 0.04, 0.28 - 0.03, 0.28 - 0.02, 0.28 - 0.02, 0.28 - 0.005,
+              0.28 - 0.002, 0.28 + 0.006, 0.28 + 0.02, 0.28 + 0.03, 0.28 + 0.04]
+    steady = [0.28 - 0.012 + 0.002 * (i % 3) for i in range(12)]
+    for frames, ships in ((uneven, "prior"), (steady, "trained")):
+        candidates = [{"name": "straight", "albedo_l1": 0.38, "albedo_l1_frames": [0.38] * 12},
+                      {"name": "prior", "albedo_l1": 0.28, "albedo_l1_frames": prior},
+                      {"name": "trained", "albedo_l1": float(np.mean(frames)), "albedo_l1_frames": frames}]
+        assert candidates[2]["albedo_l1"] * (1 + gate.TIE_TOLERANCE) < 0.28  # the mean alone would ship it
+        assert gate.choose(candidates)["name"] == ships, frames
+    t = gate.paired_t(uneven, prior)
+    assert -gate.SIGNIFICANCE < t < 0  # lower, within the spread
+    # closed forms: a constant gain has no spread; too few frames, or frames that do not pair, leave the mean alone
+    assert gate.paired_t([1.0, 1.0, 1.0], [2.0, 2.0, 2.0]) == -np.inf
+    assert gate.paired_t([1.0, 3.0, 2.0], [2.0, 2.0, 2.0]) == pytest.approx(0.0)
+    assert gate.paired_t([0.1, 0.2], [0.2, 0.3]) is None and gate.paired_t([0.1] * 3, [0.2] * 4) is None
+    np.testing.assert_allclose(gate.paired_t([1.0, 2.0, 4.0], [0.0, 0.0, 0.0]), (7 / 3) / np.sqrt((7 / 3) / 3))
+
+
 def test_the_run_ships_the_best_candidate_and_a_broken_gate_is_caught(synthetic_dataset, tmp_path, monkeypatch):
     run = tmp_path / "run"
     assert main(["train", str(synthetic_dataset), "--out", str(run), *TRAIN]) == 0

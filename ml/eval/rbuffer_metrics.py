@@ -50,6 +50,20 @@ class MaskedMean:
         return self.total / self.count if self.count else None
 
 
+class FrameMeans(MaskedMean):
+    """A MaskedMean that also keeps each frame's own mean (None for a frame with no pixel in the mask)."""
+
+    def __init__(self):
+        super().__init__()
+        self.frames: list[float | None] = []
+
+    def add(self, per_pixel: torch.Tensor, mask: torch.Tensor) -> None:
+        super().add(per_pixel, mask)
+        weights = mask.to(per_pixel.dtype)
+        totals, counts = (per_pixel * weights).flatten(1).sum(1), weights.flatten(1).sum(1)
+        self.frames += [float(t / c) if c else None for t, c in zip(totals.tolist(), counts.tolist())]
+
+
 def mean_abs(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return (a - b).abs().mean(dim=1, keepdim=True)
 
@@ -95,15 +109,16 @@ def rbuffer_metrics(method: str, result: dict, batch: dict, accumulators: dict[s
 
 
 def evaluate_split(source, frames, batch_size: int = 8, device: str | torch.device = "cpu",
-                   loss_tv_weight: float | None = None) -> dict:
+                   loss_tv_weight: float | None = None, per_frame: tuple[str, ...] = ()) -> dict:
     """Metrics of a trained generator or a reference name ('oracle', 'identity', 'analytic') on a RefractionFrames.
 
-    With ``loss_tv_weight`` (generators only) the training loss is reported as ``loss`` too.
+    With ``loss_tv_weight`` (generators only) the training loss is reported as ``loss`` too; the metrics named
+    in ``per_frame`` also as ``{name}_frames``, one value per frame in the split's order.
     """
     from ..models.losses import generator_loss
     from ..models.blocks import RBufferNetwork
 
-    accumulators: dict[str, MaskedMean] = {}
+    accumulators: dict[str, MaskedMean] = {name: FrameMeans() for name in per_frame}
     loss_total, loss_frames = 0.0, 0
     is_model = isinstance(source, RBufferNetwork)
     if not is_model and source not in REFERENCES:
@@ -137,4 +152,5 @@ def evaluate_split(source, frames, batch_size: int = 8, device: str | torch.devi
             source.train(was_training)
     metrics = {"loss": loss_total / loss_frames} if loss_frames else {}
     metrics.update({name: accumulator.value() for name, accumulator in accumulators.items()})
+    metrics.update({f"{name}_frames": accumulators[name].frames for name in per_frame})
     return metrics

@@ -9,7 +9,9 @@
 
 Each candidate is scored on the val frames with the metrics ``score`` reports (ml/eval/rbuffer_metrics.py);
 the one with the lowest albedo L1 (the error against the ray-traced albedo, the one reference every
-method shares) ships, a network-free one winning over a trained B within TIE_TOLERANCE.
+method shares) ships, a network-free one winning over a trained B within TIE_TOLERANCE, or where the trained
+B's gain is not at least SIGNIFICANCE standard errors of its frame-by-frame spread (a gain a few val frames
+carry does not carry over to frames the gate never saw).
 formats/run_folder.resolve_checkpoint reads shipped.json, so ``score RUN``, ``onnx RUN`` and the preview take the
 shipped candidate.
 
@@ -19,6 +21,7 @@ STALL_STEPS on that the gate would not ship against the prior.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 from ...errors import SsnrbError
@@ -30,8 +33,14 @@ from ...vocabulary import BASE_ONLY_SIZE
 # the network-free candidates; a trained B ships only where it beats the best of them by more than this share
 CANDIDATE_BASES = {"straight": "opaque", "prior": "analytic"}
 TIE_TOLERANCE = 0.005
+# how many standard errors of the per-frame differences a trained B's mean val gain must reach (a paired t of 2;
+# bench/results/design_choices.md); needs MIN_PAIRED_FRAMES val frames, else the mean alone decides
+SIGNIFICANCE = 2.0
+MIN_PAIRED_FRAMES = 3
 GATED_METHODS = ("ssnrb",)  # the heads a network-free B can stand in for (ml/models/generator.BASE_ONLY_BASES)
 SCORED = ("albedo_l1", "r_l1", "coordinate_error", "offscreen_fraction")
+PER_FRAME = ("albedo_l1",)  # also kept per val frame, for choose's paired test
+PER_FRAME_KEYS = tuple(f"{name}_frames" for name in PER_FRAME)
 ERROR_SCALE = 0.5  # albedo L1 drawn white; fixed, so two bakes' images compare
 NO_TARGET_COLOUR = (0.15, 0.25, 0.6)  # glass pixels whose ray the tracer could not follow: not scored
 
@@ -80,11 +89,27 @@ def _prior_on_val(dataset_dir, device: str, cache: bool) -> dict:
     return evaluate_split(build_generator(config).to(device), frames, device=device)
 
 
-def choose(candidates: list[dict], tolerance: float = TIE_TOLERANCE) -> dict:
+def paired_t(ours: list, theirs: list) -> float | None:
+    """The paired t statistic of per-frame values (ours - theirs; negative: ours lower), over the frames both
+    score; None with fewer than MIN_PAIRED_FRAMES, or lists of different frames."""
+    if not ours or not theirs or len(ours) != len(theirs):
+        return None
+    differences = [a - b for a, b in zip(ours, theirs) if a is not None and b is not None]
+    if len(differences) < MIN_PAIRED_FRAMES:
+        return None
+    mean = sum(differences) / len(differences)
+    variance = sum((d - mean) ** 2 for d in differences) / (len(differences) - 1)
+    if variance == 0.0:
+        return 0.0 if mean == 0.0 else math.copysign(math.inf, mean)
+    return mean / math.sqrt(variance / len(differences))
+
+
+def choose(candidates: list[dict], tolerance: float = TIE_TOLERANCE, significance: float = SIGNIFICANCE) -> dict:
     """The network-free candidate (CANDIDATE_BASES) with the lowest val albedo L1, unless a trained B beats it by
-    more than ``tolerance``: the tie rule weighs weights, not one physics against another (ignoring refraction is
-    not "simpler" than the prior; on the tir case a 0.35 % val tie shipped it where the test split found it 2.6 %
-    worse). Equal scores go to the first listed."""
+    more than ``tolerance`` and, where both carry per-frame values (``albedo_l1_frames``), by at least
+    ``significance`` standard errors (paired_t): the tie rule weighs weights, not one physics against another
+    (ignoring refraction is not "simpler" than the prior; on the tir case a 0.35 % val tie shipped it where the
+    test split found it 2.6 % worse). Equal scores go to the first listed."""
     scored = [c for c in candidates if c.get("albedo_l1") is not None]
     if not scored:
         raise SsnrbError("no candidate has a val albedo L1 to compare (does the dataset have a 'val' split?)")
@@ -95,7 +120,9 @@ def choose(candidates: list[dict], tolerance: float = TIE_TOLERANCE) -> dict:
         return best_trained
     best_free = min(free, key=lambda c: c["albedo_l1"])
     if best_trained is not None and best_trained["albedo_l1"] * (1.0 + tolerance) < best_free["albedo_l1"]:
-        return best_trained
+        t = paired_t(best_trained.get("albedo_l1_frames"), best_free.get("albedo_l1_frames"))
+        if t is None or t <= -significance:
+            return best_trained
     return best_free
 
 
@@ -135,15 +162,16 @@ def gate_run(dataset_dir, run_dir, device: str = "auto", cache: bool = True) -> 
     if method in GATED_METHODS:
         for name, base in CANDIDATE_BASES.items():
             summary = write_base_only(dataset_dir, method=method, out_dir=run_dir / CANDIDATES_DIR / name, base=base,
-                                      device=str(device), cache=cache)
+                                      device=str(device), cache=cache, per_frame=PER_FRAME)
             candidates.append({"name": name, "size": BASE_ONLY_SIZE, "base": base, "step": 0,
                                "checkpoint": str(Path(summary["checkpoint"]).relative_to(run_dir)),
-                               **{k: (summary["val"] or {}).get(k) for k in SCORED}})
+                               **{k: (summary["val"] or {}).get(k) for k in SCORED + PER_FRAME_KEYS}})
     model = load_generator(trained[-1], map_location=device)
-    metrics = evaluate_split(model, with_prior if model.config.base == "analytic" else val, device=device)
+    metrics = evaluate_split(model, with_prior if model.config.base == "analytic" else val, device=device,
+                             per_frame=PER_FRAME)
     candidates.append({"name": TRAINED_CANDIDATE, "size": trained_config["size"], "base": model.config.base,
                        "step": trained_config["step"], "checkpoint": trained[-1].name,
-                       **{k: metrics.get(k) for k in SCORED}})
+                       **{k: metrics.get(k) for k in SCORED + PER_FRAME_KEYS}})
     shipped = choose(candidates) if len(candidates) > 1 else candidates[-1]
     prior_failures = evaluate_split("analytic", val, device=device).get("offscreen_fraction")
     shipped_model = model if shipped["name"] == TRAINED_CANDIDATE else load_generator(
@@ -151,7 +179,7 @@ def gate_run(dataset_dir, run_dir, device: str = "auto", cache: bool = True) -> 
     frame = write_error_image(shipped_model, with_prior, run_dir / ERROR_IMAGE_NAME, device)
     record = {"shipped": shipped["name"], "method": method, "split": "val", "frames": len(val),
               "chosen_by": f"lowest val albedo_l1; a trained B only where it beats the network-free ones by more "
-                           f"than {TIE_TOLERANCE:.1%}",
+                           f"than {TIE_TOLERANCE:.1%} and by {SIGNIFICANCE:g} standard errors of its per-frame gain",
               "reason": _reason(shipped, candidates), "prior_failure_share": prior_failures,
               "error_image": {"file": ERROR_IMAGE_NAME, "frame": frame, "white_at_albedo_l1": ERROR_SCALE},
               "candidates": candidates}
@@ -205,7 +233,14 @@ def _reason(shipped: dict, candidates: list[dict]) -> str:
         return "no network-free candidate exists for this method; the trained B ships"
     others = ", ".join(f"{c['name']} {c['albedo_l1']:.4f}" for c in candidates if c is not shipped
                        and c.get("albedo_l1") is not None)
-    return f"{shipped['name']} has val albedo L1 {shipped['albedo_l1']:.4f} (against {others})"
+    reason = f"{shipped['name']} has val albedo L1 {shipped['albedo_l1']:.4f} (against {others})"
+    lower = [c for c in candidates if c.get("albedo_l1") is not None and c["name"] not in CANDIDATE_BASES
+             and c["albedo_l1"] * (1.0 + TIE_TOLERANCE) < shipped["albedo_l1"]]
+    if shipped["name"] in CANDIDATE_BASES and lower:
+        t = paired_t(lower[0].get("albedo_l1_frames"), shipped.get("albedo_l1_frames"))
+        reason += (f"; the trained B's lower mean is within its frames' spread (paired t {t:.2f}, a trained B ships "
+                   f"at {-SIGNIFICANCE:g} or below)")
+    return reason
 
 
 def clear_gate(run_dir) -> None:

@@ -254,9 +254,10 @@ def train(dataset_dir, method: str = "ssnrb", size: str = "s", out_dir="run", re
 
 
 def write_base_only(dataset_dir, method: str = "ssnrb", out_dir="run", base: str | None = None, device: str = "auto",
-                    cache: bool = True) -> dict:
+                    cache: bool = True, per_frame: tuple[str, ...] = ()) -> dict:
     """``--size none``: B with no network (its base alone: the analytic prior by default), written as a run at
-    step 0 with its validation numbers in the log, in seconds. A run folder that holds one already is kept."""
+    step 0 with its validation numbers in the log, in seconds. A run folder that holds one already is kept.
+    ``per_frame``: metrics whose val values per frame the summary's ``val`` also holds (evaluate_split)."""
     out_dir = Path(out_dir)
     manifest = contract.read_manifest(dataset_dir)
     dataset = dataset_info(manifest, dataset_dir)
@@ -274,14 +275,14 @@ def write_base_only(dataset_dir, method: str = "ssnrb", out_dir="run", base: str
     if contract.frames_of_split(manifest, "val"):
         frames = RefractionFrames(dataset_dir, "val", cache=cache, manifest=manifest)
         val = evaluate_split(model.to(device), FramesWithPrior(frames) if model.config.base == "analytic" else frames,
-                             device=device)
+                             device=device, per_frame=per_frame)
     if existing:
         checkpoint = existing[-1]
     else:
         out_dir.mkdir(parents=True, exist_ok=True)
         log = JsonLog(out_dir / LOG_NAME, keep_until_step=None)
         if val is not None:
-            log.write({"split": "val", "step": 0, **val})
+            log.write({"split": "val", "step": 0, **{k: v for k, v in val.items() if k[:-len("_frames")] not in per_frame}})
         log.close()
         checkpoint = save_checkpoint(out_dir, model, None, 0, {"dataset": dataset, "train": None}, rng_state())
     return {"step": 0, "train_loss": None, "val": val, "checkpoint": str(checkpoint), "log": str(out_dir / LOG_NAME),
