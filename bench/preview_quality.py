@@ -15,7 +15,7 @@ materials and world untouched:
 - ``analytic_shaded_screen_space``: where the scene has glass objects small enough for the prior to trace inside
   their triangles (gems), the same without them: the screen-space prior alone;
 - ``analytic_shaded_lit``: the same with *Compare with EEVEE* off, the button's default: the prior's stand-in point
-  looked up where it has no point, the lit glass-free image outside the glass;
+  looked up (blurred) where it has no point, the lit glass-free image outside the glass;
 - ``oracle_shaded``: the preview's shading at the points tests/reference_tracer.py traces through the scene's own
   meshes (the glass objects' IOR, the scene's internal reflections), EEVEE's own refraction where the traced path
   has none: the ceiling of a better prior or B with this shading and this lit image (its seconds: the tracer's);
@@ -168,23 +168,25 @@ class _AnalyticPoints:
     """The weight-free B's points of one preview frame (the analytic prior), its stand-in and its seconds."""
     points: np.ndarray    # (3, H, W) world
     valid: np.ndarray     # (H, W): the prior has a point, in the glass
-    stand_in: np.ndarray  # (3, H, W) world: analytic_refraction's position, its stand-in where the prior failed
+    stand_in: object      # preview.StandIn: what the preview looks up where the prior failed
     seconds: float
 
     @classmethod
     def of(cls, frame, bounds) -> "_AnalyticPoints":
         from ..image_space import analytic_prior
+        from ..ssnrb_addon.preview import StandIn
 
         start = time.perf_counter()
         prior, stand_in = analytic_prior.prior_channels_and_stand_in(frame.inputs, bounds)
         seconds = time.perf_counter() - start
         glass = frame.inputs["glass_mask"][0] > 0.5
-        return cls(bounds.denormalise(prior[0][0:3]), (prior[0][5] > 0.5) & glass, stand_in[0], seconds)
+        return cls(bounds.denormalise(prior[0][0:3]), (prior[0][5] > 0.5) & glass, StandIn.of(prior[0], stand_in[0]),
+                   seconds)
 
 
 def _lit_row(frame, prior, bounds, roles, scene, images, rows) -> None:
     """``analytic_shaded_lit``: Compare with EEVEE off, no weights: the lit glass-free image outside the glass,
-    the prior's stand-in point looked up where it has no point, no comparison render."""
+    the prior's stand-in point looked up (blurred) where it has no point, no comparison render."""
     from ..ssnrb_addon.preview import glass_optics, shade_composite, world_environment
 
     calls = frame.images["seconds"]

@@ -34,6 +34,14 @@ SPREAD_PER_ALPHA = 3.0
 # The least blur of the refracted lookup, in pixels: a pixel's own footprint, as the path tracer's pixel filter
 # integrates it, where one sharp sample aliases. bench/results/design_choices.md: 0.5 of 0.5, 1, 1.5, 2.
 PIXEL_SIGMA = 0.5
+# BlurPyramid's levels kept at every pixel (sigma up to 4.6 px); the wider ones are kept every 2, 4, ... pixels.
+# Fewer change the frosted template's image (one full-resolution level: glass FLIP +1.3 %), more do not.
+FULL_RESOLUTION_LEVELS = 3
+# Where the prior gave up on a glass pixel the preview looks up its stand-in point (where the ray left the screen,
+# where it first passed behind an opaque surface, its exit under total internal reflection) blurred, one sigma as
+# a share of the image's height, by why it gave up: a ray lost off the screen sees, on average, what lies around
+# where it left it. bench/results/design_choices.md.
+STAND_IN_SIGMA = {"off_screen": 0.2, "no_hit": 0.025, "tir": 0.025}
 
 
 @dataclass(frozen=True)
@@ -72,34 +80,59 @@ def level_sigmas(levels: int) -> np.ndarray:
     return np.sqrt((4.0 ** (np.arange(levels) + 1) - 1.0) / 3.0).astype(_F32)
 
 
-def _atrous_pass(image: np.ndarray, spacing: int, axis: int) -> np.ndarray:
-    """One B3 tap set along ``axis`` with taps ``spacing`` apart, the border pixel repeated."""
+def _atrous_pass(image: np.ndarray, spacing: int, axis: int, keep: int = 1) -> np.ndarray:
+    """One B3 tap set along ``axis`` with taps ``spacing`` apart, the border pixel repeated; every ``keep``-th
+    output along ``axis`` (from the first). The taps pair up (1 and 5, 2 and 4): three products, not five."""
     size = image.shape[axis]
-    out = np.zeros_like(image)
-    for tap, weight in zip(range(-2, 3), _B3):
-        index = np.clip(np.arange(size) + tap * spacing, 0, size - 1)
-        out += weight * np.take(image, index, axis=axis)
+    pad = [(0, 0)] * image.ndim
+    pad[axis] = (2 * spacing, 2 * spacing)
+    padded = np.pad(np.asarray(image, _F32), pad, mode="edge")
+
+    def tap(k):
+        index = [slice(None)] * image.ndim
+        index[axis] = slice(k * spacing, k * spacing + size, keep)
+        return padded[tuple(index)]
+
+    out = tap(0) + tap(4)
+    out *= _B3[0]
+    pair = tap(1) + tap(3)
+    pair *= _B3[1]
+    out += pair
+    np.multiply(tap(2), _B3[2], out=pair)
+    out += pair
     return out
 
 
 class BlurPyramid:
-    """The lit image blurred at a ladder of widths (à trous B3-spline levels, all at full resolution),
-    read with a per-pixel width: the two levels around it, bilinear in each, mixed linearly in sigma.
+    """The lit image blurred at a ladder of widths (à trous B3-spline levels), read with a per-pixel width: the
+    two levels around it, bilinear in each, mixed linearly in sigma.
 
-    Level -1 is the image itself (sigma 0); level l's kernel has sigma ``level_sigmas(l + 1)[l]``.
+    Level 0 is the image itself (sigma 0); level l's kernel has sigma ``level_sigmas(l)[l - 1]``. Level l is kept
+    every ``steps[l] = 2**max(0, l - FULL_RESOLUTION_LEVELS)`` pixels: its taps, 2**(l - 1) apart, fall on the
+    samples the level below keeps, so a kept sample is the full-resolution level's own (but within a tap reach of
+    the right and bottom border), and the wide levels together cost about one more full-resolution level,
+    however wide the widest (the ladder ends at a step as large as the image).
     """
 
     def __init__(self, image: np.ndarray, max_sigma: float):
         self.levels = [np.asarray(image, _F32)]
+        self.steps = [1]
         self.sigmas = [0.0]
-        count = 0
-        while max_sigma > self.sigmas[-1] and count < 8:
+        while max_sigma > self.sigmas[-1] and 2 ** (len(self.levels) - 1) < max(self.levels[0].shape[:2]):
+            count = len(self.levels) - 1
+            spacing = 2 ** count // self.steps[-1]  # the taps' spacing, in the level below's samples
+            step = 2 ** max(0, count - FULL_RESOLUTION_LEVELS + 1)  # this level's step, in pixels of the image
+            keep = step // self.steps[-1]
             previous = self.levels[-1]
-            spacing = 2 ** count
-            self.levels.append(_atrous_pass(_atrous_pass(previous, spacing, 0), spacing, 1))
-            count += 1
-            self.sigmas.append(float(level_sigmas(count)[-1]))
+            self.levels.append(_atrous_pass(_atrous_pass(previous, spacing, 0, keep), spacing, 1, keep))
+            self.steps.append(step)
+            self.sigmas.append(float(level_sigmas(count + 1)[-1]))
         self.sigmas = np.asarray(self.sigmas, _F32)
+
+    def level_read(self, level: int, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Bilinear reads of one level at texel coordinates x, y of the image."""
+        step = _F32(self.steps[level])
+        return bilinear(self.levels[level], np.asarray(x, _F32) / step, np.asarray(y, _F32) / step)
 
     def read(self, x: np.ndarray, y: np.ndarray, sigma: np.ndarray) -> np.ndarray:
         """Bilinear reads at texel coordinates x, y (0 = the first texel's centre) of the image blurred by
@@ -115,7 +148,11 @@ class BlurPyramid:
         for level in np.union1d(lower, upper):
             weight = np.where((lower == level)[..., None], 1.0 - mix, 0.0) + np.where((upper == level)[..., None],
                                                                                         mix, 0.0)
-            result += weight * bilinear(self.levels[level], x, y)
+            reads = (lower == level) | (upper == level)
+            if reads.all():
+                result += weight * self.level_read(level, x, y)
+            else:  # only the pixels whose width falls next to this level read it
+                result[reads] += weight[reads] * self.level_read(level, np.asarray(x)[reads], np.asarray(y)[reads])
         return result
 
 

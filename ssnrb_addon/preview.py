@@ -17,8 +17,8 @@ roughness. Outside the glass, and where B has no usable prediction, it shows EEV
 EEVEE's own ray-traced refraction on (render.eevee_refraction_at_best; image *SSNRB EEVEE*), since
 without it EEVEE draws glass as an opaque dark surface. That render is also the comparison; without it
 (*Compare with EEVEE* off, several times faster) the lit glass-free image is the background and the prior's
-stand-in point is looked up where B has none. Every image keeps the render's own aspect and the world as
-the scene has it.
+stand-in point is looked up where B has none, blurred by why the prior gave up (StandIn). Every image keeps
+the render's own aspect and the world as the scene has it.
 """
 
 from __future__ import annotations
@@ -216,11 +216,12 @@ def glass_optics(roles) -> list:
 
 def shade_glass(gbuffer: dict, inputs: dict, camera: dict, points, lit: np.ndarray, optics: list, world, bounds,
                 escaped=None, fresnel: bool = True, transmittance: bool = True, back_fresnel: bool = False,
-                escaped_directions=None, lights=()) -> dict:
+                escaped_directions=None, lights=(), blur_floor=None) -> dict:
     """The glass term of the composite (glass_shading.py) around the refracted points ``points`` (3,H,W world,
     B's or a traced oracle's); ``world``: glass_shading.WorldMap; ``escaped`` (HxW bool): glass pixels whose
     refracted ray has no point on screen and sees the world along its exit direction (from the G-buffer's
-    two interfaces, or ``escaped_directions`` HxWx3 where a tracer knows them); ``lights``: the scene's
+    two interfaces, or ``escaped_directions`` HxWx3 where a tracer knows them); ``blur_floor`` (HxW pixels): the
+    least blur of each pixel's refracted lookup (a stand-in's: StandIn); ``lights``: the scene's
     emitters (scene_emitters), which a smooth glass shows where its refracted ray (from the exit towards its
     point) or its mirrored ray meets one first: neither image has them (EEVEE draws no light as a surface).
     -> {'glass' HxWx3 (zero off the glass), 'surface', 'refraction', 'reflection'}."""
@@ -241,6 +242,8 @@ def shade_glass(gbuffer: dict, inputs: dict, camera: dict, points, lit: np.ndarr
     exit_to_hit = np.linalg.norm(towards, axis=-1)
     sigma = gs.blur_sigma_pixels(surface.roughness[covered], exit_to_hit, camera_depth(points, inputs["V"])[0, :, 0],
                                  height, inputs["P"])
+    if blur_floor is not None:
+        sigma = np.maximum(sigma, np.asarray(blur_floor, np.float32)[covered])
     refraction = np.zeros(lit.shape, np.float32)
     smooth = surface.roughness <= gs.LIGHT_ROUGHNESS_LIMIT
 
@@ -276,25 +279,49 @@ def shade_glass(gbuffer: dict, inputs: dict, camera: dict, points, lit: np.ndarr
     return {"glass": glass, "surface": surface, "refraction": refraction, "reflection": reflection}
 
 
+@dataclass(frozen=True)
+class StandIn:
+    """What the preview looks up where the prior gave up on a glass pixel: the point its ray was traced to (where it
+    left the screen, where it first passed behind an opaque surface, its exit under total internal reflection),
+    blurred by why it gave up (glass_shading.STAND_IN_SIGMA)."""
+
+    points: np.ndarray  # (3, H, W) world (analytic_prior.prior_channels_and_stand_in)
+    sigma: np.ndarray   # (H, W) pixels: its lookup's least blur
+
+    @classmethod
+    def of(cls, prior: np.ndarray, points: np.ndarray) -> "StandIn":
+        """From one frame's prior channels (PRIOR_CHANNELS, H, W) and stand-in points (3, H, W)."""
+        from ..formats.frames import layout_slice
+        from ..formats.refraction_prior import PRIOR_LAYOUT
+        from .glass_shading import STAND_IN_SIGMA
+
+        height = prior.shape[-2]
+        sigma = np.zeros(prior.shape[-2:], np.float32)
+        for reason, share in STAND_IN_SIGMA.items():
+            sigma[prior[layout_slice(PRIOR_LAYOUT, reason)][0] > 0.5] = share * height
+        return cls(np.asarray(points, np.float32), sigma)
+
+
 def shade_composite(frame: "PreviewFrame", points, has_point, optics: list, world, bounds, compare: bool,
-                    stand_in=None, refraction_kept=None) -> tuple[np.ndarray, dict]:
+                    stand_in: StandIn | None = None, refraction_kept=None) -> tuple[np.ndarray, dict]:
     """The button's image with glass shading, from refracted ``points`` (3,H,W world) usable where ``has_point``
     (HxW bool). Where a glass pixel has no point: with the comparison (``compare``) EEVEE's own refraction given
-    the absorption it ignores, without it the shaded lookup at ``stand_in`` (3,H,W world, the prior's stand-in:
-    bench/results/design_choices.md), else the world along the exit direction. Outside the glass EEVEE at its
+    the absorption it ignores, without it the shaded lookup at ``stand_in``, blurred (bench/results/
+    design_choices.md), else the world along the exit direction. Outside the glass EEVEE at its
     best, or the lit glass-free image. ``refraction_kept`` (HxW bool, HxWx3): pixels whose refraction is given,
     unblurred (hybrid's object-texture fallback). -> (composite HxWx3, shade_glass's dict)."""
     from .glass_shading import composite_glass
 
     glass_mask = frame.inputs["glass_mask"][0] > 0.5
     missing = glass_mask & ~has_point
-    escaped = None
+    escaped = blur_floor = None
     if not compare and stand_in is not None:
-        points = np.where(missing[None], np.asarray(stand_in, np.float32), points)
+        points = np.where(missing[None], stand_in.points, points)
+        blur_floor = np.where(missing, stand_in.sigma, np.float32(0.0))
     elif not compare:
         escaped = missing
     shaded = shade_glass(frame.gbuffer, frame.inputs, frame.camera, points, frame.images["lit"], optics, world,
-                         bounds, escaped=escaped, lights=frame.lights)
+                         bounds, escaped=escaped, lights=frame.lights, blur_floor=blur_floor)
     glass = shaded["glass"]
     if refraction_kept is not None:
         keep, refraction = refraction_kept
@@ -392,7 +419,7 @@ def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0
     """threads: onnxruntime's threads for B (0 = all cores); resolution: see preview_size; samples: see
     preview_samples; compare: also render EEVEE at its best, which the refraction is then composited over
     (without it, over the lit glass-free image: no glass shadows, and where B has no prediction the prior's
-    stand-in point looked up, or the world for a B without the prior: shade_composite); shading: 'glass'
+    stand-in point looked up, blurred, or the world for a B without the prior: shade_composite); shading: 'glass'
     (Fresnel, tint, absorption, roughness) or 'lookup' (the bare refracted lookup, for comparison).
 
     The network stays loaded between previews (onnx_inference keeps its session while the file is
@@ -463,8 +490,9 @@ def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0
             valid = predicted["valid"][0].astype(bool)[..., None]
             kept = (np.asarray(predicted["fallback"])[0],
                     np.where(valid, predicted["rbuffer_texture"].transpose(1, 2, 0), 0.0))
+        fallback = None if stand_in is None else StandIn.of(prior[0], stand_in[0])
         composite, shaded = shade_composite(frame, predicted["coordinates"], mask, glass_optics(roles), world,
-                                            bounds, compare, None if stand_in is None else stand_in[0], kept)
+                                            bounds, compare, fallback, kept)
         mask = glass_mask  # every glass pixel is shaded now
         refraction = shaded["glass"]
         milliseconds["shading"] = (time.perf_counter() - start) * 1e3  # the composite included

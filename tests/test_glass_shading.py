@@ -43,28 +43,44 @@ def _kernel_1d(level: int) -> np.ndarray:
     return kernel
 
 
-def test_each_blur_level_is_its_footprint_summed_pixel_by_pixel():
-    """Inside the image every level is one kernel (the dilated B3 kernels convolved) summed pixel by pixel;
+@pytest.mark.parametrize("full_resolution_levels", [3, 1])  # the preview's; and every wide level kept sparser
+def test_each_blur_level_is_its_footprint_summed_pixel_by_pixel(full_resolution_levels, monkeypatch):
+    """Inside the image every level is one kernel (the dilated B3 kernels convolved) summed pixel by pixel, at
+    the samples the level keeps and, read between them, within what bilinear reading of a smooth level costs;
     at the border, the first level repeats the border pixel."""
     rng = np.random.default_rng(3)
-    height, width = 41, 47
+    height, width = 71, 75
     image = rng.random((height, width, 3)).astype(np.float32)
+    monkeypatch.setattr(gs, "FULL_RESOLUTION_LEVELS", full_resolution_levels)
     pyramid = gs.BlurPyramid(image, max_sigma=9.0)
     assert len(pyramid.levels) == 5  # sigmas 0, 1, 2.24, 4.58, 9.22
+    assert pyramid.steps == ([1, 1, 1, 1, 2] if full_resolution_levels == 3 else [1, 1, 2, 4, 8])
+
+    def summed(kernel, row, col):
+        radius = len(kernel) // 2
+        expected = np.zeros(3)
+        for dy, wy in zip(range(-radius, radius + 1), kernel):
+            for dx, wx in zip(range(-radius, radius + 1), kernel):
+                y, x = np.clip(row + dy, 0, height - 1), np.clip(col + dx, 0, width - 1)
+                expected += wy * wx * image[y, x]
+        return expected
+
     for level in range(1, len(pyramid.levels)):
         kernel = _kernel_1d(level - 1)
-        radius = len(kernel) // 2
+        radius, step = len(kernel) // 2, pyramid.steps[level]
         offsets = np.arange(-radius, radius + 1)
         assert np.sqrt((kernel * offsets ** 2).sum()) == pytest.approx(pyramid.sigmas[level], rel=1e-6)
-        pixels = [(20, 23), (radius, width - 1 - radius)] if radius <= 20 else []
-        pixels += [(0, 0), (height - 1, 3), (7, width - 1)] if level == 1 else []
-        for row, col in pixels:
-            expected = np.zeros(3)
-            for dy, wy in zip(offsets, kernel):
-                for dx, wx in zip(offsets, kernel):
-                    y, x = np.clip(row + dy, 0, height - 1), np.clip(col + dx, 0, width - 1)
-                    expected += wy * wx * image[y, x]
-            np.testing.assert_allclose(pyramid.levels[level][row, col], expected, rtol=1e-4, atol=1e-5)
+        first, last = -(-radius // step) * step, (width - 1 - radius) // step * step
+        inside = [(row, col) for row, col in ((36 // step * step, 38 // step * step), (first, last))  # off the border
+                  if radius <= min(row, col) and row <= height - 1 - radius and col <= width - 1 - radius]
+        assert len(inside) == 2
+        for row, col in inside + ([(0, 0), (height - 1, 3), (7, width - 1)] if level == 1 else []):
+            read = pyramid.level_read(level, np.array([col]), np.array([row]))[0]
+            np.testing.assert_allclose(read, summed(kernel, row, col), rtol=1e-4, atol=1e-5)
+        if step > 1 and inside:  # between kept samples: bilinear in a level whose kernel is wider than its step
+            row, col = inside[0][0] + step // 2, inside[0][1] + step // 2 - 1
+            read = pyramid.level_read(level, np.array([col]), np.array([row]))[0]
+            np.testing.assert_allclose(read, summed(kernel, row, col), atol=0.02)
 
 
 def test_a_read_between_levels_mixes_them_linearly_in_sigma():
@@ -75,8 +91,8 @@ def test_a_read_between_levels_mixes_them_linearly_in_sigma():
     s1, s2 = pyramid.sigmas[1], pyramid.sigmas[2]
     sigma = np.array([s1, 0.25 * s1 + 0.75 * s2])
     read = pyramid.read(x, y, sigma)
-    np.testing.assert_allclose(read[0], gs.bilinear(pyramid.levels[1], x[:1], y[:1])[0], rtol=1e-5)
-    expected = 0.25 * gs.bilinear(pyramid.levels[1], x[1:], y[1:]) + 0.75 * gs.bilinear(pyramid.levels[2], x[1:], y[1:])
+    np.testing.assert_allclose(read[0], pyramid.level_read(1, x[:1], y[:1])[0], rtol=1e-5)
+    expected = 0.25 * pyramid.level_read(1, x[1:], y[1:]) + 0.75 * pyramid.level_read(2, x[1:], y[1:])
     np.testing.assert_allclose(read[1], expected[0], rtol=1e-5)
     np.testing.assert_allclose(pyramid.read(x, y, np.zeros(2)), gs.bilinear(image, x, y), rtol=1e-6)
 

@@ -20,7 +20,7 @@ def bunny():
     from ssnrb.formats.frames import SceneBounds
     from ssnrb.image_space.analytic_prior import prior_channels_and_stand_in
     from ssnrb.ssnrb_addon import roles as roles_module
-    from ssnrb.ssnrb_addon.preview import (glass_optics, preview_size, render_cycles_reference,
+    from ssnrb.ssnrb_addon.preview import (StandIn, glass_optics, preview_size, render_cycles_reference,
                                           render_preview_frame, world_environment)
     from ssnrb.ssnrb_addon.scenes.builtin import build_template
 
@@ -37,7 +37,8 @@ def bunny():
     valid = (prior[0, 5] > 0.5) & glass
     reference = render_cycles_reference(scene, roles, size, 64, denoise=True)
     return {"frame": frame, "bounds": bounds, "glass": glass, "valid": valid,
-            "points": bounds.denormalise(prior[0, 0:3]), "stand_in": stand_in[0], "reference": reference,
+            "points": bounds.denormalise(prior[0, 0:3]), "stand_in": StandIn.of(prior[0], stand_in[0]),
+            "prior": prior[0], "reference": reference,
             "optics": glass_optics(roles), "world": world_environment(scene), "scene": scene, "roles": roles,
             "size": size}
 
@@ -48,30 +49,41 @@ def _display_l1(a, b, where):
     return float(np.abs(_display(a) - _display(b))[where].mean())
 
 
-def test_without_the_comparison_the_prior_s_stand_in_is_looked_up_where_it_fails(bunny):
-    from ssnrb.ssnrb_addon.preview import shade_composite, shade_glass
+def test_without_the_comparison_the_prior_s_stand_in_is_looked_up_blurred_where_it_fails(bunny):
+    """Where the prior gave up, the shaded lookup at its stand-in point blurred by why it gave up (StandIn); nearer
+    Cycles there than unblurred, and than the world along the exit direction (what a closed room's glass never
+    shows), the rule before."""
+    from ssnrb.ssnrb_addon.glass_shading import STAND_IN_SIGMA
+    from ssnrb.ssnrb_addon.preview import StandIn, shade_composite, shade_glass
 
-    frame, glass, valid = bunny["frame"], bunny["glass"], bunny["valid"]
+    frame, glass, valid, stand_in, prior = bunny["frame"], bunny["glass"], bunny["valid"], bunny["stand_in"], \
+        bunny["prior"]
     failed = glass & ~valid
     assert glass.sum() > 100 and failed.sum() >= 0.05 * glass.sum()
+    height = glass.shape[0]
+    for channel, reason in ((6, "off_screen"), (7, "no_hit"), (8, "tir")):  # formats/refraction_prior.PRIOR_LAYOUT
+        assert np.all(stand_in.sigma[prior[channel] > 0.5] == np.float32(STAND_IN_SIGMA[reason] * height))
+    assert np.all(stand_in.sigma[valid] == 0)
     args = (frame, bunny["points"], valid, bunny["optics"], bunny["world"], bunny["bounds"])
-    lit_only, _ = shade_composite(*args, compare=False, stand_in=bunny["stand_in"])
-    # where it fails: the shaded lookup at the stand-in; elsewhere the prior's own point; outside: the lit image
-    at_stand_in = shade_glass(frame.gbuffer, frame.inputs, frame.camera, bunny["stand_in"], frame.images["lit"],
-                              bunny["optics"], bunny["world"], bunny["bounds"], lights=frame.lights)["glass"]
+    lit_only, _ = shade_composite(*args, compare=False, stand_in=stand_in)
+    # where it fails: the shaded lookup at the stand-in, blurred; elsewhere the prior's own point; outside: the lit
+    # image
+    shade = (frame.gbuffer, frame.inputs, frame.camera)
+    at_stand_in = shade_glass(*shade, stand_in.points, frame.images["lit"], bunny["optics"], bunny["world"],
+                              bunny["bounds"], lights=frame.lights, blur_floor=stand_in.sigma)["glass"]
     assert np.allclose(lit_only[failed], at_stand_in[failed], atol=1e-5)
-    at_points = shade_glass(frame.gbuffer, frame.inputs, frame.camera, bunny["points"], frame.images["lit"],
-                            bunny["optics"], bunny["world"], bunny["bounds"], lights=frame.lights)["glass"]
+    at_points = shade_glass(*shade, bunny["points"], frame.images["lit"], bunny["optics"], bunny["world"],
+                            bunny["bounds"], lights=frame.lights)["glass"]
     assert np.allclose(lit_only[valid], at_points[valid], atol=1e-5)
     assert np.array_equal(lit_only[~glass], frame.images["lit"][~glass])
-    # the stand-in is closer to Cycles there than the world along the exit direction (what a closed room's glass
-    # never shows), the variant it replaced
     world_variant, _ = shade_composite(*args, compare=False)
+    sharp, _ = shade_composite(*args, compare=False, stand_in=StandIn(stand_in.points, np.zeros_like(stand_in.sigma)))
     reference = bunny["reference"]
-    stand_in_l1, world_l1 = _display_l1(lit_only, reference, failed), _display_l1(world_variant, reference, failed)
-    print(f"failed pixels {int(failed.sum())} of {int(glass.sum())}: display L1 stand-in {stand_in_l1:.4f}, "
-          f"world {world_l1:.4f}")
-    assert stand_in_l1 < 0.9 * world_l1
+    shown_l1, sharp_l1, world_l1 = (_display_l1(image, reference, failed) for image in (lit_only, sharp,
+                                                                                        world_variant))
+    print(f"failed pixels {int(failed.sum())} of {int(glass.sum())}: display L1 stand-in blurred {shown_l1:.4f}, "
+          f"sharp {sharp_l1:.4f}, world {world_l1:.4f}")
+    assert shown_l1 < 0.9 * world_l1 and shown_l1 < 0.97 * sharp_l1
 
 
 def test_with_the_comparison_eevee_s_own_refraction_fills_where_the_prior_fails(bunny):

@@ -282,7 +282,8 @@ def write_base_only(dataset_dir, method: str = "ssnrb", out_dir="run", base: str
         out_dir.mkdir(parents=True, exist_ok=True)
         log = JsonLog(out_dir / LOG_NAME, keep_until_step=None)
         if val is not None:
-            log.write({"split": "val", "step": 0, **{k: v for k, v in val.items() if k[:-len("_frames")] not in per_frame}})
+            per_frame_keys = {f"{name}_frames" for name in per_frame}  # lists, for the caller; not log lines
+            log.write({"split": "val", "step": 0, **{k: v for k, v in val.items() if k not in per_frame_keys}})
         log.close()
         checkpoint = save_checkpoint(out_dir, model, None, 0, {"dataset": dataset, "train": None}, rng_state())
     return {"step": 0, "train_loss": None, "val": val, "checkpoint": str(checkpoint), "log": str(out_dir / LOG_NAME),
