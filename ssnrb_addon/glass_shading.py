@@ -28,9 +28,9 @@ _F32 = np.float32
 # B3-spline taps of the à trous pyramid: a kernel of variance 1 at spacing 1, 4**l at spacing 2**l
 _B3 = np.array([1.0, 4.0, 6.0, 4.0, 1.0], _F32) / _F32(16.0)
 # The angular spread (radians, one standard deviation) of light through a rough glass, per unit of GGX
-# alpha (= roughness²), both interfaces together: the frosted template's best at 96 px
-# (bench/results/design_choices.md).
-SPREAD_PER_ALPHA = 3.0
+# alpha (= roughness²), both interfaces together: the frosted template's best at 256 px on its val frames, with
+# the lit image at the preview's samples (bench/results/design_choices.md).
+SPREAD_PER_ALPHA = 0.875
 # The least blur of the refracted lookup, in pixels: a pixel's own footprint, as the path tracer's pixel filter
 # integrates it, where one sharp sample aliases. bench/results/design_choices.md: 0.5 of 0.5, 1, 1.5, 2.
 PIXEL_SIGMA = 0.5
