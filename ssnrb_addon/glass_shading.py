@@ -145,14 +145,11 @@ class BlurPyramid:
         span = self.sigmas[upper] - self.sigmas[lower]
         mix = ((sigma - self.sigmas[lower]) / span)[..., None]
         result = np.zeros(np.shape(x) + (self.levels[0].shape[-1],), _F32)
-        for level in np.union1d(lower, upper):
-            weight = np.where((lower == level)[..., None], 1.0 - mix, 0.0) + np.where((upper == level)[..., None],
-                                                                                        mix, 0.0)
+        x, y = np.asarray(x), np.asarray(y)
+        for level in np.union1d(lower, upper):  # each level read by the pixels whose width falls next to it
             reads = (lower == level) | (upper == level)
-            if reads.all():
-                result += weight * self.level_read(level, x, y)
-            else:  # only the pixels whose width falls next to this level read it
-                result[reads] += weight[reads] * self.level_read(level, np.asarray(x)[reads], np.asarray(y)[reads])
+            weight = np.where((lower == level)[reads], 1.0 - mix[reads, 0], mix[reads, 0])[..., None]
+            result[reads] += weight * self.level_read(level, x[reads], y[reads])
         return result
 
 

@@ -8,39 +8,14 @@ render of the same view as the reference (display images, as bench preview-quali
 import numpy as np
 import pytest
 
-from ssnrb import ensure_registered
+from blender_scenes import template_preview
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
 def bunny():
-    import bpy
-
-    from ssnrb.formats.frames import SceneBounds
-    from ssnrb.image_space.analytic_prior import prior_channels_and_stand_in
-    from ssnrb.ssnrb_addon import roles as roles_module
-    from ssnrb.ssnrb_addon.preview import (StandIn, glass_optics, preview_size, render_cycles_reference,
-                                          render_preview_frame, world_environment)
-    from ssnrb.ssnrb_addon.scenes.builtin import build_template
-
-    ensure_registered()
-    build_template("bunny")
-    scene = bpy.context.scene
-    roles = roles_module.gather_roles(scene)
-    box = roles_module.scene_bounds(scene, roles)
-    bounds = SceneBounds(tuple(box["min"]), tuple(box["max"]))
-    size = preview_size(scene, 64)
-    frame = render_preview_frame(scene, roles, bounds, size, 1, True)
-    prior, stand_in = prior_channels_and_stand_in(frame.inputs, bounds)
-    glass = frame.inputs["glass_mask"][0] > 0.5
-    valid = (prior[0, 5] > 0.5) & glass
-    reference = render_cycles_reference(scene, roles, size, 64, denoise=True)
-    return {"frame": frame, "bounds": bounds, "glass": glass, "valid": valid,
-            "points": bounds.denormalise(prior[0, 0:3]), "stand_in": StandIn.of(prior[0], stand_in[0]),
-            "prior": prior[0], "reference": reference,
-            "optics": glass_optics(roles), "world": world_environment(scene), "scene": scene, "roles": roles,
-            "size": size}
+    return template_preview("bunny", samples=1, compare=True)
 
 
 def _display_l1(a, b, where):

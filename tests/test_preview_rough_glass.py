@@ -4,7 +4,7 @@ against a denoised Cycles render of the same view (display images, as bench prev
 import numpy as np
 import pytest
 
-from ssnrb import ensure_registered
+from blender_scenes import template_preview
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -12,35 +12,19 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 def test_the_frosted_pane_blurred_by_its_roughness_comes_nearer_cycles(monkeypatch):
     """Measured: display glass L1 0.0233 at the chosen spread (0.875), 0.0419 sharp, 0.0282 at the spread chosen
     before (3, over a one-sample lit image)."""
-    import bpy
-
     from ssnrb.bench.preview_quality import _display
-    from ssnrb.formats.frames import SceneBounds
-    from ssnrb.image_space.analytic_prior import prior_channels_and_stand_in
-    from ssnrb.ssnrb_addon import glass_shading, roles as roles_module
-    from ssnrb.ssnrb_addon.preview import (StandIn, glass_optics, preview_size, render_cycles_reference,
-                                          render_preview_frame, shade_composite, world_environment)
-    from ssnrb.ssnrb_addon.scenes.builtin import build_template
+    from ssnrb.ssnrb_addon import glass_shading
+    from ssnrb.ssnrb_addon.preview import shade_composite
 
-    ensure_registered()
-    build_template("frosted")
-    scene = bpy.context.scene
-    roles = roles_module.gather_roles(scene)
-    assert [round(g.roughness, 3) for g in roles.glass] == [0.3]
-    box = roles_module.scene_bounds(scene, roles)
-    bounds = SceneBounds(tuple(box["min"]), tuple(box["max"]))
-    size = preview_size(scene, 64)
-    frame = render_preview_frame(scene, roles, bounds, size, 4, False)
-    prior, stand_in = prior_channels_and_stand_in(frame.inputs, bounds)
-    glass = frame.inputs["glass_mask"][0] > 0.5
-    valid = (prior[0, 5] > 0.5) & glass
-    reference = _display(render_cycles_reference(scene, roles, size, 64, denoise=True))
+    case = template_preview("frosted", samples=4, compare=False)
+    frame, glass, valid = case["frame"], case["glass"], case["valid"]
+    assert [round(g.roughness, 3) for g in case["roles"].glass] == [0.3]
+    reference = _display(case["reference"])
 
     def glass_l1(spread):
         monkeypatch.setattr(glass_shading, "SPREAD_PER_ALPHA", spread)
-        image, _ = shade_composite(frame, bounds.denormalise(prior[0, 0:3]), valid, glass_optics(roles),
-                                   world_environment(scene), bounds, compare=False,
-                                   stand_in=StandIn.of(prior[0], stand_in[0]))
+        image, _ = shade_composite(frame, case["points"], valid, case["optics"], case["world"], case["bounds"],
+                                   compare=False, stand_in=case["stand_in"])
         return float(np.abs(_display(image) - reference)[glass].mean())
 
     spread = glass_shading.SPREAD_PER_ALPHA

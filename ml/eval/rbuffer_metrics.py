@@ -50,6 +50,11 @@ class MaskedMean:
         return self.total / self.count if self.count else None
 
 
+def frames_key(name: str) -> str:
+    """evaluate_split's key of a metric's per-frame values."""
+    return f"{name}_frames"
+
+
 class FrameMeans(MaskedMean):
     """A MaskedMean that also keeps each frame's own mean (None for a frame with no pixel in the mask)."""
 
@@ -113,7 +118,7 @@ def evaluate_split(source, frames, batch_size: int = 8, device: str | torch.devi
     """Metrics of a trained generator or a reference name ('oracle', 'identity', 'analytic') on a RefractionFrames.
 
     With ``loss_tv_weight`` (generators only) the training loss is reported as ``loss`` too; the metrics named
-    in ``per_frame`` also as ``{name}_frames``, one value per frame in the split's order.
+    in ``per_frame`` also as ``frames_key(name)``, one value per frame in the split's order.
     """
     from ..models.losses import generator_loss
     from ..models.blocks import RBufferNetwork
@@ -152,5 +157,5 @@ def evaluate_split(source, frames, batch_size: int = 8, device: str | torch.devi
             source.train(was_training)
     metrics = {"loss": loss_total / loss_frames} if loss_frames else {}
     metrics.update({name: accumulator.value() for name, accumulator in accumulators.items()})
-    metrics.update({f"{name}_frames": accumulators[name].frames for name in per_frame})
+    metrics.update({frames_key(name): accumulators[name].frames for name in per_frame})
     return metrics

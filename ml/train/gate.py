@@ -29,6 +29,7 @@ from ...formats import contract
 from ...formats.run_folder import (CANDIDATES_DIR, ERROR_IMAGE_NAME, SHIPPED_NAME, TRAINED_CANDIDATE,
     list_checkpoints, read_checkpoint_config)
 from ...vocabulary import BASE_ONLY_SIZE
+from ..eval.rbuffer_metrics import frames_key
 
 # the network-free candidates; a trained B ships only where it beats the best of them by more than this share
 CANDIDATE_BASES = {"straight": "opaque", "prior": "analytic"}
@@ -40,7 +41,8 @@ MIN_PAIRED_FRAMES = 3
 GATED_METHODS = ("ssnrb",)  # the heads a network-free B can stand in for (ml/models/generator.BASE_ONLY_BASES)
 SCORED = ("albedo_l1", "r_l1", "coordinate_error", "offscreen_fraction")
 PER_FRAME = ("albedo_l1",)  # also kept per val frame, for choose's paired test
-PER_FRAME_KEYS = tuple(f"{name}_frames" for name in PER_FRAME)
+PER_FRAME_KEYS = tuple(frames_key(name) for name in PER_FRAME)
+ALBEDO_FRAMES = frames_key("albedo_l1")
 ERROR_SCALE = 0.5  # albedo L1 drawn white; fixed, so two bakes' images compare
 NO_TARGET_COLOUR = (0.15, 0.25, 0.6)  # glass pixels whose ray the tracer could not follow: not scored
 
@@ -120,7 +122,7 @@ def choose(candidates: list[dict], tolerance: float = TIE_TOLERANCE, significanc
         return best_trained
     best_free = min(free, key=lambda c: c["albedo_l1"])
     if best_trained is not None and best_trained["albedo_l1"] * (1.0 + tolerance) < best_free["albedo_l1"]:
-        t = paired_t(best_trained.get("albedo_l1_frames"), best_free.get("albedo_l1_frames"))
+        t = paired_t(best_trained.get(ALBEDO_FRAMES), best_free.get(ALBEDO_FRAMES))
         if t is None or t <= -significance:
             return best_trained
     return best_free
@@ -237,7 +239,7 @@ def _reason(shipped: dict, candidates: list[dict]) -> str:
     lower = [c for c in candidates if c.get("albedo_l1") is not None and c["name"] not in CANDIDATE_BASES
              and c["albedo_l1"] * (1.0 + TIE_TOLERANCE) < shipped["albedo_l1"]]
     if shipped["name"] in CANDIDATE_BASES and lower:
-        t = paired_t(lower[0].get("albedo_l1_frames"), shipped.get("albedo_l1_frames"))
+        t = paired_t(lower[0].get(ALBEDO_FRAMES), shipped.get(ALBEDO_FRAMES))
         reason += (f"; the trained B's lower mean is within its frames' spread (paired t {t:.2f}, a trained B ships "
                    f"at {-SIGNIFICANCE:g} or below)")
     return reason

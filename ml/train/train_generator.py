@@ -24,7 +24,7 @@ from ...vocabulary import BASE_ONLY_SIZE, GLASS_LAYER_MODES, PEELS_ABOVE_OBJECTS
 from ..data.crops import crop_batch
 from ..data.refraction_frames import RefractionFrames, supervised_mask
 from ..device import autocast_for, resolve_device, to_device
-from ..eval.rbuffer_metrics import evaluate_split
+from ..eval.rbuffer_metrics import evaluate_split, frames_key
 from ..models.blocks import parameter_count
 from ..models.build import build_generator
 from ..models.checkpoint import checkpoint_stem, list_checkpoints, load_checkpoint, prune_checkpoints, save_checkpoint
@@ -282,8 +282,8 @@ def write_base_only(dataset_dir, method: str = "ssnrb", out_dir="run", base: str
         out_dir.mkdir(parents=True, exist_ok=True)
         log = JsonLog(out_dir / LOG_NAME, keep_until_step=None)
         if val is not None:
-            per_frame_keys = {f"{name}_frames" for name in per_frame}  # lists, for the caller; not log lines
-            log.write({"split": "val", "step": 0, **{k: v for k, v in val.items() if k not in per_frame_keys}})
+            lists = {frames_key(name) for name in per_frame}  # for the caller; not log lines
+            log.write({"split": "val", "step": 0, **{k: v for k, v in val.items() if k not in lists}})
         log.close()
         checkpoint = save_checkpoint(out_dir, model, None, 0, {"dataset": dataset, "train": None}, rng_state())
     return {"step": 0, "train_loss": None, "val": val, "checkpoint": str(checkpoint), "log": str(out_dir / LOG_NAME),
