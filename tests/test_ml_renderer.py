@@ -4,6 +4,7 @@ Measured (2 contended CPU cores, 1 torch thread): a 150-step xs run at 16x16 tak
 """
 
 import json
+from pathlib import Path
 
 import pytest
 import torch
@@ -191,6 +192,23 @@ def test_training_lowers_the_loss_names_its_b_and_resumes_the_same_curve(small_d
     train_renderer(small_dataset, out_dir=resumed, resume=True, **{**SETTINGS, "log_every": 1})
     again = {e["step"]: e["loss"] for e in read_log(resumed) if e["split"] == "train"}
     assert max(abs(again[s] - losses[s]) for s in range(76, 151)) <= 1e-5
+
+
+def test_a_run_given_its_b_by_a_relative_path_resumes_from_another_folder(small_dataset, generator_run, tmp_path,
+                                                                         monkeypatch):
+    """R's config names its B by an absolute path, so ``train-renderer --resume`` (a bench, a Bake) finds B whatever
+    the folder it is started from."""
+    monkeypatch.chdir(generator_run.parent)
+    run = tmp_path / "relative"
+    train_renderer(small_dataset, generator=generator_run.name, rbuffer_source="truth", steps=2, out_dir=run,
+                   **SETTINGS)
+    recorded = json.loads(list_checkpoints(run)[-1].read_text())["model"]["generator"]
+    assert Path(recorded["checkpoint"]).is_absolute() and Path(recorded["run"]) == generator_run.resolve()
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    train_renderer(small_dataset, steps=4, out_dir=run, resume=True, **SETTINGS)
+    assert json.loads(list_checkpoints(run)[-1].read_text())["step"] == 4
 
 
 def test_glassnet_needs_no_generator_and_the_cli_verb_runs(small_dataset, tmp_path, capsys):

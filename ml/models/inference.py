@@ -145,7 +145,7 @@ def load_generator_run(path) -> tuple[torch.nn.Module, dict]:
     """A frozen B and a description of it for R's config: {run, checkpoint, step, method, size, weights_sha256}."""
     model, config, _ = load_checkpoint(path, kind="generator")
     model.eval().requires_grad_(False)
-    checkpoint = Path(config["_path"])
+    checkpoint = Path(config["_path"]).resolve()  # R's config keeps it: a resume from another folder finds B
     info = {"run": str(checkpoint.parent), "checkpoint": str(checkpoint), "step": config["step"],
             "method": config["method"], "size": config["size"],
             "weights_sha256": config["files"]["weights"]["sha256"],
