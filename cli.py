@@ -228,7 +228,8 @@ def build_parser(inside_blender: bool = False, prog: str | None = None) -> argpa
                    "hemisphere tinted frosted, the others every template; gate also the stability cases' scenes "
                    "offscreen occluded tir layers5, its default too)")
     p.add_argument("--samples", type=_positive_int, help="preview-quality: EEVEE's TAA samples (default 16)")
-    p.add_argument("--rows", nargs="+", help="base: only these rows, e.g. ssnrb-analytic screen-analytic")
+    p.add_argument("--rows", nargs="+", help="base: only these rows, e.g. ssnrb-analytic screen-analytic; "
+                   "preview-quality: ssnrb_shaded and/or ssnrb_r, merged into the earlier results")
     p.add_argument("--counts", type=_positive_int, nargs="+", help="export-objects: numbers of glass objects "
                    "(default 1 10 50)")
     p.add_argument("--res", type=_positive_int, help="table1: image side in pixels (default: the draft preset's 64; "

@@ -23,6 +23,11 @@ materials and world untouched:
   the run each of ``--seeds`` Bakes ships (bench gate's runs: the draft export, the Bake's training and gate; trained
   where missing, exported to ONNX as the Bake does), mean ± std over the seeds of each seed's mean over the frames;
   where the gate ships the prior it is ``analytic_shaded_lit`` through the button's own path;
+- ``ssnrb_r``: the same Bakes with the neural renderer R inside the glass instead of the glass shading: R trained as
+  ``train-renderer`` trains it (500 steps, on the Bake's export, the R-buffer of the run the Bake ships), fed the
+  button's buffers (EEVEE's G-buffers and direct light, the albedo at the run's points) at the resolution it was
+  trained at (its shading upsampled, guided by the G-buffers: ml/models/renderer.renderer_display_at), over the lit
+  glass-free image outside the glass; torch in the bench (the ONNX R equals it, tests/test_onnx.py);
 - ``eevee_equal_time``: EEVEE at its best at the TAA samples that take what ``analytic_shaded_lit`` takes;
 - ``cycles_{n}spp`` / ``cycles_{n}spp_denoised``: Cycles at a few samples.
 Columns: glass-only L1 of the display images, FLIP over the glass's bounding box, whole-image FLIP, and the
@@ -68,11 +73,11 @@ def score(reference, image, glass) -> dict:
 
 
 def _child(template: str, res: int, samples: int, reference_spp: int, figure: str, frames: str, runs: str = "",
-           trained_only: str = "0") -> None:
+           trained_only: str = "0", renderers: str = "") -> None:
     """In a fresh Blender module: build the template, then for each test frame (its camera and objects drawn
     as a seed-0 export draws them) render every row and print its scores as one marked line. ``runs``: the
-    Bakes' run folders (comma-separated) for ``ssnrb_shaded``; ``trained_only`` "1": that row alone (and the
-    reference, and ``analytic_shaded_lit`` as the check)."""
+    Bakes' run folders (comma-separated) for ``ssnrb_shaded``, ``renderers`` their R's for ``ssnrb_r``;
+    ``trained_only`` "1": those rows alone (and the reference, and ``analytic_shaded_lit`` as the check)."""
     import bpy
 
     from ..formats.frames import SceneBounds
@@ -95,23 +100,66 @@ def _child(template: str, res: int, samples: int, reference_spp: int, figure: st
         apply_state.apply_state(scene, roles, sample_state(roles.variation, 0, index))
         _frame_rows(scene, roles, bounds, size, samples, reference_spp,
                     figure if position == 0 else None, {"frame": index}, [r for r in runs.split(",") if r],
-                    trained_only == "1", res)
+                    trained_only == "1", res, [r for r in renderers.split(",") if r])
 
 
-def _trained_rows(scene, runs, res, samples, images, rows) -> None:
-    """``ssnrb_shaded_seedK``: the button's image (Compare with EEVEE off) with each Bake's run, its wall seconds."""
+def _trained_rows(scene, runs, res, samples, images, rows, renderers=()) -> None:
+    """``ssnrb_shaded_seedK``: the button's image (Compare with EEVEE off) with each Bake's run, its wall seconds;
+    ``ssnrb_r_seedK``: the same with R (``renderers[K]``) inside the glass, its seconds the preview's and R's."""
     from ..ssnrb_addon.preview import run_preview
 
     for seed, run in enumerate(runs):
         start = time.perf_counter()
         shown = run_preview(scene, run, to_images=False, resolution=res, samples=samples, compare=False)
+        seconds = time.perf_counter() - start
         name = f"{SEED_ROW}{seed}"
         images[name] = shown.composite
-        rows[name] = {"seconds": time.perf_counter() - start}
+        rows[name] = {"seconds": seconds}
+        if seed < len(renderers):
+            start = time.perf_counter()
+            name = f"{RENDERER_SEED_ROW}{seed}"
+            images[name] = renderer_composite(renderers[seed], shown)
+            rows[name] = {"seconds": seconds + time.perf_counter() - start}
+
+
+def renderer_composite(renderer_run, shown) -> np.ndarray:
+    """HxWx3 linear: R's image inside the glass of a preview (preview.PreviewResult), the lit glass-free image
+    outside it. R sees what the button has: EEVEE's G-buffers and direct light, and its R-buffer texture is the
+    albedo looked up at the run's refracted points (as train-renderer's R-buffer is the dataset's albedo looked up
+    at the run's points). Its shading is computed at the resolution it was trained at and upsampled guided by the
+    G-buffers (renderer_display_at's factor: the preview's larger side over the export's resolution, lowered until
+    it divides the image)."""
+    import torch
+
+    from ..formats.frames import OPAQUE_INPUT_LAYOUT, layout_slice
+    from ..formats.run_folder import list_checkpoints, read_checkpoint_config
+    from ..ml.image.display import display_inverse
+    from ..ml.models.checkpoint import load_renderer
+    from ..ml.models.renderer import renderer_display_at
+    from ..ssnrb_addon.numpy_rbuffer import lookup
+
+    checkpoint = list_checkpoints(renderer_run)[-1]
+    model = load_renderer(checkpoint).eval()
+    trained_at = int(read_checkpoint_config(checkpoint)["dataset"]["resolution"])
+    inputs, glass = shown.inputs, shown.glass_mask
+    albedo = inputs["opaque"][layout_slice(OPAQUE_INPUT_LAYOUT, "albedo")]
+    rbuffer = lookup(albedo, shown.prediction["ndc"]) * glass
+    direct = np.stack([shown.gbuffer[f"direct.{c}"] for c in "rgb"]).astype(np.float32)
+    height, width = glass.shape
+    factor = max(1, round(max(height, width) / trained_at))
+    while height % factor or width % factor:
+        factor -= 1
+    batch = {name: torch.from_numpy(np.ascontiguousarray(value, np.float32))[None] for name, value in (
+        ("opaque", inputs["opaque"]), ("glass", inputs["glass"]), ("glass_mask", inputs["glass_mask"]),
+        ("direct", direct), ("screen", albedo))}
+    with torch.no_grad():
+        shown_display = renderer_display_at(model, batch, torch.from_numpy(rbuffer.astype(np.float32))[None], factor)
+    radiance = display_inverse(shown_display)[0].permute(1, 2, 0).numpy()
+    return np.where(glass[..., None], radiance, shown.lit)
 
 
 def _frame_rows(scene, roles, bounds, size, samples, reference_spp, figure, record, runs=(), trained_only=False,
-                res=256) -> None:
+                res=256, renderers=()) -> None:
     from ..ssnrb_addon.preview import render_cycles_reference, render_preview_frame
 
     rows, images = {}, {}
@@ -145,7 +193,7 @@ def _frame_rows(scene, roles, bounds, size, samples, reference_spp, figure, reco
                 start = time.perf_counter()
                 images[name] = render_cycles_reference(scene, roles, size, spp, denoise)
                 rows[name] = {"seconds": time.perf_counter() - start}
-    _trained_rows(scene, runs, res, samples, images, rows)
+    _trained_rows(scene, runs, res, samples, images, rows, renderers)
     for name, image in images.items():
         if name in rows:
             rows[name].update(score(reference, image, glass))
@@ -289,32 +337,50 @@ def _traced_oracle(scene, roles, frame):
 TEST_FRAMES = (9, 19)  # the first two test-split frames of a seed-0 export (formats/contract.split_of)
 # what the button shows (Compare with EEVEE off, its default): after a Bake, the shipped run's preview; without
 # one (or before the trained row is measured), a B on the analytic base that stays at its prior
-DEFAULT_ROW, TRAINED_ROW = "analytic_shaded_lit", "ssnrb_shaded"
-SEED_ROW = TRAINED_ROW + "_seed"
+DEFAULT_ROW, TRAINED_ROW, RENDERER_ROW = "analytic_shaded_lit", "ssnrb_shaded", "ssnrb_r"
+SEED_ROW, RENDERER_SEED_ROW = TRAINED_ROW + "_seed", RENDERER_ROW + "_seed"
+RENDERER_STEPS = 500  # train-renderer's budget in the benches (bench/results/table1.md)
 
 
 def bake_runs(template: str, seeds: int, work_root) -> list[Path]:
     """The run folders ``seeds`` Bakes of ``template`` ship (bench gate's in the work folder ``work_root``; trained
-    where missing), each exported to ONNX as the Bake does after training."""
+    where missing), each exported to ONNX as the Bake does after training. A run the gate has shipped is finished
+    (a Bake stopped by the stall rule too) and is not trained again: ``train --resume`` would go on from its
+    last step."""
+    from ..formats.run_folder import shipped_record
     from ..ml.deploy.onnx import export_onnx
     from .gate import bake_jobs
     from .workspace import Workspace
 
     work = Workspace(work_root)
     _, jobs = bake_jobs(work, template, range(seeds))
-    work.train(jobs)
+    work.train([job for job in jobs if shipped_record(job.out) is None])
     for job in jobs:
         export_onnx(job.out)
     return [job.out for job in jobs]
 
 
-def _seed_rows(per_frame: list) -> tuple[dict, list]:
-    """The trained row over seeds (each seed's mean over the frames, then mean ± std over the seeds) and each
-    seed's means; the per-seed rows taken out of the frames' rows."""
+def renderer_runs(template: str, runs: list, work_root) -> list[Path]:
+    """One R per Bake's run (``runs[K]``, seed K), trained as ``train-renderer`` trains it on the Bake's export with
+    that run's R-buffer, in the work folder's runs/preview_r/TEMPLATE_seedK (trained where missing)."""
+    from .gate import bake_jobs
+    from .workspace import RendererJob, Workspace
+
+    work = Workspace(work_root)
+    dataset, _ = bake_jobs(work, template, range(len(runs)))
+    jobs = [RendererJob(dataset, work.run_dir("preview_r", f"{template}_seed{seed}"), RENDERER_STEPS,
+                        generator=Path(run), seed=seed) for seed, run in enumerate(runs)]
+    work.train(jobs)
+    return [job.out for job in jobs]
+
+
+def _seed_rows(per_frame: list, prefix: str = SEED_ROW) -> tuple[dict, list]:
+    """A trained row over seeds (each seed's mean over the frames, then mean ± std over the seeds) and each
+    seed's means, from the frames' rows named ``prefix`` + K; those per-seed rows taken out of the frames' rows."""
     from .stats import mean_std
 
-    seeds = sorted({name for e in per_frame for name in e["rows"] if name.startswith(SEED_ROW)},
-                   key=lambda name: int(name[len(SEED_ROW):]))
+    seeds = sorted({name for e in per_frame for name in e["rows"] if name.startswith(prefix)},
+                   key=lambda name: int(name[len(prefix):]))
     per_seed = [{metric: float(np.mean([e["rows"][name][metric] for e in per_frame]))
                  for metric in per_frame[0]["rows"][name]} for name in seeds]
     for e in per_frame:
@@ -327,9 +393,9 @@ def _seed_rows(per_frame: list) -> tuple[dict, list]:
 
 def run_bench(scenes=DEFAULT_SCENES, res: int = 256, samples: int = 16, reference_spp: int = 1024,
               frames=TEST_FRAMES, out="bench/results", progress=print, seeds: int = 0, work=None,
-              trained_only: bool = False) -> dict:
+              trained_only: bool = False, with_renderer: bool = True) -> dict:
     """-> {res, samples, reference_spp, scenes: {name: {default, frames, rows: {row: {metric: mean_std}}}}}.
-    ``seeds``: Bakes per scene for the trained row (0: none)."""
+    ``seeds``: Bakes per scene for the trained rows (0: none); ``with_renderer``: ``ssnrb_r`` too."""
     from .stats import machine_facts, mean_std
     from .workspace import DEFAULT_WORK, child_lines
 
@@ -339,17 +405,19 @@ def run_bench(scenes=DEFAULT_SCENES, res: int = 256, samples: int = 16, referenc
     result = {"res": res, "samples": samples, "reference_spp": reference_spp, "scenes": {}}
     for template in scenes:
         runs = bake_runs(template, seeds, work or DEFAULT_WORK) if seeds else []
+        renderers = renderer_runs(template, runs, work or DEFAULT_WORK) if runs and with_renderer else []
         progress(f"preview-quality: {template} at {res} px, test frames {list(frames)}"
                  + (f", {len(runs)} Bakes' runs" if runs else ""))
         figure = out / f"preview_quality{suffix}_{template}.png"
         per_frame = [json.loads(line) for line in child_lines(
             __name__, [template, res, samples, reference_spp, str(figure), ",".join(map(str, frames)),
-                       ",".join(map(str, runs)), int(trained_only)], CHILD_MARK,
+                       ",".join(map(str, runs)), int(trained_only), ",".join(map(str, renderers))], CHILD_MARK,
             f"bench preview-quality's Blender process for {template}")]
         for entry in per_frame:
             progress(f"  frame {entry['frame']}: " + ", ".join(f"{name} {row['glass_l1']:.4f}"
                                                                for name, row in entry["rows"].items()))
         trained, per_seed = _seed_rows(per_frame)
+        with_r, r_per_seed = _seed_rows(per_frame, RENDERER_SEED_ROW)
         names = list(per_frame[0]["rows"])
         entry = result["scenes"][template] = {
             "default": TRAINED_ROW if trained else DEFAULT_ROW, "frames": [e["frame"] for e in per_frame],
@@ -364,6 +432,9 @@ def run_bench(scenes=DEFAULT_SCENES, res: int = 256, samples: int = 16, referenc
             entry["rows"][TRAINED_ROW] = trained
             entry["seeds"] = [{"run": str(run), "shipped": (shipped_record(run) or {}).get("shipped"), **means}
                               for run, means in zip(runs, per_seed)]
+        if with_r:
+            entry["rows"][RENDERER_ROW] = with_r
+            entry["renderer_seeds"] = [{"run": str(run), **means} for run, means in zip(renderers, r_per_seed)]
     result["machine"] = machine_facts()
     return result
 
@@ -378,7 +449,7 @@ def merge_rows(earlier: dict, measured: dict) -> dict:
             continue
         scene = merged["scenes"][name]
         scene["rows"].update(entry["rows"])
-        for key in ("seeds", "default", "figure"):
+        for key in ("seeds", "renderer_seeds", "default", "figure"):
             if key in entry:
                 scene[key] = entry[key]
     merged["machine"] = measured["machine"]
@@ -417,12 +488,13 @@ def run(args) -> int:
     res = getattr(args, "res", None) or 256
     frames = tuple(range(9, 10 * (args.frames or len(TEST_FRAMES)), 10))
     rows = tuple(getattr(args, "rows", None) or ())
-    if rows and rows != (TRAINED_ROW,):
-        raise SsnrbError(f"bench preview-quality --rows: only {TRAINED_ROW} can be measured alone (got {rows})")
+    if not set(rows) <= {TRAINED_ROW, RENDERER_ROW}:
+        raise SsnrbError(f"bench preview-quality --rows: only {TRAINED_ROW} and {RENDERER_ROW} can be measured "
+                         f"alone (got {' '.join(rows)})")
     name = "preview_quality" + ("" if res == 256 else f"_{res}")
     result = run_bench(scenes, res=res, samples=getattr(args, "samples", None) or 16, frames=frames, out=args.out,
                        seeds=getattr(args, "seeds", None) or 3, work=getattr(args, "work", None),
-                       trained_only=bool(rows))
+                       trained_only=bool(rows), with_renderer=not rows or RENDERER_ROW in rows)
     earlier = Path(args.out) / f"{name}.json"
     if rows and earlier.is_file():
         result = merge_rows(json.loads(earlier.read_text()), result)

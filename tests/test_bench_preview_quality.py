@@ -71,3 +71,30 @@ def test_a_trained_row_measured_alone_joins_the_earlier_results():
     assert merged["machine"] == {"new": 1} and earlier["scenes"]["bunny"]["default"] == "analytic_shaded_lit"
     table = preview_quality.format_markdown({**merged, "samples": 16, "reference_spp": 1024})
     assert "ssnrb_shaded (**shown**) (1 seeds; ships prior x1)" in table
+
+
+def test_the_renderer_row_is_aggregated_apart_from_the_shaded_row():
+    """ssnrb_shaded_seedK and ssnrb_r_seedK in the same frames: each prefix gathers only its own seeds, and once
+    both are taken out the frames keep only the untrained rows."""
+    def row(value):
+        return {"glass_l1": value, "glass_flip": value, "flip": value, "seconds": 1.0}
+
+    per_frame = [{"rows": {"analytic_shaded_lit": row(0.5), "ssnrb_shaded_seed0": row(0.1), "ssnrb_r_seed0": row(0.6),
+                           "ssnrb_shaded_seed1": row(0.3), "ssnrb_r_seed1": row(0.8)}},
+                 {"rows": {"analytic_shaded_lit": row(0.7), "ssnrb_shaded_seed0": row(0.3), "ssnrb_r_seed0": row(1.0),
+                           "ssnrb_shaded_seed1": row(0.5), "ssnrb_r_seed1": row(1.2)}}]
+    shaded, _ = preview_quality._seed_rows(per_frame)
+    with_r, r_seeds = preview_quality._seed_rows(per_frame, preview_quality.RENDERER_SEED_ROW)
+    assert shaded["glass_l1"]["mean"] == pytest.approx(0.3) and with_r["glass_l1"]["mean"] == pytest.approx(0.9)
+    assert [s["glass_l1"] for s in r_seeds] == pytest.approx([0.8, 1.0])
+    assert all(set(e["rows"]) == {"analytic_shaded_lit"} for e in per_frame)
+
+
+def test_rows_measured_alone_are_only_the_trained_ones():
+    import argparse
+
+    from ssnrb.errors import SsnrbError
+
+    with pytest.raises(SsnrbError, match="ssnrb_shaded and ssnrb_r"):
+        preview_quality.run(argparse.Namespace(scenes=None, res=None, frames=None, rows=["eevee_best"], out="x",
+                                               samples=None, seeds=None, work=None))
