@@ -153,8 +153,8 @@ def renderer_composite(renderer_run, shown) -> np.ndarray:
         ("opaque", inputs["opaque"]), ("glass", inputs["glass"]), ("glass_mask", inputs["glass_mask"]),
         ("direct", direct), ("screen", albedo))}
     with torch.no_grad():
-        shown_display = renderer_display_at(model, batch, torch.from_numpy(rbuffer.astype(np.float32))[None], factor)
-    radiance = display_inverse(shown_display)[0].permute(1, 2, 0).numpy()
+        display_image = renderer_display_at(model, batch, torch.from_numpy(rbuffer.astype(np.float32))[None], factor)
+    radiance = display_inverse(display_image)[0].permute(1, 2, 0).numpy()
     return np.where(glass[..., None], radiance, shown.lit)
 
 
