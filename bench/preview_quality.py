@@ -78,20 +78,12 @@ def _child(template: str, res: int, samples: int, reference_spp: int, figure: st
     as a seed-0 export draws them) render every row and print its scores as one marked line. ``runs``: the
     Bakes' run folders (comma-separated) for ``ssnrb_shaded``, ``renderers`` their R's for ``ssnrb_r``;
     ``trained_only`` "1": those rows alone (and the reference, and ``analytic_shaded_lit`` as the check)."""
-    import bpy
-
-    from ..formats.frames import SceneBounds
-    from ..ssnrb_addon import roles as roles_module
     from ..ssnrb_addon.preview import preview_size
     from .. import ensure_registered
-    from ..ssnrb_addon.scenes.builtin import build_template
+    from ..ssnrb_addon.scenes.builtin import template_with_roles
 
     ensure_registered()
-    build_template(template)
-    scene = bpy.context.scene
-    roles = roles_module.gather_roles(scene)
-    box = roles_module.scene_bounds(scene, roles)
-    bounds = SceneBounds(tuple(box["min"]), tuple(box["max"]))
+    scene, roles, bounds = template_with_roles(template)
     size = preview_size(scene, res)
     from ..ssnrb_addon import apply_state
     from ..ssnrb_addon.sampling import sample_state

@@ -44,21 +44,13 @@ def export(blend: Path, out: Path, *extra: str, frames: int = 2, res: int = 32) 
 def template_preview(template: str, samples: int, compare: bool, size: int = 64, reference_spp: int = 64) -> dict:
     """A built-in template's preview at ``size`` px in this process's bpy: EEVEE's buffers, the prior (its channels,
     points and stand-in) and a denoised Cycles render of the same view, the pieces preview.shade_composite takes."""
-    import bpy
-
-    from ssnrb.formats.frames import SceneBounds
     from ssnrb.image_space.analytic_prior import prior_channels_and_stand_in
-    from ssnrb.ssnrb_addon import roles as roles_module
     from ssnrb.ssnrb_addon.preview import (StandIn, glass_optics, preview_size, render_cycles_reference,
                                           render_preview_frame, world_environment)
-    from ssnrb.ssnrb_addon.scenes.builtin import build_template
+    from ssnrb.ssnrb_addon.scenes.builtin import template_with_roles
 
     ensure_registered()
-    build_template(template)
-    scene = bpy.context.scene
-    roles = roles_module.gather_roles(scene)
-    box = roles_module.scene_bounds(scene, roles)
-    bounds = SceneBounds(tuple(box["min"]), tuple(box["max"]))
+    scene, roles, bounds = template_with_roles(template)
     pixels = preview_size(scene, size)
     frame = render_preview_frame(scene, roles, bounds, pixels, samples, compare)
     prior, stand_in = prior_channels_and_stand_in(frame.inputs, bounds)

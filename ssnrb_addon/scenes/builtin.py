@@ -376,6 +376,18 @@ def build_template(template: str, model: str | None = None, texture: str | None 
     return scene
 
 
+def template_with_roles(template: str):
+    """Build ``template`` in this Blender: (the scene, its roles, its SceneBounds), what a bench or a test that
+    previews or renders the template starts from."""
+    from ...formats.frames import SceneBounds
+    from .. import roles as roles_module
+
+    scene = build_template(template)
+    roles = roles_module.gather_roles(scene)
+    box = roles_module.scene_bounds(scene, roles)
+    return scene, roles, SceneBounds(tuple(box["min"]), tuple(box["max"]))
+
+
 def write_template(template: str, out: str, **options) -> str:
     from pathlib import Path
 
