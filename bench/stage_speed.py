@@ -7,11 +7,11 @@ Three parts, all on this machine's 2 cores:
 - **Stages by resolution.** 256², 512², 1024² and 1920x1080 frames of tests/synthetic_dataset.py's
   two glass spheres (made in seconds at any size and aspect). For internal-resolution factors 1, 2
   and 4 the stages the preview runs (Blender side: numpy and onnxruntime, no torch): the analytic
-  prior (image_space/analytic_prior.py) and B (the trained run below, its ONNX in onnxruntime) on
-  every factor-th pixel; the guided upsampling back to full resolution (ml/refraction/upsample.py,
-  torch: the preview has none, see the accuracy part); the W2S projection and lookup
-  (ssnrb_addon/numpy_rbuffer.py) and the glass shading (ssnrb_addon/preview.shade_glass: Fresnel,
-  tint, the blurred refraction, the reflection ray's march) at full resolution. Warm, median of
+  prior (image_space/analytic_prior.py) at full resolution; B (the trained run below, its ONNX in
+  onnxruntime) on every factor-th pixel, its offset from the prior upsampled inside the glass
+  (image_space/upsample.py), the W2S projection and lookup (ssnrb_addon/numpy_rbuffer.py), all three
+  timed by onnx_inference.predict_rbuffer itself; and the glass shading (ssnrb_addon/preview.shade_glass:
+  Fresnel, tint, the blurred refraction, the reflection ray's march) at full resolution. Warm, median of
   repeats.
 - **Accuracy by factor** on a 256-px dataset exported for this (the bunny template, 40 frames,
   its 4 test frames scored): R.L1 and albedo L1 of the prior and of B, each factor's upsampled
@@ -43,44 +43,26 @@ B_ROW = "B (ssnrb-analytic/s)"
 B_OFFSET_ROW = "B's offset at 1/factor over the full-resolution prior"
 
 
-def _point_sampled(inputs: dict, factor: int) -> dict:
-    """generator_inputs' arrays at 1/factor resolution (every factor-th pixel; camera and screen unchanged)."""
-    if factor == 1:
-        return inputs
-    start = factor // 2
-    return {k: (v[..., start::factor, start::factor] if k in ("opaque", "glass", "glass_mask") else v)
-            for k, v in inputs.items()}
-
-
 def _stages(inputs: dict, channels: dict, camera: dict, bounds, network, factor: int, repeats: int) -> dict:
-    """ms of each preview stage on one frame at ``factor``."""
+    """ms of each preview stage on one frame with B at 1/``factor`` resolution, as the preview runs them: the prior
+    at full resolution, then onnx_inference.predict_rbuffer (B on the point-sampled inputs, its offset upsampled
+    inside the glass, projection and lookup; its own timings, medians over ``repeats``), then the shading."""
     import numpy as np
-    import torch
 
     from ..image_space.analytic_prior import prior_channels
-    from ..ml.refraction.upsample import glass_guide, guided_upsample
     from ..ssnrb_addon.glass_shading import GlassOptics, WorldMap
-    from ..ssnrb_addon.numpy_rbuffer import rbuffer_from_output
+    from ..ssnrb_addon.onnx_inference import predict_rbuffer
     from ..ssnrb_addon.preview import shade_glass
 
     def timed(call):
         return round(median_ms(call, repeats, warmup=1), 1)
 
-    low = _point_sampled(inputs, factor)
-    stages = {"prior": timed(lambda: prior_channels(low, bounds))}
-    feed = {"opaque": low["opaque"][None], "glass": low["glass"][None], "prior": prior_channels(low, bounds)}
-    stages["b"] = timed(lambda: network.run(feed))
-    output = network.run(feed)["output"]
-    if factor > 1:
-        guide = glass_guide(torch.from_numpy(inputs["glass"][None]))
-        low_output = torch.from_numpy(output)
-        stages["upsample"] = timed(lambda: guided_upsample(low_output, glass_guide(
-            torch.from_numpy(inputs["glass"][None])), factor))
-        output = guided_upsample(low_output, guide, factor).numpy()
-    else:
-        stages["upsample"] = 0.0
-    stages["lookup"] = timed(lambda: rbuffer_from_output("ssnrb", output[0], inputs, bounds))
-    points = rbuffer_from_output("ssnrb", output[0], inputs, bounds)["coordinates"]
+    stages = {"prior": timed(lambda: prior_channels(inputs, bounds))}
+    prior = prior_channels(inputs, bounds)
+    runs = [predict_rbuffer(network, inputs, prior=prior, factor=factor) for _ in range(repeats + 1)][1:]
+    for name, key in (("b", "B"), ("upsample", "upsampling"), ("lookup", "projection + lookup")):
+        stages[name] = round(float(np.median([run["milliseconds"].get(key, 0.0) for run in runs])), 1)
+    points = runs[-1]["coordinates"]
     lit = np.ascontiguousarray(inputs["screen"].transpose(1, 2, 0))
     optics = [GlassOptics(ior=1.5)] * inputs["glass"].shape[0]
     world = WorldMap(colour=(0.4, 0.6, 0.9))
@@ -158,8 +140,7 @@ def _offset_upsampled(model, batch, bounds, textures, factor, offsets: list | No
     from ..ml.refraction.upsample import glass_guide, guided_upsample, point_sampled
 
     full_prior = prior_channels(batch, bounds)
-    low = point_sampled(batch, factor)
-    low["prior"] = prior_channels(low, bounds) if factor > 1 else full_prior
+    low = point_sampled({**batch, "prior": full_prior}, factor)  # the full-resolution prior's samples, as the preview
     offset = generator_output(model, low).float()[:, :3] - low["prior"][:, PRIOR_POSITION]
     if offsets is not None:
         glass = low["glass_mask"][:, 0] > 0.5
@@ -213,8 +194,9 @@ def run_bench(work_root=None, out="bench/results", progress=print) -> dict:
 def format_markdown(result: dict) -> str:
     lines = ["# The preview's compute per stage, by resolution and internal-resolution factor", "",
              "Written by `python -m ssnrb bench stages` (bench/stage_speed.py): two glass spheres "
-             "(tests/synthetic_dataset.py), B size s on the analytic base in onnxruntime, numpy elsewhere "
-             f"(the upsampling in torch), {THREADS} threads, warm medians; load average at the end "
+             "(tests/synthetic_dataset.py), B size s on the analytic base in onnxruntime, numpy elsewhere; "
+             "the prior at full resolution, B at 1/factor with its offset upsampled inside the glass; "
+             f"{THREADS} threads, warm medians; load average at the end "
              f"{result['machine']['load_average']}.", "",
              "| size | glass px | factor | prior | B | upsample | lookup | shading | total ms |",
              "|---|---|---|---|---|---|---|---|---|"]
@@ -232,8 +214,8 @@ def format_markdown(result: dict) -> str:
                          f"{cell['albedo_l1']:.4f} |")
     lines += ["", "The prior's row keeps its stand-ins where it fails (analytic_refraction's position); B's input "
               "and the offset row take the opaque point there (prior_channels). B's mean offset from the prior over "
-              f"the glass pixels: {accuracy['b_offset_mean']:.2e} of the normalised box (side 2). The offset row costs "
-              "the prior at factor 1 plus B, upsampling, lookup and shading at its factor (the first table)."]
+              f"the glass pixels: {accuracy['b_offset_mean']:.2e} of the normalised box (side 2). The offset row is what "
+              "the preview runs (the first table's costs)."]
     clicks = result["preview"]
     second = clicks[-1]["milliseconds"]
     compute = {k: v for k, v in second.items() if k not in ("eevee", "load")}

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,13 +21,16 @@ import numpy as np
 
 from ..errors import SsnrbError
 from ..formats import run_folder
-from ..formats.frames import SceneBounds
+from ..formats.frames import OPAQUE_INPUT_LAYOUT, SceneBounds, layout_slice
+from ..formats.refraction_prior import PRIOR_POSITION
 from ..image_space import analytic_prior
+from ..image_space import upsample
 from ..image_space.glass_slots import glass_slots
 from . import numpy_rbuffer
 
 ONNXRUNTIME_INSTALL_HINT = "install it into Blender's Python: {python} -m pip install onnxruntime==1.31.1"
 GENERATOR_METHODS = ("ssnrb", "screen", "uv", "hybrid")
+OPAQUE_POSITION = layout_slice(OPAQUE_INPUT_LAYOUT, "position")
 
 
 @dataclass
@@ -179,22 +183,58 @@ def prior_and_stand_in(network: OnnxNetwork, inputs: dict[str, np.ndarray]) -> t
     return analytic_prior.prior_channels_and_stand_in(inputs, network.bounds)
 
 
+def trained_resolution(network: OnnxNetwork) -> int:
+    """The export resolution B was trained at (0 where its config does not say)."""
+    return int((network.config.get("dataset") or {}).get("resolution") or 0)
+
+
+def offset_base(network: OnnxNetwork, opaque: np.ndarray, prior: np.ndarray | None) -> np.ndarray | None:
+    """(N, 3, H, W) normalised: the point an ssnrb B adds its offset to (the prior's landing point on the analytic
+    base, the opaque point at the pixel on the opaque base), None for a B without one."""
+    model = network.config.get("model") or {}
+    if network.method != "ssnrb":
+        return None
+    if model.get("base") == "analytic" and prior is not None:
+        return prior[:, PRIOR_POSITION]
+    if model.get("base") == "opaque":
+        return opaque[:, OPAQUE_POSITION]
+    return None
+
+
 def predict_rbuffer(network: OnnxNetwork, inputs: dict[str, np.ndarray], object_textures: list | None = None,
-                    prior: np.ndarray | None = None, screen: np.ndarray | None = None) -> dict:
+                    prior: np.ndarray | None = None, screen: np.ndarray | None = None, factor: int = 1) -> dict:
     """B's R-buffer of one frame from generator_inputs' arrays: run the ONNX B, then project and look up.
 
     A B on the analytic base also takes ``prior`` (prior_of's array; computed here when not given),
     returned as the result's ``prior`` (PRIOR_CHANNELS, H, W). ``screen``: the image looked up
-    (numpy_rbuffer.rbuffer_from_output; default the frame's albedo screen texture).
+    (numpy_rbuffer.rbuffer_from_output; default the frame's albedo screen texture). ``factor``: B runs on every
+    factor-th pixel (image_space/upsample.py) and its offset from its base, upsampled inside the glass, is added to
+    the full-resolution base (the prior stays at full resolution: it is not smooth enough to upsample); a B without
+    a base runs at full resolution. The result also holds the ``factor`` used and the ``milliseconds`` of each stage.
     """
     feed = {"opaque": inputs["opaque"][None], "glass": inputs["glass"][None]}
-    if packs_glass(network):  # as many slots as overlap: the graph would pack them to as many (and no fewer)
-        feed["glass"] = glass_slots(feed["glass"])
     if needs_prior(network):
         feed["prior"] = prior_of(network, inputs) if prior is None else prior
-    output = network.run(feed)["output"][0]
-    result = numpy_rbuffer.rbuffer_from_output(network.method, output, inputs, network.bounds, object_textures,
+    base = offset_base(network, feed["opaque"], feed.get("prior"))
+    factor = factor if base is not None else 1
+    low = {name: upsample.point_sampled(value, factor) for name, value in feed.items()}
+    milliseconds = {}
+    start = time.perf_counter()
+    if packs_glass(network):  # as many slots as overlap: the graph would pack them to as many (and no fewer)
+        low["glass"] = glass_slots(low["glass"])
+    output = network.run(low)["output"]
+    milliseconds["B"] = (time.perf_counter() - start) * 1e3
+    if factor > 1:
+        start = time.perf_counter()
+        offset = output[:, :3] - upsample.point_sampled(base, factor)
+        glass = inputs["glass_mask"][None, 0] > 0.5
+        output = base + upsample.guided_upsample(offset, upsample.glass_guide(feed["glass"]), factor, where=glass)
+        milliseconds["upsampling"] = (time.perf_counter() - start) * 1e3
+    start = time.perf_counter()
+    result = numpy_rbuffer.rbuffer_from_output(network.method, output[0], inputs, network.bounds, object_textures,
                                                screen)
+    milliseconds["projection + lookup"] = (time.perf_counter() - start) * 1e3
     if "prior" in feed:
         result["prior"] = feed["prior"][0]
+    result["factor"], result["milliseconds"] = factor, milliseconds
     return result

@@ -3,7 +3,8 @@
 B runs from the run folder's generator.onnx with onnxruntime, projection and lookup in
 numpy (onnx_inference.py, numpy_rbuffer.py): Blender's Python needs no torch. A B trained
 on the analytic base gets the analytic prior of the frame, computed in numpy by the code
-training used (image_space/analytic_prior.py) and timed as its own stage, "prior".
+training used (image_space/analytic_prior.py) and timed as its own stage, "prior". B itself runs at the
+resolution it was trained at, its offset from the prior upsampled to the preview's (image_space/upsample.py).
 
 The networks were trained on Cycles exports; the preview feeds them EEVEE buffers made
 with the same instrumented materials, and only channels that agree between the two
@@ -61,7 +62,9 @@ class PreviewResult:
     world: object = None             # glass_shading.WorldMap: what a ray leaving the screen sees
 
     def timing_text(self) -> str:
-        return "; ".join(f"{name} {ms:.1f} ms" for name, ms in self.milliseconds.items())
+        factor = self.prediction.get("factor", 1)
+        return "; ".join(f"{name} {ms:.1f} ms" for name, ms in self.milliseconds.items()) + (
+            f" (B at 1/{factor} resolution)" if factor > 1 else "")
 
 
 def _image_to_blender(name: str, rgb: np.ndarray, alpha: np.ndarray | None = None):
@@ -427,7 +430,9 @@ def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0
     renders them all (render.FrameRenderer.render_preview).
     """
     from ..formats.frames import SceneBounds, load_object_textures
-    from .onnx_inference import needs_prior, open_run_generator, predict_rbuffer, prior_and_stand_in
+    from ..image_space.upsample import internal_factor
+    from .onnx_inference import (needs_prior, open_run_generator, predict_rbuffer, prior_and_stand_in,
+                                 trained_resolution)
 
     if shading not in SHADINGS:
         raise SsnrbError(f"unknown preview shading {shading!r}; choose one of {', '.join(SHADINGS)}")
@@ -467,7 +472,10 @@ def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0
     start = time.perf_counter()
     # Looked up in EEVEE's lit glass-free image (hybrid: the object textures where the point is hidden;
     # uv: the object textures, albedo only), so the R-buffer's texture is the refraction shown.
-    predicted = predict_rbuffer(network, inputs, object_textures, prior, screen=images["lit"].transpose(2, 0, 1))
+    # B sees the frame at the resolution it was trained at (image_space/upsample.internal_factor)
+    factor = internal_factor(*inputs["glass_mask"].shape[-2:], trained_resolution(network))
+    predicted = predict_rbuffer(network, inputs, object_textures, prior, screen=images["lit"].transpose(2, 0, 1),
+                                factor=factor)
     milliseconds["B + projection + lookup"] = (time.perf_counter() - start) * 1e3
 
     start = time.perf_counter()

@@ -191,3 +191,60 @@ def test_the_onnx_b_on_the_numpy_prior_equals_the_torch_pipeline(synthetic_datas
             print(f"frame {index} {name}: max |onnx + numpy prior - torch| {difference:.2e}")
             assert difference <= 1e-4, name
         assert np.array_equal(got["valid"], expected["valid"].numpy())
+
+
+def test_the_preview_runs_b_at_its_training_resolution_over_the_full_resolution_prior(synthetic_dataset, tmp_path,
+                                                                                     one_torch_thread):
+    """onnx_inference.predict_rbuffer at factor 2 (a preview twice the size B was trained at): at the sampled pixels
+    it is B run on the sampled inputs, exactly; everywhere it is the full-resolution prior plus B's upsampled offset,
+    so B of size none (the prior alone) gives the full-resolution prior at any factor, where upsampling the point
+    itself would blur the refraction (bench/results/stage_speed.md)."""
+    pytest.importorskip("onnxruntime")
+    import numpy as np
+
+    from ssnrb.formats import contract
+    from ssnrb.formats.frames import generator_inputs, load_frame
+    from ssnrb.ml.deploy.onnx import export_onnx
+    from ssnrb.ssnrb_addon import onnx_inference
+
+    trained, prior_only = tmp_path / "trained", tmp_path / "prior"
+    train(synthetic_dataset, method="ssnrb", steps=2, out_dir=trained, base="analytic", **SETTINGS)
+    save_random_head(trained)
+    train(synthetic_dataset, method="ssnrb", size="none", out_dir=prior_only, base="analytic", device="cpu",
+          progress=False)
+    manifest = contract.read_manifest(synthetic_dataset)
+    networks = {}
+    for run in (trained, prior_only):
+        export_onnx(run)
+        networks[run.name] = onnx_inference.open_run_generator(run, threads=1)
+    assert onnx_inference.trained_resolution(networks["trained"]) == 32
+    index = contract.frames_of_split(manifest, "test")[0]
+    inputs = generator_inputs(load_frame(synthetic_dataset, index, manifest), len(manifest["glass"]),
+                              networks["trained"].bounds)
+    glass = inputs["glass_mask"][0] > 0.5
+
+    network = networks["trained"]
+    full, half = (onnx_inference.predict_rbuffer(network, inputs, factor=factor) for factor in (1, 2))
+    sampled = {name: value[None][..., 1::2, 1::2] for name, value in (("opaque", inputs["opaque"]),
+                                                                      ("glass", inputs["glass"]),
+                                                                      ("prior", full["prior"]))}
+    at_samples = network.bounds.denormalise(network.run(sampled)["output"][0])
+    difference = np.abs(half["coordinates"][:, 1::2, 1::2] - at_samples)[:, glass[1::2, 1::2]]
+    assert glass[1::2, 1::2].sum() > 20 and difference.max() <= 1e-5
+    # between the samples B's offset is interpolated: the randomised head moves B's point far from the prior's, and
+    # at half resolution B lands near where it lands at full (broken variant: the offset dropped, the prior alone)
+    prior_point = network.bounds.denormalise(full["prior"][:3])
+    moved = float(np.linalg.norm(full["coordinates"] - prior_point, axis=0)[glass].mean())
+    apart = float(np.linalg.norm(half["coordinates"] - full["coordinates"], axis=0)[glass].mean())
+    print(f"B's point from the prior's {moved:.4f}, half resolution from full {apart:.4f}")
+    assert moved > 0.1 and apart < 0.1 * moved
+
+    network = networks["prior"]
+    full, quarter = (onnx_inference.predict_rbuffer(network, inputs, factor=factor) for factor in (1, 4))
+    assert np.array_equal(quarter["coordinates"][:, glass], full["coordinates"][:, glass])
+    # the prior's own point upsampled from every 4th pixel instead: refraction is not smooth enough for that
+    from ssnrb.image_space.upsample import glass_guide, guided_upsample
+
+    position = full["prior"][None, :3]
+    blurred = guided_upsample(position[..., 2::4, 2::4], glass_guide(inputs["glass"][None]), 4)[0]
+    assert float(np.abs(network.bounds.denormalise(blurred) - full["coordinates"])[:, glass].mean()) > 0.01

@@ -1,4 +1,5 @@
-"""Guided upsampling of B's output (ml/refraction/upsample.py) against a per-pixel loop written from the definition."""
+"""Guided upsampling of B's output (image_space/upsample.py and its torch wrapper ml/refraction/upsample.py) against a
+per-pixel loop written from the definition."""
 
 import math
 
@@ -6,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from ssnrb.image_space import upsample as numpy_upsample
 from ssnrb.ml.refraction.upsample import GUIDE_SIGMA, glass_guide, guided_upsample, point_sampled
 
 
@@ -14,9 +16,9 @@ def _brute_force(low: np.ndarray, guide: np.ndarray, factor: int, sigma: float) 
     every low pixel within one low pixel of a full pixel weighs tent(dy) tent(dx) exp(-|g - g_low|^2 / 2 sigma^2)."""
     channels, h, w = low.shape
     start = factor // 2
-    out = np.zeros((channels, h * factor, w * factor))
-    for y in range(h * factor):
-        for x in range(w * factor):
+    out = np.zeros((channels,) + guide.shape[-2:])
+    for y in range(guide.shape[-2]):
+        for x in range(guide.shape[-1]):
             total, weights = np.zeros(channels), 0.0
             for j in range(h):
                 for k in range(w):
@@ -30,10 +32,8 @@ def _brute_force(low: np.ndarray, guide: np.ndarray, factor: int, sigma: float) 
                     weights += weight
             if weights > 1e-8:
                 out[:, y, x] = total / weights
-            else:  # the nearest sample
-                j = min(max(round((y - start) / factor), 0), h - 1)
-                k = min(max(round((x - start) / factor), 0), w - 1)
-                out[:, y, x] = low[:, j, k]
+            else:  # the sample of the pixel's cell
+                out[:, y, x] = low[:, min(y // factor, h - 1), min(x // factor, w - 1)]
     return out
 
 
@@ -75,3 +75,38 @@ def test_point_sampling_keeps_the_screen_texture_and_factor_one_is_the_identity(
     assert low["screen"] is batch["screen"] and low["V"] is batch["V"]
     assert point_sampled(batch, 1) is batch
     assert glass_guide(batch["glass"]).shape == (1, 7, 8, 8)
+
+
+@pytest.mark.parametrize("size, factor", [((13, 11), 2), ((14, 21), 4), ((36, 64), 30)])
+def test_sizes_the_factor_does_not_divide_match_the_definition(size, factor):
+    """The preview's factor is its size over B's training resolution (1920x1080 over 64 px: 30), which need not
+    divide the image: the last cells are partial."""
+    rng = np.random.default_rng(factor)
+    guide = rng.random((2,) + size) * 0.1
+    guide[0, :, size[1] // 2:] += 1.0
+    low = rng.random((3,) + numpy_upsample.point_sampled(guide, factor).shape[-2:])
+    expected = _brute_force(low, guide, factor, GUIDE_SIGMA)
+    result = numpy_upsample.guided_upsample(low[None], guide[None], factor)[0]
+    assert result.shape == (3,) + size
+    assert np.abs(result - expected).max() < 1e-9
+
+
+def test_only_the_pixels_asked_for_are_upsampled_and_the_rest_keep_their_cell_value():
+    rng = np.random.default_rng(3)
+    guide, low = rng.random((1, 2, 20, 24)) * 0.1, rng.random((1, 3, 5, 6))
+    where = np.zeros((20, 24), bool)
+    where[3:11, 5:17] = True
+    everywhere = numpy_upsample.guided_upsample(low, guide, 4)
+    some = numpy_upsample.guided_upsample(low, guide, 4, where=where)
+    assert np.array_equal(some[..., where], everywhere[..., where])
+    cells = low[..., np.arange(20) // 4, :][..., np.arange(24) // 4]
+    assert np.array_equal(some[..., ~where], cells[..., ~where])
+    assert np.abs(everywhere - cells)[..., ~where].max() > 0.05  # the rest would have changed, had it been asked for
+    assert numpy_upsample.guided_upsample(low.astype(np.float32), guide, 4).dtype == np.float32
+
+
+def test_the_internal_factor_is_the_larger_side_over_the_training_resolution():
+    factor = numpy_upsample.internal_factor
+    assert factor(144, 256, 64) == 4 and factor(256, 256, 64) == 4 and factor(1080, 1920, 64) == 30
+    assert factor(64, 64, 64) == 1 and factor(32, 48, 64) == 1 and factor(512, 288, 128) == 4
+    assert factor(256, 256, 0) == 1  # a run that does not say what it was trained at runs at full resolution

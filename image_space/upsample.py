@@ -1,0 +1,112 @@
+"""A network run at a lower internal resolution: the rule that picks the factor, and the joint bilateral upsampling.
+
+A network trained on a W-px export sees the scene at W px; run on a larger image it sees smaller features than it
+learned. So B and R run on every ``factor``-th pixel of the G-buffers, the factor being the image's larger side over
+the training resolution (``internal_factor``), and what they output returns to full resolution by joint bilateral
+upsampling (Kopf et al., *Joint bilateral upsampling*, SIGGRAPH 2007) guided by full-resolution G-buffers: each pixel
+takes the low-resolution values of its 3x3 neighbours, weighted by a bilinear tent in low-resolution pixels times
+exp(-|guide - guide_low|^2 / (2 sigma^2)), so a value never leaks across a glass silhouette or a crease.
+G-buffers are point-sampled, not averaged: a mean of positions across an edge is a point on no surface.
+
+Numpy, for both sides: the preview runs it without torch, ml/refraction/upsample.py wraps it for tensors.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..formats.frames import GLASS_INPUT_LAYOUT, OPAQUE_INPUT_LAYOUT, layout_slice
+
+# the range weight's width in normalised scene units (positions) and normal differences; a 64-px
+# pixel of the bunny is ~0.03 of the box
+GUIDE_SIGMA = 0.05
+_FRONT_POSITION = layout_slice(GLASS_INPUT_LAYOUT, "front.position")
+_FRONT_NORMAL = layout_slice(GLASS_INPUT_LAYOUT, "front.normal")
+_COVERAGE = layout_slice(GLASS_INPUT_LAYOUT, "coverage")
+_OPAQUE_POSITION = layout_slice(OPAQUE_INPUT_LAYOUT, "position")
+_OPAQUE_NORMAL = layout_slice(OPAQUE_INPUT_LAYOUT, "normal")
+_OPAQUE_COVERAGE = layout_slice(OPAQUE_INPUT_LAYOUT, "coverage")
+
+
+def internal_factor(height: int, width: int, trained_resolution: int) -> int:
+    """The internal-resolution factor of a network trained at ``trained_resolution`` px run on a height x width
+    image: its larger side over the training resolution, rounded (1 at the training size or below)."""
+    if trained_resolution <= 0:
+        return 1
+    return max(1, round(max(height, width) / trained_resolution))
+
+
+def point_sampled(image: np.ndarray, factor: int) -> np.ndarray:
+    """(..., H, W) -> (..., ceil((H - factor // 2) / factor), ...): the pixel nearest each low-resolution pixel's
+    centre (pixel j * factor + factor // 2)."""
+    if factor == 1:
+        return image
+    start = factor // 2
+    return image[..., start::factor, start::factor]
+
+
+def glass_guide(glass: np.ndarray) -> np.ndarray:
+    """(N, 7, H, W) from glass (N, L, Cg, H, W): the coverage-weighted sums over layers of the glass front position
+    and normal, and the layer count (scaled so a silhouette weighs like a large jump in position). Continuous
+    inside an object, a jump at every silhouette and crease, whatever the layer order."""
+    coverage = glass[:, :, _COVERAGE]
+    return np.concatenate([(glass[:, :, _FRONT_POSITION] * coverage).sum(1),
+                           (glass[:, :, _FRONT_NORMAL] * coverage).sum(1),
+                           coverage.sum(1) * (4 * GUIDE_SIGMA)], axis=1)
+
+
+def frame_guide(opaque: np.ndarray, glass: np.ndarray) -> np.ndarray:
+    """(N, 14, H, W): the opaque surface's position, normal and coverage beside ``glass_guide``: R's shading
+    changes at opaque silhouettes and creases as well as at the glass's."""
+    coverage = opaque[:, _OPAQUE_COVERAGE]
+    return np.concatenate([opaque[:, _OPAQUE_POSITION] * coverage, opaque[:, _OPAQUE_NORMAL] * coverage,
+                           coverage * (4 * GUIDE_SIGMA), glass_guide(glass)], axis=1)
+
+
+def guided_upsample(low: np.ndarray, guide: np.ndarray, factor: int, sigma: float = GUIDE_SIGMA,
+                    where: np.ndarray | None = None) -> np.ndarray:
+    """Joint bilateral upsampling of ``low`` (N, C, h, w), ``point_sampled`` at ``factor`` from an image the size of
+    ``guide`` (N, G, H, W), to (N, C, H, W), in ``low``'s dtype. Where every neighbour's range weight vanishes, and
+    outside ``where`` ((N, H, W) or (H, W) bool: the pixels that need it), the low-resolution value of the pixel's
+    cell stands."""
+    n, channels, h, w = low.shape
+    height, width = guide.shape[-2:]
+    if factor == 1:
+        return low
+    start = factor // 2
+    cell_rows = np.minimum(np.arange(height) // factor, h - 1)
+    cell_cols = np.minimum(np.arange(width) // factor, w - 1)
+    result = low[:, :, cell_rows][:, :, :, cell_cols]  # the cell's value (nearest)
+    chosen = np.ones((n, height, width), bool) if where is None else np.broadcast_to(where, (n, height, width))
+    frame, row, col = np.nonzero(chosen)
+    if not len(frame):
+        return result
+    dtype = low.dtype
+    guide_low = np.ascontiguousarray(point_sampled(guide, factor).transpose(0, 2, 3, 1), dtype).reshape(n * h * w, -1)
+    values_low = np.ascontiguousarray(low.transpose(0, 2, 3, 1)).reshape(n * h * w, channels)
+    guide_here = np.ascontiguousarray(guide.transpose(0, 2, 3, 1)[frame, row, col], dtype)  # (M, G)
+    # low-resolution pixel j holds full-resolution pixel j * factor + start; pixel i lies at (i - start) / factor
+    cell_row, cell_col = row // factor, col // factor
+    u, v = ((row - start) / factor - cell_row).astype(dtype), ((col - start) / factor - cell_col).astype(dtype)
+    scale = dtype.type(-1.0 / (2 * sigma * sigma))
+    numerator = np.zeros((len(frame), channels), dtype)
+    denominator = np.zeros(len(frame), dtype)
+    one = dtype.type(1.0)
+    for dy in (-1, 0, 1):
+        j = cell_row + dy
+        tent_rows = np.where((j >= 0) & (j < h), np.maximum(0, one - np.abs(u - dy)), 0).astype(dtype, copy=False)
+        for dx in (-1, 0, 1):
+            k = cell_col + dx
+            tent = tent_rows * np.where((k >= 0) & (k < w), np.maximum(0, one - np.abs(v - dx)), 0).astype(dtype)
+            near = np.flatnonzero(tent > 0)  # factor 2 never reaches the second cell, a sample only its own
+            if not len(near):
+                continue
+            index = (frame[near] * h + np.clip(j[near], 0, h - 1)) * w + np.clip(k[near], 0, w - 1)
+            difference = guide_here[near] - guide_low[index]
+            weight = tent[near] * np.exp(np.einsum("mg,mg->m", difference, difference) * scale)
+            numerator[near] += weight[:, None] * values_low[index]
+            denominator[near] += weight
+    kept = denominator > 1e-8
+    smooth = numerator[kept] / denominator[kept, None]
+    result[frame[kept], :, row[kept], col[kept]] = smooth
+    return result
