@@ -214,8 +214,8 @@ def format_markdown(result: dict) -> str:
                          f"{cell['albedo_l1']:.4f} |")
     lines += ["", "The prior's row keeps its stand-ins where it fails (analytic_refraction's position); B's input "
               "and the offset row take the opaque point there (prior_channels). B's mean offset from the prior over "
-              f"the glass pixels: {accuracy['b_offset_mean']:.2e} of the normalised box (side 2). The offset row is what "
-              "the preview runs (the first table's costs)."]
+              f"the glass pixels: {accuracy['b_offset_mean']:.2e} of the normalised box (side 2). The offset row is "
+              "what the preview runs (the first table's costs)."]
     clicks = result["preview"]
     second = clicks[-1]["milliseconds"]
     compute = {k: v for k, v in second.items() if k not in ("eevee", "load")}

@@ -918,22 +918,33 @@ def prior_channels_and_stand_in(inputs: dict, bounds: SceneBounds, options: Anal
     return np.concatenate([np.asarray(c, _F32) for c in channels], axis=1), traced["position"]
 
 
+def opaque_marcher(inputs: dict, bounds: SceneBounds, options: AnalyticOptions | None = None,
+                   threads: int | None = None):
+    """-> march(origins, directions): rays (M, 3) from world ``origins`` marched against one frame's opaque depth
+    buffer (glass ignored), with the prior's march, in slices on ``threads`` -> (hit (M,) bool, position (M, 3)
+    world of the hit). The buffers' tables are built once, for every set of rays marched. The preview's reflection
+    rays."""
+    b = _Buffers(_batched(inputs), bounds, glass_tables=False)
+    tracer = _Tracer(b, options or AnalyticOptions())
+
+    def march(origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        origins, directions = np.asarray(origins, _F32), _normalise(np.asarray(directions, _F32))
+
+        def part(rays):
+            outcome, t, _, _ = tracer.march(np.zeros(len(rays), np.int64), origins[rays], directions[rays],
+                                         glass=False, stand_in=False)
+            return outcome == _OPAQUE, t
+
+        marched = _in_slices(part, np.arange(len(origins)), threads)
+        hit = np.concatenate([p[0] for p in marched]) if marched else np.zeros(0, bool)
+        t = np.concatenate([p[1] for p in marched]) if marched else np.zeros(0, _F32)
+        return hit, np.where(hit[:, None], origins + t[:, None] * directions, 0.0).astype(_F32)
+
+    return march
+
+
 def trace_to_opaque(inputs: dict, bounds: SceneBounds, origins: np.ndarray, directions: np.ndarray,
                     options: AnalyticOptions | None = None, threads: int | None = None
                     ) -> tuple[np.ndarray, np.ndarray]:
-    """March rays (M, 3) from world ``origins`` against one frame's opaque depth buffer (glass ignored), with
-    the prior's march, in slices on ``threads``: -> (hit (M,) bool, position (M, 3) world of the hit). The
-    preview's reflection rays."""
-    b = _Buffers(_batched(inputs), bounds, glass_tables=False)
-    tracer = _Tracer(b, options or AnalyticOptions())
-    origins, directions = np.asarray(origins, _F32), _normalise(np.asarray(directions, _F32))
-
-    def march(rays):
-        outcome, t, _, _ = tracer.march(np.zeros(len(rays), np.int64), origins[rays], directions[rays], glass=False,
-                                     stand_in=False)
-        return outcome == _OPAQUE, t
-
-    marched = _in_slices(march, np.arange(len(origins)), threads)
-    hit = np.concatenate([part[0] for part in marched]) if marched else np.zeros(0, bool)
-    t = np.concatenate([part[1] for part in marched]) if marched else np.zeros(0, _F32)
-    return hit, np.where(hit[:, None], origins + t[:, None] * directions, 0.0).astype(_F32)
+    """opaque_marcher's march of one set of rays."""
+    return opaque_marcher(inputs, bounds, options, threads)(origins, directions)

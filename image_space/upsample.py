@@ -64,11 +64,11 @@ def frame_guide(opaque: np.ndarray, glass: np.ndarray) -> np.ndarray:
 
 
 def guided_upsample(low: np.ndarray, guide: np.ndarray, factor: int, sigma: float = GUIDE_SIGMA,
-                    where: np.ndarray | None = None) -> np.ndarray:
+                    where: np.ndarray | None = None, low_weight: np.ndarray | None = None) -> np.ndarray:
     """Joint bilateral upsampling of ``low`` (N, C, h, w), ``point_sampled`` at ``factor`` from an image the size of
-    ``guide`` (N, G, H, W), to (N, C, H, W), in ``low``'s dtype. Where every neighbour's range weight vanishes, and
-    outside ``where`` ((N, H, W) or (H, W) bool: the pixels that need it), the low-resolution value of the pixel's
-    cell stands."""
+    ``guide`` (N, G, H, W), to (N, C, H, W), in ``low``'s dtype. ``low_weight`` (N, h, w): a weight per
+    low-resolution value (0 where it has none). Where every neighbour's weight vanishes, and outside ``where``
+    ((N, H, W) or (H, W) bool: the pixels that need it), the low-resolution value of the pixel's cell stands."""
     n, channels, h, w = low.shape
     height, width = guide.shape[-2:]
     if factor == 1:
@@ -84,6 +84,7 @@ def guided_upsample(low: np.ndarray, guide: np.ndarray, factor: int, sigma: floa
     dtype = low.dtype
     guide_low = np.ascontiguousarray(point_sampled(guide, factor).transpose(0, 2, 3, 1), dtype).reshape(n * h * w, -1)
     values_low = np.ascontiguousarray(low.transpose(0, 2, 3, 1)).reshape(n * h * w, channels)
+    weight_low = None if low_weight is None else np.asarray(low_weight, dtype).reshape(n * h * w)
     guide_here = np.ascontiguousarray(guide.transpose(0, 2, 3, 1)[frame, row, col], dtype)  # (M, G)
     # low-resolution pixel j holds full-resolution pixel j * factor + start; pixel i lies at (i - start) / factor
     cell_row, cell_col = row // factor, col // factor
@@ -104,6 +105,8 @@ def guided_upsample(low: np.ndarray, guide: np.ndarray, factor: int, sigma: floa
             index = (frame[near] * h + np.clip(j[near], 0, h - 1)) * w + np.clip(k[near], 0, w - 1)
             difference = guide_here[near] - guide_low[index]
             weight = tent[near] * np.exp(np.einsum("mg,mg->m", difference, difference) * scale)
+            if weight_low is not None:
+                weight = weight * weight_low[index]
             numerator[near] += weight[:, None] * values_low[index]
             denominator[near] += weight
     kept = denominator > 1e-8

@@ -24,6 +24,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..image_space import upsample
+
 _F32 = np.float32
 # B3-spline taps of the à trous pyramid: a kernel of variance 1 at spacing 1, 4**l at spacing 2**l
 _B3 = np.array([1.0, 4.0, 6.0, 4.0, 1.0], _F32) / _F32(16.0)
@@ -42,6 +44,15 @@ FULL_RESOLUTION_LEVELS = 3
 # a share of the image's height, by why it gave up: a ray lost off the screen sees, on average, what lies around
 # where it left it. bench/results/design_choices.md.
 STAND_IN_SIGMA = {"off_screen": 0.2, "no_hit": 0.025, "tir": 0.025}
+# The mirrored rays are traced on every k-th pixel of a larger image, k = its larger side // REFLECTION_TRACE_SIZE,
+# and their colour upsampled inside the glass: Fresnel weighs the reflection a few per cent at most angles, and at
+# 512 px k = 2 moved glass L1 by 0.1 % (bench/results/design_choices.md).
+REFLECTION_TRACE_SIZE = 256
+
+
+def reflection_factor(height: int, width: int) -> int:
+    """The internal-resolution factor of the mirrored rays of a height x width image (REFLECTION_TRACE_SIZE)."""
+    return max(1, max(height, width) // REFLECTION_TRACE_SIZE)
 
 
 @dataclass(frozen=True)
@@ -291,6 +302,26 @@ def reflected_directions(surface: GlassSurface, pixels: np.ndarray | None = None
     """The mirrored view ray at the nearest front, (H,W,3), or (M,3) at the ``pixels`` (HxW bool) only."""
     v, n = (surface.view, surface.normal) if pixels is None else (surface.view[pixels], surface.normal[pixels])
     return _normalised(v - 2.0 * np.sum(v * n, axis=-1, keepdims=True) * n)
+
+
+def upsampled_reflection(reflected_at, covered: np.ndarray, glass: np.ndarray, factor: int) -> np.ndarray:
+    """HxWx3: the reflection ``reflected_at(pixels)`` (HxW bool -> (count, 3)) traced on every ``factor``-th pixel of
+    the glass (``covered``) and upsampled inside it, guided by the glass fronts of ``glass`` (L, Cg, H, W: B's glass
+    inputs; image_space/upsample.py); a pixel with no traced sample among its neighbours (glass thinner than the
+    factor) is traced itself. Zero off the glass."""
+    sampled = np.zeros_like(covered)
+    start = factor // 2
+    sampled[start::factor, start::factor] = covered[start::factor, start::factor]
+    low = np.zeros((1, 4) + upsample.point_sampled(covered, factor).shape, np.float32)
+    low[0, :3, sampled[start::factor, start::factor]] = reflected_at(sampled)  # (K, 3): the mask's axis comes first
+    low[0, 3] = sampled[start::factor, start::factor]
+    up = upsample.guided_upsample(low, upsample.glass_guide(glass[None]), factor, where=covered,
+                                  low_weight=low[:, 3])[0]
+    reflection = np.where(covered[..., None], up[:3].transpose(1, 2, 0), np.float32(0.0))
+    alone = covered & (up[3] < 0.5)
+    if alone.any():
+        reflection[alone] = reflected_at(alone)
+    return reflection
 
 
 def blur_sigma_pixels(roughness: np.ndarray, exit_to_hit: np.ndarray, hit_depth: np.ndarray, height: int,

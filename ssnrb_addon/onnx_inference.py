@@ -228,7 +228,11 @@ def predict_rbuffer(network: OnnxNetwork, inputs: dict[str, np.ndarray], object_
         start = time.perf_counter()
         offset = output[:, :3] - upsample.point_sampled(base, factor)
         glass = inputs["glass_mask"][None, 0] > 0.5
-        output = base + upsample.guided_upsample(offset, upsample.glass_guide(feed["glass"]), factor, where=glass)
+        if offset.any():  # B of size none is its base exactly
+            offset = upsample.guided_upsample(offset, upsample.glass_guide(feed["glass"]), factor, where=glass)
+            output = base + offset
+        else:
+            output = base.copy()
         milliseconds["upsampling"] = (time.perf_counter() - start) * 1e3
     start = time.perf_counter()
     result = numpy_rbuffer.rbuffer_from_output(network.method, output[0], inputs, network.bounds, object_textures,

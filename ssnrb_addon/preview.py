@@ -219,17 +219,19 @@ def glass_optics(roles) -> list:
 
 def shade_glass(gbuffer: dict, inputs: dict, camera: dict, points, lit: np.ndarray, optics: list, world, bounds,
                 escaped=None, fresnel: bool = True, transmittance: bool = True, back_fresnel: bool = False,
-                escaped_directions=None, lights=(), blur_floor=None) -> dict:
+                escaped_directions=None, lights=(), blur_floor=None, reflection_factor: int | None = None) -> dict:
     """The glass term of the composite (glass_shading.py) around the refracted points ``points`` (3,H,W world,
     B's or a traced oracle's); ``world``: glass_shading.WorldMap; ``escaped`` (HxW bool): glass pixels whose
     refracted ray has no point on screen and sees the world along its exit direction (from the G-buffer's
     two interfaces, or ``escaped_directions`` HxWx3 where a tracer knows them); ``blur_floor`` (HxW pixels): the
-    least blur of each pixel's refracted lookup (a stand-in's: StandIn); ``lights``: the scene's
+    least blur of each pixel's refracted lookup (a stand-in's: StandIn); ``reflection_factor``: the mirrored rays are
+    traced on every factor-th pixel and their colour upsampled (glass_shading.upsampled_reflection; None:
+    glass_shading.reflection_factor of the image); ``lights``: the scene's
     emitters (scene_emitters), which a smooth glass shows where its refracted ray (from the exit towards its
     point) or its mirrored ray meets one first: neither image has them (EEVEE draws no light as a surface).
     -> {'glass' HxWx3 (zero off the glass), 'surface', 'refraction', 'reflection'}."""
     from . import glass_shading as gs
-    from ..image_space.analytic_prior import trace_to_opaque
+    from ..image_space.analytic_prior import opaque_marcher
     from .numpy_rbuffer import camera_depth, project_to_ndc
 
     height, width = lit.shape[:2]
@@ -268,15 +270,26 @@ def shade_glass(gbuffer: dict, inputs: dict, camera: dict, points, lit: np.ndarr
 
     reflection = np.zeros(lit.shape, np.float32)
     if covered.any():  # the mirrored ray's first opaque hit on screen, else the world along it
-        directions = gs.reflected_directions(surface, covered)
         scale = float(np.linalg.norm(np.subtract(bounds.high, bounds.low)))
-        origins = surface.position[covered] + directions * np.float32(1e-3 * scale)
-        hit, position = trace_to_opaque(inputs, bounds, origins, directions)
-        hit_ndc, on_screen = project_to_ndc(position.T[:, :, None], inputs["V"], inputs["P"])
-        rx, ry = gs.ndc_to_texel(hit_ndc[:, :, 0], width, height)
-        reflected = np.where((hit & on_screen[0, :, 0])[:, None], gs.bilinear(lit, rx, ry), world(directions))
-        reflection[covered] = with_lights(reflected, covered, origins, directions,  # nearer than the opaque hit
-                                          np.where(hit, np.linalg.norm(position - origins, axis=-1), np.inf), "glossy")
+        march_to_opaque = opaque_marcher(inputs, bounds)  # its tables built once for both sets of rays
+
+        def reflected_at(pixels):
+            """The reflection of the ``pixels`` (HxW bool, covered) -> (their count, 3)."""
+            directions = gs.reflected_directions(surface, pixels)
+            origins = surface.position[pixels] + directions * np.float32(1e-3 * scale)
+            hit, position = march_to_opaque(origins, directions)
+            hit_ndc, on_screen = project_to_ndc(position.T[:, :, None], inputs["V"], inputs["P"])
+            rx, ry = gs.ndc_to_texel(hit_ndc[:, :, 0], width, height)
+            reflected = np.where((hit & on_screen[0, :, 0])[:, None], gs.bilinear(lit, rx, ry), world(directions))
+            return with_lights(reflected, pixels, origins, directions,  # nearer than the opaque hit
+                               np.where(hit, np.linalg.norm(position - origins, axis=-1), np.inf), "glossy")
+
+        if reflection_factor is None:
+            reflection_factor = gs.reflection_factor(height, width)
+        if reflection_factor == 1:
+            reflection[covered] = reflected_at(covered)
+        else:
+            reflection = gs.upsampled_reflection(reflected_at, covered, inputs["glass"], reflection_factor)
     glass = gs.composite_glass(surface, refraction, reflection, fresnel=fresnel, transmittance=transmittance,
                                back_fresnel=back_fresnel)
     return {"glass": glass, "surface": surface, "refraction": refraction, "reflection": reflection}
@@ -306,7 +319,8 @@ class StandIn:
 
 
 def shade_composite(frame: "PreviewFrame", points, has_point, optics: list, world, bounds, compare: bool,
-                    stand_in: StandIn | None = None, refraction_kept=None) -> tuple[np.ndarray, dict]:
+                    stand_in: StandIn | None = None, refraction_kept=None, reflection_factor: int | None = None
+                    ) -> tuple[np.ndarray, dict]:
     """The button's image with glass shading, from refracted ``points`` (3,H,W world) usable where ``has_point``
     (HxW bool). Where a glass pixel has no point: with the comparison (``compare``) EEVEE's own refraction given
     the absorption it ignores, without it the shaded lookup at ``stand_in``, blurred (bench/results/
@@ -324,7 +338,8 @@ def shade_composite(frame: "PreviewFrame", points, has_point, optics: list, worl
     elif not compare:
         escaped = missing
     shaded = shade_glass(frame.gbuffer, frame.inputs, frame.camera, points, frame.images["lit"], optics, world,
-                         bounds, escaped=escaped, lights=frame.lights, blur_floor=blur_floor)
+                         bounds, escaped=escaped, lights=frame.lights, blur_floor=blur_floor,
+                         reflection_factor=reflection_factor)
     glass = shaded["glass"]
     if refraction_kept is not None:
         keep, refraction = refraction_kept

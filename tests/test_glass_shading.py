@@ -182,3 +182,43 @@ def test_the_world_map_reads_blenders_equirectangular_convention():
     np.testing.assert_allclose(gs.WorldMap(image)(seam[None])[0], 0.5 * (image[3, 0] + image[3, -1]), atol=1e-5)
     np.testing.assert_allclose(gs.WorldMap(colour=(0.2, 0.3, 0.4))(directions[:2, :2]), np.full((2, 2, 3), [0.2, 0.3, 0.4]),
                                rtol=1e-6)
+
+
+def _flat_glass(covered: np.ndarray) -> np.ndarray:
+    """B's glass inputs (1, Cg, H, W) of one flat glass object covering ``covered``: its guide is flat inside."""
+    from ssnrb.formats.frames import GLASS_INPUT_LAYOUT, layout_slice
+
+    channels = sum(size for _, size in GLASS_INPUT_LAYOUT)
+    glass = np.zeros((1, channels) + covered.shape, np.float32)
+    glass[0, layout_slice(GLASS_INPUT_LAYOUT, "coverage")] = covered
+    glass[0, layout_slice(GLASS_INPUT_LAYOUT, "front.normal").start + 2] = covered
+    return glass
+
+
+def test_the_reflection_traced_on_every_kth_pixel_is_upsampled_and_thin_glass_is_traced_itself():
+    """shade_glass's reflection at a lower internal resolution (upsampled_reflection), against the reflection
+    traced at every pixel, where the reflection is linear across the glass (reproduced exactly but at the glass's
+    rim cells) and where the glass is thinner than the factor (each of its pixels traced itself)."""
+    height, width, factor = 40, 48, 4
+    rows, cols = np.mgrid[0:height, 0:width].astype(np.float32)
+    colour = np.stack([rows / height, cols / width, 0.25 + 0.5 * rows / height], axis=-1)
+    covered = np.zeros((height, width), bool)
+    covered[5:35, 6:40] = True     # a pane
+    covered[2:38, 44] = True       # a rod one pixel wide, between the samples' columns (every 4th from 2)
+    traced = []
+
+    def reflected_at(pixels):
+        traced.append(int(pixels.sum()))
+        return colour[pixels]
+
+    result = gs.upsampled_reflection(reflected_at, covered, _flat_glass(covered), factor)
+    assert traced[0] == covered[2::4, 2::4].sum()  # the samples first
+    rod = covered.copy()
+    rod[:, :44] = False
+    assert traced[1:] == [rod.sum()] and np.array_equal(result[rod], colour[rod])  # the rod: no sample near it
+    inner = np.zeros_like(covered)
+    inner[6:31, 6:38] = True  # pixels whose bilinear neighbours are all samples inside the pane
+    assert np.abs(result[inner] - colour[inner]).max() < 1e-5
+    assert np.abs(result[covered] - colour[covered]).max() < 0.06  # the rim: the nearest samples, a cell off at most
+    assert not result[~covered].any()
+    assert traced[0] + sum(traced[1:]) < covered.sum() / 8  # a sixteenth of the pane's rays, plus the rod's
