@@ -187,6 +187,23 @@ def test_preview_of_an_analytic_base_run_computes_the_prior_in_numpy(outcome, on
     expected = bounds.denormalise(output[0]).numpy()
     assert np.abs(arrays["coordinates"] - expected).max() <= 1e-4 * max(1.0, float(np.abs(expected).max()))
 
+    # at twice the training size (48 px for a 24-px export) B sees every 2nd pixel: torch's B there, its offset from
+    # the full-resolution prior upsampled (ml/refraction/upsample.py) and added to it, against the ONNX preview
+    from ssnrb.ml.refraction.upsample import glass_guide, guided_upsample
+
+    assert outcome["analytic_larger_factor"] == 2
+    arrays = dict(np.load(work / "analytic_larger_arrays.npz"))
+    batch = {name: torch.from_numpy(arrays[name])[None] for name in ("opaque", "glass", "V", "P")}
+    with torch.no_grad():
+        prior = prior_channels(batch, bounds)
+        low_prior = prior[..., 1::2, 1::2]
+        output = model(batch["opaque"][..., 1::2, 1::2], batch["glass"][..., 1::2, 1::2], low_prior)
+        position = prior[:, :3] + guided_upsample(output[:, :3] - low_prior[:, :3], glass_guide(batch["glass"]), 2)
+    glass = arrays["glass_mask"]
+    expected = bounds.denormalise(position[0]).numpy()
+    assert glass.sum() > 20
+    assert np.abs(arrays["coordinates"] - expected)[:, glass].max() <= 1e-4 * max(1.0, float(np.abs(expected).max()))
+
 
 def test_corrupt_onnx_and_unexpected_errors_reach_the_artist_as_one_line(outcome):
     report = outcome["corrupt_report"]

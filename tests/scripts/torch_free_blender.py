@@ -199,6 +199,11 @@ analytic = preview_module.run_preview(scene, str(analytic_run), to_images=False,
 result["analytic_seconds"] = time.perf_counter() - started
 np.savez(work / "analytic_preview_arrays.npz", **{name: analytic.inputs[name] for name in ("opaque", "glass", "V", "P")},
          prior=analytic.prediction["prior"], coordinates=analytic.prediction["coordinates"])
+# the same run previewed at twice its training size: B on every 2nd pixel, its offset upsampled (image_space/upsample.py)
+larger = preview_module.run_preview(scene, str(analytic_run), to_images=False, threads=1, resolution=48)
+np.savez(work / "analytic_larger_arrays.npz", **{name: larger.inputs[name] for name in ("opaque", "glass", "V", "P")},
+         glass_mask=larger.glass_mask, prior=larger.prediction["prior"], coordinates=larger.prediction["coordinates"])
+result["analytic_larger_factor"] = larger.prediction["factor"]
 result.update(analytic_timings=sorted(analytic.milliseconds), analytic_mask_pixels=int(analytic.mask.sum()),
               analytic_glass_pixels=int(analytic.glass_mask.sum()),
               analytic_prior_valid=float(analytic.prediction["prior"][5][analytic.glass_mask].mean()),
