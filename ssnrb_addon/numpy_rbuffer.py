@@ -39,10 +39,16 @@ def _bilinear(texture: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return top * (1.0 - wy) + bottom * wy
 
 
-def lookup(texture: np.ndarray, ndc: np.ndarray) -> np.ndarray:
-    """Bilinear texture (C,kH,kW) at NDC (2,H,W) -> (C,H,W); off-screen reads the border."""
+def lookup(texture: np.ndarray, ndc: np.ndarray, where: np.ndarray | None = None) -> np.ndarray:
+    """Bilinear texture (C,kH,kW) at NDC (2,H,W) -> (C,H,W); off-screen reads the border. ``where`` ((1,)H,W bool):
+    only those pixels are read, the rest are 0 (the glass: a frame's R-buffer texture is zero off it)."""
     height, width = texture.shape[-2:]
     ndc = np.asarray(ndc, np.float32)
+    if where is not None:
+        where = np.asarray(where, bool).reshape(ndc.shape[-2:])
+        result = np.zeros((texture.shape[0],) + ndc.shape[-2:], np.float32)
+        result[:, where] = lookup(texture, ndc[:, where][:, None])[:, 0]
+        return result
     x = ((ndc[0] + 1.0) * width - 1.0) * 0.5
     y = ((1.0 - ndc[1]) * height - 1.0) * 0.5  # NDC y is up, row 0 is the top
     return _bilinear(texture, x, y)
@@ -112,12 +118,12 @@ def rbuffer_from_output(method: str, output: np.ndarray, inputs: dict, bounds: S
     if method == "ssnrb":
         coordinates = bounds.denormalise(output[:3])
         ndc, in_frustum = project_to_ndc(coordinates, inputs["V"], inputs["P"])
-        texture = lookup(screen, ndc)
+        texture = lookup(screen, ndc, glass)
     elif method == "screen":
         coordinates = output[:2]
         ndc = np.clip(coordinates, -NDC_LIMIT, NDC_LIMIT)
         in_frustum = (np.abs(ndc) <= 1.0).all(axis=0, keepdims=True)
-        texture = lookup(screen, ndc)
+        texture = lookup(screen, ndc, glass)
     elif method == "uv":
         coordinates = output[:2]
         index = output[2:].argmax(axis=0)[None]
