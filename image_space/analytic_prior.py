@@ -571,13 +571,14 @@ class _Tracer:
         t_hi = _take(ts, k)
         t_lo = np.where(k > 0, _take(ts, np.maximum(k - 1, 0)), _F32(0.0))
         t = _F32(0.5) * (t_lo + t_hi)
-        t_front, read_front, w_front = self.refine("front", frame, layer, origin, direction, t_lo, t_hi, t,
-                                                   self.o.exit_steps, missing_is_beyond=False)
-        t_back, read_back, w_back = self.refine("back", frame, layer, origin, direction, t_lo, t_hi, t,
-                                                self.o.exit_steps, missing_is_beyond=True)
-        t = np.where(use_front, t_front, t_back)
-        read = np.where(use_front[:, None], read_front, read_back)
-        weight = np.where(use_front, w_front, w_back)
+        read = np.zeros((len(t), b.front.shape[1]), _F32)
+        weight = np.zeros(len(t), _F32)
+        # each ray refined on the surface it crossed only (a ray's refinement does not depend on the others')
+        for kind, rays in (("front", np.flatnonzero(use_front)), ("back", np.flatnonzero(~use_front))):
+            if len(rays):
+                t[rays], read[rays], weight[rays] = self.refine(
+                    kind, frame[rays], layer[rays], origin[rays], direction[rays], t_lo[rays], t_hi[rays], t[rays],
+                    self.o.exit_steps, missing_is_beyond=kind == "back")
         point = origin + t[:, None] * direction
         normal = np.where(weight[:, None] > 0, _normalise(read[:, 3:6]), self.fallback_normal(frame, point, direction))
         return point, normal
