@@ -312,6 +312,10 @@ def upsampled_reflection(reflected_at, covered: np.ndarray, glass: np.ndarray, f
     sampled = np.zeros_like(covered)
     start = factor // 2
     sampled[start::factor, start::factor] = covered[start::factor, start::factor]
+    if not sampled.any():  # glass too small to hold a sample: every pixel traced
+        reflection = np.zeros(covered.shape + (3,), np.float32)
+        reflection[covered] = reflected_at(covered)
+        return reflection
     low = np.zeros((1, 4) + upsample.point_sampled(covered, factor).shape, np.float32)
     low[0, :3, sampled[start::factor, start::factor]] = reflected_at(sampled)  # (K, 3): the mask's axis comes first
     low[0, 3] = sampled[start::factor, start::factor]

@@ -23,8 +23,7 @@ from ..errors import SsnrbError
 from ..formats import run_folder
 from ..formats.frames import OPAQUE_INPUT_LAYOUT, SceneBounds, layout_slice
 from ..formats.refraction_prior import PRIOR_POSITION
-from ..image_space import analytic_prior
-from ..image_space import upsample
+from ..image_space import analytic_prior, upsample
 from ..image_space.glass_slots import glass_slots
 from . import numpy_rbuffer
 

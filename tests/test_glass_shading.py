@@ -222,3 +222,5 @@ def test_the_reflection_traced_on_every_kth_pixel_is_upsampled_and_thin_glass_is
     assert np.abs(result[covered] - colour[covered]).max() < 0.06  # the rim: the nearest samples, a cell off at most
     assert not result[~covered].any()
     assert traced[0] + sum(traced[1:]) < covered.sum() / 8  # a sixteenth of the pane's rays, plus the rod's
+    only_rod = gs.upsampled_reflection(reflected_at, rod, _flat_glass(rod), factor)  # no sample on the glass at all
+    assert traced[-1] == rod.sum() and np.array_equal(only_rod[rod], colour[rod]) and not only_rod[~rod].any()
