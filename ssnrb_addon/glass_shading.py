@@ -48,6 +48,8 @@ STAND_IN_SIGMA = {"off_screen": 0.2, "no_hit": 0.025, "tir": 0.025}
 # and their colour upsampled inside the glass: Fresnel weighs the reflection a few per cent at most angles, and at
 # 512 px k = 2 moved glass L1 by 0.1 % (bench/results/design_choices.md).
 REFLECTION_TRACE_SIZE = 256
+# where a mirrored ray hits no opaque surface, a light up to this many scene diagonals away is still seen along it
+REFLECTION_REACH_CAP = 1e3
 
 
 def reflection_factor(height: int, width: int) -> int:
@@ -305,24 +307,27 @@ def reflected_directions(surface: GlassSurface, pixels: np.ndarray | None = None
 
 
 def upsampled_reflection(reflected_at, covered: np.ndarray, glass: np.ndarray, factor: int) -> np.ndarray:
-    """HxWx3: the reflection ``reflected_at(pixels)`` (HxW bool -> (count, 3)) traced on every ``factor``-th pixel of
-    the glass (``covered``) and upsampled inside it, guided by the glass fronts of ``glass`` (L, Cg, H, W: B's glass
-    inputs; image_space/upsample.py); a pixel with no traced sample among its neighbours (glass thinner than the
-    factor) is traced itself. Zero off the glass."""
+    """HxWxC: what ``reflected_at(pixels)`` (HxW bool -> (count, C), finite) gives for the mirrored rays, traced on
+    every ``factor``-th pixel of the glass (``covered``) and upsampled inside it, guided by the glass fronts of
+    ``glass`` (L, Cg, H, W: B's glass inputs; image_space/upsample.py); a pixel with no traced sample among its
+    neighbours (glass thinner than the factor) is traced itself. Zero off the glass."""
     sampled = np.zeros_like(covered)
     start = factor // 2
     sampled[start::factor, start::factor] = covered[start::factor, start::factor]
     if not sampled.any():  # glass too small to hold a sample: every pixel traced
-        reflection = np.zeros(covered.shape + (3,), np.float32)
-        reflection[covered] = reflected_at(covered)
+        values = reflected_at(covered)
+        reflection = np.zeros(covered.shape + values.shape[1:], np.float32)
+        reflection[covered] = values
         return reflection
-    low = np.zeros((1, 4) + upsample.point_sampled(covered, factor).shape, np.float32)
-    low[0, :3, sampled[start::factor, start::factor]] = reflected_at(sampled)  # (K, 3): the mask's axis comes first
-    low[0, 3] = sampled[start::factor, start::factor]
+    values = reflected_at(sampled)
+    channels = values.shape[1]
+    low = np.zeros((1, channels + 1) + upsample.point_sampled(covered, factor).shape, np.float32)
+    low[0, :channels, sampled[start::factor, start::factor]] = values  # (K, C): the mask's axis comes first
+    low[0, channels] = sampled[start::factor, start::factor]
     up = upsample.guided_upsample(low, upsample.glass_guide(glass[None]), factor, where=covered,
-                                  low_weight=low[:, 3])[0]
-    reflection = np.where(covered[..., None], up[:3].transpose(1, 2, 0), np.float32(0.0))
-    alone = covered & (up[3] < 0.5)
+                                  low_weight=low[:, channels])[0]
+    reflection = np.where(covered[..., None], up[:channels].transpose(1, 2, 0), np.float32(0.0))
+    alone = covered & (up[channels] < 0.5)
     if alone.any():
         reflection[alone] = reflected_at(alone)
     return reflection

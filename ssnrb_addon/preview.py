@@ -273,23 +273,31 @@ def shade_glass(gbuffer: dict, inputs: dict, camera: dict, points, lit: np.ndarr
         scale = float(np.linalg.norm(np.subtract(bounds.high, bounds.low)))
         march_to_opaque = opaque_marcher(inputs, bounds)  # its tables built once for both sets of rays
 
-        def reflected_at(pixels):
-            """The reflection of the ``pixels`` (HxW bool, covered) -> (their count, 3)."""
+        def mirrored_rays(pixels):
             directions = gs.reflected_directions(surface, pixels)
-            origins = surface.position[pixels] + directions * np.float32(1e-3 * scale)
+            return surface.position[pixels] + directions * np.float32(1e-3 * scale), directions
+
+        def reflected_at(pixels):
+            """The ``pixels``' (HxW bool, covered) mirrored rays: their first opaque hit on screen, else the world
+            along them, and how far the hit is (REFLECTION_REACH_CAP x the scene where none) -> (their count, 4)."""
+            origins, directions = mirrored_rays(pixels)
             hit, position = march_to_opaque(origins, directions)
             hit_ndc, on_screen = project_to_ndc(position.T[:, :, None], inputs["V"], inputs["P"])
             rx, ry = gs.ndc_to_texel(hit_ndc[:, :, 0], width, height)
             reflected = np.where((hit & on_screen[0, :, 0])[:, None], gs.bilinear(lit, rx, ry), world(directions))
-            return with_lights(reflected, pixels, origins, directions,  # nearer than the opaque hit
-                               np.where(hit, np.linalg.norm(position - origins, axis=-1), np.inf), "glossy")
+            reach = np.where(hit, np.linalg.norm(position - origins, axis=-1),
+                             np.float32(gs.REFLECTION_REACH_CAP * scale))
+            return np.concatenate([reflected, reach[:, None]], axis=1)
 
         if reflection_factor is None:
             reflection_factor = gs.reflection_factor(height, width)
         if reflection_factor == 1:
-            reflection[covered] = reflected_at(covered)
-        else:
-            reflection = gs.upsampled_reflection(reflected_at, covered, inputs["glass"], reflection_factor)
+            traced = reflected_at(covered)
+        else:  # the lights below stay at every pixel: a highlight is smaller than the mirrored rays' spacing
+            traced = gs.upsampled_reflection(reflected_at, covered, inputs["glass"], reflection_factor)[covered]
+        origins, directions = mirrored_rays(covered)
+        reflection[covered] = with_lights(traced[:, :3], covered, origins, directions, traced[:, 3],  # nearer than
+                                          "glossy")                                                 # the opaque hit
     glass = gs.composite_glass(surface, refraction, reflection, fresnel=fresnel, transmittance=transmittance,
                                back_fresnel=back_fresnel)
     return {"glass": glass, "surface": surface, "refraction": refraction, "reflection": reflection}

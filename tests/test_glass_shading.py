@@ -201,7 +201,8 @@ def test_the_reflection_traced_on_every_kth_pixel_is_upsampled_and_thin_glass_is
     rim cells) and where the glass is thinner than the factor (each of its pixels traced itself)."""
     height, width, factor = 40, 48, 4
     rows, cols = np.mgrid[0:height, 0:width].astype(np.float32)
-    colour = np.stack([rows / height, cols / width, 0.25 + 0.5 * rows / height], axis=-1)
+    # colour and the hit's distance, as shade_glass traces them
+    colour = np.stack([rows / height, cols / width, 0.25 + 0.5 * rows / height, 3.0 + cols / width], axis=-1)
     covered = np.zeros((height, width), bool)
     covered[5:35, 6:40] = True     # a pane
     covered[2:38, 44] = True       # a rod one pixel wide, between the samples' columns (every 4th from 2)
