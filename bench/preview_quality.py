@@ -119,12 +119,13 @@ def renderer_composite(renderer_run, shown) -> np.ndarray:
     outside it. R sees what the button has: EEVEE's G-buffers and direct light, and its R-buffer texture is the
     albedo looked up at the run's refracted points (as train-renderer's R-buffer is the dataset's albedo looked up
     at the run's points). Its shading is computed at the resolution it was trained at and upsampled guided by the
-    G-buffers (renderer_display_at's factor: the preview's larger side over the export's resolution, lowered until
-    it divides the image)."""
+    G-buffers (renderer_display_at at image_space/upsample.internal_factor: the preview's larger side over the
+    export's resolution, the rule the preview's B follows)."""
     import torch
 
     from ..formats.frames import OPAQUE_INPUT_LAYOUT, layout_slice
     from ..formats.run_folder import list_checkpoints, read_checkpoint_config
+    from ..image_space.upsample import internal_factor
     from ..ml.image.display import display_inverse
     from ..ml.models.checkpoint import load_renderer
     from ..ml.models.renderer import renderer_display_at
@@ -137,10 +138,7 @@ def renderer_composite(renderer_run, shown) -> np.ndarray:
     albedo = inputs["opaque"][layout_slice(OPAQUE_INPUT_LAYOUT, "albedo")]
     rbuffer = lookup(albedo, shown.prediction["ndc"]) * glass
     direct = np.stack([shown.gbuffer[f"direct.{c}"] for c in "rgb"]).astype(np.float32)
-    height, width = glass.shape
-    factor = max(1, round(max(height, width) / trained_at))
-    while height % factor or width % factor:
-        factor -= 1
+    factor = internal_factor(*glass.shape, trained_at)
     batch = {name: torch.from_numpy(np.ascontiguousarray(value, np.float32))[None] for name, value in (
         ("opaque", inputs["opaque"]), ("glass", inputs["glass"]), ("glass_mask", inputs["glass_mask"]),
         ("direct", direct), ("screen", albedo))}
