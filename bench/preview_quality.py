@@ -38,6 +38,7 @@ scene (EEVEE at its best | SSNRB | Cycles reference | |error| maps). ``--rows ss
 
 from __future__ import annotations
 
+import functools
 import json
 import time
 from dataclasses import dataclass, replace
@@ -114,6 +115,17 @@ def _trained_rows(scene, runs, res, samples, images, rows, renderers=()) -> None
             rows[name] = {"seconds": seconds + time.perf_counter() - start}
 
 
+@functools.lru_cache(maxsize=None)
+def _renderer(renderer_run: str):
+    """(R of ``renderer_run``'s latest checkpoint, in eval mode; the export resolution it was trained at), loaded once
+    per run in a bench process, however many frames it renders."""
+    from ..formats.run_folder import list_checkpoints, read_checkpoint_config
+    from ..ml.models.checkpoint import load_renderer
+
+    checkpoint = list_checkpoints(renderer_run)[-1]
+    return load_renderer(checkpoint).eval(), int(read_checkpoint_config(checkpoint)["dataset"]["resolution"])
+
+
 def renderer_composite(renderer_run, shown) -> np.ndarray:
     """HxWx3 linear: R's image inside the glass of a preview (preview.PreviewResult), the lit glass-free image
     outside it. R sees what the button has: EEVEE's G-buffers and direct light, and its R-buffer texture is the
@@ -124,19 +136,15 @@ def renderer_composite(renderer_run, shown) -> np.ndarray:
     import torch
 
     from ..formats.frames import OPAQUE_INPUT_LAYOUT, layout_slice
-    from ..formats.run_folder import list_checkpoints, read_checkpoint_config
     from ..image_space.upsample import internal_factor
     from ..ml.image.display import display_inverse
-    from ..ml.models.checkpoint import load_renderer
     from ..ml.models.renderer import renderer_display_at
     from ..ssnrb_addon.numpy_rbuffer import lookup
 
-    checkpoint = list_checkpoints(renderer_run)[-1]
-    model = load_renderer(checkpoint).eval()
-    trained_at = int(read_checkpoint_config(checkpoint)["dataset"]["resolution"])
+    model, trained_at = _renderer(str(renderer_run))
     inputs, glass = shown.inputs, shown.glass_mask
     albedo = inputs["opaque"][layout_slice(OPAQUE_INPUT_LAYOUT, "albedo")]
-    rbuffer = lookup(albedo, shown.prediction["ndc"]) * glass
+    rbuffer = lookup(albedo, shown.prediction["ndc"], glass)
     direct = np.stack([shown.gbuffer[f"direct.{c}"] for c in "rgb"]).astype(np.float32)
     factor = internal_factor(*glass.shape, trained_at)
     batch = {name: torch.from_numpy(np.ascontiguousarray(value, np.float32))[None] for name, value in (

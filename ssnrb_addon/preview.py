@@ -273,14 +273,16 @@ def shade_glass(gbuffer: dict, inputs: dict, camera: dict, points, lit: np.ndarr
         scale = float(np.linalg.norm(np.subtract(bounds.high, bounds.low)))
         march_to_opaque = opaque_marcher(inputs, bounds)  # its tables built once for both sets of rays
 
-        def mirrored_rays(pixels):
-            directions = gs.reflected_directions(surface, pixels)
-            return surface.position[pixels] + directions * np.float32(1e-3 * scale), directions
+        # every glass pixel's mirrored ray, made once; ray_of: a pixel's row in them
+        mirrored = gs.reflected_directions(surface, covered)
+        starts = surface.position[covered] + mirrored * np.float32(1e-3 * scale)
+        ray_of = np.full(covered.shape, -1, np.int64)
+        ray_of[covered] = np.arange(len(mirrored))
 
         def reflected_at(pixels):
             """The ``pixels``' (HxW bool, covered) mirrored rays: their first opaque hit on screen, else the world
             along them, and how far the hit is (REFLECTION_REACH_CAP x the scene where none) -> (their count, 4)."""
-            origins, directions = mirrored_rays(pixels)
+            origins, directions = starts[ray_of[pixels]], mirrored[ray_of[pixels]]
             hit, position = march_to_opaque(origins, directions)
             hit_ndc, on_screen = project_to_ndc(position.T[:, :, None], inputs["V"], inputs["P"])
             rx, ry = gs.ndc_to_texel(hit_ndc[:, :, 0], width, height)
@@ -295,9 +297,8 @@ def shade_glass(gbuffer: dict, inputs: dict, camera: dict, points, lit: np.ndarr
             traced = reflected_at(covered)
         else:  # the lights below stay at every pixel: a highlight is smaller than the mirrored rays' spacing
             traced = gs.upsampled_reflection(reflected_at, covered, inputs["glass"], reflection_factor)[covered]
-        origins, directions = mirrored_rays(covered)
-        reflection[covered] = with_lights(traced[:, :3], covered, origins, directions, traced[:, 3],  # nearer than
-                                          "glossy")                                                 # the opaque hit
+        reflection[covered] = with_lights(traced[:, :3], covered, starts, mirrored, traced[:, 3],  # nearer than
+                                          "glossy")                                                # the opaque hit
     glass = gs.composite_glass(surface, refraction, reflection, fresnel=fresnel, transmittance=transmittance,
                                back_fresnel=back_fresnel)
     return {"glass": glass, "surface": surface, "refraction": refraction, "reflection": reflection}
