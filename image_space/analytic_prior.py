@@ -187,8 +187,8 @@ class _Buffers:
         np.maximum.at(ior, surface, g("ior")[:, :, 0].reshape(-1, pixels)[surface, pixel])
         self.ior = ior.reshape(self.n, self.layers) + _F32(1.0)
         self.box_low, self.box_high = np.asarray(bounds.low, _F32), np.asarray(bounds.high, _F32)
-        self._tap_rows = np.array([[0.0, 0.0, 1.0, 1.0]], _F32)
-        self._tap_cols = np.array([[0.0, 1.0, 0.0, 1.0]], _F32)
+        self._tap_rows = np.array([[0.0], [0.0], [1.0], [1.0]], _F32)  # the four bilinear taps, on the first axis
+        self._tap_cols = np.array([[0.0], [1.0], [0.0], [1.0]], _F32)
         self.diagonal = float(_norm(self.box_high - self.box_low))
         # the glass objects' own triangles where the inputs carry them, padding dropped once per frame and layer
         meshes = batch.get("glass_mesh")
@@ -230,71 +230,76 @@ class _Buffers:
 
     def _pyramid(self, planes):
         """Per level l (tiles of 2**l pixels) each of ``planes`` ((N, H, W) array, its reduce ufunc, the value
-        where nothing is) reduced over the tile: a list of tuples of (N, H_l, W_l) arrays."""
-        levels = [tuple(plane for plane, _, _ in planes)]
-        while max(levels[-1][0].shape[1:]) > 1:
-            n, h, w = levels[-1][0].shape
-            pad = ((0, 0), (0, h % 2), (0, w % 2))
-            levels.append(tuple(
-                reduce.reduce(reduce.reduce(np.pad(plane, pad, constant_values=empty)
-                                            .reshape(n, (h + h % 2) // 2, 2, (w + w % 2) // 2, 2), axis=4), axis=2)
-                for plane, (_, reduce, empty) in zip(levels[-1], planes)))
-        return levels
+        where nothing is) reduced over the tile, every level of a plane in one flat array (so a read at many
+        levels is one gather): -> (flat planes, their reduce ufuncs, per level its offset, height and width)."""
+        reduces = [reduce for _, reduce, _ in planes]
+        level = [plane for plane, _, _ in planes]
+        levels = [level]
+        while max(level[0].shape[1:]) > 1:
+            h, w = level[0].shape[1:]
+            padded = [np.pad(plane, ((0, 0), (0, h % 2), (0, w % 2)), constant_values=empty) if h % 2 or w % 2
+                      else plane for plane, (_, _, empty) in zip(level, planes)]
+            level = [reduce(reduce(q[:, 0::2, 0::2], q[:, 0::2, 1::2]), reduce(q[:, 1::2, 0::2], q[:, 1::2, 1::2]))
+                     for q, reduce in zip(padded, reduces)]
+            levels.append(level)
+        flat = [np.concatenate([lv[i].reshape(-1) for lv in levels]) for i in range(len(planes))]
+        sizes = np.array([lv[0][0].size for lv in levels], np.int64)
+        offsets = np.concatenate([[0], np.cumsum(sizes * self.n)[:-1]]).astype(np.int64)
+        shapes = np.array([lv[0].shape[1:] for lv in levels], np.int64)
+        return flat, reduces, offsets, shapes[:, 0], shapes[:, 1]
 
     def _opaque_pyramid(self):
-        """Per level l: each tile's nearest opaque depth and largest footprint radius, (N, H_l, W_l) each; +inf
-        and 0 where nothing is covered."""
+        """Per level l: each tile's nearest opaque depth and largest footprint radius; +inf and 0 where nothing
+        is covered (_pyramid's)."""
         depth = np.where(self.opaque_ok, self.opaque[:, 6], _INF).reshape(self.n, self.h, self.w)
         radius = np.where(self.opaque_ok, self.opaque[:, 7], _F32(0.0)).reshape(self.n, self.h, self.w)
         return self._pyramid([(depth, np.minimum, np.inf), (radius, np.maximum, 0.0)])
 
     @cached_property
     def glass_pyramid(self):
-        """Per level l: each tile's lowest and highest glass layer whose front is there, in any peel, (N, H_l, W_l)
-        each; the layer count and -1 where no glass is."""
+        """Per level l: each tile's lowest and highest glass layer whose front is there, in any peel; the layer
+        count and -1 where no glass is (_pyramid's)."""
         layer = self.peel_layer.reshape(self.n, self.peels, self.h, self.w)
         lowest = np.where(layer >= 0, layer, self.layers).min(1)
         return self._pyramid([(lowest, np.minimum, self.layers), (layer.max(1), np.maximum, -1)])
 
-    def _over_box(self, levels, reductions, frame, ndc0, ndc1):
-        """Per ray the ``reductions`` ((ufunc, initial, dtype) per plane of the pyramid ``levels``) over the tiles
-        under the screen box of a march from NDC ``ndc0`` to ``ndc1`` (M, 2): the 2 x 2 tiles at the level whose
-        tiles are as large as the box, which cover it, a pixel of margin around it (a step between the two ends
-        may round into the next pixel)."""
-        col, row = self.pixel_of(np.stack([ndc0, ndc1]))  # (2, M) each
-        c0, c1 = (np.clip(c, 0, self.w - 1).astype(np.int64) for c in (col.min(0) - 1, col.max(0) + 1))
-        r0, r1 = (np.clip(r, 0, self.h - 1).astype(np.int64) for r in (row.min(0) - 1, row.max(0) + 1))
+    def _over_box(self, pyramid, frame, ends):
+        """Per ray each plane of ``pyramid`` (_pyramid's) reduced over the tiles under the screen box of a march
+        between the NDC ``ends`` ((x, y), each (2, M): its first and last point): the 2 x 2 tiles at the level
+        whose tiles are as large as the box, which cover it, a pixel of margin around it (a step between the two
+        ends may round into the next pixel)."""
+        planes, reduces, offsets, heights, widths = pyramid
+        col, row = self.pixel_of_xy(*ends)  # (2, M) each
+        c0, c1 = (np.minimum(np.maximum(c, 0), self.w - 1).astype(np.int64) for c in (col.min(0) - 1, col.max(0) + 1))
+        r0, r1 = (np.minimum(np.maximum(r, 0), self.h - 1).astype(np.int64) for r in (row.min(0) - 1, row.max(0) + 1))
         span = np.maximum(c1 - c0, r1 - r0) + 1
-        level = np.minimum(np.ceil(np.log2(span)).astype(np.int64), len(levels) - 1)
-        reduced = [np.full(len(frame), initial, dtype) for _, initial, dtype in reductions]
-        for l in np.unique(level):
-            ids = np.flatnonzero(level == l)
-            f = frame[ids]
-            for rows in (r0[ids] >> l, r1[ids] >> l):
-                for cols in (c0[ids] >> l, c1[ids] >> l):
-                    for out, plane, (reduce, _, _) in zip(reduced, levels[l], reductions):
-                        out[ids] = reduce(out[ids], plane[f, rows, cols])
+        level = np.minimum(np.ceil(np.log2(span)).astype(np.int64), len(offsets) - 1)
+        width = widths[level]
+        base = offsets[level] + frame * heights[level] * width
+        reduced = None
+        for rows in (r0 >> level, r1 >> level):
+            for cols in (c0 >> level, c1 >> level):
+                values = [np.take(plane, base + rows * width + cols) for plane in planes]
+                reduced = values if reduced is None else [reduce(a, v) for a, v, reduce in zip(reduced, values, reduces)]
         return reduced
 
-    def in_front_of_opaque(self, frame, ndc0, ndc1, deepest, reach):
-        """Whether a march from NDC ``ndc0`` to ``ndc1`` (M, 2), its view depth at most ``deepest`` (M,), stays
+    def in_front_of_opaque(self, frame, ends, deepest, reach):
+        """Whether a march between the NDC ``ends`` (as _over_box's), its view depth at most ``deepest`` (M,), stays
         farther in front of every opaque surface point under its screen box than the march's footprint test
         reaches (``reach`` pixels' footprints), so it cannot hit the opaque surface: the box's min-depth tiles
         decide, conservatively."""
         if not len(frame):
             return np.zeros(0, bool)
-        nearest, widest = self._over_box(self.opaque_pyramid, ((np.minimum, np.inf, _F32), (np.maximum, 0.0, _F32)),
-                                         frame, ndc0, ndc1)
+        nearest, widest = self._over_box(self.opaque_pyramid, frame, ends)
         slack = _F32(1e-4 * self.diagonal)
         return nearest - deepest > reach * widest + slack
 
-    def no_glass_but(self, frame, ndc0, ndc1, layer):
-        """Whether no glass front but layer ``layer``'s (M,) is under the screen box of a march from NDC ``ndc0``
-        to ``ndc1``: a march that may not enter that layer (inside it) then hits no glass."""
+    def no_glass_but(self, frame, ends, layer):
+        """Whether no glass front but layer ``layer``'s (M,) is under the screen box of a march between the NDC
+        ``ends`` (as _over_box's): a march that may not enter that layer (inside it) then hits no glass."""
         if not len(frame):
             return np.zeros(0, bool)
-        lowest, highest = self._over_box(self.glass_pyramid, ((np.minimum, self.layers, np.int64),
-                                                              (np.maximum, -1, np.int64)), frame, ndc0, ndc1)
+        lowest, highest = self._over_box(self.glass_pyramid, frame, ends)
         return (highest < 0) | ((lowest == layer) & (highest == layer))
 
     def affine(self, matrices, row, frame, points, homogeneous=1.0):
@@ -307,6 +312,17 @@ class _Buffers:
             r = matrices[frame, row].reshape((len(frame),) + (1,) * (points.ndim - 2) + (4,))
             r = tuple(r[..., i] for i in range(4))
         return points[..., 0] * r[0] + points[..., 1] * r[1] + points[..., 2] * r[2] + _F32(homogeneous) * r[3]
+
+    def affine_xyz(self, matrices, row, frame, x, y, z, homogeneous=1.0):
+        """affine's arithmetic on components ``x``, ``y``, ``z`` (..., M) whose last axis is the rays'
+        (``frame`` (M,)): each ray's matrix row broadcasts over the leading axes."""
+        r = matrices[0, row] if self.n == 1 else tuple(matrices[frame, row, i] for i in range(4))
+        return x * r[0] + y * r[1] + z * r[2] + _F32(homogeneous) * r[3]
+
+    def ndc_xy_of(self, frame, x, y, z):
+        """ndc_xy of points given as components (..., M), rays on the last axis."""
+        w = np.maximum(self.affine_xyz(self.clip, 3, frame, x, y, z), _F32(EPS))
+        return self.affine_xyz(self.clip, 0, frame, x, y, z) / w, self.affine_xyz(self.clip, 1, frame, x, y, z) / w
 
     def depth_of(self, frame, points):
         return -self.affine(self.view, 2, frame, points)
@@ -328,14 +344,17 @@ class _Buffers:
     def _base(self, frame, layer):
         return frame * self.h * self.w if layer is None else (frame * self.layers + layer) * self.h * self.w
 
-    def pixel_of(self, ndc):
-        """(column, row) of the pixel holding NDC (..., 2), as floats, unclipped."""
-        return (np.floor((ndc[..., 0] + _F32(1.0)) * _F32(0.5) * self.w),
-                np.floor((_F32(1.0) - ndc[..., 1]) * _F32(0.5) * self.h))
+    def pixel_of_xy(self, x, y):
+        """(column, row) of the pixel holding NDC x, y, as floats, unclipped."""
+        return np.floor((x + _F32(1.0)) * _F32(0.5) * self.w), np.floor((_F32(1.0) - y) * _F32(0.5) * self.h)
 
     def pixel_index(self, ndc, frame, layer=None):
         """Nearest pixel of NDC (..., 2) -> (flat index, inside the image)."""
-        col, row = self.pixel_of(ndc)
+        return self.pixel_index_xy(ndc[..., 0], ndc[..., 1], frame, layer)
+
+    def pixel_index_xy(self, x, y, frame, layer=None):
+        """pixel_index of NDC given as x and y."""
+        col, row = self.pixel_of_xy(x, y)
         inside = (col >= 0) & (col < self.w) & (row >= 0) & (row < self.h)
         col = np.clip(col, 0, self.w - 1).astype(np.int64)
         row = np.clip(row, 0, self.h - 1).astype(np.int64)
@@ -355,49 +374,56 @@ class _Buffers:
             weight = (ok[index] & inside).astype(_F32)
             read = values[index] * weight[:, None]
             return (read, weight) if ray is None else (read, weight, None)
+        # the four taps on the first axis, the rays on the last (numpy's loops are slow over a short last axis)
         u = (ndc[:, 0] + _F32(1.0)) * _F32(0.5) * self.w - _F32(0.5)
         v = (_F32(1.0) - ndc[:, 1]) * _F32(0.5) * self.h - _F32(0.5)
         c0, r0 = np.floor(u), np.floor(v)
-        fu, fv = (u - c0)[:, None], (v - r0)[:, None]
-        r = r0[:, None] + self._tap_rows  # (M, 4): the four taps at once
-        c = c0[:, None] + self._tap_cols
+        fu, fv = u - c0, v - r0
+        r = r0 + self._tap_rows  # (4, M)
+        c = c0 + self._tap_cols
         tap = np.where(self._tap_rows > 0, fv, 1 - fv) * np.where(self._tap_cols > 0, fu, 1 - fu)
         inside = (r >= 0) & (r < self.h) & (c >= 0) & (c < self.w)
         base = self._base(frame, layer)
-        index = (base[:, None] + np.clip(r, 0, self.h - 1).astype(np.int64) * self.w
+        index = (base + np.clip(r, 0, self.h - 1).astype(np.int64) * self.w
                  + np.clip(c, 0, self.w - 1).astype(np.int64))
-        rows = values[index]  # (M, 4, 8)
-        present = ok[index] & inside
+        channel = np.take(values, index, axis=0).transpose(2, 0, 1)  # (8, 4, M): channel, tap, ray
+        present = np.take(ok, index) & inside
         w = tap * present.astype(_F32)
-        weight_sum = w.sum(1)
-        mean = (w[..., None] * rows).sum(1) / np.maximum(weight_sum, _F32(1e-12))[:, None]
+        weight_sum = w[0] + w[1] + w[2] + w[3]
+        scale = np.maximum(weight_sum, _F32(1e-12))
+        mean = np.empty((len(u), values.shape[1]), _F32)
+        for k, taps in enumerate(channel):
+            mean[:, k] = (w[0] * taps[0] + w[1] * taps[1] + w[2] * taps[2] + w[3] * taps[3]) / scale
         weight = (weight_sum > 1e-6).astype(_F32)
         if ray is None:
             return mean, weight
         origin, direction = ray
-        normal = rows[..., 3:6]
-        denominator = _dot(direction[:, None], normal)
+        ox, oy, oz = origin[:, 0], origin[:, 1], origin[:, 2]
+        dx, dy, dz = direction[:, 0], direction[:, 1], direction[:, 2]
+        px, py, pz, nx, ny, nz = channel[:6]
+        denominator = dx * nx + dy * ny + dz * nz
         usable = present & (np.abs(denominator) > 1e-4)
-        t = _dot(rows[..., 0:3] - origin[:, None], normal) / np.where(usable, denominator, _F32(1.0))
-        hit = origin[:, None] + t[..., None] * direction[:, None]  # (M, 4, 3)
-        hit_x, hit_y = self.ndc_xy(frame, hit)
+        t = ((px - ox) * nx + (py - oy) * ny + (pz - oz) * nz) / np.where(usable, denominator, _F32(1.0))
+        hit_x, hit_y = self.ndc_xy_of(frame, ox + t * dx, oy + t * dy, oz + t * dz)
         hu = (hit_x + _F32(1.0)) * _F32(0.5) * self.w - _F32(0.5)
         hv = (_F32(1.0) - hit_y) * _F32(0.5) * self.h - _F32(0.5)
         off_pixel = np.maximum(np.abs(hu - c), np.abs(hv - r))  # 0.5 at the tap pixel's border
         consistent = usable & (off_pixel <= 0.5 + 1e-3)
         t_consistent = np.where(consistent, t, _INF)
-        best = t_consistent.argmin(1)
-        best_t = _take(t_consistent, best)
-        nearest = np.where(usable, off_pixel, _INF).argmin(1)
-        near_enough = _take(usable, nearest) & (_take(off_pixel, nearest) <= 1.0)
+        rays = np.arange(len(u))
+        best = t_consistent.argmin(0)
+        best_t = t_consistent[best, rays]
+        nearest = np.where(usable, off_pixel, _INF).argmin(0)
+        near_enough = usable[nearest, rays] & (off_pixel[nearest, rays] <= 1.0)
         fallback = ~np.isfinite(best_t) & near_enough
         best = np.where(fallback, nearest, best)
-        best_t = np.where(fallback, _take(t, nearest), best_t)
+        best_t = np.where(fallback, t[nearest, rays], best_t)
         found = np.isfinite(best_t)
-        best_normal = _take(normal, best)
-        cosine = _dot(normal, best_normal[:, None])
-        crease = found & (present & (cosine < CREASE_COSINE)).any(1)
-        planes = {"t": np.where(found, best_t, _F32(0.0)), "found": found, "normal": best_normal, "crease": crease}
+        best_normal = [n[best, rays] for n in (nx, ny, nz)]
+        cosine = nx * best_normal[0] + ny * best_normal[1] + nz * best_normal[2]
+        crease = found & (present & (cosine < CREASE_COSINE)).any(0)
+        planes = {"t": np.where(found, best_t, _F32(0.0)), "found": found, "normal": np.stack(best_normal, axis=-1),
+                  "crease": crease}
         return mean, weight, planes
 
 
@@ -643,58 +669,62 @@ class _Tracer:
         # or none but the excluded layer under them: a segment inside a glass object among others)
         cull = not stand_in and (not marches_glass or exclude is not None)
         def steps(rays, s):
-            """t and NDC (each (R, S, ...)) of the rays' steps at screen fractions ``s`` (1, S)."""
-            k0p, k1p = k0[rays, None], k1[rays, None]
+            """t and NDC x and y (each (S, R): steps first, rays last) of the rays' steps at screen fractions
+            ``s`` (S, 1)."""
+            k0p, k1p = k0[rays], k1[rays]
             alpha = s * k1p / ((1 - s) * k0p + s * k1p)  # perspective-correct: 1/w is linear on screen
-            ts = t_enter[rays, None] + alpha * (t_exit - t_enter)[rays, None]
-            return ts, n0[rays, None] * (1 - s[..., None]) + n1[rays, None] * s[..., None]
+            ts = t_enter[rays] + alpha * (t_exit - t_enter)[rays]
+            return ts, [n0[rays, c] * (1 - s) + n1[rays, c] * s for c in (0, 1)]
 
+        # the chunk's arrays hold a step per row and a ray per column (numpy's loops are slow over a short last axis)
         for first in range(1, samples + 1, o.chunk):
             if not len(pending):
                 break
             ks = np.arange(first - 1, min(first + o.chunk, samples + 1), dtype=_F32)
-            s = (ks / _F32(samples))[None]
+            s = (ks / _F32(samples))[:, None]
             taken = np.arange(len(pending))  # the pending rays this chunk marches
             if cull:  # the chunk's steps span the screen box and depths of its first and last sample
-                t_ends, ndc_ends = steps(pending, s[:, [0, -1]])
-                deepest = b.depth_of(frame[pending], origin[pending, None] + t_ends[..., None]
-                                     * direction[pending, None]).max(1)
-                skip = b.in_front_of_opaque(frame[pending], ndc_ends[:, 0], ndc_ends[:, 1], deepest, reach[pending])
+                t_ends, ndc_ends = steps(pending, s[[0, -1]])
+                o_e, d_e = origin[pending], direction[pending]
+                deepest = -b.affine_xyz(b.view, 2, frame[pending], *(o_e[:, c] + t_ends * d_e[:, c] for c in range(3)))
+                skip = b.in_front_of_opaque(frame[pending], ndc_ends, deepest.max(0), reach[pending])
                 if marches_glass:
                     ids = np.flatnonzero(skip)
-                    skip[ids] = b.no_glass_but(frame[pending[ids]], ndc_ends[ids, 0], ndc_ends[ids, 1],
-                                               exclude[pending[ids]])
+                    skip[ids] = b.no_glass_but(frame[pending[ids]], [e[:, ids] for e in ndc_ends], exclude[pending[ids]])
                 taken = np.flatnonzero(~skip)
                 if not len(taken):
                     continue
             rays = pending[taken]
             f = frame[rays]
-            ts, ndc = steps(rays, s)
+            columns = np.arange(len(rays))
+            ts, (x, y) = steps(rays, s)
             o_p, d_p, reach_p = origin[rays], direction[rays], reach[rays]
-            index, inside = b.pixel_index(ndc, f[:, None])  # every sample of the chunk, its first one included
-            pixel = index - f[:, None] * b.h * b.w
-            best_t = np.full(ts[:, 1:].shape, np.inf, _F32)
+            ox, oy, oz = (np.ascontiguousarray(o_p[:, c]) for c in range(3))
+            dx, dy, dz = (np.ascontiguousarray(d_p[:, c]) for c in range(3))
+            index, inside = b.pixel_index_xy(x, y, f)  # every sample of the chunk, its first one included
+            pixel = index - f * b.h * b.w
+            best_t = np.full(ts[1:].shape, np.inf, _F32)
             choice = np.full(best_t.shape, _AIR, np.int64)
             # the opaque surface, then each glass peel (its layer read per step)
             tables = [(None, b.opaque, b.opaque_plane, index)]
-            tables += [(b.peel_layer, b.peel_front, b.peel_plane, (f[:, None] * b.peels + peel) * b.h * b.w + pixel)
+            tables += [(b.peel_layer, b.peel_front, b.peel_plane, (f * b.peels + peel) * b.h * b.w + pixel)
                        for peel in (range(b.peels) if marches_glass else ())]
             for layers, table, plane_of, rows_all in tables:
                 # a hit between samples k-1 and k: the ray crosses the tangent plane of the surface
                 # seen at sample k's pixel, near that pixel's surface point (within its footprint)
-                nx, ny, nz, d = (np.take(c, rows_all) for c in plane_of)  # (M, K + 1) each
+                nx, ny, nz, d = (np.take(c, rows_all) for c in plane_of)  # (K + 1, M) each
                 # the origin's signed distance to each sample's plane, and its change along the ray
-                height = o_p[:, 0:1] * nx + o_p[:, 1:2] * ny + o_p[:, 2:3] * nz - d
-                slope = d_p[:, 0:1] * nx + d_p[:, 1:2] * ny + d_p[:, 2:3] * nz
+                height = ox * nx + oy * ny + oz * nz - d
+                slope = dx * nx + dy * ny + dz * nz
                 own = height + ts * slope  # each sample's height over the plane of its own pixel
-                before = height[:, 1:] + ts[:, :-1] * slope[:, 1:]  # sample k-1's over sample k's plane
-                after, own_before = own[:, 1:], own[:, :-1]
-                rows_of = rows_all[:, 1:]
+                before = height[1:] + ts[:-1] * slope[1:]  # sample k-1's over sample k's plane
+                after, own_before = own[1:], own[:-1]
+                rows_of = rows_all[1:]
                 if layers is None:  # where the ray first passes behind an opaque surface: the no-hit stand-in
-                    hidden = inside[:, 1:] & (after < 0)
-                    newly = unhidden[rays] & hidden.any(1)
-                    at = hidden.argmax(1)
-                    first_hidden[rays[newly]] = _take(ts[:, 1:], at)[newly]
+                    hidden = inside[1:] & (after < 0)
+                    newly = unhidden[rays] & hidden.any(0)
+                    at = hidden.argmax(0)
+                    first_hidden[rays[newly]] = ts[1:][at, columns][newly]
                     unhidden[rays[newly]] = False
                 # the rest only where a plane is crossed (a few steps per ray); on a curved surface the ray can
                 # also pass from in front of one pixel's plane to behind the next one's without crossing either
@@ -702,31 +732,31 @@ class _Tracer:
                 crossed = (before > 0) & (after <= 0)
                 seam = np.zeros_like(crossed)
                 if o.seam_crossings:
-                    covered_before = (nx[:, :-1] != 0) | (ny[:, :-1] != 0) | (nz[:, :-1] != 0)  # (0, 0, 0, -1): none
-                    seam = ~crossed & (own_before > 0) & (after <= 0) & inside[:, :-1] & covered_before
-                ray, step = np.nonzero(inside[:, 1:] & (crossed | seam))
-                b0 = np.where(seam[ray, step], own_before[ray, step], before[ray, step])
-                b1 = after[ray, step]
-                t0, t1 = ts[ray, step], ts[ray, step + 1]
+                    covered_before = (nx[:-1] != 0) | (ny[:-1] != 0) | (nz[:-1] != 0)  # (0, 0, 0, -1): none
+                    seam = ~crossed & (own_before > 0) & (after <= 0) & inside[:-1] & covered_before
+                step, ray = np.nonzero(inside[1:] & (crossed | seam))
+                b0 = np.where(seam[step, ray], own_before[step, ray], before[step, ray])
+                b1 = after[step, ray]
+                t0, t1 = ts[step, ray], ts[step + 1, ray]
                 t_cross = t0 + b0 / (b0 - b1) * (t1 - t0)
-                read = table[rows_of[ray, step]]  # (crossings, 8)
+                read = table[rows_of[step, ray]]  # (crossings, 8)
                 gap = o_p[ray] + t_cross[:, None] * d_p[ray] - read[:, 0:3]  # hit point - surface point
                 near = _sum3(gap * gap) <= (reach_p[ray] * read[:, 7]) ** 2
-                value = np.full(ray.shape, _OPAQUE) if layers is None else layers[rows_of[ray, step]]
+                value = np.full(ray.shape, _OPAQUE) if layers is None else layers[rows_of[step, ray]]
                 if exclude is not None and layers is not None:
                     near &= exclude[rays][ray] != value
                 ray, step, t_cross, value = ray[near], step[near], t_cross[near], value[near]
-                nearer = t_cross < best_t[ray, step]
+                nearer = t_cross < best_t[step, ray]
                 ray, step = ray[nearer], step[nearer]
-                best_t[ray, step] = t_cross[nearer]
-                choice[ray, step] = value[nearer]
+                best_t[step, ray] = t_cross[nearer]
+                choice[step, ray] = value[nearer]
             hit = choice != _AIR
-            any_hit = hit.any(1)
-            k = hit.argmax(1)
+            any_hit = hit.any(0)
+            k = hit.argmax(0)
             done = rays[any_hit]
-            outcome[done] = _take(choice, k)[any_hit]
-            t_lo[done], t_hi[done] = _take(ts, k)[any_hit], _take(ts, k + 1)[any_hit]
-            t_hit[done] = _take(best_t, k)[any_hit]
+            outcome[done] = choice[k, columns][any_hit]
+            t_lo[done], t_hi[done] = ts[k, columns][any_hit], ts[k + 1, columns][any_hit]
+            t_hit[done] = best_t[k, columns][any_hit]
             pending = np.delete(pending, taken[any_hit])
         t = np.where(outcome == _AIR, first_hidden, t_hit)
         surface = np.zeros((m, 8), _F32)
