@@ -270,8 +270,10 @@ class _Buffers:
         ends may round into the next pixel)."""
         planes, reduces, offsets, heights, widths = pyramid
         col, row = self.pixel_of_xy(*ends)  # (2, M) each
-        c0, c1 = (np.minimum(np.maximum(c, 0), self.w - 1).astype(np.int64) for c in (col.min(0) - 1, col.max(0) + 1))
-        r0, r1 = (np.minimum(np.maximum(r, 0), self.h - 1).astype(np.int64) for r in (row.min(0) - 1, row.max(0) + 1))
+        c0, c1 = (np.minimum(np.maximum(c, 0), self.w - 1).astype(np.int64)
+                  for c in (np.minimum(col[0], col[1]) - 1, np.maximum(col[0], col[1]) + 1))
+        r0, r1 = (np.minimum(np.maximum(r, 0), self.h - 1).astype(np.int64)
+                  for r in (np.minimum(row[0], row[1]) - 1, np.maximum(row[0], row[1]) + 1))
         span = np.maximum(c1 - c0, r1 - r0) + 1
         level = np.minimum(np.ceil(np.log2(span)).astype(np.int64), len(offsets) - 1)
         width = widths[level]
@@ -690,7 +692,7 @@ class _Tracer:
                 skip = b.in_front_of_opaque(frame[pending], ndc_ends, deepest.max(0), reach[pending])
                 if marches_glass:
                     ids = np.flatnonzero(skip)
-                    skip[ids] = b.no_glass_but(frame[pending[ids]], [e[:, ids] for e in ndc_ends], exclude[pending[ids]])
+                    skip[ids] = b.no_glass_but(frame[pending[ids]], [np.take(e, ids, axis=1) for e in ndc_ends], exclude[pending[ids]])
                 taken = np.flatnonzero(~skip)
                 if not len(taken):
                     continue
