@@ -358,8 +358,8 @@ class _Buffers:
         """pixel_index of NDC given as x and y."""
         col, row = self.pixel_of_xy(x, y)
         inside = (col >= 0) & (col < self.w) & (row >= 0) & (row < self.h)
-        col = np.clip(col, 0, self.w - 1).astype(np.int64)
-        row = np.clip(row, 0, self.h - 1).astype(np.int64)
+        col = np.minimum(np.maximum(col, 0), self.w - 1).astype(np.int64)  # np.clip's own overhead is large
+        row = np.minimum(np.maximum(row, 0), self.h - 1).astype(np.int64)
         return self._base(frame, layer) + row * self.w + col, inside
 
     def read(self, values, ok, ndc, frame, layer=None, bilinear=True, ray=None):
@@ -386,8 +386,8 @@ class _Buffers:
         tap = np.where(self._tap_rows > 0, fv, 1 - fv) * np.where(self._tap_cols > 0, fu, 1 - fu)
         inside = (r >= 0) & (r < self.h) & (c >= 0) & (c < self.w)
         base = self._base(frame, layer)
-        index = (base + np.clip(r, 0, self.h - 1).astype(np.int64) * self.w
-                 + np.clip(c, 0, self.w - 1).astype(np.int64))
+        index = (base + np.minimum(np.maximum(r, 0), self.h - 1).astype(np.int64) * self.w
+                 + np.minimum(np.maximum(c, 0), self.w - 1).astype(np.int64))
         channel = np.take(values, index, axis=0).transpose(2, 0, 1)  # (8, 4, M): channel, tap, ray
         present = np.take(ok, index) & inside
         w = tap * present.astype(_F32)
