@@ -76,21 +76,25 @@ def guided_upsample(low: np.ndarray, guide: np.ndarray, factor: int, sigma: floa
     start = factor // 2
     cell_rows = np.minimum(np.arange(height) // factor, h - 1)
     cell_cols = np.minimum(np.arange(width) // factor, w - 1)
-    result = low[:, :, cell_rows][:, :, :, cell_cols]  # the cell's value (nearest)
+    result = np.take(np.take(low, cell_rows, axis=2), cell_cols, axis=3)  # the cell's value (nearest); C-ordered
     chosen = np.ones((n, height, width), bool) if where is None else np.broadcast_to(where, (n, height, width))
     frame, row, col = np.nonzero(chosen)
     if not len(frame):
         return result
     dtype = low.dtype
-    guide_low = np.ascontiguousarray(point_sampled(guide, factor).transpose(0, 2, 3, 1), dtype).reshape(n * h * w, -1)
-    values_low = np.ascontiguousarray(low.transpose(0, 2, 3, 1)).reshape(n * h * w, channels)
+    guides = guide.shape[1]
+    # channels first, the pixels on the last axis (numpy's loops are slow over a short last axis)
+    guide_low = np.ascontiguousarray(point_sampled(guide, factor).transpose(1, 0, 2, 3), dtype).reshape(guides, -1)
+    values_low = np.ascontiguousarray(low.transpose(1, 0, 2, 3)).reshape(channels, -1)
     weight_low = None if low_weight is None else np.asarray(low_weight, dtype).reshape(n * h * w)
-    guide_here = np.ascontiguousarray(guide.transpose(0, 2, 3, 1)[frame, row, col], dtype)  # (M, G)
+    here = (frame * height + row) * width + col
+    guide_here = np.take(guide.reshape(guide.shape[0], guides, height * width).transpose(1, 0, 2).reshape(guides, -1)
+                         if n > 1 else guide.reshape(guides, -1), here, axis=1).astype(dtype, copy=False)  # (G, M)
     # low-resolution pixel j holds full-resolution pixel j * factor + start; pixel i lies at (i - start) / factor
     cell_row, cell_col = row // factor, col // factor
     u, v = ((row - start) / factor - cell_row).astype(dtype), ((col - start) / factor - cell_col).astype(dtype)
     scale = dtype.type(-1.0 / (2 * sigma * sigma))
-    numerator = np.zeros((len(frame), channels), dtype)
+    numerator = np.zeros((channels, len(frame)), dtype)
     denominator = np.zeros(len(frame), dtype)
     one = dtype.type(1.0)
     for dy in (-1, 0, 1):
@@ -102,14 +106,23 @@ def guided_upsample(low: np.ndarray, guide: np.ndarray, factor: int, sigma: floa
             near = np.flatnonzero(tent > 0)  # factor 2 never reaches the second cell, a sample only its own
             if not len(near):
                 continue
-            index = (frame[near] * h + np.clip(j[near], 0, h - 1)) * w + np.clip(k[near], 0, w - 1)
-            difference = guide_here[near] - guide_low[index]
-            weight = tent[near] * np.exp(np.einsum("mg,mg->m", difference, difference) * scale)
+            index = (frame[near] * h + np.minimum(np.maximum(j[near], 0), h - 1)) * w \
+                + np.minimum(np.maximum(k[near], 0), w - 1)
+            distance = np.zeros(len(near), dtype)
+            for g in range(guides):
+                difference = guide_here[g, near] - guide_low[g, index]
+                distance += difference * difference
+            weight = tent[near] * np.exp(distance * scale)
             if weight_low is not None:
                 weight = weight * weight_low[index]
-            numerator[near] += weight[:, None] * values_low[index]
+            for c in range(channels):
+                numerator[c, near] += weight * values_low[c, index]
             denominator[near] += weight
-    kept = denominator > 1e-8
-    smooth = numerator[kept] / denominator[kept, None]
-    result[frame[kept], :, row[kept], col[kept]] = smooth
+    kept = np.flatnonzero(denominator > 1e-8)
+    smooth = numerator[:, kept] / denominator[kept]
+    if n == 1:
+        flat = result.reshape(channels, height * width)  # a view: np.take's result is C-ordered
+        flat[:, here[kept]] = smooth
+    else:
+        result[frame[kept], :, row[kept], col[kept]] = smooth.T
     return result

@@ -156,27 +156,35 @@ class BlurPyramid:
         upper = np.clip(np.searchsorted(self.sigmas, sigma, side="left"), 1, len(self.sigmas) - 1)
         lower = upper - 1
         span = self.sigmas[upper] - self.sigmas[lower]
-        mix = ((sigma - self.sigmas[lower]) / span)[..., None]
+        mix = (sigma - self.sigmas[lower]) / span
         result = np.zeros(np.shape(x) + (self.levels[0].shape[-1],), _F32)
         x, y = np.asarray(x), np.asarray(y)
         for level in np.union1d(lower, upper):  # each level read by the pixels whose width falls next to it
             reads = (lower == level) | (upper == level)
-            weight = np.where((lower == level)[reads], 1.0 - mix[reads, 0], mix[reads, 0])[..., None]
-            result[reads] += weight * self.level_read(level, x[reads], y[reads])
+            weight = np.where((lower == level)[reads], 1.0 - mix[reads], mix[reads])
+            values = self.level_read(level, x[reads], y[reads])
+            for c in range(values.shape[-1]):  # channel by channel: numpy is slow over a short last axis
+                result[reads, c] += weight * values[:, c]
         return result
 
 
 def bilinear(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """image (H,W,C) at texel coordinates x, y (0 = the first texel's centre), border-clamped -> (..., C)."""
-    height, width = image.shape[:2]
-    x = np.clip(np.asarray(x, _F32), 0.0, width - 1.0)
-    y = np.clip(np.asarray(y, _F32), 0.0, height - 1.0)
+    height, width, channels = image.shape
+    x = np.minimum(np.maximum(np.asarray(x, _F32), 0.0), width - 1.0)  # np.clip's wrapper costs more than the work
+    y = np.minimum(np.maximum(np.asarray(y, _F32), 0.0), height - 1.0)
     x0, y0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
     x1, y1 = np.minimum(x0 + 1, width - 1), np.minimum(y0 + 1, height - 1)
-    wx, wy = (x - x0)[..., None], (y - y0)[..., None]
-    top = image[y0, x0] * (1.0 - wx) + image[y0, x1] * wx
-    bottom = image[y1, x0] * (1.0 - wx) + image[y1, x1] * wx
-    return (top * (1.0 - wy) + bottom * wy).astype(_F32)
+    wx, wy = x - x0, y - y0
+    # each corner's texels in one gather of whole rows, then channel by channel (numpy is slow over a short last axis)
+    flat = image.reshape(height * width, channels)
+    a, b, c, d = (np.take(flat, row * width + col, axis=0) for row, col in ((y0, x0), (y0, x1), (y1, x0), (y1, x1)))
+    out = np.empty(x.shape + (channels,), _F32)
+    for k in range(channels):
+        top = a[..., k] * (1.0 - wx) + b[..., k] * wx
+        bottom = c[..., k] * (1.0 - wx) + d[..., k] * wx
+        out[..., k] = top * (1.0 - wy) + bottom * wy
+    return out
 
 
 def ndc_to_texel(ndc: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
@@ -326,7 +334,8 @@ def upsampled_reflection(reflected_at, covered: np.ndarray, glass: np.ndarray, f
     low[0, channels] = sampled[start::factor, start::factor]
     up = upsample.guided_upsample(low, upsample.glass_guide(glass[None]), factor, where=covered,
                                   low_weight=low[:, channels])[0]
-    reflection = np.where(covered[..., None], up[:channels].transpose(1, 2, 0), np.float32(0.0))
+    reflection = np.zeros(covered.shape + (channels,), np.float32)
+    reflection[covered] = up[:channels, covered].T
     alone = covered & (up[channels] < 0.5)
     if alone.any():
         reflection[alone] = reflected_at(alone)
@@ -356,12 +365,16 @@ def composite_glass(surface: GlassSurface, refraction: np.ndarray, reflection: n
     ``back_fresnel`` also takes (1 − F_back) off the refraction: physically the second interface's loss, but
     off by default, since it measured worse against Cycles (whose light reflected inside the glass leaves
     through it elsewhere; bench/results/design_choices.md)."""
-    zero = np.zeros(surface.mask.shape + (1,), _F32)
-    f = surface.fresnel[..., None] if fresnel else zero
-    f_back = surface.back_fresnel[..., None] if fresnel and back_fresnel else zero
-    t = surface.transmittance if transmittance else np.ones_like(surface.transmittance)
-    shaded = f * reflection + (1.0 - f) * (1.0 - f_back) * t * refraction
-    return np.where(surface.mask[..., None], shaded, 0.0).astype(_F32)
+    mask = surface.mask
+    zero = np.zeros(int(mask.sum()), _F32)
+    f = surface.fresnel[mask] if fresnel else zero  # on the glass pixels only, channel by channel
+    f_back = surface.back_fresnel[mask] if fresnel and back_fresnel else zero
+    t = surface.transmittance[mask] if transmittance else np.ones((len(zero), 3), _F32)
+    reflection, refraction = reflection[mask], refraction[mask]
+    glass = np.zeros(mask.shape + (3,), _F32)
+    for c in range(3):
+        glass[mask, c] = f * reflection[:, c] + (1.0 - f) * (1.0 - f_back) * t[:, c] * refraction[:, c]
+    return glass
 
 
 class WorldMap:
