@@ -102,6 +102,7 @@ class _Buffers:
     def __init__(self, batch: dict, bounds: SceneBounds, glass_tables: bool = True):
         """``glass_tables`` False: the opaque surface's tables only, for rays that ignore the glass."""
         opaque, glass = np.asarray(batch["opaque"], _F32), np.asarray(batch["glass"], _F32)
+        self.bounds = bounds
         self.n, self.layers = glass.shape[0], glass.shape[1]
         self.h, self.w = opaque.shape[-2:]
         projection = np.asarray(batch["P"], _F32)
@@ -887,8 +888,29 @@ def _trace_paths(b: _Buffers, tracer: _Tracer, options: AnalyticOptions, first_l
     return np.nan_to_num(result_position, nan=0.0, posinf=0.0, neginf=0.0), result_reason
 
 
+class FrameTables:
+    """One frame's buffers as the tracer's per-pixel tables, built once for every trace of the frame: the preview's
+    prior and its mirrored rays (analytic_refraction, prior_channels_and_stand_in and opaque_marcher take it as
+    ``tables``), instead of once each."""
+
+    def __init__(self, inputs: dict, bounds: SceneBounds):
+        self.inputs, self.buffers = inputs, _Buffers(_batched(inputs), bounds)
+
+    @staticmethod
+    def buffers_of(tables: "FrameTables | None", inputs: dict, bounds: SceneBounds, glass_tables: bool = True
+                   ) -> "_Buffers":
+        """``tables``' buffers where they were built from these ``inputs`` in these ``bounds``, else new ones."""
+        if tables is None:
+            return _Buffers(_batched(inputs), bounds, glass_tables=glass_tables)
+        if tables.inputs is not inputs and not all(tables.inputs.get(k) is inputs.get(k) for k in ("opaque", "glass")):
+            raise ValueError("FrameTables built from other inputs than the frame traced")
+        if tables.buffers.bounds != bounds:
+            raise ValueError(f"FrameTables built in the scene box {tables.buffers.bounds}, traced in {bounds}")
+        return tables.buffers
+
+
 def analytic_refraction(inputs: dict, bounds: SceneBounds, options: AnalyticOptions | None = None,
-                        threads: int | None = None) -> dict:
+                        threads: int | None = None, tables: FrameTables | None = None) -> dict:
     """Image-space refraction from B's inputs, no learned weights.
 
     ``inputs``: formats/frames.generator_inputs' arrays of one frame (``opaque`` (C,H,W),
@@ -900,10 +922,11 @@ def analytic_refraction(inputs: dict, bounds: SceneBounds, options: AnalyticOpti
     one, else REASON_NO_HIT). Failed glass pixels get a finite stand-in: the glass exit point
     (TIR), the ray where it leaves the screen (off-screen), where it first passes behind an
     opaque surface or else leaves the scene box (no hit). Never NaN for finite inputs. ``threads``:
-    how many slices of the glass pixels are traced at once (default: the CPU count).
+    how many slices of the glass pixels are traced at once (default: the CPU count); ``tables``: the frame's
+    FrameTables where the caller has them.
     """
     options = options or AnalyticOptions()
-    b = _Buffers(_batched(inputs), bounds)
+    b = FrameTables.buffers_of(tables, inputs, bounds)
     tracer = _Tracer(b, options)
     n, h, w = b.n, b.h, b.w
     position = b.opaque[:, 0:3].copy()
@@ -925,22 +948,24 @@ def analytic_refraction(inputs: dict, bounds: SceneBounds, options: AnalyticOpti
     }
 
 
-def prior_channels(inputs: dict, bounds: SceneBounds, options: AnalyticOptions | None = None) -> np.ndarray:
+def prior_channels(inputs: dict, bounds: SceneBounds, options: AnalyticOptions | None = None,
+                   tables: FrameTables | None = None) -> np.ndarray:
     """(N, PRIOR_CHANNELS, H, W) float32, B's ``prior`` input (ml/refraction/prior.py): the prior's position
     (normalised by ``bounds``), its NDC, validity and one-hot failure reason (formats/refraction_prior.PRIOR_LAYOUT).
 
     Where the prior failed the position is the opaque point at the pixel (refraction ignored): B learns
     better from it than from analytic_refraction's stand-in there (bench/results/design_choices.md).
     """
-    return prior_channels_and_stand_in(inputs, bounds, options)[0]
+    return prior_channels_and_stand_in(inputs, bounds, options, tables)[0]
 
 
-def prior_channels_and_stand_in(inputs: dict, bounds: SceneBounds, options: AnalyticOptions | None = None
-                                ) -> tuple[np.ndarray, np.ndarray]:
+def prior_channels_and_stand_in(inputs: dict, bounds: SceneBounds, options: AnalyticOptions | None = None,
+                                tables: FrameTables | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(prior_channels' array, (N, 3, H, W) world: analytic_refraction's position, its stand-in where the prior
-    failed), from one trace. The preview without its EEVEE comparison looks the stand-in up there."""
+    failed), from one trace (``tables``: the frame's FrameTables where the caller has them). The preview without
+    its EEVEE comparison looks the stand-in up there."""
     batch = _batched(inputs)
-    traced = analytic_refraction(batch, bounds, options)
+    traced = analytic_refraction(inputs, bounds, options, tables=tables)
     valid = traced["valid"]
     opaque = bounds.denormalise(np.asarray(batch["opaque"], _F32)[:, _OPAQUE_POSITION])
     position = np.where(valid, traced["position"], opaque)
@@ -952,12 +977,12 @@ def prior_channels_and_stand_in(inputs: dict, bounds: SceneBounds, options: Anal
 
 
 def opaque_marcher(inputs: dict, bounds: SceneBounds, options: AnalyticOptions | None = None,
-                   threads: int | None = None):
+                   threads: int | None = None, tables: FrameTables | None = None):
     """-> march(origins, directions): rays (M, 3) from world ``origins`` marched against one frame's opaque depth
     buffer (glass ignored), with the prior's march, in slices on ``threads`` -> (hit (M,) bool, position (M, 3)
-    world of the hit). The buffers' tables are built once, for every set of rays marched. The preview's reflection
-    rays."""
-    b = _Buffers(_batched(inputs), bounds, glass_tables=False)
+    world of the hit). The buffers' tables are built once, for every set of rays marched, or taken from ``tables``
+    (the frame's FrameTables, which the prior used). The preview's reflection rays."""
+    b = FrameTables.buffers_of(tables, inputs, bounds, glass_tables=False)
     tracer = _Tracer(b, options or AnalyticOptions())
 
     def march(origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -174,12 +174,14 @@ def prior_of(network: OnnxNetwork, inputs: dict[str, np.ndarray]) -> np.ndarray:
     return prior_and_stand_in(network, inputs)[0]
 
 
-def prior_and_stand_in(network: OnnxNetwork, inputs: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+def prior_and_stand_in(network: OnnxNetwork, inputs: dict[str, np.ndarray],
+                       tables: "analytic_prior.FrameTables | None" = None) -> tuple[np.ndarray, np.ndarray]:
     """prior_of's array and (1, 3, H, W) world: the prior's landing point, its stand-in where it failed
-    (analytic_prior.prior_channels_and_stand_in), from one trace."""
+    (analytic_prior.prior_channels_and_stand_in), from one trace; ``tables``: the frame's, where the caller keeps
+    them for its other traces."""
     if network.bounds is None:
         raise SsnrbError(f"{network.path}: the analytic prior needs the scene bounds, which its config lacks")
-    return analytic_prior.prior_channels_and_stand_in(inputs, network.bounds)
+    return analytic_prior.prior_channels_and_stand_in(inputs, network.bounds, tables=tables)
 
 
 def trained_resolution(network: OnnxNetwork) -> int:

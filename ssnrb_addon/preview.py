@@ -219,7 +219,8 @@ def glass_optics(roles) -> list:
 
 def shade_glass(gbuffer: dict, inputs: dict, camera: dict, points, lit: np.ndarray, optics: list, world, bounds,
                 escaped=None, fresnel: bool = True, transmittance: bool = True, back_fresnel: bool = False,
-                escaped_directions=None, lights=(), blur_floor=None, reflection_factor: int | None = None) -> dict:
+                escaped_directions=None, lights=(), blur_floor=None, reflection_factor: int | None = None,
+                tables=None) -> dict:
     """The glass term of the composite (glass_shading.py) around the refracted points ``points`` (3,H,W world,
     B's or a traced oracle's); ``world``: glass_shading.WorldMap; ``escaped`` (HxW bool): glass pixels whose
     refracted ray has no point on screen and sees the world along its exit direction (from the G-buffer's
@@ -228,7 +229,8 @@ def shade_glass(gbuffer: dict, inputs: dict, camera: dict, points, lit: np.ndarr
     traced on every factor-th pixel and their colour upsampled (glass_shading.upsampled_reflection; None:
     glass_shading.reflection_factor of the image); ``lights``: the scene's
     emitters (scene_emitters), which a smooth glass shows where its refracted ray (from the exit towards its
-    point) or its mirrored ray meets one first: neither image has them (EEVEE draws no light as a surface).
+    point) or its mirrored ray meets one first: neither image has them (EEVEE draws no light as a surface);
+    ``tables``: the frame's analytic_prior.FrameTables where the prior has built them (the mirrored rays reuse them).
     -> {'glass' HxWx3 (zero off the glass), 'surface', 'refraction', 'reflection'}."""
     from . import glass_shading as gs
     from ..image_space.analytic_prior import opaque_marcher
@@ -271,7 +273,7 @@ def shade_glass(gbuffer: dict, inputs: dict, camera: dict, points, lit: np.ndarr
     reflection = np.zeros(lit.shape, np.float32)
     if covered.any():  # the mirrored ray's first opaque hit on screen, else the world along it
         scale = float(np.linalg.norm(np.subtract(bounds.high, bounds.low)))
-        march_to_opaque = opaque_marcher(inputs, bounds)  # its tables built once for both sets of rays
+        march_to_opaque = opaque_marcher(inputs, bounds, tables=tables)  # tables built once for every ray
 
         # every glass pixel's mirrored ray, made once; ray_of: a pixel's row in them
         mirrored = gs.reflected_directions(surface, covered)
@@ -328,14 +330,15 @@ class StandIn:
 
 
 def shade_composite(frame: "PreviewFrame", points, has_point, optics: list, world, bounds, compare: bool,
-                    stand_in: StandIn | None = None, refraction_kept=None, reflection_factor: int | None = None
-                    ) -> tuple[np.ndarray, dict]:
+                    stand_in: StandIn | None = None, refraction_kept=None, reflection_factor: int | None = None,
+                    tables=None) -> tuple[np.ndarray, dict]:
     """The button's image with glass shading, from refracted ``points`` (3,H,W world) usable where ``has_point``
     (HxW bool). Where a glass pixel has no point: with the comparison (``compare``) EEVEE's own refraction given
     the absorption it ignores, without it the shaded lookup at ``stand_in``, blurred (bench/results/
     design_choices.md), else the world along the exit direction. Outside the glass EEVEE at its
     best, or the lit glass-free image. ``refraction_kept`` (HxW bool, HxWx3): pixels whose refraction is given,
-    unblurred (hybrid's object-texture fallback). -> (composite HxWx3, shade_glass's dict)."""
+    unblurred (hybrid's object-texture fallback); ``tables``: shade_glass's. -> (composite HxWx3, shade_glass's
+    dict)."""
     from .glass_shading import composite_glass
 
     glass_mask = frame.inputs["glass_mask"][0] > 0.5
@@ -348,7 +351,7 @@ def shade_composite(frame: "PreviewFrame", points, has_point, optics: list, worl
         escaped = missing
     shaded = shade_glass(frame.gbuffer, frame.inputs, frame.camera, points, frame.images["lit"], optics, world,
                          bounds, escaped=escaped, lights=frame.lights, blur_floor=blur_floor,
-                         reflection_factor=reflection_factor)
+                         reflection_factor=reflection_factor, tables=tables)
     glass = shaded["glass"]
     if refraction_kept is not None:
         keep, refraction = refraction_kept
@@ -454,6 +457,7 @@ def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0
     renders them all (render.FrameRenderer.render_preview).
     """
     from ..formats.frames import SceneBounds, load_object_textures
+    from ..image_space import analytic_prior
     from ..image_space.upsample import internal_factor
     from .onnx_inference import (needs_prior, open_run_generator, predict_rbuffer, prior_and_stand_in,
                                  trained_resolution)
@@ -488,10 +492,11 @@ def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0
     frame = render_preview_frame(scene, roles, bounds, size, samples, compare)
     milliseconds["eevee"] = frame.milliseconds
     gbuffer, images, camera, inputs = frame.gbuffer, frame.images, frame.camera, frame.inputs
-    prior = stand_in = None
+    prior = stand_in = tables = None
     if needs_prior(network):  # a B on the analytic base: the image-space prior (image_space/analytic_prior.py)
         start = time.perf_counter()
-        prior, stand_in = prior_and_stand_in(network, inputs)
+        tables = analytic_prior.FrameTables(inputs, bounds)  # built once: the shading's mirrored rays reuse them
+        prior, stand_in = prior_and_stand_in(network, inputs, tables)
         milliseconds["prior"] = (time.perf_counter() - start) * 1e3
     start = time.perf_counter()
     # Looked up in EEVEE's lit glass-free image (hybrid: the object textures where the point is hidden;
@@ -524,7 +529,7 @@ def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0
                     np.where(valid, predicted["rbuffer_texture"].transpose(1, 2, 0), 0.0))
         fallback = None if stand_in is None else StandIn.of(prior[0], stand_in[0])
         composite, shaded = shade_composite(frame, predicted["coordinates"], mask, glass_optics(roles), world,
-                                            bounds, compare, fallback, kept)
+                                            bounds, compare, fallback, kept, tables=tables)
         mask = glass_mask  # every glass pixel is shaded now
         refraction = shaded["glass"]
         milliseconds["shading"] = (time.perf_counter() - start) * 1e3  # the composite included

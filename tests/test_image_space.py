@@ -127,3 +127,27 @@ def test_slices_on_threads_give_the_one_thread_answer(synthetic_dataset, monkeyp
     sliced = analytic_prior.analytic_refraction(arrays, frames.bounds, threads=2)
     assert np.array_equal(sliced["reason"], whole["reason"])
     assert np.array_equal(sliced["position"], whole["position"])
+
+
+def test_one_frames_tables_serve_the_prior_and_the_mirrored_rays(synthetic_dataset):
+    """FrameTables (the preview builds them once for the prior and for its mirrored rays) give what separate
+    builds give, bit for bit; tables of another frame or scene box are refused, not traced with."""
+    manifest = contract.read_manifest(synthetic_dataset)
+    bounds = SceneBounds.from_manifest(manifest)
+    inputs = generator_inputs(load_frame(synthetic_dataset, 3, manifest), len(manifest["glass"]), bounds)
+    tables = analytic_prior.FrameTables(inputs, bounds)
+    for shared, alone in zip(analytic_prior.prior_channels_and_stand_in(inputs, bounds, tables=tables),
+                             analytic_prior.prior_channels_and_stand_in(inputs, bounds)):
+        assert np.array_equal(shared, alone)
+    rng = np.random.default_rng(0)
+    origins = rng.uniform(-0.5, 0.5, (500, 3)).astype(np.float32) + np.float32([0.0, 0.0, 1.0])
+    directions = rng.normal(size=(500, 3)).astype(np.float32)
+    shared = analytic_prior.opaque_marcher(inputs, bounds, tables=tables)(origins, directions)
+    alone = analytic_prior.opaque_marcher(inputs, bounds)(origins, directions)
+    assert shared[0].any() and np.array_equal(shared[0], alone[0]) and np.array_equal(shared[1], alone[1])
+    other = generator_inputs(load_frame(synthetic_dataset, 4, manifest), len(manifest["glass"]), bounds)
+    with pytest.raises(ValueError, match="other inputs"):
+        analytic_prior.prior_channels(other, bounds, tables=tables)
+    wider = SceneBounds(tuple(x - 1 for x in bounds.low), bounds.high)
+    with pytest.raises(ValueError, match="scene box"):
+        analytic_prior.opaque_marcher(inputs, wider, tables=tables)
