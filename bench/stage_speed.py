@@ -49,7 +49,7 @@ def _stages(inputs: dict, channels: dict, camera: dict, bounds, network, factor:
     inside the glass, projection and lookup; its own timings, medians over ``repeats``), then the shading."""
     import numpy as np
 
-    from ..image_space.analytic_prior import prior_channels
+    from ..image_space.analytic_prior import FrameTables, prior_channels
     from ..ssnrb_addon.glass_shading import GlassOptics, WorldMap
     from ..ssnrb_addon.onnx_inference import predict_rbuffer
     from ..ssnrb_addon.preview import shade_glass
@@ -57,8 +57,9 @@ def _stages(inputs: dict, channels: dict, camera: dict, bounds, network, factor:
     def timed(call):
         return round(median_ms(call, repeats, warmup=1), 1)
 
-    stages = {"prior": timed(lambda: prior_channels(inputs, bounds))}
-    prior = prior_channels(inputs, bounds)
+    stages = {"prior": timed(lambda: prior_channels(inputs, bounds))}  # its tables built in each call
+    tables = FrameTables(inputs, bounds)  # as the preview: the shading's mirrored rays reuse the prior's tables
+    prior = prior_channels(inputs, bounds, tables=tables)
     runs = [predict_rbuffer(network, inputs, prior=prior, factor=factor) for _ in range(repeats + 1)][1:]
     for name, key in (("b", "B"), ("upsample", "upsampling"), ("lookup", "projection + lookup")):
         stages[name] = round(float(np.median([run["milliseconds"].get(key, 0.0) for run in runs])), 1)
@@ -66,7 +67,8 @@ def _stages(inputs: dict, channels: dict, camera: dict, bounds, network, factor:
     lit = np.ascontiguousarray(inputs["screen"].transpose(1, 2, 0))
     optics = [GlassOptics(ior=1.5)] * inputs["glass"].shape[0]
     world = WorldMap(colour=(0.4, 0.6, 0.9))
-    stages["shading"] = timed(lambda: shade_glass(channels, inputs, camera, points, lit, optics, world, bounds))
+    stages["shading"] = timed(lambda: shade_glass(channels, inputs, camera, points, lit, optics, world, bounds,
+                                                    tables=tables))
     stages["total"] = round(sum(stages.values()), 1)
     return stages
 

@@ -196,6 +196,19 @@ def _normalised(v: np.ndarray) -> np.ndarray:
     return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), _F32(1e-12))
 
 
+# vectors with their components on the first axis (3, ...): numpy is slow over a short last axis
+def _length_first(v: np.ndarray) -> np.ndarray:
+    return np.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+
+
+def _dot_first(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _normalised_first(v: np.ndarray) -> np.ndarray:
+    return v / np.maximum(_length_first(v), _F32(1e-12))
+
+
 @dataclass
 class GlassSurface:
     """Per pixel of the frame, what the shading needs of its glass (HxW or HxWx3, channels last)."""
@@ -226,75 +239,89 @@ def glass_surface(frame: dict, eye, optics: list[GlassOptics]) -> GlassSurface:
     pixels = np.flatnonzero(covered_any)
     count = len(pixels)
 
+    # vectors held (3, count), components first
     def vec(name):
-        return np.stack([frame[f"{name}.{axis}"].reshape(-1)[pixels] for axis in "xyz"], axis=-1).astype(_F32)
+        return np.stack([frame[f"{name}.{axis}"].reshape(-1)[pixels] for axis in "xyz"]).astype(_F32)
 
+    eye_column = eye[:, None]
     depth = np.full(count, np.inf, _F32)
-    position = np.zeros((count, 3), _F32)
-    exit_point = np.zeros((count, 3), _F32)
-    back_normal = np.zeros((count, 3), _F32)
-    normal = np.zeros((count, 3), _F32)
+    position = np.zeros((3, count), _F32)
+    exit_point = np.zeros((3, count), _F32)
+    back_normal = np.zeros((3, count), _F32)
+    normal = np.zeros((3, count), _F32)
     ior = np.ones(count, _F32)
     roughness = np.zeros(count, _F32)
-    transmittance = np.ones((count, 3), _F32)
-    absorbed = np.ones((count, 3), _F32)
+    transmittance = np.ones((3, count), _F32)
+    absorbed = np.ones((3, count), _F32)
     for slot, glass in enumerate(optics):
         prefix = f"glass{slot}."
         covered = frame[prefix + "coverage"].reshape(-1)[pixels] > 0.5
         front, back, slot_back_normal = vec(prefix + "front.position"), vec(prefix + "back.position"), \
             vec(prefix + "back.normal")
-        has_back = covered & (np.linalg.norm(slot_back_normal, axis=-1) > 0.5)
-        distance = np.linalg.norm(front - eye, axis=-1)
+        has_back = covered & (_length_first(slot_back_normal) > 0.5)
+        distance = _length_first(front - eye_column)
         nearer = covered & (distance < depth)
         depth = np.where(nearer, distance, depth)
-        position = np.where(nearer[..., None], front, position)
-        exit_point = np.where(nearer[..., None], np.where(has_back[..., None], back, front), exit_point)
-        back_normal = np.where(nearer[..., None], np.where(has_back[..., None], slot_back_normal, 0.0), back_normal)
-        normal = np.where(nearer[..., None], vec(prefix + "front.normal"), normal)
+        position = np.where(nearer, front, position)
+        exit_point = np.where(nearer, np.where(has_back, back, front), exit_point)
+        back_normal = np.where(nearer, np.where(has_back, slot_back_normal, 0.0), back_normal)
+        normal = np.where(nearer, vec(prefix + "front.normal"), normal)
         ior = np.where(nearer, _F32(glass.ior), ior)
         roughness = np.where(nearer, _F32(glass.roughness), roughness)
-        thickness = np.where(has_back, np.linalg.norm(back - front, axis=-1), 0.0)
-        colour = np.asarray(glass.colour, _F32) ** np.where(has_back, 2.0, 1.0)[..., None]  # one per interface
-        absorption = beer_lambert(glass.absorption, thickness)
-        transmittance = np.where(covered[..., None], transmittance * colour * absorption, transmittance)
-        absorbed = np.where(covered[..., None], absorbed * absorption, absorbed)
+        thickness = np.where(has_back, _length_first(back - front), 0.0)
+        colour = np.asarray(glass.colour, _F32)[:, None] ** np.where(has_back, 2.0, 1.0)  # one per interface
+        absorption = beer_lambert(glass.absorption, thickness).T
+        transmittance = np.where(covered, transmittance * colour * absorption, transmittance)
+        absorbed = np.where(covered, absorbed * absorption, absorbed)
     mask = np.isfinite(depth)
-    view = _normalised(np.where(mask[..., None], position - eye, 0.0))
-    normal = _normalised(normal)
-    facing = np.sum(view * normal, axis=-1)
-    normal = np.where((facing > 0)[..., None], -normal, normal)
+    view = _normalised_first(np.where(mask, position - eye_column, 0.0))
+    normal = _normalised_first(normal)
+    facing = _dot_first(view, normal)
+    normal = np.where(facing > 0, -normal, normal)
     cosine = np.abs(facing)
     fresnel = np.where(mask, fresnel_dielectric(cosine, ior), 0.0).astype(_F32)
-    inside, _ = _refract(view, normal, 1.0 / ior)
-    back_cosine = np.abs(np.sum(inside * _normalised(back_normal), axis=-1))
+    inside, _ = _refract_first(view, normal, 1.0 / ior)
+    back_cosine = np.abs(_dot_first(inside, _normalised_first(back_normal)))
     back = fresnel_dielectric(back_cosine, 1.0 / ior)
-    has_back = np.linalg.norm(back_normal, axis=-1) > 0.5
+    has_back = _length_first(back_normal) > 0.5
     back_fresnel = np.where(mask & has_back & (back < 1.0), back, 0.0).astype(_F32)
 
-    def image(values, fill):
-        """The glass pixels' values in a frame-sized array, ``fill`` elsewhere."""
+    def image(values, fill, vector=False):
+        """The glass pixels' values ((count,), or (3, count) where ``vector``) in a frame-sized array (HxW, or
+        HxWx3), ``fill`` elsewhere."""
         values = np.asarray(values)
-        out = np.full((height * width,) + values.shape[1:], fill, values.dtype)
-        out[pixels] = values
-        return out.reshape((height, width) + values.shape[1:])
+        out = np.full((height * width,) + ((3,) if vector else ()), fill, values.dtype)
+        if vector:
+            for c in range(3):
+                out[pixels, c] = values[c]
+        else:
+            out[pixels] = values
+        return out.reshape((height, width) + out.shape[1:])
 
-    return GlassSurface(mask=image(mask, False), position=image(position, 0.0), exit=image(exit_point, 0.0),
-                        back_normal=image(back_normal, 0.0), normal=image(normal, 0.0), view=image(view, 0.0),
-                        ior=image(ior, 1.0), fresnel=image(fresnel, 0.0), back_fresnel=image(back_fresnel, 0.0),
-                        transmittance=image(transmittance, 1.0), absorbed=image(absorbed, 1.0),
+    return GlassSurface(mask=image(mask, False), position=image(position, 0.0, True),
+                        exit=image(exit_point, 0.0, True), back_normal=image(back_normal, 0.0, True),
+                        normal=image(normal, 0.0, True), view=image(view, 0.0, True), ior=image(ior, 1.0),
+                        fresnel=image(fresnel, 0.0), back_fresnel=image(back_fresnel, 0.0),
+                        transmittance=image(transmittance, 1.0, True), absorbed=image(absorbed, 1.0, True),
                         roughness=image(roughness, 0.0))
 
 
 def _refract(direction: np.ndarray, normal: np.ndarray, eta) -> tuple[np.ndarray, np.ndarray]:
     """Snell in vector form, ``normal`` facing the incoming ray, eta = n_in / n_out -> (direction, TIR mask);
-    under total internal reflection the mirrored direction."""
-    cosine = -np.sum(direction * normal, axis=-1, keepdims=True)
-    eta = np.asarray(eta, _F32)[..., None]
+    under total internal reflection the mirrored direction. Components last (..., 3)."""
+    refracted, tir = _refract_first(np.moveaxis(direction, -1, 0), np.moveaxis(normal, -1, 0), eta)
+    return np.moveaxis(refracted, 0, -1), tir
+
+
+def _refract_first(direction: np.ndarray, normal: np.ndarray, eta) -> tuple[np.ndarray, np.ndarray]:
+    """_refract with the components on the first axis (3, ...)."""
+    cosine = -_dot_first(direction, normal)
+    eta = np.asarray(eta, _F32)
     k = 1.0 - eta * eta * (1.0 - cosine * cosine)
-    tir = k[..., 0] < 0.0
+    tir = k < 0.0
     refracted = eta * direction + (eta * cosine - np.sqrt(np.maximum(k, 0.0))) * normal
     mirrored = direction + 2.0 * cosine * normal
-    return _normalised(np.where(tir[..., None], mirrored, refracted)), tir
+    return _normalised_first(np.where(tir, mirrored, refracted)), tir
 
 
 def exit_directions(surface: GlassSurface, back_normal: np.ndarray) -> np.ndarray:
