@@ -78,6 +78,8 @@ def _channels_at(planes, rows, pixels):
     planes = planes.reshape(-1, 3, pixels)
     if len(rows) == planes.shape[0] * pixels:  # every row: a copy, not a gather
         return [planes[:, c].reshape(-1) for c in range(3)]
+    if planes.shape[0] == 1:  # one surface (a frame's opaque one): a take from each contiguous channel
+        return [np.take(planes[0, c], rows) for c in range(3)]
     surface, pixel = np.divmod(rows, pixels)
     return [planes[surface, c, pixel] for c in range(3)]
 
@@ -225,7 +227,7 @@ class _Buffers:
         self.peels = layer.shape[1]
         rows = (np.arange(self.n)[:, None, None] * self.layers + layer) * pixels + np.arange(pixels)
         # row (frame * K + peel) * H * W + pixel; one layer is its own only peel
-        self.peel_front = self.front if self.layers == 1 else self.front[rows.reshape(-1)]
+        self.peel_front = self.front if self.layers == 1 else np.take(self.front, rows.reshape(-1), axis=0)
         self.peel_ok = present.reshape(-1)
         self.peel_layer = np.where(present, layer, -1).reshape(-1)
 
