@@ -59,7 +59,7 @@ _AIR, _OPAQUE = -1, -2  # march outcomes besides "entered glass layer j >= 0"
 _F32 = np.float32
 RAYS_PER_TASK = 16384  # the most glass pixels traced together (bench/results/prior_speed.md)
 MIN_RAYS_PER_TASK = 16384  # the fewest a thread takes: on smaller slices the threads wait on Python's lock more
-# than they gain (a 256x256 frame's 8.5k glass pixels: 87 ms on one thread, 113 ms shared out in two)
+# than they gain (bench/results/prior_speed.md)
 _INF = np.float32(np.inf)
 _OPAQUE_POSITION = layout_slice(OPAQUE_INPUT_LAYOUT, "position")
 
