@@ -23,7 +23,6 @@ is recorded, since other work on the machine slows every row.
 from __future__ import annotations
 
 import math
-import os
 from pathlib import Path
 
 from .stats import machine_facts, median_ms, write_results
@@ -33,6 +32,7 @@ REPEATS = {64: 7, 128: 5, 256: 5, 512: 3, 1024: 1, 1920: 1}
 OBJECT_COUNTS = (1, 10, 50)
 OBJECTS_RESOLUTION = 256
 IOR = 1.5
+SMALL_SLICES = 1024  # the threads' smallest share before analytic_prior.MIN_RAYS_PER_TASK was raised
 
 
 def _synthetic():
@@ -97,11 +97,26 @@ def _b_ms(inputs, bounds, glass_slots: bool, repeats: int) -> float:
         return round(median_ms(lambda: model(*arguments), repeats, warmup=1), 1)
 
 
+def _sliced_ms(inputs, bounds, repeats: int, min_rays: int | None) -> float:
+    """ms of the trace (analytic_refraction) with its glass pixels shared out between the threads in slices of at
+    least ``min_rays`` (None: analytic_prior.MIN_RAYS_PER_TASK, the choice the two columns compare)."""
+    from ..image_space import analytic_prior
+
+    default = analytic_prior.MIN_RAYS_PER_TASK
+    analytic_prior.MIN_RAYS_PER_TASK = default if min_rays is None else min_rays
+    try:
+        return round(median_ms(lambda: analytic_prior.analytic_refraction(inputs, bounds), repeats, warmup=1), 1)
+    finally:
+        analytic_prior.MIN_RAYS_PER_TASK = default
+
+
 def _row(inputs, bounds, repeats, **facts) -> dict:
     glass = int((inputs["glass_mask"] > 0.5).sum())
     ms = _timed(inputs, bounds, repeats)
     row = {**facts, "glass_pixels": glass, "glass_layers": int(inputs["glass"].shape[0]), "ms": ms,
-           "us_per_glass_pixel": round(1e3 * ms / max(glass, 1), 2), "repeats": repeats}
+           "us_per_glass_pixel": round(1e3 * ms / max(glass, 1), 2), "repeats": repeats,
+           "trace_ms": _sliced_ms(inputs, bounds, repeats, None),
+           "trace_ms_small_slices": _sliced_ms(inputs, bounds, repeats, SMALL_SLICES)}
     print("  ".join(f"{k} {v}" for k, v in row.items()), flush=True)
     return row
 
@@ -110,11 +125,14 @@ def format_markdown(result: dict) -> str:
     by_resolution, by_objects = result["by_resolution"], result["by_objects"]
     lines = ["# The analytic prior's milliseconds per frame", "",
              "Written by `python -m ssnrb bench prior` (bench/prior_speed.py): image_space/analytic_prior.py, numpy, "
-             f"its rays in slices on {result['machine']['cpus']} threads (one per core), warm, median of repeats; "
-             f"load average at the end {result['machine']['load_average']}.", "",
-             "| size | glass pixels | ms | µs per glass pixel |", "|---|---|---|---|"]
-    lines += [f"| {r['width']}x{r['height']} | {r['glass_pixels']} | {r['ms']} | {r['us_per_glass_pixel']} |"
-              for r in by_resolution]
+             f"its rays in slices of at least {result['min_rays_per_task']} on up to {result['machine']['cpus']} threads "
+             f"(one per core), warm, median of repeats; load average at the end {result['machine']['load_average']}. "
+             "ms: B's prior channels; trace ms: the trace alone (analytic_refraction), with those slices and with "
+             f"slices of {SMALL_SLICES} or more (the threads share out smaller frames).", "",
+             "| size | glass pixels | ms | µs per glass pixel | trace ms | trace ms, slices of "
+             f"{SMALL_SLICES} rays or more |", "|---|---|---|---|---|---|"]
+    lines += [f"| {r['width']}x{r['height']} | {r['glass_pixels']} | {r['ms']} | {r['us_per_glass_pixel']} | "
+              f"{r['trace_ms']} | {r['trace_ms_small_slices']} |" for r in by_resolution]
     lines += ["", f"Glass objects at {OBJECTS_RESOLUTION}² (each a glass layer; radii 0.62/sqrt(count), so the glass "
               "pixels stay about the same); B: size s, analytic base, torch fp32, one thread:", "",
               "| objects | glass pixels | prior ms | x one object | B ms (packed) | B ms (one pass per object) "
@@ -125,6 +143,8 @@ def format_markdown(result: dict) -> str:
 
 
 def run(args=None) -> int:
+    from ..image_space.analytic_prior import MIN_RAYS_PER_TASK
+
     out = Path(getattr(args, "out", None) or "bench/results")
     by_resolution = []
     for width, height in RESOLUTIONS:
@@ -147,6 +167,7 @@ def run(args=None) -> int:
                       "numpy, slices of its rays on one thread per core, warm, median of repeats, on "
                       "tests/synthetic_dataset.py frames; B (size s, analytic base) torch fp32 on one thread",
               "machine": machine_facts(numpy=__import__("numpy").__version__),
+              "min_rays_per_task": MIN_RAYS_PER_TASK,
               "by_resolution": by_resolution, "by_objects": by_objects}
     write_results(out, "prior_speed", result, format_markdown(result))
     print(f"-> {out / 'prior_speed.json'}, {out / 'prior_speed.md'}")
