@@ -125,7 +125,8 @@ def format_markdown(result: dict) -> str:
     by_resolution, by_objects = result["by_resolution"], result["by_objects"]
     lines = ["# The analytic prior's milliseconds per frame", "",
              "Written by `python -m ssnrb bench prior` (bench/prior_speed.py): image_space/analytic_prior.py, numpy, "
-             f"its rays in slices of at least {result['min_rays_per_task']} on up to {result['machine']['cpus']} threads "
+             f"its rays in slices of at least {result['min_rays_per_task']} on up to {result['machine']['cpus']} "
+             "threads "
              f"(one per core), warm, median of repeats; load average at the end {result['machine']['load_average']}. "
              "ms: B's prior channels; trace ms: the trace alone (analytic_refraction), with those slices and with "
              f"slices of {SMALL_SLICES} or more (the threads share out smaller frames).", "",

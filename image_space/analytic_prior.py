@@ -286,7 +286,7 @@ class _Buffers:
         for rows in (r0 >> level, r1 >> level):
             for cols in (c0 >> level, c1 >> level):
                 values = [np.take(plane, base + rows * width + cols) for plane in planes]
-                reduced = values if reduced is None else [reduce(a, v) for a, v, reduce in zip(reduced, values, reduces)]
+                reduced = values if reduced is None else [f(a, v) for a, v, f in zip(reduced, values, reduces)]
         return reduced
 
     def in_front_of_opaque(self, frame, ends, deepest, reach):
@@ -589,19 +589,21 @@ class _Tracer:
         b = self.b
         samples = self.o.samples
         t_far = np.maximum(self.box_exit(origin, direction), _F32(EPS))
-        ts = t_far[:, None] * np.linspace(0.0, 1.0, samples + 1, dtype=_F32)[1:]
-        points = origin[:, None] + ts[..., None] * direction[:, None]
-        index, inside = b.pixel_index(b.ndc_of(frame, points), frame[:, None], layer[:, None])
-        depth = b.depth_of(frame, points)
-        front, back = b.front_depth[index], b.back_depth[index]
+        # a step per row, a ray per column (numpy's loops are slow over a short last axis)
+        ts = np.linspace(0.0, 1.0, samples + 1, dtype=_F32)[1:, None] * t_far
+        points = [origin[:, c] + ts * direction[:, c] for c in range(3)]
+        index, inside = b.pixel_index_xy(*b.ndc_xy_of(frame, *points), frame, layer)
+        depth = -b.affine_xyz(b.view, 2, frame, *points)
+        front, back = np.take(b.front_depth, index), np.take(b.back_depth, index)
         through_front = inside & np.isfinite(front) & (depth < front)
         through_back = ~inside | ~np.isfinite(front) | (depth > np.where(np.isfinite(back), back, front))
         out = through_front | through_back
-        out[:, -1] = True
-        k = out.argmax(1)
-        use_front = _take(through_front, k)
-        t_hi = _take(ts, k)
-        t_lo = np.where(k > 0, _take(ts, np.maximum(k - 1, 0)), _F32(0.0))
+        out[-1] = True
+        k = out.argmax(0)
+        rays = np.arange(len(k))
+        use_front = through_front[k, rays]
+        t_hi = ts[k, rays]
+        t_lo = np.where(k > 0, ts[np.maximum(k - 1, 0), rays], _F32(0.0))
         t = _F32(0.5) * (t_lo + t_hi)
         read = np.zeros((len(t), b.front.shape[1]), _F32)
         weight = np.zeros(len(t), _F32)
@@ -696,7 +698,8 @@ class _Tracer:
                 skip = b.in_front_of_opaque(frame[pending], ndc_ends, deepest.max(0), reach[pending])
                 if marches_glass:
                     ids = np.flatnonzero(skip)
-                    skip[ids] = b.no_glass_but(frame[pending[ids]], [np.take(e, ids, axis=1) for e in ndc_ends], exclude[pending[ids]])
+                    skip[ids] = b.no_glass_but(frame[pending[ids]], [np.take(e, ids, axis=1) for e in ndc_ends],
+                                               exclude[pending[ids]])
                 taken = np.flatnonzero(~skip)
                 if not len(taken):
                     continue
