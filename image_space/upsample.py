@@ -49,15 +49,10 @@ def glass_guide(glass: np.ndarray) -> np.ndarray:
     """(N, 7, H, W) from glass (N, L, Cg, H, W): the coverage-weighted sums over layers of the glass front position
     and normal, and the layer count (scaled so a silhouette weighs like a large jump in position). Continuous
     inside an object, a jump at every silhouette and crease, whatever the layer order."""
-    n, layers, _, height, width = glass.shape
-    guide = np.zeros((n, 7, height, width), np.result_type(glass.dtype, np.float32))
-    for layer in range(layers):  # layer by layer: no (N, L, 3, H, W) temporaries
-        coverage = glass[:, layer, _COVERAGE]
-        guide[:, 0:3] += glass[:, layer, _FRONT_POSITION] * coverage
-        guide[:, 3:6] += glass[:, layer, _FRONT_NORMAL] * coverage
-        guide[:, 6:7] += coverage
-    guide[:, 6:7] *= 4 * GUIDE_SIGMA
-    return guide
+    coverage = glass[:, :, _COVERAGE]
+    return np.concatenate([(glass[:, :, _FRONT_POSITION] * coverage).sum(1),
+                           (glass[:, :, _FRONT_NORMAL] * coverage).sum(1),
+                           coverage.sum(1) * (4 * GUIDE_SIGMA)], axis=1)
 
 
 def frame_guide(opaque: np.ndarray, glass: np.ndarray) -> np.ndarray:
