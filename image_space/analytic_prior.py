@@ -125,13 +125,8 @@ class _Buffers:
             surface; the flat bool of the rows it holds; their indices). Computed on the covered ``rows`` (flat
             indices into ``size`` rows) only (the others stay 0 and are never read), channel by channel (numpy's
             loops over a last axis of 3 are slow). ``has_normal``: hold only the covered rows whose normal is not
-            zero (a back surface's, where the glass has none). Where most rows are covered (the opaque surface),
-            every row is computed and the uncovered ones zeroed after: no gather and no scatter of the rest."""
+            zero (a back surface's, where the glass has none)."""
             surfaces_per_frame = size // (self.n * pixels)
-            covered_rows = rows
-            dense = not has_normal and 4 * len(rows) > 3 * size
-            if dense:
-                rows = np.arange(size)
             normal = _channels_at(normal, rows, pixels)
             if has_normal:
                 kept = np.sqrt(normal[0] * normal[0] + normal[1] * normal[1] + normal[2] * normal[2]) > 0.5
@@ -159,14 +154,7 @@ class _Buffers:
             rows_values = np.empty((len(rows), 8), _F32)
             for c, channel in enumerate(position + normal + [depth, radius]):
                 rows_values[:, c] = channel
-            if dense:
-                held = np.ones(size, bool)
-                if len(covered_rows) < size:
-                    held[:] = False
-                    held[covered_rows] = True
-                    rows_values[~held] = 0.0
-                return rows_values, held, covered_rows
-            if len(rows) == size:  # every row kept: no scatter
+            if len(rows) == size:  # everything covered (the opaque surface, mostly): no scatter
                 return rows_values, np.ones(size, bool), rows
             values = np.zeros((size, 8), _F32)
             values[rows] = rows_values
