@@ -12,7 +12,7 @@ Three parts, all on this machine's 2 cores:
   (image_space/upsample.py), the W2S projection and lookup (ssnrb_addon/numpy_rbuffer.py), all three
   timed by onnx_inference.predict_rbuffer itself; and the glass shading (ssnrb_addon/preview.shade_glass:
   Fresnel, tint, the blurred refraction, the reflection ray's march) at full resolution. Warm, median of
-  repeats.
+  repeats, in a fresh process that never imports torch, as Blender's.
 - **Accuracy by factor** on a 256-px dataset exported for this (the bunny template, 40 frames,
   its 4 test frames scored): R.L1 and albedo L1 of the prior and of B, each factor's upsampled
   R-buffer against the same full-resolution ray-traced targets (bench/upsample.py's path).
@@ -39,6 +39,7 @@ DATASET, RESOLUTION, FRAMES = "bunny_256", 256, 40
 RUN, TRAIN_STEPS = "ssnrb_analytic_s_seed0", 880
 SCENE_SIZE = (1920, 1080)
 CHILD_MARK = "STAGE_PREVIEW "
+STAGES_MARK = "STAGE_ROWS "
 B_ROW = "B (ssnrb-analytic/s)"
 B_OFFSET_ROW = "B's offset at 1/factor over the full-resolution prior"
 
@@ -74,6 +75,8 @@ def _stages(inputs: dict, channels: dict, camera: dict, bounds, network, factor:
 
 
 def _by_resolution(network, progress) -> list:
+    """The first table's rows; run in a child process that never imports torch, as Blender's (a process that has
+    imported torch runs the same numpy prior slower on this machine)."""
     import numpy as np
 
     from . import prior_speed
@@ -151,6 +154,16 @@ def _offset_upsampled(model, batch, bounds, textures, factor, offsets: list | No
     return rbuffer_from_output("ssnrb", position, batch, model_bounds(model) or bounds, textures)
 
 
+def _stages_child(onnx_path: str) -> None:
+    """In a fresh process without torch: the stages by resolution; prints STAGES_MARK + JSON."""
+    import sys
+
+    from ..ssnrb_addon.onnx_inference import open_network
+
+    rows = _by_resolution(open_network(onnx_path, threads=THREADS), lambda message: print(message, flush=True))
+    print(STAGES_MARK + json.dumps({"rows": rows, "torch_imported": "torch" in sys.modules}), flush=True)
+
+
 def _child(blend: str, run: str, width: int, height: int) -> None:
     """In a fresh process: two previews of the bunny scene at width x height; prints CHILD_MARK + JSON."""
     from ..ssnrb_addon.preview import run_preview
@@ -169,7 +182,6 @@ def _child(blend: str, run: str, width: int, height: int) -> None:
 
 def run_bench(work_root=None, out="bench/results", progress=print) -> dict:
     from ..ml.deploy.onnx import export_onnx
-    from ..ssnrb_addon.onnx_inference import open_network
     from .workspace import DEFAULT_WORK, TrainJob, Workspace, child_result
 
     started = time.monotonic()
@@ -180,9 +192,12 @@ def run_bench(work_root=None, out="bench/results", progress=print) -> dict:
     work.train([TrainJob(data, run, "ssnrb", "s", steps=TRAIN_STEPS, lr=1e-3,
                         extra=("--base", "analytic", "--crop", "128"))])
     onnx_path = export_onnx(run)
-    network = open_network(onnx_path, threads=THREADS)
     result = {"what": __doc__.split("\n\n")[1], "run": str(run), "factors": list(FACTORS)}
-    result["by_resolution"] = _by_resolution(network, progress)
+    progress("stages by resolution (fresh process, no torch)")
+    stages = child_result(__name__, ["stages", onnx_path], STAGES_MARK, "the stages' process")
+    if stages["torch_imported"]:
+        raise RuntimeError("the stages' process imported torch: its numpy timings would not be Blender's")
+    result["by_resolution"] = stages["rows"]
     result["accuracy"] = _accuracy(data, run, progress)
     progress(f"the preview at {SCENE_SIZE[0]}x{SCENE_SIZE[1]} (fresh process)")
     result["preview"] = child_result(__name__, [blend, run, *SCENE_SIZE], CHILD_MARK,
@@ -198,7 +213,7 @@ def format_markdown(result: dict) -> str:
              "Written by `python -m ssnrb bench stages` (bench/stage_speed.py): two glass spheres "
              "(tests/synthetic_dataset.py), B size s on the analytic base in onnxruntime, numpy elsewhere; "
              "the prior at full resolution, B at 1/factor with its offset upsampled inside the glass; "
-             f"{THREADS} threads, warm medians; load average at the end "
+             f"{THREADS} threads, warm medians, in a process without torch (as Blender's); load average at the end "
              f"{result['machine']['load_average']}.", "",
              "| size | glass px | factor | prior | B | upsample | lookup | shading | total ms |",
              "|---|---|---|---|---|---|---|---|---|"]
@@ -240,4 +255,7 @@ def run(args) -> int:
 if __name__ == "__main__":
     import sys
 
-    _child(sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4]))
+    if sys.argv[1] == "stages":
+        _stages_child(sys.argv[2])
+    else:
+        _child(sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4]))
