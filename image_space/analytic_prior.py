@@ -85,9 +85,9 @@ def _channels_at(planes, rows, pixels):
     return [planes[surface, c, pixel] for c in range(3)]
 
 
-def _take(values, index):
-    """values[row, index[row]] for (M, K, ...) values and (M,) index."""
-    return values[np.arange(len(index)), index]
+def _components(points):
+    """x, y and z of points (M, 3)."""
+    return points[:, 0], points[:, 1], points[:, 2]
 
 
 # -- the buffers as flat per-pixel tables ---------------------------------------------------------
@@ -308,43 +308,31 @@ class _Buffers:
         lowest, highest = self._over_box(self.glass_pyramid, frame, ends)
         return (highest < 0) | ((lowest == layer) & (highest == layer))
 
-    def affine(self, matrices, row, frame, points, homogeneous=1.0):
-        """Row ``row`` of each ray's frame matrix (``matrices`` (N, 4, 4)) applied to ``points`` (M, ..., 3) as
-        (x, y, z, homogeneous) -> (M, ...). One frame (the preview) multiplies by scalars, a batch by each ray's
-        row; the same arithmetic either way, so a frame alone gets what it gets in a batch."""
-        if self.n == 1:
-            r = matrices[0, row]
-        else:
-            r = matrices[frame, row].reshape((len(frame),) + (1,) * (points.ndim - 2) + (4,))
-            r = tuple(r[..., i] for i in range(4))
-        return points[..., 0] * r[0] + points[..., 1] * r[1] + points[..., 2] * r[2] + _F32(homogeneous) * r[3]
-
-    def affine_xyz(self, matrices, row, frame, x, y, z, homogeneous=1.0):
-        """affine's arithmetic on components ``x``, ``y``, ``z`` (..., M) whose last axis is the rays'
-        (``frame`` (M,)): each ray's matrix row broadcasts over the leading axes."""
+    def affine(self, matrices, row, frame, x, y, z, homogeneous=1.0):
+        """Row ``row`` of each ray's frame matrix (``matrices`` (N, 4, 4)) applied to the points with components
+        ``x``, ``y``, ``z`` (..., M), the rays on the last axis (``frame`` (M,)), as (x, y, z, homogeneous). One
+        frame (the preview) multiplies by scalars, a batch by each ray's row broadcast over the leading axes; the
+        same arithmetic either way, so a frame alone gets what it gets in a batch."""
         r = matrices[0, row] if self.n == 1 else tuple(matrices[frame, row, i] for i in range(4))
         return x * r[0] + y * r[1] + z * r[2] + _F32(homogeneous) * r[3]
 
     def ndc_xy_of(self, frame, x, y, z):
-        """ndc_xy of points given as components (..., M), rays on the last axis."""
-        w = np.maximum(self.affine_xyz(self.clip, 3, frame, x, y, z), _F32(EPS))
-        return self.affine_xyz(self.clip, 0, frame, x, y, z) / w, self.affine_xyz(self.clip, 1, frame, x, y, z) / w
+        """NDC x and y of the points with components ``x``, ``y``, ``z`` (..., M), rays on the last axis."""
+        w = np.maximum(self.affine(self.clip, 3, frame, x, y, z), _F32(EPS))
+        return self.affine(self.clip, 0, frame, x, y, z) / w, self.affine(self.clip, 1, frame, x, y, z) / w
 
     def depth_of(self, frame, points):
-        return -self.affine(self.view, 2, frame, points)
+        """View depth of ``points`` (M, 3)."""
+        return -self.affine(self.view, 2, frame, *_components(points))
 
     def clip_of(self, frame, points, homogeneous=1.0):
-        """(M, 4) clip coordinates; z is not needed by any caller and left 0."""
-        x, y, w = (self.affine(self.clip, row, frame, points, homogeneous) for row in (0, 1, 3))
+        """(M, 4) clip coordinates of ``points`` (M, 3); z is not needed by any caller and left 0."""
+        x, y, w = (self.affine(self.clip, row, frame, *_components(points), homogeneous) for row in (0, 1, 3))
         return np.stack([x, y, np.zeros_like(x), w], axis=-1)
 
-    def ndc_xy(self, frame, points):
-        """NDC x and y of ``points`` (M, ..., 3), each (M, ...)."""
-        w = np.maximum(self.affine(self.clip, 3, frame, points), _F32(EPS))
-        return self.affine(self.clip, 0, frame, points) / w, self.affine(self.clip, 1, frame, points) / w
-
     def ndc_of(self, frame, points):
-        return np.stack(self.ndc_xy(frame, points), axis=-1)
+        """(M, 2) NDC of ``points`` (M, 3)."""
+        return np.stack(self.ndc_xy_of(frame, *_components(points)), axis=-1)
 
     # reads --------------------------------------------------------------------------------------
     def _base(self, frame, layer):
@@ -593,7 +581,7 @@ class _Tracer:
         ts = np.linspace(0.0, 1.0, samples + 1, dtype=_F32)[1:, None] * t_far
         points = [origin[:, c] + ts * direction[:, c] for c in range(3)]
         index, inside = b.pixel_index_xy(*b.ndc_xy_of(frame, *points), frame, layer)
-        depth = -b.affine_xyz(b.view, 2, frame, *points)
+        depth = -b.affine(b.view, 2, frame, *points)
         front, back = np.take(b.front_depth, index), np.take(b.back_depth, index)
         through_front = inside & np.isfinite(front) & (depth < front)
         through_back = ~inside | ~np.isfinite(front) | (depth > np.where(np.isfinite(back), back, front))
@@ -694,7 +682,7 @@ class _Tracer:
             if cull:  # the chunk's steps span the screen box and depths of its first and last sample
                 t_ends, ndc_ends = steps(pending, s[[0, -1]])
                 o_e, d_e = origin[pending], direction[pending]
-                deepest = -b.affine_xyz(b.view, 2, frame[pending], *(o_e[:, c] + t_ends * d_e[:, c] for c in range(3)))
+                deepest = -b.affine(b.view, 2, frame[pending], *(o_e[:, c] + t_ends * d_e[:, c] for c in range(3)))
                 skip = b.in_front_of_opaque(frame[pending], ndc_ends, deepest.max(0), reach[pending])
                 if marches_glass:
                     ids = np.flatnonzero(skip)

@@ -1,4 +1,5 @@
-"""Vector arithmetic over a last axis of 3, component by component, shared by the prior and its mesh path.
+"""Vector arithmetic over a last axis of 3, component by component, shared by the prior and its mesh path; and
+over a first axis of 3 (``*_first``: (3, ...) arrays, whose loops run over the pixels), for the preview's shading.
 
 numpy's reductions are slow on so short an axis, and a component-wise dot product makes no 3-wide
 temporary; float32 in, float32 out.
@@ -45,3 +46,15 @@ def refract(direction, normal, eta):
 
 def reflect(direction, normal):
     return direction - _F32(2.0) * dot(direction, normal)[:, None] * normal
+
+
+def dot_first(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def length_first(v):
+    return np.sqrt(dot_first(v, v))
+
+
+def normalised_first(v):
+    return v / np.maximum(length_first(v), _F32(1e-12))

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..image_space import upsample
+from ..image_space.vectors import dot_first, length_first, normalised_first
 
 _F32 = np.float32
 # B3-spline taps of the à trous pyramid: a kernel of variance 1 at spacing 1, 4**l at spacing 2**l
@@ -196,19 +197,6 @@ def _normalised(v: np.ndarray) -> np.ndarray:
     return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), _F32(1e-12))
 
 
-# vectors with their components on the first axis (3, ...): numpy is slow over a short last axis
-def _length_first(v: np.ndarray) -> np.ndarray:
-    return np.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
-
-
-def _dot_first(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-
-
-def _normalised_first(v: np.ndarray) -> np.ndarray:
-    return v / np.maximum(_length_first(v), _F32(1e-12))
-
-
 @dataclass
 class GlassSurface:
     """Per pixel of the frame, what the shading needs of its glass (HxW or HxWx3, channels last)."""
@@ -258,8 +246,8 @@ def glass_surface(frame: dict, eye, optics: list[GlassOptics]) -> GlassSurface:
         covered = frame[prefix + "coverage"].reshape(-1)[pixels] > 0.5
         front, back, slot_back_normal = vec(prefix + "front.position"), vec(prefix + "back.position"), \
             vec(prefix + "back.normal")
-        has_back = covered & (_length_first(slot_back_normal) > 0.5)
-        distance = _length_first(front - eye_column)
+        has_back = covered & (length_first(slot_back_normal) > 0.5)
+        distance = length_first(front - eye_column)
         nearer = covered & (distance < depth)
         depth = np.where(nearer, distance, depth)
         position = np.where(nearer, front, position)
@@ -268,22 +256,22 @@ def glass_surface(frame: dict, eye, optics: list[GlassOptics]) -> GlassSurface:
         normal = np.where(nearer, vec(prefix + "front.normal"), normal)
         ior = np.where(nearer, _F32(glass.ior), ior)
         roughness = np.where(nearer, _F32(glass.roughness), roughness)
-        thickness = np.where(has_back, _length_first(back - front), 0.0)
+        thickness = np.where(has_back, length_first(back - front), 0.0)
         colour = np.asarray(glass.colour, _F32)[:, None] ** np.where(has_back, 2.0, 1.0)  # one per interface
         absorption = beer_lambert(glass.absorption, thickness).T
         transmittance = np.where(covered, transmittance * colour * absorption, transmittance)
         absorbed = np.where(covered, absorbed * absorption, absorbed)
     mask = np.isfinite(depth)
-    view = _normalised_first(np.where(mask, position - eye_column, 0.0))
-    normal = _normalised_first(normal)
-    facing = _dot_first(view, normal)
+    view = normalised_first(np.where(mask, position - eye_column, 0.0))
+    normal = normalised_first(normal)
+    facing = dot_first(view, normal)
     normal = np.where(facing > 0, -normal, normal)
     cosine = np.abs(facing)
     fresnel = np.where(mask, fresnel_dielectric(cosine, ior), 0.0).astype(_F32)
     inside, _ = _refract_first(view, normal, 1.0 / ior)
-    back_cosine = np.abs(_dot_first(inside, _normalised_first(back_normal)))
+    back_cosine = np.abs(dot_first(inside, normalised_first(back_normal)))
     back = fresnel_dielectric(back_cosine, 1.0 / ior)
-    has_back = _length_first(back_normal) > 0.5
+    has_back = length_first(back_normal) > 0.5
     back_fresnel = np.where(mask & has_back & (back < 1.0), back, 0.0).astype(_F32)
 
     def image(values, fill, vector=False):
@@ -315,13 +303,13 @@ def _refract(direction: np.ndarray, normal: np.ndarray, eta) -> tuple[np.ndarray
 
 def _refract_first(direction: np.ndarray, normal: np.ndarray, eta) -> tuple[np.ndarray, np.ndarray]:
     """_refract with the components on the first axis (3, ...)."""
-    cosine = -_dot_first(direction, normal)
+    cosine = -dot_first(direction, normal)
     eta = np.asarray(eta, _F32)
     k = 1.0 - eta * eta * (1.0 - cosine * cosine)
     tir = k < 0.0
     refracted = eta * direction + (eta * cosine - np.sqrt(np.maximum(k, 0.0))) * normal
     mirrored = direction + 2.0 * cosine * normal
-    return _normalised_first(np.where(tir, mirrored, refracted)), tir
+    return normalised_first(np.where(tir, mirrored, refracted)), tir
 
 
 def exit_directions(surface: GlassSurface, back_normal: np.ndarray) -> np.ndarray:
