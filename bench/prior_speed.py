@@ -31,6 +31,7 @@ RESOLUTIONS = ((64, 64), (128, 128), (256, 256), (512, 512), (1024, 1024), (1920
 REPEATS = {64: 7, 128: 5, 256: 5, 512: 3, 1024: 1, 1920: 1}
 OBJECT_COUNTS = (1, 10, 50)
 OBJECTS_RESOLUTION = 256
+OBJECT_REPEATS = 9  # rounds of the object counts' frames timed side by side
 IOR = 1.5
 SMALL_SLICES = 1024  # the threads' smallest share before analytic_prior.MIN_RAYS_PER_TASK was raised
 
@@ -97,6 +98,25 @@ def _b_ms(inputs, bounds, glass_slots: bool, repeats: int) -> float:
         return round(median_ms(lambda: model(*arguments), repeats, warmup=1), 1)
 
 
+def _interleaved_ms(frames: list, repeats: int) -> list[float]:
+    """Median ms of prior_channels on each of ``frames`` ((inputs, bounds)), timed in turn, one call of each a
+    round, after a warm round: this machine's speed drifts between phases, so a ratio between frames is read off
+    calls made side by side, not off runs minutes apart."""
+    import statistics
+    import time
+
+    from ..image_space.analytic_prior import prior_channels
+
+    times = [[] for _ in frames]
+    for round_ in range(repeats + 1):
+        for (inputs, bounds), kept in zip(frames, times):
+            start = time.perf_counter()
+            prior_channels(inputs, bounds)
+            if round_:
+                kept.append((time.perf_counter() - start) * 1e3)
+    return [round(statistics.median(kept), 1) for kept in times]
+
+
 def _sliced_ms(inputs, bounds, repeats: int, min_rays: int | None) -> float:
     """ms of the trace (analytic_refraction) with its glass pixels shared out between the threads in slices of at
     least ``min_rays`` (None: analytic_prior.MIN_RAYS_PER_TASK, the choice the two columns compare)."""
@@ -135,11 +155,14 @@ def format_markdown(result: dict) -> str:
     lines += [f"| {r['width']}x{r['height']} | {r['glass_pixels']} | {r['ms']} | {r['us_per_glass_pixel']} | "
               f"{r['trace_ms']} | {r['trace_ms_small_slices']} |" for r in by_resolution]
     lines += ["", f"Glass objects at {OBJECTS_RESOLUTION}² (each a glass layer; radii 0.62/sqrt(count), so the glass "
-              "pixels stay about the same); B: size s, analytic base, torch fp32, one thread:", "",
-              "| objects | glass pixels | prior ms | x one object | B ms (packed) | B ms (one pass per object) "
-              "| prior + B, x one object |", "|---|---|---|---|---|---|---|"]
-    lines += [f"| {r['objects']} | {r['glass_pixels']} | {r['ms']} | {r['over_one_object']} | {r['b_ms']} | "
-              f"{r['b_ms_one_pass_per_object']} | {r['prior_and_b_over_one_object']} |" for r in by_objects]
+              "pixels stay about the same); B: size s, analytic base, torch fp32, one thread. Side by side: the "
+              f"median of {OBJECT_REPEATS} rounds that time each count's frame in turn, which the ratios read (the "
+              "machine's speed drifts between phases); prior ms: its own run of repeats, as in the table above:", "",
+              "| objects | glass pixels | prior ms, side by side | x one object | prior ms | B ms (packed) "
+              "| B ms (one pass per object) | prior + B, x one object |", "|---|---|---|---|---|---|---|---|"]
+    lines += [f"| {r['objects']} | {r['glass_pixels']} | {r.get('ms_side_by_side', 'n/a')} | {r['over_one_object']} "
+              f"| {r['ms']} | {r['b_ms']} | {r['b_ms_one_pass_per_object']} | {r['prior_and_b_over_one_object']} |"
+              for r in by_objects]
     return "\n".join(lines) + "\n"
 
 
@@ -152,18 +175,21 @@ def run(args=None) -> int:
         inputs, bounds = _frame(width, height)
         by_resolution.append(_row(inputs, bounds, REPEATS[width], width=width, height=height))
     by_objects = []
-    for count in OBJECT_COUNTS:
-        inputs, bounds = _frame(OBJECTS_RESOLUTION, OBJECTS_RESOLUTION, grid_spheres(count))
+    frames = [_frame(OBJECTS_RESOLUTION, OBJECTS_RESOLUTION, grid_spheres(count)) for count in OBJECT_COUNTS]
+    side_by_side = _interleaved_ms(frames, OBJECT_REPEATS)
+    for count, (inputs, bounds), ms in zip(OBJECT_COUNTS, frames, side_by_side):
         row = _row(inputs, bounds, REPEATS[OBJECTS_RESOLUTION], objects=count,
                    width=OBJECTS_RESOLUTION, height=OBJECTS_RESOLUTION)
+        row["ms_side_by_side"] = ms
         row["b_ms"] = _b_ms(inputs, bounds, True, 3)
         row["b_ms_one_pass_per_object"] = _b_ms(inputs, bounds, False, 1)
         print(f"  B {row['b_ms']} ms packed, {row['b_ms_one_pass_per_object']} ms one pass per object", flush=True)
         by_objects.append(row)
     one = by_objects[0]
     for row in by_objects:
-        row["over_one_object"] = round(row["ms"] / one["ms"], 2)
-        row["prior_and_b_over_one_object"] = round((row["ms"] + row["b_ms"]) / (one["ms"] + one["b_ms"]), 2)
+        row["over_one_object"] = round(row["ms_side_by_side"] / one["ms_side_by_side"], 2)
+        row["prior_and_b_over_one_object"] = round((row["ms_side_by_side"] + row["b_ms"])
+                                                   / (one["ms_side_by_side"] + one["b_ms"]), 2)
     result = {"what": "ms per frame of the analytic prior's channels (image_space/analytic_prior.prior_channels), "
                       "numpy, slices of its rays on one thread per core, warm, median of repeats, on "
                       "tests/synthetic_dataset.py frames; B (size s, analytic base) torch fp32 on one thread",

@@ -61,6 +61,8 @@ RAYS_PER_TASK = 16384  # the most glass pixels traced together (bench/results/pr
 MIN_RAYS_PER_TASK = 16384  # the fewest a thread takes: on smaller slices the threads wait on Python's lock more
 # than they gain (bench/results/prior_speed.md)
 _INF = np.float32(np.inf)
+FEW_RAYS = 512  # rays a march takes in one chunk of all its steps
+PER_PIXEL_GLASS_LAYERS = 1  # glass layers up to which the glass tables hold a row per pixel of each layer
 _OPAQUE_POSITION = layout_slice(OPAQUE_INPUT_LAYOUT, "position")
 
 
@@ -119,13 +121,14 @@ class _Buffers:
         low, high = np.asarray(bounds.low, _F32), np.asarray(bounds.high, _F32)
         pixels = self.h * self.w
 
-        def table(position_normalised, normal, rows, size, towards_camera, has_normal=False):
+        def table(position_normalised, normal, rows, size, towards_camera, has_normal=False, compact=None):
             """-> ((rows, 8): position, normal (turned to face the camera if asked), view depth and the
             radius of the pixel's footprint on the surface (pixel size / |cos|), one row per pixel of each
             surface; the flat bool of the rows it holds; their indices). Computed on the covered ``rows`` (flat
             indices into ``size`` rows) only (the others stay 0 and are never read), channel by channel (numpy's
             loops over a last axis of 3 are slow). ``has_normal``: hold only the covered rows whose normal is not
-            zero (a back surface's, where the glass has none)."""
+            zero (a back surface's, where the glass has none). ``compact`` (size,): the row each covered row
+            takes in a table that holds the covered rows only (glass_slot's), the table then laid out so."""
             surfaces_per_frame = size // (self.n * pixels)
             normal = _channels_at(normal, rows, pixels)
             if has_normal:
@@ -154,6 +157,13 @@ class _Buffers:
             rows_values = np.empty((len(rows), 8), _F32)
             for c, channel in enumerate(position + normal + [depth, radius]):
                 rows_values[:, c] = channel
+            if compact is not None:  # one row per covered glass row, after the empty row 0
+                slots = compact[rows]
+                values = np.zeros((len(glass_rows) + 1, 8), _F32)
+                values[slots] = rows_values
+                held = np.zeros(len(values), bool)
+                held[slots] = True
+                return values, held, slots
             if len(rows) == size:  # everything covered (the opaque surface, mostly): no scatter
                 return rows_values, np.ones(size, bool), rows
             values = np.zeros((size, 8), _F32)
@@ -175,11 +185,19 @@ class _Buffers:
         self.opaque_plane = _planes(self.opaque, self.opaque_ok)
         self.opaque_pyramid = self._opaque_pyramid()
         glass_rows = np.flatnonzero(glass_covered)
+        # several glass layers (one per object) each cover a small part of the image: their tables hold the covered
+        # rows only, ``glass_slot`` mapping a layer's pixel row to its table row (0: the empty row), so their cost and
+        # memory follow the glass's pixels, not objects x pixels; one layer's tables stay per pixel (no extra gather)
+        self.glass_slot = None
+        if self.layers > PER_PIXEL_GLASS_LAYERS:
+            self.glass_slot = np.zeros(glass_covered.size, np.int64)
+            self.glass_slot[glass_rows] = np.arange(1, len(glass_rows) + 1)
         if glass_tables:
             self.front, self.front_ok, front_rows = table(g("front.position"), g("front.normal"), glass_rows,
-                                                          glass_covered.size, True)
+                                                          glass_covered.size, True, compact=self.glass_slot)
             self.back, self.back_ok, back_rows = table(g("back.position"), g("back.normal"), glass_rows,
-                                                       glass_covered.size, False, has_normal=True)
+                                                       glass_covered.size, False, has_normal=True,
+                                                       compact=self.glass_slot)
             self.front_depth = self._depths(self.front, front_rows)
             self.back_depth = self._depths(self.back, back_rows)
             self._peel_fronts(glass_rows % pixels)
@@ -210,6 +228,15 @@ class _Buffers:
         depth[rows] = table[rows, 6]
         return depth
 
+    def glass_row(self, index):
+        """The rows of the glass tables (front, back and their depths) that hold the layers' flat pixel rows
+        ``index`` ((frame * L + layer) * H * W + pixel)."""
+        return index if self.glass_slot is None else np.take(self.glass_slot, index)
+
+    def glass_depth(self, depth, index):
+        """A glass depth table (front_depth, back_depth) at the layers' flat pixel rows ``index``."""
+        return np.take(depth, self.glass_row(index))
+
     def _peel_fronts(self, covered_pixels):
         """The glass fronts at each pixel in depth order, whatever layer holds them: peel k is the
         k-th nearest, ``peel_layer`` its layer (-1 where fewer overlap). The march reads as many
@@ -217,18 +244,19 @@ class _Buffers:
         ``covered_pixels`` (flat pixel indices some layer covers, repeats allowed)."""
         pixels = self.h * self.w
         columns = np.unique(covered_pixels)
-        front_depth = self.front_depth.reshape(self.n, self.layers, pixels)
+        rows = (np.arange(self.n)[:, None, None] * self.layers + np.arange(self.layers)[:, None]) * pixels + columns
+        layer_at, present_at = nearest_first(self.glass_depth(self.front_depth, rows))  # (N, K, covered)
         if len(columns) == pixels:
-            layer, present = nearest_first(front_depth)  # (N, K, HW)
+            layer, present = layer_at, present_at
         else:
-            layer_at, present_at = nearest_first(front_depth[:, :, columns])  # (N, K, covered)
             layer = np.zeros(layer_at.shape[:2] + (pixels,), layer_at.dtype)
             present = np.zeros(layer.shape, bool)
             layer[:, :, columns], present[:, :, columns] = layer_at, present_at
         self.peels = layer.shape[1]
         rows = (np.arange(self.n)[:, None, None] * self.layers + layer) * pixels + np.arange(pixels)
         # row (frame * K + peel) * H * W + pixel; one layer is its own only peel
-        self.peel_front = self.front if self.layers == 1 else np.take(self.front, rows.reshape(-1), axis=0)
+        self.peel_front = self.front if self.layers == 1 else np.take(self.front, self.glass_row(rows.reshape(-1)),
+                                                                      axis=0)
         self.peel_ok = present.reshape(-1)
         self.peel_layer = np.where(present, layer, -1).reshape(-1)
 
@@ -365,6 +393,8 @@ class _Buffers:
         """
         if not bilinear:
             index, inside = self.pixel_index(ndc, frame, layer)
+            if layer is not None:
+                index = self.glass_row(index)
             weight = (ok[index] & inside).astype(_F32)
             read = values[index] * weight[:, None]
             return (read, weight) if ray is None else (read, weight, None)
@@ -380,6 +410,8 @@ class _Buffers:
         base = self._base(frame, layer)
         index = (base + np.minimum(np.maximum(r, 0), self.h - 1).astype(np.int64) * self.w
                  + np.minimum(np.maximum(c, 0), self.w - 1).astype(np.int64))
+        if layer is not None:
+            index = self.glass_row(index)
         channel = np.take(values, index, axis=0).transpose(2, 0, 1)  # (8, 4, M): channel, tap, ray
         present = np.take(ok, index) & inside
         w = tap * present.astype(_F32)
@@ -582,7 +614,7 @@ class _Tracer:
         points = [origin[:, c] + ts * direction[:, c] for c in range(3)]
         index, inside = b.pixel_index_xy(*b.ndc_xy_of(frame, *points), frame, layer)
         depth = -b.affine(b.view, 2, frame, *points)
-        front, back = np.take(b.front_depth, index), np.take(b.back_depth, index)
+        front, back = b.glass_depth(b.front_depth, index), b.glass_depth(b.back_depth, index)
         through_front = inside & np.isfinite(front) & (depth < front)
         through_back = ~inside | ~np.isfinite(front) | (depth > np.where(np.isfinite(back), back, front))
         out = through_front | through_back
@@ -673,10 +705,13 @@ class _Tracer:
             return ts, [n0[rays, c] * (1 - s) + n1[rays, c] * s for c in (0, 1)]
 
         # the chunk's arrays hold a step per row and a ray per column (numpy's loops are slow over a short last axis)
-        for first in range(1, samples + 1, o.chunk):
+        # few rays (a later traversal's, going on into another glass object): one chunk, since numpy's per-call cost,
+        # not the steps after a hit, is then what a chunk costs
+        chunk = o.chunk if m > FEW_RAYS else samples
+        for first in range(1, samples + 1, chunk):
             if not len(pending):
                 break
-            ks = np.arange(first - 1, min(first + o.chunk, samples + 1), dtype=_F32)
+            ks = np.arange(first - 1, min(first + chunk, samples + 1), dtype=_F32)
             s = (ks / _F32(samples))[:, None]
             taken = np.arange(len(pending))  # the pending rays this chunk marches
             if cull:  # the chunk's steps span the screen box and depths of its first and last sample
@@ -801,7 +836,7 @@ def _entering(b: _Buffers, first_layer: np.ndarray, pixels: np.ndarray) -> dict:
     h, w, layers = b.h, b.w, b.layers
     frame = pixels // (h * w)
     layer = first_layer.reshape(-1)[pixels]
-    entry_row = (frame * layers + layer) * h * w + pixels % (h * w)
+    entry_row = b.glass_row((frame * layers + layer) * h * w + pixels % (h * w))
     entry = b.front[entry_row, 0:3]
     view = _normalise(entry - b.eye[frame])
     normal = _normalise(b.front[entry_row, 3:6])

@@ -538,3 +538,32 @@ def test_score_bad_inputs(datasets, tmp_path, capsys):
     inside = datasets / "spheres" / "score.json"
     assert main(["score", str(datasets / "spheres"), "--json", str(inside)]) == 1
     assert "never writes into a dataset" in capsys.readouterr().err and not inside.exists()
+
+
+def test_many_glass_layers_hold_their_covered_rows_only_and_answer_as_per_pixel_tables(monkeypatch):
+    """With several glass layers (one per object, each covering a little of the image) the tracer's glass tables hold
+    one row per covered pixel of a layer, not layers x pixels (analytic_prior._Buffers.glass_slot): 30 balls at
+    64x64 hold under 1 % of those rows, and the prior is the same, to the bit, as with a row per pixel of each layer."""
+    from ssnrb.image_space import analytic_prior
+
+    spheres = [(-1.5 + 0.6 * (i % 6), -1.2 + 0.6 * (i // 6), 0.25, 0.2, 1.5 if i % 2 else 1.33) for i in range(30)]
+    state = {"eye": [0.0, -5.0, 2.4], "target": [0.0, 0.0, 0.3], "spheres": spheres}
+    inputs = {k: v.numpy() for k, v in _batch([_sphere_frame(state, resolution=64)], len(spheres),
+                                             SYNTHETIC_BOUNDS).items()}
+    from ssnrb.formats.frames import GLASS_INPUT_LAYOUT, layout_slice
+
+    coverage = inputs["glass"][:, :, layout_slice(GLASS_INPUT_LAYOUT, "coverage")] > 0.5  # (N, L, 1, H, W)
+    covered = int(coverage.sum())
+    buffers = analytic_prior._Buffers(analytic_prior._batched(inputs), SYNTHETIC_BOUNDS)
+    assert buffers.front.shape[0] == buffers.back.shape[0] == covered + 1
+    assert buffers.front.shape[0] < 0.01 * len(spheres) * 64 * 64
+    compact = analytic_prior.analytic_refraction(inputs, SYNTHETIC_BOUNDS)
+    monkeypatch.setattr(analytic_prior, "PER_PIXEL_GLASS_LAYERS", len(spheres))
+    assert analytic_prior._Buffers(analytic_prior._batched(inputs), SYNTHETIC_BOUNDS).front.shape[0] == \
+        len(spheres) * 64 * 64
+    per_pixel = analytic_prior.analytic_refraction(inputs, SYNTHETIC_BOUNDS)
+    valid_glass = int((np.asarray(compact["valid"]).reshape(-1) > 0.5)[coverage.any(1).reshape(-1)].sum())
+    print(f"{covered} covered glass rows of {len(spheres) * 64 * 64}; {valid_glass} glass pixels valid")
+    assert valid_glass > 0.5 * covered
+    for name in ("position", "valid", "reason"):
+        assert np.array_equal(compact[name], per_pixel[name])
