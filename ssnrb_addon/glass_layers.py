@@ -66,16 +66,16 @@ class GlassSurfaces:
         view, projection = np.asarray(camera["view"]), np.asarray(camera["projection"])
         origins, directions = pixel_rays(view, projection, height, width, sample_offset)
         eye = np.linalg.inv(view)[:3, 3] if projection[3, 3] == 0.0 else None  # perspective: one eye
-        out = {}
         self.last_triangles = self.triangles()
-        for glass, triangles in zip(self.roles.glass, self.last_triangles):
-            pixels = (np.zeros(0, np.int64) if triangles is None else
-                      _pixels_in_view(triangles, view, projection, height, width))
-            with _collector_paused():
-                hits = (_cast(self._tree(glass.slot), origins.reshape(-1, 3)[pixels],
-                              directions.reshape(-1, 3)[pixels], eye) if len(pixels) else np.zeros((0, 4)))
-            out.update(_layer(f"glass{glass.slot}", glass.ior, triangles, pixels, hits, origins, directions))
-        return out
+        in_view = _pixels_in_view(self.last_triangles, view, projection, height, width)
+        hits = []  # per object: (its pixels, _cast's hits there)
+        with _collector_paused():
+            for glass, pixels in zip(self.roles.glass, in_view):
+                hits.append((pixels, _cast(self._tree(glass.slot), origins.reshape(-1, 3)[pixels],
+                                           directions.reshape(-1, 3)[pixels], eye) if len(pixels) else
+                             np.zeros((0, 4))))
+        return _layers([glass.slot for glass in self.roles.glass], [glass.ior for glass in self.roles.glass],
+                       self.last_triangles, hits, origins, directions)
 
     def _tree(self, slot: int) -> BVHTree:
         key, triangles, tree = self._kept[slot]
@@ -125,19 +125,30 @@ def _unchanging_geometry_key(evaluated) -> tuple | None:
     return tuple(value for row in evaluated.matrix_world for value in row)
 
 
-def _pixels_in_view(triangles: np.ndarray, view, projection, height: int, width: int) -> np.ndarray:
-    """Flat indices of the pixels whose centres can see the triangles: their bounding box's screen rectangle,
-    a pixel wider each way, or every pixel when the box reaches behind the camera."""
-    points = triangles[:, :3].reshape(-1, 3)
-    low, high = points.min(0), points.max(0)
-    corners = np.where(_BOX_CORNERS, high, low)
-    ndc, w = project_points(view, projection, corners)
-    if (w <= 0).any():
-        return np.arange(height * width)
-    row, column = ndc_to_pixel(ndc, height, width)
-    rows = np.arange(max(int(row.min()) - 1, 0), min(int(np.ceil(row.max())) + 1, height))
-    columns = np.arange(max(int(column.min()) - 1, 0), min(int(np.ceil(column.max())) + 1, width))
-    return (rows[:, None] * width + columns[None, :]).ravel()
+def _pixels_in_view(triangles: list, view, projection, height: int, width: int) -> list[np.ndarray]:
+    """Per object (its triangles or None) the flat indices of the pixels whose centres can see it: its bounding
+    box's screen rectangle, a pixel wider each way, or every pixel when the box reaches behind the camera. Every
+    object's box is projected in one call (a scene may hold dozens of small glass objects)."""
+    present = [k for k, t in enumerate(triangles) if t is not None and len(t)]
+    pixels = [np.zeros(0, np.int64) for _ in triangles]
+    if not present:
+        return pixels
+    boxes = np.array([[t[:, :3].reshape(-1, 3).min(0), t[:, :3].reshape(-1, 3).max(0)]
+                      for t in (triangles[k] for k in present)])  # (B, 2, 3)
+    corners = np.where(_BOX_CORNERS[None], boxes[:, 1:2], boxes[:, 0:1])  # (B, 8, 3)
+    ndc, w = project_points(view, projection, corners.reshape(-1, 3))
+    row, column = (a.reshape(len(present), 8) for a in ndc_to_pixel(ndc, height, width))
+    behind = (w.reshape(len(present), 8) <= 0).any(1)
+    top, bottom = np.maximum(np.floor(row.min(1)) - 1, 0), np.minimum(np.ceil(row.max(1)) + 1, height)
+    left, right = np.maximum(np.floor(column.min(1)) - 1, 0), np.minimum(np.ceil(column.max(1)) + 1, width)
+    for k, object_index in enumerate(present):
+        if behind[k]:
+            pixels[object_index] = np.arange(height * width)
+            continue
+        rows = np.arange(int(top[k]), int(bottom[k]))
+        columns = np.arange(int(left[k]), int(right[k]))
+        pixels[object_index] = (rows[:, None] * width + columns[None, :]).ravel()
+    return pixels
 
 
 def _cast(tree: BVHTree, origins: np.ndarray, directions: np.ndarray, eye: np.ndarray | None = None) -> np.ndarray:
@@ -198,22 +209,34 @@ def _shading_normals(triangles: np.ndarray, index: np.ndarray, points: np.ndarra
     return normals / np.maximum(np.linalg.norm(normals, axis=-1, keepdims=True), 1e-12)
 
 
-def _layer(prefix: str, ior: float, triangles, pixels: np.ndarray, hits: np.ndarray, origins: np.ndarray,
-           directions: np.ndarray) -> dict[str, np.ndarray]:
-    """The contract channels of one glass layer from _cast's ``hits`` on ``pixels`` of the (H, W, 3) rays."""
+def _layers(slots: list[int], iors: list[float], triangles: list, hits: list, origins: np.ndarray,
+            directions: np.ndarray) -> dict[str, np.ndarray]:
+    """The contract channels ``glass{slot}.*`` (H, W) of every object from _cast's hits on its pixels (``hits``: per
+    object (pixels, hits)) of the (H, W, 3) rays; the hit points and shading normals of all objects in one pass."""
     height, width = origins.shape[:2]
-    channels = np.zeros((len(_CHANNELS), height * width), np.float32)
+    channels = np.zeros((len(slots), len(_CHANNELS), height * width), np.float32)
+    flat_origins, flat_directions = origins.reshape(-1, 3), directions.reshape(-1, 3)
+    offsets = np.cumsum([0] + [0 if t is None else len(t) for t in triangles])
+    meshes = [t for t in triangles if t is not None and len(t)]
+    every_triangle = np.concatenate(meshes) if meshes else np.zeros((0, 6, 3))
     for side, column in (("front", 0), ("back", 2)):
-        seen = np.isfinite(hits[:, column]) if len(pixels) else np.zeros(0, bool)
-        if not seen.any():
+        found = [(k, pixels[np.isfinite(h[:, column])], h[np.isfinite(h[:, column])])
+                 for k, (pixels, h) in enumerate(hits) if len(pixels)]
+        found = [(k, where, h) for k, where, h in found if len(where)]
+        if not found:
             continue
-        where = pixels[seen]
-        points = origins.reshape(-1, 3)[where] + hits[seen, column, None] * directions.reshape(-1, 3)[where]
-        normals = _shading_normals(triangles, hits[seen, column + 1].astype(np.int64), points)
+        layer = np.concatenate([np.full(len(where), k) for k, where, _ in found])
+        where = np.concatenate([where for _, where, _ in found])
+        t = np.concatenate([h[:, column] for _, _, h in found])
+        triangle = np.concatenate([h[:, column + 1].astype(np.int64) + offsets[k] for k, _, h in found])
+        points = flat_origins[where] + t[:, None] * flat_directions[where]
+        normals = _shading_normals(every_triangle, triangle, points)
         first = _CHANNELS.index(f"{side}.position.x")
-        channels[first:first + 3, where] = points.T
-        channels[first + 3:first + 6, where] = normals.T
+        for axis in range(3):
+            channels[layer, first + axis, where] = points[:, axis]
+            channels[layer, first + 3 + axis, where] = normals[:, axis]
         if side == "front":
-            channels[_CHANNELS.index("coverage"), where] = 1.0
-            channels[_CHANNELS.index("ior"), where] = ior
-    return {f"{prefix}.{name}": channel.reshape(height, width) for name, channel in zip(_CHANNELS, channels)}
+            channels[layer, _CHANNELS.index("coverage"), where] = 1.0
+            channels[layer, _CHANNELS.index("ior"), where] = np.asarray(iors, np.float32)[layer]
+    return {f"glass{slot}.{name}": channels[k, c].reshape(height, width)
+            for k, slot in enumerate(slots) for c, name in enumerate(_CHANNELS)}
