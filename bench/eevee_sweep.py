@@ -47,7 +47,7 @@ def _child(blend: str, dataset: str, frames: int) -> None:
     from ..formats import contract
     from ..ml.data.renderer_frames import load_reference
     from ..ml.eval.image_metrics import frame_metrics
-    from ..formats.exr import read_exr
+    from ..formats.frames import read_gbuffer
     from ..ssnrb_addon import apply_state, render_modes, roles as roles_module
     from .. import ensure_registered
     from ..ssnrb_addon.render import FrameRenderer, RenderJob
@@ -62,8 +62,7 @@ def _child(blend: str, dataset: str, frames: int) -> None:
     indices = [i for i, reference in references.items() if reference is not None][:frames]
     masks = {}  # each frame's EXRs decoded once, not once a setting
     for index in indices:
-        gbuffer = read_exr(contract.frame_dir(dataset, index) / contract.GBUFFER_FILE,
-                           [f"glass{g['slot']}.coverage" for g in manifest["glass"]])
+        gbuffer = read_gbuffer(dataset, index, manifest, [f"glass{g['slot']}.coverage" for g in manifest["glass"]])
         glass = np.maximum.reduce(list(gbuffer.values())) > 0.5
         masks[index] = torch.from_numpy(glass[None].astype(np.float32))
     scene, _ = open_scene(blend, inside_blender=False)

@@ -69,7 +69,8 @@ def run(blend: str, dataset: str, frames: int = 4, out: str = "bench/results", t
     import torch
 
     from ..formats import contract
-    from ..formats.exr import read_exr, write_exr
+    from ..formats.exr import write_exr
+    from ..formats.frames import read_gbuffer
     from ..ml.eval.image_metrics import frame_metrics
     from ..ssnrb_addon import apply_state, render_modes, roles as roles_module
     from ..ssnrb_addon.scene_file import open_scene
@@ -107,8 +108,7 @@ def run(blend: str, dataset: str, frames: int = 4, out: str = "bench/results", t
         results["eevee_best_settings"] = eevee_best or {}
         for index in indices:
             apply_state.apply_state(scene, roles, sample_state(roles.variation, manifest["settings"]["base_seed"], index))
-            gbuffer = read_exr(
-                contract.frame_dir(dataset, index) / contract.GBUFFER_FILE)
+            gbuffer = read_gbuffer(dataset, index, manifest, [f"glass{g['slot']}.coverage" for g in manifest["glass"]])
             glass = np.maximum.reduce([gbuffer[f"glass{g['slot']}.coverage"] for g in manifest["glass"]]) > 0.5
             mask = torch.from_numpy(glass[None].astype(np.float32))
             reference, _ = beauty_image(renderer, scene, REFERENCE_SPP, "CYCLES")

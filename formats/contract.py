@@ -3,7 +3,10 @@
 Pure Python + numpy. One dataset is a folder:
 
     dataset.json                 manifest (schema below, versioned)
-    frames/000042/gbuffer.exr    all data channels at the bake resolution (names below)
+    frames/000042/gbuffer.exr    all data channels at the bake resolution (names below); the glass layers
+                                 as depth peels (formats/glass_peels.py) where the manifest's
+                                 "glass_layout" is "peels" (what the exporter writes), else one
+                                 ``glass{slot}.*`` group per glass slot (datasets written before)
     frames/000042/screen.exr     screen texture: opaque albedo at k x the resolution
     frames/000042/beauty.exr     path-traced linear HDR image (absent with --no-beauty)
     frames/000042/frame.json     {"camera": {"view": 4x4, "projection": 4x4, "location", "near",
@@ -95,9 +98,16 @@ REFERENCE_GROUPS = {"reference": RGB}
 REFERENCE_SPLIT = "test"
 
 # Stored as float32 (coordinates must survive the round trip); colours and normals are half.
-FULL_PRECISION_MARKERS = ("position", "depth", ".uv", "object_index", "valid")
+FULL_PRECISION_MARKERS = ("position", "depth", ".uv", "object_index", "valid", "glass_slot")
 
 SPLIT_OF_REMAINDER = {8: "val", 9: "test"}  # frame index % 10; the rest is train
+GLASS_LAYOUT_PEELS = "peels"  # manifest "glass_layout": the G-buffer holds the glass layers as depth peels
+GLASS_LAYOUT_OBJECTS = "objects"  # one glass{slot}.* group per slot: a manifest without "glass_layout"
+
+
+def glass_layout(manifest: dict) -> str:
+    """How the dataset's G-buffer files hold the glass layers (GLASS_LAYOUT_PEELS or GLASS_LAYOUT_OBJECTS)."""
+    return manifest.get("glass_layout", GLASS_LAYOUT_OBJECTS)
 
 
 def channel_names(groups: dict[str, tuple[str, ...]]) -> list[str]:

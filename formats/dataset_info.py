@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from . import contract
-from .exr import read_exr
+from .frames import read_gbuffer
 
 
 def describe_dataset(dataset: str) -> str:
@@ -22,12 +22,12 @@ def describe_dataset(dataset: str) -> str:
         f"{str(settings['spp']) + ' spp' if settings['beauty'] else 'off'}, seed {settings['base_seed']}",
         f"  frames done {len(done)}/{settings['frames']} (train {len(contract.frames_of_split(manifest, 'train'))}, "
         f"val {len(contract.frames_of_split(manifest, 'val'))}, test {len(contract.frames_of_split(manifest, 'test'))})",
-        "  glass: " + ", ".join(f"{g['name']} (IOR {g['ior']:.3f})" for g in manifest["glass"]),
+        "  glass: " + ", ".join(f"{g['name']} (IOR {g['ior']:.3f})" for g in manifest["glass"])
+        + f"; its layers stored {'as depth peels' if contract.glass_layout(manifest) == contract.GLASS_LAYOUT_PEELS else 'per object'}",
     ]
-    expected = contract.channel_names(contract.gbuffer_groups(len(manifest["glass"])))
     coverage, valid = [], []
     for index in done:
-        channels = read_exr(contract.frame_dir(dataset, index) / contract.GBUFFER_FILE, expected)
+        channels = read_gbuffer(dataset, index, manifest)
         glass = np.maximum.reduce([channels[f"glass{g['slot']}.coverage"] for g in manifest["glass"]]) > 0.5
         coverage.append(glass.mean())
         valid.append(channels["target.valid"][glass].mean() if glass.any() else np.nan)

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import SsnrbError
-from . import contract
+from . import contract, glass_peels
 from .camera import camera_ray_directions
 from .exr import read_exr
 
@@ -126,8 +126,7 @@ def load_frame(dataset_dir: os.PathLike | str, index: int, manifest: dict | None
     folder = contract.frame_dir(dataset_dir, index)
     view, projection = _read_camera(folder / contract.FRAME_META_FILE)
     glass_count = len(manifest["glass"])
-    frame = read_exr(folder / contract.GBUFFER_FILE,
-                           contract.channel_names(contract.gbuffer_groups(glass_count)))
+    frame = read_gbuffer(dataset_dir, index, manifest)
     screen = read_exr(folder / contract.SCREEN_FILE, contract.channel_names(contract.SCREEN_GROUPS))
     resolution = manifest["settings"]["resolution"]
     k = manifest["settings"]["texture_scale"]
@@ -150,6 +149,26 @@ def load_frame(dataset_dir: os.PathLike | str, index: int, manifest: dict | None
     if mesh_path.is_file():
         frame[GLASS_MESH_KEY] = _read_glass_mesh(mesh_path, glass_count)
     return frame
+
+
+def read_gbuffer(dataset_dir: os.PathLike | str, index: int, manifest: dict,
+                 channels: list[str] | None = None) -> dict[str, np.ndarray]:
+    """Frame ``index``'s G-buffer channels by contract name (``channels``, default all), the glass layers one
+    ``glass{slot}.*`` group per slot whichever layout the file holds them in (formats/glass_peels.py); a missing
+    channel is an SsnrbError naming the file."""
+    path = contract.frame_dir(dataset_dir, index) / contract.GBUFFER_FILE
+    wanted = channels or contract.channel_names(contract.gbuffer_groups(len(manifest["glass"])))
+    if contract.glass_layout(manifest) != contract.GLASS_LAYOUT_PEELS:
+        return read_exr(path, wanted)
+    stored = read_exr(path)
+    peels = glass_peels.peel_count(stored)
+    flat = [name for name in wanted if not name.startswith("glass")]
+    missing = [name for name in flat + glass_peels.peel_channel_names(peels) if name not in stored]
+    if missing:
+        raise SsnrbError(f"{path}: missing channel(s) {', '.join(missing[:6])}{' ...' if len(missing) > 6 else ''}; "
+                         "it was written by another exporter version")
+    unpacked = glass_peels.unpack(stored, [glass["slot"] for glass in manifest["glass"]], str(path))
+    return {name: unpacked[name] for name in wanted}
 
 
 def _read_glass_mesh(path: Path, glass_count: int) -> np.ndarray:

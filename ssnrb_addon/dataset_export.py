@@ -14,7 +14,7 @@ import bpy
 import numpy as np
 
 from ..errors import SsnrbError
-from ..formats import contract, dataset_folder
+from ..formats import contract, dataset_folder, glass_peels
 from . import apply_state, object_textures, render_modes, roles as roles_module
 from .console_log import blender_output_to, errors_name_the_log
 from .render import GLASS_SURFACES, FrameRenderer, RenderJob
@@ -122,6 +122,8 @@ def build_manifest(scene, roles, settings: ExportSettings, bounds: dict, scene_f
                      # only where targets follow reflections, so a dataset from before the setting still resumes
                      **({"tir_reflections": settings.tir_reflections} if settings.tir_reflections else {})},
         "glass": [{"slot": g.slot, "id": g.stable_id, "name": g.name, "ior": g.ior} for g in roles.glass],
+        # not in the fingerprint: a dataset from before the peels resumes in its own layout
+        "glass_layout": contract.GLASS_LAYOUT_PEELS,
         "roles": roles_module.resolved_role_record(roles),
         "opaque_objects": [{"index": roles.opaque_index(n), "name": n,
                             "texture": object_textures.texture_relpath(roles.opaque_index(n))
@@ -211,6 +213,8 @@ def _render_frames(scene, roles, settings: ExportSettings, manifest: dict, out: 
                 gbuffer, screen, beauty, timings = renderer.render_frame(frame_seed)
                 meta = {"frame_index": frame_index, "seed": frame_seed, "camera": camera, "state": state,
                         "render_seconds": timings}
+                if contract.glass_layout(manifest) == contract.GLASS_LAYOUT_PEELS:
+                    gbuffer = glass_peels.pack(gbuffer, [g.slot for g in roles.glass], np.asarray(camera["view"]))
                 dataset_folder.write_frame(out, frame_index, gbuffer, screen, beauty, meta,
                                            glass_mesh=glass_mesh_array(scene, roles, renderer.glass_triangles))
                 dataset_folder.mark_frames_done(out, [frame_index])

@@ -20,7 +20,7 @@ from ssnrb.bench.pareto import _load_references, assemble, format_table, mark_fr
 from ssnrb.bench.pareto_chart import draw
 from ssnrb.bench.render_baselines import REFERENCE_SPP, run as render_baselines
 from ssnrb.formats import contract
-from ssnrb.formats.exr import read_exr
+from ssnrb.formats.frames import read_gbuffer
 from ssnrb.ml.image.display import display
 from ssnrb.ml.eval.image_metrics import frame_metrics
 from ssnrb.ml.train.train_generator import train
@@ -101,7 +101,7 @@ def test_the_cycles_rows_are_rendered_against_their_own_reference(tiny):
     # between the 1- and 16-spp renders of it, and matches it once 4x4 blocks average the noise out
     manifest = contract.read_manifest(dataset)
     for index in baselines["frames"]:
-        gbuffer = read_exr(contract.frame_dir(dataset, index) / contract.GBUFFER_FILE)
+        gbuffer = read_gbuffer(dataset, index, manifest)
         glass = np.maximum.reduce([gbuffer[f"glass{g['slot']}.coverage"] for g in manifest["glass"]]) > 0.5
         reference = torch.from_numpy(np.ascontiguousarray(references[index].transpose(2, 0, 1)))
         exported = torch.from_numpy(load_beauty(dataset, index)).double()

@@ -11,7 +11,7 @@ from reference_tracer import REASON_TIR, trace_refraction
 
 from ssnrb.formats import contract
 from ssnrb.formats.camera import camera_ray_directions
-from ssnrb.formats.exr import read_exr
+from ssnrb.formats.frames import read_gbuffer
 
 
 @pytest.mark.parametrize("glass, ior", [("slab", 1.5), ("slab", 1.33), ("sphere", 1.5), ("sphere", 1.33),
@@ -75,7 +75,7 @@ def _assert_targets_match_the_tracer(blend, data, glass, ior):
     for index in range(3):
         folder = contract.frame_dir(data, index)
         camera = json.loads((folder / "frame.json").read_text())["camera"]
-        gbuffer = read_exr(folder / contract.GBUFFER_FILE)
+        gbuffer = read_gbuffer(data, index, contract.read_manifest(data))
         origin, directions = camera_ray_directions(np.array(camera["view"]), np.array(camera["projection"]), 48, 48)
         covered = gbuffer["glass0.coverage"] > 0.5
         # Cycles samples within 0.005 px of the pixel centre (BOX filter 0.01); the glass layer's

@@ -11,6 +11,7 @@ from blender_scenes import export
 
 from ssnrb.formats import contract
 from ssnrb.formats.exr import read_exr
+from ssnrb.formats.frames import read_gbuffer
 from ssnrb import ensure_registered
 
 TINT, DENSITY = (0.1, 0.8, 0.2), 3.0  # BLENDER_5_NOTES §14: Cycles G/R 1.3 clear -> 9.4 tinted
@@ -345,7 +346,7 @@ def test_tinted_and_frosted_templates_build_with_their_optics(tmp_path, template
     assert export(Path(blend), tmp_path / "data", "--no-beauty", frames=2, res=32) == 0
     manifest = contract.read_manifest(tmp_path / "data")
     for index in contract.done_frames(manifest):
-        gbuffer = read_exr(contract.frame_dir(tmp_path / "data", index) / contract.GBUFFER_FILE)
+        gbuffer = read_gbuffer(tmp_path / "data", index, manifest)
         for glass in manifest["glass"]:
             covered = gbuffer[f"glass{glass['slot']}.coverage"] > 0.5
             assert covered.mean() > 0.02, f"{glass['name']} barely in frame {index}"

@@ -6,7 +6,7 @@ from blender_scenes import export
 
 from ssnrb.cli import main
 from ssnrb.formats import contract
-from ssnrb.formats.exr import read_exr
+from ssnrb.formats.frames import read_gbuffer
 
 EXPECTED_GLASS = {"bunny": ["Glass"], "buddha": ["GlassLens", "GlassSphere"], "hemisphere": ["Dome", "Egg"],
                   "gem": ["GemFront", "GemLarge", "GemLeft", "GemRight", "GemSmall"]}
@@ -37,7 +37,7 @@ def test_template_builds_and_exports_two_frames(tmp_path, template, capsys):
     manifest = contract.read_manifest(tmp_path / "data")
     coverages, valids = [], []
     for index in contract.done_frames(manifest):
-        gbuffer = read_exr(contract.frame_dir(tmp_path / "data", index) / contract.GBUFFER_FILE)
+        gbuffer = read_gbuffer(tmp_path / "data", index, manifest)
         covered = np.maximum.reduce([gbuffer[f"glass{g['slot']}.coverage"] for g in manifest["glass"]]) > 0.5
         coverages.append(covered.mean())
         valids.append(gbuffer["target.valid"][covered].mean())

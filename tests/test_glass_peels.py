@@ -1,0 +1,112 @@
+"""The glass layers as depth peels in the G-buffer file (formats/glass_peels.py): nearest first, as many peels as
+objects overlap at a pixel, and unpacked to exactly the per-object layers they were packed from."""
+
+import numpy as np
+import pytest
+from synthetic_dataset import write_synthetic_dataset
+
+from ssnrb.errors import SsnrbError
+from ssnrb.formats import contract, glass_peels
+from ssnrb.formats.exr import read_exr, write_exr
+from ssnrb.formats.frames import CAMERA_VIEW_KEY, load_frame, read_gbuffer
+
+HEIGHT, WIDTH = 9, 11
+
+
+def _layers(rng, slots, share=0.45):
+    """Per-object glass layers (contract channels, (H, W)) of ``slots``, each covering a random ``share`` of the
+    pixels, plus an opaque channel; fronts at random depths along -z of the identity view, backs behind them."""
+    channels = {"opaque.depth": rng.uniform(1, 9, (HEIGHT, WIDTH)).astype(np.float32)}
+    for slot in slots:
+        covered = rng.random((HEIGHT, WIDTH)) < share
+        depth = rng.uniform(1.0, 8.0, (HEIGHT, WIDTH))
+        for name in glass_peels.LAYER_CHANNELS:
+            channels[f"glass{slot}.{name}"] = np.where(covered, rng.normal(size=(HEIGHT, WIDTH)), 0).astype(np.float32)
+        channels[f"glass{slot}.front.position.z"] = np.where(covered, -depth, 0).astype(np.float32)
+        channels[f"glass{slot}.back.position.z"] = np.where(covered, -depth - 0.5, 0).astype(np.float32)
+        channels[f"glass{slot}.coverage"] = covered.astype(np.float32)
+    return channels
+
+
+def test_peels_are_nearest_first_as_many_as_overlap_and_unpack_exactly():
+    rng = np.random.default_rng(3)
+    slots = [0, 1, 2, 3, 4]
+    channels = _layers(rng, slots)
+    packed = glass_peels.pack(channels, slots, np.eye(4))
+    assert not any(name.startswith("glass") for name in packed)
+    assert np.array_equal(packed["opaque.depth"], channels["opaque.depth"])
+    overlap = sum(channels[f"glass{slot}.coverage"] for slot in slots)
+    assert glass_peels.peel_count(packed) == overlap.max() > 2
+    for row in range(HEIGHT):  # the reference: each pixel's covering slots sorted by front depth, in a loop
+        for column in range(WIDTH):
+            there = sorted((-channels[f"glass{s}.front.position.z"][row, column], s) for s in slots
+                           if channels[f"glass{s}.coverage"][row, column] > 0.5)
+            for k in range(glass_peels.peel_count(packed)):
+                slot_plus_one = packed[f"peel{k}.glass_slot"][row, column]
+                assert slot_plus_one == (there[k][1] + 1 if k < len(there) else 0)
+    unpacked = glass_peels.unpack(packed, slots)
+    assert set(unpacked) == set(channels)
+    for name, values in channels.items():
+        assert np.array_equal(unpacked[name], values), name
+
+
+def test_one_object_is_its_own_only_peel():
+    """Depth peels equal per-object layers on a one-object scene."""
+    channels = _layers(np.random.default_rng(5), [0], share=0.6)
+    packed = glass_peels.pack(channels, [0], np.eye(4))
+    assert glass_peels.peel_count(packed) == 1
+    for name in glass_peels.LAYER_CHANNELS:
+        assert np.array_equal(packed[f"peel0.{name}"], channels[f"glass0.{name}"])
+    assert np.array_equal(packed["peel0.glass_slot"], channels["glass0.coverage"])
+
+
+def test_a_camera_inside_the_glass_keeps_its_back_only_layer():
+    """Where the camera is inside an object its layer has a back and no front (coverage 0): it still packs, ordered
+    by its back's depth, and comes back."""
+    rng = np.random.default_rng(7)
+    channels = _layers(rng, [0, 1])
+    inside = np.zeros((HEIGHT, WIDTH), bool)
+    inside[2:5, 3:7] = True
+    for name in glass_peels.LAYER_CHANNELS:
+        if not name.startswith("back."):
+            channels[f"glass1.{name}"][inside] = 0
+    channels["glass1.back.position.z"][inside] = -0.2  # nearer than any front
+    channels["glass1.back.normal.x"][inside] = 1.0
+    packed = glass_peels.pack(channels, [0, 1], np.eye(4))
+    assert (packed["peel0.glass_slot"][inside] == 2).all()
+    for name, values in glass_peels.unpack(packed, [0, 1]).items():
+        assert np.array_equal(values, channels[name]), name
+
+
+def test_a_peel_dataset_loads_as_the_per_object_one(tmp_path):
+    """A dataset whose G-buffer files hold peels (manifest glass_layout "peels") loads, through load_frame, the same
+    channels as the per-object files it was packed from; a missing peel channel or a slot the manifest lacks is a
+    clear error naming the file."""
+    folder = tmp_path / "data"
+    write_synthetic_dataset(folder, frames=2, resolution=16, texture_scale=2)
+    manifest = contract.read_manifest(folder)
+    before = {index: load_frame(folder, index, manifest) for index in contract.done_frames(manifest)}
+    slots = [glass["slot"] for glass in manifest["glass"]]
+    for index, frame in before.items():
+        path = contract.frame_dir(folder, index) / contract.GBUFFER_FILE
+        write_exr(path, glass_peels.pack(read_exr(path), slots, frame[CAMERA_VIEW_KEY]), contract.is_full_precision)
+    manifest["glass_layout"] = contract.GLASS_LAYOUT_PEELS
+    contract.atomic_write_json(folder / contract.MANIFEST_NAME, manifest)
+    stored = read_exr(contract.frame_dir(folder, 0) / contract.GBUFFER_FILE)
+    assert glass_peels.peel_count(stored) >= 1 and not any(name.startswith("glass") for name in stored)
+    for index, frame in before.items():
+        after = load_frame(folder, index, manifest)
+        assert set(after) == set(frame)
+        for name, values in frame.items():
+            assert np.array_equal(after[name], values), name
+
+    path = contract.frame_dir(folder, 0) / contract.GBUFFER_FILE
+    del stored["peel0.ior"]
+    write_exr(path, stored, contract.is_full_precision)
+    with pytest.raises(SsnrbError, match="gbuffer.exr: missing channel.*peel0.ior"):
+        read_gbuffer(folder, 0, manifest)
+    stored["peel0.ior"] = stored["peel0.coverage"]
+    stored["peel0.glass_slot"] = stored["peel0.glass_slot"] * 7
+    write_exr(path, stored, contract.is_full_precision)
+    with pytest.raises(SsnrbError, match="gbuffer.exr: peel 0 names glass slot"):
+        load_frame(folder, 0, manifest)
