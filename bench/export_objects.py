@@ -9,7 +9,8 @@ is exported with its glass layers ray-cast on the meshes (glass_layers.py; the d
 render.RENDERED_UP_TO_OBJECTS glass objects) and rendered by Cycles (a view layer per object), each with data renders only (the glass layers are
 what changes with the objects) and as the Bake exports a frame (the draft preset's 16-spp beauty
 too; no test references). Medians over the frames after the first, which compiles shaders and
-builds the BVH; whole_frame adds writing the frame. The preview's data call (EEVEE's G-buffers at
+builds the BVH; whole_frame adds writing the frame (its glass layers as depth peels, formats/glass_peels.py). Each
+way of exporting runs the counts back to back. The preview's data call (EEVEE's G-buffers at
 256x144, 1 sample, as Preview Refraction renders them; the second of two calls) is timed the same two
 ways: rendered, EEVEE needs two view layers per glass object.
 """
@@ -100,23 +101,28 @@ def run(args=None) -> int:
     result = {"resolution": resolution, "frames": frames,
               "load_average_before": list(os.getloadavg()), "counts": {}}
     with tempfile.TemporaryDirectory() as tmp:
-        for count in counts:
-            blend = spheres_scene(Path(tmp) / f"spheres{count}.blend", count)
-            row = {}
-            for surfaces in SURFACES:
-                for beauty in (False, True):
-                    key = surfaces + ("_with_beauty" if beauty else "")
-                    timings = export_timings(blend, Path(tmp) / f"spheres{count}_{key}", resolution, frames,
+        blends = {count: spheres_scene(Path(tmp) / f"spheres{count}.blend", count) for count in counts}
+        rows = {count: {} for count in counts}
+        # each way of exporting runs the counts one after the other, so the ratios compare runs a minute apart,
+        # not the phases this machine's speed drifts through over the whole bench
+        for surfaces in SURFACES:
+            for beauty in (False, True):
+                key = surfaces + ("_with_beauty" if beauty else "")
+                for count in counts:
+                    timings = export_timings(blends[count], Path(tmp) / f"spheres{count}_{key}", resolution, frames,
                                              DRAFT_SPP if beauty else None, reference_spp=0, glass_surfaces=surfaces)
-                    row[key] = {name: float(np.median([t[name] for t in timings])) for name in ("data", "whole_frame")}
-                    print(f"{count} glass objects, {key}: {row[key]['whole_frame']:.3f} s/frame "
-                          f"(data call {row[key]['data']:.3f} s)", flush=True)
-            for surfaces in SURFACES:
-                row[f"preview_data_{surfaces}"] = _preview_data_seconds(blend, surfaces)
-                print(f"{count} glass objects, preview data call, {surfaces}: {row[f'preview_data_{surfaces}']:.2f} s",
-                      flush=True)
-            row["glass_pixels"] = _glass_pixels(Path(tmp) / f"spheres{count}_traced", frames)
-            result["counts"][str(count)] = row
+                    rows[count][key] = {name: float(np.median([t[name] for t in timings]))
+                                        for name in ("data", "whole_frame")}
+                    print(f"{count} glass objects, {key}: {rows[count][key]['whole_frame']:.3f} s/frame "
+                          f"(data call {rows[count][key]['data']:.3f} s)", flush=True)
+        for surfaces in SURFACES:
+            for count in counts:
+                rows[count][f"preview_data_{surfaces}"] = _preview_data_seconds(blends[count], surfaces)
+                print(f"{count} glass objects, preview data call, {surfaces}: "
+                      f"{rows[count][f'preview_data_{surfaces}']:.2f} s", flush=True)
+        for count in counts:
+            rows[count]["glass_pixels"] = _glass_pixels(Path(tmp) / f"spheres{count}_traced", frames)
+            result["counts"][str(count)] = rows[count]
     first = result["counts"][str(counts[0])]
     for row in result["counts"].values():
         for key in KEYS:
