@@ -161,6 +161,7 @@ def read_gbuffer(dataset_dir: os.PathLike | str, index: int, manifest: dict,
     if contract.glass_layout(manifest) != contract.GLASS_LAYOUT_PEELS:
         return read_exr(path, wanted)
     stored = read_exr(path)
+    _check_finite(path, stored)
     peels = glass_peels.peel_count(stored)
     flat = [name for name in wanted if not name.startswith("glass")]
     missing = [name for name in flat + glass_peels.peel_channel_names(peels) if name not in stored]

@@ -13,6 +13,7 @@ from blender_scenes import export, scene_variant, sha256, write_scene
 
 from ssnrb.formats import contract
 from ssnrb.formats.exr import read_exr
+from ssnrb.formats.frames import read_gbuffer
 
 
 @pytest.fixture(scope="module")
@@ -111,7 +112,7 @@ def test_sigkill_during_export_then_resume(blend, tmp_path):
     assert contract.done_frames(manifest) == list(range(8))
     for index in range(8):
         folder = contract.frame_dir(data, index)
-        assert len(read_exr(folder / contract.GBUFFER_FILE)) == len(contract.channel_names(contract.gbuffer_groups(2)))
+        assert len(read_gbuffer(data, index, manifest)) == len(contract.channel_names(contract.gbuffer_groups(2)))
         read_exr(folder / contract.SCREEN_FILE)
         read_exr(folder / contract.BEAUTY_FILE)
     assert not list((data / contract.FRAMES_DIR).glob(".tmp-*"))
