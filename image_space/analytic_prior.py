@@ -108,8 +108,14 @@ class _Buffers:
         """``glass_tables`` False: the opaque surface's tables only, for rays that ignore the glass."""
         opaque, glass = np.asarray(batch["opaque"], _F32), np.asarray(batch["glass"], _F32)
         self.bounds = bounds
-        self.n, self.layers = glass.shape[0], glass.shape[1]
+        self.n, sources = glass.shape[0], glass.shape[1]  # the input's glass layers: one per object, or depth peels
         self.h, self.w = opaque.shape[-2:]
+        # depth-peel inputs (generator_inputs of a frame whose glass is packed, formats/glass_peels.py) name each
+        # peel's object (its glass slot, -1 where empty); per-object inputs are their own slots
+        peel_slots = batch.get("glass_slot")
+        peel_slots = None if peel_slots is None else np.asarray(peel_slots, np.int64).reshape(-1)
+        self.layers = sources if peel_slots is None else max(int(batch.get("glass_objects") or 0),
+                                                             int(peel_slots.max(initial=-1)) + 1, 1)
         projection = np.asarray(batch["P"], _F32)
         self.view = np.asarray(batch["V"], _F32)
         self.clip = np.matmul(projection, self.view)
@@ -127,8 +133,8 @@ class _Buffers:
             surface; the flat bool of the rows it holds; their indices). Computed on the covered ``rows`` (flat
             indices into ``size`` rows) only (the others stay 0 and are never read), channel by channel (numpy's
             loops over a last axis of 3 are slow). ``has_normal``: hold only the covered rows whose normal is not
-            zero (a back surface's, where the glass has none). ``compact`` (size,): the row each covered row
-            takes in a table that holds the covered rows only (glass_slot's), the table then laid out so."""
+            zero (a back surface's, where the glass has none). ``compact``: lay the table out with the covered
+            glass rows only, row i + 1 for glass_rows[i], row 0 empty."""
             surfaces_per_frame = size // (self.n * pixels)
             normal = _channels_at(normal, rows, pixels)
             if has_normal:
@@ -158,7 +164,7 @@ class _Buffers:
             for c, channel in enumerate(position + normal + [depth, radius]):
                 rows_values[:, c] = channel
             if compact is not None:  # one row per covered glass row, after the empty row 0
-                slots = compact[rows]
+                slots = np.searchsorted(glass_rows, rows) + 1
                 values = np.zeros((len(glass_rows) + 1, 8), _F32)
                 values[slots] = rows_values
                 held = np.zeros(len(values), bool)
@@ -184,29 +190,29 @@ class _Buffers:
                                                opaque_covered.size, True)
         self.opaque_plane = _planes(self.opaque, self.opaque_ok)
         self.opaque_pyramid = self._opaque_pyramid()
-        glass_rows = np.flatnonzero(glass_covered)
-        # several glass layers (one per object) each cover a small part of the image: their tables hold the covered
-        # rows only, ``glass_slot`` mapping a layer's pixel row to its table row (0: the empty row), so their cost and
-        # memory follow the glass's pixels, not objects x pixels; one layer's tables stay per pixel (no extra gather)
-        self.glass_slot = None
-        if self.layers > PER_PIXEL_GLASS_LAYERS:
-            self.glass_slot = np.zeros(glass_covered.size, np.int64)
-            self.glass_slot[glass_rows] = np.arange(1, len(glass_rows) + 1)
+        glass_rows = np.flatnonzero(glass_covered)  # into the input's (frame * sources + source) * H * W + pixel
+        source_surface, source_pixel = np.divmod(glass_rows, pixels)
+        row_layer = source_surface % sources if peel_slots is None else peel_slots[glass_rows]
+        # one glass layer: tables per pixel, read without a lookup; several (one per object, each covering a little
+        # of the image, or depth peels): tables of the covered rows only (row 0 empty), a layer's pixel found among
+        # the depth peels that cover it (glass_row), so cost and memory follow the glass's pixels, not objects x pixels
+        self.per_pixel_glass = peel_slots is None and self.layers <= PER_PIXEL_GLASS_LAYERS
+        compact = None if self.per_pixel_glass else True
         if glass_tables:
             self.front, self.front_ok, front_rows = table(g("front.position"), g("front.normal"), glass_rows,
-                                                          glass_covered.size, True, compact=self.glass_slot)
+                                                          glass_covered.size, True, compact=compact)
             self.back, self.back_ok, back_rows = table(g("back.position"), g("back.normal"), glass_rows,
-                                                       glass_covered.size, False, has_normal=True,
-                                                       compact=self.glass_slot)
+                                                       glass_covered.size, False, has_normal=True, compact=compact)
             self.front_depth = self._depths(self.front, front_rows)
             self.back_depth = self._depths(self.back, back_rows)
-            self._peel_fronts(glass_rows % pixels)
+            self._peel_fronts(sources, source_surface, source_pixel, row_layer,
+                              self.front_depth[glass_rows if self.per_pixel_glass else np.arange(1, len(glass_rows) + 1)])
             self.peel_plane = _planes(self.peel_front, self.peel_ok)
         # IOR per (frame, layer): constant over an object, so the covered pixels' value (the layers' planes are
         # read at their covered pixels only; a layer per object is mostly empty)
-        surface, pixel = np.divmod(glass_rows, pixels)
         ior = np.zeros(self.n * self.layers, _F32)
-        np.maximum.at(ior, surface, g("ior")[:, :, 0].reshape(-1, pixels)[surface, pixel])
+        np.maximum.at(ior, source_surface // sources * self.layers + row_layer,
+                      g("ior")[:, :, 0].reshape(-1, pixels)[source_surface, source_pixel])
         self.ior = ior.reshape(self.n, self.layers) + _F32(1.0)
         self.box_low, self.box_high = np.asarray(bounds.low, _F32), np.asarray(bounds.high, _F32)
         self._tap_rows = np.array([[0.0], [0.0], [1.0], [1.0]], _F32)  # the four bilinear taps, on the first axis
@@ -215,7 +221,7 @@ class _Buffers:
         # the glass objects' own triangles where the inputs carry them, padding dropped once per frame and layer
         meshes = batch.get("glass_mesh")
         self.meshes = {} if meshes is None else {
-            (f, l): triangles for f in range(self.n) for l in range(self.layers)
+            (f, l): triangles for f in range(self.n) for l in range(min(self.layers, np.shape(meshes)[1]))
             if len(triangles := mesh_triangles(np.asarray(meshes[f, l], _F32)))}
         self.has_mesh = np.zeros((self.n, self.layers), bool)
         for f, l in self.meshes:
@@ -228,37 +234,48 @@ class _Buffers:
         depth[rows] = table[rows, 6]
         return depth
 
-    def glass_row(self, index):
-        """The rows of the glass tables (front, back and their depths) that hold the layers' flat pixel rows
-        ``index`` ((frame * L + layer) * H * W + pixel)."""
-        return index if self.glass_slot is None else np.take(self.glass_slot, index)
+    def glass_row(self, frame, layer, pixel):
+        """The rows of the glass tables (front, back and their depths) that hold glass layer ``layer``'s pixel
+        ``pixel`` (a flat index into a frame) of frame ``frame`` (arrays broadcast together): found among the depth
+        peels covering the pixel, the empty row 0 where none is that layer's."""
+        if self.per_pixel_glass:
+            return (frame * self.layers + layer) * (self.h * self.w) + pixel
+        base = frame * (self.peels * self.h * self.w) + pixel
+        row = np.zeros(np.broadcast(base, layer).shape, np.int64)
+        for peel in range(self.peels):
+            at = base + peel * (self.h * self.w)
+            row = np.where(np.take(self.peel_layer, at) == layer, np.take(self.peel_row, at), row)
+        return row
 
-    def glass_depth(self, depth, index):
-        """A glass depth table (front_depth, back_depth) at the layers' flat pixel rows ``index``."""
-        return np.take(depth, self.glass_row(index))
-
-    def _peel_fronts(self, covered_pixels):
-        """The glass fronts at each pixel in depth order, whatever layer holds them: peel k is the
-        k-th nearest, ``peel_layer`` its layer (-1 where fewer overlap). The march reads as many
-        surfaces per step as overlap at a pixel, not one per glass object. Sorted only at the
-        ``covered_pixels`` (flat pixel indices some layer covers, repeats allowed)."""
+    def _peel_fronts(self, sources, source_surface, source_pixel, row_layer, row_depth):
+        """The glass fronts at each pixel in depth order, whatever layer holds them: peel k is the k-th nearest,
+        ``peel_layer`` its layer (-1 where fewer overlap), ``peel_row`` its row of the glass tables. The march reads
+        as many surfaces per step as overlap at a pixel, not one per glass object. From the input's covered rows
+        (``source_surface`` = frame * sources + source, ``source_pixel``, their layer and front depth), sorted at
+        the pixels they cover only."""
         pixels = self.h * self.w
-        columns = np.unique(covered_pixels)
-        rows = (np.arange(self.n)[:, None, None] * self.layers + np.arange(self.layers)[:, None]) * pixels + columns
-        layer_at, present_at = nearest_first(self.glass_depth(self.front_depth, rows))  # (N, K, covered)
-        if len(columns) == pixels:
-            layer, present = layer_at, present_at
-        else:
-            layer = np.zeros(layer_at.shape[:2] + (pixels,), layer_at.dtype)
-            present = np.zeros(layer.shape, bool)
-            layer[:, :, columns], present[:, :, columns] = layer_at, present_at
-        self.peels = layer.shape[1]
-        rows = (np.arange(self.n)[:, None, None] * self.layers + layer) * pixels + np.arange(pixels)
-        # row (frame * K + peel) * H * W + pixel; one layer is its own only peel
-        self.peel_front = self.front if self.layers == 1 else np.take(self.front, self.glass_row(rows.reshape(-1)),
-                                                                      axis=0)
+        columns, column = np.unique(source_pixel, return_inverse=True)
+        depth = np.full((self.n * sources, len(columns)), _INF)
+        depth[source_surface, column] = row_depth
+        source_at, present_at = nearest_first(depth.reshape(self.n, sources, len(columns)))  # (N, K, covered)
+        self.peels = source_at.shape[1]
+        # each covered (frame, source, pixel)'s place in the input's rows, its table row and its layer
+        key = np.full((self.n * sources, len(columns)), -1, np.int64)
+        key[source_surface, column] = np.arange(len(source_pixel))
+        frames = np.arange(self.n)[:, None, None]
+        taken = np.where(present_at, key[frames * sources + source_at, np.arange(len(columns))], -1)  # (N, K, covered)
+        table_row = (np.where(taken >= 0, taken + 1, 0) if not self.per_pixel_glass else
+                     (frames * sources + source_at) * pixels + columns)
+        peel_row = np.zeros((self.n, self.peels, pixels), np.int64)
+        peel_layer = np.full((self.n, self.peels, pixels), -1, np.int64)
+        peel_row[:, :, columns] = table_row
+        peel_layer[:, :, columns] = np.where(taken >= 0, row_layer[np.maximum(taken, 0)], -1)
+        present = peel_layer >= 0
+        self.peel_row, self.peel_layer = peel_row.reshape(-1), peel_layer.reshape(-1)
+        # one layer per pixel: its only peel is the layer itself, row for row
+        self.peel_front = self.front if self.per_pixel_glass and sources == 1 else np.take(self.front, self.peel_row,
+                                                                                           axis=0)
         self.peel_ok = present.reshape(-1)
-        self.peel_layer = np.where(present, layer, -1).reshape(-1)
 
     def _pyramid(self, planes):
         """Per level l (tiles of 2**l pixels) each of ``planes`` ((N, H, W) array, its reduce ufunc, the value
@@ -363,8 +380,9 @@ class _Buffers:
         return np.stack(self.ndc_xy_of(frame, *_components(points)), axis=-1)
 
     # reads --------------------------------------------------------------------------------------
-    def _base(self, frame, layer):
-        return frame * self.h * self.w if layer is None else (frame * self.layers + layer) * self.h * self.w
+    def _row(self, frame, layer, pixel):
+        """The table row of a frame's ``pixel``: the opaque surface's (``layer`` None) or glass layer ``layer``'s."""
+        return frame * self.h * self.w + pixel if layer is None else self.glass_row(frame, layer, pixel)
 
     def pixel_of_xy(self, x, y):
         """(column, row) of the pixel holding NDC x, y, as floats, unclipped."""
@@ -380,7 +398,7 @@ class _Buffers:
         inside = (col >= 0) & (col < self.w) & (row >= 0) & (row < self.h)
         col = np.minimum(np.maximum(col, 0), self.w - 1).astype(np.int64)  # np.clip's own overhead is large
         row = np.minimum(np.maximum(row, 0), self.h - 1).astype(np.int64)
-        return self._base(frame, layer) + row * self.w + col, inside
+        return self._row(frame, layer, row * self.w + col), inside
 
     def read(self, values, ok, ndc, frame, layer=None, bilinear=True, ray=None):
         """Coverage-weighted bilinear (or nearest) read of a surface table at NDC (M, 2).
@@ -393,8 +411,6 @@ class _Buffers:
         """
         if not bilinear:
             index, inside = self.pixel_index(ndc, frame, layer)
-            if layer is not None:
-                index = self.glass_row(index)
             weight = (ok[index] & inside).astype(_F32)
             read = values[index] * weight[:, None]
             return (read, weight) if ray is None else (read, weight, None)
@@ -407,11 +423,8 @@ class _Buffers:
         c = c0 + self._tap_cols
         tap = np.where(self._tap_rows > 0, fv, 1 - fv) * np.where(self._tap_cols > 0, fu, 1 - fu)
         inside = (r >= 0) & (r < self.h) & (c >= 0) & (c < self.w)
-        base = self._base(frame, layer)
-        index = (base + np.minimum(np.maximum(r, 0), self.h - 1).astype(np.int64) * self.w
-                 + np.minimum(np.maximum(c, 0), self.w - 1).astype(np.int64))
-        if layer is not None:
-            index = self.glass_row(index)
+        index = self._row(frame, layer, np.minimum(np.maximum(r, 0), self.h - 1).astype(np.int64) * self.w
+                          + np.minimum(np.maximum(c, 0), self.w - 1).astype(np.int64))
         channel = np.take(values, index, axis=0).transpose(2, 0, 1)  # (8, 4, M): channel, tap, ray
         present = np.take(ok, index) & inside
         w = tap * present.astype(_F32)
@@ -614,7 +627,7 @@ class _Tracer:
         points = [origin[:, c] + ts * direction[:, c] for c in range(3)]
         index, inside = b.pixel_index_xy(*b.ndc_xy_of(frame, *points), frame, layer)
         depth = -b.affine(b.view, 2, frame, *points)
-        front, back = b.glass_depth(b.front_depth, index), b.glass_depth(b.back_depth, index)
+        front, back = np.take(b.front_depth, index), np.take(b.back_depth, index)
         through_front = inside & np.isfinite(front) & (depth < front)
         through_back = ~inside | ~np.isfinite(front) | (depth > np.where(np.isfinite(back), back, front))
         out = through_front | through_back
@@ -808,11 +821,14 @@ class _Tracer:
 
 def _batched(inputs: dict) -> dict:
     """generator_inputs' arrays of one frame (opaque (C,H,W), V (4,4)) or of a batch (N,C,H,W), as a batch;
-    ``glass_mesh`` (L,T,6,3) or (N,L,T,6,3) where the inputs carry it."""
-    names = ("opaque", "glass", "V", "P") + (("glass_mesh",) if inputs.get("glass_mesh") is not None else ())
+    ``glass_mesh`` (L,T,6,3) or (N,L,T,6,3) and a peel input's ``glass_slot`` (K,H,W) or (N,K,H,W) where the inputs
+    carry them, and its ``glass_objects`` count."""
+    names = ("opaque", "glass", "V", "P") + tuple(name for name in ("glass_mesh", "glass_slot")
+                                                  if inputs.get(name) is not None)
+    objects = {"glass_objects": inputs["glass_objects"]} if inputs.get("glass_objects") is not None else {}
     if np.ndim(inputs["opaque"]) == 3:
-        return {name: np.asarray(inputs[name])[None] for name in names}
-    return {name: np.asarray(inputs[name]) for name in names}
+        return {**{name: np.asarray(inputs[name])[None] for name in names}, **objects}
+    return {**{name: np.asarray(inputs[name]) for name in names}, **objects}
 
 
 def _in_slices(work, items: np.ndarray, threads: int | None) -> list:
@@ -833,10 +849,10 @@ def _in_slices(work, items: np.ndarray, threads: int | None) -> list:
 def _entering(b: _Buffers, first_layer: np.ndarray, pixels: np.ndarray) -> dict:
     """The camera rays of glass ``pixels`` (flat indices; ``first_layer`` the nearest front's layer of every
     pixel) refracted into that front: the paths' first traversal (``_traverse``'s rays)."""
-    h, w, layers = b.h, b.w, b.layers
+    h, w = b.h, b.w
     frame = pixels // (h * w)
     layer = first_layer.reshape(-1)[pixels]
-    entry_row = b.glass_row((frame * layers + layer) * h * w + pixels % (h * w))
+    entry_row = b.glass_row(frame, layer, pixels % (h * w))
     entry = b.front[entry_row, 0:3]
     view = _normalise(entry - b.eye[frame])
     normal = _normalise(b.front[entry_row, 3:6])

@@ -567,3 +567,24 @@ def test_many_glass_layers_hold_their_covered_rows_only_and_answer_as_per_pixel_
     assert valid_glass > 0.5 * covered
     for name in ("position", "valid", "reason"):
         assert np.array_equal(compact[name], per_pixel[name])
+
+
+def test_depth_peel_inputs_give_the_per_object_prior():
+    """The prior of a frame whose glass comes as depth peels with each peel's object (generator_inputs of a packed
+    frame: ``glass`` (K, ...), ``glass_slot``) equals, to the bit, the prior of the same frame's per-object layers;
+    30 balls, some overlapping on screen, so several peels and rays going on into other balls."""
+    from ssnrb.image_space import analytic_prior
+    from ssnrb.image_space.glass_slots import glass_peels
+
+    spheres = [(-1.5 + 0.5 * (i % 7), -1.2 + 0.55 * (i // 7), 0.3 + 0.1 * (i % 3), 0.28, 1.5 if i % 2 else 1.33)
+               for i in range(30)]
+    state = {"eye": [0.0, -5.0, 2.4], "target": [0.0, 0.0, 0.3], "spheres": spheres}
+    inputs = {k: v.numpy() for k, v in _batch([_sphere_frame(state, resolution=64)], len(spheres),
+                                             SYNTHETIC_BOUNDS).items()}
+    peels, slots = glass_peels(inputs["glass"])
+    assert peels.shape[1] >= 2 and peels.shape[1] < len(spheres) // 4
+    per_object = analytic_prior.analytic_refraction(inputs, SYNTHETIC_BOUNDS)
+    packed = analytic_prior.analytic_refraction({**inputs, "glass": peels, "glass_slot": slots}, SYNTHETIC_BOUNDS)
+    assert (per_object["reason"] == 0).sum() > 200
+    for name in ("position", "valid", "reason"):
+        assert np.array_equal(per_object[name], packed[name]), name
