@@ -186,11 +186,13 @@ def _read_glass_mesh(path: Path, glass_count: int) -> np.ndarray:
 def generator_inputs(frame: dict[str, np.ndarray], glass_count: int, bounds: SceneBounds) -> dict[str, np.ndarray]:
     """What B and the lookup need (numpy, channels first), from named channels + camera.
 
-    Needs only the opaque.{position, normal, albedo, roughness, coverage}, glass{i}.*,
-    screen.albedo.* channels and the camera, so a rasterised (EEVEE) frame serves as well
+    Needs only the opaque.{position, normal, albedo, roughness, coverage}, glass{i}.* (or the depth peels
+    peel{k}.*), screen.albedo.* channels and the camera, so a rasterised (EEVEE) frame serves as well
     as an exported one: opaque (C,H,W), glass (L,Cg,H,W), glass_mask (1,H,W),
     screen (3,kH,kW; None for a frame without screen channels, as the preview's), V, P (4,4);
-    glass_mesh (L,T,6,3) where the frame has it (the prior traces inside those objects).
+    glass_mesh (L,T,6,3) where the frame has it (the prior traces inside those objects). A frame of peels
+    gives them as ``glass`` (K,Cg,H,W), each peel's object as ``glass_slot`` (K,H,W; -1 where a peel is empty) and
+    ``glass_objects`` = ``glass_count``: what the prior reads, and image_space/glass_slots.per_object unpacks.
     To feed a trained B, pass its own box
     (``inference.model_bounds(model)``): positions must be normalised as in training.
     """
@@ -209,11 +211,17 @@ def generator_inputs(frame: dict[str, np.ndarray], glass_count: int, bounds: Sce
         view_direction,
     ]).astype(np.float32)
 
-    layers = []
-    for slot in range(glass_count):
-        prefix = f"glass{slot}."
+    # a frame whose glass layers are depth peels (formats/glass_peels.py: the preview's, at any number of objects)
+    # gives its peels as the glass layers and each peel's object as glass_slot
+    packed = "glass0.coverage" not in frame
+    prefixes = ([f"peel{k}." for k in range(max(glass_peels.peel_count(frame), 1))] if packed else
+                [f"glass{slot}." for slot in range(glass_count)])
+    glass = np.zeros((len(prefixes), sum(size for _, size in GLASS_INPUT_LAYOUT), height, width), np.float32)
+    for layer, prefix in enumerate(prefixes):
+        if prefix + "coverage" not in frame:  # no glass in view
+            continue
         coverage = frame[prefix + "coverage"][None]
-        layers.append(np.concatenate([
+        glass[layer] = np.concatenate([
             bounds.normalise(_stack(frame, {prefix + "front.position": contract.XYZ})) * coverage,
             _stack(frame, {prefix + "front.normal": contract.XYZ}),
             bounds.normalise(_stack(frame, {prefix + "back.position": contract.XYZ})) * coverage,
@@ -221,10 +229,14 @@ def generator_inputs(frame: dict[str, np.ndarray], glass_count: int, bounds: Sce
             (frame[prefix + "ior"][None] - 1.0) * coverage,  # vacuum reads 0, glass ~0.5
             coverage,
             view_direction * coverage,
-        ]))
-    glass = np.stack(layers).astype(np.float32)
+        ])
     glass_mask = (glass[:, layout_slice(GLASS_INPUT_LAYOUT, "coverage")].max(axis=0) > 0.5).astype(np.float32)
     mesh = {GLASS_MESH_KEY: np.asarray(frame[GLASS_MESH_KEY], np.float32)} if GLASS_MESH_KEY in frame else {}
+    if packed:
+        mesh["glass_slot"] = np.stack([np.rint(frame[prefix + glass_peels.SLOT_CHANNEL]).astype(np.int64) - 1
+                                       if prefix + "coverage" in frame else np.full((height, width), -1, np.int64)
+                                       for prefix in prefixes])
+        mesh["glass_objects"] = glass_count
     return {
         "opaque": opaque,
         "glass": glass,

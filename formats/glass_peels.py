@@ -35,8 +35,8 @@ def peel_count(channels: dict) -> int:
 
 def pack(gbuffer: dict[str, np.ndarray], slots: list[int], view: np.ndarray) -> dict[str, np.ndarray]:
     """``gbuffer`` (contract channels (H, W), ``glass{slot}.*`` for every slot of ``slots``) with its glass layers as
-    depth peels, nearest first in the camera ``view`` (4x4 world-to-view), ties by slot; the other channels as
-    they are. A slot is present at a pixel where any of its channels is not 0."""
+    depth peels (pack_rows), the other channels as they are. A slot is present at a pixel where any of its
+    channels is not 0."""
     layer_names = {f"glass{slot}.{name}" for slot in slots for name in LAYER_CHANNELS}
     out = {name: array for name, array in gbuffer.items() if name not in layer_names}
     if not slots:
@@ -46,7 +46,16 @@ def pack(gbuffer: dict[str, np.ndarray], slots: list[int], view: np.ndarray) -> 
     stack = np.stack([np.stack([np.asarray(gbuffer[f"glass{slot}.{name}"], np.float32).reshape(-1)
                                 for name in LAYER_CHANNELS]) for slot in slots])
     slot_index, pixel = np.nonzero((stack != 0).any(1))
-    values = stack[slot_index, :, pixel]  # (R, C)
+    out.update(pack_rows(np.asarray(slots)[slot_index], pixel, stack[slot_index, :, pixel], view, shape))
+    return out
+
+
+def pack_rows(slot: np.ndarray, pixel: np.ndarray, values: np.ndarray, view: np.ndarray,
+              shape: tuple[int, int]) -> dict[str, np.ndarray]:
+    """The ``peel{k}.*`` channels (``shape``) of glass layer rows: ``slot`` and flat ``pixel`` (R,) of each, its
+    LAYER_CHANNELS ``values`` (R, C), at most one row per slot and pixel. Nearest first in the camera ``view`` (4x4
+    world-to-view; a row's front, its back where it has no coverage: a camera inside the glass), ties by slot."""
+    values = np.asarray(values, np.float32)
     covered = values[:, LAYER_CHANNELS.index("coverage")] > 0.5
     view_row = np.asarray(view, np.float64)[2]
 
@@ -55,17 +64,17 @@ def pack(gbuffer: dict[str, np.ndarray], slots: list[int], view: np.ndarray) -> 
         p = values[:, first:first + 3].astype(np.float64)
         return -(view_row[0] * p[:, 0] + view_row[1] * p[:, 1] + view_row[2] * p[:, 2] + view_row[3])
 
-    order = np.lexsort((slot_index, np.where(covered, depth("front"), depth("back")), pixel))
-    slot_index, pixel, values = slot_index[order], pixel[order], values[order]
+    order = np.lexsort((slot, np.where(covered, depth("front"), depth("back")), pixel))
+    slot, pixel, values = np.asarray(slot)[order], np.asarray(pixel)[order], values[order]
     # each row's place among its pixel's rows, nearest first
-    first_of_pixel = np.flatnonzero(np.r_[True, pixel[1:] != pixel[:-1]])
+    first_of_pixel = np.flatnonzero(np.r_[True, pixel[1:] != pixel[:-1]]) if len(pixel) else np.zeros(0, np.int64)
     rank = np.arange(len(pixel)) - np.repeat(first_of_pixel, np.diff(np.r_[first_of_pixel, len(pixel)]))
-    slot_ids = np.asarray(slots, np.float32)
+    out = {}
     for k in range(int(rank.max(initial=-1)) + 1):
         rows = np.flatnonzero(rank == k)
-        peel = np.zeros((len(LAYER_CHANNELS) + 1, stack.shape[2]), np.float32)
+        peel = np.zeros((len(LAYER_CHANNELS) + 1, shape[0] * shape[1]), np.float32)
         peel[:-1, pixel[rows]] = values[rows].T
-        peel[-1, pixel[rows]] = slot_ids[slot_index[rows]] + 1
+        peel[-1, pixel[rows]] = slot[rows].astype(np.float32) + 1
         for c, name in enumerate(LAYER_CHANNELS + [SLOT_CHANNEL]):
             out[f"peel{k}.{name}"] = peel[c].reshape(shape)
     return out

@@ -56,3 +56,14 @@ def glass_peels(glass: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     index = np.broadcast_to(order[:, :, None], order.shape[:2] + glass.shape[2:3] + order.shape[2:])
     peels = np.take_along_axis(glass, index, axis=1) * present[:, :, None].astype(glass.dtype)
     return peels, np.where(present, order, -1)
+
+
+def per_object(peels: np.ndarray, slot: np.ndarray, objects: int) -> np.ndarray:
+    """(K, C, H, W) depth peels and each peel's glass slot (K, H, W; -1 where empty) -> the (objects, C, H, W)
+    per-object layers they were packed from: what a B without packing (one pass per object) takes."""
+    peels, slot = np.asarray(peels), np.asarray(slot)
+    layers = np.zeros((objects,) + peels.shape[1:], peels.dtype)
+    for k in range(len(peels)):
+        rows, columns = np.nonzero(slot[k] >= 0)
+        layers[slot[k][rows, columns], :, rows, columns] = peels[k][:, rows, columns].T
+    return layers

@@ -21,6 +21,7 @@ import numpy as np
 from mathutils import Vector
 from mathutils.bvhtree import BVHTree
 
+from ..formats import glass_peels
 from ..formats.camera import ndc_to_pixel, pixel_rays, project_points
 from .glass_mesh import world_triangles
 
@@ -30,8 +31,7 @@ _RESUME_FRACTION = 1e-5
 # surfaces one ray passes in search of the back face after its front (an open or self-overlapping mesh)
 _MAX_SURFACES = 16
 _BOX_CORNERS = np.array([[(i >> axis) & 1 for axis in range(3)] for i in range(8)], bool)
-_CHANNELS = ("coverage", "ior") + tuple(f"{side}.{quantity}.{axis}" for side in ("front", "back")
-                                        for quantity in ("position", "normal") for axis in "xyz")
+_CHANNELS = glass_peels.LAYER_CHANNELS
 
 
 class GlassSurfaces:
@@ -59,10 +59,13 @@ class GlassSurfaces:
             triangles.append(kept[1])
         return triangles
 
-    def layers(self, camera: dict, width: int, height: int, sample_offset=(0.0, 0.0)) -> dict[str, np.ndarray]:
+    def layers(self, camera: dict, width: int, height: int, sample_offset=(0.0, 0.0),
+               as_peels: bool = False) -> dict[str, np.ndarray]:
         """Contract channels ``glass{slot}.*`` (H, W) float32 of every glass object at the current frame, seen by
         ``camera`` (apply_state.camera_record at width x height) through each pixel's centre moved by
-        ``sample_offset`` (renderer_sample_offset)."""
+        ``sample_offset`` (renderer_sample_offset); ``as_peels``: as depth peels instead (formats/glass_peels.py's
+        ``peel{k}.*``), made from the hits without a layer per object (a preview of many glass objects at a large
+        size)."""
         view, projection = np.asarray(camera["view"]), np.asarray(camera["projection"])
         origins, directions = pixel_rays(view, projection, height, width, sample_offset)
         eye = np.linalg.inv(view)[:3, 3] if projection[3, 3] == 0.0 else None  # perspective: one eye
@@ -74,8 +77,12 @@ class GlassSurfaces:
                 hits.append((pixels, _cast(self._tree(glass.slot), origins.reshape(-1, 3)[pixels],
                                            directions.reshape(-1, 3)[pixels], eye) if len(pixels) else
                              np.zeros((0, 4))))
-        return _layers([glass.slot for glass in self.roles.glass], [glass.ior for glass in self.roles.glass],
-                       self.last_triangles, hits, origins, directions)
+        slots = [glass.slot for glass in self.roles.glass]
+        rows = _layer_rows(slots, [glass.ior for glass in self.roles.glass], self.last_triangles, hits, origins,
+                           directions)
+        if as_peels:
+            return glass_peels.pack_rows(*rows, view, (height, width))
+        return _layers(slots, rows, height, width)
 
     def _tree(self, slot: int) -> BVHTree:
         key, triangles, tree = self._kept[slot]
@@ -209,16 +216,17 @@ def _shading_normals(triangles: np.ndarray, index: np.ndarray, points: np.ndarra
     return normals / np.maximum(np.linalg.norm(normals, axis=-1, keepdims=True), 1e-12)
 
 
-def _layers(slots: list[int], iors: list[float], triangles: list, hits: list, origins: np.ndarray,
-            directions: np.ndarray) -> dict[str, np.ndarray]:
-    """The contract channels ``glass{slot}.*`` (H, W) of every object from _cast's hits on its pixels (``hits``: per
-    object (pixels, hits)) of the (H, W, 3) rays; the hit points and shading normals of all objects in one pass."""
-    height, width = origins.shape[:2]
-    channels = np.zeros((len(slots), len(_CHANNELS), height * width), np.float32)
+def _layer_rows(slots: list[int], iors: list[float], triangles: list, hits: list, origins: np.ndarray,
+                directions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every object's glass layer from _cast's hits on its pixels (``hits``: per object (pixels, hits)) of the
+    (H, W, 3) rays, as rows: (slot (R,), flat pixel (R,), glass_peels.LAYER_CHANNELS values (R, C)), one row per
+    object and pixel it was hit at; the hit points and shading normals of all objects in one pass."""
     flat_origins, flat_directions = origins.reshape(-1, 3), directions.reshape(-1, 3)
+    pixel_count = flat_origins.shape[0]
     offsets = np.cumsum([0] + [0 if t is None else len(t) for t in triangles])
     meshes = [t for t in triangles if t is not None and len(t)]
     every_triangle = np.concatenate(meshes) if meshes else np.zeros((0, 6, 3))
+    sides = {}
     for side, column in (("front", 0), ("back", 2)):
         found = [(k, pixels[np.isfinite(h[:, column])], h[np.isfinite(h[:, column])])
                  for k, (pixels, h) in enumerate(hits) if len(pixels)]
@@ -230,13 +238,27 @@ def _layers(slots: list[int], iors: list[float], triangles: list, hits: list, or
         t = np.concatenate([h[:, column] for _, _, h in found])
         triangle = np.concatenate([h[:, column + 1].astype(np.int64) + offsets[k] for k, _, h in found])
         points = flat_origins[where] + t[:, None] * flat_directions[where]
-        normals = _shading_normals(every_triangle, triangle, points)
+        sides[side] = (layer * pixel_count + where, points, _shading_normals(every_triangle, triangle, points))
+    keys = np.unique(np.concatenate([key for key, _, _ in sides.values()])) if sides else np.zeros(0, np.int64)
+    values = np.zeros((len(keys), len(_CHANNELS)), np.float32)
+    for side, (key, points, normals) in sides.items():
+        row = np.searchsorted(keys, key)
         first = _CHANNELS.index(f"{side}.position.x")
-        for axis in range(3):
-            channels[layer, first + axis, where] = points[:, axis]
-            channels[layer, first + 3 + axis, where] = normals[:, axis]
+        values[row, first:first + 3] = points
+        values[row, first + 3:first + 6] = normals
         if side == "front":
-            channels[layer, _CHANNELS.index("coverage"), where] = 1.0
-            channels[layer, _CHANNELS.index("ior"), where] = np.asarray(iors, np.float32)[layer]
-    return {f"glass{slot}.{name}": channels[k, c].reshape(height, width)
-            for k, slot in enumerate(slots) for c, name in enumerate(_CHANNELS)}
+            values[row, _CHANNELS.index("coverage")] = 1.0
+            values[row, _CHANNELS.index("ior")] = np.asarray(iors, np.float32)[key // pixel_count]
+    layer, pixel = np.divmod(keys, pixel_count)
+    return np.asarray(slots, np.int64)[layer], pixel, values
+
+
+def _layers(slots: list[int], rows: tuple, height: int, width: int) -> dict[str, np.ndarray]:
+    """The contract channels ``glass{slot}.*`` (H, W) of every slot of ``slots`` from _layer_rows' ``rows``."""
+    slot, pixel, values = rows
+    channels = np.zeros((len(slots), len(_CHANNELS), height * width), np.float32)
+    index = np.searchsorted(np.asarray(slots), slot) if len(slot) else slot
+    for c in range(len(_CHANNELS)):
+        channels[index, c, pixel] = values[:, c]
+    return {f"glass{s}.{name}": channels[k, c].reshape(height, width)
+            for k, s in enumerate(slots) for c, name in enumerate(_CHANNELS)}

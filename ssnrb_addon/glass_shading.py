@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..formats import glass_peels
 from ..image_space import upsample
 from ..image_space.vectors import dot_first, length_first, normalised_first
 
@@ -216,14 +217,18 @@ class GlassSurface:
 
 
 def glass_surface(frame: dict, eye, optics: list[GlassOptics]) -> GlassSurface:
-    """``frame``: the decoded G-buffer (render.FrameRenderer.decode's names, glass{slot}.*), ``eye`` the camera
-    position (3,), ``optics`` one entry per glass slot. Computed on the pixels some glass covers, the rest
+    """``frame``: the decoded G-buffer (render.FrameRenderer.decode's names, glass{slot}.* or peel{k}.*), ``eye``
+    the camera position (3,), ``optics`` one entry per glass slot. Computed on the pixels some glass covers, the rest
     filled with what no glass gives (the work follows the glass, not the frame)."""
     height, width = frame["opaque.coverage"].shape
     eye = np.asarray(eye, _F32)
+    # the glass layers: one per glass slot, or depth peels naming their slot (formats/glass_peels.py)
+    packed = "glass0.coverage" not in frame
+    prefixes = ([f"peel{k}." for k in range(glass_peels.peel_count(frame))] if packed else
+                [f"glass{slot}." for slot in range(len(optics))])
     covered_any = np.zeros(height * width, bool)
-    for slot in range(len(optics)):
-        covered_any |= frame[f"glass{slot}.coverage"].reshape(-1) > 0.5
+    for prefix in prefixes:
+        covered_any |= frame[prefix + "coverage"].reshape(-1) > 0.5
     pixels = np.flatnonzero(covered_any)
     count = len(pixels)
 
@@ -241,8 +246,14 @@ def glass_surface(frame: dict, eye, optics: list[GlassOptics]) -> GlassSurface:
     roughness = np.zeros(count, _F32)
     transmittance = np.ones((3, count), _F32)
     absorbed = np.ones((3, count), _F32)
-    for slot, glass in enumerate(optics):
-        prefix = f"glass{slot}."
+    # each slot's material, gathered per pixel by the slot its layer holds there
+    ior_of = np.array([glass.ior for glass in optics] or [1.0], _F32)
+    roughness_of = np.array([glass.roughness for glass in optics] or [0.0], _F32)
+    colour_of = np.array([glass.colour for glass in optics] or [(1.0, 1.0, 1.0)], _F32)
+    absorption_of = np.array([glass.absorption for glass in optics] or [(0.0, 0.0, 0.0)], _F32)
+    for layer, prefix in enumerate(prefixes):
+        slot = (np.maximum(np.rint(frame[prefix + glass_peels.SLOT_CHANNEL].reshape(-1)[pixels]).astype(np.int64) - 1,
+                           0) if packed else np.full(count, layer))
         covered = frame[prefix + "coverage"].reshape(-1)[pixels] > 0.5
         front, back, slot_back_normal = vec(prefix + "front.position"), vec(prefix + "back.position"), \
             vec(prefix + "back.normal")
@@ -254,11 +265,11 @@ def glass_surface(frame: dict, eye, optics: list[GlassOptics]) -> GlassSurface:
         exit_point = np.where(nearer, np.where(has_back, back, front), exit_point)
         back_normal = np.where(nearer, np.where(has_back, slot_back_normal, 0.0), back_normal)
         normal = np.where(nearer, vec(prefix + "front.normal"), normal)
-        ior = np.where(nearer, _F32(glass.ior), ior)
-        roughness = np.where(nearer, _F32(glass.roughness), roughness)
+        ior = np.where(nearer, ior_of[slot], ior)
+        roughness = np.where(nearer, roughness_of[slot], roughness)
         thickness = np.where(has_back, length_first(back - front), 0.0)
-        colour = np.asarray(glass.colour, _F32)[:, None] ** np.where(has_back, 2.0, 1.0)  # one per interface
-        absorption = beer_lambert(glass.absorption, thickness).T
+        colour = colour_of[slot].T ** np.where(has_back, 2.0, 1.0)  # one per interface
+        absorption = beer_lambert(absorption_of[slot], thickness).T
         transmittance = np.where(covered, transmittance * colour * absorption, transmittance)
         absorbed = np.where(covered, absorbed * absorption, absorbed)
     mask = np.isfinite(depth)

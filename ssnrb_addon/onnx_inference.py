@@ -24,7 +24,7 @@ from ..formats import run_folder
 from ..formats.frames import OPAQUE_INPUT_LAYOUT, SceneBounds, layout_slice
 from ..formats.refraction_prior import PRIOR_POSITION
 from ..image_space import analytic_prior, upsample
-from ..image_space.glass_slots import glass_slots
+from ..image_space.glass_slots import glass_slots, per_object
 from . import numpy_rbuffer
 
 ONNXRUNTIME_INSTALL_HINT = "install it into Blender's Python: {python} -m pip install onnxruntime==1.31.1"
@@ -213,7 +213,10 @@ def predict_rbuffer(network: OnnxNetwork, inputs: dict[str, np.ndarray], object_
     the full-resolution base (the prior stays at full resolution: it is not smooth enough to upsample); a B without
     a base runs at full resolution. The result also holds the ``factor`` used and the ``milliseconds`` of each stage.
     """
-    feed = {"opaque": inputs["opaque"][None], "glass": inputs["glass"][None]}
+    glass = inputs["glass"]
+    if "glass_slot" in inputs and not packs_glass(network):  # depth peels, for a B that takes a layer per object
+        glass = per_object(glass, inputs["glass_slot"], int(inputs["glass_objects"]))
+    feed = {"opaque": inputs["opaque"][None], "glass": glass[None]}
     if needs_prior(network):
         feed["prior"] = prior_of(network, inputs) if prior is None else prior
     base = offset_base(network, feed["opaque"], feed.get("prior"))

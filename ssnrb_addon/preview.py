@@ -385,7 +385,9 @@ def render_preview_frame(scene, roles, bounds, size: tuple[int, int], samples: i
     with blender_output_kept_on_failure("preview G-buffers"), Scratch() as scratch:
         render_modes.instrument_objects(scratch, scene, roles, [1.0 - v for v in bounds.low])
         render_modes.instrument_world(scratch, scene)
-        job = RenderJob(size[0], 1, 1, False, False, engine=blender_compat.EEVEE_ENGINE, height=size[1])
+        # the glass layers as depth peels: at 1920x1080 a layer per object would be 2 Mpx x 14 floats each
+        job = RenderJob(size[0], 1, 1, False, False, engine=blender_compat.EEVEE_ENGINE, height=size[1],
+                        glass_peels=True)
         renderer = FrameRenderer(scratch, scene, roles, job, [0.0, 0.0, 0.0])
         bpy.context.view_layer.update()
         camera = apply_state.camera_record(scene, roles.camera, size[0], size[1])

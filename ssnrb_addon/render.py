@@ -38,6 +38,7 @@ class RenderJob:
     engine: str = "CYCLES"    # BLENDER_EEVEE for the preview: same layers, rasterised, no refraction targets
     height: int = 0           # 0: square frames (datasets); the preview keeps the render's own aspect
     glass_surfaces: str = "auto"  # GLASS_SURFACES: ray-cast on the meshes (glass_layers.py), rendered, or by count
+    glass_peels: bool = False  # ray-cast glass layers as depth peels (formats/glass_peels.py), not one per object
 
     @property
     def size(self) -> tuple[int, int]:
@@ -330,7 +331,7 @@ class FrameRenderer:
         if raw is not None and self.job.engine == "CYCLES":
             positions = np.stack([raw[f"opaque.Position.{axis}"] for axis in "XYZ"], axis=-1)
             offset = renderer_sample_offset(positions, raw["opaque.Combined.A"] > 0.5, camera)
-        channels = self.glass_surfaces.layers(camera, width, height, offset)
+        channels = self.glass_surfaces.layers(camera, width, height, offset, as_peels=self.job.glass_peels)
         self.glass_triangles = self.glass_surfaces.last_triangles
         return channels
 
@@ -401,7 +402,7 @@ class FrameRenderer:
         out["opaque.object_index"] = np.where(coverage, np.rint(raw[f"opaque.{render_modes.AOV_INDEX}.X"]), 0)
 
         if self.glass_traced:  # decoded already
-            out.update({name: value for name, value in raw.items() if name.startswith("glass")})
+            out.update({name: value for name, value in raw.items() if name.startswith(("glass", "peel"))})
         for glass in ([] if self.glass_traced else self.roles.glass):
             prefix = f"glass{glass.slot}"
             if self.glass_layer_per_side:

@@ -3,7 +3,7 @@ objects overlap at a pixel, and unpacked to exactly the per-object layers they w
 
 import numpy as np
 import pytest
-from synthetic_dataset import write_synthetic_dataset
+from synthetic_dataset import synthetic_dataset, write_synthetic_dataset  # noqa: F401 (fixture)
 
 from ssnrb.errors import SsnrbError
 from ssnrb.formats import contract, glass_peels
@@ -110,3 +110,34 @@ def test_a_peel_dataset_loads_as_the_per_object_one(tmp_path):
     write_exr(path, stored, contract.is_full_precision)
     with pytest.raises(SsnrbError, match="gbuffer.exr: peel 0 names glass slot"):
         load_frame(folder, 0, manifest)
+
+
+def test_a_peel_frame_gives_the_per_object_inputs_and_glass_surface(synthetic_dataset):
+    """generator_inputs of a frame whose glass is depth peels (the preview's) gives the peels and each peel's
+    object, which glass_slots.per_object turns back into exactly the per-object frame's layers; the prior and
+    glass_shading.glass_surface read both frames to the same values."""
+    from ssnrb.formats.frames import SceneBounds, generator_inputs
+    from ssnrb.image_space import analytic_prior
+    from ssnrb.image_space.glass_slots import per_object
+    from ssnrb.ssnrb_addon import glass_shading
+
+    manifest = contract.read_manifest(synthetic_dataset)
+    bounds = SceneBounds.from_manifest(manifest)
+    slots = [glass["slot"] for glass in manifest["glass"]]
+    frame = load_frame(synthetic_dataset, 3, manifest)
+    packed = glass_peels.pack(frame, slots, frame[CAMERA_VIEW_KEY])
+    objects = generator_inputs(frame, len(slots), bounds)
+    peels = generator_inputs(packed, len(slots), bounds)
+    assert "glass_slot" not in objects and peels["glass_objects"] == len(slots)
+    assert peels["glass"].shape[0] == peels["glass_slot"].shape[0] == glass_peels.peel_count(packed)
+    assert np.array_equal(per_object(peels["glass"], peels["glass_slot"], len(slots)), objects["glass"])
+    assert np.array_equal(peels["glass_mask"], objects["glass_mask"])
+    for name, values in analytic_prior.analytic_refraction(objects, bounds).items():
+        assert np.array_equal(analytic_prior.analytic_refraction(peels, bounds)[name], values), name
+    optics = [glass_shading.GlassOptics(ior=1.45, colour=(0.9, 0.6, 0.3), roughness=0.2, absorption=(0.5, 0.1, 2.0)),
+              glass_shading.GlassOptics(ior=1.6, colour=(0.4, 1.0, 0.8), roughness=0.05)][:len(slots)]
+    eye = np.linalg.inv(frame[CAMERA_VIEW_KEY])[:3, 3]
+    one, other = glass_shading.glass_surface(frame, eye, optics), glass_shading.glass_surface(packed, eye, optics)
+    assert one.mask.sum() > 10
+    for field in one.__dataclass_fields__:
+        assert np.array_equal(getattr(one, field), getattr(other, field)), field

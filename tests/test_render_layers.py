@@ -151,3 +151,22 @@ def test_kept_glass_surfaces_follow_a_moved_object(renders):
         np.testing.assert_array_equal(after[name], fresh[name], err_msg=name)
     prefix = f"glass{found.glass[-1].slot}"
     assert not np.array_equal(after[f"{prefix}.coverage"], before[f"{prefix}.coverage"])
+
+
+def test_traced_peels_are_the_packed_per_object_layers(renders):
+    """GlassSurfaces.layers(as_peels=True), which the preview takes (no layer per object at any size), equals the
+    per-object layers packed by formats/glass_peels.pack, channel for channel."""
+    import bpy
+
+    from ssnrb.formats import glass_peels
+
+    scene = bpy.context.scene
+    found = roles.gather_roles(scene)
+    camera = apply_state.camera_record(scene, found.camera, RESOLUTION)
+    surfaces = GlassSurfaces(scene, found)
+    per_object = surfaces.layers(camera, RESOLUTION, RESOLUTION, (0.01, -0.02))
+    peels = surfaces.layers(camera, RESOLUTION, RESOLUTION, (0.01, -0.02), as_peels=True)
+    packed = glass_peels.pack(per_object, [glass.slot for glass in found.glass], np.asarray(camera["view"]))
+    assert glass_peels.peel_count(peels) >= 1 and set(peels) == set(packed)
+    for name, values in packed.items():
+        np.testing.assert_array_equal(peels[name], values, err_msg=name)

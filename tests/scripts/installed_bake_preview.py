@@ -142,8 +142,11 @@ bounds = SceneBounds(tuple(box["min"]), tuple(box["max"]))
 scene_roles = addon.ssnrb_addon.roles.gather_roles(scene)
 optics = preview.glass_optics(scene_roles)
 slot_of = {g.name: g.slot for g in scene_roles.glass}
-tinted_sphere = result.gbuffer[f"glass{slot_of['GlassSphere']}.coverage"] > 0.5
-grazing_slab = (result.gbuffer[f"glass{slot_of['GlassSlab']}.coverage"] > 0.5) & ~tinted_sphere
+from ssnrb.formats import glass_peels  # noqa: E402
+
+per_object = glass_peels.unpack(result.gbuffer, list(slot_of.values()))  # the preview's glass comes as depth peels
+tinted_sphere = per_object[f"glass{slot_of['GlassSphere']}.coverage"] > 0.5
+grazing_slab = (per_object[f"glass{slot_of['GlassSlab']}.coverage"] > 0.5) & ~tinted_sphere
 straight = np.stack([result.gbuffer[f"opaque.position.{a}"] for a in "xyz"])
 lights = preview.scene_emitters(scene)  # the composites below shade as the preview does, the scene's lights included
 shade = lambda points, **kw: preview.shade_glass(result.gbuffer, result.inputs, result.camera, points, lit,  # noqa
