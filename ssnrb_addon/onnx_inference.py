@@ -169,6 +169,12 @@ def packs_glass(network: OnnxNetwork) -> bool:
     return bool((network.config.get("model") or {}).get("glass_slots"))
 
 
+def takes_a_layer_per_object(network: OnnxNetwork) -> bool:
+    """A B whose per-layer net runs once per glass object (no packing): it must get one glass layer per object, not
+    depth peels. A B of size none (the prior alone) reads no glass layer at all."""
+    return not packs_glass(network) and (network.config.get("model") or {}).get("size") != "none"
+
+
 def prior_of(network: OnnxNetwork, inputs: dict[str, np.ndarray]) -> np.ndarray:
     """(1, PRIOR_CHANNELS, H, W): the analytic prior of one frame, in the scene box the network was trained in."""
     return prior_and_stand_in(network, inputs)[0]
@@ -214,7 +220,7 @@ def predict_rbuffer(network: OnnxNetwork, inputs: dict[str, np.ndarray], object_
     a base runs at full resolution. The result also holds the ``factor`` used and the ``milliseconds`` of each stage.
     """
     glass = inputs["glass"]
-    if "glass_slot" in inputs and not packs_glass(network):  # depth peels, for a B that takes a layer per object
+    if "glass_slot" in inputs and takes_a_layer_per_object(network):  # depth peels, unpacked for a per-object B
         glass = per_object(glass, inputs["glass_slot"], int(inputs["glass_objects"]))
     feed = {"opaque": inputs["opaque"][None], "glass": glass[None]}
     if needs_prior(network):
