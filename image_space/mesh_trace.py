@@ -7,8 +7,9 @@ triangles (the ``glass_mesh`` array, formats/frames.py: world-space corners and 
 per triangle, for objects of at most MESH_TRIANGLE_LIMIT triangles), a ray that has entered the
 glass is traced against them, as real-time gem shaders do: nearest hit, the interpolated shading
 normal there, Snell out to air, or a mirror reflection under total internal reflection, up to
-``reflections`` times. Möller–Trumbore over every triangle of the object at once (all rays of a
-slice against all its triangles), in float32; a ray inside meets only triangles it leaves through (a
+``reflections`` times. Every triangle of the object at once (all rays of a slice against all its
+triangles: each triangle's plane and barycentric coordinates as linear functions of the point, so two
+matrix products per slice), in float32; a ray inside meets only triangles it leaves through (a
 closed mesh's winding faces out, Blender's and Cycles' convention), never the one it last left.
 """
 
@@ -37,27 +38,43 @@ def nearest_hit(mesh: np.ndarray, origin: np.ndarray, direction: np.ndarray, ski
     """First triangle of ``mesh`` (T, 6, 3) along each ray (M, 3) beyond ``t_min``, never triangle ``skip`` (M,; -1
     for none); ``leaving``: only triangles the ray leaves through (their winding's normal along the ray, as on
     the inside of a closed mesh), so a start point a little outside the surface does not hit it from outside.
-    -> (t (M,; inf where none), triangle (M,), barycentric u, v)."""
-    v0, e1, e2 = mesh[:, 0], mesh[:, 1] - mesh[:, 0], mesh[:, 2] - mesh[:, 0]
+    -> (t (M,; inf where none), triangle (M,), barycentric u, v).
+
+    Each triangle's plane and barycentric coordinates are linear in the point (n . p = c, u = a . p + a0,
+    v = b . p + b0, the dual basis of its edges, in float64 once per call), so along a ray o + t d every one of them
+    is a dot product with o and with d: two matrix products per batch of rays against every triangle, then a few
+    operations per ray-triangle pair. Coordinates are taken from the mesh's centre (float32 keeps its digits)."""
+    mesh64 = np.asarray(mesh, np.float64)
+    e1, e2 = mesh64[:, 1] - mesh64[:, 0], mesh64[:, 2] - mesh64[:, 0]
+    normal = np.cross(e1, e2)
+    real = (normal != 0).any(-1)  # padding rows (zeros) are never hit and move no centre
+    centre = mesh64[real, 0:3].reshape(-1, 3).mean(0) if real.any() else np.zeros(3)
+    v0 = mesh64[:, 0] - centre
+    area2 = np.maximum((normal * normal).sum(-1), 1e-300)[:, None]
+    dual_u, dual_v = np.cross(e2, normal) / area2, np.cross(normal, e1) / area2
+    # (3, 3T): the plane normal, then u's and v's gradients, of every triangle; their offsets (3T,)
+    gradients = np.concatenate([normal, dual_u, dual_v]).T.astype(_F32)
+    offsets = np.concatenate([(normal * v0).sum(-1), -(dual_u * v0).sum(-1), -(dual_v * v0).sum(-1)]).astype(_F32)
+    triangles = len(mesh64)
+    origin = (np.asarray(origin, np.float64) - centre).astype(_F32)
+    direction = np.asarray(direction, _F32)
     count = len(origin)
     best_t = np.full(count, np.inf, _F32)
     best = np.full(count, -1, np.int64)
     best_u, best_v = np.zeros(count, _F32), np.zeros(count, _F32)
-    rows = max(1, _PAIRS_PER_BATCH // max(len(mesh), 1))
-    triangle_ids = np.arange(len(mesh))
+    rows = max(1, _PAIRS_PER_BATCH // max(triangles, 1))
+    triangle_ids = np.arange(triangles)
     for start in range(0, count, rows):
         part = slice(start, start + rows)
-        d, o = direction[part, None], origin[part, None]
-        p = _cross(d, e2[None])
-        det = _dot(e1[None], p)
-        # det = -direction . (e1 x e2): negative where the ray leaves through the triangle
-        usable = (det < _F32(-1e-12)) if leaving else (np.abs(det) > _F32(1e-12))
-        inverse = _F32(1.0) / np.where(usable, det, _F32(1.0))
-        s = o - v0[None]
-        u = _dot(s, p) * inverse
-        q = _cross(s, e1[None])
-        v = _dot(d, q) * inverse
-        t = _dot(e2[None], q) * inverse
+        at_origin = origin[part] @ gradients  # (m, 3T)
+        along = direction[part] @ gradients
+        n_o, u_o, v_o = at_origin[:, :triangles], at_origin[:, triangles:2 * triangles], at_origin[:, 2 * triangles:]
+        n_d, u_d, v_d = along[:, :triangles], along[:, triangles:2 * triangles], along[:, 2 * triangles:]
+        # n . d > 0 where the ray leaves through the triangle (its winding's normal along the ray)
+        usable = (n_d > _F32(1e-12)) if leaving else (np.abs(n_d) > _F32(1e-12))
+        t = (offsets[:triangles] - n_o) / np.where(usable, n_d, _F32(1.0))
+        u = u_o + offsets[triangles:2 * triangles] + t * u_d
+        v = v_o + offsets[2 * triangles:] + t * v_d
         hit = usable & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > t_min) & (triangle_ids[None] != skip[part, None])
         t = np.where(hit, t, _F32(np.inf))
         nearest = t.argmin(1)
