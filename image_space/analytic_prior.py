@@ -586,7 +586,8 @@ class _Tracer:
             point[rest], refracted[rest], tir[rest] = self.exit_layer(frame[rest], layer[rest], entry[rest],
                                                                       direction[rest])
             length[rest] = _norm(point[rest] - entry[rest])
-        for f, l in {(int(f), int(l)) for f, l in zip(frame[meshed], layer[meshed])}:
+        for key in np.unique(frame[meshed] * self.b.layers + layer[meshed]):  # each meshed object of each frame
+            f, l = divmod(int(key), self.b.layers)
             ids = np.flatnonzero(meshed & (frame == f) & (layer == l))
             point[ids], refracted[ids], left, length[ids] = trace_inside(
                 self.b.meshes[(f, l)], entry[ids], direction[ids], float(self.b.ior[f, l]), self.o.mesh_reflections,
