@@ -62,6 +62,7 @@ MIN_RAYS_PER_TASK = 16384  # the fewest a thread takes: on smaller slices the th
 # than they gain (bench/results/prior_speed.md)
 _INF = np.float32(np.inf)
 FEW_RAYS = 512  # rays a march takes in one chunk of all its steps
+GLASS_MAP_LIMIT = 1 << 24  # layers x pixels up to which glass_row reads a map (4 bytes each), not the peels
 PER_PIXEL_GLASS_LAYERS = 1  # glass layers up to which the glass tables hold a row per pixel of each layer
 _OPAQUE_POSITION = layout_slice(OPAQUE_INPUT_LAYOUT, "position")
 
@@ -240,6 +241,8 @@ class _Buffers:
         peels covering the pixel, the empty row 0 where none is that layer's."""
         if self.per_pixel_glass:
             return (frame * self.layers + layer) * (self.h * self.w) + pixel
+        if self.glass_map is not None:
+            return np.take(self.glass_map, (frame * self.layers + layer) * (self.h * self.w) + pixel)
         base = frame * (self.peels * self.h * self.w) + pixel
         row = np.zeros(np.broadcast(base, layer).shape, np.int64)
         for peel in range(self.peels):
@@ -271,6 +274,13 @@ class _Buffers:
         peel_row[:, :, columns] = table_row
         peel_layer[:, :, columns] = np.where(taken >= 0, row_layer[np.maximum(taken, 0)], -1)
         present = peel_layer >= 0
+        # where a map from every layer's pixel to its row is small, one gather finds a row instead of one per peel
+        self.glass_map = None
+        if not self.per_pixel_glass and self.n * self.layers * pixels <= GLASS_MAP_LIMIT:
+            self.glass_map = np.zeros(self.n * self.layers * pixels, np.int32)
+            frame_of = np.broadcast_to(frames, present.shape)[present]
+            self.glass_map[(frame_of * self.layers + peel_layer[present]) * pixels
+                           + np.nonzero(present)[2]] = peel_row[present]
         self.peel_row, self.peel_layer = peel_row.reshape(-1), peel_layer.reshape(-1)
         # one layer per pixel: its only peel is the layer itself, row for row
         self.peel_front = self.front if self.per_pixel_glass and sources == 1 else np.take(self.front, self.peel_row,

@@ -569,10 +569,12 @@ def test_many_glass_layers_hold_their_covered_rows_only_and_answer_as_per_pixel_
         assert np.array_equal(compact[name], per_pixel[name])
 
 
-def test_depth_peel_inputs_give_the_per_object_prior():
+def test_depth_peel_inputs_give_the_per_object_prior(monkeypatch):
     """The prior of a frame whose glass comes as depth peels with each peel's object (generator_inputs of a packed
     frame: ``glass`` (K, ...), ``glass_slot``) equals, to the bit, the prior of the same frame's per-object layers;
-    30 balls, some overlapping on screen, so several peels and rays going on into other balls."""
+    30 balls, some overlapping on screen, so several peels and rays going on into other balls. Both ways of
+    finding a layer's pixel among the tables (a map where layers x pixels is small, else a search of the peels
+    covering it, as at 1920x1080 with many objects) give it."""
     from ssnrb.image_space import analytic_prior
     from ssnrb.image_space.glass_slots import glass_peels
 
@@ -585,6 +587,12 @@ def test_depth_peel_inputs_give_the_per_object_prior():
     assert peels.shape[1] >= 2 and peels.shape[1] < len(spheres) // 4
     per_object = analytic_prior.analytic_refraction(inputs, SYNTHETIC_BOUNDS)
     packed = analytic_prior.analytic_refraction({**inputs, "glass": peels, "glass_slot": slots}, SYNTHETIC_BOUNDS)
+    assert analytic_prior._Buffers(analytic_prior._batched(inputs), SYNTHETIC_BOUNDS).glass_map is not None
+    monkeypatch.setattr(analytic_prior, "GLASS_MAP_LIMIT", 0)
+    assert analytic_prior._Buffers(analytic_prior._batched(inputs), SYNTHETIC_BOUNDS).glass_map is None
+    searched = analytic_prior.analytic_refraction({**inputs, "glass": peels, "glass_slot": slots}, SYNTHETIC_BOUNDS)
+    searched_objects = analytic_prior.analytic_refraction(inputs, SYNTHETIC_BOUNDS)
     assert (per_object["reason"] == 0).sum() > 200
     for name in ("position", "valid", "reason"):
-        assert np.array_equal(per_object[name], packed[name]), name
+        for other in (packed, searched, searched_objects):
+            assert np.array_equal(per_object[name], other[name]), name
