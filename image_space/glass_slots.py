@@ -62,6 +62,8 @@ def per_object(peels: np.ndarray, slot: np.ndarray, objects: int) -> np.ndarray:
     """(K, C, H, W) depth peels and each peel's glass slot (K, H, W; -1 where empty) -> the (objects, C, H, W)
     per-object layers they were packed from: what a B without packing (one pass per object) takes."""
     peels, slot = np.asarray(peels), np.asarray(slot)
+    if objects == 1 and len(peels) == 1:  # one object: its one peel is its layer (zeros where it is absent)
+        return peels
     layers = np.zeros((objects,) + peels.shape[1:], peels.dtype)
     for k in range(len(peels)):
         rows, columns = np.nonzero(slot[k] >= 0)
