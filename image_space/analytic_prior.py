@@ -195,8 +195,8 @@ class _Buffers:
         source_surface, source_pixel = np.divmod(glass_rows, pixels)
         row_layer = source_surface % sources if peel_slots is None else peel_slots[glass_rows]
         # one glass layer: tables per pixel, read without a lookup; several (one per object, each covering a little
-        # of the image, or depth peels): tables of the covered rows only (row 0 empty), a layer's pixel found among
-        # the depth peels that cover it (glass_row), so cost and memory follow the glass's pixels, not objects x pixels
+        # of the image, or depth peels): tables of the covered rows only (row 0 empty), a layer's pixel found by
+        # glass_row, so cost and memory follow the glass's pixels, not objects x pixels
         self.per_pixel_glass = peel_slots is None and self.layers <= PER_PIXEL_GLASS_LAYERS
         compact = None if self.per_pixel_glass else True
         if glass_tables:
@@ -237,8 +237,8 @@ class _Buffers:
 
     def glass_row(self, frame, layer, pixel):
         """The rows of the glass tables (front, back and their depths) that hold glass layer ``layer``'s pixel
-        ``pixel`` (a flat index into a frame) of frame ``frame`` (arrays broadcast together): found among the depth
-        peels covering the pixel, the empty row 0 where none is that layer's."""
+        ``pixel`` (a flat index into a frame) of frame ``frame`` (arrays broadcast together): read off glass_map where
+        it is kept, else found among the depth peels covering the pixel; the empty row 0 where none is that layer's."""
         if self.per_pixel_glass:
             return (frame * self.layers + layer) * (self.h * self.w) + pixel
         if self.glass_map is not None:
