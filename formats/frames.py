@@ -161,6 +161,10 @@ def read_gbuffer(dataset_dir: os.PathLike | str, index: int, manifest: dict,
     if contract.glass_layout(manifest) != contract.GLASS_LAYOUT_PEELS:
         return read_exr(path, wanted)
     stored = read_exr(path)
+    shapes = sorted({array.shape for array in stored.values()})
+    if len(shapes) > 1:  # a damaged header can give channels their own sampling
+        sizes = ", ".join("x".join(map(str, shape)) for shape in shapes[:3])
+        raise SsnrbError(f"{path}: channels of {len(shapes)} different sizes ({sizes}); re-export the frame")
     _check_finite(path, stored)
     peels = glass_peels.peel_count(stored)
     flat = [name for name in wanted if not name.startswith("glass")]

@@ -88,7 +88,8 @@ def unpack(channels: dict[str, np.ndarray], slots: list[int], source: str = "the
     shape = next(iter(channels.values())).shape if channels else (0, 0)
     layers = {slot: np.zeros((len(LAYER_CHANNELS),) + tuple(shape), np.float32) for slot in slots}
     for k in range(peels):
-        slot_plus_one = np.rint(channels[f"peel{k}.{SLOT_CHANNEL}"]).astype(np.int64)
+        # a damaged file's huge or negative values stay outside the slots (and out of int64's overflow)
+        slot_plus_one = np.clip(np.rint(channels[f"peel{k}.{SLOT_CHANNEL}"]), -1, 2 ** 31).astype(np.int64)
         unknown = sorted(set(np.unique(slot_plus_one) - 1) - set(slots) - {-1})
         if unknown:
             raise SsnrbError(f"{source}: peel {k} names glass slot(s) {unknown[:6]}, which the manifest "

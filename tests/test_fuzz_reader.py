@@ -297,3 +297,49 @@ def test_non_finite_or_oddly_shaped_channels_are_our_error(frame_copy):
     write_exr(screen, {name: np.zeros((16, 15), np.float32) for name in read_exr(screen)})
     with pytest.raises(SsnrbError, match="screen.exr: 16x15 pixels, expected 16x16"):
         load_frame(folder, 0, manifest)
+
+
+@pytest.fixture
+def peel_frame_copy(dataset, tmp_path):
+    """frame_copy with its G-buffer's glass layers stored as depth peels (the exporter's layout)."""
+    from ssnrb.formats import glass_peels
+    from ssnrb.formats.frames import CAMERA_VIEW_KEY
+
+    folder = tmp_path / "peels"
+    shutil.copytree(contract.frame_dir(dataset, 0), contract.frame_dir(folder, 0))
+    manifest = {**contract.read_manifest(dataset), "glass_layout": contract.GLASS_LAYOUT_PEELS}
+    contract.atomic_write_json(folder / contract.MANIFEST_NAME, manifest)
+    path = contract.frame_dir(folder, 0) / contract.GBUFFER_FILE
+    view = load_frame(dataset, 0)[CAMERA_VIEW_KEY]
+    write_exr(path, glass_peels.pack(read_exr(path), [g["slot"] for g in manifest["glass"]], view),
+              contract.is_full_precision)
+    return folder, contract.read_manifest(folder)
+
+
+@fuzz(150)
+@given(damage=EXR_DAMAGE)
+def test_a_peel_frame_with_a_damaged_gbuffer_loads_or_raises_our_error(peel_frame_copy, damage):
+    """The same for a G-buffer whose glass is depth peels, unpacked on the way in (formats/glass_peels.py)."""
+    folder, manifest = peel_frame_copy
+    path = contract.frame_dir(folder, 0) / contract.GBUFFER_FILE
+    good = path.read_bytes()
+    path.write_bytes(_damaged(good, damage))
+    try:
+        arrays = frame_arrays(load_frame(folder, 0, manifest), 2, SceneBounds.from_manifest(manifest))
+        assert all(np.isfinite(a).all() for a in arrays.values())
+    except SsnrbError as error:
+        assert "gbuffer.exr" in str(error)
+    finally:
+        path.write_bytes(good)
+
+
+def test_a_peel_naming_a_slot_out_of_range_or_garbage_is_our_error(peel_frame_copy):
+    folder, manifest = peel_frame_copy
+    path = contract.frame_dir(folder, 0) / contract.GBUFFER_FILE
+    channels = read_exr(path)
+    assert load_frame(folder, 0, manifest)["glass1.coverage"].sum() > 0
+    for garbage in (5.0, -3.0, 1e30):
+        damaged = {**channels, "peel0.glass_slot": np.where(channels["peel0.glass_slot"] > 0, garbage, 0.0)}
+        write_exr(path, damaged, contract.is_full_precision)
+        with pytest.raises(SsnrbError, match="gbuffer.exr: peel 0 names glass slot"):
+            load_frame(folder, 0, manifest)
