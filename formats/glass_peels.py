@@ -1,8 +1,8 @@
 """A frame's glass layers stored as depth peels: what the G-buffer file holds, whatever the number of glass objects.
 
 The contract's glass layer is per glass slot (``glass{slot}.*``: the surface a camera ray enters and the first back
-face after it). Each covers a few pixels of a frame, so a scene of 50 glass objects wrote 50 x 14 mostly empty
-channels a frame, and writing or reading them cost more than rendering. Peel k holds, at each pixel, the k-th
+face after it). Each covers a few pixels of a frame, so a scene of many glass objects wrote 14 mostly empty channels
+per object a frame, and the channel count, not the pixels, set what writing and reading a frame cost. Peel k holds, at each pixel, the k-th
 nearest glass object's layer there (by the view depth of its front, of its back where the camera is inside it) and
 ``peel{k}.glass_slot`` its slot + 1 (0: no k-th object there): as many peels as glass objects overlap at one pixel,
 and no more. The packing is lossless: unpack gives back every slot's channels exactly. numpy only (no bpy, no torch).
