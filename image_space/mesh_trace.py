@@ -22,8 +22,8 @@ from .vectors import cross as _cross, dot as _dot, normalise as _normalise, refr
 _F32 = np.float32
 # objects with more triangles stay screen-space: the test is rays x triangles, brute force
 MESH_TRIANGLE_LIMIT = 2048
-# rays x triangles per Möller–Trumbore batch
-_PAIRS_PER_BATCH = 1 << 21
+# rays x triangles per batch of the hit test (its arrays stay in cache: 2^19 measured faster than 2^21 or 2^22)
+_PAIRS_PER_BATCH = 1 << 19
 
 
 def mesh_triangles(mesh: np.ndarray) -> np.ndarray:
@@ -42,8 +42,9 @@ def nearest_hit(mesh: np.ndarray, origin: np.ndarray, direction: np.ndarray, ski
 
     Each triangle's plane and barycentric coordinates are linear in the point (n . p = c, u = a . p + a0,
     v = b . p + b0, the dual basis of its edges, in float64 once per call), so along a ray o + t d every one of them
-    is a dot product with o and with d: two matrix products per batch of rays against every triangle, then a few
-    operations per ray-triangle pair. Coordinates are taken from the mesh's centre (float32 keeps its digits)."""
+    is a dot product with o (with the offsets, as (x, y, z, 1)) and with d: two matrix products per batch of rays
+    against every triangle, then a few operations per ray-triangle pair. Coordinates are taken from the mesh's
+    centre (float32 keeps its digits)."""
     mesh64 = np.asarray(mesh, np.float64)
     e1, e2 = mesh64[:, 1] - mesh64[:, 0], mesh64[:, 2] - mesh64[:, 0]
     normal = np.cross(e1, e2)
@@ -52,12 +53,14 @@ def nearest_hit(mesh: np.ndarray, origin: np.ndarray, direction: np.ndarray, ski
     v0 = mesh64[:, 0] - centre
     area2 = np.maximum((normal * normal).sum(-1), 1e-300)[:, None]
     dual_u, dual_v = np.cross(e2, normal) / area2, np.cross(normal, e1) / area2
-    # (3, 3T): the plane normal, then u's and v's gradients, of every triangle; their offsets (3T,)
-    gradients = np.concatenate([normal, dual_u, dual_v]).T.astype(_F32)
-    offsets = np.concatenate([(normal * v0).sum(-1), -(dual_u * v0).sum(-1), -(dual_v * v0).sum(-1)]).astype(_F32)
+    # (4, 3T): against (x, y, z, 1), every triangle's plane offset minus its normal (the numerator of t), then u and v
+    at_point = np.concatenate([
+        np.concatenate([-normal, dual_u, dual_v]).T,
+        np.concatenate([(normal * v0).sum(-1), -(dual_u * v0).sum(-1), -(dual_v * v0).sum(-1)])[None]]).astype(_F32)
     triangles = len(mesh64)
-    origin = (np.asarray(origin, np.float64) - centre).astype(_F32)
-    direction = np.asarray(direction, _F32)
+    origin = np.asarray(origin, np.float64) - centre
+    origin = np.concatenate([origin, np.ones((len(origin), 1))], axis=1).astype(_F32)  # (M, 4): x, y, z, 1
+    direction = np.concatenate([np.asarray(direction, _F32), np.zeros((len(origin), 1), _F32)], axis=1)
     count = len(origin)
     best_t = np.full(count, np.inf, _F32)
     best = np.full(count, -1, np.int64)
@@ -66,16 +69,19 @@ def nearest_hit(mesh: np.ndarray, origin: np.ndarray, direction: np.ndarray, ski
     triangle_ids = np.arange(triangles)
     for start in range(0, count, rows):
         part = slice(start, start + rows)
-        at_origin = origin[part] @ gradients  # (m, 3T)
-        along = direction[part] @ gradients
-        n_o, u_o, v_o = at_origin[:, :triangles], at_origin[:, triangles:2 * triangles], at_origin[:, 2 * triangles:]
-        n_d, u_d, v_d = along[:, :triangles], along[:, triangles:2 * triangles], along[:, 2 * triangles:]
+        # (m, 3, T): t's numerator, u and v at the ray's origin; n . d and u's and v's change along the ray
+        at_origin = (origin[part] @ at_point).reshape(-1, 3, triangles)
+        along = (direction[part] @ at_point).reshape(-1, 3, triangles)
+        n_d = -along[:, 0]
         # n . d > 0 where the ray leaves through the triangle (its winding's normal along the ray)
         usable = (n_d > _F32(1e-12)) if leaving else (np.abs(n_d) > _F32(1e-12))
-        t = (offsets[:triangles] - n_o) / np.where(usable, n_d, _F32(1.0))
-        u = u_o + offsets[triangles:2 * triangles] + t * u_d
-        v = v_o + offsets[2 * triangles:] + t * v_d
-        hit = usable & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > t_min) & (triangle_ids[None] != skip[part, None])
+        t = np.divide(at_origin[:, 0], np.where(usable, n_d, _F32(1.0)))
+        u = np.multiply(t, along[:, 1])
+        u += at_origin[:, 1]
+        v = np.multiply(t, along[:, 2])
+        v += at_origin[:, 2]
+        hit = usable & (np.minimum(u, v) >= 0) & (u + v <= 1) & (t > t_min)
+        hit &= triangle_ids[None] != skip[part, None]
         t = np.where(hit, t, _F32(np.inf))
         nearest = t.argmin(1)
         rays = np.arange(len(nearest))
