@@ -40,16 +40,13 @@ def glass_slots(glass: np.ndarray) -> np.ndarray:
     glass = np.asarray(glass)
     if glass.ndim == 4:
         return glass_slots(glass[None])[0]
-    depth = (glass[:, :, _FRONT_POSITION] * glass[:, :, _VIEW_DIRECTION]).sum(2)
-    order, present = nearest_first(np.where(glass[:, :, _COVERAGE] > 0, depth, np.inf))
-    index = np.broadcast_to(order[:, :, None], order.shape[:2] + glass.shape[2:3] + order.shape[2:])
-    return np.take_along_axis(glass, index, axis=1) * present[:, :, None].astype(glass.dtype)
+    return glass_peels(glass)[0]
 
 
 def glass_peels(glass: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """glass_slots' depth peels of (N, L, C, H, W) per-object layers and each peel's object: -> (peels
     (N, K, C, H, W), glass slot (N, K, H, W), -1 where a peel holds nothing): the inputs a frame whose glass is
-    stored as peels gives (formats/frames.generator_inputs), for the prior's tests and the preview's per-object B."""
+    stored as peels gives (formats/frames.generator_inputs), for the prior's tests."""
     glass = np.asarray(glass)
     depth = (glass[:, :, _FRONT_POSITION] * glass[:, :, _VIEW_DIRECTION]).sum(2)
     order, present = nearest_first(np.where(glass[:, :, _COVERAGE] > 0, depth, np.inf))

@@ -267,10 +267,17 @@ def test_a_damaged_exr_raises_only_our_error(dataset, tmp_path_factory, damage):
         assert "damaged.exr" in str(error)
 
 
+@pytest.fixture(params=["objects", "peels"])
+def layout_frame_copy(request):
+    """frame_copy with its G-buffer's glass layers per object, or as depth peels (peel_frame_copy)."""
+    return request.getfixturevalue("frame_copy" if request.param == "objects" else "peel_frame_copy")
+
+
 @fuzz(150)
 @given(damage=EXR_DAMAGE)
-def test_a_frame_with_a_damaged_gbuffer_loads_or_raises_our_error(frame_copy, damage):
-    folder, manifest = frame_copy
+def test_a_frame_with_a_damaged_gbuffer_loads_or_raises_our_error(layout_frame_copy, damage):
+    """Either layout of the glass layers; peels are unpacked on the way in (formats/glass_peels.py)."""
+    folder, manifest = layout_frame_copy
     path = contract.frame_dir(folder, 0) / contract.GBUFFER_FILE
     good = path.read_bytes()
     path.write_bytes(_damaged(good, damage))
@@ -314,23 +321,6 @@ def peel_frame_copy(dataset, tmp_path):
     write_exr(path, glass_peels.pack(read_exr(path), [g["slot"] for g in manifest["glass"]], view),
               contract.is_full_precision)
     return folder, contract.read_manifest(folder)
-
-
-@fuzz(150)
-@given(damage=EXR_DAMAGE)
-def test_a_peel_frame_with_a_damaged_gbuffer_loads_or_raises_our_error(peel_frame_copy, damage):
-    """The same for a G-buffer whose glass is depth peels, unpacked on the way in (formats/glass_peels.py)."""
-    folder, manifest = peel_frame_copy
-    path = contract.frame_dir(folder, 0) / contract.GBUFFER_FILE
-    good = path.read_bytes()
-    path.write_bytes(_damaged(good, damage))
-    try:
-        arrays = frame_arrays(load_frame(folder, 0, manifest), 2, SceneBounds.from_manifest(manifest))
-        assert all(np.isfinite(a).all() for a in arrays.values())
-    except SsnrbError as error:
-        assert "gbuffer.exr" in str(error)
-    finally:
-        path.write_bytes(good)
 
 
 def test_a_peel_naming_a_slot_out_of_range_or_garbage_is_our_error(peel_frame_copy):
