@@ -170,7 +170,9 @@ def export_scene(scene, settings: ExportSettings, progress=None, scene_file: str
     position_offset = [1.0 - v for v in bounds["min"]]
     job = RenderJob(resolution=settings.resolution, texture_scale=settings.texture_scale, spp=settings.spp,
                     beauty=settings.beauty, denoise=settings.denoise, tir_reflections=settings.tir_reflections or 0,
-                    glass_surfaces=settings.glass_surfaces)
+                    glass_surfaces=settings.glass_surfaces,
+                    # traced glass layers come as the file's depth peels; rendered ones are packed per frame
+                    glass_peels=contract.glass_layout(manifest) == contract.GLASS_LAYOUT_PEELS)
     summary.log = str(export_log_path(out, settings.shard))
     start = time.perf_counter()
     with errors_name_the_log(summary.log, "rendering"), \
@@ -213,7 +215,7 @@ def _render_frames(scene, roles, settings: ExportSettings, manifest: dict, out: 
                 gbuffer, screen, beauty, timings = renderer.render_frame(frame_seed)
                 meta = {"frame_index": frame_index, "seed": frame_seed, "camera": camera, "state": state,
                         "render_seconds": timings}
-                if contract.glass_layout(manifest) == contract.GLASS_LAYOUT_PEELS:
+                if job.glass_peels and any(f"glass{g.slot}.coverage" in gbuffer for g in roles.glass):
                     gbuffer = glass_peels.pack(gbuffer, [g.slot for g in roles.glass], np.asarray(camera["view"]))
                 dataset_folder.write_frame(out, frame_index, gbuffer, screen, beauty, meta,
                                            glass_mesh=glass_mesh_array(scene, roles, renderer.glass_triangles))
