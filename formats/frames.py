@@ -217,7 +217,7 @@ def generator_inputs(frame: dict[str, np.ndarray], glass_count: int, bounds: Sce
 
     # a frame whose glass layers are depth peels (formats/glass_peels.py: the preview's, at any number of objects)
     # gives its peels as the glass layers and each peel's object as glass_slot
-    packed = "glass0.coverage" not in frame
+    packed = glass_peels.holds_peels(frame)
     prefixes = ([f"peel{k}." for k in range(max(glass_peels.peel_count(frame), 1))] if packed else
                 [f"glass{slot}." for slot in range(glass_count)])
     glass = np.zeros((len(prefixes), sum(size for _, size in GLASS_INPUT_LAYOUT), height, width), np.float32)

@@ -23,6 +23,12 @@ def is_peel_channel(name: str) -> bool:
     return name.startswith("peel") and name.split(".", 1)[0][4:].isdigit()
 
 
+def holds_peels(channels: dict) -> bool:
+    """Whether a frame's named channels hold its glass layers as depth peels: they have no ``glass0.*`` layer (glass
+    slots count from 0), whether or not any glass is in view."""
+    return "glass0.coverage" not in channels
+
+
 def peel_channel_names(peels: int) -> list[str]:
     return [f"peel{k}.{name}" for k in range(peels) for name in LAYER_CHANNELS + [SLOT_CHANNEL]]
 

@@ -223,7 +223,7 @@ def glass_surface(frame: dict, eye, optics: list[GlassOptics]) -> GlassSurface:
     height, width = frame["opaque.coverage"].shape
     eye = np.asarray(eye, _F32)
     # the glass layers: one per glass slot, or depth peels naming their slot (formats/glass_peels.py)
-    packed = "glass0.coverage" not in frame
+    packed = glass_peels.holds_peels(frame)
     prefixes = ([f"peel{k}." for k in range(glass_peels.peel_count(frame))] if packed else
                 [f"glass{slot}." for slot in range(len(optics))])
     covered_any = np.zeros(height * width, bool)
