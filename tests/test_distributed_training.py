@@ -7,10 +7,12 @@ shares emulated in one process, each loss divided by the counts of both shares, 
 one AdamW step. The weights of torchrun after steps well past the 50-step warm-up (where the
 learning rate is at its largest and AdamW's moments are no longer dominated by the first
 steps) must match it to 1e-5; the resume in the middle of the torchrun run must not change
-that. One process matches the same emulation with one share to 1e-5; one share and two
-differ only by float summation order, which AdamW amplifies after the warm-up (measured
-0.0039 at step 70; per-rank means instead of the global mean: 0.042), so that pair gets a
-looser bound.
+that. One process matches the same emulation with one share to 1e-5. One share and two
+differ only by float summation order, which training amplifies from step 30 on, by an amount
+that follows the CPU's kernels (at step 70: 0.0039 on an AVX2 machine, 0.018 on one with
+AVX-512). So that pair, and one process's logged losses against two processes', are compared
+at step EARLY = 20, before the growth: 6.7e-8 apart there (AVX-512), against 1.3e-3 for per-rank
+means instead of the global mean.
 """
 
 import copy
@@ -36,6 +38,7 @@ from ssnrb.ml.train.train_generator import train
 STEPS, RESUME_AT, BATCH, LR, SEED = 70, 60, 4, 2e-3, 0
 WARMUP, TV_WEIGHT, WORLD_WEIGHT = 50, 0.01, 0.1
 WEIGHT_TOLERANCE = 1e-5
+EARLY = 20  # a step before float summation order grows (see the docstring)
 
 
 @pytest.fixture(scope="module")
@@ -110,7 +113,8 @@ def emulated_two_rank_weights(dataset) -> dict[str, dict[str, torch.Tensor]]:
 
     "straight": one budget of STEPS; "resumed": a budget of RESUME_AT, then resumed with
     STEPS (the cosine schedule follows the budget, so the two part after the warm-up);
-    "one_share": the straight budget with the whole batch as one share (one process).
+    "one_share": the straight budget with the whole batch as one share (one process);
+    "two_shares_early" and "one_share_early": the weights after EARLY steps, two shares and one.
     """
     frames = RefractionFrames(dataset, "train")
     torch.manual_seed(SEED)
@@ -118,9 +122,11 @@ def emulated_two_rank_weights(dataset) -> dict[str, dict[str, torch.Tensor]]:
                                       base="opaque")
     model = build_generator(config).train()
     optimizer = torch.optim.AdamW(model.parameters(), lr=LR, weight_decay=1e-4)
+    out = {}
     for step in range(WARMUP):  # the schedules agree up to here
         _emulated_step(model, optimizer, frames, step, STEPS)
-    out = {}
+        if step + 1 == EARLY:
+            out["two_shares_early"] = {k: v.detach().clone() for k, v in model.state_dict().items()}
     for name, budget in (("straight", lambda step: STEPS), ("resumed", lambda step: RESUME_AT if step < RESUME_AT
                                                                       else STEPS)):
         branch_model, branch_optimizer = copy.deepcopy((model, optimizer))
@@ -132,6 +138,8 @@ def emulated_two_rank_weights(dataset) -> dict[str, dict[str, torch.Tensor]]:
     optimizer = torch.optim.AdamW(model.parameters(), lr=LR, weight_decay=1e-4)
     for step in range(STEPS):
         _emulated_step(model, optimizer, frames, step, STEPS, ranks=1)
+        if step + 1 == EARLY:
+            out["one_share_early"] = {k: v.detach().clone() for k, v in model.state_dict().items()}
     out["one_share"] = {k: v.detach().clone() for k, v in model.state_dict().items()}
     return out
 
@@ -150,7 +158,7 @@ def test_one_process_equals_its_emulation_and_follows_the_two_ranks(runs, emulat
     single, _, _ = runs
     weights = load_generator(single).state_dict()
     assert _max_difference(weights, emulated["one_share"]) <= WEIGHT_TOLERANCE
-    assert _max_difference(weights, emulated["straight"]) <= 0.015  # measured 0.0039; per-rank means: 0.042
+    assert _max_difference(emulated["one_share_early"], emulated["two_shares_early"]) <= WEIGHT_TOLERANCE
 
 
 def test_two_processes_equal_the_emulated_two_ranks(runs, emulated):
@@ -165,7 +173,9 @@ def test_the_logged_losses_are_the_global_batch_losses(runs):
     single, ranked, _ = runs
     one, two = _by_step(single, "train"), _by_step(ranked, "train")
     assert sorted(two) == [1, 10, 20, 30, 40, 50, 60, 61, 70]  # resumed at 60: its first step is logged too
-    for step in sorted(set(one) & set(two) & set(range(WARMUP + 1))):  # same schedule up to the warm-up's end
+    early = sorted(set(one) & set(two) & set(range(EARLY + 1)))  # before float summation order grows
+    assert early == [1, 10, 20]
+    for step in early:
         assert abs(one[step]["loss"] - two[step]["loss"]) <= 1e-5 * one[step]["loss"], step
     assert two[STEPS]["loss"] < 0.8 * two[1]["loss"]  # and it does learn
 
