@@ -16,11 +16,8 @@ def read_exr(path: os.PathLike | str, channels: list[str] | None = None) -> dict
     import OpenEXR
 
     path = Path(path)
-    if not path.is_file():
-        raise SsnrbError(f"{path}: file not found (was the export interrupted? re-run it to finish)")
+    listed = channel_names(path)
     try:
-        with OpenEXR.File(str(path), header_only=True) as handle:
-            listed = {channel.name for part in handle.parts for channel in part.header.get("channels", [])}
         # OpenEXR drops the channels whose pixels it cannot read (with only a printed warning).
         with OpenEXR.File(str(path), separate_channels=True) as handle:
             found = {name: channel.pixels for part in handle.parts for name, channel in part.channels.items()}
@@ -40,6 +37,20 @@ def read_exr(path: os.PathLike | str, channels: list[str] | None = None) -> dict
             raise SsnrbError(f"{path}: missing channel(s) {', '.join(missing[:6])}"
                              f"{' ...' if len(missing) > 6 else ''}; it was written by another exporter version")
     return found
+
+
+def channel_names(path: os.PathLike | str) -> set[str]:
+    """The channel names an EXR's header lists (every part), without reading its pixels."""
+    import OpenEXR
+
+    path = Path(path)
+    if not path.is_file():
+        raise SsnrbError(f"{path}: file not found (was the export interrupted? re-run it to finish)")
+    try:
+        with OpenEXR.File(str(path), header_only=True) as handle:
+            return {channel.name for part in handle.parts for channel in part.header.get("channels", [])}
+    except Exception as error:  # OpenEXR raises RuntimeError/OSError/ValueError depending on the damage
+        raise SsnrbError(f"{path}: unreadable EXR ({error}); delete the frame folder and re-run the export")
 
 
 def write_exr(path: os.PathLike | str, channels: dict[str, np.ndarray], full_precision=lambda name: True,

@@ -20,7 +20,7 @@ import numpy as np
 from ..errors import SsnrbError
 from . import contract, glass_peels
 from .camera import camera_ray_directions
-from .exr import read_exr
+from .exr import channel_names, read_exr
 
 
 CAMERA_VIEW_KEY = "camera.view"
@@ -116,8 +116,13 @@ def _check_finite(path: Path, channels: dict[str, np.ndarray]) -> None:
                          f"{' ...' if len(damaged) > 4 else ''}; delete the frame folder and re-run the export")
 
 
-def load_frame(dataset_dir: os.PathLike | str, index: int, manifest: dict | None = None) -> dict[str, np.ndarray]:
-    """One frame: every G-buffer channel and screen channel by contract name, plus the camera.
+GLASS_AS_OBJECTS, GLASS_AS_STORED = "objects", "stored"  # read_gbuffer's glass layers: one per slot, or as the file holds them
+
+
+def load_frame(dataset_dir: os.PathLike | str, index: int, manifest: dict | None = None,
+               glass_as: str = GLASS_AS_OBJECTS) -> dict[str, np.ndarray]:
+    """One frame: every G-buffer channel and screen channel by contract name, plus the camera; the glass layers
+    as read_gbuffer's ``glass_as`` says.
 
     Raises SsnrbError naming the file on a missing frame, missing channel, truncated EXR,
     wrong resolution or unknown manifest schema.
@@ -126,7 +131,7 @@ def load_frame(dataset_dir: os.PathLike | str, index: int, manifest: dict | None
     folder = contract.frame_dir(dataset_dir, index)
     view, projection = _read_camera(folder / contract.FRAME_META_FILE)
     glass_count = len(manifest["glass"])
-    frame = read_gbuffer(dataset_dir, index, manifest)
+    frame = read_gbuffer(dataset_dir, index, manifest, glass_as=glass_as)
     screen = read_exr(folder / contract.SCREEN_FILE, contract.channel_names(contract.SCREEN_GROUPS))
     resolution = manifest["settings"]["resolution"]
     k = manifest["settings"]["texture_scale"]
@@ -152,10 +157,14 @@ def load_frame(dataset_dir: os.PathLike | str, index: int, manifest: dict | None
 
 
 def read_gbuffer(dataset_dir: os.PathLike | str, index: int, manifest: dict,
-                 channels: list[str] | None = None) -> dict[str, np.ndarray]:
-    """Frame ``index``'s G-buffer channels by contract name (``channels``, default all), the glass layers one
-    ``glass{slot}.*`` group per slot whichever layout the file holds them in (formats/glass_peels.py); a missing
-    channel is an SsnrbError naming the file."""
+                 channels: list[str] | None = None, glass_as: str = GLASS_AS_OBJECTS) -> dict[str, np.ndarray]:
+    """Frame ``index``'s G-buffer channels by contract name (``channels``, default all); a missing channel is an
+    SsnrbError naming the file. The glass layers: ``glass_as`` "objects" one ``glass{slot}.*`` group per slot
+    whichever layout the file holds them in (formats/glass_peels.py); "stored" as the file holds them, its depth
+    peels ``peel{k}.*`` as they are in a peel dataset (what a B that packs its glass and the prior read, at a cost
+    that follows the overlap, not the objects). ``channels`` names per-slot glass channels either way."""
+    if glass_as not in (GLASS_AS_OBJECTS, GLASS_AS_STORED):
+        raise ValueError(f"glass_as must be {GLASS_AS_OBJECTS!r} or {GLASS_AS_STORED!r}, got {glass_as!r}")
     path = contract.frame_dir(dataset_dir, index) / contract.GBUFFER_FILE
     wanted = channels or contract.channel_names(contract.gbuffer_groups(len(manifest["glass"])))
     if contract.glass_layout(manifest) != contract.GLASS_LAYOUT_PEELS:
@@ -172,8 +181,18 @@ def read_gbuffer(dataset_dir: os.PathLike | str, index: int, manifest: dict,
     if missing:
         raise SsnrbError(f"{path}: missing channel(s) {', '.join(missing[:6])}{' ...' if len(missing) > 6 else ''}; "
                          "it was written by another exporter version")
-    unpacked = glass_peels.unpack(stored, [glass["slot"] for glass in manifest["glass"]], str(path))
+    slots = [glass["slot"] for glass in manifest["glass"]]
+    if glass_as == GLASS_AS_STORED:
+        glass_peels.checked_slots(stored, slots, str(path))
+        return {**{name: stored[name] for name in flat},
+                **{name: stored[name] for name in glass_peels.peel_channel_names(peels)}}
+    unpacked = glass_peels.unpack(stored, slots, str(path))
     return {name: unpacked[name] for name in wanted}
+
+
+def stored_peel_count(dataset_dir: os.PathLike | str, index: int) -> int:
+    """How many depth peels frame ``index``'s G-buffer file holds (0 for per-object layers), from its header alone."""
+    return glass_peels.peel_count(channel_names(contract.frame_dir(dataset_dir, index) / contract.GBUFFER_FILE))
 
 
 def _read_glass_mesh(path: Path, glass_count: int) -> np.ndarray:

@@ -86,20 +86,28 @@ def pack_rows(slot: np.ndarray, pixel: np.ndarray, values: np.ndarray, view: np.
     return out
 
 
-def unpack(channels: dict[str, np.ndarray], slots: list[int], source: str = "the G-buffer") -> dict[str, np.ndarray]:
-    """``channels`` with its ``peel{k}.*`` channels turned back into every slot's ``glass{slot}.*`` (0 where the
-    slot is absent); raises SsnrbError naming ``source`` where a peel names a slot not in ``slots``."""
-    peels = peel_count(channels)
-    out = {name: array for name, array in channels.items() if not is_peel_channel(name)}
-    shape = next(iter(channels.values())).shape if channels else (0, 0)
-    layers = {slot: np.zeros((len(LAYER_CHANNELS),) + tuple(shape), np.float32) for slot in slots}
-    for k in range(peels):
+def checked_slots(channels: dict[str, np.ndarray], slots: list[int], source: str = "the G-buffer") -> list[np.ndarray]:
+    """Each peel's ``glass_slot`` channel of ``channels`` as int64 slot + 1 (0: empty); raises SsnrbError naming
+    ``source`` where a peel names a slot not in ``slots``."""
+    out = []
+    for k in range(peel_count(channels)):
         # a damaged file's huge or negative values stay outside the slots (and out of int64's overflow)
         slot_plus_one = np.clip(np.rint(channels[f"peel{k}.{SLOT_CHANNEL}"]), -1, 2 ** 31).astype(np.int64)
         unknown = sorted(set(np.unique(slot_plus_one) - 1) - set(slots) - {-1})
         if unknown:
             raise SsnrbError(f"{source}: peel {k} names glass slot(s) {unknown[:6]}, which the manifest "
                                       "does not list; re-export the frame")
+        out.append(slot_plus_one)
+    return out
+
+
+def unpack(channels: dict[str, np.ndarray], slots: list[int], source: str = "the G-buffer") -> dict[str, np.ndarray]:
+    """``channels`` with its ``peel{k}.*`` channels turned back into every slot's ``glass{slot}.*`` (0 where the
+    slot is absent); raises SsnrbError naming ``source`` where a peel names a slot not in ``slots``."""
+    out = {name: array for name, array in channels.items() if not is_peel_channel(name)}
+    shape = next(iter(channels.values())).shape if channels else (0, 0)
+    layers = {slot: np.zeros((len(LAYER_CHANNELS),) + tuple(shape), np.float32) for slot in slots}
+    for k, slot_plus_one in enumerate(checked_slots(channels, slots, source)):
         for slot in np.unique(slot_plus_one[slot_plus_one > 0]) - 1:
             where = slot_plus_one == slot + 1
             layer = layers[int(slot)]

@@ -313,6 +313,25 @@ def write_synthetic_dataset(folder, frames: int = 20, resolution: int = 32, text
     return manifest
 
 
+def store_glass_as_peels(folder) -> dict:
+    """Rewrite a per-object dataset's G-buffer files with their glass layers as depth peels (formats/glass_peels.py),
+    as the exporter now writes them, and mark its manifest so; returns the manifest."""
+    from ssnrb.formats import glass_peels
+    from ssnrb.formats.exr import read_exr
+    from ssnrb.formats.frames import CAMERA_VIEW_KEY, load_frame
+
+    folder = Path(folder)
+    manifest = contract.read_manifest(folder)
+    slots = [glass["slot"] for glass in manifest["glass"]]
+    for index in contract.done_frames(manifest):
+        view = load_frame(folder, index, manifest)[CAMERA_VIEW_KEY]
+        path = contract.frame_dir(folder, index) / contract.GBUFFER_FILE
+        write_exr(path, glass_peels.pack(read_exr(path), slots, view), contract.is_full_precision)
+    manifest["glass_layout"] = contract.GLASS_LAYOUT_PEELS
+    contract.atomic_write_json(folder / contract.MANIFEST_NAME, manifest)
+    return manifest
+
+
 # -- pytest fixtures (import them into a test module to use them) ----------------------------
 
 import pytest  # noqa: E402  (only the fixtures need pytest; the writer above does not)

@@ -3,7 +3,7 @@ objects overlap at a pixel, and unpacked to exactly the per-object layers they w
 
 import numpy as np
 import pytest
-from synthetic_dataset import synthetic_dataset, write_synthetic_dataset  # noqa: F401 (fixture)
+from synthetic_dataset import store_glass_as_peels, synthetic_dataset, write_synthetic_dataset  # noqa: F401 (fixture)
 
 from ssnrb.errors import SsnrbError
 from ssnrb.formats import contract, glass_peels
@@ -86,12 +86,7 @@ def test_a_peel_dataset_loads_as_the_per_object_one(tmp_path):
     write_synthetic_dataset(folder, frames=2, resolution=16, texture_scale=2)
     manifest = contract.read_manifest(folder)
     before = {index: load_frame(folder, index, manifest) for index in contract.done_frames(manifest)}
-    slots = [glass["slot"] for glass in manifest["glass"]]
-    for index, frame in before.items():
-        path = contract.frame_dir(folder, index) / contract.GBUFFER_FILE
-        write_exr(path, glass_peels.pack(read_exr(path), slots, frame[CAMERA_VIEW_KEY]), contract.is_full_precision)
-    manifest["glass_layout"] = contract.GLASS_LAYOUT_PEELS
-    contract.atomic_write_json(folder / contract.MANIFEST_NAME, manifest)
+    manifest = store_glass_as_peels(folder)
     stored = read_exr(contract.frame_dir(folder, 0) / contract.GBUFFER_FILE)
     assert glass_peels.peel_count(stored) >= 1 and not any(name.startswith("glass") for name in stored)
     for index, frame in before.items():
@@ -141,3 +136,91 @@ def test_a_peel_frame_gives_the_per_object_inputs_and_glass_surface(synthetic_da
     assert one.mask.sum() > 10
     for field in one.__dataclass_fields__:
         assert np.array_equal(getattr(one, field), getattr(other, field)), field
+
+
+@pytest.fixture(scope="module")
+def peel_and_object_datasets(tmp_path_factory):
+    """The synthetic dataset twice: its frames with per-object glass layers, and the same frames stored as peels. A
+    third, small sphere lies in front of the large one in most frames' view, beside it in a few."""
+    import shutil
+
+    from synthetic_dataset import DEFAULT_SPHERES
+
+    root = tmp_path_factory.mktemp("peel_training")
+    write_synthetic_dataset(root / "objects", frames=20, resolution=24, texture_scale=2,
+                            spheres=DEFAULT_SPHERES + ((0.9, -1.2, 0.9, 0.2, 1.45),))
+    shutil.copytree(root / "objects", root / "peels")
+    store_glass_as_peels(root / "peels")
+    return root / "objects", root / "peels"
+
+
+def test_training_frames_hold_a_peel_datasets_peels(peel_and_object_datasets):
+    """RefractionFrames(glass_as="stored") keeps a peel dataset's peels: as many as the split's frame with the most
+    (the others padded with empty peels of slot -1), each frame unpacking to exactly the per-object layers. The prior
+    reads both to the bit, and a B that packs its glass gives the same output. The peels' cache lies beside the
+    per-object one; a per-object dataset gives its layers either way."""
+    import torch
+
+    from ssnrb.formats.frames import GLASS_AS_STORED, stored_peel_count
+    from ssnrb.image_space.glass_slots import per_object
+    from ssnrb.ml.data.refraction_frames import CACHE_DIR_NAME, RefractionFrames
+    from ssnrb.ml.models.build import build_generator
+    from ssnrb.ml.models.generator import GeneratorConfig
+    from ssnrb.ml.models.inference import generator_output
+    from ssnrb.ml.refraction.prior import prior_channels
+
+    objects_dir, peels_dir = peel_and_object_datasets
+    unpacked = RefractionFrames(peels_dir, "train")
+    peels = RefractionFrames(peels_dir, "train", glass_as=GLASS_AS_STORED)
+    assert peels.peels and not unpacked.peels
+    counts = [stored_peel_count(peels_dir, index) for index in peels.frame_indices]
+    assert peels.peel_count == max(counts) == 2 and min(counts) == 1  # some frames pad
+    assert sorted(p.name for p in (peels_dir / CACHE_DIR_NAME).iterdir()) == ["train", "train-peels"]
+    objects = len(peels.manifest["glass"])
+    everything = list(range(len(peels)))
+    one, other = unpacked.batch(everything), peels.batch(everything)
+    assert other["glass"].shape[1] == 2 and other["glass_slot"].dtype == torch.int64
+    for position, count in enumerate(counts):
+        assert (other["glass_slot"][position, count:] == -1).all() and not other["glass"][position, count:].any()
+        assert np.array_equal(per_object(other["glass"][position].numpy(), other["glass_slot"][position].numpy(),
+                                         objects), one["glass"][position].numpy())
+    for name in ("opaque", "glass_mask", "target_position", "V", "P"):
+        assert torch.equal(one[name], other[name]), name
+    assert torch.equal(prior_channels(one, peels.bounds), prior_channels(other, peels.bounds))
+
+    config = GeneratorConfig.for_size("ssnrb", "xs", num_objects=peels.num_objects, bounds=peels.manifest["bounds"],
+                                      base="analytic", glass_slots=True)
+    torch.manual_seed(0)
+    model = build_generator(config).eval()
+    with torch.no_grad():
+        outputs = [generator_output(model, {**batch, "prior": prior_channels(batch, peels.bounds)})
+                   for batch in (one, other)]
+    assert torch.allclose(outputs[0], outputs[1], atol=1e-6)
+
+    per_object_dataset = RefractionFrames(objects_dir, "train", glass_as=GLASS_AS_STORED)
+    assert not per_object_dataset.peels and "glass_slot" not in per_object_dataset[0]
+    assert torch.equal(per_object_dataset.batch(everything)["glass"], one["glass"])
+
+
+def test_a_b_that_packs_its_glass_trains_alike_on_peels_and_on_per_object_layers(peel_and_object_datasets, tmp_path):
+    """train with --glass-layers peels reads a peel dataset as peels (its cache says so), and its losses and weights
+    equal those of the same frames stored per object."""
+    import json
+
+    import torch
+
+    from ssnrb.ml.data.refraction_frames import CACHE_DIR_NAME
+    from ssnrb.ml.models.checkpoint import load_generator
+    from ssnrb.ml.train.train_generator import train
+
+    runs = {}
+    for name, folder in zip(("objects", "peels"), peel_and_object_datasets):
+        runs[name] = tmp_path / name
+        train(folder, size="xs", out_dir=runs[name], steps=4, batch_size=2, progress=False, glass_layers="peels",
+              val_every=2)
+    assert (peel_and_object_datasets[1] / CACHE_DIR_NAME / "train-peels").is_dir()
+    logs = [[json.loads(line) for line in (runs[name] / "log.jsonl").read_text().splitlines()] for name in runs]
+    losses = [[(row["split"], row["step"], row["loss"]) for row in log] for log in logs]
+    assert len(losses[0]) >= 3 and losses[0] == losses[1]
+    weights = [load_generator(runs[name]).state_dict() for name in runs]
+    assert all(torch.equal(weights[0][key], weights[1][key]) for key in weights[0])

@@ -29,13 +29,15 @@ SETTINGS = dict(size="xs", device="cpu", batch_size=4, lr=2e-3, log_every=1, val
 def test_crops_hold_glass_and_cut_every_array_at_the_same_window(synthetic_dataset):
     frames = FramesWithPrior(RefractionFrames(synthetic_dataset, "train"))  # the analytic base's prior is cut too
     batch = frames.batch(range(8))
+    present = [name for name in PIXEL_GRID_ARRAYS if name in batch]
+    assert set(PIXEL_GRID_ARRAYS) - set(present) == {"glass_slot"}  # a peel batch's only (test_glass_peels trains one)
     for step in range(5):
         windows = crop_windows(batch["glass_mask"], CROP, seed=0, step=step)
         cropped = crop_batch(batch, CROP, seed=0, step=step)
         for sample, (top, left) in enumerate(windows):
             assert 0 <= top <= 32 - CROP and 0 <= left <= 32 - CROP
             assert float(cropped["glass_mask"][sample].sum()) >= 10  # a glass pixel is the centre, and its sphere
-            for name in PIXEL_GRID_ARRAYS:
+            for name in present:
                 assert cropped[name].shape[-2:] == (CROP, CROP)
                 assert torch.equal(cropped[name][sample], batch[name][sample, ..., top:top + CROP, left:left + CROP])
         for name in ("screen", "V", "P"):  # the lookup texture and the camera stay whole

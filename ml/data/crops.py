@@ -19,7 +19,8 @@ import torch
 
 # the arrays with the frame's pixel grid as their last two axes (glass is (B, L, C, H, W))
 PIXEL_GRID_ARRAYS = ("opaque", "glass", "glass_mask", "target_position", "target_valid", "target_uv",
-                     "target_object_index", "target_albedo", "prior")  # prior: the analytic base's, on full frames
+                     "target_object_index", "target_albedo", "prior",  # prior: the analytic base's, on full frames
+                     "glass_slot")  # a peel batch's (B, K, H, W) slot of each peel
 
 
 def crop_windows(glass_mask: torch.Tensor, size: int, seed: int, step: int) -> list[tuple[int, int]]:

@@ -22,7 +22,8 @@ import numpy as np
 
 from ...errors import SsnrbError
 from ...formats import contract
-from ...formats.frames import SceneBounds, frame_arrays, load_frame, load_object_textures
+from ...formats.frames import (GLASS_AS_OBJECTS, GLASS_AS_STORED, SceneBounds, frame_arrays, load_frame,
+                               load_object_textures, stored_peel_count)
 
 
 CACHE_DIR_NAME = ".ssnrb_cache"
@@ -32,11 +33,13 @@ CACHE_META = "cache.json"
 
 ARRAY_NAMES = ("opaque", "glass", "glass_mask", "target_position", "target_valid", "target_uv",
                "target_object_index", "target_albedo", "screen", "V", "P", "glass_mesh")
+PEEL_SLOT = "glass_slot"  # a peel frame's (K, H, W) glass slot of each peel, -1 where it is empty
+INTEGER_ARRAYS = (PEEL_SLOT,)
 
 
-def _cache_key(manifest: dict, split: str, frames: list[int]) -> str:
+def _cache_key(manifest: dict, split: str, frames: list[int], glass_as: str) -> str:
     identity = {
-        "cache_version": CACHE_VERSION,
+        "cache_version": CACHE_VERSION, "glass_as": glass_as,
         "content_hash": manifest["scene"].get("content_hash") if isinstance(manifest["scene"], dict) else None,
         "settings": manifest["settings"], "glass": manifest["glass"], "bounds": manifest["bounds"],
         "split": split, "frames": {str(i): manifest["frames"][str(i)] for i in frames},
@@ -53,15 +56,26 @@ class RefractionFrames:
     target_object_index (1,H,W), target_albedo (3,H,W), screen (3,kH,kW), V and P (4,4).
     A batch adds a leading batch axis to each.
 
+    ``glass_as="stored"`` keeps a peel dataset's glass as its depth peels (formats/glass_peels.py): glass
+    (K,Cg,H,W), K the most peels of any frame of the split (the others padded with empty peels), and
+    ``glass_slot`` (K,H,W) int64, each peel's glass slot (-1 where empty). That is what a B that packs its glass
+    (config ``glass_slots``) and the prior read to the same answers, at a size that follows how many glass
+    objects overlap, not how many there are. A per-object dataset gives its layers either way.
+
     With ``cache=True`` the arrays are written once as .npy files under
     ``DATASET/.ssnrb_cache/`` (atomically) and memory-mapped on later loads; an
     unwritable dataset folder falls back to memory.
     """
 
-    def __init__(self, dataset_dir: os.PathLike | str, split: str, cache: bool = True, manifest: dict | None = None):
+    def __init__(self, dataset_dir: os.PathLike | str, split: str, cache: bool = True, manifest: dict | None = None,
+                 glass_as: str = GLASS_AS_OBJECTS):
         self.dataset_dir = Path(dataset_dir)
         self.manifest = contract.read_manifest(dataset_dir) if manifest is None else manifest
         self.split = split
+        self.peels = (glass_as == GLASS_AS_STORED
+                      and contract.glass_layout(self.manifest) == contract.GLASS_LAYOUT_PEELS)
+        self.glass_as = GLASS_AS_STORED if self.peels else GLASS_AS_OBJECTS
+        self.array_names = ARRAY_NAMES + ((PEEL_SLOT,) if self.peels else ())
         self.frame_indices = contract.frames_of_split(self.manifest, split)
         if not self.frame_indices:
             raise SsnrbError(f"{dataset_dir}: the {split!r} split has no finished frames "
@@ -73,6 +87,8 @@ class RefractionFrames:
                              f"as refractive and re-export")
         self.bounds = SceneBounds.from_manifest(self.manifest)
         self.num_objects = len(self.manifest["opaque_objects"])
+        self.peel_count = (max([stored_peel_count(self.dataset_dir, index) for index in self.frame_indices] + [1])
+                           if self.peels else None)
         self.arrays = self._load(cache)
         self._object_textures = None
 
@@ -87,8 +103,9 @@ class RefractionFrames:
 
         positions = np.asarray(positions, dtype=np.int64)
         out = {}
-        for name in ARRAY_NAMES:
-            values = np.ascontiguousarray(self.arrays[name][positions], dtype=np.float32)
+        for name in self.array_names:
+            values = np.ascontiguousarray(self.arrays[name][positions],
+                                          dtype=np.int64 if name in INTEGER_ARRAYS else np.float32)
             out[name] = torch.from_numpy(values[0] if squeeze else values)
         out["frame_index"] = torch.as_tensor(np.asarray(self.frame_indices)[positions])
         if squeeze:
@@ -108,14 +125,23 @@ class RefractionFrames:
 
     def _frames(self):
         for index in self.frame_indices:
-            yield frame_arrays(load_frame(self.dataset_dir, index, self.manifest), self.glass_count, self.bounds)
+            arrays = frame_arrays(load_frame(self.dataset_dir, index, self.manifest, glass_as=self.glass_as),
+                                  self.glass_count, self.bounds)
+            if self.peels:  # every frame of the split as many peels: the added ones cover nothing
+                glass, slot = arrays["glass"], arrays[PEEL_SLOT]
+                arrays["glass"] = np.zeros((self.peel_count,) + glass.shape[1:], glass.dtype)
+                arrays["glass"][:len(glass)] = glass
+                arrays[PEEL_SLOT] = np.full((self.peel_count,) + slot.shape[1:], -1, np.int32)
+                arrays[PEEL_SLOT][:len(slot)] = slot
+            yield arrays
 
     def _load(self, cache: bool) -> dict[str, np.ndarray]:
         if not cache:
             frames = list(self._frames())
-            return {name: np.stack([f[name] for f in frames]) for name in ARRAY_NAMES}
-        folder = self.dataset_dir / CACHE_DIR_NAME / self.split
-        key = _cache_key(self.manifest, self.split, self.frame_indices)
+            return {name: np.stack([f[name] for f in frames]) for name in self.array_names}
+        # the peels' arrays beside the per-object ones: score and training may read one dataset both ways
+        folder = self.dataset_dir / CACHE_DIR_NAME / (self.split + ("-peels" if self.peels else ""))
+        key = _cache_key(self.manifest, self.split, self.frame_indices, self.glass_as)
         cached = self._open_cache(folder, key)
         if cached is not None:
             return cached
@@ -127,8 +153,7 @@ class RefractionFrames:
         # None: another process rewrote the cache meanwhile (torchrun on several machines, one shared dataset)
         return opened if opened is not None else self._load(cache=False)
 
-    @staticmethod
-    def _open_cache(folder: Path, key: str):
+    def _open_cache(self, folder: Path, key: str):
         try:
             meta = json.loads((folder / CACHE_META).read_text(encoding="utf-8"))
         except (OSError, json.JSONDecodeError, UnicodeDecodeError):
@@ -136,7 +161,7 @@ class RefractionFrames:
         if meta.get("key") != key:
             return None
         try:
-            return {name: np.load(folder / f"{name}.npy", mmap_mode="r") for name in ARRAY_NAMES}
+            return {name: np.load(folder / f"{name}.npy", mmap_mode="r") for name in self.array_names}
         except (OSError, ValueError):
             return None
 
@@ -147,16 +172,16 @@ class RefractionFrames:
         try:
             for position, arrays in enumerate(self._frames()):
                 if position == 0:  # one memory-mapped file per array, filled frame by frame: flat memory
-                    for name in ARRAY_NAMES:
+                    for name in self.array_names:
                         fd, tmp = tempfile.mkstemp(prefix=f".{name}.", suffix=".npy", dir=folder)
                         os.close(fd)
                         contract.readable_by_others(tmp)
                         temporaries[name] = tmp
                         outputs[name] = np.lib.format.open_memmap(
                             tmp, mode="w+", dtype=arrays[name].dtype, shape=(len(self),) + arrays[name].shape)
-                for name in ARRAY_NAMES:
+                for name in self.array_names:
                     outputs[name][position] = arrays[name]
-            for name in ARRAY_NAMES:
+            for name in self.array_names:
                 outputs[name].flush()
                 del outputs[name]
                 os.replace(temporaries.pop(name), folder / f"{name}.npy")

@@ -25,7 +25,8 @@ from ...errors import SsnrbError
 from ...formats import contract
 from ..refraction.analytic import REASON_NAMES, REASON_NO_HIT, REASON_OFF_SCREEN, REASON_OK
 from ..models.checkpoint import checkpoint_kind, load_checkpoint, read_checkpoint_config
-from ...formats.frames import GLASS_INPUT_LAYOUT, OPAQUE_INPUT_LAYOUT, SceneBounds, layout_slice
+from ...formats.frames import (GLASS_AS_OBJECTS, GLASS_AS_STORED, GLASS_INPUT_LAYOUT, OPAQUE_INPUT_LAYOUT, SceneBounds,
+                               layout_slice)
 from ..data.refraction_frames import RefractionFrames
 from ..device import for_inference
 from .timing import median_ms
@@ -131,8 +132,11 @@ def score(dataset_dir, runs=(), methods=None, split: str = "test", device: str =
     manifest = contract.read_manifest(dataset_dir)
     if split not in ("train", "val", "test"):
         raise SsnrbError(f"unknown split {split!r}: choose train, val or test")
-    frames = RefractionFrames(dataset_dir, split, cache=False, manifest=manifest)  # reads only
     sources = [_load_run(run, manifest, device) for run in runs] + [_Source(m, m) for m in methods]
+    # a peel dataset's peels as they are, unless a B runs its per-layer net once per glass object
+    peels = all(source.model is None or source.model.config.reads_depth_peels for source in sources)
+    frames = RefractionFrames(dataset_dir, split, cache=False, manifest=manifest,  # reads only
+                              glass_as=GLASS_AS_STORED if peels else GLASS_AS_OBJECTS)
     seen: dict[str, int] = {}
     for source in sources:  # two runs of one name (a run folder and one of its checkpoints) keep apart
         seen[source.name] = seen.get(source.name, 0) + 1

@@ -102,6 +102,12 @@ class GeneratorConfig:
         return cls(method=method, width=width, depth=depth, size=size, **kwargs)
 
     @property
+    def reads_depth_peels(self) -> bool:
+        """Whether B's output is the same on a frame's depth peels as on its per-object glass layers: it packs
+        its glass itself (``glass_slots``), or it has no network (size none) and reads no glass layer."""
+        return self.glass_slots or self.size == BASE_ONLY_SIZE
+
+    @property
     def prior_channels(self) -> int:
         """Channels of the analytic prior B receives beside the opaque G-buffer (0 without that base)."""
         return PRIOR_CHANNELS if self.base == "analytic" else 0

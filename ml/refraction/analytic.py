@@ -22,9 +22,12 @@ _INPUTS = ("opaque", "glass", "V", "P")
 
 def as_arrays(batch: dict) -> dict:
     """B's inputs and the camera of a batch (RefractionFrames.batch's tensors), and the glass objects' triangles
-    where it has them, as float32 numpy arrays."""
+    where it has them, as float32 numpy arrays; a batch of depth peels also its ``glass_slot`` (int64)."""
     names = _INPUTS + (("glass_mesh",) if batch.get("glass_mesh") is not None else ())
-    return {name: batch[name].detach().to("cpu", torch.float32).numpy() for name in names}
+    arrays = {name: batch[name].detach().to("cpu", torch.float32).numpy() for name in names}
+    if batch.get("glass_slot") is not None:
+        arrays["glass_slot"] = batch["glass_slot"].detach().to("cpu", torch.int64).numpy()
+    return arrays
 
 
 def analytic_refraction(batch: dict, bounds: SceneBounds, options: AnalyticOptions | None = None) -> dict:

@@ -16,7 +16,7 @@ from ...image_space import upsample as numpy_upsample
 from ...image_space.upsample import GUIDE_SIGMA  # noqa: F401  (re-exported for this module's importers)
 
 IMAGE_KEYS = ("opaque", "glass", "glass_mask", "screen", "target_position", "target_valid", "target_uv",
-              "target_object_index", "target_albedo", "prior", "direct", "beauty")
+              "target_object_index", "target_albedo", "prior", "direct", "beauty", "glass_slot")
 
 
 def point_sampled(batch: dict, factor: int) -> dict:

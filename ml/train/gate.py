@@ -26,6 +26,7 @@ from pathlib import Path
 
 from ...errors import SsnrbError
 from ...formats import contract
+from ...formats.frames import GLASS_AS_OBJECTS, GLASS_AS_STORED
 from ...formats.run_folder import (CANDIDATES_DIR, ERROR_IMAGE_NAME, SHIPPED_NAME, TRAINED_CANDIDATE,
     list_checkpoints, read_checkpoint_config)
 from ...vocabulary import BASE_ONLY_SIZE
@@ -86,7 +87,8 @@ def _prior_on_val(dataset_dir, device: str, cache: bool) -> dict:
         return {}
     config = GeneratorConfig.for_size("ssnrb", BASE_ONLY_SIZE, bounds=manifest["bounds"], base=CANDIDATE_BASES["prior"],
                                       num_objects=len(manifest.get("opaque_objects", [])))
-    frames = FramesWithPrior(RefractionFrames(dataset_dir, "val", cache=cache, manifest=manifest))
+    frames = FramesWithPrior(RefractionFrames(dataset_dir, "val", cache=cache, manifest=manifest,
+                                              glass_as=GLASS_AS_STORED))  # the prior reads peels as they are
     device = resolve_device(device)
     return evaluate_split(build_generator(config).to(device), frames, device=device)
 
@@ -158,7 +160,10 @@ def gate_run(dataset_dir, run_dir, device: str = "auto", cache: bool = True) -> 
         contract.atomic_write_json(run_dir / SHIPPED_NAME, record)
         return record
     device = resolve_device(device)
-    val = RefractionFrames(dataset_dir, "val", cache=cache, manifest=manifest)
+    model = load_generator(trained[-1], map_location=device)
+    # a B that packs its glass, and the network-free candidates, read a peel dataset's peels as they are
+    val = RefractionFrames(dataset_dir, "val", cache=cache, manifest=manifest,
+                           glass_as=GLASS_AS_STORED if model.config.reads_depth_peels else GLASS_AS_OBJECTS)
     with_prior = FramesWithPrior(val)
     candidates = []
     if method in GATED_METHODS:
@@ -168,7 +173,6 @@ def gate_run(dataset_dir, run_dir, device: str = "auto", cache: bool = True) -> 
             candidates.append({"name": name, "size": BASE_ONLY_SIZE, "base": base, "step": 0,
                                "checkpoint": str(Path(summary["checkpoint"]).relative_to(run_dir)),
                                **{k: (summary["val"] or {}).get(k) for k in SCORED + PER_FRAME_KEYS}})
-    model = load_generator(trained[-1], map_location=device)
     metrics = evaluate_split(model, with_prior if model.config.base == "analytic" else val, device=device,
                              per_frame=PER_FRAME)
     candidates.append({"name": TRAINED_CANDIDATE, "size": trained_config["size"], "base": model.config.base,

@@ -22,6 +22,7 @@ from ...errors import SsnrbError
 from ...formats import contract
 from ...vocabulary import BASE_ONLY_SIZE, GLASS_LAYER_MODES, PEELS_ABOVE_OBJECTS
 from ..data.crops import crop_batch
+from ...formats.frames import GLASS_AS_OBJECTS, GLASS_AS_STORED
 from ..data.refraction_frames import RefractionFrames, supervised_mask
 from ..device import autocast_for, resolve_device, to_device
 from ..eval.rbuffer_metrics import evaluate_split, frames_key
@@ -183,18 +184,7 @@ def train(dataset_dir, method: str = "ssnrb", size: str = "s", out_dir="run", re
     if existing and not resume:
         raise SsnrbError(f"{out_dir} already holds checkpoints; pass --resume to continue it or choose another --out")
 
-    # data (under torchrun the first process per machine writes the dataset's array cache, the others then read it)
-    if launch.local_rank != 0:
-        distributed.barrier(launch)
     manifest = contract.read_manifest(dataset_dir)
-    train_frames = RefractionFrames(dataset_dir, "train", cache=cache, manifest=manifest)
-    val_frames = (RefractionFrames(dataset_dir, "val", cache=cache, manifest=manifest)
-                  if contract.frames_of_split(manifest, "val") else None)
-    if launch.local_rank == 0:
-        distributed.barrier(launch)
-    _check_supervision(train_frames)
-    if method in TEXTURE_METHODS:
-        train_frames.object_textures()  # fail now, not at the first validation, when textures are missing
     dataset = dataset_info(manifest, dataset_dir)
 
     # model, optimizer and settings, fresh or resumed
@@ -211,7 +201,7 @@ def train(dataset_dir, method: str = "ssnrb", size: str = "s", out_dir="run", re
         if resume and launch.is_main:
             print(f"no checkpoint in {out_dir}: starting from step 0")
         seed_everything(fresh.seed)
-        config = GeneratorConfig.for_size(method, size, num_objects=train_frames.num_objects,
+        config = GeneratorConfig.for_size(method, size, num_objects=len(manifest["opaque_objects"]),
                                           bounds=manifest["bounds"], base=method_base(method, base),
                                           architecture=architecture,
                                           glass_slots=glass_slots_for(glass_layers, len(manifest["glass"])))
@@ -219,6 +209,20 @@ def train(dataset_dir, method: str = "ssnrb", size: str = "s", out_dir="run", re
         run_settings = dataclasses.replace(fresh, world_weight=default_world_weight(method)
                                            if fresh.world_weight is None else fresh.world_weight)
     run_settings = run_settings.with_budget(fresh.steps, fresh.minutes)
+
+    # data (under torchrun the first process per machine writes the dataset's array cache, the others then read it);
+    # a B that packs its glass reads a peel dataset's peels as they are: memory follows the overlap, not the objects
+    if launch.local_rank != 0:
+        distributed.barrier(launch)
+    glass_as = GLASS_AS_STORED if model.config.reads_depth_peels else GLASS_AS_OBJECTS
+    train_frames = RefractionFrames(dataset_dir, "train", cache=cache, manifest=manifest, glass_as=glass_as)
+    val_frames = (RefractionFrames(dataset_dir, "val", cache=cache, manifest=manifest, glass_as=glass_as)
+                  if contract.frames_of_split(manifest, "val") else None)
+    if launch.local_rank == 0:
+        distributed.barrier(launch)
+    _check_supervision(train_frames)
+    if method in TEXTURE_METHODS:
+        train_frames.object_textures()  # fail now, not at the first validation, when textures are missing
     if model.config.base == "analytic":  # B's inputs include the prior: computed once per frame, on full frames
         train_frames = FramesWithPrior(train_frames)
         val_frames = FramesWithPrior(val_frames) if val_frames is not None else None
@@ -273,7 +277,8 @@ def write_base_only(dataset_dir, method: str = "ssnrb", out_dir="run", base: str
         model = build_generator(config)
     val = None
     if contract.frames_of_split(manifest, "val"):
-        frames = RefractionFrames(dataset_dir, "val", cache=cache, manifest=manifest)
+        frames = RefractionFrames(dataset_dir, "val", cache=cache, manifest=manifest,
+                                  glass_as=GLASS_AS_STORED if model.config.reads_depth_peels else GLASS_AS_OBJECTS)
         val = evaluate_split(model.to(device), FramesWithPrior(frames) if model.config.base == "analytic" else frames,
                              device=device, per_frame=per_frame)
     if existing:
