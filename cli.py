@@ -220,7 +220,8 @@ def build_parser(inside_blender: bool = False, prog: str | None = None) -> argpa
     p.add_argument("--steps", type=_positive_int, help="pareto, stability, base, renderer, table1: training steps per network (default 500); "
                    "gate, training-curve: the Bake's (2000)")
     p.add_argument("--frames", type=_positive_int, help="pareto, eevee: test frames scored (default 4); export-memory: "
-                   "frames exported, a multiple of 50 (default 1000); export-objects: frames per export (default 5)")
+                   "frames exported, a multiple of 50 (default 1000); export-objects: frames per export (default 5); "
+                   "train-objects: frames exported (default 40)")
     p.add_argument("--seeds", type=_positive_int,
                    help="base, renderer, table1, gate, training-curve: training seeds per row (default 3)")
     p.add_argument("--scenes", nargs="+", help="base, table1: only these scenes (default: bunny buddha hemisphere); "
@@ -230,11 +231,11 @@ def build_parser(inside_blender: bool = False, prog: str | None = None) -> argpa
     p.add_argument("--samples", type=_positive_int, help="preview-quality: EEVEE's TAA samples (default 16)")
     p.add_argument("--rows", nargs="+", help="base: only these rows, e.g. ssnrb-analytic screen-analytic; "
                    "preview-quality: ssnrb_shaded and/or ssnrb_r, merged into the earlier results")
-    p.add_argument("--counts", type=_positive_int, nargs="+", help="export-objects: numbers of glass objects "
-                   "(default 1 10 50)")
+    p.add_argument("--counts", type=_positive_int, nargs="+", help="export-objects, train-objects: numbers of "
+                   "glass objects (default 1 10 50)")
     p.add_argument("--res", type=_positive_int, help="table1: image side in pixels (default: the draft preset's 64; "
-                   "another size exports the draft's frames at it and writes table1_RES); export-objects: the "
-                   "frames' side (default 64)")
+                   "another size exports the draft's frames at it and writes table1_RES); export-objects, "
+                   "train-objects: the frames' side (default 64)")
 
     p = verbs.add_parser("package", help="build the extension zips Blender installs (one per platform, with the "
                                          "manifest's wheels, downloaded into wheels/ first)")

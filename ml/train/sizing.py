@@ -146,7 +146,8 @@ def train_auto(dataset_dir, method: str = "ssnrb", steps: int | None = None, min
     from ...vocabulary import BASE_ONLY_SIZE
     from ...formats.run_folder import LOG_NAME
     from ..device import resolve_device
-    from .train_generator import train
+    from ...formats.frames import GLASS_AS_OBJECTS, GLASS_AS_STORED
+    from .train_generator import glass_slots_for, train
 
     unknown = [name for name in ladder if name not in SIZES and name != BASE_ONLY_SIZE]
     if unknown or not ladder:
@@ -162,7 +163,11 @@ def train_auto(dataset_dir, method: str = "ssnrb", steps: int | None = None, min
                          f"(frame i is in 'val' when i % 10 == 8); export at least 9 frames")
     per_rung_minutes = None if minutes is None else minutes / len(ladder)
     device = resolve_device(train_kwargs.get("device", "auto"))
-    val_frames = RefractionFrames(dataset_dir, "val", cache=train_kwargs.get("cache", True))
+    manifest = contract.read_manifest(dataset_dir)
+    # every rung packs its glass or none does (train's glass_layers), and a rung of size none reads no glass layer
+    packs = glass_slots_for(train_kwargs.get("glass_layers", "auto"), len(manifest["glass"]))
+    val_frames = RefractionFrames(dataset_dir, "val", cache=train_kwargs.get("cache", True), manifest=manifest,
+                                  glass_as=GLASS_AS_STORED if packs else GLASS_AS_OBJECTS)
     rungs, summaries = [], {}
     for name in ladder:
         rung_dir = out_dir / LADDER_DIR / name
