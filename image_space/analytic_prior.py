@@ -50,7 +50,7 @@ from ..formats.frames import GLASS_INPUT_LAYOUT, OPAQUE_INPUT_LAYOUT, SceneBound
 from ..formats.refraction_prior import (CONVERGED, CREASE_COSINE, EPS, REASON_NO_HIT, REASON_OFF_SCREEN, REASON_OK,
                                         REASON_TIR, AnalyticOptions)
 from .glass_slots import nearest_first
-from .mesh_trace import mesh_triangles, trace_inside
+from .mesh_trace import hit_table, mesh_triangles, trace_inside
 from .vectors import dot as _dot, norm as _norm, normalise as _normalise, reflect as _reflect, \
     refract as _refract, sum3 as _sum3
 from .projection import project_to_ndc
@@ -227,6 +227,15 @@ class _Buffers:
         self.has_mesh = np.zeros((self.n, self.layers), bool)
         for f, l in self.meshes:
             self.has_mesh[f, l] = True
+        self._hit_tables = {}
+
+    def hit_table(self, frame: int, layer: int):
+        """mesh_trace.hit_table of the object's triangles, made on first use and kept: an object is traced in a
+        few calls (threads' slices, rays that come back into it), each bounce of each against the same table."""
+        key = (frame, layer)
+        if key not in self._hit_tables:  # threads may both make it: the same table either way
+            self._hit_tables[key] = hit_table(self.meshes[key])
+        return self._hit_tables[key]
 
     @staticmethod
     def _depths(table, rows):
@@ -596,12 +605,17 @@ class _Tracer:
             point[rest], refracted[rest], tir[rest] = self.exit_layer(frame[rest], layer[rest], entry[rest],
                                                                       direction[rest])
             length[rest] = _norm(point[rest] - entry[rest])
-        for key in np.unique(frame[meshed] * self.b.layers + layer[meshed]):  # each meshed object of each frame
+        # each meshed object of each frame: its rays in ascending order (a stable sort by object, then split)
+        rays = np.flatnonzero(meshed)
+        keys = frame[rays] * self.b.layers + layer[rays]
+        order = np.argsort(keys, kind="stable")
+        rays, keys = rays[order], keys[order]
+        starts = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]]) if len(keys) else np.zeros(0, np.int64)
+        for ids, key in zip(np.split(rays, starts[1:]), keys[starts]):
             f, l = divmod(int(key), self.b.layers)
-            ids = np.flatnonzero(meshed & (frame == f) & (layer == l))
             point[ids], refracted[ids], left, length[ids] = trace_inside(
                 self.b.meshes[(f, l)], entry[ids], direction[ids], float(self.b.ior[f, l]), self.o.mesh_reflections,
-                self.b.diagonal)
+                self.b.diagonal, table=self.b.hit_table(f, l))
             tir[ids] = ~left
         return point, refracted, tir, length
 

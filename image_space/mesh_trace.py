@@ -15,6 +15,8 @@ closed mesh's winding faces out, Blender's and Cycles' convention), never the on
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from .vectors import cross as _cross, dot as _dot, normalise as _normalise, refract
@@ -33,18 +35,18 @@ def mesh_triangles(mesh: np.ndarray) -> np.ndarray:
     return mesh[area > 0]
 
 
-def nearest_hit(mesh: np.ndarray, origin: np.ndarray, direction: np.ndarray, skip: np.ndarray,
-                t_min: float, leaving: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """First triangle of ``mesh`` (T, 6, 3) along each ray (M, 3) beyond ``t_min``, never triangle ``skip`` (M,; -1
-    for none); ``leaving``: only triangles the ray leaves through (their winding's normal along the ray, as on
-    the inside of a closed mesh), so a start point a little outside the surface does not hit it from outside.
-    -> (t (M,; inf where none), triangle (M,), barycentric u, v).
+@dataclass(frozen=True)
+class HitTable:
+    """nearest_hit's view of a mesh, made once per object: every triangle's plane and barycentric coordinates as
+    linear functions of the point, and the centre they are taken from."""
+    at_point: np.ndarray  # (4, 3T) float32: against (x, y, z, 1), t's numerator, then u and v
+    centre: np.ndarray  # (3,) float64
+    triangles: int
 
-    Each triangle's plane and barycentric coordinates are linear in the point (n . p = c, u = a . p + a0,
-    v = b . p + b0, the dual basis of its edges, in float64 once per call), so along a ray o + t d every one of them
-    is a dot product with o (with the offsets, as (x, y, z, 1)) and with d: two matrix products per batch of rays
-    against every triangle, then a few operations per ray-triangle pair. Coordinates are taken from the mesh's
-    centre (float32 keeps its digits)."""
+
+def hit_table(mesh: np.ndarray) -> HitTable:
+    """The HitTable of a (T, 6, 3) mesh (n . p = c, u = a . p + a0, v = b . p + b0: the dual basis of each
+    triangle's edges, in float64, then float32 from the mesh's centre, where float32 keeps its digits)."""
     mesh64 = np.asarray(mesh, np.float64)
     e1, e2 = mesh64[:, 1] - mesh64[:, 0], mesh64[:, 2] - mesh64[:, 0]
     normal = np.cross(e1, e2)
@@ -57,7 +59,21 @@ def nearest_hit(mesh: np.ndarray, origin: np.ndarray, direction: np.ndarray, ski
     at_point = np.concatenate([
         np.concatenate([-normal, dual_u, dual_v]).T,
         np.concatenate([(normal * v0).sum(-1), -(dual_u * v0).sum(-1), -(dual_v * v0).sum(-1)])[None]]).astype(_F32)
-    triangles = len(mesh64)
+    return HitTable(at_point, centre, len(mesh64))
+
+
+def nearest_hit(mesh: "np.ndarray | HitTable", origin: np.ndarray, direction: np.ndarray, skip: np.ndarray,
+                t_min: float, leaving: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """First triangle of ``mesh`` (T, 6, 3, or its hit_table) along each ray (M, 3) beyond ``t_min``, never triangle
+    ``skip`` (M,; -1 for none); ``leaving``: only triangles the ray leaves through (their winding's normal along the
+    ray, as on the inside of a closed mesh), so a start point a little outside the surface does not hit it from
+    outside. -> (t (M,; inf where none), triangle (M,), barycentric u, v).
+
+    Along a ray o + t d every triangle's plane and barycentric coordinates (the HitTable) are a dot product with o
+    (with the offsets, as (x, y, z, 1)) and with d: two matrix products per batch of rays against every triangle,
+    then a few operations per ray-triangle pair."""
+    table = mesh if isinstance(mesh, HitTable) else hit_table(mesh)
+    at_point, centre, triangles = table.at_point, table.centre, table.triangles
     origin = np.asarray(origin, np.float64) - centre
     origin = np.concatenate([origin, np.ones((len(origin), 1))], axis=1).astype(_F32)  # (M, 4): x, y, z, 1
     direction = np.concatenate([np.asarray(direction, _F32), np.zeros((len(origin), 1), _F32)], axis=1)
@@ -91,16 +107,17 @@ def nearest_hit(mesh: np.ndarray, origin: np.ndarray, direction: np.ndarray, ski
 
 
 def trace_inside(mesh: np.ndarray, origin: np.ndarray, direction: np.ndarray, ior: float, reflections: int,
-                 scale: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                 scale: float, table: HitTable | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Rays (M, 3) that have just entered the glass object ``mesh`` (T, 6, 3: corners, then their shading normals;
     zero padding rows are never hit, mesh_triangles drops them), followed to where they leave it.
 
     -> (exit point (M, 3), direction after refracting out (M, 3), left (M,) bool: False where the ray still
     reflects after ``reflections`` total internal reflections or finds no triangle (a mesh that is not
     closed); there the point is the last one reached), and the length of the first segment inside (M,).
-    ``scale``: the scene's size, for the self-intersection offset.
+    ``scale``: the scene's size, for the self-intersection offset. ``table``: the mesh's hit_table, where made already.
     """
     mesh = np.asarray(mesh, _F32)
+    table = hit_table(mesh) if table is None else table
     origin, direction = np.asarray(origin, _F32).copy(), _normalise(np.asarray(direction, _F32)).copy()
     count = len(origin)
     leaving = direction.copy()
@@ -113,7 +130,7 @@ def trace_inside(mesh: np.ndarray, origin: np.ndarray, direction: np.ndarray, io
     for bounce in range(reflections + 1):
         if not len(active) or not len(mesh):
             break
-        t, triangle, u, v = nearest_hit(mesh, origin[active], direction[active], skip[active], t_min, leaving=True)
+        t, triangle, u, v = nearest_hit(table, origin[active], direction[active], skip[active], t_min, leaving=True)
         found = np.isfinite(t)
         if bounce == 0:
             first_segment[active] = np.where(found, t, _F32(0.0))
