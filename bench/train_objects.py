@@ -60,6 +60,8 @@ def _training_steps(dataset: Path, steps: int) -> dict:
 
     frames = {way: FramesWithPrior(_frames(dataset, way)[0]) for way in WAYS}
     first = frames["objects"]
+    for wrapped in frames.values():  # a first call warms numpy's and the prior's caches, for both ways alike
+        FramesWithPrior(wrapped.frames).batch([0])
     prior_seconds = {}
     for way, wrapped in frames.items():  # the prior of every train frame, once (FramesWithPrior keeps it)
         started = time.perf_counter()

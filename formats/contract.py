@@ -12,10 +12,13 @@ Pure Python + numpy. One dataset is a folder:
     frames/000042/frame.json     {"camera": {"view": 4x4, "projection": 4x4, "location", "near",
                                  "far", "type", "fov", "ortho_scale", "aspect"}, "state": ...,
                                  "seed", "frame_index", "render_seconds"}
-    frames/000042/glass_mesh.npy float32 (L, T, 6, 3): per glass slot its triangles in world space
-                                 (3 corners, then their shading normals), zero rows as padding and for
-                                 objects over image_space/mesh_trace.MESH_TRIANGLE_LIMIT triangles;
-                                 absent where no glass object is that small (the prior's mesh path)
+    glass_meshes/<sha256>.npy    float32 (T, 6, 3): one glass object's triangles in world space (3 corners,
+                                 then their shading normals) for the prior's mesh path, named by the sha256
+                                 of its bytes: a frame's frame.json "glass_mesh" names one per glass slot (null
+                                 for objects over image_space/mesh_trace.MESH_TRIANGLE_LIMIT triangles), so
+                                 objects that do not move or deform are stored once, not once a frame;
+                                 formats/frames.load_frame gives them as one (L, T, 6, 3) array, zero rows as
+                                 padding. Frames written before hold that array as frames/000042/glass_mesh.npy.
     object_textures/object_001.exr   albedo.{r,g,b} in UV space (row 0 at v = 1) per opaque
                                  object with UVs; manifest "opaque_objects" lists
                                  {index, name, texture or null} for indices 1..N in order;
@@ -58,7 +61,9 @@ SCREEN_FILE = "screen.exr"
 BEAUTY_FILE = "beauty.exr"
 REFERENCE_FILE = "reference.exr"  # test frames only: the beauty at reference quality, what evaluate scores against
 FRAME_META_FILE = "frame.json"
-GLASS_MESH_FILE = "glass_mesh.npy"
+GLASS_MESH_FILE = "glass_mesh.npy"  # written before 2026-12-25; frames now name their objects' triangles in frame.json
+GLASS_MESHES_DIR = "glass_meshes"  # one file per distinct glass object's triangles, named by their content
+GLASS_MESH_META = "glass_mesh"  # frame.json: per glass slot the GLASS_MESHES_DIR file of its triangles, or null
 OBJECT_TEXTURES_DIR = "object_textures"
 
 XYZ = ("x", "y", "z")

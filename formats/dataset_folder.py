@@ -92,10 +92,36 @@ def frame_is_done(dataset: Path, index: int) -> bool:
     return (contract.frame_dir(dataset, index) / contract.FRAME_META_FILE).is_file()
 
 
+def write_glass_meshes(dataset: Path, glass_mesh) -> list:
+    """Each glass slot's triangles of a (L, T, 6, 3) array (zero rows as padding; all zeros: none) as a
+    contract.GLASS_MESHES_DIR file named by the sha256 of its bytes, written atomically unless it exists already
+    (a glass object that neither moves nor deforms is one file for the whole export) -> frame.json's
+    contract.GLASS_MESH_META list: each slot's file name, or None."""
+    folder = Path(dataset) / contract.GLASS_MESHES_DIR
+    folder.mkdir(exist_ok=True)
+    names = []
+    for triangles in np.asarray(glass_mesh, np.float32):
+        used = np.flatnonzero(triangles.reshape(len(triangles), -1).any(1))
+        if not len(used):
+            names.append(None)
+            continue
+        triangles = np.ascontiguousarray(triangles[:used[-1] + 1])
+        name = hashlib.sha256(triangles.tobytes()).hexdigest() + ".npy"
+        if not (folder / name).is_file():
+            staging = folder / f".tmp-{name}-{os.getpid()}"
+            with open(staging, "wb") as handle:
+                np.save(handle, triangles)
+                handle.flush()
+                os.fsync(handle.fileno())
+            os.replace(staging, folder / name)
+        names.append(name)
+    return names
+
+
 def write_frame(dataset: Path, index: int, gbuffer: dict, screen: dict, beauty: dict | None, meta: dict,
                 glass_mesh=None) -> None:
-    """Write every file of a frame into a private folder, then rename it into place (``glass_mesh``: the
-    contract's GLASS_MESH_FILE array, or None for none)."""
+    """Write every file of a frame into a private folder, then rename it into place (``glass_mesh``: the glass
+    objects' triangles, (L, T, 6, 3), or None for none: written by write_glass_meshes and named in frame.json)."""
     final = contract.frame_dir(dataset, index)
     staging = final.parent / f".tmp-{final.name}-{os.getpid()}"
     if staging.exists():
@@ -106,8 +132,8 @@ def write_frame(dataset: Path, index: int, gbuffer: dict, screen: dict, beauty: 
         write_exr(staging / contract.SCREEN_FILE, screen, lambda name: False)
         if beauty is not None:
             write_exr(staging / contract.BEAUTY_FILE, beauty)
-        if glass_mesh is not None:
-            np.save(staging / contract.GLASS_MESH_FILE, np.asarray(glass_mesh, np.float32))
+        if glass_mesh is not None:  # the meshes before the frame that names them
+            meta = {**meta, contract.GLASS_MESH_META: write_glass_meshes(dataset, glass_mesh)}
         contract.atomic_write_json(staging / contract.FRAME_META_FILE, meta)
         for child in staging.iterdir():  # data on disk before the rename makes the frame visible
             with open(child, "rb") as handle:

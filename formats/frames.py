@@ -10,8 +10,12 @@ inference (ssnrb_addon/onnx_inference.py) both start here.
 
 from __future__ import annotations
 
+import functools
+import hashlib
+import io
 import json
 import os
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -25,7 +29,7 @@ from .exr import channel_names, read_exr
 
 CAMERA_VIEW_KEY = "camera.view"
 CAMERA_PROJECTION_KEY = "camera.projection"
-GLASS_MESH_KEY = "glass_mesh"  # the glass objects' triangles (contract.GLASS_MESH_FILE), where a frame has them
+GLASS_MESH_KEY = "glass_mesh"  # the glass objects' triangles (contract.GLASS_MESHES_DIR), where a frame has them
 
 
 # Input layouts of B, (name, channel count) in order. Positions come first so that the
@@ -88,7 +92,7 @@ def _stack(arrays: dict[str, np.ndarray], groups: dict[str, tuple[str, ...]]) ->
     return np.stack([arrays[name] for name in names], axis=0)
 
 
-def _read_camera(path: Path) -> tuple[np.ndarray, np.ndarray]:
+def _read_meta(path: Path) -> dict:
     if not path.is_file():
         raise SsnrbError(f"{path} not found: the frame is unfinished (re-run the export to complete it)")
     try:
@@ -96,6 +100,11 @@ def _read_camera(path: Path) -> tuple[np.ndarray, np.ndarray]:
     except (ValueError, RecursionError) as error:  # bad JSON or UTF-8, a 5000-digit number, nesting too deep
         raise SsnrbError(f"{path} is not valid JSON ({str(error)[:200]}); delete the frame folder and re-run "
                          f"the export")
+    return meta
+
+
+def _read_camera(path: Path, meta=None) -> tuple[np.ndarray, np.ndarray]:
+    meta = _read_meta(path) if meta is None else meta
     camera = meta.get("camera") if isinstance(meta, dict) else None
     try:
         view = np.asarray(camera["view"], dtype=np.float64)
@@ -129,7 +138,8 @@ def load_frame(dataset_dir: os.PathLike | str, index: int, manifest: dict | None
     """
     manifest = contract.read_manifest(dataset_dir) if manifest is None else manifest
     folder = contract.frame_dir(dataset_dir, index)
-    view, projection = _read_camera(folder / contract.FRAME_META_FILE)
+    meta = _read_meta(folder / contract.FRAME_META_FILE)
+    view, projection = _read_camera(folder / contract.FRAME_META_FILE, meta)
     glass_count = len(manifest["glass"])
     frame = read_gbuffer(dataset_dir, index, manifest, glass_as=glass_as)
     screen = read_exr(folder / contract.SCREEN_FILE, contract.channel_names(contract.SCREEN_GROUPS))
@@ -151,9 +161,59 @@ def load_frame(dataset_dir: os.PathLike | str, index: int, manifest: dict | None
     frame[CAMERA_VIEW_KEY] = view
     frame[CAMERA_PROJECTION_KEY] = projection
     mesh_path = folder / contract.GLASS_MESH_FILE
-    if mesh_path.is_file():
+    if isinstance(meta, dict) and meta.get(contract.GLASS_MESH_META) is not None:
+        frame[GLASS_MESH_KEY] = _glass_meshes_of(Path(dataset_dir), folder / contract.FRAME_META_FILE,
+                                                 meta[contract.GLASS_MESH_META], glass_count)
+    elif mesh_path.is_file():  # a frame written before the meshes were stored once per object
         frame[GLASS_MESH_KEY] = _read_glass_mesh(mesh_path, glass_count)
     return frame
+
+
+_MESH_NAME = re.compile(r"[0-9a-f]{64}\.npy")
+
+
+def _glass_meshes_of(dataset: Path, meta_path: Path, names, glass_count: int) -> np.ndarray:
+    """The (L, T, 6, 3) float32 triangles frame.json's contract.GLASS_MESH_META names (formats/dataset_folder
+    .write_glass_meshes), zero rows as padding to the longest, as the exporter had them."""
+    if (not isinstance(names, list) or len(names) != glass_count
+            or not all(name is None or (isinstance(name, str) and _MESH_NAME.fullmatch(name)) for name in names)):
+        raise SsnrbError(f"{meta_path}: {contract.GLASS_MESH_META!r} must name a {contract.GLASS_MESHES_DIR} file or "
+                         f"null for each of the {glass_count} glass slots; delete the frame folder and re-run the "
+                         f"export")
+    meshes = [None if name is None else _read_mesh_file(dataset / contract.GLASS_MESHES_DIR / name) for name in names]
+    longest = max((len(mesh) for mesh in meshes if mesh is not None), default=1)
+    array = np.zeros((glass_count, longest, 6, 3), np.float32)
+    for slot, mesh in enumerate(meshes):
+        if mesh is not None:
+            array[slot, :len(mesh)] = mesh
+    return array
+
+
+def _read_mesh_file(path: Path) -> np.ndarray:
+    try:
+        stat = path.stat()
+    except OSError:
+        raise SsnrbError(f"{path}: not found (a frame names these glass triangles); re-export the frames that use "
+                         f"it, or copy the dataset's {contract.GLASS_MESHES_DIR} folder with it") from None
+    return _mesh_file(str(path), stat.st_size, stat.st_mtime_ns)
+
+
+@functools.lru_cache(maxsize=4096)
+def _mesh_file(path: str, size: int, modified: int) -> np.ndarray:
+    """One glass object's triangles, read once per process (``size`` and ``modified`` key a changed file anew),
+    checked against the content hash its name is."""
+    try:
+        with open(path, "rb") as handle:
+            data = handle.read()
+        mesh = np.load(io.BytesIO(data), allow_pickle=False)
+    except (OSError, ValueError) as error:
+        raise SsnrbError(f"{path}: not a readable array ({error}); re-export the frames that use it") from error
+    if (mesh.dtype != np.float32 or mesh.ndim != 3 or mesh.shape[1:] != (6, 3) or not np.isfinite(mesh).all()
+            or hashlib.sha256(np.ascontiguousarray(mesh).tobytes()).hexdigest() + ".npy" != Path(path).name):
+        raise SsnrbError(f"{path}: damaged (not the float32 (T, 6, 3) glass triangles its name is the hash of); "
+                         f"delete it and re-export the frames that use it")
+    mesh.setflags(write=False)
+    return mesh
 
 
 def read_gbuffer(dataset_dir: os.PathLike | str, index: int, manifest: dict,

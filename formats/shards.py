@@ -31,6 +31,12 @@ def merge_shards(shards: list[str], out: str) -> dict:
     merged = dataset_folder.open_or_create_manifest(out_path, {**reference, "frames": {
         k: {**v, "status": "pending"} for k, v in reference["frames"].items()}})
     for path, manifest in manifests:
+        meshes = path / contract.GLASS_MESHES_DIR  # before the frames that name them
+        if meshes.is_dir():
+            (out_path / contract.GLASS_MESHES_DIR).mkdir(exist_ok=True)
+            for file in meshes.glob("*.npy"):  # named by their content: one of a name is all of them
+                if not (out_path / contract.GLASS_MESHES_DIR / file.name).exists():
+                    _link_or_copy(file, out_path / contract.GLASS_MESHES_DIR / file.name)
         for index in contract.done_frames(manifest):
             if dataset_folder.frame_is_done(out_path, index):
                 continue

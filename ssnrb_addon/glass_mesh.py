@@ -4,8 +4,9 @@ World space, as evaluated (modifiers applied) at the current frame: per glass sl
 corners and their shading normals (Blender's corner normals: a flat face gives its face normal, a
 smooth one the vertex normals that Cycles interpolates), as one (L, T, 6, 3) float32 array
 zero-padded to the longest. Objects over MESH_TRIANGLE_LIMIT triangles get no rows: the prior stays
-screen-space for them. The export writes this array per frame (contract.GLASS_MESH_FILE) and the
-preview passes it with B's inputs, so both run the same prior.
+screen-space for them. The export stores each object's rows once per distinct content
+(contract.GLASS_MESHES_DIR, named in frame.json) and the preview passes the array with B's inputs, so
+both run the same prior.
 """
 
 from __future__ import annotations

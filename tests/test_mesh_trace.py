@@ -119,8 +119,62 @@ def test_padding_rows_are_never_hit():
         assert np.array_equal(x, y)
 
 
+def test_glass_meshes_are_stored_once_per_object_and_read_back_exactly(tmp_path):
+    """write_frame stores each glass object's triangles once, named by their content (contract.GLASS_MESHES_DIR):
+    frames whose objects neither move nor deform share the files, a moved object gets a file of its own, a slot
+    without triangles none. load_frame gives back the exporter's padded array to the bit. A damaged, missing or
+    misnamed file is refused naming it."""
+    import json
+
+    from synthetic_dataset import write_synthetic_dataset
+
+    from ssnrb.errors import SsnrbError
+    from ssnrb.formats import contract, dataset_folder
+    from ssnrb.formats.exr import read_exr
+    from ssnrb.formats.frames import GLASS_MESH_KEY, load_frame
+
+    manifest = write_synthetic_dataset(tmp_path, frames=10, resolution=16, beauty=False)
+    glass_count = len(manifest["glass"])
+    assert glass_count == 2
+    gem = as_glass_mesh(gem_mesh())
+    meshes = {}
+    for index in range(3):  # slot 0 the gem (moved in frame 2), slot 1 a few of its triangles; frame 1 no slot 1
+        mesh = np.zeros((glass_count, len(gem), 6, 3), np.float32)
+        mesh[0] = gem + np.float32(0.25 if index == 2 else 0.0) * (np.arange(6) < 3)[:, None]
+        if index != 1:
+            mesh[1, :7] = gem[5:12]
+        folder = contract.frame_dir(tmp_path, index)
+        meta = json.loads((folder / contract.FRAME_META_FILE).read_text())
+        dataset_folder.write_frame(tmp_path, index, read_exr(folder / contract.GBUFFER_FILE),
+                                   read_exr(folder / contract.SCREEN_FILE), None, meta, glass_mesh=mesh)
+        meshes[index] = mesh
+        assert not (folder / contract.GLASS_MESH_FILE).exists()
+    stored = sorted((tmp_path / contract.GLASS_MESHES_DIR).iterdir())
+    assert len(stored) == 3  # the gem, the gem moved, the few triangles
+    names = {index: json.loads((contract.frame_dir(tmp_path, index) / contract.FRAME_META_FILE).read_text())[
+        contract.GLASS_MESH_META] for index in meshes}
+    assert names[0][0] == names[1][0] != names[2][0] and names[0][1] == names[2][1] and names[1][1] is None
+    for index, mesh in meshes.items():
+        assert np.array_equal(load_frame(tmp_path, index)[GLASS_MESH_KEY], mesh)
+
+    few = tmp_path / contract.GLASS_MESHES_DIR / names[0][1]
+    np.save(few.with_suffix(".tmp.npy"), np.load(few) * 2)
+    few.with_suffix(".tmp.npy").replace(few)  # right shape, wrong content: its name is not its hash
+    with pytest.raises(SsnrbError, match=f"{names[0][1]}: damaged"):
+        load_frame(tmp_path, 0)
+    few.unlink()
+    with pytest.raises(SsnrbError, match=f"{names[0][1]}: not found"):
+        load_frame(tmp_path, 2)
+    meta_path = contract.frame_dir(tmp_path, 1) / contract.FRAME_META_FILE
+    meta = json.loads(meta_path.read_text())
+    meta[contract.GLASS_MESH_META] = ["../../etc/passwd", None]
+    meta_path.write_text(json.dumps(meta))
+    with pytest.raises(SsnrbError, match="000001.*frame.json.*glass_mesh"):
+        load_frame(tmp_path, 1)
+
+
 def test_a_frames_glass_mesh_is_read_and_a_damaged_one_names_its_file(tmp_path):
-    """frames/N/glass_mesh.npy (contract.GLASS_MESH_FILE) reaches the trainer's batch as ``glass_mesh`` and the
+    """frames/N/glass_mesh.npy (contract.GLASS_MESH_FILE, as frames were written before) reaches the trainer's batch as ``glass_mesh`` and the
     prior's mesh path; a frame without one gets no triangles; a damaged one is refused naming the file."""
     from synthetic_dataset import write_synthetic_dataset
 
