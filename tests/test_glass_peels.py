@@ -203,14 +203,16 @@ def test_training_frames_hold_a_peel_datasets_peels(peel_and_object_datasets):
 
 
 def test_a_b_that_packs_its_glass_trains_alike_on_peels_and_on_per_object_layers(peel_and_object_datasets, tmp_path):
-    """train with --glass-layers peels reads a peel dataset as peels (its cache says so), and its losses and weights
-    equal those of the same frames stored per object."""
+    """train with --glass-layers peels reads a peel dataset as peels (its cache says so), and its losses, weights,
+    the gate's scores and score's rows equal those of the same frames stored per object."""
     import json
 
     import torch
 
     from ssnrb.ml.data.refraction_frames import CACHE_DIR_NAME
+    from ssnrb.ml.eval.score import score
     from ssnrb.ml.models.checkpoint import load_generator
+    from ssnrb.ml.train.gate import gate_run
     from ssnrb.ml.train.train_generator import train
 
     runs = {}
@@ -224,3 +226,12 @@ def test_a_b_that_packs_its_glass_trains_alike_on_peels_and_on_per_object_layers
     assert len(losses[0]) >= 3 and losses[0] == losses[1]
     weights = [load_generator(runs[name]).state_dict() for name in runs]
     assert all(torch.equal(weights[0][key], weights[1][key]) for key in weights[0])
+    gates = [gate_run(folder, runs[name]) for name, folder in zip(runs, peel_and_object_datasets)]
+    assert (peel_and_object_datasets[1] / CACHE_DIR_NAME / "val-peels").is_dir()  # the gate read val as peels
+    assert gates[0]["shipped"] == gates[1]["shipped"]
+    assert [c["albedo_l1"] for c in gates[0]["candidates"]] == [c["albedo_l1"] for c in gates[1]["candidates"]]
+    scores = [score(folder, [runs[name]], methods=["analytic", "identity"], split="val", timing_repeats=1)
+              for name, folder in zip(runs, peel_and_object_datasets)]
+    rows = [[(row["kind"], row["r_l1"], row["albedo_l1"], row["reasons"]) for row in result["rows"]]
+            for result in scores]
+    assert len(rows[0]) == 3 and rows[0] == rows[1]
