@@ -69,6 +69,11 @@ def _glass_pixels(dataset: Path, frames: int) -> float:
     return float(np.mean(counts))
 
 
+def _megabytes_per_frame(dataset: Path, frames: int) -> float:
+    """The dataset folder's bytes over its frames (the frames, and the glass triangles written once per object)."""
+    return sum(path.stat().st_size for path in dataset.rglob("*") if path.is_file()) / frames / 1e6
+
+
 def format_markdown(result: dict) -> str:
     lines = ["# Export seconds per frame against glass objects", "",
              f"`./run ssnrb bench export-objects` at {result['resolution']}² on failure_cases.spheres_scene, median of "
@@ -76,19 +81,20 @@ def format_markdown(result: dict) -> str:
              f"{result['load_average_before'][0]:.2f}. Seconds per whole frame (render calls, glass trace, writing it), "
              "and that over one object's.", "",
              "| glass objects | glass pixels | data, traced | data, rendered | with beauty, traced | with beauty, rendered "
-             "| preview data call, traced | rendered |",
-             "|---|---|---|---|---|---|---|---|"]
+             "| preview data call, traced | rendered | MB per frame |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for count, row in result["counts"].items():
         cells = [f"{row[key]['whole_frame']:.3f} s ({row[key]['over_one_object']:.2f}x)" for key in
                  ("traced", "rendered", "traced_with_beauty", "rendered_with_beauty")]
         cells += [f"{row[f'preview_data_{surfaces}']:.2f} s" for surfaces in SURFACES]
+        cells.append(f"{row['megabytes_per_frame']:.3f}" if "megabytes_per_frame" in row else "")
         lines.append(f"| {count} | {row['glass_pixels']:.0f} | " + " | ".join(cells) + " |")
     lines += ["", "data: the data renders only; with beauty: as the Bake exports a frame (the draft's "
               f"{DRAFT_SPP}-spp beauty too). traced: the glass layers ray-cast on the meshes (the export's default "
               "above 2 glass objects); rendered: a "
               "Cycles view layer per glass object. The preview's data call: EEVEE's G-buffers at "
               f"{PREVIEW_SIZE[0]}x{PREVIEW_SIZE[1]}, 1 sample, the second of two calls (rendered: two EEVEE view layers "
-              "per glass object)."]
+              "per glass object). MB per frame: the traced data-only dataset's folder over its frames."]
     return "\n".join(lines) + "\n"
 
 
@@ -122,6 +128,7 @@ def run(args=None) -> int:
                       f"{rows[count][f'preview_data_{surfaces}']:.2f} s", flush=True)
         for count in counts:
             rows[count]["glass_pixels"] = _glass_pixels(Path(tmp) / f"spheres{count}_traced", frames)
+            rows[count]["megabytes_per_frame"] = _megabytes_per_frame(Path(tmp) / f"spheres{count}_traced", frames)
             result["counts"][str(count)] = rows[count]
     first = result["counts"][str(counts[0])]
     for row in result["counts"].values():
