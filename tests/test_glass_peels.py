@@ -235,3 +235,15 @@ def test_a_b_that_packs_its_glass_trains_alike_on_peels_and_on_per_object_layers
     rows = [[(row["kind"], row["r_l1"], row["albedo_l1"], row["reasons"]) for row in result["rows"]]
             for result in scores]
     assert len(rows[0]) == 3 and rows[0] == rows[1]
+
+
+def test_info_reads_every_file_of_a_peel_dataset_and_sums_up_many_glass_objects(peel_and_object_datasets):
+    """`ssnrb info` reads each frame as training does (the peels as stored) and reports the same coverage for the
+    two layouts; dozens of glass objects are counted by IOR, not listed one by one."""
+    from ssnrb.formats.dataset_info import _glass_line, describe_dataset
+
+    objects, peels = (describe_dataset(str(folder)).splitlines() for folder in peel_and_object_datasets)
+    assert objects[-1] == peels[-1] and peels[-1].endswith("all 20 frames read back")
+    assert "Sphere 0 (IOR 1.500), Sphere 1 (IOR 1.330), Sphere 2 (IOR 1.450)" in peels[-2]
+    gems = [{"name": f"Gem{i}", "ior": 2.42 if i % 5 else 1.5} for i in range(47)]
+    assert _glass_line(gems) == "47 objects (10 at IOR 1.500, 37 at IOR 2.420): Gem0, Gem1, Gem2, Gem3 and 43 more"
