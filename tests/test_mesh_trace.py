@@ -157,6 +157,28 @@ def test_glass_meshes_are_stored_once_per_object_and_read_back_exactly(tmp_path)
     for index, mesh in meshes.items():
         assert np.array_equal(load_frame(tmp_path, index)[GLASS_MESH_KEY], mesh)
 
+    # training's arrays: frames 0-2 name different triangles and the rest none, so each frame keeps its own
+    from ssnrb.ml.data.refraction_frames import RefractionFrames
+
+    def rewrite(index, mesh):
+        folder = contract.frame_dir(tmp_path, index)
+        dataset_folder.write_frame(tmp_path, index, read_exr(folder / contract.GBUFFER_FILE),
+                                   read_exr(folder / contract.SCREEN_FILE), None,
+                                   json.loads((folder / contract.FRAME_META_FILE).read_text()), glass_mesh=mesh)
+
+    frames = RefractionFrames(tmp_path, "train", cache=True)
+    assert not frames.shared_mesh and frames.arrays["glass_mesh"].shape[0] == len(frames)
+    assert np.array_equal(frames.batch([2])["glass_mesh"][0].numpy(), meshes[2])
+    for index in range(1, 10):  # every frame the first's triangles: the split holds them once
+        rewrite(index, meshes[0])
+    for cache in (True, False):
+        frames = RefractionFrames(tmp_path, "train", cache=cache)
+        assert frames.shared_mesh and frames.arrays["glass_mesh"].shape[0] == 1
+        batch = frames.batch(range(len(frames)))["glass_mesh"].numpy()
+        assert batch.shape == (len(frames),) + meshes[0].shape and all(np.array_equal(m, meshes[0]) for m in batch)
+    for index in (1, 2):  # frames 1 and 2 as they were, for the checks below
+        rewrite(index, meshes[index])
+
     few = tmp_path / contract.GLASS_MESHES_DIR / names[0][1]
     np.save(few.with_suffix(".tmp.npy"), np.load(few) * 2)
     few.with_suffix(".tmp.npy").replace(few)  # right shape, wrong content: its name is not its hash

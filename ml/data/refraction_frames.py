@@ -27,7 +27,7 @@ from ...formats.frames import (GLASS_AS_OBJECTS, GLASS_AS_STORED, SceneBounds, f
 
 
 CACHE_DIR_NAME = ".ssnrb_cache"
-CACHE_VERSION = 2  # 2: glass_mesh
+CACHE_VERSION = 3  # 2: glass_mesh; 3: one glass_mesh for a split whose frames name the same triangles
 CACHE_META = "cache.json"
 
 
@@ -37,9 +37,9 @@ PEEL_SLOT = "glass_slot"  # a peel frame's (K, H, W) glass slot of each peel, -1
 INTEGER_ARRAYS = (PEEL_SLOT,)
 
 
-def _cache_key(manifest: dict, split: str, frames: list[int], glass_as: str) -> str:
+def _cache_key(manifest: dict, split: str, frames: list[int], glass_as: str, shared_mesh: bool) -> str:
     identity = {
-        "cache_version": CACHE_VERSION, "glass_as": glass_as,
+        "cache_version": CACHE_VERSION, "glass_as": glass_as, "shared_mesh": shared_mesh,
         "content_hash": manifest["scene"].get("content_hash") if isinstance(manifest["scene"], dict) else None,
         "settings": manifest["settings"], "glass": manifest["glass"], "bounds": manifest["bounds"],
         "split": split, "frames": {str(i): manifest["frames"][str(i)] for i in frames},
@@ -89,6 +89,7 @@ class RefractionFrames:
         self.num_objects = len(self.manifest["opaque_objects"])
         self.peel_count = (max([stored_peel_count(self.dataset_dir, index) for index in self.frame_indices] + [1])
                            if self.peels else None)
+        self.shared_mesh = self._frames_share_their_triangles()
         self.arrays = self._load(cache)
         self._object_textures = None
 
@@ -104,7 +105,8 @@ class RefractionFrames:
         positions = np.asarray(positions, dtype=np.int64)
         out = {}
         for name in self.array_names:
-            values = np.ascontiguousarray(self.arrays[name][positions],
+            rows = np.zeros_like(positions) if name == "glass_mesh" and self.shared_mesh else positions
+            values = np.ascontiguousarray(self.arrays[name][rows],
                                           dtype=np.int64 if name in INTEGER_ARRAYS else np.float32)
             out[name] = torch.from_numpy(values[0] if squeeze else values)
         out["frame_index"] = torch.as_tensor(np.asarray(self.frame_indices)[positions])
@@ -123,6 +125,23 @@ class RefractionFrames:
 
     # -- loading -------------------------------------------------------------------------
 
+    def _frames_share_their_triangles(self) -> bool:
+        """Whether every frame of the split names the same glass triangles' files (formats/dataset_folder
+        .write_glass_meshes: glass that neither moves nor deforms), so the split holds them once, not once a frame
+        (19 MB a frame for 500 small glass objects). Frames written before name none: they keep one copy each."""
+        names = []
+        for index in self.frame_indices:
+            try:
+                meta = json.loads((contract.frame_dir(self.dataset_dir, index) / contract.FRAME_META_FILE)
+                                  .read_text(encoding="utf-8"))
+            except (OSError, ValueError, RecursionError):
+                return False  # load_frame says what is wrong with it
+            named = meta.get(contract.GLASS_MESH_META) if isinstance(meta, dict) else None
+            if named is None:
+                return False
+            names.append(named)
+        return all(named == names[0] for named in names)
+
     def _frames(self):
         for index in self.frame_indices:
             arrays = frame_arrays(load_frame(self.dataset_dir, index, self.manifest, glass_as=self.glass_as),
@@ -138,10 +157,11 @@ class RefractionFrames:
     def _load(self, cache: bool) -> dict[str, np.ndarray]:
         if not cache:
             frames = list(self._frames())
-            return {name: np.stack([f[name] for f in frames]) for name in self.array_names}
+            return {name: np.stack([f[name] for f in (frames[:1] if self._held_once(name) else frames)])
+                    for name in self.array_names}
         # the peels' arrays beside the per-object ones: score and training may read one dataset both ways
         folder = self.dataset_dir / CACHE_DIR_NAME / (self.split + ("-peels" if self.peels else ""))
-        key = _cache_key(self.manifest, self.split, self.frame_indices, self.glass_as)
+        key = _cache_key(self.manifest, self.split, self.frame_indices, self.glass_as, self.shared_mesh)
         cached = self._open_cache(folder, key)
         if cached is not None:
             return cached
@@ -152,6 +172,9 @@ class RefractionFrames:
         opened = self._open_cache(folder, key)
         # None: another process rewrote the cache meanwhile (torchrun on several machines, one shared dataset)
         return opened if opened is not None else self._load(cache=False)
+
+    def _held_once(self, name: str) -> bool:
+        return name == "glass_mesh" and self.shared_mesh
 
     def _open_cache(self, folder: Path, key: str):
         try:
@@ -178,9 +201,11 @@ class RefractionFrames:
                         contract.readable_by_others(tmp)
                         temporaries[name] = tmp
                         outputs[name] = np.lib.format.open_memmap(
-                            tmp, mode="w+", dtype=arrays[name].dtype, shape=(len(self),) + arrays[name].shape)
+                            tmp, mode="w+", dtype=arrays[name].dtype,
+                            shape=(1 if self._held_once(name) else len(self),) + arrays[name].shape)
                 for name in self.array_names:
-                    outputs[name][position] = arrays[name]
+                    if not (position and self._held_once(name)):
+                        outputs[name][position] = arrays[name]
             for name in self.array_names:
                 outputs[name].flush()
                 del outputs[name]
