@@ -169,6 +169,23 @@ def load_frame(dataset_dir: os.PathLike | str, index: int, manifest: dict | None
     return frame
 
 
+def glass_mesh_rows(dataset_dir: os.PathLike | str, index: int) -> int:
+    """The triangle rows T of frame ``index``'s (L, T, 6, 3) glass triangles as load_frame pads them, from the
+    files' headers alone; 1 for a frame without them, or whose files load_frame will refuse (it says why)."""
+    folder = contract.frame_dir(dataset_dir, index)
+    try:
+        meta = json.loads((folder / contract.FRAME_META_FILE).read_text(encoding="utf-8"))
+        names = meta.get(contract.GLASS_MESH_META) if isinstance(meta, dict) else None
+        if isinstance(names, list):
+            return max([np.load(Path(dataset_dir) / contract.GLASS_MESHES_DIR / name, mmap_mode="r").shape[0]
+                        for name in names if isinstance(name, str) and _MESH_NAME.fullmatch(name)] + [1])
+        if (folder / contract.GLASS_MESH_FILE).is_file():
+            return max(int(np.load(folder / contract.GLASS_MESH_FILE, mmap_mode="r").shape[1]), 1)
+    except (OSError, ValueError, RecursionError, IndexError):
+        pass
+    return 1
+
+
 _MESH_NAME = re.compile(r"[0-9a-f]{64}\.npy")
 
 

@@ -176,8 +176,15 @@ def test_glass_meshes_are_stored_once_per_object_and_read_back_exactly(tmp_path)
         assert frames.shared_mesh and frames.arrays["glass_mesh"].shape[0] == 1
         batch = frames.batch(range(len(frames)))["glass_mesh"].numpy()
         assert batch.shape == (len(frames),) + meshes[0].shape and all(np.array_equal(m, meshes[0]) for m in batch)
-    for index in (1, 2):  # frames 1 and 2 as they were, for the checks below
-        rewrite(index, meshes[index])
+    longer = np.zeros((glass_count, len(gem) + 5, 6, 3), np.float32)  # an object whose triangle count changes
+    longer[0] = np.concatenate([gem, gem[:5] * np.float32(1.5)])
+    rewrite(3, longer)
+    for cache in (True, False):  # each frame padded to the split's longest, not to its first frame's
+        batch = RefractionFrames(tmp_path, "train", cache=cache).batch(range(8))["glass_mesh"].numpy()
+        assert batch.shape[2] == len(gem) + 5 and np.array_equal(batch[3], longer)
+        assert np.array_equal(batch[0, :, :len(gem)], meshes[0]) and not batch[0, :, len(gem):].any()
+    for index in (1, 2, 3):  # frames 1 to 3 as they were, for the checks below
+        rewrite(index, meshes.get(index, meshes[0]))
 
     few = tmp_path / contract.GLASS_MESHES_DIR / names[0][1]
     np.save(few.with_suffix(".tmp.npy"), np.load(few) * 2)

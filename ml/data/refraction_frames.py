@@ -22,8 +22,8 @@ import numpy as np
 
 from ...errors import SsnrbError
 from ...formats import contract
-from ...formats.frames import (GLASS_AS_OBJECTS, GLASS_AS_STORED, SceneBounds, frame_arrays, load_frame,
-                               load_object_textures, stored_peel_count)
+from ...formats.frames import (GLASS_AS_OBJECTS, GLASS_AS_STORED, SceneBounds, frame_arrays, glass_mesh_rows,
+                               load_frame, load_object_textures, stored_peel_count)
 
 
 CACHE_DIR_NAME = ".ssnrb_cache"
@@ -90,6 +90,8 @@ class RefractionFrames:
         self.peel_count = (max([stored_peel_count(self.dataset_dir, index) for index in self.frame_indices] + [1])
                            if self.peels else None)
         self.shared_mesh = self._frames_share_their_triangles()
+        # every frame's triangles padded to the split's longest glass object (one that deforms may change its count)
+        self.mesh_rows = max(glass_mesh_rows(self.dataset_dir, index) for index in self.frame_indices)
         self.arrays = self._load(cache)
         self._object_textures = None
 
@@ -146,6 +148,10 @@ class RefractionFrames:
         for index in self.frame_indices:
             arrays = frame_arrays(load_frame(self.dataset_dir, index, self.manifest, glass_as=self.glass_as),
                                   self.glass_count, self.bounds)
+            mesh = arrays["glass_mesh"]
+            if mesh.shape[1] < self.mesh_rows:  # zero rows are no triangle
+                arrays["glass_mesh"] = np.zeros(mesh.shape[:1] + (self.mesh_rows,) + mesh.shape[2:], mesh.dtype)
+                arrays["glass_mesh"][:, :mesh.shape[1]] = mesh
             if self.peels:  # every frame of the split as many peels: the added ones cover nothing
                 glass, slot = arrays["glass"], arrays[PEEL_SLOT]
                 arrays["glass"] = np.zeros((self.peel_count,) + glass.shape[1:], glass.dtype)
