@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from .export_speed import export_timings
-from .stats import write_results
+from .stats import folder_bytes, write_results
 
 SURFACES = ("traced", "rendered")
 DRAFT_SPP = 16  # vocabulary.PRESETS["draft"]
@@ -71,7 +71,7 @@ def _glass_pixels(dataset: Path, frames: int) -> float:
 
 def _megabytes_per_frame(dataset: Path, frames: int) -> float:
     """The dataset folder's bytes over its frames (the frames, and the glass triangles written once per object)."""
-    return sum(path.stat().st_size for path in dataset.rglob("*") if path.is_file()) / frames / 1e6
+    return folder_bytes(dataset) / frames / 1e6
 
 
 def format_markdown(result: dict) -> str:

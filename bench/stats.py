@@ -47,6 +47,13 @@ def machine_facts(**extra) -> dict:
             "load_average": os.getloadavg() if hasattr(os, "getloadavg") else None, **extra}
 
 
+def folder_bytes(folder) -> int:
+    """The bytes of every file under ``folder`` (a dataset, its array cache)."""
+    from pathlib import Path
+
+    return sum(path.stat().st_size for path in Path(folder).rglob("*") if path.is_file())
+
+
 def write_results(out, stem: str, result: dict, markdown: str) -> None:
     """OUT/STEM.json and OUT/STEM.md, each written atomically."""
     from pathlib import Path

@@ -25,14 +25,10 @@ from pathlib import Path
 import numpy as np
 
 from .export_speed import export_timings
-from .stats import write_results
+from .stats import folder_bytes, write_results
 
 WAYS = ("objects", "stored")
 TIMED_STEPS = 12  # per way, after one warm-up step each
-
-
-def _folder_bytes(folder: Path) -> int:
-    return sum(path.stat().st_size for path in folder.rglob("*") if path.is_file())
 
 
 def _frames(dataset: Path, glass_as: str) -> tuple:
@@ -128,7 +124,7 @@ def run(args=None) -> int:
             row = {}
             for way in WAYS:
                 loaded, seconds, folder = _frames(dataset, way)
-                row[way] = {"cache_seconds": seconds, "cache_bytes": _folder_bytes(folder),
+                row[way] = {"cache_seconds": seconds, "cache_bytes": folder_bytes(folder),
                             "glass_bytes": (folder / "glass.npy").stat().st_size,
                             "glass_mesh_bytes": (folder / "glass_mesh.npy").stat().st_size}
                 row["peels"] = loaded.peel_count or row.get("peels")

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import functools
 import hashlib
-import io
 import json
 import os
 import re
@@ -103,8 +102,8 @@ def _read_meta(path: Path) -> dict:
     return meta
 
 
-def _read_camera(path: Path, meta=None) -> tuple[np.ndarray, np.ndarray]:
-    meta = _read_meta(path) if meta is None else meta
+def _read_camera(path: Path, meta) -> tuple[np.ndarray, np.ndarray]:
+    """The camera of frame.json ``path`` (its parsed ``meta``) as float64 (V, P)."""
     camera = meta.get("camera") if isinstance(meta, dict) else None
     try:
         view = np.asarray(camera["view"], dtype=np.float64)
@@ -169,21 +168,30 @@ def load_frame(dataset_dir: os.PathLike | str, index: int, manifest: dict | None
     return frame
 
 
-def glass_mesh_rows(dataset_dir: os.PathLike | str, index: int) -> int:
-    """The triangle rows T of frame ``index``'s (L, T, 6, 3) glass triangles as load_frame pads them, from the
-    files' headers alone; 1 for a frame without them, or whose files load_frame will refuse (it says why)."""
-    folder = contract.frame_dir(dataset_dir, index)
+def glass_mesh_names(dataset_dir: os.PathLike | str, index: int):
+    """frame.json's contract.GLASS_MESH_META of frame ``index`` as it stands (a list per glass slot), or None for a
+    frame that names no triangles' files or cannot be read (load_frame says why)."""
     try:
-        meta = json.loads((folder / contract.FRAME_META_FILE).read_text(encoding="utf-8"))
-        names = meta.get(contract.GLASS_MESH_META) if isinstance(meta, dict) else None
-        if isinstance(names, list):
-            return max([np.load(Path(dataset_dir) / contract.GLASS_MESHES_DIR / name, mmap_mode="r").shape[0]
-                        for name in names if isinstance(name, str) and _MESH_NAME.fullmatch(name)] + [1])
-        if (folder / contract.GLASS_MESH_FILE).is_file():
-            return max(int(np.load(folder / contract.GLASS_MESH_FILE, mmap_mode="r").shape[1]), 1)
-    except (OSError, ValueError, RecursionError, IndexError):
-        pass
-    return 1
+        meta = json.loads((contract.frame_dir(dataset_dir, index) / contract.FRAME_META_FILE)
+                          .read_text(encoding="utf-8"))
+    except (OSError, ValueError, RecursionError):
+        return None
+    return meta.get(contract.GLASS_MESH_META) if isinstance(meta, dict) else None
+
+
+def glass_mesh_rows(dataset_dir: os.PathLike | str, index: int, names=None) -> int:
+    """The triangle rows T of frame ``index``'s (L, T, 6, 3) glass triangles as load_frame pads them (``names``: its
+    glass_mesh_names, where read already): each named file read once per process (load_frame then reuses it), or
+    the header of a frame written before; 1 for a frame without them. A damaged or missing file is an SsnrbError
+    naming it; a malformed list is left to load_frame to refuse."""
+    if isinstance(names, list):
+        return max([len(_read_mesh_file(Path(dataset_dir) / contract.GLASS_MESHES_DIR / name))
+                    for name in names if isinstance(name, str) and _MESH_NAME.fullmatch(name)] + [1])
+    path = contract.frame_dir(dataset_dir, index) / contract.GLASS_MESH_FILE
+    try:
+        return max(int(np.load(path, mmap_mode="r").shape[1]), 1) if path.is_file() else 1
+    except (OSError, ValueError, IndexError):
+        return 1  # load_frame names the damaged file
 
 
 _MESH_NAME = re.compile(r"[0-9a-f]{64}\.npy")
@@ -220,9 +228,7 @@ def _mesh_file(path: str, size: int, modified: int) -> np.ndarray:
     """One glass object's triangles, read once per process (``size`` and ``modified`` key a changed file anew),
     checked against the content hash its name is."""
     try:
-        with open(path, "rb") as handle:
-            data = handle.read()
-        mesh = np.load(io.BytesIO(data), allow_pickle=False)
+        mesh = np.load(path, allow_pickle=False)
     except (OSError, ValueError) as error:
         raise SsnrbError(f"{path}: not a readable array ({error}); re-export the frames that use it") from error
     if (mesh.dtype != np.float32 or mesh.ndim != 3 or mesh.shape[1:] != (6, 3) or not np.isfinite(mesh).all()

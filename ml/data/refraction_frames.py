@@ -22,8 +22,8 @@ import numpy as np
 
 from ...errors import SsnrbError
 from ...formats import contract
-from ...formats.frames import (GLASS_AS_OBJECTS, GLASS_AS_STORED, SceneBounds, frame_arrays, glass_mesh_rows,
-                               load_frame, load_object_textures, stored_peel_count)
+from ...formats.frames import (GLASS_AS_OBJECTS, GLASS_AS_STORED, SceneBounds, frame_arrays, glass_mesh_names,
+                               glass_mesh_rows, load_frame, load_object_textures, stored_peel_count)
 
 
 CACHE_DIR_NAME = ".ssnrb_cache"
@@ -89,9 +89,11 @@ class RefractionFrames:
         self.num_objects = len(self.manifest["opaque_objects"])
         self.peel_count = (max([stored_peel_count(self.dataset_dir, index) for index in self.frame_indices] + [1])
                            if self.peels else None)
-        self.shared_mesh = self._frames_share_their_triangles()
-        # every frame's triangles padded to the split's longest glass object (one that deforms may change its count)
-        self.mesh_rows = max(glass_mesh_rows(self.dataset_dir, index) for index in self.frame_indices)
+        # the triangles' files each frame names: all the same (glass that neither moves nor deforms, the orbit
+        # camera's case) and the split holds them once, not once a frame (19 MB a frame for 500 small objects)
+        self._mesh_names = [glass_mesh_names(self.dataset_dir, index) for index in self.frame_indices]
+        self.shared_mesh = (all(names is not None for names in self._mesh_names)
+                            and all(names == self._mesh_names[0] for names in self._mesh_names))
         self.arrays = self._load(cache)
         self._object_textures = None
 
@@ -127,30 +129,16 @@ class RefractionFrames:
 
     # -- loading -------------------------------------------------------------------------
 
-    def _frames_share_their_triangles(self) -> bool:
-        """Whether every frame of the split names the same glass triangles' files (formats/dataset_folder
-        .write_glass_meshes: glass that neither moves nor deforms), so the split holds them once, not once a frame
-        (19 MB a frame for 500 small glass objects). Frames written before name none: they keep one copy each."""
-        names = []
-        for index in self.frame_indices:
-            try:
-                meta = json.loads((contract.frame_dir(self.dataset_dir, index) / contract.FRAME_META_FILE)
-                                  .read_text(encoding="utf-8"))
-            except (OSError, ValueError, RecursionError):
-                return False  # load_frame says what is wrong with it
-            named = meta.get(contract.GLASS_MESH_META) if isinstance(meta, dict) else None
-            if named is None:
-                return False
-            names.append(named)
-        return all(named == names[0] for named in names)
-
     def _frames(self):
+        # every frame's triangles padded to the split's longest glass object (one that deforms may change its count)
+        mesh_rows = max(glass_mesh_rows(self.dataset_dir, index, names)
+                        for index, names in zip(self.frame_indices, self._mesh_names))
         for index in self.frame_indices:
             arrays = frame_arrays(load_frame(self.dataset_dir, index, self.manifest, glass_as=self.glass_as),
                                   self.glass_count, self.bounds)
             mesh = arrays["glass_mesh"]
-            if mesh.shape[1] < self.mesh_rows:  # zero rows are no triangle
-                arrays["glass_mesh"] = np.zeros(mesh.shape[:1] + (self.mesh_rows,) + mesh.shape[2:], mesh.dtype)
+            if mesh.shape[1] < mesh_rows:  # zero rows are no triangle
+                arrays["glass_mesh"] = np.zeros(mesh.shape[:1] + (mesh_rows,) + mesh.shape[2:], mesh.dtype)
                 arrays["glass_mesh"][:, :mesh.shape[1]] = mesh
             if self.peels:  # every frame of the split as many peels: the added ones cover nothing
                 glass, slot = arrays["glass"], arrays[PEEL_SLOT]

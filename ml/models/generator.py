@@ -31,7 +31,8 @@ import torch.nn as nn
 
 from ...errors import SsnrbError
 from ...vocabulary import BASE_ONLY_SIZE, GENERATOR_BASES, GENERATOR_METHODS, SIZES as SIZE_NAMES
-from ...formats.frames import GLASS_CHANNELS, OPAQUE_CHANNELS, OPAQUE_INPUT_LAYOUT, layout_slice
+from ...formats.frames import (GLASS_AS_OBJECTS, GLASS_AS_STORED, GLASS_CHANNELS, OPAQUE_CHANNELS, OPAQUE_INPUT_LAYOUT,
+                               layout_slice)
 from ..refraction.prior import PRIOR_CHANNELS, PRIOR_NDC, PRIOR_POSITION
 from .blocks import RBufferNetwork, UNet, check_glass_layers
 
@@ -106,6 +107,12 @@ class GeneratorConfig:
         """Whether B's output is the same on a frame's depth peels as on its per-object glass layers: it packs
         its glass itself (``glass_slots``), or it has no network (size none) and reads no glass layer."""
         return self.glass_slots or self.size == BASE_ONLY_SIZE
+
+    @property
+    def glass_as(self) -> str:
+        """How this B's frames read a peel dataset's glass (RefractionFrames' ``glass_as``): the peels as stored
+        where it reads depth peels, else a layer per object."""
+        return GLASS_AS_STORED if self.reads_depth_peels else GLASS_AS_OBJECTS
 
     @property
     def prior_channels(self) -> int:

@@ -26,7 +26,7 @@ from pathlib import Path
 
 from ...errors import SsnrbError
 from ...formats import contract
-from ...formats.frames import GLASS_AS_OBJECTS, GLASS_AS_STORED
+from ...formats.frames import GLASS_AS_STORED
 from ...formats.run_folder import (CANDIDATES_DIR, ERROR_IMAGE_NAME, SHIPPED_NAME, TRAINED_CANDIDATE,
     list_checkpoints, read_checkpoint_config)
 from ...vocabulary import BASE_ONLY_SIZE
@@ -163,7 +163,7 @@ def gate_run(dataset_dir, run_dir, device: str = "auto", cache: bool = True) -> 
     model = load_generator(trained[-1], map_location=device)
     # a B that packs its glass, and the network-free candidates, read a peel dataset's peels as they are
     val = RefractionFrames(dataset_dir, "val", cache=cache, manifest=manifest,
-                           glass_as=GLASS_AS_STORED if model.config.reads_depth_peels else GLASS_AS_OBJECTS)
+                           glass_as=model.config.glass_as)
     with_prior = FramesWithPrior(val)
     candidates = []
     if method in GATED_METHODS:

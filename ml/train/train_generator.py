@@ -22,7 +22,6 @@ from ...errors import SsnrbError
 from ...formats import contract
 from ...vocabulary import BASE_ONLY_SIZE, GLASS_LAYER_MODES, PEELS_ABOVE_OBJECTS
 from ..data.crops import crop_batch
-from ...formats.frames import GLASS_AS_OBJECTS, GLASS_AS_STORED
 from ..data.refraction_frames import RefractionFrames, supervised_mask
 from ..device import autocast_for, resolve_device, to_device
 from ..eval.rbuffer_metrics import evaluate_split, frames_key
@@ -214,9 +213,9 @@ def train(dataset_dir, method: str = "ssnrb", size: str = "s", out_dir="run", re
     # a B that packs its glass reads a peel dataset's peels as they are: memory follows the overlap, not the objects
     if launch.local_rank != 0:
         distributed.barrier(launch)
-    glass_as = GLASS_AS_STORED if model.config.reads_depth_peels else GLASS_AS_OBJECTS
-    train_frames = RefractionFrames(dataset_dir, "train", cache=cache, manifest=manifest, glass_as=glass_as)
-    val_frames = (RefractionFrames(dataset_dir, "val", cache=cache, manifest=manifest, glass_as=glass_as)
+    train_frames = RefractionFrames(dataset_dir, "train", cache=cache, manifest=manifest,
+                                    glass_as=model.config.glass_as)
+    val_frames = (RefractionFrames(dataset_dir, "val", cache=cache, manifest=manifest, glass_as=model.config.glass_as)
                   if contract.frames_of_split(manifest, "val") else None)
     if launch.local_rank == 0:
         distributed.barrier(launch)
@@ -278,7 +277,7 @@ def write_base_only(dataset_dir, method: str = "ssnrb", out_dir="run", base: str
     val = None
     if contract.frames_of_split(manifest, "val"):
         frames = RefractionFrames(dataset_dir, "val", cache=cache, manifest=manifest,
-                                  glass_as=GLASS_AS_STORED if model.config.reads_depth_peels else GLASS_AS_OBJECTS)
+                                  glass_as=model.config.glass_as)
         val = evaluate_split(model.to(device), FramesWithPrior(frames) if model.config.base == "analytic" else frames,
                              device=device, per_frame=per_frame)
     if existing:
