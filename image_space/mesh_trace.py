@@ -7,10 +7,13 @@ triangles (the ``glass_mesh`` array, formats/frames.py: world-space corners and 
 per triangle, for objects of at most MESH_TRIANGLE_LIMIT triangles), a ray that has entered the
 glass is traced against them, as real-time gem shaders do: nearest hit, the interpolated shading
 normal there, Snell out to air, or a mirror reflection under total internal reflection, up to
-``reflections`` times. Every triangle of the object at once (all rays of a slice against all its
-triangles: each triangle's plane and barycentric coordinates as linear functions of the point, so two
-matrix products per slice), in float32; a ray inside meets only triangles it leaves through (a
-closed mesh's winding faces out, Blender's and Cycles' convention), never the one it last left.
+``reflections`` times. Each triangle's plane and barycentric coordinates are linear functions of
+the point (two matrix products per ray batch), in float32. A small object's rays are tested against
+all its triangles at once; a larger one's (over BRUTE_FORCE_TRIANGLES: a bunny, a fine sphere) only
+against the triangles of the leaf boxes they pass through, found level by level down a hierarchy of
+boxes over the triangles in Morton order (the same answers, ties to the lowest triangle index). A ray
+inside meets only triangles it leaves through (a closed mesh's winding faces out, Blender's and
+Cycles' convention), never the one it last left.
 """
 
 from __future__ import annotations
@@ -22,10 +25,20 @@ import numpy as np
 from .vectors import cross as _cross, dot as _dot, normalise as _normalise, refract
 
 _F32 = np.float32
-# objects with more triangles stay screen-space: the test is rays x triangles, brute force
-MESH_TRIANGLE_LIMIT = 2048
+# objects with more triangles stay screen-space: their triangles are not exported
+MESH_TRIANGLE_LIMIT = 65536
+# the most bytes of a frame's (L, T, 6, 3) float32 triangle array, padded to its longest object: above it the
+# largest objects stay screen-space (one large object beside many small ones would pad them all to its length)
+MESH_ARRAY_BYTES = 1 << 26
+# up to this many triangles every ray is tested against every triangle; above it, against those in the leaf boxes it
+# passes through, found down a hierarchy of boxes over the triangles in Morton order
+BRUTE_FORCE_TRIANGLES = 512
+LEAF_TRIANGLES = 8  # triangles per leaf box
+CHILD_BOXES = 8  # boxes per box of the level above
+TOP_BOXES = 64  # the most boxes of the top level, which every ray is tested against
 # rays x triangles per batch of the hit test (its arrays stay in cache: 2^19 measured faster than 2^21 or 2^22)
 _PAIRS_PER_BATCH = 1 << 19
+_RAYS_PER_BOX_BATCH = 4096  # rays whose boxes and leaf triangles are tested together
 
 
 def mesh_triangles(mesh: np.ndarray) -> np.ndarray:
@@ -36,12 +49,69 @@ def mesh_triangles(mesh: np.ndarray) -> np.ndarray:
 
 
 @dataclass(frozen=True)
+class Boxes:
+    """A mesh's triangles in Morton order, LEAF_TRIANGLES to a leaf, under a hierarchy of bounding boxes (from the
+    HitTable's centre, padded a little, so a box test never misses a triangle the exact test hits): each level's
+    boxes are CHILD_BOXES to a box of the level above, up to at most TOP_BOXES; padding boxes are empty."""
+    coefficients: np.ndarray  # (leaves, 4, 3 * LEAF_TRIANGLES) float32: the at_point columns of each leaf's triangles
+    triangle: np.ndarray  # (leaves, LEAF_TRIANGLES) int64: the mesh's triangle index, -1 for padding
+    top: tuple  # (low, high): x, y, z arrays (top boxes,) float32
+    levels: tuple  # below the top, down to the leaves: (low, high) of x, y, z arrays (boxes above, CHILD_BOXES)
+
+
+@dataclass(frozen=True)
 class HitTable:
     """nearest_hit's view of a mesh, made once per object: every triangle's plane and barycentric coordinates as
-    linear functions of the point, and the centre they are taken from."""
+    linear functions of the point, and the centre they are taken from; above BRUTE_FORCE_TRIANGLES also boxes."""
     at_point: np.ndarray  # (4, 3T) float32: against (x, y, z, 1), t's numerator, then u and v
     centre: np.ndarray  # (3,) float64
     triangles: int
+    boxes: Boxes | None = None
+
+
+def _morton(points: np.ndarray) -> np.ndarray:
+    """30-bit Morton codes of (N, 3) points in their bounding box: nearby points get nearby codes."""
+    low, high = points.min(0), points.max(0)
+    cells = np.clip(((points - low) / np.maximum(high - low, 1e-30) * 1023).astype(np.int64), 0, 1023)
+    code = np.zeros(len(points), np.int64)
+    for bit in range(10):
+        for axis in range(3):
+            code |= ((cells[:, axis] >> bit) & 1) << (3 * bit + axis)
+    return code
+
+
+def _boxes(mesh64: np.ndarray, centre: np.ndarray, at_point: np.ndarray, real: np.ndarray) -> Boxes:
+    ids = np.flatnonzero(real)
+    ids = ids[np.argsort(_morton((mesh64[ids, 0:3] - centre).mean(1)), kind="stable")]
+    leaves = -(-len(ids) // LEAF_TRIANGLES)
+    per_level = [leaves]
+    while per_level[-1] > TOP_BOXES:
+        per_level.append(-(-per_level[-1] // CHILD_BOXES))
+    slots = per_level[-1] * CHILD_BOXES ** (len(per_level) - 1)  # leaves, padded to whole boxes at every level
+    triangle = np.full(slots * LEAF_TRIANGLES, -1, np.int64)
+    triangle[:len(ids)] = ids
+    triangle = triangle.reshape(slots, LEAF_TRIANGLES)
+    count, columns, present = mesh64.shape[0], np.maximum(triangle, 0), triangle >= 0
+    coefficients = np.stack([at_point[:, part * count + columns] for part in range(3)], axis=2)  # (4, L, 3, LEAF)
+    coefficients = np.where(present[None, :, None], coefficients, _F32(0.0))  # padding: n . d = 0, never hit
+    coefficients = np.ascontiguousarray(coefficients.transpose(1, 0, 2, 3).reshape(slots, 4, 3 * LEAF_TRIANGLES))
+    corners = np.where(present[..., None, None], mesh64[columns, 0:3] - centre, np.nan)  # (L, LEAF, 3, 3)
+    filled = present.any(1)
+    low = np.full((slots, 3), np.inf)
+    high = np.full((slots, 3), -np.inf)  # low above high: an empty box, which no ray passes through
+    low[filled] = np.nanmin(corners[filled], axis=(1, 2))
+    high[filled] = np.nanmax(corners[filled], axis=(1, 2))
+    pad = 1e-5 * float(np.abs(np.r_[low[filled].ravel(), high[filled].ravel()]).max() + 1e-30)
+    low[filled] -= pad
+    high[filled] += pad
+    levels = []
+    while len(low) > per_level[-1]:
+        low, high = low.reshape(-1, CHILD_BOXES, 3), high.reshape(-1, CHILD_BOXES, 3)
+        levels.append(tuple(tuple(np.ascontiguousarray(box[..., axis], _F32) for axis in range(3))
+                            for box in (low, high)))
+        low, high = low.min(1), high.max(1)
+    top = tuple(tuple(np.ascontiguousarray(box[:, axis], _F32) for axis in range(3)) for box in (low, high))
+    return Boxes(coefficients, triangle, top, tuple(reversed(levels)))
 
 
 def hit_table(mesh: np.ndarray) -> HitTable:
@@ -59,7 +129,8 @@ def hit_table(mesh: np.ndarray) -> HitTable:
     at_point = np.concatenate([
         np.concatenate([-normal, dual_u, dual_v]).T,
         np.concatenate([(normal * v0).sum(-1), -(dual_u * v0).sum(-1), -(dual_v * v0).sum(-1)])[None]]).astype(_F32)
-    return HitTable(at_point, centre, len(mesh64))
+    boxes = _boxes(mesh64, centre, at_point, real) if real.sum() > BRUTE_FORCE_TRIANGLES else None
+    return HitTable(at_point, centre, len(mesh64), boxes)
 
 
 def nearest_hit(mesh: "np.ndarray | HitTable", origin: np.ndarray, direction: np.ndarray, skip: np.ndarray,
@@ -81,6 +152,12 @@ def nearest_hit(mesh: "np.ndarray | HitTable", origin: np.ndarray, direction: np
     best_t = np.full(count, np.inf, _F32)
     best = np.full(count, -1, np.int64)
     best_u, best_v = np.zeros(count, _F32), np.zeros(count, _F32)
+    if table.boxes is not None:
+        for start in range(0, count, _RAYS_PER_BOX_BATCH):
+            part = slice(start, start + _RAYS_PER_BOX_BATCH)
+            best_t[part], best[part], best_u[part], best_v[part] = _nearest_in_boxes(
+                table.boxes, origin[part], direction[part], skip[part], t_min, leaving)
+        return best_t, best, best_u, best_v
     rows = max(1, _PAIRS_PER_BATCH // max(triangles, 1))
     triangle_ids = np.arange(triangles)
     for start in range(0, count, rows):
@@ -103,6 +180,74 @@ def nearest_hit(mesh: "np.ndarray | HitTable", origin: np.ndarray, direction: np
         rays = np.arange(len(nearest))
         best_t[part], best[part] = t[rays, nearest], np.where(np.isfinite(t[rays, nearest]), nearest, -1)
         best_u[part], best_v[part] = u[rays, nearest], v[rays, nearest]
+    return best_t, best, best_u, best_v
+
+
+def _through_boxes(low, high, origin, inverse, t_min) -> np.ndarray:
+    """Whether each ray passes through each box beyond ``t_min`` (the slab test): ``low``, ``high``, ``origin`` and
+    ``inverse`` (the direction's inverse) each three arrays, one per axis, that broadcast against each other (the
+    axes apart: numpy is slow over a short last axis)."""
+    near, far = None, None
+    for axis in range(3):
+        t1 = (low[axis] - origin[axis]) * inverse[axis]
+        t2 = (high[axis] - origin[axis]) * inverse[axis]
+        low_t, high_t = np.minimum(t1, t2), np.maximum(t1, t2)
+        near = low_t if near is None else np.maximum(near, low_t)
+        far = high_t if far is None else np.minimum(far, high_t)
+    return far >= np.maximum(near, _F32(t_min))
+
+
+def _nearest_in_boxes(boxes: Boxes, origin: np.ndarray, direction: np.ndarray, skip: np.ndarray, t_min: float,
+                      leaving: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """nearest_hit's answer for rays (M, 4 each: from the table's centre, as (x, y, z, 1) and (dx, dy, dz, 0)) against
+    the triangles of the leaves whose boxes they pass through, found level by level down the boxes they pass
+    through. The same per-triangle test as every triangle at once; of equal t the lowest triangle index, as there."""
+    count = len(origin)
+    d = direction[:, :3]
+    safe = np.where(np.abs(d) < 1e-20, np.where(d < 0, _F32(-1e-20), _F32(1e-20)), d)
+    inverse = [np.ascontiguousarray(1 / safe[:, axis], dtype=_F32) for axis in range(3)]
+    point = [np.ascontiguousarray(origin[:, axis]) for axis in range(3)]
+    (low, high), inverse_of = boxes.top, [i[:, None] for i in inverse]
+    ray, node = np.nonzero(_through_boxes(low, high, [p[:, None] for p in point], inverse_of, t_min))
+    for low, high in boxes.levels:  # each (ray, box) pair's children: the box's row of the level below
+        inside = _through_boxes([axis[node] for axis in low], [axis[node] for axis in high],
+                                [p[ray, None] for p in point], [i[ray, None] for i in inverse], t_min)
+        pair, slot = np.nonzero(inside)
+        ray, node = ray[pair], node[pair] * CHILD_BOXES + slot  # in ascending ray order
+    leaf = node
+    pair_t = np.full(len(ray), np.inf, _F32)
+    pair_triangle = np.full(len(ray), -1, np.int64)
+    pair_u, pair_v = np.zeros(len(ray), _F32), np.zeros(len(ray), _F32)
+    batch = max(1, _PAIRS_PER_BATCH // (3 * LEAF_TRIANGLES))
+    for start in range(0, len(ray), batch):
+        part = slice(start, start + batch)
+        r, coefficients = ray[part], boxes.coefficients[leaf[part]]  # (P, 4, 3 LEAF)
+        at_origin = np.matmul(origin[r, None, :], coefficients)[:, 0].reshape(-1, 3, LEAF_TRIANGLES)
+        along = np.matmul(direction[r, None, :], coefficients)[:, 0].reshape(-1, 3, LEAF_TRIANGLES)
+        n_d = -along[:, 0]
+        usable = (n_d > _F32(1e-12)) if leaving else (np.abs(n_d) > _F32(1e-12))
+        t = np.divide(at_origin[:, 0], np.where(usable, n_d, _F32(1.0)))
+        u = t * along[:, 1] + at_origin[:, 1]
+        v = t * along[:, 2] + at_origin[:, 2]
+        triangle = boxes.triangle[leaf[part]]
+        hit = usable & (np.minimum(u, v) >= 0) & (u + v <= 1) & (t > t_min) & (triangle != skip[r, None])
+        t = np.where(hit, t, _F32(np.inf))
+        nearest_t = t.min(1)
+        column = np.where(t == nearest_t[:, None], triangle, np.iinfo(np.int64).max).argmin(1)
+        rows = np.arange(len(r))
+        found = np.isfinite(nearest_t)
+        pair_t[part] = nearest_t
+        pair_triangle[part] = np.where(found, triangle[rows, column], -1)
+        pair_u[part], pair_v[part] = u[rows, column], v[rows, column]
+    best_t = np.full(count, np.inf, _F32)
+    np.minimum.at(best_t, ray, pair_t)
+    tied = np.isfinite(pair_t) & (pair_t == best_t[ray])
+    best = np.full(count, np.iinfo(np.int64).max, np.int64)
+    np.minimum.at(best, ray[tied], pair_triangle[tied])
+    best = np.where(np.isfinite(best_t), best, -1)
+    won = tied & (pair_triangle == best[ray])
+    best_u, best_v = np.zeros(count, _F32), np.zeros(count, _F32)
+    best_u[ray[won]], best_v[ray[won]] = pair_u[won], pair_v[won]
     return best_t, best, best_u, best_v
 
 

@@ -3,10 +3,10 @@
 World space, as evaluated (modifiers applied) at the current frame: per glass slot its triangles'
 corners and their shading normals (Blender's corner normals: a flat face gives its face normal, a
 smooth one the vertex normals that Cycles interpolates), as one (L, T, 6, 3) float32 array
-zero-padded to the longest. Objects over MESH_TRIANGLE_LIMIT triangles get no rows: the prior stays
-screen-space for them. The export stores each object's rows once per distinct content
-(contract.GLASS_MESHES_DIR, named in frame.json) and the preview passes the array with B's inputs, so
-both run the same prior.
+zero-padded to the longest. Objects over MESH_TRIANGLE_LIMIT triangles get no rows, nor do the
+largest ones where the padded array would pass MESH_ARRAY_BYTES: the prior stays screen-space for
+them. The export stores each object's rows once per distinct content (contract.GLASS_MESHES_DIR,
+named in frame.json) and the preview passes the array with B's inputs, so both run the same prior.
 """
 
 from __future__ import annotations
@@ -14,7 +14,9 @@ from __future__ import annotations
 import bpy
 import numpy as np
 
-from ..image_space.mesh_trace import MESH_TRIANGLE_LIMIT
+from ..image_space.mesh_trace import MESH_ARRAY_BYTES, MESH_TRIANGLE_LIMIT
+
+_TRIANGLE_BYTES = 6 * 3 * 4  # a (6, 3) float32 row
 
 
 def world_triangles(obj, depsgraph, limit: int | None = None) -> np.ndarray | None:
@@ -55,6 +57,9 @@ def glass_mesh_array(scene, roles, triangles: list | None = None) -> np.ndarray 
     else:
         per_slot = [t if t is not None and len(t) <= MESH_TRIANGLE_LIMIT else None for t in triangles]
     longest = max((len(t) for t in per_slot if t is not None), default=0)
+    while longest and len(per_slot) * longest * _TRIANGLE_BYTES > MESH_ARRAY_BYTES:  # the largest stay screen-space
+        per_slot = [None if t is not None and len(t) == longest else t for t in per_slot]
+        longest = max((len(t) for t in per_slot if t is not None), default=0)
     if not longest:
         return None
     array = np.zeros((len(per_slot), longest, 6, 3), np.float32)

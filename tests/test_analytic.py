@@ -16,6 +16,8 @@ Measured when the bounds were set (ml/refraction/analytic.py defaults, 3 frames 
   refinement 9.0 %, IOR 1.45 0.3 %.
 - slab traced inside its own triangles (the export's glass_mesh, image_space/mesh_trace.py): 99.3 %
   of 440 within 1e-3; IOR 1.45 11.8 %, faces 0.05 out along their normals 0.9 %.
+- sphere traced inside its 3968 triangles (through mesh_trace's boxes): 97.5 % of 393 within 1e-3 (its
+  screen-space path 51.0 %).
 """
 
 import math
@@ -130,11 +132,10 @@ def test_prior_inside_the_exported_glass_mesh_matches_the_mesh_tracer(exported):
     """The export writes the glass object's triangles (contract.GLASS_MESH_FILE); with them the prior traces
     inside the object itself (image_space/mesh_trace.py) instead of reading its back surface."""
     glass, batch, _, covered, _, target_valid = exported
-    if glass == "sphere":  # 3968 triangles, over mesh_trace.MESH_TRIANGLE_LIMIT: no rows, the screen-space path
-        assert float(batch["glass_mesh"].abs().amax()) == 0.0
-        return
-    assert float(batch["glass_mesh"].abs().amax()) > 0  # the slab's 12 triangles were written
-    tolerance, bound = 1e-3, 0.99
+    # the slab's 12 triangles were written, and the sphere's 3968 (over BRUTE_FORCE_TRIANGLES: traced through boxes)
+    triangles = int((batch["glass_mesh"][0, 0].abs().amax(dim=(-2, -1)) > 0).sum())
+    assert triangles == (12 if glass == "slab" else 3968)
+    tolerance, bound = 1e-3, (0.99 if glass == "slab" else 0.97)
     fraction, pixels, _ = _fraction_within(exported, tolerance)
     screen_space, _, _ = _fraction_within(exported, tolerance, batch=_screen_space(batch))
     print(f"{glass} inside its mesh: {fraction:.4f} of {pixels} within {tolerance} (screen space {screen_space:.4f})")

@@ -51,10 +51,11 @@ def scene():
     return gem, origin, directions.reshape(-1, 3), reference
 
 
-def _through_gem(scene, reflections, ior=IOR):
-    """Each camera ray into the gem, traced inside, to the floor: (position (M, 3), usable (M,))."""
-    gem, origin, directions, _ = scene
-    mesh = as_glass_mesh(gem)
+def _through_gem(scene, reflections, ior=IOR, gem=None):
+    """Each camera ray into the gem (or ``gem``, the same shape cut finer), traced inside, to the floor:
+    (position (M, 3), usable (M,))."""
+    scene_gem, origin, directions, _ = scene
+    mesh = as_glass_mesh(scene_gem if gem is None else gem)
     rays = len(directions)
     start = np.repeat(np.asarray(origin, np.float32)[None], rays, axis=0)
     t, triangle, _, _ = mesh_trace.nearest_hit(mesh, start, directions.astype(np.float32),
@@ -79,9 +80,9 @@ def _through_gem(scene, reflections, ior=IOR):
     return position, usable, entered
 
 
-def _agreement(scene, reflections, ior=IOR):
+def _agreement(scene, reflections, ior=IOR, gem=None):
     _, _, _, reference = scene
-    position, usable, entered = _through_gem(scene, reflections, ior)
+    position, usable, entered = _through_gem(scene, reflections, ior, gem)
     valid = reference["valid"].reshape(-1)
     through = reference["interfaces"].reshape(-1) >= 2
     both = usable & valid & through
@@ -106,6 +107,59 @@ def test_rays_inside_a_gem_follow_the_reference_through_internal_reflections(sce
     broken, _ = _agreement(scene, REFLECTIONS, ior=2.3)
     print(f"  IOR 2.3 inside: {broken:.4f}")
     assert broken < 0.5
+
+
+def _finely_cut(mesh: trimesh.Trimesh, times: int) -> trimesh.Trimesh:
+    """The same facets, each cut into 4 ** times coplanar triangles."""
+    for _ in range(times):
+        mesh = mesh.subdivide()
+    return mesh
+
+
+def test_a_mesh_of_many_triangles_is_traced_through_its_boxes_as_through_every_triangle(scene):
+    """Above BRUTE_FORCE_TRIANGLES the hit test visits only the triangles in the leaf boxes a ray passes through.
+    The gem cut into 64 times as many coplanar triangles has the same optics, so it must follow the reference
+    traced on the coarse gem as closely; and every ray must meet the triangle the test against every triangle
+    meets (of equal t the lowest index), at the same t to float32 rounding."""
+    fine = _finely_cut(scene[0], 3)
+    mesh = as_glass_mesh(fine)
+    table = mesh_trace.hit_table(mesh)
+    assert len(mesh) > mesh_trace.BRUTE_FORCE_TRIANGLES and table.boxes is not None and len(table.boxes.levels) >= 1
+    fraction, compared = _agreement(scene, REFLECTIONS, gem=fine)
+    coarse, _ = _agreement(scene, REFLECTIONS)
+    print(f"{len(mesh)} triangles through boxes: {fraction:.4f} of {compared} within 1e-3 (the coarse gem {coarse:.4f})")
+    assert fraction >= 0.98 and fraction >= coarse - 0.005
+    every = mesh_trace.HitTable(table.at_point, table.centre, table.triangles)  # no boxes: every triangle at once
+    rng = np.random.default_rng(0)
+    for start, leaving in ((np.zeros(3), True), (np.array([0.0, 0.0, 3.0]), False)):
+        origin = (start + rng.uniform(-0.4, 0.4, (4000, 3))).astype(np.float32)
+        aim = rng.normal(size=(4000, 3)) if leaving else rng.uniform(-0.6, 0.6, (4000, 3)) - origin  # outside: at it
+        direction = (aim / np.linalg.norm(aim, axis=1, keepdims=True)).astype(np.float32)
+        skip = rng.integers(-1, len(mesh), 4000)
+        boxed, exact = (mesh_trace.nearest_hit(t, origin, direction, skip, 1e-6, leaving) for t in (table, every))
+        assert np.array_equal(boxed[1], exact[1])
+        hit = exact[1] >= 0
+        assert hit.mean() > (0.9 if leaving else 0.2)
+        assert np.allclose(boxed[0][hit], exact[0][hit], rtol=0, atol=1e-5)
+        assert not np.isfinite(boxed[0][~hit]).any()
+
+
+def test_a_frames_triangle_array_leaves_its_largest_objects_screen_space_past_its_byte_budget(monkeypatch):
+    """One large glass object beside many small ones would pad every slot to its length: past MESH_ARRAY_BYTES the
+    largest objects get no rows (the prior stays screen-space for them), the others keep theirs exactly."""
+    from ssnrb.ssnrb_addon import glass_mesh
+
+    rng = np.random.default_rng(1)
+    large, small = rng.normal(size=(3000, 6, 3)), rng.normal(size=(40, 6, 3))
+    slots = [small, large, None, small + 1]
+    whole = glass_mesh.glass_mesh_array(None, None, slots)
+    assert whole.shape == (4, 3000, 6, 3) and np.array_equal(whole[1], large.astype(np.float32))
+    monkeypatch.setattr(glass_mesh, "MESH_ARRAY_BYTES", 4 * 1000 * 72)  # 4 slots of 1000 triangles
+    cut = glass_mesh.glass_mesh_array(None, None, slots)
+    assert cut.shape == (4, 40, 6, 3) and not cut[1].any() and not cut[2].any()
+    assert np.array_equal(cut[0], small.astype(np.float32)) and np.array_equal(cut[3], (small + 1).astype(np.float32))
+    monkeypatch.setattr(glass_mesh, "MESH_ARRAY_BYTES", 10)
+    assert glass_mesh.glass_mesh_array(None, None, slots) is None
 
 
 def test_padding_rows_are_never_hit():

@@ -19,6 +19,7 @@ from blender_scenes import write_scene
 from conftest import blender45_python
 
 SCRIPT = Path(__file__).parent / "scripts" / "torch_free_blender.py"
+PRIOR_INPUTS = ("opaque", "glass", "V", "P", "glass_mesh")  # the child saves the triangles where the prior used them
 
 
 @pytest.fixture(scope="module", params=["5.0", "4.5"], ids=["blender5.0", "blender4.5"])
@@ -172,6 +173,7 @@ def test_preview_of_an_analytic_base_run_computes_the_prior_in_numpy(outcome, on
     assert "prior" in outcome["analytic_timings"] and outcome["analytic_finite"]
     assert outcome["analytic_mask_pixels"] > 0.5 * outcome["analytic_glass_pixels"] > 10
     assert outcome["analytic_prior_valid"] > 0.5  # the sphere refracts the floor: the prior holds on most glass
+    assert "glass_mesh" in np.load(Path(outcome["work"]) / "analytic_preview_arrays.npz")  # traced inside its triangles
     work = Path(outcome["work"])
     run = work / "analytic_run"
     for weights in (work / "analytic_weights_aside").glob("*.safetensors"):
@@ -179,7 +181,7 @@ def test_preview_of_an_analytic_base_run_computes_the_prior_in_numpy(outcome, on
     arrays = dict(np.load(work / "analytic_preview_arrays.npz"))
     model = load_generator(run)
     bounds = model_bounds(model)
-    batch = {name: torch.from_numpy(arrays[name])[None] for name in ("opaque", "glass", "V", "P")}
+    batch = {name: torch.from_numpy(arrays[name])[None] for name in PRIOR_INPUTS if name in arrays}
     with torch.no_grad():
         prior = prior_channels(batch, bounds)
         output = model(batch["opaque"], batch["glass"], prior)
@@ -193,7 +195,7 @@ def test_preview_of_an_analytic_base_run_computes_the_prior_in_numpy(outcome, on
 
     assert outcome["analytic_larger_factor"] == 2
     arrays = dict(np.load(work / "analytic_larger_arrays.npz"))
-    batch = {name: torch.from_numpy(arrays[name])[None] for name in ("opaque", "glass", "V", "P")}
+    batch = {name: torch.from_numpy(arrays[name])[None] for name in PRIOR_INPUTS if name in arrays}
     with torch.no_grad():
         prior = prior_channels(batch, bounds)
         low_prior = prior[..., 1::2, 1::2]

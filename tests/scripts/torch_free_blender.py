@@ -197,11 +197,15 @@ for weights in analytic_run.glob("*.safetensors"):
     shutil.move(str(weights), work / "analytic_weights_aside" / weights.name)
 analytic = preview_module.run_preview(scene, str(analytic_run), to_images=False, threads=1)
 result["analytic_seconds"] = time.perf_counter() - started
-np.savez(work / "analytic_preview_arrays.npz", **{name: analytic.inputs[name] for name in ("opaque", "glass", "V", "P")},
+# B's inputs, and the glass objects' triangles where the prior traced inside them
+PRIOR_INPUTS = ("opaque", "glass", "V", "P", "glass_mesh")
+np.savez(work / "analytic_preview_arrays.npz", **{name: analytic.inputs[name] for name in PRIOR_INPUTS
+                                                  if analytic.inputs.get(name) is not None},
          prior=analytic.prediction["prior"], coordinates=analytic.prediction["coordinates"])
 # the same run previewed at twice its training size: B on every 2nd pixel, its offset upsampled (image_space/upsample.py)
 larger = preview_module.run_preview(scene, str(analytic_run), to_images=False, threads=1, resolution=48)
-np.savez(work / "analytic_larger_arrays.npz", **{name: larger.inputs[name] for name in ("opaque", "glass", "V", "P")},
+np.savez(work / "analytic_larger_arrays.npz", **{name: larger.inputs[name] for name in PRIOR_INPUTS
+                                                 if larger.inputs.get(name) is not None},
          glass_mask=larger.glass_mask, prior=larger.prediction["prior"], coordinates=larger.prediction["coordinates"])
 result["analytic_larger_factor"] = larger.prediction["factor"]
 result.update(analytic_timings=sorted(analytic.milliseconds), analytic_mask_pixels=int(analytic.mask.sum()),
