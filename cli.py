@@ -218,16 +218,16 @@ def build_parser(inside_blender: bool = False, prog: str | None = None) -> argpa
     p.add_argument("--out", default="bench/results")
     p.add_argument("--work", help="work folder of scenes, datasets and runs (default: bench/work)")
     p.add_argument("--steps", type=_positive_int, help="pareto, stability, base, renderer, table1: training steps per network (default 500); "
-                   "gate, training-curve: the Bake's (2000)")
+                   "gate, training-curve, takeover: the Bake's (2000)")
     p.add_argument("--frames", type=_positive_int, help="pareto, eevee: test frames scored (default 4); export-memory: "
                    "frames exported, a multiple of 50 (default 1000); export-objects: frames per export (default 5); "
                    "train-objects: frames exported (default 40)")
     p.add_argument("--seeds", type=_positive_int,
-                   help="base, renderer, table1, gate, training-curve: training seeds per row (default 3)")
+                   help="base, renderer, table1, gate, training-curve, takeover: training seeds per row (default 3)")
     p.add_argument("--scenes", nargs="+", help="base, table1: only these scenes (default: bunny buddha hemisphere); "
                    "preview-quality, gate, training-curve: these templates (default: preview-quality bunny buddha "
                    "hemisphere tinted frosted, the others every template; gate also the stability cases' scenes "
-                   "offscreen occluded tir layers5, its default too)")
+                   "offscreen occluded tir layers5, its default too); takeover: templates (default bunny buddha gem)")
     p.add_argument("--samples", type=_positive_int, help="preview-quality: EEVEE's TAA samples (default 16)")
     p.add_argument("--rows", nargs="+", help="base: only these rows, e.g. ssnrb-analytic screen-analytic; "
                    "preview-quality: ssnrb_shaded and/or ssnrb_r, merged into the earlier results")

@@ -19,7 +19,8 @@ BENCHES = {"export": "export_speed", "pareto": "pareto", "stability": "stability
            "training": "training_speed", "preview": "preview_speed", "table1": "table1",
            "eevee": "eevee_sweep", "preview-quality": "preview_quality", "export-memory": "export_memory",
            "gate": "gate", "training-curve": "training_curve", "export-objects": "export_objects",
-           "onnx-march": "onnx_march", "train-objects": "train_objects"}
+           "onnx-march": "onnx_march", "train-objects": "train_objects",
+           "takeover": "takeover"}
 
 
 def _described(values: dict | None) -> str:
