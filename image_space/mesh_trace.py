@@ -52,7 +52,7 @@ def mesh_triangles(mesh: np.ndarray) -> np.ndarray:
 class Boxes:
     """A mesh's triangles in Morton order, LEAF_TRIANGLES to a leaf, under a hierarchy of bounding boxes (from the
     HitTable's centre, padded a little, so a box test never misses a triangle the exact test hits): each level's
-    boxes are CHILD_BOXES to a box of the level above, up to at most TOP_BOXES; padding boxes are empty."""
+    boxes are CHILD_BOXES to a box of the level above, up to at most TOP_BOXES; padding boxes are empty (NaN)."""
     coefficients: np.ndarray  # (leaves, 4, 3 * LEAF_TRIANGLES) float32: the at_point columns of each leaf's triangles
     triangle: np.ndarray  # (leaves, LEAF_TRIANGLES) int64: the mesh's triangle index, -1 for padding
     top: tuple  # (low, high): x, y, z arrays (top boxes,) float32
@@ -98,20 +98,23 @@ def _boxes(mesh64: np.ndarray, centre: np.ndarray, at_point: np.ndarray, real: n
     corners = np.where(present[..., None, None], mesh64[columns, 0:3] - centre, np.nan)  # (L, LEAF, 3, 3)
     filled = present.any(1)
     low = np.full((slots, 3), np.inf)
-    high = np.full((slots, 3), -np.inf)  # low above high: an empty box, which no ray passes through
+    high = np.full((slots, 3), -np.inf)  # low above high: an empty box
     low[filled] = np.nanmin(corners[filled], axis=(1, 2))
     high[filled] = np.nanmax(corners[filled], axis=(1, 2))
     pad = 1e-5 * float(np.abs(np.r_[low[filled].ravel(), high[filled].ravel()]).max() + 1e-30)
     low[filled] -= pad
     high[filled] += pad
+    def stored(low, high):  # per axis, float32; an empty box as NaN, which fails every slab test
+        empty = (low > high).any(-1, keepdims=True)
+        return tuple(tuple(np.ascontiguousarray(np.where(empty, np.nan, box)[..., axis], _F32) for axis in range(3))
+                     for box in (low, high))
+
     levels = []
     while len(low) > per_level[-1]:
         low, high = low.reshape(-1, CHILD_BOXES, 3), high.reshape(-1, CHILD_BOXES, 3)
-        levels.append(tuple(tuple(np.ascontiguousarray(box[..., axis], _F32) for axis in range(3))
-                            for box in (low, high)))
+        levels.append(stored(low, high))
         low, high = low.min(1), high.max(1)
-    top = tuple(tuple(np.ascontiguousarray(box[:, axis], _F32) for axis in range(3)) for box in (low, high))
-    return Boxes(coefficients, triangle, top, tuple(reversed(levels)))
+    return Boxes(coefficients, triangle, stored(low, high), tuple(reversed(levels)))
 
 
 def hit_table(mesh: np.ndarray) -> HitTable:
