@@ -172,7 +172,10 @@ def format_markdown(result: dict) -> str:
                      f"{100 * row['test']['prior_failed_share']:.1f} % | {row['train']['pixels']} | |")
         for name in ROWS:
             other = name.removeprefix("gate_prior_")
-            handed = cell(row["test"]["handed_over"][other]) if name.startswith("gate_") else ""
+            handed = ""
+            if name.startswith("gate_"):
+                share = row["test"]["handed_over"][other]
+                handed = f"{100 * share['mean']:.1f} ± {100 * share['std']:.1f} %"
             lines.append(f"| {scene} | {LABELS[name]} | {cell(row['test']['all'][name])} | "
                          f"{cell(row['test']['prior_failed'][name])} | {cell(row['train']['all'][name])} | {handed} |")
     lines += ["", "```json", json.dumps(result["machine"]), "```"]
