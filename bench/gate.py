@@ -117,7 +117,9 @@ def _markdown(result: dict) -> str:
              "| scene | shipped (count) | shipped | trained | prior as shipped | prior reference | identity | oracle "
              "| prior fails | met |",
              "|---|---|---|---|---|---|---|---|---|---|"]
-    for scene, seeds in result["scenes"].items():
+    order = list(SCENE_TEMPLATES) + list(STABILITY_SCENES)  # the templates, then the stability cases, however re-run
+    scenes = sorted(result["scenes"].items(), key=lambda item: order.index(item[0]) if item[0] in order else len(order))
+    for scene, seeds in scenes:
         def stat(name):
             return mean_std([s["test"][name]["albedo_l1"] for s in seeds])
         counts = {}

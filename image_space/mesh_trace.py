@@ -13,7 +13,8 @@ all its triangles at once; a larger one's (over BRUTE_FORCE_TRIANGLES: a bunny, 
 against the triangles of the leaf boxes they pass through, found level by level down a hierarchy of
 boxes over the triangles in Morton order (the same answers, ties to the lowest triangle index). A ray
 inside meets only triangles it leaves through (a closed mesh's winding faces out, Blender's and
-Cycles' convention), never the one it last left.
+Cycles' convention; a leaf whose cone of normals cannot face along the ray is skipped), never the
+one it last left.
 """
 
 from __future__ import annotations
@@ -57,6 +58,8 @@ class Boxes:
     triangle: np.ndarray  # (leaves, LEAF_TRIANGLES) int64: the mesh's triangle index, -1 for padding
     top: tuple  # (low, high): x, y, z arrays (top boxes,) float32
     levels: tuple  # below the top, down to the leaves: (low, high) of x, y, z arrays (boxes above, CHILD_BOXES)
+    cone_axis: np.ndarray  # (leaves, 3) float32: the mean of the leaf's triangles' normals (their winding's), unit
+    cone_limit: np.ndarray  # (leaves,) float32: a ray can leave through the leaf only if axis . d exceeds it
 
 
 @dataclass(frozen=True)
@@ -104,6 +107,15 @@ def _boxes(mesh64: np.ndarray, centre: np.ndarray, at_point: np.ndarray, real: n
     pad = 1e-5 * float(np.abs(np.r_[low[filled].ravel(), high[filled].ravel()]).max() + 1e-30)
     low[filled] -= pad
     high[filled] += pad
+    # each leaf's cone of normals: axis a, half-angle h; some n . d > 0 only where a . d > cos(90 deg + h) = -sin h
+    normal = np.cross(mesh64[columns, 1] - mesh64[columns, 0], mesh64[columns, 2] - mesh64[columns, 0])
+    normal = np.where(present[..., None], normal / np.maximum(np.linalg.norm(normal, axis=-1, keepdims=True), 1e-300), 0)
+    axis = normal.sum(1)
+    axis /= np.maximum(np.linalg.norm(axis, axis=-1, keepdims=True), 1e-300)
+    cosine = np.where(present, (normal * axis[:, None]).sum(-1), 1.0).min(1)
+    wide = ~filled | (cosine <= 1e-3)  # a half-angle of 90 degrees or more (or nothing to cull): never culled
+    limit = np.where(wide, -2.0, -np.sqrt(np.maximum(1.0 - cosine ** 2, 0.0)) - 1e-4)
+
     def stored(low, high):  # per axis, float32; an empty box as NaN, which fails every slab test
         empty = (low > high).any(-1, keepdims=True)
         return tuple(tuple(np.ascontiguousarray(np.where(empty, np.nan, box)[..., axis], _F32) for axis in range(3))
@@ -114,7 +126,8 @@ def _boxes(mesh64: np.ndarray, centre: np.ndarray, at_point: np.ndarray, real: n
         low, high = low.reshape(-1, CHILD_BOXES, 3), high.reshape(-1, CHILD_BOXES, 3)
         levels.append(stored(low, high))
         low, high = low.min(1), high.max(1)
-    return Boxes(coefficients, triangle, stored(low, high), tuple(reversed(levels)))
+    return Boxes(coefficients, triangle, stored(low, high), tuple(reversed(levels)), axis.astype(_F32),
+                 limit.astype(_F32))
 
 
 def hit_table(mesh: np.ndarray) -> HitTable:
@@ -218,6 +231,11 @@ def _nearest_in_boxes(boxes: Boxes, origin: np.ndarray, direction: np.ndarray, s
         pair, slot = np.nonzero(inside)
         ray, node = ray[pair], node[pair] * CHILD_BOXES + slot  # in ascending ray order
     leaf = node
+    if leaving:  # only leaves with a triangle whose normal can point along the ray
+        axis = boxes.cone_axis[leaf]
+        keep = np.flatnonzero(axis[:, 0] * d[ray, 0] + axis[:, 1] * d[ray, 1] + axis[:, 2] * d[ray, 2]
+                              > boxes.cone_limit[leaf])
+        ray, leaf = ray[keep], leaf[keep]
     pair_t = np.full(len(ray), np.inf, _F32)
     pair_triangle = np.full(len(ray), -1, np.int64)
     pair_u, pair_v = np.zeros(len(ray), _F32), np.zeros(len(ray), _F32)
