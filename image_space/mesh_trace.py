@@ -223,8 +223,8 @@ def _nearest_in_boxes(boxes: Boxes, origin: np.ndarray, direction: np.ndarray, s
     safe = np.where(np.abs(d) < 1e-20, np.where(d < 0, _F32(-1e-20), _F32(1e-20)), d)
     inverse = [np.ascontiguousarray(1 / safe[:, axis], dtype=_F32) for axis in range(3)]
     point = [np.ascontiguousarray(origin[:, axis]) for axis in range(3)]
-    (low, high), inverse_of = boxes.top, [i[:, None] for i in inverse]
-    ray, node = np.nonzero(_through_boxes(low, high, [p[:, None] for p in point], inverse_of, t_min))
+    low, high = boxes.top
+    ray, node = np.nonzero(_through_boxes(low, high, [p[:, None] for p in point], [i[:, None] for i in inverse], t_min))
     for low, high in boxes.levels:  # each (ray, box) pair's children: the box's row of the level below
         inside = _through_boxes([axis[node] for axis in low], [axis[node] for axis in high],
                                 [p[ray, None] for p in point], [i[ray, None] for i in inverse], t_min)
