@@ -450,7 +450,9 @@ def merge_rows(earlier: dict, measured: dict) -> dict:
         for key in ("seeds", "renderer_seeds", "default", "figure"):
             if key in entry:
                 scene[key] = entry[key]
-    merged["machine"] = measured["machine"]
+    # the rows measured again, and where: their seconds are that machine's, the other rows' the first run's
+    merged.setdefault("remeasured", []).append({"scenes": list(measured["scenes"]), "rows": sorted(
+        {row for entry in measured["scenes"].values() for row in entry["rows"]}), "machine": measured["machine"]})
     return merged
 
 
@@ -475,6 +477,12 @@ def format_markdown(result: dict) -> str:
                     f"{k} x{shipped.count(k)}" for k in sorted(set(shipped), key=str)) + ")"
             lines.append(f"| {scene} | {name}{mark} | {cell(row['glass_l1'])} | {cell(row['glass_flip'])} | "
                          f"{cell(row['flip'])} | {row['seconds']['mean']:.1f} |")
+    for again in result.get("remeasured", []):
+        machine = again["machine"]
+        load = machine.get("load_average") or [float("nan")]
+        lines += ["", f"Measured again later: {', '.join(again['rows'])} of {', '.join(again['scenes'])}, on "
+                      f"{machine.get('platform')} ({machine.get('cpu_capability')}, load {load[0]:.2f}); compare "
+                      "their seconds only with rows measured on the same machine."]
     return "\n".join(lines) + "\n"
 
 

@@ -68,9 +68,16 @@ def test_a_trained_row_measured_alone_joins_the_earlier_results():
     assert set(bunny["rows"]) == {"eevee_best", "analytic_shaded_lit", "ssnrb_shaded"}
     assert bunny["default"] == "ssnrb_shaded" and bunny["seeds"] == [{"shipped": "prior"}]
     assert merged["scenes"]["gem"]["rows"]["ssnrb_shaded"] == new
-    assert merged["machine"] == {"new": 1} and earlier["scenes"]["bunny"]["default"] == "analytic_shaded_lit"
+    assert earlier["scenes"]["bunny"]["default"] == "analytic_shaded_lit"
+    # the first run's machine stays; the rows measured again say where (their seconds are that machine's)
+    assert merged["machine"] == {"old": 1}
+    assert merged["remeasured"] == [{"scenes": ["bunny", "gem"], "rows": ["analytic_shaded_lit", "ssnrb_shaded"],
+                                     "machine": {"new": 1}}]
     table = preview_quality.format_markdown({**merged, "samples": 16, "reference_spp": 1024})
     assert "ssnrb_shaded (**shown**) (1 seeds; ships prior x1)" in table
+    assert "Measured again later: analytic_shaded_lit, ssnrb_shaded of bunny, gem" in table
+    again = preview_quality.merge_rows(merged, measured)
+    assert len(again["remeasured"]) == 2 and again["machine"] == {"old": 1}
 
 
 def test_the_renderer_row_is_aggregated_apart_from_the_shaded_row():
