@@ -20,6 +20,7 @@ from .console_log import blender_output_to, errors_name_the_log
 from .render import GLASS_SURFACES, FrameRenderer, RenderJob
 from ..vocabulary import PRESETS
 from .glass_mesh import glass_mesh_array
+from ..image_space.mesh_trace import MESH_TRIANGLE_LIMIT
 from .sampling import sample_state
 from .scratch import Scratch
 
@@ -89,13 +90,20 @@ class ExportSummary:
     seconds: float = 0.0
     seconds_per_call: dict = field(default_factory=dict)
     log: str | None = None  # Blender's console output, kept out of the terminal
+    screen_space_glass: list[str] = field(default_factory=list)  # glass the prior cannot trace inside its triangles
 
     def one_line(self) -> str:
         references = f", {len(self.references)} reference(s) rendered" if self.references else ""
         renders = len(self.rendered) + len(self.references)
+        screen_space = ""
+        if self.screen_space_glass:
+            names = ", ".join(self.screen_space_glass[:4]) + (f" and {len(self.screen_space_glass) - 4} more"
+                                                              if len(self.screen_space_glass) > 4 else "")
+            screen_space = (f"; the prior traces {names} in screen space (over {MESH_TRIANGLE_LIMIT} triangles, or "
+                            f"the largest of many: Decimate them to trace inside their triangles)")
         return (f"{len(self.rendered)} frame(s) rendered, {len(self.skipped)} already done{references}, "
                 f"{self.seconds / max(renders, 1):.2f} s per {'frame' if not self.references else 'render'} "
-                f"-> {self.out}")
+                f"-> {self.out}{screen_space}")
 
 
 MAX_TIR_REFLECTIONS = 32  # Cycles' max_bounces for the data renders (render.RenderJob)
@@ -217,8 +225,12 @@ def _render_frames(scene, roles, settings: ExportSettings, manifest: dict, out: 
                         "render_seconds": timings}
                 if job.glass_peels and any(f"glass{g.slot}.coverage" in gbuffer for g in roles.glass):
                     gbuffer = glass_peels.pack(gbuffer, [g.slot for g in roles.glass], np.asarray(camera["view"]))
+                left_out = set()
                 dataset_folder.write_frame(out, frame_index, gbuffer, screen, beauty, meta,
-                                           glass_mesh=glass_mesh_array(scene, roles, renderer.glass_triangles))
+                                           glass_mesh=glass_mesh_array(scene, roles, renderer.glass_triangles,
+                                                                       left_out))
+                summary.screen_space_glass = sorted(set(summary.screen_space_glass)
+                                                    | {roles.glass[slot].name for slot in left_out})
                 dataset_folder.mark_frames_done(out, [frame_index])
                 summary.rendered.append(frame_index)
             if frame_index in references:

@@ -48,18 +48,25 @@ def world_triangles(obj, depsgraph, limit: int | None = None) -> np.ndarray | No
     return np.concatenate([world[corners].reshape(-1, 3, 3), normals.reshape(-1, 3, 3)], axis=1)
 
 
-def glass_mesh_array(scene, roles, triangles: list | None = None) -> np.ndarray | None:
+def glass_mesh_array(scene, roles, triangles: list | None = None, left_out: set | None = None) -> np.ndarray | None:
     """(L, T, 6, 3) float32 for the glass slots of ``roles`` (roles.SceneRoles), or None when no glass object is
-    small enough to trace against its triangles; ``triangles``: world_triangles of each slot at this frame, when read already."""
+    small enough to trace against its triangles; ``triangles``: world_triangles of each slot at this frame, when read
+    already. ``left_out`` gains the slots whose object the prior will trace in screen space (over
+    MESH_TRIANGLE_LIMIT triangles, or among the largest past MESH_ARRAY_BYTES), so the export can name them."""
     if triangles is None:
         depsgraph = bpy.context.evaluated_depsgraph_get()
         per_slot = [world_triangles(scene.objects[glass.name], depsgraph, MESH_TRIANGLE_LIMIT) for glass in roles.glass]
+        over = {slot for slot, t in enumerate(per_slot) if t is None}
     else:
-        per_slot = [t if t is not None and len(t) <= MESH_TRIANGLE_LIMIT else None for t in triangles]
+        over = {slot for slot, t in enumerate(triangles) if t is not None and len(t) > MESH_TRIANGLE_LIMIT}
+        per_slot = [None if slot in over else t for slot, t in enumerate(triangles)]
     longest = max((len(t) for t in per_slot if t is not None), default=0)
     while longest and len(per_slot) * longest * _TRIANGLE_BYTES > MESH_ARRAY_BYTES:  # the largest stay screen-space
-        per_slot = [None if t is not None and len(t) == longest else t for t in per_slot]
+        over |= {slot for slot, t in enumerate(per_slot) if t is not None and len(t) == longest}
+        per_slot = [None if slot in over else t for slot, t in enumerate(per_slot)]
         longest = max((len(t) for t in per_slot if t is not None), default=0)
+    if left_out is not None:
+        left_out |= over
     if not longest:
         return None
     array = np.zeros((len(per_slot), longest, 6, 3), np.float32)

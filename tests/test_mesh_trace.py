@@ -154,12 +154,24 @@ def test_a_frames_triangle_array_leaves_its_largest_objects_screen_space_past_it
     slots = [small, large, None, small + 1]
     whole = glass_mesh.glass_mesh_array(None, None, slots)
     assert whole.shape == (4, 3000, 6, 3) and np.array_equal(whole[1], large.astype(np.float32))
+    left_out = set()
+    assert glass_mesh.glass_mesh_array(None, None, slots, left_out) is not None and left_out == set()
     monkeypatch.setattr(glass_mesh, "MESH_ARRAY_BYTES", 4 * 1000 * 72)  # 4 slots of 1000 triangles
-    cut = glass_mesh.glass_mesh_array(None, None, slots)
-    assert cut.shape == (4, 40, 6, 3) and not cut[1].any() and not cut[2].any()
+    cut = glass_mesh.glass_mesh_array(None, None, slots, left_out)
+    assert cut.shape == (4, 40, 6, 3) and not cut[1].any() and not cut[2].any() and left_out == {1}
     assert np.array_equal(cut[0], small.astype(np.float32)) and np.array_equal(cut[3], (small + 1).astype(np.float32))
     monkeypatch.setattr(glass_mesh, "MESH_ARRAY_BYTES", 10)
-    assert glass_mesh.glass_mesh_array(None, None, slots) is None
+    assert glass_mesh.glass_mesh_array(None, None, slots, left_out) is None and left_out == {0, 1, 3}
+    # over the per-object limit: that object alone; the export's summary names what the prior traces in screen space
+    monkeypatch.setattr(glass_mesh, "MESH_ARRAY_BYTES", 1 << 26)
+    monkeypatch.setattr(glass_mesh, "MESH_TRIANGLE_LIMIT", 1000)
+    left_out = set()
+    assert glass_mesh.glass_mesh_array(None, None, slots, left_out).shape == (4, 40, 6, 3) and left_out == {1}
+    from ssnrb.ssnrb_addon.dataset_export import ExportSummary
+
+    line = ExportSummary(out="d", rendered=[0], screen_space_glass=["Vase", "Bowl"]).one_line()
+    assert "the prior traces Vase, Bowl in screen space" in line and "Decimate" in line
+    assert "screen space" not in ExportSummary(out="d", rendered=[0]).one_line()
 
 
 def test_padding_rows_are_never_hit():
