@@ -57,11 +57,16 @@ def _blend(work: Workspace, scene: str) -> Path:
     return work.scene(name=scene, builder=failure_cases.BUILDERS[scene])
 
 
+def bake_dataset(work: Workspace, scene: str) -> Path:
+    """The Bake's export of ``scene`` (a built-in template or a stability case scene): the draft preset without
+    test references, made in ``work`` if missing."""
+    return work.dataset(_blend(work, scene), f"{scene}_draft_bake", reference_spp="0")
+
+
 def bake_jobs(work: Workspace, scene: str, seeds, steps: int = BAKE_STEPS) -> tuple[Path, list[TrainJob]]:
-    """The Bake of ``scene`` (a built-in template or a stability case scene): its draft export without test
-    references (made if missing), and one training job per seed as the Bake trains (gate on), in ``work``'s
-    runs/gate/SCENE_seedN."""
-    dataset = work.dataset(_blend(work, scene), f"{scene}_draft_bake", reference_spp="0")
+    """The Bake of ``scene``: its export (bake_dataset), and one training job per seed as the Bake trains (gate
+    on), in ``work``'s runs/gate/SCENE_seedN."""
+    dataset = bake_dataset(work, scene)
     return dataset, [TrainJob(dataset, work.run_dir("gate", f"{scene}_seed{seed}"), "ssnrb", BAKE_SIZE, steps,
                               seed=seed, gate=True) for seed in seeds]
 

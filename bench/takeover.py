@@ -25,12 +25,11 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from .gate import _blend
+from .gate import BAKE_SIZE, BAKE_STEPS, bake_dataset
 from .stats import cell, machine_facts, mean_std, write_results
 from .workspace import DEFAULT_WORK, TrainJob, Workspace
 
 DEFAULT_SCENES = ("bunny", "buddha", "gem")
-BAKE_SIZE, BAKE_STEPS = "s", 2000
 GATE_STEPS, GATE_BATCH, GATE_WIDTH, GATE_LR = 3000, 4096, 32, 3e-3
 ROWS = ("prior", "identity", "oracle", "direct_b", "best_prior_identity", "best_prior_direct_b",
         "gate_prior_identity", "gate_prior_direct_b")
@@ -130,7 +129,7 @@ def measure_scene(work: Workspace, scene: str, seeds, steps: int) -> dict:
     from ..formats import contract
     from ..ml.eval.score import _load_run
 
-    dataset = work.dataset(_blend(work, scene), f"{scene}_draft_bake", reference_spp="0")
+    dataset = bake_dataset(work, scene)  # bench gate's, shared through the work folder
     jobs = [TrainJob(dataset, work.run_dir("takeover", f"{scene}_direct_seed{seed}"), "ssnrb", BAKE_SIZE, steps,
                      seed=seed, extra=("--base", "opaque")) for seed in seeds]
     work.train(jobs)

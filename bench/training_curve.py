@@ -120,13 +120,13 @@ def plot(result: dict, path: Path) -> None:
 
 def run(args) -> int:
     from ..vocabulary import SCENE_TEMPLATES
-    from .gate import BAKE_SIZE, BAKE_STEPS
+    from .gate import BAKE_SIZE, BAKE_STEPS, bake_dataset
     from .workspace import DEFAULT_WORK, TrainJob, Workspace
 
     work = Workspace(getattr(args, "work", None) or DEFAULT_WORK)
     steps = getattr(args, "steps", None) or BAKE_STEPS
     for scene in getattr(args, "scenes", None) or list(SCENE_TEMPLATES):
-        dataset = work.dataset(work.scene(scene), f"{scene}_draft_bake", reference_spp="0")  # bench gate's
+        dataset = bake_dataset(work, scene)  # bench gate's
         work.train([TrainJob(dataset, work.run_dir("training_curve", f"{scene}_seed{seed}"), "ssnrb", BAKE_SIZE,
                              steps, seed=seed, gate=True, extra=("--full-budget",))
                     for seed in range(getattr(args, "seeds", None) or 3)])
