@@ -7,7 +7,8 @@ Three parts, all on this machine's 2 cores:
 - **Stages by resolution.** 256², 512², 1024² and 1920x1080 frames of tests/synthetic_dataset.py's
   two glass spheres (made in seconds at any size and aspect). For internal-resolution factors 1, 2
   and 4 the stages the preview runs (Blender side: numpy and onnxruntime, no torch): the analytic
-  prior (image_space/analytic_prior.py) at full resolution; B (the trained run below, its ONNX in
+  prior (image_space/analytic_prior.py) as the preview traces it (on a sample grid from 1280 px,
+  trace_every_for; every pixel traced is timed too); B (the trained run below, its ONNX in
   onnxruntime) on every factor-th pixel, its offset from the prior upsampled inside the glass
   (image_space/upsample.py), the W2S projection and lookup (ssnrb_addon/numpy_rbuffer.py), all three
   timed by onnx_inference.predict_rbuffer itself; and the glass shading (ssnrb_addon/preview.shade_glass:
@@ -50,7 +51,7 @@ def _stages(inputs: dict, channels: dict, camera: dict, bounds, network, factor:
     inside the glass, projection and lookup; its own timings, medians over ``repeats``), then the shading."""
     import numpy as np
 
-    from ..image_space.analytic_prior import FrameTables, prior_channels
+    from ..image_space.analytic_prior import FrameTables, prior_channels, trace_every_for
     from ..ssnrb_addon.glass_shading import GlassOptics, WorldMap
     from ..ssnrb_addon.onnx_inference import predict_rbuffer
     from ..ssnrb_addon.preview import shade_glass
@@ -58,9 +59,10 @@ def _stages(inputs: dict, channels: dict, camera: dict, bounds, network, factor:
     def timed(call):
         return round(median_ms(call, repeats, warmup=1), 1)
 
-    stages = {"prior": timed(lambda: prior_channels(inputs, bounds))}  # its tables built in each call
+    every = trace_every_for(*inputs["glass_mask"].shape[-2:])  # as the preview traces it
+    stages = {"prior": timed(lambda: prior_channels(inputs, bounds, trace_every=every))}  # its tables built each call
     tables = FrameTables(inputs, bounds)  # as the preview: the shading's mirrored rays reuse the prior's tables
-    prior = prior_channels(inputs, bounds, tables=tables)
+    prior = prior_channels(inputs, bounds, tables=tables, trace_every=every)
     runs = [predict_rbuffer(network, inputs, prior=prior, factor=factor) for _ in range(repeats + 1)][1:]
     for name, key in (("b", "B"), ("upsample", "upsampling"), ("lookup", "projection + lookup")):
         stages[name] = round(float(np.median([run["milliseconds"].get(key, 0.0) for run in runs])), 1)
@@ -71,6 +73,9 @@ def _stages(inputs: dict, channels: dict, camera: dict, bounds, network, factor:
     stages["shading"] = timed(lambda: shade_glass(channels, inputs, camera, points, lit, optics, world, bounds,
                                                     tables=tables))
     stages["total"] = round(sum(stages.values()), 1)
+    stages["trace_every"] = every
+    if every > 1:  # what tracing every glass pixel would cost instead
+        stages["prior_every_pixel"] = timed(lambda: prior_channels(inputs, bounds))
     return stages
 
 
@@ -212,14 +217,19 @@ def format_markdown(result: dict) -> str:
     lines = ["# The preview's compute per stage, by resolution and internal-resolution factor", "",
              "Written by `python -m ssnrb bench stages` (bench/stage_speed.py): two glass spheres "
              "(tests/synthetic_dataset.py), B size s on the analytic base in onnxruntime, numpy elsewhere; "
-             "the prior at full resolution, B at 1/factor with its offset upsampled inside the glass; "
+             "the prior as the preview traces it (every glass pixel, or on a grid of every k-th row and column at "
+             "1280 px and more, analytic_prior.trace_every_for), B at 1/factor with its offset upsampled inside the "
+             "glass; "
              f"{THREADS} threads, warm medians, in a process without torch (as Blender's); load average at the end "
              f"{result['machine']['load_average']}.", "",
-             "| size | glass px | factor | prior | B | upsample | lookup | shading | total ms |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "| size | glass px | factor | prior | B | upsample | lookup | shading | total ms | prior, every pixel traced |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in result["by_resolution"]:
-        lines.append(f"| {r['width']}x{r['height']} | {r['glass_pixels']} | {r['factor']} | {r['prior']} | {r['b']} | "
-                     f"{r['upsample']} | {r['lookup']} | {r['shading']} | **{r['total']}** |")
+        every = r.get("trace_every", 1)
+        prior = f"{r['prior']} (every {every})" if every > 1 else f"{r['prior']}"
+        lines.append(f"| {r['width']}x{r['height']} | {r['glass_pixels']} | {r['factor']} | {prior} | {r['b']} | "
+                     f"{r['upsample']} | {r['lookup']} | {r['shading']} | **{r['total']}** | "
+                     f"{r.get('prior_every_pixel', r['prior'])} |")
     accuracy = result["accuracy"]
     lines += ["", f"## Accuracy by factor: bunny at {RESOLUTION} px, test frames {accuracy['frames']}", "",
               "Each factor's R-buffer upsampled to 256 px (joint bilateral, guided by the glass fronts) against "

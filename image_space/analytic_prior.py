@@ -47,8 +47,9 @@ from functools import cached_property, partial
 import numpy as np
 
 from ..formats.frames import GLASS_INPUT_LAYOUT, OPAQUE_INPUT_LAYOUT, SceneBounds, layout_slice
-from ..formats.refraction_prior import (CONVERGED, CREASE_COSINE, EPS, REASON_NO_HIT, REASON_OFF_SCREEN, REASON_OK,
-                                        REASON_TIR, AnalyticOptions)
+from ..formats.refraction_prior import (CONVERGED, CREASE_COSINE, EPS, PRIOR_CHANNELS, PRIOR_LAYOUT, PRIOR_NDC,
+                                        PRIOR_POSITION, REASON_NO_HIT, REASON_OFF_SCREEN, REASON_OK, REASON_TIR,
+                                        AnalyticOptions)
 from .glass_slots import nearest_first
 from .mesh_trace import hit_table, mesh_triangles, trace_inside
 from .vectors import dot as _dot, norm as _norm, normalise as _normalise, reflect as _reflect, \
@@ -980,7 +981,7 @@ class FrameTables:
 
 
 def analytic_refraction(inputs: dict, bounds: SceneBounds, options: AnalyticOptions | None = None,
-                        threads: int | None = None, tables: FrameTables | None = None) -> dict:
+                        threads: int | None = None, tables: FrameTables | None = None, trace_every: int = 1) -> dict:
     """Image-space refraction from B's inputs, no learned weights.
 
     ``inputs``: formats/frames.generator_inputs' arrays of one frame (``opaque`` (C,H,W),
@@ -993,7 +994,9 @@ def analytic_refraction(inputs: dict, bounds: SceneBounds, options: AnalyticOpti
     (TIR), the ray where it leaves the screen (off-screen), where it first passes behind an
     opaque surface or else leaves the scene box (no hit). Never NaN for finite inputs. ``threads``:
     how many slices of the glass pixels are traced at once (default: the CPU count); ``tables``: the frame's
-    FrameTables where the caller has them.
+    FrameTables where the caller has them; ``trace_every`` k > 1: the glass pixels of every k-th row and column are
+    traced, and a glass pixel between four of them that ended alike, close together on screen, takes their points'
+    bilinear mix and their reason (_between_samples); every other glass pixel is traced itself.
     """
     options = options or AnalyticOptions()
     b = FrameTables.buffers_of(tables, inputs, bounds)
@@ -1005,12 +1008,25 @@ def analytic_refraction(inputs: dict, bounds: SceneBounds, options: AnalyticOpti
 
     # the first glass interface of every pixel: the nearest front, peel 0
     first_layer = b.peel_layer.reshape(n, b.peels, h * w)[:, 0]
-    pixels = np.flatnonzero(first_layer.reshape(-1) >= 0)
+    glass = first_layer.reshape(n, h, w) >= 0
+    traced = glass
+    if trace_every > 1:  # the sample grid's glass pixels first, then those its corners cannot answer
+        traced = np.zeros_like(glass)
+        traced[:, ::trace_every, ::trace_every] = glass[:, ::trace_every, ::trace_every]
+    pixels = np.flatnonzero(traced.reshape(-1))
     if len(pixels):
         result_position, result_reason = _trace_paths(b, tracer, options, first_layer, pixels, threads)
         position[pixels] = result_position
         reason[pixels] = result_reason
         valid[pixels] = result_reason == REASON_OK
+    if trace_every > 1:
+        rest = np.flatnonzero((glass & ~traced).reshape(-1))
+        answered, interpolated, why = _between_samples(b, first_layer.reshape(-1), position, reason, rest, trace_every)
+        position[rest[answered]], reason[rest[answered]], valid[rest[answered]] = interpolated, why, why == REASON_OK
+        rest = rest[~answered]
+        if len(rest):
+            result_position, result_reason = _trace_paths(b, tracer, options, first_layer, rest, threads)
+            position[rest], reason[rest], valid[rest] = result_position, result_reason, result_reason == REASON_OK
     return {
         "position": np.ascontiguousarray(position.reshape(n, h, w, 3).transpose(0, 3, 1, 2)),
         "valid": valid.reshape(n, 1, h, w),
@@ -1018,32 +1034,91 @@ def analytic_refraction(inputs: dict, bounds: SceneBounds, options: AnalyticOpti
     }
 
 
+# the four samples around a pixel answer it where their points project within this many of the grid's spacings of
+# each other on screen (both axes): a refracted image magnified at most this much between them, with no edge inside
+SAMPLE_SPREAD = 4.0
+# A frame this large or larger (its larger side, pixels) is traced on every k-th row and column, k its larger side //
+# PRIOR_TRACE_SIZE up to PRIOR_TRACE_EVERY_LIMIT (analytic_refraction's trace_every; bench/results/design_choices.md)
+PRIOR_TRACE_SIZE = 640
+PRIOR_TRACE_EVERY_LIMIT = 3
+
+
+def trace_every_for(height: int, width: int) -> int:
+    """The sample grid's spacing analytic_refraction's trace_every takes for a height x width frame."""
+    return int(min(PRIOR_TRACE_EVERY_LIMIT, max(1, max(height, width) // PRIOR_TRACE_SIZE)))
+
+
+def _between_samples(b: _Buffers, first_layer: np.ndarray, position: np.ndarray, reason: np.ndarray,
+                     pixels: np.ndarray, every: int) -> tuple[np.ndarray, np.ndarray]:
+    """The glass ``pixels`` (flat indices) that the traced samples at every ``every``-th row and column can answer:
+    the four around the pixel ended for the same reason (``reason``: found a point, or failed alike, whose stand-in
+    the preview looks up widely blurred: glass_shading.STAND_IN_SIGMA) through the same glass layer's front as the
+    pixel's (``first_layer``, per flat pixel), and project within SAMPLE_SPREAD spacings of each other on screen.
+    -> (which of ``pixels`` (bool), their points: the samples' bilinear mix at the pixel's place between them
+    (M', 3), their reason (M',))."""
+    h, w = b.h, b.w
+    frame, pixel = pixels // (h * w), pixels % (h * w)
+    y, x = pixel // w, pixel % w
+    y0, x0 = y - y % every, x - x % every
+    # the next sample row and column (past the frame's edge: the pixel's own, where it lies on it, else none)
+    y1 = np.where(y0 + every < h, y0 + every, np.where(y == y0, y0, -1))
+    x1 = np.where(x0 + every < w, x0 + every, np.where(x == x0, x0, -1))
+    ok = (y1 >= 0) & (x1 >= 0)
+    y1, x1 = np.maximum(y1, 0), np.maximum(x1, 0)
+    corners = [frame * h * w + yy * w + xx for yy, xx in ((y0, x0), (y0, x1), (y1, x0), (y1, x1))]
+    for corner in corners:  # the same reason at every corner: a failed one's stand-in is looked up widely blurred
+        ok &= (reason[corner] == reason[corners[0]]) & (first_layer[corner] == first_layer[pixels])
+    texels = [b.ndc_of(frame, position[corner]) * np.array([w / 2, h / 2], _F32) for corner in corners]
+    spread = np.max(texels, axis=0) - np.min(texels, axis=0)
+    ok &= (spread.max(-1) <= SAMPLE_SPREAD * every) & np.all(np.isfinite(spread), -1)
+    wy = ((y - y0) / every).astype(_F32)[:, None]
+    wx = ((x - x0) / every).astype(_F32)[:, None]
+    mixed = ((1 - wy) * ((1 - wx) * position[corners[0]] + wx * position[corners[1]])
+             + wy * ((1 - wx) * position[corners[2]] + wx * position[corners[3]]))
+    return ok, mixed[ok], reason[corners[0]][ok]
+
+
 def prior_channels(inputs: dict, bounds: SceneBounds, options: AnalyticOptions | None = None,
-                   tables: FrameTables | None = None) -> np.ndarray:
+                   tables: FrameTables | None = None, trace_every: int = 1) -> np.ndarray:
     """(N, PRIOR_CHANNELS, H, W) float32, B's ``prior`` input (ml/refraction/prior.py): the prior's position
     (normalised by ``bounds``), its NDC, validity and one-hot failure reason (formats/refraction_prior.PRIOR_LAYOUT).
 
     Where the prior failed the position is the opaque point at the pixel (refraction ignored): B learns
     better from it than from analytic_refraction's stand-in there (bench/results/design_choices.md).
     """
-    return prior_channels_and_stand_in(inputs, bounds, options, tables)[0]
+    return prior_channels_and_stand_in(inputs, bounds, options, tables, trace_every)[0]
 
 
 def prior_channels_and_stand_in(inputs: dict, bounds: SceneBounds, options: AnalyticOptions | None = None,
-                                tables: FrameTables | None = None) -> tuple[np.ndarray, np.ndarray]:
+                                tables: FrameTables | None = None, trace_every: int = 1
+                                ) -> tuple[np.ndarray, np.ndarray]:
     """(prior_channels' array, (N, 3, H, W) world: analytic_refraction's position, its stand-in where the prior
     failed), from one trace (``tables``: the frame's FrameTables where the caller has them). The preview without
     its EEVEE comparison looks the stand-in up there."""
     batch = _batched(inputs)
-    traced = analytic_refraction(inputs, bounds, options, tables=tables)
-    valid = traced["valid"]
-    opaque = bounds.denormalise(np.asarray(batch["opaque"], _F32)[:, _OPAQUE_POSITION])
-    position = np.where(valid, traced["position"], opaque)
-    ndc = np.stack([project_to_ndc(position[i], batch["V"][i], batch["P"][i])[0] for i in range(len(position))])
-    reason = traced["reason"]
-    channels = [bounds.normalise(position), ndc, valid, reason == REASON_OFF_SCREEN, reason == REASON_NO_HIT,
-                reason == REASON_TIR]
-    return np.concatenate([np.asarray(c, _F32) for c in channels], axis=1), traced["position"]
+    traced = analytic_refraction(inputs, bounds, options, tables=tables, trace_every=trace_every)
+    valid, reason = traced["valid"], traced["reason"]
+    # each channel written into its place (at 1920x1080 the frame-sized temporaries cost more than the arithmetic);
+    # bounds' denormalise and normalise, in their order of operations
+    channels = np.empty((len(valid), PRIOR_CHANNELS) + valid.shape[-2:], _F32)
+    low, high = (np.asarray(v, _F32).reshape(3, 1, 1) for v in (bounds.low, bounds.high))
+    position = channels[:, PRIOR_POSITION]
+    position[...] = np.asarray(batch["opaque"], _F32)[:, _OPAQUE_POSITION]  # the opaque point where the prior failed
+    position += _F32(1.0)
+    position *= _F32(0.5)
+    position *= high - low
+    position += low
+    np.copyto(position, traced["position"], where=valid)
+    for i in range(len(position)):
+        channels[i, PRIOR_NDC] = project_to_ndc(position[i], batch["V"][i], batch["P"][i])[0]
+    position -= low
+    position /= high - low
+    position *= _F32(2.0)
+    position -= _F32(1.0)
+    for name, where in (("valid", valid), ("off_screen", reason == REASON_OFF_SCREEN),
+                        ("no_hit", reason == REASON_NO_HIT), ("tir", reason == REASON_TIR)):
+        channels[:, layout_slice(PRIOR_LAYOUT, name)] = where
+    return channels, traced["position"]
 
 
 def opaque_marcher(inputs: dict, bounds: SceneBounds, options: AnalyticOptions | None = None,

@@ -187,7 +187,8 @@ def prior_and_stand_in(network: OnnxNetwork, inputs: dict[str, np.ndarray],
     them for its other traces."""
     if network.bounds is None:
         raise SsnrbError(f"{network.path}: the analytic prior needs the scene bounds, which its config lacks")
-    return analytic_prior.prior_channels_and_stand_in(inputs, network.bounds, tables=tables)
+    return analytic_prior.prior_channels_and_stand_in(
+        inputs, network.bounds, tables=tables, trace_every=analytic_prior.trace_every_for(*inputs["glass_mask"].shape[-2:]))
 
 
 def trained_resolution(network: OnnxNetwork) -> int:

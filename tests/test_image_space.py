@@ -151,3 +151,43 @@ def test_one_frames_tables_serve_the_prior_and_the_mirrored_rays(synthetic_datas
     wider = SceneBounds(tuple(x - 1 for x in bounds.low), bounds.high)
     with pytest.raises(ValueError, match="scene box"):
         analytic_prior.opaque_marcher(inputs, wider, tables=tables)
+
+
+def test_a_large_frame_traced_on_a_sample_grid_keeps_the_exact_tracers_answer(monkeypatch):
+    """A frame whose larger side is 1280 px or more is traced on every k-th row and column (trace_every_for); its other
+    glass pixels
+    take their four samples' mix where those ended alike, close together on screen, else are traced themselves.
+    Against tests/synthetic_dataset.py's exact sphere tracer, 960x540, k = 3: as many pixels within 1e-2 as every
+    pixel traced, less 0.4 % (measured 0.9909 against 0.9920); the sample grid's own pixels answer as in the full
+    trace, bit for bit. Broken: mixing the samples however far apart they land (0.936)."""
+    from synthetic_dataset import frame_state, render_frame
+
+    from ssnrb.formats.frames import CAMERA_PROJECTION_KEY, CAMERA_VIEW_KEY
+
+    width, height, every = 960, 540, 3
+    assert analytic_prior.trace_every_for(height, width) == 1 and analytic_prior.trace_every_for(1080, 1920) == 3
+    channels, screen, meta, _ = render_frame(frame_state(0, 0), width, 1, height=height)
+    frame = {**channels, **screen, CAMERA_VIEW_KEY: np.asarray(meta["camera"]["view"]),
+             CAMERA_PROJECTION_KEY: np.asarray(meta["camera"]["projection"])}
+    inputs = generator_inputs(frame, 2, SYNTHETIC_BOUNDS)
+    tables = analytic_prior.FrameTables(inputs, SYNTHETIC_BOUNDS)
+    target = np.stack([channels[f"target.position.{c}"] for c in "xyz"])
+    glass = (inputs["glass_mask"][0] > 0.5) & (channels["target.valid"] > 0.5)
+
+    def within(traced):
+        both = glass & traced["valid"][0, 0]
+        return float(np.mean(np.linalg.norm(traced["position"][0] - target, axis=0)[both] < 1e-2)), int(both.sum())
+
+    full = analytic_prior.analytic_refraction(inputs, SYNTHETIC_BOUNDS, tables=tables)
+    sampled = analytic_prior.analytic_refraction(inputs, SYNTHETIC_BOUNDS, tables=tables, trace_every=every)
+    (exact, pixels), (on_grid, _) = within(full), within(sampled)
+    print(f"every pixel traced {exact:.4f}, on a grid of spacing {every} {on_grid:.4f} of {pixels}")
+    assert pixels > 30000 and exact > 0.99 and on_grid >= exact - 0.004
+    grid = np.s_[..., ::every, ::every]
+    assert np.array_equal(sampled["position"][grid], full["position"][grid])
+    assert np.array_equal(sampled["reason"][grid], full["reason"][grid])
+    assert np.mean(sampled["reason"] == full["reason"]) > 0.999
+    monkeypatch.setattr(analytic_prior, "SAMPLE_SPREAD", np.inf)
+    broken, _ = within(analytic_prior.analytic_refraction(inputs, SYNTHETIC_BOUNDS, tables=tables, trace_every=every))
+    print(f"  broken (samples mixed however far apart): {broken:.4f}")
+    assert broken < exact - 0.03
