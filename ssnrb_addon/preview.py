@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import json
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -42,6 +43,8 @@ REFRACTION_IMAGE = "SSNRB Refraction"
 EEVEE_IMAGE = "SSNRB EEVEE"
 PREVIEW_IMAGE = "SSNRB Preview"
 CYCLES_IMAGE = "SSNRB Cycles"
+# glass pixels from which shade_glass computes the refracted lookup and the mirrored rays on two threads
+PARALLEL_SHADING_PIXELS = 1 << 16
 
 
 @dataclass
@@ -251,7 +254,6 @@ def shade_glass(gbuffer: dict, inputs: dict, camera: dict, points, lit: np.ndarr
                                  height, inputs["P"])
     if blur_floor is not None:
         sigma = np.maximum(sigma, np.asarray(blur_floor, np.float32)[covered])
-    refraction = np.zeros(lit.shape, np.float32)
     smooth = surface.roughness <= gs.LIGHT_ROUGHNESS_LIMIT
 
     def with_lights(values, where, origins, directions, reach, seen_by):
@@ -261,17 +263,23 @@ def shade_glass(gbuffer: dict, inputs: dict, camera: dict, points, lit: np.ndarr
         seen, radiance = gs.emitter_hits(lights, origins, directions, reach, seen_by)
         return np.where((seen & smooth[where])[:, None], radiance, values)
 
-    refraction[covered] = with_lights(gs.BlurPyramid(lit, float(sigma.max(initial=0.0))).read(x, y, sigma), covered,
-                                      exits, towards / np.maximum(exit_to_hit, 1e-12)[:, None], exit_to_hit,
-                                      "transmission")
-    if escaped is not None and np.any(escaped):
-        leaving = gs.exit_directions(surface, surface.back_normal) if escaped_directions is None \
-            else np.asarray(escaped_directions, np.float32)
-        refraction[escaped] = with_lights(world(leaving[escaped]), escaped, surface.exit[escaped], leaving[escaped],
-                                          np.full(int(escaped.sum()), np.inf), "transmission")
+    def refracted():
+        refraction = np.zeros(lit.shape, np.float32)
+        refraction[covered] = with_lights(gs.BlurPyramid(lit, float(sigma.max(initial=0.0))).read(x, y, sigma),
+                                          covered, exits, towards / np.maximum(exit_to_hit, 1e-12)[:, None],
+                                          exit_to_hit, "transmission")
+        if escaped is not None and np.any(escaped):
+            leaving = gs.exit_directions(surface, surface.back_normal) if escaped_directions is None \
+                else np.asarray(escaped_directions, np.float32)
+            refraction[escaped] = with_lights(world(leaving[escaped]), escaped, surface.exit[escaped],
+                                              leaving[escaped], np.full(int(escaped.sum()), np.inf), "transmission")
+        return refraction
 
-    reflection = np.zeros(lit.shape, np.float32)
-    if covered.any():  # the mirrored ray's first opaque hit on screen, else the world along it
+    def reflected():
+        """The mirrored ray's first opaque hit on screen, else the world along it."""
+        reflection = np.zeros(lit.shape, np.float32)
+        if not covered.any():
+            return reflection
         scale = float(np.linalg.norm(np.subtract(bounds.high, bounds.low)))
         march_to_opaque = opaque_marcher(inputs, bounds, tables=tables)  # tables built once for every ray
 
@@ -288,19 +296,26 @@ def shade_glass(gbuffer: dict, inputs: dict, camera: dict, points, lit: np.ndarr
             hit, position = march_to_opaque(origins, directions)
             hit_ndc, on_screen = project_to_ndc(position.T[:, :, None], inputs["V"], inputs["P"])
             rx, ry = gs.ndc_to_texel(hit_ndc[:, :, 0], width, height)
-            reflected = np.where((hit & on_screen[0, :, 0])[:, None], gs.bilinear(lit, rx, ry), world(directions))
+            seen = np.where((hit & on_screen[0, :, 0])[:, None], gs.bilinear(lit, rx, ry), world(directions))
             reach = np.where(hit, np.linalg.norm(position - origins, axis=-1),
                              np.float32(gs.REFLECTION_REACH_CAP * scale))
-            return np.concatenate([reflected, reach[:, None]], axis=1)
+            return np.concatenate([seen, reach[:, None]], axis=1)
 
-        if reflection_factor is None:
-            reflection_factor = gs.reflection_factor(height, width)
-        if reflection_factor == 1:
+        factor = gs.reflection_factor(height, width) if reflection_factor is None else reflection_factor
+        if factor == 1:
             traced = reflected_at(covered)
         else:  # the lights below stay at every pixel: a highlight is smaller than the mirrored rays' spacing
-            traced = gs.upsampled_reflection(reflected_at, covered, inputs["glass"], reflection_factor)[covered]
+            traced = gs.upsampled_reflection(reflected_at, covered, inputs["glass"], factor)[covered]
         reflection[covered] = with_lights(traced[:, :3], covered, starts, mirrored, traced[:, 3],  # nearer than
                                           "glossy")                                                # the opaque hit
+        return reflection
+
+    if int(covered.sum()) >= PARALLEL_SHADING_PIXELS:  # numpy lets go of the GIL in its loops: one half a core
+        with ThreadPoolExecutor(max_workers=2) as pool:
+            halves = pool.submit(refracted), pool.submit(reflected)
+            refraction, reflection = (half.result() for half in halves)
+    else:
+        refraction, reflection = refracted(), reflected()
     glass = gs.composite_glass(surface, refraction, reflection, fresnel=fresnel, transmittance=transmittance,
                                back_fresnel=back_fresnel)
     return {"glass": glass, "surface": surface, "refraction": refraction, "reflection": reflection}

@@ -61,6 +61,24 @@ def test_without_the_comparison_the_prior_s_stand_in_is_looked_up_blurred_where_
     assert shown_l1 < 0.9 * world_l1 and shown_l1 < 0.97 * sharp_l1
 
 
+def test_the_shading_on_two_threads_is_the_shading_on_one(bunny, monkeypatch):
+    """A large frame's refracted lookup and mirrored rays are shaded on two threads (PARALLEL_SHADING_PIXELS): the
+    same composite, bit for bit, as one after the other."""
+    from ssnrb.ssnrb_addon import preview
+
+    frame = bunny["frame"]
+    args = (frame.gbuffer, frame.inputs, frame.camera, bunny["stand_in"].points, frame.images["lit"], bunny["optics"],
+            bunny["world"], bunny["bounds"])
+    kwargs = {"lights": frame.lights, "blur_floor": bunny["stand_in"].sigma, "reflection_factor": 2}
+    assert bunny["glass"].sum() < preview.PARALLEL_SHADING_PIXELS
+    alone = preview.shade_glass(*args, **kwargs)
+    monkeypatch.setattr(preview, "PARALLEL_SHADING_PIXELS", 1)
+    threaded = preview.shade_glass(*args, **kwargs)
+    assert alone["reflection"].any() and alone["refraction"].any()
+    for name in ("glass", "refraction", "reflection"):
+        assert np.array_equal(threaded[name], alone[name]), name
+
+
 def test_with_the_comparison_eevee_s_own_refraction_fills_where_the_prior_fails(bunny):
     from ssnrb.ssnrb_addon.preview import shade_composite
 
