@@ -55,6 +55,24 @@ def glass_guide(glass: np.ndarray) -> np.ndarray:
                            coverage.sum(1) * (4 * GUIDE_SIGMA)], axis=1)
 
 
+class GlassGuide:
+    """glass_guide's channels read at the pixels guided_upsample asks for, not made for the whole frame: at 1920x1080
+    its 7 channels are 58 MB, of which the upsampling reads the glass pixels' and the low-resolution grid's."""
+
+    def __init__(self, glass: np.ndarray):
+        self.glass = np.asarray(glass)  # (N, L, Cg, H, W)
+        n, _, _, height, width = self.glass.shape
+        self.shape = (n, 7, height, width)
+
+    def at(self, flat: np.ndarray) -> np.ndarray:
+        """(7, M): the guide at ``flat`` indices of the (N, H, W) frame, equal to glass_guide's values there."""
+        n, layers, channels, height, width = self.glass.shape
+        frame, pixel = np.divmod(np.asarray(flat, np.int64), height * width)
+        picked = self.glass.reshape(n, layers, channels, height * width)[frame, :, :, pixel]  # (M, L, Cg)
+        picked = picked.transpose(1, 2, 0)[:, :, None]  # (L, Cg, 1, M): glass_guide's axes, a frame of M pixels
+        return glass_guide(picked[None])[0, :, 0]
+
+
 def frame_guide(opaque: np.ndarray, glass: np.ndarray) -> np.ndarray:
     """(N, 14, H, W): the opaque surface's position, normal and coverage beside ``glass_guide``: R's shading
     changes at opaque silhouettes and creases as well as at the glass's."""
@@ -63,35 +81,49 @@ def frame_guide(opaque: np.ndarray, glass: np.ndarray) -> np.ndarray:
                            coverage * (4 * GUIDE_SIGMA), glass_guide(glass)], axis=1)
 
 
-def guided_upsample(low: np.ndarray, guide: np.ndarray, factor: int, sigma: float = GUIDE_SIGMA,
-                    where: np.ndarray | None = None, low_weight: np.ndarray | None = None) -> np.ndarray:
+def guided_upsample(low: np.ndarray, guide, factor: int, sigma: float = GUIDE_SIGMA,
+                    where: np.ndarray | None = None, low_weight: np.ndarray | None = None,
+                    compact: bool = False) -> np.ndarray:
     """Joint bilateral upsampling of ``low`` (N, C, h, w), ``point_sampled`` at ``factor`` from an image the size of
-    ``guide`` (N, G, H, W), to (N, C, H, W), in ``low``'s dtype. ``low_weight`` (N, h, w): a weight per
-    low-resolution value (0 where it has none). Where every neighbour's weight vanishes, and outside ``where``
-    ((N, H, W) or (H, W) bool: the pixels that need it), the low-resolution value of the pixel's cell stands."""
+    ``guide`` (N, G, H, W, or a GlassGuide), to (N, C, H, W), in ``low``'s dtype. ``low_weight`` (N, h, w): a weight
+    per low-resolution value (0 where it has none). Where every neighbour's weight vanishes, and outside ``where``
+    ((N, H, W) or (H, W) bool: the pixels that need it), the low-resolution value of the pixel's cell stands.
+    ``compact``: only the ``where`` pixels' values, (C, M) in np.nonzero's order, no frame-sized array made."""
     n, channels, h, w = low.shape
     height, width = guide.shape[-2:]
-    if factor == 1:
+    if factor == 1 and not compact:
         return low
     start = factor // 2
-    cell_rows = np.minimum(np.arange(height) // factor, h - 1)
-    cell_cols = np.minimum(np.arange(width) // factor, w - 1)
-    result = np.take(np.take(low, cell_rows, axis=2), cell_cols, axis=3)  # the cell's value (nearest); C-ordered
     chosen = np.ones((n, height, width), bool) if where is None else np.broadcast_to(where, (n, height, width))
     frame, row, col = np.nonzero(chosen)
-    if not len(frame):
-        return result
+    if factor == 1:
+        return np.ascontiguousarray(low[frame, :, row, col].T)
     dtype = low.dtype
     guides = guide.shape[1]
+    cell_row, cell_col = row // factor, col // factor
+    if compact:  # the cell's value (nearest) of the chosen pixels only
+        result = np.ascontiguousarray(low[frame, :, np.minimum(cell_row, h - 1), np.minimum(cell_col, w - 1)].T)
+    else:
+        cell_rows = np.minimum(np.arange(height) // factor, h - 1)
+        cell_cols = np.minimum(np.arange(width) // factor, w - 1)
+        result = np.take(np.take(low, cell_rows, axis=2), cell_cols, axis=3)  # the cell's value (nearest); C-ordered
+    if not len(frame):
+        return result
+    here = (frame * height + row) * width + col
     # channels first, the pixels on the last axis (numpy's loops are slow over a short last axis)
-    guide_low = np.ascontiguousarray(point_sampled(guide, factor).transpose(1, 0, 2, 3), dtype).reshape(guides, -1)
+    if isinstance(guide, GlassGuide):
+        grid = np.arange(n)[:, None, None] * height * width + (np.arange(start, height, factor)[:, None] * width
+                                                               + np.arange(start, width, factor))[None]
+        guide_low = guide.at(grid.reshape(-1)).astype(dtype, copy=False)
+        guide_here = guide.at(here).astype(dtype, copy=False)  # (G, M)
+    else:
+        guide_low = np.ascontiguousarray(point_sampled(guide, factor).transpose(1, 0, 2, 3), dtype).reshape(guides, -1)
+        guide_here = np.take(guide.reshape(guide.shape[0], guides, height * width).transpose(1, 0, 2)
+                             .reshape(guides, -1) if n > 1 else guide.reshape(guides, -1), here,
+                             axis=1).astype(dtype, copy=False)  # (G, M)
     values_low = np.ascontiguousarray(low.transpose(1, 0, 2, 3)).reshape(channels, -1)
     weight_low = None if low_weight is None else np.asarray(low_weight, dtype).reshape(n * h * w)
-    here = (frame * height + row) * width + col
-    guide_here = np.take(guide.reshape(guide.shape[0], guides, height * width).transpose(1, 0, 2).reshape(guides, -1)
-                         if n > 1 else guide.reshape(guides, -1), here, axis=1).astype(dtype, copy=False)  # (G, M)
     # low-resolution pixel j holds full-resolution pixel j * factor + start; pixel i lies at (i - start) / factor
-    cell_row, cell_col = row // factor, col // factor
     u, v = ((row - start) / factor - cell_row).astype(dtype), ((col - start) / factor - cell_col).astype(dtype)
     scale = dtype.type(-1.0 / (2 * sigma * sigma))
     numerator = np.zeros((channels, len(frame)), dtype)
@@ -120,7 +152,9 @@ def guided_upsample(low: np.ndarray, guide: np.ndarray, factor: int, sigma: floa
             denominator[near] += weight
     kept = np.flatnonzero(denominator > 1e-8)
     smooth = numerator[:, kept] / denominator[kept]
-    if n == 1:
+    if compact:
+        result[:, kept] = smooth
+    elif n == 1:
         flat = result.reshape(channels, height * width)  # a view: np.take's result is C-ordered
         flat[:, here[kept]] = smooth
     else:

@@ -198,28 +198,56 @@ def _normalised(v: np.ndarray) -> np.ndarray:
     return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), _F32(1e-12))
 
 
-@dataclass
-class GlassSurface:
-    """Per pixel of the frame, what the shading needs of its glass (HxW or HxWx3, channels last)."""
+# GlassSurface's fields: what each holds per glass pixel, and its value where there is no glass
+_SURFACE_FIELDS = {
+    "mask": False,          # bool: a glass front is seen
+    "position": 0.0,        # the nearest front, world
+    "exit": 0.0,            # that layer's back (where the refracted ray leaves), world; the front if none
+    "back_normal": 0.0,     # that layer's back normal (outward; zero where it has no back)
+    "normal": 0.0,          # its normal, turned towards the camera
+    "view": 0.0,            # unit camera ray through the pixel
+    "ior": 1.0,             # of the nearest front's object
+    "fresnel": 0.0,         # F at the nearest front
+    "back_fresnel": 0.0,    # F where the refracted ray meets that layer's back (0 without one, or under TIR)
+    "transmittance": 1.0,   # T (3): colours per interface and Beer–Lambert over every crossed layer
+    "absorbed": 1.0,        # Beer–Lambert alone (3): what EEVEE's own refraction lacks (BLENDER_5_NOTES §14)
+    "roughness": 0.0,       # of the nearest front's object
+}
 
-    mask: np.ndarray            # bool: a glass front is seen
-    position: np.ndarray        # the nearest front, world
-    exit: np.ndarray            # that layer's back (where the refracted ray leaves), world; the front if none
-    back_normal: np.ndarray     # that layer's back normal (outward; zero where it has no back)
-    normal: np.ndarray          # its normal, turned towards the camera
-    view: np.ndarray            # unit camera ray through the pixel
-    ior: np.ndarray             # of the nearest front's object (1 where no glass)
-    fresnel: np.ndarray         # F at the nearest front
-    back_fresnel: np.ndarray    # F where the refracted ray meets that layer's back (0 without one, or under TIR)
-    transmittance: np.ndarray   # T (3): colours per interface and Beer–Lambert over every crossed layer
-    absorbed: np.ndarray        # Beer–Lambert alone (3): what EEVEE's own refraction lacks (BLENDER_5_NOTES §14)
-    roughness: np.ndarray       # of the nearest front's object
+
+class GlassSurface:
+    """Per pixel of the frame, what the shading needs of its glass (_SURFACE_FIELDS). Held on the glass pixels only:
+    ``at(name)`` gives a field's values there ((M,) or (M, 3), in the order of the frame's glass pixels, row by row);
+    the field's attribute (``surface.exit``) is its frame-sized image (HxW or HxWx3, channels last, the no-glass value
+    elsewhere), made on first use. At 1920x1080 the twelve images are 230 MB, which the preview's shading never
+    needs: fresh memory is what costs there."""
+
+    def __init__(self, shape: tuple[int, int], pixels: np.ndarray, values: dict):
+        self.shape, self.pixels, self._values, self._images = tuple(shape), pixels, values, {}
+
+    def at(self, name: str) -> np.ndarray:
+        """The field's values on the glass pixels."""
+        return self._values[name]
+
+    def image(self, name: str) -> np.ndarray:
+        """The field's frame-sized image (made once)."""
+        if name not in self._images:
+            values = self._values[name]
+            out = np.full((self.shape[0] * self.shape[1],) + values.shape[1:], _SURFACE_FIELDS[name], values.dtype)
+            out[self.pixels] = values
+            self._images[name] = out.reshape(self.shape + values.shape[1:])
+        return self._images[name]
+
+    def __getattr__(self, name: str) -> np.ndarray:
+        if name.startswith("_") or name not in _SURFACE_FIELDS:
+            raise AttributeError(name)
+        return self.image(name)
 
 
 def glass_surface(frame: dict, eye, optics: list[GlassOptics]) -> GlassSurface:
     """``frame``: the decoded G-buffer (render.FrameRenderer.decode's names, glass{slot}.* or peel{k}.*), ``eye``
-    the camera position (3,), ``optics`` one entry per glass slot. Computed on the pixels some glass covers, the rest
-    filled with what no glass gives (the work follows the glass, not the frame)."""
+    the camera position (3,), ``optics`` one entry per glass slot. Computed and held on the pixels some glass covers
+    (the work follows the glass, not the frame)."""
     height, width = frame["opaque.coverage"].shape
     eye = np.asarray(eye, _F32)
     # the glass layers: one per glass slot, or depth peels naming their slot (formats/glass_peels.py)
@@ -285,24 +313,13 @@ def glass_surface(frame: dict, eye, optics: list[GlassOptics]) -> GlassSurface:
     has_back = length_first(back_normal) > 0.5
     back_fresnel = np.where(mask & has_back & (back < 1.0), back, 0.0).astype(_F32)
 
-    def image(values, fill, vector=False):
-        """The glass pixels' values ((count,), or (3, count) where ``vector``) in a frame-sized array (HxW, or
-        HxWx3), ``fill`` elsewhere."""
-        values = np.asarray(values)
-        out = np.full((height * width,) + ((3,) if vector else ()), fill, values.dtype)
-        if vector:
-            for c in range(3):
-                out[pixels, c] = values[c]
-        else:
-            out[pixels] = values
-        return out.reshape((height, width) + out.shape[1:])
-
-    return GlassSurface(mask=image(mask, False), position=image(position, 0.0, True),
-                        exit=image(exit_point, 0.0, True), back_normal=image(back_normal, 0.0, True),
-                        normal=image(normal, 0.0, True), view=image(view, 0.0, True), ior=image(ior, 1.0),
-                        fresnel=image(fresnel, 0.0), back_fresnel=image(back_fresnel, 0.0),
-                        transmittance=image(transmittance, 1.0, True), absorbed=image(absorbed, 1.0, True),
-                        roughness=image(roughness, 0.0))
+    on_glass = {"mask": mask, "position": position, "exit": exit_point, "back_normal": back_normal, "normal": normal,
+                "view": view, "ior": ior, "fresnel": fresnel, "back_fresnel": back_fresnel,
+                "transmittance": transmittance, "absorbed": absorbed, "roughness": roughness}
+    # the pixels whose nearest front was found (a covered layer of no finite distance has none), components last
+    return GlassSurface((height, width), pixels[mask],
+                        {name: np.ascontiguousarray((values.T if values.ndim == 2 else values)[mask])
+                         for name, values in on_glass.items()})
 
 
 def _refract(direction: np.ndarray, normal: np.ndarray, eta) -> tuple[np.ndarray, np.ndarray]:
@@ -336,7 +353,12 @@ def exit_directions(surface: GlassSurface, back_normal: np.ndarray) -> np.ndarra
 
 def reflected_directions(surface: GlassSurface, pixels: np.ndarray | None = None) -> np.ndarray:
     """The mirrored view ray at the nearest front, (H,W,3), or (M,3) at the ``pixels`` (HxW bool) only."""
-    v, n = (surface.view, surface.normal) if pixels is None else (surface.view[pixels], surface.normal[pixels])
+    if pixels is None:
+        v, n = surface.view, surface.normal
+    elif pixels is surface.mask:  # every glass pixel: their values as held
+        v, n = surface.at("view"), surface.at("normal")
+    else:
+        v, n = surface.view[pixels], surface.normal[pixels]
     return _normalised(v - 2.0 * np.sum(v * n, axis=-1, keepdims=True) * n)
 
 
@@ -358,11 +380,12 @@ def upsampled_reflection(reflected_at, covered: np.ndarray, glass: np.ndarray, f
     low = np.zeros((1, channels + 1) + upsample.point_sampled(covered, factor).shape, np.float32)
     low[0, :channels, sampled[start::factor, start::factor]] = values  # (K, C): the mask's axis comes first
     low[0, channels] = sampled[start::factor, start::factor]
-    up = upsample.guided_upsample(low, upsample.glass_guide(glass[None]), factor, where=covered,
-                                  low_weight=low[:, channels])[0]
+    up = upsample.guided_upsample(low, upsample.GlassGuide(glass[None]), factor, where=covered,
+                                  low_weight=low[:, channels], compact=True)  # (C + 1, the covered pixels)
     reflection = np.zeros(covered.shape + (channels,), np.float32)
-    reflection[covered] = up[:channels, covered].T
-    alone = covered & (up[channels] < 0.5)
+    reflection[covered] = up[:channels].T
+    alone = np.zeros_like(covered)
+    alone[covered] = up[channels] < 0.5
     if alone.any():
         reflection[alone] = reflected_at(alone)
     return reflection
@@ -391,16 +414,16 @@ def composite_glass(surface: GlassSurface, refraction: np.ndarray, reflection: n
     ``back_fresnel`` also takes (1 − F_back) off the refraction: physically the second interface's loss, but
     off by default, since it measured worse against Cycles (whose light reflected inside the glass leaves
     through it elsewhere; bench/results/design_choices.md)."""
-    mask = surface.mask
-    zero = np.zeros(int(mask.sum()), _F32)
-    f = surface.fresnel[mask] if fresnel else zero  # on the glass pixels only, channel by channel
-    f_back = surface.back_fresnel[mask] if fresnel and back_fresnel else zero
-    t = surface.transmittance[mask] if transmittance else np.ones((len(zero), 3), _F32)
-    reflection, refraction = reflection[mask], refraction[mask]
-    glass = np.zeros(mask.shape + (3,), _F32)
+    pixels = surface.pixels
+    zero = np.zeros(len(pixels), _F32)
+    f = surface.at("fresnel") if fresnel else zero  # on the glass pixels only, channel by channel
+    f_back = surface.at("back_fresnel") if fresnel and back_fresnel else zero
+    t = surface.at("transmittance") if transmittance else np.ones((len(zero), 3), _F32)
+    reflection, refraction = (np.take(image.reshape(-1, 3), pixels, axis=0) for image in (reflection, refraction))
+    glass = np.zeros((surface.shape[0] * surface.shape[1], 3), _F32)
     for c in range(3):
-        glass[mask, c] = f * reflection[:, c] + (1.0 - f) * (1.0 - f_back) * t[:, c] * refraction[:, c]
-    return glass
+        glass[pixels, c] = f * reflection[:, c] + (1.0 - f) * (1.0 - f_back) * t[:, c] * refraction[:, c]
+    return glass.reshape(surface.shape + (3,))
 
 
 class WorldMap:

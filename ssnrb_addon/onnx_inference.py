@@ -240,7 +240,7 @@ def predict_rbuffer(network: OnnxNetwork, inputs: dict[str, np.ndarray], object_
         offset = output[:, :3] - upsample.point_sampled(base, factor)
         glass = inputs["glass_mask"][None, 0] > 0.5
         if offset.any():  # B of size none is its base exactly
-            offset = upsample.guided_upsample(offset, upsample.glass_guide(feed["glass"]), factor, where=glass)
+            offset = upsample.guided_upsample(offset, upsample.GlassGuide(feed["glass"]), factor, where=glass)
             output = base + offset
         else:
             output = base.copy()

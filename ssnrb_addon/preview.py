@@ -247,14 +247,15 @@ def shade_glass(gbuffer: dict, inputs: dict, camera: dict, points, lit: np.ndarr
     points = np.asarray(points, np.float32)[:, covered][:, :, None]  # (3, M, 1)
     ndc, _ = project_to_ndc(points, inputs["V"], inputs["P"])
     x, y = gs.ndc_to_texel(ndc[:, :, 0], width, height)
-    exits = surface.exit[covered]
+    exits = surface.at("exit")  # the glass pixels' values, in covered's order
     towards = points[:, :, 0].T - exits  # the refracted ray after the glass, to its point
     exit_to_hit = np.linalg.norm(towards, axis=-1)
-    sigma = gs.blur_sigma_pixels(surface.roughness[covered], exit_to_hit, camera_depth(points, inputs["V"])[0, :, 0],
+    sigma = gs.blur_sigma_pixels(surface.at("roughness"), exit_to_hit, camera_depth(points, inputs["V"])[0, :, 0],
                                  height, inputs["P"])
     if blur_floor is not None:
         sigma = np.maximum(sigma, np.asarray(blur_floor, np.float32)[covered])
-    smooth = surface.roughness <= gs.LIGHT_ROUGHNESS_LIMIT
+    smooth = np.ones(covered.shape, bool)  # no glass: roughness 0
+    smooth.reshape(-1)[surface.pixels] = surface.at("roughness") <= gs.LIGHT_ROUGHNESS_LIMIT
 
     def with_lights(values, where, origins, directions, reach, seen_by):
         """``values`` (M, 3) of the ``where`` pixels, a light's radiance where their smooth glass's ray meets one."""
@@ -285,7 +286,7 @@ def shade_glass(gbuffer: dict, inputs: dict, camera: dict, points, lit: np.ndarr
 
         # every glass pixel's mirrored ray, made once; ray_of: a pixel's row in them
         mirrored = gs.reflected_directions(surface, covered)
-        starts = surface.position[covered] + mirrored * np.float32(1e-3 * scale)
+        starts = surface.at("position") + mirrored * np.float32(1e-3 * scale)
         ray_of = np.full(covered.shape, -1, np.int64)
         ray_of[covered] = np.arange(len(mirrored))
 

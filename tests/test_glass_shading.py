@@ -147,6 +147,28 @@ def test_the_composite_mixes_reflection_and_absorbed_refraction_by_fresnel():
     assert not np.allclose(gs.composite_glass(surface, refraction, reflection, transmittance=False), shaded)
 
 
+def test_the_surface_is_held_on_the_glass_pixels_and_its_images_fill_the_rest():
+    """GlassSurface keeps each field on the glass pixels (``at``), in the order of the frame's glass pixels, and
+    makes a field's frame-sized image on first use, the no-glass value elsewhere (ior 1, transmittance 1)."""
+    frame = _flat_glass_frame(height=6, width=7)
+    frame["glass0.coverage"][::2, 1:4] = 0.0
+    optics = [gs.GlassOptics(ior=1.5, colour=(0.9, 1.0, 1.0), absorption=(2.0, 0.5, 0.0))]
+    surface = gs.glass_surface(frame, (0.0, 0.0, 0.0), optics)
+    covered = frame["glass0.coverage"] > 0.5
+    assert np.array_equal(surface.mask, covered) and np.array_equal(surface.pixels, np.flatnonzero(covered))
+    for name, fill in (("ior", 1.0), ("transmittance", 1.0), ("exit", 0.0), ("fresnel", 0.0)):
+        image = surface.image(name)
+        assert image is getattr(surface, name)  # made once
+        assert np.array_equal(image[covered], surface.at(name))
+        assert np.all(image[~covered] == fill)
+    assert surface.at("ior").shape == (covered.sum(),) and surface.at("exit").shape == (covered.sum(), 3)
+    assert np.allclose(surface.at("ior"), 1.5)
+    mirrored = gs.reflected_directions(surface, surface.mask)  # from the held values
+    assert np.array_equal(mirrored, gs.reflected_directions(surface)[covered])
+    with pytest.raises(AttributeError):
+        surface.colour
+
+
 def test_a_grazing_view_reflects_more_and_mirrors_about_the_normal():
     frame = _flat_glass_frame(tilt=1.3)  # the pane turned 74 degrees away from the camera
     surface = gs.glass_surface(frame, (0.0, 0.0, 0.0), [gs.GlassOptics(ior=1.5)])

@@ -105,6 +105,28 @@ def test_only_the_pixels_asked_for_are_upsampled_and_the_rest_keep_their_cell_va
     assert numpy_upsample.guided_upsample(low.astype(np.float32), guide, 4).dtype == np.float32
 
 
+@pytest.mark.parametrize("factor", [1, 3, 7])
+def test_a_guide_read_at_the_pixels_and_a_compact_answer_equal_the_whole_frames(factor):
+    """The preview's large frames: GlassGuide reads glass_guide's channels at the pixels asked for, and ``compact``
+    answers the ``where`` pixels only; both give the frame-sized path's values, bit for bit (weighted samples too)."""
+    rng = np.random.default_rng(factor)
+    glass = rng.random((2, 3, 17, 19, 23)).astype(np.float32)
+    glass[:, :, 13] = rng.random((2, 3, 19, 23)) > 0.4  # coverage (formats/frames.GLASS_INPUT_LAYOUT)
+    guide = numpy_upsample.glass_guide(glass)
+    flat = rng.choice(2 * 19 * 23, 50, replace=False)
+    assert np.array_equal(numpy_upsample.GlassGuide(glass).at(flat),
+                          guide.transpose(1, 0, 2, 3).reshape(7, -1)[:, flat])
+    low_shape = (2, 4) + numpy_upsample.point_sampled(guide, factor).shape[-2:]
+    low, weight = rng.random(low_shape).astype(np.float32), (rng.random((2,) + low_shape[-2:]) > 0.3).astype(np.float32)
+    where = rng.random((2, 19, 23)) > 0.5
+    whole = numpy_upsample.guided_upsample(low, guide, factor, where=where, low_weight=weight)
+    lazy = numpy_upsample.guided_upsample(low, numpy_upsample.GlassGuide(glass), factor, where=where, low_weight=weight)
+    assert np.array_equal(lazy, whole)
+    compact = numpy_upsample.guided_upsample(low, numpy_upsample.GlassGuide(glass), factor, where=where,
+                                             low_weight=weight, compact=True)
+    assert np.array_equal(compact, whole.transpose(1, 0, 2, 3)[:, where])
+
+
 def test_the_internal_factor_is_the_larger_side_over_the_training_resolution():
     factor = numpy_upsample.internal_factor
     assert factor(144, 256, 64) == 4 and factor(256, 256, 64) == 4 and factor(1080, 1920, 64) == 30
