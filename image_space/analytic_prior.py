@@ -29,6 +29,9 @@ failed. The published methods it follows:
   the glass is marched against the opaque buffer too (an object passing through the glass).
   Where the ray hits nothing, the point where it first passes behind an opaque surface
   stands in (what the screen shows there).
+- At the preview's large sizes (from 1280 px) only a grid of every k-th glass pixel is traced
+  first; a pixel between four samples that ended alike and close together on screen takes
+  their mix, every other one is traced itself (``trace_every``).
 
 One implementation, in numpy float32: the trainer calls it through ml/refraction/analytic.py
 (tensors in and out), the Blender preview directly, so B sees at run time exactly the prior
@@ -62,6 +65,13 @@ RAYS_PER_TASK = 16384  # the most glass pixels traced together (bench/results/pr
 MIN_RAYS_PER_TASK = 16384  # the fewest a thread takes: on smaller slices the threads wait on Python's lock more
 # than they gain (bench/results/prior_speed.md)
 _INF = np.float32(np.inf)
+# the four samples around a pixel answer it where their points project within this many of the grid's spacings of
+# each other on screen (both axes): a refracted image magnified at most this much between them, with no edge inside
+SAMPLE_SPREAD = 4.0
+# the preview traces a frame on every k-th row and column, k = its larger side // PRIOR_TRACE_SIZE (so from 1280 px)
+# up to PRIOR_TRACE_EVERY_LIMIT (analytic_refraction's trace_every; bench/results/design_choices.md)
+PRIOR_TRACE_SIZE = 640
+PRIOR_TRACE_EVERY_LIMIT = 3
 FEW_RAYS = 512  # rays a march takes in one chunk of all its steps
 GLASS_MAP_LIMIT = 1 << 24  # layers x pixels up to which glass_row reads a map (4 bytes each), not the peels
 PER_PIXEL_GLASS_LAYERS = 1  # glass layers up to which the glass tables hold a row per pixel of each layer
@@ -1034,22 +1044,13 @@ def analytic_refraction(inputs: dict, bounds: SceneBounds, options: AnalyticOpti
     }
 
 
-# the four samples around a pixel answer it where their points project within this many of the grid's spacings of
-# each other on screen (both axes): a refracted image magnified at most this much between them, with no edge inside
-SAMPLE_SPREAD = 4.0
-# A frame this large or larger (its larger side, pixels) is traced on every k-th row and column, k its larger side //
-# PRIOR_TRACE_SIZE up to PRIOR_TRACE_EVERY_LIMIT (analytic_refraction's trace_every; bench/results/design_choices.md)
-PRIOR_TRACE_SIZE = 640
-PRIOR_TRACE_EVERY_LIMIT = 3
-
-
 def trace_every_for(height: int, width: int) -> int:
     """The sample grid's spacing analytic_refraction's trace_every takes for a height x width frame."""
     return int(min(PRIOR_TRACE_EVERY_LIMIT, max(1, max(height, width) // PRIOR_TRACE_SIZE)))
 
 
 def _between_samples(b: _Buffers, first_layer: np.ndarray, position: np.ndarray, reason: np.ndarray,
-                     pixels: np.ndarray, every: int) -> tuple[np.ndarray, np.ndarray]:
+                     pixels: np.ndarray, every: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The glass ``pixels`` (flat indices) that the traced samples at every ``every``-th row and column can answer:
     the four around the pixel ended for the same reason (``reason``: found a point, or failed alike, whose stand-in
     the preview looks up widely blurred: glass_shading.STAND_IN_SIGMA) through the same glass layer's front as the

@@ -4,7 +4,8 @@ tests/test_analytic.py holds the prior against a mesh ray tracer and exact spher
 through the trainer's entry (ml/refraction/analytic.py). Here: the trainer's tensors and the
 Blender preview's arrays of the same frame get the same channels (so B sees at run time the
 prior it was trained on), one frame is a batch of one, degenerate buffers raise no numpy
-warning, and no second implementation of the tracer exists anywhere in the package.
+warning, a large frame traced on a sample grid keeps the exact tracer's answer, and no second
+implementation of the tracer exists anywhere in the package.
 """
 
 import ast
