@@ -222,6 +222,8 @@ class GlassSurface:
     elsewhere), made on first use. At 1920x1080 the twelve images are 230 MB, which the preview's shading never
     needs: fresh memory is what costs there."""
 
+    FIELDS = tuple(_SURFACE_FIELDS)
+
     def __init__(self, shape: tuple[int, int], pixels: np.ndarray, values: dict):
         self.shape, self.pixels, self._values, self._images = tuple(shape), pixels, values, {}
 

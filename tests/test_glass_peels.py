@@ -134,8 +134,10 @@ def test_a_peel_frame_gives_the_per_object_inputs_and_glass_surface(synthetic_da
     eye = np.linalg.inv(frame[CAMERA_VIEW_KEY])[:3, 3]
     one, other = glass_shading.glass_surface(frame, eye, optics), glass_shading.glass_surface(packed, eye, optics)
     assert one.mask.sum() > 10
-    for field in one.__dataclass_fields__:
+    assert np.array_equal(one.pixels, other.pixels)
+    for field in glass_shading.GlassSurface.FIELDS:
         assert np.array_equal(getattr(one, field), getattr(other, field)), field
+        assert np.array_equal(one.at(field), other.at(field)), field
 
 
 @pytest.fixture(scope="module")
