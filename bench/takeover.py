@@ -44,7 +44,7 @@ def _pixels(dataset: Path, split: str, direct_b) -> dict:
     from ..formats.refraction_prior import PRIOR_LAYOUT
     from ..ml.data.refraction_frames import RefractionFrames, supervised_mask
     from ..ml.eval.rbuffer_metrics import mean_abs
-    from ..ml.eval.score import _result
+    from ..ml.eval.score import scored_result
     from ..ml.models.inference import rbuffer_from_output
     from ..ml.refraction.prior import PRIOR_POSITION, FramesWithPrior
     from ..ml.refraction.projection import lookup
@@ -59,7 +59,7 @@ def _pixels(dataset: Path, split: str, direct_b) -> dict:
             mask = supervised_mask(batch)[:, 0]
             prior = batch["prior"]
             from_prior = rbuffer_from_output("ssnrb", prior[:, PRIOR_POSITION], batch, frames.bounds)
-            from_b = _result(direct_b, batch, frames.bounds, None)
+            from_b = scored_result(direct_b, batch, frames.bounds, None)
             width = prior.shape[-1]
             albedo = batch["opaque"][:, layout_slice(OPAQUE_INPUT_LAYOUT, "albedo")]
             at_prior, at_b = lookup(albedo, from_prior["ndc"]), lookup(albedo, from_b["ndc"])
@@ -127,7 +127,7 @@ def measure_scene(work: Workspace, scene: str, seeds, steps: int) -> dict:
     import torch
 
     from ..formats import contract
-    from ..ml.eval.score import _load_run
+    from ..ml.eval.score import load_scored_run
 
     dataset = bake_dataset(work, scene)  # bench gate's, shared through the work folder
     jobs = [TrainJob(dataset, work.run_dir("takeover", f"{scene}_direct_seed{seed}"), "ssnrb", BAKE_SIZE, steps,
@@ -136,7 +136,7 @@ def measure_scene(work: Workspace, scene: str, seeds, steps: int) -> dict:
     manifest = contract.read_manifest(dataset)
     per_seed = []
     for seed, job in zip(seeds, jobs):
-        direct_b = _load_run(job.out, manifest, torch.device("cpu"))
+        direct_b = load_scored_run(job.out, manifest, torch.device("cpu"))
         train, test = _pixels(dataset, "train", direct_b), _pixels(dataset, "test", direct_b)
         handed = {other: learned_gate(train, test, other, seed) for other in ("identity", "direct_b")}
         per_seed.append({split: _scores(pixels, {other: picks[split] for other, picks in handed.items()})

@@ -39,7 +39,7 @@ SCORE_METHODS = ("analytic", "identity", "oracle")
 TIMING_REPEATS = 5
 
 
-class _Source:
+class ScoredSource:
     """One row: a reference method by name, or a trained B with what is known about its fit."""
 
     def __init__(self, name: str, method: str, model=None, notes=None):
@@ -47,7 +47,9 @@ class _Source:
         self.input_box = None  # the run's box where it differs from the dataset's
 
 
-def _load_run(path, manifest: dict, device) -> _Source:
+def load_scored_run(path, manifest: dict, device) -> ScoredSource:
+    """A trained B run (a folder or checkpoint) as score's row, with a note where it was trained on another dataset;
+    SsnrbError for anything that is not a B checkpoint."""
     config = read_checkpoint_config(path)  # SsnrbError for anything that is not an SSNRB checkpoint
     kind = checkpoint_kind(config)
     if kind != "generator":
@@ -55,7 +57,7 @@ def _load_run(path, manifest: dict, device) -> _Source:
                          f"`ssnrb train` (a renderer's config names the B it was trained with)")
     model, _, _ = load_checkpoint(config["_path"], kind="generator", map_location=device)
     name = Path(path).name if Path(path).is_dir() else Path(config["_path"]).parent.name  # the run, not its candidate
-    source = _Source(name, model.config.method, for_inference(model))
+    source = ScoredSource(name, model.config.method, for_inference(model))
     trained_on = (config.get("dataset") or {}).get("content_hash")
     if trained_on != manifest["scene"].get("content_hash"):
         source.notes.append(f"trained on another dataset (content hash {trained_on}, this one "
@@ -85,7 +87,8 @@ def _renormalised(batch: dict, dataset_box: SceneBounds, run_box: SceneBounds) -
     return {**batch, "opaque": opaque, "glass": glass}
 
 
-def _result(source: _Source, batch: dict, bounds: SceneBounds, textures) -> dict:
+def scored_result(source: ScoredSource, batch: dict, bounds: SceneBounds, textures) -> dict:
+    """The row's R-buffer result on one batch (rbuffer_from_output's dict), as score scores it."""
     if source.model is None:
         return reference_result(source.method, batch, bounds, textures)
     inputs = _renormalised(batch, bounds, source.input_box) if source.input_box is not None else batch
@@ -93,7 +96,7 @@ def _result(source: _Source, batch: dict, bounds: SceneBounds, textures) -> dict
     return rbuffer_from_output(source.method, output, batch, model_bounds(source.model) or bounds, textures)
 
 
-def _reasons(source: _Source, result: dict, batch: dict) -> torch.Tensor:
+def _reasons(source: ScoredSource, result: dict, batch: dict) -> torch.Tensor:
     """(B,1,H,W) failure reason per pixel in the analytic prior's codes (ml/refraction/analytic.py).
 
     The prior reports its own; a network or identity fails only by a lookup outside the screen
@@ -112,9 +115,9 @@ def _reasons(source: _Source, result: dict, batch: dict) -> torch.Tensor:
     return reasons.to(torch.int64)
 
 
-def _ms_per_frame(source: _Source, batch: dict, bounds, textures, repeats: int) -> float:
+def _ms_per_frame(source: ScoredSource, batch: dict, bounds, textures, repeats: int) -> float:
     """Median ms of the method + projection + lookup on one frame (batch 1), warm."""
-    return median_ms(lambda: _result(source, batch, bounds, textures), repeats, warmup=1)
+    return median_ms(lambda: scored_result(source, batch, bounds, textures), repeats, warmup=1)
 
 
 def _finite(value):
@@ -132,7 +135,7 @@ def score(dataset_dir, runs=(), methods=None, split: str = "test", device: str =
     manifest = contract.read_manifest(dataset_dir)
     if split not in ("train", "val", "test"):
         raise SsnrbError(f"unknown split {split!r}: choose train, val or test")
-    sources = [_load_run(run, manifest, device) for run in runs] + [_Source(m, m) for m in methods]
+    sources = [load_scored_run(run, manifest, device) for run in runs] + [ScoredSource(m, m) for m in methods]
     # a peel dataset's peels as they are, unless a B runs its per-layer net once per glass object
     peels = all(source.model is None or source.model.config.reads_depth_peels for source in sources)
     frames = RefractionFrames(dataset_dir, split, cache=False, manifest=manifest,  # reads only
@@ -156,7 +159,7 @@ def score(dataset_dir, runs=(), methods=None, split: str = "test", device: str =
             glass_pixels += int(glass.sum())
             supervised_pixels += int(supervised_mask(batch).sum())
             for source in sources:
-                result = _result(source, batch, frames.bounds, textures)
+                result = scored_result(source, batch, frames.bounds, textures)
                 rbuffer_metrics(source.method, result, batch, accumulators[source.name], textures, frames.bounds)
                 reasons = _reasons(source, result, batch)[glass]
                 reason_counts[source.name] += torch.bincount(reasons.cpu(), minlength=len(REASON_NAMES))[
