@@ -222,7 +222,8 @@ def format_markdown(result: dict) -> str:
              "glass; "
              f"{THREADS} threads, warm medians, in a process without torch (as Blender's); load average at the end "
              f"{result['machine']['load_average']}.", "",
-             "| size | glass px | factor | prior | B | upsample | lookup | shading | total ms | prior, every pixel traced |",
+             "| size | glass px | factor | prior | B | upsample | lookup | shading | total ms "
+             "| prior, every pixel traced |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for r in result["by_resolution"]:
         every = r.get("trace_every", 1)

@@ -248,3 +248,32 @@ def test_the_preview_runs_b_at_its_training_resolution_over_the_full_resolution_
     position = full["prior"][None, :3]
     blurred = guided_upsample(position[..., 2::4, 2::4], glass_guide(inputs["glass"][None]), 4)[0]
     assert float(np.abs(network.bounds.denormalise(blurred) - full["coordinates"])[:, glass].mean()) > 0.01
+
+
+def test_the_preview_s_prior_traces_a_large_frame_on_its_sample_grid(synthetic_dataset, tmp_path, monkeypatch):
+    """onnx_inference.prior_and_stand_in (the preview's prior) takes analytic_prior.trace_every_for's grid for the
+    frame's size: with the grid's threshold lowered so the 32-px test frame counts as large, it gives what the grid
+    gives (k = 2), which is not the every-pixel trace; at the real threshold that frame is traced per pixel."""
+    pytest.importorskip("onnxruntime")
+    import numpy as np
+
+    from ssnrb.formats import contract
+    from ssnrb.formats.frames import generator_inputs, load_frame
+    from ssnrb.image_space import analytic_prior
+    from ssnrb.ml.deploy.onnx import export_onnx
+    from ssnrb.ssnrb_addon import onnx_inference
+
+    run = tmp_path / "prior"
+    train(synthetic_dataset, method="ssnrb", size="none", out_dir=run, base="analytic", device="cpu", progress=False)
+    export_onnx(run)
+    network = onnx_inference.open_run_generator(run, threads=1)
+    manifest = contract.read_manifest(synthetic_dataset)
+    index = contract.frames_of_split(manifest, "test")[0]
+    inputs = generator_inputs(load_frame(synthetic_dataset, index, manifest), len(manifest["glass"]), network.bounds)
+    every_pixel = analytic_prior.prior_channels_and_stand_in(inputs, network.bounds)
+    for got, want in zip(onnx_inference.prior_and_stand_in(network, inputs), every_pixel):
+        assert np.array_equal(got, want)
+    monkeypatch.setattr(analytic_prior, "PRIOR_TRACE_SIZE", 16)
+    on_grid = analytic_prior.prior_channels_and_stand_in(inputs, network.bounds, trace_every=2)
+    for got, want, full in zip(onnx_inference.prior_and_stand_in(network, inputs), on_grid, every_pixel):
+        assert np.array_equal(got, want) and not np.array_equal(got, full)
