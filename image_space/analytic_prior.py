@@ -1023,20 +1023,20 @@ def analytic_refraction(inputs: dict, bounds: SceneBounds, options: AnalyticOpti
     if trace_every > 1:  # the sample grid's glass pixels first, then those its corners cannot answer
         traced = np.zeros_like(glass)
         traced[:, ::trace_every, ::trace_every] = glass[:, ::trace_every, ::trace_every]
-    pixels = np.flatnonzero(traced.reshape(-1))
-    if len(pixels):
-        result_position, result_reason = _trace_paths(b, tracer, options, first_layer, pixels, threads)
-        position[pixels] = result_position
-        reason[pixels] = result_reason
-        valid[pixels] = result_reason == REASON_OK
+
+    def answer(pixels, points, why):
+        position[pixels], reason[pixels], valid[pixels] = points, why, why == REASON_OK
+
+    def trace(pixels):
+        if len(pixels):
+            answer(pixels, *_trace_paths(b, tracer, options, first_layer, pixels, threads))
+
+    trace(np.flatnonzero(traced.reshape(-1)))
     if trace_every > 1:
         rest = np.flatnonzero((glass & ~traced).reshape(-1))
         answered, interpolated, why = _between_samples(b, first_layer.reshape(-1), position, reason, rest, trace_every)
-        position[rest[answered]], reason[rest[answered]], valid[rest[answered]] = interpolated, why, why == REASON_OK
-        rest = rest[~answered]
-        if len(rest):
-            result_position, result_reason = _trace_paths(b, tracer, options, first_layer, rest, threads)
-            position[rest], reason[rest], valid[rest] = result_position, result_reason, result_reason == REASON_OK
+        answer(rest[answered], interpolated, why)
+        trace(rest[~answered])
     return {
         "position": np.ascontiguousarray(position.reshape(n, h, w, 3).transpose(0, 3, 1, 2)),
         "valid": valid.reshape(n, 1, h, w),
@@ -1099,23 +1099,14 @@ def prior_channels_and_stand_in(inputs: dict, bounds: SceneBounds, options: Anal
     batch = _batched(inputs)
     traced = analytic_refraction(inputs, bounds, options, tables=tables, trace_every=trace_every)
     valid, reason = traced["valid"], traced["reason"]
-    # each channel written into its place (at 1920x1080 the frame-sized temporaries cost more than the arithmetic);
-    # bounds' denormalise and normalise, in their order of operations
+    # each channel written into its place (at 1920x1080 the frame-sized temporaries cost more than the arithmetic)
     channels = np.empty((len(valid), PRIOR_CHANNELS) + valid.shape[-2:], _F32)
-    low, high = (np.asarray(v, _F32).reshape(3, 1, 1) for v in (bounds.low, bounds.high))
     position = channels[:, PRIOR_POSITION]
-    position[...] = np.asarray(batch["opaque"], _F32)[:, _OPAQUE_POSITION]  # the opaque point where the prior failed
-    position += _F32(1.0)
-    position *= _F32(0.5)
-    position *= high - low
-    position += low
+    position[...] = bounds.denormalise(np.asarray(batch["opaque"], _F32)[:, _OPAQUE_POSITION])  # where it failed
     np.copyto(position, traced["position"], where=valid)
     for i in range(len(position)):
         channels[i, PRIOR_NDC] = project_to_ndc(position[i], batch["V"][i], batch["P"][i])[0]
-    position -= low
-    position /= high - low
-    position *= _F32(2.0)
-    position -= _F32(1.0)
+    position[...] = bounds.normalise(position)
     for name, where in (("valid", valid), ("off_screen", reason == REASON_OFF_SCREEN),
                         ("no_hit", reason == REASON_NO_HIT), ("tir", reason == REASON_TIR)):
         channels[:, layout_slice(PRIOR_LAYOUT, name)] = where

@@ -110,17 +110,19 @@ def guided_upsample(low: np.ndarray, guide, factor: int, sigma: float = GUIDE_SI
     if not len(frame):
         return result
     here = (frame * height + row) * width + col
-    # channels first, the pixels on the last axis (numpy's loops are slow over a short last axis)
+    # the guide at the low-resolution grid's pixels and at the chosen ones, (G, pixels): channels first, the pixels
+    # on the last axis (numpy's loops are slow over a short last axis)
     if isinstance(guide, GlassGuide):
-        grid = np.arange(n)[:, None, None] * height * width + (np.arange(start, height, factor)[:, None] * width
-                                                               + np.arange(start, width, factor))[None]
-        guide_low = guide.at(grid.reshape(-1)).astype(dtype, copy=False)
-        guide_here = guide.at(here).astype(dtype, copy=False)  # (G, M)
+        guide_at = guide.at
     else:
-        guide_low = np.ascontiguousarray(point_sampled(guide, factor).transpose(1, 0, 2, 3), dtype).reshape(guides, -1)
-        guide_here = np.take(guide.reshape(guide.shape[0], guides, height * width).transpose(1, 0, 2)
-                             .reshape(guides, -1) if n > 1 else guide.reshape(guides, -1), here,
-                             axis=1).astype(dtype, copy=False)  # (G, M)
+        flat_guide = guide.transpose(1, 0, 2, 3).reshape(guides, -1)  # a view for one frame
+
+        def guide_at(flat):
+            return np.take(flat_guide, flat, axis=1)
+    grid = np.arange(n)[:, None, None] * height * width + (np.arange(start, height, factor)[:, None] * width
+                                                           + np.arange(start, width, factor))[None]
+    guide_low = guide_at(grid.reshape(-1)).astype(dtype, copy=False)
+    guide_here = guide_at(here).astype(dtype, copy=False)
     values_low = np.ascontiguousarray(low.transpose(1, 0, 2, 3)).reshape(channels, -1)
     weight_low = None if low_weight is None else np.asarray(low_weight, dtype).reshape(n * h * w)
     # low-resolution pixel j holds full-resolution pixel j * factor + start; pixel i lies at (i - start) / factor

@@ -353,14 +353,9 @@ def exit_directions(surface: GlassSurface, back_normal: np.ndarray) -> np.ndarra
     return np.where(has_back[..., None], leaving, inside)
 
 
-def reflected_directions(surface: GlassSurface, pixels: np.ndarray | None = None) -> np.ndarray:
-    """The mirrored view ray at the nearest front, (H,W,3), or (M,3) at the ``pixels`` (HxW bool) only."""
-    if pixels is None:
-        v, n = surface.view, surface.normal
-    elif pixels is surface.mask:  # every glass pixel: their values as held
-        v, n = surface.at("view"), surface.at("normal")
-    else:
-        v, n = surface.view[pixels], surface.normal[pixels]
+def reflected_directions(surface: GlassSurface, on_glass: bool = False) -> np.ndarray:
+    """The mirrored view ray at the nearest front, (H,W,3), or (M,3) on the glass pixels only (``on_glass``)."""
+    v, n = (surface.at("view"), surface.at("normal")) if on_glass else (surface.view, surface.normal)
     return _normalised(v - 2.0 * np.sum(v * n, axis=-1, keepdims=True) * n)
 
 

@@ -285,7 +285,7 @@ def shade_glass(gbuffer: dict, inputs: dict, camera: dict, points, lit: np.ndarr
         march_to_opaque = opaque_marcher(inputs, bounds, tables=tables)  # tables built once for every ray
 
         # every glass pixel's mirrored ray, made once; ray_of: a pixel's row in them
-        mirrored = gs.reflected_directions(surface, covered)
+        mirrored = gs.reflected_directions(surface, on_glass=True)
         starts = surface.at("position") + mirrored * np.float32(1e-3 * scale)
         ray_of = np.full(covered.shape, -1, np.int64)
         ray_of[covered] = np.arange(len(mirrored))

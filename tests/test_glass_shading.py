@@ -163,7 +163,7 @@ def test_the_surface_is_held_on_the_glass_pixels_and_its_images_fill_the_rest():
         assert np.all(image[~covered] == fill)
     assert surface.at("ior").shape == (covered.sum(),) and surface.at("exit").shape == (covered.sum(), 3)
     assert np.allclose(surface.at("ior"), 1.5)
-    mirrored = gs.reflected_directions(surface, surface.mask)  # from the held values
+    mirrored = gs.reflected_directions(surface, on_glass=True)  # from the held values
     assert np.array_equal(mirrored, gs.reflected_directions(surface)[covered])
     with pytest.raises(AttributeError):
         surface.colour
