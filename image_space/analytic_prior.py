@@ -44,6 +44,7 @@ back surface (the far wall of a shell is not in any buffer).
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from functools import cached_property, partial
 
@@ -901,11 +902,13 @@ def _traverse(tracer: _Tracer, rays: dict, onward: bool, part: np.ndarray) -> tu
     """One glass object crossed by the rays ``part`` (indices) of ``rays`` (path index, frame, the layer entered,
     entry point, direction inside): through it (its exit, an opaque surface or another glass object inside it, total
     internal reflection), then marched to what the ray meets next. -> (their paths (M,), where each ray got to (M, 3),
-    its reason (M,), the rays that entered another glass object, as ``rays``, if ``onward``). A ray's result does
-    not depend on the others', so any split of the rays gives the same answers."""
+    its reason (M,), the ray it left the glass on (M, 6: origin, direction; zero where it did not leave: total
+    internal reflection, an opaque surface inside), the rays that entered another glass object, as ``rays``, if
+    ``onward``). A ray's result does not depend on the others', so any split of the rays gives the same answers."""
     frame, layer, entry, direction = (rays[k][part] for k in ("frame", "layer", "entry", "direction"))
     path = rays["path"][part]
     position = np.zeros((len(part), 3), _F32)
+    leaving = np.zeros((len(part), 6), _F32)
     reason = np.full((len(part),), REASON_NO_HIT, np.int64)
     exit_point, out_direction, tir, straight = tracer.exit_glass(frame, layer, entry, direction)
     position[tir] = exit_point[tir]
@@ -931,6 +934,7 @@ def _traverse(tracer: _Tracer, rays: dict, onward: bool, part: np.ndarray) -> tu
     onward_rays = {}
     if len(go):
         frame, exit_point, out_direction = frame[go], exit_point[go], out_direction[go]
+        leaving[go, 0:3], leaving[go, 3:6] = exit_point, out_direction
         outcome, t, surface, leaves_screen = tracer.march(frame, exit_point, out_direction)
         reached = exit_point + t[:, None] * out_direction
         position[go] = reached
@@ -945,28 +949,30 @@ def _traverse(tracer: _Tracer, rays: dict, onward: bool, part: np.ndarray) -> tu
             direction, _ = _refract(incoming, normal, _F32(1.0) / tracer.b.ior[frame, layer])
             onward_rays = {"path": path[go][into_glass], "frame": frame, "layer": layer, "entry": entry,
                            "direction": direction}
-    return path, position, reason, onward_rays
+    return path, position, reason, leaving, onward_rays
 
 
 def _trace_paths(b: _Buffers, tracer: _Tracer, options: AnalyticOptions, first_layer: np.ndarray,
-                 pixels: np.ndarray, threads: int | None) -> tuple[np.ndarray, np.ndarray]:
+                 pixels: np.ndarray, threads: int | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Follow the camera rays of glass ``pixels`` (flat indices; ``first_layer`` the nearest front's layer
     of every pixel) through the glass, one glass object a round, each round's rays in slices on ``threads``
     (the few that go on into another object are one slice, not a few per thread).
-    -> (landing position (M, 3), reason (M,))."""
+    -> (landing position (M, 3), reason (M,), the ray each left its last glass object on (M, 6), as _traverse's)."""
     result_position = np.zeros((len(pixels), 3), _F32)
     result_reason = np.full((len(pixels),), REASON_NO_HIT, np.int64)
+    result_leaving = np.zeros((len(pixels), 6), _F32)
     rays = _entering(b, first_layer, pixels)
     for traversal in range(options.max_traversals):
         onward = traversal < options.max_traversals - 1
         parts = _in_slices(partial(_traverse, tracer, rays, onward), np.arange(len(rays["path"])), threads)
-        for path, position, reason, _ in parts:
-            result_position[path], result_reason[path] = position, reason
+        for path, position, reason, leaving, _ in parts:
+            result_position[path], result_reason[path], result_leaving[path] = position, reason, leaving
         going = [next_rays for *_, next_rays in parts if next_rays]
         if not going:
             break
         rays = {k: np.concatenate([g[k] for g in going]) for k in going[0]}
-    return np.nan_to_num(result_position, nan=0.0, posinf=0.0, neginf=0.0), result_reason
+    return (np.nan_to_num(result_position, nan=0.0, posinf=0.0, neginf=0.0), result_reason,
+            np.nan_to_num(result_leaving, nan=0.0, posinf=0.0, neginf=0.0))
 
 
 class FrameTables:
@@ -991,7 +997,8 @@ class FrameTables:
 
 
 def analytic_refraction(inputs: dict, bounds: SceneBounds, options: AnalyticOptions | None = None,
-                        threads: int | None = None, tables: FrameTables | None = None, trace_every: int = 1) -> dict:
+                        threads: int | None = None, tables: FrameTables | None = None, trace_every: int = 1,
+                        leaving_rays: bool = False) -> dict:
     """Image-space refraction from B's inputs, no learned weights.
 
     ``inputs``: formats/frames.generator_inputs' arrays of one frame (``opaque`` (C,H,W),
@@ -1006,7 +1013,10 @@ def analytic_refraction(inputs: dict, bounds: SceneBounds, options: AnalyticOpti
     how many slices of the glass pixels are traced at once (default: the CPU count); ``tables``: the frame's
     FrameTables where the caller has them; ``trace_every`` k > 1: the glass pixels of every k-th row and column are
     traced, and a glass pixel between four of them that ended alike, close together on screen, takes their points'
-    bilinear mix and their reason (_between_samples); every other glass pixel is traced itself.
+    bilinear mix and their reason (_between_samples); every other glass pixel is traced itself. ``leaving_rays``:
+    the result also holds ``leaving`` (N,6,H,W) float32 world, the ray each glass pixel's path left its last glass
+    object on (origin, unit direction; zero where it did not leave it: total internal reflection, an opaque surface
+    inside, no glass), what the preview follows past the screen (ssnrb_addon/glass_shading.SceneProbe).
     """
     options = options or AnalyticOptions()
     b = FrameTables.buffers_of(tables, inputs, bounds)
@@ -1024,8 +1034,12 @@ def analytic_refraction(inputs: dict, bounds: SceneBounds, options: AnalyticOpti
         traced = np.zeros_like(glass)
         traced[:, ::trace_every, ::trace_every] = glass[:, ::trace_every, ::trace_every]
 
-    def answer(pixels, points, why):
+    leaving = np.zeros((n * h * w, 6), _F32) if leaving_rays else None
+
+    def answer(pixels, points, why, rays):
         position[pixels], reason[pixels], valid[pixels] = points, why, why == REASON_OK
+        if leaving is not None:
+            leaving[pixels] = rays
 
     def trace(pixels):
         if len(pixels):
@@ -1034,14 +1048,20 @@ def analytic_refraction(inputs: dict, bounds: SceneBounds, options: AnalyticOpti
     trace(np.flatnonzero(traced.reshape(-1)))
     if trace_every > 1:
         rest = np.flatnonzero((glass & ~traced).reshape(-1))
-        answered, interpolated, why = _between_samples(b, first_layer.reshape(-1), position, reason, rest, trace_every)
-        answer(rest[answered], interpolated, why)
+        answered, mix = _between_samples(b, first_layer.reshape(-1), position, reason, rest, trace_every)
+        if leaving is not None:
+            rays = mix(leaving)
+            rays[:, 3:6] = _normalise(rays[:, 3:6])
+        answer(rest[answered], mix(position), mix(reason, nearest=True), None if leaving is None else rays)
         trace(rest[~answered])
-    return {
+    result = {
         "position": np.ascontiguousarray(position.reshape(n, h, w, 3).transpose(0, 3, 1, 2)),
         "valid": valid.reshape(n, 1, h, w),
         "reason": reason.reshape(n, 1, h, w),
     }
+    if leaving is not None:
+        result["leaving"] = np.ascontiguousarray(leaving.reshape(n, h, w, 6).transpose(0, 3, 1, 2))
+    return result
 
 
 def trace_every_for(height: int, width: int) -> int:
@@ -1050,13 +1070,13 @@ def trace_every_for(height: int, width: int) -> int:
 
 
 def _between_samples(b: _Buffers, first_layer: np.ndarray, position: np.ndarray, reason: np.ndarray,
-                     pixels: np.ndarray, every: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                     pixels: np.ndarray, every: int) -> tuple[np.ndarray, Callable]:
     """The glass ``pixels`` (flat indices) that the traced samples at every ``every``-th row and column can answer:
     the four around the pixel ended for the same reason (``reason``: found a point, or failed alike, whose stand-in
     the preview looks up widely blurred: glass_shading.STAND_IN_SIGMA) through the same glass layer's front as the
     pixel's (``first_layer``, per flat pixel), and project within SAMPLE_SPREAD spacings of each other on screen.
-    -> (which of ``pixels`` (bool), their points: the samples' bilinear mix at the pixel's place between them
-    (M', 3), their reason (M',))."""
+    -> (which of ``pixels`` (bool), ``mix(values, nearest=False)``: a per-pixel array's (flat pixels first) samples
+    at those pixels, mixed bilinearly at each pixel's place between them, or the first corner's (``nearest``)."""
     h, w = b.h, b.w
     frame, pixel = pixels // (h * w), pixels % (h * w)
     y, x = pixel // w, pixel % w
@@ -1072,11 +1092,17 @@ def _between_samples(b: _Buffers, first_layer: np.ndarray, position: np.ndarray,
     texels = [b.ndc_of(frame, position[corner]) * np.array([w / 2, h / 2], _F32) for corner in corners]
     spread = np.max(texels, axis=0) - np.min(texels, axis=0)
     ok &= (spread.max(-1) <= SAMPLE_SPREAD * every) & np.all(np.isfinite(spread), -1)
-    wy = ((y - y0) / every).astype(_F32)[:, None]
-    wx = ((x - x0) / every).astype(_F32)[:, None]
-    mixed = ((1 - wy) * ((1 - wx) * position[corners[0]] + wx * position[corners[1]])
-             + wy * ((1 - wx) * position[corners[2]] + wx * position[corners[3]]))
-    return ok, mixed[ok], reason[corners[0]][ok]
+    corners = [corner[ok] for corner in corners]
+    wy = ((y - y0) / every).astype(_F32)[ok, None]
+    wx = ((x - x0) / every).astype(_F32)[ok, None]
+
+    def mix(values: np.ndarray, nearest: bool = False) -> np.ndarray:
+        if nearest:
+            return values[corners[0]]
+        return ((1 - wy) * ((1 - wx) * values[corners[0]] + wx * values[corners[1]])
+                + wy * ((1 - wx) * values[corners[2]] + wx * values[corners[3]]))
+
+    return ok, mix
 
 
 def prior_channels(inputs: dict, bounds: SceneBounds, options: AnalyticOptions | None = None,
@@ -1091,13 +1117,15 @@ def prior_channels(inputs: dict, bounds: SceneBounds, options: AnalyticOptions |
 
 
 def prior_channels_and_stand_in(inputs: dict, bounds: SceneBounds, options: AnalyticOptions | None = None,
-                                tables: FrameTables | None = None, trace_every: int = 1
+                                tables: FrameTables | None = None, trace_every: int = 1, leaving_rays: bool = False
                                 ) -> tuple[np.ndarray, np.ndarray]:
     """(prior_channels' array, (N, 3, H, W) world: analytic_refraction's position, its stand-in where the prior
-    failed), from one trace (``tables``: the frame's FrameTables where the caller has them). The preview without
-    its EEVEE comparison looks the stand-in up there."""
+    failed; with ``leaving_rays`` (N, 9, H, W): that and its ``leaving`` rays), from one trace (``tables``: the
+    frame's FrameTables where the caller has them). The preview without its EEVEE comparison looks the stand-in up
+    there, or follows the leaving ray past the screen."""
     batch = _batched(inputs)
-    traced = analytic_refraction(inputs, bounds, options, tables=tables, trace_every=trace_every)
+    traced = analytic_refraction(inputs, bounds, options, tables=tables, trace_every=trace_every,
+                                 leaving_rays=leaving_rays)
     valid, reason = traced["valid"], traced["reason"]
     # each channel written into its place (at 1920x1080 the frame-sized temporaries cost more than the arithmetic)
     channels = np.empty((len(valid), PRIOR_CHANNELS) + valid.shape[-2:], _F32)
@@ -1110,6 +1138,8 @@ def prior_channels_and_stand_in(inputs: dict, bounds: SceneBounds, options: Anal
     for name, where in (("valid", valid), ("off_screen", reason == REASON_OFF_SCREEN),
                         ("no_hit", reason == REASON_NO_HIT), ("tir", reason == REASON_TIR)):
         channels[:, layout_slice(PRIOR_LAYOUT, name)] = where
+    if leaving_rays:
+        return channels, np.concatenate([traced["position"], traced["leaving"]], axis=1)
     return channels, traced["position"]
 
 
