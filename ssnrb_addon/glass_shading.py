@@ -451,6 +451,100 @@ class WorldMap:
         bottom = image[y1, x0] * (1 - fx) + image[y1, x1] * fx
         return (top * (1 - fy) + bottom * fy).astype(_F32)
 
+    def along(self, origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
+        """(M, 3) rays -> (M, 3) radiance: the world is at infinity, so only the directions count."""
+        return self(directions)
+
+
+def _equirect_texel(directions: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """(..., 3) unit directions -> continuous texel (x, y) in WorldMap's equirectangular convention."""
+    u = ((np.pi - np.arctan2(directions[..., 1], directions[..., 0])) / (2.0 * np.pi)) % 1.0
+    v = (np.pi / 2 - np.arcsin(np.clip(directions[..., 2], -1.0, 1.0))) / np.pi
+    return (u * width - 0.5).astype(_F32), np.clip(v * height - 0.5, 0.0, height - 1.0).astype(_F32)
+
+
+PROBE_STEPS = 24       # samples along a ray marched through the probe's distances
+PROBE_REFINEMENTS = 6  # bisections of the step a ray first passes behind a probe's surface in
+PROBE_REACH = 4.0      # the march's length, in units of the probe's farthest surface from its centre
+PROBE_RAYS_PER_TASK = 4096
+PROBE_THICKNESS = 1.0  # the most a refined hit may lie past the surface, as a share of its distance
+PROBE_STAGE = "scene probe (Cycles)"  # the probe's render in a preview's milliseconds (preview.run_preview)
+
+
+class SceneProbe:
+    """What the scene around the glass shows along a ray that leaves the screen: an equirectangular render from the
+    glass's centre with the glass hidden (WorldMap's convention), and how far each texel's surface is from it (inf
+    where the world shows). A ray is marched against those distances, like a distance impostor (Szirmay-Kalos et
+    al. 2005, "Approximate ray-tracing on the GPU with distance impostors"): its first sample behind the surface
+    seen from the centre in its direction, refined by bisection, is the hit, looked up by the direction from the
+    centre; a ray that passes behind no surface sees ``world`` along it. Off the centre a surface hidden from it
+    is missed, as a screen misses what the camera does not see."""
+
+    def __init__(self, image: np.ndarray, distance: np.ndarray, centre, world: WorldMap | None = None):
+        self.image = np.asarray(image, _F32)
+        self.distance = np.asarray(distance, _F32)
+        self.centre = np.asarray(centre, _F32)
+        self.world = world if world is not None else WorldMap(image=self.image)
+        finite = self.distance[np.isfinite(self.distance)]
+        self.reach = _F32(PROBE_REACH * (float(finite.max()) if finite.size else 1.0))
+
+    def _behind(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(..., 3) points -> (how far past the surface the probe sees in their direction they lie, as a share of
+        that surface's distance (negative: before it), that direction)."""
+        offset = points - self.centre
+        radius = np.sqrt(np.einsum("...i,...i->...", offset, offset))
+        towards = offset / np.maximum(radius, _F32(1e-12))[..., None]
+        height, width = self.distance.shape
+        x, y = _equirect_texel(towards, width, height)
+        seen = self.distance[np.minimum(np.rint(y).astype(np.int64), height - 1), np.rint(x).astype(np.int64) % width]
+        return radius / seen - _F32(1.0), towards
+
+    def along(self, origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
+        """(M, 3) rays (world origins, unit directions) -> (M, 3) radiance, in slices of PROBE_RAYS_PER_TASK rays
+        on two threads (numpy lets go of the GIL in its loops; a slice's samples stay in the cache)."""
+        origins, directions = np.asarray(origins, _F32), np.asarray(directions, _F32)
+        slices = [slice(i, i + PROBE_RAYS_PER_TASK) for i in range(0, len(origins), PROBE_RAYS_PER_TASK)]
+        if len(slices) <= 1:
+            return self._along(origins, directions)
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(max_workers=2) as pool:
+            parts = list(pool.map(lambda part: self._along(origins[part], directions[part]), slices))
+        return np.concatenate(parts)
+
+    def _along(self, origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
+        if len(origins) == 0:
+            return np.zeros((0, 3), _F32)
+        steps = (np.arange(1, PROBE_STEPS + 1, dtype=_F32) / _F32(PROBE_STEPS)) ** 2 * self.reach  # fine near
+        past, _ = self._behind(origins[:, None] + steps[None, :, None] * directions[:, None])
+        behind = past >= 0
+        hit = behind.any(axis=1)
+        first = np.argmax(behind, axis=1)
+        far = steps[first]
+        near = np.where(first > 0, steps[np.maximum(first - 1, 0)], _F32(0.0))
+        for _ in range(PROBE_REFINEMENTS):  # keep `far` behind the surface, `near` before it
+            middle = (near + far) * _F32(0.5)
+            past, _ = self._behind(origins + middle[:, None] * directions)
+            far, near = np.where(past >= 0, middle, far), np.where(past >= 0, near, middle)
+        past, towards = self._behind(origins + far[:, None] * directions)
+        hit &= past <= PROBE_THICKNESS  # else it passed behind an edge seen from the centre, not through a surface
+        height, width = self.image.shape[:2]
+        x, y = _equirect_texel(towards, width, height)
+        return np.where(hit[:, None], _bilinear_wrapped(self.image, x, y), self.world(directions)).astype(_F32)
+
+
+def _bilinear_wrapped(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """An equirectangular image read bilinearly at texel (x, y), longitude wrapping around."""
+    height, width = image.shape[:2]
+    x0 = np.floor(x).astype(np.int64)
+    y0 = np.minimum(np.floor(y).astype(np.int64), height - 1)
+    fx, fy = (x - x0)[..., None], (y - y0)[..., None]
+    x0, x1 = x0 % width, (x0 + 1) % width
+    y1 = np.minimum(y0 + 1, height - 1)
+    top = image[y0, x0] * (1 - fx) + image[y0, x1] * fx
+    bottom = image[y1, x0] * (1 - fx) + image[y1, x1] * fx
+    return top * (1 - fy) + bottom * fy
+
 
 # Roughness above which a light seen in or through the glass is left out: a sharp ray test would draw a blurred
 # light as a sharp one (the frosted template's 0.3 among them).

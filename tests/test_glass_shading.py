@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from ssnrb.ssnrb_addon import glass_shading as gs
+from probe_room import equirect_directions, room_exit
 
 
 def test_fresnel_at_normal_incidence_grazing_and_total_internal_reflection():
@@ -204,6 +205,45 @@ def test_the_world_map_reads_blenders_equirectangular_convention():
     np.testing.assert_allclose(gs.WorldMap(image)(seam[None])[0], 0.5 * (image[3, 0] + image[3, -1]), atol=1e-5)
     np.testing.assert_allclose(gs.WorldMap(colour=(0.2, 0.3, 0.4))(directions[:2, :2]), np.full((2, 2, 3), [0.2, 0.3, 0.4]),
                                rtol=1e-6)
+
+
+def test_the_scene_probe_follows_a_ray_from_off_its_centre_to_the_surface_it_meets():
+    """A room (the cube of side 4, its top open to a blue world) as a probe sees it from an off-centre point: each
+    texel's colour codes its surface point (0.5 + p / 8). Rays from elsewhere in the room, marched against the
+    probe's distances (SceneProbe.along), read the colour of the point they meet: well within a texel's width,
+    where a lookup by direction alone (a world map of the same image) is off by the ray's offset from the centre;
+    rays out through the open top see the world."""
+    height, width = 256, 512
+    centre = np.array([0.5, 0.2, -0.3])
+    towards = equirect_directions(height, width)
+    points, top = room_exit(np.broadcast_to(centre, towards.shape), towards)
+    distance = np.where(top, np.inf, np.linalg.norm(points - centre, axis=-1))
+    sky = (0.1, 0.2, 0.9)
+    image = np.where(top[..., None], sky, 0.5 + points / 8)
+    probe = gs.SceneProbe(image, distance, centre, gs.WorldMap(colour=sky))
+
+    rng = np.random.default_rng(11)
+    origins = (centre + rng.uniform(-0.9, 0.9, (4000, 3))).astype(np.float32)
+    directions = rng.normal(size=(4000, 3)).astype(np.float32)
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    met, out_of_top = room_exit(origins.astype(np.float64), directions.astype(np.float64))
+    seen = probe.along(origins, directions)
+    by_direction = gs.WorldMap(image.astype(np.float32))(directions)
+    walls = ~out_of_top
+    error = np.linalg.norm((seen[walls] - 0.5) * 8 - met[walls], axis=-1)
+    naive = np.linalg.norm((by_direction[walls] - 0.5) * 8 - met[walls], axis=-1)
+    print(f"point met: median error {np.median(error):.4f} (95th percentile {np.percentile(error, 95):.4f}), "
+          f"by direction alone {np.median(naive):.4f}; texel width at the walls about {2 * np.pi * 2 / width:.4f}")
+    assert np.median(error) < 0.01 and np.percentile(error, 95) < 0.05
+    assert np.median(naive) > 0.3
+    # out through the top: the world, but for rays that then pass over a wall's top edge, which seen from the centre
+    # they pass behind (the probe cannot tell over a wall from into it)
+    sky_share = np.mean(np.all(np.abs(seen[out_of_top] - sky) < 1e-6, axis=-1))
+    print(f"rays out of the top that see the world: {sky_share:.3f}")
+    assert out_of_top.sum() > 300 and sky_share > 0.85
+    # sliced on two threads, the same answers as one slice
+    np.testing.assert_array_equal(np.concatenate([probe.along(origins[:1000], directions[:1000]),
+                                                  probe.along(origins[1000:], directions[1000:])]), seen)
 
 
 def _flat_glass(covered: np.ndarray) -> np.ndarray:
