@@ -196,6 +196,8 @@ def build_parser(inside_blender: bool = False, prog: str | None = None) -> argpa
                    "of the time) and composite SSNRB over it; without it SSNRB is composited over the lit glass-free "
                    "image")
     p.add_argument("--no-eevee", action="store_true", help=argparse.SUPPRESS)  # the default since 2026-12-24
+    p.add_argument("--no-probe", action="store_true", help="no scene probe: the rays that leave the screen see the "
+                   "world, or a blurred guess on screen (default: the scene's Scene Probe setting)")
 
     p = verbs.add_parser("render", help="Render Animation with SSNRB: the frame range through the preview, as an "
                                         "image sequence (and a video where Blender has FFmpeg)")

@@ -253,7 +253,8 @@ def run_preview_command(args, inside_blender: bool) -> int:
 
     scene, _ = open_scene(args.scene, inside_blender)
     result = run_preview(scene, args.run, to_images=False, cycles_spp=args.cycles_spp, resolution=args.res or 0,
-                         compare=args.eevee, samples=args.samples or 0, shading=args.shading)
+                         compare=args.eevee, samples=args.samples or 0, shading=args.shading,
+                         probe=False if args.no_probe else None)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     channels = {}

@@ -244,16 +244,19 @@ def format_markdown(result: dict) -> str:
               "and the offset row take the opaque point there (prior_channels). B's mean offset from the prior over "
               f"the glass pixels: {accuracy['b_offset_mean']:.2e} of the normalised box (side 2). The offset row is "
               "what the preview runs (the first table's costs)."]
+    from ..ssnrb_addon.glass_shading import PROBE_STAGE
+
     clicks = result["preview"]
     second = clicks[-1]["milliseconds"]
-    compute = {k: v for k, v in second.items() if k not in ("eevee", "load")}
+    compute = {k: v for k, v in second.items() if k not in ("eevee", "load", PROBE_STAGE)}
     lines += ["", f"## The Preview button on the bunny scene at {SCENE_SIZE[0]}x{SCENE_SIZE[1]}", "",
               f"Fresh Blender process, no EEVEE comparison, 1 EEVEE sample; output {clicks[-1]['shape'][1]}x"
               f"{clicks[-1]['shape'][0]}. Seconds per click: "
               + ", ".join(f"{c['seconds']:.1f}" for c in clicks) + ".", "",
               "| stage (second click) | ms |", "|---|---|"]
     lines += [f"| {k} | {v:.0f} |" for k, v in second.items()]
-    lines += [f"| everything but EEVEE's renders and loading | **{sum(compute.values()):.0f}** |", ""]
+    lines += [f"| everything but the renders (EEVEE's, the scene probe's) and loading | **{sum(compute.values()):.0f}** |",
+              ""]
     return "\n".join(lines)
 
 

@@ -122,6 +122,7 @@ class SSNRB_PT_preview(_SidebarSubPanel, bpy.types.Panel):
         if settings.preview_mode == "CYCLES":
             layout.prop(settings, "preview_cycles_samples")
         layout.prop(settings, "preview_compare")
+        layout.prop(settings, "preview_probe")
         layout.operator("ssnrb.preview", icon="SHADING_RENDERED")
         if preview_is_stale(context.scene):
             layout.label(text="Stale: the camera or frame size changed since this preview", icon="ERROR")

@@ -181,14 +181,17 @@ def prior_of(network: OnnxNetwork, inputs: dict[str, np.ndarray]) -> np.ndarray:
 
 
 def prior_and_stand_in(network: OnnxNetwork, inputs: dict[str, np.ndarray],
-                       tables: "analytic_prior.FrameTables | None" = None) -> tuple[np.ndarray, np.ndarray]:
+                       tables: "analytic_prior.FrameTables | None" = None, leaving_rays: bool = False
+                       ) -> tuple[np.ndarray, np.ndarray]:
     """prior_of's array and (1, 3, H, W) world: the prior's landing point, its stand-in where it failed
-    (analytic_prior.prior_channels_and_stand_in), from one trace, on the sample grid a frame of this size takes
-    (analytic_prior.trace_every_for); ``tables``: the frame's, where the caller keeps them for its other traces."""
+    (analytic_prior.prior_channels_and_stand_in; with ``leaving_rays`` (1, 9, H, W), the rays that left the glass
+    too), from one trace, on the sample grid a frame of this size takes (analytic_prior.trace_every_for);
+    ``tables``: the frame's, where the caller keeps them for its other traces."""
     if network.bounds is None:
         raise SsnrbError(f"{network.path}: the analytic prior needs the scene bounds, which its config lacks")
     every = analytic_prior.trace_every_for(*inputs["glass_mask"].shape[-2:])
-    return analytic_prior.prior_channels_and_stand_in(inputs, network.bounds, tables=tables, trace_every=every)
+    return analytic_prior.prior_channels_and_stand_in(inputs, network.bounds, tables=tables, trace_every=every,
+                                                      leaving_rays=leaving_rays)
 
 
 def trained_resolution(network: OnnxNetwork) -> int:

@@ -62,7 +62,7 @@ class PreviewResult:
     prediction: dict = field(default_factory=dict)  # onnx_inference.predict_rbuffer's R-buffer
     lit: np.ndarray | None = None    # EEVEE's lit glass-free image, where the refraction is looked up
     samples: int = 0                 # EEVEE's TAA samples of the lit image and the comparison
-    world: object = None             # glass_shading.WorldMap: what a ray leaving the screen sees
+    world: object = None             # glass_shading.WorldMap or SceneProbe: what a ray leaving the screen sees
 
     def timing_text(self) -> str:
         factor = self.prediction.get("factor", 1)
@@ -172,43 +172,85 @@ def world_environment(scene, width: int = WORLD_MAP_WIDTH, samples: int = WORLD_
 
 
 def _render_world_map(scene, width: int, samples: int):
+    from .glass_shading import WorldMap
+
+    channels = _render_equirectangular(scene, (0.0, 0.0, 0.0), width, samples, hidden=list(scene.objects))
+    return WorldMap(image=_pass(channels, "Combined", "RGB"))
+
+
+PROBE_WIDTH = 256    # the scene probe's equirectangular width (its height is half)
+PROBE_SAMPLES = 4    # Cycles samples per probe texel, denoised
+
+
+def render_scene_probe(scene, roles, world, width: int = PROBE_WIDTH, samples: int = PROBE_SAMPLES):
+    """glass_shading.SceneProbe of the scene as it is now: Cycles' equirectangular view from the centre of the glass
+    objects' box with the glass hidden, denoised, and each texel's distance from there (its Position pass; inf where
+    the world shows); ``world`` (a WorldMap) is what a ray sees past every surface."""
+    from mathutils import Vector
+
+    from .glass_shading import SceneProbe
+
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    corners = np.concatenate([np.array([obj.matrix_world @ Vector(c) for c in obj.bound_box])
+                              for obj in (scene.objects[g.name].evaluated_get(depsgraph) for g in roles.glass)])
+    centre = (corners.min(axis=0) + corners.max(axis=0)) / 2
+    glass = [scene.objects[g.name] for g in roles.glass]
+    channels = _render_equirectangular(scene, centre, width, samples, hidden=glass, positions=True, denoise=True)
+    position = _pass(channels, "Position", "XYZ")
+    distance = np.linalg.norm(position - centre, axis=-1).astype(np.float32)
+    distance[~np.any(position != 0, axis=-1)] = np.inf  # Cycles writes no position where the world shows
+    return SceneProbe(_pass(channels, "Combined", "RGB"), distance, centre, world)
+
+
+def _pass(channels: dict, name: str, components: str) -> np.ndarray:
+    """An EXR's pass ``name`` (any view layer prefix; a plain EXR's bare R, G, B), (H, W, len(components))."""
+    def channel(c):
+        ending = [k for k in channels if k.rsplit(".", 1)[-1] == c]
+        named = [k for k in ending if k.count(".") >= 1 and k.rsplit(".", 2)[-2] == name]
+        return channels[(named or ending)[0]]
+    return np.stack([channel(c) for c in components], axis=-1)
+
+
+def _render_equirectangular(scene, location, width: int, samples: int, hidden, positions: bool = False,
+                            denoise: bool = False) -> dict:
+    """Cycles' equirectangular view from ``location`` (glass_shading.WorldMap's convention), ``hidden`` objects left
+    out of it, the scene restored after: its EXR channels (Combined, and Position with ``positions``)."""
     import math
     import tempfile
 
     from ..formats.exr import read_exr
 
-    with Scratch() as scratch, tempfile.TemporaryDirectory(prefix="ssnrb-world-") as folder:
-        data = bpy.data.cameras.new("ssnrb_world_map")
+    with Scratch() as scratch, tempfile.TemporaryDirectory(prefix="ssnrb-equirect-") as folder:
+        data = bpy.data.cameras.new("ssnrb_equirect")
         scratch.on_exit(lambda: bpy.data.cameras.remove(data))
-        data.type, data.panorama_type = "PANO", "EQUIRECTANGULAR"
-        camera = bpy.data.objects.new("ssnrb_world_map", data)
+        data.type, data.panorama_type, data.clip_start = "PANO", "EQUIRECTANGULAR", 1e-4
+        camera = bpy.data.objects.new("ssnrb_equirect", data)
         scene.collection.objects.link(camera)
         scratch.on_exit(lambda: bpy.data.objects.remove(camera))
+        camera.location = tuple(float(v) for v in location)
         camera.rotation_euler = (math.pi / 2, 0.0, -math.pi / 2)  # longitude pi at the left edge, z up
         scratch.set(scene, "camera", camera)
-        for obj in scene.objects:
-            if obj is not camera:
-                scratch.set(obj, "hide_render", True)
+        for obj in hidden:
+            scratch.set(obj, "hide_render", True)
         for layer in scene.view_layers[1:]:
             scratch.set(layer, "use", False)
+        if positions:
+            scratch.set(scene.view_layers[0], "use_pass_position", True)
         render = scene.render
         for owner, name, value in ((render, "engine", "CYCLES"), (render, "resolution_x", width),
                                    (render, "resolution_y", width // 2), (render, "resolution_percentage", 100),
                                    (render, "film_transparent", False), (render, "use_compositing", False),
                                    (render, "use_sequencer", False), (scene.cycles, "samples", samples),
-                                   (scene.cycles, "use_denoising", False),
+                                   (scene.cycles, "use_denoising", denoise),
                                    (scene.cycles, "use_adaptive_sampling", False)):
             scratch.set(owner, name, value)
-        blender_compat.set_single_layer_exr(scratch.set, render.image_settings)
+        (blender_compat.set_multilayer_exr if positions else blender_compat.set_single_layer_exr)(
+            scratch.set, render.image_settings)
         scratch.set(render.image_settings, "color_depth", "32")
-        path = Path(folder) / "world.exr"
+        path = Path(folder) / "equirect.exr"
         scratch.set(render, "filepath", str(path))
         bpy.ops.render.render(write_still=True, scene=scene.name)
-        channels = read_exr(path)
-    rgb = [next(v for k, v in channels.items() if k.rsplit(".", 1)[-1] == c) for c in "RGB"]
-    from .glass_shading import WorldMap
-
-    return WorldMap(image=np.stack(rgb, axis=-1))
+        return read_exr(path)
 
 
 def glass_optics(roles) -> list:
@@ -223,11 +265,13 @@ def glass_optics(roles) -> list:
 def shade_glass(gbuffer: dict, inputs: dict, camera: dict, points, lit: np.ndarray, optics: list, world, bounds,
                 escaped=None, fresnel: bool = True, transmittance: bool = True, back_fresnel: bool = False,
                 escaped_directions=None, lights=(), blur_floor=None, reflection_factor: int | None = None,
-                tables=None) -> dict:
+                tables=None, escaped_origins=None) -> dict:
     """The glass term of the composite (glass_shading.py) around the refracted points ``points`` (3,H,W world,
-    B's or a traced oracle's); ``world``: glass_shading.WorldMap; ``escaped`` (HxW bool): glass pixels whose
-    refracted ray has no point on screen and sees the world along its exit direction (from the G-buffer's
-    two interfaces, or ``escaped_directions`` HxWx3 where a tracer knows them); ``blur_floor`` (HxW pixels): the
+    B's or a traced oracle's); ``world``: what a ray that leaves the screen sees (glass_shading.WorldMap, or
+    glass_shading.SceneProbe, which follows the ray through the scene around the glass); ``escaped`` (HxW bool):
+    glass pixels whose refracted ray has no point on screen and is followed there (from the G-buffer's two
+    interfaces, or ``escaped_directions`` and ``escaped_origins`` HxWx3 where a tracer knows them: the ray that
+    left the glass); ``blur_floor`` (HxW pixels): the
     least blur of each pixel's refracted lookup (a stand-in's: StandIn); ``reflection_factor``: the mirrored rays are
     traced on every factor-th pixel and their colour upsampled (glass_shading.upsampled_reflection; None:
     glass_shading.reflection_factor of the image); ``lights``: the scene's
@@ -270,10 +314,12 @@ def shade_glass(gbuffer: dict, inputs: dict, camera: dict, points, lit: np.ndarr
                                           covered, exits, towards / np.maximum(exit_to_hit, 1e-12)[:, None],
                                           exit_to_hit, "transmission")
         if escaped is not None and np.any(escaped):
-            leaving = gs.exit_directions(surface, surface.back_normal) if escaped_directions is None \
-                else np.asarray(escaped_directions, np.float32)
-            refraction[escaped] = with_lights(world(leaving[escaped]), escaped, surface.exit[escaped],
-                                              leaving[escaped], np.full(int(escaped.sum()), np.inf), "transmission")
+            leaving = (gs.exit_directions(surface, surface.back_normal) if escaped_directions is None
+                       else np.asarray(escaped_directions, np.float32))[escaped]
+            origins = surface.exit[escaped] if escaped_origins is None \
+                else np.asarray(escaped_origins, np.float32)[escaped]
+            refraction[escaped] = with_lights(world.along(origins, leaving), escaped, origins, leaving,
+                                              np.full(int(escaped.sum()), np.inf), "transmission")
         return refraction
 
     def reflected():
@@ -297,7 +343,10 @@ def shade_glass(gbuffer: dict, inputs: dict, camera: dict, points, lit: np.ndarr
             hit, position = march_to_opaque(origins, directions)
             hit_ndc, on_screen = project_to_ndc(position.T[:, :, None], inputs["V"], inputs["P"])
             rx, ry = gs.ndc_to_texel(hit_ndc[:, :, 0], width, height)
-            seen = np.where((hit & on_screen[0, :, 0])[:, None], gs.bilinear(lit, rx, ry), world(directions))
+            shown = hit & on_screen[0, :, 0]
+            seen = np.empty((len(origins), 3), np.float32)
+            seen[shown] = gs.bilinear(lit, rx[shown], ry[shown])
+            seen[~shown] = world.along(origins[~shown], directions[~shown])
             reach = np.where(hit, np.linalg.norm(position - origins, axis=-1),
                              np.float32(gs.REFLECTION_REACH_CAP * scale))
             return np.concatenate([seen, reach[:, None]], axis=1)
@@ -330,10 +379,18 @@ class StandIn:
 
     points: np.ndarray  # (3, H, W) world (analytic_prior.prior_channels_and_stand_in)
     sigma: np.ndarray   # (H, W) pixels: its lookup's least blur
+    origins: np.ndarray | None = None     # (3, H, W) world: the ray the path left the glass on, where it did
+    directions: np.ndarray | None = None  # (3, H, W) unit; zero where it did not leave the glass
+
+    @property
+    def left_glass(self) -> np.ndarray:
+        """(H, W): the pixels whose path left the glass on a ray (which a SceneProbe can follow)."""
+        return np.any(self.directions != 0, axis=0)
 
     @classmethod
-    def of(cls, prior: np.ndarray, points: np.ndarray) -> "StandIn":
-        """From one frame's prior channels (PRIOR_CHANNELS, H, W) and stand-in points (3, H, W)."""
+    def of(cls, prior: np.ndarray, stand_in: np.ndarray) -> "StandIn":
+        """From one frame's prior channels (PRIOR_CHANNELS, H, W) and stand-in points (3, H, W), or points and
+        leaving rays (9, H, W: prior_channels_and_stand_in's with ``leaving_rays``)."""
         from ..formats.frames import layout_slice
         from ..formats.refraction_prior import PRIOR_LAYOUT
         from .glass_shading import STAND_IN_SIGMA
@@ -342,7 +399,10 @@ class StandIn:
         sigma = np.zeros(prior.shape[-2:], np.float32)
         for reason, share in STAND_IN_SIGMA.items():
             sigma[prior[layout_slice(PRIOR_LAYOUT, reason)][0] > 0.5] = share * height
-        return cls(np.asarray(points, np.float32), sigma)
+        stand_in = np.asarray(stand_in, np.float32)
+        if len(stand_in) == 9:
+            return cls(stand_in[0:3], sigma, stand_in[3:6], stand_in[6:9])
+        return cls(stand_in, sigma)
 
 
 def shade_composite(frame: "PreviewFrame", points, has_point, optics: list, world, bounds, compare: bool,
@@ -355,19 +415,23 @@ def shade_composite(frame: "PreviewFrame", points, has_point, optics: list, worl
     best, or the lit glass-free image. ``refraction_kept`` (HxW bool, HxWx3): pixels whose refraction is given,
     unblurred (hybrid's object-texture fallback); ``tables``: shade_glass's. -> (composite HxWx3, shade_glass's
     dict)."""
-    from .glass_shading import composite_glass
+    from .glass_shading import SceneProbe, composite_glass
 
     glass_mask = frame.inputs["glass_mask"][0] > 0.5
     missing = glass_mask & ~has_point
-    escaped = blur_floor = None
+    escaped = blur_floor = origins = directions = None
     if not compare and stand_in is not None:
         points = np.where(missing[None], stand_in.points, points)
         blur_floor = np.where(missing, stand_in.sigma, np.float32(0.0))
+        if isinstance(world, SceneProbe) and stand_in.directions is not None:  # followed past the screen
+            escaped = missing & stand_in.left_glass
+            origins, directions = stand_in.origins.transpose(1, 2, 0), stand_in.directions.transpose(1, 2, 0)
     elif not compare:
         escaped = missing
     shaded = shade_glass(frame.gbuffer, frame.inputs, frame.camera, points, frame.images["lit"], optics, world,
                          bounds, escaped=escaped, lights=frame.lights, blur_floor=blur_floor,
-                         reflection_factor=reflection_factor, tables=tables)
+                         reflection_factor=reflection_factor, tables=tables, escaped_origins=origins,
+                         escaped_directions=directions)
     glass = shaded["glass"]
     if refraction_kept is not None:
         keep, refraction = refraction_kept
@@ -463,12 +527,13 @@ SHADINGS = ("glass", "lookup")  # the default glass shading (DESIGN.md §8), and
 
 def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0, threads: int = 0,
                 resolution: int = 0, compare: bool = False, samples: int = 0,
-                shading: str = "glass") -> PreviewResult:
+                shading: str = "glass", probe: bool | None = None) -> PreviewResult:
     """threads: onnxruntime's threads for B (0 = all cores); resolution: see preview_size; samples: see
     preview_samples; compare: also render EEVEE at its best, which the refraction is then composited over
     (without it, over the lit glass-free image: no glass shadows, and where B has no prediction the prior's
     stand-in point looked up, blurred, or the world for a B without the prior: shade_composite); shading: 'glass'
-    (Fresnel, tint, absorption, roughness) or 'lookup' (the bare refracted lookup, for comparison).
+    (Fresnel, tint, absorption, roughness) or 'lookup' (the bare refracted lookup, for comparison); probe: follow
+    the rays that leave the screen through render_scene_probe's SceneProbe (None: the scene's Scene Probe setting).
 
     The network stays loaded between previews (onnx_inference keeps its session while the file is
     unchanged); EEVEE keeps its compiled shaders. Every buffer depends on the view, so each preview
@@ -482,6 +547,8 @@ def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0
 
     if shading not in SHADINGS:
         raise SsnrbError(f"unknown preview shading {shading!r}; choose one of {', '.join(SHADINGS)}")
+    if probe is None:
+        probe = bool(scene.ssnrb.preview_probe)
     milliseconds = {}
     start = time.perf_counter()
     network = open_run_generator(run_dir, threads)  # a missing, foreign or stale .onnx fails here, before rendering
@@ -514,7 +581,7 @@ def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0
     if needs_prior(network):  # a B on the analytic base: the image-space prior (image_space/analytic_prior.py)
         start = time.perf_counter()
         tables = analytic_prior.FrameTables(inputs, bounds)  # built once: the shading's mirrored rays reuse them
-        prior, stand_in = prior_and_stand_in(network, inputs, tables)
+        prior, stand_in = prior_and_stand_in(network, inputs, tables, leaving_rays=probe)
         milliseconds["prior"] = (time.perf_counter() - start) * 1e3
     start = time.perf_counter()
     # Looked up in EEVEE's lit glass-free image (hybrid: the object textures where the point is hidden;
@@ -532,6 +599,13 @@ def run_preview(scene, run_dir: str, to_images: bool = True, cycles_spp: int = 0
     if shading == "glass" and network.method in ("ssnrb", "hybrid"):
         world = world_environment(scene)
         milliseconds["world"] = (time.perf_counter() - start) * 1e3
+        if probe:
+            from .glass_shading import PROBE_STAGE
+
+            start = time.perf_counter()
+            with blender_output_kept_on_failure("preview's scene probe"):
+                world = render_scene_probe(scene, roles, world)
+            milliseconds[PROBE_STAGE] = (time.perf_counter() - start) * 1e3
         start = time.perf_counter()
         # a B on the analytic base keeps the prior's opaque point where the prior failed, as bad as no refraction
         # (bench/results/table1.md), so those pixels count as having none (shade_composite says what they show)

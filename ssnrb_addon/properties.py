@@ -138,6 +138,11 @@ class SSNRB_SceneSettings(bpy.types.PropertyGroup):
                                               "refraction where the prior has no point): about two thirds of "
                                               "the preview's time. Off, SSNRB is composited over the lit "
                                               "glass-free image")
+    preview_probe: BoolProperty(name="Scene Probe", default=True,
+                                description="Follow the refracted and mirrored rays that leave the screen (or pass "
+                                            "behind what it shows) through a small Cycles render of the scene from "
+                                            "the glass's centre, about a second per preview; off, they see the "
+                                            "world, or a blurred guess on screen")
     show_ranges: BoolProperty(name="Show Sampling Ranges", default=True,
                               description="Draw location boxes and the camera orbit in the viewport")
 

@@ -76,3 +76,70 @@ def test_the_preview_keeps_the_renders_aspect(bpy_scene):
     assert preview_size(bpy_scene, 256) == (256, 144)
     render.resolution_x, render.resolution_y = 600, 800
     assert preview_size(bpy_scene, 100) == (75, 100)
+
+
+def test_the_scene_probe_sees_the_room_from_the_glass_centre_with_the_glass_hidden(bpy_scene):
+    """Cycles' probe (preview.render_scene_probe) of a cube room of side 4, open at the top under a blue world, whose
+    walls emit a colour coding their point (0.5 + p / 8), from the centre of a small glass cube off the room's
+    centre: each texel's distance is the room's along its direction, its colour decodes to the point, the glass
+    does not show, and the scene is as it was after."""
+    from types import SimpleNamespace
+
+    import bmesh
+    import bpy
+
+    from probe_room import equirect_directions, room_exit
+    from ssnrb.ssnrb_addon.glass_shading import SceneProbe
+    from ssnrb.ssnrb_addon.preview import render_scene_probe, world_environment
+
+    bpy.ops.wm.read_homefile(use_empty=True)
+    scene = bpy.context.scene
+    world = bpy.data.worlds.new("blue")
+    world.node_tree.nodes["Background"].inputs["Color"].default_value = (0.1, 0.2, 0.9, 1)
+    scene.world = world
+    mesh = bpy.data.meshes.new("room")
+    shape = bmesh.new()
+    bmesh.ops.create_cube(shape, size=4.0)
+    bmesh.ops.delete(shape, geom=[f for f in shape.faces if f.calc_center_median().z > 1.9], context="FACES")
+    shape.to_mesh(mesh)
+    room = bpy.data.objects.new("room", mesh)
+    scene.collection.objects.link(room)
+    material = bpy.data.materials.new("coded")
+    tree = material.node_tree
+    coordinates, coded = tree.nodes.new("ShaderNodeTexCoord"), tree.nodes.new("ShaderNodeVectorMath")
+    coded.operation = "MULTIPLY_ADD"
+    coded.inputs[1].default_value, coded.inputs[2].default_value = (0.125,) * 3, (0.5,) * 3
+    emission = tree.nodes.new("ShaderNodeEmission")
+    tree.links.new(coordinates.outputs["Object"], coded.inputs[0])
+    tree.links.new(coded.outputs[0], emission.inputs["Color"])
+    tree.links.new(emission.outputs[0], tree.nodes["Material Output"].inputs["Surface"])
+    mesh.materials.append(material)
+    glass_mesh = bpy.data.meshes.new("glass")
+    shape = bmesh.new()
+    bmesh.ops.create_cube(shape, size=0.2)
+    shape.to_mesh(glass_mesh)
+    glass = bpy.data.objects.new("glass", glass_mesh)
+    glass.location = (0.5, 0.2, -0.3)
+    scene.collection.objects.link(glass)
+    bpy.context.view_layer.update()
+    engine, resolution = scene.render.engine, (scene.render.resolution_x, scene.render.resolution_y)
+
+    probe = render_scene_probe(scene, SimpleNamespace(glass=[SimpleNamespace(name="glass")]),
+                               world_environment(scene), width=128, samples=4)
+    assert isinstance(probe, SceneProbe) and probe.image.shape == (64, 128, 3) and probe.distance.shape == (64, 128)
+    np.testing.assert_allclose(probe.centre, (0.5, 0.2, -0.3), atol=1e-5)
+    towards = equirect_directions(64, 128)
+    points, top = room_exit(np.broadcast_to(probe.centre.astype(np.float64), towards.shape), towards)
+    walls = ~top
+    relative = np.abs(probe.distance[walls] / np.linalg.norm(points[walls] - probe.centre, axis=-1) - 1)
+    decoded = np.linalg.norm((probe.image[walls] - 0.5) * 8 - points[walls], axis=-1)
+    print(f"distance error: median {np.median(relative):.4f}, 95th percentile {np.percentile(relative, 95):.4f}; "
+          f"decoded point error median {np.median(decoded):.4f}; top texels that see the world "
+          f"{np.mean(np.isinf(probe.distance[top])):.3f}")
+    assert np.median(relative) < 0.01 and np.percentile(relative, 95) < 0.1
+    assert np.median(decoded) < 0.05
+    assert np.mean(np.isinf(probe.distance[top])) > 0.9
+    assert np.isfinite(probe.distance).any() and probe.distance[np.isfinite(probe.distance)].min() > 1.0  # no glass
+    assert scene.camera is None and len(bpy.data.cameras) == 0 and not glass.hide_render
+    assert not scene.view_layers[0].use_pass_position and scene.render.engine == engine
+    assert (scene.render.resolution_x, scene.render.resolution_y) == resolution

@@ -171,6 +171,9 @@ def test_preview_of_an_analytic_base_run_computes_the_prior_in_numpy(outcome, on
 
     assert outcome["analytic_train"][:2] == [0, 0], outcome["analytic_train"][2]
     assert "prior" in outcome["analytic_timings"] and outcome["analytic_finite"]
+    # the rays that leave the screen are followed through a Cycles probe of the scene (its Position pass read)
+    assert outcome["analytic_probe"] == "SceneProbe" and "scene probe (Cycles)" in outcome["analytic_timings"]
+    assert outcome["analytic_probe_seen"] > 0.3  # the test scene's floor and slab, around the sphere
     assert outcome["analytic_mask_pixels"] > 0.5 * outcome["analytic_glass_pixels"] > 10
     assert outcome["analytic_prior_valid"] > 0.5  # the sphere refracts the floor: the prior holds on most glass
     assert "glass_mesh" in np.load(Path(outcome["work"]) / "analytic_preview_arrays.npz")  # traced inside its triangles

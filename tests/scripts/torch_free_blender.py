@@ -211,7 +211,9 @@ result["analytic_larger_factor"] = larger.prediction["factor"]
 result.update(analytic_timings=sorted(analytic.milliseconds), analytic_mask_pixels=int(analytic.mask.sum()),
               analytic_glass_pixels=int(analytic.glass_mask.sum()),
               analytic_prior_valid=float(analytic.prediction["prior"][5][analytic.glass_mask].mean()),
-              analytic_finite=bool(np.isfinite(analytic.composite).all()))
+              analytic_finite=bool(np.isfinite(analytic.composite).all()),
+              analytic_probe=type(analytic.world).__name__,
+              analytic_probe_seen=float(np.isfinite(getattr(analytic.world, "distance", np.array([np.inf]))).mean()))
 
 # a corrupt .onnx: one clear line naming the file, before anything is rendered
 bpy.data.images.remove(bpy.data.images["SSNRB Preview"])
