@@ -14,8 +14,10 @@ materials and world untouched:
   (preview.scene_emitters): what they add;
 - ``analytic_shaded_screen_space``: where the scene has glass objects small enough for the prior to trace inside
   their triangles (gems), the same without them: the screen-space prior alone;
-- ``analytic_shaded_lit``: the same with *Compare with EEVEE* off, the button's default: the prior's stand-in point
-  looked up (blurred) where it has no point, the lit glass-free image outside the glass;
+- ``analytic_shaded_lit``: the same with *Compare with EEVEE* off, the button's default: where the prior has no
+  point, the ray its path left the glass on followed through the scene probe (preview.render_scene_probe, its
+  render in the seconds), else the prior's stand-in point looked up (blurred); the lit glass-free image outside the
+  glass;
 - ``oracle_shaded``: the preview's shading at the points tests/reference_tracer.py traces through the scene's own
   meshes (the glass objects' IOR, the scene's internal reflections), EEVEE's own refraction where the traced path
   has none: the ceiling of a better prior or B with this shading and this lit image (its seconds: the tracer's);
@@ -223,7 +225,7 @@ class _AnalyticPoints:
         from ..ssnrb_addon.preview import StandIn
 
         start = time.perf_counter()
-        prior, stand_in = analytic_prior.prior_channels_and_stand_in(frame.inputs, bounds)
+        prior, stand_in = analytic_prior.prior_channels_and_stand_in(frame.inputs, bounds, leaving_rays=True)
         seconds = time.perf_counter() - start
         glass = frame.inputs["glass_mask"][0] > 0.5
         return cls(bounds.denormalise(prior[0][0:3]), (prior[0][5] > 0.5) & glass, StandIn.of(prior[0], stand_in[0]),
@@ -232,14 +234,16 @@ class _AnalyticPoints:
 
 def _lit_row(frame, prior, bounds, roles, scene, images, rows) -> None:
     """``analytic_shaded_lit``: Compare with EEVEE off, no weights: the lit glass-free image outside the glass,
-    the prior's stand-in point looked up (blurred) where it has no point, no comparison render."""
-    from ..ssnrb_addon.preview import glass_optics, shade_composite, world_environment
+    where the prior has no point the ray it left the glass on followed through the scene probe
+    (preview.render_scene_probe; its render counted) or else its stand-in point looked up (blurred), no comparison
+    render: the button's path."""
+    from ..ssnrb_addon.preview import glass_optics, render_scene_probe, shade_composite, world_environment
 
     calls = frame.images["seconds"]
     start = time.perf_counter()
+    probe = render_scene_probe(scene, roles, world_environment(scene))
     images["analytic_shaded_lit"], _ = shade_composite(frame, prior.points, prior.valid, glass_optics(roles),
-                                                       world_environment(scene), bounds, compare=False,
-                                                       stand_in=prior.stand_in)
+                                                       probe, bounds, compare=False, stand_in=prior.stand_in)
     rows["analytic_shaded_lit"] = {"seconds": calls["data"] + calls["lit"] + prior.seconds
                                    + time.perf_counter() - start}
 
