@@ -14,9 +14,11 @@ class Scratch(AbstractContextManager):
         self._undo: list = []
 
     def set(self, owner, attribute: str, value) -> None:
-        """owner.attribute = value, remembering the old value."""
+        """owner.attribute = value, remembering the old value: a copy of a value type (mathutils' vectors, colours
+        and matrices, which read live), the very data-block or struct it pointed at otherwise (an ID's copy() would
+        add a duplicate to the file and put it in the user's scene)."""
         old = getattr(owner, attribute)
-        if hasattr(old, "copy") and not isinstance(old, (str, bytes)):
+        if hasattr(old, "copy") and not hasattr(old, "as_pointer") and not isinstance(old, (str, bytes)):
             try:
                 old = old.copy()
             except TypeError:

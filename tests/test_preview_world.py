@@ -121,8 +121,12 @@ def test_the_scene_probe_sees_the_room_from_the_glass_centre_with_the_glass_hidd
     glass = bpy.data.objects.new("glass", glass_mesh)
     glass.location = (0.5, 0.2, -0.3)
     scene.collection.objects.link(glass)
+    view = bpy.data.objects.new("view", bpy.data.cameras.new("view"))
+    scene.collection.objects.link(view)
+    scene.camera = view
     bpy.context.view_layer.update()
     engine, resolution = scene.render.engine, (scene.render.resolution_x, scene.render.resolution_y)
+    objects, materials = sorted(bpy.data.objects.keys()), sorted(bpy.data.materials.keys())
 
     probe = render_scene_probe(scene, SimpleNamespace(glass=[SimpleNamespace(name="glass")]),
                                world_environment(scene), width=128, samples=4)
@@ -140,6 +144,30 @@ def test_the_scene_probe_sees_the_room_from_the_glass_centre_with_the_glass_hidd
     assert np.median(decoded) < 0.05
     assert np.mean(np.isinf(probe.distance[top])) > 0.9
     assert np.isfinite(probe.distance).any() and probe.distance[np.isfinite(probe.distance)].min() > 1.0  # no glass
-    assert scene.camera is None and len(bpy.data.cameras) == 0 and not glass.hide_render
+    assert scene.camera == view and len(bpy.data.cameras) == 1 and not glass.hide_render  # the user's, no copy
+    assert sorted(bpy.data.objects.keys()) == objects and sorted(bpy.data.materials.keys()) == materials
     assert not scene.view_layers[0].use_pass_position and scene.render.engine == engine
     assert (scene.render.resolution_x, scene.render.resolution_y) == resolution
+
+
+def test_scratch_gives_back_the_data_blocks_themselves(bpy_scene):
+    """A data-block or struct swapped in by Scratch comes back as the very one it replaced (a copy would add
+    World.001 to the user's file and put it in the scene); a mathutils value comes back as its value then."""
+    import bpy
+
+    from ssnrb.ssnrb_addon.scratch import Scratch
+
+    bpy.ops.wm.read_homefile(use_empty=True)
+    scene = bpy.context.scene
+    scene.world = world = bpy.data.worlds.new("mine")
+    thing = bpy.data.objects.new("thing", bpy.data.meshes.new("thing"))
+    scene.collection.objects.link(thing)
+    thing.data.materials.append(material := bpy.data.materials.new("mine"))
+    with Scratch() as scratch:
+        scratch.set(scene, "world", bpy.data.worlds.new("temporary"))
+        scratch.set(thing.material_slots[0], "material", bpy.data.materials.new("temporary"))
+        scratch.set(thing, "location", (1.0, 2.0, 3.0))
+        thing.location.x = 9.0  # a live vector: the value kept is the one before
+    assert scene.world == world and thing.material_slots[0].material == material
+    assert sorted(bpy.data.worlds.keys()) == ["mine", "temporary"] and len(bpy.data.materials) == 2
+    assert tuple(thing.location) == (0.0, 0.0, 0.0)

@@ -112,6 +112,8 @@ def test_preview_from_a_run_with_only_its_onnx(outcome):
     assert outcome["preview_operator"] == ["FINISHED"] and outcome["preview_image"]
     assert outcome["finite"] and outcome["mask_pixels"] > 0.5 * outcome["glass_pixels"] > 10
     assert outcome["render_settings_kept"], "the preview must leave the scene's render size and output path"
+    # the scene probe's camera, the instrumented materials and world: the user's own data-blocks come back, no copies
+    assert outcome["scene_data_changed"] == {}
     width, height = outcome["render_size"]
     assert width > height  # the test scene renders wider than high, so a square preview would fail here
     # the sidebar's Preview Size (28) is the larger side, not the dataset's 24, in the render's own aspect

@@ -195,6 +195,19 @@ result["analytic_train"] = [trained.returncode, exported.returncode, (trained.st
 (work / "analytic_weights_aside").mkdir()
 for weights in analytic_run.glob("*.safetensors"):
     shutil.move(str(weights), work / "analytic_weights_aside" / weights.name)
+
+
+def scene_data():
+    """What the user's file holds that a preview must leave as it was: data-blocks by kind, the scene's camera and
+    world, each object's materials."""
+    kinds = {kind: sorted(block.name for block in getattr(bpy.data, kind))
+             for kind in ("objects", "cameras", "worlds", "materials", "meshes", "lights")}
+    return {**kinds, "camera": scene.camera.name, "world": scene.world.name if scene.world else None,
+            "slots": {obj.name: [slot.material.name if slot.material else None for slot in obj.material_slots]
+                      for obj in scene.objects}}
+
+
+data_before = scene_data()
 analytic = preview_module.run_preview(scene, str(analytic_run), to_images=False, threads=1)
 result["analytic_seconds"] = time.perf_counter() - started
 # B's inputs, and the glass objects' triangles where the prior traced inside them
@@ -208,6 +221,9 @@ np.savez(work / "analytic_larger_arrays.npz", **{name: larger.inputs[name] for n
                                                  if larger.inputs.get(name) is not None},
          glass_mask=larger.glass_mask, prior=larger.prediction["prior"], coordinates=larger.prediction["coordinates"])
 result["analytic_larger_factor"] = larger.prediction["factor"]
+data_after = scene_data()
+result["scene_data_changed"] = {key: [data_before[key], data_after[key]] for key in data_before
+                                if data_before[key] != data_after[key]}
 result.update(analytic_timings=sorted(analytic.milliseconds), analytic_mask_pixels=int(analytic.mask.sum()),
               analytic_glass_pixels=int(analytic.glass_mask.sum()),
               analytic_prior_valid=float(analytic.prediction["prior"][5][analytic.glass_mask].mean()),
