@@ -255,8 +255,8 @@ def format_markdown(result: dict) -> str:
               + ", ".join(f"{c['seconds']:.1f}" for c in clicks) + ".", "",
               "| stage (second click) | ms |", "|---|---|"]
     lines += [f"| {k} | {v:.0f} |" for k, v in second.items()]
-    lines += [f"| everything but the renders (EEVEE's, the scene probe's) and loading | **{sum(compute.values()):.0f}** |",
-              ""]
+    lines += ["| everything but the renders (EEVEE's, the scene probe's) and loading | "
+              f"**{sum(compute.values()):.0f}** |", ""]
     return "\n".join(lines)
 
 
