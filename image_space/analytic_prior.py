@@ -868,7 +868,7 @@ def _batched(inputs: dict) -> dict:
     return {**{name: np.asarray(inputs[name]) for name in names}, **objects}
 
 
-def _in_slices(work, items: np.ndarray, threads: int | None) -> list:
+def in_slices(work, items: np.ndarray, threads: int | None) -> list:
     """``work(part)`` for slices of ``items``, in order, on ``threads`` threads (default: one per core; numpy lets go
     of the GIL in its loops): the same answers as one call, sooner. A slice is a share of the items per thread, at
     least MIN_RAYS_PER_TASK and at most RAYS_PER_TASK (numpy's per-call cost falls with the slice, its
@@ -964,7 +964,7 @@ def _trace_paths(b: _Buffers, tracer: _Tracer, options: AnalyticOptions, first_l
     rays = _entering(b, first_layer, pixels)
     for traversal in range(options.max_traversals):
         onward = traversal < options.max_traversals - 1
-        parts = _in_slices(partial(_traverse, tracer, rays, onward), np.arange(len(rays["path"])), threads)
+        parts = in_slices(partial(_traverse, tracer, rays, onward), np.arange(len(rays["path"])), threads)
         for path, position, reason, leaving, _ in parts:
             result_position[path], result_reason[path], result_leaving[path] = position, reason, leaving
         going = [next_rays for *_, next_rays in parts if next_rays]
@@ -1160,7 +1160,7 @@ def opaque_marcher(inputs: dict, bounds: SceneBounds, options: AnalyticOptions |
                                          glass=False, stand_in=False)
             return outcome == _OPAQUE, t
 
-        marched = _in_slices(part, np.arange(len(origins)), threads)
+        marched = in_slices(part, np.arange(len(origins)), threads)
         hit = np.concatenate([p[0] for p in marched]) if marched else np.zeros(0, bool)
         t = np.concatenate([p[1] for p in marched]) if marched else np.zeros(0, _F32)
         return hit, np.where(hit[:, None], origins + t[:, None] * directions, 0.0).astype(_F32)

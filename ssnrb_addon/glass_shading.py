@@ -436,20 +436,9 @@ class WorldMap:
         directions = np.asarray(directions, _F32)
         if self.image is None:
             return np.broadcast_to(self.colour, directions.shape).astype(_F32)
-        d = _normalised(directions)
         height, width = self.image.shape[:2]
-        u = ((np.pi - np.arctan2(d[..., 1], d[..., 0])) / (2.0 * np.pi)) % 1.0
-        v = (np.pi / 2 - np.arcsin(np.clip(d[..., 2], -1.0, 1.0))) / np.pi
-        x, y = u * width - 0.5, np.clip(v * height - 0.5, 0.0, height - 1.0)
-        x0 = np.floor(x).astype(np.int64)
-        y0 = np.minimum(np.floor(y).astype(np.int64), height - 1)
-        fx, fy = (x - x0)[..., None], (y - y0)[..., None]
-        x0, x1 = x0 % width, (x0 + 1) % width  # longitude wraps around
-        y1 = np.minimum(y0 + 1, height - 1)
-        image = self.image
-        top = image[y0, x0] * (1 - fx) + image[y0, x1] * fx
-        bottom = image[y1, x0] * (1 - fx) + image[y1, x1] * fx
-        return (top * (1 - fy) + bottom * fy).astype(_F32)
+        x, y = _equirect_texel(_normalised(directions), width, height)
+        return _bilinear_wrapped(self.image, x, y).astype(_F32)
 
     def along(self, origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
         """(M, 3) rays -> (M, 3) radiance: the world is at infinity, so only the directions count."""
@@ -466,7 +455,6 @@ def _equirect_texel(directions: np.ndarray, width: int, height: int) -> tuple[np
 PROBE_STEPS = 24       # samples along a ray marched through the probe's distances
 PROBE_REFINEMENTS = 6  # bisections of the step a ray first passes behind a probe's surface in
 PROBE_REACH = 4.0      # the march's length, in units of the probe's farthest surface from its centre
-PROBE_RAYS_PER_TASK = 4096
 PROBE_THICKNESS = 1.0  # the most a refined hit may lie past the surface, as a share of its distance
 PROBE_STAGE = "scene probe (Cycles)"  # the probe's render in a preview's milliseconds (preview.run_preview)
 
@@ -488,7 +476,7 @@ class SceneProbe:
         finite = self.distance[np.isfinite(self.distance)]
         self.reach = _F32(PROBE_REACH * (float(finite.max()) if finite.size else 1.0))
 
-    def _behind(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _behind(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(..., 3) points -> (how far past the surface the probe sees in their direction they lie, as a share of
         that surface's distance (negative: before it), that direction)."""
         offset = points - self.centre
@@ -500,21 +488,17 @@ class SceneProbe:
         return radius / seen - _F32(1.0), towards
 
     def along(self, origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
-        """(M, 3) rays (world origins, unit directions) -> (M, 3) radiance, in slices of PROBE_RAYS_PER_TASK rays
-        on two threads (numpy lets go of the GIL in its loops; a slice's samples stay in the cache)."""
+        """(M, 3) rays (world origins, unit directions) -> (M, 3) radiance, in slices on the cores as the prior
+        traces its rays (analytic_prior.in_slices)."""
+        from ..image_space.analytic_prior import in_slices
+
         origins, directions = np.asarray(origins, _F32), np.asarray(directions, _F32)
-        slices = [slice(i, i + PROBE_RAYS_PER_TASK) for i in range(0, len(origins), PROBE_RAYS_PER_TASK)]
-        if len(slices) <= 1:
-            return self._along(origins, directions)
-        from concurrent.futures import ThreadPoolExecutor
-
-        with ThreadPoolExecutor(max_workers=2) as pool:
-            parts = list(pool.map(lambda part: self._along(origins[part], directions[part]), slices))
-        return np.concatenate(parts)
-
-    def _along(self, origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
         if len(origins) == 0:
             return np.zeros((0, 3), _F32)
+        return np.concatenate(in_slices(lambda part: self._along(origins[part], directions[part]),
+                                        np.arange(len(origins)), None))
+
+    def _along(self, origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
         steps = (np.arange(1, PROBE_STEPS + 1, dtype=_F32) / _F32(PROBE_STEPS)) ** 2 * self.reach  # fine near
         past, _ = self._behind(origins[:, None] + steps[None, :, None] * directions[:, None])
         behind = past >= 0

@@ -190,11 +190,11 @@ def render_scene_probe(scene, roles, world, width: int = PROBE_WIDTH, samples: i
 
     from .glass_shading import SceneProbe
 
+    glass = [scene.objects[g.name] for g in roles.glass]
     depsgraph = bpy.context.evaluated_depsgraph_get()
     corners = np.concatenate([np.array([obj.matrix_world @ Vector(c) for c in obj.bound_box])
-                              for obj in (scene.objects[g.name].evaluated_get(depsgraph) for g in roles.glass)])
+                              for obj in (g.evaluated_get(depsgraph) for g in glass)])
     centre = (corners.min(axis=0) + corners.max(axis=0)) / 2
-    glass = [scene.objects[g.name] for g in roles.glass]
     channels = _render_equirectangular(scene, centre, width, samples, hidden=glass, positions=True, denoise=True)
     position = _pass(channels, "Position", "XYZ")
     distance = np.linalg.norm(position - centre, axis=-1).astype(np.float32)
