@@ -265,7 +265,7 @@ def glass_optics(roles) -> list:
 def shade_glass(gbuffer: dict, inputs: dict, camera: dict, points, lit: np.ndarray, optics: list, world, bounds,
                 escaped=None, fresnel: bool = True, transmittance: bool = True, back_fresnel: bool = False,
                 escaped_directions=None, lights=(), blur_floor=None, reflection_factor: int | None = None,
-                tables=None, escaped_origins=None) -> dict:
+                tables=None, escaped_origins=None, lookup_image=None) -> dict:
     """The glass term of the composite (glass_shading.py) around the refracted points ``points`` (3,H,W world,
     B's or a traced oracle's); ``world``: what a ray that leaves the screen sees (glass_shading.WorldMap, or
     glass_shading.SceneProbe, which follows the ray through the scene around the glass); ``escaped`` (HxW bool):
@@ -277,8 +277,9 @@ def shade_glass(gbuffer: dict, inputs: dict, camera: dict, points, lit: np.ndarr
     glass_shading.reflection_factor of the image); ``lights``: the scene's
     emitters (scene_emitters), which a smooth glass shows where its refracted ray (from the exit towards its
     point) or its mirrored ray meets one first: neither image has them (EEVEE draws no light as a surface);
-    ``tables``: the frame's analytic_prior.FrameTables where the prior has built them (the mirrored rays reuse them).
-    -> {'glass' HxWx3 (zero off the glass), 'surface', 'refraction', 'reflection'}."""
+    ``tables``: the frame's analytic_prior.FrameTables where the prior has built them (the mirrored rays reuse them);
+    ``lookup_image``: the lit image the refraction is read in where it is rendered larger than ``lit`` (a multiple
+    of its size: render.lit_supersampling), the blur scaled with it. -> {'glass' HxWx3 (zero off the glass), 'surface', 'refraction', 'reflection'}."""
     from . import glass_shading as gs
     from ..image_space.analytic_prior import opaque_marcher
     from .numpy_rbuffer import camera_depth, project_to_ndc
@@ -290,7 +291,6 @@ def shade_glass(gbuffer: dict, inputs: dict, camera: dict, points, lit: np.ndarr
     # the refracted lookup, read on the glass pixels only (zero elsewhere, where the composite shows no glass)
     points = np.asarray(points, np.float32)[:, covered][:, :, None]  # (3, M, 1)
     ndc, _ = project_to_ndc(points, inputs["V"], inputs["P"])
-    x, y = gs.ndc_to_texel(ndc[:, :, 0], width, height)
     exits = surface.at("exit")  # the glass pixels' values, in covered's order
     towards = points[:, :, 0].T - exits  # the refracted ray after the glass, to its point
     exit_to_hit = np.linalg.norm(towards, axis=-1)
@@ -310,7 +310,11 @@ def shade_glass(gbuffer: dict, inputs: dict, camera: dict, points, lit: np.ndarr
 
     def refracted():
         refraction = np.zeros(lit.shape, np.float32)
-        refraction[covered] = with_lights(gs.BlurPyramid(lit, float(sigma.max(initial=0.0))).read(x, y, sigma),
+        source = lit if lookup_image is None else np.asarray(lookup_image, np.float32)
+        scale = source.shape[0] / height  # the lookup image's pixels per the G-buffer's
+        sx, sy = gs.ndc_to_texel(ndc[:, :, 0], source.shape[1], source.shape[0])
+        refraction[covered] = with_lights(gs.BlurPyramid(source, float(scale * sigma.max(initial=0.0)))
+                                          .read(sx, sy, scale * sigma),
                                           covered, exits, towards / np.maximum(exit_to_hit, 1e-12)[:, None],
                                           exit_to_hit, "transmission")
         if escaped is not None and np.any(escaped):
@@ -431,7 +435,7 @@ def shade_composite(frame: "PreviewFrame", points, has_point, optics: list, worl
     shaded = shade_glass(frame.gbuffer, frame.inputs, frame.camera, points, frame.images["lit"], optics, world,
                          bounds, escaped=escaped, lights=frame.lights, blur_floor=blur_floor,
                          reflection_factor=reflection_factor, tables=tables, escaped_origins=origins,
-                         escaped_directions=directions)
+                         escaped_directions=directions, lookup_image=frame.images.get("lookup"))
     glass = shaded["glass"]
     if refraction_kept is not None:
         keep, refraction = refraction_kept
@@ -448,7 +452,8 @@ class PreviewFrame:
     """EEVEE's buffers of the camera view, as the preview renders them (render.FrameRenderer.render_preview)."""
 
     gbuffer: dict      # decoded channels (render.FrameRenderer.decode's names)
-    images: dict       # 'lit' (glass-free, lit), 'direct', 'eevee' (EEVEE at its best, or None): HxWx3
+    images: dict       # 'lit' (glass-free, lit), 'direct', 'eevee' (EEVEE at its best, or None): HxWx3; 'lookup':
+    #                    the lit image at 2x2 pixels, or None
     camera: dict       # apply_state.camera_record
     inputs: dict       # B's inputs (formats/frames.generator_inputs)
     milliseconds: float

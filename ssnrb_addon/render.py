@@ -123,6 +123,26 @@ def world_is_uniform(world) -> bool:
             and not active[0].inputs["Volume"].is_linked)
 
 
+LIT_SUPERSAMPLING_FROM = 8  # TAA samples: from here the preview's lit image is rendered at 2x2 pixels...
+LIT_SUPERSAMPLING_MAX_PIXELS = 1 << 20  # ...in previews of at most this many pixels
+
+
+def lit_supersampling(samples: int, pixels: int) -> int:
+    """How many times the preview's width and height the lit image is rendered at (with ``samples`` halved): the
+    refraction magnifies what it looks up, so twice the texels sharpen the glass, and on software GL fewer samples
+    of more pixels cost less (bench/results/design_choices.md). Not below 4 TAA samples, whose noise shows outside
+    the glass, nor in previews larger than LIT_SUPERSAMPLING_MAX_PIXELS, where EEVEE's cost follows pixels."""
+    return 2 if samples >= LIT_SUPERSAMPLING_FROM and pixels <= LIT_SUPERSAMPLING_MAX_PIXELS else 1
+
+
+def box_downsampled(image: np.ndarray, factor: int) -> np.ndarray:
+    """HxWxC -> (H/factor)x(W/factor)xC: each block's mean (the preview pixel's samples)."""
+    if factor == 1:
+        return image
+    height, width = image.shape[0] // factor, image.shape[1] // factor
+    return image.reshape(height, factor, width, factor, -1).mean(axis=(1, 3)).astype(image.dtype)
+
+
 class FrameRenderer:
     """Owns the view layers and settings of one export; renders frames into contract arrays."""
 
@@ -235,7 +255,8 @@ class FrameRenderer:
         pixel centre's surface, on a transparent film so coverage is the alpha) neither shadows nor
         more than the smallest probe; the lit glass-free image the refraction is looked up in, the
         scene's own lighting and world, at ``samples`` TAA samples (0: the scene's EEVEE samples) with
-        EEVEE's ray tracing (the bounced light that makes it look like Cycles' lighting);
+        EEVEE's ray tracing (the bounced light that makes it look like Cycles' lighting), or at 2x2 pixels with
+        half of them (lit_supersampling: 'lookup' holds it, 'lit' its block means);
         the comparison beauty, EEVEE at its best (eevee_refraction_at_best) at the same samples. A
         ``uniform_world`` (world_is_uniform) lights the same through the smallest probe, so every
         call takes it.
@@ -263,15 +284,20 @@ class FrameRenderer:
             raw.update(self._traced_glass())
         seconds["data"] = time.perf_counter() - start
         start = time.perf_counter()
+        width, height = (size, size) if isinstance(size, int) else size
+        factor = lit_supersampling(samples, width * height)
         with Scratch() as lit:
             shown(lit)
+            lit.set(eevee, "taa_render_samples", -(-samples // factor))  # rounded up
             # the data layers' one sample (the layer's own override) would hold the lit image at one too
-            lit.set(self.layers["opaque"], "samples", samples)
+            lit.set(self.layers["opaque"], "samples", eevee.taa_render_samples)
             eevee_ray_tracing_at_best(lit, self.scene)  # the light the walls bounce, as Cycles has it
-            lit_raw = self._render(["opaque"], size, "preview_lit")
+            lit_raw = self._render(["opaque"], (width * factor, height * factor), "preview_lit")
         seconds["lit"] = time.perf_counter() - start
-        images = {"lit": np.stack([lit_raw[f"opaque.Combined.{c}"] for c in "RGB"], axis=-1),
-                  "direct": np.stack([lit_raw[f"opaque.Diffuse Direct.{c}"] for c in "RGB"], axis=-1),
+        fine = np.stack([lit_raw[f"opaque.Combined.{c}"] for c in "RGB"], axis=-1)
+        images = {"lit": box_downsampled(fine, factor), "lookup": fine if factor > 1 else None,
+                  "direct": box_downsampled(np.stack([lit_raw[f"opaque.Diffuse Direct.{c}"] for c in "RGB"],
+                                                     axis=-1), factor),
                   "eevee": None, "samples": samples, "seconds": seconds}
         if compare:
             start = time.perf_counter()

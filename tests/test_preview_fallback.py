@@ -125,3 +125,55 @@ def test_the_lit_image_has_cycles_light_outside_the_glass(bunny):
     error = _display_l1(frame.images["lit"], bunny["reference"], outside)
     print(f"lit image outside the glass: display L1 {error:.4f} to Cycles")
     assert error < 0.055
+
+
+def test_a_lit_image_at_twice_the_size_is_read_at_the_same_points(bunny):
+    """The refraction read from a lookup image at 2x the G-buffer's size (the preview's supersampled lit image)
+    lands where the same read of the 1x image lands: on an image that is linear in the pixel's NDC, which a
+    bilinear read and a symmetric blur reproduce exactly, the two refractions agree inside the screen. A read that
+    kept the 1x texel coordinates would be off by a whole image's worth of the ramp."""
+    from ssnrb.ssnrb_addon import glass_shading as gs
+    from ssnrb.ssnrb_addon.numpy_rbuffer import project_to_ndc
+    from ssnrb.ssnrb_addon.preview import shade_glass
+
+    frame, glass = bunny["frame"], bunny["glass"]
+    height, width = glass.shape
+
+    def ramp(h, w):  # (h, w, 3): the NDC of each pixel centre, and a constant
+        y, x = np.mgrid[0:h, 0:w].astype(np.float32)
+        return np.stack([(2 * x + 1) / w - 1, 1 - (2 * y + 1) / h, np.full((h, w), 0.5, np.float32)], -1) + 1.5
+
+    args = (frame.gbuffer, frame.inputs, frame.camera, bunny["points"])
+    rest = (bunny["optics"], bunny["world"], bunny["bounds"])
+    coarse = shade_glass(*args, ramp(height, width), *rest)["refraction"]
+    fine = shade_glass(*args, ramp(height, width), *rest, lookup_image=ramp(2 * height, 2 * width))["refraction"]
+    ndc, _ = project_to_ndc(bunny["points"], frame.inputs["V"], frame.inputs["P"])
+    inside = glass & (np.abs(ndc).max(axis=0) < 0.8)
+    assert inside.sum() > 100
+    assert np.abs(fine[inside] - coarse[inside]).max() < 1e-4
+    assert np.abs(coarse[inside][:, 0] - 1.5 - ndc[0][inside]).max() < 1e-4  # both read the points' own NDC
+
+
+def test_the_lit_image_s_preview_pixel_is_the_mean_of_its_supersamples():
+    """render.box_downsampled against scikit-image's block mean."""
+    from skimage.transform import downscale_local_mean
+
+    from ssnrb.ssnrb_addon.render import box_downsampled
+
+    image = np.random.default_rng(0).random((12, 18, 3), dtype=np.float32)
+    assert np.allclose(box_downsampled(image, 2), downscale_local_mean(image, (2, 2, 1)), atol=1e-6)
+    assert box_downsampled(image, 1) is image
+
+
+def test_from_eight_samples_the_lit_image_is_rendered_at_2x2_pixels(bunny):
+    """render.lit_supersampling: at 8 samples the lit image is rendered at twice the preview's width and height
+    with 4 TAA samples, the image shown is its block means, and the shading reads the refraction in it."""
+    from ssnrb.ssnrb_addon.preview import render_preview_frame
+    from ssnrb.ssnrb_addon.render import box_downsampled, lit_supersampling
+
+    height, width = bunny["glass"].shape
+    assert lit_supersampling(7, width * height) == 1 and lit_supersampling(8, 1920 * 1080) == 1
+    frame = render_preview_frame(bunny["scene"], bunny["roles"], bunny["bounds"], bunny["size"], 8, False)
+    assert frame.images["lookup"].shape == (2 * height, 2 * width, 3)
+    assert np.array_equal(frame.images["lit"], box_downsampled(frame.images["lookup"], 2))
+    assert bunny["frame"].images["lookup"] is None  # the fixture's one sample
