@@ -15,6 +15,7 @@ import numpy as np
 from ..formats.exr import read_exr
 from . import apply_state, blender_compat, render_modes
 from .glass_layers import GlassSurfaces, renderer_sample_offset
+from .glass_shading import LIGHT_ROUGHNESS_LIMIT
 from .scratch import Scratch
 
 DATA_PASSES = ("use_pass_position", "use_pass_normal")
@@ -127,12 +128,14 @@ LIT_SUPERSAMPLING_FROM = 8  # TAA samples: from here the preview's lit image is 
 LIT_SUPERSAMPLING_MAX_PIXELS = 1 << 20  # ...in previews of at most this many pixels
 
 
-def lit_supersampling(samples: int, pixels: int) -> int:
-    """How many times the preview's width and height the lit image is rendered at (with ``samples`` halved): the
-    refraction magnifies what it looks up, so twice the texels sharpen the glass, and on software GL fewer samples
-    of more pixels cost less (bench/results/design_choices.md). Not below 4 TAA samples, whose noise shows outside
-    the glass, nor in previews larger than LIT_SUPERSAMPLING_MAX_PIXELS, where EEVEE's cost follows pixels."""
-    return 2 if samples >= LIT_SUPERSAMPLING_FROM and pixels <= LIT_SUPERSAMPLING_MAX_PIXELS else 1
+def lit_supersampling(samples: int, pixels: int, smooth_glass: bool = True) -> int:
+    """How many times the preview's width and height the lit image is rendered at (with ``samples`` halved): a
+    smooth glass magnifies what it refracts, so twice the texels sharpen it, and on software GL fewer samples of
+    more pixels cost less (bench/results/design_choices.md). Not below 4 TAA samples, whose noise shows outside the
+    glass; not without ``smooth_glass`` (a rough glass blurs its lookup over many texels, and loses by the halved
+    samples); not in previews larger than LIT_SUPERSAMPLING_MAX_PIXELS, where EEVEE's cost follows pixels."""
+    return 2 if (smooth_glass and samples >= LIT_SUPERSAMPLING_FROM
+                 and pixels <= LIT_SUPERSAMPLING_MAX_PIXELS) else 1
 
 
 def box_downsampled(image: np.ndarray, factor: int) -> np.ndarray:
@@ -285,7 +288,8 @@ class FrameRenderer:
         seconds["data"] = time.perf_counter() - start
         start = time.perf_counter()
         width, height = (size, size) if isinstance(size, int) else size
-        factor = lit_supersampling(samples, width * height)
+        smooth = any(getattr(g, "roughness", 0.0) <= LIGHT_ROUGHNESS_LIMIT for g in self.roles.glass)
+        factor = lit_supersampling(samples, width * height, smooth)
         with Scratch() as lit:
             shown(lit)
             lit.set(eevee, "taa_render_samples", -(-samples // factor))  # rounded up

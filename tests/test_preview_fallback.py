@@ -167,13 +167,20 @@ def test_the_lit_image_s_preview_pixel_is_the_mean_of_its_supersamples():
 
 def test_from_eight_samples_the_lit_image_is_rendered_at_2x2_pixels(bunny):
     """render.lit_supersampling: at 8 samples the lit image is rendered at twice the preview's width and height
-    with 4 TAA samples, the image shown is its block means, and the shading reads the refraction in it."""
+    with 4 TAA samples, the image shown is its block means, and the shading reads the refraction in it; with
+    only rough glass it stays at 1x."""
+    from dataclasses import replace
+
     from ssnrb.ssnrb_addon.preview import render_preview_frame
     from ssnrb.ssnrb_addon.render import box_downsampled, lit_supersampling
 
     height, width = bunny["glass"].shape
     assert lit_supersampling(7, width * height) == 1 and lit_supersampling(8, 1920 * 1080) == 1
+    assert lit_supersampling(16, width * height, smooth_glass=False) == 1  # frosted: a rough pane only
     frame = render_preview_frame(bunny["scene"], bunny["roles"], bunny["bounds"], bunny["size"], 8, False)
     assert frame.images["lookup"].shape == (2 * height, 2 * width, 3)
     assert np.array_equal(frame.images["lit"], box_downsampled(frame.images["lookup"], 2))
     assert bunny["frame"].images["lookup"] is None  # the fixture's one sample
+    rough = replace(bunny["roles"], glass=[replace(g, roughness=0.3) for g in bunny["roles"].glass])
+    frame = render_preview_frame(bunny["scene"], rough, bunny["bounds"], bunny["size"], 8, False)
+    assert frame.images["lookup"] is None and frame.images["lit"].shape == (height, width, 3)
