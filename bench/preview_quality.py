@@ -484,7 +484,8 @@ def format_markdown(result: dict) -> str:
     for again in result.get("remeasured", []):
         machine = again["machine"]
         load = machine.get("load_average") or [float("nan")]
-        lines += ["", f"Measured again later: {', '.join(again['rows'])} of {', '.join(again['scenes'])}, on "
+        when = f"Kept from an earlier run ({again['note']})" if again.get("note") else "Measured again later"
+        lines += ["", f"{when}: {', '.join(again['rows'])} of {', '.join(again['scenes'])}, on "
                       f"{machine.get('platform')} ({machine.get('cpu_capability')}, load {load[0]:.2f}); compare "
                       "their seconds only with rows measured on the same machine."]
     return "\n".join(lines) + "\n"
