@@ -132,7 +132,6 @@ def test_a_lit_image_at_twice_the_size_is_read_at_the_same_points(bunny):
     lands where the same read of the 1x image lands: on an image that is linear in the pixel's NDC, which a
     bilinear read and a symmetric blur reproduce exactly, the two refractions agree inside the screen. A read that
     kept the 1x texel coordinates would be off by a whole image's worth of the ramp."""
-    from ssnrb.ssnrb_addon import glass_shading as gs
     from ssnrb.ssnrb_addon.numpy_rbuffer import project_to_ndc
     from ssnrb.ssnrb_addon.preview import shade_glass
 
