@@ -120,7 +120,8 @@ class SSNRB_SceneSettings(bpy.types.PropertyGroup):
                                                 "uses the scene's render size (times its percentage)")
     preview_samples: IntProperty(name="Preview Samples", default=0, min=0, max=4096,
                                  description="EEVEE's samples for the lit image SSNRB looks the refraction up in "
-                                             "(from 8, half of them at twice the width and height) and for the "
+                                             "(from 8 in previews up to 256x256 with smooth glass, half of them "
+                                             "at twice the width and height) and for the "
                                              "EEVEE comparison; 0 uses the scene's EEVEE render samples")
     preview_cycles_samples: IntProperty(name="Cycles Samples", default=16, min=1, max=65536,
                                         description="Samples of the Cycles render the preview makes when Show is "

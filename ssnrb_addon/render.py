@@ -125,7 +125,7 @@ def world_is_uniform(world) -> bool:
 
 
 LIT_SUPERSAMPLING_FROM = 8  # TAA samples: from here the preview's lit image is rendered at 2x2 pixels...
-LIT_SUPERSAMPLING_MAX_PIXELS = 1 << 20  # ...in previews of at most this many pixels
+LIT_SUPERSAMPLING_MAX_PIXELS = 1 << 16  # ...in previews of at most this many pixels (256x256)
 
 
 def lit_supersampling(samples: int, pixels: int, smooth_glass: bool = True) -> int:
@@ -133,7 +133,8 @@ def lit_supersampling(samples: int, pixels: int, smooth_glass: bool = True) -> i
     smooth glass magnifies what it refracts, so twice the texels sharpen it, and on software GL fewer samples of
     more pixels cost less (bench/results/design_choices.md). Not below 4 TAA samples, whose noise shows outside the
     glass; not without ``smooth_glass`` (a rough glass blurs its lookup over many texels, and loses by the halved
-    samples); not in previews larger than LIT_SUPERSAMPLING_MAX_PIXELS, where EEVEE's cost follows pixels."""
+    samples); not in previews larger than LIT_SUPERSAMPLING_MAX_PIXELS, where EEVEE's cost follows pixels and the
+    2x image takes longer than the 1x (512x288: 4 % nearer Cycles in the glass for 37 % more seconds)."""
     return 2 if (smooth_glass and samples >= LIT_SUPERSAMPLING_FROM
                  and pixels <= LIT_SUPERSAMPLING_MAX_PIXELS) else 1
 

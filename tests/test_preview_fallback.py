@@ -174,7 +174,7 @@ def test_from_eight_samples_the_lit_image_is_rendered_at_2x2_pixels(bunny):
     from ssnrb.ssnrb_addon.render import box_downsampled, lit_supersampling
 
     height, width = bunny["glass"].shape
-    assert lit_supersampling(7, width * height) == 1 and lit_supersampling(8, 1920 * 1080) == 1
+    assert lit_supersampling(7, width * height) == 1 and lit_supersampling(8, 512 * 288) == 1
     assert lit_supersampling(16, width * height, smooth_glass=False) == 1  # frosted: a rough pane only
     frame = render_preview_frame(bunny["scene"], bunny["roles"], bunny["bounds"], bunny["size"], 8, False)
     assert frame.images["lookup"].shape == (2 * height, 2 * width, 3)
