@@ -279,7 +279,8 @@ def shade_glass(gbuffer: dict, inputs: dict, camera: dict, points, lit: np.ndarr
     point) or its mirrored ray meets one first: neither image has them (EEVEE draws no light as a surface);
     ``tables``: the frame's analytic_prior.FrameTables where the prior has built them (the mirrored rays reuse them);
     ``lookup_image``: the lit image the refraction is read in where it is rendered larger than ``lit`` (a multiple
-    of its size: render.lit_supersampling), the blur scaled with it. -> {'glass' HxWx3 (zero off the glass), 'surface', 'refraction', 'reflection'}."""
+    of its size: render.lit_supersampling), the blur scaled with it.
+    -> {'glass' HxWx3 (zero off the glass), 'surface', 'refraction', 'reflection'}."""
     from . import glass_shading as gs
     from ..image_space.analytic_prior import opaque_marcher
     from .numpy_rbuffer import camera_depth, project_to_ndc
