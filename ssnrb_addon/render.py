@@ -288,7 +288,7 @@ class FrameRenderer:
             raw.update(self._traced_glass())
         seconds["data"] = time.perf_counter() - start
         start = time.perf_counter()
-        width, height = (size, size) if isinstance(size, int) else size
+        width, height = size
         smooth = any(getattr(g, "roughness", 0.0) <= LIGHT_ROUGHNESS_LIMIT for g in self.roles.glass)
         factor = lit_supersampling(samples, width * height, smooth)
         with Scratch() as lit:

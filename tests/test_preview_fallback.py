@@ -166,7 +166,7 @@ def test_the_lit_image_s_preview_pixel_is_the_mean_of_its_supersamples():
 
 def test_from_eight_samples_the_lit_image_is_rendered_at_2x2_pixels(bunny):
     """render.lit_supersampling: at 8 samples the lit image is rendered at twice the preview's width and height
-    with 4 TAA samples, the image shown is its block means, and the shading reads the refraction in it; with
+    with 4 TAA samples, the image shown is its block means (the shading's read of it: the ramp test above); with
     only rough glass it stays at 1x."""
     from dataclasses import replace
 
