@@ -18,6 +18,11 @@ REASON_NAMES = {REASON_OK: "ok", REASON_OFF_SCREEN: "off-screen", REASON_NO_HIT:
 
 CREASE_COSINE = 0.9  # taps whose normals differ by more than ~25 degrees straddle a crease
 CONVERGED = 1e-7  # refinement stops once no ray moves by more than this fraction of the scene diagonal
+# an opaque pixel is a silhouette where a 4-neighbour's surface lies more than SILHOUETTE_JUMP of its hit radius
+# behind it (or the neighbour shows none); there a march hit must lie within SILHOUETTE_REACH pixel footprints
+# (bench/results/design_choices.md, "Silhouettes in the march")
+SILHOUETTE_JUMP = 3.0
+SILHOUETTE_REACH = 2.0
 EPS = 1e-6
 
 # B's `prior` input (ml/refraction/prior.prior_channels): channels in this order

@@ -24,7 +24,8 @@ failed. The published methods it follows:
   number per ray, so the stride grows with the resolution) against the opaque buffer and
   every glass layer's front buffer: a hit is a crossing of the tangent plane of the surface
   seen at the step's pixel, near that pixel's surface point (within its footprint, the
-  thickness test); the first crossing wins, so overlapping glass is chained front to back by
+  thickness test; at an opaque silhouette, where the surface ends inside the pixel, within a
+  narrower one); the first crossing wins, so overlapping glass is chained front to back by
   depth whatever the layer order; the hit is refined like the exit point. The segment inside
   the glass is marched against the opaque buffer too (an object passing through the glass).
   Where the ray hits nothing, the point where it first passes behind an opaque surface
@@ -53,7 +54,7 @@ import numpy as np
 from ..formats.frames import GLASS_INPUT_LAYOUT, OPAQUE_INPUT_LAYOUT, SceneBounds, layout_slice
 from ..formats.refraction_prior import (CONVERGED, CREASE_COSINE, EPS, PRIOR_CHANNELS, PRIOR_LAYOUT, PRIOR_NDC,
                                         PRIOR_POSITION, REASON_NO_HIT, REASON_OFF_SCREEN, REASON_OK, REASON_TIR,
-                                        AnalyticOptions)
+                                        SILHOUETTE_JUMP, SILHOUETTE_REACH, AnalyticOptions)
 from .glass_slots import nearest_first
 from .mesh_trace import hit_table, mesh_triangles, trace_inside
 from .vectors import dot as _dot, norm as _norm, normalise as _normalise, reflect as _reflect, \
@@ -137,6 +138,7 @@ class _Buffers:
         pixel_height = _F32(2.0) / (self.h * np.maximum(np.abs(projection[:, 1, 1]), _F32(EPS)))
 
         perspective = np.abs(self.clip[:, 3, 2]) > 1e-6  # per frame
+        self.pixel_height, self.perspective = pixel_height, perspective
         low, high = np.asarray(bounds.low, _F32), np.asarray(bounds.high, _F32)
         pixels = self.h * self.w
 
@@ -240,6 +242,24 @@ class _Buffers:
         for f, l in self.meshes:
             self.has_mesh[f, l] = True
         self._hit_tables = {}
+
+    def opaque_hit_radius(self, rows):
+        """The opaque surface's hit radius (column 7) at table ``rows``, at most SILHOUETTE_REACH pixel footprints
+        where the pixel is a silhouette, not up to 4 (1/|cos| at grazing): the surface ends inside the pixel, so its
+        tangent plane, grazing there, would let a ray that passes behind the edge count as a hit. A silhouette: a
+        4-neighbour's surface lies more than SILHOUETTE_JUMP hit radii behind the pixel's, or the neighbour shows
+        none (beyond the image's border the pixel's own surface goes on). Read at the march's crossings only."""
+        table, ok, w = self.opaque, self.opaque_ok, self.w
+        radius, depth = table[rows, 7], table[rows, 6]
+        frame, pixel = np.divmod(rows, self.h * w)
+        row, column = np.divmod(pixel, w)
+        edge = np.zeros(len(rows), bool)
+        for neighbour, inside in ((rows - w, row > 0), (rows + w, row < self.h - 1), (rows - 1, column > 0),
+                                  (rows + 1, column < w - 1)):
+            neighbour = np.where(inside, neighbour, rows)
+            edge |= ~ok[neighbour] | (table[neighbour, 6] - depth > _F32(SILHOUETTE_JUMP) * radius)
+        footprint = self.pixel_height[frame] * np.where(self.perspective[frame], depth, _F32(1.0))
+        return np.where(edge, np.minimum(radius, _F32(SILHOUETTE_REACH) * footprint), radius)
 
     def hit_table(self, frame: int, layer: int):
         """mesh_trace.hit_table of the object's triangles, made on first use and kept: an object is traced in a
@@ -823,7 +843,8 @@ class _Tracer:
                 t_cross = t0 + b0 / (b0 - b1) * (t1 - t0)
                 read = table[rows_of[step, ray]]  # (crossings, 8)
                 gap = o_p[ray] + t_cross[:, None] * d_p[ray] - read[:, 0:3]  # hit point - surface point
-                near = _sum3(gap * gap) <= (reach_p[ray] * read[:, 7]) ** 2
+                radius = read[:, 7] if layers is not None else b.opaque_hit_radius(rows_of[step, ray])
+                near = _sum3(gap * gap) <= (reach_p[ray] * radius) ** 2
                 value = np.full(ray.shape, _OPAQUE) if layers is None else layers[rows_of[step, ray]]
                 if exclude is not None and layers is not None:
                     near &= exclude[rays][ray] != value

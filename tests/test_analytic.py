@@ -319,6 +319,45 @@ def test_intersecting_glass_objects_refract_at_every_interface():
     assert (error_alone < 5e-2).float().mean() < 0.2
 
 
+def test_a_ray_passing_behind_a_silhouette_hits_nothing(monkeypatch):
+    """Rays that pass just behind an opaque ball's limb as the camera sees it (missing it by 1-8 % of its radius
+    beyond the closest they could come), at 48 px: nothing else is in the scene, so none hits. At a silhouette pixel
+    the ball's tangent plane is grazing and its hit radius (pixel footprint / |cos|) up to 4 footprints, so a ray
+    that crosses that plane behind the edge would count as a hit; the cap of SILHOUETTE_REACH footprints there
+    stops that. Measured: 0.05 % of 2000 rays hit with the cap, 15.7 % without (reach 4: no cap)."""
+    from ssnrb.image_space import analytic_prior
+    from ssnrb.image_space.analytic_prior import trace_to_opaque
+
+    centre, radius = np.array([0.0, 0.0, 0.75]), 0.9
+    inputs, eye = _opaque_ball_frame(48, tuple(centre), radius)
+    rng = np.random.default_rng(0)
+    view = (centre - eye) / np.linalg.norm(centre - eye)
+    outward = rng.normal(size=(2000, 3))
+    outward -= (outward @ view)[:, None] * view
+    outward /= np.linalg.norm(outward, axis=1, keepdims=True)
+    # away from the camera, leaning in towards the ball by ``lean``: p(s) = centre + (miss - lean s) outward + s view
+    # passes the ball's outline plane (s = 0) at ``miss`` from its centre, just far enough out to clear it
+    lean = rng.uniform(0.1, 0.4, len(outward))
+    miss = (1.0 + lean ** 2 / 2 + rng.uniform(0.01, 0.08, len(outward))) * radius
+    direction = view - lean[:, None] * outward
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    origins = centre + (miss + 1.5 * lean)[:, None] * outward - 1.5 * view
+    along = ((centre - origins) * direction).sum(1)
+    closest = np.linalg.norm(origins + np.maximum(along, 0)[:, None] * direction - centre, axis=1)
+    assert (closest > radius).all()  # the exact answer: every ray misses
+
+    def hit_share():
+        hit, _ = trace_to_opaque(inputs, SYNTHETIC_BOUNDS, origins.astype(np.float32), direction.astype(np.float32))
+        return float(hit.mean())
+
+    capped = hit_share()
+    monkeypatch.setattr(analytic_prior, "SILHOUETTE_REACH", 4.0)
+    uncapped = hit_share()
+    print(f"{len(origins)} rays: {capped:.4f} hit with the silhouette cap, {uncapped:.4f} without")
+    assert capped <= 0.01
+    assert uncapped >= 0.1
+
+
 def _opaque_ball_frame(resolution, centre=(0.0, 0.0, 0.75), radius=0.9):
     """A synthetic frame whose only opaque surface is a ball (its G-buffer from the exact ray-sphere hits), the
     glass sphere far out of view; -> (generator_inputs' arrays, the camera's eye)."""
@@ -344,9 +383,9 @@ def _opaque_ball_frame(resolution, centre=(0.0, 0.0, 0.75), radius=0.9):
 def test_the_march_hits_a_curved_surface_between_two_pixels_planes():
     """Rays aimed at an opaque ball's visible side at grazing angles (about 70 degrees from the normal), at 48 px:
     on a curved surface a ray often passes from in front of one pixel's tangent plane to behind the next pixel's
-    within a step, crossing neither; the march counts that seam as a crossing. Measured when set: 98.2 % of 382
-    rays within 0.05 of the exact hit and 100 % hit; without seam crossings (the ablation) 91.9 % and 93.5 %
-    (the rest pass through the ball)."""
+    within a step, crossing neither; the march counts that seam as a crossing. Measured when set: 99.5 % of 382
+    rays within 0.05 of the exact hit and 100 % hit (98.2 % before the silhouette cap); without seam crossings (the
+    ablation) 92.7 % and 93.2 % (the rest pass through the ball)."""
     from ssnrb.image_space.analytic_prior import trace_to_opaque
 
     centre, radius = np.array([0.0, 0.0, 0.75]), 0.9
