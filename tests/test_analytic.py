@@ -320,8 +320,8 @@ def test_intersecting_glass_objects_refract_at_every_interface():
 
 
 def test_a_ray_passing_behind_a_silhouette_hits_nothing(monkeypatch):
-    """Rays that pass just behind an opaque ball's limb as the camera sees it (missing it by 1-8 % of its radius
-    beyond the closest they could come), at 48 px: nothing else is in the scene, so none hits. At a silhouette pixel
+    """Rays that go away from the camera just behind an opaque ball's outline and miss the ball (checked against
+    the exact sphere), at 48 px: nothing else is in the scene, so none hits. At a silhouette pixel
     the ball's tangent plane is grazing and its hit radius (pixel footprint / |cos|) up to 4 footprints, so a ray
     that crosses that plane behind the edge would count as a hit; the cap of SILHOUETTE_REACH footprints there
     stops that. Measured: 0.05 % of 2000 rays hit with the cap, 15.7 % without (reach 4: no cap)."""
