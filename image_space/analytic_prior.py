@@ -135,10 +135,8 @@ class _Buffers:
         self.clip = np.matmul(projection, self.view)
         self.eye = np.linalg.inv(self.view)[:, :3, 3]
 
-        pixel_height = _F32(2.0) / (self.h * np.maximum(np.abs(projection[:, 1, 1]), _F32(EPS)))
-
-        perspective = np.abs(self.clip[:, 3, 2]) > 1e-6  # per frame
-        self.pixel_height, self.perspective = pixel_height, perspective
+        self.pixel_height = _F32(2.0) / (self.h * np.maximum(np.abs(projection[:, 1, 1]), _F32(EPS)))
+        self.perspective = np.abs(self.clip[:, 3, 2]) > 1e-6  # per frame
         low, high = np.asarray(bounds.low, _F32), np.asarray(bounds.high, _F32)
         pixels = self.h * self.w
 
@@ -171,10 +169,7 @@ class _Buffers:
             if towards_camera:
                 away = cosine > 0
                 normal = [np.where(away, -n, n) for n in normal]
-            # a pixel is pixel_height * depth across in perspective, pixel_height in orthographic views
-            footprint = pixel_height[frame] * (depth if self.n == 1 and perspective[0] else
-                                               np.where(perspective[frame], depth, _F32(1.0)))
-            radius = footprint / np.maximum(np.abs(cosine), _F32(0.25))
+            radius = self.footprint(frame, depth) / np.maximum(np.abs(cosine), _F32(0.25))
             rows_values = np.empty((len(rows), 8), _F32)
             for c, channel in enumerate(position + normal + [depth, radius]):
                 rows_values[:, c] = channel
@@ -258,8 +253,15 @@ class _Buffers:
                                   (rows + 1, column < w - 1)):
             neighbour = np.where(inside, neighbour, rows)
             edge |= ~ok[neighbour] | (table[neighbour, 6] - depth > _F32(SILHOUETTE_JUMP) * radius)
-        footprint = self.pixel_height[frame] * np.where(self.perspective[frame], depth, _F32(1.0))
-        return np.where(edge, np.minimum(radius, _F32(SILHOUETTE_REACH) * footprint), radius)
+        return np.where(edge, np.minimum(radius, _F32(SILHOUETTE_REACH) * self.footprint(frame, depth)), radius)
+
+    def footprint(self, frame, depth):
+        """A pixel's width at view ``depth`` on a surface facing the camera, for each row's ``frame``: pixel height x
+        depth in perspective, the pixel height in orthographic views (one perspective frame, the preview: no
+        gather)."""
+        if self.n == 1 and self.perspective[0]:
+            return self.pixel_height[0] * depth
+        return self.pixel_height[frame] * np.where(self.perspective[frame], depth, _F32(1.0))
 
     def hit_table(self, frame: int, layer: int):
         """mesh_trace.hit_table of the object's triangles, made on first use and kept: an object is traced in a
@@ -841,11 +843,12 @@ class _Tracer:
                 b1 = after[step, ray]
                 t0, t1 = ts[step, ray], ts[step + 1, ray]
                 t_cross = t0 + b0 / (b0 - b1) * (t1 - t0)
-                read = table[rows_of[step, ray]]  # (crossings, 8)
+                crossing_rows = rows_of[step, ray]
+                read = table[crossing_rows]  # (crossings, 8)
                 gap = o_p[ray] + t_cross[:, None] * d_p[ray] - read[:, 0:3]  # hit point - surface point
-                radius = read[:, 7] if layers is not None else b.opaque_hit_radius(rows_of[step, ray])
+                radius = read[:, 7] if layers is not None else b.opaque_hit_radius(crossing_rows)
                 near = _sum3(gap * gap) <= (reach_p[ray] * radius) ** 2
-                value = np.full(ray.shape, _OPAQUE) if layers is None else layers[rows_of[step, ray]]
+                value = np.full(ray.shape, _OPAQUE) if layers is None else layers[crossing_rows]
                 if exclude is not None and layers is not None:
                     near &= exclude[rays][ray] != value
                 ray, step, t_cross, value = ray[near], step[near], t_cross[near], value[near]
